@@ -1,0 +1,1 @@
+"""Runnable studies, configs, the ``hydrojax`` command line, benchmarks and figures."""

@@ -1,0 +1,17 @@
+"""hydrojax: a differentiable simulator and gain-tuning toolkit for hydraulic manipulators."""
+
+from hydrojax import dynamics
+from hydrojax.types import Hydraulics, Model, Nonlinearities, PlantOptions, PlantState, RigidBody
+from hydrojax.urdf import URDFError, load_urdf
+
+__all__ = [
+    "dynamics",
+    "load_urdf",
+    "URDFError",
+    "Model",
+    "RigidBody",
+    "Hydraulics",
+    "Nonlinearities",
+    "PlantOptions",
+    "PlantState",
+]

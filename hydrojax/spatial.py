@@ -1,0 +1,71 @@
+"""Spatial algebra (Featherstone, "Rigid Body Dynamics Algorithms", ch. 2), 6-vectors [ω; v].
+
+Small products are written as broadcast-multiply-sum instead of ``@``: on CPU each tiny ``@``
+becomes its own library-matmul kernel, while multiply-sum fuses with its neighbours (see
+shared/PERF-NOTES.md: 3.4× on the whole step).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+
+def mv(A, x):
+    """(..., i, j) × (..., j) → (..., i)."""
+    return jnp.sum(A * x[..., None, :], axis=-1)
+
+
+def mtv(A, x):
+    """Aᵀ x: (..., j, i) × (..., j) → (..., i)."""
+    return jnp.sum(A * x[..., :, None], axis=-2)
+
+
+def mm(A, B):
+    """(..., i, k) × (..., k, j) → (..., i, j)."""
+    return jnp.sum(A[..., :, :, None] * B[..., None, :, :], axis=-2)
+
+
+def cross(a, b):
+    """(3,) × (3,) → (3,) without the library call (fuses)."""
+    return jnp.stack(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
+
+
+def skew(a):
+    """(3,) → (3, 3) with skew(a) b = a × b."""
+    z = jnp.zeros_like(a[0])
+    return jnp.stack(
+        [jnp.stack([z, -a[2], a[1]]), jnp.stack([a[2], z, -a[0]]), jnp.stack([-a[1], a[0], z])]
+    )
+
+
+def axis_rotation(axis, angle):
+    """Rodrigues: (3,) unit axis, () angle [rad] → (3, 3) rotation."""
+    K = skew(axis)
+    return jnp.eye(3, dtype=K.dtype) + jnp.sin(angle) * K + (1.0 - jnp.cos(angle)) * mm(K, K)
+
+
+def xform(R, p):
+    """Child placement in parent (R: child axes in parent coordinates, p: child origin [m]) →
+    (6, 6) Plücker motion transform parent → child, X = [[E, 0], [−E p×, E]] with E = Rᵀ."""
+    E = R.T
+    Z = jnp.zeros_like(E)
+    return jnp.block([[E, Z], [-mm(E, skew(p)), E]])
+
+
+def crm(v):
+    """(6,) motion [ω; v] → (6, 6) motion cross-product matrix v×."""
+    W, V = skew(v[:3]), skew(v[3:])
+    return jnp.block([[W, jnp.zeros_like(W)], [V, W]])
+
+
+def crf(v):
+    """(6,) motion → (6, 6) force cross-product matrix v×* = −(v×)ᵀ."""
+    return -crm(v).T
+
+
+def spatial_inertia(m, c, I_c):
+    """Mass () [kg], CoM (3,) [m], inertia about the CoM (3, 3) → (6, 6) spatial inertia at the origin."""
+    C = skew(c)
+    return jnp.block([[I_c + m * mm(C, C.T), m * C], [m * C.T, m * jnp.eye(3, dtype=C.dtype)]])

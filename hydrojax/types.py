@@ -1,0 +1,217 @@
+"""Pytrees shared by the whole package: the static-topology ``Model`` and the flowing ``PlantState``.
+
+Conventions (MJX / Pinocchio style): topology and discrete choices are static Python data
+(``dataclasses.field(metadata={"static": True})``); every physical number is an array leaf, so a
+study can perturb it, ``vmap`` over it and differentiate it. ``n`` is the number of joints
+(nq == nv == n: serial chain of 1-DOF joints).
+
+Units are SI throughout, with one exception: the valve current ``u`` is in mA (servo-amplifier
+convention), so gains m̄ are in mA/(rad/s²) or mA/(m/s²).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+
+
+def _static(**kw):
+    return dataclasses.field(metadata={"static": True}, **kw)
+
+
+def _pytree(cls):
+    cls = dataclasses.dataclass(frozen=True)(cls)
+    return jax.tree_util.register_dataclass(cls)
+
+
+@_pytree
+class RigidBody:
+    """Serial-chain rigid-body model (fixed joints already merged into their parent links).
+
+    Body i is the link moved by joint i; its frame is the joint frame of joint i.
+
+    Static:
+        joint_types: (n,) 'R' (revolute/continuous) or 'P' (prismatic).
+        joint_names: (n,) URDF joint names.
+        link_names: (n,) URDF child-link names.
+    Arrays:
+        parent_R: (n, 3, 3) rotation of joint frame i in body i-1 (body -1 = base).
+        parent_p: (n, 3) [m] origin of joint frame i in body i-1.
+        axis: (n, 3) unit joint axis in joint frame i.
+        mass: (n,) [kg] link mass.
+        com: (n, 3) [m] centre of mass in body frame i.
+        inertia: (n, 3, 3) [kg m²] rotational inertia about the CoM, body-frame axes.
+        armature: (n,) [kg m² or kg] reflected actuator inertia added to M's diagonal.
+        tool_R: (3, 3), tool_p: (3,) [m] tool frame in the last body's frame.
+        payload_mass: () [kg] point mass at ``payload_p`` in the tool frame.
+        payload_p: (3,) [m] payload position in the tool frame.
+        gravity: (3,) [m/s²] in the base frame.
+        q_min, q_max: (n,) [rad or m] joint limits.
+    """
+
+    joint_types: tuple = _static()
+    joint_names: tuple = _static()
+    link_names: tuple = _static()
+    parent_R: Array = None
+    parent_p: Array = None
+    axis: Array = None
+    mass: Array = None
+    com: Array = None
+    inertia: Array = None
+    armature: Array = None
+    tool_R: Array = None
+    tool_p: Array = None
+    payload_mass: Array = None
+    payload_p: Array = None
+    gravity: Array = None
+    q_min: Array = None
+    q_max: Array = None
+
+    @property
+    def n(self) -> int:
+        return len(self.joint_types)
+
+    def replace(self, **kw) -> "RigidBody":
+        return dataclasses.replace(self, **kw)
+
+
+@_pytree
+class Hydraulics:
+    """One valve-controlled actuator per joint (paper eq. 1-5), all arrays (n,) unless noted.
+
+    A revolute joint is driven by a rotary motor through a gear of ratio ``N``; the prismatic joint
+    by a double-acting cylinder (``D`` = piston area, ``N`` = 1, ``J_m`` = moving piston mass).
+
+        P_s: () [Pa] supply pressure (one supply unit for the arm).
+        rho: () [kg/m³] oil density.
+        Cd_w: [m] discharge coefficient C_d times area gradient w.
+        K_v: [m/mA] spool displacement per unit current, x_v = K_v u.
+        u_max: [mA] servo-amplifier current limit (saturation).
+        tau_v: [s] first-order spool time constant (used when the spool lag option is on).
+        D: [m³/rad] motor displacement (motor side) or [m²] piston area.
+        N: [-] gear ratio, joint speed × N = motor speed.
+        eta: [-] mechanical efficiency.
+        J_m: [kg m²] rotor inertia (motor side) or [kg] piston mass; felt at the joint as N² J_m.
+        V_t: [m³] total compressed oil volume of the actuator and its lines.
+        beta_e: [Pa] effective bulk modulus of the oil.
+        C_tm: [m³/(s Pa)] total leakage coefficient.
+        K_c: [m³/(s Pa)] flow-pressure coefficient of the linearised valve (eq. 2, 4).
+        B_m: [N m s/rad or N s/m] viscous damping at the joint (eq. 6).
+    """
+
+    P_s: Array = None
+    rho: Array = None
+    Cd_w: Array = None
+    K_v: Array = None
+    u_max: Array = None
+    tau_v: Array = None
+    D: Array = None
+    N: Array = None
+    eta: Array = None
+    J_m: Array = None
+    V_t: Array = None
+    beta_e: Array = None
+    C_tm: Array = None
+    K_c: Array = None
+    B_m: Array = None
+
+    def replace(self, **kw) -> "Hydraulics":
+        return dataclasses.replace(self, **kw)
+
+
+@_pytree
+class Nonlinearities:
+    """Parameters of the paper's nonlinearities (all (n,)); each is switched on by ``PlantOptions``.
+
+        dead_zone: [mA] half-width of the valve dead band.
+        hysteresis: [mA] half-width of the valve's play (backlash) band.
+        smooth_u: [mA] smoothing width of the dead-zone / play corners.
+        F_c: [N m or N] Coulomb friction level.
+        F_s: [N m or N] static (breakaway) friction level, >= F_c.
+        v_s: [rad/s or m/s] Stribeck velocity.
+        v_eps: [rad/s or m/s] smoothing velocity of the friction sign (tanh(v / v_eps)).
+        encoder_noise: [rad or m] standard deviation of position measurement noise.
+    """
+
+    dead_zone: Array = None
+    hysteresis: Array = None
+    smooth_u: Array = None
+    F_c: Array = None
+    F_s: Array = None
+    v_s: Array = None
+    v_eps: Array = None
+    encoder_noise: Array = None
+
+    def replace(self, **kw) -> "Nonlinearities":
+        return dataclasses.replace(self, **kw)
+
+
+@_pytree
+class Model:
+    """The whole plant: rigid body, actuators, nonlinearity parameters."""
+
+    body: RigidBody = None
+    hyd: Hydraulics = None
+    nl: Nonlinearities = None
+
+    @property
+    def n(self) -> int:
+        return self.body.n
+
+    def replace(self, **kw) -> "Model":
+        return dataclasses.replace(self, **kw)
+
+
+@dataclasses.dataclass(frozen=True)
+class PlantOptions:
+    """Static (hashable) plant choices; dispatched with plain Python ``if``.
+
+        flow: 'nonlinear' (eq. 1 with leakage, default) or 'linear' (eq. 2 / 4).
+        spool_lag: first-order spool dynamics x_v' = (K_v u - x_v) / tau_v.
+        dead_zone, hysteresis, friction: the paper's nonlinearities (off in the nominal plant).
+        integrator: 'semi_implicit_euler' or 'rk4'.
+        substeps: plant steps per control period.
+    """
+
+    flow: str = "nonlinear"
+    spool_lag: bool = False
+    dead_zone: bool = False
+    hysteresis: bool = False
+    friction: bool = False
+    integrator: str = "semi_implicit_euler"
+    substeps: int = 1
+
+    def __post_init__(self):
+        if self.flow not in ("nonlinear", "linear"):
+            raise ValueError(f"PlantOptions.flow must be 'nonlinear' or 'linear', got {self.flow!r}")
+        if self.integrator not in ("semi_implicit_euler", "rk4"):
+            raise ValueError(
+                f"PlantOptions.integrator must be 'semi_implicit_euler' or 'rk4', got {self.integrator!r}"
+            )
+        if not (isinstance(self.substeps, int) and self.substeps >= 1):
+            raise ValueError(f"PlantOptions.substeps must be an integer >= 1, got {self.substeps!r}")
+
+
+class PlantState(NamedTuple):
+    """Continuous plant state.
+
+    q: (n,) [rad or m] joint positions.
+    v: (n,) [rad/s or m/s] joint velocities.
+    P_L: (n,) [Pa] load pressure difference across each actuator.
+    x_v: (n,) [m] spool displacement (a state only with the spool lag; else it tracks K_v u).
+    """
+
+    q: Array
+    v: Array
+    P_L: Array
+    x_v: Array
+
+
+def zeros_state(n: int, dtype=None) -> PlantState:
+    z = jnp.zeros((n,), dtype=dtype)
+    return PlantState(z, z, z, z)

@@ -1,0 +1,1 @@
+"""Losses, gain parameterisation, optax loops and Monte Carlo over uncertain plants."""
