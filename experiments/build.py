@@ -1,0 +1,99 @@
+"""From a merged config to the objects of a run: model, gains, reference, rollout config."""
+
+from __future__ import annotations
+
+import time
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+import hydrojax
+from hydrojax.arm import DEFAULT_PARAMS, DEFAULT_URDF, build_model, default_task, load_params
+from hydrojax.controllers import Gains, check_gains
+from hydrojax.rollout import RolloutConfig
+from hydrojax.task import CircleTask, Reference, make_reference
+from hydrojax.types import Model, PlantOptions
+from experiments.config import ConfigError
+
+# Default gains of the built-in arm, found by the Chang & Jung procedure (see experiments/defaults.md).
+DEFAULT_GAINS = {
+    "m_bar": [1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
+    "zeta": [1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
+    "omega_n": [10.0, 10.0, 10.0, 10.0, 10.0, 10.0],
+}
+
+
+class Run(NamedTuple):
+    model: Model
+    gains: Gains
+    task: CircleTask
+    ref: Reference
+    rcfg: RolloutConfig
+    cfg: dict
+    setup_s: float
+
+
+def make_model(cfg: dict) -> Model:
+    arm = cfg["arm"]
+    urdf = arm["urdf"] or DEFAULT_URDF
+    params = load_params(arm["params"] or DEFAULT_PARAMS)
+    pay = params.get("payload", {})
+    try:
+        body = hydrojax.load_urdf(urdf, tool_link="tool" if not arm["urdf"] else None,
+                                  payload_mass=arm["payload"], payload_p=pay.get("p", (0.0, 0.0, 0.0)))
+        return build_model(body, params)
+    except ValueError as err:
+        raise ConfigError(f"arm: {err}") from None
+
+
+def make_gains(cfg: dict, n: int) -> Gains:
+    c = cfg["controller"]
+    vals = {}
+    for key in ("m_bar", "zeta", "omega_n"):
+        v = np.atleast_1d(np.asarray(c[key] if np.size(c[key]) else DEFAULT_GAINS[key], dtype=float))
+        if v.size == 1:
+            v = np.full(n, v[0])
+        if v.shape != (n,):
+            raise ConfigError(f"controller.{key}: expected 1 or {n} values, got {v.size}")
+        vals[key] = jnp.asarray(v)
+    gains = Gains(**vals)
+    check_gains(gains, c["L"])
+    return gains
+
+
+def make_task(cfg: dict, n: int):
+    t = cfg["task"]
+    arm_task = default_task() if not cfg["arm"]["urdf"] else {}
+    centre = t["centre"] or arm_task.get("centre")
+    q_nom = t["q_nominal"] or arm_task.get("q_nominal")
+    if centre is None or q_nom is None:
+        raise ConfigError("task.centre and task.q_nominal: required for an arm other than the built-in one")
+    if len(q_nom) != n:
+        raise ConfigError(f"task.q_nominal: expected {n} values, got {len(q_nom)}")
+    try:
+        task = CircleTask(centre=tuple(centre), radius=t["radius"], speed=t["speed"], revolutions=t["revolutions"],
+                          ramp=t["ramp"], plane=tuple(tuple(a) for a in t["plane"]))
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    return task, jnp.asarray(q_nom, dtype=float)
+
+
+def make_rollout_config(cfg: dict) -> RolloutConfig:
+    p = cfg["plant"]
+    return RolloutConfig(controller=cfg["controller"]["kind"], L=cfg["controller"]["L"],
+                         plant=PlantOptions(**p))
+
+
+def build(cfg: dict) -> Run:
+    """Everything a run needs; the IK of the reference is solved here (once)."""
+    t0 = time.perf_counter()
+    model = make_model(cfg)
+    gains = make_gains(cfg, model.n)
+    task, q_nom = make_task(cfg, model.n)
+    rcfg = make_rollout_config(cfg)
+    try:
+        ref = make_reference(model, task, rcfg.L, q_nom)
+    except ValueError as err:
+        raise ConfigError(f"task: {err}") from None
+    return Run(model, gains, task, ref, rcfg, cfg, time.perf_counter() - t0)

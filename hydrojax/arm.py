@@ -1,0 +1,107 @@
+"""The built-in arm (``arms/hydraulic_arm.urdf`` + ``arms/hydraulic_arm.toml``) and the host-side
+construction of a full ``Model`` from a rigid body and a table of actuator parameters.
+
+How every number of the built-in arm was chosen: ``arms/ARM.md``.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+from hydrojax.types import Hydraulics, Model, Nonlinearities, RigidBody
+from hydrojax.urdf import load_urdf
+
+ARMS = Path(__file__).parent / "arms"
+DEFAULT_URDF = ARMS / "hydraulic_arm.urdf"
+DEFAULT_PARAMS = ARMS / "hydraulic_arm.toml"
+
+# name → (section, check, what the check means); check(x) is applied elementwise
+_POS = (lambda x: x > 0, "> 0")
+_NONNEG = (lambda x: x >= 0, ">= 0")
+_EFF = (lambda x: (x > 0) & (x <= 1), "in (0, 1]")
+HYDRAULIC_KEYS = {
+    "P_s": ("supply", *_POS), "rho": ("supply", *_POS),
+    "Cd_w": ("actuators", *_POS), "K_v": ("actuators", *_POS), "u_max": ("actuators", *_POS),
+    "tau_v": ("actuators", *_POS), "D": ("actuators", *_POS), "N": ("actuators", *_POS),
+    "eta": ("actuators", *_EFF), "J_m": ("actuators", *_NONNEG), "V_t": ("actuators", *_POS),
+    "beta_e": ("actuators", *_POS), "C_tm": ("actuators", *_NONNEG), "K_c": ("actuators", *_NONNEG),
+    "B_m": ("actuators", *_NONNEG),
+}
+NONLINEARITY_KEYS = {
+    "dead_zone": _NONNEG, "hysteresis": _NONNEG, "smooth_u": _POS, "F_c": _NONNEG, "F_s": _NONNEG,
+    "v_s": _POS, "v_eps": _POS, "encoder_noise": _NONNEG,
+}
+
+
+def load_params(path=DEFAULT_PARAMS) -> dict:
+    """Read an actuator-parameter TOML (schema of ``arms/hydraulic_arm.toml``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"actuator parameter file not found: {path}")
+    with open(path, "rb") as f:
+        return tomllib.load(f)
+
+
+def _array(section, key, value, n, check, what):
+    where = f"[{section}] {key}"
+    arr = np.asarray(value, dtype=float)
+    if n is not None and arr.ndim == 0:
+        arr = np.full(n, float(arr))
+    if n is not None and arr.shape != (n,):
+        raise ValueError(f"{where}: expected {n} values (one per joint), got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{where}: values must be finite, got {value}")
+    if not np.all(check(arr)):
+        raise ValueError(f"{where}: values must be {what}, got {value}")
+    return jnp.asarray(arr)
+
+
+def build_model(body: RigidBody, params: dict) -> Model:
+    """A full ``Model`` from a rigid body and the parsed parameter tables (validated, with errors
+    naming the key). Sections: [supply], [actuators], [nonlinearities]; see the built-in TOML."""
+    n = body.n
+    hyd = {}
+    for key, (section, check, what) in HYDRAULIC_KEYS.items():
+        table = params.get(section, {})
+        if key not in table:
+            raise ValueError(f"[{section}] {key}: missing")
+        hyd[key] = _array(section, key, table[key], None if section == "supply" else n, check, what)
+    for section, keys in (("supply", ("P_s", "rho")), ("actuators", tuple(k for k, v in HYDRAULIC_KEYS.items() if v[0] == "actuators")), ("nonlinearities", tuple(NONLINEARITY_KEYS))):
+        unknown = set(params.get(section, {})) - set(keys)
+        if unknown:
+            raise ValueError(f"[{section}]: unknown keys {sorted(unknown)}")
+    nl_table = params.get("nonlinearities", {})
+    nl = {}
+    for key, (check, what) in NONLINEARITY_KEYS.items():
+        if key not in nl_table:
+            raise ValueError(f"[nonlinearities] {key}: missing")
+        nl[key] = _array("nonlinearities", key, nl_table[key], n, check, what)
+    if np.any(np.asarray(nl["F_s"]) < np.asarray(nl["F_c"])):
+        raise ValueError("[nonlinearities] F_s: static friction must be >= Coulomb friction F_c")
+    return Model(body=body, hyd=Hydraulics(**hyd), nl=Nonlinearities(**nl))
+
+
+def default_arm(payload_mass: float | None = None, params: dict | None = None) -> Model:
+    """The built-in 6-DOF R-P-R-R-R-R hydraulic arm as a full ``Model``.
+
+    payload_mass: [kg] point mass at the tool (default: the TOML's, 250 kg), 0..∞.
+    params: parsed parameter tables to use instead of the built-in TOML.
+    Arrays take the default JAX float dtype at call time (float64 if x64 is enabled).
+    """
+    params = load_params() if params is None else params
+    pay = params.get("payload", {})
+    mass = pay.get("mass", 0.0) if payload_mass is None else payload_mass
+    if not (isinstance(mass, (int, float)) and math.isfinite(mass) and mass >= 0):
+        raise ValueError(f"payload mass must be a finite number >= 0 kg, got {mass!r}")
+    body = load_urdf(DEFAULT_URDF, tool_link="tool", payload_mass=mass, payload_p=pay.get("p", (0.0, 0.0, 0.0)))
+    return build_model(body, params)
+
+
+def default_task() -> dict:
+    """The built-in arm's [task] table: circle centre (3,) [m], radius [m], q_nominal (n,)."""
+    return dict(load_params().get("task", {}))

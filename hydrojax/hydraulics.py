@@ -1,0 +1,239 @@
+"""Valve-controlled actuator per joint: servo-valve flow, pressure dynamics, torque (paper eq. 1-5).
+
+Every function is pure ``jax.numpy`` on per-actuator arrays of shape (n,) (or broadcastable
+scalars), so it can be ``jit``-ed, ``vmap``-ed over perturbed ``Hydraulics`` and differentiated.
+Units are SI except the valve current ``u`` [mA] (see ``hydrojax.types``).
+
+Joint coordinates throughout: ``v`` is the JOINT speed; the motor shaft turns at N·v, so the
+swept flow of eq. 3 is D·N·v (for the cylinder N = 1, D = piston area, v = piston speed).
+
+Smoothing of the orifice law (eq. 1), chosen so that values and gradients exist everywhere:
+  * sgn(x_v) → tanh(x_v / x_eps), x_eps = 1e-3 · K_v · u_max (0.1 % of the spool stroke at the
+    current limit). The flow error this introduces is confined to |x_v| ≲ 3 x_eps, where it is
+    below C_d w · 3 x_eps · sqrt(2 P_s / ρ), i.e. < 0.5 % of the full-stroke flow, and it
+    vanishes at P_L = 0.
+  * sqrt(ΔP) → ΔP / (ΔP² + p_eps²)^(1/4), ΔP = P_s − sgn(x_v) P_L, p_eps = 1e-4 · P_s. This is a
+    *signed* square root: for ΔP ≫ p_eps it equals sqrt(ΔP) to a relative 1 − (p_eps/ΔP)²/4; at
+    ΔP = 0 it is 0 with finite slope p_eps^(-1/2); for ΔP < 0 (load pressure above supply, e.g.
+    after an integration overshoot) it is negative, i.e. the flow reverses, which physically
+    pushes P_L back inside (−P_s, P_s). The unsmoothed root would be NaN there.
+Both smoothing widths can be overridden per call (``x_eps``, ``p_eps``).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from hydrojax.types import Array, Hydraulics
+
+# Dimensionless smoothing widths of eq. 1 (relative to the spool stroke K_v u_max and to P_s).
+_X_EPS_REL = 1e-3
+_P_EPS_REL = 1e-4
+
+
+def _smooth_sign(x, x_eps):
+    """Smooth sgn(x) = tanh(x / x_eps): C∞, odd, exact 0 at x = 0."""
+    return jnp.tanh(x / x_eps)
+
+
+def _signed_sqrt(dp, p_eps):
+    """Smooth signed square root dp / (dp² + p_eps²)^(1/4) [sqrt(Pa)]: ≈ sign(dp) sqrt(|dp|)."""
+    return dp / jnp.power(dp * dp + p_eps * p_eps, 0.25)
+
+
+def _default_eps(hyd: Hydraulics, x_eps, p_eps):
+    if x_eps is None:
+        x_eps = _X_EPS_REL * hyd.K_v * hyd.u_max
+    if p_eps is None:
+        p_eps = _P_EPS_REL * hyd.P_s
+    return x_eps, p_eps
+
+
+def valve_flow(hyd: Hydraulics, x_v: Array, P_L: Array, *, x_eps=None, p_eps=None) -> Array:
+    """Load flow of the servo valve, paper eq. 1 (smoothed): Q_L = C_d w x_v sqrt((P_s − sgn(x_v) P_L)/ρ).
+
+    Args:
+        hyd: actuator parameters (uses P_s, rho, Cd_w; K_v, u_max for the default x_eps).
+        x_v: (n,) [m] spool displacement.
+        P_L: (n,) [Pa] load pressure difference.
+        x_eps: () or (n,) [m] width of the smooth sign tanh(x_v/x_eps); default 1e-3·K_v·u_max.
+        p_eps: () or (n,) [Pa] width of the smooth signed square root; default 1e-4·P_s.
+
+    Returns:
+        (n,) [m³/s] load flow Q_L. Finite, with finite gradients, for every finite x_v and P_L,
+        including x_v = 0, P_L = 0 and |P_L| ≥ P_s (where the flow reverses; see module doc).
+    """
+    x_eps, p_eps = _default_eps(hyd, x_eps, p_eps)
+    dP = hyd.P_s - _smooth_sign(x_v, x_eps) * P_L
+    return hyd.Cd_w * x_v * _signed_sqrt(dP, p_eps) / jnp.sqrt(hyd.rho)
+
+
+def valve_coefficients(hyd: Hydraulics, x_v0: Array, P_L0: Array) -> tuple[Array, Array]:
+    """Flow gain and flow-pressure coefficient of eq. 2 at an operating point, from the exact eq. 1.
+
+        K_q = ∂Q_L/∂x_v = C_d w sqrt((P_s − sgn(x_v0) P_L0)/ρ)
+        K_c = −∂Q_L/∂P_L = C_d w |x_v0| / (2 sqrt(ρ (P_s − sgn(x_v0) P_L0)))
+
+    Args:
+        hyd: actuator parameters (P_s, rho, Cd_w).
+        x_v0: (n,) [m] spool displacement of the operating point.
+        P_L0: (n,) [Pa] load pressure of the operating point, |P_L0| < P_s.
+
+    Returns:
+        K_q: (n,) [m²/s] flow gain; at x_v0 = 0 (where eq. 1 has a kink in x_v if P_L0 ≠ 0) sgn(0)
+            = 0 is used, giving the null-point gain C_d w sqrt(P_s/ρ).
+        K_c: (n,) [m³/(s Pa)] valve flow-pressure coefficient (leakage not included).
+        The pressure drop P_s − sgn(x_v0) P_L0 is floored at 1e-4·P_s, so the result stays finite
+        (but is no longer the exact derivative) outside the valid range |P_L0| < P_s.
+    """
+    dP = jnp.maximum(hyd.P_s - jnp.sign(x_v0) * P_L0, _P_EPS_REL * hyd.P_s)
+    K_q = hyd.Cd_w * jnp.sqrt(dP / hyd.rho)
+    K_c = hyd.Cd_w * jnp.abs(x_v0) / (2.0 * jnp.sqrt(hyd.rho * dP))
+    return K_q, K_c
+
+
+def null_flow_gain(hyd: Hydraulics) -> Array:
+    """Null-point flow gain K_q0 = C_d w sqrt(P_s/ρ), eq. 2 at x_v = 0, P_L = 0.
+
+    Returns: (n,) [m²/s].
+    """
+    return hyd.Cd_w * jnp.sqrt(hyd.P_s / hyd.rho)
+
+
+def pressure_rate(
+    hyd: Hydraulics,
+    x_v: Array,
+    P_L: Array,
+    v: Array,
+    flow: str = "nonlinear",
+    *,
+    x_eps=None,
+    p_eps=None,
+) -> Array:
+    """Load-pressure rate from the continuity equation, paper eq. 3 with eq. 1 (or eq. 4).
+
+        nonlinear: Ṗ_L = 4β_e/V_t (Q_L(x_v, P_L) − D N v − C_tm P_L)      (eq. 1 in eq. 3)
+        linear:    Ṗ_L = 4β_e/V_t (K_q0 x_v − D N v − K_c P_L)            (eq. 4)
+
+    with K_q0 = C_d w sqrt(P_s/ρ) the null-point flow gain and ``hyd.K_c`` the total
+    flow-pressure coefficient (valve plus leakage) of the linearised model.
+
+    Args:
+        hyd: actuator parameters.
+        x_v: (n,) [m] spool displacement (x_v = K_v u without spool lag).
+        P_L: (n,) [Pa] load pressure.
+        v: (n,) [rad/s or m/s] JOINT speed (the motor turns at N v; swept flow D N v).
+        flow: 'nonlinear' (default) or 'linear'; static Python choice.
+        x_eps, p_eps: smoothing widths passed to ``valve_flow`` (nonlinear form only).
+
+    Returns:
+        (n,) [Pa/s] Ṗ_L.
+    """
+    gain = 4.0 * hyd.beta_e / hyd.V_t
+    swept = hyd.D * hyd.N * v
+    if flow == "nonlinear":
+        Q_L = valve_flow(hyd, x_v, P_L, x_eps=x_eps, p_eps=p_eps)
+        return gain * (Q_L - swept - hyd.C_tm * P_L)
+    if flow == "linear":
+        return gain * (null_flow_gain(hyd) * x_v - swept - hyd.K_c * P_L)
+    raise ValueError(f"flow must be 'nonlinear' or 'linear', got {flow!r}")
+
+
+def actuator_torque(hyd: Hydraulics, P_L: Array) -> Array:
+    """Actuator torque at the joint, paper eq. 5: τ = η N D P_L.
+
+    Args:
+        hyd: actuator parameters (eta, N, D).
+        P_L: (n,) [Pa] load pressure.
+
+    Returns:
+        (n,) [N m] joint torque (revolute) or [N] piston force (prismatic: N = 1, D = area).
+    """
+    return hyd.eta * hyd.N * hyd.D * P_L
+
+
+def spool_rate(hyd: Hydraulics, x_v: Array, x_cmd: Array) -> Array:
+    """First-order spool lag: ẋ_v = (x_cmd − x_v) / tau_v.
+
+    Args:
+        hyd: actuator parameters (tau_v).
+        x_v: (n,) [m] spool displacement.
+        x_cmd: (n,) [m] commanded displacement K_v u.
+
+    Returns:
+        (n,) [m/s] ẋ_v.
+    """
+    return (x_cmd - x_v) / hyd.tau_v
+
+
+def saturate_current(hyd: Hydraulics, u: Array) -> Array:
+    """Servo-amplifier current limit: hard clip of u to [−u_max, u_max].
+
+    Args:
+        hyd: actuator parameters (u_max).
+        u: (n,) [mA] requested valve current.
+
+    Returns:
+        (n,) [mA] applied current (gradient 0 where saturated).
+    """
+    return jnp.clip(u, -hyd.u_max, hyd.u_max)
+
+
+def holding_state(hyd: Hydraulics, tau: Array, *, x_eps=None, p_eps=None) -> tuple[Array, Array]:
+    """Equilibrium at rest (v = 0) producing joint torque ``tau``: inverse of eq. 5, then eq. 1 = leakage.
+
+        P_L = tau / (η N D)                                          (eq. 5)
+        C_d w x_v sqrt((P_s − |P_L|)/ρ) = C_tm P_L   (eq. 1 = eq. 3 at rest, sgn(x_v) = sgn(P_L))
+        ⇒ x_v = C_tm P_L sqrt(ρ) / (C_d w sqrt(P_s − |P_L|))
+
+    The closed form is exact for the unsmoothed eq. 1. It is then polished by three Newton steps on
+    the smoothed ``valve_flow`` (same x_eps, p_eps), so that the nonlinear ``pressure_rate`` is 0
+    at (x_v, P_L, v = 0) to rounding: the smooth sign tanh(x_v/x_eps) matters here because the
+    leakage-balancing opening is below x_eps for |P_L| ≲ 2 % of P_s with typical leakage. The
+    correction is below 1e-3 of x_v; without it a rollout would start with a pressure drift.
+
+    Args:
+        hyd: actuator parameters.
+        tau: (n,) [N m or N] joint torque to hold, |tau| < η N D P_s (a larger torque cannot be
+            held; the result is then finite but meaningless).
+        x_eps, p_eps: smoothing widths of ``valve_flow`` (defaults as there).
+
+    Returns:
+        P_L: (n,) [Pa] load pressure.
+        x_v: (n,) [m] spool displacement (divide by K_v for the current in mA).
+    """
+    x_eps, p_eps = _default_eps(hyd, x_eps, p_eps)
+    P_L = tau / (hyd.eta * hyd.N * hyd.D)
+    leak = hyd.C_tm * P_L
+    root = jnp.sqrt(jnp.maximum(hyd.P_s - jnp.abs(P_L), p_eps))
+    x_v = leak * jnp.sqrt(hyd.rho) / (hyd.Cd_w * root)
+    # Newton on g(x) = Q_L(x, P_L) − C_tm P_L (elementwise, so a jvp with ones is the diagonal).
+    dg_min = 0.1 * hyd.Cd_w * jnp.sqrt(p_eps / hyd.rho)  # floor: keeps out-of-range input finite
+    flow = lambda x: valve_flow(hyd, x, P_L, x_eps=x_eps, p_eps=p_eps)  # noqa: E731
+    for _ in range(3):
+        Q, dQ = jax.jvp(flow, (x_v,), (jnp.ones_like(x_v),))
+        x_v = x_v - (Q - leak) / jnp.maximum(dQ, dg_min)
+    return P_L, x_v
+
+
+def natural_frequency(hyd: Hydraulics, J: Array, include_eta: bool = True) -> Array:
+    """Undamped hydraulic natural frequency ω_h = sqrt(4 β_e (D N)² η / (V_t J)).
+
+    Linearising J v̇ = η N D P_L (eq. 5, 6) and Ṗ_L = 4β_e/V_t (… − D N v) (eq. 3) at rest, with
+    the damping terms (B_m, C_tm, K_c) dropped, gives ω_h² = (4β_e/V_t)(D N)(η N D)/J. η enters
+    because hydrojax applies the efficiency to the torque only (eq. 5), not to the swept flow; with
+    ``include_eta=False`` this is MODEL.md's η-free form sqrt(4 β_e (D N)² / (V_t J)) (η = 1).
+
+    Args:
+        hyd: actuator parameters (beta_e, D, N, eta, V_t).
+        J: (n,) [kg m² or kg] total joint-side inertia seen by the actuator, including the
+            reflected rotor inertia N² J_m (e.g. the diagonal of M(q) with armature).
+        include_eta: static; include the mechanical efficiency η (default True).
+
+    Returns:
+        (n,) [rad/s] ω_h.
+    """
+    DN = hyd.D * hyd.N
+    eta = hyd.eta if include_eta else 1.0
+    return jnp.sqrt(4.0 * hyd.beta_e * DN * DN * eta / (hyd.V_t * J))

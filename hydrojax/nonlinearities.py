@@ -1,0 +1,76 @@
+"""The paper's main nonlinearities in smooth, differentiable forms: valve dead zone, valve
+hysteresis (play / backlash operator) and joint Coulomb + Stribeck friction (MODEL.md, eq. 6).
+
+All functions are pure ``jax.numpy`` on (n,) arrays (or broadcastable scalars). The corners of the
+ideal piecewise-linear maps are rounded with a softplus of width ``smooth``:
+    relu(x) ≈ s·softplus(x/s) = s·log(1 + exp(x/s)),  error ≤ s·log 2 (at x = 0), C∞.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from hydrojax.types import Array, Nonlinearities
+
+
+def _soft_relu(x, smooth):
+    """s·softplus(x/s): smooth max(x, 0), at most s·log 2 above it (at x = 0)."""
+    return smooth * jax.nn.softplus(x / smooth)
+
+
+def dead_zone(u: Array, width: Array, smooth: Array) -> Array:
+    """Smooth valve dead band: y = s·sp((u − w)/s) − s·sp((−u − w)/s), sp = softplus.
+
+    Ideal map: y = u − w·sgn(u) for |u| > w, y = 0 for |u| ≤ w.
+
+    Args:
+        u: (n,) [mA] valve current (any unit; width and smooth in the same unit).
+        width: (n,) [mA] half-width w ≥ 0 of the dead band.
+        smooth: (n,) [mA] corner smoothing s > 0.
+
+    Returns:
+        (n,) [mA] output current. Odd in u. Deviation from the ideal map: at most s·log 2
+        (at the corners |u| = w), s·exp(−(|u| − w)/s) outside, s·exp(−(w − |u|)/s) inside.
+        For w = 0 the map is the identity exactly (sp(x) − sp(−x) = x), up to rounding.
+    """
+    return _soft_relu(u - width, smooth) - _soft_relu(-u - width, smooth)
+
+
+def play(u: Array, y_prev: Array, half_width: Array, smooth: Array) -> Array:
+    """Discrete play (backlash) hysteresis operator, applied once per control period.
+
+        y = y_prev + relu(u − r − y_prev) − relu(y_prev − u − r)
+
+    with relu(x) replaced by s·softplus(x/s) (equivalently y = y_prev + dead_zone(u − y_prev, r, s)).
+
+    Args:
+        u: (n,) [mA] input current at this period.
+        y_prev: (n,) [mA] operator output of the previous period (its state; start at u(0)).
+        half_width: (n,) [mA] half-width r ≥ 0 of the play band (loop width 2r).
+        smooth: (n,) [mA] corner smoothing s > 0.
+
+    Returns:
+        (n,) [mA] new output y, to be fed back as ``y_prev`` next period.
+        Smoothing residual: on a branch driven at a constant increment du per call the output lags
+        the input by r + s·log(1 − exp(−|du|/s)) instead of r (≈ r when |du| ≫ s, less than r when
+        |du| ≲ s); inside the band y creeps by at most s·exp(−r/s) per call.
+    """
+    return y_prev + dead_zone(u - y_prev, half_width, smooth)
+
+
+def friction(nl: Nonlinearities, v: Array) -> Array:
+    """Joint Coulomb + Stribeck friction: F(v) = (F_c + (F_s − F_c) exp(−(v/v_s)²)) tanh(v/v_eps).
+
+    Sign convention: F has the sign of v; it OPPOSES motion, i.e. it is subtracted from the
+    actuator torque in eq. 6: M q̈ + h = τ_m − B_m v − F(v).
+
+    Args:
+        nl: nonlinearity parameters (F_c, F_s, v_s, v_eps).
+        v: (n,) [rad/s or m/s] joint velocity.
+
+    Returns:
+        (n,) [N m or N] friction torque/force, F(0) = 0, |F| → F_c for |v| ≫ v_s.
+    """
+    level = nl.F_c + (nl.F_s - nl.F_c) * jnp.exp(-jnp.square(v / nl.v_s))
+    return level * jnp.tanh(v / nl.v_eps)

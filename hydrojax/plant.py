@@ -1,0 +1,79 @@
+"""The hydraulic arm as one ODE: valve → oil → actuator → rigid body (paper eq. 1–6).
+
+Two stages, each a pure function:
+  ``valve_input``       once per control period (discrete): current saturation, valve
+                        hysteresis (play operator, its own memory) and dead zone → spool command.
+  ``state_derivative``  continuous: spool lag, pressure dynamics (eq. 1+3 or eq. 4), torque
+                        (eq. 5), friction, forward dynamics (eq. 6).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from hydrojax import hydraulics, nonlinearities
+from hydrojax.dynamics import forward_dynamics, gravity_forces
+from hydrojax.types import Model, PlantOptions, PlantState
+
+
+def valve_input(model: Model, opts: PlantOptions, u, hys):
+    """Valve current → commanded spool displacement, once per control period.
+
+    u: (n,) [mA] controller output. hys: (n,) [mA] play-operator memory (previous output).
+    Returns x_cmd: (n,) [m] spool command K_v·u_eff, hys: (n,) [mA] updated memory.
+    """
+    u = hydraulics.saturate_current(model.hyd, u)
+    nl = model.nl
+    if opts.hysteresis:
+        u = hys = nonlinearities.play(u, hys, nl.hysteresis, nl.smooth_u)
+    if opts.dead_zone:
+        u = nonlinearities.dead_zone(u, nl.dead_zone, nl.smooth_u)
+    return model.hyd.K_v * u, hys
+
+
+def joint_torque(model: Model, opts: PlantOptions, state: PlantState):
+    """Net actuator torque at the joints: eq. 5 minus viscous damping (eq. 6) minus friction.
+
+    Returns (n,) [N m or N]."""
+    tau = hydraulics.actuator_torque(model.hyd, state.P_L) - model.hyd.B_m * state.v
+    if opts.friction:
+        tau = tau - nonlinearities.friction(model.nl, state.v)
+    return tau
+
+
+def spool_position(model: Model, opts: PlantOptions, state: PlantState, x_cmd):
+    """(n,) [m] spool displacement acting on the flow: the lagged state or the command itself."""
+    return state.x_v if opts.spool_lag else x_cmd
+
+
+def pressure_rate(model: Model, opts: PlantOptions, state: PlantState, x_cmd):
+    """(n,) [Pa/s] Ṗ_L of every actuator (eq. 1+3, or eq. 4 with ``opts.flow == 'linear'``)."""
+    x_v = spool_position(model, opts, state, x_cmd)
+    return hydraulics.pressure_rate(model.hyd, x_v, state.P_L, state.v, opts.flow)
+
+
+def spool_rate(model: Model, opts: PlantOptions, state: PlantState, x_cmd):
+    """(n,) [m/s] ẋ_v: first-order lag, or zero (x_v then unused) without the option."""
+    if opts.spool_lag:
+        return hydraulics.spool_rate(model.hyd, state.x_v, x_cmd)
+    return jnp.zeros_like(state.x_v)
+
+
+def state_derivative(model: Model, opts: PlantOptions, state: PlantState, x_cmd) -> PlantState:
+    """d/dt of the plant state at a held spool command x_cmd (n,) [m]; same pytree as the state."""
+    a = forward_dynamics(model, state.q, state.v, joint_torque(model, opts, state))
+    return PlantState(
+        q=state.v,
+        v=a,
+        P_L=pressure_rate(model, opts, state, x_cmd),
+        x_v=spool_rate(model, opts, state, x_cmd),
+    )
+
+
+def rest_state(model: Model, q) -> tuple[PlantState, jnp.ndarray]:
+    """The arm at rest at q, pressures holding it against gravity (no start-up kick).
+
+    q: (n,). Returns the state and the valve current u0 (n,) [mA] whose flow balances the leakage.
+    """
+    P_L, x_v = hydraulics.holding_state(model.hyd, gravity_forces(model, q))
+    return PlantState(q=q, v=jnp.zeros_like(q), P_L=P_L, x_v=x_v), x_v / model.hyd.K_v

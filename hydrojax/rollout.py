@@ -1,0 +1,141 @@
+"""The closed loop as one ``lax.scan`` over control periods (DESIGN.md, step 4).
+
+Each period k (sampling time L):
+  1. the controller reads the sampled joint positions (plus optional encoder noise),
+     e_k = q_d(k) − q_meas(k), and sets the valve currents u(k) (TDC / PID, one sample of delay);
+  2. the valve stage applies saturation, hysteresis and dead zone → spool command;
+  3. the plant advances ``opts.substeps`` integrator steps with the command held (zero-order hold).
+A state that leaves the physical range (non-finite, |P_L| > 1.5 P_s, |v| > ``v_guard``, q beyond
+the joint limits by ``q_margin``) sets the ``diverged`` flag and freezes the state from then on,
+so a bad gain set gives a flagged, finite result instead of NaN.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from hydrojax import integrators, plant
+from hydrojax.controllers import Gains, make_controller
+from hydrojax.types import Model, PlantOptions, PlantState
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutConfig:
+    """Static choices of the loop (hashable: changing one recompiles).
+
+    controller: 'tdc' | 'pid' | 'pid_position'. L: [s] sampling time. plant: ``PlantOptions``.
+    segment: control periods per checkpointed segment (0: no checkpointing; see tuning).
+    v_guard: [rad/s or m/s] speed that counts as divergence. q_margin: [rad or m] beyond limits.
+    """
+
+    controller: str = "tdc"
+    L: float = 1e-3
+    plant: PlantOptions = PlantOptions()
+    segment: int = 0
+    v_guard: float = 5.0
+    q_margin: float = 0.5
+
+    def __post_init__(self):
+        if not self.L > 0:
+            raise ValueError(f"L (sampling time) must be > 0 s, got {self.L}")
+        if self.controller not in ("tdc", "pid", "pid_position"):
+            raise ValueError(f"controller must be 'tdc', 'pid' or 'pid_position', got {self.controller!r}")
+        if self.segment < 0:
+            raise ValueError(f"segment must be >= 0, got {self.segment}")
+
+
+class Carry(NamedTuple):
+    """What flows from one control period to the next."""
+
+    plant: PlantState  # continuous plant state
+    ctrl: object  # ControllerState of the control law
+    hys: jax.Array  # (n,) [mA] valve play-operator memory
+    diverged: jax.Array  # () bool, sticky
+
+
+class Trajectory(NamedTuple):
+    """Per control period k = 0..K−1 (state after the period, i.e. at t_{k+1}).
+
+    q: (K, n) joint positions; v: (K, n) velocities; P_L: (K, n) [Pa]; u: (K, n) [mA] commanded
+    (pre-saturation) current; saturated: (K, n) bool; diverged: () bool (any period diverged);
+    diverged_at: () int, first diverged period or K.
+    """
+
+    q: jax.Array
+    v: jax.Array
+    P_L: jax.Array
+    u: jax.Array
+    saturated: jax.Array
+    diverged: jax.Array
+    diverged_at: jax.Array
+
+
+def _out_of_range(model: Model, cfg: RolloutConfig, s: PlantState):
+    finite = jnp.all(jnp.isfinite(jnp.stack([s.q, s.v, s.P_L, s.x_v])))
+    b = model.body
+    bad = (
+        (jnp.abs(s.P_L) > 1.5 * model.hyd.P_s)
+        | (jnp.abs(s.v) > cfg.v_guard)
+        | (s.q < b.q_min - cfg.q_margin)
+        | (s.q > b.q_max + cfg.q_margin)
+    )
+    return ~finite | jnp.any(bad)
+
+
+def initial_carry(model: Model, gains: Gains, q0, cfg: RolloutConfig) -> Carry:
+    """The arm at rest at q0 with holding pressures; controller memory for a clean start."""
+    state, u0 = plant.rest_state(model, q0)
+    init, _ = make_controller(cfg.controller)
+    ctrl = init(gains, cfg.L, jnp.zeros_like(q0), u0)
+    return Carry(plant=state, ctrl=ctrl, hys=u0, diverged=jnp.zeros((), bool))
+
+
+def control_period(model: Model, gains: Gains, cfg: RolloutConfig, carry: Carry, q_d, noise):
+    """One period: measure, control, valve, plant. Returns (carry, per-period outputs)."""
+    _, update = make_controller(cfg.controller)
+    s = carry.plant
+    e = q_d - (s.q + noise)
+    u, ctrl = update(gains, cfg.L, carry.ctrl, e, model.hyd.u_max)
+    x_cmd, hys = plant.valve_input(model, cfg.plant, u, carry.hys)
+    new = integrators.advance(model, cfg.plant, s, x_cmd, cfg.L)
+    diverged = carry.diverged | _out_of_range(model, cfg, new)
+    keep = lambda a, b: jnp.where(diverged, a, b)
+    new = jax.tree.map(keep, s, new)
+    carry = Carry(plant=new, ctrl=jax.tree.map(keep, carry.ctrl, ctrl), hys=keep(carry.hys, hys), diverged=diverged)
+    sat = jnp.abs(u) >= model.hyd.u_max
+    return carry, (new.q, new.v, new.P_L, u, sat, diverged)
+
+
+def rollout(model: Model, gains: Gains, q_d, cfg: RolloutConfig = RolloutConfig(), noise=None) -> Trajectory:
+    """Closed-loop simulation along joint references.
+
+    model: the plant. gains: TDC gains (n,) each. q_d: (K+1, n) joint references at t_k = k L;
+    the arm starts at rest at q_d[0]. cfg: static loop choices. noise: optional (K, n) encoder
+    noise added to the measured positions. Returns a ``Trajectory`` of K periods.
+    Pure and jit-able (``rollout_jit`` is the compiled entry point).
+    """
+    K = q_d.shape[0] - 1
+    noise = jnp.zeros_like(q_d[1:]) if noise is None else noise
+    carry = initial_carry(model, gains, q_d[0], cfg)
+    period = lambda c, x: control_period(model, gains, cfg, c, *x)
+    xs = (q_d[:-1], noise)
+    if cfg.segment and K % cfg.segment == 0 and K > cfg.segment:
+        # nested checkpointing: the backward pass stores one carry per segment and recomputes
+        # each segment's periods (themselves checkpointed) from it
+        S = cfg.segment
+        seg_xs = jax.tree.map(lambda x: x.reshape(K // S, S, *x.shape[1:]), xs)
+        inner = jax.checkpoint(lambda c, x: jax.lax.scan(jax.checkpoint(period), c, x))
+        _, ys = jax.lax.scan(inner, carry, seg_xs)
+        ys = jax.tree.map(lambda y: y.reshape(K, *y.shape[2:]), ys)
+    else:
+        _, ys = jax.lax.scan(period, carry, xs)
+    q, v, P_L, u, sat, div = ys
+    first = jnp.where(jnp.any(div), jnp.argmax(div), K)
+    return Trajectory(q=q, v=v, P_L=P_L, u=u, saturated=sat, diverged=jnp.any(div), diverged_at=first)
+
+
+rollout_jit = jax.jit(rollout, static_argnames=("cfg",))

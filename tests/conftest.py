@@ -1,0 +1,45 @@
+"""Test configuration: float64 everywhere (set here, never at library import), shared fixtures.
+
+The Pinocchio reference bridge lives in ``experiments.validate`` (the ``hydrojax validate``
+command uses the same code); ``pin_reference`` below is a thin handle on it.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import sys
+
+import jax
+import pytest
+
+jax.config.update("jax_enable_x64", True)
+
+TESTS_DIR = pathlib.Path(__file__).resolve().parent
+REPO_ROOT = TESTS_DIR.parent
+# the repository root first: the source tree is what is tested (an editable install made before a
+# package's __init__.py existed maps it as a namespace package); random_urdf.py sits in tests/
+for _p in (TESTS_DIR, REPO_ROOT):
+    if str(_p) not in sys.path:
+        sys.path.insert(0, str(_p))
+
+BUILTIN_URDF = REPO_ROOT / "hydrojax" / "arms" / "hydraulic_arm.urdf"
+
+
+def pin_reference(urdf_path, payload_mass=0.0, payload_p=(0.0, 0.0, 0.0), armature=None, tool_link=None):
+    """(pin_model, tool_frame_id) of a URDF with hydrojax's payload and armature (tool: leaf link)."""
+    from experiments.validate import pinocchio_model
+
+    return pinocchio_model(urdf_path, tool_link=tool_link, payload_mass=payload_mass, payload_p=payload_p, armature=armature)
+
+
+@pytest.fixture(name="pin_reference")
+def _pin_reference_fixture():
+    return pin_reference
+
+
+@pytest.fixture(scope="session")
+def builtin_urdf():
+    """Path of the built-in arm's URDF; skips the test only while the file does not exist yet."""
+    if not BUILTIN_URDF.exists():
+        pytest.skip(f"built-in arm URDF not there yet: {BUILTIN_URDF}")
+    return BUILTIN_URDF
