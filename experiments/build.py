@@ -16,11 +16,12 @@ from hydrojax.task import CircleTask, Reference, make_reference
 from hydrojax.types import Model, PlantOptions
 from experiments.config import ConfigError
 
-# Default gains of the built-in arm, found by the Chang & Jung procedure (see experiments/defaults.md).
+# Default gains of the built-in arm, found by the Chang & Jung procedure:
+# ``python -m experiments.default_gains`` (its docstring says how).
 DEFAULT_GAINS = {
-    "m_bar": [1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
-    "zeta": [1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
-    "omega_n": [10.0, 10.0, 10.0, 10.0, 10.0, 10.0],
+    "m_bar": [0.0128, 0.0256, 0.0128, 0.0032, 0.0032, 0.0032],  # [mA/(rad/s²)], J2 [mA/(m/s²)]
+    "zeta": [1.0] * 6,
+    "omega_n": [20.0] * 6,  # [rad/s]
 }
 
 

@@ -1,0 +1,82 @@
+"""The Chang & Jung gain-selection procedure on the built-in arm, as a runnable study.
+
+Chang & Jung (IEEE TCST 17(2), 2009), as the paper applies it:
+  1. take the sampling time L as small as the controller allows (1 ms);
+  2. choose ζ and ω_n for the desired error dynamics ë + 2ζω_n ė + ω_n² e = 0: critical damping
+     ζ = 1 and ω_n well below the lowest hydraulic mode of the arm (≈ 6 Hz ≈ 40 rad/s, ARM.md);
+  3. raise m̄ until the loop just starts to chatter, and keep the largest value below that.
+Step 3 is done per joint (the others held), doubling m̄ from ``--start``; "chatter" is an RMS
+current increment |u(k) − u(k−1)| over the second half of a short window above ``--chatter``
+mA, or a diverged or saturating run. The result is printed and written as JSON; the values in
+``experiments/build.py:DEFAULT_GAINS`` were produced by ``python -m experiments.default_gains``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m experiments.default_gains", description=__doc__.splitlines()[0])
+    ap.add_argument("--zeta", type=float, default=1.0)
+    ap.add_argument("--omega-n", type=float, default=20.0, help="[rad/s]")
+    ap.add_argument("--start", type=float, default=1e-4, help="first m̄ [mA/(rad/s²)]")
+    ap.add_argument("--chatter", type=float, default=0.05, help="RMS current increment [mA] that counts as chatter")
+    ap.add_argument("--window", type=float, default=4.0, help="[s] simulated window of the circle")
+    ap.add_argument("--out", default="out/default_gains")
+    args = ap.parse_args(argv)
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+
+    from experiments import build, config
+    from hydrojax.controllers import Gains, tdc_to_pid
+    from hydrojax.rollout import rollout_jit
+
+    cfg = config.load(overrides={"task": {"revolutions": args.window * 5.0 / 360.0}})
+    run = build.build(cfg)
+    n = run.model.n
+
+    def chatter(m_bar):
+        g = Gains(m_bar=jnp.asarray(m_bar), zeta=jnp.full(n, args.zeta), omega_n=jnp.full(n, args.omega_n))
+        tr = rollout_jit(run.model, g, run.ref.q_d, run.rcfg)
+        du = np.diff(np.asarray(tr.u), axis=0)
+        rms = np.sqrt(np.mean(du[du.shape[0] // 2 :] ** 2, axis=0))
+        bad = bool(tr.diverged) or np.asarray(tr.saturated).any(axis=0)
+        return np.where(bad, np.inf, rms)
+
+    t0 = time.perf_counter()
+    m_bar = np.full(n, args.start)
+    for j in range(n):  # joint by joint: double until chatter, keep the last quiet value
+        while True:
+            trial = m_bar.copy()
+            trial[j] *= 2
+            c = chatter(trial)
+            if c[j] > args.chatter or np.any(np.isinf(c)) or trial[j] > 1e3:
+                break
+            m_bar = trial
+        print(f"joint {j + 1}: m_bar = {m_bar[j]:.4g} (chatter at {2 * m_bar[j]:.4g})", flush=True)
+    gains = Gains(m_bar=jnp.asarray(m_bar), zeta=jnp.full(n, args.zeta), omega_n=jnp.full(n, args.omega_n))
+    pid = tdc_to_pid(gains, run.rcfg.L)
+    out = {
+        "procedure": "Chang & Jung: L = 1 ms, zeta = 1, omega_n fixed, m_bar doubled per joint until chatter",
+        "chatter_threshold_mA": args.chatter,
+        "m_bar": m_bar.tolist(), "zeta": [args.zeta] * n, "omega_n": [args.omega_n] * n,
+        "Kp": np.asarray(pid.Kp).tolist(), "Ki": np.asarray(pid.Ki).tolist(), "Kd": np.asarray(pid.Kd).tolist(),
+        "wall_s": time.perf_counter() - t0,
+    }
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    (Path(args.out) / "default_gains.json").write_text(json.dumps(out, indent=2))
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
