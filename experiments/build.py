@@ -19,7 +19,7 @@ from experiments.config import ConfigError
 # Default gains of the built-in arm, found by the Chang & Jung procedure:
 # ``python -m experiments.default_gains`` (its docstring says how).
 DEFAULT_GAINS = {
-    "m_bar": [0.0128, 0.0256, 0.0128, 0.0032, 0.0032, 0.0032],  # [mA/(rad/s²)], J2 [mA/(m/s²)]
+    "m_bar": [0.0032, 0.0128, 0.0032, 0.0032, 0.0008, 0.0016],  # [mA/(rad/s²)], J2 [mA/(m/s²)]
     "zeta": [1.0] * 6,
     "omega_n": [20.0] * 6,  # [rad/s]
 }

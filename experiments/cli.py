@@ -10,6 +10,7 @@ import sys
 
 COMMANDS = {
     "validate": ("experiments.validate", "compare the JAX rigid-body dynamics with Pinocchio"),
+    "simulate": ("experiments.simulate", "run the paper's circle task and print the Table-1 errors"),
 }
 
 

@@ -5,9 +5,11 @@ Chang & Jung (IEEE TCST 17(2), 2009), as the paper applies it:
   2. choose ζ and ω_n for the desired error dynamics ë + 2ζω_n ė + ω_n² e = 0: critical damping
      ζ = 1 and ω_n well below the lowest hydraulic mode of the arm (≈ 6 Hz ≈ 40 rad/s, ARM.md);
   3. raise m̄ until the loop just starts to chatter, and keep the largest value below that.
-Step 3 is done per joint (the others held), doubling m̄ from ``--start``; "chatter" is an RMS
-current increment |u(k) − u(k−1)| over the second half of a short window above ``--chatter``
-mA, or a diverged or saturating run. The result is printed and written as JSON; the values in
+Step 3 is done per joint (the others held), doubling m̄ from ``--start``; the doubling stops at
+"chatter": an RMS current increment |u(k) − u(k−1)| over the second half of the run above
+``--chatter`` mA, a diverged or saturating run, or a joint RMS error that no longer falls by at
+least 2 % (a slow limit cycle, e.g. of the wrist, raises the error before it shows in the
+current increments). The result is printed and written as JSON; the values in
 ``experiments/build.py:DEFAULT_GAINS`` were produced by ``python -m experiments.default_gains``.
 """
 
@@ -26,7 +28,7 @@ def main(argv=None) -> int:
     ap.add_argument("--omega-n", type=float, default=20.0, help="[rad/s]")
     ap.add_argument("--start", type=float, default=1e-4, help="first m̄ [mA/(rad/s²)]")
     ap.add_argument("--chatter", type=float, default=0.05, help="RMS current increment [mA] that counts as chatter")
-    ap.add_argument("--window", type=float, default=4.0, help="[s] simulated window of the circle")
+    ap.add_argument("--window", type=float, default=73.0, help="[s] simulated window of the circle (default: all of it)")
     ap.add_argument("--out", default="out/default_gains")
     args = ap.parse_args(argv)
 
@@ -50,18 +52,20 @@ def main(argv=None) -> int:
         du = np.diff(np.asarray(tr.u), axis=0)
         rms = np.sqrt(np.mean(du[du.shape[0] // 2 :] ** 2, axis=0))
         bad = bool(tr.diverged) or np.asarray(tr.saturated).any(axis=0)
-        return np.where(bad, np.inf, rms)
+        err = np.sqrt(np.mean((np.asarray(tr.q) - np.asarray(run.ref.q_d[1:])) ** 2, axis=0))
+        return np.where(bad, np.inf, rms), err
 
     t0 = time.perf_counter()
     m_bar = np.full(n, args.start)
     for j in range(n):  # joint by joint: double until chatter, keep the last quiet value
+        _, err = chatter(m_bar)
         while True:
             trial = m_bar.copy()
             trial[j] *= 2
-            c = chatter(trial)
-            if c[j] > args.chatter or np.any(np.isinf(c)) or trial[j] > 1e3:
+            c, err_t = chatter(trial)
+            if c[j] > args.chatter or np.any(np.isinf(c)) or err_t[j] > 0.98 * err[j] or trial[j] > 1e3:
                 break
-            m_bar = trial
+            m_bar, err = trial, err_t
         print(f"joint {j + 1}: m_bar = {m_bar[j]:.4g} (chatter at {2 * m_bar[j]:.4g})", flush=True)
     gains = Gains(m_bar=jnp.asarray(m_bar), zeta=jnp.full(n, args.zeta), omega_n=jnp.full(n, args.omega_n))
     pid = tdc_to_pid(gains, run.rcfg.L)

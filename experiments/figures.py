@@ -1,0 +1,99 @@
+"""Matplotlib figures shared by the commands (PNG, headless Agg backend)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+AXES = ("X", "Y", "Z")
+
+
+def _save(fig, path):
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
+def circle(p_d, paths: dict, path, plane=((1, 0, 0), (0, 1, 0)), centre=None, exaggerate=None):
+    """Target and simulated tool paths, in 3-D and in the circle's plane (paper Fig. 2).
+
+    p_d: (K, 3) [m] target; paths: label → (K, 3) [m] simulated. ``exaggerate``: scale the radial
+    deviation from the target in the in-plane view (errors are µm–mm on a 300 mm circle).
+    """
+    p_d = np.asarray(p_d)
+    a, b = (np.asarray(x, float) for x in plane)
+    c = p_d.mean(0) if centre is None else np.asarray(centre)
+    fig = plt.figure(figsize=(11, 5))
+    ax3 = fig.add_subplot(1, 2, 1, projection="3d")
+    ax3.plot(*p_d.T, "k--", lw=1, label="target")
+    for label, p in paths.items():
+        ax3.plot(*np.asarray(p).T, lw=1, label=label)
+    ax3.set_xlabel("X [m]")
+    ax3.set_ylabel("Y [m]")
+    ax3.set_zlabel("Z [m]")
+    ax3.set_title("tool path")
+    ax3.legend(fontsize=8)
+    ax = fig.add_subplot(1, 2, 2)
+    ax.plot((p_d - c) @ a * 1e3, (p_d - c) @ b * 1e3, "k--", lw=1, label="target")
+    for label, p in paths.items():
+        p = np.asarray(p)
+        if exaggerate:
+            p = p_d + exaggerate * (p - p_d)
+        ax.plot((p - c) @ a * 1e3, (p - c) @ b * 1e3, lw=1, label=label)
+    ax.set_aspect("equal")
+    ax.set_xlabel("in-plane axis 1 [mm]")
+    ax.set_ylabel("in-plane axis 2 [mm]")
+    ax.set_title("in the circle's plane" + (f" (deviation ×{exaggerate:g})" if exaggerate else ""))
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def errors(t, errs: dict, path):
+    """Tool error per axis against time. t: (K,) [s]; errs: label → (K, 3) [mm]."""
+    fig, axs = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+    for label, e in errs.items():
+        e = np.asarray(e)
+        for i, ax in enumerate(axs):
+            ax.plot(t, e[:, i], lw=0.8, label=label)
+    for i, ax in enumerate(axs):
+        ax.set_ylabel(f"{AXES[i]} error [mm]")
+        ax.grid(alpha=0.3)
+    axs[0].legend(fontsize=8)
+    axs[-1].set_xlabel("t [s]")
+    return _save(fig, path)
+
+
+def actuators(t, u, P_L, path, u_max=None):
+    """Valve currents [mA] and load pressures [bar] per joint. u, P_L: (K, n)."""
+    u, P_L = np.asarray(u), np.asarray(P_L)
+    fig, axs = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    for j in range(u.shape[1]):
+        axs[0].plot(t, u[:, j], lw=0.8, label=f"J{j + 1}")
+        axs[1].plot(t, P_L[:, j] / 1e5, lw=0.8, label=f"J{j + 1}")
+    if u_max is not None:
+        for s in (1, -1):
+            axs[0].axhline(s * float(np.max(u_max)), color="k", ls=":", lw=0.8)
+    axs[0].set_ylabel("valve current u [mA]")
+    axs[1].set_ylabel("load pressure P_L [bar]")
+    axs[1].set_xlabel("t [s]")
+    for ax in axs:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, ncol=6)
+    return _save(fig, path)
+
+
+def loss_curve(history, path, ylabel="loss"):
+    """Loss per iteration (log scale)."""
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.semilogy(np.arange(len(history)), history, "o-", ms=3)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3, which="both")
+    return _save(fig, path)

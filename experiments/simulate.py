@@ -1,0 +1,103 @@
+"""``hydrojax simulate``: the paper's task (section 5) with the built-in arm and default gains.
+
+Runs the circle (radius 300 mm, 5 deg/s, 250 kg, 210 bar by default; all set by ``--config``),
+prints the Table-1 form beside the paper's numbers, writes DIR/results.json, DIR/gains.json and
+PNG figures (paper Fig. 2 in 3-D and in plane, error per axis against time, valve currents and
+load pressures).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="hydrojax simulate", description=__doc__.splitlines()[0])
+    ap.add_argument("--config", help="TOML config (default: the built-in arm and the paper's task)")
+    ap.add_argument("--gains", help="gains.json to use instead of the config's / default gains")
+    ap.add_argument("--out", default="out/simulate", help="output folder (default out/simulate)")
+    ap.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
+    ap.add_argument("--no-figures", action="store_true")
+    args = ap.parse_args(argv)
+
+    import jax
+
+    jax.config.update("jax_enable_x64", not args.float32)
+    import numpy as np
+
+    from experiments import build, config, figures, gains_io, report
+    from hydrojax import metrics
+    from hydrojax.rollout import rollout_jit
+
+    try:
+        cfg = config.load(args.config)
+        run = build.build(cfg)
+        gains = gains_io.load_gains(args.gains, run.model.n, run.rcfg.L) if args.gains else run.gains
+    except (ValueError, FileNotFoundError) as err:
+        print(f"hydrojax simulate: {err}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    K = run.ref.q_d.shape[0] - 1
+    print(f"task: circle r = {run.task.radius * 1e3:g} mm at {run.task.speed:g} deg/s, {run.task.duration:.1f} s, "
+          f"{K} control periods of {run.rcfg.L * 1e3:g} ms, payload {cfg['arm']['payload']:g} kg, "
+          f"P_s {float(run.model.hyd.P_s) / 1e5:g} bar, controller {run.rcfg.controller}, plant {run.rcfg.plant}")
+    print(f"setup (arm, IK of the reference): {run.setup_s:.1f} s", flush=True)
+
+    t0 = time.perf_counter()
+    compiled = rollout_jit.lower(run.model, gains, run.ref.q_d, run.rcfg).compile()
+    t_compile = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    traj = compiled(run.model, gains, run.ref.q_d)
+    traj.q.block_until_ready()
+    t_run = time.perf_counter() - t0
+    res = metrics.table1(run.model, traj, run.ref)
+    steps = K * run.rcfg.plant.substeps
+    print(f"rollout: compile {t_compile:.2f} s, run {t_run:.2f} s ({steps / t_run:,.0f} plant-steps/s, "
+          f"real-time factor {run.task.duration / t_run:.1f})")
+    if res["diverged"]:
+        print(f"DIVERGED at t = {res['diverged_at_s']:.3f} s: the gains destabilise this plant; no errors reported")
+    else:
+        print(report.table1({"hydrojax": res["errors_mm"]}))
+    print(f"saturated periods: {res['saturated_periods']} of {K}")
+    gj = gains_io.gains_to_json(gains, run.rcfg.L, run.model.body.joint_names)
+    print(report.gains_table(gj))
+
+    results = {
+        **res,
+        "paper_table1_mm": report.PAPER_TABLE1,
+        "task": {"centre_m": list(run.task.centre), "radius_m": run.task.radius, "speed_deg_s": run.task.speed,
+                 "duration_s": run.task.duration, "payload_kg": cfg["arm"]["payload"],
+                 "P_s_bar": float(run.model.hyd.P_s) / 1e5},
+        "controller": run.rcfg.controller, "L_s": run.rcfg.L, "plant": vars(run.rcfg.plant),
+        "gains": gj,
+        "timing_s": {"setup": run.setup_s, "compile": t_compile, "run": t_run},
+        "plant_steps_per_s": steps / t_run,
+        "dtype": "float32" if args.float32 else "float64",
+        "config": cfg,
+    }
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    gains_io.save_gains(out / "gains.json", gains, run.rcfg.L, run.model.body.joint_names)
+    written = [str(out / "results.json"), str(out / "gains.json")]
+    if not args.no_figures and not res["diverged"]:
+        from hydrojax.metrics import tool_errors
+
+        e = np.asarray(tool_errors(run.model, traj, run.ref))
+        p = np.asarray(run.ref.p_d[1:]) + e
+        t = np.asarray(run.ref.t[1:])
+        written += [
+            figures.circle(run.ref.p_d[1:], {"simulated": p}, out / "circle.png", plane=run.task.plane,
+                           centre=run.task.centre, exaggerate=50.0),
+            figures.errors(t, {"hydrojax": e * 1e3}, out / "errors.png"),
+            figures.actuators(t, traj.u, traj.P_L, out / "actuators.png", u_max=run.model.hyd.u_max),
+        ]
+    print("wrote " + ", ".join(written))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
