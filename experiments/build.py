@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import hydrojax
-from hydrojax.arm import DEFAULT_PARAMS, DEFAULT_URDF, build_model, default_task, load_params
+from hydrojax.arm import DEFAULT_PARAMS, DEFAULT_URDF, build_model, default_task, load_params  # noqa: F401
 from hydrojax.controllers import Gains, check_gains
 from hydrojax.rollout import RolloutConfig
 from hydrojax.task import CircleTask, Reference, make_reference

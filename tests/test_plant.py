@@ -1,5 +1,7 @@
 """Plant step: energy-consistent coupling, integrator order, gradients, rest state."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -34,9 +36,19 @@ def test_rest_state_is_an_equilibrium(model, q_nom):
 
 
 def _open_loop(model, opts, s0, x_cmd, T, dt):
+    """Integrate T seconds at a held spool command with steps of dt (one compile per opts)."""
     steps = int(round(T / dt))
-    f = lambda s, _: (integrators.step(model, opts, s, x_cmd, dt), None)
-    return jax.lax.scan(f, s0, None, length=steps)[0]
+    return _integrate(model, opts, s0, x_cmd, jnp.asarray(dt), jnp.asarray(steps))
+
+
+def _integrate(model, opts, s0, x_cmd, dt, steps):
+    return _integrator_loop(opts)(model, s0, x_cmd, dt, steps)
+
+
+@functools.cache
+def _integrator_loop(opts):
+    step = lambda m, x, dt: lambda i, s: integrators.step(m, opts, s, x, dt)
+    return jax.jit(lambda m, s, x, dt, k: jax.lax.fori_loop(0, k, step(m, x, dt), s))
 
 
 @pytest.mark.parametrize("name,order", [("semi_implicit_euler", 1.0), ("rk4", 4.0)])
@@ -49,7 +61,6 @@ def test_integrator_order(model, q_nom, name, order):
     s0, u0 = plant.rest_state(model, q_nom)
     x_cmd = model.hyd.K_v * (u0 + 0.3 * model.hyd.u_max * jnp.array([1, -1, 1, -1, 1, -1.0]))
     T = 0.02
-    run = jax.jit(lambda dt: _open_loop(model, opts, s0, x_cmd, T, dt), static_argnums=())
     ref = _open_loop(model, PlantOptions(integrator="rk4"), s0, x_cmd, T, T / 4000)
     dts = [T / 40, T / 80, T / 160, T / 320] if name == "rk4" else [T / 200, T / 400, T / 800, T / 1600]
     errs = []

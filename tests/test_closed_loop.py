@@ -1,0 +1,123 @@
+"""Closed loop (issue 3): TDC = PID in a rollout, IK, convergence, divergence flag, configs."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import build, config
+from experiments.config import ConfigError
+from hydrojax import metrics
+from hydrojax.controllers import Gains
+from hydrojax.rollout import RolloutConfig, rollout_jit
+from hydrojax.task import CircleTask, ik_residual, make_reference
+
+HORIZON = 0.4  # [s] of the circle: short horizons only in tests
+
+
+@pytest.fixture(scope="module")
+def run():
+    # a faster sweep (20 deg/s) so that a short horizon covers a real arc of the circle
+    cfg = config.load(overrides={"task": {"speed": 20.0, "ramp": 0.1, "revolutions": HORIZON * 20.0 / 360.0}})
+    return build.build(cfg)
+
+
+def _gains(run, scale=1.0):
+    g = run.gains
+    return g._replace(m_bar=g.m_bar * scale)
+
+
+def test_reference_reproduces_the_circle(run):
+    assert ik_residual(run.model, run.ref) < 1e-9  # [m]
+    d = np.linalg.norm(np.asarray(run.ref.p_d) - np.asarray(run.task.centre), axis=1)
+    np.testing.assert_allclose(d, run.task.radius, rtol=0, atol=1e-12)
+    # starts at rest on the path: the first reference steps barely move
+    assert np.max(np.abs(np.asarray(run.ref.q_d[1] - run.ref.q_d[0]))) < 1e-8
+
+
+def test_unreachable_circle_is_a_clear_error(run):
+    task = CircleTask(centre=(9.0, 0.0, 1.0), radius=0.3, revolutions=0.001)
+    with pytest.raises(ValueError, match="misses the circle|joint limits"):
+        make_reference(run.model, task, 1e-3, jnp.asarray(build.default_task()["q_nominal"]))
+
+
+@pytest.mark.parametrize("kind", ["pid", "pid_position"])
+def test_tdc_equals_pid_in_closed_loop(run, kind):
+    """Unsaturated, eq. 7 and eq. 8 with eq. 9 (and eq. 10 discretised) are the same law."""
+    a = rollout_jit(run.model, run.gains, run.ref.q_d, RolloutConfig(controller="tdc"))
+    b = rollout_jit(run.model, run.gains, run.ref.q_d, RolloutConfig(controller=kind))
+    assert not np.asarray(a.saturated).any()
+    scale = np.max(np.abs(np.asarray(a.u)))
+    np.testing.assert_allclose(np.asarray(b.u), np.asarray(a.u), rtol=0, atol=1e-10 * scale)
+    np.testing.assert_allclose(np.asarray(b.q), np.asarray(a.q), rtol=0, atol=1e-12)
+
+
+def test_error_shrinks_when_gains_grow(run):
+    """Within the stable range, a larger m̄ (all PID gains scale with it) tracks better."""
+    errs = []
+    for s in (0.25, 0.5, 1.0):
+        tr = rollout_jit(run.model, _gains(run, s), run.ref.q_d, run.rcfg)
+        assert not bool(tr.diverged)
+        errs.append(metrics.table1(run.model, tr, run.ref)["errors_mm"]["rms_3d"])
+    assert errs[0] > errs[1] > errs[2], errs
+
+
+def test_destabilising_gains_are_flagged(run):
+    g = Gains(m_bar=run.gains.m_bar * 300, zeta=run.gains.zeta * 0.05, omega_n=run.gains.omega_n * 20)
+    tr = rollout_jit(run.model, g, run.ref.q_d, run.rcfg)
+    assert bool(tr.diverged)
+    assert int(tr.diverged_at) < tr.q.shape[0]
+    for leaf in (tr.q, tr.v, tr.P_L):
+        assert np.all(np.isfinite(np.asarray(leaf))), "a diverged run must stay finite (frozen)"
+    res = metrics.table1(run.model, tr, run.ref)
+    assert res["diverged"] and np.isnan(res["errors_mm"]["rms"]["x"])
+
+
+@pytest.mark.parametrize(
+    "override,match",
+    [
+        ({"arm": {"payload": -5.0}}, "arm.payload"),
+        ({"plant": {"substeps": "ten"}}, "plant.substeps"),
+        ({"plant": {"flwo": "linear"}}, "plant.flwo: unknown key"),
+        ({"controller": {"m_bar": [-1.0]}}, "controller.m_bar"),
+        ({"task": {"radius": 0.0}}, "task.radius"),
+        ({"nonsense": {}}, "nonsense: unknown key"),
+    ],
+)
+def test_config_errors_name_the_key(override, match):
+    with pytest.raises(ConfigError, match=match):
+        config.load(overrides=override)
+
+
+def test_config_file_errors(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text("[plant]\nintegrator = 'euler'\n")
+    with pytest.raises(ConfigError, match="plant.integrator"):
+        config.load(p)
+    with pytest.raises(ConfigError, match="not found"):
+        config.load(tmp_path / "missing.toml")
+
+
+def test_shipped_configs_load():
+    from pathlib import Path
+
+    files = sorted((Path(build.__file__).parent / "configs").glob("*.toml"))
+    assert files, "experiments/configs/ ships at least the paper's task"
+    for f in files:
+        config.load(f)
+
+
+def test_simulate_command_writes_results(tmp_path):
+    from experiments import simulate
+
+    cfg = tmp_path / "short.toml"
+    cfg.write_text("[task]\nrevolutions = 0.01\nramp = 0.2\n")
+    assert simulate.main(["--config", str(cfg), "--out", str(tmp_path), "--no-figures"]) == 0
+    res = json.loads((tmp_path / "results.json").read_text())
+    for stat in ("rms", "max"):
+        for ax in "xyz":
+            assert np.isfinite(res["errors_mm"][stat][ax])
+    gains = json.loads((tmp_path / "gains.json").read_text())
+    np.testing.assert_allclose(gains["Kd"], np.asarray(gains["m_bar"]) / gains["L"])
