@@ -31,21 +31,22 @@ def circle(p_d, paths: dict, path, plane=((1, 0, 0), (0, 1, 0)), centre=None, ex
     a, b = (np.asarray(x, float) for x in plane)
     c = p_d.mean(0) if centre is None else np.asarray(centre)
     fig = plt.figure(figsize=(11, 5))
+    shown = {k: (p_d + exaggerate * (np.asarray(p) - p_d) if exaggerate else np.asarray(p)) for k, p in paths.items()}
     ax3 = fig.add_subplot(1, 2, 1, projection="3d")
     ax3.plot(*p_d.T, "k--", lw=1, label="target")
-    for label, p in paths.items():
-        ax3.plot(*np.asarray(p).T, lw=1, label=label)
+    for label, p in shown.items():
+        ax3.plot(*p.T, lw=1, label=label)
+    half = 0.6 * np.max(np.ptp(p_d, axis=0))  # equal scales, so a circle looks like one
+    for setter, ci in zip((ax3.set_xlim, ax3.set_ylim, ax3.set_zlim), c):
+        setter(ci - half, ci + half)
     ax3.set_xlabel("X [m]")
     ax3.set_ylabel("Y [m]")
     ax3.set_zlabel("Z [m]")
-    ax3.set_title("tool path")
+    ax3.set_title("tool path" + (f" (deviation ×{exaggerate:g})" if exaggerate else ""))
     ax3.legend(fontsize=8)
     ax = fig.add_subplot(1, 2, 2)
     ax.plot((p_d - c) @ a * 1e3, (p_d - c) @ b * 1e3, "k--", lw=1, label="target")
-    for label, p in paths.items():
-        p = np.asarray(p)
-        if exaggerate:
-            p = p_d + exaggerate * (p - p_d)
+    for label, p in shown.items():
         ax.plot((p - c) @ a * 1e3, (p - c) @ b * 1e3, lw=1, label=label)
     ax.set_aspect("equal")
     ax.set_xlabel("in-plane axis 1 [mm]")
