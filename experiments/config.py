@@ -44,8 +44,59 @@ DEFAULTS = {
         "plane": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]],
         "q_nominal": [],
     },
-    "tuning": {},
-    "montecarlo": {},
+    "tuning": {  # experiments/tune.py; tuning/ (params, losses, optimise)
+        "iterations": 35,  # cap on optimiser iterations (value+grad evaluations)
+        "lr": 0.03,  # Adam step in θ (θ = 0: start gains; dθ = 0.03 ≈ 3.5 % gain change at factor 10)
+        "clip": 1.0,  # global-norm clip of the θ-gradient
+        "rtol": 1e-4,  # relative improvement of the best loss that counts
+        "patience": 8,  # iterations without such improvement before stopping
+        "checkpoint_every": 5,  # iterations between checkpoints
+        "bound_factor": 10.0,  # box [g0/f, g0·f] around the start gains, unless lo/hi are given
+        "lo": {"m_bar": [], "zeta": [], "omega_n": []},  # explicit lower bounds (1 or n values)
+        "hi": {"m_bar": [], "zeta": [], "omega_n": []},  # explicit upper bounds (1 or n values)
+        "horizon": "full",  # 'full': the whole circle; 'windows': vmapped shorter windows
+        "windows": 8,  # number of windows (horizon = 'windows')
+        "window_s": 4.0,  # [s] length of each window
+        "skip_s": 0.5,  # [s] start-up transient of a window left out of the loss
+        "segment": 1000,  # control periods per checkpointed segment (0: no checkpointing)
+        "mode": "rev",  # 'rev' (reverse mode) or 'fwd' (forward mode) gradient
+        "weights": {  # tuning/losses.py:LossWeights
+            "rms": [1.0, 1.0, 1.0],  # [1] on RMS error x, y, z [mm]
+            "smax": 0.1,  # [1] on the smooth max |e| per axis [mm]
+            "temperature": 0.01,  # [mm] smooth-max temperature
+            "sat": 100.0,  # [mm] on mean squared current excess over sat_frac·u_max
+            "sat_frac": 0.8,  # [-]
+            "chatter": 1.0,  # [mm/mA²] on mean squared current increment
+            "diverged": 1000.0,  # [mm] penalty of a diverged rollout
+        },
+    },
+    # Monte Carlo robustness study (tuning/montecarlo.py, experiments/montecarlo.py, MONTECARLO.md)
+    "montecarlo": {
+        "seed": 0,  # PRNG seed of the evaluation sample (plants and encoder noise)
+        "n": 1024,  # plants
+        "chunk": 16,  # plants per device per compiled call (vmap throughput peaks near 16 on CPU)
+        "horizon": 0.0,  # [s] simulated part of the circle; 0: the whole circle
+        "dtype": "float64",  # or "float32"
+        "encoder_noise": True,  # add each plant's encoder noise to the measured positions
+        # PlantOptions flags the study switches on (over [plant]); the nominal plant has them off
+        "plant": {"dead_zone": True, "hysteresis": True, "friction": True},
+        # one entry per uncertain parameter, each replacing that entry of
+        # tuning.montecarlo.DEFAULT_PARAMS; dist = "none" switches one off
+        "params": {},
+        # robust tuning against the distribution
+        "robust": {
+            "steps": 40,  # optimiser steps
+            "batch": 8,  # sampled plants per step
+            "risk": "mean",  # "mean" or "cvar" of tracking_loss over the batch
+            "alpha": 0.25,  # CVaR: mean of the worst alpha fraction of the batch
+            "resample": True,  # new plants each step (else one fixed batch)
+            "seed": 1,  # PRNG seed of the training plants (distinct from the evaluation sample)
+            "window": 1.0,  # [s] length of each training window of the circle
+            "windows": 2,  # windows spread over the circle
+            "lr": 0.05,  # Adam step on the unconstrained gain parameters
+            "bound_factor": 10.0,  # gains kept in [g0 / f, g0 * f]
+        },
+    },
 }
 
 
@@ -136,6 +187,86 @@ def _validate(cfg):
         vals = np.atleast_1d(np.asarray(cfg["controller"][key], dtype=float))
         if vals.size and not (np.all(np.isfinite(vals)) and np.all(vals > 0)):
             raise ConfigError(f"controller.{key}: every value must be finite and > 0, got {cfg['controller'][key]}")
+    _validate_montecarlo(cfg["montecarlo"])
+    _validate_tuning(cfg["tuning"])
     c = cfg["task"]["centre"]
     if c != [] and (not isinstance(c, list) or len(c) != 3):
         raise ConfigError(f"task.centre: expected 3 numbers [m], got {c!r}")
+
+
+def _validate_montecarlo(mc):
+    def check(key, ok, what):
+        if not ok:
+            raise ConfigError(f"montecarlo.{key}: {what}")
+
+    check("n", mc["n"] >= 1, f"must be >= 1 plant, got {mc['n']}")
+    check("chunk", mc["chunk"] >= 1, f"must be >= 1 plant, got {mc['chunk']}")
+    check("horizon", mc["horizon"] >= 0, f"must be >= 0 s (0: the whole circle), got {mc['horizon']}")
+    check("dtype", mc["dtype"] in ("float64", "float32"), f"must be 'float64' or 'float32', got {mc['dtype']!r}")
+    for flag, v in mc["plant"].items():
+        check(f"plant.{flag}", isinstance(v, bool), f"expected true or false, got {v!r}")
+    r = mc["robust"]
+    check("robust.steps", r["steps"] >= 0, f"must be >= 0, got {r['steps']}")
+    check("robust.batch", r["batch"] >= 1, f"must be >= 1 plant, got {r['batch']}")
+    check("robust.risk", r["risk"] in ("mean", "cvar"), f"must be 'mean' or 'cvar', got {r['risk']!r}")
+    check("robust.alpha", 0 < r["alpha"] <= 1, f"must be in (0, 1], got {r['alpha']}")
+    check("robust.window", r["window"] > 0, f"must be > 0 s, got {r['window']}")
+    check("robust.windows", r["windows"] >= 1, f"must be >= 1, got {r['windows']}")
+    check("robust.lr", r["lr"] > 0, f"must be > 0, got {r['lr']}")
+    check("robust.bound_factor", r["bound_factor"] > 1, f"must be > 1, got {r['bound_factor']}")
+    from tuning.montecarlo import parse_spec  # the distributions' own checks (ValueError naming the key)
+
+    try:
+        parse_spec(mc["params"])
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+
+
+def _validate_tuning(t):
+    def positive(key, x):
+        if not x > 0:
+            raise ConfigError(f"tuning.{key}: must be > 0, got {x}")
+
+    if t["iterations"] < 0:
+        raise ConfigError(f"tuning.iterations: must be >= 0, got {t['iterations']}")
+    for key in ("lr", "clip", "patience", "checkpoint_every", "windows", "window_s"):
+        positive(key, t[key])
+    for key in ("rtol", "skip_s", "segment"):
+        if t[key] < 0:
+            raise ConfigError(f"tuning.{key}: must be >= 0, got {t[key]}")
+    if not t["skip_s"] < t["window_s"]:
+        raise ConfigError(f"tuning.skip_s: must be < tuning.window_s ({t['window_s']} s), got {t['skip_s']}")
+    if not t["bound_factor"] > 1:
+        raise ConfigError(f"tuning.bound_factor: must be > 1, got {t['bound_factor']}")
+    if t["horizon"] not in ("full", "windows"):
+        raise ConfigError(f"tuning.horizon: must be 'full' or 'windows', got {t['horizon']!r}")
+    if t["mode"] not in ("rev", "fwd"):
+        raise ConfigError(f"tuning.mode: must be 'rev' or 'fwd', got {t['mode']!r}")
+    for side in ("lo", "hi"):
+        for key, v in t[side].items():
+            vals = np.atleast_1d(np.asarray(v, dtype=float))
+            if vals.size and not (np.all(np.isfinite(vals)) and np.all(vals > 0)):
+                bad = [j + 1 for j in np.flatnonzero(~(np.isfinite(vals) & (vals > 0)))]
+                raise ConfigError(f"tuning.{side}.{key}: bounds must be finite and > 0, got {v} (joints {bad})")
+    for key in ("m_bar", "zeta", "omega_n"):
+        lo = np.atleast_1d(np.asarray(t["lo"][key], dtype=float))
+        hi = np.atleast_1d(np.asarray(t["hi"][key], dtype=float))
+        if lo.size and hi.size:
+            try:
+                lo_b, hi_b = np.broadcast_arrays(lo, hi)
+            except ValueError:
+                raise ConfigError(f"tuning.lo.{key} and tuning.hi.{key}: {lo.size} and {hi.size} values do not match") from None
+            bad = np.flatnonzero(~(lo_b < hi_b))
+            if bad.size:
+                j = bad[0]
+                raise ConfigError(f"tuning.lo.{key} > tuning.hi.{key} for joint {j + 1}: {lo_b[j]} >= {hi_b[j]} (lower must be < upper)")
+    w = t["weights"]
+    rms = np.atleast_1d(np.asarray(w["rms"], dtype=float))
+    if rms.size not in (1, 3) or np.any(rms < 0):
+        raise ConfigError(f"tuning.weights.rms: expected 1 or 3 values >= 0 (x, y, z), got {w['rms']}")
+    for key in ("smax", "sat", "chatter", "diverged"):
+        if w[key] < 0:
+            raise ConfigError(f"tuning.weights.{key}: must be >= 0, got {w[key]}")
+    positive("weights.temperature", w["temperature"])
+    if not 0 < w["sat_frac"] <= 1:
+        raise ConfigError(f"tuning.weights.sat_frac: must be in (0, 1], got {w['sat_frac']}")

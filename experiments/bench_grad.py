@@ -1,0 +1,107 @@
+"""Cost of the gradient of the tracking loss over long horizons (issue 4, item 4).
+
+For each variant — reverse mode without checkpointing, reverse mode with nested checkpointing
+(``RolloutConfig(segment=S)``), forward mode (``jax.jacfwd`` over the 3n = 18 gain parameters) —
+one fresh subprocess builds the run (float64), compiles value+grad, times it (best of ``--repeat``)
+against the forward loss on the same horizon, and reports peak resident memory
+(``ru_maxrss``) and XLA's compiled memory analysis (temporaries). Prints one JSON line per variant
+and writes them all to ``--out``.
+
+    python -m experiments.bench_grad [--seconds 72] [--variants rev0,rev1000,fwd1000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+
+def _one(variant: str, seconds: float, repeat: int) -> dict:
+    import resource
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from experiments import build, config
+    from tuning import losses, params
+
+    revs = seconds * 5.0 / 360.0 - 0.0  # 5 deg/s; the ramp adds ramp/2 s
+    run = build.build(config.load(overrides={"task": {"revolutions": revs}}))
+    K = run.ref.q_d.shape[0] - 1
+    mode, seg = variant[:3], int(variant[3:])
+    rcfg = dataclasses.replace(run.rcfg, segment=seg)
+    effective = seg if (seg and K % seg == 0 and K > seg) else 0  # rollout checkpoints only then
+    b = params.default_bounds(run.gains, 10.0)
+    th0 = params.from_gains(run.gains, b)
+    w = losses.LossWeights()
+    f = lambda th: losses.tracking_loss(run.model, params.to_gains(th, b), run.ref, rcfg, w)[0]
+    fwd = jax.jit(f)
+    if mode == "rev":
+        vg = jax.jit(jax.value_and_grad(f))
+    else:
+        vg = jax.jit(jax.jacfwd(lambda t: (lambda l: (l, l))(f(t)), has_aux=True))
+
+    def timed(fn):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(th0))
+        first = time.perf_counter() - t0
+        best = float("inf")
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(th0))
+            best = min(best, time.perf_counter() - t0)
+        return first, best
+
+    fc, ft = timed(fwd)
+    rss_fwd = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    mem = vg.lower(th0).compile().memory_analysis()
+    vc, vt = timed(vg)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return {
+        "variant": variant, "mode": mode, "segment": seg, "effective_segment": effective, "periods": K, "sim_s": K * run.rcfg.L,
+        "forward_s": ft, "forward_compile_s": fc, "value_grad_s": vt, "value_grad_compile_s": vc,
+        "ratio": vt / ft, "peak_rss_MB": rss, "rss_after_forward_MB": rss_fwd,
+        "xla_temp_MB": getattr(mem, "temp_size_in_bytes", float("nan")) / 2**20,
+        "xla_output_MB": getattr(mem, "output_size_in_bytes", float("nan")) / 2**20,
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m experiments.bench_grad", description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=72.0, help="[s] swept time (the full circle: 72)")
+    ap.add_argument("--variants", default="rev0,rev1000,fwd1000", help="comma list of rev<S>/fwd<S>, S = segment (0: none)")
+    ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--out", default="out/bench_grad.json")
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.child:
+        print(json.dumps(_one(args.child, args.seconds, args.repeat)), flush=True)
+        return 0
+    rows = []
+    for v in args.variants.split(","):
+        cmd = [sys.executable, "-m", "experiments.bench_grad", "--child", v, "--seconds", str(args.seconds),
+               "--repeat", str(args.repeat)]
+        p = subprocess.run(cmd, capture_output=True, text=True)
+        if p.returncode != 0:
+            row = {"variant": v, "sim_s": args.seconds, "error": (p.stderr.strip().splitlines() or ["?"])[-1],
+                   "returncode": p.returncode}
+        else:
+            row = json.loads(p.stdout.strip().splitlines()[-1])
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    old = json.loads(Path(args.out).read_text()) if Path(args.out).exists() else []
+    Path(args.out).write_text(json.dumps(old + rows, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,354 @@
+"""``hydrojax montecarlo``: robustness of gain sets over N sampled plants (GitHub issue 5).
+
+Draws N plants from the [montecarlo] uncertainty of the config (payload, supply pressure, bulk
+modulus, line volume, valve coefficient, leakage, friction, dead zone, hysteresis, encoder noise;
+``tuning.montecarlo``), runs every gain set on all of them, vmapped and jit-compiled in chunks and
+sharded over every JAX device (``jax.sharding``, 1-D mesh 'plants'), and writes per-plant Table-1
+errors and their summaries to DIR/results.json with PNG figures (error CDFs per axis side by side,
+error against each uncertain parameter). Gain sets: the default (Chang & Jung) gains, every
+``--gains`` / ``--compare`` file, and with ``--tune`` gains tuned here on the nominal plant and
+robustly over the distribution (``tuning.robust``), both evaluated on the same held-out plants.
+
+Devices: ``--host-devices K`` splits this CPU into K XLA host devices (sets
+``--xla_force_host_platform_device_count``); several hosts: ``--distributed`` with
+``--coordinator HOST:PORT --num-processes P --process-id I`` on every host (see
+experiments/MONTECARLO.md). XLA_FLAGS must be set before JAX is imported, so this command sets
+them itself (``--xla_cpu_experimental_ynn_fusion_type=`` removes the vmap throughput cliff at
+batch >= 32 on CPU, PERF-NOTES) unless the user has set XLA_FLAGS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type="
+
+
+def _set_xla_flags(host_devices: int | None) -> str:
+    """XLA_FLAGS for this process (before JAX is imported); returns a note for the log."""
+    if "jax" in sys.modules:
+        return "jax already imported: XLA_FLAGS left as they are"
+    user = os.environ.get("XLA_FLAGS")
+    flags = [] if user is None else user.split()
+    if user is None:
+        flags.append(YNN_FLAG)
+    if host_devices and not any(f.startswith("--xla_force_host_platform_device_count") for f in flags):
+        flags.append(f"--xla_force_host_platform_device_count={host_devices}")
+    os.environ["XLA_FLAGS"] = " ".join(flags)
+    return f"XLA_FLAGS={os.environ['XLA_FLAGS']!r}" + (" (user's)" if user is not None else "")
+
+
+def _label(path: str, used: set) -> str:
+    p = Path(path)
+    label = p.parent.name if p.stem == "gains" and p.parent.name else p.stem
+    label = label[len("gains_"):] if label.startswith("gains_") and len(label) > 6 else label
+    base, i = label, 2
+    while label in used:
+        label, i = f"{base}-{i}", i + 1
+    used.add(label)
+    return label
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="hydrojax montecarlo", description=__doc__.splitlines()[0])
+    ap.add_argument("--config", help="TOML config; its [montecarlo] section sets the uncertainty (MONTECARLO.md)")
+    ap.add_argument("--gains", action="append", default=[], help="gains.json to evaluate (repeatable)")
+    ap.add_argument("--compare", nargs="+", default=[], metavar="GAINS", help="more gains.json files to compare")
+    ap.add_argument("--tune", choices=("none", "nominal", "robust", "both"), default="none",
+                    help="also tune gains here on the nominal plant and/or robustly ([montecarlo.robust])")
+    ap.add_argument("--no-default", action="store_true", help="leave out the default (Chang & Jung) gains")
+    ap.add_argument("--n", type=int, help="number of plants (default [montecarlo] n = 1024)")
+    ap.add_argument("--seed", type=int, help="seed of the evaluation sample (default [montecarlo] seed)")
+    ap.add_argument("--chunk", type=int, help="plants per device per compiled call (default [montecarlo] chunk = 16)")
+    ap.add_argument("--horizon", type=float, help="[s] simulate only the first SECONDS of the circle")
+    ap.add_argument("--float32", action="store_true", help="float32 instead of float64")
+    ap.add_argument("--host-devices", type=int, help="split the CPU into this many XLA host devices")
+    ap.add_argument("--devices", type=int, help="use only the first this-many devices (default all)")
+    ap.add_argument("--distributed", action="store_true", help="initialise jax.distributed (several hosts)")
+    ap.add_argument("--coordinator", help="jax.distributed coordinator address HOST:PORT")
+    ap.add_argument("--num-processes", type=int)
+    ap.add_argument("--process-id", type=int)
+    ap.add_argument("--out", default="out/montecarlo", help="output folder (default out/montecarlo)")
+    ap.add_argument("--no-figures", action="store_true")
+    args = ap.parse_args(argv)
+
+    note = _set_xla_flags(args.host_devices)
+    import jax
+
+    if args.distributed:
+        kw = {k: v for k, v in (("coordinator_address", args.coordinator), ("num_processes", args.num_processes),
+                                ("process_id", args.process_id)) if v is not None}
+        jax.distributed.initialize(**kw)
+
+    from experiments import build, config, gains_io
+
+    try:
+        cfg = config.load(args.config)
+    except ValueError as err:
+        print(f"hydrojax montecarlo: {err}", file=sys.stderr)
+        return 2
+    mcc = cfg["montecarlo"]
+    f32 = args.float32 or mcc["dtype"] == "float32"
+    jax.config.update("jax_enable_x64", not f32)
+    import numpy as np
+
+    from hydrojax.rollout import RolloutConfig
+    from tuning import montecarlo as mc
+
+    main_proc = jax.process_index() == 0
+    say = (lambda *a, **k: print(*a, **k, flush=True)) if main_proc else (lambda *a, **k: None)
+    n_plants = args.n or mcc["n"]
+    seed = mcc["seed"] if args.seed is None else args.seed
+    chunk_per_device = args.chunk or mcc["chunk"]
+    horizon = mcc["horizon"] if args.horizon is None else args.horizon
+    if n_plants < 1 or chunk_per_device < 1 or horizon < 0:
+        print("hydrojax montecarlo: --n and --chunk must be >= 1, --horizon >= 0", file=sys.stderr)
+        return 2
+    try:
+        cfg = _shorten(cfg, horizon)
+        run = build.build(cfg)
+        spec = mc.parse_spec(mcc["params"])
+        n = run.model.n
+        gain_sets = {} if args.no_default else {"default": run.gains}
+        used = set(gain_sets)
+        for path in args.gains + args.compare:
+            gain_sets[_label(path, used)] = gains_io.load_gains(path, n, run.rcfg.L)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"hydrojax montecarlo: {err}", file=sys.stderr)
+        return 2
+    K = run.ref.q_d.shape[0] - 1
+    if horizon > 0:
+        K = min(K, int(round(horizon / run.rcfg.L)))
+    q_d, p_d = run.ref.q_d[: K + 1], run.ref.p_d[: K + 1]
+    opts = run.rcfg.plant.__class__(**{**vars(run.rcfg.plant), **mcc["plant"]})
+    rcfg = RolloutConfig(controller=run.rcfg.controller, L=run.rcfg.L, plant=opts)
+    devices = jax.devices()[: args.devices] if args.devices else jax.devices()
+    mesh = mc.device_mesh(devices) if len(devices) > 1 else None
+    chunk = chunk_per_device * len(devices)
+    out = Path(args.out)
+    if main_proc:
+        out.mkdir(parents=True, exist_ok=True)
+    say(note)
+    say(f"montecarlo: {n_plants} plants, seed {seed}, {K} control periods ({K * rcfg.L:g} s of the circle), "
+        f"{'float32' if f32 else 'float64'}, plant {opts}, {len(devices)} device(s) "
+        f"[{devices[0].platform}] over {jax.process_count()} process(es), chunk {chunk}")
+    say("uncertain: " + ", ".join(f"{d.name} {d.kind}{d.args}{' per joint' if d.per_joint else ''}" for d in spec.dists))
+
+    key = jax.random.PRNGKey(seed)
+    factors = mc.sample_factors(spec, key, n_plants, n, q_d.dtype)
+    models = mc.apply_factors(run.model, spec, factors)
+    axes = mc.batch_axes(run.model, spec)
+    keys = mc.plant_keys(key, n_plants)
+
+    tuned = {}
+    if args.tune != "none":
+        tuned = _tune(args.tune, run, spec, rcfg, mcc["robust"], say)
+        for label, res in tuned.items():
+            gain_sets[label] = res.gains
+            if main_proc:
+                gains_io.save_gains(out / f"gains_{label}.json", res.gains, rcfg.L, run.model.body.joint_names,
+                                    tuning={"steps": len(res.history), "wall_s": res.wall_s,
+                                            "final_risk": res.history[-1]["risk"] if res.history else None,
+                                            **({k: v for k, v in mcc["robust"].items()})})
+    if not gain_sets:
+        print("hydrojax montecarlo: no gain set to evaluate", file=sys.stderr)
+        return 2
+
+    results = {}
+    for label, gains in gain_sets.items():
+        t0 = time.perf_counter()
+
+        def progress(done, total, dt, label=label):
+            say(f"  [{label}] {done}/{total} plants, chunk {dt:.2f} s, elapsed {time.perf_counter() - t0:.1f} s")
+
+        res = mc.evaluate(models, axes, gains, q_d, p_d, rcfg, keys, chunk=chunk, mesh=mesh,
+                          noise=mcc["encoder_noise"], progress=progress)
+        wall = time.perf_counter() - t0
+        summary = mc.summarise(res)
+        steps = n_plants * K * rcfg.plant.substeps
+        later = n_plants - res["chunk"]
+        rate = later * K * rcfg.plant.substeps / res["run_s"] if later > 0 and res["run_s"] > 0 else None
+        results[label] = {"res": res, "summary": summary, "wall_s": wall, "compile_and_first_chunk_s": res["compile_s"],
+                          "plant_steps": steps, "plant_steps_per_s": steps / wall,
+                          "plant_steps_per_s_after_compile": rate}
+        say(f"[{label}] {wall:.1f} s wall ({steps / wall / 1e6:.3f} M plant-steps/s overall"
+            + (f", {rate / 1e6:.3f} M/s after the first chunk" if rate else "") + ")")
+    say(_table(results))
+    if not main_proc:
+        return 0
+    doc = {
+        "plants": n_plants, "seed": seed, "periods": K, "horizon_s": K * rcfg.L, "dtype": "float32" if f32 else "float64",
+        "devices": len(devices), "processes": jax.process_count(), "platform": devices[0].platform,
+        "xla_flags": os.environ.get("XLA_FLAGS", ""), "chunk": chunk, "plant": vars(opts),
+        "controller": rcfg.controller, "L_s": rcfg.L, "encoder_noise": mcc["encoder_noise"],
+        "uncertainty": {d.name: {"dist": d.kind, "args": list(d.args), "per_joint": d.per_joint,
+                                 "unit": mc.UNITS.get(d.name, "factor on nominal")} for d in spec.dists},
+        "samples": {k: np.asarray(v).tolist() for k, v in factors.items()},
+        "tuning": {k: {"history": v.history, "wall_s": v.wall_s, "compile_s": v.compile_s} for k, v in tuned.items()},
+        "gain_sets": {},
+        "config": cfg,
+    }
+    for label, r in results.items():
+        res = r["res"]
+        doc["gain_sets"][label] = {
+            "gains": gains_io.gains_to_json(gain_sets[label], rcfg.L, run.model.body.joint_names),
+            "summary": r["summary"],
+            "timing": {"wall_s": r["wall_s"], "compile_and_first_chunk_s": r["compile_and_first_chunk_s"],
+                       "plant_steps": r["plant_steps"], "plant_steps_per_s": r["plant_steps_per_s"],
+                       "plant_steps_per_s_after_compile": r["plant_steps_per_s_after_compile"]},
+            "per_plant": {
+                "rms_mm": _nan_list(res["rms"]), "max_mm": _nan_list(res["max"]),
+                "saturated_periods": res["saturated"].tolist(), "diverged": res["diverged"].tolist(),
+                "diverged_at_s": [None if not d else float(k) * rcfg.L for d, k in zip(res["diverged"], res["diverged_at"])],
+            },
+        }
+    (out / "results.json").write_text(json.dumps(doc, indent=1))
+    written = [str(out / "results.json")]
+    if not args.no_figures:
+        written += _figures(out, results, factors, spec)
+    say("wrote " + ", ".join(written))
+    return 0
+
+
+def _nan_list(a):
+    return [[None if not math.isfinite(x) else float(x) for x in row] for row in a.tolist()]
+
+
+def _shorten(cfg: dict, horizon: float) -> dict:
+    """The config with the circle cut to about ``horizon`` s (IK solved only that far; the
+    reference is then truncated exactly). 0: unchanged."""
+    if horizon <= 0:
+        return cfg
+    t = cfg["task"]
+    full = 360.0 * t["revolutions"] / t["speed"] + t["ramp"] / 2
+    if horizon >= full:
+        return cfg
+    rev = max((horizon - t["ramp"] / 2 + 0.01) * t["speed"] / 360.0, 1e-4)
+    return {**cfg, "task": {**t, "revolutions": rev}}
+
+
+def _tune(which, run, spec, rcfg, r, say):
+    import dataclasses
+
+    import jax
+
+    from tuning import robust
+    from tuning.losses import windows
+
+    length = int(round(r["window"] / rcfg.L))
+    K = run.ref.q_d.shape[0] - 1
+    length = min(length, K)
+    wref = windows(run.ref, r["windows"], length)
+    seg = next((s for s in (100, 50, 25, 10) if length % s == 0 and length > s), 0)
+    trcfg = dataclasses.replace(rcfg, segment=seg)
+    skip = length // 5
+    out = {}
+    labels = {"nominal": ["nominal-tuned"], "robust": ["robust-tuned"], "both": ["nominal-tuned", "robust-tuned"]}[which]
+    for label in labels:
+        is_robust = label == "robust-tuned"
+        say(f"tuning {label}: {r['steps']} Adam steps (lr {r['lr']}), {r['windows']} windows of {length} periods"
+            + (f", {r['batch']} plants per step ({r['risk']}{', alpha ' + str(r['alpha']) if r['risk'] == 'cvar' else ''},"
+               f" {'resampled' if r['resample'] else 'fixed'}, seed {r['seed']})" if is_robust else ", nominal plant"))
+
+        def progress(rec, label=label):
+            if rec["step"] % 5 == 0 or rec["step"] == r["steps"] - 1:
+                say(f"  [{label}] step {rec['step']}: risk {rec['risk']:.4f}, mean {rec['loss_mean']:.4f}, "
+                    f"max {rec['loss_max']:.4f}, diverged {rec['diverged']}, {rec['s']:.2f} s")
+
+        res = robust.tune(run.model, run.gains, wref, trcfg, spec=spec if is_robust else None, steps=r["steps"],
+                          batch=r["batch"], risk=r["risk"], alpha=r["alpha"], resample=r["resample"],
+                          key=jax.random.PRNGKey(r["seed"]), lr=r["lr"], bound_factor=r["bound_factor"],
+                          skip=skip, progress=progress)
+        say(f"  [{label}] {res.wall_s:.1f} s (first step incl. compile {res.compile_s:.1f} s)")
+        out[label] = res
+    return out
+
+
+def _table(results: dict) -> str:
+    labels = list(results)
+    w = max(14, *(len(x) for x in labels))
+    head = f"{'over plants':<26}" + "".join(f" | {x:>{w}}" for x in labels)
+    lines = [head, "-" * len(head)]
+    fmt = lambda v: f"{v:>{w}.4f}" if v is not None else f"{'-':>{w}}"
+    for stat in ("rms", "max"):
+        for a in "xyz":
+            for q in ("mean", "median", "p95", "worst"):
+                row = f"{stat.upper()} {a.upper()} {q} [mm]".ljust(26)
+                row += "".join(" | " + fmt(results[x]["summary"][stat][a][q]) for x in labels)
+                lines.append(row)
+    for key, name in (("frac_max_under_1mm", "max < 1 mm (fraction)"), ("frac_max_under_2mm", "max < 2 mm (fraction)"),
+                      ("diverged_fraction", "diverged (fraction)"), ("saturated_periods_mean", "saturated periods (mean)")):
+        lines.append(name.ljust(26) + "".join(" | " + fmt(results[x]["summary"][key]) for x in labels))
+    return "\n".join(lines)
+
+
+def _figures(out: Path, results: dict, factors: dict, spec) -> list:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    written = []
+    fig, axs = plt.subplots(2, 3, figsize=(13, 7), sharey=True)
+    for r, stat in enumerate(("rms", "max")):
+        for c, a in enumerate("XYZ"):
+            ax = axs[r, c]
+            for label, res in results.items():
+                e = np.sort(np.asarray(res["res"][stat])[:, c])
+                e = e[np.isfinite(e)]
+                N = len(res["res"]["diverged"])
+                if e.size:
+                    ax.step(e, np.arange(1, e.size + 1) / N, where="post", label=label)
+            ax.set_xscale("log")
+            ax.set_xlabel(f"{stat.upper()} error {a} [mm]")
+            ax.grid(True, which="both", alpha=0.3)
+            if c == 0:
+                ax.set_ylabel("fraction of plants")
+    axs[0, 0].legend(fontsize=8)
+    fig.suptitle("Tool error over sampled plants (CDF; diverged plants never reach 1)")
+    fig.tight_layout()
+    fig.savefig(out / "error_cdf.png", dpi=110)
+    plt.close(fig)
+    written.append(str(out / "error_cdf.png"))
+
+    names = [d.name for d in spec.dists]
+    if names:
+        cols = min(5, len(names))
+        rows = -(-len(names) // cols)
+        fig, axs = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.8 * rows), sharey=True, squeeze=False)
+        for i, name in enumerate(names):
+            ax = axs[i // cols, i % cols]
+            x = np.asarray(factors[name])
+            x = x.mean(axis=1) if x.ndim == 2 else x
+            for label, res in results.items():
+                y = np.nanmax(np.asarray(res["res"]["max"]), axis=1)
+                div = np.asarray(res["res"]["diverged"])
+                ax.scatter(x[~div], y[~div], s=4, alpha=0.5, label=label)
+                if div.any():
+                    ax.scatter(x[div], np.full(div.sum(), np.nanmax(y) if np.isfinite(y).any() else 1.0), marker="x", s=12, c="k")
+            unit = "kg" if name == "payload" else ("factor, mean over joints" if np.asarray(factors[name]).ndim == 2 else "factor")
+            ax.set_xlabel(f"{name} [{unit}]", fontsize=8)
+            ax.set_yscale("log")
+            ax.grid(True, alpha=0.3)
+            if i % cols == 0:
+                ax.set_ylabel("max error, worst axis [mm]")
+        for j in range(len(names), rows * cols):
+            axs[j // cols, j % cols].axis("off")
+        axs[0, 0].legend(fontsize=7, markerscale=3)
+        fig.suptitle("Max tool error against each uncertain parameter (x: diverged)")
+        fig.tight_layout()
+        fig.savefig(out / "error_vs_params.png", dpi=110)
+        plt.close(fig)
+        written.append(str(out / "error_vs_params.png"))
+    return written
+
+
+if __name__ == "__main__":
+    sys.exit(main())

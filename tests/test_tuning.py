@@ -1,0 +1,172 @@
+"""Tuning layer: gradients against central finite differences of real rollouts, forward vs
+reverse mode, checkpointed vs plain, the optax loop (lowers the loss, resumes exactly), the
+divergence guard, and config/bounds errors. Float64 (conftest), horizons of 500 control periods.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hydrojax.controllers import Gains
+from tuning import losses, optimise, params
+
+K_SHORT = 500  # control periods (0.5 s at L = 1 ms)
+
+
+@pytest.fixture(scope="module")
+def run():
+    from experiments import build, config
+
+    # 0.5 s: a 0.4 s start-up ramp (0.2 s of it counted in the duration) + 0.3 s at 5 deg/s
+    cfg = config.load(overrides={"task": {"ramp": 0.4, "revolutions": 0.3 * 5.0 / 360.0}})
+    r = build.build(cfg)
+    assert r.ref.q_d.shape[0] - 1 == K_SHORT
+    return r
+
+
+@pytest.fixture(scope="module")
+def setup(run):
+    """θ-space loss around the defaults (box ×/÷ 1000: wide enough to reach divergence), and its
+    compiled value+grad in both modes and with checkpointing, each compiled once for the module."""
+    bounds = params.default_bounds(run.gains, 1000.0)
+    w = losses.LossWeights()
+
+    def make(rcfg):
+        return lambda th: losses.tracking_loss(run.model, params.to_gains(th, bounds), run.ref, rcfg, w)
+
+    f = make(run.rcfg)
+    return {
+        "bounds": bounds,
+        "f": f,
+        "rev": optimise.value_and_grad(f, "rev"),
+        "fwd": optimise.value_and_grad(f, "fwd"),
+        "seg": optimise.value_and_grad(make(dataclasses.replace(run.rcfg, segment=100)), "rev"),
+    }
+
+
+def _random_gains(run, seed):
+    """Gain sets near the defaults (±~15 % log-normal): stable and unsaturated over 0.5 s."""
+    rng = np.random.default_rng(seed)
+    return Gains(*(g * jnp.exp(0.15 * rng.standard_normal(g.shape)) for g in run.gains))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_gradient_matches_central_differences(run, setup, seed):
+    """dL/d(m̄, ζ, ω_n) from reverse mode vs central differences, component by component."""
+    bounds, (vg, _) = setup["bounds"], setup["rev"]
+    g0 = _random_gains(run, seed)
+    th0 = params.from_gains(g0, bounds)
+    (loss0, aux), g_th = vg(th0)
+    assert not bool(aux["diverged"]) and int(aux["saturated"]) == 0, "pick gains inside the stable, unsaturated range"
+    # chain rule back to the gains: dL/dg = dL/dθ / (dg/dθ), computed by AD of to_gains itself
+    dg_dth = jax.jvp(lambda t: params.to_gains(t, bounds), (th0,), (jax.tree.map(jnp.ones_like, th0),))[1]
+    grad_g = np.concatenate([np.asarray(a / b) for a, b in zip(g_th, dg_dth)])
+    fd = np.zeros_like(grad_g)
+    flat = np.asarray(params.flatten(g0))
+    n = run.model.n
+    for i in range(flat.size):
+        h = 1e-5 * flat[i]
+        vals = []
+        for s in (+1, -1):
+            x = flat.copy()
+            x[i] += s * h
+            (l, _), _ = vg(params.from_gains(params.unflatten(jnp.asarray(x), n), bounds))
+            vals.append(float(l))
+        fd[i] = (vals[0] - vals[1]) / (2 * h)
+    names = [f"{k}[joint {j + 1}]" for k in Gains._fields for j in range(n)]
+    scale = np.linalg.norm(fd)
+    rel = np.abs(grad_g - fd) / np.maximum(np.abs(fd), 1e-3 * scale)
+    worst = int(np.argmax(rel))
+    assert np.linalg.norm(grad_g - fd) / scale <= 1e-5, f"‖AD − FD‖/‖FD‖ = {np.linalg.norm(grad_g - fd) / scale:.2e}"
+    assert rel[worst] <= 1e-5, f"dL/d{names[worst]}: AD {grad_g[worst]:.10e} vs FD {fd[worst]:.10e} (rel {rel[worst]:.2e})"
+
+
+def test_forward_reverse_and_checkpointed_gradients_agree(run, setup):
+    th0 = params.from_gains(_random_gains(run, 7), setup["bounds"])
+    (l_rev, _), g_rev = setup["rev"][0](th0)
+    (l_fwd, _), g_fwd = setup["fwd"][0](th0)
+    (l_seg, _), g_seg = setup["seg"][0](th0)
+    g_rev, g_fwd, g_seg = (np.asarray(params.flatten(g)) for g in (g_rev, g_fwd, g_seg))
+    scale = np.max(np.abs(g_rev))
+    np.testing.assert_allclose(float(l_fwd), float(l_rev), rtol=1e-13, err_msg="loss, forward vs reverse mode")
+    np.testing.assert_allclose(g_fwd, g_rev, rtol=1e-9, atol=1e-12 * scale, err_msg="dL/dθ, forward vs reverse mode")
+    np.testing.assert_allclose(float(l_seg), float(l_rev), rtol=1e-12, err_msg="loss, segment=100 vs plain")
+    np.testing.assert_allclose(g_seg, g_rev, rtol=1e-11, atol=1e-13 * scale, err_msg="dL/dθ, segment=100 vs plain")
+
+
+def test_tuning_lowers_loss_and_resume_is_exact(setup, tmp_path):
+    f, compiled = setup["f"], setup["rev"]
+    th0 = jax.tree.map(jnp.zeros_like, setup["bounds"].lo)  # θ = 0: the defaults
+    cfg = optimise.OptConfig(iterations=6, lr=0.1, checkpoint_every=2, patience=100)
+    full = optimise.optimise(f, th0, cfg, checkpoint=tmp_path / "a.npz", log=False, compiled=compiled)
+    assert full.iterations == 6 and full.stopped == "iterations"
+    assert full.best_loss < 0.8 * full.history["loss"][0], f"loss history {full.history['loss']}"
+    part = optimise.optimise(f, th0, cfg, checkpoint=tmp_path / "b.npz", log=False, compiled=compiled, stop_after=3)
+    assert part.iterations == 3 and part.stopped == "interrupted"
+    res = optimise.optimise(f, th0, cfg, checkpoint=tmp_path / "b.npz", resume=True, log=False, compiled=compiled)
+    assert res.iterations == 6
+    for key in ("loss", "rms_mm", "max_mm", "grad_norm", "diverged"):
+        assert res.history[key] == full.history[key], f"history[{key!r}] differs after resume"
+    for name, a, b in zip(Gains._fields, res.theta, full.theta):
+        assert np.array_equal(np.asarray(a), np.asarray(b)), f"theta.{name} differs after resume"
+    for name, a, b in zip(Gains._fields, res.best_theta, full.best_theta):
+        assert np.array_equal(np.asarray(a), np.asarray(b)), f"best_theta.{name} differs after resume"
+    assert res.best_loss == full.best_loss
+    assert compiled[1]() == 1, "value+grad retraced"
+
+
+def test_diverging_loss_is_finite_with_finite_gradient(run, setup):
+    th = jax.tree.map(jnp.zeros_like, setup["bounds"].lo)
+    th = th._replace(m_bar=th.m_bar + 8.0, omega_n=th.omega_n + 8.0)  # m̄, ω_n ≈ 1000×: blows up at ~50 ms
+    for mode in ("rev", "fwd"):
+        (loss, aux), g = setup[mode][0](th)
+        assert bool(aux["diverged"]), "these gains were meant to diverge"
+        assert int(aux["diverged_at"]) < K_SHORT
+        assert np.isfinite(float(loss)) and float(loss) >= 1e3, f"{mode}: loss {float(loss)}"
+        flat = np.asarray(params.flatten(g))
+        assert np.all(np.isfinite(flat)), f"{mode}: non-finite gradient {flat}"
+    # the raw gradient (without the optimiser's last-line zeroing) is finite too
+    raw = jax.jit(jax.grad(lambda t: setup["f"](t)[0]))(th)
+    assert np.all(np.isfinite(np.asarray(params.flatten(raw)))), "raw reverse-mode gradient of a diverged rollout"
+
+
+def test_params_round_trip_and_bounds_errors(run):
+    b = params.default_bounds(run.gains, 10.0)
+    th = params.from_gains(run.gains, b)
+    back = params.to_gains(th, b)
+    for name, x, y in zip(Gains._fields, back, run.gains):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-13, err_msg=name)
+    g = params.to_gains(Gains(*(jnp.full(6, 40.0) * s for s in (1, -1, 1))), b)  # far out: still inside
+    for name, x, lo, hi in zip(Gains._fields, g, b.lo, b.hi):
+        assert np.all(np.asarray(x) >= np.asarray(lo)) and np.all(np.asarray(x) <= np.asarray(hi)), name
+    lo, hi = b
+    with pytest.raises(ValueError, match=r"lower bound of zeta for joint 3 must be finite and > 0"):
+        params.check_bounds(params.GainBounds(lo._replace(zeta=lo.zeta.at[2].set(-0.1)), hi))
+    with pytest.raises(ValueError, match=r"upper bound of m_bar for joint 1 must be finite and > 0"):
+        params.check_bounds(params.GainBounds(lo, hi._replace(m_bar=hi.m_bar.at[0].set(0.0))))
+    with pytest.raises(ValueError, match=r"bounds of omega_n for joint 5: lower bound .* must be < upper bound"):
+        params.check_bounds(params.GainBounds(lo._replace(omega_n=lo.omega_n.at[4].set(1e4)), hi))
+
+
+def test_bad_tuning_config_is_a_clear_error(run):
+    from experiments import config, tune
+
+    with pytest.raises(config.ConfigError, match=r"tuning\.lo\.m_bar: bounds must be finite and > 0"):
+        config.load(overrides={"tuning": {"lo": {"m_bar": -1.0}}})
+    with pytest.raises(config.ConfigError, match=r"tuning\.lo\.zeta > tuning\.hi\.zeta for joint 2"):
+        config.load(overrides={"tuning": {"lo": {"zeta": [0.1, 3.0, 0.1, 0.1, 0.1, 0.1]}, "hi": {"zeta": 2.0}}})
+    with pytest.raises(config.ConfigError, match=r"tuning\.learning_rate: unknown key"):
+        config.load(overrides={"tuning": {"learning_rate": 0.1}})
+    with pytest.raises(config.ConfigError, match=r"tuning\.weights\.rms_z: unknown key"):
+        config.load(overrides={"tuning": {"weights": {"rms_z": 1.0}}})
+    with pytest.raises(config.ConfigError, match=r"tuning\.horizon"):
+        config.load(overrides={"tuning": {"horizon": "half"}})
+    # a start gain outside explicit bounds
+    cfg = config.load(overrides={"tuning": {"hi": {"omega_n": 10.0}}})
+    with pytest.raises(config.ConfigError, match=r"start gain omega_n of joint 1 = 20.0 is not inside"):
+        tune.make_bounds(cfg["tuning"], run.gains)

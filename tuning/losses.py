@@ -1,0 +1,161 @@
+"""Tracking losses of the closed loop, differentiable with respect to the gains.
+
+The task-space error of period k is e_k = p(q(t_{k+1})) − p_d(t_{k+1}) (forward kinematics of the
+simulated joints against the target path, ``ref.p_d[1:]``), in mm. The loss, in mm-equivalents:
+
+    loss = Σ_a w_rms[a] · RMS_a(e)                          RMS error per axis a ∈ {x, y, z}  [mm]
+         + w_max · Σ_a τ · log Σ_k exp(|e_{k,a}| / τ)        smooth max of |e| per axis      [mm]
+         + w_sat · mean_{k,j} max(0, |u_kj|/u_max,j − f)²     current-saturation penalty      [-]
+         + w_chatter · mean_{k,j} (u_kj − u_{k−1,j})²         chatter: current increments     [mA²]
+         + diverged · (1 + (K − k_div)/K)                     only when the rollout diverged
+
+The log-sum-exp is an upper bound of the max, by at most τ·log K. ``|e|`` is the smooth
+sqrt(e² + ε²). A diverged rollout (``Trajectory.diverged``) gets a large finite loss that is
+larger the earlier it diverged, plus the error terms over the periods *before* divergence (the
+rollout freezes the state from there on, so every value stays finite); the gradient is then the
+gradient of that prefix error (it points toward a slower-growing instability), never NaN: every
+square root, division and max sees safe values through the double-``where`` trick, and any
+non-finite gradient entry left from inside the plant is zeroed at the end (``value_and_grad``).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hydrojax.dynamics import tool_position
+from hydrojax.rollout import RolloutConfig, rollout
+from hydrojax.task import Reference
+
+
+class LossWeights(NamedTuple):
+    """Weights of ``tracking_loss`` (loss in mm-equivalents); each a float or array."""
+
+    rms: tuple = (1.0, 1.0, 1.0)  # (3,) [1] on the RMS error per axis x, y, z [mm]
+    smax: float = 0.1  # [1] on the smooth max of |e| per axis (summed over x, y, z) [mm]
+    temperature: float = 0.01  # [mm] log-sum-exp temperature τ of the smooth max
+    sat: float = 100.0  # [mm] on the mean squared current excess over sat_frac·u_max [-]
+    sat_frac: float = 0.8  # [-] fraction of u_max where the saturation penalty starts
+    chatter: float = 1.0  # [mm/mA²] on the mean squared current increment [mA²]
+    diverged: float = 1e3  # [mm] penalty of a diverged rollout (×(1 + fraction of horizon lost))
+
+
+def _safe_sqrt(x):
+    """sqrt with a finite gradient at 0 (double where)."""
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
+def _smooth_abs(x, eps=1e-6):
+    return jnp.sqrt(x * x + eps * eps)
+
+
+def errors_mm(model, traj, ref: Reference):
+    """(K, 3) [mm] tool position error per period, world X, Y, Z."""
+    p = jax.vmap(lambda q: tool_position(model, q))(traj.q)
+    return (p - ref.p_d[1:]) * 1e3
+
+
+def loss_from_trajectory(model, traj, ref: Reference, weights: LossWeights, skip: int = 0):
+    """The loss of an already simulated trajectory; see ``tracking_loss``. ``skip``: periods at
+    the start left out of the error terms (start-up transient of a window)."""
+    w = LossWeights(*(jnp.asarray(x) for x in weights))
+    e = errors_mm(model, traj, ref)
+    K = e.shape[0]
+    k = jnp.arange(K)
+    valid = (k < traj.diverged_at) & (k >= skip)  # periods before divergence (state frozen after)
+    nv = jnp.maximum(jnp.sum(valid), 1)
+    e = jnp.where(valid[:, None], e, 0.0)
+    ms = jnp.sum(e * e, axis=0) / nv  # (3,) [mm²]
+    rms = _safe_sqrt(ms)
+    a = jnp.where(valid[:, None], _smooth_abs(e), -1e6)  # finite stand-in for −inf: exp(−1e6/τ) = 0
+    tau = w.temperature
+    smax = tau * jax.nn.logsumexp(a / tau, axis=0)  # (3,) [mm] ≥ max |e|
+    smax = jnp.where(jnp.sum(valid) > 0, smax, 0.0)
+    u = traj.u
+    u_max = jnp.broadcast_to(model.hyd.u_max, u.shape[1:])
+    excess = jnp.maximum(jnp.abs(u) / u_max - w.sat_frac, 0.0)
+    vk = valid[:, None]
+    sat = jnp.sum(jnp.where(vk, excess**2, 0.0)) / (nv * u.shape[1])
+    du = jnp.diff(u, axis=0)
+    vd = valid[1:, None] & valid[:-1, None]
+    chatter = jnp.sum(jnp.where(vd, du * du, 0.0)) / (jnp.maximum(jnp.sum(vd[:, 0]), 1) * u.shape[1])
+    lost = (K - traj.diverged_at) / K
+    pen = jnp.where(traj.diverged, w.diverged * (1.0 + lost), 0.0)
+    terms = {
+        "rms": jnp.sum(w.rms * rms),
+        "smax": w.smax * jnp.sum(smax),
+        "sat": w.sat * sat,
+        "chatter": w.chatter * chatter,
+        "diverged": pen,
+    }
+    loss = sum(terms.values())
+    emax = jnp.max(jnp.abs(e), axis=0)
+    aux = {
+        "rms_mm": rms,  # (3,) [mm] over the valid periods
+        "max_mm": emax,  # (3,) [mm]
+        "diverged": traj.diverged,
+        "diverged_at": traj.diverged_at,
+        "saturated": jnp.sum(jnp.any(traj.saturated, axis=1)),
+        "chatter_mA2": chatter,
+        "terms": terms,
+    }
+    return loss, aux
+
+
+def tracking_loss(model, gains, ref: Reference, cfg: RolloutConfig, weights: LossWeights = LossWeights(), skip: int = 0):
+    """Closed-loop loss of gains along a reference. Pure JAX (jit/grad/vmap over any argument but
+    ``cfg`` and ``skip``, which are static).
+
+    model: the plant; gains: ``Gains`` of (n,); ref: ``Reference`` with K+1 samples; cfg: loop
+    choices (``cfg.segment`` > 0 checkpoints the rollout for long horizons); weights: see
+    ``LossWeights``; skip: periods excluded from the error terms at the start.
+    Returns (loss: () [mm-equivalent], aux: dict with rms_mm (3,), max_mm (3,) [mm], diverged (),
+    diverged_at (), saturated () periods, chatter_mA2 (), terms (dict of the loss terms)).
+    """
+    traj = rollout(model, gains, ref.q_d, cfg)
+    return loss_from_trajectory(model, traj, ref, weights, skip)
+
+
+def windows(ref: Reference, n_windows: int, length: int, first: int = 0) -> Reference:
+    """A batch of ``n_windows`` sub-references of ``length`` periods (length+1 samples) with start
+    indices evenly spread over [first, K − length]; a leading batch axis on every field but R_d.
+    Host-side (numpy slicing); each window's rollout starts at rest at its first sample."""
+    K = ref.q_d.shape[0] - 1
+    if not 0 < length <= K - first:
+        raise ValueError(f"window length must be in 1..{K - first} periods, got {length}")
+    if n_windows < 1:
+        raise ValueError(f"n_windows must be >= 1, got {n_windows}")
+    starts = np.linspace(first, K - length, n_windows).round().astype(int)
+    idx = starts[:, None] + np.arange(length + 1)[None, :]
+    return Reference(
+        t=jnp.asarray(np.asarray(ref.t)[idx]),
+        p_d=jnp.asarray(np.asarray(ref.p_d)[idx]),
+        R_d=ref.R_d,
+        q_d=jnp.asarray(np.asarray(ref.q_d)[idx]),
+    )
+
+
+def windowed_loss(model, gains, wref: Reference, cfg: RolloutConfig, weights: LossWeights = LossWeights(), skip: int = 0):
+    """Mean of ``tracking_loss`` over a batch of windows (``windows``), the rollouts vmapped.
+    Cheaper than the full circle; the tuned gains are to be evaluated on the full circle.
+    aux: rms_mm (3,) = sqrt(mean over windows of RMS²), max_mm (3,) = max over windows,
+    diverged = any window diverged."""
+    f = lambda q_d, p_d, t: tracking_loss(model, gains, Reference(t=t, p_d=p_d, R_d=wref.R_d, q_d=q_d), cfg, weights, skip)
+    loss, aux = jax.vmap(f)(wref.q_d, wref.p_d, wref.t)
+    out = {
+        "rms_mm": jnp.sqrt(jnp.mean(aux["rms_mm"] ** 2, axis=0)),
+        "max_mm": jnp.max(aux["max_mm"], axis=0),
+        "diverged": jnp.any(aux["diverged"]),
+        "diverged_at": jnp.min(aux["diverged_at"]),
+        "saturated": jnp.sum(aux["saturated"]),
+        "chatter_mA2": jnp.mean(aux["chatter_mA2"]),
+        "terms": jax.tree.map(jnp.mean, aux["terms"]),
+    }
+    return jnp.mean(loss), out
+
+
+__all__ = ["LossWeights", "tracking_loss", "windowed_loss", "windows", "loss_from_trajectory", "errors_mm"]

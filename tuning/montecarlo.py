@@ -1,0 +1,477 @@
+"""Monte Carlo over uncertain plants: a distribution per physical parameter, sampled ``Model``
+batches, and the vmapped (and device-sharded) closed-loop evaluation of a gain set on them.
+
+The uncertainty specification is the [montecarlo.params] table of a config (see
+``DEFAULT_PARAMS`` and experiments/MONTECARLO.md). Each entry names one uncertain quantity and
+its distribution:
+
+    payload       body.payload_mass        absolute [kg]; support [0, ∞)
+    P_s           hyd.P_s                  factor on the nominal supply pressure; > 0
+    beta_e        hyd.beta_e               factor on the nominal bulk modulus; > 0
+    V_t           hyd.V_t                  factor on the nominal line + chamber volume; > 0
+    Cd_w          hyd.Cd_w                 factor on the nominal discharge coefficient × area gradient; > 0
+    C_tm          hyd.C_tm                 factor on the nominal leakage; >= 0
+    friction      nl.F_c and nl.F_s        one factor on both (keeps F_s >= F_c); >= 0
+    dead_zone     nl.dead_zone             factor on the nominal dead band; >= 0
+    hysteresis    nl.hysteresis            factor on the nominal play band; >= 0
+    encoder_noise nl.encoder_noise         factor on the nominal encoder noise std; >= 0
+
+Distributions (keys of one entry): ``dist = "uniform"`` (low, high), ``"truncnormal"`` (mean, std,
+low, high: a normal truncated to [low, high]), ``"lognormal"`` (scale = σ of the log, median,
+default 1 for factors; always positive), ``"none"`` (not sampled). ``per_joint = true`` draws
+one independent value per joint (per-joint leaves only), else one value per plant for the whole
+arm. Every draw is reproducible from the seed: parameter ``name`` of plant i uses
+``fold_in(fold_in(key, crc32(name)), ...)``, so adding or removing a parameter does not change
+the others' draws, and plant i's draws do not depend on N beyond i (vectorised per plant key).
+
+Public API:
+    parse_spec(table) -> Spec                       validate a [montecarlo] table (ValueError naming the key)
+    sample_factors(spec, key, N, n) -> dict         name -> (N,) or (N, n) draws (host numpy)
+    apply_factors(model, spec, factors) -> Model    batched Model (leading N on sampled leaves)
+    sample_models(model, spec, key, N) -> Model     the two above
+    batch_axes(model, spec) -> Model                vmap in_axes pytree: 0 on sampled leaves, None elsewhere
+    plant_noise(key, K, sigma) -> (K, n)            encoder noise of one plant, as rollout(noise=) takes it
+    plant_metrics(model, gains, ref, rcfg, key, noise) -> Metrics      one plant, streaming Table-1 errors
+    evaluate(models, axes, gains, ref, rcfg, keys, ...) -> dict     N plants, chunked, sharded
+    summarise(per_plant) -> dict                    mean / median / p95 / worst and fractions
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+import zlib
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hydrojax.dynamics import tool_position
+from hydrojax.rollout import control_period, initial_carry
+from hydrojax.types import Model
+
+# name -> (pytree path(s) in Model, per-joint leaf?, absolute?, lower bound of the support, strict?)
+PARAMS = {
+    "payload": ((("body", "payload_mass"),), False, True, 0.0, False),
+    "P_s": ((("hyd", "P_s"),), False, False, 0.0, True),
+    "beta_e": ((("hyd", "beta_e"),), True, False, 0.0, True),
+    "V_t": ((("hyd", "V_t"),), True, False, 0.0, True),
+    "Cd_w": ((("hyd", "Cd_w"),), True, False, 0.0, True),
+    "C_tm": ((("hyd", "C_tm"),), True, False, 0.0, False),
+    "friction": ((("nl", "F_c"), ("nl", "F_s")), True, False, 0.0, False),
+    "dead_zone": ((("nl", "dead_zone"),), True, False, 0.0, False),
+    "hysteresis": ((("nl", "hysteresis"),), True, False, 0.0, False),
+    "encoder_noise": ((("nl", "encoder_noise"),), True, False, 0.0, False),
+}
+UNITS = {"payload": "kg"}
+
+# The default uncertainty of the robustness study (factors relative to the nominal arm unless noted).
+DEFAULT_PARAMS = {
+    "payload": {"dist": "uniform", "low": 0.0, "high": 250.0},  # [kg] anything from empty to rated
+    "P_s": {"dist": "truncnormal", "mean": 1.0, "std": 0.05, "low": 0.85, "high": 1.1},  # supply sag / setting
+    "beta_e": {"dist": "lognormal", "scale": 0.3, "per_joint": True},  # entrained air, hose compliance
+    "V_t": {"dist": "lognormal", "scale": 0.15, "per_joint": True},  # hose lengths, manifold
+    "Cd_w": {"dist": "lognormal", "scale": 0.1, "per_joint": True},  # valve-to-valve spread
+    "C_tm": {"dist": "lognormal", "scale": 0.5, "per_joint": True},  # wear: leakage spreads widely
+    "friction": {"dist": "lognormal", "scale": 0.3, "per_joint": True},  # seals, temperature
+    "dead_zone": {"dist": "uniform", "low": 0.0, "high": 2.0, "per_joint": True},  # 0 .. 0.6 mA
+    "hysteresis": {"dist": "uniform", "low": 0.0, "high": 2.0, "per_joint": True},  # 0 .. 0.3 mA
+    "encoder_noise": {"dist": "uniform", "low": 0.5, "high": 2.0},  # 1e-5 .. 4e-5 rad
+}
+DISTS = {
+    "uniform": ("low", "high"),
+    "truncnormal": ("mean", "std", "low", "high"),
+    "lognormal": ("scale", "median"),
+    "none": (),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Dist:
+    """One uncertain parameter: ``kind`` and its numbers; per_joint as in the module doc."""
+
+    name: str
+    kind: str
+    args: tuple  # floats, in the order of DISTS[kind]
+    per_joint: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class Spec:
+    """A validated uncertainty specification: the sampled parameters (``dists``, by name)."""
+
+    dists: tuple  # of Dist, in PARAMS order, "none" dropped
+
+    @property
+    def names(self) -> tuple:
+        return tuple(d.name for d in self.dists)
+
+
+def _num(key, x):
+    if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+        raise ValueError(f"{key}: expected a finite number, got {x!r}")
+    return float(x)
+
+
+def parse_dist(name: str, entry: dict, prefix: str = "montecarlo.params.") -> Dist:
+    """Validate one entry of [montecarlo.params]; errors name the key and the reason."""
+    where = f"{prefix}{name}"
+    if name not in PARAMS:
+        raise ValueError(f"{where}: unknown uncertain parameter (known: {', '.join(PARAMS)})")
+    if not isinstance(entry, dict):
+        raise ValueError(f"{where}: expected a table like {{dist = \"uniform\", low = ..., high = ...}}, got {entry!r}")
+    _, joint_leaf, absolute, lower, strict = PARAMS[name]
+    kind = entry.get("dist")
+    if kind not in DISTS:
+        raise ValueError(f"{where}.dist: expected one of {sorted(DISTS)}, got {kind!r}")
+    allowed = set(DISTS[kind]) | {"dist", "per_joint"}
+    unknown = set(entry) - allowed
+    if unknown:
+        raise ValueError(f"{where}: unknown keys {sorted(unknown)} for dist = {kind!r} (allowed: {sorted(allowed)})")
+    per_joint = entry.get("per_joint", False)
+    if not isinstance(per_joint, bool):
+        raise ValueError(f"{where}.per_joint: expected true or false, got {per_joint!r}")
+    if per_joint and not joint_leaf:
+        raise ValueError(f"{where}.per_joint: {name} is one number for the whole arm, it cannot be per joint")
+    what = "kg" if absolute else "(factor on the nominal value)"
+    bound = f"> {lower:g}" if strict else f">= {lower:g}"
+    below = (lambda x: x <= lower) if strict else (lambda x: x < lower)
+
+    def need(k):
+        if k not in entry:
+            raise ValueError(f"{where}.{k}: required for dist = {kind!r}")
+        return _num(f"{where}.{k}", entry[k])
+
+    if kind == "none":
+        return Dist(name, kind, (), per_joint)
+    if kind == "uniform":
+        low, high = need("low"), need("high")
+        if below(low):
+            raise ValueError(f"{where}.low: the support of {name} must be {bound} {what}, got low = {low:g}")
+        if not high >= low:
+            raise ValueError(f"{where}.high: must be >= low ({low:g}), got {high:g}")
+        return Dist(name, kind, (low, high), per_joint)
+    if kind == "truncnormal":
+        mean, std, low, high = need("mean"), need("std"), need("low"), need("high")
+        if not std > 0:
+            raise ValueError(f"{where}.std: must be > 0, got {std:g}")
+        if below(low):
+            raise ValueError(f"{where}.low: the support of {name} must be {bound} {what}, got low = {low:g}")
+        if not high > low:
+            raise ValueError(f"{where}.high: must be > low ({low:g}), got {high:g}")
+        return Dist(name, kind, (mean, std, low, high), per_joint)
+    # lognormal: always positive
+    scale = need("scale")
+    if not scale >= 0:
+        raise ValueError(f"{where}.scale: the σ of log({name}) must be >= 0, got {scale:g}")
+    if "median" in entry:
+        median = need("median")
+    elif absolute:
+        raise ValueError(f"{where}.median: required for dist = 'lognormal' on an absolute quantity [{UNITS[name]}]")
+    else:
+        median = 1.0
+    if not median > 0:
+        raise ValueError(f"{where}.median: must be > 0, got {median:g}")
+    return Dist(name, kind, (scale, median), per_joint)
+
+
+def parse_spec(params: dict, defaults: dict | None = DEFAULT_PARAMS, prefix: str = "montecarlo.params.") -> Spec:
+    """A ``Spec`` from a [montecarlo.params] table: each entry replaces the default of that name
+    (``dist = "none"`` switches one off); ``defaults=None`` takes only the given entries."""
+    if not isinstance(params, dict):
+        raise ValueError(f"{prefix.rstrip('.')}: expected a table, got {params!r}")
+    for name in params:
+        if name not in PARAMS:
+            raise ValueError(f"{prefix}{name}: unknown uncertain parameter (known: {', '.join(PARAMS)})")
+    table = dict(defaults or {})
+    table.update(params)
+    dists = tuple(parse_dist(name, table[name], prefix) for name in PARAMS if name in table)
+    return Spec(dists=tuple(d for d in dists if d.kind != "none"))
+
+
+def _name_key(key, name):
+    return jax.random.fold_in(key, zlib.crc32(name.encode()) & 0x7FFFFFFF)
+
+
+def _draw(d: Dist, key, shape, dtype):
+    if d.kind == "uniform":
+        low, high = d.args
+        return jax.random.uniform(key, shape, dtype, low, high)
+    if d.kind == "truncnormal":
+        mean, std, low, high = d.args
+        z = jax.random.truncated_normal(key, (low - mean) / std, (high - mean) / std, shape, dtype)
+        return jnp.clip(mean + std * z, low, high)  # clip: rounding at the ends only
+    scale, median = d.args
+    return median * jnp.exp(scale * jax.random.normal(key, shape, dtype))
+
+
+def sample_factors(spec: Spec, key, N: int, n: int, dtype=None) -> dict:
+    """Draws of every sampled parameter: name -> numpy (N,) or, per joint, (N, n).
+
+    Plant i's draw of ``name`` comes from ``fold_in(name_key, i)``, so the first N' < N plants of
+    a size-N sample are the size-N' sample. Factors are relative to the nominal value, except
+    payload [kg]."""
+    dtype = jnp.zeros(()).dtype if dtype is None else jnp.dtype(dtype)
+    bucket = max(256, 1 << (N - 1).bit_length())  # few distinct shapes, few compilations
+    draws = _sample_jit(spec, jnp.asarray(key), bucket, n, dtype.name)
+    return {k: np.asarray(v)[:N] for k, v in draws.items()}
+
+
+def _sample_jit(spec, key, N, n, dtype):
+    out = {}
+    for d in spec.dists:
+        k = _name_key(key, d.name)
+        keys = jax.vmap(lambda i: jax.random.fold_in(k, i))(jnp.arange(N))
+        shape = (n,) if d.per_joint else ()
+        out[d.name] = jax.vmap(lambda kk: _draw(d, kk, shape, jnp.dtype(dtype)))(keys)
+    return out
+
+
+_sample_jit = jax.jit(_sample_jit, static_argnums=(0, 2, 3, 4))
+
+
+def _get(model, path):
+    x = model
+    for p in path:
+        x = getattr(x, p)
+    return x
+
+
+def _set(model, path, value):
+    if len(path) == 1:
+        return dataclasses.replace(model, **{path[0]: value})
+    return dataclasses.replace(model, **{path[0]: _set(getattr(model, path[0]), path[1:], value)})
+
+
+def apply_factors(model: Model, spec: Spec, factors: dict) -> Model:
+    """The batched ``Model``: every sampled leaf gets a leading axis N (``factors`` from
+    ``sample_factors``); the other leaves stay the nominal ones (vmap them with ``batch_axes``)."""
+    for d in spec.dists:
+        paths, joint_leaf, absolute, _, _ = PARAMS[d.name]
+        f = jnp.asarray(factors[d.name])
+        for path in paths:
+            nominal = _get(model, path)
+            if absolute:
+                value = jnp.broadcast_to(f.astype(nominal.dtype).reshape(f.shape + (1,) * nominal.ndim), f.shape + nominal.shape)
+            else:
+                ff = f if d.per_joint or not joint_leaf else f[:, None]
+                if not joint_leaf:
+                    ff = ff.reshape(ff.shape + (1,) * nominal.ndim)
+                value = (ff * nominal).astype(nominal.dtype)
+            model = _set(model, path, value)
+    return model
+
+
+def sample_models(model: Model, spec: Spec, key, N: int) -> Model:
+    """N perturbed copies of ``model`` (leading batch axis on the sampled leaves only), drawn from
+    ``spec`` with the PRNG ``key``; reproducible from the key. vmap with ``batch_axes(model, spec)``."""
+    return apply_factors(model, spec, sample_factors(spec, key, N, model.n, _get(model, ("hyd", "beta_e")).dtype))
+
+
+def batch_axes(model: Model, spec: Spec) -> Model:
+    """vmap ``in_axes`` for a sampled batch: a ``Model`` with 0 on the sampled leaves, None elsewhere."""
+    axes = jax.tree.map(lambda _: None, model)
+    for d in spec.dists:
+        for path in PARAMS[d.name][0]:
+            axes = _set(axes, path, 0)
+    return axes
+
+
+def plant_keys(key, N: int, start: int = 0):
+    """(N, 2) uint32 noise keys of plants start..start+N−1 (independent of the chunking)."""
+    k = jax.random.fold_in(key, 0x6E6F6973)  # "nois"
+    return jax.vmap(lambda i: jax.random.fold_in(k, i))(jnp.arange(start, start + N))
+
+
+def _noise_row(key, k, sigma):
+    return sigma * jax.random.normal(jax.random.fold_in(key, k), sigma.shape, sigma.dtype)
+
+
+def plant_noise(key, K: int, sigma):
+    """(K, n) [rad or m] encoder noise of one plant: row k is sigma · N(0, 1) from fold_in(key, k),
+    the same numbers ``plant_metrics`` draws on the fly (pass to ``rollout(..., noise=)``)."""
+    return jax.vmap(lambda k: _noise_row(key, k, sigma))(jnp.arange(K))
+
+
+class Metrics(NamedTuple):
+    """Per plant (a batch adds a leading axis): Table-1 errors in mm, as ``hydrojax.metrics.table1``."""
+
+    rms: jax.Array  # (3,) [mm] RMS tool error X, Y, Z over the K periods
+    max: jax.Array  # (3,) [mm] max |tool error| X, Y, Z
+    saturated: jax.Array  # () int, periods with any joint's current at the limit
+    diverged: jax.Array  # () bool
+    diverged_at: jax.Array  # () int, first diverged period or K
+
+
+def plant_metrics(model: Model, gains, q_d, p_d, rcfg, key, noise: bool = True) -> Metrics:
+    """One closed-loop run reduced on the fly to Table-1 metrics (nothing of size K is stored).
+
+    The same periods as ``hydrojax.rollout.rollout`` (it scans the same ``control_period``), so the
+    result equals ``metrics.table1(rollout(model, gains, q_d, rcfg, plant_noise(key, K, σ)))``
+    up to rounding. q_d: (K+1, n), p_d: (K+1, 3) [m] reference; key: this plant's noise key;
+    noise: static, False for noise-free measurements. Diverged plants report NaN errors.
+    """
+    K = q_d.shape[0] - 1
+    carry = initial_carry(model, gains, q_d[0], rcfg)
+    sigma = model.nl.encoder_noise
+    z3 = jnp.zeros(3, q_d.dtype)
+
+    def period(c, x):
+        carry, sq, mx, sat = c
+        k, qd_k, pd_next = x
+        w = _noise_row(key, k, sigma) if noise else jnp.zeros_like(qd_k)
+        carry, (q, _, _, _, s, _) = control_period(model, gains, rcfg, carry, qd_k, w)
+        e = (tool_position(model, q) - pd_next) * 1e3
+        return (carry, sq + e * e, jnp.maximum(mx, jnp.abs(e)), sat + jnp.any(s).astype(jnp.int32)), carry.diverged
+
+    init = (carry, z3, z3, jnp.zeros((), jnp.int32))
+    (carry, sq, mx, sat), div = jax.lax.scan(period, init, (jnp.arange(K), q_d[:-1], p_d[1:]))
+    bad = carry.diverged
+    nan = jnp.full(3, jnp.nan, q_d.dtype)
+    first = jnp.where(bad, jnp.argmax(div), K)
+    return Metrics(
+        rms=jnp.where(bad, nan, jnp.sqrt(sq / K)), max=jnp.where(bad, nan, mx),
+        saturated=sat, diverged=bad, diverged_at=first,
+    )
+
+
+def make_batch_fn(axes: Model, rcfg, noise: bool = True, shardings=None):
+    """jit(vmap(plant_metrics)) over (models, gains, q_d, p_d, keys): models batched by ``axes``,
+    gains and reference shared, keys (B, 2). ``shardings``: optional (in, out) for ``jax.jit``.
+    Cached: the same axes, loop config, noise switch and shardings give the same compiled
+    function (no recompilation across ``evaluate`` calls of the same shapes)."""
+    ax_leaves, ax_tree = jax.tree.flatten(axes, is_leaf=lambda x: x is None)
+    sh = None if shardings is None else tuple(jax.tree.flatten(shardings, is_leaf=lambda x: x is None)[0])
+    sh_tree = None if shardings is None else jax.tree.structure(shardings, is_leaf=lambda x: x is None)
+    cache_key = (tuple(ax_leaves), ax_tree, rcfg, bool(noise), sh, sh_tree)
+    fn = _BATCH_FNS.get(cache_key)
+    if fn is None:
+        f = jax.vmap(
+            lambda m, g, q_d, p_d, k: plant_metrics(m, g, q_d, p_d, rcfg, k, noise),
+            in_axes=(axes, None, None, None, 0),
+        )
+        fn = jax.jit(f) if shardings is None else jax.jit(f, in_shardings=shardings[0], out_shardings=shardings[1])
+        _BATCH_FNS[cache_key] = fn
+    return fn
+
+
+_BATCH_FNS: dict = {}
+
+
+def _slice_batch(models: Model, axes: Model, lo: int, hi: int, pad_to: int):
+    """Plants lo..hi−1 of the batch, padded to ``pad_to`` by repeating the last one (numpy)."""
+
+    def take(x, ax):
+        if ax is None:
+            return x
+        x = np.asarray(x)[lo:hi]
+        if x.shape[0] < pad_to:
+            x = np.concatenate([x, np.repeat(x[-1:], pad_to - x.shape[0], axis=0)])
+        return x
+
+    return jax.tree.map(take, models, axes, is_leaf=lambda x: x is None)
+
+
+def device_mesh(devices=None):
+    """A 1-D ``jax.sharding.Mesh`` named 'plants' over ``devices`` (default: all, every host)."""
+    devices = jax.devices() if devices is None else devices
+    return jax.sharding.Mesh(np.asarray(devices), ("plants",))
+
+
+def _put(x, sharding):
+    """A host array as a global jax.Array with ``sharding`` (works with several processes:
+    every process holds the same full host array and supplies its own devices' shards)."""
+    x = np.asarray(x)
+    return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+
+
+def _fetch(x):
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(x)
+
+
+def evaluate(models: Model, axes: Model, gains, q_d, p_d, rcfg, keys, *, chunk: int = 64, mesh=None,
+             noise: bool = True, progress=None) -> dict:
+    """Metrics of N sampled plants under one gain set, ``chunk`` plants per compiled call.
+
+    models: batched ``Model`` (leading N on the leaves where ``axes`` is 0); gains: ``Gains``
+    (n,) each, shared; q_d (K+1, n), p_d (K+1, 3) the reference; keys: (N, 2) noise keys
+    (``plant_keys``). mesh: a 1-D ``Mesh`` ('plants') to split each chunk over its devices (the
+    chunk is rounded up to a multiple of the device count), or None for the default device.
+    progress: optional callable(done, N, seconds) after each chunk.
+    Returns numpy arrays: rms (N, 3), max (N, 3) [mm], saturated (N,), diverged (N,),
+    diverged_at (N,), plus 'compile_s' and 'run_s' (wall time of the first and later chunks).
+    """
+    keys = np.asarray(keys)
+    N = keys.shape[0]
+    nd = 1 if mesh is None else mesh.devices.size
+    chunk = min(chunk, -(-N // nd) * nd)
+    chunk = -(-chunk // nd) * nd  # a multiple of the device count
+    if mesh is not None:
+        P = jax.sharding.PartitionSpec
+        batched = jax.sharding.NamedSharding(mesh, P("plants"))
+        repl = jax.sharding.NamedSharding(mesh, P())
+        m_sh = jax.tree.map(lambda ax: repl if ax is None else batched, axes, is_leaf=lambda x: x is None)
+        in_sh = (m_sh, jax.tree.map(lambda _: repl, gains), repl, repl, batched)
+        out_sh = Metrics(*([batched] * len(Metrics._fields)))
+        fn = make_batch_fn(axes, rcfg, noise, (in_sh, out_sh))
+        shared = (jax.tree.map(lambda x: _put(x, repl), gains), _put(q_d, repl), _put(p_d, repl))
+    else:
+        fn = make_batch_fn(axes, rcfg, noise)
+        shared = (gains, q_d, p_d)
+    out = {f: [] for f in Metrics._fields}
+    t_first = t_rest = 0.0
+    for lo in range(0, N, chunk):
+        hi = min(lo + chunk, N)
+        t0 = time.perf_counter()
+        mb = _slice_batch(models, axes, lo, hi, chunk)
+        kb = _slice_batch(keys, 0, lo, hi, chunk)
+        if mesh is not None:
+            mb = jax.tree.map(_put, mb, m_sh)
+            kb = _put(kb, batched)
+        res = fn(mb, *shared, kb)
+        res = jax.tree.map(_fetch, res)
+        for f in Metrics._fields:
+            out[f].append(getattr(res, f)[: hi - lo])
+        dt = time.perf_counter() - t0
+        if lo == 0:
+            t_first = dt
+        else:
+            t_rest += dt
+        if progress is not None:
+            progress(hi, N, dt)
+    result = {f: np.concatenate(v) for f, v in out.items()}
+    result["compile_s"] = t_first
+    result["run_s"] = t_rest
+    result["chunk"] = chunk
+    return result
+
+
+def summarise(res: dict) -> dict:
+    """Summaries over plants of ``evaluate``'s output: per axis and statistic (rms / max) the mean,
+    median, p95 and worst over the plants that did not diverge, the fractions of all plants whose
+    max error (largest axis) is under 1 mm and under 2 mm (a diverged plant counts as over), the
+    fraction diverged and the mean saturated periods."""
+    div = np.asarray(res["diverged"], bool)
+    ok = ~div
+    out = {"plants": int(div.size), "diverged_fraction": float(div.mean()) if div.size else 0.0}
+    for stat in ("rms", "max"):
+        e = np.asarray(res[stat])[ok]
+        out[stat] = {}
+        for j, a in enumerate("xyz"):
+            col = e[:, j]
+            out[stat][a] = (
+                {"mean": float(col.mean()), "median": float(np.median(col)),
+                 "p95": float(np.percentile(col, 95)), "worst": float(col.max())}
+                if col.size else {"mean": None, "median": None, "p95": None, "worst": None}
+            )
+    worst_axis = np.where(div, np.inf, np.nanmax(np.where(div[:, None], 0.0, np.asarray(res["max"])), axis=1)) if div.size else np.zeros(0)
+    out["frac_max_under_1mm"] = float(np.mean(worst_axis < 1.0)) if div.size else 0.0
+    out["frac_max_under_2mm"] = float(np.mean(worst_axis < 2.0)) if div.size else 0.0
+    out["saturated_periods_mean"] = float(np.mean(res["saturated"])) if div.size else 0.0
+    return out

@@ -1,0 +1,126 @@
+"""Gain parameterisation: unconstrained θ ↔ TDC gains (m̄, ζ, ω_n) inside an open box.
+
+Each gain g of each joint lives in (lo, hi), 0 < lo < hi, and is reached from an unconstrained
+real θ through a sigmoid in log space,
+
+    g = exp(log lo + (log hi − log lo) · sigmoid(θ)),     θ = logit((log g − log lo)/(log hi − log lo)),
+
+so an optimiser steps θ freely while g stays positive and bounded, and equal steps in θ near the
+middle of the box are equal *relative* changes of the gain (the gains span decades: m̄ ~ 1e-3,
+ω_n ~ 10). θ is a ``Gains``-shaped pytree of (n,) arrays, the pytree optax sees.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hydrojax.controllers import Gains
+
+
+class GainBounds(NamedTuple):
+    """Box of the gains: lo, hi are ``Gains`` of (n,) arrays with 0 < lo < hi (same units as Gains)."""
+
+    lo: Gains  # (n,) each: lower bounds m̄ [mA/(rad/s²)], ζ [-], ω_n [rad/s]
+    hi: Gains  # (n,) each: upper bounds, same units
+
+
+def check_bounds(bounds: GainBounds) -> GainBounds:
+    """Host-side validation; returns ``bounds`` unchanged.
+
+    Raises:
+        ValueError naming the gain and joint (1-based) when a bound is not finite, not > 0, when
+        lo >= hi, or when shapes differ.
+    """
+    if not isinstance(bounds, GainBounds):
+        raise ValueError(f"bounds must be a GainBounds(lo, hi), got {type(bounds).__name__}")
+    shape = None
+    for name in Gains._fields:
+        lo = np.asarray(getattr(bounds.lo, name), dtype=float)
+        hi = np.asarray(getattr(bounds.hi, name), dtype=float)
+        if lo.ndim != 1 or lo.shape != hi.shape:
+            raise ValueError(f"bounds of {name}: lo and hi must both have shape (n,), got {lo.shape} and {hi.shape}")
+        if shape is not None and lo.shape != shape:
+            raise ValueError(f"bounds of {name}: shape {lo.shape} differs from the other gains' {shape}")
+        shape = lo.shape
+        for side, x in (("lower", lo), ("upper", hi)):
+            bad = np.flatnonzero(~(np.isfinite(x) & (x > 0)))
+            if bad.size:
+                j = bad[0]
+                raise ValueError(
+                    f"{side} bound of {name} for joint {j + 1} must be finite and > 0, got {x[j]!r}"
+                    + (f" (joints {[int(b) + 1 for b in bad]} at fault)" if bad.size > 1 else "")
+                )
+        bad = np.flatnonzero(~(lo < hi))
+        if bad.size:
+            j = bad[0]
+            raise ValueError(
+                f"bounds of {name} for joint {j + 1}: lower bound {lo[j]!r} must be < upper bound {hi[j]!r}"
+                + (f" (joints {[int(b) + 1 for b in bad]} at fault)" if bad.size > 1 else "")
+            )
+    return bounds
+
+
+def default_bounds(gains0: Gains, factor=10.0) -> GainBounds:
+    """The box [g0/factor, g0·factor] around a gain set (factor > 1, one number or a ``Gains`` of
+    per-gain factors, each a scalar or (n,)). The start g0 then sits at θ = 0 (the box centre in
+    log space)."""
+    f = factor if isinstance(factor, Gains) else Gains(factor, factor, factor)
+    for name in Gains._fields:
+        fx = np.asarray(getattr(f, name), dtype=float)
+        if not np.all(np.isfinite(fx) & (fx > 1)):
+            raise ValueError(f"bound factor of {name} must be finite and > 1, got {fx.tolist()}")
+    lo = Gains(*(jnp.asarray(g) / jnp.asarray(getattr(f, k)) for k, g in zip(Gains._fields, gains0)))
+    hi = Gains(*(jnp.asarray(g) * jnp.asarray(getattr(f, k)) for k, g in zip(Gains._fields, gains0)))
+    return check_bounds(GainBounds(lo=lo, hi=hi))
+
+
+def to_gains(theta: Gains, bounds: GainBounds) -> Gains:
+    """θ (unconstrained, ``Gains`` of (n,)) → gains inside the box: strictly inside (lo, hi) for
+    moderate θ, on a bound only where the sigmoid rounds to 0 or 1 (|θ| ≳ 37). Pure, jit/grad-able."""
+    def one(t, lo, hi):
+        a, b = jnp.log(lo), jnp.log(hi)
+        # clip: exp(log hi) may round just past hi where the sigmoid saturates (|θ| ≳ 37)
+        return jnp.clip(jnp.exp(a + (b - a) * jax.nn.sigmoid(t)), lo, hi)
+
+    return Gains(*map(one, theta, bounds.lo, bounds.hi))
+
+
+def from_gains(gains: Gains, bounds: GainBounds) -> Gains:
+    """Inverse of ``to_gains``: gains strictly inside (lo, hi) → θ. A gain on or outside a bound
+    gives ±inf or NaN (see ``inside``)."""
+    def one(g, lo, hi):
+        a, b = jnp.log(lo), jnp.log(hi)
+        s = (jnp.log(g) - a) / (b - a)
+        return jnp.log(s) - jnp.log1p(-s)  # logit
+
+    return Gains(*map(one, gains, bounds.lo, bounds.hi))
+
+
+def inside(gains: Gains, bounds: GainBounds) -> None:
+    """Host-side check that every gain lies strictly inside its box; ValueError naming gain and joint."""
+    for name in Gains._fields:
+        g = np.asarray(getattr(gains, name), dtype=float)
+        lo = np.asarray(getattr(bounds.lo, name), dtype=float)
+        hi = np.asarray(getattr(bounds.hi, name), dtype=float)
+        bad = np.flatnonzero(~((g > lo) & (g < hi)))
+        if bad.size:
+            j = bad[0]
+            raise ValueError(f"start gain {name} of joint {j + 1} = {float(g[j])!r} is not inside its bounds "
+                             f"({float(lo[j])!r}, {float(hi[j])!r})")
+
+
+def flatten(theta: Gains):
+    """``Gains`` of (n,) → (3n,) vector [m̄..., ζ..., ω_n...] (for forward mode / gradient-free search)."""
+    return jnp.concatenate([jnp.ravel(x) for x in theta])
+
+
+def unflatten(x, n: int) -> Gains:
+    """(3n,) vector → ``Gains`` of (n,); inverse of ``flatten``."""
+    return Gains(x[:n], x[n : 2 * n], x[2 * n : 3 * n])
+
+
+__all__ = ["GainBounds", "check_bounds", "default_bounds", "to_gains", "from_gains", "inside", "flatten", "unflatten"]
