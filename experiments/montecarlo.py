@@ -328,8 +328,8 @@ def _figures(out: Path, results: dict, factors: dict, spec) -> list:
             x = np.asarray(factors[name])
             x = x.mean(axis=1) if x.ndim == 2 else x
             for label, res in results.items():
-                y = np.nanmax(np.asarray(res["res"]["max"]), axis=1)
                 div = np.asarray(res["res"]["diverged"])
+                y = np.where(div, np.nan, np.max(np.nan_to_num(np.asarray(res["res"]["max"]), nan=0.0), axis=1))
                 ax.scatter(x[~div], y[~div], s=4, alpha=0.5, label=label)
                 if div.any():
                     ax.scatter(x[div], np.full(div.sum(), np.nanmax(y) if np.isfinite(y).any() else 1.0), marker="x", s=12, c="k")
