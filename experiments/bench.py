@@ -1,0 +1,562 @@
+"""``hydrojax bench``: speed of the simulator on the paper's task (issue 6).
+
+Measured after compilation (compile time reported apart), on the paper's 72 s circle
+(73 000 control periods of 1 ms, ramp included) with the built-in arm and default gains:
+
+  forward     one closed-loop rollout (``rollout_jit``): plant-steps/s, real-time factor;
+  grad        value + gradient of ``tuning.losses.tracking_loss`` w.r.t. the gains over the full
+              circle, nested checkpointing (``RolloutConfig.segment``): time, ratio to the forward
+              rollout and to the forward loss, XLA temporaries (compiled memory analysis) and the
+              process's max RSS;
+  pinocchio   the loop a user would otherwise write: Python over the periods, ``pin.aba`` plus
+              numpy hydraulics (eq. 1 with hydrojax's smoothing, eq. 3, eq. 5, semi-implicit
+              Euler, TDC eq. 7 with its one-sample delay and saturation). A few seconds of it are
+              timed and extrapolated per step; it is checked to agree with the JAX rollout
+              (float64: max joint difference < 1e-9 rad);
+  montecarlo  ``tuning.montecarlo.evaluate`` (vmapped, sharded over host devices) for batches
+              1 … 1024, 1 and 2 host devices, default XLA flags and
+              ``--xla_cpu_experimental_ynn_fusion_type=`` (horizons shorten with the batch:
+              printed);
+  steps       (full mode) accuracy kept by 1 substep of 1 ms semi-implicit Euler against finer
+              steps and RK4;
+  segments    (full mode) checkpoint segment length against gradient time and memory.
+
+float32 and float64 both (``--dtype``); their difference is reported as the max tool-position
+difference [mm] over the circle. Every part that needs its own JAX set-up (dtype, device
+count, XLA flags, a fresh RSS) runs in a subprocess of this module; the reference (IK of the
+circle) is solved once and handed over in a .npz. Prints a table, writes DIR/bench.json.
+
+    hydrojax bench [--short] [--out out/bench] [--dtype float32|float64|both]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+PIN_TOL = 1e-9  # [rad or m] float64 agreement of the Pinocchio loop and the JAX rollout
+YNN_OFF = "--xla_cpu_experimental_ynn_fusion_type="
+
+
+# ------------------------------------------------------------------------------------------------
+# set-up shared by the children
+
+
+def _overrides(seconds: float | None) -> dict:
+    """Config overrides for a circle of ``seconds`` swept time (None: the paper's full circle)."""
+    if seconds is None:
+        return {}
+    return {"task": {"revolutions": seconds * 5.0 / 360.0}}
+
+
+def _load(cache: str, dtype: str):
+    """(model, gains, ref, rcfg) from the config and the cached reference, cast to ``dtype``."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from experiments import build, config
+    from hydrojax.task import Reference
+
+    z = np.load(cache, allow_pickle=False)
+    cfg = config.load(overrides=json.loads(str(z["overrides"])))
+    model = build.make_model(cfg)
+    gains = build.make_gains(cfg, model.n)
+    rcfg = build.make_rollout_config(cfg)
+    dt = np.float64 if dtype == "float64" else np.float32
+    cast = lambda x: jnp.asarray(np.asarray(x, dtype=dt)) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x
+    model, gains = jax.tree.map(cast, model), jax.tree.map(cast, gains)
+    ref = Reference(t=cast(z["t"]), p_d=cast(z["p_d"]), R_d=cast(z["R_d"]), q_d=cast(z["q_d"]))
+    return model, gains, ref, rcfg
+
+
+def _timed(fn, repeat: int):
+    """(best, median) wall time [s] of ``repeat`` calls of an already compiled fn()."""
+    import jax
+
+    ts = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t0)
+    return min(ts), statistics.median(ts)
+
+
+def _rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def count_kernels(compiled) -> dict:
+    """Fused kernels of a compiled program: in the while body (per control period) and in all."""
+    import re
+
+    txt = compiled.as_text()
+    comps = re.split(r"\n(?=\S)", txt)
+    bodies = set(re.findall(r"while\([^\n]*body=%?([\w.\-]+)", txt))
+    per_body = [len(re.findall(r" fusion\(", c)) for c in comps if re.match(r"%?([\w.\-]+)", c)
+                and re.match(r"%?([\w.\-]+)", c).group(1) in bodies]
+    return {"total": txt.count(" fusion("), "while_bodies": per_body}
+
+
+# ------------------------------------------------------------------------------------------------
+# the Pinocchio + numpy baseline
+
+
+def pinocchio_loop(model, gains, q_d, rcfg, K: int):
+    """The closed loop a user would write without hydrojax: Python over K periods, ``pin.aba``.
+
+    model, gains: hydrojax pytrees (read as float64 numpy); q_d: (≥K+1, n) joint references.
+    Same plant (nominal options: nonlinear valve flow, no spool lag / dead zone / hysteresis /
+    friction), same start at rest with holding pressures, same TDC law with the one-sample delay
+    and the clipped u stored, same semi-implicit Euler with ``rcfg.plant.substeps`` steps.
+    Returns (q: (K, n) after each period, seconds of the loop).
+    """
+    import numpy as np
+    import pinocchio as pin
+
+    from experiments.validate import pinocchio_model
+    from hydrojax.arm import DEFAULT_URDF
+
+    opts = rcfg.plant
+    if (opts.flow, opts.spool_lag, opts.dead_zone, opts.hysteresis, opts.friction, opts.integrator) != (
+            "nonlinear", False, False, False, False, "semi_implicit_euler") or rcfg.controller != "tdc":
+        raise ValueError(f"the Pinocchio baseline covers the nominal plant with TDC only, got {rcfg}")
+    f = lambda x: np.asarray(x, dtype=np.float64)
+    h, b = model.hyd, model.body
+    P_s, rho, Cd_w, K_v, u_max = f(h.P_s), f(h.rho), f(h.Cd_w), f(h.K_v), f(h.u_max)
+    DN, etaND, B_m, C_tm = f(h.D) * f(h.N), f(h.eta) * f(h.N) * f(h.D), f(h.B_m), f(h.C_tm)
+    gain = 4.0 * f(h.beta_e) / f(h.V_t)
+    x_eps, p_eps = 1e-3 * K_v * u_max, 1e-4 * P_s  # hydraulics._X_EPS_REL, _P_EPS_REL
+    sq_rho = np.sqrt(rho)
+    pm, _ = pinocchio_model(DEFAULT_URDF, tool_link="tool", payload_mass=float(b.payload_mass),
+                            payload_p=f(b.payload_p), armature=f(h.N) ** 2 * f(h.J_m))
+    pm.gravity.linear = f(b.gravity)
+    data = pm.createData()
+    if pm.nq != pm.nv:
+        raise ValueError("the Pinocchio baseline assumes 1-DOF joints with nq == nv")
+
+    def flow(x_v, P_L):  # eq. 1, smoothed as hydrojax.hydraulics.valve_flow
+        dP = P_s - np.tanh(x_v / x_eps) * P_L
+        return Cd_w * x_v * dP / (dP * dP + p_eps * p_eps) ** 0.25 / sq_rho
+
+    # start at rest at q_d[0], holding pressures (hydraulics.holding_state: closed form + 3 Newton)
+    q = f(q_d[0]).copy()
+    v = np.zeros_like(q)
+    P_L = pin.computeGeneralizedGravity(pm, data, q) / etaND
+    leak = C_tm * P_L
+    x_v = leak * sq_rho / (Cd_w * np.sqrt(np.maximum(P_s - np.abs(P_L), p_eps)))
+    dg_min = 0.1 * Cd_w * np.sqrt(p_eps / rho)
+    for _ in range(3):
+        th = np.tanh(x_v / x_eps)
+        dP = P_s - th * P_L
+        s = dP * dP + p_eps * p_eps
+        root = dP / s**0.25
+        droot = (0.5 * dP * dP + p_eps * p_eps) / s**1.25
+        dQ = Cd_w / sq_rho * (root + x_v * droot * (-P_L * (1.0 - th * th) / x_eps))
+        x_v = x_v - (flow(x_v, P_L) - leak) / np.maximum(dQ, dg_min)
+    u_prev = x_v / K_v
+    e1 = e2 = e3 = np.zeros_like(q)
+    m_bar, zeta, w_n = f(gains.m_bar), f(gains.zeta), f(gains.omega_n)
+    L = float(rcfg.L)
+    c2, c1, c0 = m_bar / L**2, m_bar * 2.0 * zeta * w_n / L, m_bar * w_n**2
+    dt, n_sub = L / opts.substeps, opts.substeps
+    qd = f(q_d)
+    out = np.empty((K, q.size))
+    aba = pin.aba
+    t0 = time.perf_counter()
+    for k in range(K):
+        e = qd[k] - q
+        u = np.clip(u_prev + c2 * (e1 - 2.0 * e2 + e3) + c1 * (e1 - e2) + c0 * e1, -u_max, u_max)  # eq. 7
+        u_prev, e3, e2, e1 = u, e2, e1, e
+        x_cmd = K_v * np.clip(u, -u_max, u_max)  # valve stage: saturation
+        for _ in range(n_sub):  # semi-implicit Euler
+            a = aba(pm, data, q, v, etaND * P_L - B_m * v)
+            v = v + dt * a
+            P_L = P_L + dt * gain * (flow(x_cmd, P_L) - DN * v - C_tm * P_L)  # eq. 3
+            q = q + dt * v
+        out[k] = q
+    return out, time.perf_counter() - t0
+
+
+# ------------------------------------------------------------------------------------------------
+# children
+
+
+def child_single(cache: str, dtype: str, repeat: int, segment: int, pin_periods: int, outdir: str,
+                 grad: bool = True) -> dict:
+    """Forward rollout, value+grad of the loss, and (float64) the Pinocchio loop, one dtype."""
+    import jax
+    import numpy as np
+
+    from hydrojax.dynamics import tool_position
+    from hydrojax.rollout import rollout_jit
+
+    model, gains, ref, rcfg = _load(cache, dtype)
+    K = ref.q_d.shape[0] - 1
+    steps = K * rcfg.plant.substeps
+    res = {"dtype": dtype, "periods": K, "sim_s": K * rcfg.L, "substeps": rcfg.plant.substeps}
+
+    t0 = time.perf_counter()
+    fwd = rollout_jit.lower(model, gains, ref.q_d, rcfg).compile()
+    res["forward_compile_s"] = time.perf_counter() - t0
+    res["kernels"] = count_kernels(fwd)
+    traj = fwd(model, gains, ref.q_d)
+    if traj.q.dtype != np.dtype(dtype):
+        raise AssertionError(f"rollout ran in {traj.q.dtype}, expected {dtype}")
+    if bool(traj.diverged):
+        raise AssertionError(f"the {dtype} rollout diverged at period {int(traj.diverged_at)}")
+    best, med = _timed(lambda: fwd(model, gains, ref.q_d), repeat)
+    res.update(forward_s=best, forward_median_s=med, forward_steps_per_s=steps / best, forward_rtf=K * rcfg.L / best,
+               forward_us_per_step=best / steps * 1e6)
+    p = jax.jit(jax.vmap(lambda q: tool_position(model, q)))(traj.q)
+    np.savez(Path(outdir) / f"traj_{dtype}.npz", q=np.asarray(traj.q, np.float64), p=np.asarray(p, np.float64))
+
+    if grad:
+        res.update(_value_and_grad(model, gains, ref, rcfg, segment, repeat, best))
+    if dtype == "float64" and pin_periods:
+        Kp = min(pin_periods, K)
+        q_pin, t_pin = pinocchio_loop(model, gains, ref.q_d, rcfg, Kp)
+        diff = float(np.max(np.abs(q_pin - np.asarray(traj.q[:Kp]))))
+        res.update(pin_periods=Kp, pin_s=t_pin, pin_us_per_step=t_pin / (Kp * rcfg.plant.substeps) * 1e6,
+                   pin_max_joint_diff=diff, pin_extrapolated_full_s=t_pin / Kp * K)
+        res["speedup_vs_pinocchio"] = res["pin_us_per_step"] / res["forward_us_per_step"]
+        if not diff < PIN_TOL:
+            raise AssertionError(f"Pinocchio loop and JAX rollout differ by {diff:.3e} rad (> {PIN_TOL:g}) over {Kp} periods")
+    res["max_rss_MB"] = _rss_mb()
+    return res
+
+
+def _value_and_grad(model, gains, ref, rcfg, segment: int, repeat: int, forward_s: float) -> dict:
+    """Value + gradient of the tuning loss w.r.t. the gains (nested checkpointing of ``segment``
+    periods), against the forward loss and the forward rollout (``forward_s``)."""
+    import dataclasses
+
+    import jax
+    import numpy as np
+
+    from hydrojax.dynamics import tool_position
+
+    try:
+        from tuning.losses import LossWeights, tracking_loss
+
+        loss_name = "tuning.losses.tracking_loss"
+        lossf = lambda g, c: tracking_loss(model, g, ref, c, LossWeights())[0]  # noqa: E731
+    except ImportError:  # the simple stand-in: task-space MSE of the rollout [mm²]
+        from hydrojax.rollout import rollout
+
+        loss_name = "task-space MSE"
+
+        def lossf(g, c):
+            q = rollout(model, g, ref.q_d, c).q
+            return ((jax.vmap(lambda x: tool_position(model, x))(q) - ref.p_d[1:]) ** 2).sum(-1).mean() * 1e6
+
+    K = ref.q_d.shape[0] - 1
+    seg = segment if (segment and K % segment == 0 and K > segment) else 0
+    gcfg = dataclasses.replace(rcfg, segment=seg)
+    res = {"loss": loss_name, "segment": seg}
+    t0 = time.perf_counter()
+    lf = jax.jit(lambda g: lossf(g, rcfg)).lower(gains).compile()
+    res["loss_compile_s"] = time.perf_counter() - t0
+    res["loss_s"], _ = _timed(lambda: lf(gains), repeat)
+    t0 = time.perf_counter()
+    vg = jax.jit(jax.value_and_grad(lambda g: lossf(g, gcfg))).lower(gains).compile()
+    res["grad_compile_s"] = time.perf_counter() - t0
+    mem = vg.memory_analysis()
+    value, grad = vg(gains)
+    gflat = np.concatenate([np.ravel(x) for x in jax.tree.leaves(grad)])
+    if not np.all(np.isfinite(gflat)):
+        raise AssertionError("non-finite gradient of the loss")
+    res["grad_s"], res["grad_median_s"] = _timed(lambda: vg(gains), repeat)
+    res.update(loss_value=float(value), grad=[float(x) for x in gflat], grad_ratio_forward=res["grad_s"] / forward_s,
+               grad_ratio_loss=res["grad_s"] / res["loss_s"],
+               grad_xla_temp_MB=getattr(mem, "temp_size_in_bytes", float("nan")) / 2**20)
+    return res
+
+
+def child_grad(cache: str, dtype: str, repeat: int, segment: int) -> dict:
+    """Value+grad alone in a fresh process (its max RSS is the gradient's): one segment length."""
+    import dataclasses
+
+    import jax
+
+    from tuning.losses import LossWeights, tracking_loss
+
+    model, gains, ref, rcfg = _load(cache, dtype)
+    K = ref.q_d.shape[0] - 1
+    seg = segment if (segment and K % segment == 0 and K > segment) else 0
+    gcfg = dataclasses.replace(rcfg, segment=seg)
+    t0 = time.perf_counter()
+    vg = jax.jit(jax.value_and_grad(lambda g: tracking_loss(model, g, ref, gcfg, LossWeights())[0])).lower(gains).compile()
+    tc = time.perf_counter() - t0
+    mem = vg.memory_analysis()
+    best, med = _timed(lambda: vg(gains), repeat)
+    return {"dtype": dtype, "segment": seg, "periods": K, "grad_s": best, "grad_median_s": med, "grad_compile_s": tc,
+            "grad_xla_temp_MB": mem.temp_size_in_bytes / 2**20, "max_rss_MB": _rss_mb()}
+
+
+def child_mc(cache: str, dtype: str, repeat: int, batches: list, horizons: list) -> dict:
+    """``tuning.montecarlo.evaluate`` throughput per batch on this process's devices."""
+    import jax
+    import numpy as np
+
+    from tuning import montecarlo as mc
+
+    model, gains, ref, rcfg = _load(cache, dtype)
+    spec = mc.parse_spec({})
+    nd = len(jax.devices())
+    mesh = mc.device_mesh() if nd > 1 else None
+    rows = []
+    for B, K in zip(batches, horizons):
+        K = min(K, ref.q_d.shape[0] - 1)
+        models = mc.sample_models(model, spec, jax.random.PRNGKey(0), B)
+        axes = mc.batch_axes(model, spec)
+        keys = mc.plant_keys(jax.random.PRNGKey(1), B)
+        args = (models, axes, gains, ref.q_d[: K + 1], ref.p_d[: K + 1], rcfg, keys)
+        t0 = time.perf_counter()
+        mc.evaluate(*args, chunk=B, mesh=mesh)
+        first = time.perf_counter() - t0
+        ts = []
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            r = mc.evaluate(*args, chunk=B, mesh=mesh)
+            ts.append(time.perf_counter() - t0)
+        best = min(ts)
+        steps = B * K * rcfg.plant.substeps
+        rows.append({"batch": B, "periods": K, "first_call_s": first, "run_s": best, "steps_per_s": steps / best,
+                     "diverged": int(np.sum(r["diverged"]))})
+    return {"dtype": dtype, "devices": nd, "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows}
+
+
+def child_steps(cache: str, seconds: float) -> dict:
+    """Accuracy of the integration step: semi-implicit Euler 1, 2, 5, 10 substeps and RK4 against
+    RK4 with 10 substeps (0.1 ms), float64, over the first ``seconds`` of the circle."""
+    import dataclasses
+
+    import jax
+    import numpy as np
+
+    from hydrojax import metrics
+    from hydrojax.dynamics import tool_position
+    from hydrojax.rollout import rollout_jit
+
+    model, gains, ref, rcfg = _load(cache, "float64")
+    K = min(int(round(seconds / rcfg.L)), ref.q_d.shape[0] - 1)
+    q_d = ref.q_d[: K + 1]
+    sub = ref._replace(t=ref.t[: K + 1], p_d=ref.p_d[: K + 1], q_d=q_d)
+    variants = [("semi_implicit_euler", 1), ("semi_implicit_euler", 2), ("semi_implicit_euler", 5),
+                ("semi_implicit_euler", 10), ("rk4", 1), ("rk4", 10)]
+    trajs, rows = {}, []
+    for integ, ns in variants:
+        c = dataclasses.replace(rcfg, plant=dataclasses.replace(rcfg.plant, integrator=integ, substeps=ns))
+        f = rollout_jit.lower(model, gains, q_d, c).compile()
+        tr = f(model, gains, q_d)
+        best, _ = _timed(lambda: f(model, gains, q_d), 2)
+        trajs[(integ, ns)] = tr
+        t1 = metrics.table1(model, tr, sub)
+        rows.append({"integrator": integ, "substeps": ns, "dt_ms": rcfg.L / ns * 1e3, "run_s": best,
+                     "us_per_period": best / K * 1e6, "diverged": bool(tr.diverged),
+                     "rms_mm": [float(x) for x in np.ravel(t1["rms"])] if isinstance(t1, dict) and "rms" in t1 else None})
+    ref_tr = trajs[("rk4", 10)]
+    fk = jax.jit(jax.vmap(lambda q: tool_position(model, q)))
+    p_ref = np.asarray(fk(ref_tr.q))
+    for row, (key, tr) in zip(rows, trajs.items()):
+        row["max_joint_diff_rad"] = float(np.max(np.abs(np.asarray(tr.q) - np.asarray(ref_tr.q))))
+        row["max_tool_diff_mm"] = float(np.max(np.linalg.norm(np.asarray(fk(tr.q)) - p_ref, axis=1)) * 1e3)
+    return {"seconds": K * rcfg.L, "reference": "rk4, 10 substeps (0.1 ms)", "rows": rows}
+
+
+# ------------------------------------------------------------------------------------------------
+# parent
+
+
+def _spawn(args: list, env_extra: dict | None = None):
+    """Start ``python -m experiments.bench <args>`` in a fresh process (its own XLA flags)."""
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    env.update(env_extra or {})
+    root = str(Path(__file__).resolve().parent.parent)
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    return subprocess.Popen([sys.executable, "-m", "experiments.bench", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env, cwd=root)
+
+
+def _collect(p, args: list) -> dict:
+    stdout, stderr = p.communicate()
+    lines = [ln for ln in stdout.splitlines() if ln.startswith("{")]
+    if p.returncode != 0 or not lines:
+        msg = (stderr.strip().splitlines() or ["?"])[-1]
+        raise RuntimeError(f"bench child {args[:2]} failed (rc {p.returncode}): {msg}")
+    return json.loads(lines[-1])
+
+
+def _child(args: list, env_extra: dict | None = None) -> dict:
+    return _collect(_spawn(args, env_extra), args)
+
+
+def _table(res: dict) -> str:
+    out = []
+    for s in res["single"]:
+        d = s["dtype"]
+        out.append(f"[{d}] forward rollout, {s['periods']} periods ({s['sim_s']:.0f} s): {s['forward_s'] * 1e3:8.1f} ms "
+                   f"(median {s['forward_median_s'] * 1e3:.1f}), {s['forward_steps_per_s']:,.0f} plant-steps/s, "
+                   f"{s['forward_us_per_step']:.2f} us/step, real-time x{s['forward_rtf']:.0f}; compile {s['forward_compile_s']:.1f} s; "
+                   f"kernels per period {s['kernels']['while_bodies']}")
+        if "grad_s" in s:
+            out.append(f"[{d}] value+grad ({s['loss']}, segment {s['segment']}): {s['grad_s']:.3f} s = "
+                       f"{s['grad_ratio_forward']:.2f}x forward rollout, {s['grad_ratio_loss']:.2f}x forward loss; "
+                       f"XLA temp {s['grad_xla_temp_MB']:.1f} MB; process max RSS {s['max_rss_MB']:.0f} MB; compile {s['grad_compile_s']:.1f} s")
+        if "pin_us_per_step" in s:
+            out.append(f"[{d}] Pinocchio+numpy loop: {s['pin_us_per_step']:.2f} us/step (timed over {s['pin_periods']} periods, "
+                       f"extrapolated {s['pin_extrapolated_full_s']:.1f} s for the circle); agreement max |dq| "
+                       f"{s['pin_max_joint_diff']:.2e} rad; JAX forward is {s['speedup_vs_pinocchio']:.1f}x faster")
+    for k, v in res.get("speedup_vs_pinocchio", {}).items():
+        out.append(f"speed vs Pinocchio loop [{k}]: {v:.1f}x")
+    if "float32_vs_float64_tool_mm" in res:
+        out.append(f"float32 vs float64: max tool-position difference {res['float32_vs_float64_tool_mm']:.4f} mm, "
+                   f"max joint difference {res['float32_vs_float64_joint']:.2e} rad")
+    for g in res.get("segments", []):
+        if "error" in g:
+            out.append(f"[segments] {g['error']}")
+            continue
+        out.append(f"[{g['dtype']}] grad, segment {g['segment']:5d}: {g['grad_s']:.3f} s, XLA temp {g['grad_xla_temp_MB']:.1f} MB, "
+                   f"fresh-process max RSS {g['max_rss_MB']:.0f} MB")
+    for m in res.get("montecarlo", []):
+        if "error" in m:
+            out.append(f"[montecarlo] {m['error']}")
+            continue
+        flags = m["xla_flags"] or "default flags"
+        for r in m["rows"]:
+            out.append(f"[{m['dtype']}] Monte Carlo {m['devices']} dev, {flags:45s} batch {r['batch']:5d} x {r['periods']:5d} periods: "
+                       f"{r['steps_per_s']:>13,.0f} plant-steps/s (first call {r['first_call_s']:.1f} s)")
+    st = res.get("steps")
+    if st:
+        out.append(f"integration step, first {st['seconds']:.0f} s, against {st['reference']}:")
+        for r in st["rows"]:
+            out.append(f"   {r['integrator']:20s} x{r['substeps']:2d} (dt {r['dt_ms']:.2f} ms): max |dq| {r['max_joint_diff_rad']:.2e} rad, "
+                       f"max tool diff {r['max_tool_diff_mm']:.4f} mm, {r['us_per_period']:.2f} us/period")
+    return "\n".join(out)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="hydrojax bench", description=__doc__.splitlines()[0])
+    ap.add_argument("--short", action="store_true", help="quick mode (< 30 s): short horizons, small batches")
+    ap.add_argument("--out", default="out/bench", help="output folder (default out/bench)")
+    ap.add_argument("--dtype", default="both", choices=("float32", "float64", "both"))
+    ap.add_argument("--repeat", type=int, default=None, help="timed repeats per measurement (best reported)")
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--cache", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--arg", default="{}", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.child:
+        return _run_child(args)
+
+    t_start = time.perf_counter()
+    short = args.short
+    repeat = args.repeat or (2 if short else 3)
+    dtypes = ["float64", "float32"] if args.dtype == "both" else [args.dtype]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+
+    from experiments import build, config
+
+    seconds = 0.2 if short else None  # short: 0.2 s swept + the ramp (1.2 s, 1200 periods)
+    ov = _overrides(seconds)
+    run = build.build(config.load(overrides=ov))
+    cache = out / "reference.npz"
+    np.savez(cache, t=np.asarray(run.ref.t), p_d=np.asarray(run.ref.p_d), R_d=np.asarray(run.ref.R_d),
+             q_d=np.asarray(run.ref.q_d), overrides=json.dumps(ov))
+    K = run.ref.q_d.shape[0] - 1
+    print(f"task: circle r = {run.task.radius * 1e3:g} mm at {run.task.speed:g} deg/s, {K} periods of "
+          f"{run.rcfg.L * 1e3:g} ms, plant {run.rcfg.plant}; reference (IK) {run.setup_s:.1f} s; "
+          f"{os.cpu_count()} CPUs", flush=True)
+    res = {"short": short, "periods": K, "plant": str(run.rcfg.plant), "cpus": os.cpu_count(), "single": []}
+    c = str(cache)
+    segment = 0 if short else 1000  # short: 1200 periods, plain reverse mode
+    pin_periods = 200 if short else 5000
+    mc_batches = [1, 8] if short else [1, 16, 64, 256, 1024]
+    # horizons shorten with the batch (printed per row); the short mode: 50 periods
+    mc_horizons = [50] * 2 if short else [max(250, min(5000, 32000 // B)) for B in mc_batches]
+    mc_dtypes, flag_sets = (dtypes[:1], [""]) if short else (dtypes, ["", YNN_OFF])
+    jobs = []  # (kind, args, extra env)
+    for i, d in enumerate(dtypes):
+        kw = {"segment": segment, "pin_periods": pin_periods, "grad": not short}  # short: no grad (its compile alone > 15 s)
+        jobs.append(("single", ["--child", "single", "--cache", c, "--dtype", d, "--out", str(out), "--repeat",
+                                str(repeat), "--arg", json.dumps(kw)], {}))
+    if not short:
+        for S in (250, 1000, 3650):
+            jobs.append(("segments", ["--child", "grad", "--cache", c, "--dtype", "float64", "--repeat", "2",
+                                      "--arg", json.dumps({"segment": S})], {}))
+    for d in mc_dtypes:
+        for nd in ((2,) if short else (1, 2)):
+            for fl in flag_sets:
+                flags = " ".join(x for x in (fl, f"--xla_force_host_platform_device_count={nd}" if nd > 1 else "") if x)
+                jobs.append(("montecarlo", ["--child", "mc", "--cache", c, "--dtype", d, "--repeat", str(repeat), "--arg",
+                                            json.dumps({"batches": mc_batches, "horizons": mc_horizons})], {"XLA_FLAGS": flags}))
+    if not short:
+        jobs.append(("steps", ["--child", "steps", "--cache", c, "--arg", json.dumps({"seconds": 10.0})], {}))
+    res.update(segments=[], montecarlo=[])
+    # short mode: every child at once (timings are then only indicative); full: one after the other
+    procs = [_spawn(a, e) for _, a, e in jobs] if short else [None] * len(jobs)
+    for (kind, a, e), p in zip(jobs, procs):
+        try:
+            r = _collect(p, a) if p is not None else _child(a, e)
+        except RuntimeError as err:
+            if kind == "single":
+                raise
+            r = {"error": str(err), "args": a, "xla_flags": e.get("XLA_FLAGS", "")}
+        if kind == "steps":
+            res["steps"] = r
+        else:
+            res[kind].append(r)
+        print(_table({"single": [r] if kind == "single" else [], kind: [r]}) if kind != "steps" else "", flush=True)
+    pin = [s for s in res["single"] if "pin_us_per_step" in s]
+    if pin:
+        res["speedup_vs_pinocchio"] = {s["dtype"]: pin[0]["pin_us_per_step"] / s["forward_us_per_step"] for s in res["single"]}
+    if len(dtypes) == 2:
+        a, b = (np.load(out / f"traj_{d}.npz") for d in dtypes)
+        res["float32_vs_float64_tool_mm"] = float(np.max(np.linalg.norm(a["p"] - b["p"], axis=1)) * 1e3)
+        res["float32_vs_float64_joint"] = float(np.max(np.abs(a["q"] - b["q"])))
+    ok = [r["steps_per_s"] for m in res["montecarlo"] if "rows" in m and m["devices"] == 2 for r in m["rows"]]
+    res["montecarlo_best_2dev_steps_per_s"] = max(ok) if ok else None
+    res["bench_s"] = time.perf_counter() - t_start
+    print("\n" + _table(res))
+    (out / "bench.json").write_text(json.dumps(res, indent=2))
+    print(f"\nwrote {out / 'bench.json'} ({res['bench_s']:.0f} s)")
+    return 0
+
+
+def _run_child(args) -> int:
+    kw = json.loads(args.arg)
+    import jax
+
+    jax.config.update("jax_enable_x64", args.dtype != "float32")
+    repeat = args.repeat or 2
+    if args.child == "single":
+        r = child_single(args.cache, args.dtype, repeat, kw["segment"], kw["pin_periods"], args.out, kw.get("grad", True))
+    elif args.child == "grad":
+        r = child_grad(args.cache, args.dtype, repeat, kw["segment"])
+    elif args.child == "mc":
+        r = child_mc(args.cache, args.dtype, repeat, kw["batches"], kw["horizons"])
+    elif args.child == "steps":
+        r = child_steps(args.cache, kw["seconds"])
+    else:
+        raise ValueError(args.child)
+    print(json.dumps(r), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
