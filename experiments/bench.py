@@ -258,8 +258,10 @@ def _value_and_grad(model, gains, ref, rcfg, segment: int, repeat: int, forward_
             q = rollout(model, g, ref.q_d, c).q
             return ((jax.vmap(lambda x: tool_position(model, x))(q) - ref.p_d[1:]) ** 2).sum(-1).mean() * 1e6
 
+    from hydrojax.rollout import effective_segment
+
     K = ref.q_d.shape[0] - 1
-    seg = segment if (segment and K % segment == 0 and K > segment) else 0
+    seg = effective_segment(K, segment)
     gcfg = dataclasses.replace(rcfg, segment=seg)
     res = {"loss": loss_name, "segment": seg}
     t0 = time.perf_counter()
@@ -290,8 +292,10 @@ def child_grad(cache: str, dtype: str, repeat: int, segment: int) -> dict:
     from tuning.losses import LossWeights, tracking_loss
 
     model, gains, ref, rcfg = _load(cache, dtype)
+    from hydrojax.rollout import effective_segment
+
     K = ref.q_d.shape[0] - 1
-    seg = segment if (segment and K % segment == 0 and K > segment) else 0
+    seg = effective_segment(K, segment)
     gcfg = dataclasses.replace(rcfg, segment=seg)
     t0 = time.perf_counter()
     vg = jax.jit(jax.value_and_grad(lambda g: tracking_loss(model, g, ref, gcfg, LossWeights())[0])).lower(gains).compile()

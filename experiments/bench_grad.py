@@ -31,6 +31,7 @@ def _one(variant: str, seconds: float, repeat: int) -> dict:
     import jax.numpy as jnp
 
     from experiments import build, config
+    from hydrojax.rollout import effective_segment
     from tuning import losses, params
 
     revs = seconds * 5.0 / 360.0 - 0.0  # 5 deg/s; the ramp adds ramp/2 s
@@ -38,7 +39,7 @@ def _one(variant: str, seconds: float, repeat: int) -> dict:
     K = run.ref.q_d.shape[0] - 1
     mode, seg = variant[:3], int(variant[3:])
     rcfg = dataclasses.replace(run.rcfg, segment=seg)
-    effective = seg if (seg and K % seg == 0 and K > seg) else 0  # rollout checkpoints only then
+    effective = effective_segment(K, seg)
     b = params.default_bounds(run.gains, 10.0)
     th0 = params.from_gains(run.gains, b)
     w = losses.LossWeights()

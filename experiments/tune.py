@@ -22,9 +22,6 @@ import sys
 import time
 from pathlib import Path
 
-PAPER_TABLE1 = {"rms": {"x": 0.0423, "y": 0.0322, "z": 0.4835}, "max": {"x": 0.1760, "y": 0.3220, "z": 1.9310}}
-
-
 def make_bounds(tcfg: dict, gains0):
     """``GainBounds`` from [tuning]: explicit lo/hi where given (1 or n values), else g0/f, g0·f."""
     import jax.numpy as jnp
@@ -67,14 +64,6 @@ def make_weights(tcfg: dict):
     return LossWeights(**{k: (v if k == "rms" else float(v)) for k, v in w.items()})
 
 
-def segment_for(K: int, S: int) -> int:
-    """A segment length dividing K near S (nested checkpointing needs K % S == 0), or 0."""
-    if S <= 0 or K <= S:
-        return 0
-    divs = [d for d in range(max(1, S // 2), min(K - 1, 2 * S) + 1) if K % d == 0]
-    return min(divs, key=lambda d: abs(d - S)) if divs else 0
-
-
 def make_loss(run, tcfg: dict, bounds, weights):
     """θ → (loss, aux) on the training horizon, and a description of that horizon."""
     from tuning import losses, params
@@ -82,13 +71,13 @@ def make_loss(run, tcfg: dict, bounds, weights):
     L = run.rcfg.L
     K = run.ref.q_d.shape[0] - 1
     if tcfg["horizon"] == "full":
-        rcfg = dataclasses.replace(run.rcfg, segment=segment_for(K, tcfg["segment"]))
+        rcfg = dataclasses.replace(run.rcfg, segment=tcfg["segment"])
         desc = {"horizon": "full", "periods": K, "segment": rcfg.segment}
         return (lambda th: losses.tracking_loss(run.model, params.to_gains(th, bounds), run.ref, rcfg, weights)), desc
     length = int(round(tcfg["window_s"] / L))
     skip = int(round(tcfg["skip_s"] / L))
     wref = losses.windows(run.ref, tcfg["windows"], min(length, K))
-    rcfg = dataclasses.replace(run.rcfg, segment=segment_for(min(length, K), tcfg["segment"]))
+    rcfg = dataclasses.replace(run.rcfg, segment=tcfg["segment"])
     desc = {"horizon": "windows", "windows": tcfg["windows"], "periods_each": min(length, K), "skip": skip,
             "segment": rcfg.segment}
     return (lambda th: losses.windowed_loss(run.model, params.to_gains(th, bounds), wref, rcfg, weights, skip)), desc
@@ -106,87 +95,15 @@ def evaluate(run, gains):
     return metrics.table1(run.model, traj, run.ref), traj, e
 
 
-def table_text(rows: dict) -> str:
-    """rows: label → errors_mm dict (or None for a diverged run with a note)."""
-    head = f"{'[mm]':<22}" + "".join(f"{h:>9}" for h in ("RMS X", "RMS Y", "RMS Z", "max X", "max Y", "max Z"))
-    lines = [head]
-    for label, (err, note) in rows.items():
-        vals = [err["rms"][a] for a in "xyz"] + [err["max"][a] for a in "xyz"]
-        lines.append(f"{label:<22}" + "".join(f"{v:9.4f}" for v in vals) + (f"   {note}" if note else ""))
-    return "\n".join(lines)
-
-
-def gains_json(gains, L, joint_names, before=None) -> dict:
-    import numpy as np
-
-    from hydrojax.controllers import tdc_to_pid
-
-    pid = tdc_to_pid(gains, L)
-    out = {
-        "L": L,
-        "units": {"L": "s", "m_bar": "mA/(rad/s^2) (prismatic: mA/(m/s^2))", "zeta": "-", "omega_n": "rad/s",
-                  "Kp": "mA/rad (mA/m)", "Ki": "mA/(rad s) (mA/(m s))", "Kd": "mA/(rad/s) (mA/(m/s))"},
-        "law": "TDC eq. 7; PID eq. 8 with Kd = m_bar/L, Kp = 2 zeta omega_n Kd, Ki = omega_n^2 Kd (eq. 9)",
-        "joints": [],
-    }
-    for j, name in enumerate(joint_names):
-        out["joints"].append({"joint": name, **{k: float(np.asarray(getattr(gains, k))[j]) for k in ("m_bar", "zeta", "omega_n")},
-                              **{k: float(np.asarray(getattr(pid, k))[j]) for k in ("Kp", "Ki", "Kd")}})
-    if before is not None:
-        out["start"] = {k: np.asarray(getattr(before, k)).tolist() for k in ("m_bar", "zeta", "omega_n")}
-    return out
-
-
-def plot(out: Path, history, run, before, after):
+def plot(out: Path, history, run, e0, e1):
     """loss.png, path.png (tool path in the circle's plane, error magnified), errors.png."""
-    import matplotlib
+    from experiments import figures
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    fig, ax = plt.subplots(figsize=(6, 4))
-    ax.semilogy(np.arange(1, len(history["loss"]) + 1), history["loss"], "o-")
-    ax.set_xlabel("iteration")
-    ax.set_ylabel("training loss [mm-equivalent]")
-    ax.set_title("tuning loss")
-    ax.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out / "loss.png", dpi=120)
-    plt.close(fig)
-
-    a, b = (np.asarray(x, float) for x in run.task.plane)
-    c = np.asarray(run.task.centre, float)
-    p_d = np.asarray(run.ref.p_d[1:])
-    mag = 100.0
-    fig, ax = plt.subplots(figsize=(6, 6))
-    ax.plot((p_d - c) @ a * 1e3, (p_d - c) @ b * 1e3, "k-", lw=0.8, label="target")
-    for label, (tab, e), style in (("before", before, "r-"), ("after", after, "b-")):
-        p = p_d + mag * e * 1e-3
-        ok = np.all(np.isfinite(p), axis=1)
-        ax.plot(((p - c) @ a * 1e3)[ok], ((p - c) @ b * 1e3)[ok], style, lw=0.8, label=f"{label} (error ×{mag:g})")
-    ax.set_aspect("equal")
-    ax.set_xlabel("in-plane axis 1 [mm]")
-    ax.set_ylabel("in-plane axis 2 [mm]")
-    ax.set_title("tool path in the circle's plane")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "path.png", dpi=120)
-    plt.close(fig)
-
-    t = np.asarray(run.ref.t[1:])
-    fig, axs = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
-    for i, name in enumerate("XYZ"):
-        for label, (tab, e), style in (("before", before, "r-"), ("after", after, "b-")):
-            axs[i].plot(t, e[:, i], style, lw=0.6, label=label)
-        axs[i].set_ylabel(f"e_{name} [mm]")
-        axs[i].grid(True, alpha=0.3)
-    axs[0].legend(fontsize=8)
-    axs[-1].set_xlabel("t [s]")
-    fig.suptitle("tool position error per axis, full circle")
-    fig.tight_layout()
-    fig.savefig(out / "errors.png", dpi=120)
-    plt.close(fig)
+    p_d = run.ref.p_d[1:]
+    paths = {label: p_d + e * 1e-3 for label, e in (("before", e0), ("after", e1))}
+    figures.loss_curve(history["loss"], out / "loss.png", ylabel="training loss [mm-equivalent]")
+    figures.circle(p_d, paths, out / "path.png", plane=run.task.plane, centre=run.task.centre, exaggerate=100.0)
+    figures.errors(run.ref.t[1:], {"before": e0, "after": e1}, out / "errors.png")
 
 
 def main(argv=None) -> int:
@@ -202,7 +119,7 @@ def main(argv=None) -> int:
     jax.config.update("jax_enable_x64", True)
     import numpy as np
 
-    from experiments import build, config
+    from experiments import build, config, gains_io, report
     from tuning import optimise, params
 
     t_start = time.perf_counter()
@@ -240,19 +157,19 @@ def main(argv=None) -> int:
     tab1, traj1, e1 = evaluate(run, gains1)
     eval_after_s = time.perf_counter() - t0
 
-    def note(tab):
-        return f"diverged at {tab['diverged_at_s']:.2f} s" if tab["diverged"] else ""
-
     print()
-    print(table_text({"paper (Table 1, sim)": (PAPER_TABLE1, ""), "before (Chang & Jung)": (tab0["errors_mm"], note(tab0)),
-                      "after (tuned)": (tab1["errors_mm"], note(tab1))}))
+    print(report.table1({"before (Chang & Jung)": tab0["errors_mm"], "after (tuned)": tab1["errors_mm"]}))
+    for label, tab in (("before", tab0), ("after", tab1)):
+        if tab["diverged"]:
+            print(f"{label}: DIVERGED at {tab['diverged_at_s']:.2f} s (errors reported as NaN)")
     per_it = res.history["seconds"]
     L = run.rcfg.L
-    (out / "gains.json").write_text(json.dumps(gains_json(gains1, L, run.model.body.joint_names, run.gains), indent=2))
+    start = {k: np.asarray(v).tolist() for k, v in run.gains._asdict().items()}
+    gains_io.save_gains(out / "gains.json", gains1, L, run.model.body.joint_names, start=start)
     results = {
         "before": {"errors_mm": {k: tab0["errors_mm"][k] for k in ("rms", "max")}, **tab0},
         "after": {"errors_mm": {k: tab1["errors_mm"][k] for k in ("rms", "max")}, **tab1},
-        "paper_table1_mm": PAPER_TABLE1,
+        "paper_table1_mm": report.PAPER_TABLE1,
         "training": {**horizon, "iterations": res.iterations, "stopped": res.stopped, "best_loss": res.best_loss,
                      "mode": opt_cfg.mode, "optimiser": opt_cfg.optimiser, "lr": opt_cfg.lr},
         "history": res.history,
@@ -262,7 +179,7 @@ def main(argv=None) -> int:
                    "training": train_s, "total": None},
         "config": cfg,
     }
-    plot(out, res.history, run, (tab0, e0), (tab1, e1))
+    plot(out, res.history, run, e0, e1)
     results["wall_s"]["total"] = time.perf_counter() - t_start
     (out / "results.json").write_text(json.dumps(results, indent=2, default=float))
     print(f"\nwrote {out}/gains.json, results.json, loss.png, path.png, errors.png "

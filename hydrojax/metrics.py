@@ -6,14 +6,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hydrojax.dynamics import tool_pose
+from hydrojax.dynamics import tool_position
 from hydrojax.rollout import Trajectory
 from hydrojax.task import Reference
 
 
 def tool_errors(model, traj: Trajectory, ref: Reference):
     """(K, 3) [m] tool position error p(q(t_{k+1})) − p_d(t_{k+1}) per period (world X, Y, Z)."""
-    p = jax.vmap(lambda q: tool_pose(model, q)[:3, 3])(traj.q)
+    p = jax.vmap(lambda q: tool_position(model, q))(traj.q)
     return p - ref.p_d[1:]
 
 

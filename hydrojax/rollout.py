@@ -28,7 +28,8 @@ class RolloutConfig:
     """Static choices of the loop (hashable: changing one recompiles).
 
     controller: 'tdc' | 'pid' | 'pid_position'. L: [s] sampling time. plant: ``PlantOptions``.
-    segment: control periods per checkpointed segment (0: no checkpointing; see tuning).
+    segment: control periods per checkpointed segment (0: no checkpointing; see tuning); K need
+        not be a multiple of it (the remainder is one shorter segment).
     v_guard: [rad/s or m/s] speed that counts as divergence. q_margin: [rad or m] beyond limits.
     """
 
@@ -123,14 +124,20 @@ def rollout(model: Model, gains: Gains, q_d, cfg: RolloutConfig = RolloutConfig(
     carry = initial_carry(model, gains, q_d[0], cfg)
     period = lambda c, x: control_period(model, gains, cfg, c, *x)
     xs = (q_d[:-1], noise)
-    if cfg.segment and K % cfg.segment == 0 and K > cfg.segment:
+    S = effective_segment(K, cfg.segment)
+    if S:
         # nested checkpointing: the backward pass stores one carry per segment and recomputes
-        # each segment's periods (themselves checkpointed) from it
-        S = cfg.segment
-        seg_xs = jax.tree.map(lambda x: x.reshape(K // S, S, *x.shape[1:]), xs)
-        inner = jax.checkpoint(lambda c, x: jax.lax.scan(jax.checkpoint(period), c, x))
-        _, ys = jax.lax.scan(inner, carry, seg_xs)
-        ys = jax.tree.map(lambda y: y.reshape(K, *y.shape[2:]), ys)
+        # each segment's periods (themselves checkpointed) from it; the last K % S periods form
+        # one shorter segment
+        step = jax.checkpoint(period)
+        segment = jax.checkpoint(lambda c, x: jax.lax.scan(step, c, x))
+        full = (K // S) * S
+        head = jax.tree.map(lambda x: x[:full].reshape(K // S, S, *x.shape[1:]), xs)
+        carry, ys = jax.lax.scan(segment, carry, head)
+        ys = jax.tree.map(lambda y: y.reshape(full, *y.shape[2:]), ys)
+        if full < K:
+            _, tail = segment(carry, jax.tree.map(lambda x: x[full:], xs))
+            ys = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), ys, tail)
     else:
         _, ys = jax.lax.scan(period, carry, xs)
     q, v, P_L, u, sat, div = ys
@@ -139,3 +146,9 @@ def rollout(model: Model, gains: Gains, q_d, cfg: RolloutConfig = RolloutConfig(
 
 
 rollout_jit = jax.jit(rollout, static_argnames=("cfg",))
+
+
+def effective_segment(K: int, segment: int) -> int:
+    """Periods per checkpointed segment that ``rollout`` uses for K periods: ``segment`` when
+    0 < segment < K, else 0 (a single plain scan)."""
+    return segment if 0 < segment < K else 0

@@ -54,6 +54,26 @@ def test_tdc_equals_pid_in_closed_loop(run, kind):
     np.testing.assert_allclose(np.asarray(b.q), np.asarray(a.q), rtol=0, atol=1e-12)
 
 
+def test_checkpointed_rollout_with_a_remainder_equals_plain(run):
+    """K = 400 is not a multiple of 7: 57 segments of 7 periods plus one of 1, value and gradient."""
+    import dataclasses
+
+    K = run.ref.q_d.shape[0] - 1
+    assert K % 7 != 0
+    seg = dataclasses.replace(run.rcfg, segment=7)
+
+    def loss(m_bar, cfg):
+        tr = rollout_jit(run.model, run.gains._replace(m_bar=m_bar), run.ref.q_d, cfg)
+        return jnp.sum((tr.q - run.ref.q_d[1:]) ** 2), tr
+
+    (l0, a), g0 = jax.value_and_grad(loss, has_aux=True)(run.gains.m_bar, run.rcfg)
+    (l1, b), g1 = jax.value_and_grad(loss, has_aux=True)(run.gains.m_bar, seg)
+    assert b.q.shape == a.q.shape
+    np.testing.assert_allclose(np.asarray(b.q), np.asarray(a.q), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(float(l1), float(l0), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(g1), np.asarray(g0), rtol=1e-10)
+
+
 def test_error_shrinks_when_gains_grow(run):
     """Within the stable range, a larger m̄ (all PID gains scale with it) tracks better."""
     errs = []

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hydrojax.dynamics import tool_position
+from hydrojax.metrics import tool_errors
 from hydrojax.rollout import RolloutConfig, rollout
 from hydrojax.task import Reference
 
@@ -55,8 +55,7 @@ def _smooth_abs(x, eps=1e-6):
 
 def errors_mm(model, traj, ref: Reference):
     """(K, 3) [mm] tool position error per period, world X, Y, Z."""
-    p = jax.vmap(lambda q: tool_position(model, q))(traj.q)
-    return (p - ref.p_d[1:]) * 1e3
+    return tool_errors(model, traj, ref) * 1e3
 
 
 def loss_from_trajectory(model, traj, ref: Reference, weights: LossWeights, skip: int = 0):
