@@ -1,12 +1,22 @@
 """The ``hydrojax`` command line: ``hydrojax <command> [options]``.
 
 Each command lives in its own module under ``experiments`` with a ``main(argv) -> int``.
+
+Compiled programs are kept between runs in a persistent XLA compilation cache (JAX's own), so the
+second ``hydrojax tune`` or ``simulate`` of the same arm, task and horizon skips compilation
+(value+grad of the full circle: ~25 s): ``$HYDROJAX_CACHE_DIR``, else
+``$XDG_CACHE_HOME/hydrojax/xla`` or ``~/.cache/hydrojax/xla``; ``HYDROJAX_CACHE_DIR=`` (empty)
+switches it off. ``hydrojax bench`` never uses it (it measures compile time). The folder grows
+by a few MB per distinct program (delete it at will); JAX's size cap would need the ``filelock``
+package, not worth a dependency here.
 """
 
 from __future__ import annotations
 
 import importlib
+import os
 import sys
+from pathlib import Path
 
 COMMANDS = {
     "validate": ("experiments.validate", "compare the JAX rigid-body dynamics with Pinocchio"),
@@ -15,6 +25,31 @@ COMMANDS = {
     "bench": ("experiments.bench", "speed of rollout, gradient and Monte Carlo against a Pinocchio loop (float32/64)"),
     "montecarlo": ("experiments.montecarlo", "robustness of gain sets over sampled plants (vmap, sharded over devices)"),
 }
+
+
+NO_CACHE = {"bench"}  # commands that measure compilation
+
+
+def compile_cache_dir() -> str | None:
+    """Folder of the persistent compilation cache, or None when switched off."""
+    if "HYDROJAX_CACHE_DIR" in os.environ:
+        return os.environ["HYDROJAX_CACHE_DIR"] or None
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return str(Path(base) / "hydrojax" / "xla")
+
+
+def use_compile_cache(command: str) -> str | None:
+    """Point JAX's persistent compilation cache at ``compile_cache_dir()`` for ``command``.
+
+    Through environment variables, which JAX reads when it is imported: the commands import JAX
+    themselves (``montecarlo`` must set XLA_FLAGS first), and a process that has imported JAX
+    already keeps its settings. Programs compiling in under 0.5 s are not stored."""
+    path = compile_cache_dir()
+    if command in NO_CACHE or path is None or "jax" in sys.modules:
+        return None
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", path)
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+    return os.environ["JAX_COMPILATION_CACHE_DIR"]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -27,6 +62,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"\nhydrojax: unknown command {argv[0]!r}", file=sys.stderr)
             return 2
         return 0
+    use_compile_cache(argv[0])
     module = importlib.import_module(COMMANDS[argv[0]][0])
     return int(module.main(argv[1:]) or 0)
 

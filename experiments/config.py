@@ -74,7 +74,7 @@ DEFAULTS = {
     "montecarlo": {
         "seed": 0,  # PRNG seed of the evaluation sample (plants and encoder noise)
         "n": 1024,  # plants
-        "chunk": 16,  # plants per device per compiled call (vmap throughput peaks near 16 on CPU)
+        "chunk": 128,  # plants per device per compiled call (throughput still rises past 100; PERF-NOTES)
         "horizon": 0.0,  # [s] simulated part of the circle; 0: the whole circle
         "dtype": "float64",  # or "float32"
         "encoder_noise": True,  # add each plant's encoder noise to the measured positions

@@ -9,8 +9,10 @@ error against each uncertain parameter). Gain sets: the default (Chang & Jung) g
 ``--gains`` / ``--compare`` file, and with ``--tune`` gains tuned here on the nominal plant and
 robustly over the distribution (``tuning.robust``), both evaluated on the same held-out plants.
 
-Devices: ``--host-devices K`` splits this CPU into K XLA host devices (sets
-``--xla_force_host_platform_device_count``); several hosts: ``--distributed`` with
+Devices: on CPU the command splits the machine into one XLA host device per core it may use
+(``--host-devices K`` to choose K; it sets ``--xla_force_host_platform_device_count``), because one
+XLA CPU device runs a batch on one core: 2 devices gave 2.1× the plant-steps/s of 1 on 2 cores
+(PERF-NOTES); several hosts: ``--distributed`` with
 ``--coordinator HOST:PORT --num-processes P --process-id I`` on every host (see
 experiments/MONTECARLO.md). XLA_FLAGS must be set before JAX is imported, so this command sets
 them itself (``--xla_cpu_experimental_ynn_fusion_type=`` removes the vmap throughput cliff at
@@ -30,15 +32,25 @@ from pathlib import Path
 YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type="
 
 
+def available_cores() -> int:
+    """CPU cores this process may run on (the affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
 def _set_xla_flags(host_devices: int | None) -> str:
-    """XLA_FLAGS for this process (before JAX is imported); returns a note for the log."""
+    """XLA_FLAGS for this process (before JAX is imported); returns a note for the log.
+    host_devices None: one host device per available core."""
+    host_devices = available_cores() if host_devices is None else host_devices
     if "jax" in sys.modules:
         return "jax already imported: XLA_FLAGS left as they are"
     user = os.environ.get("XLA_FLAGS")
     flags = [] if user is None else user.split()
     if user is None:
         flags.append(YNN_FLAG)
-    if host_devices and not any(f.startswith("--xla_force_host_platform_device_count") for f in flags):
+    if host_devices > 1 and not any(f.startswith("--xla_force_host_platform_device_count") for f in flags):
         flags.append(f"--xla_force_host_platform_device_count={host_devices}")
     os.environ["XLA_FLAGS"] = " ".join(flags)
     return f"XLA_FLAGS={os.environ['XLA_FLAGS']!r}" + (" (user's)" if user is not None else "")
@@ -65,10 +77,11 @@ def main(argv=None) -> int:
     ap.add_argument("--no-default", action="store_true", help="leave out the default (Chang & Jung) gains")
     ap.add_argument("--n", type=int, help="number of plants (default [montecarlo] n = 1024)")
     ap.add_argument("--seed", type=int, help="seed of the evaluation sample (default [montecarlo] seed)")
-    ap.add_argument("--chunk", type=int, help="plants per device per compiled call (default [montecarlo] chunk = 16)")
+    ap.add_argument("--chunk", type=int, help="plants per device per compiled call (default [montecarlo] chunk = 128)")
     ap.add_argument("--horizon", type=float, help="[s] simulate only the first SECONDS of the circle")
     ap.add_argument("--float32", action="store_true", help="float32 instead of float64")
-    ap.add_argument("--host-devices", type=int, help="split the CPU into this many XLA host devices")
+    ap.add_argument("--host-devices", type=int,
+                    help="split the CPU into this many XLA host devices (default: one per available core)")
     ap.add_argument("--devices", type=int, help="use only the first this-many devices (default all)")
     ap.add_argument("--distributed", action="store_true", help="initialise jax.distributed (several hosts)")
     ap.add_argument("--coordinator", help="jax.distributed coordinator address HOST:PORT")
@@ -78,6 +91,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-figures", action="store_true")
     args = ap.parse_args(argv)
 
+    if args.host_devices is not None and args.host_devices < 1:
+        print(f"hydrojax montecarlo: --host-devices must be >= 1, got {args.host_devices}", file=sys.stderr)
+        return 2
     note = _set_xla_flags(args.host_devices)
     import jax
 

@@ -139,9 +139,7 @@ def make_reference(model, task: CircleTask, L: float, q_nominal) -> Reference:
     q_nominal = jnp.asarray(q_nominal)
     dtype = q_nominal.dtype
     K = int(round(task.duration / L))
-    t = jnp.arange(K + 1, dtype=dtype) * L
-    p_d = circle_points(task, t)
-    R_d = tool_pose(model, q_nominal)[:3, :3]
+    t, p_d, R_d = _targets(model, task, K, jnp.asarray(L, dtype), q_nominal)
     q_d = solve_ik(model, p_d, R_d, q_nominal)
     ref = Reference(t=t, p_d=p_d, R_d=R_d, q_d=q_d)
     err = ik_residual(model, ref)
@@ -163,5 +161,18 @@ def make_reference(model, task: CircleTask, L: float, q_nominal) -> Reference:
 
 def ik_residual(model, ref: Reference) -> float:
     """Max distance [m] between FK of the joint references and the target path."""
-    p = jax.vmap(lambda q: tool_pose(model, q)[:3, 3])(ref.q_d)
-    return float(jnp.max(jnp.linalg.norm(p - ref.p_d, axis=1)))
+    return float(_max_path_distance(model, ref.q_d, ref.p_d))
+
+
+# compiled as one program each: run op by op, these two took ~2 s of the set-up between them
+@jax.jit
+def _max_path_distance(model, q_d, p_d):
+    p = jax.vmap(lambda q: tool_pose(model, q)[:3, 3])(q_d)
+    return jnp.max(jnp.linalg.norm(p - p_d, axis=1))
+
+
+@jax.jit(static_argnames=("task", "K"))
+def _targets(model, task: CircleTask, K: int, L, q_nominal):
+    """t (K+1,) [s], p_d (K+1, 3) [m] circle targets, R_d (3, 3) target tool orientation."""
+    t = jnp.arange(K + 1, dtype=L.dtype) * L
+    return t, circle_points(task, t), tool_pose(model, q_nominal)[:3, :3]
