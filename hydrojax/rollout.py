@@ -129,14 +129,16 @@ def rollout(model: Model, gains: Gains, q_d, cfg: RolloutConfig = RolloutConfig(
         # nested checkpointing: the backward pass stores one carry per segment and recomputes
         # each segment's periods (themselves checkpointed) from it; the last K % S periods form
         # one shorter segment
-        step = jax.checkpoint(period)
-        segment = jax.checkpoint(lambda c, x: jax.lax.scan(step, c, x))
+        # (prevent_cse=False inside a scan, as jax.checkpoint's docs advise: the scan already
+        # keeps XLA from merging the recomputation away, and the barriers cost ~10 %)
+        step = jax.checkpoint(period, prevent_cse=False)
+        segment = lambda c, x: jax.lax.scan(step, c, x)
         full = (K // S) * S
         head = jax.tree.map(lambda x: x[:full].reshape(K // S, S, *x.shape[1:]), xs)
-        carry, ys = jax.lax.scan(segment, carry, head)
+        carry, ys = jax.lax.scan(jax.checkpoint(segment, prevent_cse=False), carry, head)
         ys = jax.tree.map(lambda y: y.reshape(full, *y.shape[2:]), ys)
         if full < K:
-            _, tail = segment(carry, jax.tree.map(lambda x: x[full:], xs))
+            _, tail = jax.checkpoint(segment)(carry, jax.tree.map(lambda x: x[full:], xs))
             ys = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), ys, tail)
     else:
         _, ys = jax.lax.scan(period, carry, xs)
