@@ -128,26 +128,51 @@ def rollout(model: Model, gains: Gains, q_d, cfg: RolloutConfig = RolloutConfig(
     if S:
         # nested checkpointing: the backward pass stores one carry per segment and recomputes
         # each segment's periods (themselves checkpointed) from it; the last K % S periods form
-        # one shorter segment
-        # (prevent_cse=False inside a scan, as jax.checkpoint's docs advise: the scan already
-        # keeps XLA from merging the recomputation away, and the barriers cost ~10 %)
+        # one shorter segment. prevent_cse=False inside a scan, as jax.checkpoint's docs advise
+        # (the scan already keeps XLA from merging the recomputation away; ~10 % faster).
         step = jax.checkpoint(period, prevent_cse=False)
-        segment = lambda c, x: jax.lax.scan(step, c, x)
-        full = (K // S) * S
-        head = jax.tree.map(lambda x: x[:full].reshape(K // S, S, *x.shape[1:]), xs)
-        carry, ys = jax.lax.scan(jax.checkpoint(segment, prevent_cse=False), carry, head)
-        ys = jax.tree.map(lambda y: y.reshape(full, *y.shape[2:]), ys)
-        if full < K:
-            _, tail = jax.checkpoint(segment)(carry, jax.tree.map(lambda x: x[full:], xs))
-            ys = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), ys, tail)
+        segment = lambda c, x: blocked_scan(step, c, x)
+        _, ys = _in_chunks(jax.checkpoint(segment, prevent_cse=False), carry, xs, S, tail=jax.checkpoint(segment))
     else:
-        _, ys = jax.lax.scan(period, carry, xs)
+        _, ys = blocked_scan(period, carry, xs)
     q, v, P_L, u, sat, div = ys
     first = jnp.where(jnp.any(div), jnp.argmax(div), K)
     return Trajectory(q=q, v=v, P_L=P_L, u=u, saturated=sat, diverged=jnp.any(div), diverged_at=first)
 
 
 rollout_jit = jax.jit(rollout, static_argnames=("cfg",))
+
+
+# The innermost loop runs at most BLOCK periods. XLA:CPU runs a loop body's kernels back to back
+# only when every buffer the body touches is <= 512 bytes (its thunk executor's sequential
+# threshold); otherwise each kernel goes through dependency tracking, ~3x the cost of a small
+# kernel. One loop over all K periods touches the (K, n) output arrays; blocks of 8 periods keep
+# the body's buffers at 8 x 6 float64 = 384 bytes (experiments/PERF-NOTES.md: 2x on the rollout).
+BLOCK = 8
+
+
+def _in_chunks(scan_chunk, carry, xs, size: int, tail=None):
+    """An outer ``lax.scan`` of ``scan_chunk(carry, xs_chunk) -> (carry, ys_chunk)`` over
+    consecutive chunks of ``size`` steps of ``xs`` (leading axis K), then one call of ``tail``
+    (default ``scan_chunk``) on the K % size steps left. Returns (carry, ys) as one scan would."""
+    K = jax.tree.leaves(xs)[0].shape[0]
+    nb = K // size
+    if nb == 0:
+        return (tail or scan_chunk)(carry, xs)
+    full = nb * size
+    head = jax.tree.map(lambda x: x[:full].reshape(nb, size, *x.shape[1:]), xs)
+    carry, ys = jax.lax.scan(scan_chunk, carry, head)
+    ys = jax.tree.map(lambda y: y.reshape(full, *y.shape[2:]), ys)
+    if full < K:
+        carry, rest = (tail or scan_chunk)(carry, jax.tree.map(lambda x: x[full:], xs))
+        ys = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), ys, rest)
+    return carry, ys
+
+
+def blocked_scan(f, carry, xs, block: int = BLOCK):
+    """``lax.scan(f, carry, xs)`` as a scan over blocks of ``block`` steps: the same values,
+    a small innermost loop (see ``BLOCK``)."""
+    return _in_chunks(lambda c, x: jax.lax.scan(f, c, x), carry, xs, block)
 
 
 def effective_segment(K: int, segment: int) -> int:

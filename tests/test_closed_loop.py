@@ -74,6 +74,30 @@ def test_checkpointed_rollout_with_a_remainder_equals_plain(run):
     np.testing.assert_allclose(np.asarray(g1), np.asarray(g0), rtol=1e-10)
 
 
+def test_blocked_rollout_equals_one_plain_scan(run):
+    """The rollout's loop in blocks of BLOCK periods (plus the K % BLOCK left over) against one
+    ``lax.scan`` over all K periods of the same ``control_period``: the same numbers."""
+    from hydrojax import rollout as R
+
+    K = 8 * 37 + 3
+    q_d = run.ref.q_d[: K + 1]
+    assert K % R.BLOCK != 0
+    got = rollout_jit(run.model, run.gains, q_d, run.rcfg)
+
+    @jax.jit
+    def plain(model, gains, q_d):
+        carry = R.initial_carry(model, gains, q_d[0], run.rcfg)
+        step = lambda c, x: R.control_period(model, gains, run.rcfg, c, x, jnp.zeros_like(x))
+        return jax.lax.scan(step, carry, q_d[:-1])[1]
+
+    q, v, P_L, u, sat, div = plain(run.model, run.gains, q_d)
+    assert got.q.shape == (K, run.model.n)
+    for name, a, b in (("q", got.q, q), ("v", got.v, v), ("P_L", got.P_L, P_L), ("u", got.u, u)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=0, err_msg=name)
+    np.testing.assert_array_equal(np.asarray(got.saturated), np.asarray(sat))
+    assert bool(got.diverged) == bool(np.any(div))
+
+
 def test_error_shrinks_when_gains_grow(run):
     """Within the stable range, a larger m̄ (all PID gains scale with it) tracks better."""
     errs = []

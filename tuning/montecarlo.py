@@ -49,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hydrojax.dynamics import tool_position
-from hydrojax.rollout import control_period, initial_carry
+from hydrojax.rollout import blocked_scan, control_period, initial_carry
 from hydrojax.types import Model
 
 # name -> (pytree path(s) in Model, per-joint leaf?, absolute?, lower bound of the support, strict?)
@@ -319,18 +319,19 @@ def plant_metrics(model: Model, gains, q_d, p_d, rcfg, key, noise: bool = True) 
     z3 = jnp.zeros(3, q_d.dtype)
 
     def period(c, x):
-        carry, sq, mx, sat = c
+        carry, sq, mx, sat, first = c
         k, qd_k, pd_next = x
         w = _noise_row(key, k, sigma) if noise else jnp.zeros_like(qd_k)
         carry, (q, _, _, _, s, _) = control_period(model, gains, rcfg, carry, qd_k, w)
         e = (tool_position(model, q) - pd_next) * 1e3
-        return (carry, sq + e * e, jnp.maximum(mx, jnp.abs(e)), sat + jnp.any(s).astype(jnp.int32)), carry.diverged
+        first = jnp.where(carry.diverged & (first == K), k, first)
+        return (carry, sq + e * e, jnp.maximum(mx, jnp.abs(e)), sat + jnp.any(s).astype(jnp.int32), first), None
 
-    init = (carry, z3, z3, jnp.zeros((), jnp.int32))
-    (carry, sq, mx, sat), div = jax.lax.scan(period, init, (jnp.arange(K), q_d[:-1], p_d[1:]))
+    init = (carry, z3, z3, jnp.zeros((), jnp.int32), jnp.asarray(K, jnp.int32))
+    # blocked: the innermost loop reads small slices of the reference (see rollout.BLOCK)
+    (carry, sq, mx, sat, first), _ = blocked_scan(period, init, (jnp.arange(K, dtype=jnp.int32), q_d[:-1], p_d[1:]))
     bad = carry.diverged
     nan = jnp.full(3, jnp.nan, q_d.dtype)
-    first = jnp.where(bad, jnp.argmax(div), K)
     return Metrics(
         rms=jnp.where(bad, nan, jnp.sqrt(sq / K)), max=jnp.where(bad, nan, mx),
         saturated=sat, diverged=bad, diverged_at=first,
