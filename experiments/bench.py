@@ -94,6 +94,25 @@ def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def loop_buffers(compiled) -> list:
+    """Largest loop-state buffer [bytes] of every while loop of a compiled program. XLA:CPU runs
+    a loop body's kernels back to back only when every buffer it touches is <= 512 bytes
+    (hydrojax.rollout.BLOCK); the innermost loop of the rollout should show <= 512."""
+    import re
+
+    import numpy as np
+
+    size = {"f64": 8, "s64": 8, "u64": 8, "f32": 4, "s32": 4, "u32": 4, "f16": 2, "bf16": 2, "pred": 1, "s8": 1, "u8": 1}
+    out = []
+    for line in compiled.as_text().split("\n"):
+        m = re.search(r"= \((.*?)\) while\(", line)
+        if m:
+            shapes = re.findall(r"(\w+)\[([\d,]*)\]", m.group(1))
+            nbytes = [size.get(dt, 8) * int(np.prod([int(d) for d in dims.split(",") if d] or [1])) for dt, dims in shapes]
+            out.append(max(nbytes, default=0))
+    return out
+
+
 def count_kernels(compiled) -> dict:
     """Fused kernels of a compiled program: in the while body (per control period) and in all."""
     import re
@@ -208,6 +227,7 @@ def child_single(cache: str, dtype: str, repeat: int, segment: int, pin_periods:
     fwd = rollout_jit.lower(model, gains, ref.q_d, rcfg).compile()
     res["forward_compile_s"] = time.perf_counter() - t0
     res["kernels"] = count_kernels(fwd)
+    res["loop_max_buffer_bytes"] = loop_buffers(fwd)
     traj = fwd(model, gains, ref.q_d)
     if traj.q.dtype != np.dtype(dtype):
         raise AssertionError(f"rollout ran in {traj.q.dtype}, expected {dtype}")
@@ -412,7 +432,8 @@ def _table(res: dict) -> str:
         out.append(f"[{d}] forward rollout, {s['periods']} periods ({s['sim_s']:.0f} s): {s['forward_s'] * 1e3:8.1f} ms "
                    f"(median {s['forward_median_s'] * 1e3:.1f}), {s['forward_steps_per_s']:,.0f} plant-steps/s, "
                    f"{s['forward_us_per_step']:.2f} us/step, real-time x{s['forward_rtf']:.0f}; compile {s['forward_compile_s']:.1f} s; "
-                   f"kernels per period {s['kernels']['while_bodies']}")
+                   f"kernels per loop body {s['kernels']['while_bodies']}, largest loop-state buffer "
+                   f"{s.get('loop_max_buffer_bytes', '?')} B")
         if "grad_s" in s:
             out.append(f"[{d}] value+grad ({s['loss']}, segment {s['segment']}): {s['grad_s']:.3f} s = "
                        f"{s['grad_ratio_forward']:.2f}x forward rollout, {s['grad_ratio_loss']:.2f}x forward loss; "
