@@ -243,7 +243,11 @@ def child_single(cache: str, dtype: str, repeat: int, segment: int, pin_periods:
         res.update(_value_and_grad(model, gains, ref, rcfg, segment, repeat, best))
     if dtype == "float64" and pin_periods:
         Kp = min(pin_periods, K)
-        q_pin, t_pin = pinocchio_loop(model, gains, ref.q_d, rcfg, Kp)
+        # best of `repeat` runs, as for the JAX rollout: the Python loop's speed varies from run
+        # to run on a shared machine (20-35 us/step between two full benches here)
+        runs = [pinocchio_loop(model, gains, ref.q_d, rcfg, Kp) for _ in range(max(repeat, 1))]
+        q_pin, t_pin = runs[0][0], min(t for _, t in runs)
+        res["pin_runs_s"] = [t for _, t in runs]
         diff = float(np.max(np.abs(q_pin - np.asarray(traj.q[:Kp]))))
         res.update(pin_periods=Kp, pin_s=t_pin, pin_us_per_step=t_pin / (Kp * rcfg.plant.substeps) * 1e6,
                    pin_max_joint_diff=diff, pin_extrapolated_full_s=t_pin / Kp * K)
@@ -439,7 +443,8 @@ def _table(res: dict) -> str:
                        f"{s['grad_ratio_forward']:.2f}x forward rollout, {s['grad_ratio_loss']:.2f}x forward loss; "
                        f"XLA temp {s['grad_xla_temp_MB']:.1f} MB; process max RSS {s['max_rss_MB']:.0f} MB; compile {s['grad_compile_s']:.1f} s")
         if "pin_us_per_step" in s:
-            out.append(f"[{d}] Pinocchio+numpy loop: {s['pin_us_per_step']:.2f} us/step (timed over {s['pin_periods']} periods, "
+            out.append(f"[{d}] Pinocchio+numpy loop: {s['pin_us_per_step']:.2f} us/step (best of {len(s.get('pin_runs_s', [1]))} "
+                       f"runs of {s['pin_periods']} periods, "
                        f"extrapolated {s['pin_extrapolated_full_s']:.1f} s for the circle); agreement max |dq| "
                        f"{s['pin_max_joint_diff']:.2e} rad; JAX forward is {s['speedup_vs_pinocchio']:.1f}x faster")
     for k, v in res.get("speedup_vs_pinocchio", {}).items():

@@ -12,8 +12,13 @@ from hydrojax.task import Reference
 
 
 def tool_errors(model, traj: Trajectory, ref: Reference):
-    """(K, 3) [m] tool position error p(q(t_{k+1})) − p_d(t_{k+1}) per period (world X, Y, Z)."""
-    p = jax.vmap(lambda q: tool_position(model, q))(traj.q)
+    """(K, 3) [m] tool position error p(q(t_{k+1})) − p_d(t_{k+1}) per period (world X, Y, Z).
+
+    The forward kinematics runs in checkpointed batches of 1024 periods: a reverse-mode gradient
+    recomputes each batch from q instead of keeping the intermediates of all K periods (278 MB
+    of XLA temporaries on the full circle otherwise); the values are the same."""
+    fk = jax.checkpoint(lambda q: tool_position(model, q))
+    p = jax.lax.map(fk, traj.q, batch_size=1024)
     return p - ref.p_d[1:]
 
 
