@@ -10,9 +10,10 @@ Measured after compilation (compile time reported apart), on the paper's 72 s ci
               process's max RSS;
   pinocchio   the loop a user would otherwise write: Python over the periods, ``pin.aba`` plus
               numpy hydraulics (eq. 1 with hydrojax's smoothing, eq. 3, eq. 5, semi-implicit
-              Euler, TDC eq. 7 with its one-sample delay and saturation). A few seconds of it are
-              timed and extrapolated per step; it is checked to agree with the JAX rollout
-              (float64: max joint difference < 1e-9 rad);
+              Euler, TDC eq. 7 with its one-sample delay and saturation). The first periods of
+              the circle are run ``--repeat`` times in the same process as the JAX rollout, best
+              run per step reported (as for the rollout); it is checked to agree with the JAX
+              rollout (float64: max joint difference < 1e-9 rad);
   montecarlo  ``tuning.montecarlo.evaluate`` (vmapped, sharded over host devices) for batches
               1 … 1024, 1 and 2 host devices, default XLA flags and
               ``--xla_cpu_experimental_ynn_fusion_type=`` (horizons shorten with the batch:
