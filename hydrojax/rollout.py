@@ -148,7 +148,7 @@ rollout_jit = jax.jit(rollout, static_argnames=("cfg",))
 # only when every buffer the body touches is <= 512 bytes (its thunk executor's sequential
 # threshold); otherwise each kernel goes through dependency tracking, ~3x the cost of a small
 # kernel. One loop over all K periods touches the (K, n) output arrays; blocks of 8 periods keep
-# the body's buffers at 8 x 6 float64 = 384 bytes (experiments/PERF-NOTES.md: 2x on the rollout).
+# the body's buffers at 8 x 6 float64 = 384 bytes (experiments/PERF-NOTES.md: 1.4-1.6x on the rollout).
 BLOCK = 8
 
 
