@@ -218,3 +218,17 @@ def test_forward_dynamics_gradient_wrt_q(chain3):
 def test_forward_dynamics_gradient_builtin_arm(arm):
     model, urdf = arm
     _check_gradient(model, 2, f"built-in arm {urdf.name}")
+
+
+def test_spatial_cross_products_equal_featherstone_matrices():
+    """cross_motion / cross_force against crm(v) = [[ω×, 0], [v×, ω×]] and crf(v) = −crm(v)ᵀ
+    built from skew matrices (RBDA eq. 2.31-2.32)."""
+    from hydrojax import spatial
+
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        v, m = (jnp.asarray(rng.normal(size=6)) for _ in range(2))
+        W, V = np.asarray(spatial.skew(v[:3])), np.asarray(spatial.skew(v[3:]))
+        crm = np.block([[W, np.zeros((3, 3))], [V, W]])
+        np.testing.assert_allclose(np.asarray(spatial.cross_motion(v, m)), crm @ np.asarray(m), rtol=1e-14, atol=1e-14)
+        np.testing.assert_allclose(np.asarray(spatial.cross_force(v, m)), -crm.T @ np.asarray(m), rtol=1e-14, atol=1e-14)

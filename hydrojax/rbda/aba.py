@@ -23,8 +23,8 @@ def aba(model, q, v, tau):
     for i in range(n):
         X, S = spatial.xform(Rs[i], ps[i]), motion_subspace(body, i)
         vel = spatial.mv(X, vel) + S * v[i]
-        cs.append(spatial.mv(spatial.crm(vel), S * v[i]))
-        pA.append(spatial.mv(spatial.crf(vel), spatial.mv(IA[i], vel)))
+        cs.append(spatial.cross_motion(vel, S * v[i]))
+        pA.append(spatial.cross_force(vel, spatial.mv(IA[i], vel)))
         Xs.append(X)
         Ss.append(S)
     # pass 2 (backward): articulated inertias

@@ -24,9 +24,9 @@ def rnea(model, q, v, a, gravity=True):
     for i in range(body.n):
         X, S = spatial.xform(Rs[i], ps[i]), motion_subspace(body, i)
         vel = spatial.mv(X, vel) + S * v[i]
-        acc = spatial.mv(X, acc) + S * a[i] + spatial.mv(spatial.crm(vel), S * v[i])
+        acc = spatial.mv(X, acc) + S * a[i] + spatial.cross_motion(vel, S * v[i])
         Iv = spatial.mv(Is[i], vel)
-        fs.append(spatial.mv(Is[i], acc) + spatial.mv(spatial.crf(vel), Iv))
+        fs.append(spatial.mv(Is[i], acc) + spatial.cross_force(vel, Iv))
         Xs.append(X)
         Ss.append(S)
     # backward pass: project on the joint axes and pass the forces to the parents
