@@ -50,8 +50,9 @@ def xform(R, p):
     """Child placement in parent (R: child axes in parent coordinates, p: child origin [m]) →
     (6, 6) Plücker motion transform parent → child, X = [[E, 0], [−E p×, E]] with E = Rᵀ."""
     E = R.T
-    Z = jnp.zeros_like(E)
-    return jnp.block([[E, Z], [-mm(E, skew(p)), E]])
+    # −E p×, row by row: row i of E p× is E_i × p, so −E p× has rows p × E_i (no 3×3 product)
+    lower = jnp.stack([p[1] * E[:, 2] - p[2] * E[:, 1], p[2] * E[:, 0] - p[0] * E[:, 2], p[0] * E[:, 1] - p[1] * E[:, 0]], axis=1)
+    return jnp.block([[E, jnp.zeros_like(E)], [lower, E]])
 
 
 def cross_motion(v, m):

@@ -232,3 +232,20 @@ def test_spatial_cross_products_equal_featherstone_matrices():
         crm = np.block([[W, np.zeros((3, 3))], [V, W]])
         np.testing.assert_allclose(np.asarray(spatial.cross_motion(v, m)), crm @ np.asarray(m), rtol=1e-14, atol=1e-14)
         np.testing.assert_allclose(np.asarray(spatial.cross_force(v, m)), -crm.T @ np.asarray(m), rtol=1e-14, atol=1e-14)
+
+
+def test_xform_equals_its_definition():
+    """xform(R, p) = [[E, 0], [−E p×, E]] with E = Rᵀ (RBDA eq. 2.24), and X maps a point
+    velocity the way the rigid-body motion does: v_child = E (v − p × ω)."""
+    from hydrojax import spatial
+
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        R, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        p = rng.normal(size=3)
+        E = R.T
+        want = np.block([[E, np.zeros((3, 3))], [-E @ np.asarray(spatial.skew(jnp.asarray(p))), E]])
+        got = np.asarray(spatial.xform(jnp.asarray(R), jnp.asarray(p)))
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-14)
+        w, v = rng.normal(size=3), rng.normal(size=3)
+        np.testing.assert_allclose(got @ np.concatenate([w, v]), np.concatenate([E @ w, E @ (v - np.cross(p, w))]), atol=1e-13)
