@@ -26,7 +26,8 @@ def mm(A, B):
 
 
 def cross(a, b):
-    """(3,) × (3,) → (3,) without the library call (fuses)."""
+    """(3, ...) × (3, ...) → (3, ...): the cross product along the first axis (trailing axes
+    broadcast), without the library call (fuses)."""
     return jnp.stack(
         [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
     )
@@ -50,9 +51,9 @@ def xform(R, p):
     """Child placement in parent (R: child axes in parent coordinates, p: child origin [m]) →
     (6, 6) Plücker motion transform parent → child, X = [[E, 0], [−E p×, E]] with E = Rᵀ."""
     E = R.T
-    # −E p×, row by row: row i of E p× is E_i × p, so −E p× has rows p × E_i (no 3×3 product)
-    lower = jnp.stack([p[1] * E[:, 2] - p[2] * E[:, 1], p[2] * E[:, 0] - p[0] * E[:, 2], p[0] * E[:, 1] - p[1] * E[:, 0]], axis=1)
-    return jnp.block([[E, jnp.zeros_like(E)], [lower, E]])
+    # −E p× without a 3×3 product: row i of E p× is E_i × p, so −E p× has rows p × E_i
+    # (``cross`` broadcasts over the columns of Eᵀ)
+    return jnp.block([[E, jnp.zeros_like(E)], [cross(p, E.T).T, E]])
 
 
 def cross_motion(v, m):
