@@ -237,30 +237,26 @@ def write_branching(path) -> str:
     return "hub"
 
 
-def write_floating_joint(path) -> str:
-    """A ``floating`` joint named ``float_joint``. Returns 'float_joint'."""
+def _write_unsupported_joint(path, name: str, jtype: str) -> str:
     body = (
         '  <link name="base"/>\n'
         + _rev("joint0", "base", "link0")
         + _good_link("link0")
-        + _rev("float_joint", "link0", "link1", jtype="floating")
+        + _rev(name, "link0", "link1", jtype=jtype)
         + _good_link("link1")
     )
     pathlib.Path(path).write_text(_robot(body))
-    return "float_joint"
+    return name
+
+
+def write_floating_joint(path) -> str:
+    """A ``floating`` joint named ``float_joint``. Returns 'float_joint'."""
+    return _write_unsupported_joint(path, "float_joint", "floating")
 
 
 def write_planar_joint(path) -> str:
     """A ``planar`` joint named ``planar_joint``. Returns 'planar_joint'."""
-    body = (
-        '  <link name="base"/>\n'
-        + _rev("joint0", "base", "link0")
-        + _good_link("link0")
-        + _rev("planar_joint", "link0", "link1", jtype="planar")
-        + _good_link("link1")
-    )
-    pathlib.Path(path).write_text(_robot(body))
-    return "planar_joint"
+    return _write_unsupported_joint(path, "planar_joint", "planar")
 
 
 def write_negative_mass(path) -> str:

@@ -206,6 +206,16 @@ def test_one_sample_delay_and_shift():
 # TDC against an independent numpy loop
 
 
+def _assert_regime(u, u_max, saturated):
+    """The case exercises what it says: saturated part of the time, or never."""
+    u = np.asarray(u)
+    if saturated:
+        frac = np.mean(np.abs(u) == u_max)
+        assert 0.05 < frac < 0.95, f"saturation should be active part of the time, got {frac}"
+    else:
+        assert np.all(np.abs(u) < u_max)
+
+
 @pytest.mark.parametrize("seed", SEEDS)
 @pytest.mark.parametrize("saturated", [False, True])
 def test_tdc_matches_numpy_loop(seed, saturated):
@@ -213,11 +223,7 @@ def test_tdc_matches_numpy_loop(seed, saturated):
     u_max = _u_max_for(saturated, gains, L, e0, u0, es)
     us = _rollout_jit(tdc_update, gains, L, tdc_init(e0, u0), es, u_max)
     ref = _numpy_tdc_reference(*gains, L, e0, u0, es, u_max)
-    if saturated:
-        frac = np.mean(np.abs(ref) == u_max)
-        assert 0.05 < frac < 0.95, f"saturation should be active part of the time, got {frac}"
-    else:
-        assert np.all(np.abs(ref) < u_max)
+    _assert_regime(ref, u_max, saturated)
     assert _rel_err(us, ref) < 1e-12, f"TDC vs numpy eq. 7: rel err {_rel_err(us, ref):.3e}"
 
 
@@ -232,11 +238,7 @@ def test_tdc_equals_velocity_pid(seed, saturated):
     u_max = _u_max_for(saturated, gains, L, e0, u0, es)
     u_tdc = _rollout_jit(tdc_update, gains, L, tdc_init(e0, u0), es, u_max)
     u_pid = _rollout_jit(pid_update, tdc_to_pid(gains, L), L, pid_init(e0, u0), es, u_max)
-    if saturated:
-        frac = np.mean(np.abs(np.asarray(u_tdc)) == u_max)
-        assert 0.05 < frac < 0.95, f"saturation should be active part of the time, got {frac}"
-    else:
-        assert np.all(np.abs(np.asarray(u_tdc)) < u_max)
+    _assert_regime(u_tdc, u_max, saturated)
     err = _rel_err(u_pid, u_tdc)
     assert err < 1e-12, f"velocity PID (eq. 8) vs TDC (eq. 7), saturated={saturated}: {err:.3e}"
 
