@@ -89,7 +89,7 @@ def _timed(fn, repeat: int):
     return min(ts), statistics.median(ts)
 
 
-def _rss_mb() -> float:
+def peak_rss_mb() -> float:
     import resource
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -255,7 +255,7 @@ def child_single(cache: str, dtype: str, repeat: int, segment: int, pin_periods:
         res["speedup_vs_pinocchio"] = res["pin_us_per_step"] / res["forward_us_per_step"]
         if not diff < PIN_TOL:
             raise AssertionError(f"Pinocchio loop and JAX rollout differ by {diff:.3e} rad (> {PIN_TOL:g}) over {Kp} periods")
-    res["max_rss_MB"] = _rss_mb()
+    res["max_rss_MB"] = peak_rss_mb()
     return res
 
 
@@ -267,21 +267,10 @@ def _value_and_grad(model, gains, ref, rcfg, segment: int, repeat: int, forward_
     import jax
     import numpy as np
 
-    from hydrojax.dynamics import tool_position
+    from tuning.losses import LossWeights, tracking_loss
 
-    try:
-        from tuning.losses import LossWeights, tracking_loss
-
-        loss_name = "tuning.losses.tracking_loss"
-        lossf = lambda g, c: tracking_loss(model, g, ref, c, LossWeights())[0]  # noqa: E731
-    except ImportError:  # the simple stand-in: task-space MSE of the rollout [mm²]
-        from hydrojax.rollout import rollout
-
-        loss_name = "task-space MSE"
-
-        def lossf(g, c):
-            q = rollout(model, g, ref.q_d, c).q
-            return ((jax.vmap(lambda x: tool_position(model, x))(q) - ref.p_d[1:]) ** 2).sum(-1).mean() * 1e6
+    loss_name = "tuning.losses.tracking_loss"
+    lossf = lambda g, c: tracking_loss(model, g, ref, c, LossWeights())[0]  # noqa: E731
 
     from hydrojax.rollout import effective_segment
 
@@ -328,7 +317,7 @@ def child_grad(cache: str, dtype: str, repeat: int, segment: int) -> dict:
     mem = vg.memory_analysis()
     best, med = _timed(lambda: vg(gains), repeat)
     return {"dtype": dtype, "segment": seg, "periods": K, "grad_s": best, "grad_median_s": med, "grad_compile_s": tc,
-            "grad_xla_temp_MB": mem.temp_size_in_bytes / 2**20, "max_rss_MB": _rss_mb()}
+            "grad_xla_temp_MB": mem.temp_size_in_bytes / 2**20, "max_rss_MB": peak_rss_mb()}
 
 
 def child_mc(cache: str, dtype: str, repeat: int, batches: list, horizons: list) -> dict:

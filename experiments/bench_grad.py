@@ -21,8 +21,6 @@ from pathlib import Path
 
 
 def _one(variant: str, seconds: float, repeat: int) -> dict:
-    import resource
-
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -31,6 +29,7 @@ def _one(variant: str, seconds: float, repeat: int) -> dict:
     import jax.numpy as jnp
 
     from experiments import build, config
+    from experiments.bench import peak_rss_mb
     from hydrojax.rollout import effective_segment
     from tuning import losses, params
 
@@ -62,10 +61,10 @@ def _one(variant: str, seconds: float, repeat: int) -> dict:
         return first, best
 
     fc, ft = timed(fwd)
-    rss_fwd = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    rss_fwd = peak_rss_mb()
     mem = vg.lower(th0).compile().memory_analysis()
     vc, vt = timed(vg)
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    rss = peak_rss_mb()
     return {
         "variant": variant, "mode": mode, "segment": seg, "effective_segment": effective, "periods": K, "sim_s": K * run.rcfg.L,
         "forward_s": ft, "forward_compile_s": fc, "value_grad_s": vt, "value_grad_compile_s": vc,
