@@ -81,9 +81,11 @@ def make_task(cfg: dict, n: int):
 
 
 def make_rollout_config(cfg: dict) -> RolloutConfig:
-    p = cfg["plant"]
-    return RolloutConfig(controller=cfg["controller"]["kind"], L=cfg["controller"]["L"],
-                         plant=PlantOptions(**p))
+    try:
+        return RolloutConfig(controller=cfg["controller"]["kind"], L=cfg["controller"]["L"],
+                             plant=PlantOptions(**cfg["plant"]))
+    except ValueError as err:
+        raise ConfigError(f"plant: {err}") from None
 
 
 def build(cfg: dict) -> Run:

@@ -24,6 +24,7 @@ COMMANDS = {
     "simulate": ("experiments.simulate", "run the paper's circle task and print the Table-1 errors"),
     "bench": ("experiments.bench", "speed of rollout, gradient and Monte Carlo against a Pinocchio loop (float32/64)"),
     "montecarlo": ("experiments.montecarlo", "robustness of gain sets over sampled plants (vmap, sharded over devices)"),
+    "stability": ("experiments.stability", "stability certificate of a gain set: spectral radius along the task, margins"),
 }
 
 

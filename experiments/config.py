@@ -7,10 +7,13 @@ key and the reason. Sections: [arm], [plant], [controller], [task], [tuning], [m
 from __future__ import annotations
 
 import copy
+import dataclasses
 import tomllib
 from pathlib import Path
 
 import numpy as np
+
+from hydrojax.types import PlantOptions
 
 # Defaults. A value's type is the type the key accepts; a list means "one number or one per joint".
 DEFAULTS = {
@@ -19,15 +22,8 @@ DEFAULTS = {
         "params": "",  # empty: the built-in actuator table
         "payload": 250.0,  # [kg]
     },
-    "plant": {
-        "flow": "nonlinear",
-        "spool_lag": False,
-        "dead_zone": False,
-        "hysteresis": False,
-        "friction": False,
-        "integrator": "semi_implicit_euler",
-        "substeps": 1,
-    },
+    # the realistic nominal plant: hydrojax.types.PlantOptions is the one source of these defaults
+    "plant": dataclasses.asdict(PlantOptions()),
     "controller": {
         "kind": "tdc",
         "L": 1e-3,  # [s]

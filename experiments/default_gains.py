@@ -9,8 +9,12 @@ Step 3 is done per joint (the others held), doubling m̄ from ``--start``; the d
 "chatter": an RMS current increment |u(k) − u(k−1)| over the second half of the run above
 ``--chatter`` mA, a diverged or saturating run, or a joint RMS error that no longer falls by at
 least 2 % (a slow limit cycle, e.g. of the wrist, raises the error before it shows in the
-current increments). The result is printed and written as JSON; the values in
-``experiments/build.py:DEFAULT_GAINS`` were produced by ``python -m experiments.default_gains``.
+current increments), or a loop that the stability certificate (``hydrojax.stability``: spectral
+radius of the linearised one-period map along the task) finds unstable: an instability that
+grows slowly (e-folding in seconds) chatters only late in a long run, or hides below one encoder
+step, but it is there. The run is on the nominal plant with its encoder noise. The result is
+printed and written as JSON; the [gains] table of ``hydrojax/arms/hydraulic_arm.toml`` holds the
+values ``python -m experiments.default_gains`` produced.
 """
 
 from __future__ import annotations
@@ -39,12 +43,14 @@ def main(argv=None) -> int:
     import numpy as np
 
     from experiments import build, config
+    from hydrojax import stability
     from hydrojax.controllers import Gains, tdc_to_pid
     from hydrojax.rollout import rollout_jit
 
     cfg = config.load(overrides={"task": {"revolutions": args.window * 5.0 / 360.0}})
     run = build.build(cfg)
     n = run.model.n
+    ops = stability.operating_points(run.model, run.ref.q_d, run.rcfg, 32)
 
     def chatter(m_bar):
         g = Gains(m_bar=jnp.asarray(m_bar), zeta=jnp.full(n, args.zeta), omega_n=jnp.full(n, args.omega_n))
@@ -53,7 +59,8 @@ def main(argv=None) -> int:
         rms = np.sqrt(np.mean(du[du.shape[0] // 2 :] ** 2, axis=0))
         bad = bool(tr.diverged) or np.asarray(tr.saturated).any(axis=0)
         err = np.sqrt(np.mean((np.asarray(tr.q) - np.asarray(run.ref.q_d[1:])) ** 2, axis=0))
-        return np.where(bad, np.inf, rms), err
+        rho = float(np.max(stability._radii_jit(run.model, g, run.rcfg, ops)))
+        return np.where(bad | (rho >= 1.0), np.inf, rms), err
 
     t0 = time.perf_counter()
     m_bar = np.full(n, args.start)
@@ -69,8 +76,11 @@ def main(argv=None) -> int:
         print(f"joint {j + 1}: m_bar = {m_bar[j]:.4g} (chatter at {2 * m_bar[j]:.4g})", flush=True)
     gains = Gains(m_bar=jnp.asarray(m_bar), zeta=jnp.full(n, args.zeta), omega_n=jnp.full(n, args.omega_n))
     pid = tdc_to_pid(gains, run.rcfg.L)
+    rho = float(np.max(stability._radii_jit(run.model, gains, run.rcfg, ops)))
     out = {
-        "procedure": "Chang & Jung: L = 1 ms, zeta = 1, omega_n fixed, m_bar doubled per joint until chatter",
+        "procedure": "Chang & Jung: L = 1 ms, zeta = 1, omega_n fixed, m_bar doubled per joint until chatter "
+                     "(simulated, or an unstable certificate)",
+        "rho_max": rho,
         "chatter_threshold_mA": args.chatter,
         "m_bar": m_bar.tolist(), "zeta": [args.zeta] * n, "omega_n": [args.omega_n] * n,
         "Kp": np.asarray(pid.Kp).tolist(), "Ki": np.asarray(pid.Ki).tolist(), "Kd": np.asarray(pid.Kd).tolist(),

@@ -98,3 +98,35 @@ def loss_curve(history, path, ylabel="loss"):
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3, which="both")
     return _save(fig, path)
+
+
+def stability(t, rho, eig_re, eig_im, path, title=None, worst_t=None):
+    """Spectral radius of the one-period map along the task, and the eigenvalues of the worst
+    point in the unit disc (``hydrojax.stability.analyse``)."""
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.5), gridspec_kw={"width_ratios": [1.6, 1]})
+    rho = np.asarray(rho)
+    a1.plot(t, rho, ".-", lw=1)
+    a1.axhline(1.0, color="r", lw=1, ls="--", label="stability limit ρ = 1")
+    if worst_t is not None:
+        a1.axvline(worst_t, color="k", lw=0.8, ls=":", label="worst point")
+    a1.set_xlabel("t [s]")
+    a1.set_ylabel("spectral radius ρ of the one-period map")
+    lo = min(rho.min(), 0.999)
+    a1.set_ylim(lo - 0.1 * (rho.max() - lo + 1e-4), max(rho.max(), 1.0) + 0.1 * (rho.max() - lo + 1e-4))
+    a1.legend(loc="best", fontsize=8)
+    a1.grid(alpha=0.3)
+    th = np.linspace(0, 2 * np.pi, 400)
+    a2.plot(np.cos(th), np.sin(th), "k-", lw=0.8)
+    re, im = np.asarray(eig_re), np.asarray(eig_im)
+    inside = np.hypot(re, im) < 1
+    a2.plot(re[inside], im[inside], "o", ms=4, mfc="none", label="|λ| < 1")
+    a2.plot(re[~inside], im[~inside], "rx", ms=6, label="|λ| ≥ 1")
+    a2.set_aspect("equal")
+    a2.set_xlabel("Re λ")
+    a2.set_ylabel("Im λ")
+    a2.set_title("eigenvalues at the worst point", fontsize=9)
+    a2.legend(loc="lower left", fontsize=8)
+    a2.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return _save(fig, path)

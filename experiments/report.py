@@ -37,3 +37,22 @@ def gains_table(gains_json: dict) -> str:
     for j in range(n):
         lines.append(f"J{j + 1:<4} | " + " | ".join(f"{gains_json[k][j]:>10.4g}" for k in keys))
     return "\n".join(lines)
+
+
+def phases_table(results: dict) -> str:
+    """results: label → ``hydrojax.metrics.table1`` dict → whole / ramp / steady rows, position
+    [mm] and tool orientation [mrad], RMS and max per axis."""
+    head = (f"{'':<24} {'part':<7} | {'RMS X':>7} {'RMS Y':>7} {'RMS Z':>7} | {'max X':>7} {'max Y':>7} {'max Z':>7}"
+            f" [mm] | {'RMS rx':>7} {'RMS ry':>7} {'RMS rz':>7} | {'max rx':>7} {'max ry':>7} {'max rz':>7} [mrad]")
+    lines = [head, "-" * len(head)]
+    for label, tab in results.items():
+        parts = [("whole", tab)] + [(k, v) for k, v in tab.get("phases", {}).items()]
+        for name, p in parts:
+            e, r = p["errors_mm"], p.get("orientation_mrad")
+            row = f"{label[:24]:<24} {name:<7} | " + " ".join(f"{e['rms'][a]:>7.4f}" for a in "xyz") + " | "
+            row += " ".join(f"{e['max'][a]:>7.4f}" for a in "xyz") + "      | "
+            if r is not None:
+                row += " ".join(f"{r['rms'][a]:>7.4f}" for a in ("rx", "ry", "rz")) + " | "
+                row += " ".join(f"{r['max'][a]:>7.4f}" for a in ("rx", "ry", "rz"))
+            lines.append(row)
+    return "\n".join(lines)

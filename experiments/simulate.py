@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     traj = compiled(run.model, gains, run.ref.q_d)
     traj.q.block_until_ready()
     t_run = time.perf_counter() - t0
-    res = metrics.table1(run.model, traj, run.ref)
+    res = metrics.table1(run.model, traj, run.ref, ramp_s=run.task.ramp)
     steps = K * run.rcfg.plant.substeps
     print(f"rollout: compile {t_compile:.2f} s, run {t_run:.2f} s ({steps / t_run:,.0f} plant-steps/s, "
           f"real-time factor {run.task.duration / t_run:.1f})")
@@ -63,6 +63,7 @@ def main(argv=None) -> int:
         print(f"DIVERGED at t = {res['diverged_at_s']:.3f} s: the gains destabilise this plant; no errors reported")
     else:
         print(report.table1({"hydrojax": res["errors_mm"]}))
+        print(report.phases_table({"hydrojax": res}))
     print(f"saturated periods: {res['saturated_periods']} of {K}")
     gj = gains_io.gains_to_json(gains, run.rcfg.L, run.model.body.joint_names)
     print(report.gains_table(gj))

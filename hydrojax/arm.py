@@ -10,6 +10,7 @@ import math
 import tomllib
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -30,11 +31,11 @@ HYDRAULIC_KEYS = {
     "tau_v": ("actuators", *_POS), "D": ("actuators", *_POS), "N": ("actuators", *_POS),
     "eta": ("actuators", *_EFF), "J_m": ("actuators", *_NONNEG), "V_t": ("actuators", *_POS),
     "beta_e": ("actuators", *_POS), "C_tm": ("actuators", *_NONNEG), "K_c": ("actuators", *_NONNEG),
-    "B_m": ("actuators", *_NONNEG),
+    "B_m": ("actuators", *_NONNEG), "P_relief": ("actuators", *_POS), "K_relief": ("actuators", *_POS),
 }
 NONLINEARITY_KEYS = {
     "dead_zone": _NONNEG, "hysteresis": _NONNEG, "smooth_u": _POS, "F_c": _NONNEG, "F_s": _NONNEG,
-    "v_s": _POS, "v_eps": _POS, "encoder_noise": _NONNEG,
+    "v_s": _POS, "v_eps": _POS, "encoder_noise": _NONNEG, "encoder_res": _NONNEG,
 }
 
 
@@ -83,7 +84,33 @@ def build_model(body: RigidBody, params: dict) -> Model:
         nl[key] = _array("nonlinearities", key, nl_table[key], n, check, what)
     if np.any(np.asarray(nl["F_s"]) < np.asarray(nl["F_c"])):
         raise ValueError("[nonlinearities] F_s: static friction must be >= Coulomb friction F_c")
-    return Model(body=body, hyd=Hydraulics(**hyd), nl=Nonlinearities(**nl))
+    hyd = Hydraulics(**hyd)
+    nl["J_min"] = joint_inertia_bound(body, hyd)
+    return Model(body=body, hyd=hyd, nl=Nonlinearities(**nl))
+
+
+def joint_inertia_bound(body: RigidBody, hyd: Hydraulics, samples: int = 256, seed: int = 0):
+    """(n,) [kg m² or kg] a lower bound of each joint's inertia M_ii(q) (armature N² J_m included)
+    over the workspace without payload: 0.8 × the minimum over q = 0 and ``samples`` uniform
+    draws within the joint limits (limits beyond ±π clipped to ±π). The implicit friction step
+    uses it (``integrators``); a payload only adds inertia, so it stays a bound."""
+    lo = np.clip(np.asarray(body.q_min, float), -np.pi, np.pi)
+    hi = np.clip(np.asarray(body.q_max, float), -np.pi, np.pi)
+    rng = np.random.default_rng(seed)
+    qs = np.concatenate([np.zeros((1, body.n)), rng.uniform(lo, hi, (samples, body.n))])
+    empty = body.replace(payload_mass=jnp.zeros_like(body.payload_mass))
+    m = Model(body=empty, hyd=hyd, nl=None)
+    diag = _diag_M(m, jnp.asarray(qs, dtype=jnp.asarray(body.mass).dtype))
+    return jnp.asarray(0.8 * np.min(np.asarray(diag), axis=0))
+
+
+def _diag_M(model, qs):
+    from hydrojax.dynamics import mass_matrix
+
+    return jax.vmap(lambda q: jnp.diag(mass_matrix(model, q)))(qs)
+
+
+_diag_M = jax.jit(_diag_M)
 
 
 def default_arm(payload_mass: float | None = None, params: dict | None = None) -> Model:

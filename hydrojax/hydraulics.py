@@ -28,8 +28,19 @@ import jax.numpy as jnp
 from hydrojax.types import Array, Hydraulics
 
 # Dimensionless smoothing widths of eq. 1 (relative to the spool stroke K_v u_max and to P_s).
-_X_EPS_REL = 1e-3
-_P_EPS_REL = 1e-4
+X_EPS_REL = 1e-3
+P_EPS_REL = 1e-4
+# Width of the relief valve's smooth opening (C¹ quadratic onset), relative to P_s: 1 % = 2.1 bar.
+RELIEF_W_REL = 1e-2
+# Widths of the smooth signs in the directional efficiency: of P_L relative to P_s, and of the
+# joint speed relative to the joint's no-load speed (5 %: J1 0.013 rad/s ... J6 0.026 rad/s). The
+# speed width is wider than friction's Coulomb corner on purpose: the torque's slope in v there,
+# |ln η| τ / v_w, then stays below ~1 in dt·slope/J at dt = 1 ms for every joint, so the explicit
+# step is stable without an implicit correction (which would add O(dt) numerical damping of either
+# sign to the lightly damped hydraulic modes).
+ETA_P_REL = 1e-2
+ETA_V_REL = 5e-2
+_X_EPS_REL, _P_EPS_REL = X_EPS_REL, P_EPS_REL  # old private names
 
 
 def _smooth_sign(x, x_eps):
@@ -44,9 +55,9 @@ def _signed_sqrt(dp, p_eps):
 
 def _default_eps(hyd: Hydraulics, x_eps, p_eps):
     if x_eps is None:
-        x_eps = _X_EPS_REL * hyd.K_v * hyd.u_max
+        x_eps = X_EPS_REL * hyd.K_v * hyd.u_max
     if p_eps is None:
-        p_eps = _P_EPS_REL * hyd.P_s
+        p_eps = P_EPS_REL * hyd.P_s
     return x_eps, p_eps
 
 
@@ -87,7 +98,7 @@ def valve_coefficients(hyd: Hydraulics, x_v0: Array, P_L0: Array) -> tuple[Array
         The pressure drop P_s − sgn(x_v0) P_L0 is floored at 1e-4·P_s, so the result stays finite
         (but is no longer the exact derivative) outside the valid range |P_L0| < P_s.
     """
-    dP = jnp.maximum(hyd.P_s - jnp.sign(x_v0) * P_L0, _P_EPS_REL * hyd.P_s)
+    dP = jnp.maximum(hyd.P_s - jnp.sign(x_v0) * P_L0, P_EPS_REL * hyd.P_s)
     K_q = hyd.Cd_w * jnp.sqrt(dP / hyd.rho)
     K_c = hyd.Cd_w * jnp.abs(x_v0) / (2.0 * jnp.sqrt(hyd.rho * dP))
     return K_q, K_c
@@ -140,17 +151,53 @@ def pressure_rate(
     raise ValueError(f"flow must be 'nonlinear' or 'linear', got {flow!r}")
 
 
-def actuator_torque(hyd: Hydraulics, P_L: Array) -> Array:
-    """Actuator torque at the joint, paper eq. 5: τ = η N D P_L.
+def actuator_torque(hyd: Hydraulics, P_L: Array, v: Array | None = None) -> Array:
+    """Actuator torque at the joint, paper eq. 5: τ = η N D P_L, or with the direction of power flow.
+
+    With ``v`` (joint speed) the efficiency depends on who drives whom: τ = η^σ N D P_L with
+    σ = tanh(v/v_w)·tanh(P_L/p_w) ∈ (−1, 1), v_w = 5 % of the joint's no-load speed, p_w = 1 % of
+    P_s (``ETA_V_REL``, ``ETA_P_REL``). σ → +1 when the actuator drives its load (P_L v > 0: the
+    losses reduce the torque, eq. 5), σ → −1 when the load drives the actuator backwards (P_L v < 0:
+    the torque needed to pump the oil is N D P_L / η). Either way the mechanical power
+    η^σ N D P_L v is at most the hydraulic power N D P_L v taken from the oil, and at least it when
+    returned to it: no energy is created (with constant η, a load driving the motor would get
+    back 1/η of what it put in).
 
     Args:
-        hyd: actuator parameters (eta, N, D).
+        hyd: actuator parameters (eta, N, D; P_s, Cd_w, K_v, u_max for the directional form).
         P_L: (n,) [Pa] load pressure.
+        v: optional (n,) [rad/s or m/s] joint speed (directional efficiency).
 
     Returns:
         (n,) [N m] joint torque (revolute) or [N] piston force (prismatic: N = 1, D = area).
     """
-    return hyd.eta * hyd.N * hyd.D * P_L
+    if v is None:
+        return hyd.eta * hyd.N * hyd.D * P_L
+    sigma = jnp.tanh(v / (ETA_V_REL * no_load_speed(hyd))) * jnp.tanh(P_L / (ETA_P_REL * hyd.P_s))
+    return jnp.power(hyd.eta, sigma) * hyd.N * hyd.D * P_L
+
+
+def relief_flow(hyd: Hydraulics, P_L: Array) -> tuple[Array, Array]:
+    """Cross-port relief valve flow from the high- to the low-pressure line, and its slope.
+
+        Q_r = K_relief · s(|P_L| − P_relief) · sgn(P_L),
+        s(x) = 0 (x ≤ 0),  x²/(2w) (0 < x < w),  x − w/2 (x ≥ w),   w = 0.01 P_s
+
+    exactly zero below the cracking pressure (so it leaves every state below it untouched) and
+    C¹ at the opening. It enters the continuity equation (eq. 3) as a flow out of the load side.
+
+    Args:
+        hyd: actuator parameters (P_relief, K_relief, P_s).
+        P_L: (n,) [Pa] load pressure.
+
+    Returns:
+        Q_r: (n,) [m³/s] relief flow (sign of P_L); dQ_r: (n,) [m³/(s Pa)] ∂Q_r/∂P_L ≥ 0.
+    """
+    w = RELIEF_W_REL * hyd.P_s
+    x = jnp.abs(P_L) - hyd.P_relief
+    xc = jnp.clip(x, 0.0, w)
+    s = jnp.where(x >= w, x - 0.5 * w, xc * xc / (2.0 * w))
+    return hyd.K_relief * s * jnp.sign(P_L), hyd.K_relief * xc / w
 
 
 def spool_rate(hyd: Hydraulics, x_v: Array, x_cmd: Array) -> Array:
@@ -180,23 +227,28 @@ def saturate_current(hyd: Hydraulics, u: Array) -> Array:
     return jnp.clip(u, -hyd.u_max, hyd.u_max)
 
 
-def holding_state(hyd: Hydraulics, tau: Array, *, x_eps=None, p_eps=None) -> tuple[Array, Array]:
-    """Equilibrium at rest (v = 0) producing joint torque ``tau``: inverse of eq. 5, then eq. 1 = leakage.
+def holding_state(hyd: Hydraulics, tau: Array, *, flow: str = "nonlinear", directional_eta: bool = False,
+                  x_eps=None, p_eps=None) -> tuple[Array, Array]:
+    """Equilibrium at rest (v = 0) producing joint torque ``tau``: inverse of eq. 5, then flow = leakage.
 
-        P_L = tau / (η N D)                                          (eq. 5)
-        C_d w x_v sqrt((P_s − |P_L|)/ρ) = C_tm P_L   (eq. 1 = eq. 3 at rest, sgn(x_v) = sgn(P_L))
-        ⇒ x_v = C_tm P_L sqrt(ρ) / (C_d w sqrt(P_s − |P_L|))
+        P_L = tau / (η N D)        (eq. 5; at rest the directional efficiency is η^0 = 1: tau / (N D))
+        nonlinear: C_d w x_v sqrt((P_s − |P_L|)/ρ) = C_tm P_L   (eq. 1 = eq. 3 at rest)
+                   ⇒ x_v = C_tm P_L sqrt(ρ) / (C_d w sqrt(P_s − |P_L|))
+        linear:    K_q0 x_v = K_c P_L                           (eq. 4 at rest)
 
-    The closed form is exact for the unsmoothed eq. 1. It is then polished by three Newton steps on
-    the smoothed ``valve_flow`` (same x_eps, p_eps), so that the nonlinear ``pressure_rate`` is 0
-    at (x_v, P_L, v = 0) to rounding: the smooth sign tanh(x_v/x_eps) matters here because the
-    leakage-balancing opening is below x_eps for |P_L| ≲ 2 % of P_s with typical leakage. The
-    correction is below 1e-3 of x_v; without it a rollout would start with a pressure drift.
+    The nonlinear closed form is exact for the unsmoothed eq. 1. It is then polished by three
+    Newton steps on the smoothed ``valve_flow`` (same x_eps, p_eps), so that the nonlinear
+    ``pressure_rate`` is 0 at (x_v, P_L, v = 0) to rounding: the smooth sign tanh(x_v/x_eps)
+    matters here because the leakage-balancing opening is below x_eps for |P_L| ≲ 2 % of P_s with
+    typical leakage. The correction is below 1e-3 of x_v; without it a rollout would start with a
+    pressure drift. The relief valve is closed at rest (|P_L| < P_relief for any holdable torque).
 
     Args:
         hyd: actuator parameters.
         tau: (n,) [N m or N] joint torque to hold, |tau| < η N D P_s (a larger torque cannot be
             held; the result is then finite but meaningless).
+        flow: 'nonlinear' or 'linear', as ``pressure_rate``; directional_eta: as
+            ``PlantOptions.directional_eta`` (static).
         x_eps, p_eps: smoothing widths of ``valve_flow`` (defaults as there).
 
     Returns:
@@ -204,17 +256,25 @@ def holding_state(hyd: Hydraulics, tau: Array, *, x_eps=None, p_eps=None) -> tup
         x_v: (n,) [m] spool displacement (divide by K_v for the current in mA).
     """
     x_eps, p_eps = _default_eps(hyd, x_eps, p_eps)
-    P_L = tau / (hyd.eta * hyd.N * hyd.D)
+    eta = 1.0 if directional_eta else hyd.eta
+    P_L = tau / (eta * hyd.N * hyd.D)
+    if flow == "linear":
+        return P_L, hyd.K_c * P_L / null_flow_gain(hyd)
     leak = hyd.C_tm * P_L
     root = jnp.sqrt(jnp.maximum(hyd.P_s - jnp.abs(P_L), p_eps))
     x_v = leak * jnp.sqrt(hyd.rho) / (hyd.Cd_w * root)
     # Newton on g(x) = Q_L(x, P_L) − C_tm P_L (elementwise, so a jvp with ones is the diagonal).
     dg_min = 0.1 * hyd.Cd_w * jnp.sqrt(p_eps / hyd.rho)  # floor: keeps out-of-range input finite
-    flow = lambda x: valve_flow(hyd, x, P_L, x_eps=x_eps, p_eps=p_eps)  # noqa: E731
+    flow_fn = lambda x: valve_flow(hyd, x, P_L, x_eps=x_eps, p_eps=p_eps)  # noqa: E731
     for _ in range(3):
-        Q, dQ = jax.jvp(flow, (x_v,), (jnp.ones_like(x_v),))
+        Q, dQ = jax.jvp(flow_fn, (x_v,), (jnp.ones_like(x_v),))
         x_v = x_v - (Q - leak) / jnp.maximum(dQ, dg_min)
     return P_L, x_v
+
+
+def no_load_speed(hyd: Hydraulics) -> Array:
+    """(n,) [rad/s or m/s] joint speed at full valve opening and no load: C_d w K_v u_max sqrt(P_s/ρ) / (D N)."""
+    return null_flow_gain(hyd) * hyd.K_v * hyd.u_max / (hyd.D * hyd.N)
 
 
 def natural_frequency(hyd: Hydraulics, J: Array, include_eta: bool = True) -> Array:

@@ -3,7 +3,22 @@
 semi-implicit Euler (symplectic Euler, order 1): the mechanical and the hydraulic halves of each
 actuator form an oscillator (pressure drives velocity, velocity drives pressure), so velocity is
 advanced first and the pressure and position use the new velocity. Stable for ω_h·dt < 2 where
-plain explicit Euler grows at every step. RK4 (order 4): the classic four-stage method.
+plain explicit Euler grows at every step. Three stiff parts are treated exactly or implicitly, so
+that a 1 ms step stays stable with realistic numbers:
+  * spool lag (τ_v ≈ 1-2 ms for the servo valves of ARM.md): exact for the held command,
+    x_v⁺ = x_cmd + (x_v − x_cmd) exp(−dt/τ_v);
+  * relief valve (4β_e K_relief/V_t·dt ≈ 7 at full opening): linearly implicit in P_L,
+    ΔP_L = dt Ṗ_L / (1 + dt (4β_e/V_t) ∂Q_r/∂P_L);
+  * friction (F_s/v_eps·dt/J up to ~20 with the sharp Coulomb corner of ARM.md): linearly
+    implicit in v per joint, Δv = dt a / (1 + dt c/J_min), c = −∂τ_joint/∂v ≥ 0 (friction,
+    viscous damping and the directional efficiency) and J_min ≤ M_ii a lower bound of the joint
+    inertia (``nl.J_min``). For a joint of true inertia J ≥ J_min the update factor of that mode,
+    1 − (dt c/J)/(1 + dt c/J_min), lies in [0, 1): stable for any c. Away from zero speed c is
+    small and the step is the explicit one. Without friction the step is explicit (the other
+    velocity terms are not stiff at 1 ms, ``hydraulics.ETA_V_REL``), since the correction's own
+    dependence on v adds O(dt) damping of either sign to the lightly damped hydraulic modes.
+RK4 (order 4): the classic four-stage method, all terms explicit; with the relief valve or sharp
+friction on it needs substeps (dt ≲ 0.3 ms).
 """
 
 from __future__ import annotations
@@ -11,19 +26,37 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from hydrojax import plant
+from hydrojax import hydraulics, plant
 from hydrojax.dynamics import forward_dynamics
 from hydrojax.types import Model, PlantOptions, PlantState
 
 
 def semi_implicit_euler(model: Model, opts: PlantOptions, state: PlantState, x_cmd, dt) -> PlantState:
-    """One step of length dt [s]: v⁺ = v + dt a(q, v, P_L), then q⁺, P_L⁺, x_v⁺ from v⁺."""
-    a = forward_dynamics(model, state.q, state.v, plant.joint_torque(model, opts, state))
-    dx_v = plant.spool_rate(model, opts, state, x_cmd)
+    """One step of length dt [s]: v⁺ from a(q, v, P_L), then x_v⁺ (exact lag), P_L⁺ and q⁺ from v⁺."""
+    torque = lambda v: plant.joint_torque(model, opts, state._replace(v=v))  # noqa: E731 (elementwise in v)
+    if opts.friction:
+        tau, dtau = jax.jvp(torque, (state.v,), (jnp.ones_like(state.v),))
+        c = jnp.maximum(-dtau, 0.0)
+    else:
+        tau = torque(state.v)
+    a = forward_dynamics(model, state.q, state.v, tau)
+    if opts.friction:
+        a = a / (1.0 + dt * c / model.nl.J_min)
     v = state.v + dt * a
+    if opts.spool_lag:
+        x_v = x_cmd + (state.x_v - x_cmd) * jnp.exp(-dt / model.hyd.tau_v)
+    else:
+        x_v = state.x_v
     mid = state._replace(v=v)
-    P_L = state.P_L + dt * plant.pressure_rate(model, opts, mid, x_cmd)
-    return PlantState(q=state.q + dt * v, v=v, P_L=P_L, x_v=state.x_v + dt * dx_v)
+    rate = plant.pressure_rate(model, opts, mid, x_cmd, relief=False)
+    if opts.relief:
+        hyd = model.hyd
+        gain = 4.0 * hyd.beta_e / hyd.V_t
+        Q_r, dQ_r = hydraulics.relief_flow(hyd, state.P_L)
+        dP = dt * (rate - gain * Q_r) / (1.0 + dt * gain * dQ_r)
+    else:
+        dP = dt * rate
+    return PlantState(q=state.q + dt * v, v=v, P_L=state.P_L + dP, x_v=x_v)
 
 
 def rk4(model: Model, opts: PlantOptions, state: PlantState, x_cmd, dt) -> PlantState:

@@ -1,4 +1,6 @@
-"""Tracking metrics in the paper's Table-1 form: end-effector error per axis, RMS and max, in mm."""
+"""Tracking metrics in the paper's Table-1 form: end-effector error per axis, RMS and max, in mm,
+and the tool-orientation error in mrad; for the whole task and, when a start-up ramp is given, for
+the ramp and the steady part separately."""
 
 from __future__ import annotations
 
@@ -6,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hydrojax.dynamics import tool_position
+from hydrojax.dynamics import tool_pose, tool_position
 from hydrojax.rollout import Trajectory
 from hydrojax.task import Reference
 
@@ -22,26 +24,49 @@ def tool_errors(model, traj: Trajectory, ref: Reference):
     return p - ref.p_d[1:]
 
 
-def table1(model, traj: Trajectory, ref: Reference) -> dict:
-    """Host-side summary: ``{"errors_mm": {"rms": {x,y,z}, "max": {x,y,z}}, "joint_errors": ...}``.
+def rotation_error(R, R_d):
+    """(3,) [rad] small-angle rotation vector taking R (3, 3) to the target R_d, world axes
+    (vee of the skew part of R_d Rᵀ; exact to second order in the angle)."""
+    E = R_d @ R.T
+    return 0.5 * jnp.stack([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
+
+
+def orientation_errors(model, traj: Trajectory, ref: Reference):
+    """(K, 3) [rad] tool orientation error per period, rotation vector about world X, Y, Z.
+    ``ref.R_d`` is (3, 3) (constant orientation) or (K+1, 3, 3) (per sample)."""
+    R_d = ref.R_d
+    if R_d.ndim == 2:
+        f = jax.checkpoint(lambda q: rotation_error(tool_pose(model, q)[:3, :3], R_d))
+        return jax.lax.map(f, traj.q, batch_size=1024)
+    f = jax.checkpoint(lambda x: rotation_error(tool_pose(model, x[0])[:3, :3], x[1]))
+    return jax.lax.map(f, (traj.q, R_d[1:]), batch_size=1024)
+
+
+def _stats(e, axes):
+    return {"rms": {a: float(r) for a, r in zip(axes, np.sqrt(np.mean(e**2, axis=0)))},
+            "max": {a: float(m) for a, m in zip(axes, np.max(np.abs(e), axis=0))}}
+
+
+def table1(model, traj: Trajectory, ref: Reference, ramp_s: float | None = None) -> dict:
+    """Host-side summary: ``{"errors_mm": {"rms": {x,y,z}, "max": {x,y,z}, "rms_3d"},
+    "orientation_mrad": {"rms": {rx,ry,rz}, "max": ...}, "joint_errors": ..., "phases": ...}``.
 
     Max is of |error|. Joint errors in rad (m for prismatic) per joint. Also the saturation
     count and the divergence flag; a diverged run reports errors as NaN (not as numbers).
+    ramp_s: [s] length of the start-up ramp; when given (> 0), ``phases`` holds the same error
+    summary for the ramp (t ≤ ramp_s) and the steady part (t > ramp_s) of the task.
     """
     e = np.asarray(tool_errors(model, traj, ref)) * 1e3
+    r = np.asarray(orientation_errors(model, traj, ref)) * 1e3
     ej = np.asarray(traj.q - ref.q_d[1:])
     diverged = bool(traj.diverged)
     if diverged:
         e = np.full_like(e, np.nan)
-    rms = np.sqrt(np.mean(e**2, axis=0))
-    mx = np.max(np.abs(e), axis=0)
-    axes = ("x", "y", "z")
-    return {
-        "errors_mm": {
-            "rms": {a: float(r) for a, r in zip(axes, rms)},
-            "max": {a: float(m) for a, m in zip(axes, mx)},
-            "rms_3d": float(np.sqrt(np.mean(np.sum(e**2, axis=1)))),
-        },
+        r = np.full_like(r, np.nan)
+    axes, raxes = ("x", "y", "z"), ("rx", "ry", "rz")
+    out = {
+        "errors_mm": {**_stats(e, axes), "rms_3d": float(np.sqrt(np.mean(np.sum(e**2, axis=1))))},
+        "orientation_mrad": _stats(r, raxes),
         "joint_errors": {
             "rms": [float(x) for x in np.sqrt(np.mean(ej**2, axis=0))],
             "max": [float(x) for x in np.max(np.abs(ej), axis=0)],
@@ -51,3 +76,11 @@ def table1(model, traj: Trajectory, ref: Reference) -> dict:
         "diverged": diverged,
         "diverged_at_s": None if not diverged else float(traj.diverged_at) * float(ref.t[1] - ref.t[0]),
     }
+    if ramp_s:
+        t = np.asarray(ref.t[1:])
+        out["phases"] = {}
+        for name, sel in (("ramp", t <= ramp_s), ("steady", t > ramp_s)):
+            if sel.any():
+                out["phases"][name] = {"t_s": [float(t[sel][0]), float(t[sel][-1])],
+                                       "errors_mm": _stats(e[sel], axes), "orientation_mrad": _stats(r[sel], raxes)}
+    return out

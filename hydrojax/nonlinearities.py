@@ -74,3 +74,27 @@ def friction(nl: Nonlinearities, v: Array) -> Array:
     """
     level = nl.F_c + (nl.F_s - nl.F_c) * jnp.exp(-jnp.square(v / nl.v_s))
     return level * jnp.tanh(v / nl.v_eps)
+
+
+def dead_zone_inverse(y: Array, width: Array, smooth: Array, iterations: int = 40) -> Array:
+    """The current u whose smooth dead-zone output is y: u = dead_zone⁻¹(y) (Newton, elementwise).
+
+    The smooth dead zone is odd and strictly increasing (slope in (0, 1]), so the inverse exists
+    for every y. Start from the ideal inverse y + w·sgn(y) and take ``iterations`` safeguarded
+    Newton steps (the slope inside the band is tiny, so steps are limited to one band width).
+
+    Args: y (n,) [mA] output to reach; width, smooth (n,) [mA] as ``dead_zone``.
+    Returns: (n,) [mA] u with dead_zone(u, width, smooth) = y to rounding (|y| ≳ 1e-6 smooth).
+    """
+    u = y + width * jnp.sign(y)
+    f = lambda x: dead_zone(x, width, smooth)  # noqa: E731
+    for _ in range(iterations):
+        val, slope = jax.jvp(f, (u,), (jnp.ones_like(u),))
+        step = (val - y) / jnp.maximum(slope, 1e-12)
+        u = u - jnp.clip(step, -(width + smooth), width + smooth)
+    return u
+
+
+def friction_slope(nl: Nonlinearities, v: Array) -> Array:
+    """(n,) [N m s/rad or N s/m] ∂F/∂v of ``friction`` (elementwise), for the implicit step."""
+    return jax.jvp(lambda x: friction(nl, x), (v,), (jnp.ones_like(v),))[1]

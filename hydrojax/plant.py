@@ -3,8 +3,10 @@
 Two stages, each a pure function:
   ``valve_input``       once per control period (discrete): current saturation, valve
                         hysteresis (play operator, its own memory) and dead zone → spool command.
-  ``state_derivative``  continuous: spool lag, pressure dynamics (eq. 1+3 or eq. 4), torque
-                        (eq. 5), friction, forward dynamics (eq. 6).
+  ``state_derivative``  continuous: spool lag, pressure dynamics (eq. 1+3 or eq. 4, with the
+                        cross-port relief valves), torque (eq. 5), friction, forward dynamics (eq. 6).
+Which parts are on is set by the static ``PlantOptions``; ``rest_state`` is the exact holding
+equilibrium of every combination of them.
 """
 
 from __future__ import annotations
@@ -35,7 +37,8 @@ def joint_torque(model: Model, opts: PlantOptions, state: PlantState):
     """Net actuator torque at the joints: eq. 5 minus viscous damping (eq. 6) minus friction.
 
     Returns (n,) [N m or N]."""
-    tau = hydraulics.actuator_torque(model.hyd, state.P_L) - model.hyd.B_m * state.v
+    v_dir = state.v if opts.directional_eta else None
+    tau = hydraulics.actuator_torque(model.hyd, state.P_L, v_dir) - model.hyd.B_m * state.v
     if opts.friction:
         tau = tau - nonlinearities.friction(model.nl, state.v)
     return tau
@@ -46,10 +49,14 @@ def spool_position(model: Model, opts: PlantOptions, state: PlantState, x_cmd):
     return state.x_v if opts.spool_lag else x_cmd
 
 
-def pressure_rate(model: Model, opts: PlantOptions, state: PlantState, x_cmd):
-    """(n,) [Pa/s] Ṗ_L of every actuator (eq. 1+3, or eq. 4 with ``opts.flow == 'linear'``)."""
+def pressure_rate(model: Model, opts: PlantOptions, state: PlantState, x_cmd, relief: bool = True):
+    """(n,) [Pa/s] Ṗ_L of every actuator (eq. 1+3, or eq. 4 with ``opts.flow == 'linear'``), minus
+    the relief-valve flow when ``opts.relief`` (and ``relief``: False leaves it to the caller)."""
     x_v = spool_position(model, opts, state, x_cmd)
-    return hydraulics.pressure_rate(model.hyd, x_v, state.P_L, state.v, opts.flow)
+    rate = hydraulics.pressure_rate(model.hyd, x_v, state.P_L, state.v, opts.flow)
+    if opts.relief and relief:
+        rate = rate - 4.0 * model.hyd.beta_e / model.hyd.V_t * hydraulics.relief_flow(model.hyd, state.P_L)[0]
+    return rate
 
 
 def spool_rate(model: Model, opts: PlantOptions, state: PlantState, x_cmd):
@@ -70,10 +77,18 @@ def state_derivative(model: Model, opts: PlantOptions, state: PlantState, x_cmd)
     )
 
 
-def rest_state(model: Model, q) -> tuple[PlantState, jnp.ndarray]:
+def rest_state(model: Model, q, opts: PlantOptions = PlantOptions()) -> tuple[PlantState, jnp.ndarray]:
     """The arm at rest at q, pressures holding it against gravity (no start-up kick).
 
-    q: (n,). Returns the state and the valve current u0 (n,) [mA] whose flow balances the leakage.
+    q: (n,). Returns the state and the valve current u0 (n,) [mA] that the controller must
+    output to hold it: its spool opening balances the leakage (eq. 1 or eq. 4, as ``opts.flow``),
+    through the inverse of the dead zone when that is on; the play operator's memory is u0 itself
+    (the rollout starts it there), and friction and the relief valve are zero at rest.
     """
-    P_L, x_v = hydraulics.holding_state(model.hyd, gravity_forces(model, q))
-    return PlantState(q=q, v=jnp.zeros_like(q), P_L=P_L, x_v=x_v), x_v / model.hyd.K_v
+    P_L, x_v = hydraulics.holding_state(model.hyd, gravity_forces(model, q), flow=opts.flow,
+                                        directional_eta=opts.directional_eta)
+    u0 = x_v / model.hyd.K_v
+    if opts.dead_zone:
+        nl = model.nl
+        u0 = nonlinearities.dead_zone_inverse(u0, nl.dead_zone, nl.smooth_u)
+    return PlantState(q=q, v=jnp.zeros_like(q), P_L=P_L, x_v=x_v), u0

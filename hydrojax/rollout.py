@@ -6,9 +6,14 @@ Each period k (sampling time L):
      e_k = q_d(k) − q_meas(k), and sets the valve currents u(k) (TDC / PID, one sample of delay);
   2. the valve stage applies saturation, hysteresis and dead zone → spool command;
   3. the plant advances ``opts.substeps`` integrator steps with the command held (zero-order hold).
-A state that leaves the physical range (non-finite, |P_L| > 1.5 P_s, |v| > ``v_guard``, q beyond
-the joint limits by ``q_margin``) sets the ``diverged`` flag and freezes the state from then on,
-so a bad gain set gives a flagged, finite result instead of NaN.
+A state that leaves the physical range sets the ``diverged`` flag and freezes the state from then
+on, so a bad gain set gives a flagged, finite result instead of NaN. The range (``guard``): finite;
+|P_L| below ``p_guard`` × the relief valve's cracking pressure (its full-flow override is 10 %, so
+a working relief valve never lets P_L get there; without the relief option: × P_s); |v| below
+``v_guard`` × the joint's no-load speed (the fastest the valve can drive it); q within the joint
+limits widened by ``q_margin``; the measured tracking error below ``e_guard`` (an arm 50 mm off a
+millimetre task is lost: with saturation and the relief valve an unstable loop ends in a bounded
+bang-bang oscillation, not in infinite states, and this is how it is caught).
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from hydrojax import integrators, plant
+from hydrojax import hydraulics, integrators, plant, sensors
 from hydrojax.controllers import Gains, make_controller
 from hydrojax.types import Model, PlantOptions, PlantState
 
@@ -31,15 +36,20 @@ class RolloutConfig:
     controller: 'tdc' | 'pid' | 'pid_position'. L: [s] sampling time. plant: ``PlantOptions``.
     segment: control periods per checkpointed segment (0: no checkpointing; see tuning); K need
         not be a multiple of it (the remainder is one shorter segment).
-    v_guard: [rad/s or m/s] speed that counts as divergence. q_margin: [rad or m] beyond limits.
+    p_guard: [-] |P_L| beyond p_guard × P_relief (× P_s without relief) counts as divergence.
+    v_guard: [-] |v| beyond v_guard × the joint's no-load speed counts as divergence.
+    q_margin: [rad or m] beyond the joint limits counts as divergence.
+    e_guard: [rad or m] a measured tracking error |q_d − q_meas| beyond it counts as divergence.
     """
 
     controller: str = "tdc"
     L: float = 1e-3
     plant: PlantOptions = PlantOptions()
     segment: int = 0
-    v_guard: float = 5.0
+    p_guard: float = 1.25
+    v_guard: float = 3.0
     q_margin: float = 0.5
+    e_guard: float = 0.02
 
     def __post_init__(self):
         if not self.L > 0:
@@ -76,12 +86,20 @@ class Trajectory(NamedTuple):
     diverged_at: jax.Array
 
 
+def guard_bounds(model: Model, cfg: RolloutConfig):
+    """(P_max (n,) [Pa], v_max (n,) [rad/s or m/s]): the divergence guard's physical bounds."""
+    hyd = model.hyd
+    p_ref = hyd.P_relief if cfg.plant.relief else hyd.P_s * jnp.ones_like(hyd.D)
+    return cfg.p_guard * p_ref, cfg.v_guard * hydraulics.no_load_speed(hyd)
+
+
 def _out_of_range(model: Model, cfg: RolloutConfig, s: PlantState):
     finite = jnp.all(jnp.isfinite(jnp.stack([s.q, s.v, s.P_L, s.x_v])))
     b = model.body
+    p_max, v_max = guard_bounds(model, cfg)
     bad = (
-        (jnp.abs(s.P_L) > 1.5 * model.hyd.P_s)
-        | (jnp.abs(s.v) > cfg.v_guard)
+        (jnp.abs(s.P_L) > p_max)
+        | (jnp.abs(s.v) > v_max)
         | (s.q < b.q_min - cfg.q_margin)
         | (s.q > b.q_max + cfg.q_margin)
     )
@@ -90,21 +108,32 @@ def _out_of_range(model: Model, cfg: RolloutConfig, s: PlantState):
 
 def initial_carry(model: Model, gains: Gains, q0, cfg: RolloutConfig) -> Carry:
     """The arm at rest at q0 with holding pressures; controller memory for a clean start."""
-    state, u0 = plant.rest_state(model, q0)
+    state, u0 = plant.rest_state(model, q0, cfg.plant)
     init, _ = make_controller(cfg.controller)
     ctrl = init(gains, cfg.L, jnp.zeros_like(q0), u0)
     return Carry(plant=state, ctrl=ctrl, hys=u0, diverged=jnp.zeros((), bool))
 
 
+def control_step(model: Model, gains: Gains, cfg: RolloutConfig, plant_state: PlantState, ctrl, q_d, noise):
+    """Measure and control: the encoder reading of ``plant_state.q`` (with ``noise`` (n,)), the
+    error e_k = q_d − q_meas, and the control law's u(k) (n,) [mA]. Returns (u, new ctrl memory)."""
+    _, update = make_controller(cfg.controller)
+    e = q_d - sensors.measure(model, cfg.plant, plant_state.q, noise)
+    return update(gains, cfg.L, ctrl, e, model.hyd.u_max)
+
+
+def plant_step(model: Model, cfg: RolloutConfig, plant_state: PlantState, hys, u):
+    """Valve and plant over one period with u (n,) [mA] held: returns (plant state, valve memory)."""
+    x_cmd, hys = plant.valve_input(model, cfg.plant, u, hys)
+    return integrators.advance(model, cfg.plant, plant_state, x_cmd, cfg.L), hys
+
+
 def control_period(model: Model, gains: Gains, cfg: RolloutConfig, carry: Carry, q_d, noise):
     """One period: measure, control, valve, plant. Returns (carry, per-period outputs)."""
-    _, update = make_controller(cfg.controller)
     s = carry.plant
-    e = q_d - (s.q + noise)
-    u, ctrl = update(gains, cfg.L, carry.ctrl, e, model.hyd.u_max)
-    x_cmd, hys = plant.valve_input(model, cfg.plant, u, carry.hys)
-    new = integrators.advance(model, cfg.plant, s, x_cmd, cfg.L)
-    diverged = carry.diverged | _out_of_range(model, cfg, new)
+    u, ctrl = control_step(model, gains, cfg, s, carry.ctrl, q_d, noise)
+    new, hys = plant_step(model, cfg, s, carry.hys, u)
+    diverged = carry.diverged | _out_of_range(model, cfg, new) | jnp.any(jnp.abs(ctrl.e1) > cfg.e_guard)
     keep = lambda a, b: jnp.where(diverged, a, b)
     new = jax.tree.map(keep, s, new)
     carry = Carry(plant=new, ctrl=jax.tree.map(keep, carry.ctrl, ctrl), hys=keep(carry.hys, hys), diverged=diverged)
@@ -117,11 +146,18 @@ def rollout(model: Model, gains: Gains, q_d, cfg: RolloutConfig = RolloutConfig(
 
     model: the plant. gains: TDC gains (n,) each. q_d: (K+1, n) joint references at t_k = k L;
     the arm starts at rest at q_d[0]. cfg: static loop choices. noise: optional (K, n) encoder
-    noise added to the measured positions. Returns a ``Trajectory`` of K periods.
+    noise added to the measured positions; None: the plant's own encoder noise
+    (``sensors.noise`` with seed ``cfg.plant.noise_seed``) when ``cfg.plant.encoder_noise``, else
+    none. Returns a ``Trajectory`` of K periods.
     Pure and jit-able (``rollout_jit`` is the compiled entry point).
     """
     K = q_d.shape[0] - 1
-    noise = jnp.zeros_like(q_d[1:]) if noise is None else noise
+    if noise is None:
+        if cfg.plant.encoder_noise:
+            sigma = model.nl.encoder_noise.astype(q_d.dtype)
+            noise = sensors.noise(jax.random.PRNGKey(cfg.plant.noise_seed), K, sigma)
+        else:
+            noise = jnp.zeros_like(q_d[1:])
     carry = initial_carry(model, gains, q_d[0], cfg)
     period = lambda c, x: control_period(model, gains, cfg, c, *x)
     xs = (q_d[:-1], noise)

@@ -102,6 +102,8 @@ class Hydraulics:
         C_tm: [m³/(s Pa)] total leakage coefficient.
         K_c: [m³/(s Pa)] flow-pressure coefficient of the linearised valve (eq. 2, 4).
         B_m: [N m s/rad or N s/m] viscous damping at the joint (eq. 6).
+        P_relief: [Pa] cracking pressure of the cross-port relief valves (|P_L| above it opens).
+        K_relief: [m³/(s Pa)] relief flow per Pa of pressure above cracking (full-open slope).
     """
 
     P_s: Array = None
@@ -119,6 +121,8 @@ class Hydraulics:
     C_tm: Array = None
     K_c: Array = None
     B_m: Array = None
+    P_relief: Array = None
+    K_relief: Array = None
 
     def replace(self, **kw) -> "Hydraulics":
         return dataclasses.replace(self, **kw)
@@ -136,6 +140,9 @@ class Nonlinearities:
         v_s: [rad/s or m/s] Stribeck velocity.
         v_eps: [rad/s or m/s] smoothing velocity of the friction sign (tanh(v / v_eps)).
         encoder_noise: [rad or m] standard deviation of position measurement noise.
+        encoder_res: [rad or m] encoder resolution (quantisation step; 0: none).
+        J_min: [kg m² or kg] lower bound of the joint's inertia M_ii over the workspace (no
+            payload), used by the linearly implicit friction step; set by ``arm.build_model``.
     """
 
     dead_zone: Array = None
@@ -146,6 +153,8 @@ class Nonlinearities:
     v_s: Array = None
     v_eps: Array = None
     encoder_noise: Array = None
+    encoder_res: Array = None
+    J_min: Array = None
 
     def replace(self, **kw) -> "Nonlinearities":
         return dataclasses.replace(self, **kw)
@@ -167,19 +176,40 @@ class Model:
         return dataclasses.replace(self, **kw)
 
 
+FLOWS = ("nonlinear", "linear")
+INTEGRATORS = ("semi_implicit_euler", "rk4")
+
+
 @dataclasses.dataclass(frozen=True)
 class PlantOptions:
     """Static (hashable) plant choices; dispatched with plain Python ``if``.
 
+    The defaults are the realistic nominal plant (``arms/ARM.md``, "Nominal plant"); the paper's
+    uncertain nonlinearities (dead zone, hysteresis, friction) are off in it and switched on by
+    robustness studies. ``PlantOptions.ideal()`` is the idealised plant of the paper's equations
+    alone (no valve dynamics, exact sensor, no relief valve, constant efficiency).
+
         flow: 'nonlinear' (eq. 1 with leakage, default) or 'linear' (eq. 2 / 4).
-        spool_lag: first-order spool dynamics x_v' = (K_v u - x_v) / tau_v.
+        spool_lag: first-order spool dynamics x_v' = (K_v u - x_v) / tau_v (servo-valve bandwidth).
+        relief: cross-port relief valves at ``hyd.P_relief`` (smooth, integrated implicitly).
+        directional_eta: the efficiency η reduces the torque when the actuator drives its load and
+            raises the torque needed when the load drives it back (η^±1), so no energy is created;
+            False: τ = η N D P_L always (paper eq. 5).
+        quantise: the encoder reads positions in steps of ``nl.encoder_res``.
+        encoder_noise: ``rollout`` adds encoder noise (std ``nl.encoder_noise``, seed
+            ``noise_seed``) to the measured positions when no noise is passed to it.
+        noise_seed: PRNG seed of that nominal encoder noise.
         dead_zone, hysteresis, friction: the paper's nonlinearities (off in the nominal plant).
-        integrator: 'semi_implicit_euler' or 'rk4'.
-        substeps: plant steps per control period.
+        integrator: 'semi_implicit_euler' or 'rk4'. substeps: plant steps per control period.
     """
 
     flow: str = "nonlinear"
-    spool_lag: bool = False
+    spool_lag: bool = True
+    relief: bool = True
+    directional_eta: bool = True
+    quantise: bool = True
+    encoder_noise: bool = True
+    noise_seed: int = 0
     dead_zone: bool = False
     hysteresis: bool = False
     friction: bool = False
@@ -187,14 +217,26 @@ class PlantOptions:
     substeps: int = 1
 
     def __post_init__(self):
-        if self.flow not in ("nonlinear", "linear"):
-            raise ValueError(f"PlantOptions.flow must be 'nonlinear' or 'linear', got {self.flow!r}")
-        if self.integrator not in ("semi_implicit_euler", "rk4"):
-            raise ValueError(
-                f"PlantOptions.integrator must be 'semi_implicit_euler' or 'rk4', got {self.integrator!r}"
-            )
-        if not (isinstance(self.substeps, int) and self.substeps >= 1):
+        if self.flow not in FLOWS:
+            raise ValueError(f"PlantOptions.flow must be one of {FLOWS}, got {self.flow!r}")
+        if self.integrator not in INTEGRATORS:
+            raise ValueError(f"PlantOptions.integrator must be one of {INTEGRATORS}, got {self.integrator!r}")
+        if not (isinstance(self.substeps, int) and not isinstance(self.substeps, bool) and self.substeps >= 1):
             raise ValueError(f"PlantOptions.substeps must be an integer >= 1, got {self.substeps!r}")
+        if not (isinstance(self.noise_seed, int) and not isinstance(self.noise_seed, bool) and self.noise_seed >= 0):
+            raise ValueError(f"PlantOptions.noise_seed must be an integer >= 0, got {self.noise_seed!r}")
+        for name in ("spool_lag", "relief", "directional_eta", "quantise", "encoder_noise", "dead_zone",
+                     "hysteresis", "friction"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"PlantOptions.{name} must be true or false, got {getattr(self, name)!r}")
+
+    @classmethod
+    def ideal(cls, **kw) -> "PlantOptions":
+        """The idealised plant (the paper's equations only): no spool lag, no relief valve,
+        constant efficiency, an exact noise-free sensor; ``kw`` overrides any field."""
+        base = dict(spool_lag=False, relief=False, directional_eta=False, quantise=False, encoder_noise=False)
+        base.update(kw)
+        return cls(**base)
 
 
 class PlantState(NamedTuple):

@@ -57,11 +57,11 @@ def test_integrator_order(model, q_nom, name, order):
 
     The spool is held open (no lag): with the spool crossing zero, the smoothed sign of eq. 1
     (width 0.1 % of the stroke) is a near-kink that costs RK4 its order."""
-    opts = PlantOptions(integrator=name)
-    s0, u0 = plant.rest_state(model, q_nom)
+    opts = PlantOptions.ideal(integrator=name)
+    s0, u0 = plant.rest_state(model, q_nom, opts)
     x_cmd = model.hyd.K_v * (u0 + 0.3 * model.hyd.u_max * jnp.array([1, -1, 1, -1, 1, -1.0]))
     T = 0.02
-    ref = _open_loop(model, PlantOptions(integrator="rk4"), s0, x_cmd, T, T / 4000)
+    ref = _open_loop(model, PlantOptions.ideal(integrator="rk4"), s0, x_cmd, T, T / 4000)
     dts = [T / 40, T / 80, T / 160, T / 320] if name == "rk4" else [T / 200, T / 400, T / 800, T / 1600]
     errs = []
     for dt in dts:
@@ -73,9 +73,10 @@ def test_integrator_order(model, q_nom, name, order):
 
 def test_hydraulic_mode_from_full_plant(model, q_nom):
     """Linearise the full plant at rest: its fastest oscillatory mode matches
-    sqrt(4 β_e (D N)² η / (V_t J)) with J = M_ii + N² J_m for the joint that dominates it."""
-    opts = PlantOptions()
-    s0, u0 = plant.rest_state(model, q_nom)
+    sqrt(4 β_e (D N)² η / (V_t J)) with J = M_ii + N² J_m for the joint that dominates it
+    (the paper's plant: constant efficiency, no spool lag)."""
+    opts = PlantOptions.ideal()
+    s0, u0 = plant.rest_state(model, q_nom, opts)
     x_cmd = model.hyd.K_v * u0
     n = model.n
 

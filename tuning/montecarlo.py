@@ -78,7 +78,7 @@ DEFAULT_PARAMS = {
     "friction": {"dist": "lognormal", "scale": 0.3, "per_joint": True},  # seals, temperature
     "dead_zone": {"dist": "uniform", "low": 0.0, "high": 2.0, "per_joint": True},  # 0 .. 0.6 mA
     "hysteresis": {"dist": "uniform", "low": 0.0, "high": 2.0, "per_joint": True},  # 0 .. 0.3 mA
-    "encoder_noise": {"dist": "uniform", "low": 0.5, "high": 2.0},  # 1e-5 .. 4e-5 rad
+    "encoder_noise": {"dist": "uniform", "low": 0.5, "high": 2.0},  # 0.5e-5 .. 2e-5 rad
 }
 DISTS = {
     "uniform": ("low", "high"),

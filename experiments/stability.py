@@ -1,0 +1,85 @@
+"""``hydrojax stability``: a stability certificate of a gain set on the task, before any long run.
+
+Linearises the discrete closed loop (plant, valve, controller memory with its one-sample delay)
+with ``jax.jacfwd`` at ``--points`` operating points along the task (``hydrojax.stability``) and
+reports, per point, the spectral radius ρ of the one-period map; the worst point with its
+dominant mode (frequency in Hz, damping, the joints that move most); the gain margin (largest
+factor on m̄, and on all three knobs, that keeps every ρ < 1) and the delay margin (extra samples
+of delay tolerated). Writes DIR/stability.json and DIR/stability.png (ρ along the path;
+eigenvalues of the worst point in the unit disc).
+
+Exit codes: 0 stable (every ρ < 1), 3 not stable (the report is still written), 2 bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="hydrojax stability", description=__doc__.splitlines()[0],
+                                 epilog="exit codes: 0 stable, 3 not stable (report written), 2 bad input")
+    ap.add_argument("--config", help="TOML config (default: the built-in arm and the paper's task)")
+    ap.add_argument("--gains", help="gains.json to analyse instead of the config's / default gains")
+    ap.add_argument("--points", type=int, default=64, help="operating points along the task (default 64)")
+    ap.add_argument("--out", default="out/stability", help="output folder (default out/stability)")
+    ap.add_argument("--no-margins", action="store_true", help="skip the gain and delay margins")
+    args = ap.parse_args(argv)
+    if args.points < 2:
+        print(f"hydrojax stability: --points: must be >= 2, got {args.points}", file=sys.stderr)
+        return 2
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from experiments import build, config, figures, gains_io
+    from hydrojax import stability
+
+    try:
+        cfg = config.load(args.config)
+        run = build.build(cfg)
+        gains = gains_io.load_gains(args.gains, run.model.n, run.rcfg.L) if args.gains else run.gains
+    except (ValueError, FileNotFoundError) as err:
+        print(f"hydrojax stability: {err}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    rep = stability.analyse(run.model, gains, run.ref.q_d, run.rcfg, n_points=args.points,
+                            margins=not args.no_margins, joint_names=run.model.body.joint_names)
+    rep["wall_s"] = time.perf_counter() - t0
+    rep["gains"] = gains_io.gains_to_json(gains, run.rcfg.L, run.model.body.joint_names)
+    print(report_text(rep))
+    (out / "stability.json").write_text(json.dumps(rep, indent=2))
+    w = rep["worst"]
+    png = figures.stability(rep["t_s"], rep["rho"], rep["eigenvalues_worst"]["re"], rep["eigenvalues_worst"]["im"],
+                            out / "stability.png", worst_t=w["t_s"],
+                            title=f"max ρ = {rep['rho_max']:.5f} at t = {w['t_s']:.1f} s "
+                                  f"({w['mode']['frequency_hz']:.1f} Hz, {', '.join(w['mode']['joints'])})")
+    print(f"wrote {out / 'stability.json'}, {png} ({rep['wall_s']:.0f} s)")
+    return 0 if rep["stable"] else 3
+
+
+def report_text(rep: dict) -> str:
+    """Human-readable summary of ``hydrojax.stability.analyse``'s report."""
+    w = rep["worst"]
+    m = w["mode"]
+    verdict = "STABLE" if rep["stable"] else "NOT STABLE"
+    lines = [
+        f"{verdict}: max spectral radius {rep['rho_max']:.6f} over {len(rep['rho'])} points "
+        f"(margin 1 − ρ = {rep['margin']:+.2e}; {rep['state_size']} loop states)",
+        f"worst point t = {w['t_s']:.2f} s: dominant mode {m['frequency_hz']:.2f} Hz, |λ| = {m['modulus']:.6f}, "
+        f"damping {m['damping_ratio']:.4f}, joints {', '.join(m['joints'])}",
+    ]
+    if "gain_margin_m_bar" in rep:
+        lines.append(f"gain margin: x{rep['gain_margin_m_bar']:.3g} on m_bar, x{rep['gain_margin_all']:.3g} on all "
+                     f"three knobs; delay margin: {rep['delay_margin_samples']} extra samples")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

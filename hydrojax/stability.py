@@ -1,0 +1,308 @@
+"""Stability of the discrete closed loop: linearise one control period along the task.
+
+One control period maps the loop state x(k) = (plant q, v, P_L, x_v; controller memory u(k−1),
+e(k−1), e(k−2), e(k−3), …) to x(k+1): measure, control law (with its one sample of delay),
+valve, plant over L (``rollout.control_step`` and ``rollout.plant_step``, the very functions the
+rollout runs). Its Jacobian A_k = ∂x(k+1)/∂x(k), taken with ``jax.jacfwd`` at an operating point
+of the task, is the one-period map of the linearised loop there; the loop is locally stable at
+that point when the spectral radius ρ(A_k) = max |λ(A_k)| is below 1 (frozen-time analysis:
+the reference moves slowly against the loop's modes, 5 deg/s against modes of 5-50 Hz).
+
+Operating points (``operating_points``): at P instants of the reference the arm is exactly on it,
+q = q_d, v = q̇_d, pressures producing the torque of inverse dynamics (RNEA + viscous + friction,
+with the efficiency of the power direction), the spool opening whose flow carries v plus the
+leakage, the tracking errors zero and u(k−1) the current of that opening. They depend on the
+plant and the task only, not on the gains, so the spectral radius is a smooth function of the
+gains (``margin`` is differentiable and can sit in a tuning loss).
+
+What is linearised: the plant of ``cfg.plant`` without dead zone and hysteresis (their slope is
+zero inside the band, which would hide every instability; outside it is one, which is the
+large-signal loop that diverges). Saturation is inactive at the operating points. The encoder's
+quantisation passes with its straight-through slope 1 (``sensors``); noise is zero.
+
+Margins (``analyse``): the gain margin is the largest factor κ on m̄ (or on all three knobs
+m̄, ζ, ω_n together) keeping every ρ(A_k) < 1; the delay margin is the number of extra samples
+of delay between the controller and the valve that the loop tolerates.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hydrojax import hydraulics, nonlinearities
+from hydrojax.controllers import ControllerState, Gains, make_controller
+from hydrojax.dynamics import inverse_dynamics
+from hydrojax.rollout import RolloutConfig, control_step, plant_step
+from hydrojax.types import Model, PlantState
+
+DEFAULT_POINTS = 64
+
+
+class OperatingPoint(NamedTuple):
+    """The loop on the reference at instant k (a batch adds a leading axis P to every field)."""
+
+    plant: PlantState  # q (n,) = q_d(k), v (n,) = q̇_d(k), P_L (n,) [Pa], x_v (n,) [m]
+    u0: jax.Array  # (n,) [mA] current of the spool opening x_v (the controller's u(k−1))
+    q_d: jax.Array  # (n,) reference at k (the error e_k = q_d − q_meas shifted in)
+    k: jax.Array  # () int, the period index
+
+
+def analysis_config(cfg: RolloutConfig) -> RolloutConfig:
+    """The loop that is linearised: ``cfg`` without dead zone and hysteresis (module doc)."""
+    return dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, dead_zone=False, hysteresis=False))
+
+
+def _pressure_for_torque(model: Model, cfg: RolloutConfig, tau, v, iterations: int = 12):
+    """(n,) [Pa] P_L with actuator_torque(P_L, v) = tau (fixed point on the efficiency's exponent)."""
+    hyd = model.hyd
+    if not cfg.plant.directional_eta:
+        return tau / (hyd.eta * hyd.N * hyd.D)
+    P = tau / (hyd.N * hyd.D)
+    for _ in range(iterations):
+        v_w = hydraulics.ETA_V_REL * hydraulics.no_load_speed(hyd)
+        sigma = jnp.tanh(v / v_w) * jnp.tanh(P / (hydraulics.ETA_P_REL * hyd.P_s))
+        P = tau / (jnp.power(hyd.eta, sigma) * hyd.N * hyd.D)
+    return P
+
+
+def _spool_for_flow(model: Model, cfg: RolloutConfig, P_L, v, iterations: int = 12):
+    """(n,) [m] spool opening whose load flow carries the swept flow D N v plus leakage (and relief)."""
+    hyd = model.hyd
+    need = hyd.D * hyd.N * v
+    if cfg.plant.relief:
+        need = need + hydraulics.relief_flow(hyd, P_L)[0]
+    if cfg.plant.flow == "linear":
+        return (need + hyd.K_c * P_L) / hydraulics.null_flow_gain(hyd)
+    need = need + hyd.C_tm * P_L
+    K_q, _ = hydraulics.valve_coefficients(hyd, need, P_L)
+    x = need / K_q
+    flow = lambda xv: hydraulics.valve_flow(hyd, xv, P_L)  # noqa: E731
+    floor = 0.1 * hyd.Cd_w * jnp.sqrt(hydraulics.P_EPS_REL * hyd.P_s / hyd.rho)
+    for _ in range(iterations):
+        Q, dQ = jax.jvp(flow, (x,), (jnp.ones_like(x),))
+        x = x - (Q - need) / jnp.maximum(dQ, floor)
+    return x
+
+
+def operating_point(model: Model, q_d, k, cfg: RolloutConfig) -> OperatingPoint:
+    """The ``OperatingPoint`` at period k (1 ≤ k ≤ K−1) of joint references q_d (K+1, n)."""
+    L = cfg.L
+    q = q_d[k]
+    v = (q_d[k + 1] - q_d[k - 1]) / (2 * L)
+    a = (q_d[k + 1] - 2 * q_d[k] + q_d[k - 1]) / L**2
+    tau = inverse_dynamics(model, q, v, a) + model.hyd.B_m * v
+    if cfg.plant.friction:
+        tau = tau + nonlinearities.friction(model.nl, v)
+    P_L = _pressure_for_torque(model, cfg, tau, v)
+    x_v = _spool_for_flow(model, cfg, P_L, v)
+    return OperatingPoint(plant=PlantState(q=q, v=v, P_L=P_L, x_v=x_v), u0=x_v / model.hyd.K_v, q_d=q, k=k)
+
+
+def point_indices(K: int, n_points: int = DEFAULT_POINTS) -> np.ndarray:
+    """(P,) int: n_points period indices spread evenly over 1..K−1 (host-side)."""
+    if K < 2:
+        raise ValueError(f"a task of {K} periods is too short to linearise (need >= 2)")
+    if n_points < 1:
+        raise ValueError(f"n_points must be >= 1, got {n_points}")
+    return np.unique(np.linspace(1, K - 1, n_points).round().astype(int))
+
+
+def operating_points(model: Model, q_d, cfg: RolloutConfig, n_points: int = DEFAULT_POINTS) -> OperatingPoint:
+    """``OperatingPoint`` batch (leading axis P) at ``point_indices(K, n_points)`` of q_d (K+1, n)."""
+    idx = jnp.asarray(point_indices(q_d.shape[0] - 1, n_points))
+    acfg = analysis_config(cfg)
+    return jax.vmap(lambda k: operating_point(model, q_d, k, acfg))(idx)
+
+
+# --- the one-period map -------------------------------------------------------------------------
+
+def _state_fields(cfg: RolloutConfig):
+    """Static: the loop-state parts that are states of the linear map (x_v with the spool lag;
+    the position-form PID's integral; every other controller memory field). Unused parts (x_v
+    without lag, the integral of the velocity forms) would only add eigenvalues at exactly 1."""
+    plant = ("q", "v", "P_L") + (("x_v",) if cfg.plant.spool_lag else ())
+    ctrl = tuple(f for f in ControllerState._fields if f != "integ" or cfg.controller == "pid_position")
+    return plant, ctrl
+
+
+def _pack(parts, fields):
+    return jnp.concatenate([jnp.ravel(getattr(parts, f)) for f in fields])
+
+
+def _unpack(x, like, fields, offset):
+    out = {}
+    for f in fields:
+        n = jnp.size(getattr(like, f))
+        out[f] = x[offset : offset + n].reshape(jnp.shape(getattr(like, f)))
+        offset += n
+    return like._replace(**out), offset
+
+
+def _initial_memory(model, gains, cfg, op: OperatingPoint):
+    init, _ = make_controller(cfg.controller)
+    z = jnp.zeros_like(op.q_d)
+    return init(gains, cfg.L, z, op.u0)
+
+
+def period_map(model: Model, gains: Gains, cfg: RolloutConfig, op: OperatingPoint, delay: int = 0):
+    """(f, x0): the one-period map x(k) → x(k+1) of the loop as a function of a flat state vector
+    (m,), and the operating point's state x0. ``delay``: extra samples between controller and
+    valve (a FIFO of ``delay`` currents, part of the state)."""
+    cfg = analysis_config(cfg)
+    pf, cf = _state_fields(cfg)
+    ctrl0 = _initial_memory(model, gains, cfg, op)
+    n = op.q_d.shape[-1]
+    buf0 = jnp.broadcast_to(op.u0, (delay, n))
+    hys0 = op.u0
+
+    def f(x):
+        s, o = _unpack(x, op.plant, pf, 0)
+        c, o = _unpack(x, ctrl0, cf, o)
+        buf = x[o : o + delay * n].reshape(delay, n)
+        u, c = control_step(model, gains, cfg, s, c, op.q_d, None)
+        if delay:
+            u, buf = buf[0], jnp.concatenate([buf[1:], u[None]])
+        s, _ = plant_step(model, cfg, s, hys0, u)
+        return jnp.concatenate([_pack(s, pf), _pack(c, cf), jnp.ravel(buf)])
+
+    x0 = jnp.concatenate([_pack(op.plant, pf), _pack(ctrl0, cf), jnp.ravel(buf0)])
+    return f, x0
+
+
+def jacobian(model: Model, gains: Gains, cfg: RolloutConfig, op: OperatingPoint, delay: int = 0):
+    """(m, m) A = ∂x(k+1)/∂x(k) of the one-period map at one operating point (forward mode)."""
+    f, x0 = period_map(model, gains, cfg, op, delay)
+    return jax.jacfwd(f)(x0)
+
+
+def eigenvalues(model, gains, cfg, ops: OperatingPoint, delay: int = 0):
+    """(P, m) complex eigenvalues of A_k at every operating point of the batch ``ops``."""
+    return jax.vmap(lambda op: jnp.linalg.eigvals(jacobian(model, gains, cfg, op, delay)))(ops)
+
+
+def spectral_radii(model, gains, cfg, ops: OperatingPoint, delay: int = 0):
+    """(P,) ρ(A_k) = max |λ(A_k)| per operating point."""
+    return jnp.max(jnp.abs(eigenvalues(model, gains, cfg, ops, delay)), axis=-1)
+
+
+def margin(model, gains, cfg, ops: OperatingPoint, temperature: float = 0.005):
+    """() smooth, differentiable stability margin 1 − smax_k ρ(A_k): positive when stable.
+
+    smax is the log-sum-exp over all eigenvalue moduli of all points at ``temperature`` (an upper
+    bound of max ρ by at most temperature·log(P m)); differentiable in the gains and in every
+    plant parameter (eigenvalue derivatives, distinct eigenvalues)."""
+    lam = jnp.abs(eigenvalues(model, gains, cfg, ops))
+    return 1.0 - temperature * jax.nn.logsumexp(lam.ravel() / temperature)
+
+
+_radii_jit = jax.jit(spectral_radii, static_argnames=("cfg", "delay"))
+_eig_jit = jax.jit(eigenvalues, static_argnames=("cfg", "delay"))
+
+
+def _scaled(gains: Gains, kappa: float, which: str) -> Gains:
+    if which == "m_bar":
+        return gains._replace(m_bar=gains.m_bar * kappa)
+    return Gains(*(g * kappa for g in gains))
+
+
+def gain_margin(model, gains, cfg, ops, which: str = "m_bar", kappa_max: float = 100.0, grid: int = 41,
+                bisect: int = 20) -> float:
+    """Largest κ ≥ 1 (or < 1 when the gains are unstable already) such that every ρ(A_k) < 1 for
+    all factors in [1, κ] on m̄ (``which='m_bar'``) or on all three knobs (``which='all'``).
+    Host-side: a log grid from 1/κ_max to κ_max, then bisection on the first crossing. Returns
+    κ_max (as a lower bound) when no crossing is found up to it."""
+    if which not in ("m_bar", "all"):
+        raise ValueError(f"which must be 'm_bar' or 'all', got {which!r}")
+    rmax = lambda k: float(jnp.max(_radii_jit(model, _scaled(gains, k, which), cfg, ops)))  # noqa: E731
+    stable = rmax(1.0) < 1.0
+    ks = np.geomspace(1.0, kappa_max if stable else 1.0 / kappa_max, grid)[1:]
+    prev = 1.0
+    for k in ks:
+        if (rmax(k) < 1.0) != stable:
+            lo, hi = prev, k  # stable side, unstable side (or the reverse)
+            for _ in range(bisect):
+                mid = float(np.sqrt(lo * hi))
+                if (rmax(mid) < 1.0) == stable:
+                    lo = mid
+                else:
+                    hi = mid
+            return lo if stable else hi
+        prev = k
+    return float(ks[-1]) if stable else float(ks[-1])
+
+
+def delay_margin(model, gains, cfg, ops, max_delay: int = 20) -> int:
+    """Extra samples of controller-to-valve delay the loop tolerates (every ρ < 1); −1 when it is
+    unstable without extra delay; ``max_delay`` when stable up to it."""
+    for d in range(0, max_delay + 1):
+        if float(jnp.max(_radii_jit(model, gains, cfg, ops, d))) >= 1.0:
+            return d - 1
+    return max_delay
+
+
+def dominant_mode(model, gains, cfg, op: OperatingPoint, joint_names=None) -> dict:
+    """The eigenvalue of largest modulus at one operating point: modulus, frequency [Hz], damping
+    ratio of the equivalent continuous pole, and the joints that move most in its eigenvector
+    (share of |q component| scaled by each joint's no-load speed, largest first)."""
+    A = np.asarray(jax.jit(jacobian, static_argnames=("cfg", "delay"))(model, gains, cfg, op))
+    lam, W = np.linalg.eig(A)
+    i = int(np.argmax(np.abs(lam)))
+    z = complex(lam[i])
+    L = cfg.L
+    s = np.log(z) / L if z != 0 else complex(-np.inf, 0)
+    n = op.q_d.shape[-1]
+    vmax = np.asarray(hydraulics.no_load_speed(model.hyd))
+    share = np.abs(W[n : 2 * n, i]) / vmax  # velocity part of the mode, relative to each joint's speed scale
+    share = share / share.max() if share.max() > 0 else share
+    names = list(joint_names) if joint_names is not None else [f"J{j + 1}" for j in range(n)]
+    order = np.argsort(-share)
+    return {
+        "modulus": float(abs(z)),
+        "frequency_hz": float(abs(np.angle(z)) / (2 * np.pi * L)),
+        "damping_ratio": float(-s.real / abs(s)) if np.isfinite(abs(s)) and abs(s) > 0 else None,
+        "joints": [names[j] for j in order if share[j] >= 0.3],
+        "participation": {names[j]: float(share[j]) for j in order},
+    }
+
+
+def analyse(model, gains, q_d, cfg: RolloutConfig, n_points: int = DEFAULT_POINTS, margins: bool = True,
+            joint_names=None, dt: float | None = None) -> dict:
+    """Host-side stability report of a gain set on a task (float64 recommended).
+
+    q_d: (K+1, n) joint references. Returns a dict: points (period indices), t_s, rho (P,),
+    rho_max, worst (index, t_s, dominant mode), stable (every ρ < 1), margin (1 − max ρ), and with
+    ``margins``: gain_margin_m_bar, gain_margin_all, delay_margin_samples."""
+    idx = point_indices(q_d.shape[0] - 1, n_points)
+    ops = operating_points(model, q_d, cfg, n_points)
+    rho = np.asarray(_radii_jit(model, gains, cfg, ops))
+    w = int(np.argmax(rho))
+    op_w = jax.tree.map(lambda x: x[w], ops)
+    lam = np.asarray(_eig_jit(model, gains, cfg, jax.tree.map(lambda x: x[w : w + 1], ops)))[0]
+    out = {
+        "points": idx.tolist(),
+        "t_s": (idx * cfg.L).tolist(),
+        "rho": rho.tolist(),
+        "rho_max": float(rho.max()),
+        "margin": float(1.0 - rho.max()),
+        "stable": bool(rho.max() < 1.0),
+        "worst": {"point": int(idx[w]), "t_s": float(idx[w] * cfg.L),
+                  "mode": dominant_mode(model, gains, cfg, op_w, joint_names)},
+        "eigenvalues_worst": {"re": lam.real.tolist(), "im": lam.imag.tolist()},
+        "state_size": int(lam.shape[0]),
+        "plant": {k: v for k, v in vars(analysis_config(cfg).plant).items()},
+    }
+    if margins:
+        out["gain_margin_m_bar"] = gain_margin(model, gains, cfg, ops, "m_bar")
+        out["gain_margin_all"] = gain_margin(model, gains, cfg, ops, "all")
+        out["delay_margin_samples"] = delay_margin(model, gains, cfg, ops)
+    return out
+
+
+__all__ = ["OperatingPoint", "operating_point", "operating_points", "point_indices", "period_map", "jacobian",
+           "eigenvalues", "spectral_radii", "margin", "gain_margin", "delay_margin", "dominant_mode", "analyse",
+           "analysis_config"]

@@ -1,0 +1,224 @@
+"""Stability certificate: the linearised one-period map against finite differences and against
+simulation; the realistic plant's holding state, relief valve, friction and efficiency."""
+
+import dataclasses
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import build, config
+from hydrojax import hydraulics, integrators, nonlinearities, stability
+from hydrojax.dynamics import mass_matrix
+from hydrojax.rollout import RolloutConfig, rollout_jit
+from hydrojax.types import PlantOptions, PlantState
+
+HORIZON = 0.6  # [s]
+
+
+@pytest.fixture(scope="module")
+def run():
+    cfg = config.load(overrides={"task": {"speed": 20.0, "ramp": 0.1, "revolutions": HORIZON * 20.0 / 360.0}})
+    return build.build(cfg)
+
+
+
+
+def test_linearisation_equals_central_differences(run):
+    """jacfwd of one control period = central differences of it (float64, nominal plant with an
+    exact sensor: the quantiser's staircase has no finite difference)."""
+    cfg = dataclasses.replace(run.rcfg, plant=dataclasses.replace(run.rcfg.plant, quantise=False))
+    ops = stability.operating_points(run.model, run.ref.q_d, cfg, 4)
+    op = jax.tree.map(lambda x: x[2], ops)
+    f, x0 = stability.period_map(run.model, run.gains, cfg, op)
+    f = jax.jit(f)
+    A = np.asarray(jax.jit(jax.jacfwd(f))(x0))
+    x0 = np.asarray(x0)
+    n = run.model.n
+    # per-component step: 1e-6 of the component's natural scale (rad, rad/s, Pa, m, mA, rad)
+    typical = np.concatenate([np.full(n, 1.0), np.full(n, 0.1), np.full(n, float(run.model.hyd.P_s)),
+                              np.full(n, 4e-4), np.full(n, 10.0), np.full(3 * n, 1e-3)])
+    assert typical.shape == x0.shape
+    fd = np.zeros_like(A)
+    for j in range(x0.size):
+        h = 1e-6 * max(abs(x0[j]), typical[j])
+        e = np.zeros_like(x0)
+        e[j] = h
+        fd[:, j] = (np.asarray(f(x0 + e)) - np.asarray(f(x0 - e))) / (2 * h)
+    # compare in scaled coordinates (every state divided by its natural scale)
+    As, fds = A * typical[None, :] / typical[:, None], fd * typical[None, :] / typical[:, None]
+    err = np.linalg.norm(As - fds) / np.linalg.norm(As)
+    assert err <= 1e-6, f"‖A − FD‖/‖A‖ = {err:.2e}"
+
+
+def test_certificate_agrees_with_simulation(run):
+    """A gain set that diverges in simulation has ρ > 1 where it diverges; a stable one ρ < 1
+    everywhere (and does not diverge)."""
+    cfg = run.rcfg
+    ops = stability.operating_points(run.model, run.ref.q_d, cfg, 24)
+    idx = stability.point_indices(run.ref.q_d.shape[0] - 1, 24)
+    bad = run.gains._replace(m_bar=run.gains.m_bar * 16.0)
+    tr = rollout_jit(run.model, bad, run.ref.q_d, cfg)
+    assert bool(tr.diverged), "m_bar x16 was expected to diverge within the horizon"
+    rho_bad = np.asarray(stability.spectral_radii(run.model, bad, cfg, ops))
+    k_div = int(tr.diverged_at)
+    at = int(np.argmin(np.abs(idx - min(k_div, idx[-1]))))
+    before = rho_bad[: at + 1]
+    assert before.max() > 1.0, f"diverged at period {k_div} but ρ ≤ 1 up to it: {before}"
+    good = run.gains._replace(m_bar=run.gains.m_bar * 0.5)
+    rho_good = np.asarray(stability.spectral_radii(run.model, good, cfg, ops))
+    assert rho_good.max() < 1.0, rho_good
+    assert not bool(rollout_jit(run.model, good, run.ref.q_d, cfg).diverged)
+
+
+def test_margin_gradient_matches_central_differences(run):
+    cfg = run.rcfg
+    ops = stability.operating_points(run.model, run.ref.q_d, cfg, 6)
+    m0 = run.gains.m_bar
+
+    def marg(m):
+        return stability.margin(run.model, run.gains._replace(m_bar=m), cfg, ops)
+
+    g = np.asarray(jax.jit(jax.grad(marg))(m0))
+    f = jax.jit(marg)
+    fd = np.zeros(m0.shape[0])
+    for j in range(m0.shape[0]):
+        h = 1e-5 * float(m0[j])
+        e = jnp.zeros_like(m0).at[j].set(h)
+        fd[j] = (float(f(m0 + e)) - float(f(m0 - e))) / (2 * h)
+    scale = np.linalg.norm(fd)
+    assert scale > 0
+    assert np.linalg.norm(g - fd) / scale <= 1e-5, (g, fd)
+
+
+def test_stability_command_rejects_bad_gains_file(tmp_path, capsys):
+    from experiments import cli
+
+    bad = tmp_path / "gains.json"
+    bad.write_text("{not json")
+    assert cli.main(["stability", "--gains", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert "gains.json" in capsys.readouterr().err
+    assert cli.main(["stability", "--gains", str(tmp_path / "missing.json"), "--out", str(tmp_path / "o")]) == 2
+    assert "missing.json" in capsys.readouterr().err
+
+
+# --- the realistic nominal plant -----------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def q_nom():
+    return jnp.asarray(build.default_task()["q_nominal"])
+
+
+OPTION_SETS = [
+    PlantOptions.ideal(),
+    PlantOptions(quantise=False, encoder_noise=False),
+    PlantOptions(quantise=False, encoder_noise=False, flow="linear"),
+    PlantOptions(quantise=False, encoder_noise=False, dead_zone=True),
+    PlantOptions(quantise=False, encoder_noise=False, hysteresis=True),
+    PlantOptions(quantise=False, encoder_noise=False, friction=True),
+    PlantOptions(quantise=False, encoder_noise=False, dead_zone=True, hysteresis=True, friction=True),
+    PlantOptions(quantise=False, encoder_noise=False, flow="linear", dead_zone=True, hysteresis=True,
+                 friction=True, spool_lag=False),
+]
+
+
+@pytest.mark.parametrize("opts", OPTION_SETS, ids=lambda o: ",".join(k for k, v in vars(o).items() if v is True) + "," + o.flow)
+def test_rest_stays_rest(run, q_nom, opts):
+    """Zero reference motion for 1 s keeps the arm at rest for every plant option (drift ≤ 1e-9)."""
+    q_d = jnp.broadcast_to(q_nom, (1001, q_nom.shape[0]))
+    tr = rollout_jit(run.model, run.gains, q_d, RolloutConfig(plant=opts))
+    drift = float(jnp.max(jnp.abs(tr.q - q_nom)))
+    assert not bool(tr.diverged)
+    assert drift <= 1e-9, f"drift {drift:.3g} rad with {opts}"
+
+
+def test_quantised_encoder_at_rest_on_a_count(run, q_nom):
+    """With the quantised encoder a start exactly on an encoder count is rest too."""
+    res = np.asarray(run.model.nl.encoder_res)
+    q0 = jnp.asarray(np.round(np.asarray(q_nom) / res) * res)
+    q_d = jnp.broadcast_to(q0, (1001, q0.shape[0]))
+    tr = rollout_jit(run.model, run.gains, q_d, RolloutConfig(plant=PlantOptions(encoder_noise=False)))
+    assert float(jnp.max(jnp.abs(tr.q - q0))) <= 1e-9
+
+
+def test_relief_valve_bounds_the_load_pressure(run, q_nom):
+    """Full valve opening against a joint moving the other way at its no-load speed: without the
+    relief valve P_L overshoots the supply; with it |P_L| stays below P_relief + 10 % (the
+    full-flow override of the cartridge)."""
+    model = run.model
+    v0 = -hydraulics.no_load_speed(model.hyd)
+    s0 = PlantState(q=q_nom, v=v0, P_L=jnp.zeros_like(v0), x_v=jnp.zeros_like(v0))
+    x_cmd = model.hyd.K_v * model.hyd.u_max
+
+    def peak(opts):
+        def body(s, _):
+            s = integrators.advance(model, opts, s, x_cmd, 1e-3)
+            return s, jnp.abs(s.P_L)
+
+        return np.asarray(jax.jit(lambda s: jax.lax.scan(body, s, None, length=300)[1])(s0)).max(0)
+
+    with_relief = peak(PlantOptions())
+    limit = 1.1 * np.asarray(model.hyd.P_relief)
+    assert np.all(with_relief <= limit), (with_relief / 1e5, limit / 1e5)
+    assert np.all(np.isfinite(with_relief))
+    without = peak(PlantOptions(relief=False))
+    assert np.any(without > limit), "the test case must drive the pressure past the relief setting"
+
+
+def test_relief_flow_closed_form(run):
+    hyd = run.model.hyd
+    w = hydraulics.RELIEF_W_REL * float(hyd.P_s)
+    P_r, K_r = float(hyd.P_relief[0]), float(hyd.K_relief[0])
+    for dp, expect in ((-1e5, 0.0), (0.0, 0.0), (0.5 * w, K_r * (0.5 * w) ** 2 / (2 * w)), (3 * w, K_r * 2.5 * w)):
+        for sign in (1.0, -1.0):
+            P = jnp.full(hyd.D.shape, sign * (P_r + dp))
+            Q, dQ = hydraulics.relief_flow(hyd, P)
+            assert float(Q[0]) == pytest.approx(sign * expect, rel=1e-12, abs=1e-30)
+            g = jax.grad(lambda p: hydraulics.relief_flow(hyd, jnp.full(hyd.D.shape, p))[0][0])(sign * (P_r + dp))
+            assert float(dQ[0]) == pytest.approx(float(g) * 1.0, rel=1e-9, abs=1e-30)
+
+
+def test_friction_is_coulomb_at_task_speed(run):
+    """At each moving joint's RMS speed on the task, friction is within 5 % of F_c."""
+    qd = np.asarray(run.ref.q_d)
+    full = build.build(config.load(overrides={"task": {"revolutions": 0.1}}))
+    v = np.diff(np.asarray(full.ref.q_d), axis=0) / full.rcfg.L
+    v_task = np.sqrt(np.mean(v[v.shape[0] // 4 :] ** 2, axis=0))
+    moving = v_task > 1e-6
+    assert moving.sum() >= 4 and qd.shape[0] > 0
+    F = np.asarray(nonlinearities.friction(run.model.nl, jnp.asarray(v_task)))
+    F_c = np.asarray(run.model.nl.F_c)
+    rel = np.abs(F[moving] / F_c[moving] - 1.0)
+    assert np.all(rel <= 0.05), dict(zip(np.flatnonzero(moving).tolist(), rel.tolist()))
+
+
+def _energy_run(model, opts, q0, v0, T=0.5, dt=5e-5):
+    """Valve closed, no gravity, no viscous damping or leakage: kinetic + oil-spring energy."""
+    body = model.body.replace(gravity=jnp.zeros(3))
+    hyd = model.hyd.replace(B_m=jnp.zeros_like(model.hyd.B_m), C_tm=jnp.zeros_like(model.hyd.C_tm))
+    m = model.replace(body=body, hyd=hyd)
+    s0 = PlantState(q=q0, v=v0, P_L=jnp.zeros_like(v0), x_v=jnp.zeros_like(v0))
+
+    def energy(s):
+        M = mass_matrix(m, s.q)
+        return 0.5 * s.v @ M @ s.v + jnp.sum(m.hyd.V_t / (8 * m.hyd.beta_e) * s.P_L**2)
+
+    def step(s, _):
+        s = integrators.step(m, opts, s, jnp.zeros_like(s.v), dt)
+        return s, energy(s)
+
+    es = jax.jit(lambda s: jax.lax.scan(step, s, None, length=int(T / dt))[1])(s0)
+    return float(energy(s0)), np.asarray(es)
+
+
+def test_no_energy_created_with_the_valve_closed(run, q_nom):
+    """Valve closed, lossless otherwise: with the directional efficiency the energy never grows;
+    with the constant efficiency of eq. 5 it does (the load drives the motor backwards at times)."""
+    v0 = 0.5 * hydraulics.no_load_speed(run.model.hyd)
+    e0, es = _energy_run(run.model, PlantOptions.ideal(integrator="rk4", directional_eta=True), q_nom, v0)
+    assert es.max() <= e0 * (1 + 1e-6), (es.max() / e0)
+    assert es[-1] < 0.99 * e0  # efficiency losses dissipate
+    e0c, esc = _energy_run(run.model, PlantOptions.ideal(integrator="rk4"), q_nom, v0)
+    assert esc.max() > e0c * 1.01
