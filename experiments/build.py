@@ -16,13 +16,11 @@ from hydrojax.task import CircleTask, Reference, make_reference
 from hydrojax.types import Model, PlantOptions
 from experiments.config import ConfigError
 
-# Default gains of the built-in arm, found by the Chang & Jung procedure:
-# ``python -m experiments.default_gains`` (its docstring says how).
-DEFAULT_GAINS = {
-    "m_bar": [0.0032, 0.0128, 0.0032, 0.0032, 0.0008, 0.0016],  # [mA/(rad/s²)], J2 [mA/(m/s²)]
-    "zeta": [1.0] * 6,
-    "omega_n": [20.0] * 6,  # [rad/s]
-}
+def default_gains(params: dict | None = None) -> dict:
+    """The arm's default gains: the [gains] table of its actuator TOML (built-in: found by the Chang
+    & Jung procedure, ``python -m experiments.default_gains``); {} when the table has none."""
+    table = (load_params(DEFAULT_PARAMS) if params is None else params).get("gains", {})
+    return {k: list(np.atleast_1d(table[k])) for k in ("m_bar", "zeta", "omega_n") if k in table}
 
 
 class Run(NamedTuple):
@@ -50,9 +48,13 @@ def make_model(cfg: dict) -> Model:
 
 def make_gains(cfg: dict, n: int) -> Gains:
     c = cfg["controller"]
+    arm_params = load_params(cfg["arm"]["params"] or DEFAULT_PARAMS)
+    dflt = default_gains(arm_params) or default_gains()
     vals = {}
     for key in ("m_bar", "zeta", "omega_n"):
-        v = np.atleast_1d(np.asarray(c[key] if np.size(c[key]) else DEFAULT_GAINS[key], dtype=float))
+        if not np.size(c[key]) and key not in dflt:
+            raise ConfigError(f"controller.{key}: required (the arm's parameter table has no [gains] {key})")
+        v = np.atleast_1d(np.asarray(c[key] if np.size(c[key]) else dflt[key], dtype=float))
         if v.size == 1:
             v = np.full(n, v[0])
         if v.shape != (n,):

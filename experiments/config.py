@@ -40,13 +40,18 @@ DEFAULTS = {
         "plane": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]],
         "q_nominal": [],
     },
-    "tuning": {  # experiments/tune.py; tuning/ (params, losses, optimise)
-        "iterations": 35,  # cap on optimiser iterations (value+grad evaluations)
-        "lr": 0.03,  # Adam step in θ (θ = 0: start gains; dθ = 0.03 ≈ 3.5 % gain change at factor 10)
-        "clip": 1.0,  # global-norm clip of the θ-gradient
-        "rtol": 1e-4,  # relative improvement of the best loss that counts
-        "patience": 8,  # iterations without such improvement before stopping
-        "checkpoint_every": 5,  # iterations between checkpoints
+    "tuning": {  # experiments/tune.py; tuning/ (params, losses, optimise, robust)
+        "objective": "robust",  # 'robust': nominal loss + risk over sampled plants + stability margin; 'nominal'
+        "method": "lbfgs",  # 'lbfgs' (backtracking L-BFGS, the default) or 'adam'
+        "iterations": 40,  # cap on accepted optimiser iterations
+        "ftol": 2e-3,  # converged: the loss fell by less than ftol (relative) over the last `patience` iterations
+        "gtol": 1e-4,  # converged: gradient ∞-norm in θ below gtol
+        "patience": 3,
+        "max_step": 1.0,  # largest |Δθ| of one step (θ = 0: start gains; Δθ = 1 ≈ ×2.5 on a gain at factor 10)
+        "memory": 8,  # L-BFGS curvature pairs
+        "lr": 0.03,  # Adam step in θ (method = 'adam')
+        "clip": 1.0,  # global-norm clip of the θ-gradient (method = 'adam')
+        "checkpoint_every": 1,  # iterations between checkpoints
         "bound_factor": 10.0,  # box [g0/f, g0·f] around the start gains, unless lo/hi are given
         "lo": {"m_bar": [], "zeta": [], "omega_n": []},  # explicit lower bounds (1 or n values)
         "hi": {"m_bar": [], "zeta": [], "omega_n": []},  # explicit upper bounds (1 or n values)
@@ -58,6 +63,7 @@ DEFAULTS = {
         "mode": "rev",  # 'rev' (reverse mode) or 'fwd' (forward mode) gradient
         "weights": {  # tuning/losses.py:LossWeights
             "rms": [1.0, 1.0, 1.0],  # [1] on RMS error x, y, z [mm]
+            "rot": 1.0,  # [mm/mrad] on the RMS tool-orientation error per axis [mrad]
             "smax": 0.1,  # [1] on the smooth max |e| per axis [mm]
             "temperature": 0.01,  # [mm] smooth-max temperature
             "sat": 100.0,  # [mm] on mean squared current excess over sat_frac·u_max
@@ -65,6 +71,20 @@ DEFAULTS = {
             "chatter": 1.0,  # [mm/mA²] on mean squared current increment
             "diverged": 1000.0,  # [mm] penalty of a diverged rollout
         },
+        "robust": {  # objective = 'robust' (tuning/robust.py:robust_objective)
+            "plants": 8,  # training plants drawn from [montecarlo.params] (a fixed sample)
+            "seed": 1,  # their PRNG seed (the held-out check below uses another)
+            "risk": "cvar",  # 'mean', 'cvar' (mean of the worst alpha fraction) or 'max'
+            "alpha": 0.25,
+            "weight": 1.0,  # weight of the risk term
+            "windows": 3,  # training windows of the circle per plant
+            "window_s": 2.0,  # [s] each
+            "margin_factor": 2.0,  # stated gain margin: the loop must stay stable with m_bar x this factor
+            "rho_target": 1.0,  # spectral radius it must stay below there
+            "margin_weight": 1000.0,  # [loss per unit of spectral radius] above the target
+            "margin_points": 24,  # operating points of the certificate along the task
+        },
+        "heldout": {"plants": 128, "seed": 7},  # Monte Carlo check of start and tuned gains (0 plants: none)
     },
     # Monte Carlo robustness study (tuning/montecarlo.py, experiments/montecarlo.py, MONTECARLO.md)
     "montecarlo": {
@@ -223,21 +243,40 @@ def _validate_tuning(t):
         if not x > 0:
             raise ConfigError(f"tuning.{key}: must be > 0, got {x}")
 
+    def choice(key, x, options):
+        if x not in options:
+            raise ConfigError(f"tuning.{key}: must be one of {', '.join(map(repr, options))}, got {x!r}")
+
     if t["iterations"] < 0:
         raise ConfigError(f"tuning.iterations: must be >= 0, got {t['iterations']}")
-    for key in ("lr", "clip", "patience", "checkpoint_every", "windows", "window_s"):
+    for key in ("lr", "clip", "patience", "checkpoint_every", "windows", "window_s", "max_step", "memory"):
         positive(key, t[key])
-    for key in ("rtol", "skip_s", "segment"):
+    for key in ("ftol", "gtol", "skip_s", "segment"):
         if t[key] < 0:
             raise ConfigError(f"tuning.{key}: must be >= 0, got {t[key]}")
     if not t["skip_s"] < t["window_s"]:
         raise ConfigError(f"tuning.skip_s: must be < tuning.window_s ({t['window_s']} s), got {t['skip_s']}")
     if not t["bound_factor"] > 1:
         raise ConfigError(f"tuning.bound_factor: must be > 1, got {t['bound_factor']}")
-    if t["horizon"] not in ("full", "windows"):
-        raise ConfigError(f"tuning.horizon: must be 'full' or 'windows', got {t['horizon']!r}")
-    if t["mode"] not in ("rev", "fwd"):
-        raise ConfigError(f"tuning.mode: must be 'rev' or 'fwd', got {t['mode']!r}")
+    choice("horizon", t["horizon"], ("full", "windows"))
+    choice("mode", t["mode"], ("rev", "fwd"))
+    choice("method", t["method"], ("lbfgs", "adam"))
+    choice("objective", t["objective"], ("robust", "nominal"))
+    r = t["robust"]
+    choice("robust.risk", r["risk"], ("mean", "cvar", "max"))
+    for key in ("plants", "windows", "window_s", "margin_factor", "rho_target", "margin_points"):
+        if not r[key] > 0:
+            raise ConfigError(f"tuning.robust.{key}: must be > 0, got {r[key]}")
+    for key in ("weight", "margin_weight", "seed"):
+        if r[key] < 0:
+            raise ConfigError(f"tuning.robust.{key}: must be >= 0, got {r[key]}")
+    if not 0 < r["alpha"] <= 1:
+        raise ConfigError(f"tuning.robust.alpha: must be in (0, 1], got {r['alpha']}")
+    if r["margin_points"] < 2:
+        raise ConfigError(f"tuning.robust.margin_points: must be >= 2, got {r['margin_points']}")
+    h = t["heldout"]
+    if h["plants"] < 0 or h["seed"] < 0:
+        raise ConfigError(f"tuning.heldout: plants and seed must be >= 0, got {h}")
     for side in ("lo", "hi"):
         for key, v in t[side].items():
             vals = np.atleast_1d(np.asarray(v, dtype=float))
@@ -260,7 +299,7 @@ def _validate_tuning(t):
     rms = np.atleast_1d(np.asarray(w["rms"], dtype=float))
     if rms.size not in (1, 3) or np.any(rms < 0):
         raise ConfigError(f"tuning.weights.rms: expected 1 or 3 values >= 0 (x, y, z), got {w['rms']}")
-    for key in ("smax", "sat", "chatter", "diverged"):
+    for key in ("smax", "sat", "chatter", "diverged", "rot"):
         if w[key] < 0:
             raise ConfigError(f"tuning.weights.{key}: must be >= 0, got {w[key]}")
     positive("weights.temperature", w["temperature"])

@@ -1,15 +1,22 @@
-"""Gradient-based tuning of the TDC gains (m̄, ζ, ω_n per joint) on the paper's task (issue 4).
+"""Gradient-based tuning of the TDC gains (m̄, ζ, ω_n per joint) on the task: the main job.
 
-Starts from the Chang & Jung defaults (``experiments/build.py:DEFAULT_GAINS``, or the config's
-[controller] gains), minimises ``tuning.losses`` over the training horizon ([tuning] horizon:
-the full 72 s circle with nested-checkpointed reverse mode by default, or vmapped shorter windows)
-with the optax loop of ``tuning.optimise``, and evaluates before/after on the FULL circle.
+Starts from the Chang & Jung defaults (the [gains] table of the arm, or the config's [controller]
+gains) and minimises, by default, the ROBUST objective (``tuning.robust.robust_objective``): the
+tracking loss on the nominal plant over the whole circle (nested-checkpointed reverse mode), plus
+the CVaR of the loss over a fixed batch of plants sampled from the [montecarlo] uncertainty
+(windows of the circle, nonlinearities on), plus a hinge that keeps the loop stable with m̄ ×
+[tuning.robust] margin_factor (the stated gain margin, ``hydrojax.stability``). ``--objective
+nominal`` keeps the nominal loss alone. The optimiser is the L-BFGS loop of ``tuning.optimise``
+(rejects any step into divergence; stops on a convergence test and says which). Afterwards it
+evaluates start and tuned gains on the FULL circle (Table-1 form, whole / ramp / steady, tool
+orientation), their stability margins, and a Monte Carlo check on held-out plants (a seed other
+than the training plants').
 
 Writes to ``--out`` (default out/tune): gains.json (m̄, ζ, ω_n and Kp, Ki, Kd at L per joint, for
-a real controller), results.json (before/after errors in the paper's Table-1 form, loss history,
+a real controller), results.json (before/after errors, margins, held-out summary, loss history,
 wall times), loss.png, path.png, errors.png, and checkpoint.npz (``--resume`` continues from it).
 
-    hydrojax tune [--config FILE.toml] [--out DIR] [--iterations N] [--resume]
+    hydrojax tune [--config FILE.toml] [--out DIR] [--iterations N] [--objective robust|nominal] [--resume]
 """
 
 from __future__ import annotations
@@ -65,26 +72,66 @@ def make_weights(tcfg: dict):
 
 
 def make_loss(run, tcfg: dict, bounds, weights):
-    """θ → (loss, aux) on the training horizon, and a description of that horizon."""
+    """θ → (loss, aux) of the nominal plant on the training horizon, and a description of it."""
     from tuning import losses, params
 
     L = run.rcfg.L
     K = run.ref.q_d.shape[0] - 1
+    rcfg = dataclasses.replace(run.rcfg, segment=tcfg["segment"])
     if tcfg["horizon"] == "full":
-        rcfg = dataclasses.replace(run.rcfg, segment=tcfg["segment"])
         desc = {"horizon": "full", "periods": K, "segment": rcfg.segment}
         return (lambda th: losses.tracking_loss(run.model, params.to_gains(th, bounds), run.ref, rcfg, weights)), desc
     length = int(round(tcfg["window_s"] / L))
     skip = int(round(tcfg["skip_s"] / L))
     wref = losses.windows(run.ref, tcfg["windows"], min(length, K))
-    rcfg = dataclasses.replace(run.rcfg, segment=tcfg["segment"])
     desc = {"horizon": "windows", "windows": tcfg["windows"], "periods_each": min(length, K), "skip": skip,
             "segment": rcfg.segment}
     return (lambda th: losses.windowed_loss(run.model, params.to_gains(th, bounds), wref, rcfg, weights, skip)), desc
 
 
+def montecarlo_setup(run, cfg: dict):
+    """(spec, rcfg) of the [montecarlo] uncertainty: the parsed distributions and the loop choices
+    with the study's plant flags ([montecarlo.plant]) over [plant]."""
+    from hydrojax.rollout import RolloutConfig
+    from tuning import montecarlo as mc
+
+    mcc = cfg["montecarlo"]
+    spec = mc.parse_spec(mcc["params"])
+    opts = dataclasses.replace(run.rcfg.plant, **mcc["plant"])
+    return spec, RolloutConfig(controller=run.rcfg.controller, L=run.rcfg.L, plant=opts)
+
+
+def make_robust_loss(run, cfg: dict, bounds, weights, nominal_loss):
+    """The default robust objective of [tuning.robust] around ``nominal_loss``, and its description."""
+    import jax
+
+    from hydrojax import stability
+    from tuning import losses, params, robust
+    from tuning import montecarlo as mc
+
+    r = cfg["tuning"]["robust"]
+    spec, mrcfg = montecarlo_setup(run, cfg)
+    L = run.rcfg.L
+    K = run.ref.q_d.shape[0] - 1
+    length = min(int(round(r["window_s"] / L)), K)
+    skip = min(int(round(cfg["tuning"]["skip_s"] / L)), length - 1)
+    wref = losses.windows(run.ref, r["windows"], length)
+    models = mc.sample_models(run.model, spec, jax.random.PRNGKey(r["seed"]), r["plants"])
+    ops = stability.operating_points(run.model, run.ref.q_d, run.rcfg, r["margin_points"])
+    rspec = robust.RobustSpec(models=models, axes=mc.batch_axes(run.model, spec), wref=wref,
+                              rcfg=dataclasses.replace(mrcfg, segment=0), skip=skip, risk=r["risk"], alpha=r["alpha"],
+                              w_risk=r["weight"], ops=ops, margin_rcfg=run.rcfg, margin_factor=r["margin_factor"],
+                              rho_target=r["rho_target"], w_margin=r["margin_weight"])
+    fn = robust.robust_objective(nominal_loss, run.model, lambda th: params.to_gains(th, bounds), weights, rspec)
+    desc = {"plants": r["plants"], "seed": r["seed"], "risk": r["risk"], "alpha": r["alpha"], "weight": r["weight"],
+            "windows": r["windows"], "periods_each": length, "margin_factor": r["margin_factor"],
+            "rho_target": r["rho_target"], "margin_weight": r["margin_weight"], "margin_points": r["margin_points"],
+            "uncertain": list(spec.names), "plant": vars(mrcfg.plant)}
+    return fn, desc
+
+
 def evaluate(run, gains):
-    """Full-circle rollout: (table1 dict, trajectory, tool errors (K, 3) [mm])."""
+    """Full-circle rollout: (table1 dict with phases, trajectory, tool errors (K, 3) [mm])."""
     import numpy as np
 
     from hydrojax import metrics
@@ -92,7 +139,46 @@ def evaluate(run, gains):
 
     traj = rollout_jit(run.model, gains, run.ref.q_d, run.rcfg)
     e = np.asarray(metrics.tool_errors(run.model, traj, run.ref)) * 1e3
-    return metrics.table1(run.model, traj, run.ref), traj, e
+    return metrics.table1(run.model, traj, run.ref, ramp_s=run.task.ramp), traj, e
+
+
+def heldout(run, cfg: dict, gain_sets: dict, say=print) -> dict:
+    """Monte Carlo summary (``tuning.montecarlo.summarise``) of each gain set on [tuning.heldout]
+    plants over the whole task; {} with 0 plants."""
+    import jax
+
+    from tuning import montecarlo as mc
+
+    h = cfg["tuning"]["heldout"]
+    if h["plants"] == 0:
+        return {}
+    spec, mrcfg = montecarlo_setup(run, cfg)
+    key = jax.random.PRNGKey(h["seed"])
+    models = mc.sample_models(run.model, spec, key, h["plants"])
+    axes = mc.batch_axes(run.model, spec)
+    keys = mc.plant_keys(key, h["plants"])
+    out = {}
+    for label, g in gain_sets.items():
+        t0 = time.perf_counter()
+        res = mc.evaluate(models, axes, g, run.ref.q_d, run.ref.p_d, mrcfg, keys, chunk=64,
+                          noise=cfg["montecarlo"]["encoder_noise"])
+        out[label] = mc.summarise(res)
+        out[label]["wall_s"] = time.perf_counter() - t0
+        say(f"held-out Monte Carlo [{label}]: {h['plants']} plants (seed {h['seed']}) in {out[label]['wall_s']:.0f} s")
+    return out
+
+
+def heldout_table(summ: dict) -> str:
+    lines = [f"{'held-out plants':<22} | {'diverged':>8} | {'max<2mm':>7} | {'median RMS x/y/z [mm]':>24} | "
+             f"{'p95 max x/y/z [mm]':>24}"]
+    for label, s in summ.items():
+        def trip(stat, q):
+            v = [s[stat][a][q] for a in "xyz"]
+            return "/".join("-" if x is None else f"{x:.3f}" for x in v)
+
+        lines.append(f"{label:<22} | {s['diverged_fraction']:>8.3f} | {s['frac_max_under_2mm']:>7.3f} | "
+                     f"{trip('rms', 'median'):>24} | {trip('max', 'p95'):>24}")
+    return "\n".join(lines)
 
 
 def plot(out: Path, history, run, e0, e1):
@@ -106,11 +192,23 @@ def plot(out: Path, history, run, e0, e1):
     figures.errors(run.ref.t[1:], {"before": e0, "after": e1}, out / "errors.png")
 
 
+def opt_config(tcfg: dict):
+    from tuning import optimise
+
+    keys = ("method", "iterations", "ftol", "gtol", "patience", "max_step", "memory", "lr", "clip",
+            "checkpoint_every", "mode")
+    return optimise.OptConfig(**{k: tcfg[k] for k in keys})
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="hydrojax tune", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="hydrojax tune", description=__doc__.splitlines()[0],
+                                 epilog="exit codes: 0 done, 2 bad input, 130 interrupted (resume with --resume)")
     ap.add_argument("--config", default=None, help="TOML config (default: built-in arm and the paper's task)")
     ap.add_argument("--out", default="out/tune", help="output directory")
-    ap.add_argument("--iterations", type=int, default=None, help="optimiser iterations (default: [tuning] iterations)")
+    ap.add_argument("--iterations", type=int, default=None, help="optimiser iterations at most (default: [tuning] iterations)")
+    ap.add_argument("--objective", choices=("robust", "nominal"), default=None,
+                    help="robust (default: nominal + sampled plants + stability margin) or nominal only")
+    ap.add_argument("--heldout", type=int, default=None, help="held-out Monte Carlo plants (default [tuning.heldout] plants; 0: none)")
     ap.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz")
     args = ap.parse_args(argv)
 
@@ -120,16 +218,25 @@ def main(argv=None) -> int:
     import numpy as np
 
     from experiments import build, config, gains_io, report
+    from experiments.stability import report_text
+    from hydrojax import stability
     from tuning import optimise, params
 
     t_start = time.perf_counter()
     try:
-        overrides = {"tuning": {"iterations": args.iterations}} if args.iterations is not None else None
-        cfg = config.load(args.config, overrides)
+        over = {}
+        if args.iterations is not None:
+            over["iterations"] = args.iterations
+        if args.objective is not None:
+            over["objective"] = args.objective
+        if args.heldout is not None:
+            over["heldout"] = {"plants": args.heldout}
+        cfg = config.load(args.config, {"tuning": over} if over else None)
         run = build.build(cfg)
         tcfg = cfg["tuning"]
         bounds = make_bounds(tcfg, run.gains)
-    except config.ConfigError as err:
+        opt_cfg = opt_config(tcfg)
+    except (config.ConfigError, ValueError, FileNotFoundError) as err:
         print(f"hydrojax tune: {err}", file=sys.stderr)
         return 2
     weights = make_weights(tcfg)
@@ -141,17 +248,33 @@ def main(argv=None) -> int:
     tab0, traj0, e0 = evaluate(run, run.gains)
     eval_before_s = time.perf_counter() - t0
     loss_fn, horizon = make_loss(run, tcfg, bounds, weights)
-    opt_cfg = optimise.OptConfig(iterations=tcfg["iterations"], lr=tcfg["lr"], clip=tcfg["clip"], rtol=tcfg["rtol"],
-                                 patience=tcfg["patience"], checkpoint_every=tcfg["checkpoint_every"], mode=tcfg["mode"])
+    robust_desc = None
+    if tcfg["objective"] == "robust":
+        loss_fn, robust_desc = make_robust_loss(run, cfg, bounds, weights, loss_fn)
     ident = {k: v for k, v in cfg.items() if k != "tuning"}
-    ident["tuning"] = {k: v for k, v in tcfg.items() if k not in ("iterations", "patience", "checkpoint_every")}
+    ident["tuning"] = {k: v for k, v in tcfg.items() if k not in ("iterations", "patience", "checkpoint_every", "heldout")}
+    ident["start"] = {k: np.asarray(v).tolist() for k, v in run.gains._asdict().items()}
     meta = {"config_sha": hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]}
     theta0 = params.from_gains(run.gains, bounds)
-    print(f"training on {horizon}; {opt_cfg.iterations} iterations at most", flush=True)
+    print(f"objective: {tcfg['objective']}; training on {horizon}" + (f"; robust {robust_desc['plants']} plants "
+          f"({robust_desc['risk']}), gain margin x{robust_desc['margin_factor']:g} on m_bar" if robust_desc else ""),
+          flush=True)
+    print(f"optimiser: {opt_cfg.method}, {opt_cfg.iterations} iterations at most, stops when the loss falls by less "
+          f"than {opt_cfg.ftol:g} (relative) over {opt_cfg.patience} iterations or |grad| < {opt_cfg.gtol:g}", flush=True)
     t0 = time.perf_counter()
-    res = optimise.optimise(loss_fn, theta0, opt_cfg, checkpoint=out / "checkpoint.npz", resume=args.resume, meta=meta)
+    try:
+        res = optimise.optimise(loss_fn, theta0, opt_cfg, checkpoint=out / "checkpoint.npz", resume=args.resume,
+                                meta=meta)
+    except KeyboardInterrupt:
+        print(f"\nhydrojax tune: interrupted; continue with: hydrojax tune --resume --out {out}"
+              + (f" --config {args.config}" if args.config else ""), file=sys.stderr)
+        return 130
+    except ValueError as err:
+        print(f"hydrojax tune: {err}", file=sys.stderr)
+        return 2
     train_s = time.perf_counter() - t0
     gains1 = params.to_gains(res.best_theta, bounds)
+    print(f"stopped by: {res.stopped} after {res.iterations} iterations, {res.evaluations} evaluations, {train_s:.0f} s")
 
     t0 = time.perf_counter()
     tab1, traj1, e1 = evaluate(run, gains1)
@@ -159,24 +282,42 @@ def main(argv=None) -> int:
 
     print()
     print(report.table1({"before (Chang & Jung)": tab0["errors_mm"], "after (tuned)": tab1["errors_mm"]}))
+    print(report.phases_table({"before (Chang & Jung)": tab0, "after (tuned)": tab1}))
     for label, tab in (("before", tab0), ("after", tab1)):
         if tab["diverged"]:
             print(f"{label}: DIVERGED at {tab['diverged_at_s']:.2f} s (errors reported as NaN)")
+    t0 = time.perf_counter()
+    stab = {}
+    for label, g in (("before", run.gains), ("after", gains1)):
+        stab[label] = stability.analyse(run.model, g, run.ref.q_d, run.rcfg, n_points=64,
+                                        joint_names=run.model.body.joint_names)
+        print(f"stability {label}: " + report_text(stab[label]).replace("\n", "\n  "))
+    stab_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    held = heldout(run, cfg, {"before (Chang & Jung)": run.gains, "after (tuned)": gains1})
+    if held:
+        print(heldout_table(held))
+    held_s = time.perf_counter() - t0
+
     per_it = res.history["seconds"]
     L = run.rcfg.L
     start = {k: np.asarray(v).tolist() for k, v in run.gains._asdict().items()}
     gains_io.save_gains(out / "gains.json", gains1, L, run.model.body.joint_names, start=start)
     results = {
-        "before": {"errors_mm": {k: tab0["errors_mm"][k] for k in ("rms", "max")}, **tab0},
-        "after": {"errors_mm": {k: tab1["errors_mm"][k] for k in ("rms", "max")}, **tab1},
+        "before": tab0,
+        "after": tab1,
+        "stability": {k: {kk: v[kk] for kk in ("rho_max", "margin", "stable", "worst", "gain_margin_m_bar",
+                                                "gain_margin_all", "delay_margin_samples")} for k, v in stab.items()},
+        "heldout": held,
         "paper_table1_mm": report.PAPER_TABLE1,
-        "training": {**horizon, "iterations": res.iterations, "stopped": res.stopped, "best_loss": res.best_loss,
-                     "mode": opt_cfg.mode, "optimiser": opt_cfg.optimiser, "lr": opt_cfg.lr},
+        "training": {**horizon, "objective": tcfg["objective"], "robust": robust_desc, "iterations": res.iterations,
+                     "evaluations": res.evaluations, "stopped": res.stopped, "best_loss": res.best_loss,
+                     "mode": opt_cfg.mode, "method": opt_cfg.method, "optimiser": vars(opt_cfg)},
         "history": res.history,
         "wall_s": {"setup": run.setup_s, "evaluation_before": eval_before_s, "evaluation_after": eval_after_s,
-                   "compile_first_iteration": res.compile_s, "per_iteration": per_it,
+                   "compile_first_evaluation": res.compile_s, "per_iteration": per_it,
                    "per_iteration_median": float(np.median(per_it[1:])) if len(per_it) > 1 else None,
-                   "training": train_s, "total": None},
+                   "training": train_s, "stability": stab_s, "heldout": held_s, "total": None},
         "config": cfg,
     }
     plot(out, res.history, run, e0, e1)

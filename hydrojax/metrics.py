@@ -42,6 +42,21 @@ def orientation_errors(model, traj: Trajectory, ref: Reference):
     return jax.lax.map(f, (traj.q, R_d[1:]), batch_size=1024)
 
 
+def pose_errors(model, traj: Trajectory, ref: Reference):
+    """((K, 3) [m] position error, (K, 3) [rad] orientation error) from one forward kinematics per
+    period (as ``tool_errors`` and ``orientation_errors``, checkpointed batches of 1024)."""
+    const = ref.R_d.ndim == 2
+
+    def one(x):
+        q, R_d = x if not const else (x, ref.R_d)
+        T = tool_pose(model, q)
+        return T[:3, 3], rotation_error(T[:3, :3], R_d)
+
+    xs = traj.q if const else (traj.q, ref.R_d[1:])
+    p, r = jax.lax.map(jax.checkpoint(one), xs, batch_size=1024)
+    return p - ref.p_d[1:], r
+
+
 def _stats(e, axes):
     return {"rms": {a: float(r) for a, r in zip(axes, np.sqrt(np.mean(e**2, axis=0)))},
             "max": {a: float(m) for a, m in zip(axes, np.max(np.abs(e), axis=0))}}

@@ -305,4 +305,44 @@ def analyse(model, gains, q_d, cfg: RolloutConfig, n_points: int = DEFAULT_POINT
 
 __all__ = ["OperatingPoint", "operating_point", "operating_points", "point_indices", "period_map", "jacobian",
            "eigenvalues", "spectral_radii", "margin", "gain_margin", "delay_margin", "dominant_mode", "analyse",
-           "analysis_config"]
+           "analysis_config", "plants_rho_max"]
+
+
+def _plant_rho_max(model, gains, q_d, cfg, n_points):
+    ops = operating_points(model, q_d, cfg, n_points)
+    return jnp.max(spectral_radii(model, gains, cfg, ops))
+
+
+def plants_rho_max(models, axes, gains, q_d, cfg: RolloutConfig, n_points: int = 32, chunk: int = 64) -> np.ndarray:
+    """(N,) worst spectral radius along the task of each of N sampled plants (a batched ``Model``
+    with vmap axes ``axes``, as ``tuning.montecarlo.sample_models`` makes), ``chunk`` plants per
+    compiled call. Host-side; the operating points are each plant's own."""
+    fn = _batched_rho(axes, cfg, n_points)
+    leaves = [x for x, a in zip(jax.tree.leaves(models), jax.tree.leaves(axes, is_leaf=lambda x: x is None)) if a == 0]
+    N = leaves[0].shape[0]
+    out = []
+    for lo in range(0, N, chunk):
+        hi = min(lo + chunk, N)
+        mb = jax.tree.map(lambda x, a: x if a is None else _pad(x[lo:hi], chunk), models, axes,
+                          is_leaf=lambda x: x is None)
+        out.append(np.asarray(fn(mb, gains, q_d))[: hi - lo])
+    return np.concatenate(out)
+
+
+def _pad(x, size):
+    x = jnp.asarray(x)
+    if x.shape[0] == size:
+        return x
+    return jnp.concatenate([x, jnp.repeat(x[-1:], size - x.shape[0], axis=0)])
+
+
+_BATCHED = {}
+
+
+def _batched_rho(axes, cfg, n_points):
+    leaves, tree = jax.tree.flatten(axes, is_leaf=lambda x: x is None)
+    key = (tuple(leaves), tree, cfg, n_points)
+    if key not in _BATCHED:
+        _BATCHED[key] = jax.jit(jax.vmap(lambda m, g, q: _plant_rho_max(m, g, q, cfg, n_points),
+                                         in_axes=(axes, None, None)))
+    return _BATCHED[key]

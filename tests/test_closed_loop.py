@@ -82,7 +82,7 @@ def test_blocked_rollout_equals_one_plain_scan(run):
     K = 8 * 37 + 3
     q_d = run.ref.q_d[: K + 1]
     assert K % R.BLOCK != 0
-    got = rollout_jit(run.model, run.gains, q_d, run.rcfg)
+    got = rollout_jit(run.model, run.gains, q_d, run.rcfg, jnp.zeros((K, run.model.n)))
 
     @jax.jit
     def plain(model, gains, q_d):

@@ -4,6 +4,7 @@ The task-space error of period k is e_k = p(q(t_{k+1})) − p_d(t_{k+1}) (forwar
 simulated joints against the target path, ``ref.p_d[1:]``), in mm. The loss, in mm-equivalents:
 
     loss = Σ_a w_rms[a] · RMS_a(e)                          RMS error per axis a ∈ {x, y, z}  [mm]
+         + w_rot · Σ_a RMS_a(r)                              RMS tool-orientation error r      [mrad]
          + w_max · Σ_a τ · log Σ_k exp(|e_{k,a}| / τ)        smooth max of |e| per axis      [mm]
          + w_sat · mean_{k,j} max(0, |u_kj|/u_max,j − f)²     current-saturation penalty      [-]
          + w_chatter · mean_{k,j} (u_kj − u_{k−1,j})²         chatter: current increments     [mA²]
@@ -26,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hydrojax.metrics import tool_errors
+from hydrojax.metrics import pose_errors, tool_errors
 from hydrojax.rollout import RolloutConfig, rollout
 from hydrojax.task import Reference
 
@@ -40,6 +41,7 @@ class LossWeights(NamedTuple):
     sat: float = 100.0  # [mm] on the mean squared current excess over sat_frac·u_max [-]
     sat_frac: float = 0.8  # [-] fraction of u_max where the saturation penalty starts
     chatter: float = 1.0  # [mm/mA²] on the mean squared current increment [mA²]
+    rot: float = 1.0  # [mm/mrad] on the RMS tool-orientation error per axis (summed over rx, ry, rz) [mrad]
     diverged: float = 1e3  # [mm] penalty of a diverged rollout (×(1 + fraction of horizon lost))
 
 
@@ -62,14 +64,17 @@ def loss_from_trajectory(model, traj, ref: Reference, weights: LossWeights, skip
     """The loss of an already simulated trajectory; see ``tracking_loss``. ``skip``: periods at
     the start left out of the error terms (start-up transient of a window)."""
     w = LossWeights(*(jnp.asarray(x) for x in weights))
-    e = errors_mm(model, traj, ref)
+    e, r = pose_errors(model, traj, ref)
+    e, r = e * 1e3, r * 1e3  # [mm], [mrad]
     K = e.shape[0]
     k = jnp.arange(K)
     valid = (k < traj.diverged_at) & (k >= skip)  # periods before divergence (state frozen after)
     nv = jnp.maximum(jnp.sum(valid), 1)
     e = jnp.where(valid[:, None], e, 0.0)
+    r = jnp.where(valid[:, None], r, 0.0)
     ms = jnp.sum(e * e, axis=0) / nv  # (3,) [mm²]
     rms = _safe_sqrt(ms)
+    rms_rot = _safe_sqrt(jnp.sum(r * r, axis=0) / nv)  # (3,) [mrad]
     a = jnp.where(valid[:, None], _smooth_abs(e), -1e6)  # finite stand-in for −inf: exp(−1e6/τ) = 0
     tau = w.temperature
     smax = tau * jax.nn.logsumexp(a / tau, axis=0)  # (3,) [mm] ≥ max |e|
@@ -86,6 +91,7 @@ def loss_from_trajectory(model, traj, ref: Reference, weights: LossWeights, skip
     pen = jnp.where(traj.diverged, w.diverged * (1.0 + lost), 0.0)
     terms = {
         "rms": jnp.sum(w.rms * rms),
+        "rot": w.rot * jnp.sum(rms_rot),
         "smax": w.smax * jnp.sum(smax),
         "sat": w.sat * sat,
         "chatter": w.chatter * chatter,
@@ -95,6 +101,7 @@ def loss_from_trajectory(model, traj, ref: Reference, weights: LossWeights, skip
     emax = jnp.max(jnp.abs(e), axis=0)
     aux = {
         "rms_mm": rms,  # (3,) [mm] over the valid periods
+        "rms_mrad": rms_rot,  # (3,) [mrad] tool orientation, over the valid periods
         "max_mm": emax,  # (3,) [mm]
         "diverged": traj.diverged,
         "diverged_at": traj.diverged_at,
@@ -147,6 +154,7 @@ def windowed_loss(model, gains, wref: Reference, cfg: RolloutConfig, weights: Lo
     loss, aux = jax.vmap(f)(wref.q_d, wref.p_d, wref.t)
     out = {
         "rms_mm": jnp.sqrt(jnp.mean(aux["rms_mm"] ** 2, axis=0)),
+        "rms_mrad": jnp.sqrt(jnp.mean(aux["rms_mrad"] ** 2, axis=0)),
         "max_mm": jnp.max(aux["max_mm"], axis=0),
         "diverged": jnp.any(aux["diverged"]),
         "diverged_at": jnp.min(aux["diverged_at"]),

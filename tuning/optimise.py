@@ -1,16 +1,33 @@
-"""Gradient-based gain tuning: an optax loop over the unconstrained gain parameters θ.
+"""Gradient-based gain tuning: one optimisation loop over the unconstrained gain parameters θ.
 
-    θ ← θ + optax(clip_by_global_norm → Adam)(∇θ loss),   skipped where the gradient is not finite
-    (``optax.apply_if_finite``).
+Two step rules, chosen by ``OptConfig.method`` (measured side by side in experiments/TUNING-NOTES.md):
 
-Stopping rules: ``iterations`` cap; patience: stop when the best loss has not improved by more
-than ``rtol`` (relative) for ``patience`` consecutive iterations. Value and gradient come from one
-jit-compiled function (reverse mode by default, ``mode="fwd"`` for forward mode over the 3n
-parameters), traced once: a second trace raises (no silent retracing). Checkpoints hold θ, the
-optimiser state, the iteration, the history and the best point; they are written atomically
-(temporary file, then ``os.replace``) every ``checkpoint_every`` iterations, and ``resume=True``
-continues from one, giving bit-for-bit the result of an uninterrupted run (same compiled function,
-same inputs, same order of operations).
+``lbfgs`` (default): limited-memory BFGS (Nocedal & Wright, Numerical Optimization, alg. 7.4, the
+    two-loop recursion, initial scaling sᵀy/yᵀy) with a backtracking line search on the Armijo
+    condition f(θ + αd) ≤ f(θ) + c₁ α ∇fᵀd. A trial point is REJECTED when its loss is not finite
+    or its rollout diverged (the divergence guard of ``hydrojax.rollout``), exactly as when it
+    does not decrease enough: the step is halved and the loop goes on from the last good point,
+    so it never steps into instability. Steps are capped at ``max_step`` in θ (a trust region of
+    ×2.5 per gain at the default bound factor), the curvature pair is kept only when sᵀy > 0, and
+    when no step along the L-BFGS direction is accepted the memory is reset to steepest descent
+    once before the run stops.
+``adam``: clip_by_global_norm → Adam (optax), the earlier default, with the same rejection of
+    non-finite or diverged trials (the step is then retried at half the learning rate).
+
+Stopping (the run says which test stopped it): ``ftol`` — the loss fell by less than ftol
+(relative) over the last ``patience`` iterations; ``gtol`` — the gradient's ∞-norm in θ is below
+gtol; ``no descent`` — no trial step decreased the loss (converged to the resolution of the loss);
+``iterations`` — the cap (not converged). θ near a bound has a vanishing gradient (the sigmoid),
+so the gradient in θ is the projected gradient of the box problem.
+
+Value and gradient come from one jit-compiled function (reverse mode by default, ``mode="fwd"``
+for forward mode over the 3n parameters), traced once: a second trace raises (no silent
+retracing). Checkpoints hold θ, the loss and gradient there, the optimiser memory, the iteration,
+the history and the best point; they are written atomically (temporary file, then
+``os.replace``) after every iteration, and ``resume=True`` continues from one, giving bit for bit
+the result of an uninterrupted run (same compiled function, same inputs, same order). Ctrl-C
+(KeyboardInterrupt) during an evaluation writes the checkpoint of the last finished iteration and
+re-raises.
 """
 
 from __future__ import annotations
@@ -31,58 +48,64 @@ import optax
 from hydrojax.controllers import Gains
 from tuning import params
 
+METHODS = ("lbfgs", "adam")
+MODES = ("rev", "fwd")
+
 
 @dataclasses.dataclass(frozen=True)
 class OptConfig:
-    """iterations: cap; lr: Adam step in θ units (θ = 0 is the box centre in log space);
-    clip: global-norm gradient clip; rtol, patience: stopping rule (see module doc);
-    checkpoint_every: iterations between checkpoints; mode: 'rev' | 'fwd' gradient;
-    optimiser: 'adam' | 'sgd'; max_bad_steps: consecutive non-finite gradients before
-    ``apply_if_finite`` lets one through (it then raises here instead)."""
+    """method: 'lbfgs' | 'adam'; iterations: cap on accepted iterations; ftol, patience: relative
+    loss decrease over the last ``patience`` iterations below which the run has converged; gtol:
+    gradient ∞-norm in θ that counts as converged; max_step: largest |Δθ| of one step (∞-norm);
+    memory: L-BFGS pairs kept; c1: Armijo constant; max_trials: line-search trials per iteration;
+    lr, clip: Adam step and global-norm clip; checkpoint_every: iterations between checkpoints;
+    mode: 'rev' | 'fwd' gradient."""
 
+    method: str = "lbfgs"
     iterations: int = 40
-    lr: float = 0.1
+    ftol: float = 2e-3
+    gtol: float = 1e-4
+    patience: int = 3
+    max_step: float = 1.0
+    memory: int = 8
+    c1: float = 1e-4
+    max_trials: int = 6
+    lr: float = 0.03
     clip: float = 1.0
-    rtol: float = 1e-4
-    patience: int = 8
-    checkpoint_every: int = 5
+    checkpoint_every: int = 1
     mode: str = "rev"
-    optimiser: str = "adam"
-    max_bad_steps: int = 5
 
     def __post_init__(self):
-        if self.iterations < 0:
-            raise ValueError(f"iterations must be >= 0, got {self.iterations}")
-        if not self.lr > 0:
-            raise ValueError(f"lr must be > 0, got {self.lr}")
-        if not self.clip > 0:
-            raise ValueError(f"clip must be > 0, got {self.clip}")
-        if not self.rtol >= 0:
-            raise ValueError(f"rtol must be >= 0, got {self.rtol}")
-        if self.patience < 1:
-            raise ValueError(f"patience must be >= 1, got {self.patience}")
-        if self.checkpoint_every < 1:
-            raise ValueError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
-        if self.mode not in ("rev", "fwd"):
-            raise ValueError(f"mode must be 'rev' or 'fwd', got {self.mode!r}")
-        if self.optimiser not in ("adam", "sgd"):
-            raise ValueError(f"optimiser must be 'adam' or 'sgd', got {self.optimiser!r}")
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        for name in ("iterations",):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 0):
+                raise ValueError(f"{name} must be an integer >= 0, got {getattr(self, name)!r}")
+        for name in ("patience", "memory", "max_trials", "checkpoint_every"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
+                raise ValueError(f"{name} must be an integer >= 1, got {getattr(self, name)!r}")
+        for name in ("ftol", "gtol"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        for name in ("max_step", "lr", "clip"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if not 0 < self.c1 < 0.5:
+            raise ValueError(f"c1 must be in (0, 0.5), got {self.c1!r}")
 
 
 class Result(NamedTuple):
-    theta: Gains  # final θ (n,) each
-    best_theta: Gains  # θ of the lowest loss seen
+    theta: Gains  # final θ (n,) each (the last accepted point)
+    best_theta: Gains  # θ of the lowest loss seen (= theta for L-BFGS, which only accepts decreases)
     best_loss: float
-    history: dict  # lists per iteration: loss, rms_mm (3,), max_mm (3,), diverged, grad_norm, seconds
-    iterations: int  # iterations done (evaluations of value+grad)
-    stopped: str  # 'iterations' | 'patience'
+    history: dict  # per accepted iteration (0 = start): loss, rms_mm (3,), max_mm (3,), diverged, grad_norm, step, trials, rejected, seconds, theta (3n,)
+    iterations: int  # accepted iterations (the start point is iteration 0)
+    evaluations: int  # value+grad evaluations, rejected trials included
+    stopped: str  # 'ftol' | 'gtol' | 'no descent' | 'iterations' | 'interrupted'
     compile_s: float  # [s] first call (trace + compile + run) of value+grad
     traces: int  # times value+grad was traced (1)
-
-
-def make_optimiser(cfg: OptConfig) -> optax.GradientTransformation:
-    base = optax.adam(cfg.lr) if cfg.optimiser == "adam" else optax.sgd(cfg.lr)
-    return optax.apply_if_finite(optax.chain(optax.clip_by_global_norm(cfg.clip), base), cfg.max_bad_steps)
 
 
 def value_and_grad(loss_fn: Callable, mode: str = "rev"):
@@ -103,21 +126,35 @@ def value_and_grad(loss_fn: Callable, mode: str = "rev"):
     return jax.jit(f), lambda: count[0]
 
 
+def make_optimiser(cfg: OptConfig, lr: float | None = None) -> optax.GradientTransformation:
+    """clip_by_global_norm → Adam (the ``adam`` method's step; also used by ``tuning.robust``)."""
+    return optax.chain(optax.clip_by_global_norm(cfg.clip), optax.adam(cfg.lr if lr is None else lr))
+
+
+def lbfgs_direction(g, S, Y):
+    """Two-loop recursion: d = −H g for the L-BFGS inverse Hessian of the pairs (S, Y) (oldest
+    first, numpy (m, d)), H₀ = (sᵀy/yᵀy) I of the newest pair (I without pairs)."""
+    q = np.array(g, dtype=float)
+    alphas = []
+    for s, y in zip(reversed(S), reversed(Y)):
+        rho = 1.0 / float(y @ s)
+        a = rho * float(s @ q)
+        q -= a * y
+        alphas.append((rho, a))
+    if S:
+        q *= float(S[-1] @ Y[-1]) / float(Y[-1] @ Y[-1])
+    for (s, y), (rho, a) in zip(zip(S, Y), reversed(alphas)):
+        b = rho * float(y @ q)
+        q += (a - b) * s
+    return -q
+
+
 # --- checkpoints -----------------------------------------------------------------------------
 
-def save_checkpoint(path, theta, opt_state, iteration, history, best_theta, best_loss, stale, meta=None):
-    """Atomic write of the loop state to ``path`` (.npz): write ``path.tmp``, then rename."""
+def _save(path, arrays: dict, state: dict):
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    arrays = {}
-    for name, x in zip(Gains._fields, theta):
-        arrays[f"theta.{name}"] = np.asarray(x)
-    for name, x in zip(Gains._fields, best_theta):
-        arrays[f"best.{name}"] = np.asarray(x)
-    for i, leaf in enumerate(jax.tree.leaves(opt_state)):
-        arrays[f"opt.{i}"] = np.asarray(leaf)
-    state = {"iteration": int(iteration), "history": history, "best_loss": float(best_loss), "stale": int(stale),
-             "meta": meta or {}}
+    arrays = dict(arrays)
     arrays["state.json"] = np.frombuffer(json.dumps(state).encode(), dtype=np.uint8)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as f:
@@ -127,29 +164,21 @@ def save_checkpoint(path, theta, opt_state, iteration, history, best_theta, best
     os.replace(tmp, path)
 
 
-def load_checkpoint(path, opt_state_like):
-    """(theta, opt_state, iteration, history, best_theta, best_loss, stale, meta) from ``path``;
-    ``opt_state_like``: an optimiser state of the same structure (e.g. ``tx.init(theta0)``)."""
+def _load(path):
     with np.load(path) as z:
-        theta = Gains(*(jnp.asarray(z[f"theta.{k}"]) for k in Gains._fields))
-        best = Gains(*(jnp.asarray(z[f"best.{k}"]) for k in Gains._fields))
-        leaves, treedef = jax.tree.flatten(opt_state_like)
-        if sum(k.startswith("opt.") for k in z.files) != len(leaves):
-            raise ValueError(f"checkpoint {path}: optimiser state does not match this optimiser")
-        new = [jnp.asarray(z[f"opt.{i}"], dtype=jnp.asarray(l).dtype) for i, l in enumerate(leaves)]
+        arrays = {k: np.asarray(z[k]) for k in z.files if k != "state.json"}
         state = json.loads(bytes(z["state.json"]).decode())
-    opt_state = jax.tree.unflatten(treedef, new)
-    return theta, opt_state, state["iteration"], state["history"], best, state["best_loss"], state["stale"], state["meta"]
+    return arrays, state
 
 
 # --- progress --------------------------------------------------------------------------------
 
-def progress_line(it, total, loss, rms, mx, dt, width=20):
+def progress_line(it, total, loss, rms, mx, dt, width=20, extra=""):
     done = int(width * it / max(total, 1))
     bar = "#" * done + "." * (width - done)
     r = "/".join(f"{x:.4f}" for x in rms)
     m = "/".join(f"{x:.4f}" for x in mx)
-    return f"[{bar}] {it:4d}/{total} loss {loss:.6g}  rms x/y/z {r} mm  max {m} mm  {dt:.2f} s/it"
+    return f"[{bar}] {it:4d}/{total} loss {loss:.6g}  rms x/y/z {r} mm  max {m} mm  {dt:.2f} s{extra}"
 
 
 # --- the loop --------------------------------------------------------------------------------
@@ -160,73 +189,201 @@ def optimise(loss_fn: Callable, theta0: Gains, cfg: OptConfig = OptConfig(), che
 
     checkpoint: path of the .npz checkpoint (None: none written); resume: continue from it if it
     exists; log: callable taking a progress line (default: print to stderr; False: silent);
-    meta: JSON-able dict stored in the checkpoint (and compared on resume: a mismatch raises);
-    stop_after: stop (as if interrupted) after this many iterations in total — for tests.
-    compiled: an existing ``value_and_grad(loss_fn, cfg.mode)`` pair to reuse (its compilation is
-    then shared between runs; the trace guard still holds across them).
+    meta: JSON-able dict stored in the checkpoint (and compared on resume: a mismatch raises
+    ValueError naming the file); stop_after: stop (as if interrupted) after this many
+    iterations in total — for tests. compiled: an existing ``value_and_grad(loss_fn, cfg.mode)``
+    pair to reuse (its compilation is then shared between runs; the trace guard still holds).
     """
     log = (lambda s: print(s, file=sys.stderr, flush=True)) if log is None else (log or (lambda s: None))
-    tx = make_optimiser(cfg)
     vg, traces = compiled if compiled is not None else value_and_grad(loss_fn, cfg.mode)
+    n = np.asarray(theta0.m_bar).shape[0]
+    dtype = np.asarray(theta0.m_bar).dtype
+    to_theta = lambda x: params.unflatten(jnp.asarray(x, dtype=dtype), n)  # noqa: E731
+    timing = {"compile_s": float("nan"), "evals": 0}
 
-    theta = jax.tree.map(jnp.asarray, theta0)
-    opt_state = tx.init(theta)
-    it, stale = 0, 0
-    history = {"loss": [], "rms_mm": [], "max_mm": [], "diverged": [], "grad_norm": [], "seconds": []}
-    best_theta, best_loss = theta, float("inf")
+    def evaluate(x):
+        t0 = time.perf_counter()
+        (loss, aux), g = vg(to_theta(x))
+        loss = float(loss)
+        dt = time.perf_counter() - t0
+        if np.isnan(timing["compile_s"]):
+            timing["compile_s"] = dt
+        timing["evals"] += 1
+        if traces() > 1:
+            raise RuntimeError(f"value+grad was traced {traces()} times: something retraces per evaluation")
+        ok = np.isfinite(loss) and not bool(aux["diverged"])
+        return loss, np.asarray(params.flatten(g), dtype=float), aux, ok, dt
+
+    tx = make_optimiser(cfg)
+    history = {k: [] for k in ("loss", "rms_mm", "max_mm", "diverged", "grad_norm", "step", "trials", "rejected",
+                               "seconds", "theta")}
+    state = None
     if resume and checkpoint is not None and Path(checkpoint).exists():
-        theta, opt_state, it, history, best_theta, best_loss, stale, old_meta = load_checkpoint(checkpoint, opt_state)
-        if meta is not None and old_meta != meta:
-            raise ValueError(f"checkpoint {checkpoint} was written by a different run: {old_meta} != {meta}")
-        log(f"resumed from {checkpoint} at iteration {it} (best loss {best_loss:.6g})")
-    compile_s = float("nan")
-    stopped = "iterations"
-    if stale >= cfg.patience:
-        stopped = "patience"
-    while it < cfg.iterations and stopped != "patience":
+        arrays, st = _load(checkpoint)
+        if meta is not None and st.get("meta") != meta:
+            raise ValueError(f"checkpoint {checkpoint} was written by a different run (config or start gains "
+                             "differ); delete it or run without --resume")
+        if st.get("method") != cfg.method:
+            raise ValueError(f"checkpoint {checkpoint} was written by the {st.get('method')!r} method, "
+                             f"not {cfg.method!r}")
+        state = (arrays, st)
+
+    if state is None:
+        x = np.asarray(params.flatten(theta0), dtype=float)
+        try:
+            f, g, aux, ok, dt = evaluate(x)
+        except KeyboardInterrupt:
+            log("interrupted before the first iteration finished; nothing to resume from")
+            raise
+        if not ok:
+            raise ValueError(f"the start gains give a non-finite or diverged loss ({f:.4g}); "
+                             "start from gains that are stable on this task")
+        it, S, Y, opt_state, lr_scale = 0, [], [], tx.init(to_theta(x)), 1.0
+        _record(history, f, aux, g, 0.0, 1, 0, dt)
+        history["theta"].append(x.tolist())
+        log(progress_line(0, cfg.iterations, f, history["rms_mm"][-1], history["max_mm"][-1], dt, extra=" (start)"))
+    else:
+        arrays, st = state
+        x, g = arrays["x"], arrays["g"]
+        f, it, history, lr_scale = st["loss"], st["iteration"], st["history"], st["lr_scale"]
+        m = int(st["pairs"])
+        S = [arrays[f"S{i}"] for i in range(m)]
+        Y = [arrays[f"Y{i}"] for i in range(m)]
+        leaves, treedef = jax.tree.flatten(tx.init(to_theta(x)))
+        opt_state = jax.tree.unflatten(treedef, [jnp.asarray(arrays[f"opt{i}"], dtype=jnp.asarray(l).dtype)
+                                                  for i, l in enumerate(leaves)])
+        log(f"resumed from {checkpoint} at iteration {it} (loss {f:.6g})")
+
+    def save():
+        if checkpoint is None:
+            return
+        arrays = {"x": np.asarray(x), "g": np.asarray(g)}
+        arrays.update({f"S{i}": s for i, s in enumerate(S)})
+        arrays.update({f"Y{i}": y for i, y in enumerate(Y)})
+        arrays.update({f"opt{i}": np.asarray(l) for i, l in enumerate(jax.tree.leaves(opt_state))})
+        _save(checkpoint, arrays, {"loss": f, "iteration": it, "history": history, "pairs": len(S), "meta": meta or {},
+                                   "method": cfg.method, "lr_scale": lr_scale})
+
+    stopped = _converged(history, g, cfg)
+    while stopped is None:
+        if it >= cfg.iterations:
+            stopped = "iterations"
+            break
         if stop_after is not None and it >= stop_after:
             stopped = "interrupted"
             break
-        t0 = time.perf_counter()
+        t_it = time.perf_counter()
         try:
-            (loss, aux), g = vg(theta)
-        except KeyboardInterrupt:  # Ctrl-C: keep what is done (the state is consistent here)
-            if checkpoint is not None:
-                save_checkpoint(checkpoint, theta, opt_state, it, history, best_theta, best_loss, stale, meta)
-                log(f"interrupted at iteration {it}; checkpoint written to {checkpoint}")
+            if cfg.method == "lbfgs":
+                step = _lbfgs_step(evaluate, x, f, g, S, Y, cfg, log)
+            else:
+                step = _adam_step(evaluate, tx, opt_state, x, f, g, to_theta, cfg, lr_scale)
+        except KeyboardInterrupt:
+            save()
+            log(f"interrupted during iteration {it + 1}; checkpoint of iteration {it} written to {checkpoint}")
             raise
-        loss = float(loss)
-        dt = time.perf_counter() - t0
-        if np.isnan(compile_s):
-            compile_s = dt  # first call of this run: trace + compile (if not compiled before) + run
-        if traces() > 1:
-            raise RuntimeError(f"value+grad was traced {traces()} times: something retraces per iteration")
-        gnorm = float(optax.tree.norm(g))
-        rms, mx = np.asarray(aux["rms_mm"]).tolist(), np.asarray(aux["max_mm"]).tolist()
-        history["loss"].append(loss)
-        history["rms_mm"].append(rms)
-        history["max_mm"].append(mx)
-        history["diverged"].append(bool(aux["diverged"]))
-        history["grad_norm"].append(gnorm)
-        history["seconds"].append(dt)
-        improved = np.isfinite(loss) and (not np.isfinite(best_loss) or loss < best_loss - cfg.rtol * abs(best_loss))
-        stale = 0 if improved else stale + 1
-        if np.isfinite(loss) and loss < best_loss:
-            best_loss, best_theta = loss, theta
-        it += 1
-        log(progress_line(it, cfg.iterations, loss, rms, mx, dt))
-        if stale >= cfg.patience:
-            stopped = "patience"
+        if step is None:
+            stopped = "no descent"
+            break
+        x_new, f_new, g_new, aux, trials, rejected, extra = step
+        if cfg.method == "lbfgs":
+            s_, y_ = x_new - x, g_new - g
+            if float(s_ @ y_) > 1e-12 * float(np.linalg.norm(s_) * np.linalg.norm(y_)):
+                S.append(s_)
+                Y.append(y_)
+                if len(S) > cfg.memory:
+                    S.pop(0)
+                    Y.pop(0)
         else:
-            updates, opt_state = tx.update(g, opt_state, theta)
-            theta = optax.apply_updates(theta, updates)
-        if checkpoint is not None and (it % cfg.checkpoint_every == 0 or it == cfg.iterations or stopped == "patience"):
-            save_checkpoint(checkpoint, theta, opt_state, it, history, best_theta, best_loss, stale, meta)
-    if checkpoint is not None and stopped == "interrupted":
-        save_checkpoint(checkpoint, theta, opt_state, it, history, best_theta, best_loss, stale, meta)
-    return Result(theta=theta, best_theta=best_theta, best_loss=best_loss, history=history, iterations=it,
-                  stopped=stopped, compile_s=compile_s, traces=traces())
+            opt_state, lr_scale = extra
+        step_norm = float(np.max(np.abs(x_new - x)))
+        x, f, g = x_new, f_new, g_new
+        it += 1
+        _record(history, f, aux, g, step_norm, trials, rejected, time.perf_counter() - t_it)
+        history["theta"].append(x.tolist())
+        log(progress_line(it, cfg.iterations, f, history["rms_mm"][-1], history["max_mm"][-1],
+                          history["seconds"][-1], extra=f"/it, {trials} eval" + (f", {rejected} rejected" if rejected else "")))
+        stopped = _converged(history, g, cfg)
+        if it % cfg.checkpoint_every == 0 or stopped is not None:
+            save()
+    save()
+    best = int(np.argmin(history["loss"]))
+    best_x = np.asarray(history["theta"][best], dtype=float)
+    return Result(theta=to_theta(x), best_theta=to_theta(best_x), best_loss=float(min(history["loss"])),
+                  history=history, iterations=it, evaluations=timing["evals"], stopped=stopped,
+                  compile_s=timing["compile_s"], traces=traces())
 
 
-__all__ = ["OptConfig", "Result", "optimise", "value_and_grad", "make_optimiser", "save_checkpoint",
-           "load_checkpoint", "progress_line"]
+def _record(history, f, aux, g, step, trials, rejected, dt):
+    history["loss"].append(float(f))
+    history["rms_mm"].append(np.asarray(aux["rms_mm"]).tolist())
+    history["max_mm"].append(np.asarray(aux["max_mm"]).tolist())
+    history["diverged"].append(bool(aux["diverged"]))
+    history["grad_norm"].append(float(np.max(np.abs(g))))
+    history["step"].append(float(step))
+    history["trials"].append(int(trials))
+    history["rejected"].append(int(rejected))
+    history["seconds"].append(float(dt))
+
+
+def _converged(history, g, cfg: OptConfig):
+    """The stopping test after an iteration: 'gtol', 'ftol' or None."""
+    if float(np.max(np.abs(g))) <= cfg.gtol:
+        return "gtol"
+    losses = history["loss"]
+    if len(losses) > cfg.patience:
+        old, new = losses[-1 - cfg.patience], losses[-1]
+        if old - new <= cfg.ftol * abs(new):
+            return "ftol"
+    return None
+
+
+def _lbfgs_step(evaluate, x, f, g, S, Y, cfg: OptConfig, log):
+    """Backtracking Armijo line search along the L-BFGS direction (steepest descent after a
+    failure); returns (x, f, g, aux, trials, rejected, None) or None when nothing decreases."""
+    trials = rejected = 0
+    for memory in (True, False):
+        d = lbfgs_direction(g, S, Y) if memory and S else -g
+        if float(d @ g) >= 0:  # not a descent direction (numerics): fall back
+            d = -g
+        big = float(np.max(np.abs(d)))
+        alpha = min(1.0, cfg.max_step / big) if big > 0 else 1.0
+        if not S or not memory:
+            alpha = min(alpha, cfg.max_step / max(big, 1e-300))
+        slope = float(d @ g)
+        for _ in range(cfg.max_trials):
+            x_t = x + alpha * d
+            f_t, g_t, aux, ok, _ = evaluate(x_t)
+            trials += 1
+            if ok and f_t <= f + cfg.c1 * alpha * slope:
+                return x_t, f_t, g_t, aux, trials, rejected, None
+            if not ok:
+                rejected += 1
+            alpha *= 0.5 if ok else 0.25
+        if memory and S:
+            log(f"line search found no decrease along the L-BFGS direction ({trials} trials): memory reset")
+            S.clear()
+            Y.clear()
+        else:
+            break
+    return None
+
+
+def _adam_step(evaluate, tx, opt_state, x, f, g, to_theta, cfg: OptConfig, lr_scale):
+    """One Adam step; a non-finite or diverged trial is rejected and retried at half the step."""
+    trials = rejected = 0
+    for _ in range(cfg.max_trials):
+        upd, new_state = tx.update(to_theta(g), opt_state, to_theta(x))
+        dx = np.asarray(params.flatten(upd), dtype=float) * lr_scale
+        x_t = x + dx
+        f_t, g_t, aux, ok, _ = evaluate(x_t)
+        trials += 1
+        if ok:
+            return x_t, f_t, g_t, aux, trials, rejected, (new_state, lr_scale)
+        rejected += 1
+        lr_scale *= 0.5
+    return None
+
+
+__all__ = ["OptConfig", "Result", "optimise", "value_and_grad", "make_optimiser", "lbfgs_direction",
+           "progress_line", "METHODS", "MODES"]

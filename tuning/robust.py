@@ -108,3 +108,76 @@ def tune(model, gains0, wref, rcfg, *, spec=None, steps=40, batch=8, risk="mean"
             progress(rec)
     return TuneResult(gains=to_gains(theta, bounds), history=history, wall_s=time.perf_counter() - t_start,
                       compile_s=compile_s)
+
+
+# --- the robust tuning objective of ``hydrojax tune`` ----------------------------------------------
+
+class RobustSpec(NamedTuple):
+    """What the default robust objective adds to the nominal loss (see ``robust_objective``).
+
+    models, axes: a fixed batch of B sampled plants and its vmap axes (``tuning.montecarlo``);
+    wref: the training windows (``tuning.losses.windows``), each plant's loss is their mean;
+    rcfg: loop choices for the sampled plants (their nonlinearities on); risk, alpha: 'mean' |
+    'cvar' | 'max' over the batch; w_risk: weight of that risk term; ops: stability operating
+    points of the nominal plant (``hydrojax.stability.operating_points``) and margin_rcfg its loop
+    choices; margin_factor: the
+    factor κ on m̄ at which the loop must still be stable (the stated gain margin); rho_target:
+    spectral radius it must stay below there; w_margin: [loss per unit ρ] weight of the hinge."""
+
+    models: object
+    axes: object
+    wref: object
+    rcfg: object
+    skip: int
+    risk: str
+    alpha: float
+    w_risk: float
+    ops: object
+    margin_rcfg: object
+    margin_factor: float
+    rho_target: float
+    w_margin: float
+
+
+def margin_penalty(model, gains, rcfg, ops, factor, rho_target, weight, width=1e-4):
+    """(penalty, ρ_smax): ``weight`` · softplus((ρ_smax − ρ_target)/width)·width, ρ_smax the smooth
+    max spectral radius (``hydrojax.stability.margin``) of the loop with m̄ × ``factor``."""
+    from hydrojax import stability
+
+    g = gains._replace(m_bar=gains.m_bar * factor)
+    rho = 1.0 - stability.margin(model, g, rcfg, ops)
+    return weight * width * jax.nn.softplus((rho - rho_target) / width), rho
+
+
+def robust_objective(nominal_loss, model, gains_of, weights, spec: RobustSpec):
+    """θ → (loss, aux): ``nominal_loss(θ)`` (the tracking loss on the nominal plant) plus
+    w_risk · risk over the batch of sampled plants (each the mean windowed tracking loss) plus the
+    stability-margin hinge. ``gains_of``: θ → Gains. aux: the nominal aux, plus 'risk',
+    'plant_losses' (B,), 'plants_diverged', 'rho_margin' (smooth max ρ at κ m̄) and 'terms'."""
+
+    def loss_fn(theta):
+        loss, aux = nominal_loss(theta)
+        gains = gains_of(theta)
+        terms = dict(aux["terms"])
+        out = dict(aux)
+        if spec.w_risk > 0:
+            per, paux = jax.vmap(lambda m: windowed_loss(m, gains, spec.wref, spec.rcfg, weights, spec.skip),
+                                 in_axes=(spec.axes,))(spec.models)
+            if spec.risk == "max":
+                risk = jnp.max(per)
+            else:
+                risk = risk_measure(per, spec.risk, spec.alpha)
+            terms["risk"] = spec.w_risk * risk
+            out["plant_losses"] = per
+            out["plants_diverged"] = jnp.sum(paux["diverged"])
+            loss = loss + terms["risk"]
+        if spec.w_margin > 0:
+            pen, rho = margin_penalty(model, gains, spec.margin_rcfg, spec.ops,
+                                      spec.margin_factor, spec.rho_target, spec.w_margin)
+            terms["margin"] = pen
+            out["rho_margin"] = rho
+            loss = loss + pen
+        out["terms"] = terms
+        return loss, out
+
+    return loss_fn
