@@ -236,11 +236,68 @@ def gain_margin(model, gains, cfg, ops, which: str = "m_bar", kappa_max: float =
     return float(ks[-1]) if stable else float(ks[-1])
 
 
+def _blocks(model, gains, cfg, op: OperatingPoint):
+    """Jacobian blocks of one period at an operating point, with the valve current as an input:
+    x = (plant, controller memory) → (u_k, memory′) and (plant, u_applied) → plant′. Returns
+    (Jc (n + m_c, m), Jp (m_p, m_p + n)) with m = m_p + m_c, for ``delay_radius``."""
+    cfg = analysis_config(cfg)
+    pf, cf = _state_fields(cfg)
+    ctrl0 = _initial_memory(model, gains, cfg, op)
+    n = op.q_d.shape[-1]
+
+    def ctrl_part(x):
+        s, o = _unpack(x, op.plant, pf, 0)
+        c, _ = _unpack(x, ctrl0, cf, o)
+        u, c = control_step(model, gains, cfg, s, c, op.q_d, None)
+        return jnp.concatenate([u, _pack(c, cf)])
+
+    def plant_part(xu):
+        s, o = _unpack(xu, op.plant, pf, 0)
+        s, _ = plant_step(model, cfg, s, op.u0, xu[o : o + n])
+        return _pack(s, pf)
+
+    xp = _pack(op.plant, pf)
+    x0 = jnp.concatenate([xp, _pack(ctrl0, cf)])
+    return jax.jacfwd(ctrl_part)(x0), jax.jacfwd(plant_part)(jnp.concatenate([xp, op.u0]))
+
+
+_blocks_jit = jax.jit(jax.vmap(_blocks, in_axes=(None, None, None, 0)), static_argnames=("cfg",))
+
+
+def delay_radius(Jc, Jp, n: int, delay: int) -> float:
+    """Host-side ρ of the loop with ``delay`` extra samples between controller and valve, built
+    from the blocks of ``_blocks`` (numpy): plant′ = Jp_x plant + Jp_u b₁, bᵢ′ = bᵢ₊₁, b_d′ = u_k."""
+    Jc, Jp = np.asarray(Jc), np.asarray(Jp)
+    mp = Jp.shape[0]
+    m = Jc.shape[1]
+    mc = m - mp
+    Jpx, Jpu = Jp[:, :mp], Jp[:, mp:]
+    Ju, Jmem = Jc[:n], Jc[n:]
+    size = m + delay * n
+    A = np.zeros((size, size))
+    if delay == 0:
+        A[:mp, :m] = Jpu @ Ju
+        A[:mp, :mp] += Jpx
+    else:
+        A[:mp, :mp] = Jpx
+        A[:mp, m : m + n] = Jpu
+        for i in range(delay - 1):
+            A[m + i * n : m + (i + 1) * n, m + (i + 1) * n : m + (i + 2) * n] = np.eye(n)
+        A[m + (delay - 1) * n :, :m] = Ju
+    A[mp:m, :m] = Jmem
+    del mc
+    return float(np.max(np.abs(np.linalg.eigvals(A))))
+
+
 def delay_margin(model, gains, cfg, ops, max_delay: int = 20) -> int:
-    """Extra samples of controller-to-valve delay the loop tolerates (every ρ < 1); −1 when it is
-    unstable without extra delay; ``max_delay`` when stable up to it."""
+    """Extra samples of controller-to-valve delay the loop tolerates (every ρ < 1 at every point);
+    −1 when it is unstable without extra delay; ``max_delay`` when stable up to it. One compiled
+    pair of Jacobian blocks per point; the delayed loops are assembled and solved in numpy."""
+    Jc, Jp = _blocks_jit(model, gains, cfg, ops)
+    Jc, Jp = np.asarray(Jc), np.asarray(Jp)
+    n = int(np.asarray(ops.q_d).shape[-1])
     for d in range(0, max_delay + 1):
-        if float(jnp.max(_radii_jit(model, gains, cfg, ops, d))) >= 1.0:
+        if max(delay_radius(Jc[i], Jp[i], n, d) for i in range(Jc.shape[0])) >= 1.0:
             return d - 1
     return max_delay
 
@@ -305,7 +362,7 @@ def analyse(model, gains, q_d, cfg: RolloutConfig, n_points: int = DEFAULT_POINT
 
 __all__ = ["OperatingPoint", "operating_point", "operating_points", "point_indices", "period_map", "jacobian",
            "eigenvalues", "spectral_radii", "margin", "gain_margin", "delay_margin", "dominant_mode", "analyse",
-           "analysis_config", "plants_rho_max"]
+           "analysis_config", "plants_rho_max", "delay_radius"]
 
 
 def _plant_rho_max(model, gains, q_d, cfg, n_points):

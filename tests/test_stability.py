@@ -222,3 +222,14 @@ def test_no_energy_created_with_the_valve_closed(run, q_nom):
     assert es[-1] < 0.99 * e0  # efficiency losses dissipate
     e0c, esc = _energy_run(run.model, PlantOptions.ideal(integrator="rk4"), q_nom, v0)
     assert esc.max() > e0c * 1.01
+
+
+def test_delay_blocks_reproduce_the_period_map(run):
+    """The loop assembled from the Jacobian blocks with d extra samples of delay has the spectral
+    radius of the directly linearised delayed map (d = 0 and 2)."""
+    ops = stability.operating_points(run.model, run.ref.q_d, run.rcfg, 3)
+    Jc, Jp = stability._blocks_jit(run.model, run.gains, run.rcfg, ops)
+    for d in (0, 2):
+        direct = np.asarray(stability.spectral_radii(run.model, run.gains, run.rcfg, ops, d))
+        built = [stability.delay_radius(np.asarray(Jc[i]), np.asarray(Jp[i]), run.model.n, d) for i in range(3)]
+        np.testing.assert_allclose(built, direct, rtol=1e-9)

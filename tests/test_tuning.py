@@ -170,3 +170,99 @@ def test_bad_tuning_config_is_a_clear_error(run):
     cfg = config.load(overrides={"tuning": {"hi": {"omega_n": 10.0}}})
     with pytest.raises(config.ConfigError, match=r"start gain omega_n of joint 1 = 20.0 is not inside"):
         tune.make_bounds(cfg["tuning"], run.gains)
+
+
+def _quadratic(center, scales, diverge_above=None):
+    """θ → (loss, aux): Σ scale_i (θ_i − c_i)², a badly scaled bowl with a known minimum; with
+    ``diverge_above`` the 'rollout' diverges (huge loss, diverged flag) where θ.m_bar[0] > it."""
+    c = jnp.asarray(center)
+    s = jnp.asarray(scales)
+
+    def f(th):
+        x = params.flatten(th)
+        loss = jnp.sum(s * (x - c) ** 2)
+        div = jnp.asarray(False) if diverge_above is None else x[0] > diverge_above
+        loss = jnp.where(div, 1e6 + loss, loss)
+        return loss, {"rms_mm": jnp.zeros(3), "max_mm": jnp.zeros(3), "diverged": div}
+
+    return f
+
+
+def test_convergence_test_stops_on_a_quadratic():
+    rng = np.random.default_rng(0)
+    c = rng.normal(size=18) * 0.5
+    scales = 10.0 ** rng.uniform(-3, 2, size=18)  # 5 decades, as the gains' gradients
+    th0 = Gains(*(jnp.zeros(6) for _ in range(3)))
+    res = optimise.optimise(_quadratic(c, scales), th0, optimise.OptConfig(iterations=200, gtol=1e-6, ftol=0.0),
+                            log=False)
+    assert res.stopped == "gtol", res.stopped
+    assert res.iterations < 200
+    x = np.asarray(params.flatten(res.theta))
+    np.testing.assert_allclose(x, c, atol=1e-5 / np.sqrt(scales.min()))
+    res2 = optimise.optimise(_quadratic(c, scales), th0, optimise.OptConfig(iterations=200, gtol=0.0, ftol=1e-3),
+                             log=False)
+    assert res2.stopped in ("ftol", "no descent") and res2.iterations < 200
+
+
+def test_a_step_into_divergence_is_rejected():
+    """The minimum (θ₀ = 1) lies beyond a divergence edge at θ₀ = 0.3: every accepted point stays
+    stable, trials past the edge are counted as rejected, and the run ends at the edge."""
+    c = np.zeros(18)
+    c[0] = 1.0
+    th0 = Gains(*(jnp.zeros(6) for _ in range(3)))
+    cfg = optimise.OptConfig(iterations=30, max_step=2.0)
+    res = optimise.optimise(_quadratic(c, np.ones(18), diverge_above=0.3), th0, cfg, log=False)
+    assert not any(res.history["diverged"])
+    assert sum(res.history["rejected"]) >= 1
+    x = np.asarray(params.flatten(res.theta))
+    assert 0.25 < x[0] <= 0.3, x[0]
+    for method in ("adam",):
+        r = optimise.optimise(_quadratic(c, np.ones(18), diverge_above=0.3), th0,
+                              dataclasses.replace(cfg, method=method, lr=0.2), log=False)
+        assert not any(r.history["diverged"]) and np.asarray(params.flatten(r.theta))[0] <= 0.3
+
+
+def test_lbfgs_tunes_the_closed_loop_and_stops_by_a_test(setup):
+    """On the short closed-loop horizon the default loop lowers the loss and stops by its
+    convergence test, not the cap."""
+    f, compiled = setup["f"], setup["rev"]
+    th0 = jax.tree.map(jnp.zeros_like, setup["bounds"].lo)
+    res = optimise.optimise(f, th0, optimise.OptConfig(iterations=40, ftol=1e-2), log=False, compiled=compiled)
+    assert res.stopped in ("ftol", "gtol", "no descent"), res.stopped
+    assert res.best_loss < 0.7 * res.history["loss"][0]
+
+
+def test_robust_objective_gradient_matches_central_differences(run):
+    """Nominal loss + CVaR over 2 sampled plants (windows) + the stability-margin hinge (active:
+    target below the loop's ρ): reverse mode against central differences (float64)."""
+    from hydrojax import stability
+    from tuning import montecarlo as mc
+    from tuning import robust
+
+    bounds = params.default_bounds(run.gains, 10.0)
+    w = losses.LossWeights()
+    spec = mc.parse_spec({})
+    models = mc.sample_models(run.model, spec, jax.random.PRNGKey(3), 2)
+    opts = dataclasses.replace(run.rcfg.plant, dead_zone=True, hysteresis=True, friction=True)
+    wref = losses.windows(run.ref, 1, 150)
+    ops = stability.operating_points(run.model, run.ref.q_d, run.rcfg, 3)
+    rspec = robust.RobustSpec(models=models, axes=mc.batch_axes(run.model, spec), wref=wref,
+                              rcfg=dataclasses.replace(run.rcfg, plant=opts), skip=10, risk="cvar", alpha=0.5,
+                              w_risk=1.0, ops=ops, margin_rcfg=run.rcfg, margin_factor=2.0, rho_target=0.99,
+                              w_margin=100.0)
+    nominal = lambda th: losses.tracking_loss(run.model, params.to_gains(th, bounds), run.ref, run.rcfg, w)  # noqa: E731
+    f = robust.robust_objective(nominal, run.model, lambda th: params.to_gains(th, bounds), w, rspec)
+    th0 = params.from_gains(run.gains, bounds)
+    (loss, aux), g = jax.jit(jax.value_and_grad(f, has_aux=True))(th0)
+    assert float(aux["terms"]["margin"]) > 0 and float(aux["terms"]["risk"]) > 0
+    g = np.asarray(params.flatten(g))
+    x0 = np.asarray(params.flatten(th0))
+    fl = jax.jit(lambda x: f(params.unflatten(x, 6))[0])
+    fd = np.zeros_like(x0)
+    for i in range(x0.size):
+        h = 1e-5
+        e = np.zeros_like(x0)
+        e[i] = h
+        fd[i] = (float(fl(x0 + e)) - float(fl(x0 - e))) / (2 * h)
+    err = np.linalg.norm(g - fd) / np.linalg.norm(fd)
+    assert err <= 1e-5, f"‖AD − FD‖/‖FD‖ = {err:.2e}"
