@@ -81,9 +81,9 @@ def make_task(cfg: dict, n: int):
 
 
 def make_rollout_config(cfg: dict) -> RolloutConfig:
-    p = cfg["plant"]
-    return RolloutConfig(controller=cfg["controller"]["kind"], L=cfg["controller"]["L"],
-                         plant=PlantOptions(**p))
+    p, c = cfg["plant"], cfg["controller"]
+    f_c = {"accel_filter_hz": float(c["accel_filter_hz"])} if c["accel_filter_hz"] > 0 else {}  # 0: RolloutConfig's
+    return RolloutConfig(controller=c["kind"], L=c["L"], plant=PlantOptions(**p), **f_c)
 
 
 def build(cfg: dict) -> Run:

@@ -34,6 +34,7 @@ DEFAULTS = {
         "m_bar": [],  # empty: the built-in defaults (experiments/defaults.py)
         "zeta": [],
         "omega_n": [],
+        "accel_filter_hz": 0.0,  # [Hz] acceleration low-pass of kind "tdc_accel"; 0: the built-in default
     },
     "task": {
         "centre": [],  # empty: the arm's [task] table
@@ -181,8 +182,14 @@ def _validate(cfg):
         raise ConfigError(f"plant.flow: must be 'nonlinear' or 'linear', got {cfg['plant']['flow']!r}")
     if cfg["plant"]["integrator"] not in ("semi_implicit_euler", "rk4"):
         raise ConfigError(f"plant.integrator: must be 'semi_implicit_euler' or 'rk4', got {cfg['plant']['integrator']!r}")
-    if cfg["controller"]["kind"] not in ("tdc", "pid", "pid_position"):
-        raise ConfigError(f"controller.kind: must be 'tdc', 'pid' or 'pid_position', got {cfg['controller']['kind']!r}")
+    from hydrojax.controllers import DEFAULT_ACCEL_FILTER_HZ, KINDS  # imported here: after the command set up JAX
+
+    if cfg["controller"]["kind"] not in KINDS:
+        raise ConfigError(f"controller.kind: must be one of {', '.join(KINDS)}, got {cfg['controller']['kind']!r}")
+    f_c, nyquist = cfg["controller"]["accel_filter_hz"], 0.5 / cfg["controller"]["L"]
+    if f_c < 0 or (cfg["controller"]["kind"] == "tdc_accel" and not (f_c or DEFAULT_ACCEL_FILTER_HZ) < nyquist):
+        raise ConfigError(f"controller.accel_filter_hz: must be > 0 and below the Nyquist frequency 1/(2 L) = "
+                          f"{nyquist:g} Hz (0: the built-in {DEFAULT_ACCEL_FILTER_HZ:g} Hz), got {f_c}")
     for key in ("m_bar", "zeta", "omega_n"):
         vals = np.atleast_1d(np.asarray(cfg["controller"][key], dtype=float))
         if vals.size and not (np.all(np.isfinite(vals)) and np.all(vals > 0)):

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from hydrojax import integrators, plant
-from hydrojax.controllers import Gains, make_controller
+from hydrojax.controllers import DEFAULT_ACCEL_FILTER_HZ, KINDS, Gains, make_controller
 from hydrojax.types import Model, PlantOptions, PlantState
 
 
@@ -28,10 +28,12 @@ from hydrojax.types import Model, PlantOptions, PlantState
 class RolloutConfig:
     """Static choices of the loop (hashable: changing one recompiles).
 
-    controller: 'tdc' | 'pid' | 'pid_position'. L: [s] sampling time. plant: ``PlantOptions``.
+    controller: one of ``hydrojax.controllers.KINDS``. L: [s] sampling time. plant: ``PlantOptions``.
     segment: control periods per checkpointed segment (0: no checkpointing; see tuning); K need
         not be a multiple of it (the remainder is one shorter segment).
     v_guard: [rad/s or m/s] speed that counts as divergence. q_margin: [rad or m] beyond limits.
+    accel_filter_hz: [Hz] acceleration low-pass cut-off of controller 'tdc_accel' (> 0, and
+        below the Nyquist frequency 1/(2L) when that controller is chosen).
     """
 
     controller: str = "tdc"
@@ -40,12 +42,16 @@ class RolloutConfig:
     segment: int = 0
     v_guard: float = 5.0
     q_margin: float = 0.5
+    accel_filter_hz: float = DEFAULT_ACCEL_FILTER_HZ
 
     def __post_init__(self):
         if not self.L > 0:
             raise ValueError(f"L (sampling time) must be > 0 s, got {self.L}")
-        if self.controller not in ("tdc", "pid", "pid_position"):
-            raise ValueError(f"controller must be 'tdc', 'pid' or 'pid_position', got {self.controller!r}")
+        if self.controller not in KINDS:
+            raise ValueError(f"controller must be one of {KINDS}, got {self.controller!r}")
+        if not self.accel_filter_hz > 0 or (self.controller == "tdc_accel" and not self.accel_filter_hz < 0.5 / self.L):
+            raise ValueError(f"accel_filter_hz (cut-off [Hz] of the acceleration filter) must be > 0 and below the "
+                             f"Nyquist frequency 1/(2L) = {0.5 / self.L:g} Hz, got {self.accel_filter_hz}")
         if self.segment < 0:
             raise ValueError(f"segment must be >= 0, got {self.segment}")
 
@@ -91,14 +97,14 @@ def _out_of_range(model: Model, cfg: RolloutConfig, s: PlantState):
 def initial_carry(model: Model, gains: Gains, q0, cfg: RolloutConfig) -> Carry:
     """The arm at rest at q0 with holding pressures; controller memory for a clean start."""
     state, u0 = plant.rest_state(model, q0)
-    init, _ = make_controller(cfg.controller)
+    init, _ = make_controller(cfg.controller, cfg.accel_filter_hz)
     ctrl = init(gains, cfg.L, jnp.zeros_like(q0), u0)
     return Carry(plant=state, ctrl=ctrl, hys=u0, diverged=jnp.zeros((), bool))
 
 
 def control_period(model: Model, gains: Gains, cfg: RolloutConfig, carry: Carry, q_d, noise):
     """One period: measure, control, valve, plant. Returns (carry, per-period outputs)."""
-    _, update = make_controller(cfg.controller)
+    _, update = make_controller(cfg.controller, cfg.accel_filter_hz)
     s = carry.plant
     e = q_d - (s.q + noise)
     u, ctrl = update(gains, cfg.L, carry.ctrl, e, model.hyd.u_max)

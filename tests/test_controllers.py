@@ -183,6 +183,9 @@ def test_init_broadcasts_scalar_u0_and_state_layout():
     e0 = jnp.array([0.1, 0.2, 0.3])
     s = tdc_init(e0, 0.0)
     for name in ControllerState._fields:
+        if name == "acc":  # the filter memory of "tdc_accel" only: no leaf for eq. 7
+            assert s.acc is None
+            continue
         assert getattr(s, name).shape == (3,), name
     np.testing.assert_array_equal(s.e1, e0)
     np.testing.assert_array_equal(s.e2, e0)

@@ -1,4 +1,5 @@
-"""Discrete controllers of the hydraulic arm: TDC (paper eq. 7) and its PID forms (eq. 8–10).
+"""Discrete controllers of the hydraulic arm: TDC (paper eq. 7), its PID forms (eq. 8–10) and TDC
+with a measured, low-pass filtered acceleration (the form eq. 7 avoids).
 
 Every law is a pure ``(init, update)`` pair over one shared ``ControllerState`` (optax style),
 single-robot per-joint arrays (n,); batch with ``jax.vmap`` outside. Currents in mA, errors
@@ -9,12 +10,17 @@ Public API:
     tdc_to_pid(gains, L) -> PIDGains                      eq. 9
     pid_to_tdc(pid, L) -> Gains                           inverse of eq. 9
     check_gains(gains, L) -> None                         host-side validator (ValueError)
-    ControllerState(u_prev, e1, e2, e3, integ)            shared controller memory
+    ControllerState(u_prev, e1, e2, e3, integ, acc)       shared controller memory (acc: None
+                                                          except for "tdc_accel")
     tdc_init(e0, u0); tdc_update(gains, L, state, e_k, u_max)        TDC, eq. 7
     pid_init(e0, u0); pid_update(pid, L, state, e_k, u_max)          velocity PID, eq. 8
     pid_position_init(pid, L, e0, u0);
     pid_position_update(pid, L, state, e_k, u_max)                   position PID, eq. 10
-    make_controller(kind) -> (init, update)               uniform pair taking TDC ``Gains``
+    tdc_accel_init(e0, u0);
+    tdc_accel_update(gains, L, state, e_k, u_max, accel_filter_hz)   TDC, filtered measured q̈
+    make_controller(kind, accel_filter_hz=DEFAULT_ACCEL_FILTER_HZ) -> (init, update)
+                                                          uniform pair taking TDC ``Gains``
+    KINDS                                                 the kinds make_controller knows
 
 Every ``update`` returns ``(u_k, new_state)``: u(k) from the stored e(k−1), e(k−2), e(k−3) (one
 sample of computation delay), clipped to ±u_max, and the memory with e_k shifted in.
@@ -30,23 +36,30 @@ from hydrojax.controllers.pid import update as pid_update
 from hydrojax.controllers.tdc import ControllerState
 from hydrojax.controllers.tdc import init as tdc_init
 from hydrojax.controllers.tdc import update as tdc_update
+from hydrojax.controllers.tdc_accel import DEFAULT_ACCEL_FILTER_HZ, check_filter_hz
+from hydrojax.controllers.tdc_accel import init as tdc_accel_init
+from hydrojax.controllers.tdc_accel import update as tdc_accel_update
 
-KINDS = ("tdc", "pid", "pid_position")
+KINDS = ("tdc", "pid", "pid_position", "tdc_accel")
 
 
-def make_controller(kind: str):
+def make_controller(kind: str, accel_filter_hz: float = DEFAULT_ACCEL_FILTER_HZ):
     """The ``(init, update)`` pair of a law chosen by a static string, with TDC gains for all.
 
     Args:
-        kind: "tdc" (eq. 7), "pid" (velocity form, eq. 8) or "pid_position" (eq. 10 discretised).
+        kind: "tdc" (eq. 7), "pid" (velocity form, eq. 8), "pid_position" (eq. 10 discretised)
+            or "tdc_accel" (TDC with the low-pass filtered measured acceleration).
+        accel_filter_hz: static cut-off [Hz] of the acceleration filter of "tdc_accel" (> 0;
+            inf: no filtering, eq. 7 exactly); unused by the other kinds.
     Returns:
         init(gains: Gains, L, e0, u0) -> ControllerState  (clean start; gains used by
             "pid_position" only, to set the integral so that the law reproduces u0)
         update(gains: Gains, L, state, e_k, u_max) -> (u_k, new_state); the PID kinds convert
             the gains with ``tdc_to_pid(gains, L)`` inside.
     Raises:
-        ValueError for an unknown kind.
+        ValueError for an unknown kind or a cut-off that is not > 0.
     """
+    accel_filter_hz = check_filter_hz(accel_filter_hz)
     if kind == "tdc":
 
         def init(gains, L, e0, u0):
@@ -71,6 +84,15 @@ def make_controller(kind: str):
             return pid_position_update(tdc_to_pid(gains, L), L, state, e_k, u_max)
 
         return init, update
+    if kind == "tdc_accel":
+
+        def init(gains, L, e0, u0):
+            return tdc_accel_init(e0, u0)
+
+        def update(gains, L, state, e_k, u_max):
+            return tdc_accel_update(gains, L, state, e_k, u_max, accel_filter_hz)
+
+        return init, update
     raise ValueError(f"unknown controller kind {kind!r}; expected one of {KINDS}")
 
 
@@ -87,6 +109,9 @@ __all__ = [
     "pid_update",
     "pid_position_init",
     "pid_position_update",
+    "tdc_accel_init",
+    "tdc_accel_update",
+    "DEFAULT_ACCEL_FILTER_HZ",
     "make_controller",
     "KINDS",
 ]

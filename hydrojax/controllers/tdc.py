@@ -28,13 +28,16 @@ Array = jax.Array
 
 
 class ControllerState(NamedTuple):
-    """Controller memory shared by all the laws (TDC, velocity PID, position PID)."""
+    """Controller memory shared by all the laws (TDC, velocity PID, position PID, TDC with a
+    measured acceleration). A field a law does not use is None (no leaf), so the carried pytree
+    has the same structure at every step of a given law."""
 
     u_prev: Array  # (n,) [mA] last applied (saturated) current u(k−1)
     e1: Array  # (n,) [rad] e(k−1)
     e2: Array  # (n,) [rad] e(k−2)
     e3: Array  # (n,) [rad] e(k−3)
     integ: Array  # (n,) [rad s] running error integral of the position-form PID (else zeros)
+    acc: Array | None = None  # (n,) [rad/s²] filtered acceleration error of "tdc_accel" (else None)
 
 
 def init(e0, u0) -> ControllerState:
@@ -53,8 +56,9 @@ def init(e0, u0) -> ControllerState:
 
 
 def _shift(state: ControllerState, u_k: Array, e_k: Array, integ: Array) -> ControllerState:
-    """Memory shift after a control step: e(k) enters, e(k−3) leaves, u(k) becomes u(k−1)."""
-    return ControllerState(u_prev=u_k, e1=e_k, e2=state.e1, e3=state.e2, integ=integ)
+    """Memory shift after a control step: e(k) enters, e(k−3) leaves, u(k) becomes u(k−1);
+    ``acc`` is kept (a law that filters replaces it)."""
+    return ControllerState(u_prev=u_k, e1=e_k, e2=state.e1, e3=state.e2, integ=integ, acc=state.acc)
 
 
 def update(gains: Gains, L, state: ControllerState, e_k, u_max) -> tuple[Array, ControllerState]:
