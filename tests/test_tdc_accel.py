@@ -191,3 +191,28 @@ def test_closed_loop_with_noise(run):
     assert np.all(rms["accel"] < 2.0 * rms["tdc"]), (rms["accel"], rms["tdc"])
     du = np.max(np.abs(np.asarray(tr["accel"].u) - np.asarray(tr["tdc"].u)))
     assert du > 1e-3 * np.max(np.abs(np.asarray(tr["tdc"].u)))
+
+
+# ---------------------------------------------------------------------------------------------
+# the study's reductions (experiments/accel_tdc.py)
+
+
+def test_study_reductions_on_synthetic_signals(tmp_path):
+    from experiments import accel_tdc
+
+    u = np.array([[0.0, 1.0], [0.5, 1.0], [-0.5, 3.0]])  # increments [0.5, 0], [-1, 2]
+    np.testing.assert_allclose(accel_tdc.chatter_ma(u), [np.sqrt((0.25 + 1.0) / 2), np.sqrt(2.0)], rtol=1e-15)
+    L, K = 1e-3, 6000
+    t = np.arange(K) * L
+    e = np.stack([1e-3 * t, np.zeros(K)], axis=1)  # joint a: a slow ramp; joint b: a burst of 22 Hz in [3, 4) s
+    burst = (t >= 3.0) & (t < 4.0)
+    e[burst, 1] = 1e-4 * np.sin(2 * np.pi * 22.0 * t[burst])
+    o = accel_tdc.oscillation(e, L, 1000, K - 1, ("a", "b"))
+    assert o["joint"] == "b" and o["t_s"] == 3.0 and o["freq_hz"] == 22.0
+    assert accel_tdc.oscillation(e, L, 0, 1500, ("a", "b")) is None  # shorter than two windows
+    accel_tdc.write_json_atomic(tmp_path / "r.json", {"x": 1})
+    assert (tmp_path / "r.json").read_text().strip().startswith("{") and len(list(tmp_path.iterdir())) == 1
+    with pytest.raises(SystemExit):
+        accel_tdc.main(["--cutoffs", "ten"])
+    with pytest.raises(SystemExit):
+        accel_tdc.main(["--cutoffs", "10,-3"])
