@@ -83,9 +83,10 @@ def make_task(cfg: dict, n: int):
 
 
 def make_rollout_config(cfg: dict) -> RolloutConfig:
+    p, c = cfg["plant"], cfg["controller"]
+    f_c = {"accel_filter_hz": float(c["accel_filter_hz"])} if c["accel_filter_hz"] > 0 else {}  # 0: RolloutConfig's
     try:
-        return RolloutConfig(controller=cfg["controller"]["kind"], L=cfg["controller"]["L"],
-                             plant=PlantOptions(**cfg["plant"]))
+        return RolloutConfig(controller=c["kind"], L=c["L"], plant=PlantOptions(**p), **f_c)
     except ValueError as err:
         raise ConfigError(f"plant: {err}") from None
 

@@ -123,10 +123,12 @@ def operating_points(model: Model, q_d, cfg: RolloutConfig, n_points: int = DEFA
 
 def _state_fields(cfg: RolloutConfig):
     """Static: the loop-state parts that are states of the linear map (x_v with the spool lag;
-    the position-form PID's integral; every other controller memory field). Unused parts (x_v
+    the position-form PID's integral; the acceleration filter of 'tdc_accel'; every other
+    controller memory field). Unused parts (x_v
     without lag, the integral of the velocity forms) would only add eigenvalues at exactly 1."""
     plant = ("q", "v", "P_L") + (("x_v",) if cfg.plant.spool_lag else ())
-    ctrl = tuple(f for f in ControllerState._fields if f != "integ" or cfg.controller == "pid_position")
+    used = {"integ": cfg.controller == "pid_position", "acc": cfg.controller == "tdc_accel"}
+    ctrl = tuple(f for f in ControllerState._fields if used.get(f, True))
     return plant, ctrl
 
 
@@ -144,7 +146,7 @@ def _unpack(x, like, fields, offset):
 
 
 def _initial_memory(model, gains, cfg, op: OperatingPoint):
-    init, _ = make_controller(cfg.controller)
+    init, _ = make_controller(cfg.controller, cfg.accel_filter_hz)
     z = jnp.zeros_like(op.q_d)
     return init(gains, cfg.L, z, op.u0)
 
