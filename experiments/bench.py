@@ -466,7 +466,10 @@ def _table(res: dict) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="hydrojax bench", description=__doc__.splitlines()[0])
+    from experiments import safety
+
+    ap = argparse.ArgumentParser(prog="hydrojax bench", description=__doc__.splitlines()[0],
+                                 epilog=safety.exit_help(None))
     ap.add_argument("--short", action="store_true", help="quick mode (< 30 s): short horizons, small batches")
     ap.add_argument("--out", default="out/bench", help="output folder (default out/bench)")
     ap.add_argument("--dtype", default="both", choices=("float32", "float64", "both"))
@@ -477,13 +480,18 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.child:
         return _run_child(args)
+    safety.positive_int("--repeat", args.repeat)
+    with safety.locked_out(args.out, "bench") as out:
+        return _run(args, out)
+
+
+def _run(args, out: Path) -> int:
+    from experiments import safety
 
     t_start = time.perf_counter()
     short = args.short
     repeat = args.repeat or (2 if short else 3)
     dtypes = ["float64", "float32"] if args.dtype == "both" else [args.dtype]
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
 
     import jax
 
@@ -553,7 +561,7 @@ def main(argv=None) -> int:
     res["montecarlo_best_2dev_steps_per_s"] = max(ok) if ok else None
     res["bench_s"] = time.perf_counter() - t_start
     print("\n" + _table(res))
-    (out / "bench.json").write_text(json.dumps(res, indent=2))
+    safety.write_json(out / "bench.json", res)
     print(f"\nwrote {out / 'bench.json'} ({res['bench_s']:.0f} s)")
     return 0
 

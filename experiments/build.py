@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import hydrojax
-from hydrojax.arm import DEFAULT_PARAMS, DEFAULT_URDF, build_model, default_task, load_params  # noqa: F401
+from hydrojax.arm import DEFAULT_PARAMS, DEFAULT_URDF, build_model, default_task, load_params, payload_of  # noqa: F401
 from hydrojax.controllers import Gains, check_gains
 from hydrojax.rollout import RolloutConfig
 from hydrojax.task import CircleTask, Reference, make_reference
@@ -36,16 +36,32 @@ class Run(NamedTuple):
 
 
 def make_model(cfg: dict) -> Model:
+    """The ``Model`` of [arm]; ``ConfigError`` naming arm.urdf / arm.params, the file and the key."""
     arm = cfg["arm"]
     urdf = arm["urdf"] or DEFAULT_URDF
-    params = load_params(arm["params"] or DEFAULT_PARAMS)
-    pay = params.get("payload", {})
+    where = f"arm.params ({arm['params']})" if arm["params"] else "built-in actuator table"
+    try:
+        params = load_params(arm["params"] or DEFAULT_PARAMS)
+        _, pay_p = payload_of(params)
+    except (ValueError, OSError) as err:
+        raise ConfigError(f"{where}: {_reason(err)}") from None
     try:
         body = hydrojax.load_urdf(urdf, tool_link="tool" if not arm["urdf"] else None,
-                                  payload_mass=arm["payload"], payload_p=pay.get("p", (0.0, 0.0, 0.0)))
+                                  payload_mass=arm["payload"], payload_p=pay_p)
+    except (ValueError, OSError) as err:
+        raise ConfigError(f"arm.urdf: {_reason(err)}") from None
+    try:
         return build_model(body, params)
     except ValueError as err:
-        raise ConfigError(f"arm: {err}") from None
+        raise ConfigError(f"{where}: {_reason(err)}") from None
+
+
+def _reason(err: BaseException) -> str:
+    if isinstance(err, FileNotFoundError) and err.filename is not None:
+        return f"file not found: {err.filename}"
+    if isinstance(err, OSError) and err.filename is not None:
+        return f"{err.filename}: {err.strerror}"
+    return str(err)
 
 
 def make_gains(cfg: dict, n: int) -> Gains:
@@ -86,6 +102,27 @@ def make_rollout_config(cfg: dict) -> RolloutConfig:
                          plant=PlantOptions(**p))
 
 
+def task_bytes(periods: int, n: int) -> int:
+    """[bytes] rough size of the arrays of a task of ``periods`` control periods on an n-joint arm:
+    the reference (t, p_d, R_d, q_d: 13 + n numbers per period), a trajectory (q, v, P_L, u and
+    the tool error: 4n + 3) each on the device and on the host, and the per-link poses of the
+    vmapped forward kinematics that checks the inverse kinematics (12 n), all float64."""
+    return int(periods) * 8 * (2 * (13 + n + 4 * n + 3) + 12 * n)
+
+
+def check_task_memory(duration: float, L: float, n: int) -> None:
+    """``ConfigError`` when the task's arrays would not fit in the available memory."""
+    from experiments import safety
+
+    periods = duration / L
+    try:
+        safety.check_memory(task_bytes(int(min(periods, 1e18)), n),
+                            f"task ({periods:,.0f} control periods of {L * 1e3:g} ms: {duration:g} s)",
+                            "shorten it (task.revolutions, task.speed) or lengthen controller.L")
+    except safety.UserError as err:
+        raise ConfigError(str(err)) from None
+
+
 def build(cfg: dict) -> Run:
     """Everything a run needs; the IK of the reference is solved here (once)."""
     t0 = time.perf_counter()
@@ -93,6 +130,7 @@ def build(cfg: dict) -> Run:
     gains = make_gains(cfg, model.n)
     task, q_nom = make_task(cfg, model.n)
     rcfg = make_rollout_config(cfg)
+    check_task_memory(task.duration, rcfg.L, model.n)
     try:
         ref = make_reference(model, task, rcfg.L, q_nom)
     except ValueError as err:

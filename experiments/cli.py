@@ -13,6 +13,8 @@ package, not worth a dependency here.
 
 from __future__ import annotations
 
+import argparse
+import contextlib
 import importlib
 import os
 import sys
@@ -52,6 +54,51 @@ def use_compile_cache(command: str) -> str | None:
     return os.environ["JAX_COMPILATION_CACHE_DIR"]
 
 
+@contextlib.contextmanager
+def _argparse_errors_as_user_errors():
+    """argparse's errors (an unknown flag, a value of the wrong type) as ``UserError`` while a
+    command parses its arguments: one line, exit 2, like every other bad input (``--help`` is
+    untouched)."""
+    from experiments.safety import UserError
+
+    def error(self, message):
+        raise UserError(" ".join(message.split()))
+
+    saved = argparse.ArgumentParser.error
+    argparse.ArgumentParser.error = error
+    try:
+        yield
+    finally:
+        argparse.ArgumentParser.error = saved
+
+
+def run_command(name: str, argv: list[str]) -> int:
+    """Run command ``name`` with its arguments: the one error path of every command.
+
+    A ``UserError`` (bad file, key, value, flag or checkpoint) is one line
+    ``hydrojax <command>: <reason>`` on stderr and exit 2; Ctrl-C is one line saying what was
+    kept and how to resume, exit 130; any other exception is a bug and keeps its traceback."""
+    from experiments import safety
+
+    prog = f"hydrojax {name}"
+    try:
+        with _argparse_errors_as_user_errors():
+            module = importlib.import_module(COMMANDS[name][0])
+            return int(module.main(argv) or 0)
+    except safety.UserError as err:
+        print(f"{prog}: {err}", file=sys.stderr, flush=True)
+        return safety.EXIT_USAGE
+    except safety.Interrupted as err:
+        print(f"{prog}: interrupted; {err}", file=sys.stderr, flush=True)
+        return safety.EXIT_INTERRUPTED
+    except KeyboardInterrupt:
+        hint = safety.interrupt_hint()
+        print(f"\n{prog}: interrupted" + (f"; {hint}" if hint else ""), file=sys.stderr, flush=True)
+        return safety.EXIT_INTERRUPTED
+    finally:
+        safety.set_interrupt_hint(None)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
@@ -63,8 +110,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         return 0
     use_compile_cache(argv[0])
-    module = importlib.import_module(COMMANDS[argv[0]][0])
-    return int(module.main(argv[1:]) or 0)
+    return run_command(argv[0], argv[1:])
 
 
 if __name__ == "__main__":

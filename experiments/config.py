@@ -7,10 +7,13 @@ key and the reason. Sections: [arm], [plant], [controller], [task], [tuning], [m
 from __future__ import annotations
 
 import copy
+import math
 import tomllib
 from pathlib import Path
 
 import numpy as np
+
+from experiments.safety import UserError
 
 # Defaults. A value's type is the type the key accepts; a list means "one number or one per joint".
 DEFAULTS = {
@@ -100,8 +103,28 @@ DEFAULTS = {
 }
 
 
-class ConfigError(ValueError):
-    """A config value that hydrojax will not run with; the message names the key."""
+class ConfigError(UserError):
+    """A config value that hydrojax will not run with; the message names the key (and the file or
+    the command-line flag it came from)."""
+
+
+def _check_numbers(key, value, default):
+    """A list-typed key: one number or a list of numbers (a list of such lists where the default
+    is one, e.g. task.plane), every one finite."""
+    nested = bool(default) and isinstance(default[0], list)
+    items = value if isinstance(value, list) else [value]
+    if nested and not isinstance(value, list):
+        raise ConfigError(f"{key}: expected a list of lists of numbers, got {value!r}")
+    for i, item in enumerate(items):
+        if nested:
+            if not isinstance(item, list):
+                raise ConfigError(f"{key}[{i}]: expected a list of numbers, got {item!r}")
+            _check_numbers(f"{key}[{i}]", item, [0.0])
+            continue
+        if isinstance(item, bool) or not isinstance(item, (int, float)):
+            raise ConfigError(f"{key}[{i}]: expected a number, got {type(item).__name__} ({item!r})")
+        if not math.isfinite(item):
+            raise ConfigError(f"{key}[{i}]: must be finite, got {item}")
 
 
 def _check_type(key, value, default):
@@ -121,6 +144,8 @@ def _check_type(key, value, default):
         ok = True
     if not ok:
         raise ConfigError(f"{key}: expected {type(default).__name__}, got {type(value).__name__} ({value!r})")
+    if isinstance(default, list):
+        _check_numbers(key, value, default)
     if isinstance(value, float) and not np.isfinite(value):
         raise ConfigError(f"{key}: must be finite, got {value}")
 
@@ -144,23 +169,58 @@ def merge(base: dict, user: dict, prefix: str = "", schema: dict | None = None) 
     return out
 
 
-def load(path=None, overrides: dict | None = None) -> dict:
-    """The merged config: defaults, then the TOML file at ``path`` (if any), then ``overrides``."""
+def load(path=None, overrides: dict | None = None, flags: dict | None = None) -> dict:
+    """The merged config: defaults, then the TOML file at ``path`` (if any), then ``overrides``.
+
+    flags: {dotted key: command-line flag} of the overrides that came from flags (e.g.
+    ``{"montecarlo.n": "--n"}``): an error on such a key names the flag, ``--n (montecarlo.n): ...``;
+    an error on another key names the file. Errors are ``ConfigError``."""
     cfg = copy.deepcopy(DEFAULTS)
-    if path is not None:
-        path = Path(path)
-        if not path.is_file():
-            raise ConfigError(f"config file not found: {path}")
-        try:
-            with open(path, "rb") as f:
-                user = tomllib.load(f)
-        except tomllib.TOMLDecodeError as err:
-            raise ConfigError(f"{path}: not valid TOML ({err})") from None
-        cfg = merge(cfg, user)
-    if overrides:
-        cfg = merge(cfg, overrides)
-    _validate(cfg)
+    flags = {k: f for k, f in (flags or {}).items() if _has(overrides or {}, k)}
+    try:
+        if path is not None:
+            path = Path(path)
+            if path.is_dir():
+                raise ConfigError(f"config file {path}: is a folder, expected a TOML file")
+            if not path.is_file():
+                raise ConfigError(f"config file not found: {path}")
+            try:
+                with open(path, "rb") as f:
+                    user = tomllib.load(f)
+            except tomllib.TOMLDecodeError as err:
+                raise ConfigError(f"{path}: not valid TOML ({err})") from None
+            except UnicodeDecodeError as err:
+                raise ConfigError(f"{path}: not valid TOML (not UTF-8 text: {err.reason} at byte {err.start})") from None
+            except OSError as err:
+                raise ConfigError(f"{path}: cannot read ({err.strerror or err})") from None
+            try:
+                cfg = merge(cfg, user)
+            except ConfigError as err:
+                raise ConfigError(f"{path}: {err}") from None
+        if overrides:
+            cfg = merge(cfg, overrides)
+        _validate(cfg)
+    except ConfigError as err:
+        raise ConfigError(_attribute(str(err), flags, path)) from None
     return cfg
+
+
+def _has(d: dict, dotted: str) -> bool:
+    for part in dotted.split("."):
+        if not isinstance(d, dict) or part not in d:
+            return False
+        d = d[part]
+    return True
+
+
+def _attribute(msg: str, flags: dict, path) -> str:
+    """Name the flag (or the file) a config error came from."""
+    if path is not None and (msg.startswith(f"{path}:") or msg.startswith("config file")):
+        return msg
+    for key, flag in flags.items():
+        if msg.startswith(f"{key}:") or msg.startswith(f"{key} ") or msg.startswith(f"{key}["):
+            return f"{flag} ({key}){msg[len(key):]}"
+    return f"{path}: {msg}" if path is not None else msg
 
 
 def _validate(cfg):
@@ -175,8 +235,12 @@ def _validate(cfg):
     positive("plant.substeps", cfg["plant"]["substeps"])
     if cfg["task"]["ramp"] < 0:
         raise ConfigError(f"task.ramp: must be >= 0 s, got {cfg['task']['ramp']}")
-    if cfg["arm"]["payload"] < 0:
-        raise ConfigError(f"arm.payload: must be >= 0 kg, got {cfg['arm']['payload']}")
+    from hydrojax.urdf import check_payload_mass  # one check, one message, for the API and the config
+
+    try:
+        check_payload_mass(cfg["arm"]["payload"], "arm.payload")
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
     if cfg["plant"]["flow"] not in ("nonlinear", "linear"):
         raise ConfigError(f"plant.flow: must be 'nonlinear' or 'linear', got {cfg['plant']['flow']!r}")
     if cfg["plant"]["integrator"] not in ("semi_implicit_euler", "rk4"):
@@ -199,6 +263,7 @@ def _validate_montecarlo(mc):
         if not ok:
             raise ConfigError(f"montecarlo.{key}: {what}")
 
+    check("seed", mc["seed"] >= 0, f"must be >= 0, got {mc['seed']}")
     check("n", mc["n"] >= 1, f"must be >= 1 plant, got {mc['n']}")
     check("chunk", mc["chunk"] >= 1, f"must be >= 1 plant, got {mc['chunk']}")
     check("horizon", mc["horizon"] >= 0, f"must be >= 0 s (0: the whole circle), got {mc['horizon']}")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import matplotlib
 
@@ -14,11 +13,14 @@ AXES = ("X", "Y", "Z")
 
 
 def _save(fig, path):
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return str(path)
+    """Write ``fig`` to ``path`` atomically (temporary file, then rename) and close it."""
+    from experiments.safety import save_figure
+
+    try:
+        fig.tight_layout()
+        return save_figure(fig, path, dpi=110)
+    finally:
+        plt.close(fig)
 
 
 def circle(p_d, paths: dict, path, plane=((1, 0, 0), (0, 1, 0)), centre=None, exaggerate=None):

@@ -36,31 +36,44 @@ def gains_to_json(gains: Gains, L: float, joint_names=None, **extra) -> dict:
 
 
 def save_gains(path, gains: Gains, L: float, joint_names=None, **extra) -> str:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(gains_to_json(gains, L, joint_names, **extra), indent=2))
-    tmp.replace(path)
+    """Atomic strict-JSON write of ``gains_to_json`` to ``path``."""
+    from experiments import safety
+
+    safety.write_json(path, gains_to_json(gains, L, joint_names, **extra))
     return str(path)
 
 
 def load_gains(path, n: int, L: float | None = None) -> Gains:
-    """Read m̄, ζ, ω_n (n,) from a gains.json; ValueError naming the file and key on bad content."""
+    """Read m̄, ζ, ω_n (n,) from a gains.json; ValueError naming the file and key on bad content
+    (FileNotFoundError when it is missing)."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"gains file not found: {path}")
+        raise FileNotFoundError(f"gains file not found: {path}" + (" (a folder)" if path.is_dir() else ""))
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as err:
         raise ValueError(f"{path}: not valid JSON ({err})") from None
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{path}: not valid JSON (not UTF-8 text: {err.reason} at byte {err.start})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a JSON object with m_bar, zeta, omega_n, got {type(data).__name__}")
     vals = {}
     for key in ("m_bar", "zeta", "omega_n"):
         if key not in data:
             raise ValueError(f"{path}: missing key {key!r}")
-        v = np.asarray(data[key], dtype=float)
+        raw = data[key]
+        if not isinstance(raw, list) or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in raw):
+            raise ValueError(f"{path}: {key} must be a list of {n} numbers (one per joint), got {raw!r}")
+        v = np.asarray(raw, dtype=float)
         if v.shape != (n,):
-            raise ValueError(f"{path}: {key} must have {n} values, got shape {v.shape}")
+            raise ValueError(f"{path}: {key} must have {n} values (one per joint), got {v.size}")
         vals[key] = jnp.asarray(v)
     gains = Gains(**vals)
-    check_gains(gains, L if L is not None else data.get("L", 1e-3))
+    file_L = data.get("L", 1e-3)
+    if L is None and (isinstance(file_L, bool) or not isinstance(file_L, (int, float))):
+        raise ValueError(f"{path}: L must be a number [s], got {file_L!r}")
+    try:
+        check_gains(gains, L if L is not None else file_L)
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
     return gains

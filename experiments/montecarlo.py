@@ -22,7 +22,7 @@ batch >= 32 on CPU, PERF-NOTES) unless the user has set XLA_FLAGS.
 from __future__ import annotations
 
 import argparse
-import json
+import contextlib
 import math
 import os
 import sys
@@ -68,7 +68,11 @@ def _label(path: str, used: set) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="hydrojax montecarlo", description=__doc__.splitlines()[0])
+    from experiments import safety
+
+    ap = argparse.ArgumentParser(prog="hydrojax montecarlo", description=__doc__.splitlines()[0],
+                                 epilog=safety.exit_help("a gain set diverged on every plant (some plants "
+                                                         "diverging is a result: diverged_fraction)"))
     ap.add_argument("--config", help="TOML config; its [montecarlo] section sets the uncertainty (MONTECARLO.md)")
     ap.add_argument("--gains", action="append", default=[], help="gains.json to evaluate (repeatable)")
     ap.add_argument("--compare", nargs="+", default=[], metavar="GAINS", help="more gains.json files to compare")
@@ -91,9 +95,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-figures", action="store_true")
     args = ap.parse_args(argv)
 
-    if args.host_devices is not None and args.host_devices < 1:
-        print(f"hydrojax montecarlo: --host-devices must be >= 1, got {args.host_devices}", file=sys.stderr)
-        return 2
+    safety.positive_int("--host-devices", args.host_devices)
+    safety.positive_int("--devices", args.devices)
     note = _set_xla_flags(args.host_devices)
     import jax
 
@@ -102,42 +105,61 @@ def main(argv=None) -> int:
                                 ("process_id", args.process_id)) if v is not None}
         jax.distributed.initialize(**kw)
 
-    from experiments import build, config, gains_io
+    from experiments import config
 
-    try:
-        cfg = config.load(args.config)
-    except ValueError as err:
-        print(f"hydrojax montecarlo: {err}", file=sys.stderr)
-        return 2
-    mcc = cfg["montecarlo"]
-    f32 = args.float32 or mcc["dtype"] == "float32"
+    # flags go through the checks of the config keys they override
+    given = {"n": args.n, "seed": args.seed, "chunk": args.chunk, "horizon": args.horizon}
+    overrides = {"montecarlo": {k: v for k, v in given.items() if v is not None}}
+    cfg = config.load(args.config, overrides if overrides["montecarlo"] else None,
+                      flags={f"montecarlo.{k}": f"--{k}" for k in given})
+    f32 = args.float32 or cfg["montecarlo"]["dtype"] == "float32"
     jax.config.update("jax_enable_x64", not f32)
-    import numpy as np
-
-    from hydrojax.rollout import RolloutConfig
     from tuning import montecarlo as mc
 
     main_proc = jax.process_index() == 0
     say = (lambda *a, **k: print(*a, **k, flush=True)) if main_proc else (lambda *a, **k: None)
-    n_plants = args.n or mcc["n"]
-    seed = mcc["seed"] if args.seed is None else args.seed
-    chunk_per_device = args.chunk or mcc["chunk"]
-    horizon = mcc["horizon"] if args.horizon is None else args.horizon
-    if n_plants < 1 or chunk_per_device < 1 or horizon < 0:
-        print("hydrojax montecarlo: --n and --chunk must be >= 1, --horizon >= 0", file=sys.stderr)
-        return 2
-    try:
-        cfg = _shorten(cfg, horizon)
-        run = build.build(cfg)
-        spec = mc.parse_spec(mcc["params"])
-        n = run.model.n
-        gain_sets = {} if args.no_default else {"default": run.gains}
-        used = set(gain_sets)
-        for path in args.gains + args.compare:
-            gain_sets[_label(path, used)] = gains_io.load_gains(path, n, run.rcfg.L)
-    except (ValueError, FileNotFoundError) as err:
-        print(f"hydrojax montecarlo: {err}", file=sys.stderr)
-        return 2
+    if args.devices is not None and args.devices > len(jax.devices()):
+        raise safety.UserError(f"--devices: {args.devices} asked for, {len(jax.devices())} available "
+                               f"(--host-devices K splits the CPU into K)")
+    spec = mc.parse_spec(cfg["montecarlo"]["params"])
+    with contextlib.ExitStack() as stack:
+        out = stack.enter_context(safety.locked_out(args.out, "montecarlo")) if main_proc else Path(args.out)
+        return _run(args, cfg, out, note, spec, f32, say, main_proc)
+
+
+def montecarlo_bytes(N: int, n: int, spec) -> int:
+    """[bytes] rough size of the host and device arrays of N sampled plants: the draws and the
+    batched model leaves (one number per plant, or n with per-joint leaves, per uncertain
+    parameter; twice: host and device, and the sampler's power-of-two bucket), the noise keys
+    and the per-plant results."""
+    per = sum(n if d.per_joint else 1 for d in spec.dists) + 1
+    return int(N) * 8 * (4 * per * 2 + 2 + 16)
+
+
+def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
+    import jax
+    import numpy as np
+
+    from experiments import build, gains_io, safety
+    from hydrojax.rollout import RolloutConfig
+    from tuning import interrupt
+    from tuning import montecarlo as mc
+
+    mcc = cfg["montecarlo"]
+    n_plants, seed, chunk_per_device, horizon = mcc["n"], mcc["seed"], mcc["chunk"], mcc["horizon"]
+    cfg = _shorten(cfg, horizon)
+    run = build.build(cfg)
+    n = run.model.n
+    safety.check_memory(montecarlo_bytes(n_plants, n, spec), f"montecarlo.n ({n_plants:,} plants)",
+                        "sample fewer plants (--n) and run several seeds")
+    gain_sets = {} if args.no_default else {"default": run.gains}
+    used = set(gain_sets)
+    for flag, paths in (("--gains", args.gains), ("--compare", args.compare)):
+        for path in paths:
+            with safety.user_errors(flag):
+                gain_sets[_label(path, used)] = gains_io.load_gains(path, n, run.rcfg.L)
+    if not gain_sets and args.tune == "none":
+        raise safety.UserError("--no-default: no gain set left to evaluate (give --gains, --compare or --tune)")
     K = run.ref.q_d.shape[0] - 1
     if horizon > 0:
         K = min(K, int(round(horizon / run.rcfg.L)))
@@ -147,9 +169,6 @@ def main(argv=None) -> int:
     devices = jax.devices()[: args.devices] if args.devices else jax.devices()
     mesh = mc.device_mesh(devices) if len(devices) > 1 else None
     chunk = chunk_per_device * len(devices)
-    out = Path(args.out)
-    if main_proc:
-        out.mkdir(parents=True, exist_ok=True)
     say(note)
     say(f"montecarlo: {n_plants} plants, seed {seed}, {K} control periods ({K * rcfg.L:g} s of the circle), "
         f"{'float32' if f32 else 'float64'}, plant {opts}, {len(devices)} device(s) "
@@ -172,22 +191,24 @@ def main(argv=None) -> int:
                                     tuning={"steps": len(res.history), "wall_s": res.wall_s,
                                             "final_risk": res.history[-1]["risk"] if res.history else None,
                                             **({k: v for k, v in mcc["robust"].items()})})
-    if not gain_sets:
-        print("hydrojax montecarlo: no gain set to evaluate", file=sys.stderr)
-        return 2
-
     results = {}
+    stopped = None  # (label, plants done) when Ctrl-C stopped the evaluation
     for label, gains in gain_sets.items():
         t0 = time.perf_counter()
 
         def progress(done, total, dt, label=label):
             say(f"  [{label}] {done}/{total} plants, chunk {dt:.2f} s, elapsed {time.perf_counter() - t0:.1f} s")
 
-        res = mc.evaluate(models, axes, gains, q_d, p_d, rcfg, keys, chunk=chunk, mesh=mesh,
-                          noise=mcc["encoder_noise"], progress=progress)
+        with interrupt.watching():
+            res = mc.evaluate(models, axes, gains, q_d, p_d, rcfg, keys, chunk=chunk, mesh=mesh,
+                              noise=mcc["encoder_noise"], progress=progress)
+        if res["interrupted"]:
+            stopped = (label, res["plants_done"])
+            if res["plants_done"] == 0:
+                break
         wall = time.perf_counter() - t0
         summary = mc.summarise(res)
-        steps = n_plants * K * rcfg.plant.substeps
+        steps = res["plants_done"] * K * rcfg.plant.substeps
         later = n_plants - res["chunk"]
         rate = later * K * rcfg.plant.substeps / res["run_s"] if later > 0 and res["run_s"] > 0 else None
         results[label] = {"res": res, "summary": summary, "wall_s": wall, "compile_and_first_chunk_s": res["compile_s"],
@@ -195,7 +216,10 @@ def main(argv=None) -> int:
                           "plant_steps_per_s_after_compile": rate}
         say(f"[{label}] {wall:.1f} s wall ({steps / wall / 1e6:.3f} M plant-steps/s overall"
             + (f", {rate / 1e6:.3f} M/s after the first chunk" if rate else "") + ")")
-    say(_table(results))
+        if stopped:
+            break
+    if results:
+        say(_table(results))
     if not main_proc:
         return 0
     doc = {
@@ -209,10 +233,13 @@ def main(argv=None) -> int:
         "tuning": {k: {"history": v.history, "wall_s": v.wall_s, "compile_s": v.compile_s} for k, v in tuned.items()},
         "gain_sets": {},
         "config": cfg,
+        "interrupted": None if stopped is None else {"gain_set": stopped[0], "plants_done": stopped[1],
+                                                     "not_evaluated": [g for g in gain_sets if g not in results]},
     }
     for label, r in results.items():
         res = r["res"]
         doc["gain_sets"][label] = {
+            "plants_done": res["plants_done"],
             "gains": gains_io.gains_to_json(gain_sets[label], rcfg.L, run.model.body.joint_names),
             "summary": r["summary"],
             "timing": {"wall_s": r["wall_s"], "compile_and_first_chunk_s": r["compile_and_first_chunk_s"],
@@ -224,11 +251,18 @@ def main(argv=None) -> int:
                 "diverged_at_s": [None if not d else float(k) * rcfg.L for d, k in zip(res["diverged"], res["diverged_at"])],
             },
         }
-    (out / "results.json").write_text(json.dumps(doc, indent=1))
+    safety.write_json(out / "results.json", doc, indent=1)
     written = [str(out / "results.json")]
-    if not args.no_figures:
+    if not args.no_figures and results:
         written += _figures(out, results, factors, spec)
     say("wrote " + ", ".join(written))
+    if stopped is not None:
+        raise safety.Interrupted(f"{stopped[1]} of {n_plants} plants of gain set {stopped[0]!r} evaluated; "
+                                 f"partial results in {out / 'results.json'} (run again to complete)")
+    all_diverged = [label for label, r in results.items() if r["res"]["diverged"].size and r["res"]["diverged"].all()]
+    if all_diverged:
+        say(f"gain set(s) {', '.join(all_diverged)} diverged on every plant")
+        return safety.EXIT_DIVERGED
     return 0
 
 
@@ -311,6 +345,8 @@ def _figures(out: Path, results: dict, factors: dict, spec) -> list:
     import matplotlib.pyplot as plt
     import numpy as np
 
+    from experiments import safety
+
     written = []
     fig, axs = plt.subplots(2, 3, figsize=(13, 7), sharey=True)
     for r, stat in enumerate(("rms", "max")):
@@ -330,7 +366,7 @@ def _figures(out: Path, results: dict, factors: dict, spec) -> list:
     axs[0, 0].legend(fontsize=8)
     fig.suptitle("Tool error over sampled plants (CDF; diverged plants never reach 1)")
     fig.tight_layout()
-    fig.savefig(out / "error_cdf.png", dpi=110)
+    safety.save_figure(fig, out / "error_cdf.png", dpi=110)
     plt.close(fig)
     written.append(str(out / "error_cdf.png"))
 
@@ -360,7 +396,7 @@ def _figures(out: Path, results: dict, factors: dict, spec) -> list:
         axs[0, 0].legend(fontsize=7, markerscale=3)
         fig.suptitle("Max tool error against each uncertain parameter (x: diverged)")
         fig.tight_layout()
-        fig.savefig(out / "error_vs_params.png", dpi=110)
+        safety.save_figure(fig, out / "error_vs_params.png", dpi=110)
         plt.close(fig)
         written.append(str(out / "error_vs_params.png"))
     return written

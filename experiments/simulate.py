@@ -9,14 +9,16 @@ load pressures).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="hydrojax simulate", description=__doc__.splitlines()[0])
+    from experiments import safety
+
+    ap = argparse.ArgumentParser(prog="hydrojax simulate", description=__doc__.splitlines()[0],
+                                 epilog=safety.exit_help("the rollout diverged"))
     ap.add_argument("--config", help="TOML config (default: the built-in arm and the paper's task)")
     ap.add_argument("--gains", help="gains.json to use instead of the config's / default gains")
     ap.add_argument("--out", default="out/simulate", help="output folder (default out/simulate)")
@@ -27,21 +29,26 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", not args.float32)
+    from experiments import config
+
+    cfg = config.load(args.config)
+    with safety.locked_out(args.out, "simulate") as out:
+        return _run(args, cfg, out)
+
+
+def _run(args, cfg, out: Path) -> int:
     import numpy as np
 
-    from experiments import build, config, figures, gains_io, report
+    from experiments import build, figures, gains_io, report, safety
     from hydrojax import metrics
     from hydrojax.rollout import rollout_jit
 
-    try:
-        cfg = config.load(args.config)
-        run = build.build(cfg)
-        gains = gains_io.load_gains(args.gains, run.model.n, run.rcfg.L) if args.gains else run.gains
-    except (ValueError, FileNotFoundError) as err:
-        print(f"hydrojax simulate: {err}", file=sys.stderr)
-        return 2
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    run = build.build(cfg)
+    if args.gains:
+        with safety.user_errors("--gains"):
+            gains = gains_io.load_gains(args.gains, run.model.n, run.rcfg.L)
+    else:
+        gains = run.gains
     K = run.ref.q_d.shape[0] - 1
     print(f"task: circle r = {run.task.radius * 1e3:g} mm at {run.task.speed:g} deg/s, {run.task.duration:.1f} s, "
           f"{K} control periods of {run.rcfg.L * 1e3:g} ms, payload {cfg['arm']['payload']:g} kg, "
@@ -80,7 +87,7 @@ def main(argv=None) -> int:
         "dtype": "float32" if args.float32 else "float64",
         "config": cfg,
     }
-    (out / "results.json").write_text(json.dumps(results, indent=2))
+    safety.write_json(out / "results.json", results)
     gains_io.save_gains(out / "gains.json", gains, run.rcfg.L, run.model.body.joint_names)
     written = [str(out / "results.json"), str(out / "gains.json")]
     if not args.no_figures and not res["diverged"]:
@@ -96,7 +103,7 @@ def main(argv=None) -> int:
             figures.actuators(t, traj.u, traj.P_L, out / "actuators.png", u_max=run.model.hyd.u_max),
         ]
     print("wrote " + ", ".join(written))
-    return 0
+    return safety.EXIT_DIVERGED if res["diverged"] else 0
 
 
 if __name__ == "__main__":

@@ -107,7 +107,10 @@ def plot(out: Path, history, run, e0, e1):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="hydrojax tune", description=__doc__.splitlines()[0])
+    from experiments import safety  # (reliability) exit codes in --help
+
+    ap = argparse.ArgumentParser(prog="hydrojax tune", description=__doc__.splitlines()[0],
+                                 epilog=safety.exit_help("the tuned gains diverge on the full circle"))
     ap.add_argument("--config", default=None, help="TOML config (default: built-in arm and the paper's task)")
     ap.add_argument("--out", default="out/tune", help="output directory")
     ap.add_argument("--iterations", type=int, default=None, help="optimiser iterations (default: [tuning] iterations)")
@@ -117,24 +120,31 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import numpy as np
-
-    from experiments import build, config, gains_io, report
-    from tuning import optimise, params
+    from experiments import config
 
     t_start = time.perf_counter()
-    try:
-        overrides = {"tuning": {"iterations": args.iterations}} if args.iterations is not None else None
-        cfg = config.load(args.config, overrides)
-        run = build.build(cfg)
-        tcfg = cfg["tuning"]
-        bounds = make_bounds(tcfg, run.gains)
-    except config.ConfigError as err:
-        print(f"hydrojax tune: {err}", file=sys.stderr)
-        return 2
+    # --- reliability: bad input -> UserError (exit 2 in experiments.cli); a lock on --out --------
+    overrides = {"tuning": {"iterations": args.iterations}} if args.iterations is not None else None
+    cfg = config.load(args.config, overrides, flags={"tuning.iterations": "--iterations"})
+    with safety.locked_out(args.out, "tune") as out:
+        return _run(args, cfg, out, t_start)
+
+
+def _run(args, cfg, out: Path, t_start: float) -> int:
+    import numpy as np
+
+    from experiments import build, gains_io, report, safety
+    from tuning import interrupt, optimise, params
+
+    run = build.build(cfg)
+    tcfg = cfg["tuning"]
+    bounds = make_bounds(tcfg, run.gains)
     weights = make_weights(tcfg)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    ckpt = out / "checkpoint.npz"
+    safety.set_interrupt_hint(lambda: resume_hint(args, ckpt))
+    if args.resume and not ckpt.exists():
+        print(f"--resume: no checkpoint in {out} yet: starting from the start gains", flush=True)
+    # --- end reliability -----------------------------------------------------------------------
     print(f"setup (model, IK of {run.ref.q_d.shape[0] - 1} periods): {run.setup_s:.1f} s", flush=True)
 
     t0 = time.perf_counter()
@@ -149,7 +159,13 @@ def main(argv=None) -> int:
     theta0 = params.from_gains(run.gains, bounds)
     print(f"training on {horizon}; {opt_cfg.iterations} iterations at most", flush=True)
     t0 = time.perf_counter()
-    res = optimise.optimise(loss_fn, theta0, opt_cfg, checkpoint=out / "checkpoint.npz", resume=args.resume, meta=meta)
+    try:  # (reliability) Ctrl-C: optimise stops, checkpoints the last finished iteration
+        with interrupt.watching():
+            res = optimise.optimise(loss_fn, theta0, opt_cfg, checkpoint=ckpt, resume=args.resume, meta=meta)
+    except optimise.CheckpointError as err:
+        raise safety.UserError(f"--resume: {err}; delete it or run without --resume") from None
+    if res.stopped == "interrupted":
+        raise safety.Interrupted(f"stopped after iteration {res.iterations}; {resume_hint(args, ckpt)}")
     train_s = time.perf_counter() - t0
     gains1 = params.to_gains(res.best_theta, bounds)
 
@@ -181,10 +197,20 @@ def main(argv=None) -> int:
     }
     plot(out, res.history, run, e0, e1)
     results["wall_s"]["total"] = time.perf_counter() - t_start
-    (out / "results.json").write_text(json.dumps(results, indent=2, default=float))
+    safety.write_json(out / "results.json", results)
     print(f"\nwrote {out}/gains.json, results.json, loss.png, path.png, errors.png "
           f"({results['wall_s']['total']:.0f} s in all)")
-    return 0
+    return safety.EXIT_DIVERGED if tab1["diverged"] else 0
+
+
+def resume_hint(args, ckpt: Path) -> str:
+    """(reliability) What to type to go on from ``ckpt``."""
+    if not ckpt.exists():
+        return "no checkpoint written yet (nothing to resume)"
+    cmd = "hydrojax tune --resume --out " + str(args.out)
+    cmd += f" --config {args.config}" if args.config else ""
+    cmd += f" --iterations {args.iterations}" if args.iterations is not None else ""
+    return f"checkpoint {ckpt}; resume with: {cmd}"
 
 
 if __name__ == "__main__":

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import pathlib
 import sys
 import time
@@ -281,23 +280,36 @@ def format_table(result: dict, tol: float = TOL) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="hydrojax validate", description=__doc__.split("\n\n")[0])
+    from experiments import safety
+
+    parser = argparse.ArgumentParser(prog="hydrojax validate", description=__doc__.split("\n\n")[0],
+                                     epilog="exit status: 0 every quantity agrees; 1 one does not (named on stderr); "
+                                            "2 bad input (one line on stderr naming the flag); 130 interrupted (Ctrl-C).")
     parser.add_argument("--samples", type=int, default=20, help="number of random states (default 20)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random states (default 0)")
     parser.add_argument("--out", default="out/validate", help="output folder (default out/validate)")
     parser.add_argument("--payload", type=float, default=None, help="payload [kg] (default: the built-in arm's)")
     args = parser.parse_args(argv)
+    safety.positive_int("--samples", args.samples)
+    safety.check_flag("--seed", args.seed, args.seed >= 0, "must be >= 0")
 
     import jax
 
     jax.config.update("jax_enable_x64", True)  # a command, not a library import: float64 here
-    import jax.numpy as jnp
-
     import hydrojax
+    from experiments import config
 
-    model = hydrojax.default_arm()
-    if args.payload is not None:
-        model = model.replace(body=model.body.replace(payload_mass=jnp.asarray(args.payload, dtype=jnp.float64)))
+    if args.payload is not None:  # the check of the config key it stands for
+        config.load(overrides={"arm": {"payload": args.payload}}, flags={"arm.payload": "--payload"})
+    with safety.locked_out(args.out, "validate") as out:
+        return _run(args, out)
+
+
+def _run(args, out) -> int:
+    import hydrojax
+    from experiments import safety
+
+    model = hydrojax.default_arm(payload_mass=args.payload)
     urdf = builtin_urdf()
     payload = float(model.body.payload_mass)
     print(f"hydrojax validate: {urdf.name}, n = {model.n}, payload {payload:g} kg, "
@@ -308,8 +320,6 @@ def main(argv=None) -> int:
     print(format_table(result, TOL))
     failed = [k for k, e in result.items() if not e["max_rel"] <= TOL]
 
-    out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     report = {
         "urdf": str(urdf),
         "n": model.n,
@@ -322,7 +332,7 @@ def main(argv=None) -> int:
         "quantities": {k: dict(e, passed=bool(e["max_rel"] <= TOL), what=DESCRIPTIONS[k]) for k, e in result.items()},
         "passed": not failed,
     }
-    (out / "validate.json").write_text(json.dumps(report, indent=2) + "\n")
+    safety.write_json(out / "validate.json", report)
     print(f"wrote {out / 'validate.json'} ({elapsed:.1f} s)")
     if failed:
         for k in failed:

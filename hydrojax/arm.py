@@ -6,7 +6,6 @@ How every number of the built-in arm was chosen: ``arms/ARM.md``.
 
 from __future__ import annotations
 
-import math
 import tomllib
 from pathlib import Path
 
@@ -14,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hydrojax.types import Hydraulics, Model, Nonlinearities, RigidBody
-from hydrojax.urdf import load_urdf
+from hydrojax.urdf import URDFError, check_payload_mass, check_payload_p, load_urdf
 
 ARMS = Path(__file__).parent / "arms"
 DEFAULT_URDF = ARMS / "hydraulic_arm.urdf"
@@ -43,12 +42,24 @@ def load_params(path=DEFAULT_PARAMS) -> dict:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"actuator parameter file not found: {path}")
-    with open(path, "rb") as f:
-        return tomllib.load(f)
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{path}: not valid TOML ({err})") from None
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{path}: not valid TOML (not UTF-8 text: {err.reason} at byte {err.start})") from None
 
 
 def _array(section, key, value, n, check, what):
     where = f"[{section}] {key}"
+    if hasattr(value, "dtype"):  # an array given through the Python API
+        if np.asarray(value).dtype.kind not in "iuf":
+            raise ValueError(f"{where}: expected numbers, got an array of {np.asarray(value).dtype}")
+    else:
+        for i, x in enumerate(value if isinstance(value, (list, tuple)) else [value]):
+            if isinstance(x, bool) or not isinstance(x, (int, float)):
+                raise ValueError(f"{where}: expected a number or one number per joint, got {value!r} (item {i + 1})")
     arr = np.asarray(value, dtype=float)
     if n is not None and arr.ndim == 0:
         arr = np.full(n, float(arr))
@@ -94,12 +105,24 @@ def default_arm(payload_mass: float | None = None, params: dict | None = None) -
     Arrays take the default JAX float dtype at call time (float64 if x64 is enabled).
     """
     params = load_params() if params is None else params
-    pay = params.get("payload", {})
-    mass = pay.get("mass", 0.0) if payload_mass is None else payload_mass
-    if not (isinstance(mass, (int, float)) and math.isfinite(mass) and mass >= 0):
-        raise ValueError(f"payload mass must be a finite number >= 0 kg, got {mass!r}")
-    body = load_urdf(DEFAULT_URDF, tool_link="tool", payload_mass=mass, payload_p=pay.get("p", (0.0, 0.0, 0.0)))
+    mass, p = payload_of(params)
+    if payload_mass is not None:
+        mass = check_payload_mass(payload_mass)
+    body = load_urdf(DEFAULT_URDF, tool_link="tool", payload_mass=mass, payload_p=p)
     return build_model(body, params)
+
+
+def payload_of(params: dict) -> tuple[float, np.ndarray]:
+    """(mass [kg], position (3,) [m] in the tool frame) of a parameter table's [payload] section,
+    checked (``URDFError`` naming ``[payload] mass`` / ``[payload] p``); absent: 0 kg at the origin."""
+    pay = params.get("payload", {})
+    if not isinstance(pay, dict):
+        raise URDFError(f"[payload]: expected a table with mass and p, got {pay!r}")
+    unknown = set(pay) - {"mass", "p"}
+    if unknown:
+        raise URDFError(f"[payload]: unknown keys {sorted(unknown)}")
+    return (check_payload_mass(pay.get("mass", 0.0), "[payload] mass"),
+            check_payload_p(pay.get("p", (0.0, 0.0, 0.0)), "[payload] p"))
 
 
 def default_task() -> dict:

@@ -163,6 +163,30 @@ def _chain(root_el, path):
     return links, roots[0], order
 
 
+def check_payload_mass(mass, key="payload_mass") -> float:
+    """The payload mass [kg] as a float; ``URDFError`` naming ``key`` unless it is a finite real
+    number >= 0 (Python or numpy scalar, or a 0-d array)."""
+    arr = np.asarray(mass) if not isinstance(mass, (str, bytes)) else None
+    if arr is None or arr.shape != () or arr.dtype.kind not in "iuf":
+        raise URDFError(f"{key}: must be a finite number >= 0 kg, got {mass!r}")
+    m = float(arr)
+    if not (np.isfinite(m) and m >= 0):
+        raise URDFError(f"{key}: must be a finite number >= 0 kg, got {m!r}")
+    return m
+
+
+def check_payload_p(p, key="payload_p") -> np.ndarray:
+    """The payload position (3,) [m] in the tool frame; ``URDFError`` naming ``key`` unless it is
+    3 finite numbers."""
+    try:
+        arr = np.asarray(p, dtype=float)
+    except (TypeError, ValueError):
+        arr = None
+    if arr is None or arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise URDFError(f"{key}: expected 3 finite numbers [m] (payload position in the tool frame), got {p!r}")
+    return arr
+
+
 def load_urdf(path, tool_link=None, payload_mass=0.0, payload_p=(0.0, 0.0, 0.0)) -> RigidBody:
     """Load a serial-chain URDF as a ``RigidBody`` (see ``hydrojax.types``).
 
@@ -174,7 +198,8 @@ def load_urdf(path, tool_link=None, payload_mass=0.0, payload_p=(0.0, 0.0, 0.0))
     Returns:
         RigidBody with n = number of revolute/continuous/prismatic joints; armature zeros.
     Raises:
-        FileNotFoundError for a missing file, URDFError for anything unsupported or unphysical.
+        FileNotFoundError for a missing file, URDFError for anything unsupported or unphysical
+        (a payload mass that is not a finite number >= 0, a position that is not 3 finite numbers).
     """
     path = os.fspath(path)
     if not os.path.isfile(path):
@@ -185,8 +210,8 @@ def load_urdf(path, tool_link=None, payload_mass=0.0, payload_p=(0.0, 0.0, 0.0))
         raise URDFError(f"{path}: not well-formed XML ({err})") from None
     if root_el.tag != "robot":
         raise URDFError(f"{path}: root element is <{root_el.tag}>, expected <robot>")
-    if not np.isfinite(payload_mass) or payload_mass < 0:
-        raise URDFError(f"payload_mass must be finite and >= 0 kg, got {payload_mass}")
+    payload_mass = check_payload_mass(payload_mass)
+    payload_p = check_payload_p(payload_p)
     links, root, order = _chain(root_el, path)
 
     types, jnames, lnames = [], [], []

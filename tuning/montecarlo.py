@@ -51,6 +51,7 @@ import numpy as np
 from hydrojax.dynamics import tool_position
 from hydrojax.rollout import blocked_scan, control_period, initial_carry
 from hydrojax.types import Model
+from tuning import interrupt
 
 # name -> (pytree path(s) in Model, per-joint leaf?, absolute?, lower bound of the support, strict?)
 PARAMS = {
@@ -66,6 +67,10 @@ PARAMS = {
     "encoder_noise": ((("nl", "encoder_noise"),), True, False, 0.0, False),
 }
 UNITS = {"payload": "kg"}
+# Plausibility bounds of an entry (beyond them a value is taken as a unit slip and refused):
+MAX_FACTOR = 20.0  # a factor on a nominal value (1 = nominal)
+MAX_PAYLOAD = 10000.0  # [kg] an absolute payload (the built-in arm is rated 250 kg)
+MAX_LOG_SCALE = 3.0  # σ of the log of a lognormal entry (e^3 = 20×)
 
 # The default uncertainty of the robustness study (factors relative to the nominal arm unless noted).
 DEFAULT_PARAMS = {
@@ -144,6 +149,18 @@ def parse_dist(name: str, entry: dict, prefix: str = "montecarlo.params.") -> Di
             raise ValueError(f"{where}.{k}: required for dist = {kind!r}")
         return _num(f"{where}.{k}", entry[k])
 
+    def plausible(k, x):
+        """A factor (about 1 = nominal) that looks like an absolute value in some unit, or a
+        payload that looks like grams: refused, naming the key."""
+        if not absolute and x > MAX_FACTOR:
+            raise ValueError(f"{where}.{k}: {x:g} is a factor on the nominal {name} (1 = nominal), and a factor above "
+                             f"{MAX_FACTOR:g} looks like an absolute value (a unit slip, e.g. 210 for 210 bar or 1e9 "
+                             f"for 1e9 Pa); write it relative to the nominal arm's value")
+        if absolute and x > MAX_PAYLOAD:
+            raise ValueError(f"{where}.{k}: {x:g} kg is implausible for a payload (above {MAX_PAYLOAD:g} kg): "
+                             f"a unit slip (g for kg)?")
+        return x
+
     if kind == "none":
         return Dist(name, kind, (), per_joint)
     if kind == "uniform":
@@ -152,6 +169,7 @@ def parse_dist(name: str, entry: dict, prefix: str = "montecarlo.params.") -> Di
             raise ValueError(f"{where}.low: the support of {name} must be {bound} {what}, got low = {low:g}")
         if not high >= low:
             raise ValueError(f"{where}.high: must be >= low ({low:g}), got {high:g}")
+        plausible("high", high)
         return Dist(name, kind, (low, high), per_joint)
     if kind == "truncnormal":
         mean, std, low, high = need("mean"), need("std"), need("low"), need("high")
@@ -161,6 +179,11 @@ def parse_dist(name: str, entry: dict, prefix: str = "montecarlo.params.") -> Di
             raise ValueError(f"{where}.low: the support of {name} must be {bound} {what}, got low = {low:g}")
         if not high > low:
             raise ValueError(f"{where}.high: must be > low ({low:g}), got {high:g}")
+        plausible("high", high)
+        plausible("mean", mean)
+        if not low <= mean <= high:
+            raise ValueError(f"{where}.mean: must lie inside [low, high] = [{low:g}, {high:g}], got {mean:g} (a mean "
+                             f"outside its bounds samples only the edge nearest to it)")
         return Dist(name, kind, (mean, std, low, high), per_joint)
     # lognormal: always positive
     scale = need("scale")
@@ -174,6 +197,10 @@ def parse_dist(name: str, entry: dict, prefix: str = "montecarlo.params.") -> Di
         median = 1.0
     if not median > 0:
         raise ValueError(f"{where}.median: must be > 0, got {median:g}")
+    plausible("median", median)
+    if scale > MAX_LOG_SCALE:
+        raise ValueError(f"{where}.scale: {scale:g} is the σ of log({name}): above {MAX_LOG_SCALE:g} one σ spans more "
+                         f"than a factor {math.exp(MAX_LOG_SCALE):.0f}; is it meant as a relative std (0.1 = 10 %)?")
     return Dist(name, kind, (scale, median), per_joint)
 
 
@@ -407,6 +434,8 @@ def evaluate(models: Model, axes: Model, gains, q_d, p_d, rcfg, keys, *, chunk: 
     progress: optional callable(done, N, seconds) after each chunk.
     Returns numpy arrays: rms (N, 3), max (N, 3) [mm], saturated (N,), diverged (N,),
     diverged_at (N,), plus 'compile_s' and 'run_s' (wall time of the first and later chunks).
+    Ctrl-C under ``tuning.interrupt.watching()`` stops after the finished chunks: the arrays then
+    hold the first 'plants_done' < N plants and 'interrupted' is True.
     """
     keys = np.asarray(keys)
     N = keys.shape[0]
@@ -427,16 +456,25 @@ def evaluate(models: Model, axes: Model, gains, q_d, p_d, rcfg, keys, *, chunk: 
         shared = (gains, q_d, p_d)
     out = {f: [] for f in Metrics._fields}
     t_first = t_rest = 0.0
+    interrupted = False
     for lo in range(0, N, chunk):
         hi = min(lo + chunk, N)
+        if interrupt.requested():  # Ctrl-C under interrupt.watching(): keep the finished chunks
+            interrupted = True
+            break
         t0 = time.perf_counter()
-        mb = _slice_batch(models, axes, lo, hi, chunk)
-        kb = _slice_batch(keys, 0, lo, hi, chunk)
-        if mesh is not None:
-            mb = jax.tree.map(_put, mb, m_sh)
-            kb = _put(kb, batched)
-        res = fn(mb, *shared, kb)
-        res = jax.tree.map(_fetch, res)
+        try:
+            with interrupt.abortable():
+                mb = _slice_batch(models, axes, lo, hi, chunk)
+                kb = _slice_batch(keys, 0, lo, hi, chunk)
+                if mesh is not None:
+                    mb = jax.tree.map(_put, mb, m_sh)
+                    kb = _put(kb, batched)
+                res = fn(mb, *shared, kb)
+                res = jax.tree.map(_fetch, res)
+        except KeyboardInterrupt:
+            interrupted = True
+            break
         for f in Metrics._fields:
             out[f].append(getattr(res, f)[: hi - lo])
         dt = time.perf_counter() - t0
@@ -446,7 +484,10 @@ def evaluate(models: Model, axes: Model, gains, q_d, p_d, rcfg, keys, *, chunk: 
             t_rest += dt
         if progress is not None:
             progress(hi, N, dt)
-    result = {f: np.concatenate(v) for f, v in out.items()}
+    empty = {"rms": (0, 3), "max": (0, 3)}
+    result = {f: np.concatenate(v) if v else np.zeros(empty.get(f, (0,))) for f, v in out.items()}
+    result["interrupted"] = interrupted
+    result["plants_done"] = int(result["diverged"].shape[0])
     result["compile_s"] = t_first
     result["run_s"] = t_rest
     result["chunk"] = chunk

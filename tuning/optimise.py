@@ -29,7 +29,11 @@ import numpy as np
 import optax
 
 from hydrojax.controllers import Gains
-from tuning import params
+from tuning import interrupt, params
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be resumed from: unreadable, truncated, or written by another run."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -162,6 +166,9 @@ def optimise(loss_fn: Callable, theta0: Gains, cfg: OptConfig = OptConfig(), che
     exists; log: callable taking a progress line (default: print to stderr; False: silent);
     meta: JSON-able dict stored in the checkpoint (and compared on resume: a mismatch raises);
     stop_after: stop (as if interrupted) after this many iterations in total — for tests.
+    Ctrl-C under ``tuning.interrupt.watching()`` stops the same way (stopped = 'interrupted',
+    checkpoint of the last finished iteration); a checkpoint that cannot be resumed from raises
+    ``CheckpointError``.
     compiled: an existing ``value_and_grad(loss_fn, cfg.mode)`` pair to reuse (its compilation is
     then shared between runs; the trace guard still holds across them).
     """
@@ -175,27 +182,35 @@ def optimise(loss_fn: Callable, theta0: Gains, cfg: OptConfig = OptConfig(), che
     history = {"loss": [], "rms_mm": [], "max_mm": [], "diverged": [], "grad_norm": [], "seconds": []}
     best_theta, best_loss = theta, float("inf")
     if resume and checkpoint is not None and Path(checkpoint).exists():
-        theta, opt_state, it, history, best_theta, best_loss, stale, old_meta = load_checkpoint(checkpoint, opt_state)
+        # --- reliability: a checkpoint that is not this run's is a CheckpointError, never a crash ---
+        try:
+            theta, opt_state, it, history, best_theta, best_loss, stale, old_meta = load_checkpoint(checkpoint, opt_state)
+        except Exception as err:  # noqa: BLE001 - truncated zip, missing arrays, bad JSON, wrong dtype
+            raise CheckpointError(f"{checkpoint}: not a readable checkpoint ({type(err).__name__}: "
+                                  f"{' '.join(str(err).split())[:200]})") from None
         if meta is not None and old_meta != meta:
-            raise ValueError(f"checkpoint {checkpoint} was written by a different run: {old_meta} != {meta}")
+            raise CheckpointError(f"{checkpoint}: written by a different run (its {old_meta}, this run's {meta})")
+        if jax.tree.map(jnp.shape, theta) != jax.tree.map(jnp.shape, theta0):
+            raise CheckpointError(f"{checkpoint}: its gains have shapes {jax.tree.map(jnp.shape, theta)}, "
+                                  f"this run's {jax.tree.map(jnp.shape, theta0)}")
+        # --- end reliability ---
         log(f"resumed from {checkpoint} at iteration {it} (best loss {best_loss:.6g})")
     compile_s = float("nan")
     stopped = "iterations"
     if stale >= cfg.patience:
         stopped = "patience"
     while it < cfg.iterations and stopped != "patience":
-        if stop_after is not None and it >= stop_after:
+        if stop_after is not None and it >= stop_after or interrupt.requested():  # (reliability)
             stopped = "interrupted"
             break
         t0 = time.perf_counter()
-        try:
-            (loss, aux), g = vg(theta)
-        except KeyboardInterrupt:  # Ctrl-C: keep what is done (the state is consistent here)
-            if checkpoint is not None:
-                save_checkpoint(checkpoint, theta, opt_state, it, history, best_theta, best_loss, stale, meta)
-                log(f"interrupted at iteration {it}; checkpoint written to {checkpoint}")
-            raise
-        loss = float(loss)
+        try:  # (reliability) Ctrl-C drops the iteration in flight; the state is the last finished one
+            with interrupt.abortable():
+                (loss, aux), g = vg(theta)
+                loss = float(loss)
+        except KeyboardInterrupt:
+            stopped = "interrupted"
+            break
         dt = time.perf_counter() - t0
         if np.isnan(compile_s):
             compile_s = dt  # first call of this run: trace + compile (if not compiled before) + run
@@ -224,9 +239,10 @@ def optimise(loss_fn: Callable, theta0: Gains, cfg: OptConfig = OptConfig(), che
             save_checkpoint(checkpoint, theta, opt_state, it, history, best_theta, best_loss, stale, meta)
     if checkpoint is not None and stopped == "interrupted":
         save_checkpoint(checkpoint, theta, opt_state, it, history, best_theta, best_loss, stale, meta)
+        log(f"interrupted after iteration {it}; checkpoint written to {checkpoint}")
     return Result(theta=theta, best_theta=best_theta, best_loss=best_loss, history=history, iterations=it,
                   stopped=stopped, compile_s=compile_s, traces=traces())
 
 
-__all__ = ["OptConfig", "Result", "optimise", "value_and_grad", "make_optimiser", "save_checkpoint",
+__all__ = ["OptConfig", "Result", "CheckpointError", "optimise", "value_and_grad", "make_optimiser", "save_checkpoint",
            "load_checkpoint", "progress_line"]
