@@ -148,18 +148,20 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
     mcc = cfg["montecarlo"]
     n_plants, seed, chunk_per_device, horizon = mcc["n"], mcc["seed"], mcc["chunk"], mcc["horizon"]
     cfg = _shorten(cfg, horizon)
-    run = build.build(cfg)
-    n = run.model.n
+    # every input checked before the reference's inverse kinematics (the first computation)
+    n = build.make_model(cfg).n
     safety.check_memory(montecarlo_bytes(n_plants, n, spec), f"montecarlo.n ({n_plants:,} plants)",
                         "sample fewer plants (--n) and run several seeds")
-    gain_sets = {} if args.no_default else {"default": run.gains}
-    used = set(gain_sets)
+    files = {}
+    used = set() if args.no_default else {"default"}
     for flag, paths in (("--gains", args.gains), ("--compare", args.compare)):
         for path in paths:
             with safety.user_errors(flag):
-                gain_sets[_label(path, used)] = gains_io.load_gains(path, n, run.rcfg.L)
-    if not gain_sets and args.tune == "none":
+                files[_label(path, used)] = gains_io.load_gains(path, n, cfg["controller"]["L"])
+    if args.no_default and not files and args.tune == "none":
         raise safety.UserError("--no-default: no gain set left to evaluate (give --gains, --compare or --tune)")
+    run = build.build(cfg)
+    gain_sets = ({} if args.no_default else {"default": run.gains}) | files
     K = run.ref.q_d.shape[0] - 1
     if horizon > 0:
         K = min(K, int(round(horizon / run.rcfg.L)))

@@ -43,12 +43,11 @@ def _run(args, cfg, out: Path) -> int:
     from hydrojax import metrics
     from hydrojax.rollout import rollout_jit
 
-    run = build.build(cfg)
-    if args.gains:
+    if args.gains:  # checked before the reference's inverse kinematics (the first computation)
         with safety.user_errors("--gains"):
-            gains = gains_io.load_gains(args.gains, run.model.n, run.rcfg.L)
-    else:
-        gains = run.gains
+            gains = gains_io.load_gains(args.gains, build.make_model(cfg).n, cfg["controller"]["L"])
+    run = build.build(cfg)
+    gains = gains if args.gains else run.gains
     K = run.ref.q_d.shape[0] - 1
     print(f"task: circle r = {run.task.radius * 1e3:g} mm at {run.task.speed:g} deg/s, {run.task.duration:.1f} s, "
           f"{K} control periods of {run.rcfg.L * 1e3:g} ms, payload {cfg['arm']['payload']:g} kg, "

@@ -136,14 +136,16 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     from experiments import build, gains_io, report, safety
     from tuning import interrupt, optimise, params
 
+    ckpt = out / "checkpoint.npz"
+    if args.resume and not ckpt.exists():
+        print(f"--resume: no checkpoint in {out} yet: starting from the start gains", flush=True)
+    elif args.resume:
+        check_resume(ckpt, run_meta(cfg))
+    safety.set_interrupt_hint(lambda: resume_hint(args, ckpt))
     run = build.build(cfg)
     tcfg = cfg["tuning"]
     bounds = make_bounds(tcfg, run.gains)
     weights = make_weights(tcfg)
-    ckpt = out / "checkpoint.npz"
-    safety.set_interrupt_hint(lambda: resume_hint(args, ckpt))
-    if args.resume and not ckpt.exists():
-        print(f"--resume: no checkpoint in {out} yet: starting from the start gains", flush=True)
     # --- end reliability -----------------------------------------------------------------------
     print(f"setup (model, IK of {run.ref.q_d.shape[0] - 1} periods): {run.setup_s:.1f} s", flush=True)
 
@@ -153,9 +155,7 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     loss_fn, horizon = make_loss(run, tcfg, bounds, weights)
     opt_cfg = optimise.OptConfig(iterations=tcfg["iterations"], lr=tcfg["lr"], clip=tcfg["clip"], rtol=tcfg["rtol"],
                                  patience=tcfg["patience"], checkpoint_every=tcfg["checkpoint_every"], mode=tcfg["mode"])
-    ident = {k: v for k, v in cfg.items() if k != "tuning"}
-    ident["tuning"] = {k: v for k, v in tcfg.items() if k not in ("iterations", "patience", "checkpoint_every")}
-    meta = {"config_sha": hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]}
+    meta = run_meta(cfg)
     theta0 = params.from_gains(run.gains, bounds)
     print(f"training on {horizon}; {opt_cfg.iterations} iterations at most", flush=True)
     t0 = time.perf_counter()
@@ -201,6 +201,34 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     print(f"\nwrote {out}/gains.json, results.json, loss.png, path.png, errors.png "
           f"({results['wall_s']['total']:.0f} s in all)")
     return safety.EXIT_DIVERGED if tab1["diverged"] else 0
+
+
+def run_meta(cfg: dict) -> dict:
+    """What a checkpoint must match to be resumed: the config, less the keys that only say how
+    long to run (iterations, patience, checkpoint_every)."""
+    ident = {k: v for k, v in cfg.items() if k != "tuning"}
+    ident["tuning"] = {k: v for k, v in cfg["tuning"].items() if k not in ("iterations", "patience", "checkpoint_every")}
+    return {"config_sha": hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]}
+
+
+def check_resume(ckpt: Path, meta: dict) -> None:
+    """(reliability) Before any computation: ``UserError`` when ``ckpt`` is unreadable, truncated
+    or from another run (``tuning.optimise`` checks the optimiser state again when it loads it)."""
+    import numpy as np
+
+    from experiments.safety import UserError
+
+    try:
+        with np.load(ckpt) as z:
+            for name in z.files:
+                z[name]  # reads every member: a truncated file fails here
+            old = json.loads(bytes(z["state.json"]).decode()).get("meta")
+    except Exception as err:  # noqa: BLE001 - BadZipFile, EOFError, KeyError, ValueError, OSError ...
+        raise UserError(f"--resume: {ckpt}: not a readable checkpoint ({type(err).__name__}: "
+                        f"{' '.join(str(err).split())[:160]}); delete it or run without --resume") from None
+    if old != meta:
+        raise UserError(f"--resume: {ckpt}: written by a run with another config ({old} here, {meta} now); "
+                        f"delete it, choose another --out, or run without --resume")
 
 
 def resume_hint(args, ckpt: Path) -> str:
