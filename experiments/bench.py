@@ -238,7 +238,9 @@ def child_single(cache: str, dtype: str, repeat: int, segment: int, pin_periods:
     res.update(forward_s=best, forward_median_s=med, forward_steps_per_s=steps / best, forward_rtf=K * rcfg.L / best,
                forward_us_per_step=best / steps * 1e6)
     p = jax.jit(jax.vmap(lambda q: tool_position(model, q)))(traj.q)
-    np.savez(Path(outdir) / f"traj_{dtype}.npz", q=np.asarray(traj.q, np.float64), p=np.asarray(p, np.float64))
+    from experiments.safety import save_npz
+
+    save_npz(Path(outdir) / f"traj_{dtype}.npz", q=np.asarray(traj.q, np.float64), p=np.asarray(p, np.float64))
 
     if grad:
         res.update(_value_and_grad(model, gains, ref, rcfg, segment, repeat, best))
@@ -504,7 +506,7 @@ def _run(args, out: Path) -> int:
     ov = _overrides(seconds)
     run = build.build(config.load(overrides=ov))
     cache = out / "reference.npz"
-    np.savez(cache, t=np.asarray(run.ref.t), p_d=np.asarray(run.ref.p_d), R_d=np.asarray(run.ref.R_d),
+    safety.save_npz(cache, t=np.asarray(run.ref.t), p_d=np.asarray(run.ref.p_d), R_d=np.asarray(run.ref.R_d),
              q_d=np.asarray(run.ref.q_d), overrides=json.dumps(ov))
     K = run.ref.q_d.shape[0] - 1
     print(f"task: circle r = {run.task.radius * 1e3:g} mm at {run.task.speed:g} deg/s, {K} periods of "

@@ -99,7 +99,9 @@ def main(argv=None) -> int:
         rows.append(row)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     old = json.loads(Path(args.out).read_text()) if Path(args.out).exists() else []
-    Path(args.out).write_text(json.dumps(old + rows, indent=2))
+    from experiments.safety import write_text
+
+    write_text(args.out, json.dumps(old + rows, indent=2))
     return 0
 
 

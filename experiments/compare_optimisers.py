@@ -14,7 +14,6 @@ and seconds it needed to reach the gradient method's final (best) loss, if it di
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -101,7 +100,9 @@ def main(argv=None) -> int:
            "batch_speedup_per_rollout": t_fwd * args.lam / t_batch, "methods": rows,
            "gradient_history": g.history}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2))
+    from experiments.safety import write_json
+
+    write_json(args.out, out)
     print(f"horizon {K * run.rcfg.L:.1f} s ({K} periods); value+grad / forward = {ratio:.1f}; "
           f"vmapped batch of {args.lam}: {t_fwd * args.lam / t_batch:.2f}x per rollout")
     print(f"{'method':<32}{'final loss':>12}{'rollouts→target':>18}{'s→target':>10}{'budget':>8}")

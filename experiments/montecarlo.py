@@ -404,5 +404,7 @@ def _figures(out: Path, results: dict, factors: dict, spec) -> list:
     return written
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # the same error path as ``hydrojax montecarlo``
+    from experiments.cli import run_command
+
+    sys.exit(run_command("montecarlo", sys.argv[1:]))

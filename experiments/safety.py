@@ -236,6 +236,15 @@ def write_json(path, doc, indent=2) -> list:
     return bad
 
 
+def save_npz(path, **arrays) -> str:
+    """Atomic ``numpy.savez`` of ``arrays`` to ``path``."""
+    import numpy as np
+
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+    return str(path)
+
+
 def save_figure(fig, path, **kw) -> str:
     """``fig.savefig`` through a temporary file and a rename (the format from the suffix)."""
     path = Path(path)
@@ -298,6 +307,6 @@ def interrupt_hint() -> str:
 
 
 __all__ = ["UserError", "Interrupted", "user_errors", "check_flag", "positive_int", "prepare_out", "locked_out",
-           "atomic_path", "write_bytes", "write_text", "write_json", "strict", "save_figure", "available_memory",
+           "atomic_path", "save_npz", "write_bytes", "write_text", "write_json", "strict", "save_figure", "available_memory",
            "check_memory", "set_interrupt_hint", "interrupt_hint", "EXIT_OK", "EXIT_FAILED", "EXIT_USAGE",
            "EXIT_DIVERGED", "EXIT_INTERRUPTED", "EXIT_HELP", "exit_help", "NON_FINITE_KEY"]

@@ -105,5 +105,7 @@ def _run(args, cfg, out: Path) -> int:
     return safety.EXIT_DIVERGED if res["diverged"] else 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # the same error path as ``hydrojax simulate``
+    from experiments.cli import run_command
+
+    sys.exit(run_command("simulate", sys.argv[1:]))

@@ -241,5 +241,7 @@ def resume_hint(args, ckpt: Path) -> str:
     return f"checkpoint {ckpt}; resume with: {cmd}"
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # the same error path as ``hydrojax tune``
+    from experiments.cli import run_command
+
+    sys.exit(run_command("tune", sys.argv[1:]))

@@ -345,5 +345,7 @@ def _run(args, out) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # the same error path as ``hydrojax validate``
+    from experiments.cli import run_command
+
+    sys.exit(run_command("validate", sys.argv[1:]))

@@ -239,8 +239,8 @@ def _strict_load(path):
 
 
 def test_diverged_rollout_writes_strict_json_and_exits_3(tmp_path, capsys):
-    """Gains 30x the defaults' m̄ with ω_n = 400 rad/s destabilise the plant within 0.1 s."""
-    (tmp_path / "c.toml").write_text(SHORT + "[controller]\nm_bar = 0.1\nomega_n = 400.0\n")
+    """m̄ and ω_n about 1000x the defaults destabilise the plant within ~50 ms."""
+    (tmp_path / "c.toml").write_text(TASK_80 + "[controller]\nm_bar = 3.0\nomega_n = 20000.0\n")
     rc = cli.main(["simulate", "--config", str(tmp_path / "c.toml"), "--out", str(tmp_path), "--no-figures"])
     out = capsys.readouterr()
     assert "Traceback" not in out.err
@@ -252,21 +252,28 @@ def test_diverged_rollout_writes_strict_json_and_exits_3(tmp_path, capsys):
     assert not (tmp_path / LOCK_NAME).exists()
 
 
+def _task_80(speed=5.0, radius=0.3):
+    """A circle of 80 control periods (0.06 s swept + half the 0.04 s ramp) at any speed: every
+    run of this file shares one compiled rollout."""
+    return f"[task]\nradius = {radius:.4f}\nspeed = {speed:.4f}\nrevolutions = {0.06 * speed / 360:.8f}\nramp = 0.04\n"
+
+
+TASK_80 = _task_80()
+
+
 def _random_config(rng) -> str:
     payload = rng.uniform(0.0, 250.0)
-    radius = rng.uniform(0.1, 0.3)
-    speed = rng.uniform(2.0, 8.0)
-    scale = rng.uniform(0.7, 1.4)
-    m_bar = [round(m * scale, 6) for m in (0.0032, 0.0128, 0.0032, 0.0032, 0.0008, 0.0016)]
-    zeta = round(rng.uniform(0.8, 1.5), 3)
-    flow = ["nonlinear", "linear"][int(rng.integers(2))]
-    return (f"[arm]\npayload = {payload:.3f}\n[plant]\nflow = \"{flow}\"\n[controller]\nm_bar = {m_bar}\nzeta = {zeta}\n"
-            f"[task]\nradius = {radius:.4f}\nspeed = {speed:.3f}\nrevolutions = {0.06 * speed / 360:.6f}\nramp = 0.04\n")
+    scale = rng.uniform(0.7, 1.4, size=6)
+    m_bar = [round(float(m * f), 6) for m, f in zip((0.0032, 0.0128, 0.0032, 0.0032, 0.0008, 0.0016), scale)]
+    zeta = [round(float(z), 3) for z in rng.uniform(0.8, 1.5, size=6)]
+    omega_n = round(float(rng.uniform(12.0, 30.0)), 3)
+    return (f"[arm]\npayload = {payload:.3f}\n[controller]\nm_bar = {m_bar}\nzeta = {zeta}\nomega_n = {omega_n}\n"
+            + _task_80(rng.uniform(2.0, 8.0), rng.uniform(0.1, 0.3)))
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_random_valid_configs_give_no_nan(seed, tmp_path, capsys):
-    """Random valid configs (payload, radius, speed, gains around the defaults, flow model) on a
+    """Random valid configs (payload, circle radius and speed, gains around the defaults) on a
     short circle: exit 0, strict JSON, and not one non-finite number in results.json or gains.json."""
     rng = np.random.default_rng(seed)
     (tmp_path / "c.toml").write_text(_random_config(rng))
@@ -281,19 +288,53 @@ def test_random_valid_configs_give_no_nan(seed, tmp_path, capsys):
 
 
 def test_random_valid_montecarlo_gives_no_nan(tmp_path, capsys):
-    """A small study with a random (valid) uncertainty: every per-plant number finite or, for a
-    diverged plant only, null; the document strict JSON."""
+    """A small study with random (valid) numbers in every entry of the default uncertainty: every
+    per-plant number finite (null only for a diverged plant), the document strict JSON. The
+    shapes (150 periods, chunks of 2, the default spec's structure) are those of
+    tests/test_montecarlo.py, so the two share one compiled batch."""
     rng = np.random.default_rng(7)
     lo = rng.uniform(0.7, 0.95)
-    (tmp_path / "c.toml").write_text(
-        SHORT + f"[montecarlo.params]\nV_t = {{dist = \"uniform\", low = {lo:.3f}, high = {lo + 0.3:.3f}, per_joint = true}}\n"
-        f"P_s = {{dist = \"truncnormal\", mean = 1.0, std = {rng.uniform(0.02, 0.1):.3f}, low = 0.8, high = 1.2}}\n")
-    rc = cli.main(["montecarlo", "--config", str(tmp_path / "c.toml"), "--n", "4", "--chunk", "4", "--horizon", "0.03",
-                   "--devices", "1", "--no-figures", "--out", str(tmp_path)])
+    params = (f"V_t = {{dist = \"uniform\", low = {lo:.3f}, high = {lo + 0.3:.3f}, per_joint = true}}\n"
+              f"P_s = {{dist = \"truncnormal\", mean = 1.0, std = {rng.uniform(0.02, 0.1):.3f}, low = 0.8, high = 1.2}}\n"
+              f"payload = {{dist = \"uniform\", low = 0.0, high = {rng.uniform(50, 250):.1f}}}\n"
+              f"beta_e = {{dist = \"lognormal\", scale = {rng.uniform(0.1, 0.4):.3f}, per_joint = true}}\n")
+    (tmp_path / "c.toml").write_text(SHORT + "[montecarlo.params]\n" + params)
+    rc = cli.main(["montecarlo", "--config", str(tmp_path / "c.toml"), "--n", "3", "--chunk", "2", "--horizon", "0.15",
+                   "--seed", str(int(rng.integers(1000))), "--devices", "1", "--no-figures", "--out", str(tmp_path)])
     err = capsys.readouterr().err
     assert rc == 0, err
     doc = _strict_load(tmp_path / "results.json")
-    assert doc[NON_FINITE_KEY] == []
+    assert doc["periods"] == 150 and doc[NON_FINITE_KEY] == []
     per = doc["gain_sets"]["default"]["per_plant"]
-    for row, div in zip(per["rms_mm"], per["diverged"]):
+    assert len(per["rms_mm"]) == 3
+    for row, div in zip(per["rms_mm"] + per["max_mm"], per["diverged"] * 2):
         assert div or all(v is not None and math.isfinite(v) for v in row)
+
+
+def test_ctrl_c_in_montecarlo_keeps_the_finished_plants(tmp_path, capsys, monkeypatch):
+    """Ctrl-C after the first chunk: exit 130, results.json (strict) with the plants done."""
+    import signal
+
+    from tuning import montecarlo as mc
+
+    real = mc.evaluate
+
+    def evaluate(*a, progress=None, **kw):
+        def interrupting(done, total, dt):
+            progress(done, total, dt)
+            os.kill(os.getpid(), signal.SIGINT)
+
+        return real(*a, progress=interrupting, **kw)
+
+    monkeypatch.setattr(mc, "evaluate", evaluate)
+    (tmp_path / "c.toml").write_text(SHORT)
+    rc = cli.main(["montecarlo", "--config", str(tmp_path / "c.toml"), "--n", "3", "--chunk", "2", "--horizon", "0.15",
+                   "--devices", "1", "--no-figures", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert rc == 130, err
+    assert re.search(r"hydrojax montecarlo: interrupted; 2 of 3 plants of gain set 'default' evaluated; partial results",
+                     err.strip().splitlines()[-1])
+    doc = _strict_load(tmp_path / "results.json")
+    assert doc["interrupted"] == {"gain_set": "default", "plants_done": 2, "not_evaluated": []}
+    assert len(doc["gain_sets"]["default"]["per_plant"]["rms_mm"]) == 2
+    assert not (tmp_path / LOCK_NAME).exists()

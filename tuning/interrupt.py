@@ -48,7 +48,7 @@ def _handler(signum, frame):
 
 def requested() -> bool:
     """True once a Ctrl-C has arrived under ``watching()`` (checked between steps of a loop)."""
-    return _S.requested
+    return _S.watching and _S.requested
 
 
 @contextlib.contextmanager
@@ -63,7 +63,7 @@ def watching():
         yield
     finally:
         signal.signal(signal.SIGINT, previous if previous is not None else signal.default_int_handler)
-        _S.watching = False
+        _S.watching, _S.requested, _S.hits = False, False, 0
 
 
 @contextlib.contextmanager
