@@ -102,6 +102,23 @@ def test_ctrl_c_during_a_step_drops_it_at_once(compiled, tmp_path):
     _same(res, full)
 
 
+def test_without_watching_ctrl_c_still_raises_after_saving(compiled, tmp_path):
+    """Library use (no ``watching()``): Python's KeyboardInterrupt, the finished iterations saved."""
+    vg, traces = compiled
+    calls = [0]
+
+    def slow_vg(theta):
+        calls[0] += 1
+        if calls[0] == 3:
+            _sigint()
+            time.sleep(5.0)
+        return vg(theta)
+
+    with pytest.raises(KeyboardInterrupt):
+        optimise.optimise(quad_loss, TH0, CFG, checkpoint=tmp_path / "c.npz", log=False, compiled=(slow_vg, traces))
+    assert json.loads(bytes(np.load(tmp_path / "c.npz")["state.json"]).decode())["iteration"] == 2
+
+
 def test_second_ctrl_c_forces_and_the_last_checkpoint_stays_whole(compiled, tmp_path):
     cfg = optimise.OptConfig(iterations=8, lr=0.1, checkpoint_every=2, patience=100)
 

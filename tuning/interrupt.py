@@ -17,7 +17,8 @@ Under ``watching()`` the first Ctrl-C raises ``KeyboardInterrupt`` inside ``abor
 step in flight is dropped) and elsewhere only sets ``requested()``; a second Ctrl-C raises
 wherever it lands (a user who will not wait; checkpoints written atomically stay whole). Without
 ``watching()`` (library use, other code) Python's own handler applies. Only the main thread
-receives signals; in other threads both helpers do nothing.
+receives signals; in other threads both helpers do nothing. A loop that is not under
+``watching()`` should let ``KeyboardInterrupt`` propagate (after saving), as Python code does.
 """
 
 from __future__ import annotations
@@ -44,6 +45,11 @@ def _handler(signum, frame):
     if _S.abortable or _S.hits >= 2:
         raise KeyboardInterrupt
     print("\ninterrupt: stopping after this step (Ctrl-C again to stop at once)", file=sys.stderr, flush=True)
+
+
+def active() -> bool:
+    """True inside ``watching()`` (a loop may then stop on Ctrl-C instead of raising)."""
+    return _S.watching
 
 
 def requested() -> bool:
@@ -78,4 +84,4 @@ def abortable():
         _S.abortable -= 1
 
 
-__all__ = ["watching", "abortable", "requested"]
+__all__ = ["watching", "abortable", "requested", "active"]

@@ -210,6 +210,10 @@ def optimise(loss_fn: Callable, theta0: Gains, cfg: OptConfig = OptConfig(), che
                 loss = float(loss)
         except KeyboardInterrupt:
             stopped = "interrupted"
+            if not interrupt.active():  # library use: save, then Python's usual KeyboardInterrupt
+                if checkpoint is not None:
+                    save_checkpoint(checkpoint, theta, opt_state, it, history, best_theta, best_loss, stale, meta)
+                raise
             break
         dt = time.perf_counter() - t0
         if np.isnan(compile_s):
