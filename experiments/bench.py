@@ -238,7 +238,9 @@ def child_single(cache: str, dtype: str, repeat: int, segment: int, pin_periods:
     res.update(forward_s=best, forward_median_s=med, forward_steps_per_s=steps / best, forward_rtf=K * rcfg.L / best,
                forward_us_per_step=best / steps * 1e6)
     p = jax.jit(jax.vmap(lambda q: tool_position(model, q)))(traj.q)
-    np.savez(Path(outdir) / f"traj_{dtype}.npz", q=np.asarray(traj.q, np.float64), p=np.asarray(p, np.float64))
+    from experiments.safety import save_npz
+
+    save_npz(Path(outdir) / f"traj_{dtype}.npz", q=np.asarray(traj.q, np.float64), p=np.asarray(p, np.float64))
 
     if grad:
         res.update(_value_and_grad(model, gains, ref, rcfg, segment, repeat, best))
@@ -466,7 +468,10 @@ def _table(res: dict) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="hydrojax bench", description=__doc__.splitlines()[0])
+    from experiments import safety
+
+    ap = argparse.ArgumentParser(prog="hydrojax bench", description=__doc__.splitlines()[0],
+                                 epilog=safety.exit_help(None))
     ap.add_argument("--short", action="store_true", help="quick mode (< 30 s): short horizons, small batches")
     ap.add_argument("--out", default="out/bench", help="output folder (default out/bench)")
     ap.add_argument("--dtype", default="both", choices=("float32", "float64", "both"))
@@ -477,13 +482,18 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.child:
         return _run_child(args)
+    safety.positive_int("--repeat", args.repeat)
+    with safety.locked_out(args.out, "bench") as out:
+        return _run(args, out)
+
+
+def _run(args, out: Path) -> int:
+    from experiments import safety
 
     t_start = time.perf_counter()
     short = args.short
     repeat = args.repeat or (2 if short else 3)
     dtypes = ["float64", "float32"] if args.dtype == "both" else [args.dtype]
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
 
     import jax
 
@@ -496,7 +506,7 @@ def main(argv=None) -> int:
     ov = _overrides(seconds)
     run = build.build(config.load(overrides=ov))
     cache = out / "reference.npz"
-    np.savez(cache, t=np.asarray(run.ref.t), p_d=np.asarray(run.ref.p_d), R_d=np.asarray(run.ref.R_d),
+    safety.save_npz(cache, t=np.asarray(run.ref.t), p_d=np.asarray(run.ref.p_d), R_d=np.asarray(run.ref.R_d),
              q_d=np.asarray(run.ref.q_d), overrides=json.dumps(ov))
     K = run.ref.q_d.shape[0] - 1
     print(f"task: circle r = {run.task.radius * 1e3:g} mm at {run.task.speed:g} deg/s, {K} periods of "
@@ -553,7 +563,7 @@ def main(argv=None) -> int:
     res["montecarlo_best_2dev_steps_per_s"] = max(ok) if ok else None
     res["bench_s"] = time.perf_counter() - t_start
     print("\n" + _table(res))
-    (out / "bench.json").write_text(json.dumps(res, indent=2))
+    safety.write_json(out / "bench.json", res)
     print(f"\nwrote {out / 'bench.json'} ({res['bench_s']:.0f} s)")
     return 0
 

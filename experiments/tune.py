@@ -201,47 +201,57 @@ def opt_config(tcfg: dict):
 
 
 def main(argv=None) -> int:
+    from experiments import safety
+
     ap = argparse.ArgumentParser(prog="hydrojax tune", description=__doc__.splitlines()[0],
-                                 epilog="exit codes: 0 done, 2 bad input, 130 interrupted (resume with --resume)")
+                                 epilog=safety.exit_help("the tuned gains diverge on the full circle"))
     ap.add_argument("--config", default=None, help="TOML config (default: built-in arm and the paper's task)")
     ap.add_argument("--out", default="out/tune", help="output directory")
     ap.add_argument("--iterations", type=int, default=None, help="optimiser iterations at most (default: [tuning] iterations)")
     ap.add_argument("--objective", choices=("robust", "nominal"), default=None,
                     help="robust (default: nominal + sampled plants + stability margin) or nominal only")
-    ap.add_argument("--heldout", type=int, default=None, help="held-out Monte Carlo plants (default [tuning.heldout] plants; 0: none)")
+    ap.add_argument("--heldout", type=int, default=None,
+                    help="held-out Monte Carlo plants (default [tuning.heldout] plants; 0: none)")
     ap.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz")
     args = ap.parse_args(argv)
 
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import numpy as np
-
-    from experiments import build, config, gains_io, report
-    from experiments.stability import report_text
-    from hydrojax import stability
-    from tuning import optimise, params
+    from experiments import config
 
     t_start = time.perf_counter()
-    try:
-        over = {}
-        if args.iterations is not None:
-            over["iterations"] = args.iterations
-        if args.objective is not None:
-            over["objective"] = args.objective
-        if args.heldout is not None:
-            over["heldout"] = {"plants": args.heldout}
-        cfg = config.load(args.config, {"tuning": over} if over else None)
-        run = build.build(cfg)
-        tcfg = cfg["tuning"]
-        bounds = make_bounds(tcfg, run.gains)
-        opt_cfg = opt_config(tcfg)
-    except (config.ConfigError, ValueError, FileNotFoundError) as err:
-        print(f"hydrojax tune: {err}", file=sys.stderr)
-        return 2
+    over, flags = {}, {}
+    if args.iterations is not None:
+        over["iterations"], flags["tuning.iterations"] = args.iterations, "--iterations"
+    if args.objective is not None:
+        over["objective"] = args.objective
+    if args.heldout is not None:
+        over["heldout"], flags["tuning.heldout.plants"] = {"plants": args.heldout}, "--heldout"
+    cfg = config.load(args.config, {"tuning": over} if over else None, flags=flags)
+    with safety.locked_out(args.out, "tune") as out:
+        return _run(args, cfg, out, t_start)
+
+
+def _run(args, cfg, out: Path, t_start: float) -> int:
+    import numpy as np
+
+    from experiments import build, gains_io, report, safety
+    from experiments.stability import report_text
+    from hydrojax import stability
+    from tuning import interrupt, optimise, params
+
+    ckpt = out / "checkpoint.npz"
+    if args.resume and not ckpt.exists():
+        print(f"--resume: no checkpoint in {out} yet: starting from the start gains", flush=True)
+    elif args.resume:
+        check_resume(ckpt, run_meta(cfg))
+    safety.set_interrupt_hint(lambda: resume_hint(args, ckpt))
+    run = build.build(cfg)
+    tcfg = cfg["tuning"]
+    bounds = make_bounds(tcfg, run.gains)
+    opt_cfg = opt_config(tcfg)
     weights = make_weights(tcfg)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     print(f"setup (model, IK of {run.ref.q_d.shape[0] - 1} periods): {run.setup_s:.1f} s", flush=True)
 
     t0 = time.perf_counter()
@@ -251,10 +261,7 @@ def main(argv=None) -> int:
     robust_desc = None
     if tcfg["objective"] == "robust":
         loss_fn, robust_desc = make_robust_loss(run, cfg, bounds, weights, loss_fn)
-    ident = {k: v for k, v in cfg.items() if k != "tuning"}
-    ident["tuning"] = {k: v for k, v in tcfg.items() if k not in ("iterations", "patience", "checkpoint_every", "heldout")}
-    ident["start"] = {k: np.asarray(v).tolist() for k, v in run.gains._asdict().items()}
-    meta = {"config_sha": hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]}
+    meta = run_meta(cfg)
     theta0 = params.from_gains(run.gains, bounds)
     print(f"objective: {tcfg['objective']}; training on {horizon}" + (f"; robust {robust_desc['plants']} plants "
           f"({robust_desc['risk']}), gain margin x{robust_desc['margin_factor']:g} on m_bar" if robust_desc else ""),
@@ -262,16 +269,15 @@ def main(argv=None) -> int:
     print(f"optimiser: {opt_cfg.method}, {opt_cfg.iterations} iterations at most, stops when the loss falls by less "
           f"than {opt_cfg.ftol:g} (relative) over {opt_cfg.patience} iterations or |grad| < {opt_cfg.gtol:g}", flush=True)
     t0 = time.perf_counter()
-    try:
-        res = optimise.optimise(loss_fn, theta0, opt_cfg, checkpoint=out / "checkpoint.npz", resume=args.resume,
-                                meta=meta)
-    except KeyboardInterrupt:
-        print(f"\nhydrojax tune: interrupted; continue with: hydrojax tune --resume --out {out}"
-              + (f" --config {args.config}" if args.config else ""), file=sys.stderr)
-        return 130
-    except ValueError as err:
-        print(f"hydrojax tune: {err}", file=sys.stderr)
-        return 2
+    try:  # Ctrl-C: optimise stops and checkpoints the last finished iteration
+        with interrupt.watching():
+            res = optimise.optimise(loss_fn, theta0, opt_cfg, checkpoint=ckpt, resume=args.resume, meta=meta)
+    except optimise.CheckpointError as err:
+        raise safety.UserError(f"--resume: {err}; delete it or run without --resume") from None
+    except ValueError as err:  # the start gains diverge on the task
+        raise safety.UserError(str(err)) from None
+    if res.stopped == "interrupted":
+        raise safety.Interrupted(f"stopped after iteration {res.iterations}; {resume_hint(args, ckpt)}")
     train_s = time.perf_counter() - t0
     gains1 = params.to_gains(res.best_theta, bounds)
     print(f"stopped by: {res.stopped} after {res.iterations} iterations, {res.evaluations} evaluations, {train_s:.0f} s")
@@ -322,11 +328,52 @@ def main(argv=None) -> int:
     }
     plot(out, res.history, run, e0, e1)
     results["wall_s"]["total"] = time.perf_counter() - t_start
-    (out / "results.json").write_text(json.dumps(results, indent=2, default=float))
+    safety.write_json(out / "results.json", results)
     print(f"\nwrote {out}/gains.json, results.json, loss.png, path.png, errors.png "
           f"({results['wall_s']['total']:.0f} s in all)")
-    return 0
+    return safety.EXIT_DIVERGED if tab1["diverged"] else 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+def run_meta(cfg: dict) -> dict:
+    """What a checkpoint must match to be resumed: the config, less the keys that only say how
+    long to run (iterations, patience, checkpoint_every)."""
+    ident = {k: v for k, v in cfg.items() if k != "tuning"}
+    ident["tuning"] = {k: v for k, v in cfg["tuning"].items()
+                       if k not in ("iterations", "patience", "checkpoint_every", "heldout")}
+    return {"config_sha": hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]}
+
+
+def check_resume(ckpt: Path, meta: dict) -> None:
+    """Before any computation: ``UserError`` when ``ckpt`` is unreadable, truncated
+    or from another run (``tuning.optimise`` checks the optimiser state again when it loads it)."""
+    import numpy as np
+
+    from experiments.safety import UserError
+
+    try:
+        with np.load(ckpt) as z:
+            for name in z.files:
+                z[name]  # reads every member: a truncated file fails here
+            old = json.loads(bytes(z["state.json"]).decode()).get("meta")
+    except Exception as err:  # noqa: BLE001 - BadZipFile, EOFError, KeyError, ValueError, OSError ...
+        raise UserError(f"--resume: {ckpt}: not a readable checkpoint ({type(err).__name__}: "
+                        f"{' '.join(str(err).split())[:160]}); delete it or run without --resume") from None
+    if old != meta:
+        raise UserError(f"--resume: {ckpt}: written by a run with another config ({old} here, {meta} now); "
+                        f"delete it, choose another --out, or run without --resume")
+
+
+def resume_hint(args, ckpt: Path) -> str:
+    """What to type to go on from ``ckpt``."""
+    if not ckpt.exists():
+        return "no checkpoint written yet (nothing to resume)"
+    cmd = "hydrojax tune --resume --out " + str(args.out)
+    cmd += f" --config {args.config}" if args.config else ""
+    cmd += f" --iterations {args.iterations}" if args.iterations is not None else ""
+    return f"checkpoint {ckpt}; resume with: {cmd}"
+
+
+if __name__ == "__main__":  # the same error path as ``hydrojax tune``
+    from experiments.cli import run_command
+
+    sys.exit(run_command("tune", sys.argv[1:]))

@@ -25,9 +25,11 @@ for forward mode over the 3n parameters), traced once: a second trace raises (no
 retracing). Checkpoints hold θ, the loss and gradient there, the optimiser memory, the iteration,
 the history and the best point; they are written atomically (temporary file, then
 ``os.replace``) after every iteration, and ``resume=True`` continues from one, giving bit for bit
-the result of an uninterrupted run (same compiled function, same inputs, same order). Ctrl-C
-(KeyboardInterrupt) during an evaluation writes the checkpoint of the last finished iteration and
-re-raises.
+the result of an uninterrupted run (same compiled function, same inputs, same order); a checkpoint
+that cannot be resumed from (unreadable, truncated, another run's) raises ``CheckpointError``.
+Ctrl-C under ``tuning.interrupt.watching()`` drops the evaluation in flight and stops with
+stopped = 'interrupted' and the checkpoint of the last finished iteration; outside it (library
+use) the checkpoint is written and the KeyboardInterrupt re-raised.
 """
 
 from __future__ import annotations
@@ -46,7 +48,12 @@ import numpy as np
 import optax
 
 from hydrojax.controllers import Gains
-from tuning import params
+from tuning import interrupt, params
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be resumed from: unreadable, truncated, or written by another run."""
+
 
 METHODS = ("lbfgs", "adam")
 MODES = ("rev", "fwd")
@@ -219,19 +226,27 @@ def optimise(loss_fn: Callable, theta0: Gains, cfg: OptConfig = OptConfig(), che
                                "seconds", "theta")}
     state = None
     if resume and checkpoint is not None and Path(checkpoint).exists():
-        arrays, st = _load(checkpoint)
+        try:
+            arrays, st = _load(checkpoint)
+            st["loss"], st["iteration"], st["history"], st["pairs"], st["lr_scale"]  # noqa: B018 (all present)
+        except Exception as err:  # noqa: BLE001 - truncated zip, missing arrays, bad JSON
+            raise CheckpointError(f"{checkpoint}: not a readable checkpoint ({type(err).__name__}: "
+                                  f"{' '.join(str(err).split())[:200]})") from None
         if meta is not None and st.get("meta") != meta:
-            raise ValueError(f"checkpoint {checkpoint} was written by a different run (config or start gains "
-                             "differ); delete it or run without --resume")
+            raise CheckpointError(f"{checkpoint}: written by a different run (config or start gains differ); "
+                                  "delete it or run without --resume")
         if st.get("method") != cfg.method:
-            raise ValueError(f"checkpoint {checkpoint} was written by the {st.get('method')!r} method, "
-                             f"not {cfg.method!r}")
+            raise CheckpointError(f"{checkpoint}: written by the {st.get('method')!r} method, not {cfg.method!r}")
+        if np.asarray(arrays.get("x")).shape != np.asarray(params.flatten(theta0)).shape:
+            raise CheckpointError(f"{checkpoint}: its gains have {np.asarray(arrays.get('x')).size} numbers, "
+                                  f"this run's {np.asarray(params.flatten(theta0)).size}")
         state = (arrays, st)
 
     if state is None:
         x = np.asarray(params.flatten(theta0), dtype=float)
         try:
-            f, g, aux, ok, dt = evaluate(x)
+            with interrupt.abortable():
+                f, g, aux, ok, dt = evaluate(x)
         except KeyboardInterrupt:
             log("interrupted before the first iteration finished; nothing to resume from")
             raise
@@ -269,19 +284,25 @@ def optimise(loss_fn: Callable, theta0: Gains, cfg: OptConfig = OptConfig(), che
         if it >= cfg.iterations:
             stopped = "iterations"
             break
-        if stop_after is not None and it >= stop_after:
+        if (stop_after is not None and it >= stop_after) or interrupt.requested():
             stopped = "interrupted"
             break
         t_it = time.perf_counter()
-        try:
-            if cfg.method == "lbfgs":
-                step = _lbfgs_step(evaluate, x, f, g, S, Y, cfg, log)
-            else:
-                step = _adam_step(evaluate, tx, opt_state, x, f, g, to_theta, cfg, lr_scale)
+        try:  # Ctrl-C drops the iteration in flight; the state is the last finished one
+            with interrupt.abortable():
+                if cfg.method == "lbfgs":
+                    S_try, Y_try = list(S), list(Y)
+                    step = _lbfgs_step(evaluate, x, f, g, S_try, Y_try, cfg, log)
+                    S[:], Y[:] = S_try, Y_try
+                else:
+                    step = _adam_step(evaluate, tx, opt_state, x, f, g, to_theta, cfg, lr_scale)
         except KeyboardInterrupt:
+            stopped = "interrupted"
             save()
             log(f"interrupted during iteration {it + 1}; checkpoint of iteration {it} written to {checkpoint}")
-            raise
+            if not interrupt.active():
+                raise
+            break
         if step is None:
             stopped = "no descent"
             break
@@ -385,5 +406,5 @@ def _adam_step(evaluate, tx, opt_state, x, f, g, to_theta, cfg: OptConfig, lr_sc
     return None
 
 
-__all__ = ["OptConfig", "Result", "optimise", "value_and_grad", "make_optimiser", "lbfgs_direction",
+__all__ = ["OptConfig", "Result", "CheckpointError", "optimise", "value_and_grad", "make_optimiser", "lbfgs_direction",
            "progress_line", "METHODS", "MODES"]
