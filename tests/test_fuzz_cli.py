@@ -160,6 +160,12 @@ CASES = [
     ("mc-robust-alpha", ["montecarlo", "--config", "{d}/c.toml"], {"c.toml": "[montecarlo.robust]\nalpha = 0.0\n"}, None, 2, r"montecarlo\.robust\.alpha"),
     ("mc-plant-flag", ["montecarlo", "--config", "{d}/c.toml"], {"c.toml": "[montecarlo.plant]\ndead_zone = 1\n"}, None, 2, r"montecarlo\.plant\.dead_zone"),
     # --- validate
+    # --- stability
+    ("stab-config-missing", ["stability", "--config", "{d}/nope.toml"], {}, None, 2, r"config file not found: .*nope\.toml"),
+    ("stab-gains-missing", ["stability", "--gains", "{d}/g.json"], {}, None, 2, r"g\.json"),
+    ("stab-gains-not-json", ["stability", "--gains", "{d}/g.json"], {"g.json": "{not json"}, None, 2, r"g\.json"),
+    ("stab-points-one", ["stability", "--points", "1"], {}, None, 2, r"--points: must be >= 2"),
+    ("stab-bad-plant-key", ["stability", "--config", "{d}/c.toml"], {"c.toml": "[plant]\nrelief = 3\n"}, None, 2, r"plant\.relief"),
     ("val-samples-zero", ["validate", "--samples", "0"], {}, None, 2, r"--samples: must be an integer >= 1"),
     ("val-samples-negative", ["validate", "--samples", "-3"], {}, None, 2, r"--samples"),
     ("val-samples-text", ["validate", "--samples", "x"], {}, None, 2, r"argument --samples: invalid int value"),
