@@ -1,19 +1,20 @@
-"""Gradient (Adam on value+grad) versus gradient-free search (ES with CSA, random search) for the
-same tuning problem and the same rollout budget (issue 4, item 6).
+"""Gradient (L-BFGS, and Adam, on value+grad) versus gradient-free search (ES with CSA, random
+search) on the same tuning objective under the same wall-clock budget: loss against wall time.
 
-Problem: the tracking loss of ``tuning.losses`` over the first ``--seconds`` of the paper's
-circle (a short horizon keeps the study to a few minutes on 2 CPU cores), θ in the box ×/÷10
-around the Chang & Jung defaults. The gradient method runs ``--iterations`` Adam steps; a
-value+grad counts as r forward rollouts, r = measured time(value+grad)/time(forward) on this
-horizon. Each gradient-free method gets the same budget in rollouts and reports how many rollouts
-and seconds it needed to reach the gradient method's final (best) loss, if it did.
+Objective: the nominal tracking loss of ``tuning.losses`` (the default weights of [tuning]) over
+the whole circle (``--seconds 0``, the default) or its first ``--seconds``, θ in the box ×/÷10
+around the default gains. Every method gets ``--budget`` seconds of wall time after its programs
+are compiled (compilation is reported apart); the gradient-free methods evaluate populations of
+``--lam`` rollouts with one vmapped program. The best loss so far is recorded against wall time
+for each, plotted in one figure and written as JSON.
 
-    python -m experiments.compare_optimisers [--seconds 3] [--iterations 20] [--out out/compare_optimisers.json]
+    python -m experiments.compare_optimisers [--seconds 0] [--budget 120] [--lam 8] [--out out/compare_optimisers]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -21,12 +22,15 @@ from pathlib import Path
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.compare_optimisers", description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=3.0, help="[s] simulated horizon (start of the circle)")
-    ap.add_argument("--iterations", type=int, default=20)
+    ap.add_argument("--seconds", type=float, default=0.0, help="[s] simulated horizon (0: the whole circle)")
+    ap.add_argument("--budget", type=float, default=120.0, help="[s] wall time per method, after compilation")
     ap.add_argument("--lam", type=int, default=8, help="population per generation (vmapped)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default="out/compare_optimisers.json")
+    ap.add_argument("--out", default="out/compare_optimisers")
     args = ap.parse_args(argv)
+    if args.budget <= 0 or args.lam < 2 or args.seconds < 0:
+        print("compare_optimisers: --budget > 0, --lam >= 2, --seconds >= 0", file=sys.stderr)
+        return 2
 
     import jax
 
@@ -34,85 +38,89 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from experiments import build, config
+    from experiments import build, config, figures
+    from experiments.tune import make_weights
     from tuning import gradient_free, losses, optimise, params
 
-    ramp = 2.0
-    cfg = config.load(overrides={"task": {"revolutions": (args.seconds - ramp / 2) * 5.0 / 360.0, "ramp": ramp}})
+    over = {}
+    if args.seconds > 0:
+        over = {"task": {"revolutions": max(args.seconds - 1.0, 0.1) * 5.0 / 360.0}}
+    cfg = config.load(overrides=over or None)
     run = build.build(cfg)
     K = run.ref.q_d.shape[0] - 1
     tc = cfg["tuning"]
     bounds = params.default_bounds(run.gains, tc["bound_factor"])
-    from experiments.tune import make_weights
-
     w = make_weights(tc)
     n = run.model.n
-    loss_th = lambda th: losses.tracking_loss(run.model, params.to_gains(th, bounds), run.ref, run.rcfg, w)
-    loss_x = lambda x: loss_th(params.unflatten(x, n))[0]
+    import dataclasses
+
+    rcfg = dataclasses.replace(run.rcfg, segment=tc["segment"] if K > tc["segment"] else 0)
+    loss_th = lambda th: losses.tracking_loss(run.model, params.to_gains(th, bounds), run.ref, rcfg, w)  # noqa: E731
+    loss_x = lambda x: loss_th(params.unflatten(x, n))[0]  # noqa: E731
     th0 = params.from_gains(run.gains, bounds)
     x0 = np.asarray(params.flatten(th0))
 
-    # cost of a value+grad in forward rollouts, measured here
-    fwd = jax.jit(loss_x)
-    compiled = optimise.value_and_grad(loss_th, "rev")
-    jax.block_until_ready(fwd(x0))
-    jax.block_until_ready(compiled[0](th0))
-
-    def best_time(fn, arg, reps=3):
-        ts = []
-        for _ in range(reps):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(arg))
-            ts.append(time.perf_counter() - t0)
-        return min(ts)
-
-    t_fwd, t_vg = best_time(fwd, jnp.asarray(x0)), best_time(compiled[0], th0)
-    ratio = t_vg / t_fwd
-    opt = optimise.OptConfig(iterations=args.iterations, lr=tc["lr"], clip=tc["clip"], rtol=0.0, patience=10**6)
     t0 = time.perf_counter()
-    g = optimise.optimise(loss_th, th0, opt, log=False, compiled=compiled)
-    grad_s = time.perf_counter() - t0
-    target = g.best_loss
-    budget = int(np.ceil(g.iterations * ratio))
-    best_so_far = np.minimum.accumulate(g.history["loss"])
-    k_hit = int(np.argmax(best_so_far <= target))  # first iteration reaching the final best
-    rows = {"gradient (Adam, reverse mode)": {
-        "final_loss": target, "start_loss": g.history["loss"][0], "iterations": g.iterations,
-        "rollouts_to_target": (k_hit + 1) * ratio, "seconds_to_target": float(np.sum(g.history["seconds"][1 : k_hit + 1])),
-        "seconds_total": grad_s, "rollout_budget": budget}}
-
+    compiled = optimise.value_and_grad(loss_th, "rev")
+    jax.block_until_ready(compiled[0](th0))
+    compile_grad = time.perf_counter() - t0
     f_batch = gradient_free.batched(loss_x)
+    t0 = time.perf_counter()
     jax.block_until_ready(f_batch(jnp.asarray(np.tile(x0, (args.lam, 1)))))
-    jax.block_until_ready(f_batch(jnp.asarray(x0[None])))  # both batch shapes compiled before timing
-    t_batch = best_time(f_batch, jnp.asarray(np.tile(x0, (args.lam, 1))))
-    for name, method in (("ES (mu/mu_w, lambda) with CSA", gradient_free.es), ("random search (1+lambda)", gradient_free.random_search)):
-        r = method(f_batch, x0, budget, lam=args.lam, seed=args.seed)
-        best = np.asarray(r.history["best"])
-        hit = np.flatnonzero(best <= target)
-        rows[name] = {
-            "final_loss": r.loss, "rollouts_used": r.history["rollouts"][-1], "rollout_budget": budget,
-            "reached_target": bool(hit.size), "rollouts_to_target": r.history["rollouts"][hit[0]] if hit.size else None,
-            "seconds_to_target": r.history["seconds"][hit[0]] if hit.size else None,
-            "seconds_total": r.history["seconds"][-1], "history": r.history,
-        }
-    out = {"horizon_s": K * run.rcfg.L, "periods": K, "lam": args.lam, "forward_s": t_fwd, "value_grad_s": t_vg,
-           "value_grad_over_forward": ratio, "batch_forward_s": t_batch,
-           "batch_speedup_per_rollout": t_fwd * args.lam / t_batch, "methods": rows,
-           "gradient_history": g.history}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    from experiments.safety import write_json
+    jax.block_until_ready(f_batch(jnp.asarray(x0[None])))
+    compile_batch = time.perf_counter() - t0
+    start_loss = float(compiled[0](th0)[0][0])
 
-    write_json(args.out, out)
-    print(f"horizon {K * run.rcfg.L:.1f} s ({K} periods); value+grad / forward = {ratio:.1f}; "
-          f"vmapped batch of {args.lam}: {t_fwd * args.lam / t_batch:.2f}x per rollout")
-    print(f"{'method':<32}{'final loss':>12}{'rollouts→target':>18}{'s→target':>10}{'budget':>8}")
+    rows, curves = {}, {}
+    for method in ("lbfgs", "adam"):
+        evals_t = []
+
+        def log(_line, evals_t=evals_t):
+            evals_t.append(time.perf_counter())
+
+        t_start = time.perf_counter()
+        opt = optimise.OptConfig(method=method, iterations=10**6, ftol=0.0, gtol=0.0, patience=1, lr=tc["lr"])
+        res = _run_for(optimise.optimise, loss_th, th0, opt, compiled, args.budget, log)
+        times = np.asarray(res.history["seconds"]).cumsum()
+        best = np.minimum.accumulate(res.history["loss"])
+        name = f"gradient ({'L-BFGS' if method == 'lbfgs' else 'Adam'}, reverse mode)"
+        curves[name] = (times.tolist(), best.tolist())
+        rows[name] = {"final_loss": float(best[-1]), "iterations": res.iterations, "evaluations": res.evaluations,
+                      "stopped": res.stopped, "seconds": float(times[-1]),
+                      "wall_s": time.perf_counter() - t_start}
+    for name, method in (("ES (mu/mu_w, lambda) with CSA", gradient_free.es),
+                         ("random search (1+lambda)", gradient_free.random_search)):
+        # rollouts per second of the vmapped batch, then the budget in rollouts that fits the wall time
+        t0 = time.perf_counter()
+        jax.block_until_ready(f_batch(jnp.asarray(np.tile(x0, (args.lam, 1)))))
+        per_gen = time.perf_counter() - t0
+        budget = int(max(args.lam, args.lam * args.budget / per_gen))
+        r = method(f_batch, x0, budget, lam=args.lam, seed=args.seed)
+        curves[name] = (list(r.history["seconds"]), list(r.history["best"]))
+        rows[name] = {"final_loss": float(r.loss), "rollouts": int(r.history["rollouts"][-1]),
+                      "seconds": float(r.history["seconds"][-1])}
+    out = {"horizon_s": K * run.rcfg.L, "periods": K, "lam": args.lam, "budget_s": args.budget,
+           "start_loss": start_loss, "compile_s": {"value_grad": compile_grad, "batch": compile_batch},
+           "methods": rows, "curves": curves}
+    d = Path(args.out)
+    d.mkdir(parents=True, exist_ok=True)
+    tmp = d / "compare_optimisers.json.tmp"
+    tmp.write_text(json.dumps(out, indent=2))
+    tmp.replace(d / "compare_optimisers.json")
+    figures.loss_vs_time(curves, d / "loss_vs_time.png", title=f"tuning loss, {K * run.rcfg.L:.0f} s of the circle, "
+                         f"{args.budget:.0f} s each")
+    print(f"horizon {K * run.rcfg.L:.1f} s ({K} periods); start loss {start_loss:.5g}; compile: value+grad "
+          f"{compile_grad:.1f} s, batch of {args.lam} {compile_batch:.1f} s")
+    print(f"{'method':<36}{'best loss':>12}{'seconds':>10}")
     for name, r in rows.items():
-        rt = r["rollouts_to_target"]
-        st = r["seconds_to_target"]
-        print(f"{name:<32}{r['final_loss']:12.5g}{(f'{rt:.0f}' if rt is not None else 'not reached'):>18}"
-              f"{(f'{st:.1f}' if st is not None else '-'):>10}{r['rollout_budget']:>8}")
-    print(f"wrote {args.out}")
+        print(f"{name:<36}{r['final_loss']:12.5g}{r['seconds']:10.1f}")
+    print(f"wrote {d / 'compare_optimisers.json'}, {d / 'loss_vs_time.png'}")
     return 0
+
+
+def _run_for(optimise_fn, loss_fn, th0, opt, compiled, budget, log):
+    """``optimise`` with no convergence stop, ended after ``budget`` seconds of iterations."""
+    return optimise_fn(loss_fn, th0, opt, log=log, compiled=compiled, time_budget=budget)
 
 
 if __name__ == "__main__":

@@ -132,3 +132,18 @@ def stability(t, rho, eig_re, eig_im, path, title=None, worst_t=None):
     if title:
         fig.suptitle(title, fontsize=10)
     return _save(fig, path)
+
+
+def loss_vs_time(curves: dict, path, title=None):
+    """Best loss so far against wall time, one line per method; curves: label → (seconds, best)."""
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    for label, (t, best) in curves.items():
+        ax.step(t, best, where="post", label=label)
+    ax.set_xlabel("wall time after compilation [s]")
+    ax.set_ylabel("best loss so far [mm-equivalent]")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    if title:
+        ax.set_title(title, fontsize=9)
+    return _save(fig, path)

@@ -110,7 +110,7 @@ class Result(NamedTuple):
     history: dict  # per accepted iteration (0 = start): loss, rms_mm (3,), max_mm (3,), diverged, grad_norm, step, trials, rejected, seconds, theta (3n,)
     iterations: int  # accepted iterations (the start point is iteration 0)
     evaluations: int  # value+grad evaluations, rejected trials included
-    stopped: str  # 'ftol' | 'gtol' | 'no descent' | 'iterations' | 'interrupted'
+    stopped: str  # 'ftol' | 'gtol' | 'no descent' | 'iterations' | 'interrupted' | 'time budget'
     compile_s: float  # [s] first call (trace + compile + run) of value+grad
     traces: int  # times value+grad was traced (1)
 
@@ -191,7 +191,7 @@ def progress_line(it, total, loss, rms, mx, dt, width=20, extra=""):
 # --- the loop --------------------------------------------------------------------------------
 
 def optimise(loss_fn: Callable, theta0: Gains, cfg: OptConfig = OptConfig(), checkpoint=None, resume=False,
-             log=None, meta=None, stop_after=None, compiled=None) -> Result:
+             log=None, meta=None, stop_after=None, compiled=None, time_budget=None) -> Result:
     """Minimise ``loss_fn(θ) -> (loss, aux)`` (aux with rms_mm, max_mm, diverged) from θ0.
 
     checkpoint: path of the .npz checkpoint (None: none written); resume: continue from it if it
@@ -200,6 +200,7 @@ def optimise(loss_fn: Callable, theta0: Gains, cfg: OptConfig = OptConfig(), che
     ValueError naming the file); stop_after: stop (as if interrupted) after this many
     iterations in total — for tests. compiled: an existing ``value_and_grad(loss_fn, cfg.mode)``
     pair to reuse (its compilation is then shared between runs; the trace guard still holds).
+    time_budget: [s] stop (stopped = 'time budget') once the iterations took this long.
     """
     log = (lambda s: print(s, file=sys.stderr, flush=True)) if log is None else (log or (lambda s: None))
     vg, traces = compiled if compiled is not None else value_and_grad(loss_fn, cfg.mode)
@@ -286,6 +287,9 @@ def optimise(loss_fn: Callable, theta0: Gains, cfg: OptConfig = OptConfig(), che
             break
         if (stop_after is not None and it >= stop_after) or interrupt.requested():
             stopped = "interrupted"
+            break
+        if time_budget is not None and sum(history["seconds"][1:]) >= time_budget:
+            stopped = "time budget"
             break
         t_it = time.perf_counter()
         try:  # Ctrl-C drops the iteration in flight; the state is the last finished one
