@@ -1,6 +1,6 @@
 """Test configuration: float64 everywhere (set here, never at library import), shared fixtures.
 
-The Pinocchio reference bridge lives in ``experiments.validate`` (the ``hydrojax validate``
+The Pinocchio reference bridge lives in ``hydrojax.reference.pinocchio`` (the ``hydrojax validate``
 command uses the same code); ``pin_reference`` below is a thin handle on it.
 """
 
@@ -27,7 +27,7 @@ BUILTIN_URDF = REPO_ROOT / "hydrojax" / "arms" / "hydraulic_arm.urdf"
 
 def pin_reference(urdf_path, payload_mass=0.0, payload_p=(0.0, 0.0, 0.0), armature=None, tool_link=None):
     """(pin_model, tool_frame_id) of a URDF with hydrojax's payload and armature (tool: leaf link)."""
-    from experiments.validate import pinocchio_model
+    from hydrojax.reference.pinocchio import pinocchio_model
 
     return pinocchio_model(urdf_path, tool_link=tool_link, payload_mass=payload_mass, payload_p=payload_p, armature=armature)
 

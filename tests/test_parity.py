@@ -1,6 +1,6 @@
 """Parity of ``hydrojax.dynamics`` with Pinocchio, on the built-in arm and on random serial chains.
 
-Reference: Pinocchio built from the same URDF (``experiments.validate``), with the same payload
+Reference: Pinocchio built from the same URDF (``hydrojax.reference.pinocchio``), with the same payload
 and armature, a fresh ``pin.Data`` per call, on seeded random states nudged away from symmetric
 poses. Bound: max relative error <= 1e-9 in float64 (see conftest.py), per quantity.
 """
@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments.validate import QUANTITIES, batched_quantities, compare, quantities, sample_states
+from hydrojax.reference.pinocchio import QUANTITIES, batched_quantities, compare, quantities, sample_states
 from random_urdf import write_random_chain
 
 TOL = 1e-9
@@ -153,7 +153,7 @@ def chain3(tmp_path_factory):
 
 
 def test_jit_and_vmap_match_unbatched_calls(chain3):
-    """jit(vmap) of every dynamics function (through validate.quantities) == unbatched eager calls."""
+    """jit(vmap) of every dynamics function (through the bridge's quantities) == unbatched eager calls."""
     body, path, _ = chain3
     states = [jnp.asarray(x) for x in sample_states(body, SAMPLES, seed=7)]
     batched = batched_quantities()(body, *states)  # compiled once (shared with the parity test)
