@@ -28,8 +28,9 @@ import jax.numpy as jnp
 from hydrojax.types import Array, Hydraulics
 
 # Dimensionless smoothing widths of eq. 1 (relative to the spool stroke K_v u_max and to P_s).
-_X_EPS_REL = 1e-3
-_P_EPS_REL = 1e-4
+X_EPS_REL = 1e-3
+P_EPS_REL = 1e-4
+_X_EPS_REL, _P_EPS_REL = X_EPS_REL, P_EPS_REL  # the former private names
 
 
 def _smooth_sign(x, x_eps):
