@@ -142,8 +142,9 @@ def pinocchio_loop(model, gains, q_d, rcfg, K: int):
     import numpy as np
     import pinocchio as pin
 
-    from experiments.validate import pinocchio_model
+    from hydrojax.reference.pinocchio import pinocchio_model
     from hydrojax.arm import DEFAULT_URDF
+    from hydrojax.hydraulics import P_EPS_REL, X_EPS_REL
 
     opts = rcfg.plant
     if (opts.flow, opts.spool_lag, opts.dead_zone, opts.hysteresis, opts.friction, opts.integrator) != (
@@ -154,7 +155,7 @@ def pinocchio_loop(model, gains, q_d, rcfg, K: int):
     P_s, rho, Cd_w, K_v, u_max = f(h.P_s), f(h.rho), f(h.Cd_w), f(h.K_v), f(h.u_max)
     DN, etaND, B_m, C_tm = f(h.D) * f(h.N), f(h.eta) * f(h.N) * f(h.D), f(h.B_m), f(h.C_tm)
     gain = 4.0 * f(h.beta_e) / f(h.V_t)
-    x_eps, p_eps = 1e-3 * K_v * u_max, 1e-4 * P_s  # hydraulics._X_EPS_REL, _P_EPS_REL
+    x_eps, p_eps = X_EPS_REL * K_v * u_max, P_EPS_REL * P_s  # the smoothing of hydraulics.valve_flow
     sq_rho = np.sqrt(rho)
     pm, _ = pinocchio_model(DEFAULT_URDF, tool_link="tool", payload_mass=float(b.payload_mass),
                             payload_p=f(b.payload_p), armature=f(h.N) ** 2 * f(h.J_m))
@@ -381,7 +382,7 @@ def child_steps(cache: str, seconds: float) -> dict:
         t1 = metrics.table1(model, tr, sub)
         rows.append({"integrator": integ, "substeps": ns, "dt_ms": rcfg.L / ns * 1e3, "run_s": best,
                      "us_per_period": best / K * 1e6, "diverged": bool(tr.diverged),
-                     "rms_mm": [float(x) for x in np.ravel(t1["rms"])] if isinstance(t1, dict) and "rms" in t1 else None})
+                     "rms_mm": t1["errors_mm"]["rms"], "rms_3d_mm": t1["errors_mm"]["rms_3d"]})
     ref_tr = trajs[("rk4", 10)]
     fk = jax.jit(jax.vmap(lambda q: tool_position(model, q)))
     p_ref = np.asarray(fk(ref_tr.q))
