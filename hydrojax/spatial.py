@@ -66,9 +66,3 @@ def cross_motion(v, m):
 def cross_force(v, f):
     """v ×* f for a (6,) motion v and force f [n; f] (crf(v) f = −crm(v)ᵀ f): [ω × n + v × f; ω × f]."""
     return jnp.concatenate([cross(v[:3], f[:3]) + cross(v[3:], f[3:]), cross(v[:3], f[3:])])
-
-
-def spatial_inertia(m, c, I_c):
-    """Mass () [kg], CoM (3,) [m], inertia about the CoM (3, 3) → (6, 6) spatial inertia at the origin."""
-    C = skew(c)
-    return jnp.block([[I_c + m * mm(C, C.T), m * C], [m * C.T, m * jnp.eye(3, dtype=C.dtype)]])

@@ -249,3 +249,36 @@ def test_xform_equals_its_definition():
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-14)
         w, v = rng.normal(size=3), rng.normal(size=3)
         np.testing.assert_allclose(got @ np.concatenate([w, v]), np.concatenate([E @ w, E @ (v - np.cross(p, w))]), atol=1e-13)
+
+
+def test_aligned_transforms_equal_dense_plucker_products():
+    """The (E, r) actions of the recursions against the dense 6×6 Plücker transform X = xform(R, r):
+    motion = X m, force_t = Xᵀ f, inertia_t = Xᵀ M X for a random symmetric M (RBDA §2.8)."""
+    from hydrojax import spatial
+    from hydrojax.rbda import aligned as al
+
+    rng = np.random.default_rng(11)
+    for _ in range(5):
+        R, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        r = rng.normal(size=3)
+        X = np.asarray(spatial.xform(jnp.asarray(R), jnp.asarray(r)))
+        E = jnp.asarray(R.T)
+        m, f = rng.normal(size=6), rng.normal(size=6)
+        G = rng.normal(size=(6, 6))
+        M = G @ G.T
+        np.testing.assert_allclose(np.asarray(al.motion(E, jnp.asarray(r), jnp.asarray(m))), X @ m, atol=1e-13)
+        np.testing.assert_allclose(np.asarray(al.force_t(E, jnp.asarray(r), jnp.asarray(f))), X.T @ f, atol=1e-13)
+        np.testing.assert_allclose(np.asarray(al.inertia_t(E, jnp.asarray(r), jnp.asarray(M))), X.T @ M @ X,
+                                   rtol=1e-13, atol=1e-12 * np.abs(X.T @ M @ X).max())
+
+
+@pytest.mark.parametrize("axis", [(0, 0, 1), (0, 0, -1), (1, 0, 0), (0, -1, 0), (0.3, -0.4, 0.866), (0.6, 0.0, -0.8)])
+def test_axis_frame_is_a_rotation_onto_the_joint_axis(axis):
+    """aligned.axis_frame(a): a proper rotation (AᵀA = 1, det 1) whose third column is a."""
+    from hydrojax.rbda import aligned as al
+
+    a = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    A = np.asarray(al.axis_frame(jnp.asarray(a)))
+    np.testing.assert_allclose(A.T @ A, np.eye(3), atol=1e-15)
+    assert abs(np.linalg.det(A) - 1.0) < 1e-14
+    np.testing.assert_allclose(A[:, 2], a, atol=1e-15)

@@ -1,9 +1,7 @@
-"""What every algorithm needs: the rigid body of a model, joint transforms, motion subspaces,
-and body inertias with the payload merged into the last body."""
+"""What every algorithm needs: the rigid body of a model and the joint placements in the URDF's
+(Pinocchio's) frames (the kinematics; the recursions run in ``rbda.aligned``'s frames)."""
 
 from __future__ import annotations
-
-import jax.numpy as jnp
 
 from hydrojax import spatial
 from hydrojax.types import Model, RigidBody
@@ -31,22 +29,3 @@ def joint_placements(body: RigidBody, q):
             Rs.append(R0)
             ps.append(p0 + spatial.mv(R0, ax) * q[i])
     return Rs, ps
-
-
-def motion_subspace(body: RigidBody, i):
-    """(6,) joint motion subspace S_i in body frame i: [axis; 0] revolute, [0; axis] prismatic."""
-    z = jnp.zeros_like(body.axis[i])
-    return jnp.concatenate([body.axis[i], z] if body.joint_types[i] == "R" else [z, body.axis[i]])
-
-
-def body_inertias(body: RigidBody):
-    """(6, 6) spatial inertia of every body at its origin, the payload point mass in the last."""
-    Is = [spatial.spatial_inertia(body.mass[i], body.com[i], body.inertia[i]) for i in range(body.n)]
-    c = spatial.mv(body.tool_R, body.payload_p) + body.tool_p
-    Is[-1] = Is[-1] + spatial.spatial_inertia(body.payload_mass, c, jnp.zeros_like(body.tool_R))
-    return Is
-
-
-def gravity_accel(body: RigidBody):
-    """(6,) fictitious base acceleration [0; −g] that puts gravity into the recursions."""
-    return jnp.concatenate([jnp.zeros_like(body.gravity), -body.gravity])
