@@ -1,0 +1,63 @@
+"""Value and gradient of a tuning loss in the cheaper AD mode, chosen automatically.
+
+Two ways to differentiate a closed-loop rollout with respect to P parameters:
+  reverse  nested checkpointing (``RolloutConfig.segment``): the periods run forward about three
+           times plus one backward sweep, whatever P is (≈ 5.5× the forward loss on the circle);
+  forward  P tangents carried through the scan next to the state (``jax.jacfwd``: one batched
+           JVP, the tangents side by side in the carry, the sensitivity propagation of
+           DiffTune-style tuners): no stored residuals and no recomputation, but a cost growing
+           with P (≈ 1 + 0.55 P forward losses; 11× for the 18 gains of the 6-joint arm).
+``auto`` takes forward mode up to ``FWD_MAX_PARAMS`` parameters, where 1 + 0.55 P stays below the
+reverse cost, and reverse mode above it (measurements: experiments/PERF-NOTES.md).
+
+``value_and_grad(loss_fn, mode)`` has the contract of ``tuning.optimise.value_and_grad``:
+``loss_fn(θ) -> (loss, aux)``; returns (jit-compiled θ → ((loss, aux), grad), traces) with the
+non-finite gradient entries zeroed, ``traces()`` counting the traces.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+MODES = ("rev", "fwd", "auto")
+FWD_MAX_PARAMS = 8  # forward mode while 1 + 0.55 P < 5.5 (the reverse/forward-loss ratio measured)
+
+
+def n_params(theta) -> int:
+    """Number of scalar parameters of a pytree θ."""
+    return int(sum(np.prod(np.shape(x), dtype=int) for x in jax.tree.leaves(theta)))
+
+
+def choose_mode(theta, mode: str = "auto") -> str:
+    """'rev' or 'fwd' for parameters θ: ``mode`` itself unless it is 'auto'."""
+    if mode not in MODES:
+        raise ValueError(f"gradient mode must be one of {MODES}, got {mode!r}")
+    if mode != "auto":
+        return mode
+    return "fwd" if n_params(theta) <= FWD_MAX_PARAMS else "rev"
+
+
+def value_and_grad(loss_fn: Callable, mode: str = "auto"):
+    """jit-compiled θ → ((loss, aux), grad) of ``loss_fn(θ) -> (loss, aux)`` in ``mode``
+    ('rev' | 'fwd' | 'auto', see the module docstring); non-finite gradient entries are zeroed.
+    Returns (fn, traces) where ``traces()`` counts how often fn was traced."""
+    choose_mode(None, mode) if mode != "auto" else None  # validate the name now, not at trace time
+    count = [0]
+
+    def f(theta):
+        count[0] += 1
+        if choose_mode(theta, mode) == "rev":
+            (loss, aux), g = jax.value_and_grad(loss_fn, has_aux=True)(theta)
+        else:
+            g, (loss, aux) = jax.jacfwd(lambda t: (lambda la: (la[0], la))(loss_fn(t)), has_aux=True)(theta)
+        g = jax.tree.map(lambda x: jnp.where(jnp.isfinite(x), x, 0.0), g)
+        return (loss, aux), g
+
+    return jax.jit(f), lambda: count[0]
+
+
+__all__ = ["MODES", "FWD_MAX_PARAMS", "n_params", "choose_mode", "value_and_grad"]
