@@ -1,9 +1,10 @@
-"""``hydrojax bench``: speed of the simulator on the paper's task (issue 6).
+"""``hydrojax bench``: speed of the simulator on the paper's task.
 
 Measured after compilation (compile time reported apart), on the paper's 72 s circle
 (73 000 control periods of 1 ms, ramp included) with the built-in arm and default gains:
 
-  forward     one closed-loop rollout (``rollout_jit``): plant-steps/s, real-time factor;
+  forward     one closed-loop rollout (``rollout_jit``): plant-steps/s, real-time factor, kernels
+              per loop body, flops per control period (XLA cost analysis, ``period_flops``);
   grad        value + gradient of ``tuning.losses.tracking_loss`` w.r.t. the gains over the full
               circle, nested checkpointing (``RolloutConfig.segment``): time, ratio to the forward
               rollout and to the forward loss, XLA temporaries (compiled memory analysis) and the
@@ -11,11 +12,12 @@ Measured after compilation (compile time reported apart), on the paper's 72 s ci
   pinocchio   the loop a user would otherwise write: Python over the periods, ``pin.aba`` plus
               numpy hydraulics (eq. 1 with hydrojax's smoothing, eq. 3, eq. 5, semi-implicit
               Euler, TDC eq. 7 with its one-sample delay and saturation). The first periods of
-              the circle are run ``--repeat`` times in the same process as the JAX rollout, best
-              run per step reported (as for the rollout); it is checked to agree with the JAX
-              rollout (float64: max joint difference < 1e-9 rad);
+              the circle are run in at least 5 rounds interleaved with the JAX rollout in the same
+              process (both see the same load); the ratio is reported best-vs-best and as the
+              median of the per-round ratios; it is checked to agree with the JAX rollout
+              (float64: max joint difference < 1e-9 rad);
   montecarlo  ``tuning.montecarlo.evaluate`` (vmapped, sharded over host devices) for batches
-              1 … 1024, 1 and 2 host devices, default XLA flags and
+              1 … 4096, 1 and 2 host devices, default XLA flags and
               ``--xla_cpu_experimental_ynn_fusion_type=`` (horizons shorten with the batch:
               printed);
   steps       (full mode) accuracy kept by 1 substep of 1 ms semi-implicit Euler against finer
@@ -126,6 +128,28 @@ def count_kernels(compiled) -> dict:
     return {"total": txt.count(" fusion("), "while_bodies": per_body}
 
 
+def period_flops(model, gains, q_d, rcfg) -> dict:
+    """XLA cost analysis of one control period compiled alone (``flops_period_program``) and of
+    its loop-invariant part, the joint-aligned chain constants (``flops_invariant``), which XLA
+    hoists out of the rollout's loop; ``flops_per_period`` = the difference, the work per period."""
+    import jax
+
+    from hydrojax.rbda import aligned
+    from hydrojax.rollout import control_period, initial_carry
+
+    carry = initial_carry(model, gains, q_d[0], rcfg)
+    noise = jax.numpy.zeros_like(q_d[0])
+
+    def flops(f, *a):
+        ca = jax.jit(f).lower(*a).compile().cost_analysis()
+        ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+        return float(ca.get("flops", float("nan")))
+
+    total = flops(lambda m, g, c, x: control_period(m, g, rcfg, c, x, noise)[0], model, gains, carry, q_d[1])
+    inv = flops(aligned.chain, model)
+    return {"flops_period_program": total, "flops_invariant": inv, "flops_per_period": total - inv}
+
+
 # ------------------------------------------------------------------------------------------------
 # the Pinocchio + numpy baseline
 
@@ -229,6 +253,7 @@ def child_single(cache: str, dtype: str, repeat: int, segment: int, pin_periods:
     fwd = rollout_jit.lower(model, gains, ref.q_d, rcfg).compile()
     res["forward_compile_s"] = time.perf_counter() - t0
     res["kernels"] = count_kernels(fwd)
+    res.update(period_flops(model, gains, ref.q_d, rcfg))
     res["loop_max_buffer_bytes"] = loop_buffers(fwd)
     traj = fwd(model, gains, ref.q_d)
     if traj.q.dtype != np.dtype(dtype):
@@ -245,14 +270,25 @@ def child_single(cache: str, dtype: str, repeat: int, segment: int, pin_periods:
         res.update(_value_and_grad(model, gains, ref, rcfg, segment, repeat, best))
     if dtype == "float64" and pin_periods:
         Kp = min(pin_periods, K)
-        # best of `repeat` runs, as for the JAX rollout: the Python loop's speed varies from run
-        # to run on a shared machine (20-35 us/step between two full benches here)
-        runs = [pinocchio_loop(model, gains, ref.q_d, rcfg, Kp) for _ in range(max(repeat, 1))]
+        # interleaved rounds (one JAX rollout, then one Pinocchio loop, `rounds` times): both see
+        # the same load on a shared machine; the ratio is reported as best-vs-best and as the
+        # median of the per-round ratios
+        rounds = max(repeat, 5)
+        runs, jax_us = [], []
+        for _ in range(rounds):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fwd(model, gains, ref.q_d))
+            jax_us.append((time.perf_counter() - t0) / steps * 1e6)
+            runs.append(pinocchio_loop(model, gains, ref.q_d, rcfg, Kp))
         q_pin, t_pin = runs[0][0], min(t for _, t in runs)
         res["pin_runs_s"] = [t for _, t in runs]
+        pin_us = [t / (Kp * rcfg.plant.substeps) * 1e6 for _, t in runs]
         diff = float(np.max(np.abs(q_pin - np.asarray(traj.q[:Kp]))))
-        res.update(pin_periods=Kp, pin_s=t_pin, pin_us_per_step=t_pin / (Kp * rcfg.plant.substeps) * 1e6,
-                   pin_max_joint_diff=diff, pin_extrapolated_full_s=t_pin / Kp * K)
+        res.update(pin_periods=Kp, pin_s=t_pin, pin_us_per_step=min(pin_us), pin_max_joint_diff=diff,
+                   pin_extrapolated_full_s=t_pin / Kp * K, interleaved_rounds=rounds,
+                   interleaved_jax_us=jax_us, interleaved_pin_us=pin_us,
+                   speedup_interleaved_best=min(pin_us) / min(jax_us),
+                   speedup_interleaved_median=statistics.median(p / j for p, j in zip(pin_us, jax_us)))
         res["speedup_vs_pinocchio"] = res["pin_us_per_step"] / res["forward_us_per_step"]
         if not diff < PIN_TOL:
             raise AssertionError(f"Pinocchio loop and JAX rollout differ by {diff:.3e} rad (> {PIN_TOL:g}) over {Kp} periods")
@@ -428,7 +464,8 @@ def _table(res: dict) -> str:
                    f"(median {s['forward_median_s'] * 1e3:.1f}), {s['forward_steps_per_s']:,.0f} plant-steps/s, "
                    f"{s['forward_us_per_step']:.2f} us/step, real-time x{s['forward_rtf']:.0f}; compile {s['forward_compile_s']:.1f} s; "
                    f"kernels per loop body {s['kernels']['while_bodies']}, largest loop-state buffer "
-                   f"{s.get('loop_max_buffer_bytes', '?')} B")
+                   f"{s.get('loop_max_buffer_bytes', '?')} B; {s.get('flops_per_period', float('nan')):,.0f} flops per period "
+                   f"(+{s.get('flops_invariant', float('nan')):,.0f} loop-invariant)")
         if "grad_s" in s:
             out.append(f"[{d}] value+grad ({s['loss']}, segment {s['segment']}): {s['grad_s']:.3f} s = "
                        f"{s['grad_ratio_forward']:.2f}x forward rollout, {s['grad_ratio_loss']:.2f}x forward loss; "
@@ -438,6 +475,9 @@ def _table(res: dict) -> str:
                        f"runs of {s['pin_periods']} periods, "
                        f"extrapolated {s['pin_extrapolated_full_s']:.1f} s for the circle); agreement max |dq| "
                        f"{s['pin_max_joint_diff']:.2e} rad; JAX forward is {s['speedup_vs_pinocchio']:.1f}x faster")
+            out.append(f"[{d}] interleaved, {s['interleaved_rounds']} rounds: JAX {min(s['interleaved_jax_us']):.2f} us/step, "
+                       f"Pinocchio {min(s['interleaved_pin_us']):.2f} us/step (best of each): "
+                       f"{s['speedup_interleaved_best']:.1f}x best, {s['speedup_interleaved_median']:.1f}x median of the rounds")
     for k, v in res.get("speedup_vs_pinocchio", {}).items():
         out.append(f"speed vs Pinocchio loop [{k}]: {v:.1f}x")
     if "float32_vs_float64_tool_mm" in res:
@@ -507,7 +547,7 @@ def main(argv=None) -> int:
     c = str(cache)
     segment = 0 if short else 1000  # short: 1200 periods, plain reverse mode
     pin_periods = 200 if short else 5000
-    mc_batches = [1, 8] if short else [1, 16, 64, 256, 1024]
+    mc_batches = [1, 8] if short else [1, 16, 64, 256, 1024, 4096]
     # horizons shorten with the batch (printed per row); the short mode: 50 periods
     mc_horizons = [50] * 2 if short else [max(250, min(5000, 32000 // B)) for B in mc_batches]
     mc_dtypes, flag_sets = (dtypes[:1], [""]) if short else (dtypes, ["", YNN_OFF])
