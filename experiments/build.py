@@ -12,6 +12,7 @@ import hydrojax
 from hydrojax.arm import DEFAULT_PARAMS, DEFAULT_URDF, build_model, default_task, load_params  # noqa: F401
 from hydrojax.controllers import Gains, check_gains
 from hydrojax.rollout import RolloutConfig
+from hydrojax.path import PathTask, make_path_reference, read_path_csv, segments_path
 from hydrojax.task import CircleTask, Reference, make_reference
 from hydrojax.types import Model, PlantOptions
 from experiments.config import ConfigError
@@ -28,7 +29,7 @@ DEFAULT_GAINS = {
 class Run(NamedTuple):
     model: Model
     gains: Gains
-    task: CircleTask
+    task: CircleTask | PathTask
     ref: Reference
     rcfg: RolloutConfig
     cfg: dict
@@ -73,11 +74,31 @@ def make_task(cfg: dict, n: int):
     if len(q_nom) != n:
         raise ConfigError(f"task.q_nominal: expected {n} values, got {len(q_nom)}")
     try:
-        task = CircleTask(centre=tuple(centre), radius=t["radius"], speed=t["speed"], revolutions=t["revolutions"],
-                          ramp=t["ramp"], plane=tuple(tuple(a) for a in t["plane"]))
+        if t["path"]:
+            task = read_path_csv(t["path"], ramp=t["ramp"])
+        elif t["segments"]:
+            task = segments_path(t["start"], t["segments"], ramp=t["ramp"])
+        else:
+            task = CircleTask(centre=tuple(centre), radius=t["radius"], speed=t["speed"], revolutions=t["revolutions"],
+                              ramp=t["ramp"], plane=tuple(tuple(a) for a in t["plane"]))
     except ValueError as err:
-        raise ConfigError(str(err)) from None
+        raise ConfigError(f"task: {err}" if not t["path"] else str(err)) from None
     return task, jnp.asarray(q_nom, dtype=float)
+
+
+def make_ref(model, task, L: float, q_nom) -> Reference:
+    """The ``Reference`` of a circle or a tool path (IK solved and checked)."""
+    if isinstance(task, PathTask):
+        return make_path_reference(model, task, L, q_nom)
+    return make_reference(model, task, L, q_nom)
+
+
+def truncate(ref: Reference, horizon: float, L: float) -> Reference:
+    """The first ``horizon`` seconds of a reference (all of it if shorter), at least 1 period."""
+    K = ref.q_d.shape[0] - 1
+    k = min(K, max(1, int(round(horizon / L))))
+    R_d = ref.R_d if ref.R_d.ndim == 2 else ref.R_d[: k + 1]
+    return Reference(t=ref.t[: k + 1], p_d=ref.p_d[: k + 1], R_d=R_d, q_d=ref.q_d[: k + 1])
 
 
 def make_rollout_config(cfg: dict) -> RolloutConfig:
@@ -94,7 +115,7 @@ def build(cfg: dict) -> Run:
     task, q_nom = make_task(cfg, model.n)
     rcfg = make_rollout_config(cfg)
     try:
-        ref = make_reference(model, task, rcfg.L, q_nom)
+        ref = make_ref(model, task, rcfg.L, q_nom)
     except ValueError as err:
         raise ConfigError(f"task: {err}") from None
     return Run(model, gains, task, ref, rcfg, cfg, time.perf_counter() - t0)

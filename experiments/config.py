@@ -36,6 +36,12 @@ DEFAULTS = {
         "omega_n": [],
     },
     "task": {
+        # a tool path instead of the circle (hydrojax/path.py): a CSV file (t, x, y, z [s, m],
+        # optional roll, pitch, yaw [rad]; relative to the config file's folder), or line and arc
+        # segments from ``start``; the circle keys below are then unused (ramp and q_nominal are)
+        "path": "",
+        "segments": [],  # [{line = [x, y, z], speed = v}, {arc = [cx, cy, cz], angle = deg, speed = v}, ...]
+        "start": [],  # [m] first point of the segments
         "centre": [],  # empty: the arm's [task] table
         "radius": 0.3,
         "speed": 5.0,  # [deg/s]
@@ -157,6 +163,9 @@ def load(path=None, overrides: dict | None = None) -> dict:
         except tomllib.TOMLDecodeError as err:
             raise ConfigError(f"{path}: not valid TOML ({err})") from None
         cfg = merge(cfg, user)
+        p = cfg["task"]["path"]
+        if p and not Path(p).is_absolute():
+            cfg["task"]["path"] = str(path.parent / p)
     if overrides:
         cfg = merge(cfg, overrides)
     _validate(cfg)
@@ -189,6 +198,13 @@ def _validate(cfg):
             raise ConfigError(f"controller.{key}: every value must be finite and > 0, got {cfg['controller'][key]}")
     _validate_montecarlo(cfg["montecarlo"])
     _validate_tuning(cfg["tuning"])
+    t = cfg["task"]
+    if t["path"] and t["segments"]:
+        raise ConfigError("task.path and task.segments: give one of them, not both")
+    if t["segments"] and len(t["start"]) != 3:
+        raise ConfigError(f"task.start: expected the 3 coordinates [m] of the segments' first point, got {t['start']!r}")
+    if t["start"] and not t["segments"]:
+        raise ConfigError("task.start: only used with task.segments")
     c = cfg["task"]["centre"]
     if c != [] and (not isinstance(c, list) or len(c) != 3):
         raise ConfigError(f"task.centre: expected 3 numbers [m], got {c!r}")

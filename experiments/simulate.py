@@ -22,6 +22,10 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="out/simulate", help="output folder (default out/simulate)")
     ap.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
     ap.add_argument("--no-figures", action="store_true")
+    ap.add_argument("--horizon", type=float, default=0.0, metavar="S",
+                    help="simulate only the first S seconds of the task (default 0: all of it)")
+    ap.add_argument("--log", metavar="F.csv", help="also write the run as a log (t, q_j, u_j [mA], P_L_j; "
+                    "the format hydrojax identify reads)")
     args = ap.parse_args(argv)
 
     import jax
@@ -40,10 +44,15 @@ def main(argv=None) -> int:
     except (ValueError, FileNotFoundError) as err:
         print(f"hydrojax simulate: {err}", file=sys.stderr)
         return 2
+    if args.horizon < 0:
+        print(f"hydrojax simulate: --horizon must be >= 0 s, got {args.horizon}", file=sys.stderr)
+        return 2
+    if args.horizon > 0:
+        run = run._replace(ref=build.truncate(run.ref, args.horizon, run.rcfg.L))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     K = run.ref.q_d.shape[0] - 1
-    print(f"task: circle r = {run.task.radius * 1e3:g} mm at {run.task.speed:g} deg/s, {run.task.duration:.1f} s, "
+    print(f"task: {run.task.describe()}, "
           f"{K} control periods of {run.rcfg.L * 1e3:g} ms, payload {cfg['arm']['payload']:g} kg, "
           f"P_s {float(run.model.hyd.P_s) / 1e5:g} bar, controller {run.rcfg.controller}, plant {run.rcfg.plant}")
     print(f"setup (arm, IK of the reference): {run.setup_s:.1f} s", flush=True)
@@ -70,8 +79,7 @@ def main(argv=None) -> int:
     results = {
         **res,
         "paper_table1_mm": report.PAPER_TABLE1,
-        "task": {"centre_m": list(run.task.centre), "radius_m": run.task.radius, "speed_deg_s": run.task.speed,
-                 "duration_s": run.task.duration, "payload_kg": cfg["arm"]["payload"],
+        "task": {**run.task.summary(), "payload_kg": cfg["arm"]["payload"],
                  "P_s_bar": float(run.model.hyd.P_s) / 1e5},
         "controller": run.rcfg.controller, "L_s": run.rcfg.L, "plant": vars(run.rcfg.plant),
         "gains": gj,
@@ -83,6 +91,11 @@ def main(argv=None) -> int:
     (out / "results.json").write_text(json.dumps(results, indent=2))
     gains_io.save_gains(out / "gains.json", gains, run.rcfg.L, run.model.body.joint_names)
     written = [str(out / "results.json"), str(out / "gains.json")]
+    if args.log:
+        from hydrojax import plant, runlog
+
+        P_L0 = plant.rest_state(run.model, run.ref.q_d[0])[0].P_L
+        written.append(runlog.write_log(args.log, *runlog.log_from_rollout(run.ref.t, run.ref.q_d[0], P_L0, traj)))
     if not args.no_figures and not res["diverged"]:
         from hydrojax.metrics import tool_errors
 

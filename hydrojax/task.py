@@ -54,11 +54,21 @@ class CircleTask:
         """[s] time to sweep ``revolutions`` turns, ramp included (the ramp costs ramp/2)."""
         return 360.0 * self.revolutions / self.speed + self.ramp / 2
 
+    def describe(self) -> str:
+        """One line for the command output."""
+        return f"circle r = {self.radius * 1e3:g} mm at {self.speed:g} deg/s, {self.duration:.1f} s"
+
+    def summary(self) -> dict:
+        """The task for results.json."""
+        return {"kind": "circle", "centre_m": list(self.centre), "radius_m": self.radius,
+                "speed_deg_s": self.speed, "duration_s": self.duration}
+
 
 class Reference(NamedTuple):
     """Reference sampled at the control instants t_k = k L, k = 0..K.
 
-    t: (K+1,) [s]; p_d: (K+1, 3) [m] target tool positions; R_d: (3, 3) target tool orientation;
+    t: (K+1,) [s]; p_d: (K+1, 3) [m] target tool positions; R_d: (3, 3) target tool orientation,
+    or (K+1, 3, 3) one per sample on a path whose orientation varies (``hydrojax.path``);
     q_d: (K+1, n) [rad or m] joint references from inverse kinematics.
     """
 
@@ -68,15 +78,20 @@ class Reference(NamedTuple):
     q_d: jax.Array
 
 
+def ramp_time(t, ramp: float):
+    """(K,) [s] → (K,) [s] path time of a start from rest: its rate rises from 0 to 1 over ``ramp``
+    seconds as the quintic smoothstep 10s³ − 15s⁴ + 6s⁵ (C², s = t / ramp), then stays 1, so the
+    path time lags the clock by ramp/2 after the ramp. ramp = 0: the clock itself."""
+    if ramp == 0:
+        return t
+    s = jnp.clip(t / ramp, 0.0, 1.0)
+    ramp_int = ramp * (2.5 * s**4 - 3 * s**5 + s**6)  # ∫ smoothstep5
+    return jnp.where(t < ramp, ramp_int, t - ramp / 2)
+
+
 def sweep_angle(task: CircleTask, t):
     """(K,) [s] → (K,) [rad] angle swept about the centre, at rest at t = 0 (smooth ramp)."""
-    w = np.deg2rad(task.speed)
-    if task.ramp == 0:
-        return w * t
-    s = jnp.clip(t / task.ramp, 0.0, 1.0)
-    # ∫ smoothstep5: speed w·(10s³ − 15s⁴ + 6s⁵) during the ramp, integral below, then constant
-    ramp_int = task.ramp * (2.5 * s**4 - 3 * s**5 + s**6)
-    return w * jnp.where(t < task.ramp, ramp_int, t - task.ramp / 2)
+    return np.deg2rad(task.speed) * ramp_time(t, task.ramp)
 
 
 def circle_points(task: CircleTask, t):
@@ -108,17 +123,20 @@ def _ik_point(model, q, p_d, R_d, q_nominal, iterations, posture_gain):
 
 @jax.jit
 def _solve_ik(model, q0, p_d, R_d, q_nominal, posture_gain):
-    q_start = _ik_point(model, q0, p_d[0], R_d, q_nominal, 50, posture_gain)
+    if R_d.ndim == 2:  # one orientation for the whole path
+        R_d = jnp.broadcast_to(R_d, (p_d.shape[0], 3, 3))
+    q_start = _ik_point(model, q0, p_d[0], R_d[0], q_nominal, 50, posture_gain)
 
-    def step(q, p):
-        q = _ik_point(model, q, p, R_d, q_nominal, 3, posture_gain)
+    def step(q, x):
+        q = _ik_point(model, q, *x, q_nominal, 3, posture_gain)
         return q, q
 
-    return jax.lax.scan(step, q_start, p_d)[1]
+    return jax.lax.scan(step, q_start, (p_d, R_d))[1]
 
 
 def solve_ik(model, p_d, R_d, q0, q_nominal=None, posture_gain=0.05):
-    """Joint references for tool targets p_d (K, 3) [m] at constant orientation R_d (3, 3).
+    """Joint references for tool targets p_d (K, 3) [m] at orientation R_d: (3, 3) constant or
+    (K, 3, 3) one per target.
 
     q0: (n,) initial guess for the first point; q_nominal: (n,) posture pulled toward in the null
     space (default q0). Returns q_d: (K, n).
@@ -166,9 +184,15 @@ def ik_residual(model, ref: Reference) -> float:
 
 # compiled as one program each: run op by op, these two took ~2 s of the set-up between them
 @jax.jit
-def _max_path_distance(model, q_d, p_d):
+def path_distances(model, q_d, p_d):
+    """(K,) [m] distance of the tool at q_d (K, n) from the targets p_d (K, 3), per sample."""
     p = jax.vmap(lambda q: tool_pose(model, q)[:3, 3])(q_d)
-    return jnp.max(jnp.linalg.norm(p - p_d, axis=1))
+    return jnp.linalg.norm(p - p_d, axis=1)
+
+
+@jax.jit
+def _max_path_distance(model, q_d, p_d):
+    return jnp.max(path_distances(model, q_d, p_d))
 
 
 @jax.jit(static_argnames=("task", "K"))

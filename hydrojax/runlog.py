@@ -1,0 +1,170 @@
+"""Logged runs: the CSV a controller writes (or ``hydrojax simulate --log``), and its reader.
+
+One row per control period k, at t_k = t_0 + k L:
+
+    t, q_1..q_n, u_1..u_n[, P_L_1..P_L_n]
+
+t [s]; q_j [rad or m] the joint position the controller measured at t_k; u_j [mA] the valve
+current it commanded for the period [t_k, t_k+1) (before the amplifier's saturation); P_L_j [Pa]
+the load pressure at t_k (optional: a real arm may have no pressure sensors). SI units throughout,
+mA for the current. The sampling must be uniform (the period is the identification's L).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+
+class LogError(ValueError):
+    """A log hydrojax cannot use; the message names the file, column and row."""
+
+
+class RunLog(NamedTuple):
+    """t: (K,) [s]; q: (K, n) [rad or m]; u: (K, n) [mA]; P_L: (K, n) [Pa] or None; source: file."""
+
+    t: np.ndarray
+    q: np.ndarray
+    u: np.ndarray
+    P_L: np.ndarray | None
+    source: str = "log"
+
+    @property
+    def n(self) -> int:
+        return self.q.shape[1]
+
+    @property
+    def L(self) -> float:
+        """[s] sampling period (uniform, checked by ``read_log``)."""
+        return float((self.t[-1] - self.t[0]) / (len(self.t) - 1))
+
+
+def columns(n: int, pressures: bool = True) -> list[str]:
+    """The header of a log of n joints."""
+    return (["t"] + [f"q_{j}" for j in range(1, n + 1)] + [f"u_{j}" for j in range(1, n + 1)]
+            + ([f"P_L_{j}" for j in range(1, n + 1)] if pressures else []))
+
+
+def write_log(path, t, q, u, P_L=None) -> str:
+    """Write a log atomically (a temporary file in the same folder, then renamed).
+
+    t: (K,) [s]; q, u: (K, n); P_L: (K, n) or None. Values with 17 significant digits (float64
+    round trip)."""
+    t, q, u = np.asarray(t, float), np.asarray(q, float), np.asarray(u, float)
+    K, n = q.shape
+    if t.shape != (K,) or u.shape != (K, n) or (P_L is not None and np.shape(P_L) != (K, n)):
+        raise ValueError(f"write_log: shapes t {t.shape}, q {q.shape}, u {u.shape}, P_L {np.shape(P_L)} do not match")
+    data = np.column_stack([t, q, u] + ([np.asarray(P_L, float)] if P_L is not None else []))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", newline="") as f:
+            f.write(",".join(columns(n, P_L is not None)) + "\n")
+            np.savetxt(f, data, delimiter=",", fmt="%.17g")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return str(path)
+
+
+def read_log(path, n: int | None = None, rtol_dt: float = 1e-6) -> RunLog:
+    """Read and check a log (module doc). n: expected number of joints (None: from the header).
+
+    Raises ``LogError`` naming the column (missing, unknown, NaN / not a number with its line),
+    the joint count, or the line where the time is not uniformly increasing."""
+    path = Path(path)
+    src = str(path)
+    if not path.is_file():
+        raise LogError(f"log file not found: {path}")
+    with open(path, newline="") as f:
+        reader = csv.reader(f)
+        header = next(reader, None)
+        if header is None:
+            raise LogError(f"{src}: empty file (expected a header t, q_1..q_n, u_1..u_n[, P_L_1..P_L_n])")
+        header = [h.strip() for h in header]
+        rows = list(reader)
+    if "t" not in header:
+        raise LogError(f"{src}, line 1: missing column t")
+    dup = sorted({h for h in header if header.count(h) > 1})
+    if dup:
+        raise LogError(f"{src}, line 1: repeated columns {dup}")
+
+    def joint_cols(prefix):
+        js = []
+        for h in header:
+            if h.startswith(prefix) and h[len(prefix):].isdigit():
+                js.append(int(h[len(prefix):]))
+        return sorted(js)
+
+    known = {"t"}
+    nq, nu, nP = joint_cols("q_"), joint_cols("u_"), joint_cols("P_L_")
+    for prefix, js in (("q_", nq), ("u_", nu), ("P_L_", nP)):
+        known |= {f"{prefix}{j}" for j in js}
+    unknown = [h for h in header if h not in known]
+    if unknown:
+        raise LogError(f"{src}, line 1: unknown columns {unknown} (expected t, q_1..q_n, u_1..u_n[, P_L_1..P_L_n])")
+    n_log = max(nq + nu + nP, default=0)
+    if n is None:
+        n = n_log
+    if n_log > n:
+        raise LogError(f"{src}, line 1: the log has columns for {n_log} joints ({_last(header, n_log)}), the arm has {n}")
+    if n == 0:
+        raise LogError(f"{src}, line 1: missing columns q_1, u_1 (no joint columns)")
+    for prefix, js, required in (("q_", nq, True), ("u_", nu, True), ("P_L_", nP, bool(nP))):
+        missing = [f"{prefix}{j}" for j in range(1, n + 1) if j not in js]
+        if required and missing:
+            raise LogError(f"{src}, line 1: missing columns {missing} (the arm has {n} joints)")
+    names = columns(n, bool(nP))
+    idx = [header.index(c) for c in names]
+    if not rows:
+        raise LogError(f"{src}: no data rows")
+    data = np.empty((len(rows), len(names)))
+    for i, row in enumerate(rows):
+        line = i + 2
+        if len(row) != len(header):
+            raise LogError(f"{src}, line {line}: {len(row)} fields, the header has {len(header)}")
+        for c, (name, j) in enumerate(zip(names, idx)):
+            try:
+                x = float(row[j])
+            except ValueError:
+                raise LogError(f"{src}, line {line}, column {name}: not a number ({row[j]!r})") from None
+            if not math.isfinite(x):
+                raise LogError(f"{src}, line {line}, column {name}: {row[j].strip()} (values must be finite)")
+            data[i, c] = x
+    if len(rows) < 3:
+        raise LogError(f"{src}: a log needs at least 3 rows, got {len(rows)}")
+    t = data[:, 0]
+    dt = np.diff(t)
+    L = (t[-1] - t[0]) / (len(t) - 1)
+    bad = np.flatnonzero(~(np.abs(dt - L) <= rtol_dt * L + 1e-12)) if L > 0 else np.arange(len(dt))
+    if bad.size:
+        i = bad[0] + 1
+        raise LogError(f"{src}, line {i + 2}, column t: t = {t[i]:.9g} s after {t[i - 1]:.9g} s; the sampling must be "
+                       f"uniform and increasing (period {L:.6g} s)")
+    q, u = data[:, 1:1 + n], data[:, 1 + n:1 + 2 * n]
+    P_L = data[:, 1 + 2 * n:] if nP else None
+    return RunLog(t=t, q=q, u=u, P_L=P_L, source=src)
+
+
+def _last(header, j):
+    return ", ".join(h for h in header if h.endswith(f"_{j}"))
+
+
+def log_from_rollout(t, q0, P_L0, traj, noise=None, pressures: bool = True):
+    """The log rows (t, q, u, P_L) of a rollout: row k holds the state at t_k (q0, P_L0 at k = 0,
+    then ``traj`` shifted by one) and the current of period k. t: (K+1,) or (K,) [s] clock;
+    noise: (K, n) encoder noise the controller saw (added to q), or None."""
+    q = np.concatenate([np.asarray(q0)[None], np.asarray(traj.q)[:-1]])
+    if noise is not None:
+        q = q + np.asarray(noise)
+    P = np.concatenate([np.asarray(P_L0)[None], np.asarray(traj.P_L)[:-1]]) if pressures else None
+    K = q.shape[0]
+    return np.asarray(t)[:K], q, np.asarray(traj.u), P

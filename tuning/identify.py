@@ -1,0 +1,581 @@
+"""Identification of uncertain plant parameters from logged runs, by gradient descent through the
+open-loop replay of the logged currents (multiple shooting), with Gauss-Newton intervals.
+
+Model: the plant stage of the rollout, ``hydrojax.plant.valve_input`` then
+``hydrojax.integrators.advance`` once per control period inside ``lax.scan``, driven by the
+logged valve currents u_k (open loop: no controller). The log (``hydrojax.runlog``) is cut into
+windows of W periods (multiple shooting); each window starts from the logged state at its first
+row and predicts the next W rows:
+
+    q    logged position;
+    v    Savitzky-Golay derivative of the logged positions (local quadratic over ``sg_half``
+         rows each side; encoder noise averages out);
+    P_L  logged pressure where the log has it, else the pressure whose torque balances the
+         inverse dynamics of the same local fit (q, v, a), viscous and Coulomb friction included:
+         a function of the parameters, so it moves with them;
+    x_v  spool at the command of the previous row (the spool-lag state, where that option is on);
+    hys  the valve-play memory at the previous row's current.
+
+Unknowns: log-factors θ on nominal values, value = nominal · exp(θ), for each name of ``PARAMS``
+(per joint or one for the arm) or any Model leaf given as "hyd.tau_v", "nl.hysteresis", ...
+θ is kept within ±``bound`` (log 20 by default) by a smooth clamp, so the optimiser cannot drive
+the replay to a non-physical plant.
+
+Fit: whitened residuals r = (simulated − logged) / σ per channel (positions, and pressures when
+logged), cost ½ mean(r²), minimised with optax L-BFGS (zoom line search). σ starts at the
+model's encoder noise (positions) and ``sigma_P`` (pressures); after a first fit each channel's
+σ is set to its RMS residual and the fit is repeated (iteratively reweighted).
+
+Intervals: Gauss-Newton / Fisher information F = JᵀJ of the whitened residuals at the estimate
+(J by forward mode), covariance F⁻¹ (eigen-decomposition, with eigenvalues below 1e-12·max
+treated as zero information: infinite variance). 95 % interval on θ: θ̂ ± 1.96 σ_θ, mapped to
+values (asymmetric). A parameter whose interval spans more than a factor ``flag_factor`` on
+either side, or whose nominal is 0 (no factor can move it), or that the plant options switch off,
+is reported ``determined = False``: the estimate stays near the nominal, but it is not claimed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from hydrojax import integrators, plant
+from hydrojax.dynamics import inverse_dynamics
+from hydrojax.hydraulics import saturate_current
+from hydrojax.nonlinearities import friction
+from hydrojax.types import Model, PlantOptions, PlantState
+from tuning.montecarlo import _get, _set
+
+# name -> (Model paths scaled together, per joint?, PlantOptions flag that must be on or None)
+PARAMS = {
+    "beta_e": ((("hyd", "beta_e"),), True, None),
+    "C_tm": ((("hyd", "C_tm"),), True, None),
+    "Cd_w": ((("hyd", "Cd_w"),), True, None),
+    "F_c": ((("nl", "F_c"), ("nl", "F_s")), True, "friction"),  # Coulomb level; breakaway F_s keeps its ratio
+    "B_m": ((("hyd", "B_m"),), True, None),
+    "dead_zone": ((("nl", "dead_zone"),), True, "dead_zone"),
+    "payload": ((("body", "payload_mass"),), False, None),
+}
+DEFAULT_NAMES = tuple(PARAMS)
+Z95 = 1.959963984540054
+
+
+@dataclasses.dataclass(frozen=True)
+class IdentConfig:
+    """window: periods per shooting window; sg_half: rows each side of the local fit for the
+    window-start velocity; sigma_P: [Pa] initial pressure noise scale; iterations: optimiser
+    iterations per fit; optimiser: 'lm' (Levenberg-Marquardt on the block normal equations) or
+    'lbfgs' (optax L-BFGS, Gauss-Newton preconditioned); reweight: fits after the first (σ
+    re-estimated before each);
+    bound: |θ| limit (log-factor); flag_factor: an interval wider than this factor on a side
+    counts as undetermined."""
+
+    window: int = 500
+    sg_half: int = 20
+    sigma_P: float = 1e4
+    iterations: int = 30
+    optimiser: str = "lm"
+    reweight: int = 1
+    bound: float = math.log(20.0)
+    flag_factor: float = 2.0
+
+
+class Unknown(NamedTuple):
+    """One scalar unknown: label ("beta_e[J3]"), parameter name, joint index (or None), nominal."""
+
+    label: str
+    name: str
+    joint: int | None
+    nominal: float
+
+
+def _param_entry(name: str, model: Model):
+    if name in PARAMS:
+        return PARAMS[name]
+    parts = tuple(name.split("."))
+    try:
+        leaf = _get(model, parts)
+    except AttributeError:
+        leaf = None
+    if len(parts) != 2 or leaf is None or not hasattr(leaf, "ndim"):
+        raise ValueError(f"identify: unknown parameter {name!r} (known: {', '.join(PARAMS)}, or a Model leaf "
+                         "like 'hyd.tau_v', 'nl.hysteresis')")
+    return ((parts,), leaf.ndim == 1, None)
+
+
+def unknowns(model: Model, names, opts: PlantOptions):
+    """The scalar unknowns of ``names`` and the ones left out, with why: (list[Unknown], dict label->reason)."""
+    out, skipped = [], {}
+    jn = model.body.joint_names
+    for name in names:
+        paths, per_joint, flag = _param_entry(name, model)
+        nominal = np.asarray(_get(model, paths[0]), float)
+        idx = range(model.n) if per_joint else [None]
+        for j in idx:
+            label = f"{name}[{jn[j]}]" if j is not None else name
+            nom = float(nominal[j] if j is not None else nominal)
+            if flag is not None and not getattr(opts, flag):
+                skipped[label] = f"not in the plant model (plant option {flag} is off)"
+            elif nom == 0:
+                skipped[label] = "nominal value is 0: a factor cannot move it"
+            else:
+                out.append(Unknown(label, name, j, nom))
+    return out, skipped
+
+
+def apply(model: Model, unk, theta, bound: float | None = None) -> Model:
+    """The model with every unknown scaled by exp(θ); θ: (p,) log-factors (clamped smoothly to
+    ±bound first when bound is given)."""
+    f = jnp.exp(theta if bound is None else bound * jnp.tanh(theta / bound))
+    for name in dict.fromkeys(u.name for u in unk):
+        paths, per_joint, _ = _param_entry(name, model)
+        ii = [i for i, u in enumerate(unk) if u.name == name]
+        for path in paths:
+            leaf = _get(model, path)
+            if per_joint:
+                js = jnp.asarray([unk[i].joint for i in ii])
+                leaf = leaf * jnp.ones_like(leaf).at[js].set(f[jnp.asarray(ii)].astype(leaf.dtype))
+            else:
+                leaf = leaf * f[ii[0]].astype(leaf.dtype)
+            model = _set(model, path, leaf)
+    return model
+
+
+# ---------------------------------------------------------------- windows
+class Windows(NamedTuple):
+    """Multiple-shooting windows, batch axis first. q0, v0, a0: (B, n) start state and local fit;
+    P0: (B, n) logged start pressure (NaN where not logged); u_prev: (B, n) [mA];
+    u: (B, W, n) [mA]; q: (B, W, n) logged positions of the W rows after the start; P: (B, W, n)
+    logged pressures (or zeros); t: (B, W) [s]; has_P: () bool."""
+
+    q0: jax.Array
+    v0: jax.Array
+    a0: jax.Array
+    P0: jax.Array
+    u_prev: jax.Array
+    u: jax.Array
+    q: jax.Array
+    P: jax.Array
+    t: jax.Array
+
+
+def local_fit(q, half: int, L: float):
+    """Savitzky-Golay (local quadratic over 2·half+1 rows) velocity and acceleration of q (K, n)
+    [rad or m] sampled every L [s]; rows near the ends use the window shifted inside.
+    Returns v, a: (K, n)."""
+    K = q.shape[0]
+    half = max(1, min(half, (K - 1) // 2))
+    x = np.arange(-half, half + 1) * L
+    V = np.vander(x, 3, increasing=True)  # columns 1, x, x²
+    P = np.linalg.pinv(V)  # rows: coefficients c0, c1, c2
+    v, a = np.empty_like(q), np.empty_like(q)
+    for k in range(K):  # host-side set-up, once per log
+        c = min(max(k, half), K - 1 - half)
+        seg = q[c - half:c + half + 1]
+        coef = P @ seg
+        dx = (k - c) * L
+        v[k] = coef[1] + 2 * coef[2] * dx
+        a[k] = 2 * coef[2]
+    return v, a
+
+
+def make_windows(logs, window: int, sg_half: int) -> Windows:
+    """Cut logs (``RunLog``) into windows of ``window`` periods (the last partial one dropped)."""
+    parts = []
+    has_P = all(lg.P_L is not None for lg in logs)
+    for lg in logs:
+        K = lg.q.shape[0]
+        v, a = local_fit(lg.q, sg_half, lg.L)
+        nw = (K - 1) // window
+        if nw == 0:
+            raise ValueError(f"{lg.source}: {K} rows, too short for one identification window of {window} periods")
+        for j in range(nw):
+            s = j * window
+            rows = slice(s + 1, s + window + 1)
+            parts.append(dict(
+                q0=lg.q[s], v0=v[s], a0=a[s],
+                P0=lg.P_L[s] if has_P else np.full(lg.n, np.nan),
+                u_prev=lg.u[max(s - 1, 0)], u=lg.u[s:s + window], q=lg.q[rows],
+                P=lg.P_L[rows] if has_P else np.zeros_like(lg.q[rows]), t=lg.t[rows]))
+    stack = {k: jnp.asarray(np.stack([p[k] for p in parts])) for k in parts[0]}
+    return Windows(**stack)
+
+
+def start_state(model: Model, opts: PlantOptions, q0, v0, a0, P0, u_prev, has_P: bool, dq, dv, dP):
+    """The plant state at a window start (module doc) plus the window's start corrections
+    dq (n,) [rad or m], dv (n,) [rad/s or m/s] and dP (n,) [Pa]. Returns (PlantState, hys)."""
+    if has_P:
+        P_L = P0
+    else:
+        tau = inverse_dynamics(model, q0, v0, a0) + model.hyd.B_m * v0
+        if opts.friction:
+            tau = tau + friction(model.nl, v0)
+        P_L = tau / (model.hyd.eta * model.hyd.N * model.hyd.D)
+    hys = saturate_current(model.hyd, u_prev)
+    x_cmd, _ = plant.valve_input(model, opts, u_prev, hys)
+    return PlantState(q=q0 + dq, v=v0 + dv, P_L=P_L + dP, x_v=x_cmd), hys
+
+
+def replay(model: Model, opts: PlantOptions, L: float, state: PlantState, hys, u):
+    """Open-loop replay of currents u (W, n) [mA] from ``state``: positions and pressures after
+    each period, (W, n) each."""
+
+    def period(c, u_k):
+        s, h = c
+        x_cmd, h = plant.valve_input(model, opts, u_k, h)
+        s = integrators.advance(model, opts, s, x_cmd, L)
+        return (s, h), (s.q, s.P_L)
+
+    return jax.lax.scan(period, (state, hys), u)[1]
+
+
+# scales of the per-window start corrections (the optimiser works in preconditioned coordinates,
+# these only keep the unknowns of order 1)
+Q_SCALE = 1e-5  # [rad or m]
+V_SCALE = 1e-3  # [rad/s or m/s]
+P_SCALE = 1e5  # [Pa]
+
+
+NC = 3  # start corrections per joint: q, v, P_L
+
+
+def corrections(d):
+    """(3n,) scaled start corrections → dq, dv, dP (n,) each, in SI units."""
+    dq, dv, dP = jnp.split(d, NC)
+    return Q_SCALE * dq, V_SCALE * dv, P_SCALE * dP
+
+
+class Problem(NamedTuple):
+    """What the residual needs besides the unknowns (static parts as Python objects)."""
+
+    model: Model
+    unk: list
+    opts: PlantOptions
+    L: float
+    has_P: bool
+    bound: float
+
+
+def window_residual(pb: Problem, phi, d, w1, sig_q, sig_P):
+    """Whitened residuals of one window: phi (p,) log-factors (no clamp), d (3n,) start
+    corrections of q, v, P_L in units of Q_SCALE, V_SCALE, P_SCALE; w1: one window of
+    ``Windows``. Returns (W·n·c,)."""
+    m = apply(pb.model, pb.unk, phi, None)
+    s, h = start_state(m, pb.opts, w1.q0, w1.v0, w1.a0, w1.P0, w1.u_prev, pb.has_P, *corrections(d))
+    q, P = replay(m, pb.opts, pb.L, s, h, w1.u)
+    r = ((q - w1.q) / sig_q).reshape(-1)
+    if pb.has_P:
+        r = jnp.concatenate([r, ((P - w1.P) / sig_P).reshape(-1)])
+    return r
+
+
+def all_residuals(pb: Problem, phi, D, w: Windows, sig_q, sig_P):
+    """(B·W·n·c,) residuals of all windows; D: (B, 3n) start corrections."""
+    return jax.vmap(lambda d, w1: window_residual(pb, phi, d, w1, sig_q, sig_P))(D, w).reshape(-1)
+
+
+class Blocks(NamedTuple):
+    """Normal-equation blocks of the whitened least squares, per window w (leading axis B):
+    A: (B, p, p) J_θᵀJ_θ; C: (B, p, k) J_θᵀJ_δ; E: (B, k, k) J_δᵀJ_δ; g: (B, p) J_θᵀr;
+    h: (B, k) J_δᵀr; rr: (B,) rᵀr. (θ: the p log-factors; δ: the window's k start corrections.)"""
+
+    A: jax.Array
+    C: jax.Array
+    E: jax.Array
+    g: jax.Array
+    h: jax.Array
+    rr: jax.Array
+
+
+def blocks(pb: Problem, phi, D, w: Windows, sig_q, sig_P) -> Blocks:
+    """``Blocks`` at (phi, D), by forward mode per window (p + 3n tangents: each window's
+    corrections touch only its own residuals, so no dense Jacobian of all windows is formed)."""
+    p = phi.shape[0]
+
+    def one(d, w1):
+        f = lambda x: window_residual(pb, x[:p], x[p:], w1, sig_q, sig_P)  # noqa: E731
+        x = jnp.concatenate([phi, d])
+        r = f(x)
+        J = jax.jacfwd(f)(x)
+        Jt, Jd = J[:, :p], J[:, p:]
+        return Blocks(Jt.T @ Jt, Jt.T @ Jd, Jd.T @ Jd, Jt.T @ r, Jd.T @ r, r @ r)
+
+    return jax.vmap(one)(D, w)
+
+
+def _pinv_psd(M, rtol=1e-12):
+    """Pseudo-inverse of symmetric PSD matrices (..., k, k) by eigen-decomposition."""
+    lam, V = np.linalg.eigh(M)
+    keep = lam > rtol * np.maximum(lam.max(-1, keepdims=True), 1e-300)
+    inv = np.where(keep, 1.0 / np.where(keep, lam, 1.0), 0.0)
+    return (V * inv[..., None, :]) @ np.swapaxes(V, -1, -2)
+
+
+def reduced(bl: Blocks, mu: float = 0.0):
+    """Schur complement of the start corrections (host, numpy): with damping mu (Levenberg-
+    Marquardt, on the diagonals), returns S (p, p) = Σ A − C E⁻¹ Cᵀ, b (p,) = Σ g − C E⁻¹ h,
+    and E⁻¹ (B, k, k). S⁻¹ is the θ block of the inverse information (corrections marginalised)."""
+    A, C, E, g, h = (np.asarray(x) for x in (bl.A, bl.C, bl.E, bl.g, bl.h))
+    if mu:
+        A = A + mu * np.einsum("bii->bi", A)[..., None] * np.eye(A.shape[-1])
+        E = E + mu * np.einsum("bii->bi", E)[..., None] * np.eye(E.shape[-1])
+    Ei = _pinv_psd(E)
+    CEi = C @ Ei
+    S = A.sum(0) - np.einsum("bpk,bqk->pq", CEi, C)
+    b = g.sum(0) - np.einsum("bpk,bk->p", CEi, h)
+    return S, b, Ei
+
+
+def lm_step(bl: Blocks, mu: float):
+    """Levenberg-Marquardt step (Δθ (p,), ΔD (B, k)) for damping mu."""
+    S, b, Ei = reduced(bl, mu)
+    dth = -np.linalg.lstsq(S, b, rcond=1e-13)[0]
+    C, h = np.asarray(bl.C), np.asarray(bl.h)
+    dD = -np.einsum("bkl,bl->bk", Ei, h + np.einsum("bpk,p->bk", C, dth))
+    return dth, dD
+
+
+class Result(NamedTuple):
+    """theta: (p,) log-factors (value = nominal · exp(θ)); std: (p,) standard deviation of θ
+    (start corrections marginalised; inf: not determined); unknowns; skipped (label -> reason);
+    table: list of per-parameter dicts (the results.json entries); fit: dict of residual
+    statistics; sigma_q, sigma_P: (n,) post-fit residual scales; windows, D: the shooting
+    windows and their start corrections."""
+
+    theta: np.ndarray
+    std: np.ndarray
+    unknowns: list
+    skipped: dict
+    table: list
+    fit: dict
+    sigma_q: np.ndarray
+    sigma_P: np.ndarray | None
+    windows: Windows
+    D: np.ndarray
+
+
+def _lbfgs(cost):
+    """A minimiser of cost(x, *args) with optax L-BFGS (compiled once):
+    run(x0, args, iterations) -> (x, cost history)."""
+    opt = optax.lbfgs()
+
+    @jax.jit
+    def step(x, st, args):
+        f = lambda y: cost(y, *args)
+        v, g = optax.value_and_grad_from_state(f)(x, state=st)
+        upd, st = opt.update(g, st, x, value=v, grad=g, value_fn=f)
+        return optax.apply_updates(x, upd), st, v, optax.tree.norm(g)
+
+    def run(x0, args, iterations):
+        x, st = x0, opt.init(x0)
+        hist = []
+        for _ in range(iterations):
+            x_new, st_new, v, gn = step(x, st, args)
+            if not (np.isfinite(float(v)) and np.all(np.isfinite(np.asarray(x_new)))):
+                break
+            hist.append(float(v))
+            x, st = x_new, st_new
+            if float(gn) < 1e-9 or (len(hist) > 3 and hist[-4] - hist[-1] <= 1e-10 * max(abs(hist[-1]), 1e-30)):
+                break
+        return x, hist
+
+    return run
+
+
+def identify(model: Model, opts: PlantOptions, logs, names=DEFAULT_NAMES, cfg: IdentConfig = IdentConfig()) -> Result:
+    """Estimate the unknowns of ``names`` from ``logs`` (list of ``RunLog``) with the plant of
+    ``model`` (nominal values) and ``opts``. Module doc for the method. All logs must share the
+    sampling period and the joint count of the model."""
+    n = model.n
+    for lg in logs:
+        if lg.n != n:
+            raise ValueError(f"{lg.source}: the log has {lg.n} joints, the arm {n}")
+    L = logs[0].L
+    for lg in logs[1:]:
+        if abs(lg.L - L) > 1e-9 * L:
+            raise ValueError(f"{lg.source}: sampling period {lg.L:g} s differs from {logs[0].source}'s {L:g} s")
+    unk, skipped = unknowns(model, names, opts)
+    if not unk:
+        raise ValueError("identify: nothing to identify (" + "; ".join(f"{k}: {v}" for k, v in skipped.items()) + ")")
+    has_P = all(lg.P_L is not None for lg in logs)
+    w = make_windows(logs, cfg.window, cfg.sg_half)
+    dtype = w.q.dtype
+    B = w.q.shape[0]
+    p = len(unk)
+    k = NC * n
+    pb = Problem(model, unk, opts, L, has_P, cfg.bound)
+    sig_q = jnp.maximum(jnp.asarray(model.nl.encoder_noise, dtype), 1e-7)
+    sig_P = jnp.full((n,), cfg.sigma_P, dtype)
+    clamp = lambda phi: cfg.bound * jnp.tanh(phi / cfg.bound)  # noqa: E731 (|θ| < bound, smooth)
+
+    res_jit = jax.jit(lambda phi, D, sq, sp: jax.vmap(lambda d, w1: window_residual(pb, phi, d, w1, sq, sp))(D, w))
+    blk_jit = jax.jit(lambda phi, D, sq, sp: blocks(pb, phi, D, w, sq, sp))
+
+    def rms(r, sq, sp):
+        """Per-joint RMS of unwhitened residuals: positions [rad or m], pressures [Pa] or None."""
+        Wn = w.q.shape[1] * n
+        rr = np.asarray(r)
+        out_q = np.sqrt(np.mean(rr[:, :Wn].reshape(-1, n) ** 2, 0)) * np.asarray(sq)
+        out_P = np.sqrt(np.mean(rr[:, Wn:].reshape(-1, n) ** 2, 0)) * np.asarray(sp) if has_P else None
+        return out_q, out_P
+
+    phi = jnp.zeros(p, dtype)
+    D = jnp.zeros((B, k), dtype)
+    before_q, before_P = rms(res_jit(phi, D, sig_q, sig_P), sig_q, sig_P)
+    history = []
+    if cfg.optimiser == "lbfgs":
+        minimise = _lbfgs(lambda z, x0, P, sq, sp: _precond_cost(pb, w, clamp, p, B, k, x0, P, z, sq, sp))
+    for _ in range(1 + cfg.reweight):
+        if cfg.optimiser == "lm":
+            phi, D, hist = _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sig_q, sig_P, cfg.iterations)
+        else:  # optax L-BFGS in coordinates that make the Gauss-Newton metric block-wise the identity
+            bl = blk_jit(clamp(phi), D, sig_q, sig_P)
+            S, _, _ = reduced(bl)
+            P = (jnp.asarray(_inv_sqrt(S), dtype), jnp.asarray(_inv_sqrt(np.asarray(bl.E)), dtype))
+            x0 = jnp.concatenate([phi, D.reshape(-1)])
+            z, hist = minimise(jnp.zeros_like(x0), (x0, P, sig_q, sig_P), cfg.iterations)
+            x = x0 + _apply_precond(P, z, p, B, k)
+            phi, D = x[:p], x[p:].reshape(B, k)
+        history.append(hist)
+        new_q, new_P = rms(res_jit(clamp(phi), D, sig_q, sig_P), sig_q, sig_P)
+        sig_q = jnp.asarray(np.maximum(new_q, 1e-12), dtype)  # each channel weighted by its own noise level
+        if has_P:
+            sig_P = jnp.asarray(np.maximum(new_P, 1e-6), dtype)
+    theta = clamp(phi)
+    # Gauss-Newton / Fisher information at the estimate with the residual scales of the fit;
+    # the window start corrections marginalised (Schur complement)
+    bl = blk_jit(theta, D, sig_q, sig_P)
+    m_res = int(np.prod(w.q.shape)) * (2 if has_P else 1)
+    dof = max(m_res - p - B * k, 1)
+    s2 = float(np.sum(np.asarray(bl.rr))) / dof  # residual variance of the whitened fit (≈ 1)
+    S, _, _ = reduced(bl)
+    lam, V = np.linalg.eigh(S)
+    keep = lam > 1e-12 * max(lam.max(), 1e-300)
+    inv = np.where(keep, 1.0 / np.where(keep, lam, 1.0), 0.0)
+    var = np.einsum("ij,j,ij->i", V, inv, V) * s2
+    # a parameter with weight on a direction of no information has no finite variance
+    null_w = np.sqrt(np.sum(V[:, ~keep] ** 2, axis=1)) if (~keep).any() else np.zeros(p)
+    std = np.where(null_w > 1e-6, np.inf, np.sqrt(var))
+    after_q, after_P = rms(res_jit(theta, D, jnp.ones(n, dtype), jnp.ones(n, dtype)), np.ones(n), np.ones(n))
+    th = np.asarray(theta)
+    Cv = (V * inv) @ V.T
+    dC = np.sqrt(np.maximum(np.diag(Cv), 1e-300))
+    corr = Cv / np.outer(dC, dC)
+    table = []
+    for i, u in enumerate(unk):
+        if np.isfinite(std[i]):
+            lo = u.nominal * math.exp(max(min(th[i] - Z95 * std[i], 700), -700))
+            hi = u.nominal * math.exp(max(min(th[i] + Z95 * std[i], 700), -700))
+        else:
+            lo, hi = 0.0, math.inf
+        determined = bool(np.isfinite(std[i]) and Z95 * std[i] <= math.log(cfg.flag_factor))
+        others = [(abs(float(corr[i, j])), unk[j].label) for j in range(p) if j != i]
+        strongest = max(others, default=(float("nan"), None))
+        table.append({"name": u.label, "parameter": u.name, "joint": u.joint, "nominal": u.nominal,
+                      "estimate": u.nominal * math.exp(th[i]), "factor": math.exp(th[i]),
+                      "ci95": [lo, hi], "std_log": float(std[i]), "determined": determined,
+                      "most_correlated": {"with": strongest[1], "abs_corr": strongest[0]}})
+    fit = {"windows": B, "periods_per_window": cfg.window, "L_s": L, "residuals": m_res,
+           "unknowns": p, "start_corrections": B * k, "pressures_logged": has_P, "optimiser": cfg.optimiser,
+           "iterations": [len(h) - 1 for h in history], "cost": [h[-1] if h else None for h in history],
+           "residual_variance_whitened": s2,
+           "rms_q_before": before_q.tolist(), "rms_q_after": after_q.tolist(),
+           "rms_P_before_Pa": None if before_P is None else before_P.tolist(),
+           "rms_P_after_Pa": None if after_P is None else after_P.tolist(),
+           "information_rank": int(keep.sum())}
+    return Result(theta=th, std=std, unknowns=unk, skipped=skipped, table=table, fit=fit,
+                  sigma_q=np.asarray(sig_q), sigma_P=np.asarray(sig_P) if has_P else None, windows=w,
+                  D=np.asarray(D))
+
+
+def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: int):
+    """Levenberg-Marquardt on ½ rᵀr over (θ, D) with the block normal equations; θ = clamp(phi)
+    (the step is taken in phi, where the clamp's slope is ≈ 1). Returns (phi, D, costs)."""
+    cost = lambda ph, DD: 0.5 * float(np.sum(np.asarray(res_jit(clamp(ph), DD, sq, sp)) ** 2))  # noqa: E731
+    c = cost(phi, D)
+    hist = [c]
+    mu = 1e-3
+    for _ in range(iterations):
+        bl = blk_jit(clamp(phi), D, sq, sp)
+        accepted = False
+        for _ in range(12):
+            dth, dD = lm_step(bl, mu)
+            ph2, D2 = phi + jnp.asarray(dth, phi.dtype), D + jnp.asarray(dD, D.dtype)
+            c2 = cost(ph2, D2)
+            if np.isfinite(c2) and c2 < c:
+                accepted = True
+                break
+            mu *= 10.0
+        if not accepted:
+            break
+        rel = (c - c2) / max(c, 1e-300)
+        phi, D, c = ph2, D2, c2
+        hist.append(c)
+        mu = max(mu / 10.0, 1e-9)
+        if rel < 1e-9:
+            break
+    return phi, D, hist
+
+
+def _inv_sqrt(M):
+    """M^(-1/2) of symmetric PSD (..., k, k); directions without information left unit."""
+    lam, V = np.linalg.eigh(np.asarray(M))
+    keep = lam > 1e-12 * np.maximum(lam.max(-1, keepdims=True), 1e-300)
+    f = np.where(keep, 1.0 / np.sqrt(np.where(keep, lam, 1.0)), 1.0)
+    return (V * f[..., None, :]) @ np.swapaxes(V, -1, -2)
+
+
+def _apply_precond(P, z, p, B, k):
+    Pth, Pd = P
+    return jnp.concatenate([Pth @ z[:p], jnp.einsum("bkl,bl->bk", Pd, z[p:].reshape(B, k)).reshape(-1)])
+
+
+def _precond_cost(pb, w, clamp, p, B, k, x0, P, z, sq, sp):
+    x = x0 + _apply_precond(P, z, p, B, k)
+    phi, D = x[:p], x[p:].reshape(B, k)
+    r = jax.vmap(lambda d, w1: window_residual(pb, clamp(phi), d, w1, sq, sp))(D, w)
+    return 0.5 * jnp.sum(r**2)
+
+
+def simulated(model: Model, opts: PlantOptions, result_or_none, logs_windows: Windows, L: float, has_P: bool):
+    """Replayed positions (B, W, n) of the windows: nominal (result None, no start corrections)
+    or at the estimate with its start corrections (for the before/after figure)."""
+    n = model.n
+    if result_or_none is None:
+        unk, theta, D = [], jnp.zeros(0), jnp.zeros((logs_windows.q.shape[0], NC * n))
+    else:
+        unk, theta, D = result_or_none.unknowns, jnp.asarray(result_or_none.theta), jnp.asarray(result_or_none.D)
+    def one(d, w1):
+        m = apply(model, unk, theta, None)
+        s, h = start_state(m, opts, w1.q0, w1.v0, w1.a0, w1.P0, w1.u_prev, has_P, *corrections(d))
+        return replay(m, opts, L, s, h, w1.u)[0]
+
+    return np.asarray(jax.jit(jax.vmap(one))(D, logs_windows))
+
+
+def identified_model(model: Model, result: Result) -> Model:
+    """The model with the estimates in place of the nominal values."""
+    return apply(model, result.unknowns, jnp.asarray(result.theta))
+
+
+def excitation(q0, K: int, L: float, amplitude, freqs=(0.23, 0.51, 0.97), seed: int = 0):
+    """(K+1, n) joint references for an identification run: q0 plus a sum of sines per joint
+    (random phases, ``amplitude`` (n,) [rad or m] per sine), starting smoothly from rest (the
+    sines are faded in over the first second with a quintic ramp)."""
+    rng = np.random.default_rng(seed)
+    q0 = np.asarray(q0, float)
+    n = q0.shape[0]
+    t = np.arange(K + 1) * L
+    s = np.clip(t / 1.0, 0, 1)
+    fade = 10 * s**3 - 15 * s**4 + 6 * s**5
+    x = np.zeros((K + 1, n))
+    for f in freqs:
+        ph = rng.uniform(0, 2 * np.pi, n)
+        x += np.sin(2 * np.pi * f * t[:, None] + ph) - np.sin(ph)
+    return q0 + fade[:, None] * x * np.asarray(amplitude, float)
