@@ -98,3 +98,33 @@ def loss_curve(history, path, ylabel="loss"):
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3, which="both")
     return _save(fig, path)
+
+
+def identification(t, logged, before, after, path, joint_names=None):
+    """Logged against replayed joint positions, before (nominal) and after the fit, per joint,
+    as deviations from the logged start of each window. t: (B, W) [s]; logged, before, after:
+    (B, W, n) [rad or m]; windows are drawn one after another (gaps between logs are real)."""
+    logged, before, after = (np.asarray(x) for x in (logged, before, after))
+    t = np.asarray(t)
+    n = logged.shape[-1]
+    fig, axs = plt.subplots(n, 2, figsize=(12, 1.8 * n + 1), sharex=True, squeeze=False)
+    for j in range(n):
+        name = joint_names[j] if joint_names else f"J{j + 1}"
+        for b in range(t.shape[0]):
+            lab = (lambda s: s if b == 0 else None)
+            axs[j, 0].plot(t[b], logged[b, :, j], "k", lw=0.8, label=lab("logged"))
+            axs[j, 0].plot(t[b], before[b, :, j], "C3", lw=0.8, ls="--", label=lab("nominal plant"))
+            axs[j, 0].plot(t[b], after[b, :, j], "C0", lw=0.8, label=lab("identified plant"))
+            axs[j, 1].plot(t[b], (before[b, :, j] - logged[b, :, j]) * 1e3, "C3", lw=0.8, label=lab("nominal"))
+            axs[j, 1].plot(t[b], (after[b, :, j] - logged[b, :, j]) * 1e3, "C0", lw=0.8, label=lab("identified"))
+        axs[j, 0].set_ylabel(f"{name}\n[rad or m]", fontsize=8)
+        axs[j, 1].set_ylabel("replay − log\n[mrad or mm]", fontsize=8)
+        for ax in axs[j]:
+            ax.grid(alpha=0.3)
+    axs[0, 0].set_title("joint positions: log and open-loop replay of its currents")
+    axs[0, 1].set_title("replay error")
+    axs[0, 0].legend(fontsize=7)
+    axs[0, 1].legend(fontsize=7)
+    axs[-1, 0].set_xlabel("t [s]")
+    axs[-1, 1].set_xlabel("t [s]")
+    return _save(fig, path)

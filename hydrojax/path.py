@@ -268,7 +268,7 @@ def sample_times(task: PathTask, L: float):
     """Clock t_k = k L (K+1,) [s] and the path time s_k (K+1,) [s] reached at each (ramped start)."""
     if not L > 0:
         raise ValueError(f"sampling time L must be > 0 s, got {L}")
-    K = int(round(task.duration / L))
+    K = int(math.floor(task.duration / L + 1e-9))  # the last sample on the path, not past its end
     t = np.arange(K + 1) * L
     return t, task.t[0] + np.asarray(ramp_time(t, task.ramp))
 

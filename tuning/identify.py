@@ -37,6 +37,7 @@ is reported ``determined = False``: the estimate stays near the nominal, but it 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import NamedTuple
 
@@ -207,9 +208,10 @@ def make_windows(logs, window: int, sg_half: int) -> Windows:
     return Windows(**stack)
 
 
-def start_state(model: Model, opts: PlantOptions, q0, v0, a0, P0, u_prev, has_P: bool, dq, dv, dP):
+def start_state(model: Model, opts: PlantOptions, q0, v0, a0, P0, u_prev, has_P: bool, dq, dv, dP, dh):
     """The plant state at a window start (module doc) plus the window's start corrections
-    dq (n,) [rad or m], dv (n,) [rad/s or m/s] and dP (n,) [Pa]. Returns (PlantState, hys)."""
+    dq (n,) [rad or m], dv (n,) [rad/s or m/s], dP (n,) [Pa] and dh (n,) [mA] (valve-play
+    memory; no effect without the hysteresis option). Returns (PlantState, hys)."""
     if has_P:
         P_L = P0
     else:
@@ -217,7 +219,7 @@ def start_state(model: Model, opts: PlantOptions, q0, v0, a0, P0, u_prev, has_P:
         if opts.friction:
             tau = tau + friction(model.nl, v0)
         P_L = tau / (model.hyd.eta * model.hyd.N * model.hyd.D)
-    hys = saturate_current(model.hyd, u_prev)
+    hys = saturate_current(model.hyd, u_prev) + dh
     x_cmd, _ = plant.valve_input(model, opts, u_prev, hys)
     return PlantState(q=q0 + dq, v=v0 + dv, P_L=P_L + dP, x_v=x_cmd), hys
 
@@ -240,15 +242,16 @@ def replay(model: Model, opts: PlantOptions, L: float, state: PlantState, hys, u
 Q_SCALE = 1e-5  # [rad or m]
 V_SCALE = 1e-3  # [rad/s or m/s]
 P_SCALE = 1e5  # [Pa]
+H_SCALE = 0.1  # [mA]
 
 
-NC = 3  # start corrections per joint: q, v, P_L
+NC = 4  # start corrections per joint: q, v, P_L, valve-play memory
 
 
 def corrections(d):
-    """(3n,) scaled start corrections → dq, dv, dP (n,) each, in SI units."""
-    dq, dv, dP = jnp.split(d, NC)
-    return Q_SCALE * dq, V_SCALE * dv, P_SCALE * dP
+    """(4n,) scaled start corrections → dq, dv, dP, dh (n,) each, in SI units and mA."""
+    dq, dv, dP, dh = jnp.split(d, NC)
+    return Q_SCALE * dq, V_SCALE * dv, P_SCALE * dP, H_SCALE * dh
 
 
 class Problem(NamedTuple):
@@ -263,8 +266,8 @@ class Problem(NamedTuple):
 
 
 def window_residual(pb: Problem, phi, d, w1, sig_q, sig_P):
-    """Whitened residuals of one window: phi (p,) log-factors (no clamp), d (3n,) start
-    corrections of q, v, P_L in units of Q_SCALE, V_SCALE, P_SCALE; w1: one window of
+    """Whitened residuals of one window: phi (p,) log-factors (no clamp), d (4n,) start
+    corrections of q, v, P_L, play memory in units of Q_SCALE, V_SCALE, P_SCALE, H_SCALE; w1: one window of
     ``Windows``. Returns (W·n·c,)."""
     m = apply(pb.model, pb.unk, phi, None)
     s, h = start_state(m, pb.opts, w1.q0, w1.v0, w1.a0, w1.P0, w1.u_prev, pb.has_P, *corrections(d))
@@ -276,8 +279,36 @@ def window_residual(pb: Problem, phi, d, w1, sig_q, sig_P):
 
 
 def all_residuals(pb: Problem, phi, D, w: Windows, sig_q, sig_P):
-    """(B·W·n·c,) residuals of all windows; D: (B, 3n) start corrections."""
+    """(B·W·n·c,) residuals of all windows; D: (B, 4n) start corrections."""
     return jax.vmap(lambda d, w1: window_residual(pb, phi, d, w1, sig_q, sig_P))(D, w).reshape(-1)
+
+
+CHUNK = 4  # windows per compiled call: the programs do not depend on the number of windows
+
+
+@functools.partial(jax.jit, static_argnums=(0,))
+def _res_chunk(static, model, phi, D, w, sq, sp):
+    pb = Problem(model, *static)
+    return jax.vmap(lambda d, w1: window_residual(pb, phi, d, w1, sq, sp))(D, w)
+
+
+@functools.partial(jax.jit, static_argnums=(0,))
+def _blk_chunk(static, model, phi, D, w, sq, sp):
+    return blocks(Problem(model, *static), phi, D, w, sq, sp)
+
+
+def _chunked(fn, static, model, phi, D, w, sq, sp):
+    """fn over the windows in chunks of CHUNK (the last one padded with window 0 and cut),
+    results concatenated along the window axis."""
+    B = D.shape[0]
+    outs = []
+    for s in range(0, B, CHUNK):
+        idx = np.arange(s, s + CHUNK)
+        valid = int(np.sum(idx < B))
+        idx = np.where(idx < B, idx, 0)
+        out = fn(static, model, phi, D[idx], jax.tree.map(lambda x: x[idx], w), sq, sp)
+        outs.append(jax.tree.map(lambda x: x[:valid], out))
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs), *outs)
 
 
 class Blocks(NamedTuple):
@@ -294,7 +325,7 @@ class Blocks(NamedTuple):
 
 
 def blocks(pb: Problem, phi, D, w: Windows, sig_q, sig_P) -> Blocks:
-    """``Blocks`` at (phi, D), by forward mode per window (p + 3n tangents: each window's
+    """``Blocks`` at (phi, D), by forward mode per window (p + 4n tangents: each window's
     corrections touch only its own residuals, so no dense Jacobian of all windows is formed)."""
     p = phi.shape[0]
 
@@ -409,13 +440,15 @@ def identify(model: Model, opts: PlantOptions, logs, names=DEFAULT_NAMES, cfg: I
     B = w.q.shape[0]
     p = len(unk)
     k = NC * n
+    unk = tuple(unk)
     pb = Problem(model, unk, opts, L, has_P, cfg.bound)
+    static = (unk, opts, L, has_P, cfg.bound)
     sig_q = jnp.maximum(jnp.asarray(model.nl.encoder_noise, dtype), 1e-7)
     sig_P = jnp.full((n,), cfg.sigma_P, dtype)
     clamp = lambda phi: cfg.bound * jnp.tanh(phi / cfg.bound)  # noqa: E731 (|θ| < bound, smooth)
 
-    res_jit = jax.jit(lambda phi, D, sq, sp: jax.vmap(lambda d, w1: window_residual(pb, phi, d, w1, sq, sp))(D, w))
-    blk_jit = jax.jit(lambda phi, D, sq, sp: blocks(pb, phi, D, w, sq, sp))
+    res_jit = lambda phi, D, sq, sp: _chunked(_res_chunk, static, model, phi, D, w, sq, sp)  # noqa: E731
+    blk_jit = lambda phi, D, sq, sp: _chunked(_blk_chunk, static, model, phi, D, w, sq, sp)  # noqa: E731
 
     def rms(r, sq, sp):
         """Per-joint RMS of unwhitened residuals: positions [rad or m], pressures [Pa] or None."""
@@ -452,7 +485,8 @@ def identify(model: Model, opts: PlantOptions, logs, names=DEFAULT_NAMES, cfg: I
     # the window start corrections marginalised (Schur complement)
     bl = blk_jit(theta, D, sig_q, sig_P)
     m_res = int(np.prod(w.q.shape)) * (2 if has_P else 1)
-    dof = max(m_res - p - B * k, 1)
+    k_eff = (NC if opts.hysteresis else NC - 1) * n  # the play memory is no unknown without hysteresis
+    dof = max(m_res - p - B * k_eff, 1)
     s2 = float(np.sum(np.asarray(bl.rr))) / dof  # residual variance of the whitened fit (≈ 1)
     S, _, _ = reduced(bl)
     lam, V = np.linalg.eigh(S)
@@ -482,7 +516,7 @@ def identify(model: Model, opts: PlantOptions, logs, names=DEFAULT_NAMES, cfg: I
                       "ci95": [lo, hi], "std_log": float(std[i]), "determined": determined,
                       "most_correlated": {"with": strongest[1], "abs_corr": strongest[0]}})
     fit = {"windows": B, "periods_per_window": cfg.window, "L_s": L, "residuals": m_res,
-           "unknowns": p, "start_corrections": B * k, "pressures_logged": has_P, "optimiser": cfg.optimiser,
+           "unknowns": p, "start_corrections": B * k_eff, "pressures_logged": has_P, "optimiser": cfg.optimiser,
            "iterations": [len(h) - 1 for h in history], "cost": [h[-1] if h else None for h in history],
            "residual_variance_whitened": s2,
            "rms_q_before": before_q.tolist(), "rms_q_after": after_q.tolist(),

@@ -1,0 +1,202 @@
+"""``hydrojax identify``: estimate the uncertain plant parameters from logged runs.
+
+    hydrojax identify --log F.csv [--log G.csv ...] [--config C.toml] [--out DIR]
+                      [--params beta_e,Cd_w,...] [--window N] [--iterations N]
+
+Replays each log's valve currents open loop through the plant of the config (its [arm] and
+[plant] sections: the options must match the arm the logs come from, e.g. friction and dead zone
+on to identify them), in windows of N periods started from the logged state (multiple
+shooting), and fits log-factors on the nominal parameters by Levenberg-Marquardt (or optax
+L-BFGS, ``--optimiser lbfgs``) on exact forward-mode derivatives (tuning/identify.py). Logs:
+columns t, q_1..q_n, u_1..u_n [mA], optional P_L_1..P_L_n [Pa], uniform sampling (hydrojax/
+runlog.py; ``hydrojax simulate --log`` writes one).
+
+Writes DIR/identified.toml (the actuator table of the arm with the estimates, same format as
+hydrojax/arms/hydraulic_arm.toml), DIR/config.toml (an [arm] and [plant] section that uses it,
+payload included), DIR/results.json (per parameter: nominal, estimate, 95 % interval from the
+Gauss-Newton information, determined or not; the fit residuals before and after) and
+DIR/fit.png (logged against replayed joints, before and after the fit). A parameter the logs do
+not determine (interval wider than a factor 2 either side, or no information) is flagged, not
+claimed; its estimate stays near the nominal value.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+
+def toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(float(v)) if isinstance(v, float) else str(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} to TOML")
+
+
+def write_toml(path, tables: dict, header: str = "") -> str:
+    """Write {section: {key: value}} (one level of tables, values numbers / strings / lists)."""
+    lines = [header.rstrip()] if header else []
+    for section, table in tables.items():
+        lines += ["", f"[{section}]"]
+        for key, v in table.items():
+            lines.append(f"{key} = {toml_value(v)}")
+    Path(path).write_text("\n".join(lines).lstrip("\n") + "\n")
+    return str(path)
+
+
+def identified_tables(params: dict, result, payload: float) -> dict:
+    """The parameter tables (``hydrojax.arm.load_params`` form) with the estimates in place."""
+    import copy
+
+    import numpy as np
+
+    from hydrojax.arm import HYDRAULIC_KEYS
+    from tuning.identify import PARAMS
+
+    out = copy.deepcopy(params)
+    out.setdefault("payload", {})["mass"] = payload
+    for row in result.table:
+        paths = PARAMS[row["parameter"]][0] if row["parameter"] in PARAMS else (tuple(row["parameter"].split(".")),)
+        for path in paths:
+            if path == ("body", "payload_mass"):
+                out["payload"]["mass"] = row["estimate"]
+                continue
+            key = path[1]
+            section = HYDRAULIC_KEYS[key][0] if path[0] == "hyd" else "nonlinearities"
+            vals = out[section][key]
+            f = row["factor"]
+            if row["joint"] is None:
+                out[section][key] = (np.asarray(vals, float) * f).tolist() if isinstance(vals, list) else float(vals) * f
+            else:
+                vals = list(np.broadcast_to(np.asarray(vals, float), (len(result.sigma_q),)))
+                vals[row["joint"]] = float(vals[row["joint"]]) * f
+                out[section][key] = [float(x) for x in vals]
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="hydrojax identify", description=__doc__.splitlines()[0])
+    ap.add_argument("--log", action="append", required=True, metavar="F.csv", help="a logged run (repeat for more)")
+    ap.add_argument("--config", help="TOML config: the arm ([arm]) and plant options ([plant]) to identify")
+    ap.add_argument("--out", default="out/identify", help="output folder (default out/identify)")
+    ap.add_argument("--params", default=None,
+                    help="comma-separated parameters (default: beta_e,C_tm,Cd_w,F_c,B_m,dead_zone,payload; "
+                         "also any Model leaf such as hyd.tau_v, nl.hysteresis)")
+    ap.add_argument("--window", type=int, default=None, help="periods per shooting window (default 500)")
+    ap.add_argument("--iterations", type=int, default=None, help="optimiser iterations per fit (default 30)")
+    ap.add_argument("--optimiser", choices=("lm", "lbfgs"), default="lm")
+    ap.add_argument("--no-figures", action="store_true")
+    args = ap.parse_args(argv)
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import dataclasses
+
+    import numpy as np
+
+    from experiments import build, config
+    from hydrojax.arm import DEFAULT_PARAMS, load_params
+    from hydrojax.runlog import read_log
+    from hydrojax.types import PlantOptions
+    from tuning import identify as idf
+
+    def fail(msg):
+        print(f"hydrojax identify: {msg}", file=sys.stderr)
+        return 2
+
+    try:
+        cfg = config.load(args.config)
+        model = build.make_model(cfg)
+        opts = PlantOptions(**cfg["plant"])
+        logs = [read_log(p, n=model.n) for p in args.log]
+        names = tuple(x.strip() for x in args.params.split(",") if x.strip()) if args.params else idf.DEFAULT_NAMES
+        icfg = idf.IdentConfig()
+        if args.window is not None:
+            if args.window < 2:
+                return fail(f"--window must be >= 2 periods, got {args.window}")
+            icfg = dataclasses.replace(icfg, window=args.window)
+        if args.iterations is not None:
+            if args.iterations < 0:
+                return fail(f"--iterations must be >= 0, got {args.iterations}")
+            icfg = dataclasses.replace(icfg, iterations=args.iterations)
+        icfg = dataclasses.replace(icfg, optimiser=args.optimiser)
+        for name in names:
+            idf.unknowns(model, (name,), opts)  # unknown names fail here, before any compilation
+    except (ValueError, FileNotFoundError) as err:
+        return fail(str(err))
+    L = logs[0].L
+    if abs(L - cfg["controller"]["L"]) > 1e-9:
+        print(f"note: the logs are sampled every {L * 1e3:g} ms; the config's controller.L is "
+              f"{cfg['controller']['L'] * 1e3:g} ms (the replay uses the logs' period)")
+    rows = sum(lg.q.shape[0] for lg in logs)
+    print(f"logs: {len(logs)} ({rows} rows, {rows * L:.1f} s at {L * 1e3:g} ms; pressures "
+          f"{'logged' if all(lg.P_L is not None for lg in logs) else 'not logged: from the inverse dynamics'}); "
+          f"plant {opts}", flush=True)
+    t0 = time.perf_counter()
+    try:
+        res = idf.identify(model, opts, logs, names, icfg)
+    except ValueError as err:
+        return fail(str(err))
+    fit_s = time.perf_counter() - t0
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    w = max(len(r["name"]) for r in res.table)
+    print(f"\n{'parameter':<{w}} | {'nominal':>11} | {'estimate':>11} | {'95 % interval':>25} | determined")
+    for r in res.table:
+        lo, hi = r["ci95"]
+        ci = f"[{lo:.4g}, {hi:.4g}]" if math.isfinite(hi) else "(no information)"
+        print(f"{r['name']:<{w}} | {r['nominal']:11.4g} | {r['estimate']:11.4g} | {ci:>25} | "
+              f"{'yes' if r['determined'] else 'NO'}")
+    for label, why in res.skipped.items():
+        print(f"{label:<{w}} | not identified: {why}")
+    f = res.fit
+    print(f"\nfit: {f['windows']} windows of {f['periods_per_window']} periods, {f['unknowns']} parameters + "
+          f"{f['start_corrections']} window-start corrections, {f['iterations']} iterations, {fit_s:.1f} s")
+    print("RMS replay error per joint before -> after [mrad or mm]: " + ", ".join(
+        f"{a * 1e3:.3g} -> {b * 1e3:.3g}" for a, b in zip(f["rms_q_before"], f["rms_q_after"])))
+
+    params_path = cfg["arm"]["params"] or DEFAULT_PARAMS
+    params = load_params(params_path)
+    payload = next((r["estimate"] for r in res.table if r["parameter"] == "payload"), cfg["arm"]["payload"])
+    tables = identified_tables(params, res, payload)
+    written = [write_toml(out / "identified.toml", tables,
+                          f"# hydrojax identify: {params_path} with the estimates from {', '.join(args.log)}\n"
+                          "# (results.json: intervals; parameters marked undetermined there keep near-nominal values)")]
+    written.append(write_toml(out / "config.toml", {
+        "arm": {"urdf": cfg["arm"]["urdf"], "params": str((out / "identified.toml").resolve()), "payload": payload},
+        "plant": cfg["plant"]}, "# hydrojax identify: the identified arm; merge into a run's config or use as --config"))
+    results = {
+        "parameters": res.table,
+        "not_identified": res.skipped,
+        "fit": {**f, "seconds": fit_s},
+        "logs": args.log,
+        "plant": vars(opts),
+        "config": cfg,
+    }
+    (out / "results.json").write_text(json.dumps(results, indent=2, default=float))
+    written.append(str(out / "results.json"))
+    if not args.no_figures:
+        from experiments import figures
+
+        has_P = f["pressures_logged"]
+        before = idf.simulated(model, opts, None, res.windows, L, has_P)
+        after = idf.simulated(model, opts, res, res.windows, L, has_P)
+        written.append(figures.identification(res.windows.t, res.windows.q, before, after, out / "fit.png",
+                                              model.body.joint_names))
+    print("wrote " + ", ".join(written))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,105 @@
+"""Identification from logs: a synthetic log of a perturbed plant, recovered within the reported
+95 % intervals; longer logs give narrower intervals; undeterminable parameters are flagged."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import build, config
+from experiments.identify import identified_tables, write_toml
+from hydrojax import plant, runlog
+from hydrojax.arm import build_model, load_params
+from hydrojax.rollout import RolloutConfig, rollout_jit
+from hydrojax.types import PlantOptions
+from tuning import identify as idf
+from tuning.montecarlo import plant_noise
+
+NAMES = ("beta_e", "Cd_w", "B_m", "payload", "nl.hysteresis")  # hysteresis: off in this plant, no information
+TRUE = {"beta_e": [0.8, 1.2, 0.7, 1.3, 0.9, 1.1], "Cd_w": [1.1, 0.9, 1.05, 0.95, 1.1, 0.9],
+        "B_m": [1.5, 0.7, 1.3, 0.8, 1.2, 0.9], "payload": [0.8], "nl.hysteresis": [1.0] * 6}
+SIGMA_P = 2e4  # [Pa] pressure sensor noise
+CFG = idf.IdentConfig(window=250, iterations=20)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cfg = config.load(None)
+    model = build.make_model(cfg)
+    gains = build.make_gains(cfg, model.n)
+    opts = PlantOptions()
+    unk, _ = idf.unknowns(model, NAMES, opts)
+    theta = jnp.log(jnp.asarray([TRUE[u.name][u.joint or 0] for u in unk]))
+    true = idf.apply(model, unk, theta)
+    q0 = jnp.asarray(build.default_task()["q_nominal"])
+    K = 3000
+    q_d = jnp.asarray(idf.excitation(q0, K, 1e-3, [0.01, 0.005, 0.008, 0.01, 0.02, 0.03]))
+    noise = plant_noise(jax.random.PRNGKey(3), K, true.nl.encoder_noise)
+    traj = rollout_jit(true, gains, q_d, RolloutConfig(plant=opts), noise)
+    assert not bool(traj.diverged)
+    P0 = plant.rest_state(true, q_d[0])[0].P_L
+    t, q, u, P = runlog.log_from_rollout(np.arange(K + 1) * 1e-3, q_d[0], P0, traj, noise=noise)
+    P = P + SIGMA_P * np.random.default_rng(1).standard_normal(P.shape)
+
+    def log(rows):
+        return runlog.RunLog(t[:rows], q[:rows], u[:rows], P[:rows], f"synthetic ({rows} rows)")
+
+    short = idf.identify(model, opts, [log(1501)], NAMES, CFG)
+    long = idf.identify(model, opts, [log(3001)], NAMES, CFG)
+    truth = {u.label: u.nominal * float(np.exp(th)) for u, th in zip(unk, np.asarray(theta))}
+    return model, short, long, truth
+
+
+def test_recovers_the_perturbed_plant_within_its_intervals(setup):
+    _, short, long, truth = setup
+    for res in (short, long):
+        rows = [r for r in res.table if r["parameter"] != "nl.hysteresis"]
+        assert all(r["determined"] for r in rows)
+        z = np.array([np.log(r["estimate"] / truth[r["name"]]) / r["std_log"] for r in rows])
+        inside = [r["ci95"][0] <= truth[r["name"]] <= r["ci95"][1] for r in rows]
+        # 19 parameters at 95 %: about one may fall outside by chance; none beyond 3.3 sigma (99.9 %)
+        assert sum(inside) >= len(rows) - 2, [(r["name"], round(zz, 2)) for r, zz in zip(rows, z)]
+        assert np.max(np.abs(z)) < 3.3, [(r["name"], round(zz, 2)) for r, zz in zip(rows, z)]
+        # the fit reaches the noise: whitened residual variance 1, position residual at the encoder noise
+        assert abs(res.fit["residual_variance_whitened"] - 1) < 0.05
+        assert np.all(np.asarray(res.fit["rms_q_after"]) < 1.2 * np.asarray(setup[0].nl.encoder_noise))
+        assert np.all(np.asarray(res.fit["rms_q_before"]) > 3 * np.asarray(res.fit["rms_q_after"]))
+
+
+def test_intervals_shrink_with_a_longer_log(setup):
+    _, short, long, _ = setup
+    s = np.array([r["std_log"] for r in short.table if r["determined"]])
+    lg = np.array([r["std_log"] for r in long.table if r["determined"]])
+    assert s.shape == lg.shape
+    assert np.all(lg < 0.9 * s), lg / s  # twice the data: about 1/sqrt(2)
+
+
+def test_undeterminable_parameter_is_flagged(setup):
+    _, short, _, _ = setup
+    hys = [r for r in short.table if r["parameter"] == "nl.hysteresis"]
+    assert len(hys) == 6
+    assert all(not r["determined"] and r["ci95"] == [0.0, float("inf")] for r in hys)
+    assert all(abs(r["factor"] - 1.0) < 1e-9 for r in hys)  # no information: left at the nominal value
+
+
+def test_identified_toml_loads_as_the_arm(tmp_path, setup):
+    model, short, _, _ = setup
+    params = load_params()
+    est = {r["name"]: r["estimate"] for r in short.table}
+    write_toml(tmp_path / "identified.toml", identified_tables(params, short, est["payload"]))
+    loaded = load_params(tmp_path / "identified.toml")
+    m2 = build_model(model.body, loaded)
+    j3 = model.body.joint_names[2]
+    assert float(m2.hyd.beta_e[2]) == pytest.approx(est[f"beta_e[{j3}]"], rel=1e-12)
+    assert float(m2.hyd.Cd_w[2]) == pytest.approx(est[f"Cd_w[{j3}]"], rel=1e-12)
+    assert loaded["payload"]["mass"] == pytest.approx(est["payload"], rel=1e-12)
+    np.testing.assert_array_equal(np.asarray(m2.hyd.V_t), np.asarray(model.hyd.V_t))  # untouched keys kept
+
+
+def test_friction_is_not_identified_without_the_friction_model(setup):
+    model = setup[0]
+    unk, skipped = idf.unknowns(model, ("F_c", "Cd_w"), PlantOptions())
+    assert {u.name for u in unk} == {"Cd_w"}
+    assert all("friction is off" in why for why in skipped.values()) and len(skipped) == 6
+    with pytest.raises(ValueError, match="unknown parameter 'nl.nope'"):
+        idf.unknowns(model, ("nl.nope",), PlantOptions())

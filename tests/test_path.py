@@ -1,0 +1,103 @@
+"""Tool paths as the task: CSV and segment input, resampling, start from rest, reach checks."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import build, config
+from hydrojax.path import PathError, hermite, make_path_reference, read_path_csv, segments_path
+from hydrojax.task import ik_residual
+
+CONFIGS = build.__file__.rsplit("/", 1)[0] + "/configs"
+
+
+def _csv(tmp_path, text, name="p.csv"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+@pytest.fixture(scope="module")
+def arm():
+    cfg = config.load(None)
+    model = build.make_model(cfg)
+    return model, jnp.asarray(build.default_task()["q_nominal"])
+
+
+def test_hermite_exact_on_samples_and_on_a_straight_line():
+    t = np.array([0.0, 0.3, 1.0, 1.2, 2.0])
+    y = np.column_stack([0.1 * t + 2.0, -0.05 * t, np.full_like(t, 1.9)])  # constant speed, uneven rate
+    s = np.linspace(0, 2, 57)
+    np.testing.assert_allclose(hermite(t, y, s), np.column_stack([0.1 * s + 2.0, -0.05 * s, np.full_like(s, 1.9)]),
+                               rtol=0, atol=1e-14)
+    yy = np.sin(t)[:, None]
+    np.testing.assert_allclose(hermite(t, yy, t), yy, atol=1e-15)
+
+
+def test_non_monotonic_time_names_the_line(tmp_path):
+    p = _csv(tmp_path, "t,x,y,z\n0,2.6,0,1.95\n0.1,2.61,0,1.95\n0.1,2.62,0,1.95\n")
+    with pytest.raises(PathError, match=r"p\.csv, line 4: time t = 0\.1 s does not increase"):
+        read_path_csv(p)
+
+
+def test_nan_and_missing_column_name_line_and_column(tmp_path):
+    p = _csv(tmp_path, "t,x,y,z\n0,2.6,0,1.95\n0.1,nan,0,1.95\n")
+    with pytest.raises(PathError, match=r"line 3: column x is nan"):
+        read_path_csv(p)
+    p = _csv(tmp_path, "t,x,z\n0,2.6,1.95\n0.1,2.6,1.95\n")
+    with pytest.raises(PathError, match=r"line 1: missing columns \['y'\]"):
+        read_path_csv(p)
+    p = _csv(tmp_path, "t,x,y,z,roll\n0,2.6,0,1.95,0\n0.1,2.6,0,1.95,0\n")
+    with pytest.raises(PathError, match="roll, pitch, yaw"):
+        read_path_csv(p)
+
+
+def test_unreachable_point_names_the_line(tmp_path, arm):
+    model, q_nom = arm
+    rows = ["t,x,y,z"] + [f"{0.1 * i:.1f},{2.6 + 0.01 * i},0,1.95" for i in range(5)]
+    rows += ["0.5,9.0,0,1.95", "0.6,2.66,0,1.95"]  # line 7: 9 m out, beyond the arm's reach
+    task = read_path_csv(_csv(tmp_path, "\n".join(rows) + "\n"), ramp=0.1)
+    with pytest.raises(PathError, match=r"line (6|7) \(path t = .* out of reach"):
+        make_path_reference(model, task, 1e-2, q_nom)
+
+
+def test_path_reference_starts_at_rest_on_the_path(tmp_path, arm):
+    model, q_nom = arm
+    task = segments_path([2.6, -0.15, 1.95], [{"line": [2.7, -0.15, 1.95], "speed": 0.025},
+                                              {"arc": [2.7, -0.10, 1.95], "angle": 90.0, "speed": 0.025}], ramp=1.0)
+    ref = make_path_reference(model, task, 1e-3, q_nom)
+    p = np.asarray(ref.p_d)
+    assert ik_residual(model, ref) < 1e-9
+    np.testing.assert_allclose(p[0], [2.6, -0.15, 1.95], atol=1e-15)
+    v = np.diff(p, axis=0) / 1e-3
+    speed = np.linalg.norm(v, axis=1)
+    assert speed[0] < 1e-6 and abs(speed[-1] - 0.025) < 1e-4  # from rest to the path speed
+    # the samples stay on the path: on the line (y = -0.15) or on the arc (radius 0.05 about its centre)
+    r_arc = np.linalg.norm(p[:, :2] - [2.7, -0.10], axis=1)
+    assert np.all(np.minimum(np.abs(p[:, 1] + 0.15), np.abs(r_arc - 0.05)) < 1e-6)
+    assert 0 <= task.duration - ref.t[-1] < 1e-3
+
+
+def test_segments_errors_name_the_segment():
+    with pytest.raises(PathError, match=r"segment 2\)\.speed"):
+        segments_path([0, 0, 0], [{"line": [1, 0, 0], "speed": 0.1}, {"line": [1, 1, 0], "speed": -1}])
+    with pytest.raises(PathError, match=r"segment 1\): the current point"):
+        segments_path([0, 0, 1], [{"arc": [0, 1, 0], "angle": 90.0, "speed": 0.1}])
+
+
+def test_rect_cut_example_is_the_rounded_rectangle():
+    cfg = config.load(f"{CONFIGS}/rect_cut.toml")
+    task, _ = build.make_task(cfg, 6)
+    p = task.p
+    assert task.t[-1] == pytest.approx(1.314159 / 0.025, rel=1e-4)
+    np.testing.assert_allclose(p.min(0), [2.4, -0.15, 1.95], atol=1e-9)
+    np.testing.assert_allclose(p.max(0), [2.8, 0.15, 1.95], atol=1e-9)
+    # rounded corners: nothing within the 50 mm corner radius's cut-off of the box corners
+    for cx, cy in ((2.75, -0.10), (2.75, 0.10), (2.45, 0.10), (2.45, -0.10)):
+        d = np.linalg.norm(p[:, :2] - [cx, cy], axis=1)
+        assert d.max() > 0.05 and np.min(np.abs(d - 0.05)[d > 0.05 - 1e-9]) < 1e-9
+        corner = np.array([cx + 0.05 * np.sign(cx - 2.6), cy + 0.05 * np.sign(cy)])
+        assert np.linalg.norm(p[:, :2] - corner, axis=1).min() > 0.05 * (np.sqrt(2) - 1) - 1e-6
+    with pytest.raises(config.ConfigError, match="task.path and task.segments"):
+        config.load(f"{CONFIGS}/rect_cut.toml", {"task": {"segments": [{"line": [2.6, 0, 1.95], "speed": 0.1}],
+                                                          "start": [2.5, 0, 1.95]}})
