@@ -21,14 +21,23 @@ Unknowns: log-factors θ on nominal values, value = nominal · exp(θ), for each
 θ is kept within ±``bound`` (log 20 by default) by a smooth clamp, so the optimiser cannot drive
 the replay to a non-physical plant.
 
+Each window also has start corrections (q, v, P_L and the valve-play memory, per joint) fitted
+with the parameters: the logged start is noisy, and a start error that is not modelled biases
+the parameters (a 2e-5 rad offset of q0 alone moved estimates by several of their σ).
+
 Fit: whitened residuals r = (simulated − logged) / σ per channel (positions, and pressures when
-logged), cost ½ mean(r²), minimised with optax L-BFGS (zoom line search). σ starts at the
-model's encoder noise (positions) and ``sigma_P`` (pressures); after a first fit each channel's
-σ is set to its RMS residual and the fit is repeated (iteratively reweighted).
+logged), cost ½ rᵀr, minimised by Levenberg-Marquardt on the exact forward-mode Jacobian
+(normal equations in blocks: each window's corrections are eliminated by a Schur complement, so
+no dense Jacobian of all windows is formed), or by optax L-BFGS (``optimiser = "lbfgs"``) in
+Gauss-Newton-preconditioned coordinates (slower: dozens of iterations where LM needs ~10). σ
+starts at the model's encoder noise (positions) and ``sigma_P`` (pressures); after a first fit
+each channel's σ is set to its RMS residual and the fit is repeated (iteratively reweighted).
+The windows are evaluated in compiled chunks of ``CHUNK``, so logs of any length reuse one program.
 
 Intervals: Gauss-Newton / Fisher information F = JᵀJ of the whitened residuals at the estimate
-(J by forward mode), covariance F⁻¹ (eigen-decomposition, with eigenvalues below 1e-12·max
-treated as zero information: infinite variance). 95 % interval on θ: θ̂ ± 1.96 σ_θ, mapped to
+(J by forward mode), times the residual variance; the start corrections marginalised (the θ
+block of F⁻¹ = inverse of the Schur complement); eigenvalues below 1e-12·max count as no
+information (infinite variance for every parameter with weight on them). 95 % interval on θ: θ̂ ± 1.96 σ_θ, mapped to
 values (asymmetric). A parameter whose interval spans more than a factor ``flag_factor`` on
 either side, or whose nominal is 0 (no factor can move it), or that the plant options switch off,
 is reported ``determined = False``: the estimate stays near the nominal, but it is not claimed.
