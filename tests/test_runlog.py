@@ -66,3 +66,19 @@ def test_nan_and_bad_time_are_named(tmp_path):
         read_log(p, n=6)
     with pytest.raises(LogError, match="log file not found"):
         read_log(tmp_path / "nope.csv")
+
+
+def test_simulate_writes_a_log_that_identify_reads(tmp_path, capsys):
+    from experiments import identify, simulate
+
+    log = tmp_path / "run.csv"
+    assert simulate.main(["--horizon", "0.05", "--log", str(log), "--out", str(tmp_path / "sim"), "--no-figures"]) == 0
+    lg = read_log(log, n=6)
+    assert lg.q.shape == (50, 6) and lg.P_L is not None and lg.L == pytest.approx(1e-3)
+    assert np.all(np.diff(lg.q[:, 0]) != 0) or np.ptp(lg.q, axis=0).max() > 0  # the arm moved
+    bad = tmp_path / "bad.csv"
+    bad.write_text(log.read_text().replace("q_3,", "q_x,", 1))
+    assert identify.main(["--log", str(bad), "--out", str(tmp_path / "id")]) == 2
+    assert "unknown columns ['q_x']" in capsys.readouterr().err
+    assert identify.main(["--log", str(log), "--params", "beta_e,nope", "--out", str(tmp_path / "id")]) == 2
+    assert "unknown parameter 'nope'" in capsys.readouterr().err
