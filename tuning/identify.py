@@ -82,15 +82,18 @@ class IdentConfig:
     window-start velocity; sigma_P: [Pa] initial pressure noise scale; iterations: optimiser
     iterations per fit; optimiser: 'lm' (Levenberg-Marquardt on the block normal equations) or
     'lbfgs' (optax L-BFGS, Gauss-Newton preconditioned); reweight: fits after the first (σ
-    re-estimated before each);
-    bound: |θ| limit (log-factor); flag_factor: an interval wider than this factor on a side
-    counts as undetermined."""
+    re-estimated before each); prior_log_std: σ of a weak Gaussian prior on each log-factor
+    (LM only; keeps parameters the logs barely inform near their nominal values, negligible for
+    determined ones; the reported intervals are from the data alone); bound: |θ| limit
+    (log-factor); flag_factor: an interval wider than this factor on a side, or an estimate
+    within 10 % of the bound, counts as undetermined."""
 
     window: int = 500
     sg_half: int = 20
     sigma_P: float = 1e4
     iterations: int = 30
     optimiser: str = "lm"
+    prior_log_std: float = 1.0
     reweight: int = 1
     bound: float = math.log(20.0)
     flag_factor: float = 2.0
@@ -372,9 +375,13 @@ def reduced(bl: Blocks, mu: float = 0.0):
     return S, b, Ei
 
 
-def lm_step(bl: Blocks, mu: float):
-    """Levenberg-Marquardt step (Δθ (p,), ΔD (B, k)) for damping mu."""
+def lm_step(bl: Blocks, mu: float, phi=None, prior_w: float = 0.0):
+    """Levenberg-Marquardt step (Δθ (p,), ΔD (B, k)) for damping mu, with the prior term
+    ½ prior_w |phi|² (a weak pull of the log-factors toward the nominal values) when given."""
     S, b, Ei = reduced(bl, mu)
+    if prior_w:
+        S = S + prior_w * (1 + mu) * np.eye(S.shape[0])
+        b = b + prior_w * np.asarray(phi)
     dth = -np.linalg.lstsq(S, b, rcond=1e-13)[0]
     C, h = np.asarray(bl.C), np.asarray(bl.h)
     dD = -np.einsum("bkl,bl->bk", Ei, h + np.einsum("bpk,p->bk", C, dth))
@@ -475,7 +482,8 @@ def identify(model: Model, opts: PlantOptions, logs, names=DEFAULT_NAMES, cfg: I
         minimise = _lbfgs(lambda z, x0, P, sq, sp: _precond_cost(pb, w, clamp, p, B, k, x0, P, z, sq, sp))
     for _ in range(1 + cfg.reweight):
         if cfg.optimiser == "lm":
-            phi, D, hist = _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sig_q, sig_P, cfg.iterations)
+            phi, D, hist = _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sig_q, sig_P, cfg.iterations,
+                                                1.0 / cfg.prior_log_std**2)
         else:  # optax L-BFGS in coordinates that make the Gauss-Newton metric block-wise the identity
             bl = blk_jit(clamp(phi), D, sig_q, sig_P)
             S, _, _ = reduced(bl)
@@ -517,12 +525,13 @@ def identify(model: Model, opts: PlantOptions, logs, names=DEFAULT_NAMES, cfg: I
             hi = u.nominal * math.exp(max(min(th[i] + Z95 * std[i], 700), -700))
         else:
             lo, hi = 0.0, math.inf
-        determined = bool(np.isfinite(std[i]) and Z95 * std[i] <= math.log(cfg.flag_factor))
+        at_bound = abs(th[i]) > 0.9 * cfg.bound
+        determined = bool(np.isfinite(std[i]) and Z95 * std[i] <= math.log(cfg.flag_factor) and not at_bound)
         others = [(abs(float(corr[i, j])), unk[j].label) for j in range(p) if j != i]
         strongest = max(others, default=(float("nan"), None))
         table.append({"name": u.label, "parameter": u.name, "joint": u.joint, "nominal": u.nominal,
                       "estimate": u.nominal * math.exp(th[i]), "factor": math.exp(th[i]),
-                      "ci95": [lo, hi], "std_log": float(std[i]), "determined": determined,
+                      "ci95": [lo, hi], "std_log": float(std[i]), "determined": determined, "at_bound": bool(at_bound),
                       "most_correlated": {"with": strongest[1], "abs_corr": strongest[0]}})
     fit = {"windows": B, "periods_per_window": cfg.window, "L_s": L, "residuals": m_res,
            "unknowns": p, "start_corrections": B * k_eff, "pressures_logged": has_P, "optimiser": cfg.optimiser,
@@ -537,10 +546,12 @@ def identify(model: Model, opts: PlantOptions, logs, names=DEFAULT_NAMES, cfg: I
                   D=np.asarray(D))
 
 
-def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: int):
-    """Levenberg-Marquardt on ½ rᵀr over (θ, D) with the block normal equations; θ = clamp(phi)
-    (the step is taken in phi, where the clamp's slope is ≈ 1). Returns (phi, D, costs)."""
-    cost = lambda ph, DD: 0.5 * float(np.sum(np.asarray(res_jit(clamp(ph), DD, sq, sp)) ** 2))  # noqa: E731
+def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: int, prior_w: float = 0.0):
+    """Levenberg-Marquardt on ½ rᵀr + ½ prior_w |phi|² over (θ, D) with the block normal
+    equations; θ = clamp(phi) (the step is taken in phi, where the clamp's slope is ≈ 1).
+    Returns (phi, D, costs)."""
+    cost = lambda ph, DD: 0.5 * (float(np.sum(np.asarray(res_jit(clamp(ph), DD, sq, sp)) ** 2))  # noqa: E731
+                                 + prior_w * float(np.sum(np.asarray(ph) ** 2)))
     c = cost(phi, D)
     hist = [c]
     mu = 1e-3
@@ -548,7 +559,7 @@ def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: in
         bl = blk_jit(clamp(phi), D, sq, sp)
         accepted = False
         for _ in range(12):
-            dth, dD = lm_step(bl, mu)
+            dth, dD = lm_step(bl, mu, phi, prior_w)
             ph2, D2 = phi + jnp.asarray(dth, phi.dtype), D + jnp.asarray(dD, D.dtype)
             c2 = cost(ph2, D2)
             if np.isfinite(c2) and c2 < c:
