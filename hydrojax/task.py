@@ -123,15 +123,21 @@ def _ik_point(model, q, p_d, R_d, q_nominal, iterations, posture_gain):
 
 @jax.jit
 def _solve_ik(model, q0, p_d, R_d, q_nominal, posture_gain):
-    if R_d.ndim == 2:  # one orientation for the whole path
-        R_d = jnp.broadcast_to(R_d, (p_d.shape[0], 3, 3))
+    if R_d.ndim == 2:  # one orientation for the whole path (the circle): R_d is a constant
+        q_start = _ik_point(model, q0, p_d[0], R_d, q_nominal, 50, posture_gain)
+
+        def step(q, p):
+            q = _ik_point(model, q, p, R_d, q_nominal, 3, posture_gain)
+            return q, q
+
+        return jax.lax.scan(step, q_start, p_d)[1]
     q_start = _ik_point(model, q0, p_d[0], R_d[0], q_nominal, 50, posture_gain)
 
-    def step(q, x):
+    def step_r(q, x):
         q = _ik_point(model, q, *x, q_nominal, 3, posture_gain)
         return q, q
 
-    return jax.lax.scan(step, q_start, (p_d, R_d))[1]
+    return jax.lax.scan(step_r, q_start, (p_d, R_d))[1]
 
 
 def solve_ik(model, p_d, R_d, q0, q_nominal=None, posture_gain=0.05):
