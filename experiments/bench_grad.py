@@ -1,4 +1,4 @@
-"""Cost of the gradient of the tracking loss over long horizons (issue 4, item 4).
+"""Cost of the gradient of the tracking loss over long horizons.
 
 For each variant — reverse mode without checkpointing, reverse mode with nested checkpointing
 (``RolloutConfig(segment=S)``), forward mode (``jax.jacfwd`` over the 3n = 18 gain parameters) —

@@ -62,8 +62,7 @@ def tune_gains(run, tcfg: dict, iterations: int, out: Path, label: str):
     bounds = tune_cmd.make_bounds(tcfg, run.gains)
     weights = tune_cmd.make_weights(tcfg)
     loss_fn, _ = tune_cmd.make_loss(run, tcfg, bounds, weights)
-    opt_cfg = optimise.OptConfig(iterations=iterations, lr=tcfg["lr"], clip=tcfg["clip"], rtol=tcfg["rtol"],
-                                 patience=tcfg["patience"], checkpoint_every=max(iterations, 1), mode=tcfg["mode"])
+    opt_cfg = dataclasses.replace(tune_cmd.opt_config(tcfg), iterations=iterations, checkpoint_every=max(iterations, 1))
     res = optimise.optimise(loss_fn, params.from_gains(run.gains, bounds), opt_cfg,
                             checkpoint=out / f"checkpoint_{label}.npz")
     return params.to_gains(res.best_theta, bounds), res
@@ -118,7 +117,7 @@ def main(argv=None) -> int:
     K = ref_log.q_d.shape[0] - 1
     noise = plant_noise(jax.random.fold_in(jax.random.PRNGKey(args.seed), 1), K, hidden.nl.encoder_noise)
     traj = rollout_jit(hidden, run.gains, ref_log.q_d, rcfg_h, noise)
-    P0 = plant.rest_state(hidden, ref_log.q_d[0])[0].P_L
+    P0 = plant.rest_state(hidden, ref_log.q_d[0], rcfg_h.plant)[0].P_L
     t, q, u, P = runlog.log_from_rollout(ref_log.t, ref_log.q_d[0], P0, traj, noise=noise,
                                          pressures=not args.no_pressures)
     if P is not None:

@@ -1,4 +1,4 @@
-"""``hydrojax montecarlo``: robustness of gain sets over N sampled plants (GitHub issue 5).
+"""``hydrojax montecarlo``: robustness of gain sets over N sampled plants.
 
 Draws N plants from the [montecarlo] uncertainty of the config (payload, supply pressure, bulk
 modulus, line volume, valve coefficient, leakage, friction, dead zone, hysteresis, encoder noise;
@@ -93,6 +93,8 @@ def main(argv=None) -> int:
     ap.add_argument("--process-id", type=int)
     ap.add_argument("--out", default="out/montecarlo", help="output folder (default out/montecarlo)")
     ap.add_argument("--no-figures", action="store_true")
+    ap.add_argument("--no-certificate", action="store_true",
+                    help="skip each plant's stability certificate (worst spectral radius along the task)")
     args = ap.parse_args(argv)
 
     safety.positive_int("--host-devices", args.host_devices)
@@ -210,6 +212,15 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
                 break
         wall = time.perf_counter() - t0
         summary = mc.summarise(res)
+        if not args.no_certificate and not res["interrupted"]:
+            from hydrojax import stability
+
+            t1 = time.perf_counter()
+            res["rho_max"] = stability.plants_rho_max(models, axes, gains, q_d, rcfg, 16)
+            summary["certified_stable_fraction"] = float(np.mean(res["rho_max"] < 1.0))
+            summary["rho_max"] = {"median": float(np.median(res["rho_max"])), "worst": float(np.max(res["rho_max"]))}
+            say(f"  [{label}] stability certificate of every plant (16 points each): {time.perf_counter() - t1:.1f} s, "
+                f"{summary['certified_stable_fraction']:.3f} certified stable")
         steps = res["plants_done"] * K * rcfg.plant.substeps
         later = n_plants - res["chunk"]
         rate = later * K * rcfg.plant.substeps / res["run_s"] if later > 0 and res["run_s"] > 0 else None
@@ -251,6 +262,7 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
                 "rms_mm": _nan_list(res["rms"]), "max_mm": _nan_list(res["max"]),
                 "saturated_periods": res["saturated"].tolist(), "diverged": res["diverged"].tolist(),
                 "diverged_at_s": [None if not d else float(k) * rcfg.L for d, k in zip(res["diverged"], res["diverged_at"])],
+                "rho_max": None if "rho_max" not in res else np.asarray(res["rho_max"]).tolist(),
             },
         }
     safety.write_json(out / "results.json", doc, indent=1)
@@ -335,8 +347,9 @@ def _table(results: dict) -> str:
                 row += "".join(" | " + fmt(results[x]["summary"][stat][a][q]) for x in labels)
                 lines.append(row)
     for key, name in (("frac_max_under_1mm", "max < 1 mm (fraction)"), ("frac_max_under_2mm", "max < 2 mm (fraction)"),
-                      ("diverged_fraction", "diverged (fraction)"), ("saturated_periods_mean", "saturated periods (mean)")):
-        lines.append(name.ljust(26) + "".join(" | " + fmt(results[x]["summary"][key]) for x in labels))
+                      ("diverged_fraction", "diverged (fraction)"), ("saturated_periods_mean", "saturated periods (mean)"),
+                      ("certified_stable_fraction", "certified stable (fraction)")):
+        lines.append(name.ljust(26) + "".join(" | " + fmt(results[x]["summary"].get(key)) for x in labels))
     return "\n".join(lines)
 
 

@@ -2,7 +2,7 @@
 
 Small products are written as broadcast-multiply-sum instead of ``@``: on CPU each tiny ``@``
 becomes its own library-matmul kernel, while multiply-sum fuses with its neighbours (see
-shared/PERF-NOTES.md: 3.4× on the whole step).
+experiments/PERF-NOTES.md: 3.4× on the whole step).
 """
 
 from __future__ import annotations

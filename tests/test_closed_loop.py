@@ -1,4 +1,4 @@
-"""Closed loop (issue 3): TDC = PID in a rollout, IK, convergence, divergence flag, configs."""
+"""Closed loop: TDC = PID in a rollout, IK, convergence, divergence flag, configs."""
 
 import json
 
