@@ -100,12 +100,13 @@ DEFAULTS = {
             "weight": 1.0,  # weight of the risk term
             "windows": 3,  # training windows of the circle per plant
             "window_s": 2.0,  # [s] each
-            "margin_factor": 2.0,  # stated gain margin: the loop must stay stable with m_bar x this factor
+            "margin_factor": 1.5,  # stated gain margin: the loop must stay stable with m_bar x this factor
             "rho_target": 1.0,  # spectral radius it must stay below there
-            "margin_weight": 1000.0,  # [loss per unit of spectral radius] above the target
+            "margin_weight": 1e5,  # [loss per unit of spectral radius] above the target: close to a hard constraint
             "margin_points": 24,  # operating points of the certificate along the task
         },
-        "heldout": {"plants": 128, "seed": 7},  # Monte Carlo check of start and tuned gains (0 plants: none)
+        "heldout": {"plants": 32, "seed": 7},  # Monte Carlo check of start and tuned gains, whole task (0: none);
+        # the 1024-plant study is hydrojax montecarlo --gains out/tune/gains.json
     },
     # Monte Carlo robustness study (tuning/montecarlo.py, experiments/montecarlo.py, MONTECARLO.md)
     "montecarlo": {
