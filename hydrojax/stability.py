@@ -192,12 +192,14 @@ def spectral_radii(model, gains, cfg, ops: OperatingPoint, delay: int = 0):
     return jnp.max(jnp.abs(eigenvalues(model, gains, cfg, ops, delay)), axis=-1)
 
 
-def margin(model, gains, cfg, ops: OperatingPoint, temperature: float = 0.005):
+def margin(model, gains, cfg, ops: OperatingPoint, temperature: float = 1e-5):
     """() smooth, differentiable stability margin 1 − smax_k ρ(A_k): positive when stable.
 
     smax is the log-sum-exp over all eigenvalue moduli of all points at ``temperature`` (an upper
-    bound of max ρ by at most temperature·log(P m)); differentiable in the gains and in every
-    plant parameter (eigenvalue derivatives, distinct eigenvalues)."""
+    bound of max ρ by at most temperature·log(P m), 7e-5 for 24 points of 48 states at the default
+    1e-5: the loop's margins are of order 1e-4 in ρ at 1 kHz, so a looser smooth max would demand
+    the impossible); differentiable in the gains and in every plant parameter (eigenvalue
+    derivatives, distinct eigenvalues)."""
     lam = jnp.abs(eigenvalues(model, gains, cfg, ops))
     return 1.0 - temperature * jax.nn.logsumexp(lam.ravel() / temperature)
 
