@@ -51,11 +51,20 @@ YNN_OFF = "--xla_cpu_experimental_ynn_fusion_type="
 # set-up shared by the children
 
 
+# The bench measures the paper's plant (``PlantOptions.ideal()``): the Pinocchio + numpy baseline
+# reproduces exactly that plant, so both sides do the same arithmetic. The realistic nominal plant
+# adds the spool lag, the relief valve, the directional efficiency and the encoder (a few percent
+# of a period's flops).
+IDEAL_PLANT = {"spool_lag": False, "relief": False, "directional_eta": False, "quantise": False,
+               "encoder_noise": False}
+
+
 def _overrides(seconds: float | None) -> dict:
-    """Config overrides for a circle of ``seconds`` swept time (None: the paper's full circle)."""
+    """Config overrides for a circle of ``seconds`` swept time (None: the paper's full circle),
+    on the paper's plant (``IDEAL_PLANT``)."""
     if seconds is None:
-        return {}
-    return {"task": {"revolutions": seconds * 5.0 / 360.0}}
+        return {"plant": dict(IDEAL_PLANT)}
+    return {"task": {"revolutions": seconds * 5.0 / 360.0}, "plant": dict(IDEAL_PLANT)}
 
 
 def _load(cache: str, dtype: str):
