@@ -160,6 +160,11 @@ CASES = [
     ("mc-robust-alpha", ["montecarlo", "--config", "{d}/c.toml"], {"c.toml": "[montecarlo.robust]\nalpha = 0.0\n"}, None, 2, r"montecarlo\.robust\.alpha"),
     ("mc-plant-flag", ["montecarlo", "--config", "{d}/c.toml"], {"c.toml": "[montecarlo.plant]\ndead_zone = 1\n"}, None, 2, r"montecarlo\.plant\.dead_zone"),
     # --- validate
+    # --- identify
+    ("id-no-log", ["identify"], {}, None, 2, r"--log"),
+    ("id-log-missing", ["identify", "--log", "{d}/nope.csv"], {}, None, 2, r"nope\.csv"),
+    ("id-log-no-columns", ["identify", "--log", "{d}/l.csv"], {"l.csv": "t,x\n0,1\n"}, None, 2, r"l\.csv"),
+    ("id-config-missing", ["identify", "--log", "{d}/l.csv", "--config", "{d}/nope.toml"], {"l.csv": "t\n0\n"}, None, 2, r"nope\.toml|l\.csv"),
     # --- stability
     ("stab-config-missing", ["stability", "--config", "{d}/nope.toml"], {}, None, 2, r"config file not found: .*nope\.toml"),
     ("stab-gains-missing", ["stability", "--gains", "{d}/g.json"], {}, None, 2, r"g\.json"),

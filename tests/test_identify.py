@@ -27,7 +27,7 @@ def setup():
     cfg = config.load(None)
     model = build.make_model(cfg)
     gains = build.make_gains(cfg, model.n)
-    opts = PlantOptions()
+    opts = PlantOptions.ideal()  # the paper's plant: the identification test was validated on it
     unk, _ = idf.unknowns(model, NAMES, opts)
     theta = jnp.log(jnp.asarray([TRUE[u.name][u.joint or 0] for u in unk]))
     true = idf.apply(model, unk, theta)
