@@ -146,6 +146,10 @@ class ConfigError(UserError):
 def _check_numbers(key, value, default):
     """A list-typed key: one number or a list of numbers (a list of such lists where the default
     is one, e.g. task.plane), every one finite."""
+    if key.endswith("task.segments"):  # a list of tables: checked by hydrojax.path (errors name the segment)
+        if not isinstance(value, list) or not all(isinstance(x, dict) for x in value):
+            raise ConfigError(f"{key}: expected a list of tables like {{line = [x, y, z], speed = v}}, got {value!r}")
+        return
     nested = bool(default) and isinstance(default[0], list)
     items = value if isinstance(value, list) else [value]
     if nested and not isinstance(value, list):

@@ -113,7 +113,8 @@ def test_plant_step_gradients(model, q_nom):
         return jnp.concatenate([out.q, out.v, out.P_L / P_s])
 
     args = (s0.q, s0.v + 0.01, s0.P_L / P_s, 1.0, 1.0, 250.0)
-    check_grads(f, args, order=1, modes=["fwd", "rev"], atol=1e-6, rtol=1e-6)
+    # eps 1e-7 (float64): the friction corner (v_eps 2-4 mm/s) is sharp at this speed
+    check_grads(f, args, order=1, modes=["fwd", "rev"], atol=1e-6, rtol=1e-6, eps=1e-7)
 
 
 def test_friction_opposes_motion(model, q_nom):
