@@ -43,7 +43,8 @@ def compiled():
 
 
 TH0 = Gains(jnp.zeros(3), jnp.zeros(3), jnp.zeros(3))
-CFG = optimise.OptConfig(iterations=8, lr=0.1, checkpoint_every=100, patience=100)
+# Adam with the convergence tests off: exactly 8 iterations (one evaluation each after the start's)
+CFG = optimise.OptConfig(method="adam", iterations=8, lr=0.1, checkpoint_every=100, patience=100, ftol=0.0, gtol=0.0)
 
 
 def _sigint(times=1):
@@ -85,7 +86,7 @@ def test_ctrl_c_during_a_step_drops_it_at_once(compiled, tmp_path):
 
     def slow_vg(theta):
         calls[0] += 1
-        if calls[0] == 3:  # the third evaluation: Ctrl-C in the middle of it
+        if calls[0] == 3:  # the third evaluation (the start point is the first): Ctrl-C in the middle of it
             _sigint()
             time.sleep(5.0)  # interrupted at once, not after 5 s
         return vg(theta)
@@ -96,7 +97,7 @@ def test_ctrl_c_during_a_step_drops_it_at_once(compiled, tmp_path):
         part = optimise.optimise(quad_loss, TH0, CFG, checkpoint=tmp_path / "c.npz", log=False,
                                  compiled=(slow_vg, traces))
     assert time.perf_counter() - t0 < 4.0
-    assert part.stopped == "interrupted" and part.iterations == 2
+    assert part.stopped == "interrupted" and part.iterations == 1
     res = optimise.optimise(quad_loss, TH0, CFG, checkpoint=tmp_path / "c.npz", resume=True, log=False,
                             compiled=compiled)
     _same(res, full)
@@ -116,11 +117,11 @@ def test_without_watching_ctrl_c_still_raises_after_saving(compiled, tmp_path):
 
     with pytest.raises(KeyboardInterrupt):
         optimise.optimise(quad_loss, TH0, CFG, checkpoint=tmp_path / "c.npz", log=False, compiled=(slow_vg, traces))
-    assert json.loads(bytes(np.load(tmp_path / "c.npz")["state.json"]).decode())["iteration"] == 2
+    assert json.loads(bytes(np.load(tmp_path / "c.npz")["state.json"]).decode())["iteration"] == 1
 
 
 def test_second_ctrl_c_forces_and_the_last_checkpoint_stays_whole(compiled, tmp_path):
-    cfg = optimise.OptConfig(iterations=8, lr=0.1, checkpoint_every=2, patience=100)
+    cfg = optimise.OptConfig(method="adam", iterations=8, lr=0.1, checkpoint_every=2, patience=100, ftol=0.0, gtol=0.0)
 
     def log(line):
         if line.startswith("[") and " 5/" in line:
