@@ -15,9 +15,12 @@ leakage, the tracking errors zero and u(k−1) the current of that opening. They
 plant and the task only, not on the gains, so the spectral radius is a smooth function of the
 gains (``margin`` is differentiable and can sit in a tuning loss).
 
-What is linearised: the plant of ``cfg.plant`` without dead zone and hysteresis (their slope is
-zero inside the band, which would hide every instability; outside it is one, which is the
-large-signal loop that diverges). Saturation is inactive at the operating points. The encoder's
+What is linearised: the plant of ``cfg.plant`` without dead zone, hysteresis and friction. The
+dead zone's and the play's slope is zero inside the band, which would hide every instability
+(outside it is one: the large-signal loop that diverges); friction's Stribeck branch has a
+negative slope at task speeds, which makes a light joint (J6: 0.64 kg m²) look violently unstable
+(ρ 1.2–1.7) where the nonlinear loop only sticks and slips in a bounded cycle. These three make
+limit cycles, not divergence; the certificate is about the loop that can diverge. Saturation is inactive at the operating points. The encoder's
 quantisation passes with its straight-through slope 1 (``sensors``); noise is zero.
 
 Margins (``analyse``): the gain margin is the largest factor κ on m̄ (or on all three knobs
@@ -53,8 +56,9 @@ class OperatingPoint(NamedTuple):
 
 
 def analysis_config(cfg: RolloutConfig) -> RolloutConfig:
-    """The loop that is linearised: ``cfg`` without dead zone and hysteresis (module doc)."""
-    return dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, dead_zone=False, hysteresis=False))
+    """The loop that is linearised: ``cfg`` without dead zone, hysteresis and friction (module doc)."""
+    return dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, dead_zone=False, hysteresis=False,
+                                                              friction=False))
 
 
 def _pressure_for_torque(model: Model, cfg: RolloutConfig, tau, v, iterations: int = 12):
