@@ -35,7 +35,7 @@ def setup():
     K = 3000
     q_d = jnp.asarray(idf.excitation(q0, K, 1e-3, [0.01, 0.005, 0.008, 0.01, 0.02, 0.03]))
     noise = plant_noise(jax.random.PRNGKey(3), K, true.nl.encoder_noise)
-    traj = rollout_jit(true, gains, q_d, RolloutConfig(plant=opts), noise)
+    traj = rollout_jit(true, gains, q_d, RolloutConfig(plant=opts, e_guard=1.0), noise)  # excitation, not tracking
     assert not bool(traj.diverged)
     P0 = plant.rest_state(true, q_d[0])[0].P_L
     t, q, u, P = runlog.log_from_rollout(np.arange(K + 1) * 1e-3, q_d[0], P0, traj, noise=noise)
