@@ -94,7 +94,3 @@ def dead_zone_inverse(y: Array, width: Array, smooth: Array, iterations: int = 4
         u = u - jnp.clip(step, -(width + smooth), width + smooth)
     return u
 
-
-def friction_slope(nl: Nonlinearities, v: Array) -> Array:
-    """(n,) [N m s/rad or N s/m] ∂F/∂v of ``friction`` (elementwise), for the implicit step."""
-    return jax.jvp(lambda x: friction(nl, x), (v,), (jnp.ones_like(v),))[1]

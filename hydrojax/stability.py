@@ -241,7 +241,7 @@ def gain_margin(model, gains, cfg, ops, which: str = "m_bar", kappa_max: float =
                     hi = mid
             return lo if stable else hi
         prev = k
-    return float(ks[-1]) if stable else float(ks[-1])
+    return float(ks[-1])
 
 
 def _blocks(model, gains, cfg, op: OperatingPoint):
@@ -278,7 +278,6 @@ def delay_radius(Jc, Jp, n: int, delay: int) -> float:
     Jc, Jp = np.asarray(Jc), np.asarray(Jp)
     mp = Jp.shape[0]
     m = Jc.shape[1]
-    mc = m - mp
     Jpx, Jpu = Jp[:, :mp], Jp[:, mp:]
     Ju, Jmem = Jc[:n], Jc[n:]
     size = m + delay * n
@@ -293,7 +292,6 @@ def delay_radius(Jc, Jp, n: int, delay: int) -> float:
             A[m + i * n : m + (i + 1) * n, m + (i + 1) * n : m + (i + 2) * n] = np.eye(n)
         A[m + (delay - 1) * n :, :m] = Ju
     A[mp:m, :m] = Jmem
-    del mc
     return float(np.max(np.abs(np.linalg.eigvals(A))))
 
 

@@ -45,7 +45,8 @@ def value_and_grad(loss_fn: Callable, mode: str = "auto"):
     """jit-compiled θ → ((loss, aux), grad) of ``loss_fn(θ) -> (loss, aux)`` in ``mode``
     ('rev' | 'fwd' | 'auto', see the module docstring); non-finite gradient entries are zeroed.
     Returns (fn, traces) where ``traces()`` counts how often fn was traced."""
-    choose_mode(None, mode) if mode != "auto" else None  # validate the name now, not at trace time
+    if mode not in MODES:  # the name is checked now, not at trace time
+        raise ValueError(f"gradient mode must be one of {MODES}, got {mode!r}")
     count = [0]
 
     def f(theta):

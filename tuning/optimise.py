@@ -48,7 +48,7 @@ import numpy as np
 import optax
 
 from hydrojax.controllers import Gains
-from tuning import interrupt, params
+from tuning import grad, interrupt, params
 
 
 class CheckpointError(ValueError):
@@ -118,19 +118,8 @@ class Result(NamedTuple):
 def value_and_grad(loss_fn: Callable, mode: str = "rev"):
     """jit-compiled θ → ((loss, aux), grad) of ``loss_fn(θ) -> (loss, aux)``; non-finite gradient
     entries are zeroed (the divergence guard's last line). Returns (fn, traces) where
-    ``traces()`` counts how often it was traced."""
-    count = [0]
-
-    def f(theta):
-        count[0] += 1
-        if mode == "rev":
-            (loss, aux), g = jax.value_and_grad(loss_fn, has_aux=True)(theta)
-        else:
-            g, (loss, aux) = jax.jacfwd(lambda t: (lambda la: (la[0], la))(loss_fn(t)), has_aux=True)(theta)
-        g = jax.tree.map(lambda x: jnp.where(jnp.isfinite(x), x, 0.0), g)
-        return (loss, aux), g
-
-    return jax.jit(f), lambda: count[0]
+    ``traces()`` counts how often it was traced. The one implementation is ``tuning.grad``."""
+    return grad.value_and_grad(loss_fn, mode)
 
 
 def make_optimiser(cfg: OptConfig, lr: float | None = None) -> optax.GradientTransformation:
