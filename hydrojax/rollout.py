@@ -35,7 +35,8 @@ class RolloutConfig:
 
     controller: one of ``hydrojax.controllers.KINDS``. L: [s] sampling time. plant: ``PlantOptions``.
     segment: control periods per checkpointed segment (0: no checkpointing; see tuning); K need
-        not be a multiple of it (the remainder is one shorter segment).
+        not be a multiple of it (the last segment is padded; a multiple of ``BLOCK`` runs
+        blocked inside).
     p_guard: [-] |P_L| beyond p_guard × P_relief (× P_s without relief) counts as divergence.
     v_guard: [-] |v| beyond v_guard × the joint's no-load speed counts as divergence.
     q_margin: [rad or m] beyond the joint limits counts as divergence.
@@ -166,18 +167,23 @@ def rollout(model: Model, gains: Gains, q_d, cfg: RolloutConfig = RolloutConfig(
             noise = jnp.zeros_like(q_d[1:])
     carry = initial_carry(model, gains, q_d[0], cfg)
     period = lambda c, x: control_period(model, gains, cfg, c, *x)
-    xs = (q_d[:-1], noise)
     S = effective_segment(K, cfg.segment)
+    # K is padded up to whole blocks (segments) and the outputs cut back to K: one copy of the
+    # period in the compiled program instead of two (a tail loop for the K % BLOCK left over
+    # doubled the compile time of a rollout and of its gradient; the padded periods repeat the
+    # last reference row, come after every kept output, and so change neither values nor gradients).
+    xs = pad_periods((q_d[:-1], noise), S or BLOCK)
     if S:
         # nested checkpointing: the backward pass stores one carry per segment and recomputes
-        # each segment's periods (themselves checkpointed) from it; the last K % S periods form
-        # one shorter segment. prevent_cse=False inside a scan, as jax.checkpoint's docs advise
-        # (the scan already keeps XLA from merging the recomputation away; ~10 % faster).
+        # each segment's periods (themselves checkpointed) from it. prevent_cse=False inside a
+        # scan, as jax.checkpoint's docs advise (the scan already keeps XLA from merging the
+        # recomputation away; ~10 % faster).
         step = jax.checkpoint(period, prevent_cse=False)
-        segment = lambda c, x: blocked_scan(step, c, x)
-        _, ys = _in_chunks(jax.checkpoint(segment, prevent_cse=False), carry, xs, S, tail=jax.checkpoint(segment))
+        inner = (lambda c, x: blocked_scan(step, c, x)) if S % BLOCK == 0 else (lambda c, x: jax.lax.scan(step, c, x))
+        _, ys = _in_chunks(jax.checkpoint(inner, prevent_cse=False), carry, xs, S)
     else:
         _, ys = blocked_scan(period, carry, xs)
+    ys = jax.tree.map(lambda y: y[:K], ys)
     q, v, P_L, u, sat, div = ys
     first = jnp.where(jnp.any(div), jnp.argmax(div), K)
     return Trajectory(q=q, v=v, P_L=P_L, u=u, saturated=sat, diverged=jnp.any(div), diverged_at=first)
@@ -214,8 +220,19 @@ def _in_chunks(scan_chunk, carry, xs, size: int, tail=None):
 
 def blocked_scan(f, carry, xs, block: int = BLOCK):
     """``lax.scan(f, carry, xs)`` as a scan over blocks of ``block`` steps: the same values,
-    a small innermost loop (see ``BLOCK``)."""
+    a small innermost loop (see ``BLOCK``). A K that is not a multiple of ``block`` adds a
+    second loop for the rest (pad with ``pad_periods`` to keep one)."""
     return _in_chunks(lambda c, x: jax.lax.scan(f, c, x), carry, xs, block)
+
+
+def pad_periods(xs, multiple: int):
+    """xs (pytree, leading axis K) with its last row repeated up to the next multiple of
+    ``multiple`` (no copy when K already is one)."""
+    K = jax.tree.leaves(xs)[0].shape[0]
+    extra = -K % multiple
+    if extra == 0:
+        return xs
+    return jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)]), xs)
 
 
 def effective_segment(K: int, segment: int) -> int:

@@ -55,23 +55,20 @@ def test_tdc_equals_pid_in_closed_loop(run, kind):
 
 
 def test_checkpointed_rollout_with_a_remainder_equals_plain(run):
-    """K = 400 is not a multiple of 7: 57 segments of 7 periods plus one of 1, value and gradient."""
+    """K = 400 is not a multiple of 7: 57 segments of 7 periods, the last padded, against the plain
+    loop (values; the gradients of both are compared in tests/test_tuning.py)."""
     import dataclasses
 
     K = run.ref.q_d.shape[0] - 1
     assert K % 7 != 0
-    seg = dataclasses.replace(run.rcfg, segment=7)
-
-    def loss(m_bar, cfg):
-        tr = rollout_jit(run.model, run.gains._replace(m_bar=m_bar), run.ref.q_d, cfg)
-        return jnp.sum((tr.q - run.ref.q_d[1:]) ** 2), tr
-
-    (l0, a), g0 = jax.value_and_grad(loss, has_aux=True)(run.gains.m_bar, run.rcfg)
-    (l1, b), g1 = jax.value_and_grad(loss, has_aux=True)(run.gains.m_bar, seg)
+    a = rollout_jit(run.model, run.gains, run.ref.q_d, run.rcfg)
+    b = rollout_jit(run.model, run.gains, run.ref.q_d, dataclasses.replace(run.rcfg, segment=7))
     assert b.q.shape == a.q.shape
-    np.testing.assert_allclose(np.asarray(b.q), np.asarray(a.q), rtol=0, atol=1e-14)
-    np.testing.assert_allclose(float(l1), float(l0), rtol=1e-12)
-    np.testing.assert_allclose(np.asarray(g1), np.asarray(g0), rtol=1e-10)
+    for name in ("q", "v", "P_L", "u"):
+        np.testing.assert_allclose(np.asarray(getattr(b, name)), np.asarray(getattr(a, name)), rtol=0,
+                                   atol=1e-14 * max(1.0, float(np.max(np.abs(np.asarray(getattr(a, name)))))),
+                                   err_msg=name)
+    assert int(b.diverged_at) == int(a.diverged_at)
 
 
 def test_blocked_rollout_equals_one_plain_scan(run):

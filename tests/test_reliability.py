@@ -115,8 +115,15 @@ def test_without_watching_ctrl_c_still_raises_after_saving(compiled, tmp_path):
             time.sleep(5.0)
         return vg(theta)
 
-    with pytest.raises(KeyboardInterrupt):
-        optimise.optimise(quad_loss, TH0, CFG, checkpoint=tmp_path / "c.npz", log=False, compiled=(slow_vg, traces))
+    # Python's own handler, whatever this process inherited (a shell starts background jobs with
+    # SIGINT ignored, and Python then installs none)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            optimise.optimise(quad_loss, TH0, CFG, checkpoint=tmp_path / "c.npz", log=False,
+                              compiled=(slow_vg, traces))
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert json.loads(bytes(np.load(tmp_path / "c.npz")["state.json"]).decode())["iteration"] == 1
 
 

@@ -84,8 +84,9 @@ def test_margin_gradient_matches_central_differences(run):
     def marg(m):
         return stability.margin(run.model, run.gains._replace(m_bar=m), cfg, ops)
 
-    g = np.asarray(jax.jit(jax.grad(marg))(m0))
-    f = jax.jit(marg)
+    vg = jax.jit(jax.value_and_grad(marg))  # one compiled program for the gradient and the differences
+    g = np.asarray(vg(m0)[1])
+    f = lambda m: vg(m)[0]  # noqa: E731
     fd = np.zeros(m0.shape[0])
     for j in range(m0.shape[0]):
         h = 1e-5 * float(m0[j])

@@ -35,7 +35,8 @@ def run():
 @pytest.fixture(scope="module")
 def setup(run):
     """θ-space loss around the defaults (box ×/÷ 1000: wide enough to reach divergence), and its
-    compiled value+grad in both modes and with checkpointing, each compiled once for the module."""
+    compiled value+grad: reverse mode plain, forward and reverse mode through checkpointed
+    segments; each compiled once for the module."""
     bounds = params.default_bounds(run.gains, 1000.0)
     w = losses.LossWeights()
 
@@ -47,8 +48,10 @@ def setup(run):
         "bounds": bounds,
         "f": f,
         "rev": optimise.value_and_grad(f, "rev"),
-        "fwd": optimise.value_and_grad(f, "fwd"),
-        "seg": optimise.value_and_grad(make(dataclasses.replace(run.rcfg, segment=100)), "rev"),
+        # forward mode through nested checkpoints; reverse mode with segments of 96 periods (500 =
+        # 5 × 96 + 20: the last segment padded)
+        "fwd": optimise.value_and_grad(make(dataclasses.replace(run.rcfg, segment=96)), "fwd"),
+        "seg": optimise.value_and_grad(make(dataclasses.replace(run.rcfg, segment=96)), "rev"),
     }
 
 
@@ -72,8 +75,11 @@ def test_gradient_matches_central_differences(run, setup, seed):
     fd = np.zeros_like(grad_g)
     flat = np.asarray(params.flatten(g0))
     n = run.model.n
+    # Step 3e-4 relative: the float64 loss of 500 steps of this stiff loop carries ~1e-13 relative
+    # roundoff, so the central difference's error is ~1e-13·L/h + O(h²); measured on these gains,
+    # h = 1e-5 gives 1e-5..7e-4 error from roundoff alone, h = 3e-4 stays near 1e-6 (truncation).
     for i in range(flat.size):
-        h = 1e-5 * flat[i]
+        h = 3e-4 * flat[i]
         vals = []
         for s in (+1, -1):
             x = flat.copy()
@@ -96,10 +102,10 @@ def test_forward_reverse_and_checkpointed_gradients_agree(run, setup):
     (l_seg, _), g_seg = setup["seg"][0](th0)
     g_rev, g_fwd, g_seg = (np.asarray(params.flatten(g)) for g in (g_rev, g_fwd, g_seg))
     scale = np.max(np.abs(g_rev))
-    np.testing.assert_allclose(float(l_fwd), float(l_rev), rtol=1e-13, err_msg="loss, forward vs reverse mode")
-    np.testing.assert_allclose(g_fwd, g_rev, rtol=1e-9, atol=1e-12 * scale, err_msg="dL/dθ, forward vs reverse mode")
-    np.testing.assert_allclose(float(l_seg), float(l_rev), rtol=1e-12, err_msg="loss, segment=100 vs plain")
-    np.testing.assert_allclose(g_seg, g_rev, rtol=1e-11, atol=1e-13 * scale, err_msg="dL/dθ, segment=100 vs plain")
+    np.testing.assert_allclose(float(l_fwd), float(l_rev), rtol=1e-12, err_msg="loss, forward (segments) vs reverse mode")
+    np.testing.assert_allclose(g_fwd, g_rev, rtol=1e-9, atol=1e-12 * scale, err_msg="dL/dθ, forward (segments) vs reverse mode")
+    np.testing.assert_allclose(float(l_seg), float(l_rev), rtol=1e-12, err_msg="loss, segment=96 vs plain")
+    np.testing.assert_allclose(g_seg, g_rev, rtol=1e-11, atol=1e-13 * scale, err_msg="dL/dθ, segment=96 vs plain")
 
 
 def test_tuning_lowers_loss_and_resume_is_exact(setup, tmp_path):
@@ -133,9 +139,8 @@ def test_diverging_loss_is_finite_with_finite_gradient(run, setup):
         assert np.isfinite(float(loss)) and float(loss) >= 1e3, f"{mode}: loss {float(loss)}"
         flat = np.asarray(params.flatten(g))
         assert np.all(np.isfinite(flat)), f"{mode}: non-finite gradient {flat}"
-    # the raw gradient (without the optimiser's last-line zeroing) is finite too
-    raw = jax.jit(jax.grad(lambda t: setup["f"](t)[0]))(th)
-    assert np.all(np.isfinite(np.asarray(params.flatten(raw)))), "raw reverse-mode gradient of a diverged rollout"
+        # finite before the last-line zeroing too: the guard's freeze, not the zeroing, keeps it so
+        assert int(aux["grad_nonfinite"]) == 0, f"{mode}: {int(aux['grad_nonfinite'])} non-finite entries zeroed"
 
 
 def test_params_round_trip_and_bounds_errors(run):
@@ -175,7 +180,7 @@ def test_bad_tuning_config_is_a_clear_error(run):
         tune.make_bounds(cfg["tuning"], run.gains)
 
 
-def _quadratic(center, scales, diverge_above=None):
+def _quadratic(center, scales, diverge_above=None, floor=0.0):
     """θ → (loss, aux): Σ scale_i (θ_i − c_i)², a badly scaled bowl with a known minimum; with
     ``diverge_above`` the 'rollout' diverges (huge loss, diverged flag) where θ.m_bar[0] > it."""
     c = jnp.asarray(center)
@@ -183,7 +188,7 @@ def _quadratic(center, scales, diverge_above=None):
 
     def f(th):
         x = params.flatten(th)
-        loss = jnp.sum(s * (x - c) ** 2)
+        loss = floor + jnp.sum(s * (x - c) ** 2)
         div = jnp.asarray(False) if diverge_above is None else x[0] > diverge_above
         loss = jnp.where(div, 1e6 + loss, loss)
         return loss, {"rms_mm": jnp.zeros(3), "max_mm": jnp.zeros(3), "diverged": div}
@@ -194,7 +199,9 @@ def _quadratic(center, scales, diverge_above=None):
 def test_convergence_test_stops_on_a_quadratic():
     rng = np.random.default_rng(0)
     c = rng.normal(size=18) * 0.5
-    scales = 10.0 ** rng.uniform(-3, 2, size=18)  # 5 decades, as the gains' gradients
+    # 3 decades of curvature. (At 5 decades, condition 1e5, L-BFGS with 8 pairs and an inexact line
+    # search needs ~√κ ≈ 300 iterations, like CG, and the test would time the method, not the stop.)
+    scales = 10.0 ** rng.uniform(-1, 2, size=18)
     th0 = Gains(*(jnp.zeros(6) for _ in range(3)))
     res = optimise.optimise(_quadratic(c, scales), th0, optimise.OptConfig(iterations=200, gtol=1e-6, ftol=0.0),
                             log=False)
@@ -202,7 +209,8 @@ def test_convergence_test_stops_on_a_quadratic():
     assert res.iterations < 200
     x = np.asarray(params.flatten(res.theta))
     np.testing.assert_allclose(x, c, atol=1e-5 / np.sqrt(scales.min()))
-    res2 = optimise.optimise(_quadratic(c, scales), th0, optimise.OptConfig(iterations=200, gtol=0.0, ftol=1e-3),
+    # ftol is relative to the loss: a loss with a floor, as a tracking loss has
+    res2 = optimise.optimise(_quadratic(c, scales, floor=1.0), th0, optimise.OptConfig(iterations=200, gtol=0.0, ftol=1e-3),
                              log=False)
     assert res2.stopped in ("ftol", "no descent") and res2.iterations < 200
 
@@ -236,8 +244,9 @@ def test_lbfgs_tunes_the_closed_loop_and_stops_by_a_test(setup):
 
 
 def test_robust_objective_gradient_matches_central_differences(run):
-    """Nominal loss + CVaR over 2 sampled plants (windows) + the stability-margin hinge (active:
-    target below the loop's ρ): reverse mode against central differences (float64)."""
+    """CVaR over 2 sampled plants (windows) + the stability-margin hinge (active: target below the
+    loop's ρ): reverse mode against central differences (float64). The nominal term is the
+    tracking loss checked above, left out here (a zero) to keep the program small."""
     from hydrojax import stability
     from tuning import montecarlo as mc
     from tuning import robust
@@ -253,14 +262,15 @@ def test_robust_objective_gradient_matches_central_differences(run):
                               rcfg=dataclasses.replace(run.rcfg, plant=opts), skip=10, risk="cvar", alpha=0.5,
                               w_risk=1.0, ops=ops, margin_rcfg=run.rcfg, margin_factor=2.0, rho_target=0.99,
                               w_margin=100.0)
-    nominal = lambda th: losses.tracking_loss(run.model, params.to_gains(th, bounds), run.ref, run.rcfg, w)  # noqa: E731
+    nominal = lambda th: (0.0 * th.m_bar[0], {"terms": {}})  # noqa: E731
     f = robust.robust_objective(nominal, run.model, lambda th: params.to_gains(th, bounds), w, rspec)
     th0 = params.from_gains(run.gains, bounds)
-    (loss, aux), g = jax.jit(jax.value_and_grad(f, has_aux=True))(th0)
+    vg = jax.jit(jax.value_and_grad(f, has_aux=True))
+    (loss, aux), g = vg(th0)
     assert float(aux["terms"]["margin"]) > 0 and float(aux["terms"]["risk"]) > 0
     g = np.asarray(params.flatten(g))
     x0 = np.asarray(params.flatten(th0))
-    fl = jax.jit(lambda x: f(params.unflatten(x, 6))[0])
+    fl = lambda x: vg(params.unflatten(jnp.asarray(x), 6))[0][0]  # noqa: E731 (the one compiled program)
     fd = np.zeros_like(x0)
     for i in range(x0.size):
         h = 1e-5

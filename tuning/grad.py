@@ -12,7 +12,8 @@ reverse cost, and reverse mode above it (measurements: experiments/PERF-NOTES.md
 
 ``value_and_grad(loss_fn, mode)`` has the contract of ``tuning.optimise.value_and_grad``:
 ``loss_fn(θ) -> (loss, aux)``; returns (jit-compiled θ → ((loss, aux), grad), traces) with the
-non-finite gradient entries zeroed, ``traces()`` counting the traces.
+non-finite gradient entries zeroed (a dict aux gets their count as 'grad_nonfinite'),
+``traces()`` counting the traces.
 """
 
 from __future__ import annotations
@@ -43,7 +44,8 @@ def choose_mode(theta, mode: str = "auto") -> str:
 
 def value_and_grad(loss_fn: Callable, mode: str = "auto"):
     """jit-compiled θ → ((loss, aux), grad) of ``loss_fn(θ) -> (loss, aux)`` in ``mode``
-    ('rev' | 'fwd' | 'auto', see the module docstring); non-finite gradient entries are zeroed.
+    ('rev' | 'fwd' | 'auto', see the module docstring); non-finite gradient entries are zeroed
+    and, where aux is a dict, counted in ``aux['grad_nonfinite']``.
     Returns (fn, traces) where ``traces()`` counts how often fn was traced."""
     if mode not in MODES:  # the name is checked now, not at trace time
         raise ValueError(f"gradient mode must be one of {MODES}, got {mode!r}")
@@ -55,6 +57,8 @@ def value_and_grad(loss_fn: Callable, mode: str = "auto"):
             (loss, aux), g = jax.value_and_grad(loss_fn, has_aux=True)(theta)
         else:
             g, (loss, aux) = jax.jacfwd(lambda t: (lambda la: (la[0], la))(loss_fn(t)), has_aux=True)(theta)
+        if isinstance(aux, dict):  # how many entries the zeroing below hides (0 on a healthy loss)
+            aux = {**aux, "grad_nonfinite": sum(jnp.sum(~jnp.isfinite(x)) for x in jax.tree.leaves(g))}
         g = jax.tree.map(lambda x: jnp.where(jnp.isfinite(x), x, 0.0), g)
         return (loss, aux), g
 

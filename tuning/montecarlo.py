@@ -49,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hydrojax.dynamics import tool_position
-from hydrojax.rollout import blocked_scan, control_period, initial_carry
+from hydrojax.rollout import BLOCK, blocked_scan, control_period, initial_carry, pad_periods
 from hydrojax.types import Model
 from tuning import interrupt
 
@@ -352,11 +352,15 @@ def plant_metrics(model: Model, gains, q_d, p_d, rcfg, key, noise: bool = True) 
         carry, (q, _, _, _, s, _) = control_period(model, gains, rcfg, carry, qd_k, w)
         e = (tool_position(model, q) - pd_next) * 1e3
         first = jnp.where(carry.diverged & (first == K), k, first)
-        return (carry, sq + e * e, jnp.maximum(mx, jnp.abs(e)), sat + jnp.any(s).astype(jnp.int32), first), None
+        new = (carry, sq + e * e, jnp.maximum(mx, jnp.abs(e)), sat + jnp.any(s).astype(jnp.int32), first)
+        return jax.tree.map(lambda a, b: jnp.where(k < K, a, b), new, c), None  # padded periods: no-ops
 
     init = (carry, z3, z3, jnp.zeros((), jnp.int32), jnp.asarray(K, jnp.int32))
-    # blocked: the innermost loop reads small slices of the reference (see rollout.BLOCK)
-    (carry, sq, mx, sat, first), _ = blocked_scan(period, init, (jnp.arange(K, dtype=jnp.int32), q_d[:-1], p_d[1:]))
+    # blocked: the innermost loop reads small slices of the reference (see rollout.BLOCK), padded
+    # to whole blocks (one copy of the period in the program, as in the rollout)
+    xs = pad_periods((q_d[:-1], p_d[1:]), BLOCK)
+    ks = jnp.arange(xs[0].shape[0], dtype=jnp.int32)
+    (carry, sq, mx, sat, first), _ = blocked_scan(period, init, (ks, *xs))
     bad = carry.diverged
     nan = jnp.full(3, jnp.nan, q_d.dtype)
     return Metrics(
