@@ -1,16 +1,28 @@
-"""The stability certificate against simulation: a confusion matrix over sampled plants.
+"""The stability certificate against simulation: confusion matrices over sampled plants.
 
 For N plants of the Monte Carlo sampler (``tuning.montecarlo``, the [montecarlo] uncertainty and
-plant flags of the config) and a few gain sets that put plants on both sides of the edge (the
-default gains and m̄ scaled by ``--factors``), compares the certificate's verdict (worst spectral
-radius along the task < 1, ``hydrojax.stability.plants_rho_max``, each plant at its own operating
-points) with the full nonlinear rollout over the whole task (diverged or not, the rollout's
-guard: non-finite, pressure past the relief valve, speed past 3× no-load, tracking error > 20 mm).
-Every disagreement is listed with its ρ, when the rollout diverged, and the likely reason.
+plant flags of the config: dead zone, hysteresis, friction and quantisation on) and a few gain
+sets that put plants on both sides of the edge (the default gains and m̄ scaled by
+``--factors``), the certificate's verdict (worst spectral radius < 1,
+``hydrojax.stability.plants_rho_max``, each plant at its own operating points) is compared with
+two simulated truths of the full nonlinear plant:
 
-    python -m experiments.certificate [--config F] [--n 256] [--factors 1 2 3 4] [--out DIR]
+divergence   the rollout over the whole task trips the guard (non-finite, pressure past the
+             relief valve, speed past 3× no-load, tracking error > 20 mm);
+growth       local stability, what the certificate claims: the same rollout twice, once with a
+             pulse of ``--pulse`` encoder counts on every joint's reference at ``--at`` s into
+             the task; unstable when the difference of the two runs (same noise) is larger over
+             the last second of ``--window`` s after the pulse than over its first 50 ms
+             (it did not decay). The certificate of this comparison looks at the same stretch of
+             the task (operating points after the pulse). A bounded limit cycle, invisible to the
+             divergence guard, reads unstable here: its phase is neutral, so the two runs stay
+             apart.
 
-Writes DIR/certificate.json (per plant ρ and outcome, the matrices) and prints the matrices.
+Every disagreement is listed with its ρ, growth ratio, outcome and the reason.
+
+    python -m experiments.certificate [--config F] [--n 256] [--factors 1 2] [--out DIR]
+
+Writes DIR/certificate.json (per plant ρ, growth and outcome, the matrices) and prints them.
 """
 
 from __future__ import annotations
@@ -22,19 +34,65 @@ import time
 from pathlib import Path
 
 
-def explain(rho: float, diverged: bool, diverged_at_s, max_mm: float) -> str:
-    """The likely reason of a disagreement (host-side, from the numbers alone)."""
+def explain(rho: float, diverged: bool, diverged_at_s, max_mm: float, growth: float | None = None) -> str:
+    """The reason of a disagreement with the divergence truth, from the growth test's evidence."""
+    g = "" if growth is None else f"; the pulse response grew x{growth:.3g}"
     if not diverged and rho >= 1.0:
-        if rho < 1.002:
-            return ("marginal: ρ within 0.2 % of 1, growth e-folding in over 0.5 s, held below the guard by "
-                    "the encoder's quantisation and the valve nonlinearities (a bounded limit cycle)")
-        return ("unstable mode bounded by saturation / the relief valve into a limit cycle below the "
-                f"guard (max error {max_mm:.2f} mm)")
+        if growth is not None and growth >= 1.0:
+            return (f"locally unstable (ρ {rho:.5f}{g}) but bounded by the valve nonlinearities into a limit "
+                    f"cycle below the 20 mm guard (max error {max_mm:.2f} mm): not divergence, not stable")
+        if growth is not None:
+            return (f"certificate conservative: ρ {rho:.5f} on the smooth linearised loop, but the pulse decayed "
+                    f"(x{growth:.3g}) in the full plant (dead zone, hysteresis and friction left out of the "
+                    "linearisation add damping)")
+        return f"ρ {rho:.5f} ≥ 1 without divergence (max error {max_mm:.2f} mm)"
     if diverged and rho < 1.0:
-        return ("nonlinear divergence that the small-signal certificate does not see: dead-zone / hysteresis "
-                "limit cycle or saturation growing past the guard"
-                + (f" at {diverged_at_s:.1f} s" if diverged_at_s is not None else ""))
+        return ("nonlinear divergence that the small-signal certificate does not see (a large-signal effect)"
+                + (f" at {diverged_at_s:.1f} s" if diverged_at_s is not None else "") + g)
     return "agree"
+
+
+def growth_ratios(models, axes, gains, q_d, rcfg, keys, k_pulse: int, counts: float, noise: bool, chunk: int = 32):
+    """(N,) growth ratio of a reference pulse per sampled plant, and (N,) diverged: two rollouts
+    of each plant over q_d (K+1, n), the second with ``counts`` encoder counts added to every
+    joint's reference at period ``k_pulse``; the ratio is max |Δq| (in counts) over the last
+    second against max |Δq| over the 50 ms after the pulse."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from hydrojax.rollout import rollout
+    from hydrojax.stability import _pad
+    from tuning import montecarlo as mc
+
+    K = q_d.shape[0] - 1
+    early, late = int(round(0.05 / rcfg.L)), int(round(1.0 / rcfg.L))
+
+    def one(model, key):
+        res = model.nl.encoder_res
+        w = mc.plant_noise(key, K, model.nl.encoder_noise) if noise else jnp.zeros_like(q_d[1:])
+        a = rollout(model, gains, q_d, rcfg, w)
+        b = rollout(model, gains, q_d.at[k_pulse].add(counts * res), rcfg, w)
+        d = jnp.max(jnp.abs(b.q - a.q) / res, axis=1)  # (K,) [counts]
+        return jnp.max(d[-late:]) / jnp.max(d[k_pulse:k_pulse + early]), a.diverged | b.diverged
+
+    fn = jax.jit(jax.vmap(one, in_axes=(axes, 0)))
+    N = keys.shape[0]
+    ratio, div = [], []
+    for lo in range(0, N, chunk):
+        hi = min(lo + chunk, N)
+        mb = jax.tree.map(lambda x, a: x if a is None else _pad(x[lo:hi], chunk), models, axes, is_leaf=lambda x: x is None)
+        r, dv = fn(mb, _pad(keys[lo:hi], chunk))
+        ratio.append(np.asarray(r)[: hi - lo])
+        div.append(np.asarray(dv)[: hi - lo])
+    return np.concatenate(ratio), np.concatenate(div)
+
+
+def _matrix(unstable, truth):
+    import numpy as np
+
+    return {"tp": int(np.sum(unstable & truth)), "tn": int(np.sum(~unstable & ~truth)),
+            "fp": int(np.sum(unstable & ~truth)), "fn": int(np.sum(~unstable & truth))}
 
 
 def main(argv=None) -> int:
@@ -42,14 +100,19 @@ def main(argv=None) -> int:
     ap.add_argument("--config", help="TOML config (default: built-in arm, paper's task, default uncertainty)")
     ap.add_argument("--n", type=int, default=256, help="sampled plants (default 256)")
     ap.add_argument("--seed", type=int, default=11)
-    ap.add_argument("--factors", type=float, nargs="+", default=[1.0, 2.0, 3.0, 4.0],
+    ap.add_argument("--factors", type=float, nargs="+", default=[1.0, 2.0],
                     help="factors on the default m_bar (each a gain set)")
+    ap.add_argument("--at", type=float, default=3.0, help="[s] pulse time of the growth test (default 3)")
+    ap.add_argument("--window", type=float, default=6.0, help="[s] simulated after the pulse (default 6)")
+    ap.add_argument("--pulse", type=float, default=20.0, help="pulse height in encoder counts (default 20)")
     ap.add_argument("--points", type=int, default=32, help="operating points per plant")
     ap.add_argument("--horizon", type=float, default=0.0, help="[s] simulated part of the task (0: all)")
     ap.add_argument("--out", default="out/certificate")
     args = ap.parse_args(argv)
-    if args.n < 1 or args.points < 2 or any(f <= 0 for f in args.factors) or args.horizon < 0:
-        print("certificate: --n >= 1, --points >= 2, --factors > 0, --horizon >= 0", file=sys.stderr)
+    if (args.n < 1 or args.points < 2 or any(f <= 0 for f in args.factors) or args.horizon < 0 or args.at <= 0
+            or args.window < 1.5 or args.pulse <= 0):
+        print("certificate: --n >= 1, --points >= 2, --factors > 0, --horizon >= 0, --at > 0, --window >= 1.5, "
+              "--pulse > 0", file=sys.stderr)
         return 2
 
     import jax
@@ -73,44 +136,72 @@ def main(argv=None) -> int:
     models = mc.sample_models(run.model, spec, key, args.n)
     axes = mc.batch_axes(run.model, spec)
     keys = mc.plant_keys(key, args.n)
+    k_pulse = int(round(args.at / rcfg.L))
+    K_g = k_pulse + int(round(args.window / rcfg.L))
+    if K_g > q_d.shape[0] - 1:
+        print(f"certificate: --at + --window ({args.at + args.window:g} s) is longer than the task", file=sys.stderr)
+        return 2
+    noise = cfg["montecarlo"]["encoder_noise"]
     out = {"n": args.n, "seed": args.seed, "periods": int(q_d.shape[0] - 1), "points": args.points,
+           "growth_test": {"pulse_s": args.at, "window_s": args.window, "pulse_counts": args.pulse},
            "plant": vars(rcfg.plant), "uncertain": list(spec.names), "gain_sets": {}}
-    total = {"tp": 0, "tn": 0, "fp": 0, "fn": 0}
+    total = {t: {"tp": 0, "tn": 0, "fp": 0, "fn": 0} for t in ("divergence", "growth")}
     for f in args.factors:
         g = run.gains._replace(m_bar=run.gains.m_bar * f)
         t0 = time.perf_counter()
         rho = stability.plants_rho_max(models, axes, g, q_d, rcfg, args.points)
+        rho_w = stability.plants_rho_max(models, axes, g, q_d[k_pulse:K_g + 1], rcfg, args.points)
         t_cert = time.perf_counter() - t0
         t0 = time.perf_counter()
-        sim = mc.evaluate(models, axes, g, q_d, p_d, rcfg, keys, chunk=64, noise=cfg["montecarlo"]["encoder_noise"])
+        sim = mc.evaluate(models, axes, g, q_d, p_d, rcfg, keys, chunk=64, noise=noise)
         t_sim = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        growth, g_div = growth_ratios(models, axes, g, q_d[:K_g + 1], rcfg, keys, k_pulse, args.pulse, noise)
+        t_growth = time.perf_counter() - t0
         div = np.asarray(sim["diverged"], bool)
-        unstable = rho >= 1.0
-        m = {"tp": int(np.sum(unstable & div)), "tn": int(np.sum(~unstable & ~div)),
-             "fp": int(np.sum(unstable & ~div)), "fn": int(np.sum(~unstable & div))}
-        for k in total:
-            total[k] += m[k]
-        dis = []
-        for i in np.flatnonzero(unstable != div):
+        grows = (growth >= 1.0) | g_div | ~np.isfinite(growth)
+        m = {"divergence": _matrix(rho >= 1.0, div), "growth": _matrix(rho_w >= 1.0, grows)}
+        for t in total:
+            for k in total[t]:
+                total[t][k] += m[t][k]
+        dis = {"divergence": [], "growth": []}
+        for i in np.flatnonzero((rho >= 1.0) != div):
             at = None if not div[i] else float(sim["diverged_at"][i]) * rcfg.L
             mx = float(np.nanmax(sim["max"][i])) if not div[i] else float("nan")
-            dis.append({"plant": int(i), "rho": float(rho[i]), "diverged": bool(div[i]), "diverged_at_s": at,
-                        "max_error_mm": None if div[i] else mx, "reason": explain(float(rho[i]), bool(div[i]), at, mx)})
+            dis["divergence"].append({"plant": int(i), "rho": float(rho[i]), "diverged": bool(div[i]), "diverged_at_s": at,
+                                      "max_error_mm": None if div[i] else mx, "growth": float(growth[i]),
+                                      "reason": explain(float(rho[i]), bool(div[i]), at, mx, float(growth[i]))})
+        for i in np.flatnonzero((rho_w >= 1.0) != grows):
+            near = abs(rho_w[i] - 1.0) < 2e-4
+            why = ("marginal: |ρ − 1| < 2e-4, an e-folding time over 5 s, longer than the test window" if near else
+                   "certificate unstable but the pulse decayed in the full plant (the dead zone, hysteresis and "
+                   "friction the linearisation leaves out add damping)" if rho_w[i] >= 1.0 else
+                   "certificate stable but the pulse grew: a large-signal effect of the nonlinearities the "
+                   "linearisation leaves out (dead zone / hysteresis / friction limit cycle)")
+            dis["growth"].append({"plant": int(i), "rho_window": float(rho_w[i]), "growth": float(growth[i]),
+                                  "reason": why})
         out["gain_sets"][f"m_bar x{f:g}"] = {
-            "matrix": m, "agreement": (m["tp"] + m["tn"]) / args.n, "certificate_s": t_cert, "simulation_s": t_sim,
-            "rho": rho.tolist(), "diverged": div.tolist(), "disagreements": dis}
-        print(f"m_bar x{f:g}: certificate unstable {int(unstable.sum())}/{args.n}, simulation diverged "
-              f"{int(div.sum())}/{args.n}; agreement {(m['tp'] + m['tn']) / args.n:.3f} "
-              f"(TP {m['tp']} TN {m['tn']} FP {m['fp']} FN {m['fn']}); certificate {t_cert:.0f} s, "
-              f"simulation {t_sim:.0f} s", flush=True)
-        for d in dis:
-            print(f"   plant {d['plant']}: rho {d['rho']:.5f}, diverged {d['diverged']}"
-                  + (f" at {d['diverged_at_s']:.1f} s" if d['diverged_at_s'] is not None else "")
-                  + f": {d['reason']}")
-    n_all = sum(total.values())
-    out["total"] = {**total, "agreement": (total["tp"] + total["tn"]) / n_all}
-    print(f"all gain sets: agreement {out['total']['agreement']:.3f} over {n_all} plant runs "
-          f"(TP {total['tp']} TN {total['tn']} FP {total['fp']} FN {total['fn']})")
+            "matrix": m, "agreement": {t: (m[t]["tp"] + m[t]["tn"]) / args.n for t in m},
+            "certificate_s": t_cert, "simulation_s": t_sim, "growth_s": t_growth,
+            "rho": rho.tolist(), "rho_window": rho_w.tolist(), "diverged": div.tolist(), "growth": growth.tolist(),
+            "max_error_mm": np.nanmax(np.asarray(sim["max"]), axis=1).tolist(), "disagreements": dis}
+        for t in ("divergence", "growth"):
+            mm = m[t]
+            print(f"m_bar x{f:g} vs {t}: certificate unstable {mm['tp'] + mm['fp']}/{args.n}, simulation unstable "
+                  f"{mm['tp'] + mm['fn']}/{args.n}; agreement {(mm['tp'] + mm['tn']) / args.n:.3f} "
+                  f"(TP {mm['tp']} TN {mm['tn']} FP {mm['fp']} FN {mm['fn']})", flush=True)
+        print(f"   certificate {t_cert:.0f} s, whole-task simulation {t_sim:.0f} s, growth test {t_growth:.0f} s")
+        for t in ("divergence", "growth"):
+            for d in dis[t]:
+                print(f"   [{t}] plant {d['plant']}: " + ", ".join(f"{k} {v:.5g}" if isinstance(v, float) else f"{k} {v}"
+                                                          for k, v in d.items() if k not in ("plant", "reason"))
+                      + f": {d['reason']}")
+    out["total"] = {}
+    for t in total:
+        n_all = sum(total[t].values())
+        out["total"][t] = {**total[t], "agreement": (total[t]["tp"] + total[t]["tn"]) / n_all}
+        print(f"all gain sets vs {t}: agreement {out['total'][t]['agreement']:.3f} over {n_all} plant runs "
+              f"(TP {total[t]['tp']} TN {total[t]['tn']} FP {total[t]['fp']} FN {total[t]['fn']})")
     Path(args.out).mkdir(parents=True, exist_ok=True)
     tmp = Path(args.out) / "certificate.json.tmp"
     tmp.write_text(json.dumps(out, indent=2))

@@ -13,6 +13,11 @@ import jax
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+# compiled programs on disk, shared by the test workers and kept between runs: a program that two
+# test files build with the same shapes compiles once (keyed by the program text, the compiler
+# options and the jax version, so a code change compiles anew)
+jax.config.update("jax_compilation_cache_dir", str(pathlib.Path(__file__).resolve().parent.parent / ".pytest_cache" / "jax"))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 TESTS_DIR = pathlib.Path(__file__).resolve().parent
 REPO_ROOT = TESTS_DIR.parent

@@ -65,13 +65,13 @@ def test_certificate_agrees_with_simulation(run):
         if bool(tr.diverged):
             break
     assert bool(tr.diverged), "m_bar x16 .. x64 was expected to diverge within the horizon"
-    rho_bad = np.asarray(stability.spectral_radii(run.model, bad, cfg, ops))
+    rho_bad = np.asarray(stability._radii_jit(run.model, bad, cfg, ops))
     k_div = int(tr.diverged_at)
     at = int(np.argmin(np.abs(idx - min(k_div, idx[-1]))))
     before = rho_bad[: at + 1]
     assert before.max() > 1.0, f"diverged at period {k_div} but ρ ≤ 1 up to it: {before}"
     good = run.gains._replace(m_bar=run.gains.m_bar * 0.5)
-    rho_good = np.asarray(stability.spectral_radii(run.model, good, cfg, ops))
+    rho_good = np.asarray(stability._radii_jit(run.model, good, cfg, ops))
     assert rho_good.max() < 1.0, rho_good
     assert not bool(rollout_jit(run.model, good, run.ref.q_d, cfg).diverged)
 
@@ -230,10 +230,11 @@ def test_no_energy_created_with_the_valve_closed(run, q_nom):
 
 def test_delay_blocks_reproduce_the_period_map(run):
     """The loop assembled from the Jacobian blocks with d extra samples of delay has the spectral
-    radius of the directly linearised delayed map (d = 0 and 2)."""
-    ops = stability.operating_points(run.model, run.ref.q_d, run.rcfg, 3)
+    radius of the directly linearised delayed map (d = 0 and 2). The 24 points of the certificate
+    test (its compiled program is reused for d = 0)."""
+    ops = stability.operating_points(run.model, run.ref.q_d, run.rcfg, 24)
     Jc, Jp = stability._blocks_jit(run.model, run.gains, run.rcfg, ops)
     for d in (0, 2):
-        direct = np.asarray(stability.spectral_radii(run.model, run.gains, run.rcfg, ops, d))
-        built = [stability.delay_radius(np.asarray(Jc[i]), np.asarray(Jp[i]), run.model.n, d) for i in range(3)]
+        direct = np.asarray(stability._radii_jit(run.model, run.gains, run.rcfg, ops, d))
+        built = [stability.delay_radius(np.asarray(Jc[i]), np.asarray(Jp[i]), run.model.n, d) for i in range(24)]
         np.testing.assert_allclose(built, direct, rtol=1e-9)

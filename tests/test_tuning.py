@@ -270,12 +270,15 @@ def test_robust_objective_gradient_matches_central_differences(run):
     assert float(aux["terms"]["margin"]) > 0 and float(aux["terms"]["risk"]) > 0
     g = np.asarray(params.flatten(g))
     x0 = np.asarray(params.flatten(th0))
-    fl = lambda x: vg(params.unflatten(jnp.asarray(x), 6))[0][0]  # noqa: E731 (the one compiled program)
-    fd = np.zeros_like(x0)
-    for i in range(x0.size):
+    fl = lambda x: float(vg(params.unflatten(jnp.asarray(x), 6))[0][0])  # noqa: E731 (the one compiled program)
+    # directional derivatives along 4 random unit directions (as jax.test_util.check_grads does):
+    # every component of the gradient enters each, at 8 evaluations instead of 36
+    rng = np.random.default_rng(0)
+    for _ in range(4):
+        v = rng.standard_normal(x0.size)
+        v /= np.linalg.norm(v)
         h = 1e-5
-        e = np.zeros_like(x0)
-        e[i] = h
-        fd[i] = (float(fl(x0 + e)) - float(fl(x0 - e))) / (2 * h)
-    err = np.linalg.norm(g - fd) / np.linalg.norm(fd)
-    assert err <= 1e-5, f"‖AD − FD‖/‖FD‖ = {err:.2e}"
+        fd = (fl(x0 + h * v) - fl(x0 - h * v)) / (2 * h)
+        ad = float(g @ v)
+        err = abs(ad - fd) / np.linalg.norm(g)
+        assert err <= 1e-5, f"along a random direction: AD {ad:.10e} vs FD {fd:.10e} (|Δ|/‖∇‖ = {err:.2e})"

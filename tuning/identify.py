@@ -568,11 +568,13 @@ def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: in
             mu *= 10.0
         if not accepted:
             break
-        rel = (c - c2) / max(c, 1e-300)
+        drop, rel = c - c2, (c - c2) / max(c, 1e-300)
         phi, D, c = ph2, D2, c2
         hist.append(c)
         mu = max(mu / 10.0, 1e-9)
-        if rel < 1e-9:
+        # converged: the residuals are whitened, so the cost is ½χ² and a drop below 1e-3 moves
+        # the estimates by far less than their standard deviations (Δχ² = 1 is one σ)
+        if rel < 1e-9 or drop < 1e-3:
             break
     return phi, D, hist
 
