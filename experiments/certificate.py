@@ -11,12 +11,17 @@ divergence   the rollout over the whole task trips the guard (non-finite, pressu
              relief valve, speed past 3× no-load, tracking error > 20 mm);
 growth       local stability, what the certificate claims: the same rollout twice, once with a
              pulse of ``--pulse`` encoder counts on every joint's reference at ``--at`` s into
-             the task; unstable when the difference of the two runs (same noise) is larger over
-             the last second of ``--window`` s after the pulse than over its first 50 ms
-             (it did not decay). The certificate of this comparison looks at the same stretch of
-             the task (operating points after the pulse). A bounded limit cycle, invisible to the
-             divergence guard, reads unstable here: its phase is neutral, so the two runs stay
-             apart.
+             the task; unstable when the RMS difference of the two runs (same noise) over the
+             last 5 s of the ``--window`` s after the pulse is larger than over the 5 s before
+             (it did not decay; 5 s spans a period of the slowest loop modes, ~0.2 Hz, so the
+             phase of an oscillation does not decide). The certificate of this comparison looks at
+             the same stretch of the task (operating points after the pulse). A bounded limit
+             cycle, invisible to the divergence guard, reads unstable here: its phase is
+             neutral, so the two runs stay apart. Both runs read an exact encoder (no
+             quantiser): the quantiser's staircase splits two nearby runs by a count at random
+             and would hold their difference at ~1 count however stable the loop (the
+             certificate sees the quantiser as its straight-through identity too); the noise is
+             kept, the same in both.
 
 Every disagreement is listed with its ρ, growth ratio, outcome and the reason.
 
@@ -28,13 +33,15 @@ Writes DIR/certificate.json (per plant ρ, growth and outcome, the matrices) and
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
 from pathlib import Path
 
 
-def explain(rho: float, diverged: bool, diverged_at_s, max_mm: float, growth: float | None = None) -> str:
+def explain(rho: float, diverged: bool, diverged_at_s, max_mm: float, growth: float | None = None,
+            rough: bool = True) -> str:
     """The reason of a disagreement with the divergence truth, from the growth test's evidence."""
     g = "" if growth is None else f"; the pulse response grew x{growth:.3g}"
     if not diverged and rho >= 1.0:
@@ -42,9 +49,10 @@ def explain(rho: float, diverged: bool, diverged_at_s, max_mm: float, growth: fl
             return (f"locally unstable (ρ {rho:.5f}{g}) but bounded by the valve nonlinearities into a limit "
                     f"cycle below the 20 mm guard (max error {max_mm:.2f} mm): not divergence, not stable")
         if growth is not None:
-            return (f"certificate conservative: ρ {rho:.5f} on the smooth linearised loop, but the pulse decayed "
-                    f"(x{growth:.3g}) in the full plant (dead zone, hysteresis and friction left out of the "
-                    "linearisation add damping)")
+            return (f"certificate on the safe side: ρ {rho:.5f} at the worst point of the task, but the pulse decayed "
+                    f"(x{growth:.3g}) in the nonlinear loop"
+                    + (" (dead zone, hysteresis and friction, left out of the linearisation, may add damping)" if rough
+                       else " (ρ ≥ 1 at a few frozen operating points; the time-varying loop contracts)"))
         return f"ρ {rho:.5f} ≥ 1 without divergence (max error {max_mm:.2f} mm)"
     if diverged and rho < 1.0:
         return ("nonlinear divergence that the small-signal certificate does not see (a large-signal effect)"
@@ -55,8 +63,8 @@ def explain(rho: float, diverged: bool, diverged_at_s, max_mm: float, growth: fl
 def growth_ratios(models, axes, gains, q_d, rcfg, keys, k_pulse: int, counts: float, noise: bool, chunk: int = 32):
     """(N,) growth ratio of a reference pulse per sampled plant, and (N,) diverged: two rollouts
     of each plant over q_d (K+1, n), the second with ``counts`` encoder counts added to every
-    joint's reference at period ``k_pulse``; the ratio is max |Δq| (in counts) over the last
-    second against max |Δq| over the 50 ms after the pulse."""
+    joint's reference at period ``k_pulse``; the ratio is the RMS of |Δq| (in counts, max over
+    the joints) over the last 5 s against the RMS over the 5 s before them."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -66,7 +74,7 @@ def growth_ratios(models, axes, gains, q_d, rcfg, keys, k_pulse: int, counts: fl
     from tuning import montecarlo as mc
 
     K = q_d.shape[0] - 1
-    early, late = int(round(0.05 / rcfg.L)), int(round(1.0 / rcfg.L))
+    span = int(round(5.0 / rcfg.L))
 
     def one(model, key):
         res = model.nl.encoder_res
@@ -74,8 +82,10 @@ def growth_ratios(models, axes, gains, q_d, rcfg, keys, k_pulse: int, counts: fl
         a = rollout(model, gains, q_d, rcfg, w)
         b = rollout(model, gains, q_d.at[k_pulse].add(counts * res), rcfg, w)
         d = jnp.max(jnp.abs(b.q - a.q) / res, axis=1)  # (K,) [counts]
-        return jnp.max(d[-late:]) / jnp.max(d[k_pulse:k_pulse + early]), a.diverged | b.diverged
+        rms = lambda x: jnp.sqrt(jnp.mean(x * x))  # noqa: E731
+        return rms(d[-span:]) / rms(d[-2 * span:-span]), a.diverged | b.diverged
 
+    rcfg = dataclasses.replace(rcfg, plant=dataclasses.replace(rcfg.plant, quantise=False))  # module doc
     fn = jax.jit(jax.vmap(one, in_axes=(axes, 0)))
     N = keys.shape[0]
     ratio, div = [], []
@@ -103,15 +113,15 @@ def main(argv=None) -> int:
     ap.add_argument("--factors", type=float, nargs="+", default=[1.0, 2.0],
                     help="factors on the default m_bar (each a gain set)")
     ap.add_argument("--at", type=float, default=3.0, help="[s] pulse time of the growth test (default 3)")
-    ap.add_argument("--window", type=float, default=6.0, help="[s] simulated after the pulse (default 6)")
+    ap.add_argument("--window", type=float, default=12.0, help="[s] simulated after the pulse (>= 10; default 12)")
     ap.add_argument("--pulse", type=float, default=20.0, help="pulse height in encoder counts (default 20)")
     ap.add_argument("--points", type=int, default=32, help="operating points per plant")
     ap.add_argument("--horizon", type=float, default=0.0, help="[s] simulated part of the task (0: all)")
     ap.add_argument("--out", default="out/certificate")
     args = ap.parse_args(argv)
     if (args.n < 1 or args.points < 2 or any(f <= 0 for f in args.factors) or args.horizon < 0 or args.at <= 0
-            or args.window < 1.5 or args.pulse <= 0):
-        print("certificate: --n >= 1, --points >= 2, --factors > 0, --horizon >= 0, --at > 0, --window >= 1.5, "
+            or args.window < 10 or args.pulse <= 0):
+        print("certificate: --n >= 1, --points >= 2, --factors > 0, --horizon >= 0, --at > 0, --window >= 10, "
               "--pulse > 0", file=sys.stderr)
         return 2
 
@@ -165,19 +175,25 @@ def main(argv=None) -> int:
             for k in total[t]:
                 total[t][k] += m[t][k]
         dis = {"divergence": [], "growth": []}
+        rough = rcfg.plant.dead_zone or rcfg.plant.hysteresis or rcfg.plant.friction
         for i in np.flatnonzero((rho >= 1.0) != div):
             at = None if not div[i] else float(sim["diverged_at"][i]) * rcfg.L
             mx = float(np.nanmax(sim["max"][i])) if not div[i] else float("nan")
             dis["divergence"].append({"plant": int(i), "rho": float(rho[i]), "diverged": bool(div[i]), "diverged_at_s": at,
                                       "max_error_mm": None if div[i] else mx, "growth": float(growth[i]),
-                                      "reason": explain(float(rho[i]), bool(div[i]), at, mx, float(growth[i]))})
+                                      "reason": explain(float(rho[i]), bool(div[i]), at, mx, float(growth[i]), rough)})
         for i in np.flatnonzero((rho_w >= 1.0) != grows):
-            near = abs(rho_w[i] - 1.0) < 2e-4
-            why = ("marginal: |ρ − 1| < 2e-4, an e-folding time over 5 s, longer than the test window" if near else
-                   "certificate unstable but the pulse decayed in the full plant (the dead zone, hysteresis and "
-                   "friction the linearisation leaves out add damping)" if rho_w[i] >= 1.0 else
-                   "certificate stable but the pulse grew: a large-signal effect of the nonlinearities the "
-                   "linearisation leaves out (dead zone / hysteresis / friction limit cycle)")
+            if abs(rho_w[i] - 1.0) < 2e-5:
+                why = "marginal: |ρ − 1| < 2e-5, an e-folding time over 50 s, far longer than the test window"
+            elif rho_w[i] >= 1.0:
+                why = ("frozen-time verdict on the safe side: ρ ≥ 1 at the worst operating point of the stretch, "
+                       "but the time-varying loop contracts over the stretch as a whole (the pulse decayed)"
+                       + ("; the dead zone, hysteresis and friction left out of the linearisation may add damping"
+                          if rough else ""))
+            else:
+                why = ("certificate stable but the pulse grew: "
+                       + ("a limit cycle of the dead zone / hysteresis / friction, which the linearisation leaves out"
+                          if rough else "the loop leaves the linear range (saturation, relief valve)"))
             dis["growth"].append({"plant": int(i), "rho_window": float(rho_w[i]), "growth": float(growth[i]),
                                   "reason": why})
         out["gain_sets"][f"m_bar x{f:g}"] = {
