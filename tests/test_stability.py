@@ -238,3 +238,14 @@ def test_delay_blocks_reproduce_the_period_map(run):
         direct = np.asarray(stability._radii_jit(run.model, run.gains, run.rcfg, ops, d))
         built = [stability.delay_radius(np.asarray(Jc[i]), np.asarray(Jp[i]), run.model.n, d) for i in range(24)]
         np.testing.assert_allclose(built, direct, rtol=1e-9)
+
+
+def test_certificate_study_rejects_bad_arguments(capsys):
+    from experiments import certificate
+
+    for argv in (["--n", "0"], ["--window", "5"], ["--pulse", "0"], ["--factors", "-1"]):
+        assert certificate.main(argv) == 2, argv
+        assert "certificate:" in capsys.readouterr().err
+    # the reasons name the evidence: a bounded limit cycle is told from a damped pulse
+    assert "limit cycle" in certificate.explain(1.001, False, None, 3.0, growth=2.0)
+    assert "pulse decayed" in certificate.explain(1.001, False, None, 3.0, growth=0.5, rough=False)
