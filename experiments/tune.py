@@ -77,7 +77,7 @@ def make_loss(run, tcfg: dict, bounds, weights):
 
     L = run.rcfg.L
     K = run.ref.q_d.shape[0] - 1
-    rcfg = dataclasses.replace(run.rcfg, segment=tcfg["segment"])
+    rcfg = dataclasses.replace(run.rcfg, segment=tcfg["segment"], plant=training_plant(run.rcfg.plant))
     if tcfg["horizon"] == "full":
         desc = {"horizon": "full", "periods": K, "segment": rcfg.segment}
         return (lambda th: losses.tracking_loss(run.model, params.to_gains(th, bounds), run.ref, rcfg, weights)), desc
@@ -101,6 +101,15 @@ def montecarlo_setup(run, cfg: dict):
     return spec, RolloutConfig(controller=run.rcfg.controller, L=run.rcfg.L, plant=opts)
 
 
+def training_plant(opts):
+    """The plant options the training losses see: the exact encoder instead of the quantised one.
+    Through the quantiser the loss is a staircase at the scale of one encoder count (its gradient
+    is the straight-through one), and the line search stalls on its steps ('no descent' after a
+    few iterations); the noise stays, and every evaluation (before/after, margins, held-out) is on
+    the quantised plant."""
+    return dataclasses.replace(opts, quantise=False)
+
+
 def make_robust_loss(run, cfg: dict, bounds, weights, nominal_loss):
     """The default robust objective of [tuning.robust] around ``nominal_loss``, and its description."""
     import jax
@@ -119,7 +128,7 @@ def make_robust_loss(run, cfg: dict, bounds, weights, nominal_loss):
     models = mc.sample_models(run.model, spec, jax.random.PRNGKey(r["seed"]), r["plants"])
     ops = stability.operating_points(run.model, run.ref.q_d, run.rcfg, r["margin_points"])
     rspec = robust.RobustSpec(models=models, axes=mc.batch_axes(run.model, spec), wref=wref,
-                              rcfg=dataclasses.replace(mrcfg, segment=0), skip=skip, risk=r["risk"], alpha=r["alpha"],
+                              rcfg=dataclasses.replace(mrcfg, segment=0, plant=training_plant(mrcfg.plant)), skip=skip, risk=r["risk"], alpha=r["alpha"],
                               w_risk=r["weight"], ops=ops, margin_rcfg=run.rcfg, margin_factor=r["margin_factor"],
                               rho_target=r["rho_target"], w_margin=r["margin_weight"])
     fn = robust.robust_objective(nominal_loss, run.model, lambda th: params.to_gains(th, bounds), weights, rspec)
