@@ -70,7 +70,7 @@ def growth_ratios(models, axes, gains, q_d, rcfg, keys, k_pulse: int, counts: fl
     import numpy as np
 
     from hydrojax.rollout import rollout
-    from hydrojax.stability import _pad
+    from hydrojax.stability import over_plants
     from tuning import montecarlo as mc
 
     K = q_d.shape[0] - 1
@@ -87,15 +87,8 @@ def growth_ratios(models, axes, gains, q_d, rcfg, keys, k_pulse: int, counts: fl
 
     rcfg = dataclasses.replace(rcfg, plant=dataclasses.replace(rcfg.plant, quantise=False))  # module doc
     fn = jax.jit(jax.vmap(one, in_axes=(axes, 0)))
-    N = keys.shape[0]
-    ratio, div = [], []
-    for lo in range(0, N, chunk):
-        hi = min(lo + chunk, N)
-        mb = jax.tree.map(lambda x, a: x if a is None else _pad(x[lo:hi], chunk), models, axes, is_leaf=lambda x: x is None)
-        r, dv = fn(mb, _pad(keys[lo:hi], chunk))
-        ratio.append(np.asarray(r)[: hi - lo])
-        div.append(np.asarray(dv)[: hi - lo])
-    return np.concatenate(ratio), np.concatenate(div)
+    ratio, div = over_plants(fn, models, axes, chunk, keys)
+    return np.asarray(ratio), np.asarray(div, bool)
 
 
 def _matrix(unstable, truth):

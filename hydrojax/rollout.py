@@ -200,20 +200,20 @@ rollout_jit = jax.jit(rollout, static_argnames=("cfg",))
 BLOCK = 8
 
 
-def _in_chunks(scan_chunk, carry, xs, size: int, tail=None):
+def _in_chunks(scan_chunk, carry, xs, size: int):
     """An outer ``lax.scan`` of ``scan_chunk(carry, xs_chunk) -> (carry, ys_chunk)`` over
-    consecutive chunks of ``size`` steps of ``xs`` (leading axis K), then one call of ``tail``
-    (default ``scan_chunk``) on the K % size steps left. Returns (carry, ys) as one scan would."""
+    consecutive chunks of ``size`` steps of ``xs`` (leading axis K), then one more call of it on
+    the K % size steps left. Returns (carry, ys) as one scan would."""
     K = jax.tree.leaves(xs)[0].shape[0]
     nb = K // size
     if nb == 0:
-        return (tail or scan_chunk)(carry, xs)
+        return scan_chunk(carry, xs)
     full = nb * size
     head = jax.tree.map(lambda x: x[:full].reshape(nb, size, *x.shape[1:]), xs)
     carry, ys = jax.lax.scan(scan_chunk, carry, head)
     ys = jax.tree.map(lambda y: y.reshape(full, *y.shape[2:]), ys)
     if full < K:
-        carry, rest = (tail or scan_chunk)(carry, jax.tree.map(lambda x: x[full:], xs))
+        carry, rest = scan_chunk(carry, jax.tree.map(lambda x: x[full:], xs))
         ys = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), ys, rest)
     return carry, ys
 

@@ -40,7 +40,7 @@ import numpy as np
 from hydrojax import hydraulics, nonlinearities
 from hydrojax.controllers import ControllerState, Gains, make_controller
 from hydrojax.dynamics import inverse_dynamics
-from hydrojax.rollout import RolloutConfig, control_step, plant_step
+from hydrojax.rollout import RolloutConfig, control_step, pad_periods, plant_step
 from hydrojax.types import Model, PlantState
 
 DEFAULT_POINTS = 64
@@ -381,22 +381,23 @@ def plants_rho_max(models, axes, gains, q_d, cfg: RolloutConfig, n_points: int =
     with vmap axes ``axes``, as ``tuning.montecarlo.sample_models`` makes), ``chunk`` plants per
     compiled call. Host-side; the operating points are each plant's own."""
     fn = _batched_rho(axes, cfg, n_points)
+    return over_plants(lambda mb: fn(mb, gains, q_d), models, axes, chunk)
+
+
+def over_plants(fn, models, axes, chunk: int, *batched):
+    """``fn(models_chunk, *batched_chunks)`` over N plants in compiled calls of ``chunk`` plants
+    (the last chunk padded by repeating its last plant, the padding cut off); ``batched``: arrays
+    with a leading N. Returns fn's output (an array or a tuple of them) as numpy, N first."""
     leaves = [x for x, a in zip(jax.tree.leaves(models), jax.tree.leaves(axes, is_leaf=lambda x: x is None)) if a == 0]
     N = leaves[0].shape[0]
-    out = []
+    outs = []
     for lo in range(0, N, chunk):
         hi = min(lo + chunk, N)
-        mb = jax.tree.map(lambda x, a: x if a is None else _pad(x[lo:hi], chunk), models, axes,
+        mb = jax.tree.map(lambda x, a: x if a is None else pad_periods(x[lo:hi], chunk), models, axes,
                           is_leaf=lambda x: x is None)
-        out.append(np.asarray(fn(mb, gains, q_d))[: hi - lo])
-    return np.concatenate(out)
-
-
-def _pad(x, size):
-    x = jnp.asarray(x)
-    if x.shape[0] == size:
-        return x
-    return jnp.concatenate([x, jnp.repeat(x[-1:], size - x.shape[0], axis=0)])
+        out = fn(mb, *(pad_periods(b[lo:hi], chunk) for b in batched))
+        outs.append(jax.tree.map(lambda o: np.asarray(o)[: hi - lo], out))
+    return jax.tree.map(lambda *o: np.concatenate(o), *outs)
 
 
 _BATCHED = {}
