@@ -39,7 +39,7 @@ def main(argv=None) -> int:
     import numpy as np
 
     from experiments import build, config, figures
-    from experiments.tune import make_weights
+    from experiments.tune import make_weights, training_plant
     from tuning import gradient_free, losses, optimise, params
 
     over = {}
@@ -54,7 +54,9 @@ def main(argv=None) -> int:
     n = run.model.n
     import dataclasses
 
-    rcfg = dataclasses.replace(run.rcfg, segment=tc["segment"] if K > tc["segment"] else 0)
+    # the loss `hydrojax tune` trains on: the exact encoder (through the quantiser it is a staircase)
+    rcfg = dataclasses.replace(run.rcfg, segment=tc["segment"] if K > tc["segment"] else 0,
+                               plant=training_plant(run.rcfg.plant))
     loss_th = lambda th: losses.tracking_loss(run.model, params.to_gains(th, bounds), run.ref, rcfg, w)  # noqa: E731
     loss_x = lambda x: loss_th(params.unflatten(x, n))[0]  # noqa: E731
     th0 = params.from_gains(run.gains, bounds)

@@ -95,14 +95,16 @@ DEFAULTS = {
         "robust": {  # objective = 'robust' (tuning/robust.py:robust_objective)
             "plants": 8,  # training plants drawn from [montecarlo.params] (a fixed sample)
             "seed": 1,  # their PRNG seed (the held-out check below uses another)
-            "risk": "cvar",  # 'mean', 'cvar' (mean of the worst alpha fraction) or 'max'
-            "alpha": 0.25,
+            "risk": "entropic",  # 'entropic' (tau*log mean exp(loss/tau): a smooth soft max), 'mean', 'cvar' or 'max'
+            "alpha": 0.25,  # cvar: mean of the worst alpha fraction
+            "temperature": 1.0,  # [mm-equivalent] tau of the entropic risk
             "weight": 1.0,  # weight of the risk term
             "windows": 3,  # training windows of the circle per plant
             "window_s": 2.0,  # [s] each
             "margin_factor": 1.5,  # stated gain margin: the loop must stay stable with m_bar x this factor
             "rho_target": 1.0,  # spectral radius it must stay below there
             "margin_weight": 1e5,  # [loss per unit of spectral radius] above the target: close to a hard constraint
+            "margin_width": 1e-5,  # softplus width of that hinge in spectral radius (inactive below target - ~5 widths)
             "margin_points": 24,  # operating points of the certificate along the task
         },
         "heldout": {"plants": 32, "seed": 7},  # Monte Carlo check of start and tuned gains, whole task (0: none);
@@ -367,8 +369,9 @@ def _validate_tuning(t):
     choice("method", t["method"], ("lbfgs", "adam"))
     choice("objective", t["objective"], ("robust", "nominal"))
     r = t["robust"]
-    choice("robust.risk", r["risk"], ("mean", "cvar", "max"))
-    for key in ("plants", "windows", "window_s", "margin_factor", "rho_target", "margin_points"):
+    choice("robust.risk", r["risk"], ("entropic", "mean", "cvar", "max"))
+    for key in ("plants", "windows", "window_s", "margin_factor", "rho_target", "margin_points", "temperature",
+                "margin_width"):
         if not r[key] > 0:
             raise ConfigError(f"tuning.robust.{key}: must be > 0, got {r[key]}")
     for key in ("weight", "margin_weight", "seed"):

@@ -130,9 +130,11 @@ def make_robust_loss(run, cfg: dict, bounds, weights, nominal_loss):
     rspec = robust.RobustSpec(models=models, axes=mc.batch_axes(run.model, spec), wref=wref,
                               rcfg=dataclasses.replace(mrcfg, segment=0, plant=training_plant(mrcfg.plant)), skip=skip, risk=r["risk"], alpha=r["alpha"],
                               w_risk=r["weight"], ops=ops, margin_rcfg=run.rcfg, margin_factor=r["margin_factor"],
-                              rho_target=r["rho_target"], w_margin=r["margin_weight"])
+                              rho_target=r["rho_target"], w_margin=r["margin_weight"], temperature=r["temperature"],
+                              margin_width=r["margin_width"])
     fn = robust.robust_objective(nominal_loss, run.model, lambda th: params.to_gains(th, bounds), weights, rspec)
-    desc = {"plants": r["plants"], "seed": r["seed"], "risk": r["risk"], "alpha": r["alpha"], "weight": r["weight"],
+    desc = {"plants": r["plants"], "seed": r["seed"], "risk": r["risk"], "alpha": r["alpha"],
+            "temperature": r["temperature"], "weight": r["weight"], "margin_width": r["margin_width"],
             "windows": r["windows"], "periods_each": length, "margin_factor": r["margin_factor"],
             "rho_target": r["rho_target"], "margin_weight": r["margin_weight"], "margin_points": r["margin_points"],
             "uncertain": list(spec.names), "plant": vars(mrcfg.plant)}

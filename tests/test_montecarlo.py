@@ -227,3 +227,21 @@ def test_cvar_is_the_mean_of_the_worst_tail():
     assert float(risk_measure(x, "mean")) == pytest.approx(3.5)
     assert float(risk_measure(x, "cvar", 0.25)) == pytest.approx(6.5)
     assert float(risk_measure(x, "cvar", 1.0)) == pytest.approx(3.5)
+
+
+def test_entropic_risk_lies_between_mean_and_max_with_softmax_gradient():
+    from tuning.robust import risk_measure
+
+    x = jnp.array([1.0, 5.0, 2.0, 4.0, 3.0, 0.0, 7.0, 6.0], dtype=jnp.float64)
+    r = float(risk_measure(x, "entropic", temperature=1.0))
+    assert 3.5 < r < 7.0
+    # closed form: tau * log(mean exp(x / tau))
+    assert r == pytest.approx(float(np.log(np.mean(np.exp(np.asarray(x))))), rel=1e-12)
+    assert float(risk_measure(x, "entropic", temperature=1e3)) == pytest.approx(3.5, abs=1e-2)  # -> mean
+    assert float(risk_measure(x, "entropic", temperature=1e-3)) == pytest.approx(7.0 - 1e-3 * np.log(8), abs=1e-9)
+    assert float(risk_measure(jnp.full(8, 2.5), "entropic", temperature=0.3)) == pytest.approx(2.5, rel=1e-12)
+    g = np.asarray(jax.grad(lambda v: risk_measure(v, "entropic", temperature=2.0))(x))
+    w = np.exp(np.asarray(x) / 2.0)
+    np.testing.assert_allclose(g, w / w.sum(), rtol=1e-12)  # each plant weighted by its softmax
+    with pytest.raises(ValueError, match="risk must be one of"):
+        risk_measure(x, "worst")

@@ -215,6 +215,16 @@ def test_convergence_test_stops_on_a_quadratic():
     assert res2.stopped in ("ftol", "no descent") and res2.iterations < 200
 
 
+def test_backtracking_interpolates_the_quadratic_minimum():
+    """The next trial is the minimiser of the quadratic through f(0), f'(0), f(α) (a closed form),
+    kept within [α/10, α/2]."""
+    f0, slope, c = 2.0, -3.0, 50.0  # f(a) = f0 + slope·a + c·a², minimum at a* = 0.03
+    f = lambda a: f0 + slope * a + c * a * a  # noqa: E731
+    assert optimise.backtrack(0.1, f0, slope, f(0.1)) == pytest.approx(0.03, rel=1e-12)
+    assert optimise.backtrack(1.0, f0, slope, f(1.0)) == pytest.approx(0.1)  # a* = 0.03 < α/10
+    assert optimise.backtrack(0.04, f0, slope, f0 + slope * 0.04 * 0.5) == pytest.approx(0.02)  # ≥ α/2: halved
+
+
 def test_a_step_into_divergence_is_rejected():
     """The minimum (θ₀ = 1) lies beyond a divergence edge at θ₀ = 0.3: every accepted point stays
     stable, trials past the edge are counted as rejected, and the run ends at the edge."""
@@ -244,7 +254,7 @@ def test_lbfgs_tunes_the_closed_loop_and_stops_by_a_test(setup):
 
 
 def test_robust_objective_gradient_matches_central_differences(run):
-    """CVaR over 2 sampled plants (windows) + the stability-margin hinge (active: target below the
+    """Entropic risk (the default) over 2 sampled plants (windows) + the stability-margin hinge (active: target below the
     loop's ρ): reverse mode against central differences (float64). The nominal term is the
     tracking loss checked above, left out here (a zero) to keep the program small."""
     from hydrojax import stability
@@ -259,9 +269,9 @@ def test_robust_objective_gradient_matches_central_differences(run):
     wref = losses.windows(run.ref, 1, 150)
     ops = stability.operating_points(run.model, run.ref.q_d, run.rcfg, 3)
     rspec = robust.RobustSpec(models=models, axes=mc.batch_axes(run.model, spec), wref=wref,
-                              rcfg=dataclasses.replace(run.rcfg, plant=opts), skip=10, risk="cvar", alpha=0.5,
+                              rcfg=dataclasses.replace(run.rcfg, plant=opts), skip=10, risk="entropic", alpha=0.5,
                               w_risk=1.0, ops=ops, margin_rcfg=run.rcfg, margin_factor=2.0, rho_target=0.99,
-                              w_margin=100.0)
+                              w_margin=100.0, temperature=0.5)
     nominal = lambda th: (0.0 * th.m_bar[0], {"terms": {}})  # noqa: E731
     f = robust.robust_objective(nominal, run.model, lambda th: params.to_gains(th, bounds), w, rspec)
     th0 = params.from_gains(run.gains, bounds)

@@ -6,8 +6,9 @@ Two step rules, chosen by ``OptConfig.method`` (measured side by side in experim
     two-loop recursion, initial scaling sᵀy/yᵀy) with a backtracking line search on the Armijo
     condition f(θ + αd) ≤ f(θ) + c₁ α ∇fᵀd. A trial point is REJECTED when its loss is not finite
     or its rollout diverged (the divergence guard of ``hydrojax.rollout``), exactly as when it
-    does not decrease enough: the step is halved and the loop goes on from the last good point,
-    so it never steps into instability. Steps are capped at ``max_step`` in θ (a trust region of
+    does not decrease enough: the step shrinks (by quadratic interpolation, ``backtrack``; ×1/4
+    after a rejected trial) and the loop goes on from the last good point, so it never steps into
+    instability. Without curvature pairs the first trial moves θ by ``FIRST_STEP``. Steps are capped at ``max_step`` in θ (a trust region of
     ×2.5 per gain at the default bound factor), the curvature pair is kept only when sᵀy > 0, and
     when no step along the L-BFGS direction is accepted the memory is reset to steepest descent
     once before the run stops.
@@ -76,7 +77,7 @@ class OptConfig:
     max_step: float = 1.0
     memory: int = 8
     c1: float = 1e-4
-    max_trials: int = 6
+    max_trials: int = 8
     lr: float = 0.03
     clip: float = 1.0
     checkpoint_every: int = 1
@@ -352,18 +353,36 @@ def _converged(history, g, cfg: OptConfig):
     return None
 
 
+def backtrack(alpha, f, slope, f_t):
+    """Next trial step after a trial at ``alpha`` that was finite but failed the Armijo test:
+    the minimiser of the quadratic through f(0) = f, f'(0) = slope and f(alpha) = f_t
+    (Nocedal & Wright, eq. 3.57), kept in [alpha/10, alpha/2]. On a loss whose curvature along d
+    is far above what the step assumed (the valley is narrow) this reaches the valley floor in a
+    few trials, where halving needs one trial per factor 2."""
+    curv = f_t - f - slope * alpha
+    a = -slope * alpha * alpha / (2.0 * curv) if curv > 0 else 0.5 * alpha
+    return float(np.clip(a, 0.1 * alpha, 0.5 * alpha))
+
+
+FIRST_STEP = 0.1  # |Δθ|∞ of the first trial without curvature pairs (steepest descent): ×1.1 on a gain
+
+
 def _lbfgs_step(evaluate, x, f, g, S, Y, cfg: OptConfig, log):
-    """Backtracking Armijo line search along the L-BFGS direction (steepest descent after a
-    failure); returns (x, f, g, aux, trials, rejected, None) or None when nothing decreases."""
+    """Backtracking Armijo line search (``backtrack``: quadratic interpolation) along the L-BFGS
+    direction, then along steepest descent after a failure; returns
+    (x, f, g, aux, trials, rejected, None) or None when nothing decreases."""
     trials = rejected = 0
     for memory in (True, False):
         d = lbfgs_direction(g, S, Y) if memory and S else -g
         if float(d @ g) >= 0:  # not a descent direction (numerics): fall back
             d = -g
         big = float(np.max(np.abs(d)))
-        alpha = min(1.0, cfg.max_step / big) if big > 0 else 1.0
-        if not S or not memory:
-            alpha = min(alpha, cfg.max_step / max(big, 1e-300))
+        if big == 0:
+            break
+        if memory and S:  # the quasi-Newton step, capped by the trust region
+            alpha = min(1.0, cfg.max_step / big)
+        else:  # no curvature known: a small first step (the interpolation also finds smaller ones)
+            alpha = min(FIRST_STEP, cfg.max_step) / big
         slope = float(d @ g)
         for _ in range(cfg.max_trials):
             x_t = x + alpha * d
@@ -373,7 +392,9 @@ def _lbfgs_step(evaluate, x, f, g, S, Y, cfg: OptConfig, log):
                 return x_t, f_t, g_t, aux, trials, rejected, None
             if not ok:
                 rejected += 1
-            alpha *= 0.5 if ok else 0.25
+                alpha *= 0.25
+            else:
+                alpha = backtrack(alpha, f, slope, f_t)
         if memory and S:
             log(f"line search found no decrease along the L-BFGS direction ({trials} trials): memory reset")
             S.clear()

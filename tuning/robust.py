@@ -40,15 +40,29 @@ class TuneResult(NamedTuple):
     compile_s: float
 
 
-def risk_measure(losses, risk: str = "mean", alpha: float = 0.25):
-    """() risk of a (B,) vector of per-plant losses: their mean, or CVaR_α (mean of the worst
-    ceil(α B))."""
+RISKS = ("mean", "cvar", "entropic", "max")
+
+
+def risk_measure(losses, risk: str = "mean", alpha: float = 0.25, temperature: float = 1.0):
+    """() risk of a (B,) vector of per-plant losses:
+
+    mean      their mean;
+    cvar      CVaR_α, the mean of the worst ceil(α B): a max-type function, with a kink wherever
+              two plants swap places in the tail (a line search then meets a V-shaped valley);
+    entropic  τ·log mean_b exp(loss_b/τ), τ = ``temperature`` (the entropic risk measure): smooth,
+              between the mean (τ → ∞) and the max (τ → 0), every plant weighted by the softmax
+              of its loss;
+    max       the worst plant."""
     if risk == "mean":
         return jnp.mean(losses)
     if risk == "cvar":
         k = max(1, math.ceil(alpha * losses.shape[0]))
         return jnp.mean(jax.lax.top_k(losses, k)[0])
-    raise ValueError(f"risk must be 'mean' or 'cvar', got {risk!r}")
+    if risk == "entropic":
+        return temperature * (jax.nn.logsumexp(losses / temperature) - math.log(losses.shape[0]))
+    if risk == "max":
+        return jnp.max(losses)
+    raise ValueError(f"risk must be one of {RISKS}, got {risk!r}")
 
 
 def tune(model, gains0, wref, rcfg, *, spec=None, steps=40, batch=8, risk="mean", alpha=0.25, resample=True,
@@ -122,7 +136,8 @@ class RobustSpec(NamedTuple):
     points of the nominal plant (``hydrojax.stability.operating_points``) and margin_rcfg its loop
     choices; margin_factor: the
     factor κ on m̄ at which the loop must still be stable (the stated gain margin); rho_target:
-    spectral radius it must stay below there; w_margin: [loss per unit ρ] weight of the hinge."""
+    spectral radius it must stay below there; w_margin: [loss per unit ρ] weight of the hinge;
+    temperature: τ of the entropic risk; margin_width: width of the hinge's softplus in ρ."""
 
     models: object
     axes: object
@@ -137,9 +152,11 @@ class RobustSpec(NamedTuple):
     margin_factor: float
     rho_target: float
     w_margin: float
+    temperature: float = 1.0
+    margin_width: float = 1e-5
 
 
-def margin_penalty(model, gains, rcfg, ops, factor, rho_target, weight, width=1e-4):
+def margin_penalty(model, gains, rcfg, ops, factor, rho_target, weight, width=1e-5):
     """(penalty, ρ_smax): ``weight`` · softplus((ρ_smax − ρ_target)/width)·width, ρ_smax the smooth
     max spectral radius (``hydrojax.stability.margin``) of the loop with m̄ × ``factor``."""
     from hydrojax import stability
@@ -163,17 +180,14 @@ def robust_objective(nominal_loss, model, gains_of, weights, spec: RobustSpec):
         if spec.w_risk > 0:
             per, paux = jax.vmap(lambda m: windowed_loss(m, gains, spec.wref, spec.rcfg, weights, spec.skip),
                                  in_axes=(spec.axes,))(spec.models)
-            if spec.risk == "max":
-                risk = jnp.max(per)
-            else:
-                risk = risk_measure(per, spec.risk, spec.alpha)
+            risk = risk_measure(per, spec.risk, spec.alpha, spec.temperature)
             terms["risk"] = spec.w_risk * risk
             out["plant_losses"] = per
             out["plants_diverged"] = jnp.sum(paux["diverged"])
             loss = loss + terms["risk"]
         if spec.w_margin > 0:
             pen, rho = margin_penalty(model, gains, spec.margin_rcfg, spec.ops,
-                                      spec.margin_factor, spec.rho_target, spec.w_margin)
+                                      spec.margin_factor, spec.rho_target, spec.w_margin, spec.margin_width)
             terms["margin"] = pen
             out["rho_margin"] = rho
             loss = loss + pen
