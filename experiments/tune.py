@@ -111,7 +111,9 @@ def training_plant(opts):
 
 
 def make_robust_loss(run, cfg: dict, bounds, weights, nominal_loss):
-    """The default robust objective of [tuning.robust] around ``nominal_loss``, and its description."""
+    """The terms of the default robust objective of [tuning.robust] around ``nominal_loss``
+    (``tuning.robust.robust_parts``: name → θ → (value, aux); ``tuning.robust.combine`` sums
+    them), and its description."""
     import jax
 
     from hydrojax import stability
@@ -132,13 +134,13 @@ def make_robust_loss(run, cfg: dict, bounds, weights, nominal_loss):
                               w_risk=r["weight"], ops=ops, margin_rcfg=run.rcfg, margin_factor=r["margin_factor"],
                               rho_target=r["rho_target"], w_margin=r["margin_weight"], temperature=r["temperature"],
                               margin_width=r["margin_width"])
-    fn = robust.robust_objective(nominal_loss, run.model, lambda th: params.to_gains(th, bounds), weights, rspec)
+    parts = robust.robust_parts(nominal_loss, run.model, lambda th: params.to_gains(th, bounds), weights, rspec)
     desc = {"plants": r["plants"], "seed": r["seed"], "risk": r["risk"], "alpha": r["alpha"],
             "temperature": r["temperature"], "weight": r["weight"], "margin_width": r["margin_width"],
             "windows": r["windows"], "periods_each": length, "margin_factor": r["margin_factor"],
             "rho_target": r["rho_target"], "margin_weight": r["margin_weight"], "margin_points": r["margin_points"],
             "uncertain": list(spec.names), "plant": vars(mrcfg.plant)}
-    return fn, desc
+    return parts, desc
 
 
 def evaluate(run, gains):
@@ -250,7 +252,7 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     from experiments import build, gains_io, report, safety
     from experiments.stability import report_text
     from hydrojax import stability
-    from tuning import interrupt, optimise, params
+    from tuning import grad, interrupt, optimise, params, robust
 
     ckpt = out / "checkpoint.npz"
     if args.resume and not ckpt.exists():
@@ -269,9 +271,11 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     tab0, traj0, e0 = evaluate(run, run.gains)
     eval_before_s = time.perf_counter() - t0
     loss_fn, horizon = make_loss(run, tcfg, bounds, weights)
-    robust_desc = None
-    if tcfg["objective"] == "robust":
-        loss_fn, robust_desc = make_robust_loss(run, cfg, bounds, weights, loss_fn)
+    robust_desc, compiled = None, None
+    if tcfg["objective"] == "robust":  # its terms compiled and run side by side (tuning.grad.value_and_grad_parts)
+        parts, robust_desc = make_robust_loss(run, cfg, bounds, weights, loss_fn)
+        loss_fn = lambda th: robust.combine({name: f(th) for name, f in parts.items()})  # noqa: E731
+        compiled = grad.value_and_grad_parts(parts, robust.combine, opt_cfg.mode)
     meta = run_meta(cfg)
     theta0 = params.from_gains(run.gains, bounds)
     print(f"objective: {tcfg['objective']}; training on {horizon}" + (f"; robust {robust_desc['plants']} plants "
@@ -282,7 +286,8 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     t0 = time.perf_counter()
     try:  # Ctrl-C: optimise stops and checkpoints the last finished iteration
         with interrupt.watching():
-            res = optimise.optimise(loss_fn, theta0, opt_cfg, checkpoint=ckpt, resume=args.resume, meta=meta)
+            res = optimise.optimise(loss_fn, theta0, opt_cfg, checkpoint=ckpt, resume=args.resume, meta=meta,
+                                    compiled=compiled)
     except optimise.CheckpointError as err:
         raise safety.UserError(f"--resume: {err}; delete it or run without --resume") from None
     except ValueError as err:  # the start gains diverge on the task

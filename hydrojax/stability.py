@@ -219,10 +219,11 @@ def _scaled(gains: Gains, kappa: float, which: str) -> Gains:
 
 
 def gain_margin(model, gains, cfg, ops, which: str = "m_bar", kappa_max: float = 100.0, grid: int = 41,
-                bisect: int = 20) -> float:
+                bisect: int = 10) -> float:
     """Largest κ ≥ 1 (or < 1 when the gains are unstable already) such that every ρ(A_k) < 1 for
     all factors in [1, κ] on m̄ (``which='m_bar'``) or on all three knobs (``which='all'``).
-    Host-side: a log grid from 1/κ_max to κ_max, then bisection on the first crossing. Returns
+    Host-side: a log grid from 1/κ_max to κ_max, then bisection on the first crossing (a grid step
+    is ×1.12 at the defaults; 10 halvings of its logarithm leave κ to ×1.0001). Returns
     κ_max (as a lower bound) when no crossing is found up to it."""
     if which not in ("m_bar", "all"):
         raise ValueError(f"which must be 'm_bar' or 'all', got {which!r}")

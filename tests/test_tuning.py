@@ -225,6 +225,37 @@ def test_backtracking_interpolates_the_quadratic_minimum():
     assert optimise.backtrack(0.04, f0, slope, f0 + slope * 0.04 * 0.5) == pytest.approx(0.02)  # ≥ α/2: halved
 
 
+def test_parts_run_side_by_side_equal_the_single_program():
+    """``value_and_grad_parts`` (each term its own program, run in threads) gives the value, the
+    merged aux and the gradient of the summed objective compiled as one program."""
+    from tuning import grad, robust
+
+    c = jnp.linspace(-1.0, 1.0, 6)
+    parts = {
+        "nominal": lambda th: (jnp.sum((th.m_bar - c) ** 2), {"terms": {"rms": jnp.sum(th.zeta ** 2)}, "diverged": False}),
+        "risk": lambda th: (jnp.sum(jnp.exp(th.zeta * c)), {"plant_losses": th.zeta * 2.0}),
+        "margin": lambda th: (jnp.sum(jnp.log1p(th.omega_n ** 2)), {"rho_margin": th.omega_n[0]}),
+    }
+    th = Gains(jnp.full(6, 0.3), jnp.linspace(0.0, 0.5, 6), jnp.full(6, -0.2))
+    fn, traces = grad.value_and_grad_parts(parts, robust.combine, "rev")
+    one, _ = grad.value_and_grad(lambda t: robust.combine({k: f(t) for k, f in parts.items()}), "rev")
+    for _ in range(2):
+        (loss, aux), g = fn(th)
+    (loss1, aux1), g1 = one(th)
+    assert traces() == 1
+    np.testing.assert_allclose(float(loss), float(loss1), rtol=1e-14)
+    np.testing.assert_allclose(np.asarray(params.flatten(g)), np.asarray(params.flatten(g1)), rtol=1e-13, atol=1e-15)
+    assert set(aux["terms"]) == {"rms", "risk", "margin"} and set(aux) == set(aux1)
+    np.testing.assert_allclose(np.asarray(aux["plant_losses"]), np.asarray(aux1["plant_losses"]))
+    assert int(aux["grad_nonfinite"]) == int(aux1["grad_nonfinite"]) == 0
+    # a term whose gradient is not finite is zeroed alone: the other terms' gradient stays
+    parts["margin"] = lambda th: (0.0 * jnp.sqrt(-1.0 - th.m_bar[0] ** 2), {"rho_margin": th.omega_n[0]})
+    fn, _ = grad.value_and_grad_parts(parts, robust.combine, "rev")
+    (_, aux), g = fn(th)
+    assert int(aux["grad_nonfinite"]) == 1
+    np.testing.assert_allclose(float(g.m_bar[0]), 2.0 * (0.3 - float(c[0])), rtol=1e-14)
+
+
 def test_a_step_into_divergence_is_rejected():
     """The minimum (θ₀ = 1) lies beyond a divergence edge at θ₀ = 0.3: every accepted point stays
     stable, trials past the edge are counted as rejected, and the run ends at the edge."""

@@ -65,4 +65,38 @@ def value_and_grad(loss_fn: Callable, mode: str = "auto"):
     return jax.jit(f), lambda: count[0]
 
 
-__all__ = ["MODES", "FWD_MAX_PARAMS", "n_params", "choose_mode", "value_and_grad"]
+def value_and_grad_parts(parts: dict, combine: Callable, mode: str = "auto"):
+    """``value_and_grad`` of ``combine({name: part(θ)})`` for a loss that is a sum of parts
+    (``parts``: name → θ → (value, aux); ``combine``: their outputs → (loss, aux), the loss being
+    the sum of the values), with each part compiled and run as its own program, the parts side by
+    side in threads.
+
+    Why: XLA compiles one program on one thread, and the rollouts of one program run one after
+    the other. The robust objective's parts (the nominal circle, the sampled plants, the margin)
+    share nothing but θ. As separate programs they compile in parallel (the first call takes about
+    the slowest part's compile time, not the sum) and run on separate cores (JAX releases the
+    GIL while a program runs). The gradient is the sum of the parts' gradients, so the values are
+    those of the single program up to the order of floating-point sums; a non-finite gradient
+    entry is zeroed per part, so one term's NaN does not wipe the others' gradient there.
+
+    Returns (fn, traces) with the contract of ``value_and_grad``; ``traces()`` is the largest
+    trace count of any part."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    fns = {name: value_and_grad(f, mode) for name, f in parts.items()}
+    pool = ThreadPoolExecutor(max_workers=len(fns), thread_name_prefix="loss-part")
+
+    def run(theta):
+        futures = {name: pool.submit(lambda f=f: jax.block_until_ready(f[0](theta))) for name, f in fns.items()}
+        outs = {name: fut.result() for name, fut in futures.items()}
+        loss, aux = combine({name: o[0] for name, o in outs.items()})
+        g = jax.tree.map(lambda *gs: sum(gs), *(o[1] for o in outs.values()))
+        if isinstance(aux, dict):
+            aux = {**aux, "grad_nonfinite": sum(o[0][1]["grad_nonfinite"] for o in outs.values()
+                                                if isinstance(o[0][1], dict))}
+        return (loss, aux), g
+
+    return run, lambda: max(t() for _, t in fns.values())
+
+
+__all__ = ["MODES", "FWD_MAX_PARAMS", "n_params", "choose_mode", "value_and_grad", "value_and_grad_parts"]

@@ -166,32 +166,54 @@ def margin_penalty(model, gains, rcfg, ops, factor, rho_target, weight, width=1e
     return weight * width * jax.nn.softplus((rho - rho_target) / width), rho
 
 
+def robust_parts(nominal_loss, model, gains_of, weights, spec: RobustSpec) -> dict:
+    """The terms of the robust objective as separate functions of θ, each θ → (value, aux):
+    'nominal' (``nominal_loss`` itself), 'risk' (w_risk · risk over the batch of sampled plants,
+    each the mean windowed tracking loss; aux 'plant_losses' (B,), 'plants_diverged') and
+    'margin' (the stability-margin hinge; aux 'rho_margin', the smooth max ρ at κ m̄); a term of
+    weight 0 is left out. ``combine`` sums them; ``tuning.grad.value_and_grad_parts`` compiles
+    and runs them side by side (they share nothing but θ)."""
+
+    def risk(theta):
+        gains = gains_of(theta)
+        per, paux = jax.vmap(lambda m: windowed_loss(m, gains, spec.wref, spec.rcfg, weights, spec.skip),
+                             in_axes=(spec.axes,))(spec.models)
+        r = spec.w_risk * risk_measure(per, spec.risk, spec.alpha, spec.temperature)
+        return r, {"plant_losses": per, "plants_diverged": jnp.sum(paux["diverged"])}
+
+    def margin(theta):
+        pen, rho = margin_penalty(model, gains_of(theta), spec.margin_rcfg, spec.ops,
+                                  spec.margin_factor, spec.rho_target, spec.w_margin, spec.margin_width)
+        return pen, {"rho_margin": rho}
+
+    parts = {"nominal": nominal_loss}
+    if spec.w_risk > 0:
+        parts["risk"] = risk
+    if spec.w_margin > 0:
+        parts["margin"] = margin
+    return parts
+
+
+def combine(outs: dict):
+    """(loss, aux) of the robust objective from each part's (value, aux) (``robust_parts``): the
+    sum, and the nominal aux with every other part's aux added and its value in aux['terms']."""
+    loss, aux = outs["nominal"]
+    aux = dict(aux)
+    terms = dict(aux["terms"])
+    for name, (value, part_aux) in outs.items():
+        if name != "nominal":
+            loss = loss + value
+            terms[name] = value
+            aux.update(part_aux)
+    aux["terms"] = terms
+    return loss, aux
+
+
 def robust_objective(nominal_loss, model, gains_of, weights, spec: RobustSpec):
     """θ → (loss, aux): ``nominal_loss(θ)`` (the tracking loss on the nominal plant) plus
     w_risk · risk over the batch of sampled plants (each the mean windowed tracking loss) plus the
-    stability-margin hinge. ``gains_of``: θ → Gains. aux: the nominal aux, plus 'risk',
-    'plant_losses' (B,), 'plants_diverged', 'rho_margin' (smooth max ρ at κ m̄) and 'terms'."""
-
-    def loss_fn(theta):
-        loss, aux = nominal_loss(theta)
-        gains = gains_of(theta)
-        terms = dict(aux["terms"])
-        out = dict(aux)
-        if spec.w_risk > 0:
-            per, paux = jax.vmap(lambda m: windowed_loss(m, gains, spec.wref, spec.rcfg, weights, spec.skip),
-                                 in_axes=(spec.axes,))(spec.models)
-            risk = risk_measure(per, spec.risk, spec.alpha, spec.temperature)
-            terms["risk"] = spec.w_risk * risk
-            out["plant_losses"] = per
-            out["plants_diverged"] = jnp.sum(paux["diverged"])
-            loss = loss + terms["risk"]
-        if spec.w_margin > 0:
-            pen, rho = margin_penalty(model, gains, spec.margin_rcfg, spec.ops,
-                                      spec.margin_factor, spec.rho_target, spec.w_margin, spec.margin_width)
-            terms["margin"] = pen
-            out["rho_margin"] = rho
-            loss = loss + pen
-        out["terms"] = terms
-        return loss, out
-
-    return loss_fn
+    stability-margin hinge, as one function (``robust_parts`` gives the terms apart). ``gains_of``:
+    θ → Gains. aux: the nominal aux, plus 'plant_losses' (B,), 'plants_diverged', 'rho_margin'
+    (smooth max ρ at κ m̄) and 'terms' (with 'risk' and 'margin')."""
+    parts = robust_parts(nominal_loss, model, gains_of, weights, spec)
+    return lambda theta: combine({name: f(theta) for name, f in parts.items()})
