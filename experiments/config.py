@@ -64,7 +64,7 @@ DEFAULTS = {
     "tuning": {  # experiments/tune.py; tuning/ (params, losses, optimise, robust)
         "objective": "robust",  # 'robust': nominal loss + risk over sampled plants + stability margin; 'nominal'
         "method": "lbfgs",  # 'lbfgs' (backtracking L-BFGS, the default) or 'adam'
-        "iterations": 40,  # cap on accepted optimiser iterations
+        "iterations": 60,  # cap on accepted optimiser iterations (the default run converges by ftol at ~33-41)
         "ftol": 2e-3,  # converged: the loss fell by less than ftol (relative) over the last `patience` iterations
         "gtol": 1e-4,  # converged: gradient ∞-norm in θ below gtol
         "patience": 3,

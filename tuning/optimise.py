@@ -70,7 +70,7 @@ class OptConfig:
     mode: 'rev' | 'fwd' gradient."""
 
     method: str = "lbfgs"
-    iterations: int = 40
+    iterations: int = 60
     ftol: float = 2e-3
     gtol: float = 1e-4
     patience: int = 3
