@@ -105,7 +105,7 @@ DEFAULTS = {
             "rho_target": 1.0,  # spectral radius it must stay below there
             "margin_weight": 1e5,  # [loss per unit of spectral radius] above the target: close to a hard constraint
             "margin_width": 1e-5,  # softplus width of that hinge in spectral radius (inactive below target - ~5 widths)
-            "margin_points": 24,  # operating points of the certificate along the task
+            "margin_points": 64,  # operating points of the hinge along the task: the certificate's (hydrojax.stability.DEFAULT_POINTS), so the stated margin holds where it is reported
         },
         "heldout": {"plants": 32, "seed": 7},  # Monte Carlo check of start and tuned gains, whole task (0: none);
         # the 1024-plant study is hydrojax montecarlo --gains out/tune/gains.json

@@ -311,7 +311,7 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     t0 = time.perf_counter()
     stab = {}
     for label, g in (("before", run.gains), ("after", gains1)):
-        stab[label] = stability.analyse(run.model, g, run.ref.q_d, run.rcfg, n_points=64,
+        stab[label] = stability.analyse(run.model, g, run.ref.q_d, run.rcfg, n_points=stability.DEFAULT_POINTS,
                                         joint_names=run.model.body.joint_names)
         print(f"stability {label}: " + report_text(stab[label]).replace("\n", "\n  "))
     stab_s = time.perf_counter() - t0

@@ -1,4 +1,4 @@
-"""The closed loop as a ``lax.scan`` over control periods (DESIGN.md, step 4), run in blocks of
+"""The closed loop as a ``lax.scan`` over control periods, run in blocks of
 ``BLOCK`` periods inside an outer scan (the same numbers; see ``BLOCK`` for why).
 
 Each period k (sampling time L):
