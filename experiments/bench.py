@@ -64,7 +64,9 @@ def _overrides(seconds: float | None) -> dict:
     on the paper's plant (``IDEAL_PLANT``)."""
     if seconds is None:
         return {"plant": dict(IDEAL_PLANT)}
-    return {"task": {"revolutions": seconds * 5.0 / 360.0}, "plant": dict(IDEAL_PLANT)}
+    from hydrojax.task import revolutions_for
+
+    return {"task": {"revolutions": revolutions_for(seconds)}, "plant": dict(IDEAL_PLANT)}
 
 
 def _load(cache: str, dtype: str):

@@ -33,7 +33,9 @@ def _one(variant: str, seconds: float, repeat: int) -> dict:
     from hydrojax.rollout import effective_segment
     from tuning import losses, params
 
-    revs = seconds * 5.0 / 360.0 - 0.0  # 5 deg/s; the ramp adds ramp/2 s
+    from hydrojax.task import revolutions_for
+
+    revs = revolutions_for(seconds)  # seconds of sweep at 5 deg/s; the ramp adds ramp/2 s
     run = build.build(config.load(overrides={"task": {"revolutions": revs}}))
     K = run.ref.q_d.shape[0] - 1
     mode, seg = variant[:3], int(variant[3:])

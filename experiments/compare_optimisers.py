@@ -42,9 +42,12 @@ def main(argv=None) -> int:
     from experiments.tune import make_weights, training_plant
     from tuning import gradient_free, losses, optimise, params
 
+    from hydrojax.task import revolutions_for
+
     over = {}
-    if args.seconds > 0:
-        over = {"task": {"revolutions": max(args.seconds - 1.0, 0.1) * 5.0 / 360.0}}
+    if args.seconds > 0:  # at least 0.1 s of sweep after the default ramp
+        ramp = config.DEFAULTS["task"]["ramp"]
+        over = {"task": {"revolutions": revolutions_for(max(args.seconds, ramp / 2 + 0.1), ramp=ramp)}}
     cfg = config.load(overrides=over or None)
     run = build.build(cfg)
     K = run.ref.q_d.shape[0] - 1

@@ -47,7 +47,9 @@ def main(argv=None) -> int:
     from hydrojax.controllers import Gains, tdc_to_pid
     from hydrojax.rollout import rollout_jit
 
-    cfg = config.load(overrides={"task": {"revolutions": args.window * 5.0 / 360.0}})
+    from hydrojax.task import revolutions_for
+
+    cfg = config.load(overrides={"task": {"revolutions": revolutions_for(args.window)}})
     run = build.build(cfg)
     n = run.model.n
     ops = stability.operating_points(run.model, run.ref.q_d, run.rcfg, 32)

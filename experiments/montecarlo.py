@@ -289,11 +289,12 @@ def _shorten(cfg: dict, horizon: float) -> dict:
     reference is then truncated exactly). 0: unchanged."""
     if horizon <= 0:
         return cfg
+    from hydrojax.task import CircleTask, revolutions_for
+
     t = cfg["task"]
-    full = 360.0 * t["revolutions"] / t["speed"] + t["ramp"] / 2
-    if horizon >= full:
+    if horizon >= CircleTask(speed=t["speed"], revolutions=t["revolutions"], ramp=t["ramp"]).duration:
         return cfg
-    rev = max((horizon - t["ramp"] / 2 + 0.01) * t["speed"] / 360.0, 1e-4)
+    rev = max(revolutions_for(max(horizon + 0.01, t["ramp"] / 2 + 1e-3), t["speed"], t["ramp"]), 1e-4)
     return {**cfg, "task": {**t, "revolutions": rev}}
 
 

@@ -54,6 +54,14 @@ class CircleTask:
         """[s] time to sweep ``revolutions`` turns, ramp included (the ramp costs ramp/2)."""
         return 360.0 * self.revolutions / self.speed + self.ramp / 2
 
+    @classmethod
+    def for_duration(cls, seconds: float, **fields) -> "CircleTask":
+        """The task of ``fields`` (speed, ramp, ...: the defaults otherwise) cut to last
+        ``seconds`` in all, ramp included (``revolutions_for``)."""
+        speed = fields.get("speed", cls.speed)
+        ramp = fields.get("ramp", cls.ramp)
+        return cls(**{**fields, "revolutions": revolutions_for(seconds, speed, ramp)})
+
     def describe(self) -> str:
         """One line for the command output."""
         return f"circle r = {self.radius * 1e3:g} mm at {self.speed:g} deg/s, {self.duration:.1f} s"
@@ -62,6 +70,17 @@ class CircleTask:
         """The task for results.json."""
         return {"kind": "circle", "centre_m": list(self.centre), "radius_m": self.radius,
                 "speed_deg_s": self.speed, "duration_s": self.duration}
+
+
+def revolutions_for(seconds: float, speed: float = CircleTask.speed, ramp: float = 0.0) -> float:
+    """Revolutions of a circle at ``speed`` [deg/s] whose ``CircleTask.duration`` is ``seconds``
+    with a start-up ramp of ``ramp`` [s] (ramp = 0: ``seconds`` of steady sweep). ValueError when
+    the ramp alone takes that long."""
+    sweep = seconds - ramp / 2
+    if not sweep > 0:
+        raise ValueError(f"a circle of {seconds} s leaves no time to sweep after a ramp of {ramp} s "
+                         f"(which takes {ramp / 2} s of path time)")
+    return sweep * speed / 360.0
 
 
 class Reference(NamedTuple):

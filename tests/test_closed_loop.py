@@ -7,6 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from hydrojax.task import revolutions_for
+
 from experiments import build, config
 from experiments.config import ConfigError
 from hydrojax import metrics
@@ -20,7 +22,7 @@ HORIZON = 0.4  # [s] of the circle: short horizons only in tests
 @pytest.fixture(scope="module")
 def run():
     # a faster sweep (20 deg/s) so that a short horizon covers a real arc of the circle
-    cfg = config.load(overrides={"task": {"speed": 20.0, "ramp": 0.1, "revolutions": HORIZON * 20.0 / 360.0}})
+    cfg = config.load(overrides={"task": {"speed": 20.0, "ramp": 0.1, "revolutions": revolutions_for(HORIZON, 20.0)}})
     return build.build(cfg)
 
 

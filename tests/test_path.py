@@ -6,7 +6,7 @@ import pytest
 
 from experiments import build, config
 from hydrojax.path import PathError, hermite, make_path_reference, read_path_csv, segments_path
-from hydrojax.task import ik_residual
+from hydrojax.task import CircleTask, ik_residual, revolutions_for
 
 CONFIGS = build.__file__.rsplit("/", 1)[0] + "/configs"
 
@@ -101,3 +101,14 @@ def test_rect_cut_example_is_the_rounded_rectangle():
     with pytest.raises(config.ConfigError, match="task.path and task.segments"):
         config.load(f"{CONFIGS}/rect_cut.toml", {"task": {"segments": [{"line": [2.6, 0, 1.95], "speed": 0.1}],
                                                           "start": [2.5, 0, 1.95]}})
+
+
+def test_a_circle_cut_to_a_duration_lasts_that_long():
+    """revolutions_for inverts CircleTask.duration (the ramp costs ramp/2 of path time)."""
+    for seconds, speed, ramp in ((72.4, 5.0, 2.0), (3.0, 20.0, 0.1), (10.0, 5.0, 0.0)):
+        task = CircleTask.for_duration(seconds, speed=speed, ramp=ramp)
+        assert task.duration == pytest.approx(seconds, rel=1e-12)
+        assert task.speed == speed and task.ramp == ramp
+    assert revolutions_for(72.0) == pytest.approx(1.0)  # the paper's circle: 72 s at 5 deg/s
+    with pytest.raises(ValueError, match="no time to sweep"):
+        revolutions_for(0.5, ramp=2.0)

@@ -9,6 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from hydrojax.task import revolutions_for
+
 from experiments import build, config
 from hydrojax import hydraulics, integrators, nonlinearities, stability
 from hydrojax.dynamics import mass_matrix
@@ -20,7 +22,7 @@ HORIZON = 0.6  # [s]
 
 @pytest.fixture(scope="module")
 def run():
-    cfg = config.load(overrides={"task": {"speed": 20.0, "ramp": 0.1, "revolutions": HORIZON * 20.0 / 360.0}})
+    cfg = config.load(overrides={"task": {"speed": 20.0, "ramp": 0.1, "revolutions": revolutions_for(HORIZON, 20.0)}})
     return build.build(cfg)
 
 

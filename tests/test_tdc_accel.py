@@ -13,6 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax.test_util import check_grads
+
+from hydrojax.task import revolutions_for
 from test_controllers import (
     SEEDS,
     _assert_regime,
@@ -172,7 +174,7 @@ HORIZON = 0.4  # [s] of the circle
 
 @pytest.fixture(scope="module")
 def run():
-    cfg = config.load(overrides={"task": {"speed": 20.0, "ramp": 0.1, "revolutions": HORIZON * 20.0 / 360.0}})
+    cfg = config.load(overrides={"task": {"speed": 20.0, "ramp": 0.1, "revolutions": revolutions_for(HORIZON, 20.0)}})
     return build.build(cfg)
 
 

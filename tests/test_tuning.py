@@ -12,6 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from hydrojax.task import revolutions_for
+
 from hydrojax.controllers import Gains
 from tuning import losses, optimise, params
 
@@ -25,7 +27,7 @@ def run():
     # 0.5 s: a 0.4 s start-up ramp (0.2 s of it counted in the duration) + 0.3 s at 5 deg/s. The
     # encoder is not quantised here: the staircase makes the loss piecewise constant at the scale of
     # a finite-difference step (the tuner's gradient through it is the straight-through one).
-    cfg = config.load(overrides={"task": {"ramp": 0.4, "revolutions": 0.3 * 5.0 / 360.0},
+    cfg = config.load(overrides={"task": {"ramp": 0.4, "revolutions": revolutions_for(0.3)},
                                  "plant": {"quantise": False}})
     r = build.build(cfg)
     assert r.ref.q_d.shape[0] - 1 == K_SHORT
