@@ -40,9 +40,8 @@ def main(argv=None) -> int:
 
     from experiments import build, config, figures
     from experiments.tune import make_weights, training_plant
-    from tuning import gradient_free, losses, optimise, params
-
     from hydrojax.task import revolutions_for
+    from tuning import gradient_free, losses, optimise, params
 
     over = {}
     if args.seconds > 0:  # at least 0.1 s of sweep after the default ramp

@@ -112,8 +112,8 @@ def training_plant(opts):
 
 def make_robust_loss(run, cfg: dict, bounds, weights, nominal_loss):
     """The terms of the default robust objective of [tuning.robust] around ``nominal_loss``
-    (``tuning.robust.robust_parts``: name → θ → (value, aux); ``tuning.robust.combine`` sums
-    them), and its description."""
+    (``tuning.robust.robust_parts``: name → θ → (value, aux); ``tuning.robust.summed`` makes them
+    one loss), and its description."""
     import jax
 
     from hydrojax import stability
@@ -274,7 +274,7 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     robust_desc, compiled = None, None
     if tcfg["objective"] == "robust":  # its terms compiled and run side by side (tuning.grad.value_and_grad_parts)
         parts, robust_desc = make_robust_loss(run, cfg, bounds, weights, loss_fn)
-        loss_fn = lambda th: robust.combine({name: f(th) for name, f in parts.items()})  # noqa: E731
+        loss_fn = robust.summed(parts)
         compiled = grad.value_and_grad_parts(parts, robust.combine, opt_cfg.mode)
     meta = run_meta(cfg)
     theta0 = params.from_gains(run.gains, bounds)

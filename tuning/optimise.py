@@ -8,8 +8,9 @@ Two step rules, chosen by ``OptConfig.method`` (measured side by side in experim
     or its rollout diverged (the divergence guard of ``hydrojax.rollout``), exactly as when it
     does not decrease enough: the step shrinks (by quadratic interpolation, ``backtrack``; ×1/4
     after a rejected trial) and the loop goes on from the last good point, so it never steps into
-    instability. Without curvature pairs the first trial moves θ by ``FIRST_STEP``. Steps are capped at ``max_step`` in θ (a trust region of
-    ×2.5 per gain at the default bound factor), the curvature pair is kept only when sᵀy > 0, and
+    instability. Without curvature pairs the first trial moves θ by ``FIRST_STEP``. Steps are
+    capped at ``max_step`` in θ (a trust region of ×2.5 per gain at the default bound factor),
+    the curvature pair is kept only when sᵀy > 0, and
     when no step along the L-BFGS direction is accepted the memory is reset to steepest descent
     once before the run stops.
 ``adam``: clip_by_global_norm → Adam (optax), the earlier default, with the same rejection of

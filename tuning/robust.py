@@ -41,9 +41,11 @@ class TuneResult(NamedTuple):
 
 
 RISKS = ("mean", "cvar", "entropic", "max")
+TEMPERATURE = 1.0  # [loss units, mm-equivalent] τ of the entropic risk
+MARGIN_WIDTH = 1e-5  # [-] softplus width of the stability hinge in spectral radius
 
 
-def risk_measure(losses, risk: str = "mean", alpha: float = 0.25, temperature: float = 1.0):
+def risk_measure(losses, risk: str = "mean", alpha: float = 0.25, temperature: float = TEMPERATURE):
     """() risk of a (B,) vector of per-plant losses:
 
     mean      their mean;
@@ -152,11 +154,11 @@ class RobustSpec(NamedTuple):
     margin_factor: float
     rho_target: float
     w_margin: float
-    temperature: float = 1.0
-    margin_width: float = 1e-5
+    temperature: float = TEMPERATURE
+    margin_width: float = MARGIN_WIDTH
 
 
-def margin_penalty(model, gains, rcfg, ops, factor, rho_target, weight, width=1e-5):
+def margin_penalty(model, gains, rcfg, ops, factor, rho_target, weight, width=MARGIN_WIDTH):
     """(penalty, ρ_smax): ``weight`` · softplus((ρ_smax − ρ_target)/width)·width, ρ_smax the smooth
     max spectral radius (``hydrojax.stability.margin``) of the loop with m̄ × ``factor``."""
     from hydrojax import stability
@@ -171,8 +173,9 @@ def robust_parts(nominal_loss, model, gains_of, weights, spec: RobustSpec) -> di
     'nominal' (``nominal_loss`` itself), 'risk' (w_risk · risk over the batch of sampled plants,
     each the mean windowed tracking loss; aux 'plant_losses' (B,), 'plants_diverged') and
     'margin' (the stability-margin hinge; aux 'rho_margin', the smooth max ρ at κ m̄); a term of
-    weight 0 is left out. ``combine`` sums them; ``tuning.grad.value_and_grad_parts`` compiles
-    and runs them side by side (they share nothing but θ)."""
+    weight 0 is left out. ``summed`` makes them one function of θ (``combine`` adds their
+    outputs); ``tuning.grad.value_and_grad_parts`` compiles and runs them side by side (they
+    share nothing but θ)."""
 
     def risk(theta):
         gains = gains_of(theta)
@@ -209,11 +212,15 @@ def combine(outs: dict):
     return loss, aux
 
 
+def summed(parts: dict):
+    """θ → (loss, aux): the parts of ``robust_parts`` evaluated and ``combine``d, as one function."""
+    return lambda theta: combine({name: f(theta) for name, f in parts.items()})
+
+
 def robust_objective(nominal_loss, model, gains_of, weights, spec: RobustSpec):
     """θ → (loss, aux): ``nominal_loss(θ)`` (the tracking loss on the nominal plant) plus
     w_risk · risk over the batch of sampled plants (each the mean windowed tracking loss) plus the
     stability-margin hinge, as one function (``robust_parts`` gives the terms apart). ``gains_of``:
     θ → Gains. aux: the nominal aux, plus 'plant_losses' (B,), 'plants_diverged', 'rho_margin'
     (smooth max ρ at κ m̄) and 'terms' (with 'risk' and 'margin')."""
-    parts = robust_parts(nominal_loss, model, gains_of, weights, spec)
-    return lambda theta: combine({name: f(theta) for name, f in parts.items()})
+    return summed(robust_parts(nominal_loss, model, gains_of, weights, spec))
