@@ -143,7 +143,7 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
     import numpy as np
 
     from experiments import build, gains_io, safety
-    from hydrojax.rollout import RolloutConfig
+    from hydrojax.rollout import RolloutConfig, describe_trip
     from tuning import interrupt
     from tuning import montecarlo as mc
 
@@ -211,7 +211,7 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
             if res["plants_done"] == 0:
                 break
         wall = time.perf_counter() - t0
-        summary = mc.summarise(res)
+        summary = mc.summarise(res, run.model.body.joint_names)
         if not args.no_certificate and not res["interrupted"]:
             from hydrojax import stability
 
@@ -262,6 +262,7 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
                 "rms_mm": _nan_list(res["rms"]), "max_mm": _nan_list(res["max"]),
                 "saturated_periods": res["saturated"].tolist(), "diverged": res["diverged"].tolist(),
                 "diverged_at_s": [None if not d else float(k) * rcfg.L for d, k in zip(res["diverged"], res["diverged_at"])],
+                "diverged_by": [describe_trip(t, run.model.body.joint_names) for t in res["tripped"]],
                 "rho_max": None if "rho_max" not in res else np.asarray(res["rho_max"]).tolist(),
             },
         }
@@ -351,6 +352,9 @@ def _table(results: dict) -> str:
                       ("diverged_fraction", "diverged (fraction)"), ("saturated_periods_mean", "saturated periods (mean)"),
                       ("certified_stable_fraction", "certified stable (fraction)")):
         lines.append(name.ljust(26) + "".join(" | " + fmt(results[x]["summary"].get(key)) for x in labels))
+    for x in labels:
+        for why, count in results[x]["summary"].get("diverged_by", {}).items():
+            lines.append(f"[{x}] {count} plant(s) diverged by the {why} guard")
     return "\n".join(lines)
 
 

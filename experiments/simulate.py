@@ -74,7 +74,8 @@ def _run(args, cfg, out: Path) -> int:
     print(f"rollout: compile {t_compile:.2f} s, run {t_run:.2f} s ({steps / t_run:,.0f} plant-steps/s, "
           f"real-time factor {run.task.duration / t_run:.1f})")
     if res["diverged"]:
-        print(f"DIVERGED at t = {res['diverged_at_s']:.3f} s: the gains destabilise this plant; no errors reported")
+        print(f"DIVERGED at t = {res['diverged_at_s']:.3f} s (the {res['diverged_by']} guard): the gains "
+              "destabilise this plant; no errors reported")
     else:
         print(report.table1({"hydrojax": res["errors_mm"]}))
         print(report.phases_table({"hydrojax": res}))

@@ -175,7 +175,7 @@ def heldout(run, cfg: dict, gain_sets: dict, say=print) -> dict:
         t0 = time.perf_counter()
         res = mc.evaluate(models, axes, g, run.ref.q_d, run.ref.p_d, mrcfg, keys, chunk=64,
                           noise=cfg["montecarlo"]["encoder_noise"])
-        out[label] = mc.summarise(res)
+        out[label] = mc.summarise(res, run.model.body.joint_names)
         out[label]["wall_s"] = time.perf_counter() - t0
         say(f"held-out Monte Carlo [{label}]: {h['plants']} plants (seed {h['seed']}) in {out[label]['wall_s']:.0f} s")
     return out
@@ -191,6 +191,9 @@ def heldout_table(summ: dict) -> str:
 
         lines.append(f"{label:<22} | {s['diverged_fraction']:>8.3f} | {s['frac_max_under_2mm']:>7.3f} | "
                      f"{trip('rms', 'median'):>24} | {trip('max', 'p95'):>24}")
+    for label, s in summ.items():
+        for why, count in s.get("diverged_by", {}).items():
+            lines.append(f"  {label}: {count} diverged by the {why} guard")
     return "\n".join(lines)
 
 
@@ -307,7 +310,7 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     print(report.phases_table({"before (Chang & Jung)": tab0, "after (tuned)": tab1}))
     for label, tab in (("before", tab0), ("after", tab1)):
         if tab["diverged"]:
-            print(f"{label}: DIVERGED at {tab['diverged_at_s']:.2f} s (errors reported as NaN)")
+            print(f"{label}: DIVERGED at {tab['diverged_at_s']:.2f} s, {tab['diverged_by']} (errors reported as NaN)")
     t0 = time.perf_counter()
     stab = {}
     for label, g in (("before", run.gains), ("after", gains1)):

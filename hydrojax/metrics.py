@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hydrojax.dynamics import tool_pose, tool_position
-from hydrojax.rollout import Trajectory
+from hydrojax.rollout import Trajectory, describe_trip
 from hydrojax.task import Reference
 
 
@@ -67,7 +67,8 @@ def table1(model, traj: Trajectory, ref: Reference, ramp_s: float | None = None)
     "orientation_mrad": {"rms": {rx,ry,rz}, "max": ...}, "joint_errors": ..., "phases": ...}``.
 
     Max is of |error|. Joint errors in rad (m for prismatic) per joint. Also the saturation
-    count and the divergence flag; a diverged run reports errors as NaN (not as numbers).
+    count, the divergence flag and what tripped it ('diverged_by': guard and joints, e.g. "tracking
+    error on j5_wrist_roll"); a diverged run reports errors as NaN (not as numbers).
     ramp_s: [s] length of the start-up ramp; when given (> 0), ``phases`` holds the same error
     summary for the ramp (t ≤ ramp_s) and the steady part (t > ramp_s) of the task.
     """
@@ -90,6 +91,7 @@ def table1(model, traj: Trajectory, ref: Reference, ramp_s: float | None = None)
         "periods": int(ej.shape[0]),
         "diverged": diverged,
         "diverged_at_s": None if not diverged else float(traj.diverged_at) * float(ref.t[1] - ref.t[0]),
+        "diverged_by": None if traj.tripped is None else describe_trip(traj.tripped, model.body.joint_names),
     }
     if ramp_s:
         t = np.asarray(ref.t[1:])

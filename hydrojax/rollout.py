@@ -13,7 +13,9 @@ a working relief valve never lets P_L get there; without the relief option: × P
 ``v_guard`` × the joint's no-load speed (the fastest the valve can drive it); q within the joint
 limits widened by ``q_margin``; the measured tracking error below ``e_guard`` (an arm 50 mm off a
 millimetre task is lost: with saturation and the relief valve an unstable loop ends in a bounded
-bang-bang oscillation, not in infinite states, and this is how it is caught).
+bang-bang oscillation, not in infinite states, and this is how it is caught). Which guard
+tripped first, and on which joints, is kept (``GUARDS``, ``Carry.tripped``, ``Trajectory.tripped``,
+``describe_trip``), so a flagged run says why.
 """
 
 from __future__ import annotations
@@ -67,6 +69,10 @@ class RolloutConfig:
             raise ValueError(f"segment must be >= 0, got {self.segment}")
 
 
+# The divergence guards, in the order of the rows of ``guard_flags`` (module doc).
+GUARDS = ("non-finite", "pressure", "speed", "joint range", "tracking error")
+
+
 class Carry(NamedTuple):
     """What flows from one control period to the next."""
 
@@ -74,6 +80,7 @@ class Carry(NamedTuple):
     ctrl: object  # ControllerState of the control law
     hys: jax.Array  # (n,) [mA] valve play-operator memory
     diverged: jax.Array  # () bool, sticky
+    tripped: jax.Array  # (len(GUARDS), n) bool: the guards of the first diverged period (else False)
 
 
 class Trajectory(NamedTuple):
@@ -91,6 +98,7 @@ class Trajectory(NamedTuple):
     saturated: jax.Array
     diverged: jax.Array
     diverged_at: jax.Array
+    tripped: jax.Array = None
 
 
 def guard_bounds(model: Model, cfg: RolloutConfig):
@@ -100,17 +108,32 @@ def guard_bounds(model: Model, cfg: RolloutConfig):
     return cfg.p_guard * p_ref, cfg.v_guard * hydraulics.no_load_speed(hyd)
 
 
-def _out_of_range(model: Model, cfg: RolloutConfig, s: PlantState):
-    finite = jnp.all(jnp.isfinite(jnp.stack([s.q, s.v, s.P_L, s.x_v])))
+def guard_flags(model: Model, cfg: RolloutConfig, s: PlantState, e) -> jax.Array:
+    """(len(GUARDS), n) bool: per guard (rows in ``GUARDS`` order) and joint, whether the state
+    ``s`` after a period, with measured tracking error e (n,), is out of the loop's range."""
+    finite = jnp.isfinite(s.q) & jnp.isfinite(s.v) & jnp.isfinite(s.P_L) & jnp.isfinite(s.x_v)
     b = model.body
     p_max, v_max = guard_bounds(model, cfg)
-    bad = (
-        (jnp.abs(s.P_L) > p_max)
-        | (jnp.abs(s.v) > v_max)
-        | (s.q < b.q_min - cfg.q_margin)
-        | (s.q > b.q_max + cfg.q_margin)
-    )
-    return ~finite | jnp.any(bad)
+    return jnp.stack([
+        ~finite,
+        jnp.abs(s.P_L) > p_max,
+        jnp.abs(s.v) > v_max,
+        (s.q < b.q_min - cfg.q_margin) | (s.q > b.q_max + cfg.q_margin),
+        jnp.abs(e) > cfg.e_guard,
+    ])
+
+
+def describe_trip(tripped, joint_names=None) -> str | None:
+    """'tracking error on j5_wrist_roll' (guards and joints of a (len(GUARDS), n) ``tripped``
+    array, host side); None when no guard tripped."""
+    import numpy as np
+
+    t = np.asarray(tripped, bool)
+    if not t.any():
+        return None
+    names = joint_names or [f"J{j + 1}" for j in range(t.shape[1])]
+    return "; ".join(f"{g} on {', '.join(names[j] for j in np.flatnonzero(t[i]))}"
+                     for i, g in enumerate(GUARDS) if t[i].any())
 
 
 def initial_carry(model: Model, gains: Gains, q0, cfg: RolloutConfig) -> Carry:
@@ -118,7 +141,8 @@ def initial_carry(model: Model, gains: Gains, q0, cfg: RolloutConfig) -> Carry:
     state, u0 = plant.rest_state(model, q0, cfg.plant)
     init, _ = make_controller(cfg.controller, cfg.accel_filter_hz)
     ctrl = init(gains, cfg.L, jnp.zeros_like(q0), u0)
-    return Carry(plant=state, ctrl=ctrl, hys=u0, diverged=jnp.zeros((), bool))
+    return Carry(plant=state, ctrl=ctrl, hys=u0, diverged=jnp.zeros((), bool),
+                 tripped=jnp.zeros((len(GUARDS), q0.shape[-1]), bool))
 
 
 def control_step(model: Model, gains: Gains, cfg: RolloutConfig, plant_state: PlantState, ctrl, q_d, noise):
@@ -140,10 +164,12 @@ def control_period(model: Model, gains: Gains, cfg: RolloutConfig, carry: Carry,
     s = carry.plant
     u, ctrl = control_step(model, gains, cfg, s, carry.ctrl, q_d, noise)
     new, hys = plant_step(model, cfg, s, carry.hys, u)
-    diverged = carry.diverged | _out_of_range(model, cfg, new) | jnp.any(jnp.abs(ctrl.e1) > cfg.e_guard)
+    flags = guard_flags(model, cfg, new, ctrl.e1)
+    diverged = carry.diverged | jnp.any(flags)
     keep = lambda a, b: jnp.where(diverged, a, b)
     new = jax.tree.map(keep, s, new)
-    carry = Carry(plant=new, ctrl=jax.tree.map(keep, carry.ctrl, ctrl), hys=keep(carry.hys, hys), diverged=diverged)
+    carry = Carry(plant=new, ctrl=jax.tree.map(keep, carry.ctrl, ctrl), hys=keep(carry.hys, hys), diverged=diverged,
+                  tripped=jnp.where(carry.diverged, carry.tripped, flags))
     sat = jnp.abs(u) >= model.hyd.u_max
     return carry, (new.q, new.v, new.P_L, u, sat, diverged)
 
@@ -180,13 +206,15 @@ def rollout(model: Model, gains: Gains, q_d, cfg: RolloutConfig = RolloutConfig(
         # recomputation away; ~10 % faster).
         step = jax.checkpoint(period, prevent_cse=False)
         inner = (lambda c, x: blocked_scan(step, c, x)) if S % BLOCK == 0 else (lambda c, x: jax.lax.scan(step, c, x))
-        _, ys = _in_chunks(jax.checkpoint(inner, prevent_cse=False), carry, xs, S)
+        end, ys = _in_chunks(jax.checkpoint(inner, prevent_cse=False), carry, xs, S)
     else:
-        _, ys = blocked_scan(period, carry, xs)
+        end, ys = blocked_scan(period, carry, xs)
     ys = jax.tree.map(lambda y: y[:K], ys)
     q, v, P_L, u, sat, div = ys
     first = jnp.where(jnp.any(div), jnp.argmax(div), K)
-    return Trajectory(q=q, v=v, P_L=P_L, u=u, saturated=sat, diverged=jnp.any(div), diverged_at=first)
+    # a trip in a padded period (after K) is not one of the task's
+    return Trajectory(q=q, v=v, P_L=P_L, u=u, saturated=sat, diverged=jnp.any(div), diverged_at=first,
+                      tripped=end.tripped & jnp.any(div))
 
 
 rollout_jit = jax.jit(rollout, static_argnames=("cfg",))

@@ -102,7 +102,7 @@ def test_error_shrinks_when_gains_grow(run):
     errs = []
     for s in (0.25, 0.5, 1.0):
         tr = rollout_jit(run.model, _gains(run, s), run.ref.q_d, run.rcfg)
-        assert not bool(tr.diverged)
+        assert not bool(tr.diverged) and not np.asarray(tr.tripped).any()
         errs.append(metrics.table1(run.model, tr, run.ref)["errors_mm"]["rms_3d"])
     assert errs[0] > errs[1] > errs[2], errs
 
@@ -116,6 +116,34 @@ def test_destabilising_gains_are_flagged(run):
         assert np.all(np.isfinite(np.asarray(leaf))), "a diverged run must stay finite (frozen)"
     res = metrics.table1(run.model, tr, run.ref)
     assert res["diverged"] and np.isnan(res["errors_mm"]["rms"]["x"])
+    assert np.asarray(tr.tripped).any() and res["diverged_by"], "a diverged run must say which guard stopped it"
+
+
+def test_guard_flags_name_the_guard_and_the_joint(run):
+    """Each guard on a state built to break exactly it, on one joint: only that row and column."""
+    from hydrojax import rollout as R
+    from hydrojax.types import PlantState
+
+    m, cfg, n = run.model, run.rcfg, run.model.n
+    q = (m.body.q_min + m.body.q_max) / 2
+    ok = PlantState(q=q, v=jnp.zeros(n), P_L=jnp.zeros(n), x_v=jnp.zeros(n))
+    p_max, v_max = R.guard_bounds(m, cfg)
+    e0 = jnp.zeros(n)
+    cases = {
+        "non-finite": (ok._replace(v=ok.v.at[0].set(jnp.nan)), e0, 0),
+        "pressure": (ok._replace(P_L=ok.P_L.at[2].set(-1.01 * p_max[2])), e0, 2),
+        "speed": (ok._replace(v=ok.v.at[3].set(1.01 * v_max[3])), e0, 3),
+        "joint range": (ok._replace(q=q.at[1].set(m.body.q_max[1] + 1.01 * cfg.q_margin)), e0, 1),
+        "tracking error": (ok, e0.at[4].set(-1.01 * cfg.e_guard), 4),
+    }
+    assert not np.asarray(R.guard_flags(m, cfg, ok, e0)).any()
+    assert R.describe_trip(R.guard_flags(m, cfg, ok, e0)) is None
+    for guard, (state, e, j) in cases.items():
+        want = np.zeros((len(R.GUARDS), n), bool)
+        want[R.GUARDS.index(guard), j] = True
+        np.testing.assert_array_equal(np.asarray(R.guard_flags(m, cfg, state, e)), want, err_msg=guard)
+        names = m.body.joint_names
+        assert R.describe_trip(want, names) == f"{guard} on {names[j]}"
 
 
 @pytest.mark.parametrize(

@@ -151,8 +151,10 @@ def test_diverging_plant_is_flagged_and_isolated(setup):
         for stat in ("rms", "max"):
             np.testing.assert_allclose(bad[stat][i], good[stat][i], rtol=1e-12, atol=0,
                                        err_msg=f"plant {i} changed because plant 2 diverged")
+    assert np.asarray(bad["tripped"][2]).any() and not np.asarray(bad["tripped"])[[0, 1, 3]].any()
     s = mc.summarise(bad)
     assert s["diverged_fraction"] == 0.25 and s["plants"] == 4
+    assert sum(s["diverged_by"].values()) == 1, s["diverged_by"]
     assert s["frac_max_under_2mm"] <= 0.75, "a diverged plant counts as over every threshold"
     assert np.isfinite(s["max"]["z"]["worst"])
 

@@ -33,7 +33,7 @@ Public API:
     plant_noise(key, K, sigma) -> (K, n)            encoder noise of one plant, as rollout(noise=) takes it
     plant_metrics(model, gains, ref, rcfg, key, noise) -> Metrics      one plant, streaming Table-1 errors
     evaluate(models, axes, gains, ref, rcfg, keys, ...) -> dict     N plants, chunked, sharded
-    summarise(per_plant) -> dict                    mean / median / p95 / worst and fractions
+    summarise(per_plant, joint_names) -> dict       mean / median / p95 / worst, fractions, what stopped diverged plants
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hydrojax.dynamics import tool_position
-from hydrojax.rollout import BLOCK, blocked_scan, control_period, initial_carry, pad_periods
+from hydrojax.rollout import BLOCK, GUARDS, blocked_scan, control_period, describe_trip, initial_carry, pad_periods
 from hydrojax.types import Model
 from tuning import interrupt
 
@@ -330,6 +330,7 @@ class Metrics(NamedTuple):
     saturated: jax.Array  # () int, periods with any joint's current at the limit
     diverged: jax.Array  # () bool
     diverged_at: jax.Array  # () int, first diverged period or K
+    tripped: jax.Array  # (len(rollout.GUARDS), n) bool: guard × joint of the first diverged period
 
 
 def plant_metrics(model: Model, gains, q_d, p_d, rcfg, key, noise: bool = True) -> Metrics:
@@ -365,7 +366,7 @@ def plant_metrics(model: Model, gains, q_d, p_d, rcfg, key, noise: bool = True) 
     nan = jnp.full(3, jnp.nan, q_d.dtype)
     return Metrics(
         rms=jnp.where(bad, nan, jnp.sqrt(sq / K)), max=jnp.where(bad, nan, mx),
-        saturated=sat, diverged=bad, diverged_at=first,
+        saturated=sat, diverged=bad, diverged_at=first, tripped=carry.tripped,
     )
 
 
@@ -437,7 +438,7 @@ def evaluate(models: Model, axes: Model, gains, q_d, p_d, rcfg, keys, *, chunk: 
     chunk is rounded up to a multiple of the device count), or None for the default device.
     progress: optional callable(done, N, seconds) after each chunk.
     Returns numpy arrays: rms (N, 3), max (N, 3) [mm], saturated (N,), diverged (N,),
-    diverged_at (N,), plus 'compile_s' and 'run_s' (wall time of the first and later chunks).
+    diverged_at (N,), tripped (N, len(GUARDS), n) (``hydrojax.rollout.describe_trip``), plus 'compile_s' and 'run_s' (wall time of the first and later chunks).
     Ctrl-C under ``tuning.interrupt.watching()`` stops after the finished chunks: the arrays then
     hold the first 'plants_done' < N plants and 'interrupted' is True.
     """
@@ -488,7 +489,7 @@ def evaluate(models: Model, axes: Model, gains, q_d, p_d, rcfg, keys, *, chunk: 
             t_rest += dt
         if progress is not None:
             progress(hi, N, dt)
-    empty = {"rms": (0, 3), "max": (0, 3)}
+    empty = {"rms": (0, 3), "max": (0, 3), "tripped": (0, len(GUARDS), 0)}
     result = {f: np.concatenate(v) if v else np.zeros(empty.get(f, (0,))) for f, v in out.items()}
     result["interrupted"] = interrupted
     result["plants_done"] = int(result["diverged"].shape[0])
@@ -498,11 +499,12 @@ def evaluate(models: Model, axes: Model, gains, q_d, p_d, rcfg, keys, *, chunk: 
     return result
 
 
-def summarise(res: dict) -> dict:
+def summarise(res: dict, joint_names=None) -> dict:
     """Summaries over plants of ``evaluate``'s output: per axis and statistic (rms / max) the mean,
     median, p95 and worst over the plants that did not diverge, the fractions of all plants whose
     max error (largest axis) is under 1 mm and under 2 mm (a diverged plant counts as over), the
-    fraction diverged and the mean saturated periods."""
+    fraction diverged, the mean saturated periods and, with ``evaluate``'s 'tripped', the diverged
+    plants counted by what stopped them ('diverged_by': {"tracking error on J5": 1, ...})."""
     div = np.asarray(res["diverged"], bool)
     ok = ~div
     out = {"plants": int(div.size), "diverged_fraction": float(div.mean()) if div.size else 0.0}
@@ -520,4 +522,7 @@ def summarise(res: dict) -> dict:
     out["frac_max_under_1mm"] = float(np.mean(worst_axis < 1.0)) if div.size else 0.0
     out["frac_max_under_2mm"] = float(np.mean(worst_axis < 2.0)) if div.size else 0.0
     out["saturated_periods_mean"] = float(np.mean(res["saturated"])) if div.size else 0.0
+    if "tripped" in res:
+        why = [describe_trip(t, joint_names) for t, d in zip(np.asarray(res["tripped"]), div) if d]
+        out["diverged_by"] = {w: why.count(w) for w in sorted(set(why), key=lambda w: -why.count(w))}
     return out
