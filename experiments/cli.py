@@ -28,6 +28,7 @@ COMMANDS = {
     "identify": ("experiments.identify", "estimate uncertain plant parameters from logged runs (with 95 % intervals)"),
     "montecarlo": ("experiments.montecarlo", "robustness of gain sets over sampled plants (vmap, sharded over devices)"),
     "stability": ("experiments.stability", "stability certificate of a gain set: spectral radius along the task, margins"),
+    "config": ("experiments.config", "show the effective config (defaults merged with a file) as TOML"),
 }
 
 
@@ -93,6 +94,9 @@ def run_command(name: str, argv: list[str]) -> int:
     except safety.Interrupted as err:
         print(f"{prog}: interrupted; {err}", file=sys.stderr, flush=True)
         return safety.EXIT_INTERRUPTED
+    except BrokenPipeError:  # the reader went away (``hydrojax config show | head``): not an error
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except KeyboardInterrupt:
         hint = safety.interrupt_hint()
         print(f"\n{prog}: interrupted" + (f"; {hint}" if hint else ""), file=sys.stderr, flush=True)

@@ -41,7 +41,7 @@ DEFAULTS = {
     "controller": {
         "kind": "tdc",
         "L": 1e-3,  # [s]
-        "m_bar": [],  # empty: the built-in defaults (experiments/defaults.py)
+        "m_bar": [],  # empty: the arm's [gains] table (built-in: hydrojax/arms/hydraulic_arm.toml)
         "zeta": [],
         "omega_n": [],
         "accel_filter_hz": 0.0,  # [Hz] acceleration low-pass of kind "tdc_accel"; 0: the built-in default
@@ -240,7 +240,7 @@ def load(path=None, overrides: dict | None = None, flags: dict | None = None) ->
                 raise ConfigError(f"{path}: {err}") from None
             tp = cfg["task"]["path"]
             if tp and not Path(tp).is_absolute():  # a tool path relative to the config file
-                cfg["task"]["path"] = str(path.parent / tp)
+                cfg["task"]["path"] = str((path.parent / tp).resolve())  # absolute: a shown config works anywhere
         if overrides:
             cfg = merge(cfg, overrides)
         _validate(cfg)
@@ -412,3 +412,59 @@ def _validate_tuning(t):
     positive("weights.temperature", w["temperature"])
     if not 0 < w["sat_frac"] <= 1:
         raise ConfigError(f"tuning.weights.sat_frac: must be in (0, 1], got {w['sat_frac']}")
+
+
+# --- the effective config as TOML (``hydrojax config show``) --------------------------------------
+
+def _toml_value(v) -> str:
+    import json
+
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v) if math.isfinite(v) else ("nan" if math.isnan(v) else ("inf" if v > 0 else "-inf"))
+    if isinstance(v, str):
+        return json.dumps(v, ensure_ascii=False)  # a TOML basic string: JSON's escapes are TOML's
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise TypeError(f"no TOML form for {type(v).__name__} {v!r}")
+
+
+def _toml_key(k: str) -> str:
+    import re
+
+    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else _toml_value(k)
+
+
+def to_toml(cfg: dict, prefix: str = "") -> str:
+    """A config dict as TOML text that ``load`` reads back to the same dict: the keys of a table
+    first, then its non-empty sub-tables as [section.sub] headers."""
+    lines = []
+    tables = {k: v for k, v in cfg.items() if isinstance(v, dict) and v}
+    for k, v in cfg.items():
+        if k not in tables:
+            lines.append(f"{_toml_key(k)} = {_toml_value(v)}")
+    for k, v in tables.items():
+        name = f"{prefix}{_toml_key(k)}"
+        body = to_toml(v, f"{name}.")
+        lines += ["", f"[{name}]", body] if body else ["", f"[{name}]"]
+    return "\n".join(lines).strip("\n")
+
+
+def main(argv=None) -> int:
+    """``hydrojax config show [--config F]``: the effective config (built-in defaults merged with
+    the file, checked as every command checks it) printed as TOML, a file to start from."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="hydrojax config", description="the effective config (defaults merged "
+                                 "with a file) as TOML; exit 2 on a config error")
+    sub = ap.add_subparsers(dest="action", required=True)
+    show = sub.add_parser("show", help="print the effective config as TOML (redirect it to a file to start one)")
+    show.add_argument("--config", help="TOML config to merge over the defaults (default: none)")
+    args = ap.parse_args(argv)
+    print(to_toml(load(args.config)))
+    return 0

@@ -181,6 +181,53 @@ def heldout(run, cfg: dict, gain_sets: dict, say=print) -> dict:
     return out
 
 
+def in_background(fn):
+    """Start ``fn()`` in a daemon thread (a Ctrl-C of the main thread does not wait for it); returns
+    a callable that waits for it and gives its result, or raises its exception."""
+    import threading
+
+    box = {}
+
+    def target():
+        try:
+            box["value"] = fn()
+        except BaseException as err:  # noqa: BLE001 - handed to the caller
+            box["error"] = err
+
+    thread = threading.Thread(target=target, name="tune-reports", daemon=True)
+    thread.start()
+
+    def result():
+        thread.join()
+        if "error" in box:
+            raise box["error"]
+        return box["value"]
+
+    return result
+
+
+def _reports(run, cfg: dict, gain_set: dict, say, side_by_side: bool = True):
+    """(stability report, held-out summary {label: ...}, (stability s, held-out s)) of the one gain
+    set in ``gain_set`` ({label: Gains}); ``side_by_side``: the held-out check in a thread beside
+    the stability report (else after it)."""
+    from hydrojax import stability
+
+    (label, gains), = gain_set.items()
+    job = lambda: _timed(lambda: heldout(run, cfg, gain_set, say))  # noqa: E731
+    held = in_background(job) if side_by_side else None
+    t0 = time.perf_counter()
+    stab = stability.analyse(run.model, gains, run.ref.q_d, run.rcfg, n_points=stability.DEFAULT_POINTS,
+                             joint_names=run.model.body.joint_names)
+    stab_s = time.perf_counter() - t0
+    summ, held_s = held() if side_by_side else job()
+    return stab, summ, (stab_s, held_s)
+
+
+def _timed(fn):
+    t0 = time.perf_counter()
+    return fn(), time.perf_counter() - t0
+
+
 def heldout_table(summ: dict) -> str:
     lines = [f"{'held-out plants':<22} | {'diverged':>8} | {'max<2mm':>7} | {'median RMS x/y/z [mm]':>24} | "
              f"{'p95 max x/y/z [mm]':>24}"]
@@ -254,7 +301,6 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
 
     from experiments import build, gains_io, report, safety
     from experiments.stability import report_text
-    from hydrojax import stability
     from tuning import grad, interrupt, optimise, params, robust
 
     ckpt = out / "checkpoint.npz"
@@ -286,6 +332,11 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
           flush=True)
     print(f"optimiser: {opt_cfg.method}, {opt_cfg.iterations} iterations at most, stops when the loss falls by less "
           f"than {opt_cfg.ftol:g} (relative) over {opt_cfg.patience} iterations or |grad| < {opt_cfg.gtol:g}", flush=True)
+    # The start gains' stability report and held-out check do not depend on the training: they run
+    # beside it, on the core the training leaves idle (its first evaluation compiles the parts,
+    # the longest alone; later the plants' part is done before the nominal one).
+    notes = []
+    before = in_background(lambda: _reports(run, cfg, {"before (Chang & Jung)": run.gains}, notes.append, False))
     t0 = time.perf_counter()
     try:  # Ctrl-C: optimise stops and checkpoints the last finished iteration
         with interrupt.watching():
@@ -311,18 +362,17 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     for label, tab in (("before", tab0), ("after", tab1)):
         if tab["diverged"]:
             print(f"{label}: DIVERGED at {tab['diverged_at_s']:.2f} s, {tab['diverged_by']} (errors reported as NaN)")
-    t0 = time.perf_counter()
-    stab = {}
-    for label, g in (("before", run.gains), ("after", gains1)):
-        stab[label] = stability.analyse(run.model, g, run.ref.q_d, run.rcfg, n_points=stability.DEFAULT_POINTS,
-                                        joint_names=run.model.body.joint_names)
-        print(f"stability {label}: " + report_text(stab[label]).replace("\n", "\n  "))
-    stab_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    held = heldout(run, cfg, {"before (Chang & Jung)": run.gains, "after (tuned)": gains1})
+    stab0, held0, times0 = before()
+    stab1, held1, times1 = _reports(run, cfg, {"after (tuned)": gains1}, notes.append)
+    stab = {"before": stab0, "after": stab1}
+    for label, st in stab.items():
+        print(f"stability {label}: " + report_text(st).replace("\n", "\n  "))
+    for line in notes:
+        print(line)
+    held = {**held0, **held1}
     if held:
         print(heldout_table(held))
-    held_s = time.perf_counter() - t0
+    stab_s, held_s = times0[0] + times1[0], times0[1] + times1[1]
 
     per_it = res.history["seconds"]
     L = run.rcfg.L
@@ -342,7 +392,9 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
         "wall_s": {"setup": run.setup_s, "evaluation_before": eval_before_s, "evaluation_after": eval_after_s,
                    "compile_first_evaluation": res.compile_s, "per_iteration": per_it,
                    "per_iteration_median": float(np.median(per_it[1:])) if len(per_it) > 1 else None,
-                   "training": train_s, "stability": stab_s, "heldout": held_s, "total": None},
+                   "training": train_s, "stability": stab_s, "heldout": held_s, "total": None,
+                   "note": "the start gains' stability and held-out check ran beside the training: "
+                           "stability and heldout are the sums of their parts, not shares of the total"},
         "config": cfg,
     }
     plot(out, res.history, run, e0, e1)

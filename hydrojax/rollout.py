@@ -191,7 +191,7 @@ def rollout(model: Model, gains: Gains, q_d, cfg: RolloutConfig = RolloutConfig(
             noise = sensors.noise(jax.random.PRNGKey(cfg.plant.noise_seed), K, sigma)
         else:
             noise = jnp.zeros_like(q_d[1:])
-    carry = initial_carry(model, gains, q_d[0], cfg)
+    carry = _tangent_everywhere(initial_carry(model, gains, q_d[0], cfg), gains)
     period = lambda c, x: control_period(model, gains, cfg, c, *x)
     S = effective_segment(K, cfg.segment)
     # K is padded up to whole blocks (segments) and the outputs cut back to K: one copy of the
@@ -218,6 +218,18 @@ def rollout(model: Model, gains: Gains, q_d, cfg: RolloutConfig = RolloutConfig(
 
 
 rollout_jit = jax.jit(rollout, static_argnames=("cfg",))
+
+
+def _tangent_everywhere(carry: Carry, gains: Gains) -> Carry:
+    """``carry`` with 0 · (Σ gains) added to every floating-point leaf: the same values, but each
+    leaf now depends on the gains for differentiation. Why: the JVP of ``lax.scan`` finds which
+    carry entries have a nonzero tangent by a fixed point, re-tracing the body until the set stops
+    growing, and does so again in each of the three nested scans (segments, blocks, periods);
+    after one period every entry depends on the gains anyway, so starting from "all" gives the
+    same program after one trace per scan (tracing the robust objective's value+grad: measured
+    22.7 s → see experiments/PERF-NOTES.md)."""
+    zero = 0.0 * sum(jnp.sum(g) for g in jax.tree.leaves(gains))
+    return jax.tree.map(lambda x: x + zero.astype(x.dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, carry)
 
 
 # The innermost loop runs at most BLOCK periods. XLA:CPU runs a loop body's kernels back to back

@@ -28,3 +28,32 @@ def test_robust_defaults_are_the_library_defaults():
     assert r["margin_points"] == DEFAULT_POINTS
     assert r["temperature"] == RobustSpec._field_defaults["temperature"]
     assert r["margin_width"] == RobustSpec._field_defaults["margin_width"]
+
+
+def test_config_show_prints_toml_that_loads_back_to_the_same_config(tmp_path, capsys):
+    """``hydrojax config show`` for the defaults and for every shipped config: its TOML, written to a
+    file and loaded as a config, is the same effective config (every key, type and value)."""
+    import tomllib
+    from pathlib import Path
+
+    from experiments import cli
+
+    shipped = sorted(Path(config.__file__).parent.joinpath("configs").glob("*.toml"))
+    assert shipped, "no shipped configs found"
+    for src in [None, *shipped]:
+        want = config.load(src)
+        assert cli.main(["config", "show"] + ([] if src is None else ["--config", str(src)])) == 0
+        text = capsys.readouterr().out
+        assert tomllib.loads(text) == want, src
+        f = tmp_path / "shown.toml"
+        f.write_text(text)
+        assert config.load(f) == want, src
+
+
+def test_config_show_bad_file_is_a_usage_error(tmp_path, capsys):
+    from experiments import cli
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[plant]\nsubsteps = 0\n")
+    assert cli.main(["config", "show", "--config", str(bad)]) == 2
+    assert "plant.substeps" in capsys.readouterr().err

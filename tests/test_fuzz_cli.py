@@ -183,7 +183,14 @@ CASES = [
     ("bench-dtype", ["bench", "--dtype", "float16"], {}, None, 2, r"argument --dtype: invalid choice"),
     ("bench-out-is-file", ["bench", "--short", "--out", "{d}/f"], {"f": ""}, None, 2, r"--out .*exists and is not a folder"),
     ("bench-unknown-flag", ["bench", "--fast"], {}, None, 2, r"unrecognized arguments: --fast"),
+    # --- config (prints to stdout: no --out)
+    ("config-no-action", ["config"], {}, None, 2, r"required: action"),
+    ("config-bad-action", ["config", "print"], {}, None, 2, r"invalid choice: 'print'"),
+    ("config-file-missing", ["config", "show", "--config", "{d}/nope.toml"], {}, None, 2, r"config file not found: .*nope\.toml"),
+    ("config-not-toml", ["config", "show", "--config", "{d}/c.toml"], {"c.toml": "[plant\n"}, None, 2, r"c\.toml: not valid TOML"),
+    ("config-unknown-key", ["config", "show", "--config", "{d}/c.toml"], {"c.toml": "[plant]\nsubstep = 2\n"}, None, 2, r"plant\.substep: unknown key"),
 ]
+NO_OUT = {"config"}  # commands without --out
 
 
 @pytest.fixture(autouse=True)
@@ -211,7 +218,7 @@ def run_case(tmp_path, capsys, argv, files, setup):
     """(exit code, stderr) of one command line, run in-process."""
     _prepare(tmp_path, files, setup)
     argv = [a.replace("{d}", str(tmp_path)) for a in argv]
-    if argv[0] in cli.COMMANDS and "--out" not in argv:
+    if argv[0] in cli.COMMANDS and argv[0] not in NO_OUT and "--out" not in argv:
         argv += ["--out", str(tmp_path / "o")]
     capsys.readouterr()
     rc = cli.main(argv)

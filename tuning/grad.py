@@ -84,11 +84,12 @@ def value_and_grad_parts(parts: dict, combine: Callable, mode: str = "auto"):
     from concurrent.futures import ThreadPoolExecutor
 
     fns = {name: value_and_grad(f, mode) for name, f in parts.items()}
-    pool = ThreadPoolExecutor(max_workers=len(fns), thread_name_prefix="loss-part")
 
     def run(theta):
-        futures = {name: pool.submit(lambda f=f: jax.block_until_ready(f[0](theta))) for name, f in fns.items()}
-        outs = {name: fut.result() for name, fut in futures.items()}
+        # a pool per call (a few threads against seconds of work): nothing outlives the call
+        with ThreadPoolExecutor(max_workers=len(fns), thread_name_prefix="loss-part") as pool:
+            futures = {name: pool.submit(lambda f=f: jax.block_until_ready(f[0](theta))) for name, f in fns.items()}
+            outs = {name: fut.result() for name, fut in futures.items()}
         loss, aux = combine({name: o[0] for name, o in outs.items()})
         g = jax.tree.map(lambda *gs: sum(gs), *(o[1] for o in outs.values()))
         if isinstance(aux, dict):
