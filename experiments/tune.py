@@ -181,45 +181,28 @@ def heldout(run, cfg: dict, gain_sets: dict, say=print) -> dict:
     return out
 
 
-def in_background(fn):
-    """Start ``fn()`` in a daemon thread (a Ctrl-C of the main thread does not wait for it); returns
-    a callable that waits for it and gives its result, or raises its exception."""
-    import threading
+def held_joints(run) -> list:
+    """Names of the joints the task holds still: their reference speed stays below the joint's
+    Stribeck velocity (``nl.v_s``) over the whole task, so friction, not the tracking of a motion,
+    decides how their loop behaves, and the tracking loss hardly sees their gains."""
+    import numpy as np
 
-    box = {}
-
-    def target():
-        try:
-            box["value"] = fn()
-        except BaseException as err:  # noqa: BLE001 - handed to the caller
-            box["error"] = err
-
-    thread = threading.Thread(target=target, name="tune-reports", daemon=True)
-    thread.start()
-
-    def result():
-        thread.join()
-        if "error" in box:
-            raise box["error"]
-        return box["value"]
-
-    return result
+    v = np.abs(np.diff(np.asarray(run.ref.q_d), axis=0)).max(axis=0) / run.rcfg.L
+    v_s = np.broadcast_to(np.asarray(run.model.nl.v_s), v.shape)
+    return [name for name, vj, sj in zip(run.model.body.joint_names, v, v_s) if vj < sj]
 
 
-def _reports(run, cfg: dict, gain_set: dict, say, side_by_side: bool = True):
+def _reports(run, cfg: dict, gain_set: dict, say):
     """(stability report, held-out summary {label: ...}, (stability s, held-out s)) of the one gain
-    set in ``gain_set`` ({label: Gains}); ``side_by_side``: the held-out check in a thread beside
-    the stability report (else after it)."""
+    set in ``gain_set`` ({label: Gains})."""
     from hydrojax import stability
 
     (label, gains), = gain_set.items()
-    job = lambda: _timed(lambda: heldout(run, cfg, gain_set, say))  # noqa: E731
-    held = in_background(job) if side_by_side else None
     t0 = time.perf_counter()
     stab = stability.analyse(run.model, gains, run.ref.q_d, run.rcfg, n_points=stability.DEFAULT_POINTS,
                              joint_names=run.model.body.joint_names)
     stab_s = time.perf_counter() - t0
-    summ, held_s = held() if side_by_side else job()
+    summ, held_s = _timed(lambda: heldout(run, cfg, gain_set, say))
     return stab, summ, (stab_s, held_s)
 
 
@@ -332,11 +315,6 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
           flush=True)
     print(f"optimiser: {opt_cfg.method}, {opt_cfg.iterations} iterations at most, stops when the loss falls by less "
           f"than {opt_cfg.ftol:g} (relative) over {opt_cfg.patience} iterations or |grad| < {opt_cfg.gtol:g}", flush=True)
-    # The start gains' stability report and held-out check do not depend on the training: they run
-    # beside it, on the core the training leaves idle (its first evaluation compiles the parts,
-    # the longest alone; later the plants' part is done before the nominal one).
-    notes = []
-    before = in_background(lambda: _reports(run, cfg, {"before (Chang & Jung)": run.gains}, notes.append, False))
     t0 = time.perf_counter()
     try:  # Ctrl-C: optimise stops and checkpoints the last finished iteration
         with interrupt.watching():
@@ -362,13 +340,22 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     for label, tab in (("before", tab0), ("after", tab1)):
         if tab["diverged"]:
             print(f"{label}: DIVERGED at {tab['diverged_at_s']:.2f} s, {tab['diverged_by']} (errors reported as NaN)")
-    stab0, held0, times0 = before()
+    # one after the other: XLA:CPU programs run from more threads than the training's parts can
+    # deadlock on 2 cores (seen once when the start gains' reports ran beside the training)
+    notes = []
+    stab0, held0, times0 = _reports(run, cfg, {"before (Chang & Jung)": run.gains}, notes.append)
     stab1, held1, times1 = _reports(run, cfg, {"after (tuned)": gains1}, notes.append)
     stab = {"before": stab0, "after": stab1}
     for label, st in stab.items():
         print(f"stability {label}: " + report_text(st).replace("\n", "\n  "))
     for line in notes:
         print(line)
+    held_still = held_joints(run)
+    if held_still:
+        print(f"note: the task holds {', '.join(held_still)} still (reference speed below the Stribeck velocity): "
+              "the tracking loss hardly moves their gains, and the training does not see stick-slip hunting of a "
+              "held joint (friction with integral action grows over tens of seconds); the held-out check and "
+              "hydrojax montecarlo do (their 'diverged_by' names the joint)")
     held = {**held0, **held1}
     if held:
         print(heldout_table(held))
@@ -384,6 +371,7 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
         "stability": {k: {kk: v[kk] for kk in ("rho_max", "margin", "stable", "worst", "gain_margin_m_bar",
                                                 "gain_margin_all", "delay_margin_samples")} for k, v in stab.items()},
         "heldout": held,
+        "held_joints": held_still,
         "paper_table1_mm": report.PAPER_TABLE1,
         "training": {**horizon, "objective": tcfg["objective"], "robust": robust_desc, "iterations": res.iterations,
                      "evaluations": res.evaluations, "stopped": res.stopped, "best_loss": res.best_loss,
@@ -392,9 +380,7 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
         "wall_s": {"setup": run.setup_s, "evaluation_before": eval_before_s, "evaluation_after": eval_after_s,
                    "compile_first_evaluation": res.compile_s, "per_iteration": per_it,
                    "per_iteration_median": float(np.median(per_it[1:])) if len(per_it) > 1 else None,
-                   "training": train_s, "stability": stab_s, "heldout": held_s, "total": None,
-                   "note": "the start gains' stability and held-out check ran beside the training: "
-                           "stability and heldout are the sums of their parts, not shares of the total"},
+                   "training": train_s, "stability": stab_s, "heldout": held_s, "total": None},
         "config": cfg,
     }
     plot(out, res.history, run, e0, e1)

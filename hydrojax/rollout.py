@@ -227,7 +227,7 @@ def _tangent_everywhere(carry: Carry, gains: Gains) -> Carry:
     growing, and does so again in each of the three nested scans (segments, blocks, periods);
     after one period every entry depends on the gains anyway, so starting from "all" gives the
     same program after one trace per scan (tracing the robust objective's value+grad: measured
-    22.7 s → see experiments/PERF-NOTES.md)."""
+    22.7 s → 10.0 s, experiments/PERF-NOTES.md)."""
     zero = 0.0 * sum(jnp.sum(g) for g in jax.tree.leaves(gains))
     return jax.tree.map(lambda x: x + zero.astype(x.dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, carry)
 
