@@ -192,25 +192,6 @@ def held_joints(run) -> list:
     return [name for name, vj, sj in zip(run.model.body.joint_names, v, v_s) if vj < sj]
 
 
-def _reports(run, cfg: dict, gain_set: dict, say):
-    """(stability report, held-out summary {label: ...}, (stability s, held-out s)) of the one gain
-    set in ``gain_set`` ({label: Gains})."""
-    from hydrojax import stability
-
-    (label, gains), = gain_set.items()
-    t0 = time.perf_counter()
-    stab = stability.analyse(run.model, gains, run.ref.q_d, run.rcfg, n_points=stability.DEFAULT_POINTS,
-                             joint_names=run.model.body.joint_names)
-    stab_s = time.perf_counter() - t0
-    summ, held_s = _timed(lambda: heldout(run, cfg, gain_set, say))
-    return stab, summ, (stab_s, held_s)
-
-
-def _timed(fn):
-    t0 = time.perf_counter()
-    return fn(), time.perf_counter() - t0
-
-
 def heldout_table(summ: dict) -> str:
     lines = [f"{'held-out plants':<22} | {'diverged':>8} | {'max<2mm':>7} | {'median RMS x/y/z [mm]':>24} | "
              f"{'p95 max x/y/z [mm]':>24}"]
@@ -284,6 +265,7 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
 
     from experiments import build, gains_io, report, safety
     from experiments.stability import report_text
+    from hydrojax import stability
     from tuning import grad, interrupt, optimise, params, robust
 
     ckpt = out / "checkpoint.npz"
@@ -342,24 +324,24 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
             print(f"{label}: DIVERGED at {tab['diverged_at_s']:.2f} s, {tab['diverged_by']} (errors reported as NaN)")
     # one after the other: XLA:CPU programs run from more threads than the training's parts can
     # deadlock on 2 cores (seen once when the start gains' reports ran beside the training)
-    notes = []
-    stab0, held0, times0 = _reports(run, cfg, {"before (Chang & Jung)": run.gains}, notes.append)
-    stab1, held1, times1 = _reports(run, cfg, {"after (tuned)": gains1}, notes.append)
-    stab = {"before": stab0, "after": stab1}
-    for label, st in stab.items():
-        print(f"stability {label}: " + report_text(st).replace("\n", "\n  "))
-    for line in notes:
-        print(line)
+    t0 = time.perf_counter()
+    stab = {}
+    for label, g in (("before", run.gains), ("after", gains1)):
+        stab[label] = stability.analyse(run.model, g, run.ref.q_d, run.rcfg, n_points=stability.DEFAULT_POINTS,
+                                        joint_names=run.model.body.joint_names)
+        print(f"stability {label}: " + report_text(stab[label]).replace("\n", "\n  "))
+    stab_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    held = heldout(run, cfg, {"before (Chang & Jung)": run.gains, "after (tuned)": gains1})
+    held_s = time.perf_counter() - t0
     held_still = held_joints(run)
     if held_still:
         print(f"note: the task holds {', '.join(held_still)} still (reference speed below the Stribeck velocity): "
               "the tracking loss hardly moves their gains, and the training does not see stick-slip hunting of a "
               "held joint (friction with integral action grows over tens of seconds); the held-out check and "
               "hydrojax montecarlo do (their 'diverged_by' names the joint)")
-    held = {**held0, **held1}
     if held:
         print(heldout_table(held))
-    stab_s, held_s = times0[0] + times1[0], times0[1] + times1[1]
 
     per_it = res.history["seconds"]
     L = run.rcfg.L
