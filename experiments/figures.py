@@ -1,13 +1,14 @@
-"""Matplotlib figures shared by the commands (PNG, headless Agg backend)."""
+"""Matplotlib figures of the commands (PNG), the one figures module.
+
+Built on ``matplotlib.figure.Figure`` directly, not pyplot: no backend is chosen, no global
+figure state is kept, and importing this module changes nothing for a user's own plots (a
+``Figure`` saves through the Agg renderer whatever the session's backend is).
+"""
 
 from __future__ import annotations
 
-
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import numpy as np
+from matplotlib.figure import Figure
 
 AXES = ("X", "Y", "Z")
 
@@ -16,11 +17,13 @@ def _save(fig, path):
     """Write ``fig`` to ``path`` atomically (temporary file, then rename) and close it."""
     from experiments.safety import save_figure
 
-    try:
-        fig.tight_layout()
-        return save_figure(fig, path, dpi=110)
-    finally:
-        plt.close(fig)
+    fig.tight_layout()
+    return save_figure(fig, path, dpi=110)
+
+
+def _subplots(*shape, **kw):
+    fig = Figure(figsize=kw.pop("figsize", None))
+    return fig, fig.subplots(*shape, **kw)
 
 
 def circle(p_d, paths: dict, path, plane=((1, 0, 0), (0, 1, 0)), centre=None, exaggerate=None):
@@ -32,7 +35,7 @@ def circle(p_d, paths: dict, path, plane=((1, 0, 0), (0, 1, 0)), centre=None, ex
     p_d = np.asarray(p_d)
     a, b = (np.asarray(x, float) for x in plane)
     c = p_d.mean(0) if centre is None else np.asarray(centre)
-    fig = plt.figure(figsize=(11, 5))
+    fig = Figure(figsize=(11, 5))
     shown = {k: (p_d + exaggerate * (np.asarray(p) - p_d) if exaggerate else np.asarray(p)) for k, p in paths.items()}
     ax3 = fig.add_subplot(1, 2, 1, projection="3d")
     ax3.plot(*p_d.T, "k--", lw=1, label="target")
@@ -60,7 +63,7 @@ def circle(p_d, paths: dict, path, plane=((1, 0, 0), (0, 1, 0)), centre=None, ex
 
 def errors(t, errs: dict, path):
     """Tool error per axis against time. t: (K,) [s]; errs: label → (K, 3) [mm]."""
-    fig, axs = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+    fig, axs = _subplots(3, 1, figsize=(9, 7), sharex=True)
     for label, e in errs.items():
         e = np.asarray(e)
         for i, ax in enumerate(axs):
@@ -76,7 +79,7 @@ def errors(t, errs: dict, path):
 def actuators(t, u, P_L, path, u_max=None):
     """Valve currents [mA] and load pressures [bar] per joint. u, P_L: (K, n)."""
     u, P_L = np.asarray(u), np.asarray(P_L)
-    fig, axs = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    fig, axs = _subplots(2, 1, figsize=(9, 6), sharex=True)
     for j in range(u.shape[1]):
         axs[0].plot(t, u[:, j], lw=0.8, label=f"J{j + 1}")
         axs[1].plot(t, P_L[:, j] / 1e5, lw=0.8, label=f"J{j + 1}")
@@ -94,7 +97,7 @@ def actuators(t, u, P_L, path, u_max=None):
 
 def loss_curve(history, path, ylabel="loss"):
     """Loss per iteration (log scale)."""
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = _subplots(figsize=(6, 4))
     ax.semilogy(np.arange(len(history)), history, "o-", ms=3)
     ax.set_xlabel("iteration")
     ax.set_ylabel(ylabel)
@@ -105,7 +108,7 @@ def loss_curve(history, path, ylabel="loss"):
 def stability(t, rho, eig_re, eig_im, path, title=None, worst_t=None):
     """Spectral radius of the one-period map along the task, and the eigenvalues of the worst
     point in the unit disc (``hydrojax.stability.analyse``)."""
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.5), gridspec_kw={"width_ratios": [1.6, 1]})
+    fig, (a1, a2) = _subplots(1, 2, figsize=(11, 4.5), gridspec_kw={"width_ratios": [1.6, 1]})
     rho = np.asarray(rho)
     a1.plot(t, rho, ".-", lw=1)
     a1.axhline(1.0, color="r", lw=1, ls="--", label="stability limit ρ = 1")
@@ -136,7 +139,7 @@ def stability(t, rho, eig_re, eig_im, path, title=None, worst_t=None):
 
 def loss_vs_time(curves: dict, path, title=None):
     """Best loss so far against wall time, one line per method; curves: label → (seconds, best)."""
-    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    fig, ax = _subplots(figsize=(7.5, 4.5))
     for label, (t, best) in curves.items():
         ax.step(t, best, where="post", label=label)
     ax.set_xlabel("wall time after compilation [s]")
@@ -156,7 +159,7 @@ def identification(t, logged, before, after, path, joint_names=None):
     logged, before, after = (np.asarray(x) for x in (logged, before, after))
     t = np.asarray(t)
     n = logged.shape[-1]
-    fig, axs = plt.subplots(n, 2, figsize=(12, 1.8 * n + 1), sharex=True, squeeze=False)
+    fig, axs = _subplots(n, 2, figsize=(12, 1.8 * n + 1), sharex=True, squeeze=False)
     for j in range(n):
         name = joint_names[j] if joint_names else f"J{j + 1}"
         for b in range(t.shape[0]):
@@ -176,4 +179,62 @@ def identification(t, logged, before, after, path, joint_names=None):
     axs[0, 1].legend(fontsize=7)
     axs[-1, 0].set_xlabel("t [s]")
     axs[-1, 1].set_xlabel("t [s]")
+    return _save(fig, path)
+
+
+def error_cdf(results: dict, path):
+    """CDF over plants of the RMS and max tool error per axis, one curve per gain set.
+
+    results: label → per-plant arrays (``tuning.montecarlo.evaluate``: rms, max (N, 3) [mm],
+    diverged (N,)); a diverged plant is left out of the curve, which then never reaches 1."""
+    fig, axs = _subplots(2, 3, figsize=(13, 7), sharey=True)
+    for r, stat in enumerate(("rms", "max")):
+        for c, a in enumerate(AXES):
+            ax = axs[r, c]
+            for label, res in results.items():
+                e = np.sort(np.asarray(res[stat])[:, c])
+                e = e[np.isfinite(e)]
+                N = len(res["diverged"])
+                if e.size:
+                    ax.step(e, np.arange(1, e.size + 1) / N, where="post", label=label)
+            ax.set_xscale("log")
+            ax.set_xlabel(f"{stat.upper()} error {a} [mm]")
+            ax.grid(True, which="both", alpha=0.3)
+            if c == 0:
+                ax.set_ylabel("fraction of plants")
+    axs[0, 0].legend(fontsize=8)
+    fig.suptitle("Tool error over sampled plants (CDF; diverged plants never reach 1)")
+    return _save(fig, path)
+
+
+def error_vs_params(results: dict, factors: dict, path):
+    """Max tool error (worst axis) of every plant against each sampled parameter, one colour per
+    gain set, diverged plants as black crosses at the top. results: as ``error_cdf``; factors:
+    name → (N,) or per joint (N, n) draws (``tuning.montecarlo.sample_factors``; per joint: their
+    mean is the abscissa)."""
+    names = list(factors)
+    cols = min(5, len(names))
+    rows = -(-len(names) // cols)
+    fig, axs = _subplots(rows, cols, figsize=(3.2 * cols, 2.8 * rows), sharey=True, squeeze=False)
+    for i, name in enumerate(names):
+        ax = axs[i // cols, i % cols]
+        x = np.asarray(factors[name])
+        x = x.mean(axis=1) if x.ndim == 2 else x
+        for label, res in results.items():
+            div = np.asarray(res["diverged"])
+            y = np.where(div, np.nan, np.max(np.nan_to_num(np.asarray(res["max"]), nan=0.0), axis=1))
+            ax.scatter(x[~div], y[~div], s=4, alpha=0.5, label=label)
+            if div.any():
+                ax.scatter(x[div], np.full(div.sum(), np.nanmax(y) if np.isfinite(y).any() else 1.0), marker="x", s=12,
+                           c="k")
+        unit = "kg" if name == "payload" else ("factor, mean over joints" if np.asarray(factors[name]).ndim == 2 else "factor")
+        ax.set_xlabel(f"{name} [{unit}]", fontsize=8)
+        ax.set_yscale("log")
+        ax.grid(True, alpha=0.3)
+        if i % cols == 0:
+            ax.set_ylabel("max error, worst axis [mm]")
+    for j in range(len(names), rows * cols):
+        axs[j // cols, j % cols].axis("off")
+    axs[0, 0].legend(fontsize=7, markerscale=3)
+    fig.suptitle("Max tool error against each uncertain parameter (x: diverged)")
     return _save(fig, path)

@@ -189,11 +189,11 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
     if args.tune != "none":
         tuned = _tune(args.tune, run, spec, rcfg, mcc["robust"], say)
         for label, res in tuned.items():
-            gain_sets[label] = res.gains
+            gain_sets[label] = res["gains"]
             if main_proc:
-                gains_io.save_gains(out / f"gains_{label}.json", res.gains, rcfg.L, run.model.body.joint_names,
-                                    tuning={"steps": len(res.history), "wall_s": res.wall_s,
-                                            "final_risk": res.history[-1]["risk"] if res.history else None,
+                gains_io.save_gains(out / f"gains_{label}.json", res["gains"], rcfg.L, run.model.body.joint_names,
+                                    tuning={"steps": res["iterations"], "wall_s": res["wall_s"],
+                                            "final_risk": res["history"][-1]["risk"],
                                             **({k: v for k, v in mcc["robust"].items()})})
     results = {}
     stopped = None  # (label, plants done) when Ctrl-C stopped the evaluation
@@ -243,7 +243,7 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
         "uncertainty": {d.name: {"dist": d.kind, "args": list(d.args), "per_joint": d.per_joint,
                                  "unit": mc.UNITS.get(d.name, "factor on nominal")} for d in spec.dists},
         "samples": {k: np.asarray(v).tolist() for k, v in factors.items()},
-        "tuning": {k: {"history": v.history, "wall_s": v.wall_s, "compile_s": v.compile_s} for k, v in tuned.items()},
+        "tuning": {k: {key: v[key] for key in ("history", "wall_s", "compile_s")} for k, v in tuned.items()},
         "gain_sets": {},
         "config": cfg,
         "interrupted": None if stopped is None else {"gain_set": stopped[0], "plants_done": stopped[1],
@@ -300,39 +300,28 @@ def _shorten(cfg: dict, horizon: float) -> dict:
 
 
 def _tune(which, run, spec, rcfg, r, say):
-    import dataclasses
-
     import jax
 
     from tuning import robust
-    from tuning.losses import windows
 
-    length = int(round(r["window"] / rcfg.L))
-    K = run.ref.q_d.shape[0] - 1
-    length = min(length, K)
-    wref = windows(run.ref, r["windows"], length)
-    seg = next((s for s in (100, 50, 25, 10) if length % s == 0 and length > s), 0)
-    trcfg = dataclasses.replace(rcfg, segment=seg)
-    skip = length // 5
+    length = robust.training_windows(run.ref, rcfg.L, r["window"], r["windows"])[0].q_d.shape[1] - 1
     out = {}
     labels = {"nominal": ["nominal-tuned"], "robust": ["robust-tuned"], "both": ["nominal-tuned", "robust-tuned"]}[which]
     for label in labels:
         is_robust = label == "robust-tuned"
-        say(f"tuning {label}: {r['steps']} Adam steps (lr {r['lr']}), {r['windows']} windows of {length} periods"
+        say(f"tuning {label}: {r['steps']} Adam iterations (lr {r['lr']}), {r['windows']} windows of {length} periods"
             + (f", {r['batch']} plants per step ({r['risk']}{', alpha ' + str(r['alpha']) if r['risk'] == 'cvar' else ''},"
                f" {'resampled' if r['resample'] else 'fixed'}, seed {r['seed']})" if is_robust else ", nominal plant"))
 
-        def progress(rec, label=label):
-            if rec["step"] % 5 == 0 or rec["step"] == r["steps"] - 1:
-                say(f"  [{label}] step {rec['step']}: risk {rec['risk']:.4f}, mean {rec['loss_mean']:.4f}, "
-                    f"max {rec['loss_max']:.4f}, diverged {rec['diverged']}, {rec['s']:.2f} s")
-
-        res = robust.tune(run.model, run.gains, wref, trcfg, spec=spec if is_robust else None, steps=r["steps"],
-                          batch=r["batch"], risk=r["risk"], alpha=r["alpha"], resample=r["resample"],
-                          key=jax.random.PRNGKey(r["seed"]), lr=r["lr"], bound_factor=r["bound_factor"],
-                          skip=skip, progress=progress)
-        say(f"  [{label}] {res.wall_s:.1f} s (first step incl. compile {res.compile_s:.1f} s)")
-        out[label] = res
+        gains, res = robust.tune(run.model, run.gains, run.ref, rcfg, window_s=r["window"], windows=r["windows"],
+                                 spec=spec if is_robust else None, steps=r["steps"], batch=r["batch"], risk=r["risk"], alpha=r["alpha"],
+                                 resample=r["resample"], key=jax.random.PRNGKey(r["seed"]), lr=r["lr"],
+                                 bound_factor=r["bound_factor"],
+                                 log=lambda line, label=label: say(f"  [{label}] {line}"))
+        wall_s = float(sum(res.history["seconds"]))
+        say(f"  [{label}] {wall_s:.1f} s (first evaluation incl. compile {res.compile_s:.1f} s)")
+        out[label] = {"gains": gains, "history": robust.step_records(res), "iterations": res.iterations,
+                      "wall_s": wall_s, "compile_s": res.compile_s}
     return out
 
 
@@ -359,66 +348,13 @@ def _table(results: dict) -> str:
 
 
 def _figures(out: Path, results: dict, factors: dict, spec) -> list:
-    import matplotlib
+    from experiments import figures
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    from experiments import safety
-
-    written = []
-    fig, axs = plt.subplots(2, 3, figsize=(13, 7), sharey=True)
-    for r, stat in enumerate(("rms", "max")):
-        for c, a in enumerate("XYZ"):
-            ax = axs[r, c]
-            for label, res in results.items():
-                e = np.sort(np.asarray(res["res"][stat])[:, c])
-                e = e[np.isfinite(e)]
-                N = len(res["res"]["diverged"])
-                if e.size:
-                    ax.step(e, np.arange(1, e.size + 1) / N, where="post", label=label)
-            ax.set_xscale("log")
-            ax.set_xlabel(f"{stat.upper()} error {a} [mm]")
-            ax.grid(True, which="both", alpha=0.3)
-            if c == 0:
-                ax.set_ylabel("fraction of plants")
-    axs[0, 0].legend(fontsize=8)
-    fig.suptitle("Tool error over sampled plants (CDF; diverged plants never reach 1)")
-    fig.tight_layout()
-    safety.save_figure(fig, out / "error_cdf.png", dpi=110)
-    plt.close(fig)
-    written.append(str(out / "error_cdf.png"))
-
-    names = [d.name for d in spec.dists]
-    if names:
-        cols = min(5, len(names))
-        rows = -(-len(names) // cols)
-        fig, axs = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.8 * rows), sharey=True, squeeze=False)
-        for i, name in enumerate(names):
-            ax = axs[i // cols, i % cols]
-            x = np.asarray(factors[name])
-            x = x.mean(axis=1) if x.ndim == 2 else x
-            for label, res in results.items():
-                div = np.asarray(res["res"]["diverged"])
-                y = np.where(div, np.nan, np.max(np.nan_to_num(np.asarray(res["res"]["max"]), nan=0.0), axis=1))
-                ax.scatter(x[~div], y[~div], s=4, alpha=0.5, label=label)
-                if div.any():
-                    ax.scatter(x[div], np.full(div.sum(), np.nanmax(y) if np.isfinite(y).any() else 1.0), marker="x", s=12, c="k")
-            unit = "kg" if name == "payload" else ("factor, mean over joints" if np.asarray(factors[name]).ndim == 2 else "factor")
-            ax.set_xlabel(f"{name} [{unit}]", fontsize=8)
-            ax.set_yscale("log")
-            ax.grid(True, alpha=0.3)
-            if i % cols == 0:
-                ax.set_ylabel("max error, worst axis [mm]")
-        for j in range(len(names), rows * cols):
-            axs[j // cols, j % cols].axis("off")
-        axs[0, 0].legend(fontsize=7, markerscale=3)
-        fig.suptitle("Max tool error against each uncertain parameter (x: diverged)")
-        fig.tight_layout()
-        safety.save_figure(fig, out / "error_vs_params.png", dpi=110)
-        plt.close(fig)
-        written.append(str(out / "error_vs_params.png"))
+    per_plant = {label: res["res"] for label, res in results.items()}
+    written = [figures.error_cdf(per_plant, out / "error_cdf.png")]
+    if spec.dists:
+        written.append(figures.error_vs_params(per_plant, {d.name: factors[d.name] for d in spec.dists},
+                                               out / "error_vs_params.png"))
     return written
 
 

@@ -31,6 +31,7 @@ of delay between the controller and the valve that the loop tolerates.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
@@ -381,8 +382,8 @@ def plants_rho_max(models, axes, gains, q_d, cfg: RolloutConfig, n_points: int =
     """(N,) worst spectral radius along the task of each of N sampled plants (a batched ``Model``
     with vmap axes ``axes``, as ``tuning.montecarlo.sample_models`` makes), ``chunk`` plants per
     compiled call. Host-side; the operating points are each plant's own."""
-    fn = _batched_rho(axes, cfg, n_points)
-    return over_plants(lambda mb: fn(mb, gains, q_d), models, axes, chunk)
+    return over_plants(lambda mb: _batched_rho(mb, gains, q_d, axes=axes, cfg=cfg, n_points=n_points),
+                       models, axes, chunk)
 
 
 def over_plants(fn, models, axes, chunk: int, *batched):
@@ -401,13 +402,7 @@ def over_plants(fn, models, axes, chunk: int, *batched):
     return jax.tree.map(lambda *o: np.concatenate(o), *outs)
 
 
-_BATCHED = {}
-
-
-def _batched_rho(axes, cfg, n_points):
-    leaves, tree = jax.tree.flatten(axes, is_leaf=lambda x: x is None)
-    key = (tuple(leaves), tree, cfg, n_points)
-    if key not in _BATCHED:
-        _BATCHED[key] = jax.jit(jax.vmap(lambda m, g, q: _plant_rho_max(m, g, q, cfg, n_points),
-                                         in_axes=(axes, None, None)))
-    return _BATCHED[key]
+@functools.partial(jax.jit, static_argnames=("axes", "cfg", "n_points"))
+def _batched_rho(models, gains, q_d, *, axes, cfg, n_points):
+    """(B,) ``_plant_rho_max`` of a batch of plants (vmap axes ``axes``, a static argument)."""
+    return jax.vmap(lambda m: _plant_rho_max(m, gains, q_d, cfg, n_points), in_axes=(axes,))(models)

@@ -247,3 +247,33 @@ def test_entropic_risk_lies_between_mean_and_max_with_softmax_gradient():
     np.testing.assert_allclose(g, w / w.sum(), rtol=1e-12)  # each plant weighted by its softmax
     with pytest.raises(ValueError, match="risk must be one of"):
         risk_measure(x, "worst")
+
+
+def test_robust_tune_resamples_its_plants_in_the_one_loop():
+    """``tuning.robust.tune`` runs on ``tuning.optimise.optimise`` with a loss of (θ, step): traced
+    once for every iteration, and the risk it records at iteration k is the risk over the plants of
+    ``fold_in(key, k)`` at that iteration's θ, recomputed here outside the loop."""
+    from tuning import params, robust
+    from tuning.losses import windowed_loss
+
+    jax.config.update("jax_enable_x64", True)
+    model, gains, ref, spec, *_ = make_case()
+    key = jax.random.PRNGKey(5)
+    tuned, res = robust.tune(model, gains, ref, RCFG, window_s=0.1, windows=2, spec=spec, steps=2, batch=2,
+                             key=key, lr=0.05)
+    assert res.traces == 1 and res.iterations == 2 and len(res.history["loss"]) == 3
+    assert res.history["theta"][0] != res.history["theta"][2]  # it moved
+    bounds = params.default_bounds(gains, 10.0)
+    wref, seg, skip = robust.training_windows(ref, RCFG.L, 0.1, 2)
+    rcfg = RCFG.__class__(**{**vars(RCFG), "segment": seg})
+    axes = mc.batch_axes(model, spec)
+    mean_loss = jax.jit(lambda g, models: jnp.mean(jax.vmap(lambda m: windowed_loss(m, g, wref, rcfg, skip=skip)[0],
+                                                            in_axes=(axes,))(models)))
+    for k in (0, 2):
+        th = params.unflatten(jnp.asarray(res.history["theta"][k]), model.n)
+        models = mc.sample_models(model, spec, jax.random.fold_in(key, k), 2)
+        assert res.history["loss"][k] == pytest.approx(float(mean_loss(params.to_gains(th, bounds), models)), rel=1e-9)
+    np.testing.assert_allclose(np.asarray(params.flatten(params.from_gains(tuned, bounds))),
+                               res.history["theta"][-1], rtol=1e-9, atol=1e-12)
+    recs = robust.step_records(res)
+    assert [r["step"] for r in recs] == [0, 1, 2] and recs[1]["risk"] == res.history["loss"][1]

@@ -11,7 +11,8 @@ Two ways to differentiate a closed-loop rollout with respect to P parameters:
 reverse cost, and reverse mode above it (measurements: experiments/PERF-NOTES.md).
 
 ``value_and_grad(loss_fn, mode)`` has the contract of ``tuning.optimise.value_and_grad``:
-``loss_fn(θ) -> (loss, aux)``; returns (jit-compiled θ → ((loss, aux), grad), traces) with the
+``loss_fn(θ, *args) -> (loss, aux)`` (args not differentiated, e.g. the iteration of a loss that
+resamples its plants); returns (jit-compiled (θ, *args) → ((loss, aux), grad), traces) with the
 non-finite gradient entries zeroed (a dict aux gets their count as 'grad_nonfinite'),
 ``traces()`` counting the traces.
 """
@@ -43,7 +44,8 @@ def choose_mode(theta, mode: str = "auto") -> str:
 
 
 def value_and_grad(loss_fn: Callable, mode: str = "auto"):
-    """jit-compiled θ → ((loss, aux), grad) of ``loss_fn(θ) -> (loss, aux)`` in ``mode``
+    """jit-compiled (θ, *args) → ((loss, aux), grad) of ``loss_fn(θ, *args) -> (loss, aux)``, the
+    gradient in θ alone, in ``mode``
     ('rev' | 'fwd' | 'auto', see the module docstring); non-finite gradient entries are zeroed
     and, where aux is a dict, counted in ``aux['grad_nonfinite']``.
     Returns (fn, traces) where ``traces()`` counts how often fn was traced."""
@@ -51,12 +53,12 @@ def value_and_grad(loss_fn: Callable, mode: str = "auto"):
         raise ValueError(f"gradient mode must be one of {MODES}, got {mode!r}")
     count = [0]
 
-    def f(theta):
+    def f(theta, *args):
         count[0] += 1
         if choose_mode(theta, mode) == "rev":
-            (loss, aux), g = jax.value_and_grad(loss_fn, has_aux=True)(theta)
+            (loss, aux), g = jax.value_and_grad(loss_fn, has_aux=True)(theta, *args)
         else:
-            g, (loss, aux) = jax.jacfwd(lambda t: (lambda la: (la[0], la))(loss_fn(t)), has_aux=True)(theta)
+            g, (loss, aux) = jax.jacfwd(lambda t: (lambda la: (la[0], la))(loss_fn(t, *args)), has_aux=True)(theta)
         if isinstance(aux, dict):  # how many entries the zeroing below hides (0 on a healthy loss)
             aux = {**aux, "grad_nonfinite": sum(jnp.sum(~jnp.isfinite(x)) for x in jax.tree.leaves(g))}
         g = jax.tree.map(lambda x: jnp.where(jnp.isfinite(x), x, 0.0), g)

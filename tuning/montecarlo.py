@@ -26,12 +26,13 @@ the others' draws, and plant i's draws do not depend on N beyond i (vectorised p
 
 Public API:
     parse_spec(table) -> Spec                       validate a [montecarlo] table (ValueError naming the key)
-    sample_factors(spec, key, N, n) -> dict         name -> (N,) or (N, n) draws (host numpy)
+    sample_factors(spec, key, N, n) -> dict         name -> (N,) or (N, n) draws
     apply_factors(model, spec, factors) -> Model    batched Model (leading N on sampled leaves)
     sample_models(model, spec, key, N) -> Model     the two above
     batch_axes(model, spec) -> Model                vmap in_axes pytree: 0 on sampled leaves, None elsewhere
     plant_noise(key, K, sigma) -> (K, n)            encoder noise of one plant, as rollout(noise=) takes it
     plant_metrics(model, gains, ref, rcfg, key, noise) -> Metrics      one plant, streaming Table-1 errors
+    batch_metrics(models, gains, q_d, p_d, keys, axes=, rcfg=) -> Metrics   B plants, vmapped, jit
     evaluate(models, axes, gains, ref, rcfg, keys, ...) -> dict     N plants, chunked, sharded
     summarise(per_plant, joint_names) -> dict       mean / median / p95 / worst, fractions, what stopped diverged plants
 """
@@ -39,6 +40,7 @@ Public API:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 import zlib
@@ -235,7 +237,8 @@ def _draw(d: Dist, key, shape, dtype):
 
 
 def sample_factors(spec: Spec, key, N: int, n: int, dtype=None) -> dict:
-    """Draws of every sampled parameter: name -> numpy (N,) or, per joint, (N, n).
+    """Draws of every sampled parameter: name -> (N,) or, per joint, (N, n) arrays (traceable:
+    ``key`` may be a traced key, e.g. ``fold_in(key, step)`` inside a loss).
 
     Plant i's draw of ``name`` comes from ``fold_in(name_key, i)``, so the first N' < N plants of
     a size-N sample are the size-N' sample. Factors are relative to the nominal value, except
@@ -243,7 +246,7 @@ def sample_factors(spec: Spec, key, N: int, n: int, dtype=None) -> dict:
     dtype = jnp.zeros(()).dtype if dtype is None else jnp.dtype(dtype)
     bucket = max(256, 1 << (N - 1).bit_length())  # few distinct shapes, few compilations
     draws = _sample_jit(spec, jnp.asarray(key), bucket, n, dtype.name)
-    return {k: np.asarray(v)[:N] for k, v in draws.items()}
+    return {k: v[:N] for k, v in draws.items()}
 
 
 def _sample_jit(spec, key, N, n, dtype):
@@ -370,27 +373,17 @@ def plant_metrics(model: Model, gains, q_d, p_d, rcfg, key, noise: bool = True) 
     )
 
 
-def make_batch_fn(axes: Model, rcfg, noise: bool = True, shardings=None):
-    """jit(vmap(plant_metrics)) over (models, gains, q_d, p_d, keys): models batched by ``axes``,
-    gains and reference shared, keys (B, 2). ``shardings``: optional (in, out) for ``jax.jit``.
-    Cached: the same axes, loop config, noise switch and shardings give the same compiled
-    function (no recompilation across ``evaluate`` calls of the same shapes)."""
-    ax_leaves, ax_tree = jax.tree.flatten(axes, is_leaf=lambda x: x is None)
-    sh = None if shardings is None else tuple(jax.tree.flatten(shardings, is_leaf=lambda x: x is None)[0])
-    sh_tree = None if shardings is None else jax.tree.structure(shardings, is_leaf=lambda x: x is None)
-    cache_key = (tuple(ax_leaves), ax_tree, rcfg, bool(noise), sh, sh_tree)
-    fn = _BATCH_FNS.get(cache_key)
-    if fn is None:
-        f = jax.vmap(
-            lambda m, g, q_d, p_d, k: plant_metrics(m, g, q_d, p_d, rcfg, k, noise),
-            in_axes=(axes, None, None, None, 0),
-        )
-        fn = jax.jit(f) if shardings is None else jax.jit(f, in_shardings=shardings[0], out_shardings=shardings[1])
-        _BATCH_FNS[cache_key] = fn
-    return fn
-
-
-_BATCH_FNS: dict = {}
+@functools.partial(jax.jit, static_argnames=("axes", "rcfg", "noise", "out_sharding"))
+def batch_metrics(models, gains, q_d, p_d, keys, *, axes: Model, rcfg, noise: bool = True, out_sharding=None) -> Metrics:
+    """``plant_metrics`` of a batch of B plants, vmapped: models batched by ``axes`` (a ``Model``
+    with 0 on the batched leaves, None elsewhere; hashable, so a static argument), gains and
+    reference shared, keys (B, 2). Compiled once per (axes, loop config, noise, shapes).
+    out_sharding: optional sharding of every output (the inputs' shardings are the arrays'
+    own: place them with ``jax.device_put`` or ``_put``)."""
+    out = jax.vmap(lambda m, k: plant_metrics(m, gains, q_d, p_d, rcfg, k, noise), in_axes=(axes, 0))(models, keys)
+    if out_sharding is not None:
+        out = jax.tree.map(lambda o: jax.lax.with_sharding_constraint(o, out_sharding), out)
+    return out
 
 
 def _slice_batch(models: Model, axes: Model, lo: int, hi: int, pad_to: int):
@@ -452,12 +445,10 @@ def evaluate(models: Model, axes: Model, gains, q_d, p_d, rcfg, keys, *, chunk: 
         batched = jax.sharding.NamedSharding(mesh, P("plants"))
         repl = jax.sharding.NamedSharding(mesh, P())
         m_sh = jax.tree.map(lambda ax: repl if ax is None else batched, axes, is_leaf=lambda x: x is None)
-        in_sh = (m_sh, jax.tree.map(lambda _: repl, gains), repl, repl, batched)
-        out_sh = Metrics(*([batched] * len(Metrics._fields)))
-        fn = make_batch_fn(axes, rcfg, noise, (in_sh, out_sh))
+        fn = functools.partial(batch_metrics, axes=axes, rcfg=rcfg, noise=noise, out_sharding=batched)
         shared = (jax.tree.map(lambda x: _put(x, repl), gains), _put(q_d, repl), _put(p_d, repl))
     else:
-        fn = make_batch_fn(axes, rcfg, noise)
+        fn = functools.partial(batch_metrics, axes=axes, rcfg=rcfg, noise=noise)
         shared = (gains, q_d, p_d)
     out = {f: [] for f in Metrics._fields}
     t_first = t_rest = 0.0

@@ -147,6 +147,20 @@ def lbfgs_direction(g, S, Y):
     return -q
 
 
+class LoopState(NamedTuple):
+    """What the loop carries from one iteration to the next, and what a checkpoint holds."""
+
+    x: np.ndarray  # (3n,) θ flattened (``tuning.params.flatten``): the last accepted point
+    f: float  # loss at x
+    g: np.ndarray  # (3n,) gradient at x (non-finite entries zeroed)
+    S: list  # L-BFGS steps s = Δx of the kept curvature pairs, oldest first, each (3n,)
+    Y: list  # their gradient changes y = Δg
+    opt_state: object  # Adam's optax state (carried by L-BFGS too: one checkpoint format)
+    iteration: int  # accepted iterations so far (the start point is iteration 0)
+    lr_scale: float  # Adam: step scale, halved by every rejected trial
+    history: dict  # per accepted iteration, see ``Result.history``
+
+
 # --- checkpoints -----------------------------------------------------------------------------
 
 def _save(path, arrays: dict, state: dict):
@@ -169,6 +183,44 @@ def _load(path):
     return arrays, state
 
 
+def save_checkpoint(path, st: LoopState, method: str, meta: dict | None = None) -> None:
+    """Write ``st`` atomically to the .npz ``path`` (θ, gradient, curvature pairs and optimiser
+    state as arrays; loss, iteration, history, method and ``meta`` as JSON)."""
+    arrays = {"x": np.asarray(st.x), "g": np.asarray(st.g)}
+    arrays.update({f"S{i}": s for i, s in enumerate(st.S)})
+    arrays.update({f"Y{i}": y for i, y in enumerate(st.Y)})
+    arrays.update({f"opt{i}": np.asarray(l) for i, l in enumerate(jax.tree.leaves(st.opt_state))})
+    _save(path, arrays, {"loss": st.f, "iteration": st.iteration, "history": st.history, "pairs": len(st.S),
+                         "meta": meta or {}, "method": method, "lr_scale": st.lr_scale})
+
+
+def load_checkpoint(path, opt_state0, n_theta: int, method: str, meta: dict | None = None) -> LoopState:
+    """The ``LoopState`` saved at ``path``; ``opt_state0`` (a fresh optimiser state) gives the
+    tree and dtypes of the optimiser state. ``CheckpointError`` when the file is unreadable or
+    truncated, was written with another ``meta`` or method, or holds θ of another size."""
+    try:
+        arrays, st = _load(path)
+        st["loss"], st["iteration"], st["history"], st["pairs"], st["lr_scale"]  # noqa: B018 (all present)
+    except Exception as err:  # noqa: BLE001 - truncated zip, missing arrays, bad JSON
+        raise CheckpointError(f"{path}: not a readable checkpoint ({type(err).__name__}: "
+                              f"{' '.join(str(err).split())[:200]})") from None
+    if meta is not None and st.get("meta") != meta:
+        raise CheckpointError(f"{path}: written by a different run (config or start gains differ); "
+                              "delete it or run without --resume")
+    if st.get("method") != method:
+        raise CheckpointError(f"{path}: written by the {st.get('method')!r} method, not {method!r}")
+    if np.asarray(arrays.get("x")).shape != (n_theta,):
+        raise CheckpointError(f"{path}: its gains have {np.asarray(arrays.get('x')).size} numbers, "
+                              f"this run's {n_theta}")
+    m = int(st["pairs"])
+    leaves, treedef = jax.tree.flatten(opt_state0)
+    opt_state = jax.tree.unflatten(treedef, [jnp.asarray(arrays[f"opt{i}"], dtype=jnp.asarray(l).dtype)
+                                             for i, l in enumerate(leaves)])
+    return LoopState(x=arrays["x"], f=st["loss"], g=arrays["g"], S=[arrays[f"S{i}"] for i in range(m)],
+                     Y=[arrays[f"Y{i}"] for i in range(m)], opt_state=opt_state, iteration=st["iteration"],
+                     lr_scale=st["lr_scale"], history=st["history"])
+
+
 # --- progress --------------------------------------------------------------------------------
 
 def progress_line(it, total, loss, rms, mx, dt, width=20, extra=""):
@@ -181,8 +233,12 @@ def progress_line(it, total, loss, rms, mx, dt, width=20, extra=""):
 
 # --- the loop --------------------------------------------------------------------------------
 
+HISTORY = ("loss", "rms_mm", "max_mm", "diverged", "grad_norm", "step", "trials", "rejected", "seconds", "theta")
+
+
 def optimise(loss_fn: Callable, theta0: Gains, cfg: OptConfig = OptConfig(), checkpoint=None, resume=False,
-             log=None, meta=None, stop_after=None, compiled=None, time_budget=None) -> Result:
+             log=None, meta=None, stop_after=None, compiled=None, time_budget=None, stepped=False,
+             record=()) -> Result:
     """Minimise ``loss_fn(θ) -> (loss, aux)`` (aux with rms_mm, max_mm, diverged) from θ0.
 
     checkpoint: path of the .npz checkpoint (None: none written); resume: continue from it if it
@@ -192,7 +248,14 @@ def optimise(loss_fn: Callable, theta0: Gains, cfg: OptConfig = OptConfig(), che
     iterations in total — for tests. compiled: an existing ``value_and_grad(loss_fn, cfg.mode)``
     pair to reuse (its compilation is then shared between runs; the trace guard still holds).
     time_budget: [s] stop (stopped = 'time budget') once the iterations took this long.
+    stepped: ``loss_fn(θ, step)``, step the iteration as an int32 (0 for the start point, k for
+    every trial of iteration k; one trace for all), for a loss that changes each iteration, e.g.
+    plants resampled from ``fold_in(key, step)``; needs method 'adam' (L-BFGS's curvature pairs
+    and line search assume one function). record: names of scalar aux entries kept per iteration
+    in the history too.
     """
+    if stepped and cfg.method != "adam":
+        raise ValueError(f"a loss that changes every iteration (stepped) needs method 'adam', not {cfg.method!r}")
     log = (lambda s: print(s, file=sys.stderr, flush=True)) if log is None else (log or (lambda s: None))
     vg, traces = compiled if compiled is not None else value_and_grad(loss_fn, cfg.mode)
     n = np.asarray(theta0.m_bar).shape[0]
@@ -200,9 +263,9 @@ def optimise(loss_fn: Callable, theta0: Gains, cfg: OptConfig = OptConfig(), che
     to_theta = lambda x: params.unflatten(jnp.asarray(x, dtype=dtype), n)  # noqa: E731
     timing = {"compile_s": float("nan"), "evals": 0}
 
-    def evaluate(x):
+    def evaluate(x, step):
         t0 = time.perf_counter()
-        (loss, aux), g = vg(to_theta(x))
+        (loss, aux), g = vg(to_theta(x), np.int32(step)) if stepped else vg(to_theta(x))
         loss = float(loss)
         dt = time.perf_counter() - t0
         if np.isnan(timing["compile_s"]):
@@ -214,87 +277,56 @@ def optimise(loss_fn: Callable, theta0: Gains, cfg: OptConfig = OptConfig(), che
         return loss, np.asarray(params.flatten(g), dtype=float), aux, ok, dt
 
     tx = make_optimiser(cfg)
-    history = {k: [] for k in ("loss", "rms_mm", "max_mm", "diverged", "grad_norm", "step", "trials", "rejected",
-                               "seconds", "theta")}
-    state = None
+    x0 = np.asarray(params.flatten(theta0), dtype=float)
     if resume and checkpoint is not None and Path(checkpoint).exists():
-        try:
-            arrays, st = _load(checkpoint)
-            st["loss"], st["iteration"], st["history"], st["pairs"], st["lr_scale"]  # noqa: B018 (all present)
-        except Exception as err:  # noqa: BLE001 - truncated zip, missing arrays, bad JSON
-            raise CheckpointError(f"{checkpoint}: not a readable checkpoint ({type(err).__name__}: "
-                                  f"{' '.join(str(err).split())[:200]})") from None
-        if meta is not None and st.get("meta") != meta:
-            raise CheckpointError(f"{checkpoint}: written by a different run (config or start gains differ); "
-                                  "delete it or run without --resume")
-        if st.get("method") != cfg.method:
-            raise CheckpointError(f"{checkpoint}: written by the {st.get('method')!r} method, not {cfg.method!r}")
-        if np.asarray(arrays.get("x")).shape != np.asarray(params.flatten(theta0)).shape:
-            raise CheckpointError(f"{checkpoint}: its gains have {np.asarray(arrays.get('x')).size} numbers, "
-                                  f"this run's {np.asarray(params.flatten(theta0)).size}")
-        state = (arrays, st)
-
-    if state is None:
-        x = np.asarray(params.flatten(theta0), dtype=float)
+        st = load_checkpoint(checkpoint, tx.init(theta0), x0.size, cfg.method, meta)
+        log(f"resumed from {checkpoint} at iteration {st.iteration} (loss {st.f:.6g})")
+    else:
         try:
             with interrupt.abortable():
-                f, g, aux, ok, dt = evaluate(x)
+                f, g, aux, ok, dt = evaluate(x0, 0)
         except KeyboardInterrupt:
             log("interrupted before the first iteration finished; nothing to resume from")
             raise
         if not ok:
             raise ValueError(f"the start gains give a non-finite or diverged loss ({f:.4g}); "
                              "start from gains that are stable on this task")
-        it, S, Y, opt_state, lr_scale = 0, [], [], tx.init(to_theta(x)), 1.0
-        _record(history, f, aux, g, 0.0, 1, 0, dt)
-        history["theta"].append(x.tolist())
+        history = {k: [] for k in HISTORY + tuple(record)}
+        _record(history, f, aux, g, 0.0, 1, 0, dt, x0, record)
+        st = LoopState(x=x0, f=f, g=g, S=[], Y=[], opt_state=tx.init(to_theta(x0)), iteration=0, lr_scale=1.0,
+                       history=history)
         log(progress_line(0, cfg.iterations, f, history["rms_mm"][-1], history["max_mm"][-1], dt, extra=" (start)"))
-    else:
-        arrays, st = state
-        x, g = arrays["x"], arrays["g"]
-        f, it, history, lr_scale = st["loss"], st["iteration"], st["history"], st["lr_scale"]
-        m = int(st["pairs"])
-        S = [arrays[f"S{i}"] for i in range(m)]
-        Y = [arrays[f"Y{i}"] for i in range(m)]
-        leaves, treedef = jax.tree.flatten(tx.init(to_theta(x)))
-        opt_state = jax.tree.unflatten(treedef, [jnp.asarray(arrays[f"opt{i}"], dtype=jnp.asarray(l).dtype)
-                                                  for i, l in enumerate(leaves)])
-        log(f"resumed from {checkpoint} at iteration {it} (loss {f:.6g})")
 
-    def save():
-        if checkpoint is None:
-            return
-        arrays = {"x": np.asarray(x), "g": np.asarray(g)}
-        arrays.update({f"S{i}": s for i, s in enumerate(S)})
-        arrays.update({f"Y{i}": y for i, y in enumerate(Y)})
-        arrays.update({f"opt{i}": np.asarray(l) for i, l in enumerate(jax.tree.leaves(opt_state))})
-        _save(checkpoint, arrays, {"loss": f, "iteration": it, "history": history, "pairs": len(S), "meta": meta or {},
-                                   "method": cfg.method, "lr_scale": lr_scale})
+    def save(st):
+        if checkpoint is not None:
+            save_checkpoint(checkpoint, st, cfg.method, meta)
 
-    stopped = _converged(history, g, cfg)
+    stopped = _converged(st.history, st.g, cfg)
     while stopped is None:
-        if it >= cfg.iterations:
+        if st.iteration >= cfg.iterations:
             stopped = "iterations"
             break
-        if (stop_after is not None and it >= stop_after) or interrupt.requested():
+        if (stop_after is not None and st.iteration >= stop_after) or interrupt.requested():
             stopped = "interrupted"
             break
-        if time_budget is not None and sum(history["seconds"][1:]) >= time_budget:
+        if time_budget is not None and sum(st.history["seconds"][1:]) >= time_budget:
             stopped = "time budget"
             break
         t_it = time.perf_counter()
+        trial = lambda x: evaluate(x, st.iteration + 1)  # noqa: E731
         try:  # Ctrl-C drops the iteration in flight; the state is the last finished one
             with interrupt.abortable():
                 if cfg.method == "lbfgs":
-                    S_try, Y_try = list(S), list(Y)
-                    step = _lbfgs_step(evaluate, x, f, g, S_try, Y_try, cfg, log)
-                    S[:], Y[:] = S_try, Y_try
+                    S, Y = list(st.S), list(st.Y)
+                    step = _lbfgs_step(trial, st.x, st.f, st.g, S, Y, cfg, log)
+                    st = st._replace(S=S, Y=Y)  # a memory reset inside the line search sticks
                 else:
-                    step = _adam_step(evaluate, tx, opt_state, x, f, g, to_theta, cfg, lr_scale)
+                    step = _adam_step(trial, tx, st.opt_state, st.x, st.g, to_theta, st.lr_scale, cfg.max_trials)
         except KeyboardInterrupt:
             stopped = "interrupted"
-            save()
-            log(f"interrupted during iteration {it + 1}; checkpoint of iteration {it} written to {checkpoint}")
+            save(st)
+            log(f"interrupted during iteration {st.iteration + 1}; checkpoint of iteration {st.iteration} "
+                f"written to {checkpoint}")
             if not interrupt.active():
                 raise
             break
@@ -302,35 +334,32 @@ def optimise(loss_fn: Callable, theta0: Gains, cfg: OptConfig = OptConfig(), che
             stopped = "no descent"
             break
         x_new, f_new, g_new, aux, trials, rejected, extra = step
+        S, Y, opt_state, lr_scale = list(st.S), list(st.Y), st.opt_state, st.lr_scale
         if cfg.method == "lbfgs":
-            s_, y_ = x_new - x, g_new - g
+            s_, y_ = x_new - st.x, g_new - st.g
             if float(s_ @ y_) > 1e-12 * float(np.linalg.norm(s_) * np.linalg.norm(y_)):
-                S.append(s_)
-                Y.append(y_)
-                if len(S) > cfg.memory:
-                    S.pop(0)
-                    Y.pop(0)
+                S, Y = (S + [s_])[-cfg.memory:], (Y + [y_])[-cfg.memory:]
         else:
             opt_state, lr_scale = extra
-        step_norm = float(np.max(np.abs(x_new - x)))
-        x, f, g = x_new, f_new, g_new
-        it += 1
-        _record(history, f, aux, g, step_norm, trials, rejected, time.perf_counter() - t_it)
-        history["theta"].append(x.tolist())
-        log(progress_line(it, cfg.iterations, f, history["rms_mm"][-1], history["max_mm"][-1],
-                          history["seconds"][-1], extra=f"/it, {trials} eval" + (f", {rejected} rejected" if rejected else "")))
-        stopped = _converged(history, g, cfg)
-        if it % cfg.checkpoint_every == 0 or stopped is not None:
-            save()
-    save()
-    best = int(np.argmin(history["loss"]))
-    best_x = np.asarray(history["theta"][best], dtype=float)
-    return Result(theta=to_theta(x), best_theta=to_theta(best_x), best_loss=float(min(history["loss"])),
-                  history=history, iterations=it, evaluations=timing["evals"], stopped=stopped,
+        step_norm = float(np.max(np.abs(x_new - st.x)))
+        _record(st.history, f_new, aux, g_new, step_norm, trials, rejected, time.perf_counter() - t_it, x_new, record)
+        st = LoopState(x=x_new, f=f_new, g=g_new, S=S, Y=Y, opt_state=opt_state, iteration=st.iteration + 1,
+                       lr_scale=lr_scale, history=st.history)
+        h = st.history
+        log(progress_line(st.iteration, cfg.iterations, st.f, h["rms_mm"][-1], h["max_mm"][-1], h["seconds"][-1],
+                          extra=f"/it, {trials} eval" + (f", {rejected} rejected" if rejected else "")))
+        stopped = _converged(h, st.g, cfg)
+        if st.iteration % cfg.checkpoint_every == 0 or stopped is not None:
+            save(st)
+    save(st)
+    best = int(np.argmin(st.history["loss"]))
+    best_x = np.asarray(st.history["theta"][best], dtype=float)
+    return Result(theta=to_theta(st.x), best_theta=to_theta(best_x), best_loss=float(min(st.history["loss"])),
+                  history=st.history, iterations=st.iteration, evaluations=timing["evals"], stopped=stopped,
                   compile_s=timing["compile_s"], traces=traces())
 
 
-def _record(history, f, aux, g, step, trials, rejected, dt):
+def _record(history, f, aux, g, step, trials, rejected, dt, x, record=()):
     history["loss"].append(float(f))
     history["rms_mm"].append(np.asarray(aux["rms_mm"]).tolist())
     history["max_mm"].append(np.asarray(aux["max_mm"]).tolist())
@@ -340,6 +369,9 @@ def _record(history, f, aux, g, step, trials, rejected, dt):
     history["trials"].append(int(trials))
     history["rejected"].append(int(rejected))
     history["seconds"].append(float(dt))
+    history["theta"].append(np.asarray(x).tolist())
+    for name in record:
+        history.setdefault(name, []).append(np.asarray(aux[name]).item())
 
 
 def _converged(history, g, cfg: OptConfig):
@@ -405,10 +437,10 @@ def _lbfgs_step(evaluate, x, f, g, S, Y, cfg: OptConfig, log):
     return None
 
 
-def _adam_step(evaluate, tx, opt_state, x, f, g, to_theta, cfg: OptConfig, lr_scale):
+def _adam_step(evaluate, tx, opt_state, x, g, to_theta, lr_scale, max_trials):
     """One Adam step; a non-finite or diverged trial is rejected and retried at half the step."""
     trials = rejected = 0
-    for _ in range(cfg.max_trials):
+    for _ in range(max_trials):
         upd, new_state = tx.update(to_theta(g), opt_state, to_theta(x))
         dx = np.asarray(params.flatten(upd), dtype=float) * lr_scale
         x_t = x + dx
@@ -421,5 +453,5 @@ def _adam_step(evaluate, tx, opt_state, x, f, g, to_theta, cfg: OptConfig, lr_sc
     return None
 
 
-__all__ = ["OptConfig", "Result", "CheckpointError", "optimise", "value_and_grad", "make_optimiser", "lbfgs_direction",
+__all__ = ["OptConfig", "Result", "LoopState", "CheckpointError", "optimise", "save_checkpoint", "load_checkpoint", "value_and_grad", "make_optimiser", "lbfgs_direction",
            "progress_line", "METHODS", "MODES"]

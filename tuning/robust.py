@@ -11,33 +11,23 @@ plant-steps per plant, forward and reverse. Over the batch of B plants:
 
 The plants are resampled every step from ``fold_in(key, step)`` (``resample``) or drawn once. The
 gains are the unconstrained θ of ``tuning.params`` (log-sigmoid box around the start), stepped by
-``tuning.optimise.make_optimiser`` (global-norm clip → Adam, skipped on a non-finite gradient);
-non-finite gradient entries are zeroed first. (``tuning.optimise.optimise`` takes a loss of θ
-alone, traced once, so it cannot resample the plants each step; this loop can.)
+the Adam method of ``tuning.optimise.optimise`` (global-norm clip → Adam; non-finite gradient
+entries zeroed), the one optimisation loop, which takes the loss as a function of (θ, step).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
-import time
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
-import optax
-
 from tuning import montecarlo as mc
 from tuning.losses import LossWeights, windowed_loss
-from tuning.optimise import OptConfig, make_optimiser
+from tuning.losses import windows as windows_of
+from tuning.optimise import OptConfig, optimise
 from tuning.params import default_bounds, from_gains, to_gains
-
-
-class TuneResult(NamedTuple):
-    gains: object  # Gains (n,) each: final gains
-    history: list  # per step: {"step", "risk", "loss_mean", "loss_max", "diverged", "s"}
-    wall_s: float
-    compile_s: float
 
 
 RISKS = ("mean", "cvar", "entropic", "max")
@@ -67,63 +57,69 @@ def risk_measure(losses, risk: str = "mean", alpha: float = 0.25, temperature: f
     raise ValueError(f"risk must be one of {RISKS}, got {risk!r}")
 
 
-def tune(model, gains0, wref, rcfg, *, spec=None, steps=40, batch=8, risk="mean", alpha=0.25, resample=True,
-         key=None, lr=0.05, clip=1.0, bound_factor=10.0, weights=LossWeights(), skip=0, progress=None) -> TuneResult:
-    """Tune gains on the nominal ``model`` (``spec`` None) or robustly over plants drawn from ``spec``.
+def training_windows(ref, L: float, window_s: float, windows: int):
+    """(wref, segment, skip) of ``tune``'s loss: ``windows`` windows of ``window_s`` seconds spread
+    over the task (``tuning.losses.windows``; at most the whole task), a checkpoint segment that
+    divides the window (0: none), and the first fifth of each window, its start-up transient, left
+    out of the loss."""
+    K = ref.q_d.shape[0] - 1
+    length = min(int(round(window_s / L)), K)
+    seg = next((s for s in (100, 50, 25, 10) if length % s == 0 and length > s), 0)
+    return windows_of(ref, windows, length), seg, length // 5
 
-    gains0: start ``Gains`` (n,) each (the box is [g0/f, g0·f], f = bound_factor); wref: batch of
-    training windows (``tuning.losses.windows``); rcfg: loop choices (set ``segment`` for
-    checkpointing); key: PRNG key of the training plants; skip: periods of each window left out of
-    the loss (start-up transient). progress: optional callable(record) per step.
+
+def tune(model, gains0, ref, rcfg, *, window_s=1.0, windows=2, spec=None, steps=40, batch=8, risk="mean",
+         alpha=0.25, resample=True, key=None, lr=0.05, clip=1.0, bound_factor=10.0, weights=LossWeights(), log=False):
+    """Tune gains on the nominal ``model`` (``spec`` None) or robustly over plants drawn from ``spec``:
+    ``steps`` Adam iterations of ``tuning.optimise.optimise`` (the one loop: a trial into a
+    non-finite risk is rejected there) on a loss of (θ, step) that draws its batch of plants from
+    ``fold_in(key, step)`` (``resample``) or from ``fold_in(key, 0)`` every time. The risk is
+    noisy from one batch to the next, so the convergence tests are off: the run takes ``steps``
+    iterations.
+
+    gains0: start ``Gains`` (n,) each (the box is [g0/f, g0·f], f = bound_factor); ref: the task's
+    ``Reference``; window_s, windows: the training windows (``training_windows``); rcfg: loop
+    choices (its segment is replaced by the windows'); key: PRNG key of the training plants;
+    log: ``optimise``'s progress lines (False: silent).
+    Returns (gains, result): the tuned ``Gains`` (the last iterate) and ``optimise.Result``, whose
+    history also holds per iteration 'loss_mean', 'loss_max' over the batch and
+    'plants_diverged'.
     """
     bounds = default_bounds(gains0, bound_factor)
-    theta = from_gains(gains0, bounds)
-    opt = make_optimiser(OptConfig(iterations=steps, lr=lr, clip=clip))
-    state = opt.init(theta)
+    wref, segment, skip = training_windows(ref, rcfg.L, window_s, windows)
+    rcfg = dataclasses.replace(rcfg, segment=segment)
     robust = spec is not None and len(spec.dists) > 0
     axes = mc.batch_axes(model, spec) if robust else None
+    key = jax.random.PRNGKey(0) if key is None else key
 
     def plant_loss(m, gains):
         return windowed_loss(m, gains, wref, rcfg, weights, skip)
 
-    def objective(theta, models):
+    def objective(theta, step):
         gains = to_gains(theta, bounds)
         if robust:
+            models = mc.sample_models(model, spec, jax.random.fold_in(key, step if resample else 0), batch)
             losses, aux = jax.vmap(plant_loss, in_axes=(axes, None))(models, gains)
         else:
-            loss, aux = plant_loss(models, gains)
+            loss, aux = plant_loss(model, gains)
             losses, aux = loss[None], jax.tree.map(lambda x: x[None], aux)
-        return risk_measure(losses, risk, alpha), (losses, aux["diverged"])
+        r = risk_measure(losses, risk, alpha)
+        return r, {"rms_mm": jnp.sqrt(jnp.mean(aux["rms_mm"] ** 2, axis=0)), "max_mm": jnp.max(aux["max_mm"], axis=0),
+                   "diverged": ~jnp.isfinite(r), "loss_mean": jnp.mean(losses), "loss_max": jnp.max(losses),
+                   "plants_diverged": jnp.sum(aux["diverged"])}
 
-    @jax.jit
-    def step(theta, state, models):
-        (r, (losses, div)), g = jax.value_and_grad(objective, has_aux=True)(theta, models)
-        g = jax.tree.map(lambda x: jnp.where(jnp.isfinite(x), x, 0.0), g)
-        upd, state = opt.update(g, state, theta)
-        return optax.apply_updates(theta, upd), state, r, losses, div
+    cfg = OptConfig(method="adam", iterations=steps, lr=lr, clip=clip, ftol=0.0, gtol=0.0, patience=steps + 1)
+    res = optimise(objective, from_gains(gains0, bounds), cfg, log=log, stepped=True,
+                   record=("loss_mean", "loss_max", "plants_diverged"))
+    return to_gains(res.theta, bounds), res
 
-    key = jax.random.PRNGKey(0) if key is None else key
-    draw = lambda i: mc.sample_models(model, spec, jax.random.fold_in(key, i), batch) if robust else model
-    models = draw(0)
-    history = []
-    t_start = time.perf_counter()
-    compile_s = 0.0
-    for i in range(steps):
-        if robust and resample and i > 0:
-            models = draw(i)
-        t0 = time.perf_counter()
-        theta, state, r, losses, div = step(theta, state, models)
-        r = float(r)
-        dt = time.perf_counter() - t0
-        if i == 0:
-            compile_s = dt
-        rec = {"step": i, "risk": r, "loss_mean": float(jnp.mean(losses)), "loss_max": float(jnp.max(losses)),
-               "diverged": int(np.sum(np.asarray(div))), "s": dt}
-        history.append(rec)
-        if progress is not None:
-            progress(rec)
-    return TuneResult(gains=to_gains(theta, bounds), history=history, wall_s=time.perf_counter() - t_start,
-                      compile_s=compile_s)
+
+def step_records(res) -> list:
+    """``tune``'s history as one record per iteration, {"step", "risk", "loss_mean", "loss_max",
+    "diverged" (plants), "s"}: the form ``hydrojax montecarlo --tune`` writes."""
+    h = res.history
+    return [{"step": i, "risk": h["loss"][i], "loss_mean": h["loss_mean"][i], "loss_max": h["loss_max"][i],
+             "diverged": int(h["plants_diverged"][i]), "s": h["seconds"][i]} for i in range(len(h["loss"]))]
 
 
 # --- the robust tuning objective of ``hydrojax tune`` ----------------------------------------------
