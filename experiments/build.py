@@ -15,6 +15,7 @@ from hydrojax.rollout import RolloutConfig
 from hydrojax.path import PathTask, make_path_reference, read_path_csv, segments_path
 from hydrojax.task import CircleTask, Reference, make_reference
 from hydrojax.types import Model, PlantOptions
+from experiments import config
 from experiments.config import ConfigError
 
 def default_gains(params: dict | None = None) -> dict:
@@ -97,8 +98,7 @@ def make_task(cfg: dict, n: int):
         elif t["segments"]:
             task = segments_path(t["start"], t["segments"], ramp=t["ramp"])
         else:
-            task = CircleTask(centre=tuple(centre), radius=t["radius"], speed=t["speed"], revolutions=t["revolutions"],
-                              ramp=t["ramp"], plane=tuple(tuple(a) for a in t["plane"]))
+            task = config.make(cfg, "task", centre=tuple(centre), plane=tuple(tuple(a) for a in t["plane"]))
     except ValueError as err:
         raise ConfigError(f"task: {err}" if not t["path"] else str(err)) from None
     return task, jnp.asarray(q_nom, dtype=float)
@@ -120,12 +120,8 @@ def truncate(ref: Reference, horizon: float, L: float) -> Reference:
 
 
 def make_rollout_config(cfg: dict) -> RolloutConfig:
-    p, c = cfg["plant"], cfg["controller"]
-    f_c = {"accel_filter_hz": float(c["accel_filter_hz"])} if c["accel_filter_hz"] > 0 else {}  # 0: RolloutConfig's
-    try:
-        return RolloutConfig(controller=c["kind"], L=c["L"], plant=PlantOptions(**p), **f_c)
-    except ValueError as err:
-        raise ConfigError(f"plant: {err}") from None
+    """The ``RolloutConfig`` of [controller] and [plant] (``ConfigError`` naming the key)."""
+    return config.make(cfg, "controller", plant=config.make(cfg, "plant"))
 
 
 def task_bytes(periods: int, n: int) -> int:

@@ -53,16 +53,18 @@ def hidden_plant(model, mc: dict, seed: int):
     return hidden, factors
 
 
-def tune_gains(run, tcfg: dict, iterations: int, out: Path, label: str):
+def tune_gains(run, cfg: dict, iterations: int, out: Path, label: str):
     """Gains tuned on ``run`` (its model, reference, rollout config) with the [tuning] loss,
     bounds and optimiser of ``hydrojax tune``. Returns (gains, optimiser result)."""
+    from experiments import config
     from experiments import tune as tune_cmd
     from tuning import optimise, params
 
+    tcfg = cfg["tuning"]
     bounds = tune_cmd.make_bounds(tcfg, run.gains)
-    weights = tune_cmd.make_weights(tcfg)
+    weights = config.make(cfg, "tuning.weights")
     loss_fn, _ = tune_cmd.make_loss(run, tcfg, bounds, weights)
-    opt_cfg = dataclasses.replace(tune_cmd.opt_config(tcfg), iterations=iterations, checkpoint_every=max(iterations, 1))
+    opt_cfg = config.make(cfg, "tuning", iterations=iterations, checkpoint_every=max(iterations, 1))
     res = optimise.optimise(loss_fn, params.from_gains(run.gains, bounds), opt_cfg,
                             checkpoint=out / f"checkpoint_{label}.npz")
     return params.to_gains(res.best_theta, bounds), res
@@ -157,7 +159,6 @@ def main(argv=None) -> int:
                "# experiments.close_loop: the identified hidden plant")
 
     # 4. tuning on the nominal and on the identified plant
-    tcfg = cfg["tuning"]
     tuned, walls = {}, {}
     cases = [("nominal", run), ("identified", run._replace(model=model_id, rcfg=rcfg_h))]
     if args.oracle:
@@ -165,7 +166,7 @@ def main(argv=None) -> int:
     for label, r in cases:
         t0 = time.perf_counter()
         print(f"\ntuning on the {label} plant ({args.iterations} iterations, {r.ref.t[-1]:.1f} s)", flush=True)
-        tuned[label], _ = tune_gains(r, tcfg, args.iterations, out, label.split()[0])
+        tuned[label], _ = tune_gains(r, cfg, args.iterations, out, label.split()[0])
         walls[label] = time.perf_counter() - t0
 
     # 5. every gain set on the hidden plant, its encoder noise included
@@ -173,8 +174,7 @@ def main(argv=None) -> int:
     noise_e = plant_noise(jax.random.fold_in(jax.random.PRNGKey(args.seed), 2), Ke, hidden.nl.encoder_noise)
     table, rows = {}, {}
     for label, g in [("defaults", run.gains)] + [(f"tuned on {k}", v) for k, v in tuned.items()]:
-        tr = rollout_jit(hidden, g, run.ref.q_d, rcfg_h, noise_e)
-        tab = metrics.table1(hidden, tr, run.ref)
+        tab = metrics.evaluate(hidden, g, run.ref, rcfg_h, noise=noise_e).table
         rows[label] = tab
         table[label] = tab["errors_mm"]
     print(f"\nall gain sets on the hidden plant, first {run.ref.t[-1]:.1f} s of the task (encoder noise on):")

@@ -39,7 +39,6 @@ def main(argv=None) -> int:
     import numpy as np
 
     from experiments import build, config, figures
-    from experiments.tune import make_weights, training_plant
     from hydrojax.task import revolutions_for
     from tuning import gradient_free, losses, optimise, params
 
@@ -52,13 +51,13 @@ def main(argv=None) -> int:
     K = run.ref.q_d.shape[0] - 1
     tc = cfg["tuning"]
     bounds = params.default_bounds(run.gains, tc["bound_factor"])
-    w = make_weights(tc)
+    w = config.make(cfg, "tuning.weights")
     n = run.model.n
     import dataclasses
 
     # the loss `hydrojax tune` trains on: the exact encoder (through the quantiser it is a staircase)
     rcfg = dataclasses.replace(run.rcfg, segment=tc["segment"] if K > tc["segment"] else 0,
-                               plant=training_plant(run.rcfg.plant))
+                               plant=losses.training_plant(run.rcfg.plant))
     loss_th = lambda th: losses.tracking_loss(run.model, params.to_gains(th, bounds), run.ref, rcfg, w)  # noqa: E731
     loss_x = lambda x: loss_th(params.unflatten(x, n))[0]  # noqa: E731
     th0 = params.from_gains(run.gains, bounds)

@@ -22,6 +22,7 @@ batch >= 32 on CPU, PERF-NOTES) unless the user has set XLA_FLAGS.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import contextlib
 import math
 import os
@@ -143,12 +144,15 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
     import numpy as np
 
     from experiments import build, gains_io, safety
-    from hydrojax.rollout import RolloutConfig, describe_trip
+    from hydrojax.rollout import describe_trip
     from tuning import interrupt
     from tuning import montecarlo as mc
 
+    from experiments import config
+
     mcc = cfg["montecarlo"]
-    n_plants, seed, chunk_per_device, horizon = mcc["n"], mcc["seed"], mcc["chunk"], mcc["horizon"]
+    study = config.make(cfg, "montecarlo")  # tuning.montecarlo.StudyConfig
+    n_plants, seed, chunk_per_device, horizon = study.n, study.seed, study.chunk, study.horizon
     cfg = _shorten(cfg, horizon)
     # every input checked before the reference's inverse kinematics (the first computation)
     n = build.make_model(cfg).n
@@ -168,8 +172,8 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
     if horizon > 0:
         K = min(K, int(round(horizon / run.rcfg.L)))
     q_d, p_d = run.ref.q_d[: K + 1], run.ref.p_d[: K + 1]
-    opts = run.rcfg.plant.__class__(**{**vars(run.rcfg.plant), **mcc["plant"]})
-    rcfg = RolloutConfig(controller=run.rcfg.controller, L=run.rcfg.L, plant=opts)
+    opts = dataclasses.replace(run.rcfg.plant, **mcc["plant"])
+    rcfg = dataclasses.replace(run.rcfg, plant=opts)
     devices = jax.devices()[: args.devices] if args.devices else jax.devices()
     mesh = mc.device_mesh(devices) if len(devices) > 1 else None
     chunk = chunk_per_device * len(devices)
@@ -187,14 +191,14 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
 
     tuned = {}
     if args.tune != "none":
-        tuned = _tune(args.tune, run, spec, rcfg, mcc["robust"], say)
+        tuned = _tune(args.tune, run, spec, rcfg, config.make(cfg, "montecarlo.robust"), say)
         for label, res in tuned.items():
             gain_sets[label] = res["gains"]
             if main_proc:
                 gains_io.save_gains(out / f"gains_{label}.json", res["gains"], rcfg.L, run.model.body.joint_names,
                                     tuning={"steps": res["iterations"], "wall_s": res["wall_s"],
                                             "final_risk": res["history"][-1]["risk"],
-                                            **({k: v for k, v in mcc["robust"].items()})})
+                                            **mcc["robust"]})
     results = {}
     stopped = None  # (label, plants done) when Ctrl-C stopped the evaluation
     for label, gains in gain_sets.items():
@@ -205,7 +209,7 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
 
         with interrupt.watching():
             res = mc.evaluate(models, axes, gains, q_d, p_d, rcfg, keys, chunk=chunk, mesh=mesh,
-                              noise=mcc["encoder_noise"], progress=progress)
+                              noise=study.encoder_noise, progress=progress)
         if res["interrupted"]:
             stopped = (label, res["plants_done"])
             if res["plants_done"] == 0:
@@ -239,7 +243,7 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
         "plants": n_plants, "seed": seed, "periods": K, "horizon_s": K * rcfg.L, "dtype": "float32" if f32 else "float64",
         "devices": len(devices), "processes": jax.process_count(), "platform": devices[0].platform,
         "xla_flags": os.environ.get("XLA_FLAGS", ""), "chunk": chunk, "plant": vars(opts),
-        "controller": rcfg.controller, "L_s": rcfg.L, "encoder_noise": mcc["encoder_noise"],
+        "controller": rcfg.controller, "L_s": rcfg.L, "encoder_noise": study.encoder_noise,
         "uncertainty": {d.name: {"dist": d.kind, "args": list(d.args), "per_joint": d.per_joint,
                                  "unit": mc.UNITS.get(d.name, "factor on nominal")} for d in spec.dists},
         "samples": {k: np.asarray(v).tolist() for k, v in factors.items()},
@@ -299,24 +303,21 @@ def _shorten(cfg: dict, horizon: float) -> dict:
     return {**cfg, "task": {**t, "revolutions": rev}}
 
 
-def _tune(which, run, spec, rcfg, r, say):
-    import jax
-
+def _tune(which, run, spec, rcfg, tc, say):
+    """Gains tuned here (``tuning.robust.tune`` with the ``TuneConfig`` tc) on the nominal plant
+    and/or robustly over ``spec``: label → {gains, history (per-step records), iterations, wall_s,
+    compile_s}."""
     from tuning import robust
 
-    length = robust.training_windows(run.ref, rcfg.L, r["window"], r["windows"])[0].q_d.shape[1] - 1
+    length = robust.training_windows(run.ref, rcfg.L, tc.window, tc.windows)[0].q_d.shape[1] - 1
     out = {}
     labels = {"nominal": ["nominal-tuned"], "robust": ["robust-tuned"], "both": ["nominal-tuned", "robust-tuned"]}[which]
     for label in labels:
         is_robust = label == "robust-tuned"
-        say(f"tuning {label}: {r['steps']} Adam iterations (lr {r['lr']}), {r['windows']} windows of {length} periods"
-            + (f", {r['batch']} plants per step ({r['risk']}{', alpha ' + str(r['alpha']) if r['risk'] == 'cvar' else ''},"
-               f" {'resampled' if r['resample'] else 'fixed'}, seed {r['seed']})" if is_robust else ", nominal plant"))
-
-        gains, res = robust.tune(run.model, run.gains, run.ref, rcfg, window_s=r["window"], windows=r["windows"],
-                                 spec=spec if is_robust else None, steps=r["steps"], batch=r["batch"], risk=r["risk"], alpha=r["alpha"],
-                                 resample=r["resample"], key=jax.random.PRNGKey(r["seed"]), lr=r["lr"],
-                                 bound_factor=r["bound_factor"],
+        say(f"tuning {label}: {tc.steps} Adam iterations (lr {tc.lr}), {tc.windows} windows of {length} periods"
+            + (f", {tc.batch} plants per step ({tc.risk}{', alpha ' + str(tc.alpha) if tc.risk == 'cvar' else ''},"
+               f" {'resampled' if tc.resample else 'fixed'}, seed {tc.seed})" if is_robust else ", nominal plant"))
+        gains, res = robust.tune(run.model, run.gains, run.ref, rcfg, tc, spec=spec if is_robust else None,
                                  log=lambda line, label=label: say(f"  [{label}] {line}"))
         wall_s = float(sum(res.history["seconds"]))
         say(f"  [{label}] {wall_s:.1f} s (first evaluation incl. compile {res.compile_s:.1f} s)")

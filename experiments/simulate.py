@@ -45,7 +45,6 @@ def _run(args, cfg, out: Path) -> int:
 
     from experiments import build, figures, gains_io, report, safety
     from hydrojax import metrics
-    from hydrojax.rollout import rollout_jit
 
     if args.gains:  # checked before the reference's inverse kinematics (the first computation)
         with safety.user_errors("--gains"):
@@ -62,14 +61,8 @@ def _run(args, cfg, out: Path) -> int:
           f"P_s {float(run.model.hyd.P_s) / 1e5:g} bar, controller {run.rcfg.controller}, plant {run.rcfg.plant}")
     print(f"setup (arm, IK of the reference): {run.setup_s:.1f} s", flush=True)
 
-    t0 = time.perf_counter()
-    compiled = rollout_jit.lower(run.model, gains, run.ref.q_d, run.rcfg).compile()
-    t_compile = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    traj = compiled(run.model, gains, run.ref.q_d)
-    traj.q.block_until_ready()
-    t_run = time.perf_counter() - t0
-    res = metrics.table1(run.model, traj, run.ref, ramp_s=run.task.ramp)
+    ev = metrics.evaluate(run.model, gains, run.ref, run.rcfg, ramp_s=run.task.ramp)
+    res, traj, t_compile, t_run = ev.table, ev.traj, ev.compile_s, ev.run_s
     steps = K * run.rcfg.plant.substeps
     print(f"rollout: compile {t_compile:.2f} s, run {t_run:.2f} s ({steps / t_run:,.0f} plant-steps/s, "
           f"real-time factor {run.task.duration / t_run:.1f})")
@@ -104,15 +97,12 @@ def _run(args, cfg, out: Path) -> int:
         P_L0 = plant.rest_state(run.model, run.ref.q_d[0], run.rcfg.plant)[0].P_L
         written.append(runlog.write_log(args.log, *runlog.log_from_rollout(run.ref.t, run.ref.q_d[0], P_L0, traj)))
     if not args.no_figures and not res["diverged"]:
-        from hydrojax.metrics import tool_errors
-
-        e = np.asarray(tool_errors(run.model, traj, run.ref))
-        p = np.asarray(run.ref.p_d[1:]) + e
+        p = np.asarray(run.ref.p_d[1:]) + ev.errors_mm * 1e-3
         t = np.asarray(run.ref.t[1:])
         written += [
             figures.circle(run.ref.p_d[1:], {"simulated": p}, out / "circle.png", plane=run.task.plane,
                            centre=run.task.centre, exaggerate=50.0),
-            figures.errors(t, {"hydrojax": e * 1e3}, out / "errors.png"),
+            figures.errors(t, {"hydrojax": ev.errors_mm}, out / "errors.png"),
             figures.actuators(t, traj.u, traj.P_L, out / "actuators.png", u_max=run.model.hyd.u_max),
         ]
     print("wrote " + ", ".join(written))

@@ -29,46 +29,18 @@ import sys
 import time
 from pathlib import Path
 
-def make_bounds(tcfg: dict, gains0):
-    """``GainBounds`` from [tuning]: explicit lo/hi where given (1 or n values), else g0/f, g0·f."""
-    import jax.numpy as jnp
-    import numpy as np
+from experiments.config import OBJECTIVES  # no JAX imported: the command sets it up first
 
+def make_bounds(tcfg: dict, gains0):
+    """``GainBounds`` of [tuning] (``tuning.params.make_bounds``); ``ConfigError`` naming the key."""
     from experiments.config import ConfigError
-    from hydrojax.controllers import Gains
     from tuning import params
 
-    n = gains0.m_bar.shape[0]
-    f = tcfg["bound_factor"]
-    lo, hi = {}, {}
-    for key in Gains._fields:
-        g0 = np.asarray(getattr(gains0, key))
-        for side, out, dflt in (("lo", lo, g0 / f), ("hi", hi, g0 * f)):
-            v = np.atleast_1d(np.asarray(tcfg[side][key], dtype=float))
-            if v.size == 0:
-                v = dflt
-            elif v.size == 1:
-                v = np.full(n, v[0])
-            elif v.shape != (n,):
-                raise ConfigError(f"tuning.{side}.{key}: expected 1 or {n} values, got {v.size}")
-            out[key] = jnp.asarray(v)
-    bounds = params.GainBounds(lo=Gains(**lo), hi=Gains(**hi))
     try:
-        params.check_bounds(bounds)
-        params.inside(gains0, bounds)
+        return params.make_bounds(gains0, tcfg["bound_factor"], tcfg["lo"], tcfg["hi"])
     except ValueError as err:
-        raise ConfigError(f"tuning bounds: {err}") from None
-    return bounds
-
-
-def make_weights(tcfg: dict):
-    import jax.numpy as jnp
-
-    from tuning.losses import LossWeights
-
-    w = dict(tcfg["weights"])
-    w["rms"] = jnp.broadcast_to(jnp.asarray(w["rms"], dtype=float), (3,))
-    return LossWeights(**{k: (v if k == "rms" else float(v)) for k, v in w.items()})
+        msg = str(err)
+        raise ConfigError(f"tuning.{msg}" if msg.startswith(("lo.", "hi.")) else f"tuning bounds: {msg}") from None
 
 
 def make_loss(run, tcfg: dict, bounds, weights):
@@ -77,7 +49,7 @@ def make_loss(run, tcfg: dict, bounds, weights):
 
     L = run.rcfg.L
     K = run.ref.q_d.shape[0] - 1
-    rcfg = dataclasses.replace(run.rcfg, segment=tcfg["segment"], plant=training_plant(run.rcfg.plant))
+    rcfg = dataclasses.replace(run.rcfg, segment=tcfg["segment"], plant=losses.training_plant(run.rcfg.plant))
     if tcfg["horizon"] == "full":
         desc = {"horizon": "full", "periods": K, "segment": rcfg.segment}
         return (lambda th: losses.tracking_loss(run.model, params.to_gains(th, bounds), run.ref, rcfg, weights)), desc
@@ -92,67 +64,28 @@ def make_loss(run, tcfg: dict, bounds, weights):
 def montecarlo_setup(run, cfg: dict):
     """(spec, rcfg) of the [montecarlo] uncertainty: the parsed distributions and the loop choices
     with the study's plant flags ([montecarlo.plant]) over [plant]."""
-    from hydrojax.rollout import RolloutConfig
     from tuning import montecarlo as mc
 
     mcc = cfg["montecarlo"]
     spec = mc.parse_spec(mcc["params"])
-    opts = dataclasses.replace(run.rcfg.plant, **mcc["plant"])
-    return spec, RolloutConfig(controller=run.rcfg.controller, L=run.rcfg.L, plant=opts)
-
-
-def training_plant(opts):
-    """The plant options the training losses see: the exact encoder instead of the quantised one.
-    Through the quantiser the loss is a staircase at the scale of one encoder count (its gradient
-    is the straight-through one), and the line search stalls on its steps ('no descent' after a
-    few iterations); the noise stays, and every evaluation (before/after, margins, held-out) is on
-    the quantised plant."""
-    return dataclasses.replace(opts, quantise=False)
+    return spec, dataclasses.replace(run.rcfg, plant=dataclasses.replace(run.rcfg.plant, **mcc["plant"]))
 
 
 def make_robust_loss(run, cfg: dict, bounds, weights, nominal_loss):
     """The terms of the default robust objective of [tuning.robust] around ``nominal_loss``
     (``tuning.robust.robust_parts``: name → θ → (value, aux); ``tuning.robust.summed`` makes them
     one loss), and its description."""
-    import jax
+    from experiments import config
+    from tuning import params, robust
 
-    from hydrojax import stability
-    from tuning import losses, params, robust
-    from tuning import montecarlo as mc
-
-    r = cfg["tuning"]["robust"]
+    rc = config.make(cfg, "tuning.robust")  # tuning.robust.RobustConfig
     spec, mrcfg = montecarlo_setup(run, cfg)
-    L = run.rcfg.L
-    K = run.ref.q_d.shape[0] - 1
-    length = min(int(round(r["window_s"] / L)), K)
-    skip = min(int(round(cfg["tuning"]["skip_s"] / L)), length - 1)
-    wref = losses.windows(run.ref, r["windows"], length)
-    models = mc.sample_models(run.model, spec, jax.random.PRNGKey(r["seed"]), r["plants"])
-    ops = stability.operating_points(run.model, run.ref.q_d, run.rcfg, r["margin_points"])
-    rspec = robust.RobustSpec(models=models, axes=mc.batch_axes(run.model, spec), wref=wref,
-                              rcfg=dataclasses.replace(mrcfg, segment=0, plant=training_plant(mrcfg.plant)), skip=skip, risk=r["risk"], alpha=r["alpha"],
-                              w_risk=r["weight"], ops=ops, margin_rcfg=run.rcfg, margin_factor=r["margin_factor"],
-                              rho_target=r["rho_target"], w_margin=r["margin_weight"], temperature=r["temperature"],
-                              margin_width=r["margin_width"])
+    rspec = robust.make_spec(run.model, run.ref, run.rcfg, spec, mrcfg, rc, cfg["tuning"]["skip_s"])
+    length = rspec.wref.q_d.shape[1] - 1
     parts = robust.robust_parts(nominal_loss, run.model, lambda th: params.to_gains(th, bounds), weights, rspec)
-    desc = {"plants": r["plants"], "seed": r["seed"], "risk": r["risk"], "alpha": r["alpha"],
-            "temperature": r["temperature"], "weight": r["weight"], "margin_width": r["margin_width"],
-            "windows": r["windows"], "periods_each": length, "margin_factor": r["margin_factor"],
-            "rho_target": r["rho_target"], "margin_weight": r["margin_weight"], "margin_points": r["margin_points"],
+    desc = {**vars(rc), "periods_each": length,
             "uncertain": list(spec.names), "plant": vars(mrcfg.plant)}
     return parts, desc
-
-
-def evaluate(run, gains):
-    """Full-circle rollout: (table1 dict with phases, trajectory, tool errors (K, 3) [mm])."""
-    import numpy as np
-
-    from hydrojax import metrics
-    from hydrojax.rollout import rollout_jit
-
-    traj = rollout_jit(run.model, gains, run.ref.q_d, run.rcfg)
-    e = np.asarray(metrics.tool_errors(run.model, traj, run.ref)) * 1e3
-    return metrics.table1(run.model, traj, run.ref, ramp_s=run.task.ramp), traj, e
 
 
 def heldout(run, cfg: dict, gain_sets: dict, say=print) -> dict:
@@ -219,14 +152,6 @@ def plot(out: Path, history, run, e0, e1):
     figures.errors(run.ref.t[1:], {"before": e0, "after": e1}, out / "errors.png")
 
 
-def opt_config(tcfg: dict):
-    from tuning import optimise
-
-    keys = ("method", "iterations", "ftol", "gtol", "patience", "max_step", "memory", "lr", "clip",
-            "checkpoint_every", "mode")
-    return optimise.OptConfig(**{k: tcfg[k] for k in keys})
-
-
 def main(argv=None) -> int:
     from experiments import safety
 
@@ -235,7 +160,7 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default=None, help="TOML config (default: built-in arm and the paper's task)")
     ap.add_argument("--out", default="out/tune", help="output directory")
     ap.add_argument("--iterations", type=int, default=None, help="optimiser iterations at most (default: [tuning] iterations)")
-    ap.add_argument("--objective", choices=("robust", "nominal"), default=None,
+    ap.add_argument("--objective", choices=OBJECTIVES, default=None,
                     help="robust (default: nominal + sampled plants + stability margin) or nominal only")
     ap.add_argument("--heldout", type=int, default=None,
                     help="held-out Monte Carlo plants (default [tuning.heldout] plants; 0: none)")
@@ -263,9 +188,9 @@ def main(argv=None) -> int:
 def _run(args, cfg, out: Path, t_start: float) -> int:
     import numpy as np
 
-    from experiments import build, gains_io, report, safety
+    from experiments import build, config, gains_io, report, safety
     from experiments.stability import report_text
-    from hydrojax import stability
+    from hydrojax import metrics, stability
     from tuning import grad, interrupt, optimise, params, robust
 
     ckpt = out / "checkpoint.npz"
@@ -277,12 +202,13 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     run = build.build(cfg)
     tcfg = cfg["tuning"]
     bounds = make_bounds(tcfg, run.gains)
-    opt_cfg = opt_config(tcfg)
-    weights = make_weights(tcfg)
+    opt_cfg = config.make(cfg, "tuning")  # tuning.optimise.OptConfig
+    weights = config.make(cfg, "tuning.weights")  # tuning.losses.LossWeights, checked
     print(f"setup (model, IK of {run.ref.q_d.shape[0] - 1} periods): {run.setup_s:.1f} s", flush=True)
 
     t0 = time.perf_counter()
-    tab0, traj0, e0 = evaluate(run, run.gains)
+    ev0 = metrics.evaluate(run.model, run.gains, run.ref, run.rcfg, ramp_s=run.task.ramp)
+    tab0, e0 = ev0.table, ev0.errors_mm
     eval_before_s = time.perf_counter() - t0
     loss_fn, horizon = make_loss(run, tcfg, bounds, weights)
     robust_desc, compiled = None, None
@@ -313,7 +239,8 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     print(f"stopped by: {res.stopped} after {res.iterations} iterations, {res.evaluations} evaluations, {train_s:.0f} s")
 
     t0 = time.perf_counter()
-    tab1, traj1, e1 = evaluate(run, gains1)
+    ev1 = metrics.evaluate(run.model, gains1, run.ref, run.rcfg, ramp_s=run.task.ramp)
+    tab1, e1 = ev1.table, ev1.errors_mm
     eval_after_s = time.perf_counter() - t0
 
     print()

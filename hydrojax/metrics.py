@@ -4,12 +4,15 @@ the ramp and the steady part separately."""
 
 from __future__ import annotations
 
+import time
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from hydrojax.dynamics import tool_pose, tool_position
-from hydrojax.rollout import Trajectory, describe_trip
+from hydrojax.rollout import Trajectory, describe_trip, rollout_jit
 from hydrojax.task import Reference
 
 
@@ -101,3 +104,29 @@ def table1(model, traj: Trajectory, ref: Reference, ramp_s: float | None = None)
                 out["phases"][name] = {"t_s": [float(t[sel][0]), float(t[sel][-1])],
                                        "errors_mm": _stats(e[sel], axes), "orientation_mrad": _stats(r[sel], raxes)}
     return out
+
+
+class Evaluation(NamedTuple):
+    """One gain set on one plant and task (``evaluate``)."""
+
+    table: dict  # ``table1``: Table-1 errors, orientation, phases, saturation, divergence
+    traj: Trajectory  # the closed-loop rollout, K periods
+    errors_mm: np.ndarray  # (K, 3) [mm] tool position error per period, world X, Y, Z
+    compile_s: float  # [s] tracing and compiling the rollout (0 when it was compiled already)
+    run_s: float  # [s] running it
+
+
+def evaluate(model, gains, ref: Reference, rcfg, ramp_s: float | None = None, noise=None) -> Evaluation:
+    """Roll out ``gains`` (``Gains``, (n,) each) on ``model`` along the task ``ref`` with the loop
+    choices ``rcfg`` (``hydrojax.rollout.rollout_jit``; ``noise``: its optional (K, n) encoder
+    noise) and summarise it (``table1``, with the ramp / steady phases when ``ramp_s`` > 0).
+    Compile and run time are measured apart: the rollout is compiled ahead of time."""
+    args = (model, gains, ref.q_d, rcfg) + (() if noise is None else (noise,))
+    t0 = time.perf_counter()
+    compiled = rollout_jit.lower(*args).compile()
+    t1 = time.perf_counter()
+    traj = jax.block_until_ready(compiled(*args[:3], *args[4:]))
+    t2 = time.perf_counter()
+    e = np.asarray(tool_errors(model, traj, ref)) * 1e3
+    return Evaluation(table=table1(model, traj, ref, ramp_s=ramp_s), traj=traj, errors_mm=e, compile_s=t1 - t0,
+                      run_s=t2 - t1)

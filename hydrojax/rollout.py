@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 
 from hydrojax import hydraulics, integrators, plant, sensors
-from hydrojax.controllers import DEFAULT_ACCEL_FILTER_HZ, KINDS, Gains, make_controller
+from hydrojax.controllers import DEFAULT_ACCEL_FILTER_HZ, KINDS, Gains, Kind, make_controller
 from hydrojax.types import Model, PlantOptions, PlantState
 
 
@@ -47,7 +47,7 @@ class RolloutConfig:
         below the Nyquist frequency 1/(2L) when that controller is chosen).
     """
 
-    controller: str = "tdc"
+    controller: Kind = "tdc"
     L: float = 1e-3
     plant: PlantOptions = PlantOptions()
     segment: int = 0

@@ -12,7 +12,7 @@ convention), so gains m̄ are in mA/(rad/s²) or mA/(m/s²).
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import Literal, NamedTuple, get_args
 
 import jax
 import jax.numpy as jnp
@@ -176,8 +176,10 @@ class Model:
         return dataclasses.replace(self, **kw)
 
 
-FLOWS = ("nonlinear", "linear")
-INTEGRATORS = ("semi_implicit_euler", "rk4")
+Flow = Literal["nonlinear", "linear"]
+Integrator = Literal["semi_implicit_euler", "rk4"]
+FLOWS = get_args(Flow)
+INTEGRATORS = get_args(Integrator)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -203,7 +205,7 @@ class PlantOptions:
         integrator: 'semi_implicit_euler' or 'rk4'. substeps: plant steps per control period.
     """
 
-    flow: str = "nonlinear"
+    flow: Flow = "nonlinear"
     spool_lag: bool = True
     relief: bool = True
     directional_eta: bool = True
@@ -213,7 +215,7 @@ class PlantOptions:
     dead_zone: bool = False
     hysteresis: bool = False
     friction: bool = False
-    integrator: str = "semi_implicit_euler"
+    integrator: Integrator = "semi_implicit_euler"
     substeps: int = 1
 
     def __post_init__(self):

@@ -1,21 +1,69 @@
-"""The config's defaults are the library's: every [plant] key equals its PlantOptions default,
-and the optimiser keys of [tuning] equal OptConfig's."""
+"""The config's schema is the library's dataclasses: every key of a dataclass section has that
+class's default, the default config builds each class's default object, and a bad value in any
+section is a ConfigError that names the section and the key."""
 
 import dataclasses
+
+import numpy as np
+import pytest
 
 from experiments import config
 from hydrojax.types import PlantOptions
 from tuning.optimise import OptConfig
 
 
-def test_plant_section_defaults_are_plant_options_defaults():
+def test_every_dataclass_key_defaults_to_its_field_default():
+    d = config.defaults()
+    sections = config.sections()
+    assert set(sections) >= {"plant", "controller", "task", "tuning", "tuning.weights", "tuning.robust",
+                             "montecarlo", "montecarlo.robust"}
+    for dotted, (cls, keys) in sections.items():
+        table = d
+        for part in dotted.split("."):
+            table = table[part]
+        fields = (({f.name: f.default for f in dataclasses.fields(cls)}) if dataclasses.is_dataclass(cls)
+                  else cls._field_defaults)
+        for key, name in keys.items():
+            want = fields[name]
+            want = [list(x) if isinstance(x, tuple) else x for x in want] if isinstance(want, tuple) else want
+            assert table[key] == want and type(table[key]) is type(want), (dotted, key, table[key], want)
     assert config.DEFAULTS["plant"] == dataclasses.asdict(PlantOptions())
 
 
-def test_tuning_optimiser_defaults_are_opt_config_defaults():
-    from experiments.tune import opt_config
+def test_the_default_config_builds_each_default_object():
+    from hydrojax.rollout import RolloutConfig
+    from tuning.losses import LossWeights
+    from tuning.montecarlo import StudyConfig
+    from tuning.robust import RobustConfig, TuneConfig
 
-    assert opt_config(config.load()["tuning"]) == OptConfig()
+    cfg = config.load()
+    assert config.make(cfg, "tuning") == OptConfig()
+    assert config.make(cfg, "plant") == PlantOptions()
+    assert config.make(cfg, "controller") == RolloutConfig()
+    assert config.make(cfg, "tuning.robust") == RobustConfig()
+    assert config.make(cfg, "montecarlo") == StudyConfig()
+    assert config.make(cfg, "montecarlo.robust") == TuneConfig()
+    w, w0 = config.make(cfg, "tuning.weights"), LossWeights().checked()
+    for name in LossWeights._fields:
+        np.testing.assert_array_equal(np.asarray(getattr(w, name)), np.asarray(getattr(w0, name)), err_msg=name)
+
+
+@pytest.mark.parametrize("dotted, key, value", [
+    ("plant", "substeps", 0), ("plant", "integrator", "euler"), ("controller", "L", -1e-3),
+    ("controller", "kind", "lqr"), ("task", "radius", -0.3), ("task", "plane", [[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]]),
+    ("tuning", "lr", 0.0), ("tuning", "method", "bfgs"), ("tuning.weights", "sat_frac", 2.0),
+    ("tuning.weights", "rms", [1.0, 2.0]), ("tuning.robust", "alpha", 0.0), ("tuning.robust", "risk", "worst"),
+    ("montecarlo", "chunk", 0), ("montecarlo", "dtype", "float16"), ("montecarlo.robust", "batch", 0),
+    ("montecarlo.robust", "bound_factor", 1.0), ("arm", "payload", -5.0), ("tuning", "bound_factor", 1.0),
+    ("tuning", "horizon", "half"), ("tuning.heldout", "plants", -1), ("task", "centre", [1.0, 2.0]),
+])
+def test_a_bad_value_in_every_section_names_section_and_key(dotted, key, value):
+    over = {key: value}
+    for part in reversed(dotted.split(".")):
+        over = {part: over}
+    name = f"{dotted}.{key}" if dotted != "tuning.heldout" else "tuning.heldout"
+    with pytest.raises(config.ConfigError, match=r"^" + name.replace(".", r"\.") + r"\b"):
+        config.load(overrides=over)
 
 
 def test_robust_defaults_are_the_library_defaults():

@@ -259,8 +259,8 @@ def test_robust_tune_resamples_its_plants_in_the_one_loop():
     jax.config.update("jax_enable_x64", True)
     model, gains, ref, spec, *_ = make_case()
     key = jax.random.PRNGKey(5)
-    tuned, res = robust.tune(model, gains, ref, RCFG, window_s=0.1, windows=2, spec=spec, steps=2, batch=2,
-                             key=key, lr=0.05)
+    tc = robust.TuneConfig(steps=2, batch=2, window=0.1, windows=2, lr=0.05)
+    tuned, res = robust.tune(model, gains, ref, RCFG, tc, spec=spec, key=key)
     assert res.traces == 1 and res.iterations == 2 and len(res.history["loss"]) == 3
     assert res.history["theta"][0] != res.history["theta"][2]  # it moved
     bounds = params.default_bounds(gains, 10.0)

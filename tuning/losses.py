@@ -44,6 +44,36 @@ class LossWeights(NamedTuple):
     rot: float = 1.0  # [mm/mrad] on the RMS tool-orientation error per axis (summed over rx, ry, rz) [mrad]
     diverged: float = 1e3  # [mm] penalty of a diverged rollout (×(1 + fraction of horizon lost))
 
+    def checked(self) -> "LossWeights":
+        """These weights with rms as a (3,) array (one number: the same on x, y, z) and the others
+        as floats; ValueError naming the weight when one is negative (temperature: not > 0;
+        sat_frac: outside (0, 1]) or not finite."""
+        rms = np.atleast_1d(np.asarray(self.rms, dtype=float))
+        if rms.size not in (1, 3) or not np.all(np.isfinite(rms) & (rms >= 0)):
+            raise ValueError(f"rms: expected 1 or 3 values >= 0 (x, y, z), got {np.asarray(self.rms).tolist()}")
+        out = {k: float(v) for k, v in self._asdict().items() if k != "rms"}
+        for k, v in out.items():
+            if not np.isfinite(v):
+                raise ValueError(f"{k}: must be finite, got {v}")
+        for k in ("smax", "sat", "chatter", "diverged", "rot"):
+            if out[k] < 0:
+                raise ValueError(f"{k}: must be >= 0, got {out[k]}")
+        if not out["temperature"] > 0:
+            raise ValueError(f"temperature: must be > 0, got {out['temperature']}")
+        if not 0 < out["sat_frac"] <= 1:
+            raise ValueError(f"sat_frac: must be in (0, 1], got {out['sat_frac']}")
+        return LossWeights(rms=jnp.broadcast_to(jnp.asarray(rms), (3,)), **out)
+
+
+def training_plant(opts):
+    """The plant options a training loss sees: ``opts`` with the exact encoder instead of the
+    quantised one. Through the quantiser the loss is a staircase at the scale of one encoder
+    count (its gradient is the straight-through one), and a line search stalls on its steps ('no
+    descent' after a few iterations); the noise stays. Evaluate tuned gains on ``opts`` itself."""
+    import dataclasses
+
+    return dataclasses.replace(opts, quantise=False)
+
 
 def _safe_sqrt(x):
     """sqrt with a finite gradient at 0 (double where)."""

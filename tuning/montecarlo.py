@@ -44,7 +44,7 @@ import functools
 import math
 import time
 import zlib
-from typing import NamedTuple
+from typing import Literal, NamedTuple, get_args
 
 import jax
 import jax.numpy as jnp
@@ -93,6 +93,36 @@ DISTS = {
     "lognormal": ("scale", "median"),
     "none": (),
 }
+
+
+Dtype = Literal["float64", "float32"]
+DTYPES = get_args(Dtype)
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyConfig:
+    """A Monte Carlo study's settings ([montecarlo], ``hydrojax montecarlo``): ``n`` plants drawn
+    with PRNG ``seed`` (plants and encoder noise), ``chunk`` plants per device per compiled call
+    (throughput still rises past 100 on CPU; experiments/PERF-NOTES.md), the first ``horizon``
+    seconds of the task simulated (0: all of it), in ``dtype``, with each plant's encoder noise
+    added to its measured positions (``encoder_noise``)."""
+
+    seed: int = 0
+    n: int = 1024
+    chunk: int = 128
+    horizon: float = 0.0
+    dtype: Dtype = "float64"
+    encoder_noise: bool = True
+
+    def __post_init__(self):
+        checks = (("seed", self.seed >= 0, "must be >= 0"), ("n", self.n >= 1, "must be >= 1 plant"),
+                  ("chunk", self.chunk >= 1, "must be >= 1 plant"),
+                  ("horizon", self.horizon >= 0, "must be >= 0 s (0: the whole task)"),
+                  ("dtype", self.dtype in DTYPES, f"must be one of {', '.join(map(repr, DTYPES))}"),
+                  ("encoder_noise", isinstance(self.encoder_noise, bool), "must be true or false"))
+        for name, ok, what in checks:
+            if not ok:
+                raise ValueError(f"{name}: {what}, got {getattr(self, name)!r}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -42,7 +42,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Callable, NamedTuple
+from typing import Callable, Literal, NamedTuple, get_args
 
 import jax
 import jax.numpy as jnp
@@ -57,8 +57,10 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be resumed from: unreadable, truncated, or written by another run."""
 
 
-METHODS = ("lbfgs", "adam")
-MODES = ("rev", "fwd")
+Method = Literal["lbfgs", "adam"]
+Mode = Literal["rev", "fwd"]
+METHODS = get_args(Method)
+MODES = get_args(Mode)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,7 +72,7 @@ class OptConfig:
     lr, clip: Adam step and global-norm clip; checkpoint_every: iterations between checkpoints;
     mode: 'rev' | 'fwd' gradient."""
 
-    method: str = "lbfgs"
+    method: Method = "lbfgs"
     iterations: int = 60
     ftol: float = 2e-3
     gtol: float = 1e-4
@@ -82,7 +84,7 @@ class OptConfig:
     lr: float = 0.03
     clip: float = 1.0
     checkpoint_every: int = 1
-    mode: str = "rev"
+    mode: Mode = "rev"
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -91,7 +93,7 @@ class OptConfig:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
         for name in ("iterations",):
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 0):
-                raise ValueError(f"{name} must be an integer >= 0, got {getattr(self, name)!r}")
+                raise ValueError(f"{name} must be >= 0 (an integer), got {getattr(self, name)!r}")
         for name in ("patience", "memory", "max_trials", "checkpoint_every"):
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
                 raise ValueError(f"{name} must be an integer >= 1, got {getattr(self, name)!r}")

@@ -100,6 +100,55 @@ def from_gains(gains: Gains, bounds: GainBounds) -> Gains:
     return Gains(*map(one, gains, bounds.lo, bounds.hi))
 
 
+def check_bound_tables(lo: dict | None, hi: dict | None) -> None:
+    """The explicit bounds of ``make_bounds`` without the gains: every entry of ``lo`` / ``hi``
+    (gain name → 1 or n values) finite and > 0, and lo < hi where both are given. ValueError whose
+    message starts with the entry's name, 'lo.<gain>' or 'hi.<gain>'."""
+    for side, table in (("lo", lo or {}), ("hi", hi or {})):
+        for key, v in table.items():
+            v = np.atleast_1d(np.asarray(v, dtype=float))
+            if v.size and not np.all(np.isfinite(v) & (v > 0)):
+                bad = [j + 1 for j in np.flatnonzero(~(np.isfinite(v) & (v > 0)))]
+                raise ValueError(f"{side}.{key}: bounds must be finite and > 0, got {v.tolist()} (joints {bad})")
+    for key in Gains._fields:
+        a = np.atleast_1d(np.asarray((lo or {}).get(key, []), dtype=float))
+        b = np.atleast_1d(np.asarray((hi or {}).get(key, []), dtype=float))
+        if a.size and b.size:
+            try:
+                a, b = np.broadcast_arrays(a, b)
+            except ValueError:
+                raise ValueError(f"lo.{key} and hi.{key}: {a.size} and {b.size} values do not match") from None
+            bad = np.flatnonzero(~(a < b))
+            if bad.size:
+                j = bad[0]
+                raise ValueError(f"lo.{key} > hi.{key} for joint {j + 1}: {a[j]} >= {b[j]} (lower must be < upper)")
+
+
+def make_bounds(gains0: Gains, factor: float = 10.0, lo: dict | None = None, hi: dict | None = None) -> GainBounds:
+    """The box of a tuning run around the start gains ``gains0`` ((n,) each): per gain name the
+    explicit lower / upper bounds of ``lo`` / ``hi`` (1 value for every joint or n values; empty
+    or missing: the default) or else g0/factor, g0·factor (``default_bounds``). Checked
+    (``check_bound_tables``, ``check_bounds``) and with g0 strictly inside (``inside``);
+    ValueError, starting with 'lo.<gain>' / 'hi.<gain>' when a table entry is at fault."""
+    check_bound_tables(lo, hi)
+    n = np.asarray(gains0.m_bar).shape[0]
+    box = {"lo": {}, "hi": {}}
+    for key in Gains._fields:
+        g0 = np.asarray(getattr(gains0, key), dtype=float)
+        for side, table, dflt in (("lo", lo or {}, g0 / factor), ("hi", hi or {}, g0 * factor)):
+            v = np.atleast_1d(np.asarray(table.get(key, []), dtype=float))
+            if v.size == 0:
+                v = dflt
+            elif v.size == 1:
+                v = np.full(n, v[0])
+            elif v.shape != (n,):
+                raise ValueError(f"{side}.{key}: expected 1 or {n} values, got {v.size}")
+            box[side][key] = jnp.asarray(v)
+    bounds = check_bounds(GainBounds(lo=Gains(**box["lo"]), hi=Gains(**box["hi"])))
+    inside(gains0, bounds)
+    return bounds
+
+
 def inside(gains: Gains, bounds: GainBounds) -> None:
     """Host-side check that every gain lies strictly inside its box; ValueError naming gain and joint."""
     for name in Gains._fields:
@@ -123,4 +172,4 @@ def unflatten(x, n: int) -> Gains:
     return Gains(x[:n], x[n : 2 * n], x[2 * n : 3 * n])
 
 
-__all__ = ["GainBounds", "check_bounds", "default_bounds", "to_gains", "from_gains", "inside", "flatten", "unflatten"]
+__all__ = ["GainBounds", "check_bounds", "check_bound_tables", "make_bounds", "default_bounds", "to_gains", "from_gains", "inside", "flatten", "unflatten"]

@@ -19,20 +19,99 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import NamedTuple
+from typing import Literal, NamedTuple, get_args
 
 import jax
 import jax.numpy as jnp
+from hydrojax.stability import DEFAULT_POINTS
 from tuning import montecarlo as mc
-from tuning.losses import LossWeights, windowed_loss
+from tuning.losses import LossWeights, training_plant, windowed_loss
 from tuning.losses import windows as windows_of
 from tuning.optimise import OptConfig, optimise
 from tuning.params import default_bounds, from_gains, to_gains
 
 
-RISKS = ("mean", "cvar", "entropic", "max")
+Risk = Literal["mean", "cvar", "entropic", "max"]
+RISKS = get_args(Risk)
 TEMPERATURE = 1.0  # [loss units, mm-equivalent] τ of the entropic risk
 MARGIN_WIDTH = 1e-5  # [-] softplus width of the stability hinge in spectral radius
+
+
+def _check(cond, name, what, value):
+    if not cond:
+        raise ValueError(f"{name}: {what}, got {value!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class RobustConfig:
+    """The choices of the default robust objective of ``hydrojax tune`` ([tuning.robust]):
+
+    plants, seed: the fixed batch of training plants drawn from the Monte Carlo uncertainty and its
+        PRNG seed (the held-out check uses another);
+    risk, alpha, temperature: the risk over the batch (``risk_measure``); weight: its weight;
+    windows, window_s: training windows of the task per plant, each ``window_s`` seconds;
+    margin_factor: the stated gain margin, the loop must stay stable with m̄ × this factor;
+    rho_target: the spectral radius it must stay below there; margin_weight [loss per unit of
+        spectral radius]: the hinge's weight above the target (close to a hard constraint);
+    margin_width: the hinge's softplus width in spectral radius (inactive ~5 widths below target);
+    margin_points: operating points of the hinge along the task, the certificate's
+        (``hydrojax.stability.DEFAULT_POINTS``), so that the stated margin holds where it is reported.
+    """
+
+    plants: int = 8
+    seed: int = 1
+    risk: Risk = "entropic"
+    alpha: float = 0.25
+    temperature: float = TEMPERATURE
+    weight: float = 1.0
+    windows: int = 3
+    window_s: float = 2.0
+    margin_factor: float = 1.5
+    rho_target: float = 1.0
+    margin_weight: float = 1e5
+    margin_width: float = MARGIN_WIDTH
+    margin_points: int = DEFAULT_POINTS
+
+    def __post_init__(self):
+        _check(self.risk in RISKS, "risk", f"must be one of {', '.join(map(repr, RISKS))}", self.risk)
+        for k in ("plants", "windows", "window_s", "margin_factor", "rho_target", "temperature", "margin_width"):
+            _check(getattr(self, k) > 0, k, "must be > 0", getattr(self, k))
+        for k in ("weight", "margin_weight", "seed"):
+            _check(getattr(self, k) >= 0, k, "must be >= 0", getattr(self, k))
+        _check(0 < self.alpha <= 1, "alpha", "must be in (0, 1]", self.alpha)
+        _check(self.margin_points >= 2, "margin_points", "must be >= 2", self.margin_points)
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneConfig:
+    """The choices of ``tune`` ([montecarlo.robust], ``hydrojax montecarlo --tune``): ``steps``
+    Adam iterations at step ``lr`` on θ, gains kept in [g0/f, g0·f] (f = ``bound_factor``);
+    ``batch`` plants per iteration (``seed``: their PRNG seed, distinct from the evaluation
+    sample's), drawn anew every iteration (``resample``) or once; ``risk`` over them
+    (``risk_measure``, ``alpha`` for 'cvar'); ``windows`` windows of ``window`` seconds of the
+    task (``training_windows``)."""
+
+    steps: int = 40
+    batch: int = 8
+    risk: Risk = "mean"
+    alpha: float = 0.25
+    resample: bool = True
+    seed: int = 1
+    window: float = 1.0
+    windows: int = 2
+    lr: float = 0.05
+    bound_factor: float = 10.0
+
+    def __post_init__(self):
+        _check(self.risk in RISKS, "risk", f"must be one of {', '.join(map(repr, RISKS))}", self.risk)
+        _check(self.steps >= 0, "steps", "must be >= 0", self.steps)
+        _check(self.batch >= 1, "batch", "must be >= 1 plant", self.batch)
+        _check(0 < self.alpha <= 1, "alpha", "must be in (0, 1]", self.alpha)
+        _check(self.seed >= 0, "seed", "must be >= 0", self.seed)
+        _check(self.window > 0, "window", "must be > 0 s", self.window)
+        _check(self.windows >= 1, "windows", "must be >= 1", self.windows)
+        _check(self.lr > 0, "lr", "must be > 0", self.lr)
+        _check(self.bound_factor > 1, "bound_factor", "must be > 1", self.bound_factor)
 
 
 def risk_measure(losses, risk: str = "mean", alpha: float = 0.25, temperature: float = TEMPERATURE):
@@ -68,29 +147,28 @@ def training_windows(ref, L: float, window_s: float, windows: int):
     return windows_of(ref, windows, length), seg, length // 5
 
 
-def tune(model, gains0, ref, rcfg, *, window_s=1.0, windows=2, spec=None, steps=40, batch=8, risk="mean",
-         alpha=0.25, resample=True, key=None, lr=0.05, clip=1.0, bound_factor=10.0, weights=LossWeights(), log=False):
+def tune(model, gains0, ref, rcfg, cfg: TuneConfig = TuneConfig(), *, spec=None, key=None, clip=1.0,
+         weights=LossWeights(), log=False):
     """Tune gains on the nominal ``model`` (``spec`` None) or robustly over plants drawn from ``spec``:
-    ``steps`` Adam iterations of ``tuning.optimise.optimise`` (the one loop: a trial into a
+    ``cfg.steps`` Adam iterations of ``tuning.optimise.optimise`` (the one loop: a trial into a
     non-finite risk is rejected there) on a loss of (θ, step) that draws its batch of plants from
-    ``fold_in(key, step)`` (``resample``) or from ``fold_in(key, 0)`` every time. The risk is
+    ``fold_in(key, step)`` (``cfg.resample``) or from ``fold_in(key, 0)`` every time. The risk is
     noisy from one batch to the next, so the convergence tests are off: the run takes ``steps``
     iterations.
 
-    gains0: start ``Gains`` (n,) each (the box is [g0/f, g0·f], f = bound_factor); ref: the task's
-    ``Reference``; window_s, windows: the training windows (``training_windows``); rcfg: loop
-    choices (its segment is replaced by the windows'); key: PRNG key of the training plants;
-    log: ``optimise``'s progress lines (False: silent).
+    gains0: start ``Gains`` (n,) each; ref: the task's ``Reference``; rcfg: loop choices (its
+    segment is replaced by the windows'); cfg: the ``TuneConfig``; key: PRNG key of the training
+    plants (default ``PRNGKey(cfg.seed)``); log: ``optimise``'s progress lines (False: silent).
     Returns (gains, result): the tuned ``Gains`` (the last iterate) and ``optimise.Result``, whose
     history also holds per iteration 'loss_mean', 'loss_max' over the batch and
     'plants_diverged'.
     """
-    bounds = default_bounds(gains0, bound_factor)
-    wref, segment, skip = training_windows(ref, rcfg.L, window_s, windows)
+    bounds = default_bounds(gains0, cfg.bound_factor)
+    wref, segment, skip = training_windows(ref, rcfg.L, cfg.window, cfg.windows)
     rcfg = dataclasses.replace(rcfg, segment=segment)
     robust = spec is not None and len(spec.dists) > 0
     axes = mc.batch_axes(model, spec) if robust else None
-    key = jax.random.PRNGKey(0) if key is None else key
+    key = jax.random.PRNGKey(cfg.seed) if key is None else key
 
     def plant_loss(m, gains):
         return windowed_loss(m, gains, wref, rcfg, weights, skip)
@@ -98,18 +176,19 @@ def tune(model, gains0, ref, rcfg, *, window_s=1.0, windows=2, spec=None, steps=
     def objective(theta, step):
         gains = to_gains(theta, bounds)
         if robust:
-            models = mc.sample_models(model, spec, jax.random.fold_in(key, step if resample else 0), batch)
+            models = mc.sample_models(model, spec, jax.random.fold_in(key, step if cfg.resample else 0), cfg.batch)
             losses, aux = jax.vmap(plant_loss, in_axes=(axes, None))(models, gains)
         else:
             loss, aux = plant_loss(model, gains)
             losses, aux = loss[None], jax.tree.map(lambda x: x[None], aux)
-        r = risk_measure(losses, risk, alpha)
+        r = risk_measure(losses, cfg.risk, cfg.alpha)
         return r, {"rms_mm": jnp.sqrt(jnp.mean(aux["rms_mm"] ** 2, axis=0)), "max_mm": jnp.max(aux["max_mm"], axis=0),
                    "diverged": ~jnp.isfinite(r), "loss_mean": jnp.mean(losses), "loss_max": jnp.max(losses),
                    "plants_diverged": jnp.sum(aux["diverged"])}
 
-    cfg = OptConfig(method="adam", iterations=steps, lr=lr, clip=clip, ftol=0.0, gtol=0.0, patience=steps + 1)
-    res = optimise(objective, from_gains(gains0, bounds), cfg, log=log, stepped=True,
+    opt = OptConfig(method="adam", iterations=cfg.steps, lr=cfg.lr, clip=clip, ftol=0.0, gtol=0.0,
+                    patience=cfg.steps + 1)
+    res = optimise(objective, from_gains(gains0, bounds), opt, log=log, stepped=True,
                    record=("loss_mean", "loss_max", "plants_diverged"))
     return to_gains(res.theta, bounds), res
 
@@ -152,6 +231,29 @@ class RobustSpec(NamedTuple):
     w_margin: float
     temperature: float = TEMPERATURE
     margin_width: float = MARGIN_WIDTH
+
+
+def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = RobustConfig(),
+              skip_s: float = 0.5) -> RobustSpec:
+    """The ``RobustSpec`` of the choices ``rc`` on the task ``ref`` (a ``Reference``):
+    rc.plants plants drawn from ``uncertainty`` (a ``tuning.montecarlo.Spec``) with
+    PRNGKey(rc.seed), simulated with the loop choices ``plant_rcfg`` (the study's
+    nonlinearities on) and the exact encoder (``tuning.losses.training_plant``) on rc.windows
+    windows of rc.window_s seconds, the first ``skip_s`` seconds of each left out; the margin
+    hinge at rc.margin_points operating points of the nominal loop ``rcfg``."""
+    from hydrojax import stability
+
+    K = ref.q_d.shape[0] - 1
+    length = min(int(round(rc.window_s / rcfg.L)), K)
+    skip = min(int(round(skip_s / rcfg.L)), length - 1)
+    return RobustSpec(
+        models=mc.sample_models(model, uncertainty, jax.random.PRNGKey(rc.seed), rc.plants),
+        axes=mc.batch_axes(model, uncertainty), wref=windows_of(ref, rc.windows, length),
+        rcfg=dataclasses.replace(plant_rcfg, segment=0, plant=training_plant(plant_rcfg.plant)), skip=skip,
+        risk=rc.risk, alpha=rc.alpha, w_risk=rc.weight,
+        ops=stability.operating_points(model, ref.q_d, rcfg, rc.margin_points), margin_rcfg=rcfg,
+        margin_factor=rc.margin_factor, rho_target=rc.rho_target, w_margin=rc.margin_weight,
+        temperature=rc.temperature, margin_width=rc.margin_width)
 
 
 def margin_penalty(model, gains, rcfg, ops, factor, rho_target, weight, width=MARGIN_WIDTH):

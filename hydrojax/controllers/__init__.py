@@ -28,6 +28,8 @@ sample of computation delay), clipped to ±u_max, and the memory with e_k shifte
 
 from __future__ import annotations
 
+from typing import Literal, get_args
+
 from hydrojax.controllers.gains import Gains, PIDGains, check_gains, pid_to_tdc, tdc_to_pid
 from hydrojax.controllers.pid import init as pid_init
 from hydrojax.controllers.pid import position_init as pid_position_init
@@ -40,7 +42,8 @@ from hydrojax.controllers.tdc_accel import DEFAULT_ACCEL_FILTER_HZ, check_filter
 from hydrojax.controllers.tdc_accel import init as tdc_accel_init
 from hydrojax.controllers.tdc_accel import update as tdc_accel_update
 
-KINDS = ("tdc", "pid", "pid_position", "tdc_accel")
+Kind = Literal["tdc", "pid", "pid_position", "tdc_accel"]
+KINDS = get_args(Kind)
 
 
 def make_controller(kind: str, accel_filter_hz: float = DEFAULT_ACCEL_FILTER_HZ):
@@ -114,4 +117,5 @@ __all__ = [
     "DEFAULT_ACCEL_FILTER_HZ",
     "make_controller",
     "KINDS",
+    "Kind",
 ]
