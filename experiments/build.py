@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import hydrojax
-from hydrojax.arm import DEFAULT_PARAMS, DEFAULT_URDF, build_model, default_task, load_params, payload_of  # noqa: F401
+from hydrojax.arm import DEFAULT_PARAMS, DEFAULT_URDF, build_model, default_task, gains_table, load_params, payload_of  # noqa: F401
 from hydrojax.controllers import Gains, check_gains
 from hydrojax.rollout import RolloutConfig
 from hydrojax.path import PathTask, make_path_reference, read_path_csv, segments_path
@@ -17,13 +17,6 @@ from hydrojax.task import CircleTask, Reference, make_reference
 from hydrojax.types import Model, PlantOptions
 from experiments import config
 from experiments.config import ConfigError
-
-def default_gains(params: dict | None = None) -> dict:
-    """The arm's default gains: the [gains] table of its actuator TOML (built-in: found by the Chang
-    & Jung procedure, ``python -m experiments.default_gains``); {} when the table has none."""
-    table = (load_params(DEFAULT_PARAMS) if params is None else params).get("gains", {})
-    return {k: list(np.atleast_1d(table[k])) for k in ("m_bar", "zeta", "omega_n") if k in table}
-
 
 class Run(NamedTuple):
     model: Model
@@ -67,7 +60,7 @@ def _reason(err: BaseException) -> str:
 def make_gains(cfg: dict, n: int) -> Gains:
     c = cfg["controller"]
     arm_params = load_params(cfg["arm"]["params"] or DEFAULT_PARAMS)
-    dflt = default_gains(arm_params) or default_gains()
+    dflt = gains_table(arm_params) or gains_table()
     vals = {}
     for key in ("m_bar", "zeta", "omega_n"):
         if not np.size(c[key]) and key not in dflt:

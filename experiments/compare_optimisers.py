@@ -39,12 +39,12 @@ def main(argv=None) -> int:
     import numpy as np
 
     from experiments import build, config, figures
-    from hydrojax.task import revolutions_for
+    from hydrojax.task import CircleTask, revolutions_for
     from tuning import gradient_free, losses, optimise, params
 
     over = {}
     if args.seconds > 0:  # at least 0.1 s of sweep after the default ramp
-        ramp = config.DEFAULTS["task"]["ramp"]
+        ramp = CircleTask.ramp
         over = {"task": {"revolutions": revolutions_for(max(args.seconds, ramp / 2 + 0.1), ramp=ramp)}}
     cfg = config.load(overrides=over or None)
     run = build.build(cfg)

@@ -155,3 +155,29 @@ def payload_of(params: dict) -> tuple[float, np.ndarray]:
 def default_task() -> dict:
     """The built-in arm's [task] table: circle centre (3,) [m], radius [m], q_nominal (n,)."""
     return dict(load_params().get("task", {}))
+
+
+def gains_table(params: dict | None = None) -> dict:
+    """The [gains] table of an actuator TOML (built-in: found by the Chang & Jung procedure,
+    ``python -m experiments.default_gains``): {m_bar, zeta, omega_n: list} for the keys present,
+    each 1 or n values; {} when the table has none."""
+    table = (load_params() if params is None else params).get("gains", {})
+    return {k: list(np.atleast_1d(table[k])) for k in ("m_bar", "zeta", "omega_n") if k in table}
+
+
+def default_gains(n: int = 6, params: dict | None = None):
+    """The arm's default TDC ``Gains`` ((n,) each) from its [gains] table (``gains_table``; one
+    value: the same on every joint). ValueError when a gain is missing or has neither 1 nor n
+    values."""
+    from hydrojax.controllers import Gains
+
+    table = gains_table(params)
+    vals = {}
+    for key in Gains._fields:
+        if key not in table:
+            raise ValueError(f"[gains] {key}: missing")
+        v = np.atleast_1d(np.asarray(table[key], dtype=float))
+        if v.size not in (1, n):
+            raise ValueError(f"[gains] {key}: expected 1 or {n} values, got {v.size}")
+        vals[key] = jnp.asarray(np.broadcast_to(v, (n,)))
+    return Gains(**vals)

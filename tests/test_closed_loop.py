@@ -9,6 +9,7 @@ import pytest
 
 from hydrojax.task import revolutions_for
 
+from cases import circle_case, q_nominal
 from experiments import build, config
 from experiments.config import ConfigError
 from hydrojax import metrics
@@ -22,8 +23,7 @@ HORIZON = 0.4  # [s] of the circle: short horizons only in tests
 @pytest.fixture(scope="module")
 def run():
     # a faster sweep (20 deg/s) so that a short horizon covers a real arc of the circle
-    cfg = config.load(overrides={"task": {"speed": 20.0, "ramp": 0.1, "revolutions": revolutions_for(HORIZON, 20.0)}})
-    return build.build(cfg)
+    return circle_case(revolutions_for(HORIZON, 20.0), speed=20.0, ramp=0.1)
 
 
 def _gains(run, scale=1.0):
@@ -42,7 +42,7 @@ def test_reference_reproduces_the_circle(run):
 def test_unreachable_circle_is_a_clear_error(run):
     task = CircleTask(centre=(9.0, 0.0, 1.0), radius=0.3, revolutions=0.001)
     with pytest.raises(ValueError, match="misses the circle|joint limits"):
-        make_reference(run.model, task, 1e-3, jnp.asarray(build.default_task()["q_nominal"]))
+        make_reference(run.model, task, 1e-3, q_nominal())
 
 
 @pytest.mark.parametrize("kind", ["pid", "pid_position"])

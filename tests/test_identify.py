@@ -6,10 +6,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import build, config
+from cases import q_nominal
 from experiments.identify import identified_tables, write_toml
 from hydrojax import plant, runlog
-from hydrojax.arm import build_model, load_params
+from hydrojax.arm import build_model, default_arm, default_gains, load_params
 from hydrojax.rollout import RolloutConfig, rollout_jit
 from hydrojax.types import PlantOptions
 from tuning import identify as idf
@@ -24,14 +24,13 @@ CFG = idf.IdentConfig(window=250, iterations=20)
 
 @pytest.fixture(scope="module")
 def setup():
-    cfg = config.load(None)
-    model = build.make_model(cfg)
-    gains = build.make_gains(cfg, model.n)
+    model = default_arm()
+    gains = default_gains(model.n)
     opts = PlantOptions.ideal()  # the paper's plant: the identification test was validated on it
     unk, _ = idf.unknowns(model, NAMES, opts)
     theta = jnp.log(jnp.asarray([TRUE[u.name][u.joint or 0] for u in unk]))
     true = idf.apply(model, unk, theta)
-    q0 = jnp.asarray(build.default_task()["q_nominal"])
+    q0 = q_nominal()
     K = 3000
     q_d = jnp.asarray(idf.excitation(q0, K, 1e-3, [0.01, 0.005, 0.008, 0.01, 0.02, 0.03]))
     noise = plant_noise(jax.random.PRNGKey(3), K, true.nl.encoder_noise)

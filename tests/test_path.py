@@ -4,7 +4,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from cases import q_nominal
 from experiments import build, config
+from hydrojax.arm import default_arm
 from hydrojax.path import PathError, hermite, make_path_reference, read_path_csv, segments_path
 from hydrojax.task import CircleTask, ik_residual, revolutions_for
 
@@ -19,9 +21,7 @@ def _csv(tmp_path, text, name="p.csv"):
 
 @pytest.fixture(scope="module")
 def arm():
-    cfg = config.load(None)
-    model = build.make_model(cfg)
-    return model, jnp.asarray(build.default_task()["q_nominal"])
+    return default_arm(), q_nominal()
 
 
 def test_hermite_exact_on_samples_and_on_a_straight_line():

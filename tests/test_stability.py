@@ -11,7 +11,7 @@ import pytest
 
 from hydrojax.task import revolutions_for
 
-from experiments import build, config
+from cases import circle_case, q_nominal
 from hydrojax import hydraulics, integrators, nonlinearities, stability
 from hydrojax.dynamics import mass_matrix
 from hydrojax.rollout import RolloutConfig, rollout_jit
@@ -22,8 +22,7 @@ HORIZON = 0.6  # [s]
 
 @pytest.fixture(scope="module")
 def run():
-    cfg = config.load(overrides={"task": {"speed": 20.0, "ramp": 0.1, "revolutions": revolutions_for(HORIZON, 20.0)}})
-    return build.build(cfg)
+    return circle_case(revolutions_for(HORIZON, 20.0), speed=20.0, ramp=0.1)
 
 
 
@@ -114,7 +113,7 @@ def test_stability_command_rejects_bad_gains_file(tmp_path, capsys):
 
 @pytest.fixture(scope="module")
 def q_nom():
-    return jnp.asarray(build.default_task()["q_nominal"])
+    return q_nominal()
 
 
 OPTION_SETS = [
@@ -189,7 +188,7 @@ def test_relief_flow_closed_form(run):
 def test_friction_is_coulomb_at_task_speed(run):
     """At each moving joint's RMS speed on the task, friction is within 5 % of F_c."""
     qd = np.asarray(run.ref.q_d)
-    full = build.build(config.load(overrides={"task": {"revolutions": 0.1}}))
+    full = circle_case(0.1)
     v = np.diff(np.asarray(full.ref.q_d), axis=0) / full.rcfg.L
     v_task = np.sqrt(np.mean(v[v.shape[0] // 4 :] ** 2, axis=0))
     moving = v_task > 1e-6

@@ -26,6 +26,7 @@ from test_controllers import (
     _u_max_for,
 )
 
+from cases import circle_case
 from experiments import build, config
 from experiments.config import ConfigError
 from hydrojax.controllers import (
@@ -174,8 +175,7 @@ HORIZON = 0.4  # [s] of the circle
 
 @pytest.fixture(scope="module")
 def run():
-    cfg = config.load(overrides={"task": {"speed": 20.0, "ramp": 0.1, "revolutions": revolutions_for(HORIZON, 20.0)}})
-    return build.build(cfg)
+    return circle_case(revolutions_for(HORIZON, 20.0), speed=20.0, ramp=0.1)
 
 
 def test_closed_loop_with_noise(run):

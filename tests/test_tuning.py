@@ -14,7 +14,9 @@ import pytest
 
 from hydrojax.task import revolutions_for
 
+from cases import circle_case
 from hydrojax.controllers import Gains
+from hydrojax.types import PlantOptions
 from tuning import losses, optimise, params
 
 K_SHORT = 500  # control periods (0.5 s at L = 1 ms)
@@ -22,14 +24,10 @@ K_SHORT = 500  # control periods (0.5 s at L = 1 ms)
 
 @pytest.fixture(scope="module")
 def run():
-    from experiments import build, config
-
     # 0.5 s: a 0.4 s start-up ramp (0.2 s of it counted in the duration) + 0.3 s at 5 deg/s. The
     # encoder is not quantised here: the staircase makes the loss piecewise constant at the scale of
     # a finite-difference step (the tuner's gradient through it is the straight-through one).
-    cfg = config.load(overrides={"task": {"ramp": 0.4, "revolutions": revolutions_for(0.3)},
-                                 "plant": {"quantise": False}})
-    r = build.build(cfg)
+    r = circle_case(revolutions_for(0.3), ramp=0.4, plant=PlantOptions(quantise=False))
     assert r.ref.q_d.shape[0] - 1 == K_SHORT
     return r
 
