@@ -102,6 +102,22 @@ def _timed(fn, repeat: int):
     return min(ts), statistics.median(ts)
 
 
+def compile_and_time(fn, args: tuple, repeat: int) -> tuple:
+    """``jax.jit(fn)`` compiled ahead of time for ``args`` and timed: (compiled, {compile_s,
+    best_s, median_s (of ``repeat`` calls), temp_MB, output_MB (XLA's memory analysis)}). The one
+    way every benchmark here times a program, compile time apart from run time."""
+    import jax
+
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    mem = compiled.memory_analysis()
+    best, med = _timed(lambda: compiled(*args), repeat)
+    return compiled, {"compile_s": compile_s, "best_s": best, "median_s": med,
+                      "temp_MB": getattr(mem, "temp_size_in_bytes", float("nan")) / 2**20,
+                      "output_MB": getattr(mem, "output_size_in_bytes", float("nan")) / 2**20}
+
+
 def peak_rss_mb() -> float:
     import resource
 
@@ -328,22 +344,16 @@ def _value_and_grad(model, gains, ref, rcfg, segment: int, repeat: int, forward_
     seg = effective_segment(K, segment)
     gcfg = dataclasses.replace(rcfg, segment=seg)
     res = {"loss": loss_name, "segment": seg}
-    t0 = time.perf_counter()
-    lf = jax.jit(lambda g: lossf(g, rcfg)).lower(gains).compile()
-    res["loss_compile_s"] = time.perf_counter() - t0
-    res["loss_s"], _ = _timed(lambda: lf(gains), repeat)
-    t0 = time.perf_counter()
-    vg = jax.jit(jax.value_and_grad(lambda g: lossf(g, gcfg))).lower(gains).compile()
-    res["grad_compile_s"] = time.perf_counter() - t0
-    mem = vg.memory_analysis()
+    _, t = compile_and_time(lambda g: lossf(g, rcfg), (gains,), repeat)
+    res["loss_compile_s"], res["loss_s"] = t["compile_s"], t["best_s"]
+    vg, t = compile_and_time(jax.value_and_grad(lambda g: lossf(g, gcfg)), (gains,), repeat)
     value, grad = vg(gains)
     gflat = np.concatenate([np.ravel(x) for x in jax.tree.leaves(grad)])
     if not np.all(np.isfinite(gflat)):
         raise AssertionError("non-finite gradient of the loss")
-    res["grad_s"], res["grad_median_s"] = _timed(lambda: vg(gains), repeat)
+    res.update(grad_compile_s=t["compile_s"], grad_s=t["best_s"], grad_median_s=t["median_s"])
     res.update(loss_value=float(value), grad=[float(x) for x in gflat], grad_ratio_forward=res["grad_s"] / forward_s,
-               grad_ratio_loss=res["grad_s"] / res["loss_s"],
-               grad_xla_temp_MB=getattr(mem, "temp_size_in_bytes", float("nan")) / 2**20)
+               grad_ratio_loss=res["grad_s"] / res["loss_s"], grad_xla_temp_MB=t["temp_MB"])
     return res
 
 
@@ -361,13 +371,10 @@ def child_grad(cache: str, dtype: str, repeat: int, segment: int) -> dict:
     K = ref.q_d.shape[0] - 1
     seg = effective_segment(K, segment)
     gcfg = dataclasses.replace(rcfg, segment=seg)
-    t0 = time.perf_counter()
-    vg = jax.jit(jax.value_and_grad(lambda g: tracking_loss(model, g, ref, gcfg, LossWeights())[0])).lower(gains).compile()
-    tc = time.perf_counter() - t0
-    mem = vg.memory_analysis()
-    best, med = _timed(lambda: vg(gains), repeat)
-    return {"dtype": dtype, "segment": seg, "periods": K, "grad_s": best, "grad_median_s": med, "grad_compile_s": tc,
-            "grad_xla_temp_MB": mem.temp_size_in_bytes / 2**20, "max_rss_MB": peak_rss_mb()}
+    _, t = compile_and_time(jax.value_and_grad(lambda g: tracking_loss(model, g, ref, gcfg, LossWeights())[0]),
+                            (gains,), repeat)
+    return {"dtype": dtype, "segment": seg, "periods": K, "grad_s": t["best_s"], "grad_median_s": t["median_s"],
+            "grad_compile_s": t["compile_s"], "grad_xla_temp_MB": t["temp_MB"], "max_rss_MB": peak_rss_mb()}
 
 
 def child_mc(cache: str, dtype: str, repeat: int, batches: list, horizons: list) -> dict:

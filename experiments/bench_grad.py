@@ -16,7 +16,6 @@ import argparse
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 
@@ -29,7 +28,7 @@ def _one(variant: str, seconds: float, repeat: int) -> dict:
     import jax.numpy as jnp
 
     from experiments import build, config
-    from experiments.bench import peak_rss_mb
+    from experiments.bench import compile_and_time, peak_rss_mb
     from hydrojax.rollout import effective_segment
     from tuning import losses, params
 
@@ -45,34 +44,16 @@ def _one(variant: str, seconds: float, repeat: int) -> dict:
     th0 = params.from_gains(run.gains, b)
     w = losses.LossWeights()
     f = lambda th: losses.tracking_loss(run.model, params.to_gains(th, b), run.ref, rcfg, w)[0]
-    fwd = jax.jit(f)
-    if mode == "rev":
-        vg = jax.jit(jax.value_and_grad(f))
-    else:
-        vg = jax.jit(jax.jacfwd(lambda t: (lambda l: (l, l))(f(t)), has_aux=True))
-
-    def timed(fn):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(th0))
-        first = time.perf_counter() - t0
-        best = float("inf")
-        for _ in range(repeat):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(th0))
-            best = min(best, time.perf_counter() - t0)
-        return first, best
-
-    fc, ft = timed(fwd)
+    vg = jax.value_and_grad(f) if mode == "rev" else jax.jacfwd(lambda t: (lambda l: (l, l))(f(t)), has_aux=True)
+    _, fw = compile_and_time(f, (th0,), repeat)
     rss_fwd = peak_rss_mb()
-    mem = vg.lower(th0).compile().memory_analysis()
-    vc, vt = timed(vg)
+    _, g = compile_and_time(vg, (th0,), repeat)
     rss = peak_rss_mb()
     return {
         "variant": variant, "mode": mode, "segment": seg, "effective_segment": effective, "periods": K, "sim_s": K * run.rcfg.L,
-        "forward_s": ft, "forward_compile_s": fc, "value_grad_s": vt, "value_grad_compile_s": vc,
-        "ratio": vt / ft, "peak_rss_MB": rss, "rss_after_forward_MB": rss_fwd,
-        "xla_temp_MB": getattr(mem, "temp_size_in_bytes", float("nan")) / 2**20,
-        "xla_output_MB": getattr(mem, "output_size_in_bytes", float("nan")) / 2**20,
+        "forward_s": fw["best_s"], "forward_compile_s": fw["compile_s"], "value_grad_s": g["best_s"],
+        "value_grad_compile_s": g["compile_s"], "ratio": g["best_s"] / fw["best_s"], "peak_rss_MB": rss,
+        "rss_after_forward_MB": rss_fwd, "xla_temp_MB": g["temp_MB"], "xla_output_MB": g["output_MB"],
     }
 
 
