@@ -134,7 +134,7 @@ def test_loader_merges_fixed_joints_like_pinocchio(chain, pin_reference):
 def test_mass_matrix_symmetric_positive_definite(chain):
     body, path, _ = chain
     states = [jnp.asarray(x) for x in sample_states(body, SAMPLES, seed=7)]
-    M = np.asarray(batched_quantities()(body, *states)["M"])  # the parity test's compiled program
+    M = np.asarray(batched_quantities(body, *states)["M"])  # the parity test's compiled program
     scale = np.abs(M).max()
     asym = np.abs(M - np.swapaxes(M, 1, 2)).max()
     assert asym <= 1e-13 * scale, f"M not symmetric on {path.name}: max |M - Mᵀ| = {asym:.3e}"
@@ -156,7 +156,7 @@ def test_jit_and_vmap_match_unbatched_calls(chain3):
     """jit(vmap) of every dynamics function (through the bridge's quantities) == unbatched eager calls."""
     body, path, _ = chain3
     states = [jnp.asarray(x) for x in sample_states(body, SAMPLES, seed=7)]
-    batched = batched_quantities()(body, *states)  # compiled once (shared with the parity test)
+    batched = batched_quantities(body, *states)  # compiled once (shared with the parity test)
     for s in (0, SAMPLES - 1):
         eager = quantities(body, *(x[s] for x in states))
         for name in QUANTITIES:

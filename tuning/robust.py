@@ -148,7 +148,7 @@ def training_windows(ref, L: float, window_s: float, windows: int):
 
 
 def tune(model, gains0, ref, rcfg, cfg: TuneConfig = TuneConfig(), *, spec=None, key=None, clip=1.0,
-         weights=LossWeights(), log=False):
+         weights=LossWeights(), log=False, checkpoint=None, resume=False):
     """Tune gains on the nominal ``model`` (``spec`` None) or robustly over plants drawn from ``spec``:
     ``cfg.steps`` Adam iterations of ``tuning.optimise.optimise`` (the one loop: a trial into a
     non-finite risk is rejected there) on a loss of (θ, step) that draws its batch of plants from
@@ -158,7 +158,9 @@ def tune(model, gains0, ref, rcfg, cfg: TuneConfig = TuneConfig(), *, spec=None,
 
     gains0: start ``Gains`` (n,) each; ref: the task's ``Reference``; rcfg: loop choices (its
     segment is replaced by the windows'); cfg: the ``TuneConfig``; key: PRNG key of the training
-    plants (default ``PRNGKey(cfg.seed)``); log: ``optimise``'s progress lines (False: silent).
+    plants (default ``PRNGKey(cfg.seed)``); log: ``optimise``'s progress lines (False: silent);
+    checkpoint, resume: ``optimise``'s (a resumed run draws the same plants: they depend on the
+    iteration alone).
     Returns (gains, result): the tuned ``Gains`` (the last iterate) and ``optimise.Result``, whose
     history also holds per iteration 'loss_mean', 'loss_max' over the batch and
     'plants_diverged'.
@@ -188,7 +190,8 @@ def tune(model, gains0, ref, rcfg, cfg: TuneConfig = TuneConfig(), *, spec=None,
 
     opt = OptConfig(method="adam", iterations=cfg.steps, lr=cfg.lr, clip=clip, ftol=0.0, gtol=0.0,
                     patience=cfg.steps + 1)
-    res = optimise(objective, from_gains(gains0, bounds), opt, log=log, stepped=True,
+    res = optimise(objective, from_gains(gains0, bounds), opt, log=log, stepped=True, checkpoint=checkpoint,
+                   resume=resume,
                    record=("loss_mean", "loss_max", "plants_diverged"))
     return to_gains(res.theta, bounds), res
 

@@ -12,9 +12,9 @@ max|x - y| / max(max|y|, tiny) (relative, per sample); the check passes at relat
 
 from __future__ import annotations
 
-import functools
 import xml.etree.ElementTree as ET
 
+import jax
 import numpy as np
 
 TOL = 1e-9  # relative error bound of the check
@@ -171,13 +171,13 @@ def quantities(model, q, v, a, tau) -> dict:
     }
 
 
-@functools.cache
-def batched_quantities():
-    """``jit(vmap(quantities))`` over states (model shared), built once so repeated calls on the same
-    model structure and batch size reuse the compiled program."""
-    import jax
+def _batched_quantities(model, q, v, a, tau):
+    return jax.vmap(quantities, in_axes=(None, 0, 0, 0, 0))(model, q, v, a, tau)
 
-    return jax.jit(jax.vmap(quantities, in_axes=(None, 0, 0, 0, 0)))
+
+# (model, q, v, a, tau) with (B, n) states → ``quantities`` of each state, the model shared; one
+# jit-compiled function, so repeated calls on the same model structure and batch size reuse it
+batched_quantities = jax.jit(_batched_quantities)
 
 
 def sample_states(body, n_samples: int, seed: int):
@@ -241,7 +241,7 @@ def compare(model, urdf_path, n_samples: int = 20, seed: int = 0, tool_link=None
             f"Pinocchio {tuple(pin_model.names[1:])}"
         )
     q, v, a, tau = sample_states(body, n_samples, seed)
-    ours = batched_quantities()(model, *(jnp.asarray(x, dtype=jnp.float64) for x in (q, v, a, tau)))
+    ours = batched_quantities(model, *(jnp.asarray(x, dtype=jnp.float64) for x in (q, v, a, tau)))
     refs = [reference(pin_model, fid, q[s], v[s], a[s], tau[s]) for s in range(n_samples)]
     result = {}
     for name in QUANTITIES:
