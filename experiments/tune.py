@@ -31,6 +31,7 @@ from pathlib import Path
 
 from experiments.config import OBJECTIVES  # no JAX imported: the command sets it up first
 
+
 def make_bounds(tcfg: dict, gains0):
     """``GainBounds`` of [tuning] (``tuning.params.make_bounds``); ``ConfigError`` naming the key."""
     from experiments.config import ConfigError

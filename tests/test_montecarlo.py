@@ -259,13 +259,14 @@ def test_robust_tune_resamples_its_plants_in_the_one_loop():
     jax.config.update("jax_enable_x64", True)
     model, gains, ref, spec, *_ = make_case()
     key = jax.random.PRNGKey(5)
-    tc = robust.TuneConfig(steps=2, batch=2, window=0.1, windows=2, lr=0.05)
-    tuned, res = robust.tune(model, gains, ref, RCFG, tc, spec=spec, key=key)
+    rcfg0 = RolloutConfig()  # the smooth nominal plant: the loop's mechanics, not the nonlinearities (compiles ~4x faster)
+    tc = robust.TuneConfig(steps=2, batch=2, window=0.01, windows=2, lr=0.05)  # 10 periods: compiles fast
+    tuned, res = robust.tune(model, gains, ref, rcfg0, tc, spec=spec, key=key)
     assert res.traces == 1 and res.iterations == 2 and len(res.history["loss"]) == 3
     assert res.history["theta"][0] != res.history["theta"][2]  # it moved
     bounds = params.default_bounds(gains, 10.0)
-    wref, seg, skip = robust.training_windows(ref, RCFG.L, 0.1, 2)
-    rcfg = RCFG.__class__(**{**vars(RCFG), "segment": seg})
+    wref, seg, skip = robust.training_windows(ref, rcfg0.L, 0.01, 2)
+    rcfg = RolloutConfig(segment=seg)
     axes = mc.batch_axes(model, spec)
     mean_loss = jax.jit(lambda g, models: jnp.mean(jax.vmap(lambda m: windowed_loss(m, g, wref, rcfg, skip=skip)[0],
                                                             in_axes=(axes,))(models)))
