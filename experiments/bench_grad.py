@@ -25,8 +25,6 @@ def _one(variant: str, seconds: float, repeat: int) -> dict:
     jax.config.update("jax_enable_x64", True)
     import dataclasses
 
-    import jax.numpy as jnp
-
     from experiments import build, config
     from experiments.bench import compile_and_time, peak_rss_mb
     from hydrojax.rollout import effective_segment

@@ -14,7 +14,7 @@ from hydrojax.controllers import Gains, check_gains
 from hydrojax.rollout import RolloutConfig
 from hydrojax.path import PathTask, make_path_reference, read_path_csv, segments_path
 from hydrojax.task import CircleTask, Reference, make_reference
-from hydrojax.types import Model, PlantOptions
+from hydrojax.types import Model
 from experiments import config
 from experiments.config import ConfigError
 

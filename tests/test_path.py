@@ -1,6 +1,5 @@
 """Tool paths as the task: CSV and segment input, resampling, start from rest, reach checks."""
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

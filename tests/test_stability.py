@@ -2,7 +2,6 @@
 simulation; the realistic plant's holding state, relief valve, friction and efficiency."""
 
 import dataclasses
-import itertools
 
 import jax
 import jax.numpy as jnp
