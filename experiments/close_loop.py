@@ -129,7 +129,11 @@ def main(argv=None) -> int:
 
     # 3. identification on the nominal arm, same plant options
     t0 = time.perf_counter()
-    res = idf.identify(run.model, opts_h, [log], NAMES, idf.IdentConfig(window=args.window))
+    try:
+        res = idf.identify(run.model, opts_h, [log], NAMES, idf.IdentConfig(window=args.window))
+    except ValueError as err:  # a log too short for one window, a bad window: one line, exit 2
+        print(f"python -m experiments.close_loop: {err} (lengthen --log-horizon or shorten --window)", file=sys.stderr)
+        return 2
     ident_s = time.perf_counter() - t0
     model_id = idf.identified_model(run.model, res)
     truth = {}
