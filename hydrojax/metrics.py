@@ -60,6 +60,10 @@ def pose_errors(model, traj: Trajectory, ref: Reference):
     return p - ref.p_d[1:], r
 
 
+# host-side summaries call it compiled as one program: op by op it is ~50 small programs to compile
+_pose_errors_jit = jax.jit(pose_errors)
+
+
 def _stats(e, axes):
     return {"rms": {a: float(r) for a, r in zip(axes, np.sqrt(np.mean(e**2, axis=0)))},
             "max": {a: float(m) for a, m in zip(axes, np.max(np.abs(e), axis=0))}}
@@ -75,8 +79,7 @@ def table1(model, traj: Trajectory, ref: Reference, ramp_s: float | None = None)
     ramp_s: [s] length of the start-up ramp; when given (> 0), ``phases`` holds the same error
     summary for the ramp (t ≤ ramp_s) and the steady part (t > ramp_s) of the task.
     """
-    e = np.asarray(tool_errors(model, traj, ref)) * 1e3
-    r = np.asarray(orientation_errors(model, traj, ref)) * 1e3
+    e, r = (np.asarray(x) * 1e3 for x in _pose_errors_jit(model, traj, ref))
     ej = np.asarray(traj.q - ref.q_d[1:])
     diverged = bool(traj.diverged)
     if diverged:
@@ -127,6 +130,6 @@ def evaluate(model, gains, ref: Reference, rcfg, ramp_s: float | None = None, no
     t1 = time.perf_counter()
     traj = jax.block_until_ready(compiled(*args[:3], *args[4:]))
     t2 = time.perf_counter()
-    e = np.asarray(tool_errors(model, traj, ref)) * 1e3
+    e = np.asarray(_pose_errors_jit(model, traj, ref)[0]) * 1e3
     return Evaluation(table=table1(model, traj, ref, ramp_s=ramp_s), traj=traj, errors_mm=e, compile_s=t1 - t0,
                       run_s=t2 - t1)

@@ -11,6 +11,9 @@ equilibrium of every combination of them.
 
 from __future__ import annotations
 
+import functools
+
+import jax
 import jax.numpy as jnp
 
 from hydrojax import hydraulics, nonlinearities
@@ -77,6 +80,8 @@ def state_derivative(model: Model, opts: PlantOptions, state: PlantState, x_cmd)
     )
 
 
+# compiled as one program (called on the host by every command and test; op by op it is ~30)
+@functools.partial(jax.jit, static_argnames="opts")
 def rest_state(model: Model, q, opts: PlantOptions = PlantOptions()) -> tuple[PlantState, jnp.ndarray]:
     """The arm at rest at q, pressures holding it against gravity (no start-up kick).
 

@@ -120,7 +120,12 @@ def point_indices(K: int, n_points: int = DEFAULT_POINTS) -> np.ndarray:
 def operating_points(model: Model, q_d, cfg: RolloutConfig, n_points: int = DEFAULT_POINTS) -> OperatingPoint:
     """``OperatingPoint`` batch (leading axis P) at ``point_indices(K, n_points)`` of q_d (K+1, n)."""
     idx = jnp.asarray(point_indices(q_d.shape[0] - 1, n_points))
-    acfg = analysis_config(cfg)
+    return _operating_points(model, q_d, idx, analysis_config(cfg))
+
+
+@functools.partial(jax.jit, static_argnums=3)
+def _operating_points(model, q_d, idx, acfg):
+    # one program (op by op under vmap it is ~130 small ones to compile)
     return jax.vmap(lambda k: operating_point(model, q_d, k, acfg))(idx)
 
 

@@ -11,7 +11,7 @@ from jax.test_util import check_grads
 import hydrojax
 from hydrojax import integrators, plant
 from hydrojax.arm import default_arm
-from hydrojax.dynamics import gravity_forces, mass_matrix
+from hydrojax.dynamics import mass_matrix
 from hydrojax.types import PlantOptions, PlantState
 
 
@@ -86,7 +86,7 @@ def test_hydraulic_mode_from_full_plant(model, q_nom):
         return jnp.concatenate([d.q, d.v, d.P_L])
 
     z0 = jnp.concatenate([s0.q, s0.v, s0.P_L])
-    A = np.asarray(jax.jacfwd(f)(z0))
+    A = np.asarray(jax.jit(jax.jacfwd(f))(z0))
     w = np.sort(np.abs(np.linalg.eigvals(A)))
     M = np.asarray(mass_matrix(model, q_nom))
     h = model.hyd
@@ -114,7 +114,8 @@ def test_plant_step_gradients(model, q_nom):
 
     args = (s0.q, s0.v + 0.01, s0.P_L / P_s, 1.0, 1.0, 250.0)
     # eps 1e-7 (float64): the friction corner (v_eps 2-4 mm/s) is sharp at this speed
-    check_grads(f, args, order=1, modes=["fwd", "rev"], atol=1e-6, rtol=1e-6, eps=1e-7)
+    # f compiled: check_grads then compiles f, its JVP and its VJP once each (op by op: ~350 programs)
+    check_grads(jax.jit(f), args, order=1, modes=["fwd", "rev"], atol=1e-6, rtol=1e-6, eps=1e-7)
 
 
 def test_friction_opposes_motion(model, q_nom):
