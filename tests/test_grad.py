@@ -4,9 +4,7 @@ programs it shares.)"""
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
-import numpy as np
 import pytest
 
 from tuning import grad
