@@ -80,6 +80,11 @@ def table1(model, traj: Trajectory, ref: Reference, ramp_s: float | None = None)
     summary for the ramp (t ≤ ramp_s) and the steady part (t > ramp_s) of the task.
     """
     e, r = (np.asarray(x) * 1e3 for x in _pose_errors_jit(model, traj, ref))
+    return _summary(model, traj, ref, e, r, ramp_s)
+
+
+def _summary(model, traj: Trajectory, ref: Reference, e, r, ramp_s):
+    """``table1`` from the (K, 3) position errors e [mm] and orientation errors r [mrad]."""
     ej = np.asarray(traj.q - ref.q_d[1:])
     diverged = bool(traj.diverged)
     if diverged:
@@ -130,6 +135,6 @@ def evaluate(model, gains, ref: Reference, rcfg, ramp_s: float | None = None, no
     t1 = time.perf_counter()
     traj = jax.block_until_ready(compiled(*args[:3], *args[4:]))
     t2 = time.perf_counter()
-    e = np.asarray(_pose_errors_jit(model, traj, ref)[0]) * 1e3
-    return Evaluation(table=table1(model, traj, ref, ramp_s=ramp_s), traj=traj, errors_mm=e, compile_s=t1 - t0,
+    e, r = (np.asarray(x) * 1e3 for x in _pose_errors_jit(model, traj, ref))  # once, for the table and errors_mm
+    return Evaluation(table=_summary(model, traj, ref, e, r, ramp_s), traj=traj, errors_mm=e, compile_s=t1 - t0,
                       run_s=t2 - t1)
