@@ -31,6 +31,7 @@ import time
 from pathlib import Path
 
 YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type="
+DISTRIBUTED_TIMEOUT_S = 300  # [s] how long a process waits for the others to join
 
 
 def available_cores() -> int:
@@ -55,6 +56,47 @@ def _set_xla_flags(host_devices: int | None) -> str:
         flags.append(f"--xla_force_host_platform_device_count={host_devices}")
     os.environ["XLA_FLAGS"] = " ".join(flags)
     return f"XLA_FLAGS={os.environ['XLA_FLAGS']!r}" + (" (user's)" if user is not None else "")
+
+
+def _check_distributed_flags(args) -> None:
+    """--coordinator HOST:PORT, --num-processes P >= 1 and 0 <= --process-id < P, only with
+    --distributed (a clear error before anything waits for the other processes)."""
+    from experiments import safety
+
+    given = [f for f, v in (("--coordinator", args.coordinator), ("--num-processes", args.num_processes),
+                            ("--process-id", args.process_id)) if v is not None]
+    if given and not args.distributed:
+        raise safety.UserError(f"{', '.join(given)}: only with --distributed")
+    if args.coordinator is not None:
+        host, _, port = args.coordinator.rpartition(":")
+        ok = bool(host) and port.isdigit() and 1 <= int(port) <= 65535
+        safety.check_flag("--coordinator", args.coordinator, ok, "must be HOST:PORT (port 1-65535)")
+    safety.positive_int("--num-processes", args.num_processes)
+    if args.process_id is not None:
+        ok = isinstance(args.process_id, int) and args.process_id >= 0
+        if ok and args.num_processes is not None:
+            ok = args.process_id < args.num_processes
+        safety.check_flag("--process-id", args.process_id, ok,
+                          "must be an integer >= 0 and below --num-processes")
+
+
+def _init_distributed(jax, args) -> None:
+    """``jax.distributed.initialize`` with the flags given (the rest detected by JAX, e.g. under
+    SLURM); its refusals and a coordinator that does not answer become one clear line."""
+    from experiments import safety
+
+    kw = {k: v for k, v in (("coordinator_address", args.coordinator), ("num_processes", args.num_processes),
+                            ("process_id", args.process_id)) if v is not None}
+    where = f"coordinator {args.coordinator}" if args.coordinator else "the cluster's coordinator"
+    print(f"montecarlo: process {args.process_id if args.process_id is not None else '?'} of "
+          f"{args.num_processes or '?'} joining {where} (waits up to {DISTRIBUTED_TIMEOUT_S} s for the others, then stops)",
+          file=sys.stderr, flush=True)
+    try:
+        jax.distributed.initialize(**kw, initialization_timeout=DISTRIBUTED_TIMEOUT_S)
+    except (ValueError, RuntimeError) as err:  # XlaRuntimeError is a RuntimeError
+        text = " ".join(str(err).split())[:300]
+        raise safety.UserError(f"--distributed: {text} (give --coordinator HOST:PORT, --num-processes and "
+                               f"--process-id unless the cluster provides them)") from None
 
 
 def _label(path: str, used: set) -> str:
@@ -100,13 +142,12 @@ def main(argv=None) -> int:
 
     safety.positive_int("--host-devices", args.host_devices)
     safety.positive_int("--devices", args.devices)
+    _check_distributed_flags(args)
     note = _set_xla_flags(args.host_devices)
     import jax
 
     if args.distributed:
-        kw = {k: v for k, v in (("coordinator_address", args.coordinator), ("num_processes", args.num_processes),
-                                ("process_id", args.process_id)) if v is not None}
-        jax.distributed.initialize(**kw)
+        _init_distributed(jax, args)
 
     from experiments import config
 
