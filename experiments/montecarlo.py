@@ -130,7 +130,7 @@ def main(argv=None) -> int:
     ap.add_argument("--host-devices", type=int,
                     help="split the CPU into this many XLA host devices (default: one per available core)")
     ap.add_argument("--devices", type=int, help="use only the first this-many devices (default all)")
-    ap.add_argument("--distributed", action="store_true", help="initialise jax.distributed (several hosts)")
+    ap.add_argument("--distributed", action="store_true", help="one of several processes (hosts) sharing the plants through jax.distributed; process 0 writes the files")
     ap.add_argument("--coordinator", help="jax.distributed coordinator address HOST:PORT")
     ap.add_argument("--num-processes", type=int)
     ap.add_argument("--process-id", type=int)
