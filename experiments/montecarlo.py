@@ -82,7 +82,8 @@ def _check_distributed_flags(args) -> None:
 
 def _init_distributed(jax, args) -> None:
     """``jax.distributed.initialize`` with the flags given (the rest detected by JAX, e.g. under
-    SLURM); its refusals and a coordinator that does not answer become one clear line."""
+    SLURM); its refusals become one clear line. A coordinator that never answers ends the process
+    after the timeout with JAX's own abort (raised in C++, it cannot be caught here)."""
     from experiments import safety
 
     kw = {k: v for k, v in (("coordinator_address", args.coordinator), ("num_processes", args.num_processes),
