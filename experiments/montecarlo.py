@@ -32,6 +32,10 @@ from pathlib import Path
 
 YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type="
 DISTRIBUTED_TIMEOUT_S = 300  # [s] how long a process waits for the others to join
+# the --distributed flags: (flag, attribute of the parsed args, keyword of jax.distributed.initialize)
+DISTRIBUTED_FLAGS = (("--coordinator", "coordinator", "coordinator_address"),
+                     ("--num-processes", "num_processes", "num_processes"),
+                     ("--process-id", "process_id", "process_id"))
 
 
 def available_cores() -> int:
@@ -63,8 +67,7 @@ def _check_distributed_flags(args) -> None:
     --distributed (a clear error before anything waits for the other processes)."""
     from experiments import safety
 
-    given = [f for f, v in (("--coordinator", args.coordinator), ("--num-processes", args.num_processes),
-                            ("--process-id", args.process_id)) if v is not None]
+    given = [flag for flag, attr, _ in DISTRIBUTED_FLAGS if getattr(args, attr) is not None]
     if given and not args.distributed:
         raise safety.UserError(f"{', '.join(given)}: only with --distributed")
     if args.coordinator is not None:
@@ -73,9 +76,7 @@ def _check_distributed_flags(args) -> None:
         safety.check_flag("--coordinator", args.coordinator, ok, "must be HOST:PORT (port 1-65535)")
     safety.positive_int("--num-processes", args.num_processes)
     if args.process_id is not None:
-        ok = isinstance(args.process_id, int) and args.process_id >= 0
-        if ok and args.num_processes is not None:
-            ok = args.process_id < args.num_processes
+        ok = args.process_id >= 0 and (args.num_processes is None or args.process_id < args.num_processes)
         safety.check_flag("--process-id", args.process_id, ok,
                           "must be an integer >= 0 and below --num-processes")
 
@@ -86,8 +87,7 @@ def _init_distributed(jax, args) -> None:
     after the timeout with JAX's own abort (raised in C++, it cannot be caught here)."""
     from experiments import safety
 
-    kw = {k: v for k, v in (("coordinator_address", args.coordinator), ("num_processes", args.num_processes),
-                            ("process_id", args.process_id)) if v is not None}
+    kw = {key: getattr(args, attr) for _, attr, key in DISTRIBUTED_FLAGS if getattr(args, attr) is not None}
     where = f"coordinator {args.coordinator}" if args.coordinator else "the cluster's coordinator"
     print(f"montecarlo: process {args.process_id if args.process_id is not None else '?'} of "
           f"{args.num_processes or '?'} joining {where} (waits up to {DISTRIBUTED_TIMEOUT_S} s for the others, then stops)",

@@ -48,8 +48,14 @@ def test_two_processes_equal_one(tmp_path):
                     "--process-id", str(i), "--host-devices", "1"], tmp_path / "two", tmp_path / f"cache{i}")
             for i in range(2)]
     one = _start(["--host-devices", "2"], tmp_path / "one", tmp_path / "cache_one")
-    logs = [_wait(p, f"process {i} of 2") for i, p in enumerate(dist)]
-    _wait(one, "the one-process run")
+    try:
+        logs = [_wait(p, f"process {i} of 2") for i, p in enumerate(dist)]
+        _wait(one, "the one-process run")
+    finally:  # a failed process leaves none of the others running
+        for p in (*dist, one):
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
     assert "over 2 process(es)" in logs[0], logs[0][-2000:]
     a = json.loads((tmp_path / "one" / "results.json").read_text())
     b = json.loads((tmp_path / "two" / "results.json").read_text())
