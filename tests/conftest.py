@@ -6,11 +6,19 @@ command uses the same code); ``pin_reference`` below is a thin handle on it.
 
 from __future__ import annotations
 
+import os
 import pathlib
 import sys
 
-import jax
-import pytest
+# XLA's classic CPU kernel emitters instead of its newer fusion emitters: the same numbers
+# (checked to the last digits of a rollout and of forward- and reverse-mode gradients), about a
+# quarter less compile time on forward programs, and compiling is most of this suite's time
+# (README, "Tests"). Set before JAX starts its CPU backend; a user's own value is kept.
+if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 # compiled programs on disk, shared by the test workers and kept between runs: a program that two

@@ -214,7 +214,7 @@ def _energy_run(model, opts, q0, v0, T=0.5, dt=5e-5):
         return s, energy(s)
 
     es = jax.jit(lambda s: jax.lax.scan(step, s, None, length=int(T / dt))[1])(s0)
-    return float(energy(s0)), np.asarray(es)
+    return float(jax.jit(energy)(s0)), np.asarray(es)  # jit: one program, not ~70 op-by-op ones
 
 
 def test_no_energy_created_with_the_valve_closed(run, q_nom):

@@ -47,6 +47,7 @@ def setup(run):
     return {
         "bounds": bounds,
         "f": f,
+        "loss": jax.jit(lambda th: f(th)[0]),
         "rev": optimise.value_and_grad(f, "rev"),
         # forward mode through nested checkpoints; reverse mode with segments of 96 periods (500 =
         # 5 × 96 + 20: the last segment padded)
@@ -72,6 +73,9 @@ def test_gradient_matches_central_differences(run, setup, seed):
     # chain rule back to the gains: dL/dg = dL/dθ / (dg/dθ), computed by AD of to_gains itself
     dg_dth = jax.jvp(lambda t: params.to_gains(t, bounds), (th0,), (jax.tree.map(jnp.ones_like, th0),))[1]
     grad_g = np.concatenate([np.asarray(a / b) for a, b in zip(g_th, dg_dth)])
+    # the differences of the loss alone (its own compiled program: 216 forward rollouts cost
+    # about a sixth of as many value+grad calls, and the check no longer shares vg's program)
+    loss = setup["loss"]
     fd = np.zeros_like(grad_g)
     flat = np.asarray(params.flatten(g0))
     n = run.model.n
@@ -84,8 +88,7 @@ def test_gradient_matches_central_differences(run, setup, seed):
         for s in (+1, -1):
             x = flat.copy()
             x[i] += s * h
-            (l, _), _ = vg(params.from_gains(params.unflatten(jnp.asarray(x), n), bounds))
-            vals.append(float(l))
+            vals.append(float(loss(params.from_gains(params.unflatten(jnp.asarray(x), n), bounds))))
         fd[i] = (vals[0] - vals[1]) / (2 * h)
     names = [f"{k}[joint {j + 1}]" for k in Gains._fields for j in range(n)]
     scale = np.linalg.norm(fd)
