@@ -10,10 +10,10 @@ import os
 import pathlib
 import sys
 
-# XLA's classic CPU kernel emitters instead of its newer fusion emitters: the same numbers
-# (checked to the last digits of a rollout and of forward- and reverse-mode gradients), about a
-# quarter less compile time on forward programs, and compiling is most of this suite's time
-# (README, "Tests"). Set before JAX starts its CPU backend; a user's own value is kept.
+# XLA's classic CPU kernel emitters instead of its newer fusion emitters: the same numbers (to
+# the last 1-3 digits of a rollout and of forward- and reverse-mode gradients), forward programs
+# compile 1.3-2x faster, and compiling is most of this suite's time (experiments/PERF-NOTES.md,
+# "The test suite's time"). Set before JAX starts its CPU backend; a user's own value is kept.
 if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
 
