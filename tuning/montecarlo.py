@@ -254,15 +254,25 @@ def _name_key(key, name):
     return jax.random.fold_in(key, zlib.crc32(name.encode()) & 0x7FFFFFFF)
 
 
-def _draw(d: Dist, key, shape, dtype):
-    if d.kind == "uniform":
-        low, high = d.args
-        return jax.random.uniform(key, shape, dtype, low, high)
+def _draw_args(d: Dist) -> tuple:
+    """The numbers ``_draw`` takes for ``d`` (host floats, the truncation bounds standardised here
+    in double precision as before)."""
     if d.kind == "truncnormal":
         mean, std, low, high = d.args
-        z = jax.random.truncated_normal(key, (low - mean) / std, (high - mean) / std, shape, dtype)
+        return (mean, std, low, high, (low - mean) / std, (high - mean) / std)
+    return tuple(d.args)
+
+
+def _draw(kind: str, args, key, shape, dtype):
+    """One plant's draw of a ``kind`` distribution with the numbers ``args`` (``_draw_args``)."""
+    if kind == "uniform":
+        low, high = args
+        return jax.random.uniform(key, shape, dtype, low, high)
+    if kind == "truncnormal":
+        mean, std, low, high, a, b = args
+        z = jax.random.truncated_normal(key, a, b, shape, dtype)
         return jnp.clip(mean + std * z, low, high)  # clip: rounding at the ends only
-    scale, median = d.args
+    scale, median = args
     return median * jnp.exp(scale * jax.random.normal(key, shape, dtype))
 
 
@@ -275,21 +285,25 @@ def sample_factors(spec: Spec, key, N: int, n: int, dtype=None) -> dict:
     payload [kg]."""
     dtype = jnp.zeros(()).dtype if dtype is None else jnp.dtype(dtype)
     bucket = max(256, 1 << (N - 1).bit_length())  # few distinct shapes, few compilations
-    draws = _sample_jit(spec, jnp.asarray(key), bucket, n, dtype.name)
+    draws = _sample_all(spec, jnp.asarray(key), bucket, n, dtype.name)
     return {k: v[:N] for k, v in draws.items()}
 
 
-def _sample_jit(spec, key, N, n, dtype):
-    out = {}
-    for d in spec.dists:
-        k = _name_key(key, d.name)
-        keys = jax.vmap(lambda i: jax.random.fold_in(k, i))(jnp.arange(N))
-        shape = (n,) if d.per_joint else ()
-        out[d.name] = jax.vmap(lambda kk: _draw(d, kk, shape, jnp.dtype(dtype)))(keys)
-    return out
+def _sample_all(spec, key, N, n, dtype):
+    return {d.name: _draws(d.kind, _name_key(key, d.name), jnp.asarray(_draw_args(d), dtype), N,
+                           (n,) if d.per_joint else (), dtype) for d in spec.dists}
 
 
-_sample_jit = jax.jit(_sample_jit, static_argnums=(0, 2, 3, 4))
+@functools.partial(jax.jit, static_argnums=(0, 3, 4, 5))
+def _draws(kind, key, args, N, shape, dtype):
+    """(N, *shape) draws of one parameter, plant i's from ``fold_in(key, i)``. Compiled per kind and
+    shape, the distribution's numbers ``args`` an argument, so that the parameters of one kind, and
+    every spec, share a program. The ten default parameters as one program compiled in 13.4 s; as
+    these four programs in 5.1 s, and another spec then in 0.4 s (2026-12-18, 2-core CPU). The
+    draws are the same to the bit in float64; in float32 a truncated normal may differ in its
+    last bit (XLA folded the constant bounds' erf before)."""
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(N))
+    return jax.vmap(lambda kk: _draw(kind, args, kk, shape, jnp.dtype(dtype)))(keys)
 
 
 def _get(model, path):
