@@ -67,12 +67,14 @@ def _pressure_for_torque(model: Model, cfg: RolloutConfig, tau, v, iterations: i
     hyd = model.hyd
     if not cfg.plant.directional_eta:
         return tau / (hyd.eta * hyd.N * hyd.D)
-    P = tau / (hyd.N * hyd.D)
-    for _ in range(iterations):
-        v_w = hydraulics.ETA_V_REL * hydraulics.no_load_speed(hyd)
+    v_w = hydraulics.ETA_V_REL * hydraulics.no_load_speed(hyd)
+
+    def step(_, P):
         sigma = jnp.tanh(v / v_w) * jnp.tanh(P / (hydraulics.ETA_P_REL * hyd.P_s))
-        P = tau / (jnp.power(hyd.eta, sigma) * hyd.N * hyd.D)
-    return P
+        return tau / (jnp.power(hyd.eta, sigma) * hyd.N * hyd.D)
+
+    # a loop, not unrolled: one copy of the step in the compiled program (here and below)
+    return jax.lax.fori_loop(0, iterations, step, tau / (hyd.N * hyd.D))
 
 
 def _spool_for_flow(model: Model, cfg: RolloutConfig, P_L, v, iterations: int = 12):
@@ -88,10 +90,12 @@ def _spool_for_flow(model: Model, cfg: RolloutConfig, P_L, v, iterations: int = 
     x = need / K_q
     flow = lambda xv: hydraulics.valve_flow(hyd, xv, P_L)  # noqa: E731
     floor = 0.1 * hyd.Cd_w * jnp.sqrt(hydraulics.P_EPS_REL * hyd.P_s / hyd.rho)
-    for _ in range(iterations):
+
+    def newton(_, x):
         Q, dQ = jax.jvp(flow, (x,), (jnp.ones_like(x),))
-        x = x - (Q - need) / jnp.maximum(dQ, floor)
-    return x
+        return x - (Q - need) / jnp.maximum(dQ, floor)
+
+    return jax.lax.fori_loop(0, iterations, newton, x)
 
 
 def operating_point(model: Model, q_d, k, cfg: RolloutConfig) -> OperatingPoint:
