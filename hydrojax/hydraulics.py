@@ -266,10 +266,12 @@ def holding_state(hyd: Hydraulics, tau: Array, *, flow: str = "nonlinear", direc
     # Newton on g(x) = Q_L(x, P_L) − C_tm P_L (elementwise, so a jvp with ones is the diagonal).
     dg_min = 0.1 * hyd.Cd_w * jnp.sqrt(p_eps / hyd.rho)  # floor: keeps out-of-range input finite
     flow_fn = lambda x: valve_flow(hyd, x, P_L, x_eps=x_eps, p_eps=p_eps)  # noqa: E731
-    for _ in range(3):
-        Q, dQ = jax.jvp(flow_fn, (x_v,), (jnp.ones_like(x_v),))
-        x_v = x_v - (Q - leak) / jnp.maximum(dQ, dg_min)
-    return P_L, x_v
+
+    def newton(_, x):
+        Q, dQ = jax.jvp(flow_fn, (x,), (jnp.ones_like(x),))
+        return x - (Q - leak) / jnp.maximum(dQ, dg_min)
+
+    return P_L, jax.lax.fori_loop(0, 3, newton, x_v)
 
 
 def no_load_speed(hyd: Hydraulics) -> Array:

@@ -86,11 +86,13 @@ def dead_zone_inverse(y: Array, width: Array, smooth: Array, iterations: int = 4
     Args: y (n,) [mA] output to reach; width, smooth (n,) [mA] as ``dead_zone``.
     Returns: (n,) [mA] u with dead_zone(u, width, smooth) = y to rounding (|y| ≳ 1e-6 smooth).
     """
-    u = y + width * jnp.sign(y)
     f = lambda x: dead_zone(x, width, smooth)  # noqa: E731
-    for _ in range(iterations):
+
+    def newton(_, u):
         val, slope = jax.jvp(f, (u,), (jnp.ones_like(u),))
         step = (val - y) / jnp.maximum(slope, 1e-12)
-        u = u - jnp.clip(step, -(width + smooth), width + smooth)
-    return u
+        return u - jnp.clip(step, -(width + smooth), width + smooth)
+
+    # a loop, not 40 unrolled copies of the step in every program that starts a rollout at rest
+    return jax.lax.fori_loop(0, iterations, newton, y + width * jnp.sign(y))
 
