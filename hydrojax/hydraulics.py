@@ -263,15 +263,24 @@ def holding_state(hyd: Hydraulics, tau: Array, *, flow: str = "nonlinear", direc
     leak = hyd.C_tm * P_L
     root = jnp.sqrt(jnp.maximum(hyd.P_s - jnp.abs(P_L), p_eps))
     x_v = leak * jnp.sqrt(hyd.rho) / (hyd.Cd_w * root)
-    # Newton on g(x) = Q_L(x, P_L) − C_tm P_L (elementwise, so a jvp with ones is the diagonal).
-    dg_min = 0.1 * hyd.Cd_w * jnp.sqrt(p_eps / hyd.rho)  # floor: keeps out-of-range input finite
-    flow_fn = lambda x: valve_flow(hyd, x, P_L, x_eps=x_eps, p_eps=p_eps)  # noqa: E731
+    return P_L, spool_for_flow(hyd, leak, P_L, x_v, 3, x_eps=x_eps, p_eps=p_eps)
+
+
+def spool_for_flow(hyd: Hydraulics, Q: Array, P_L: Array, x0: Array, iterations: int, *, x_eps=None,
+                   p_eps=None) -> Array:
+    """(n,) [m] spool opening whose smoothed ``valve_flow`` at P_L (n,) [Pa] is Q (n,) [m³/s]:
+    ``iterations`` Newton steps from x0 (elementwise, so a jvp with ones is the diagonal), the
+    slope floored at 0.1 C_d w sqrt(p_eps/ρ) to keep out-of-range input finite; a loop, one copy
+    of the step in the compiled program. x_eps, p_eps: as ``valve_flow``."""
+    x_eps, p_eps = _default_eps(hyd, x_eps, p_eps)
+    floor = 0.1 * hyd.Cd_w * jnp.sqrt(p_eps / hyd.rho)
+    flow = lambda x: valve_flow(hyd, x, P_L, x_eps=x_eps, p_eps=p_eps)  # noqa: E731
 
     def newton(_, x):
-        Q, dQ = jax.jvp(flow_fn, (x,), (jnp.ones_like(x),))
-        return x - (Q - leak) / jnp.maximum(dQ, dg_min)
+        F, dF = jax.jvp(flow, (x,), (jnp.ones_like(x),))
+        return x - (F - Q) / jnp.maximum(dF, floor)
 
-    return P_L, jax.lax.fori_loop(0, 3, newton, x_v)
+    return jax.lax.fori_loop(0, iterations, newton, x0)
 
 
 def no_load_speed(hyd: Hydraulics) -> Array:

@@ -73,7 +73,7 @@ def _pressure_for_torque(model: Model, cfg: RolloutConfig, tau, v, iterations: i
         sigma = jnp.tanh(v / v_w) * jnp.tanh(P / (hydraulics.ETA_P_REL * hyd.P_s))
         return tau / (jnp.power(hyd.eta, sigma) * hyd.N * hyd.D)
 
-    # a loop, not unrolled: one copy of the step in the compiled program (here and below)
+    # a loop, not unrolled: one copy of the step in the compiled program
     return jax.lax.fori_loop(0, iterations, step, tau / (hyd.N * hyd.D))
 
 
@@ -87,15 +87,7 @@ def _spool_for_flow(model: Model, cfg: RolloutConfig, P_L, v, iterations: int = 
         return (need + hyd.K_c * P_L) / hydraulics.null_flow_gain(hyd)
     need = need + hyd.C_tm * P_L
     K_q, _ = hydraulics.valve_coefficients(hyd, need, P_L)
-    x = need / K_q
-    flow = lambda xv: hydraulics.valve_flow(hyd, xv, P_L)  # noqa: E731
-    floor = 0.1 * hyd.Cd_w * jnp.sqrt(hydraulics.P_EPS_REL * hyd.P_s / hyd.rho)
-
-    def newton(_, x):
-        Q, dQ = jax.jvp(flow, (x,), (jnp.ones_like(x),))
-        return x - (Q - need) / jnp.maximum(dQ, floor)
-
-    return jax.lax.fori_loop(0, iterations, newton, x)
+    return hydraulics.spool_for_flow(hyd, need, P_L, need / K_q, iterations)
 
 
 def operating_point(model: Model, q_d, k, cfg: RolloutConfig) -> OperatingPoint:

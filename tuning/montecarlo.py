@@ -285,13 +285,9 @@ def sample_factors(spec: Spec, key, N: int, n: int, dtype=None) -> dict:
     payload [kg]."""
     dtype = jnp.zeros(()).dtype if dtype is None else jnp.dtype(dtype)
     bucket = max(256, 1 << (N - 1).bit_length())  # few distinct shapes, few compilations
-    draws = _sample_all(spec, jnp.asarray(key), bucket, n, dtype.name)
-    return {k: v[:N] for k, v in draws.items()}
-
-
-def _sample_all(spec, key, N, n, dtype):
-    return {d.name: _draws(d.kind, _name_key(key, d.name), jnp.asarray(_draw_args(d), dtype), N,
-                           (n,) if d.per_joint else (), dtype) for d in spec.dists}
+    key = jnp.asarray(key)
+    return {d.name: _draws(d.kind, _name_key(key, d.name), jnp.asarray(_draw_args(d), dtype), bucket,
+                           (n,) if d.per_joint else (), dtype.name)[:N] for d in spec.dists}
 
 
 @functools.partial(jax.jit, static_argnums=(0, 3, 4, 5))
