@@ -257,7 +257,7 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
             if res["plants_done"] == 0:
                 break
         wall = time.perf_counter() - t0
-        summary = mc.summarise(res, run.model.body.joint_names)
+        summary = mc.summarise(res, run.model.body.joint_names, rcfg.e_guard)
         if not args.no_certificate and not res["interrupted"]:
             from hydrojax import stability
 
@@ -310,6 +310,7 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
                 "diverged_at_s": [None if not d else float(k) * rcfg.L for d, k in zip(res["diverged"], res["diverged_at"])],
                 "diverged_by": [describe_trip(t, run.model.body.joint_names) for t in res["tripped"]],
                 "rho_max": None if "rho_max" not in res else np.asarray(res["rho_max"]).tolist(),
+                "joint_max": _nan_list(res["joint_max"]),
             },
         }
     safety.write_json(out / "results.json", doc, indent=1)
@@ -382,7 +383,8 @@ def _table(results: dict) -> str:
                 lines.append(row)
     for key, name in (("frac_max_under_1mm", "max < 1 mm (fraction)"), ("frac_max_under_2mm", "max < 2 mm (fraction)"),
                       ("diverged_fraction", "diverged (fraction)"), ("saturated_periods_mean", "saturated periods (mean)"),
-                      ("certified_stable_fraction", "certified stable (fraction)")):
+                      ("certified_stable_fraction", "certified stable (fraction)"),
+                      ("guard_use_worst", "worst joint error / guard")):
         lines.append(name.ljust(26) + "".join(" | " + fmt(results[x]["summary"].get(key)) for x in labels))
     for x in labels:
         for why, count in results[x]["summary"].get("diverged_by", {}).items():

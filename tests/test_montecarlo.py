@@ -124,13 +124,19 @@ def test_vmapped_batch_equals_plants_one_by_one(setup):
         m = _plant(models, axes, i)
         noise = mc.plant_noise(keys[i], K, m.nl.encoder_noise)
         assert float(jnp.std(noise)) > 0
-        t1 = table1(m, rollout_jit(m, gains, ref.q_d, RCFG, noise), ref)
+        traj = rollout_jit(m, gains, ref.q_d, RCFG, noise)
+        t1 = table1(m, traj, ref)
         for stat in ("rms", "max"):
             want = [t1["errors_mm"][stat][a] for a in "xyz"]
             np.testing.assert_allclose(res[stat][i], want, rtol=1e-9, atol=1e-12,
                                        err_msg=f"plant {i}: {stat} error, vmapped vs one by one")
         assert res["saturated"][i] == t1["saturated_periods"], f"plant {i}: saturated periods"
         assert bool(res["diverged"][i]) == t1["diverged"] is False
+        np.testing.assert_allclose(res["joint_max"][i], np.max(np.abs(np.asarray(ref.q_d[1:] - traj.q)), axis=0),
+                                   rtol=1e-9, atol=1e-15, err_msg=f"plant {i}: max joint error, streamed vs rollout")
+    s = mc.summarise(res, e_guard=0.5)
+    np.testing.assert_array_equal(s["joint_max"]["worst"], res["joint_max"].max(axis=0))
+    assert s["guard_use_worst"] == res["joint_max"].max() / 0.5
 
 
 def test_diverging_plant_is_flagged_and_isolated(setup):
@@ -157,6 +163,7 @@ def test_diverging_plant_is_flagged_and_isolated(setup):
     assert sum(s["diverged_by"].values()) == 1, s["diverged_by"]
     assert s["frac_max_under_2mm"] <= 0.75, "a diverged plant counts as over every threshold"
     assert np.isfinite(s["max"]["z"]["worst"])
+    assert np.isnan(bad["joint_max"][2]).all() and np.isfinite(s["joint_max"]["worst"]).all()
 
 
 SHARD_SCRIPT = textwrap.dedent(

@@ -374,6 +374,7 @@ class Metrics(NamedTuple):
     diverged: jax.Array  # () bool
     diverged_at: jax.Array  # () int, first diverged period or K
     tripped: jax.Array  # (len(rollout.GUARDS), n) bool: guard × joint of the first diverged period
+    joint_max: jax.Array  # (n,) [rad or m] max |q_d − q| per joint (the tracking-error guard's measure, exact encoder)
 
 
 def plant_metrics(model: Model, gains, q_d, p_d, rcfg, key, noise: bool = True) -> Metrics:
@@ -390,26 +391,28 @@ def plant_metrics(model: Model, gains, q_d, p_d, rcfg, key, noise: bool = True) 
     z3 = jnp.zeros(3, q_d.dtype)
 
     def period(c, x):
-        carry, sq, mx, sat, first = c
-        k, qd_k, pd_next = x
+        carry, sq, mx, sat, first, jmx = c
+        k, qd_k, pd_next, qd_next = x
         w = _noise_row(key, k, sigma) if noise else jnp.zeros_like(qd_k)
         carry, (q, _, _, _, s, _) = control_period(model, gains, rcfg, carry, qd_k, w)
         e = (tool_position(model, q) - pd_next) * 1e3
         first = jnp.where(carry.diverged & (first == K), k, first)
-        new = (carry, sq + e * e, jnp.maximum(mx, jnp.abs(e)), sat + jnp.any(s).astype(jnp.int32), first)
+        new = (carry, sq + e * e, jnp.maximum(mx, jnp.abs(e)), sat + jnp.any(s).astype(jnp.int32), first,
+               jnp.maximum(jmx, jnp.abs(qd_next - q)))
         return jax.tree.map(lambda a, b: jnp.where(k < K, a, b), new, c), None  # padded periods: no-ops
 
-    init = (carry, z3, z3, jnp.zeros((), jnp.int32), jnp.asarray(K, jnp.int32))
+    init = (carry, z3, z3, jnp.zeros((), jnp.int32), jnp.asarray(K, jnp.int32), jnp.zeros_like(q_d[0]))
     # blocked: the innermost loop reads small slices of the reference (see rollout.BLOCK), padded
     # to whole blocks (one copy of the period in the program, as in the rollout)
-    xs = pad_periods((q_d[:-1], p_d[1:]), BLOCK)
+    xs = pad_periods((q_d[:-1], p_d[1:], q_d[1:]), BLOCK)
     ks = jnp.arange(xs[0].shape[0], dtype=jnp.int32)
-    (carry, sq, mx, sat, first), _ = blocked_scan(period, init, (ks, *xs))
+    (carry, sq, mx, sat, first, jmx), _ = blocked_scan(period, init, (ks, *xs))
     bad = carry.diverged
     nan = jnp.full(3, jnp.nan, q_d.dtype)
     return Metrics(
         rms=jnp.where(bad, nan, jnp.sqrt(sq / K)), max=jnp.where(bad, nan, mx),
         saturated=sat, diverged=bad, diverged_at=first, tripped=carry.tripped,
+        joint_max=jnp.where(bad, jnp.full_like(jmx, jnp.nan), jmx),
     )
 
 
@@ -471,7 +474,8 @@ def evaluate(models: Model, axes: Model, gains, q_d, p_d, rcfg, keys, *, chunk: 
     chunk is rounded up to a multiple of the device count), or None for the default device.
     progress: optional callable(done, N, seconds) after each chunk.
     Returns numpy arrays: rms (N, 3), max (N, 3) [mm], saturated (N,), diverged (N,),
-    diverged_at (N,), tripped (N, len(GUARDS), n) (``hydrojax.rollout.describe_trip``), plus 'compile_s' and 'run_s' (wall time of the first and later chunks).
+    diverged_at (N,), tripped (N, len(GUARDS), n) (``hydrojax.rollout.describe_trip``), joint_max
+    (N, n) [rad or m] (NaN where diverged), plus 'compile_s' and 'run_s' (wall time of the first and later chunks).
     Ctrl-C under ``tuning.interrupt.watching()`` stops after the finished chunks: the arrays then
     hold the first 'plants_done' < N plants and 'interrupted' is True.
     """
@@ -520,7 +524,7 @@ def evaluate(models: Model, axes: Model, gains, q_d, p_d, rcfg, keys, *, chunk: 
             t_rest += dt
         if progress is not None:
             progress(hi, N, dt)
-    empty = {"rms": (0, 3), "max": (0, 3), "tripped": (0, len(GUARDS), 0)}
+    empty = {"rms": (0, 3), "max": (0, 3), "tripped": (0, len(GUARDS), 0), "joint_max": (0, 0)}
     result = {f: np.concatenate(v) if v else np.zeros(empty.get(f, (0,))) for f, v in out.items()}
     result["interrupted"] = interrupted
     result["plants_done"] = int(result["diverged"].shape[0])
@@ -530,12 +534,16 @@ def evaluate(models: Model, axes: Model, gains, q_d, p_d, rcfg, keys, *, chunk: 
     return result
 
 
-def summarise(res: dict, joint_names=None) -> dict:
+def summarise(res: dict, joint_names=None, e_guard=None) -> dict:
     """Summaries over plants of ``evaluate``'s output: per axis and statistic (rms / max) the mean,
     median, p95 and worst over the plants that did not diverge, the fractions of all plants whose
     max error (largest axis) is under 1 mm and under 2 mm (a diverged plant counts as over), the
     fraction diverged, the mean saturated periods and, with ``evaluate``'s 'tripped', the diverged
-    plants counted by what stopped them ('diverged_by': {"tracking error on J5": 1, ...})."""
+    plants counted by what stopped them ('diverged_by': {"tracking error on J5": 1, ...}). With
+    'joint_max': per joint the median, p99 and worst of the max joint error over the plants that
+    did not diverge ('joint_max', lists (n,) [rad or m]) and, given the tracking-error guard
+    ``e_guard`` [rad or m], 'guard_use_worst': the largest of them as a fraction of it (how near
+    the closest plant that did not diverge came to being flagged)."""
     div = np.asarray(res["diverged"], bool)
     ok = ~div
     out = {"plants": int(div.size), "diverged_fraction": float(div.mean()) if div.size else 0.0}
@@ -553,6 +561,12 @@ def summarise(res: dict, joint_names=None) -> dict:
     out["frac_max_under_1mm"] = float(np.mean(worst_axis < 1.0)) if div.size else 0.0
     out["frac_max_under_2mm"] = float(np.mean(worst_axis < 2.0)) if div.size else 0.0
     out["saturated_periods_mean"] = float(np.mean(res["saturated"])) if div.size else 0.0
+    jm = np.asarray(res.get("joint_max", np.zeros((0, 0))))[ok] if "joint_max" in res else None
+    if jm is not None and jm.size:
+        out["joint_max"] = {q: f(jm, axis=0).tolist() for q, f in
+                            (("median", np.median), ("p99", lambda a, axis: np.percentile(a, 99, axis=axis)), ("worst", np.max))}
+        if e_guard is not None:
+            out["guard_use_worst"] = float(jm.max() / e_guard)
     if "tripped" in res:
         why = [describe_trip(t, joint_names) for t, d in zip(np.asarray(res["tripped"]), div) if d]
         out["diverged_by"] = {w: why.count(w) for w in sorted(set(why), key=lambda w: -why.count(w))}
