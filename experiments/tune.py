@@ -76,15 +76,18 @@ def make_robust_loss(run, cfg: dict, bounds, weights, nominal_loss):
     """The terms of the default robust objective of [tuning.robust] around ``nominal_loss``
     (``tuning.robust.robust_parts``: name → θ → (value, aux); ``tuning.robust.summed`` makes them
     one loss), and its description."""
+    import numpy as np
+
     from experiments import config
     from tuning import params, robust
 
     rc = config.make(cfg, "tuning.robust")  # tuning.robust.RobustConfig
     spec, mrcfg = montecarlo_setup(run, cfg)
-    rspec = robust.make_spec(run.model, run.ref, run.rcfg, spec, mrcfg, rc, cfg["tuning"]["skip_s"])
+    rspec = robust.make_spec(run.model, run.ref, run.rcfg, spec, mrcfg, rc, cfg["tuning"]["skip_s"], run.gains)
     length = rspec.wref.q_d.shape[1] - 1
     parts = robust.robust_parts(nominal_loss, run.model, lambda th: params.to_gains(th, bounds), weights, rspec)
-    desc = {**vars(rc), "periods_each": length,
+    priced = [j for j, w in zip(run.model.body.joint_names, np.broadcast_to(rspec.w_integral, (run.model.n,))) if w > 0]
+    desc = {**vars(rc), "periods_each": length, "priced_joints": priced,
             "uncertain": list(spec.names), "plant": vars(mrcfg.plant)}
     return parts, desc
 
@@ -109,33 +112,30 @@ def heldout(run, cfg: dict, gain_sets: dict, say=print) -> dict:
         t0 = time.perf_counter()
         res = mc.evaluate(models, axes, g, run.ref.q_d, run.ref.p_d, mrcfg, keys, chunk=64,
                           noise=cfg["montecarlo"]["encoder_noise"])
-        out[label] = mc.summarise(res, run.model.body.joint_names)
+        out[label] = mc.summarise(res, run.model.body.joint_names, mrcfg.e_guard)
         out[label]["wall_s"] = time.perf_counter() - t0
         say(f"held-out Monte Carlo [{label}]: {h['plants']} plants (seed {h['seed']}) in {out[label]['wall_s']:.0f} s")
     return out
 
 
 def held_joints(run) -> list:
-    """Names of the joints the task holds still: their reference speed stays below the joint's
-    Stribeck velocity (``nl.v_s``) over the whole task, so friction, not the tracking of a motion,
-    decides how their loop behaves, and the tracking loss hardly sees their gains."""
-    import numpy as np
+    """Names of the joints the task holds still (``tuning.robust.held_joints``)."""
+    from tuning import robust
 
-    v = np.abs(np.diff(np.asarray(run.ref.q_d), axis=0)).max(axis=0) / run.rcfg.L
-    v_s = np.broadcast_to(np.asarray(run.model.nl.v_s), v.shape)
-    return [name for name, vj, sj in zip(run.model.body.joint_names, v, v_s) if vj < sj]
+    return [name for name, h in zip(run.model.body.joint_names, robust.held_joints(run.model, run.ref.q_d, run.rcfg.L)) if h]
 
 
 def heldout_table(summ: dict) -> str:
     lines = [f"{'held-out plants':<22} | {'diverged':>8} | {'max<2mm':>7} | {'median RMS x/y/z [mm]':>24} | "
-             f"{'p95 max x/y/z [mm]':>24}"]
+             f"{'p95 max x/y/z [mm]':>24} | {'err/guard':>9}"]
     for label, s in summ.items():
         def trip(stat, q):
             v = [s[stat][a][q] for a in "xyz"]
             return "/".join("-" if x is None else f"{x:.3f}" for x in v)
 
         lines.append(f"{label:<22} | {s['diverged_fraction']:>8.3f} | {s['frac_max_under_2mm']:>7.3f} | "
-                     f"{trip('rms', 'median'):>24} | {trip('max', 'p95'):>24}")
+                     f"{trip('rms', 'median'):>24} | {trip('max', 'p95'):>24} | "
+                     + (f"{s['guard_use_worst']:>9.3f}" if s.get("guard_use_worst") is not None else f"{'-':>9}"))
     for label, s in summ.items():
         for why, count in s.get("diverged_by", {}).items():
             lines.append(f"  {label}: {count} diverged by the {why} guard")
@@ -220,7 +220,9 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     meta = run_meta(cfg)
     theta0 = params.from_gains(run.gains, bounds)
     print(f"objective: {tcfg['objective']}; training on {horizon}" + (f"; robust {robust_desc['plants']} plants "
-          f"({robust_desc['risk']}), gain margin x{robust_desc['margin_factor']:g} on m_bar" if robust_desc else ""),
+          f"({robust_desc['risk']}), gain margin x{robust_desc['margin_factor']:g} on m_bar"
+          + (f", integral rate of {', '.join(robust_desc['priced_joints'])} priced" if robust_desc["priced_joints"] else "")
+          if robust_desc else ""),
           flush=True)
     print(f"optimiser: {opt_cfg.method}, {opt_cfg.iterations} iterations at most, stops when the loss falls by less "
           f"than {opt_cfg.ftol:g} (relative) over {opt_cfg.patience} iterations or |grad| < {opt_cfg.gtol:g}", flush=True)
@@ -264,10 +266,13 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     held_s = time.perf_counter() - t0
     held_still = held_joints(run)
     if held_still:
+        priced = bool(robust_desc) and robust_desc["integral_weight"] > 0
         print(f"note: the task holds {', '.join(held_still)} still (reference speed below the Stribeck velocity): "
-              "the tracking loss hardly moves their gains, and the training does not see stick-slip hunting of a "
-              "held joint (friction with integral action grows over tens of seconds); the held-out check and "
-              "hydrojax montecarlo do (their 'diverged_by' names the joint)")
+              "the tracking loss hardly moves their gains, and the training windows do not see stick-slip hunting "
+              "of a held joint (friction with integral action grows over tens of seconds); "
+              + ("the objective prices their integral rate Ki/Kp instead ([tuning.robust] integral_weight); "
+                 if priced else "their integral action is not priced ([tuning.robust] integral_weight = 0); ")
+              + "the held-out check and hydrojax montecarlo see the hunting (their 'diverged_by' names the joint)")
     if held:
         print(heldout_table(held))
 

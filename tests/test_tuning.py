@@ -327,3 +327,29 @@ def test_robust_objective_gradient_matches_central_differences(run):
         ad = float(g @ v)
         err = abs(ad - fd) / np.linalg.norm(g)
         assert err <= 1e-5, f"along a random direction: AD {ad:.10e} vs FD {fd:.10e} (|Δ|/‖∇‖ = {err:.2e})"
+
+
+def test_integral_price_is_a_constant_price_per_e_fold_of_ki_over_kp(run):
+    """The price of integral action against its closed form: Σ_j w_j log(r_j/r0_j) with
+    r = Ki/Kp of the PID form (tdc_to_pid), zero at the start, d/d log ω_n = w_j = −d/d log ζ and
+    d/d log m̄ = 0 per joint. Held joints: the wrist roll (its reference does not move on the circle)
+    is one, the base yaw (the fastest joint) is not."""
+    from hydrojax.controllers.gains import tdc_to_pid
+    from tuning import robust
+
+    g0, n = run.gains, run.model.n
+    held = robust.held_joints(run.model, run.ref.q_d, run.rcfg.L)
+    assert held[4] and not held[0], held
+    w = 0.3 * held + 0.01 * np.arange(n)
+    ref = robust.integral_rate(g0)
+    pid = tdc_to_pid(g0, run.rcfg.L)
+    np.testing.assert_allclose(ref, pid.Ki / pid.Kp, rtol=1e-14)
+    assert float(robust.integral_price(g0, ref, w)) == 0.0
+    g1 = g0._replace(omega_n=g0.omega_n * jnp.exp(jnp.arange(n) / 10.0), zeta=g0.zeta * 2.0)
+    np.testing.assert_allclose(float(robust.integral_price(g1, ref, w)), np.sum(w * (np.arange(n) / 10.0 - np.log(2.0))),
+                               rtol=1e-13)
+    grad = jax.grad(lambda lg: robust.integral_price(Gains(*(jnp.exp(x) for x in lg)), ref, w))(
+        Gains(*(jnp.log(x) for x in g1)))
+    np.testing.assert_allclose(grad.omega_n, w, rtol=1e-13)
+    np.testing.assert_allclose(grad.zeta, -w, rtol=1e-13)
+    np.testing.assert_array_equal(grad.m_bar, 0.0)

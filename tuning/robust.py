@@ -23,6 +23,7 @@ from typing import Literal, NamedTuple, get_args
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from hydrojax.stability import DEFAULT_POINTS
 from tuning import montecarlo as mc
 from tuning.losses import LossWeights, training_plant, windowed_loss
@@ -35,6 +36,9 @@ Risk = Literal["mean", "cvar", "entropic", "max"]
 RISKS = get_args(Risk)
 TEMPERATURE = 1.0  # [loss units, mm-equivalent] τ of the entropic risk
 MARGIN_WIDTH = 1e-5  # [-] softplus width of the stability hinge in spectral radius
+# [loss per e-fold] price of a held joint's integral rate Ki/Kp (``integral_price``): ~2.5 % of
+# a tuned loss (~4) per e-fold, well above the stopping test's 0.2 % per iteration
+INTEGRAL_WEIGHT = 0.1
 
 
 def _check(cond, name, what, value):
@@ -55,7 +59,9 @@ class RobustConfig:
         spectral radius]: the hinge's weight above the target (close to a hard constraint);
     margin_width: the hinge's softplus width in spectral radius (inactive ~5 widths below target);
     margin_points: operating points of the hinge along the task, the certificate's
-        (``hydrojax.stability.DEFAULT_POINTS``), so that the stated margin holds where it is reported.
+        (``hydrojax.stability.DEFAULT_POINTS``), so that the stated margin holds where it is reported;
+    integral_weight [loss per e-fold]: the price of each held joint's integral rate
+        (``integral_price``, ``held_joints``), 0 to leave it out.
     """
 
     plants: int = 8
@@ -71,12 +77,13 @@ class RobustConfig:
     margin_weight: float = 1e5
     margin_width: float = MARGIN_WIDTH
     margin_points: int = DEFAULT_POINTS
+    integral_weight: float = INTEGRAL_WEIGHT
 
     def __post_init__(self):
         _check(self.risk in RISKS, "risk", f"must be one of {', '.join(map(repr, RISKS))}", self.risk)
         for k in ("plants", "windows", "window_s", "margin_factor", "rho_target", "temperature", "margin_width"):
             _check(getattr(self, k) > 0, k, "must be > 0", getattr(self, k))
-        for k in ("weight", "margin_weight", "seed"):
+        for k in ("weight", "margin_weight", "seed", "integral_weight"):
             _check(getattr(self, k) >= 0, k, "must be >= 0", getattr(self, k))
         _check(0 < self.alpha <= 1, "alpha", "must be in (0, 1]", self.alpha)
         _check(self.margin_points >= 2, "margin_points", "must be >= 2", self.margin_points)
@@ -217,7 +224,9 @@ class RobustSpec(NamedTuple):
     choices; margin_factor: the
     factor κ on m̄ at which the loop must still be stable (the stated gain margin); rho_target:
     spectral radius it must stay below there; w_margin: [loss per unit ρ] weight of the hinge;
-    temperature: τ of the entropic risk; margin_width: width of the hinge's softplus in ρ."""
+    temperature: τ of the entropic risk; margin_width: width of the hinge's softplus in ρ;
+    w_integral: (n,) or one number, the price of each joint's integral rate (``integral_price``)
+    against integral_ref (n,), the start gains' integral rates [1/s]."""
 
     models: object
     axes: object
@@ -234,16 +243,20 @@ class RobustSpec(NamedTuple):
     w_margin: float
     temperature: float = TEMPERATURE
     margin_width: float = MARGIN_WIDTH
+    w_integral: float = 0.0
+    integral_ref: object = None
 
 
 def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = RobustConfig(),
-              skip_s: float = 0.5) -> RobustSpec:
+              skip_s: float = 0.5, gains0=None) -> RobustSpec:
     """The ``RobustSpec`` of the choices ``rc`` on the task ``ref`` (a ``Reference``):
     rc.plants plants drawn from ``uncertainty`` (a ``tuning.montecarlo.Spec``) with
     PRNGKey(rc.seed), simulated with the loop choices ``plant_rcfg`` (the study's
     nonlinearities on) and the exact encoder (``tuning.losses.training_plant``) on rc.windows
     windows of rc.window_s seconds, the first ``skip_s`` seconds of each left out; the margin
-    hinge at rc.margin_points operating points of the nominal loop ``rcfg``."""
+    hinge at rc.margin_points operating points of the nominal loop ``rcfg``; the price of integral
+    action of the joints the task holds still (``held_joints``) against the start gains ``gains0``
+    (required when rc.integral_weight > 0 and a joint is held)."""
     from hydrojax import stability
 
     K = ref.q_d.shape[0] - 1
@@ -256,7 +269,9 @@ def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = Robu
         risk=rc.risk, alpha=rc.alpha, w_risk=rc.weight,
         ops=stability.operating_points(model, ref.q_d, rcfg, rc.margin_points), margin_rcfg=rcfg,
         margin_factor=rc.margin_factor, rho_target=rc.rho_target, w_margin=rc.margin_weight,
-        temperature=rc.temperature, margin_width=rc.margin_width)
+        temperature=rc.temperature, margin_width=rc.margin_width,
+        w_integral=rc.integral_weight * held_joints(model, ref.q_d, rcfg.L),
+        integral_ref=None if gains0 is None else integral_rate(gains0))
 
 
 def margin_penalty(model, gains, rcfg, ops, factor, rho_target, weight, width=MARGIN_WIDTH):
@@ -269,12 +284,41 @@ def margin_penalty(model, gains, rcfg, ops, factor, rho_target, weight, width=MA
     return weight * width * jax.nn.softplus((rho - rho_target) / width), rho
 
 
+def held_joints(model, q_d, L: float) -> np.ndarray:
+    """(n,) bool: the joints the task holds still, whose reference speed |Δq_d|/L stays below the
+    joint's Stribeck velocity (``model.nl.v_s``) over the whole task. Friction, not the tracking of
+    a motion, decides how their loop behaves, and a tracking loss hardly sees their gains.
+    q_d: (K+1, n) reference; L [s] control period."""
+    v = np.abs(np.diff(np.asarray(q_d), axis=0)).max(axis=0) / L
+    return v < np.broadcast_to(np.asarray(model.nl.v_s), v.shape)
+
+
+def integral_rate(gains):
+    """(n,) [1/s] the integral rate Ki/Kp = ω_n/(2ζ) of each joint's loop (``hydrojax.controllers.gains.tdc_to_pid``)."""
+    return gains.omega_n / (2.0 * gains.zeta)
+
+
+def integral_price(gains, ref, weight):
+    """Σ_j weight_j · log(r_j / ref_j): a constant price per e-fold of each joint's integral rate
+    r = ``integral_rate(gains)`` against ref (n,) [1/s]; weight: (n,) or one number [loss per e-fold].
+    Zero at ``ref``, negative below it.
+
+    Why (``make_spec`` prices the joints the task holds still, ``held_joints``): a held joint sits
+    in static friction, and integral action against it makes stick-slip hunting (Armstrong-Hélouvry
+    & Amin, Automatica 1996, for every stabilising PID when static exceeds Coulomb friction). The
+    cycle grows over tens of seconds, beyond any training window, and the tracking loss hardly
+    depends on such a joint's gains, so without a price its integral action stays where it started.
+    With a valve-controlled actuator (a flow source, an integrator of current) the proportional
+    term already holds a constant load, so the price buys little tracking error."""
+    return jnp.sum(weight * jnp.log(integral_rate(gains) / ref))
+
+
 def robust_parts(nominal_loss, model, gains_of, weights, spec: RobustSpec) -> dict:
     """The terms of the robust objective as separate functions of θ, each θ → (value, aux):
     'nominal' (``nominal_loss`` itself), 'risk' (w_risk · risk over the batch of sampled plants,
     each the mean windowed tracking loss; aux 'plant_losses' (B,), 'plants_diverged') and
-    'margin' (the stability-margin hinge; aux 'rho_margin', the smooth max ρ at κ m̄); a term of
-    weight 0 is left out. ``summed`` makes them one function of θ (``combine`` adds their
+    'margin' (the stability-margin hinge; aux 'rho_margin', the smooth max ρ at κ m̄) and
+    'integral' (``integral_price``); a term of weight 0 is left out. ``summed`` makes them one function of θ (``combine`` adds their
     outputs); ``tuning.grad.value_and_grad_parts`` compiles and runs them side by side (they
     share nothing but θ)."""
 
@@ -290,11 +334,18 @@ def robust_parts(nominal_loss, model, gains_of, weights, spec: RobustSpec) -> di
                                   spec.margin_factor, spec.rho_target, spec.w_margin, spec.margin_width)
         return pen, {"rho_margin": rho}
 
+    def integral(theta):
+        return integral_price(gains_of(theta), spec.integral_ref, spec.w_integral), {}
+
     parts = {"nominal": nominal_loss}
     if spec.w_risk > 0:
         parts["risk"] = risk
     if spec.w_margin > 0:
         parts["margin"] = margin
+    if np.any(np.asarray(spec.w_integral) > 0):
+        if spec.integral_ref is None:
+            raise ValueError("w_integral > 0 needs integral_ref, the start gains' integral rates (make_spec's gains0)")
+        parts["integral"] = integral
     return parts
 
 
