@@ -289,8 +289,9 @@ def test_lbfgs_tunes_the_closed_loop_and_stops_by_a_test(setup):
 
 
 def test_robust_objective_gradient_matches_central_differences(run):
-    """Entropic risk (the default) over 2 sampled plants (windows) + the stability-margin hinge (active: target below the
-    loop's ρ): reverse mode against central differences (float64). The nominal term is the
+    """Entropic risk (the default) over 2 sampled plants (windows) + the stability-margin hinge
+    (active: target below the loop's ρ) + the price of the held joints' integral rate: reverse mode
+    against central differences (float64). The nominal term is the
     tracking loss checked above, left out here (a zero) to keep the program small."""
     from hydrojax import stability
     from tuning import montecarlo as mc
@@ -306,13 +307,15 @@ def test_robust_objective_gradient_matches_central_differences(run):
     rspec = robust.RobustSpec(models=models, axes=mc.batch_axes(run.model, spec), wref=wref,
                               rcfg=dataclasses.replace(run.rcfg, plant=opts), skip=10, risk="entropic", alpha=0.5,
                               w_risk=1.0, ops=ops, margin_rcfg=run.rcfg, margin_factor=2.0, rho_target=0.99,
-                              w_margin=100.0, temperature=0.5)
+                              w_margin=100.0, temperature=0.5,
+                              w_integral=0.1 * robust.held_joints(run.model, run.ref.q_d, run.rcfg.L),
+                              integral_ref=robust.integral_rate(run.gains._replace(omega_n=run.gains.omega_n * 1.1)))
     nominal = lambda th: (0.0 * th.m_bar[0], {"terms": {}})  # noqa: E731
     f = robust.robust_objective(nominal, run.model, lambda th: params.to_gains(th, bounds), w, rspec)
     th0 = params.from_gains(run.gains, bounds)
     vg = jax.jit(jax.value_and_grad(f, has_aux=True))
     (loss, aux), g = vg(th0)
-    assert float(aux["terms"]["margin"]) > 0 and float(aux["terms"]["risk"]) > 0
+    assert float(aux["terms"]["margin"]) > 0 and float(aux["terms"]["risk"]) > 0 and float(aux["terms"]["integral"]) != 0
     g = np.asarray(params.flatten(g))
     x0 = np.asarray(params.flatten(th0))
     fl = lambda x: float(vg(params.unflatten(jnp.asarray(x), 6))[0][0])  # noqa: E731 (the one compiled program)
