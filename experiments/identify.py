@@ -102,8 +102,6 @@ def main(argv=None) -> int:
     jax.config.update("jax_enable_x64", True)
     import dataclasses
 
-    import numpy as np
-
     from experiments import build, config
     from hydrojax.arm import DEFAULT_PARAMS, load_params
     from hydrojax.runlog import read_log
