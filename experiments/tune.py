@@ -5,8 +5,10 @@ gains) and minimises, by default, the ROBUST objective (``tuning.robust.robust_o
 tracking loss on the nominal plant over the whole circle (nested-checkpointed reverse mode), plus
 the CVaR of the loss over a fixed batch of plants sampled from the [montecarlo] uncertainty
 (windows of the circle, nonlinearities on), plus a hinge that keeps the loop stable with m̄ ×
-[tuning.robust] margin_factor (the stated gain margin, ``hydrojax.stability``). ``--objective
-nominal`` keeps the nominal loss alone. The optimiser is the L-BFGS loop of ``tuning.optimise``
+[tuning.robust] margin_factor (the stated gain margin, ``hydrojax.stability``), plus a price on
+the integral rate Ki/Kp of the joints the task holds still ([tuning.robust] integral_weight: their
+stick-slip hunting grows beyond every training window). ``--objective nominal`` keeps the nominal
+loss alone. The optimiser is the L-BFGS loop of ``tuning.optimise``
 (rejects any step into divergence; stops on a convergence test and says which). Afterwards it
 evaluates start and tuned gains on the FULL circle (Table-1 form, whole / ramp / steady, tool
 orientation), their stability margins, and a Monte Carlo check on held-out plants (a seed other

@@ -9,10 +9,15 @@ plant-steps per plant, forward and reverse. Over the batch of B plants:
     risk = mean_b loss_b                          (risk = "mean")
     risk = mean of the ceil(α B) largest loss_b   (risk = "cvar": CVaR_α, the worst α tail)
 
-The plants are resampled every step from ``fold_in(key, step)`` (``resample``) or drawn once. The
-gains are the unconstrained θ of ``tuning.params`` (log-sigmoid box around the start), stepped by
-the Adam method of ``tuning.optimise.optimise`` (global-norm clip → Adam; non-finite gradient
-entries zeroed), the one optimisation loop, which takes the loss as a function of (θ, step).
+The default objective of ``hydrojax tune`` (``robust_objective``, ``robust_parts``) adds to the
+nominal loss this risk over a fixed batch, a stability-margin hinge and a price on the integral
+rate of the joints the task holds still (``integral_price``).
+
+In ``tune`` (the older Adam study of ``hydrojax montecarlo --tune``, without the hinge and the
+price) the plants are resampled every step from ``fold_in(key, step)`` (``resample``) or drawn
+once. The gains are the unconstrained θ of ``tuning.params`` (log-sigmoid box around the start),
+stepped by the Adam method of ``tuning.optimise.optimise`` (global-norm clip → Adam; non-finite
+gradient entries zeroed), the one optimisation loop, which takes the loss as a function of (θ, step).
 """
 
 from __future__ import annotations
@@ -318,9 +323,9 @@ def robust_parts(nominal_loss, model, gains_of, weights, spec: RobustSpec) -> di
     'nominal' (``nominal_loss`` itself), 'risk' (w_risk · risk over the batch of sampled plants,
     each the mean windowed tracking loss; aux 'plant_losses' (B,), 'plants_diverged') and
     'margin' (the stability-margin hinge; aux 'rho_margin', the smooth max ρ at κ m̄) and
-    'integral' (``integral_price``); a term of weight 0 is left out. ``summed`` makes them one function of θ (``combine`` adds their
-    outputs); ``tuning.grad.value_and_grad_parts`` compiles and runs them side by side (they
-    share nothing but θ)."""
+    'integral' (``integral_price``); a term of weight 0 is left out. ``summed`` makes them one
+    function of θ (``combine`` adds their outputs); ``tuning.grad.value_and_grad_parts`` compiles
+    and runs them side by side (they share nothing but θ)."""
 
     def risk(theta):
         gains = gains_of(theta)
@@ -372,7 +377,8 @@ def summed(parts: dict):
 def robust_objective(nominal_loss, model, gains_of, weights, spec: RobustSpec):
     """θ → (loss, aux): ``nominal_loss(θ)`` (the tracking loss on the nominal plant) plus
     w_risk · risk over the batch of sampled plants (each the mean windowed tracking loss) plus the
-    stability-margin hinge, as one function (``robust_parts`` gives the terms apart). ``gains_of``:
-    θ → Gains. aux: the nominal aux, plus 'plant_losses' (B,), 'plants_diverged', 'rho_margin'
-    (smooth max ρ at κ m̄) and 'terms' (with 'risk' and 'margin')."""
+    stability-margin hinge plus the price of the held joints' integral rate, as one function
+    (``robust_parts`` gives the terms apart). ``gains_of``: θ → Gains. aux: the nominal aux, plus
+    'plant_losses' (B,), 'plants_diverged', 'rho_margin' (smooth max ρ at κ m̄) and 'terms' (with
+    'risk', 'margin' and 'integral')."""
     return summed(robust_parts(nominal_loss, model, gains_of, weights, spec))
