@@ -561,10 +561,10 @@ def summarise(res: dict, joint_names=None, e_guard=None) -> dict:
     out["frac_max_under_1mm"] = float(np.mean(worst_axis < 1.0)) if div.size else 0.0
     out["frac_max_under_2mm"] = float(np.mean(worst_axis < 2.0)) if div.size else 0.0
     out["saturated_periods_mean"] = float(np.mean(res["saturated"])) if div.size else 0.0
-    jm = np.asarray(res.get("joint_max", np.zeros((0, 0))))[ok] if "joint_max" in res else None
-    if jm is not None and jm.size:
-        out["joint_max"] = {q: f(jm, axis=0).tolist() for q, f in
-                            (("median", np.median), ("p99", lambda a, axis: np.percentile(a, 99, axis=axis)), ("worst", np.max))}
+    jm = np.asarray(res["joint_max"])[ok] if "joint_max" in res else np.zeros((0, 0))
+    if jm.size:
+        out["joint_max"] = {"median": np.median(jm, axis=0).tolist(), "p99": np.percentile(jm, 99, axis=0).tolist(),
+                            "worst": jm.max(axis=0).tolist()}
         if e_guard is not None:
             out["guard_use_worst"] = float(jm.max() / e_guard)
     if "tripped" in res:
