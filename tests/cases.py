@@ -3,9 +3,14 @@ default gains and a circle of its [task] table."""
 
 from __future__ import annotations
 
+import functools
+import pathlib
+import tempfile
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 from hydrojax.arm import default_arm, default_gains, default_task
 from hydrojax.controllers import Gains
@@ -36,3 +41,84 @@ def circle_case(revolutions: float, speed: float = CircleTask.speed, ramp: float
     task = CircleTask(centre=tuple(default_task()["centre"]), speed=speed, ramp=ramp, revolutions=revolutions)
     rcfg = RolloutConfig(plant=plant)
     return Case(model, default_gains(model.n), task, make_reference(model, task, rcfg.L, q_nominal()), rcfg)
+
+
+# --- a two-joint arm for the closed-loop properties that do not depend on the arm ------------------
+
+#: joints of the built-in arm that the two-joint arm keeps: the base yaw (a rotary motor) and the
+#: lift (a cylinder), so both actuator kinds and a body with a parent are in every program
+TWO_JOINTS = 2
+
+
+def _rpy(R) -> list:
+    """(3, 3) rotation → URDF roll-pitch-yaw (inverse of ``urdf.rpy_to_matrix``, |pitch| < π/2)."""
+    return [float(np.arctan2(R[2, 1], R[2, 2])), float(-np.arcsin(np.clip(R[2, 0], -1, 1))),
+            float(np.arctan2(R[1, 0], R[0, 0]))]
+
+
+def _axis_rotation(axis, angle) -> np.ndarray:
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+@functools.lru_cache(maxsize=None)
+def two_joint_arm() -> Model:
+    """The built-in arm with joints 3-6 locked at its nominal posture: each becomes a fixed joint
+    whose origin carries the locked rotation, and the URDF loader merges the links beyond it into
+    the lift's carriage (payload included). The first two rows of the arm's actuator tables.
+
+    Closed-loop programs of this arm compile 2-3x faster than the six-joint arm's (a 500-period
+    reverse-mode value+grad: 12 s against 32 s) and run 5x faster, while taking every code path
+    of the plant, the controller and the recursions. The properties that depend on the arm
+    (Pinocchio parity, the circle, the tuned and default gains' numbers) stay on the built-in arm.
+    """
+    import xml.etree.ElementTree as ET
+
+    from hydrojax.arm import DEFAULT_URDF, build_model, load_params, payload_of
+    from hydrojax.urdf import load_urdf, rpy_to_matrix
+
+    q_nom = np.asarray(default_task()["q_nominal"], float)
+    tree = ET.parse(DEFAULT_URDF)
+    moving = [j for j in tree.getroot().iter("joint") if j.get("type") != "fixed"]
+    for j, q in zip(moving[TWO_JOINTS:], q_nom[TWO_JOINTS:]):
+        assert j.get("type") in ("revolute", "continuous"), j.get("name")
+        origin = j.find("origin")
+        R = rpy_to_matrix([float(x) for x in origin.get("rpy", "0 0 0").split()])
+        axis = [float(x) for x in j.find("axis").get("xyz").split()]
+        origin.set("rpy", " ".join(repr(x) for x in _rpy(R @ _axis_rotation(axis, q))))
+        j.set("type", "fixed")
+        for tag in ("axis", "limit"):
+            if j.find(tag) is not None:
+                j.remove(j.find(tag))
+    params = load_params()
+    mass, p = payload_of(params)
+    with tempfile.TemporaryDirectory() as d:
+        path = pathlib.Path(d) / "two_joint_arm.urdf"
+        tree.write(path)
+        body = load_urdf(path, tool_link="tool", payload_mass=mass, payload_p=p)
+    cut = {}
+    for section in ("actuators", "nonlinearities"):
+        cut[section] = {k: (v[:TWO_JOINTS] if isinstance(v, list) else v) for k, v in params[section].items()}
+    return build_model(body, {**params, **cut})
+
+
+def two_joint_case(periods: int, plant: PlantOptions = PlantOptions(), amplitude=(0.003, 0.002),
+                   frequency=(0.5, 0.7)) -> Case:
+    """``two_joint_arm`` with the built-in arm's default gains of its two joints on a joint-space
+    reference that starts at rest: q_d(t) = q0 + a (1 − cos 2π f t) per joint (a [rad, m],
+    f [Hz]: peak speeds 9.4 mrad/s and 8.8 mm/s, the circle's 9.0 mrad/s and 7.6 mm/s on
+    these joints), ``periods`` control
+    periods; the tool targets p_d, R_d (one per sample) are the forward kinematics of q_d."""
+    from hydrojax.rbda.kinematics import tool_pose
+
+    model = two_joint_arm()
+    rcfg = RolloutConfig(plant=plant)
+    t = np.arange(periods + 1) * rcfg.L
+    q0 = np.asarray(default_task()["q_nominal"], float)[:TWO_JOINTS]
+    q_d = q0 + np.asarray(amplitude) * (1 - np.cos(2 * np.pi * np.asarray(frequency) * t[:, None]))
+    q_d = jnp.asarray(q_d)
+    T = jax.jit(jax.vmap(lambda q: tool_pose(model, q)))(q_d)
+    ref = Reference(t=jnp.asarray(t), p_d=T[:, :3, 3], R_d=T[:, :3, :3], q_d=q_d)
+    gains = Gains(*(g[:TWO_JOINTS] for g in default_gains(6)))
+    return Case(model, gains, None, ref, rcfg)

@@ -282,3 +282,29 @@ def test_axis_frame_is_a_rotation_onto_the_joint_axis(axis):
     np.testing.assert_allclose(A.T @ A, np.eye(3), atol=1e-15)
     assert abs(np.linalg.det(A) - 1.0) < 1e-14
     np.testing.assert_allclose(A[:, 2], a, atol=1e-15)
+
+
+def test_two_joint_test_arm_is_the_built_in_arm_with_its_wrist_locked():
+    """The tests' two-joint arm (tests/cases.py) is the built-in arm with joints 3-6 held at the
+    nominal posture: the same mass matrix block, gravity and bias forces of joints 1-2, and tool
+    pose, at random positions and speeds of the two joints."""
+    from cases import q_nominal, two_joint_arm
+    from hydrojax.arm import default_arm
+    from hydrojax.dynamics import bias_forces, mass_matrix
+    from hydrojax.rbda.kinematics import tool_pose
+
+    full, two = default_arm(), two_joint_arm()
+    assert two.n == 2 and two.body.joint_types == full.body.joint_types[:2]
+    rng = np.random.default_rng(4)
+    for _ in range(4):
+        q = np.asarray(q_nominal()).copy()
+        q[:2] += rng.uniform(-0.3, 0.3, 2)
+        v = np.zeros(6)
+        v[:2] = rng.normal(0, 0.2, 2)
+        q2, v2 = jnp.asarray(q[:2]), jnp.asarray(v[:2])
+        np.testing.assert_allclose(mass_matrix(two, q2), mass_matrix(full, jnp.asarray(q))[:2, :2], rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(bias_forces(two, q2, v2), bias_forces(full, jnp.asarray(q), jnp.asarray(v))[:2],
+                                   rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(tool_pose(two, q2), tool_pose(full, jnp.asarray(q)), rtol=0, atol=1e-12)
+    for name in ("D", "N", "V_t", "beta_e", "B_m"):
+        np.testing.assert_array_equal(getattr(two.hyd, name), getattr(full.hyd, name)[:2], err_msg=name)

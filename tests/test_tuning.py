@@ -14,7 +14,8 @@ import pytest
 
 from hydrojax.task import revolutions_for
 
-from cases import circle_case
+from cases import circle_case, two_joint_case
+from hydrojax.arm import default_gains
 from hydrojax.controllers import Gains
 from hydrojax.types import PlantOptions
 from tuning import losses, optimise, params
@@ -24,12 +25,20 @@ K_SHORT = 500  # control periods (0.5 s at L = 1 ms)
 
 @pytest.fixture(scope="module")
 def run():
-    # 0.5 s: a 0.4 s start-up ramp (0.2 s of it counted in the duration) + 0.3 s at 5 deg/s. The
-    # encoder is not quantised here: the staircase makes the loss piecewise constant at the scale of
-    # a finite-difference step (the tuner's gradient through it is the straight-through one).
-    r = circle_case(revolutions_for(0.3), ramp=0.4, plant=PlantOptions(quantise=False))
+    # The two-joint arm (base yaw and lift of the built-in arm, the wrist locked; tests/cases.py) on
+    # 0.5 s of a joint motion from rest at the circle's joint speeds: the gradient's properties do
+    # not depend on the arm, and its programs compile 2-3x faster than the six-joint arm's. The
+    # encoder is not quantised here: the staircase makes the loss piecewise constant at the scale
+    # of a finite-difference step (the tuner's gradient through it is the straight-through one).
+    r = two_joint_case(K_SHORT, plant=PlantOptions(quantise=False))
     assert r.ref.q_d.shape[0] - 1 == K_SHORT
     return r
+
+
+@pytest.fixture(scope="module")
+def circle():
+    """The built-in arm on 0.5 s of the circle: for the facts about the six-joint arm and its task."""
+    return circle_case(revolutions_for(0.3), ramp=0.4, plant=PlantOptions(quantise=False))
 
 
 @pytest.fixture(scope="module")
@@ -147,11 +156,12 @@ def test_diverging_loss_is_finite_with_finite_gradient(run, setup):
         assert int(aux["grad_nonfinite"]) == 0, f"{mode}: {int(aux['grad_nonfinite'])} non-finite entries zeroed"
 
 
-def test_params_round_trip_and_bounds_errors(run):
-    b = params.default_bounds(run.gains, 10.0)
-    th = params.from_gains(run.gains, b)
+def test_params_round_trip_and_bounds_errors():
+    g0 = default_gains(6)
+    b = params.default_bounds(g0, 10.0)
+    th = params.from_gains(g0, b)
     back = params.to_gains(th, b)
-    for name, x, y in zip(Gains._fields, back, run.gains):
+    for name, x, y in zip(Gains._fields, back, g0):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-13, err_msg=name)
     g = params.to_gains(Gains(*(jnp.full(6, 40.0) * s for s in (1, -1, 1))), b)  # far out: still inside
     for name, x, lo, hi in zip(Gains._fields, g, b.lo, b.hi):
@@ -165,7 +175,7 @@ def test_params_round_trip_and_bounds_errors(run):
         params.check_bounds(params.GainBounds(lo._replace(omega_n=lo.omega_n.at[4].set(1e4)), hi))
 
 
-def test_bad_tuning_config_is_a_clear_error(run):
+def test_bad_tuning_config_is_a_clear_error():
     from experiments import config, tune
 
     with pytest.raises(config.ConfigError, match=r"tuning\.lo\.m_bar: bounds must be finite and > 0"):
@@ -181,7 +191,7 @@ def test_bad_tuning_config_is_a_clear_error(run):
     # a start gain outside explicit bounds
     cfg = config.load(overrides={"tuning": {"hi": {"omega_n": 10.0}}})
     with pytest.raises(config.ConfigError, match=r"start gain omega_n of joint 1 = 20.0 is not inside"):
-        tune.make_bounds(cfg["tuning"], run.gains)
+        tune.make_bounds(cfg["tuning"], default_gains(6))
 
 
 def _quadratic(center, scales, diverge_above=None, floor=0.0):
@@ -308,7 +318,8 @@ def test_robust_objective_gradient_matches_central_differences(run):
                               rcfg=dataclasses.replace(run.rcfg, plant=opts), skip=10, risk="entropic", alpha=0.5,
                               w_risk=1.0, ops=ops, margin_rcfg=run.rcfg, margin_factor=2.0, rho_target=0.99,
                               w_margin=100.0, temperature=0.5,
-                              w_integral=0.1 * robust.held_joints(run.model, run.ref.q_d, run.rcfg.L),
+                              # the lift priced (on this motion no joint is held: held_joints is tested on the circle)
+                              w_integral=jnp.asarray([0.0, 0.1]),
                               integral_ref=robust.integral_rate(run.gains._replace(omega_n=run.gains.omega_n * 1.1)))
     nominal = lambda th: (0.0 * th.m_bar[0], {"terms": {}})  # noqa: E731
     f = robust.robust_objective(nominal, run.model, lambda th: params.to_gains(th, bounds), w, rspec)
@@ -318,21 +329,23 @@ def test_robust_objective_gradient_matches_central_differences(run):
     assert float(aux["terms"]["margin"]) > 0 and float(aux["terms"]["risk"]) > 0 and float(aux["terms"]["integral"]) != 0
     g = np.asarray(params.flatten(g))
     x0 = np.asarray(params.flatten(th0))
-    fl = lambda x: float(vg(params.unflatten(jnp.asarray(x), 6))[0][0])  # noqa: E731 (the one compiled program)
+    fl = lambda x: float(vg(params.unflatten(jnp.asarray(x), run.model.n))[0][0])  # noqa: E731 (the one compiled program)
     # directional derivatives along 4 random unit directions (as jax.test_util.check_grads does):
     # every component of the gradient enters each, at 8 evaluations instead of 36
     rng = np.random.default_rng(0)
     for _ in range(4):
         v = rng.standard_normal(x0.size)
         v /= np.linalg.norm(v)
-        h = 1e-5
+        # h = 1e-3 in θ (log gains): the objective's roundoff gives 1e-5..1e-4 of error at h <= 1e-5
+        # and 2e-8..1e-7 at 1e-3 (truncation), measured along these directions (2026-12-18)
+        h = 1e-3
         fd = (fl(x0 + h * v) - fl(x0 - h * v)) / (2 * h)
         ad = float(g @ v)
         err = abs(ad - fd) / np.linalg.norm(g)
         assert err <= 1e-5, f"along a random direction: AD {ad:.10e} vs FD {fd:.10e} (|Δ|/‖∇‖ = {err:.2e})"
 
 
-def test_integral_price_is_a_constant_price_per_e_fold_of_ki_over_kp(run):
+def test_integral_price_is_a_constant_price_per_e_fold_of_ki_over_kp(circle):
     """The price of integral action against its closed form: Σ_j w_j log(r_j/r0_j) with
     r = Ki/Kp of the PID form (tdc_to_pid), zero at the start, d/d log ω_n = w_j = −d/d log ζ and
     d/d log m̄ = 0 per joint. Held joints: the wrist roll (its reference does not move on the circle)
@@ -340,12 +353,12 @@ def test_integral_price_is_a_constant_price_per_e_fold_of_ki_over_kp(run):
     from hydrojax.controllers.gains import tdc_to_pid
     from tuning import robust
 
-    g0, n = run.gains, run.model.n
-    held = robust.held_joints(run.model, run.ref.q_d, run.rcfg.L)
+    g0, n = circle.gains, circle.model.n
+    held = robust.held_joints(circle.model, circle.ref.q_d, circle.rcfg.L)
     assert held[4] and not held[0], held
     w = 0.3 * held + 0.01 * np.arange(n)
     ref = robust.integral_rate(g0)
-    pid = tdc_to_pid(g0, run.rcfg.L)
+    pid = tdc_to_pid(g0, circle.rcfg.L)
     np.testing.assert_allclose(ref, pid.Ki / pid.Kp, rtol=1e-14)
     assert float(robust.integral_price(g0, ref, w)) == 0.0
     g1 = g0._replace(omega_n=g0.omega_n * jnp.exp(jnp.arange(n) / 10.0), zeta=g0.zeta * 2.0)
@@ -356,3 +369,20 @@ def test_integral_price_is_a_constant_price_per_e_fold_of_ki_over_kp(run):
     np.testing.assert_allclose(grad.omega_n, w, rtol=1e-13)
     np.testing.assert_allclose(grad.zeta, -w, rtol=1e-13)
     np.testing.assert_array_equal(grad.m_bar, 0.0)
+
+
+def test_windows_of_a_path_with_an_orientation_per_sample(run):
+    """A reference whose orientation changes along the path (R_d per sample, as on this arm's
+    motion) is windowed with its orientations: the windowed loss equals the mean of the tracking
+    losses of the windows sliced by hand."""
+    from hydrojax.task import Reference
+
+    w = losses.LossWeights()
+    wref = losses.windows(run.ref, 2, 60, first=100)
+    assert wref.R_d.shape == (2, 61, 3, 3)
+    loss, aux = jax.jit(lambda g: losses.windowed_loss(run.model, g, wref, run.rcfg, w, skip=5))(run.gains)
+    one = jax.jit(lambda g, r: losses.tracking_loss(run.model, g, r, run.rcfg, w, skip=5)[0])
+    starts = (100, run.ref.q_d.shape[0] - 1 - 60)
+    by_hand = [float(one(run.gains, Reference(*(x[s:s + 61] for x in run.ref)))) for s in starts]
+    np.testing.assert_allclose(float(loss), np.mean(by_hand), rtol=1e-12)
+    assert not bool(aux["diverged"])

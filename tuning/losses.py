@@ -158,8 +158,10 @@ def tracking_loss(model, gains, ref: Reference, cfg: RolloutConfig, weights: Los
 
 def windows(ref: Reference, n_windows: int, length: int, first: int = 0) -> Reference:
     """A batch of ``n_windows`` sub-references of ``length`` periods (length+1 samples) with start
-    indices evenly spread over [first, K − length]; a leading batch axis on every field but R_d.
-    Host-side (numpy slicing); each window's rollout starts at rest at its first sample."""
+    indices evenly spread over [first, K − length]; a leading batch axis on every field, R_d
+    included when the path gives one orientation per sample ((K+1, 3, 3) → (B, length+1, 3, 3)),
+    a constant (3, 3) R_d shared. Host-side (numpy slicing); each window's rollout starts at rest
+    at its first sample."""
     K = ref.q_d.shape[0] - 1
     if not 0 < length <= K - first:
         raise ValueError(f"window length must be in 1..{K - first} periods, got {length}")
@@ -170,7 +172,7 @@ def windows(ref: Reference, n_windows: int, length: int, first: int = 0) -> Refe
     return Reference(
         t=jnp.asarray(np.asarray(ref.t)[idx]),
         p_d=jnp.asarray(np.asarray(ref.p_d)[idx]),
-        R_d=ref.R_d,
+        R_d=ref.R_d if ref.R_d.ndim == 2 else jnp.asarray(np.asarray(ref.R_d)[idx]),
         q_d=jnp.asarray(np.asarray(ref.q_d)[idx]),
     )
 
@@ -180,8 +182,8 @@ def windowed_loss(model, gains, wref: Reference, cfg: RolloutConfig, weights: Lo
     Cheaper than the full circle; the tuned gains are to be evaluated on the full circle.
     aux: rms_mm (3,) = sqrt(mean over windows of RMS²), max_mm (3,) = max over windows,
     diverged = any window diverged."""
-    f = lambda q_d, p_d, t: tracking_loss(model, gains, Reference(t=t, p_d=p_d, R_d=wref.R_d, q_d=q_d), cfg, weights, skip)
-    loss, aux = jax.vmap(f)(wref.q_d, wref.p_d, wref.t)
+    f = lambda w: tracking_loss(model, gains, w, cfg, weights, skip)  # noqa: E731
+    loss, aux = jax.vmap(f, in_axes=(Reference(0, 0, 0 if wref.R_d.ndim == 4 else None, 0),))(wref)
     out = {
         "rms_mm": jnp.sqrt(jnp.mean(aux["rms_mm"] ** 2, axis=0)),
         "rms_mrad": jnp.sqrt(jnp.mean(aux["rms_mrad"] ** 2, axis=0)),
