@@ -75,7 +75,7 @@ def two_joint_arm() -> Model:
     """
     import xml.etree.ElementTree as ET
 
-    from hydrojax.arm import DEFAULT_URDF, build_model, load_params, payload_of
+    from hydrojax.arm import DEFAULT_URDF, build_model, payload_of
     from hydrojax.urdf import load_urdf, rpy_to_matrix
 
     q_nom = np.asarray(default_task()["q_nominal"], float)
@@ -91,16 +91,24 @@ def two_joint_arm() -> Model:
         for tag in ("axis", "limit"):
             if j.find(tag) is not None:
                 j.remove(j.find(tag))
-    params = load_params()
+    params = two_joint_params()
     mass, p = payload_of(params)
     with tempfile.TemporaryDirectory() as d:
         path = pathlib.Path(d) / "two_joint_arm.urdf"
         tree.write(path)
         body = load_urdf(path, tool_link="tool", payload_mass=mass, payload_p=p)
-    cut = {}
+    return build_model(body, params)
+
+
+def two_joint_params() -> dict:
+    """The built-in arm's parameter tables (``hydrojax.arm.load_params`` form) cut to the
+    two-joint arm: the first two values of every per-joint list (a fresh copy per call)."""
+    from hydrojax.arm import load_params
+
+    params = load_params()
     for section in ("actuators", "nonlinearities"):
-        cut[section] = {k: (v[:TWO_JOINTS] if isinstance(v, list) else v) for k, v in params[section].items()}
-    return build_model(body, {**params, **cut})
+        params[section] = {k: (v[:TWO_JOINTS] if isinstance(v, list) else v) for k, v in params[section].items()}
+    return params
 
 
 def two_joint_case(periods: int, plant: PlantOptions = PlantOptions(), amplitude=(0.003, 0.002),

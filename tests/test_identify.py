@@ -1,38 +1,42 @@
 """Identification from logs: a synthetic log of a perturbed plant, recovered within the reported
-95 % intervals; longer logs give narrower intervals; undeterminable parameters are flagged."""
+95 % intervals; longer logs give narrower intervals; undeterminable parameters are flagged.
+
+On the two-joint test arm (tests/cases.py: the built-in arm's base yaw and lift, the wrist
+locked): a rotary motor and a cylinder, and the payload, as on the full arm, at a sixth of the
+window Jacobians' cost."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cases import q_nominal
+from cases import TWO_JOINTS, q_nominal, two_joint_arm, two_joint_params
 from experiments.identify import identified_tables, write_toml
 from hydrojax import plant, runlog
-from hydrojax.arm import build_model, default_arm, default_gains, load_params
+from hydrojax.arm import build_model, default_gains, load_params
+from hydrojax.controllers import Gains
 from hydrojax.rollout import RolloutConfig, rollout_jit
 from hydrojax.types import PlantOptions
 from tuning import identify as idf
 from tuning.montecarlo import plant_noise
 
 NAMES = ("beta_e", "Cd_w", "B_m", "payload", "nl.hysteresis")  # hysteresis: off in this plant, no information
-TRUE = {"beta_e": [0.8, 1.2, 0.7, 1.3, 0.9, 1.1], "Cd_w": [1.1, 0.9, 1.05, 0.95, 1.1, 0.9],
-        "B_m": [1.5, 0.7, 1.3, 0.8, 1.2, 0.9], "payload": [0.8], "nl.hysteresis": [1.0] * 6}
+TRUE = {"beta_e": [0.8, 1.2], "Cd_w": [1.1, 0.9], "B_m": [1.5, 0.7], "payload": [0.8], "nl.hysteresis": [1.0] * 2}
 SIGMA_P = 2e4  # [Pa] pressure sensor noise
 CFG = idf.IdentConfig(window=250, iterations=20)
 
 
 @pytest.fixture(scope="module")
 def setup():
-    model = default_arm()
-    gains = default_gains(model.n)
+    model = two_joint_arm()
+    gains = Gains(*(g[:TWO_JOINTS] for g in default_gains(6)))
     opts = PlantOptions.ideal()  # the paper's plant: the identification test was validated on it
     unk, _ = idf.unknowns(model, NAMES, opts)
     theta = jnp.log(jnp.asarray([TRUE[u.name][u.joint or 0] for u in unk]))
     true = idf.apply(model, unk, theta)
-    q0 = q_nominal()
+    q0 = q_nominal()[:TWO_JOINTS]
     K = 3000
-    q_d = jnp.asarray(idf.excitation(q0, K, 1e-3, [0.01, 0.005, 0.008, 0.01, 0.02, 0.03]))
+    q_d = jnp.asarray(idf.excitation(q0, K, 1e-3, [0.01, 0.005]))
     noise = plant_noise(jax.random.PRNGKey(3), K, true.nl.encoder_noise)
     traj = rollout_jit(true, gains, q_d, RolloutConfig(plant=opts, e_guard=1.0), noise)  # excitation, not tracking
     assert not bool(traj.diverged)
@@ -56,7 +60,7 @@ def test_recovers_the_perturbed_plant_within_its_intervals(setup):
         assert all(r["determined"] for r in rows)
         z = np.array([np.log(r["estimate"] / truth[r["name"]]) / r["std_log"] for r in rows])
         inside = [r["ci95"][0] <= truth[r["name"]] <= r["ci95"][1] for r in rows]
-        # 19 parameters at 95 %: about one may fall outside by chance; none beyond 3.3 sigma (99.9 %)
+        # 7 parameters at 95 %: one or two may fall outside by chance; none beyond 3.3 sigma (99.9 %)
         assert sum(inside) >= len(rows) - 2, [(r["name"], round(zz, 2)) for r, zz in zip(rows, z)]
         assert np.max(np.abs(z)) < 3.3, [(r["name"], round(zz, 2)) for r, zz in zip(rows, z)]
         # the fit reaches the noise: whitened residual variance 1, position residual at the encoder noise
@@ -76,21 +80,21 @@ def test_intervals_shrink_with_a_longer_log(setup):
 def test_undeterminable_parameter_is_flagged(setup):
     _, short, _, _ = setup
     hys = [r for r in short.table if r["parameter"] == "nl.hysteresis"]
-    assert len(hys) == 6
+    assert len(hys) == TWO_JOINTS
     assert all(not r["determined"] and r["ci95"] == [0.0, float("inf")] for r in hys)
     assert all(abs(r["factor"] - 1.0) < 1e-9 for r in hys)  # no information: left at the nominal value
 
 
 def test_identified_toml_loads_as_the_arm(tmp_path, setup):
     model, short, _, _ = setup
-    params = load_params()
+    params = two_joint_params()
     est = {r["name"]: r["estimate"] for r in short.table}
     write_toml(tmp_path / "identified.toml", identified_tables(params, short, est["payload"]))
     loaded = load_params(tmp_path / "identified.toml")
     m2 = build_model(model.body, loaded)
-    j3 = model.body.joint_names[2]
-    assert float(m2.hyd.beta_e[2]) == pytest.approx(est[f"beta_e[{j3}]"], rel=1e-12)
-    assert float(m2.hyd.Cd_w[2]) == pytest.approx(est[f"Cd_w[{j3}]"], rel=1e-12)
+    j2 = model.body.joint_names[1]
+    assert float(m2.hyd.beta_e[1]) == pytest.approx(est[f"beta_e[{j2}]"], rel=1e-12)
+    assert float(m2.hyd.Cd_w[1]) == pytest.approx(est[f"Cd_w[{j2}]"], rel=1e-12)
     assert loaded["payload"]["mass"] == pytest.approx(est["payload"], rel=1e-12)
     np.testing.assert_array_equal(np.asarray(m2.hyd.V_t), np.asarray(model.hyd.V_t))  # untouched keys kept
 
@@ -99,6 +103,6 @@ def test_friction_is_not_identified_without_the_friction_model(setup):
     model = setup[0]
     unk, skipped = idf.unknowns(model, ("F_c", "Cd_w"), PlantOptions())
     assert {u.name for u in unk} == {"Cd_w"}
-    assert all("friction is off" in why for why in skipped.values()) and len(skipped) == 6
+    assert all("friction is off" in why for why in skipped.values()) and len(skipped) == TWO_JOINTS
     with pytest.raises(ValueError, match="unknown parameter 'nl.nope'"):
         idf.unknowns(model, ("nl.nope",), PlantOptions())

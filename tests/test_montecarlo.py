@@ -263,8 +263,13 @@ def test_robust_tune_resamples_its_plants_in_the_one_loop():
     from tuning import params, robust
     from tuning.losses import windowed_loss
 
+    from cases import two_joint_case
+
     jax.config.update("jax_enable_x64", True)
-    model, gains, ref, spec, *_ = make_case()
+    # the loop's mechanics on the two-joint test arm (tests/cases.py): its programs compile 2-3x
+    # faster than the six-joint arm's
+    case = two_joint_case(K_TEST)
+    model, gains, ref, spec = case.model, case.gains, case.ref, mc.parse_spec({})
     key = jax.random.PRNGKey(5)
     rcfg0 = RolloutConfig()  # the smooth nominal plant: the loop's mechanics, not the nonlinearities (compiles ~4x faster)
     tc = robust.TuneConfig(steps=2, batch=2, window=0.01, windows=2, lr=0.05)  # 10 periods: compiles fast
