@@ -10,7 +10,7 @@ import pytest
 
 from hydrojax.task import revolutions_for
 
-from cases import circle_case, q_nominal
+from cases import circle_case, q_nominal, two_joint_case
 from hydrojax import hydraulics, integrators, nonlinearities, stability
 from hydrojax.dynamics import mass_matrix
 from hydrojax.rollout import RolloutConfig, rollout_jit
@@ -24,21 +24,26 @@ def run():
     return circle_case(revolutions_for(HORIZON, 20.0), speed=20.0, ramp=0.1)
 
 
+@pytest.fixture(scope="module")
+def small():
+    """The two-joint test arm (tests/cases.py) over the same horizon: for the linearisation's
+    properties that do not depend on the arm (its programs compile 2-3x faster)."""
+    return two_joint_case(int(round(HORIZON / 1e-3)))
 
 
-def test_linearisation_equals_central_differences(run):
+def test_linearisation_equals_central_differences(small):
     """jacfwd of one control period = central differences of it (float64, nominal plant with an
     exact sensor: the quantiser's staircase has no finite difference)."""
-    cfg = dataclasses.replace(run.rcfg, plant=dataclasses.replace(run.rcfg.plant, quantise=False))
-    ops = stability.operating_points(run.model, run.ref.q_d, cfg, 4)
+    cfg = dataclasses.replace(small.rcfg, plant=dataclasses.replace(small.rcfg.plant, quantise=False))
+    ops = stability.operating_points(small.model, small.ref.q_d, cfg, 4)
     op = jax.tree.map(lambda x: x[2], ops)
-    f, x0 = stability.period_map(run.model, run.gains, cfg, op)
+    f, x0 = stability.period_map(small.model, small.gains, cfg, op)
     f = jax.jit(f)
     A = np.asarray(jax.jit(jax.jacfwd(f))(x0))
     x0 = np.asarray(x0)
-    n = run.model.n
+    n = small.model.n
     # per-component step: 1e-6 of the component's natural scale (rad, rad/s, Pa, m, mA, rad)
-    typical = np.concatenate([np.full(n, 1.0), np.full(n, 0.1), np.full(n, float(run.model.hyd.P_s)),
+    typical = np.concatenate([np.full(n, 1.0), np.full(n, 0.1), np.full(n, float(small.model.hyd.P_s)),
                               np.full(n, 4e-4), np.full(n, 10.0), np.full(3 * n, 1e-3)])
     assert typical.shape == x0.shape
     fd = np.zeros_like(A)
@@ -76,20 +81,22 @@ def test_certificate_agrees_with_simulation(run):
     assert not bool(rollout_jit(run.model, good, run.ref.q_d, cfg).diverged)
 
 
-def test_margin_gradient_matches_central_differences(run):
-    cfg = run.rcfg
-    ops = stability.operating_points(run.model, run.ref.q_d, cfg, 6)
-    m0 = run.gains.m_bar
+def test_margin_gradient_matches_central_differences(small):
+    cfg = small.rcfg
+    ops = stability.operating_points(small.model, small.ref.q_d, cfg, 6)
+    m0 = small.gains.m_bar
 
     def marg(m):
-        return stability.margin(run.model, run.gains._replace(m_bar=m), cfg, ops)
+        return stability.margin(small.model, small.gains._replace(m_bar=m), cfg, ops)
 
     vg = jax.jit(jax.value_and_grad(marg))  # one compiled program for the gradient and the differences
     g = np.asarray(vg(m0)[1])
     f = lambda m: vg(m)[0]  # noqa: E731
     fd = np.zeros(m0.shape[0])
+    # h = 1e-3 relative: the margin (1 − ρ ≈ 5e-4 here) carries the eigenvalues' roundoff, which
+    # gives 2e-5..1e-3 of error at h <= 3e-5 and 3e-7 at 1e-3 (truncation; measured 2026-12-18)
     for j in range(m0.shape[0]):
-        h = 1e-5 * float(m0[j])
+        h = 1e-3 * float(m0[j])
         e = jnp.zeros_like(m0).at[j].set(h)
         fd[j] = (float(f(m0 + e)) - float(f(m0 - e))) / (2 * h)
     scale = np.linalg.norm(fd)
@@ -228,15 +235,14 @@ def test_no_energy_created_with_the_valve_closed(run, q_nom):
     assert esc.max() > e0c * 1.01
 
 
-def test_delay_blocks_reproduce_the_period_map(run):
+def test_delay_blocks_reproduce_the_period_map(small):
     """The loop assembled from the Jacobian blocks with d extra samples of delay has the spectral
-    radius of the directly linearised delayed map (d = 0 and 2). The 24 points of the certificate
-    test (its compiled program is reused for d = 0)."""
-    ops = stability.operating_points(run.model, run.ref.q_d, run.rcfg, 24)
-    Jc, Jp = stability._blocks_jit(run.model, run.gains, run.rcfg, ops)
+    radius of the directly linearised delayed map (d = 0 and 2), at 24 points."""
+    ops = stability.operating_points(small.model, small.ref.q_d, small.rcfg, 24)
+    Jc, Jp = stability._blocks_jit(small.model, small.gains, small.rcfg, ops)
     for d in (0, 2):
-        direct = np.asarray(stability._radii_jit(run.model, run.gains, run.rcfg, ops, d))
-        built = [stability.delay_radius(np.asarray(Jc[i]), np.asarray(Jp[i]), run.model.n, d) for i in range(24)]
+        direct = np.asarray(stability._radii_jit(small.model, small.gains, small.rcfg, ops, d))
+        built = [stability.delay_radius(np.asarray(Jc[i]), np.asarray(Jp[i]), small.model.n, d) for i in range(24)]
         np.testing.assert_allclose(built, direct, rtol=1e-9)
 
 
