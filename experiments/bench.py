@@ -531,7 +531,8 @@ def main(argv=None) -> int:
 
     ap = argparse.ArgumentParser(prog="hydrojax bench", description=__doc__.splitlines()[0],
                                  epilog=safety.exit_help(None))
-    ap.add_argument("--short", action="store_true", help="quick mode (< 30 s): short horizons, small batches")
+    ap.add_argument("--short", action="store_true", help="quick mode (about a minute on 2 cores, most of it compiling): "
+                    "short horizons, one small Monte Carlo batch, no value+grad")
     ap.add_argument("--out", default="out/bench", help="output folder (default out/bench)")
     ap.add_argument("--dtype", default="both", choices=("float32", "float64", "both"))
     ap.add_argument("--repeat", type=int, default=None, help="timed repeats per measurement (best reported)")
@@ -575,9 +576,9 @@ def _run(args, out: Path) -> int:
     c = str(cache)
     segment = 0 if short else 1000  # short: 1200 periods, plain reverse mode
     pin_periods = 200 if short else 5000
-    mc_batches = [1, 8] if short else [1, 16, 64, 256, 1024, 4096]
+    mc_batches = [8] if short else [1, 16, 64, 256, 1024, 4096]  # short: one program
     # horizons shorten with the batch (printed per row); the short mode: 50 periods
-    mc_horizons = [50] * 2 if short else [max(250, min(5000, 32000 // B)) for B in mc_batches]
+    mc_horizons = [50] if short else [max(250, min(5000, 32000 // B)) for B in mc_batches]
     mc_dtypes, flag_sets = (dtypes[:1], [""]) if short else (dtypes, ["", YNN_OFF])
     jobs = []  # (kind, args, extra env)
     for i, d in enumerate(dtypes):

@@ -9,7 +9,7 @@ import pytest
 
 from hydrojax.task import revolutions_for
 
-from cases import circle_case, q_nominal
+from cases import circle_case, q_nominal, two_joint_case
 from experiments import build, config
 from experiments.config import ConfigError
 from hydrojax import metrics
@@ -24,6 +24,13 @@ HORIZON = 0.4  # [s] of the circle: short horizons only in tests
 def run():
     # a faster sweep (20 deg/s) so that a short horizon covers a real arc of the circle
     return circle_case(revolutions_for(HORIZON, 20.0), speed=20.0, ramp=0.1)
+
+
+@pytest.fixture(scope="module")
+def small():
+    """The two-joint test arm (tests/cases.py), 0.4 s of its joint motion: for the identities of
+    the loop that do not depend on the arm (its programs compile 2-3x faster)."""
+    return two_joint_case(int(round(HORIZON / 1e-3)))
 
 
 def _gains(run, scale=1.0):
@@ -46,25 +53,25 @@ def test_unreachable_circle_is_a_clear_error(run):
 
 
 @pytest.mark.parametrize("kind", ["pid", "pid_position"])
-def test_tdc_equals_pid_in_closed_loop(run, kind):
+def test_tdc_equals_pid_in_closed_loop(small, kind):
     """Unsaturated, eq. 7 and eq. 8 with eq. 9 (and eq. 10 discretised) are the same law."""
-    a = rollout_jit(run.model, run.gains, run.ref.q_d, RolloutConfig(controller="tdc"))
-    b = rollout_jit(run.model, run.gains, run.ref.q_d, RolloutConfig(controller=kind))
+    a = rollout_jit(small.model, small.gains, small.ref.q_d, RolloutConfig(controller="tdc"))
+    b = rollout_jit(small.model, small.gains, small.ref.q_d, RolloutConfig(controller=kind))
     assert not np.asarray(a.saturated).any()
     scale = np.max(np.abs(np.asarray(a.u)))
     np.testing.assert_allclose(np.asarray(b.u), np.asarray(a.u), rtol=0, atol=1e-10 * scale)
     np.testing.assert_allclose(np.asarray(b.q), np.asarray(a.q), rtol=0, atol=1e-12)
 
 
-def test_checkpointed_rollout_with_a_remainder_equals_plain(run):
+def test_checkpointed_rollout_with_a_remainder_equals_plain(small):
     """K = 400 is not a multiple of 7: 57 segments of 7 periods, the last padded, against the plain
     loop (values; the gradients of both are compared in tests/test_tuning.py)."""
     import dataclasses
 
-    K = run.ref.q_d.shape[0] - 1
+    K = small.ref.q_d.shape[0] - 1
     assert K % 7 != 0
-    a = rollout_jit(run.model, run.gains, run.ref.q_d, run.rcfg)
-    b = rollout_jit(run.model, run.gains, run.ref.q_d, dataclasses.replace(run.rcfg, segment=7))
+    a = rollout_jit(small.model, small.gains, small.ref.q_d, small.rcfg)
+    b = rollout_jit(small.model, small.gains, small.ref.q_d, dataclasses.replace(small.rcfg, segment=7))
     assert b.q.shape == a.q.shape
     for name in ("q", "v", "P_L", "u"):
         np.testing.assert_allclose(np.asarray(getattr(b, name)), np.asarray(getattr(a, name)), rtol=0,
@@ -73,24 +80,24 @@ def test_checkpointed_rollout_with_a_remainder_equals_plain(run):
     assert int(b.diverged_at) == int(a.diverged_at)
 
 
-def test_blocked_rollout_equals_one_plain_scan(run):
+def test_blocked_rollout_equals_one_plain_scan(small):
     """The rollout's loop in blocks of BLOCK periods (plus the K % BLOCK left over) against one
     ``lax.scan`` over all K periods of the same ``control_period``: the same numbers."""
     from hydrojax import rollout as R
 
     K = 8 * 37 + 3
-    q_d = run.ref.q_d[: K + 1]
+    q_d = small.ref.q_d[: K + 1]
     assert K % R.BLOCK != 0
-    got = rollout_jit(run.model, run.gains, q_d, run.rcfg, jnp.zeros((K, run.model.n)))
+    got = rollout_jit(small.model, small.gains, q_d, small.rcfg, jnp.zeros((K, small.model.n)))
 
     @jax.jit
     def plain(model, gains, q_d):
-        carry = R.initial_carry(model, gains, q_d[0], run.rcfg)
-        step = lambda c, x: R.control_period(model, gains, run.rcfg, c, x, jnp.zeros_like(x))
+        carry = R.initial_carry(model, gains, q_d[0], small.rcfg)
+        step = lambda c, x: R.control_period(model, gains, small.rcfg, c, x, jnp.zeros_like(x))
         return jax.lax.scan(step, carry, q_d[:-1])[1]
 
-    q, v, P_L, u, sat, div = plain(run.model, run.gains, q_d)
-    assert got.q.shape == (K, run.model.n)
+    q, v, P_L, u, sat, div = plain(small.model, small.gains, q_d)
+    assert got.q.shape == (K, small.model.n)
     for name, a, b in (("q", got.q, q), ("v", got.v, v), ("P_L", got.P_L, P_L), ("u", got.u, u)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=0, err_msg=name)
     np.testing.assert_array_equal(np.asarray(got.saturated), np.asarray(sat))
