@@ -43,7 +43,8 @@ def test_pinocchio_loop_with_substeps(short_run):
 
 def test_kernel_count_reports_the_loop_body(short_run):
     r = short_run
-    c = rollout_jit.lower(r.model, r.gains, r.ref.q_d[:11], r.rcfg).compile()
+    # the shapes of test_pinocchio_loop_matches_rollout (K = 300): the compile cache has the program
+    c = rollout_jit.lower(r.model, r.gains, r.ref.q_d[:301], r.rcfg).compile()
     k = bench.count_kernels(c)
     assert len(k["while_bodies"]) >= 1 and all(n > 0 for n in k["while_bodies"]) and k["total"] >= max(k["while_bodies"])
 
