@@ -1,5 +1,7 @@
 """Test cases built from the library alone (no config, no command): the built-in arm, its
-default gains and a circle of its [task] table."""
+default gains and a circle of its [task] table; and a two-joint test arm (the built-in arm's base
+yaw and lift, its wrist locked) for the closed-loop properties that do not depend on the arm:
+gradients against finite differences, the linearisation, the loop's identities, identification."""
 
 from __future__ import annotations
 
