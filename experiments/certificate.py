@@ -23,7 +23,9 @@ growth       local stability, what the certificate claims: the same rollout twic
              certificate sees the quantiser as its straight-through identity too); the noise is
              kept, the same in both.
 
-Every disagreement is listed with its ρ, growth ratio, outcome and the reason.
+Every disagreement is listed with its ρ, growth ratio, outcome and the reason; for every plant the
+certificate calls unstable over the growth stretch, the dominant mode at its worst point and the
+loop states that carry it (participation factors, ``hydrojax.stability.participation_factors``).
 
     python -m experiments.certificate [--config F] [--n 256] [--factors 1 2] [--out DIR]
 
@@ -89,6 +91,25 @@ def growth_ratios(models, axes, gains, q_d, rcfg, keys, k_pulse: int, counts: fl
     fn = jax.jit(jax.vmap(one, in_axes=(axes, 0)))
     ratio, div = over_plants(fn, models, axes, chunk, keys)
     return np.asarray(ratio), np.asarray(div, bool)
+
+
+def window_modes(models, axes, gains, q_d, rcfg, plants, n_points: int, joint_names) -> dict:
+    """plant index → the dominant mode (``hydrojax.stability.dominant_mode``: frequency, the loop
+    states that carry it) at the worst of ``n_points`` operating points of q_d, for each of
+    ``plants``: which state crosses 1 where the certificate says unstable."""
+    import jax
+    import numpy as np
+
+    from hydrojax import stability
+
+    out = {}
+    for i in plants:
+        m = jax.tree.map(lambda x, a: x if a is None else x[i], models, axes, is_leaf=lambda x: x is None)
+        ops = stability.operating_points(m, q_d, rcfg, n_points)
+        w = int(np.argmax(np.asarray(stability._radii_jit(m, gains, rcfg, ops))))
+        mode = stability.dominant_mode(m, gains, rcfg, jax.tree.map(lambda x: x[w], ops), joint_names)
+        out[int(i)] = {"frequency_hz": mode["frequency_hz"], "modulus": mode["modulus"], "states": mode["states"]}
+    return out
 
 
 def _matrix(unstable, truth):
@@ -163,6 +184,8 @@ def main(argv=None) -> int:
         t_growth = time.perf_counter() - t0
         div = np.asarray(sim["diverged"], bool)
         grows = (growth >= 1.0) | g_div | ~np.isfinite(growth)
+        modes = window_modes(models, axes, g, q_d[k_pulse:K_g + 1], rcfg, np.flatnonzero(rho_w >= 1.0), args.points,
+                             run.model.body.joint_names)
         m = {"divergence": _matrix(rho >= 1.0, div), "growth": _matrix(rho_w >= 1.0, grows)}
         for t in total:
             for k in total[t]:
@@ -188,18 +211,22 @@ def main(argv=None) -> int:
                        + ("a limit cycle of the dead zone / hysteresis / friction, which the linearisation leaves out"
                           if rough else "the loop leaves the linear range (saturation, relief valve)"))
             dis["growth"].append({"plant": int(i), "rho_window": float(rho_w[i]), "growth": float(growth[i]),
-                                  "reason": why})
+                                  "reason": why, **({"mode": modes[int(i)]} if int(i) in modes else {})})
         out["gain_sets"][f"m_bar x{f:g}"] = {
             "matrix": m, "agreement": {t: (m[t]["tp"] + m[t]["tn"]) / args.n for t in m},
             "certificate_s": t_cert, "simulation_s": t_sim, "growth_s": t_growth,
             "rho": rho.tolist(), "rho_window": rho_w.tolist(), "diverged": div.tolist(), "growth": growth.tolist(),
-            "max_error_mm": np.nanmax(np.asarray(sim["max"]), axis=1).tolist(), "disagreements": dis}
+            "max_error_mm": np.nanmax(np.asarray(sim["max"]), axis=1).tolist(), "disagreements": dis,
+            "modes_window": {str(i): dict(md, grew=bool(grows[i])) for i, md in modes.items()}}
         for t in ("divergence", "growth"):
             mm = m[t]
             print(f"m_bar x{f:g} vs {t}: certificate unstable {mm['tp'] + mm['fp']}/{args.n}, simulation unstable "
                   f"{mm['tp'] + mm['fn']}/{args.n}; agreement {(mm['tp'] + mm['tn']) / args.n:.3f} "
                   f"(TP {mm['tp']} TN {mm['tn']} FP {mm['fp']} FN {mm['fn']})", flush=True)
         print(f"   certificate {t_cert:.0f} s, whole-task simulation {t_sim:.0f} s, growth test {t_growth:.0f} s")
+        for i, md in modes.items():
+            print(f"   [mode] plant {i} ({'grew' if grows[i] else 'decayed'}): {md['frequency_hz']:.2f} Hz, |λ| "
+                  f"{md['modulus']:.6f}, " + ", ".join(f"{k} {v:.2f}" for k, v in md["states"].items()))
         for t in ("divergence", "growth"):
             for d in dis[t]:
                 print(f"   [{t}] plant {d['plant']}: " + ", ".join(f"{k} {v:.5g}" if isinstance(v, float) else f"{k} {v}"

@@ -75,6 +75,8 @@ def report_text(rep: dict) -> str:
         f"worst point t = {w['t_s']:.2f} s: dominant mode {m['frequency_hz']:.2f} Hz, |λ| = {m['modulus']:.6f}, "
         f"damping {m['damping_ratio']:.4f}, joints {', '.join(m['joints'])}",
     ]
+    if "states" in m:  # participation factors: the loop states that carry the mode
+        lines.append("  carried by " + ", ".join(f"{k} {v:.2f}" for k, v in m["states"].items()))
     if "gain_margin_m_bar" in rep:
         lines.append(f"gain margin: x{rep['gain_margin_m_bar']:.3g} on m_bar, x{rep['gain_margin_all']:.3g} on all "
                      f"three knobs; delay margin: {rep['delay_margin_samples']} extra samples")

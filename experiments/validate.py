@@ -21,22 +21,7 @@ import pathlib
 import sys
 import time
 
-from hydrojax.reference.pinocchio import (  # noqa: F401  (re-exported: the bridge's public names)
-    DESCRIPTIONS,
-    QUANTITIES,
-    TINY,
-    TOL,
-    armature_of,
-    batched_quantities,
-    compare,
-    errors,
-    leaf_link,
-    pin_configuration,
-    pinocchio_model,
-    quantities,
-    reference,
-    sample_states,
-)
+from hydrojax.reference.pinocchio import DESCRIPTIONS, TOL, armature_of, compare
 
 
 # ------------------------------------------------------------------------------------------------
@@ -76,7 +61,6 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)  # a command, not a library import: float64 here
-    import hydrojax
     from experiments import config
 
     if args.payload is not None:  # the check of the config key it stands for

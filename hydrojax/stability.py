@@ -311,10 +311,34 @@ def delay_margin(model, gains, cfg, ops, max_delay: int = 20) -> int:
     return max_delay
 
 
-def dominant_mode(model, gains, cfg, op: OperatingPoint, joint_names=None) -> dict:
+_LABELS = {"u_prev": "u(k-1)", "e1": "e(k-1)", "e2": "e(k-2)", "e3": "e(k-3)", "integ": "integral", "acc": "acc"}
+
+
+def state_labels(cfg: RolloutConfig, joint_names, delay: int = 0) -> list:
+    """(m,) names of the states of ``period_map``'s flat vector, in its order ("J5 e(k-2)", …):
+    the plant's q, v, P_L (x_v), the controller memory, the FIFO of ``delay`` currents."""
+    pf, cf = _state_fields(analysis_config(cfg))
+    fields = list(pf) + [_LABELS.get(f, f) for f in cf] + [f"u FIFO {d + 1}" for d in range(delay)]
+    return [f"{j} {f}" for f in fields for j in joint_names]
+
+
+def participation_factors(A):
+    """(λ, p): the eigenvalue of largest modulus of A (m, m) and the participation factors of its
+    mode in the states, p_i = |w_i v_i| / Σ_j |w_j v_j| (m,), v and w its right and left
+    eigenvectors. The products w_i v_i do not change when a state is rescaled (v_i → s v_i,
+    w_i → w_i / s), so p says which states carry the mode whatever their units (Pa, rad, mA);
+    Σ_i w_i v_i = 1 with w the row of V⁻¹. Host-side (numpy)."""
+    lam, V = np.linalg.eig(np.asarray(A))
+    i = int(np.argmax(np.abs(lam)))
+    p = np.abs(np.linalg.inv(V)[i] * V[:, i])
+    return complex(lam[i]), p / p.sum()
+
+
+def dominant_mode(model, gains, cfg, op: OperatingPoint, joint_names=None, states: int = 4) -> dict:
     """The eigenvalue of largest modulus at one operating point: modulus, frequency [Hz], damping
-    ratio of the equivalent continuous pole, and the joints that move most in its eigenvector
-    (share of |q component| scaled by each joint's no-load speed, largest first)."""
+    ratio of the equivalent continuous pole, the joints that move most in its eigenvector
+    (share of |q component| scaled by each joint's no-load speed, largest first), and the
+    ``states`` loop states with the largest participation factors (``participation_factors``)."""
     A = np.asarray(jax.jit(jacobian, static_argnames=("cfg", "delay"))(model, gains, cfg, op))
     lam, W = np.linalg.eig(A)
     i = int(np.argmax(np.abs(lam)))
@@ -327,12 +351,15 @@ def dominant_mode(model, gains, cfg, op: OperatingPoint, joint_names=None) -> di
     share = share / share.max() if share.max() > 0 else share
     names = list(joint_names) if joint_names is not None else [f"J{j + 1}" for j in range(n)]
     order = np.argsort(-share)
+    _, p = participation_factors(A)
+    labels = state_labels(cfg, names)
     return {
         "modulus": float(abs(z)),
         "frequency_hz": float(abs(np.angle(z)) / (2 * np.pi * L)),
         "damping_ratio": float(-s.real / abs(s)) if np.isfinite(abs(s)) and abs(s) > 0 else None,
         "joints": [names[j] for j in order if share[j] >= 0.3],
         "participation": {names[j]: float(share[j]) for j in order},
+        "states": {labels[k]: float(p[k]) for k in np.argsort(-p)[:states]},
     }
 
 
@@ -370,7 +397,8 @@ def analyse(model, gains, q_d, cfg: RolloutConfig, n_points: int = DEFAULT_POINT
 
 
 __all__ = ["OperatingPoint", "operating_point", "operating_points", "point_indices", "period_map", "jacobian",
-           "eigenvalues", "spectral_radii", "margin", "gain_margin", "delay_margin", "dominant_mode", "analyse",
+           "eigenvalues", "spectral_radii", "margin", "gain_margin", "delay_margin", "dominant_mode", "participation_factors",
+           "state_labels", "analyse",
            "analysis_config", "plants_rho_max", "delay_radius"]
 
 

@@ -255,3 +255,46 @@ def test_certificate_study_rejects_bad_arguments(capsys):
     # the reasons name the evidence: a bounded limit cycle is told from a damped pulse
     assert "limit cycle" in certificate.explain(1.001, False, None, 3.0, growth=2.0)
     assert "pulse decayed" in certificate.explain(1.001, False, None, 3.0, growth=0.5, rough=False)
+
+
+def test_participation_factors_are_the_eigenvalue_sensitivities():
+    """p_i ∝ |∂λ/∂A_ii| (the classical definition of a participation factor), measured by finite
+    differences of the eigenvalue; unchanged when the states are rescaled; a mode that one state's
+    row alone decides has all its participation there, although its eigenvector moves others."""
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(7, 7)) / 3
+    lam, p = stability.participation_factors(A)
+    h = 1e-7
+    sens = []
+    for i in range(7):
+        Ah = A.copy()
+        Ah[i, i] += h
+        lam_h = np.linalg.eigvals(Ah)
+        sens.append(abs(lam_h[np.argmin(abs(lam_h - lam))] - lam) / h)
+    np.testing.assert_allclose(p, np.array(sens) / sum(sens), rtol=1e-5)
+    np.testing.assert_allclose(p.sum(), 1.0, rtol=1e-12)
+    D = np.diag(10.0 ** rng.uniform(-5, 5, 7))  # states in Pa, rad, mA …
+    lam2, p2 = stability.participation_factors(D @ A @ np.linalg.inv(D))
+    np.testing.assert_allclose(abs(lam2), abs(lam), rtol=1e-9)
+    np.testing.assert_allclose(p2, p, rtol=1e-6)
+    B = np.array([[0.5, 1.0, 0.0], [0.0, 0.9, 0.0], [0.2, 0.0, 0.3]])  # λ = 0.9, eigenvector (2.5, 1, 0.83)
+    lam3, p3 = stability.participation_factors(B)
+    assert lam3 == pytest.approx(0.9)
+    np.testing.assert_allclose(p3, [0.0, 1.0, 0.0], atol=1e-12)
+
+
+def test_state_labels_name_the_period_maps_states(small):
+    """One label per entry of ``period_map``'s state (with a delay FIFO too), each at its place:
+    the q entries hold the operating point's q, the error history zeros, u(k-1) its current."""
+    cfg = dataclasses.replace(small.rcfg, plant=dataclasses.replace(small.rcfg.plant, spool_lag=True))
+    op = jax.tree.map(lambda x: x[1], stability.operating_points(small.model, small.ref.q_d, cfg, 3))
+    _, x0 = stability.period_map(small.model, small.gains, cfg, op, delay=2)
+    labels = stability.state_labels(cfg, ["J1", "J2"], delay=2)
+    assert len(labels) == x0.size and len(set(labels)) == len(labels)
+    x0 = np.asarray(x0)
+    for j, name in enumerate(["J1", "J2"]):
+        assert x0[labels.index(f"{name} q")] == float(op.plant.q[j])
+        assert x0[labels.index(f"{name} x_v")] == float(op.plant.x_v[j])
+        assert x0[labels.index(f"{name} u(k-1)")] == float(op.u0[j])
+        assert x0[labels.index(f"{name} u FIFO 2")] == float(op.u0[j])
+        assert x0[labels.index(f"{name} e(k-3)")] == 0.0
