@@ -22,6 +22,12 @@ growth       local stability, what the certificate claims: the same rollout twic
              and would hold their difference at ~1 count however stable the loop (the
              certificate sees the quantiser as its straight-through identity too); the noise is
              kept, the same in both.
+oscillation  growth, or the loop's own oscillation grew: in the run without the pulse, the RMS
+             of each joint's per-period tracking-error increment over the last 5 s is at least
+             ``OWN_GROWTH`` (2) times that over the two thirds of the task before the pulse. An
+             unstable loop that the noise has already driven into a bounded cycle before the pulse
+             reads "decayed" in the growth test (the two runs differ by a phase of the same
+             cycle); its own oscillation still shows the growth.
 
 Every disagreement is listed with its ρ, growth ratio, outcome and the reason; for every plant the
 certificate calls unstable over the growth stretch, the dominant mode at its worst point and the
@@ -63,10 +69,16 @@ def explain(rho: float, diverged: bool, diverged_at_s, max_mm: float, growth: fl
 
 
 def growth_ratios(models, axes, gains, q_d, rcfg, keys, k_pulse: int, counts: float, noise: bool, chunk: int = 32):
-    """(N,) growth ratio of a reference pulse per sampled plant, and (N,) diverged: two rollouts
-    of each plant over q_d (K+1, n), the second with ``counts`` encoder counts added to every
-    joint's reference at period ``k_pulse``; the ratio is the RMS of |Δq| (in counts, max over
-    the joints) over the last 5 s against the RMS over the 5 s before them."""
+    """(N,) growth ratio of a reference pulse per sampled plant, (N,) own-oscillation ratio and
+    (N,) diverged: two rollouts of each plant over q_d (K+1, n), the second with ``counts``
+    encoder counts added to every joint's reference at period ``k_pulse``; the growth ratio is the
+    RMS of |Δq| (in counts, max over the joints) over the last 5 s against the RMS over the 5 s
+    before them. The own-oscillation ratio is that of the first run alone: the RMS of the
+    per-period increment of each joint's tracking error (counts; the increment passes a loop
+    mode and hardly the slow error of the path) over the last 5 s against over the third of the
+    task before the pulse ending at it, max over the joints. It sees an instability that the noise
+    has already driven into a bounded cycle before the pulse, where the two runs' difference, a
+    phase of the same cycle, no longer grows."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -77,6 +89,7 @@ def growth_ratios(models, axes, gains, q_d, rcfg, keys, k_pulse: int, counts: fl
 
     K = q_d.shape[0] - 1
     span = int(round(5.0 / rcfg.L))
+    early = (2 * k_pulse) // 3  # the last two thirds of the task before the pulse (the ramp left out)
 
     def one(model, key):
         res = model.nl.encoder_res
@@ -84,13 +97,19 @@ def growth_ratios(models, axes, gains, q_d, rcfg, keys, k_pulse: int, counts: fl
         a = rollout(model, gains, q_d, rcfg, w)
         b = rollout(model, gains, q_d.at[k_pulse].add(counts * res), rcfg, w)
         d = jnp.max(jnp.abs(b.q - a.q) / res, axis=1)  # (K,) [counts]
-        rms = lambda x: jnp.sqrt(jnp.mean(x * x))  # noqa: E731
-        return rms(d[-span:]) / rms(d[-2 * span:-span]), a.diverged | b.diverged
+        rms = lambda x, axis=None: jnp.sqrt(jnp.mean(x * x, axis=axis))  # noqa: E731
+        de = jnp.diff((a.q - q_d[1:]) / res, axis=0)  # (K-1, n) [counts per period]
+        own = jnp.max(rms(de[-span:], 0) / rms(de[k_pulse - early:k_pulse - 1], 0))
+        return rms(d[-span:]) / rms(d[-2 * span:-span]), own, a.diverged | b.diverged
 
     rcfg = dataclasses.replace(rcfg, plant=dataclasses.replace(rcfg.plant, quantise=False))  # module doc
     fn = jax.jit(jax.vmap(one, in_axes=(axes, 0)))
-    ratio, div = over_plants(fn, models, axes, chunk, keys)
-    return np.asarray(ratio), np.asarray(div, bool)
+    ratio, own, div = over_plants(fn, models, axes, chunk, keys)
+    return np.asarray(ratio), np.asarray(own), np.asarray(div, bool)
+
+
+TRUTHS = ("divergence", "growth", "oscillation")
+OWN_GROWTH = 2.0  # [-] own-oscillation ratio (``growth_ratios``) that reads as a growing loop mode
 
 
 def window_modes(models, axes, gains, q_d, rcfg, plants, n_points: int, joint_names) -> dict:
@@ -167,9 +186,10 @@ def main(argv=None) -> int:
         return 2
     noise = cfg["montecarlo"]["encoder_noise"]
     out = {"n": args.n, "seed": args.seed, "periods": int(q_d.shape[0] - 1), "points": args.points,
-           "growth_test": {"pulse_s": args.at, "window_s": args.window, "pulse_counts": args.pulse},
+           "growth_test": {"pulse_s": args.at, "window_s": args.window, "pulse_counts": args.pulse,
+                           "own_growth": OWN_GROWTH},
            "plant": vars(rcfg.plant), "uncertain": list(spec.names), "gain_sets": {}}
-    total = {t: {"tp": 0, "tn": 0, "fp": 0, "fn": 0} for t in ("divergence", "growth")}
+    total = {t: {"tp": 0, "tn": 0, "fp": 0, "fn": 0} for t in TRUTHS}
     for f in args.factors:
         g = run.gains._replace(m_bar=run.gains.m_bar * f)
         t0 = time.perf_counter()
@@ -180,17 +200,19 @@ def main(argv=None) -> int:
         sim = mc.evaluate(models, axes, g, q_d, p_d, rcfg, keys, chunk=64, noise=noise)
         t_sim = time.perf_counter() - t0
         t0 = time.perf_counter()
-        growth, g_div = growth_ratios(models, axes, g, q_d[:K_g + 1], rcfg, keys, k_pulse, args.pulse, noise)
+        growth, own, g_div = growth_ratios(models, axes, g, q_d[:K_g + 1], rcfg, keys, k_pulse, args.pulse, noise)
         t_growth = time.perf_counter() - t0
         div = np.asarray(sim["diverged"], bool)
         grows = (growth >= 1.0) | g_div | ~np.isfinite(growth)
+        oscillates = grows | (own >= OWN_GROWTH) | ~np.isfinite(own)
         modes = window_modes(models, axes, g, q_d[k_pulse:K_g + 1], rcfg, np.flatnonzero(rho_w >= 1.0), args.points,
                              run.model.body.joint_names)
-        m = {"divergence": _matrix(rho >= 1.0, div), "growth": _matrix(rho_w >= 1.0, grows)}
+        m = {"divergence": _matrix(rho >= 1.0, div), "growth": _matrix(rho_w >= 1.0, grows),
+             "oscillation": _matrix(rho_w >= 1.0, oscillates)}
         for t in total:
             for k in total[t]:
                 total[t][k] += m[t][k]
-        dis = {"divergence": [], "growth": []}
+        dis = {t: [] for t in TRUTHS}
         rough = rcfg.plant.dead_zone or rcfg.plant.hysteresis or rcfg.plant.friction
         for i in np.flatnonzero((rho >= 1.0) != div):
             at = None if not div[i] else float(sim["diverged_at"][i]) * rcfg.L
@@ -211,23 +233,33 @@ def main(argv=None) -> int:
                        + ("a limit cycle of the dead zone / hysteresis / friction, which the linearisation leaves out"
                           if rough else "the loop leaves the linear range (saturation, relief valve)"))
             dis["growth"].append({"plant": int(i), "rho_window": float(rho_w[i]), "growth": float(growth[i]),
-                                  "reason": why, **({"mode": modes[int(i)]} if int(i) in modes else {})})
+                                  "own_oscillation": float(own[i]), "reason": why,
+                                  **({"mode": modes[int(i)]} if int(i) in modes else {})})
+        for i in np.flatnonzero((rho_w >= 1.0) != oscillates):
+            why = ("certificate unstable, but neither the pulse nor the loop's own oscillation grew" if rho_w[i] >= 1.0
+                   else "certificate stable, but the loop's own oscillation grew: "
+                   + ("a limit cycle of the dead zone / hysteresis / friction" if rough else "outside the linear range"))
+            dis["oscillation"].append({"plant": int(i), "rho_window": float(rho_w[i]), "growth": float(growth[i]),
+                                       "own_oscillation": float(own[i]), "reason": why})
         out["gain_sets"][f"m_bar x{f:g}"] = {
             "matrix": m, "agreement": {t: (m[t]["tp"] + m[t]["tn"]) / args.n for t in m},
             "certificate_s": t_cert, "simulation_s": t_sim, "growth_s": t_growth,
             "rho": rho.tolist(), "rho_window": rho_w.tolist(), "diverged": div.tolist(), "growth": growth.tolist(),
+            "own_oscillation": own.tolist(),
             "max_error_mm": np.nanmax(np.asarray(sim["max"]), axis=1).tolist(), "disagreements": dis,
-            "modes_window": {str(i): dict(md, grew=bool(grows[i])) for i, md in modes.items()}}
-        for t in ("divergence", "growth"):
+            "modes_window": {str(i): dict(md, grew=bool(grows[i]), own_oscillation=float(own[i]))
+                             for i, md in modes.items()}}
+        for t in TRUTHS:
             mm = m[t]
             print(f"m_bar x{f:g} vs {t}: certificate unstable {mm['tp'] + mm['fp']}/{args.n}, simulation unstable "
                   f"{mm['tp'] + mm['fn']}/{args.n}; agreement {(mm['tp'] + mm['tn']) / args.n:.3f} "
                   f"(TP {mm['tp']} TN {mm['tn']} FP {mm['fp']} FN {mm['fn']})", flush=True)
         print(f"   certificate {t_cert:.0f} s, whole-task simulation {t_sim:.0f} s, growth test {t_growth:.0f} s")
         for i, md in modes.items():
-            print(f"   [mode] plant {i} ({'grew' if grows[i] else 'decayed'}): {md['frequency_hz']:.2f} Hz, |λ| "
+            print(f"   [mode] plant {i} ({'grew' if grows[i] else 'decayed'}, own oscillation x{own[i]:.2f}): "
+                  f"{md['frequency_hz']:.2f} Hz, |λ| "
                   f"{md['modulus']:.6f}, " + ", ".join(f"{k} {v:.2f}" for k, v in md["states"].items()))
-        for t in ("divergence", "growth"):
+        for t in TRUTHS:
             for d in dis[t]:
                 print(f"   [{t}] plant {d['plant']}: " + ", ".join(f"{k} {v:.5g}" if isinstance(v, float) else f"{k} {v}"
                                                           for k, v in d.items() if k not in ("plant", "reason"))

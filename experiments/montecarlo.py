@@ -359,7 +359,9 @@ def _tune(which, run, spec, rcfg, tc, say):
         is_robust = label == "robust-tuned"
         say(f"tuning {label}: {tc.steps} Adam iterations (lr {tc.lr}), {tc.windows} windows of {length} periods"
             + (f", {tc.batch} plants per step ({tc.risk}{', alpha ' + str(tc.alpha) if tc.risk == 'cvar' else ''},"
-               f" {'resampled' if tc.resample else 'fixed'}, seed {tc.seed})" if is_robust else ", nominal plant"))
+               f" {'resampled' if tc.resample else 'fixed'}, seed {tc.seed})" if is_robust else ", nominal plant")
+            + (f"; integral rate of held joints priced at {tc.integral_weight:g} per e-fold" if tc.integral_weight > 0
+               else ""))
         gains, res = robust.tune(run.model, run.gains, run.ref, rcfg, tc, spec=spec if is_robust else None,
                                  log=lambda line, label=label: say(f"  [{label}] {line}"))
         wall_s = float(sum(res.history["seconds"]))

@@ -272,7 +272,9 @@ def test_robust_tune_resamples_its_plants_in_the_one_loop():
     model, gains, ref, spec = case.model, case.gains, case.ref, mc.parse_spec({})
     key = jax.random.PRNGKey(5)
     rcfg0 = RolloutConfig()  # the smooth nominal plant: the loop's mechanics, not the nonlinearities (compiles ~4x faster)
-    tc = robust.TuneConfig(steps=2, batch=2, window=0.01, windows=2, lr=0.05)  # 10 periods: compiles fast
+    # 10 periods: compiles fast; the held joints' integral price off (its own test below): the
+    # risk alone is recomputed here
+    tc = robust.TuneConfig(steps=2, batch=2, window=0.01, windows=2, lr=0.05, integral_weight=0.0)
     tuned, res = robust.tune(model, gains, ref, rcfg0, tc, spec=spec, key=key)
     assert res.traces == 1 and res.iterations == 2 and len(res.history["loss"]) == 3
     assert res.history["theta"][0] != res.history["theta"][2]  # it moved
@@ -290,3 +292,32 @@ def test_robust_tune_resamples_its_plants_in_the_one_loop():
                                res.history["theta"][-1], rtol=1e-9, atol=1e-12)
     recs = robust.step_records(res)
     assert [r["step"] for r in recs] == [0, 1, 2] and recs[1]["risk"] == res.history["loss"][1]
+
+
+def test_robust_tune_prices_the_integral_rate_of_a_held_joint():
+    """With a joint the task holds still (J2 of the two-joint arm, its reference constant), the
+    tune loop's objective is the tracking loss plus ``integral_price`` of that joint alone: the
+    recorded objective at the step taken equals the two recomputed outside the loop, and the step
+    lowers the held joint's integral rate Ki/Kp (the price's pull; its tracking loss hardly sees it)."""
+    from tuning import params, robust
+    from tuning.losses import windowed_loss
+
+    from cases import two_joint_case
+
+    jax.config.update("jax_enable_x64", True)
+    case = two_joint_case(K_TEST, amplitude=(0.003, 0.0))
+    model, gains, ref = case.model, case.gains, case.ref
+    rcfg0 = RolloutConfig()
+    held = robust.held_joints(model, ref.q_d, rcfg0.L)
+    assert held.tolist() == [False, True]
+    tc = robust.TuneConfig(steps=1, window=0.01, windows=2, lr=0.05, integral_weight=0.1)
+    _, res = robust.tune(model, gains, ref, rcfg0, tc)
+    bounds = params.default_bounds(gains, 10.0)
+    wref, seg, skip = robust.training_windows(ref, rcfg0.L, 0.01, 2)
+    g = [params.to_gains(params.unflatten(jnp.asarray(res.history["theta"][k]), model.n), bounds) for k in (0, 1)]
+    loss = float(windowed_loss(model, g[1], wref, RolloutConfig(segment=seg), skip=skip)[0])
+    price = float(robust.integral_price(g[1], robust.integral_rate(gains), 0.1 * held))
+    assert price != 0.0
+    assert res.history["loss"][1] == pytest.approx(loss + price, rel=1e-9)
+    rate = [np.asarray(robust.integral_rate(x)) for x in g]
+    assert rate[1][1] < rate[0][1] * 0.99

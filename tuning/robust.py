@@ -101,7 +101,9 @@ class TuneConfig:
     ``batch`` plants per iteration (``seed``: their PRNG seed, distinct from the evaluation
     sample's), drawn anew every iteration (``resample``) or once; ``risk`` over them
     (``risk_measure``, ``alpha`` for 'cvar'); ``windows`` windows of ``window`` seconds of the
-    task (``training_windows``)."""
+    task (``training_windows``); ``integral_weight`` [loss per e-fold]: the price of each held
+    joint's integral rate (``integral_price``, ``held_joints``; as in ``RobustConfig``), 0 to leave
+    it out."""
 
     steps: int = 40
     batch: int = 8
@@ -113,6 +115,7 @@ class TuneConfig:
     windows: int = 2
     lr: float = 0.05
     bound_factor: float = 10.0
+    integral_weight: float = INTEGRAL_WEIGHT
 
     def __post_init__(self):
         _check(self.risk in RISKS, "risk", f"must be one of {', '.join(map(repr, RISKS))}", self.risk)
@@ -124,6 +127,7 @@ class TuneConfig:
         _check(self.windows >= 1, "windows", "must be >= 1", self.windows)
         _check(self.lr > 0, "lr", "must be > 0", self.lr)
         _check(self.bound_factor > 1, "bound_factor", "must be > 1", self.bound_factor)
+        _check(self.integral_weight >= 0, "integral_weight", "must be >= 0", self.integral_weight)
 
 
 def risk_measure(losses, risk: str = "mean", alpha: float = 0.25, temperature: float = TEMPERATURE):
@@ -173,6 +177,8 @@ def tune(model, gains0, ref, rcfg, cfg: TuneConfig = TuneConfig(), *, spec=None,
     plants (default ``PRNGKey(cfg.seed)``); log: ``optimise``'s progress lines (False: silent);
     checkpoint, resume: ``optimise``'s (a resumed run draws the same plants: they depend on the
     iteration alone).
+    The objective is the risk plus ``integral_price`` of the joints the task holds still
+    (``held_joints``) at ``cfg.integral_weight`` per e-fold of their integral rate against gains0's.
     Returns (gains, result): the tuned ``Gains`` (the last iterate) and ``optimise.Result``, whose
     history also holds per iteration 'loss_mean', 'loss_max' over the batch and
     'plants_diverged'.
@@ -183,6 +189,8 @@ def tune(model, gains0, ref, rcfg, cfg: TuneConfig = TuneConfig(), *, spec=None,
     robust = spec is not None and len(spec.dists) > 0
     axes = mc.batch_axes(model, spec) if robust else None
     key = jax.random.PRNGKey(cfg.seed) if key is None else key
+    w_integral = cfg.integral_weight * held_joints(model, ref.q_d, rcfg.L)
+    rate0 = integral_rate(gains0)
 
     def plant_loss(m, gains):
         return windowed_loss(m, gains, wref, rcfg, weights, skip)
@@ -196,6 +204,8 @@ def tune(model, gains0, ref, rcfg, cfg: TuneConfig = TuneConfig(), *, spec=None,
             loss, aux = plant_loss(model, gains)
             losses, aux = loss[None], jax.tree.map(lambda x: x[None], aux)
         r = risk_measure(losses, cfg.risk, cfg.alpha)
+        if np.any(w_integral > 0):
+            r = r + integral_price(gains, rate0, w_integral)
         return r, {"rms_mm": jnp.sqrt(jnp.mean(aux["rms_mm"] ** 2, axis=0)), "max_mm": jnp.max(aux["max_mm"], axis=0),
                    "diverged": ~jnp.isfinite(r), "loss_mean": jnp.mean(losses), "loss_max": jnp.max(losses),
                    "plants_diverged": jnp.sum(aux["diverged"])}
