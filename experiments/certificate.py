@@ -24,14 +24,18 @@ growth       local stability, what the certificate claims: the same rollout twic
              kept, the same in both.
 oscillation  growth, or the loop's own oscillation grew: in the run without the pulse, the RMS
              of each joint's per-period tracking-error increment over the last 5 s is at least
-             ``OWN_GROWTH`` (2) times that over the two thirds of the task before the pulse. An
+             ``OWN_GROWTH`` (2) times that over the last two thirds of the time before the pulse. An
              unstable loop that the noise has already driven into a bounded cycle before the pulse
              reads "decayed" in the growth test (the two runs differ by a phase of the same
              cycle); its own oscillation still shows the growth.
 
-Every disagreement is listed with its ρ, growth ratio, outcome and the reason; for every plant the
-certificate calls unstable over the growth stretch, the dominant mode at its worst point and the
-loop states that carry it (participation factors, ``hydrojax.stability.participation_factors``).
+Both growth tests compare 5 s stretches: a mode with |ln ρ| < L / 5 s (an e-folding time over 5 s)
+changes a stretch's RMS by less than e, and a stable one's noise-driven variance is still building
+up over the window, so the study also gives the matrices over the plants outside that band (the
+ones a 12 s simulation can decide). Every disagreement is listed with its ρ, growth ratio,
+outcome and the reason; for every plant the certificate calls unstable over the growth stretch,
+the dominant mode at its worst point and the loop states that carry it (participation factors,
+``hydrojax.stability.participation_factors``).
 
     python -m experiments.certificate [--config F] [--n 256] [--factors 1 2] [--out DIR]
 
@@ -75,8 +79,8 @@ def growth_ratios(models, axes, gains, q_d, rcfg, keys, k_pulse: int, counts: fl
     RMS of |Δq| (in counts, max over the joints) over the last 5 s against the RMS over the 5 s
     before them. The own-oscillation ratio is that of the first run alone: the RMS of the
     per-period increment of each joint's tracking error (counts; the increment passes a loop
-    mode and hardly the slow error of the path) over the last 5 s against over the third of the
-    task before the pulse ending at it, max over the joints. It sees an instability that the noise
+    mode and hardly the slow error of the path) over the last 5 s against over the last two thirds
+    of the time before the pulse, max over the joints. It sees an instability that the noise
     has already driven into a bounded cycle before the pulse, where the two runs' difference, a
     phase of the same cycle, no longer grows."""
     import jax
@@ -209,6 +213,11 @@ def main(argv=None) -> int:
                              run.model.body.joint_names)
         m = {"divergence": _matrix(rho >= 1.0, div), "growth": _matrix(rho_w >= 1.0, grows),
              "oscillation": _matrix(rho_w >= 1.0, oscillates)}
+        # the plants whose worst mode the 5 s comparisons can resolve: |ln ρ| >= L / 5 s, an
+        # e-folding time of at most 5 s (closer to 1, a decay or growth changes a stretch's RMS by
+        # less than e, and a stable mode's noise-driven variance is still building up over the window)
+        res = np.abs(np.log(rho_w)) >= rcfg.L / 5.0
+        m_res = {t: _matrix(rho_w[res] >= 1.0, tr[res]) for t, tr in (("growth", grows), ("oscillation", oscillates))}
         for t in total:
             for k in total[t]:
                 total[t][k] += m[t][k]
@@ -243,6 +252,8 @@ def main(argv=None) -> int:
                                        "own_oscillation": float(own[i]), "reason": why})
         out["gain_sets"][f"m_bar x{f:g}"] = {
             "matrix": m, "agreement": {t: (m[t]["tp"] + m[t]["tn"]) / args.n for t in m},
+            "resolvable": {"plants": int(res.sum()), "matrix": m_res,
+                           "agreement": {t: (mm["tp"] + mm["tn"]) / max(int(res.sum()), 1) for t, mm in m_res.items()}},
             "certificate_s": t_cert, "simulation_s": t_sim, "growth_s": t_growth,
             "rho": rho.tolist(), "rho_window": rho_w.tolist(), "diverged": div.tolist(), "growth": growth.tolist(),
             "own_oscillation": own.tolist(),
@@ -254,6 +265,10 @@ def main(argv=None) -> int:
             print(f"m_bar x{f:g} vs {t}: certificate unstable {mm['tp'] + mm['fp']}/{args.n}, simulation unstable "
                   f"{mm['tp'] + mm['fn']}/{args.n}; agreement {(mm['tp'] + mm['tn']) / args.n:.3f} "
                   f"(TP {mm['tp']} TN {mm['tn']} FP {mm['fp']} FN {mm['fn']})", flush=True)
+        for t, mm in m_res.items():
+            print(f"m_bar x{f:g} vs {t}, the {int(res.sum())} plants with |ln ρ| >= L / 5 s: agreement "
+                  f"{(mm['tp'] + mm['tn']) / max(int(res.sum()), 1):.3f} (TP {mm['tp']} TN {mm['tn']} FP {mm['fp']} "
+                  f"FN {mm['fn']})", flush=True)
         print(f"   certificate {t_cert:.0f} s, whole-task simulation {t_sim:.0f} s, growth test {t_growth:.0f} s")
         for i, md in modes.items():
             print(f"   [mode] plant {i} ({'grew' if grows[i] else 'decayed'}, own oscillation x{own[i]:.2f}): "
