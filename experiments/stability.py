@@ -72,7 +72,8 @@ def report_text(rep: dict) -> str:
     lines = [
         f"{verdict}: max spectral radius {rep['rho_max']:.6f} over {len(rep['rho'])} points "
         f"(margin 1 − ρ = {rep['margin']:+.2e}; {rep['state_size']} loop states)",
-        f"worst point t = {w['t_s']:.2f} s: dominant mode {m['frequency_hz']:.2f} Hz, |λ| = {m['modulus']:.6f}, "
+        f"worst point t = {w['t_s']:.2f} s: dominant mode {m['frequency_hz']:.2f} Hz, |λ| = {m['modulus']:.6f} "
+        f"({'decays' if m['modulus'] < 1 else 'grows'} by e in {m['e_folding_s']:.3g} s), "
         f"damping {m['damping_ratio']:.4f}, joints {', '.join(m['joints'])}",
     ]
     if "states" in m:  # participation factors: the loop states that carry the mode

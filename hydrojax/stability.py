@@ -335,8 +335,8 @@ def participation_factors(A):
 
 
 def dominant_mode(model, gains, cfg, op: OperatingPoint, joint_names=None, states: int = 4) -> dict:
-    """The eigenvalue of largest modulus at one operating point: modulus, frequency [Hz], damping
-    ratio of the equivalent continuous pole, the joints that move most in its eigenvector
+    """The eigenvalue of largest modulus at one operating point: modulus, e-folding time [s],
+    frequency [Hz], damping ratio of the equivalent continuous pole, the joints that move most in its eigenvector
     (share of |q component| scaled by each joint's no-load speed, largest first), and the
     ``states`` loop states with the largest participation factors (``participation_factors``)."""
     A = np.asarray(jax.jit(jacobian, static_argnames=("cfg", "delay"))(model, gains, cfg, op))
@@ -355,6 +355,8 @@ def dominant_mode(model, gains, cfg, op: OperatingPoint, joint_names=None, state
     labels = state_labels(cfg, names)
     return {
         "modulus": float(abs(z)),
+        # [s] time for the mode to decay (|λ| < 1) or grow (> 1) by e: L / |ln |λ||
+        "e_folding_s": float(L / abs(np.log(abs(z)))) if 0 < abs(z) != 1 else float("inf"),
         "frequency_hz": float(abs(np.angle(z)) / (2 * np.pi * L)),
         "damping_ratio": float(-s.real / abs(s)) if np.isfinite(abs(s)) and abs(s) > 0 else None,
         "joints": [names[j] for j in order if share[j] >= 0.3],

@@ -298,3 +298,24 @@ def test_state_labels_name_the_period_maps_states(small):
         assert x0[labels.index(f"{name} u(k-1)")] == float(op.u0[j])
         assert x0[labels.index(f"{name} u FIFO 2")] == float(op.u0[j])
         assert x0[labels.index(f"{name} e(k-3)")] == 0.0
+
+
+def test_analyse_reports_the_worst_mode_its_states_and_margins(small):
+    """The report of a stable gain set: its worst mode is the largest eigenvalue at the worst
+    point (the modulus equals ρ_max), with its e-folding time L / |ln ρ|, the loop states that
+    carry it (labels of ``state_labels``, shares that sum to at most 1), and a gain margin above 1
+    (the loop stays stable with m̄ scaled up to it) and below the scale at which ρ ≥ 1."""
+    names = ["J1", "J2"]
+    rep = stability.analyse(small.model, small.gains, small.ref.q_d, small.rcfg, n_points=24, joint_names=names)
+    assert rep["stable"] and rep["rho_max"] < 1.0 and len(rep["rho"]) == 24
+    m = rep["worst"]["mode"]
+    assert m["modulus"] == pytest.approx(rep["rho_max"], rel=1e-10)
+    assert m["e_folding_s"] == pytest.approx(small.rcfg.L / -np.log(rep["rho_max"]), rel=1e-6)
+    assert set(m["states"]) <= set(stability.state_labels(small.rcfg, names)) and len(m["states"]) == 4
+    assert 0.0 < sum(m["states"].values()) <= 1.0 + 1e-12
+    kappa = rep["gain_margin_m_bar"]
+    assert kappa > 1.0
+    ops = stability.operating_points(small.model, small.ref.q_d, small.rcfg, 24)
+    radii = lambda k: float(np.max(stability._radii_jit(small.model, small.gains._replace(m_bar=small.gains.m_bar * k),  # noqa: E731
+                                                         small.rcfg, ops)))
+    assert radii(0.99 * kappa) < 1.0 <= radii(1.02 * kappa)
