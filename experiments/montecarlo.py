@@ -353,6 +353,7 @@ def _tune(which, run, spec, rcfg, tc, say):
     from tuning import robust
 
     length = robust.training_windows(run.ref, rcfg.L, tc.window, tc.windows)[0].q_d.shape[1] - 1
+    held = [j for j, h in zip(run.model.body.joint_names, robust.held_joints(run.model, run.ref.q_d, rcfg.L)) if h]
     out = {}
     labels = {"nominal": ["nominal-tuned"], "robust": ["robust-tuned"], "both": ["nominal-tuned", "robust-tuned"]}[which]
     for label in labels:
@@ -360,8 +361,8 @@ def _tune(which, run, spec, rcfg, tc, say):
         say(f"tuning {label}: {tc.steps} Adam iterations (lr {tc.lr}), {tc.windows} windows of {length} periods"
             + (f", {tc.batch} plants per step ({tc.risk}{', alpha ' + str(tc.alpha) if tc.risk == 'cvar' else ''},"
                f" {'resampled' if tc.resample else 'fixed'}, seed {tc.seed})" if is_robust else ", nominal plant")
-            + (f"; integral rate of held joints priced at {tc.integral_weight:g} per e-fold" if tc.integral_weight > 0
-               else ""))
+            + (f"; integral rate of {', '.join(held)} priced at {tc.integral_weight:g} per e-fold"
+               if tc.integral_weight > 0 and held else ""))
         gains, res = robust.tune(run.model, run.gains, run.ref, rcfg, tc, spec=spec if is_robust else None,
                                  log=lambda line, label=label: say(f"  [{label}] {line}"))
         wall_s = float(sum(res.history["seconds"]))
