@@ -36,9 +36,9 @@ class RolloutConfig:
     """Static choices of the loop (hashable: changing one recompiles).
 
     controller: one of ``hydrojax.controllers.KINDS``. L: [s] sampling time. plant: ``PlantOptions``.
-    segment: control periods per checkpointed segment (0: no checkpointing; see tuning); K need
-        not be a multiple of it (the last segment is padded; a multiple of ``BLOCK`` runs
-        blocked inside).
+    segment: control periods per checkpointed segment (0: no checkpointing; see tuning), rounded
+        up to whole blocks of ``BLOCK`` (``effective_segment``); K need not be a multiple of it
+        (the last segment is padded).
     p_guard: [-] |P_L| beyond p_guard × P_relief (× P_s without relief) counts as divergence.
     v_guard: [-] |v| beyond v_guard × the joint's no-load speed counts as divergence.
     q_margin: [rad or m] beyond the joint limits counts as divergence.
@@ -205,7 +205,7 @@ def rollout(model: Model, gains: Gains, q_d, cfg: RolloutConfig = RolloutConfig(
         # scan, as jax.checkpoint's docs advise (the scan already keeps XLA from merging the
         # recomputation away; ~10 % faster).
         step = jax.checkpoint(period, prevent_cse=False)
-        inner = (lambda c, x: blocked_scan(step, c, x)) if S % BLOCK == 0 else (lambda c, x: jax.lax.scan(step, c, x))
+        inner = lambda c, x: blocked_scan(step, c, x)  # noqa: E731 (S is whole blocks)
         end, ys = _in_chunks(jax.checkpoint(inner, prevent_cse=False), carry, xs, S)
     else:
         end, ys = blocked_scan(period, carry, xs)
@@ -276,6 +276,9 @@ def pad_periods(xs, multiple: int):
 
 
 def effective_segment(K: int, segment: int) -> int:
-    """Periods per checkpointed segment that ``rollout`` uses for K periods: ``segment`` when
-    0 < segment < K, else 0 (a single plain scan)."""
-    return segment if 0 < segment < K else 0
+    """Periods per checkpointed segment that ``rollout`` uses for K periods: ``segment`` rounded
+    up to whole blocks of ``BLOCK`` when 0 < segment < K, else 0 (a single plain scan). Whole
+    blocks keep the periods inside a segment in the blocked loop: a segment of 100 or 250 periods
+    ran as one unblocked scan, its value+grad twice as long as at 1000 (experiments/PERF-NOTES.md,
+    round 4)."""
+    return -(-segment // BLOCK) * BLOCK if 0 < segment < K else 0

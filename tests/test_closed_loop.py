@@ -64,14 +64,18 @@ def test_tdc_equals_pid_in_closed_loop(small, kind):
 
 
 def test_checkpointed_rollout_with_a_remainder_equals_plain(small):
-    """K = 400 is not a multiple of 7: 57 segments of 7 periods, the last padded, against the plain
-    loop (values; the gradients of both are compared in tests/test_tuning.py)."""
+    """segment = 20 runs as 24 periods (whole blocks of 8) and K = 400 is not a multiple of 24: 17
+    segments, the last padded, against the plain loop (values; the gradients of both are compared
+    in tests/test_tuning.py)."""
     import dataclasses
 
     K = small.ref.q_d.shape[0] - 1
-    assert K % 7 != 0
+    from hydrojax.rollout import BLOCK, effective_segment
+
+    S = effective_segment(K, 20)
+    assert S == 24 and S % BLOCK == 0 and K % S != 0
     a = rollout_jit(small.model, small.gains, small.ref.q_d, small.rcfg)
-    b = rollout_jit(small.model, small.gains, small.ref.q_d, dataclasses.replace(small.rcfg, segment=7))
+    b = rollout_jit(small.model, small.gains, small.ref.q_d, dataclasses.replace(small.rcfg, segment=20))
     assert b.q.shape == a.q.shape
     for name in ("q", "v", "P_L", "u"):
         np.testing.assert_allclose(np.asarray(getattr(b, name)), np.asarray(getattr(a, name)), rtol=0,

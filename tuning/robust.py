@@ -155,11 +155,12 @@ def risk_measure(losses, risk: str = "mean", alpha: float = 0.25, temperature: f
 def training_windows(ref, L: float, window_s: float, windows: int):
     """(wref, segment, skip) of ``tune``'s loss: ``windows`` windows of ``window_s`` seconds spread
     over the task (``tuning.losses.windows``; at most the whole task), a checkpoint segment that
-    divides the window (0: none), and the first fifth of each window, its start-up transient, left
-    out of the loss."""
+    divides the window, whole blocks of ``rollout.BLOCK`` first (the rollout rounds a segment up
+    to whole blocks and pads the window to a multiple of it; 0: none), and the first fifth of each
+    window, its start-up transient, left out of the loss."""
     K = ref.q_d.shape[0] - 1
     length = min(int(round(window_s / L)), K)
-    seg = next((s for s in (100, 50, 25, 10) if length % s == 0 and length > s), 0)
+    seg = next((s for s in (200, 80, 40, 16, 8, 100, 50, 25, 10) if length % s == 0 and length > s), 0)
     return windows_of(ref, windows, length), seg, length // 5
 
 
