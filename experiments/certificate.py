@@ -32,7 +32,10 @@ oscillation  growth, or the loop's own oscillation grew: in the run without the 
 Both growth tests compare 5 s stretches: a mode with |ln ρ| < L / 5 s (an e-folding time over 5 s)
 changes a stretch's RMS by less than e, and a stable one's noise-driven variance is still building
 up over the window, so the study also gives the matrices over the plants outside that band (the
-ones a 12 s simulation can decide). Every disagreement is listed with its ρ, growth ratio,
+ones a 12 s simulation can decide). Over the growth stretch the certificate gives two verdicts:
+the worst frozen point (max ρ(A_k) ≥ 1) and the piecewise-frozen product of the maps over the
+stretch (``hydrojax.stability.stretch_rate`` ≥ 1: a perturbation grows over the stretch as a
+whole). Every disagreement is listed with its ρ, growth ratio,
 outcome and the reason; for every plant the certificate calls unstable over the growth stretch,
 the dominant mode at its worst point and the loop states that carry it (participation factors,
 ``hydrojax.stability.participation_factors``).
@@ -199,6 +202,7 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         rho = stability.plants_rho_max(models, axes, g, q_d, rcfg, args.points)
         rho_w = stability.plants_rho_max(models, axes, g, q_d[k_pulse:K_g + 1], rcfg, args.points)
+        rate_w = stability.plants_stretch_rate(models, axes, g, q_d[k_pulse:K_g + 1], rcfg, args.points)
         t_cert = time.perf_counter() - t0
         t0 = time.perf_counter()
         sim = mc.evaluate(models, axes, g, q_d, p_d, rcfg, keys, chunk=64, noise=noise)
@@ -218,6 +222,11 @@ def main(argv=None) -> int:
         # less than e, and a stable mode's noise-driven variance is still building up over the window)
         res = np.abs(np.log(rho_w)) >= rcfg.L / 5.0
         m_res = {t: _matrix(rho_w[res] >= 1.0, tr[res]) for t, tr in (("growth", grows), ("oscillation", oscillates))}
+        # the second verdict: the piecewise-frozen product over the stretch (its mean growth per
+        # period) instead of the worst frozen point
+        res_p = np.abs(np.log(rate_w)) >= rcfg.L / 5.0
+        m_prod = {t: _matrix(rate_w >= 1.0, tr) for t, tr in (("growth", grows), ("oscillation", oscillates))}
+        m_prod_res = {t: _matrix(rate_w[res_p] >= 1.0, tr[res_p]) for t, tr in (("growth", grows), ("oscillation", oscillates))}
         for t in total:
             for k in total[t]:
                 total[t][k] += m[t][k]
@@ -254,6 +263,11 @@ def main(argv=None) -> int:
             "matrix": m, "agreement": {t: (m[t]["tp"] + m[t]["tn"]) / args.n for t in m},
             "resolvable": {"plants": int(res.sum()), "matrix": m_res,
                            "agreement": {t: (mm["tp"] + mm["tn"]) / max(int(res.sum()), 1) for t, mm in m_res.items()}},
+            "product": {"matrix": m_prod, "agreement": {t: (mm["tp"] + mm["tn"]) / args.n for t, mm in m_prod.items()},
+                        "resolvable": {"plants": int(res_p.sum()), "matrix": m_prod_res,
+                                       "agreement": {t: (mm["tp"] + mm["tn"]) / max(int(res_p.sum()), 1)
+                                                     for t, mm in m_prod_res.items()}},
+                        "rate_window": rate_w.tolist()},
             "certificate_s": t_cert, "simulation_s": t_sim, "growth_s": t_growth,
             "rho": rho.tolist(), "rho_window": rho_w.tolist(), "diverged": div.tolist(), "growth": growth.tolist(),
             "own_oscillation": own.tolist(),
@@ -269,6 +283,12 @@ def main(argv=None) -> int:
             print(f"m_bar x{f:g} vs {t}, the {int(res.sum())} plants with |ln ρ| >= L / 5 s: agreement "
                   f"{(mm['tp'] + mm['tn']) / max(int(res.sum()), 1):.3f} (TP {mm['tp']} TN {mm['tn']} FP {mm['fp']} "
                   f"FN {mm['fn']})", flush=True)
+        for t, mm in m_prod.items():
+            mr = m_prod_res[t]
+            print(f"m_bar x{f:g} vs {t}, product over the stretch: agreement {(mm['tp'] + mm['tn']) / args.n:.3f} "
+                  f"(TP {mm['tp']} TN {mm['tn']} FP {mm['fp']} FN {mm['fn']}); the {int(res_p.sum())} resolvable "
+                  f"{(mr['tp'] + mr['tn']) / max(int(res_p.sum()), 1):.3f} (TP {mr['tp']} TN {mr['tn']} FP {mr['fp']} "
+                  f"FN {mr['fn']})", flush=True)
         print(f"   certificate {t_cert:.0f} s, whole-task simulation {t_sim:.0f} s, growth test {t_growth:.0f} s")
         for i, md in modes.items():
             print(f"   [mode] plant {i} ({'grew' if grows[i] else 'decayed'}, own oscillation x{own[i]:.2f}): "

@@ -78,6 +78,10 @@ def report_text(rep: dict) -> str:
     ]
     if "states" in m:  # participation factors: the loop states that carry the mode
         lines.append("  carried by " + ", ".join(f"{k} {v:.2f}" for k, v in m["states"].items()))
+    if "rate_task" in rep:
+        r = rep["rate_task"]
+        lines.append(f"over the whole task: mean growth per period {r:.6f} (the product of the points' one-period "
+                     f"maps: a perturbation {'decays' if r < 1 else 'grows'} by e in {rep['rate_e_folding_s']:.3g} s)")
     if "gain_margin_m_bar" in rep:
         lines.append(f"gain margin: x{rep['gain_margin_m_bar']:.3g} on m_bar, x{rep['gain_margin_all']:.3g} on all "
                      f"three knobs; delay margin: {rep['delay_margin_samples']} extra samples")

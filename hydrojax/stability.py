@@ -198,6 +198,73 @@ def spectral_radii(model, gains, cfg, ops: OperatingPoint, delay: int = 0):
     return jnp.max(jnp.abs(eigenvalues(model, gains, cfg, ops, delay)), axis=-1)
 
 
+def _balance(A, sweeps: int = 12):
+    """(m,) diagonal scaling d with D⁻¹ |A| D balanced, every state's off-diagonal row and column
+    sums equal (Osborne's iteration, all states at once). The loop's states are in rad, Pa, m
+    and mA, so A's entries span many decades; a product of such matrices keeps the small modes'
+    digits only in states of comparable scale."""
+    off = jnp.abs(A) * (1.0 - jnp.eye(A.shape[-1], dtype=A.dtype))
+
+    def sweep(_, d):
+        B = off * d[None, :] / d[:, None]
+        r, c = B.sum(axis=1), B.sum(axis=0)
+        return d * jnp.where((r > 0) & (c > 0), jnp.sqrt(r / jnp.where(c > 0, c, 1.0)), 1.0)
+
+    return jax.lax.fori_loop(0, sweeps, sweep, jnp.ones(A.shape[-1], A.dtype))
+
+
+def _normalised(C, s):
+    nrm = jnp.max(jnp.abs(C))
+    nrm = jnp.where(nrm > 0, nrm, 1.0)
+    return C / nrm, s + jnp.log(nrm)
+
+
+def _log_power(B, n: int):
+    """B^n = e^s C for a static n ≥ 1 (repeated squaring, C rescaled after every product so
+    that a fast mode over many periods neither overflows nor underflows): (C (m, m), s ())."""
+    C, s = None, jnp.zeros((), B.dtype)
+    P, sp = _normalised(B, jnp.zeros((), B.dtype))
+    while n:
+        if n & 1:
+            C, s = (P, sp) if C is None else _normalised(P @ C, s + sp)
+        n >>= 1
+        if n:
+            P, sp = _normalised(P @ P, 2.0 * sp)
+    return C, s
+
+
+def stretch_rate(As, periods: int):
+    """() ρ̄ = ρ(Φ)^(1/N), the mean growth per period of the linearised time-varying loop over a
+    stretch of the task: Φ = A_P^n ⋯ A_2^n A_1^n is the piecewise-frozen product of the
+    one-period maps As (P, m, m) at P operating points in task order, each held for
+    n = ``periods`` periods (N = P n in all).
+
+    The worst frozen ρ(A_k) says whether the loop is unstable at some instant; ρ̄ says whether a
+    perturbation grows over the stretch as a whole. A point past 1 for a short stretch while the
+    rest contracts gives max ρ > 1 but ρ̄ < 1; stable points can also make a growing product
+    (switched systems), which max ρ cannot see. For a task that repeats, over one repetition ρ̄
+    is the Floquet multiplier of the frozen-point approximation of the loop's monodromy matrix.
+    ρ(Φ) does not depend on the states' units (a similarity of every A_k); the factors are
+    balanced once (``_balance``) and rescaled as they are multiplied, so N may be large."""
+    d = _balance(jnp.sum(jnp.abs(As), axis=0))
+    Bs = As * d[None, None, :] / d[None, :, None]
+
+    def step(carry, B):
+        Phi, s = carry
+        C, sc = _log_power(B, periods)
+        return _normalised(C @ Phi, s + sc), None
+
+    m = As.shape[-1]
+    (Phi, s), _ = jax.lax.scan(step, (jnp.eye(m, dtype=As.dtype), jnp.zeros((), As.dtype)), Bs)
+    log_rho = s + jnp.log(jnp.max(jnp.abs(jnp.linalg.eigvals(Phi))))
+    return jnp.exp(log_rho / (periods * As.shape[0]))
+
+
+def periods_per_point(K: int, n_points: int) -> int:
+    """Periods each of ``point_indices(K, n_points)`` stands for in ``stretch_rate`` (≥ 1)."""
+    return max(1, int(round(K / len(point_indices(K, n_points)))))
+
+
 def margin(model, gains, cfg, ops: OperatingPoint, temperature: float = 1e-5):
     """() smooth, differentiable stability margin 1 − smax_k ρ(A_k): positive when stable.
 
@@ -210,7 +277,15 @@ def margin(model, gains, cfg, ops: OperatingPoint, temperature: float = 1e-5):
     return 1.0 - temperature * jax.nn.logsumexp(lam.ravel() / temperature)
 
 
+def radii_and_rate(model, gains, cfg, ops: OperatingPoint, periods: int):
+    """((P,) ρ(A_k), () ``stretch_rate`` of the same maps held ``periods`` periods each): the
+    frozen and the piecewise-frozen verdict from one batch of Jacobians."""
+    As = jax.vmap(lambda op: jacobian(model, gains, cfg, op))(ops)
+    return jnp.max(jnp.abs(jnp.linalg.eigvals(As)), axis=-1), stretch_rate(As, periods)
+
+
 _radii_jit = jax.jit(spectral_radii, static_argnames=("cfg", "delay"))
+_radii_rate_jit = jax.jit(radii_and_rate, static_argnames=("cfg", "periods"))
 _eig_jit = jax.jit(eigenvalues, static_argnames=("cfg", "delay"))
 
 
@@ -371,10 +446,13 @@ def analyse(model, gains, q_d, cfg: RolloutConfig, n_points: int = DEFAULT_POINT
 
     q_d: (K+1, n) joint references. Returns a dict: points (period indices), t_s, rho (P,),
     rho_max, worst (index, t_s, dominant mode), stable (every ρ < 1), margin (1 − max ρ), and with
-    ``margins``: gain_margin_m_bar, gain_margin_all, delay_margin_samples."""
+    ``margins``: gain_margin_m_bar, gain_margin_all, delay_margin_samples. ``stable`` is the frozen
+    verdict (every point); rate_task, the piecewise-frozen product's mean growth per period over
+    the task (``stretch_rate``), says whether a perturbation grows over the task as a whole."""
     idx = point_indices(q_d.shape[0] - 1, n_points)
     ops = operating_points(model, q_d, cfg, n_points)
-    rho = np.asarray(_radii_jit(model, gains, cfg, ops))
+    rho, rate = _radii_rate_jit(model, gains, cfg, ops, periods_per_point(q_d.shape[0] - 1, n_points))
+    rho = np.asarray(rho)
     w = int(np.argmax(rho))
     op_w = jax.tree.map(lambda x: x[w], ops)
     lam = np.asarray(_eig_jit(model, gains, cfg, jax.tree.map(lambda x: x[w : w + 1], ops)))[0]
@@ -385,6 +463,9 @@ def analyse(model, gains, q_d, cfg: RolloutConfig, n_points: int = DEFAULT_POINT
         "rho_max": float(rho.max()),
         "margin": float(1.0 - rho.max()),
         "stable": bool(rho.max() < 1.0),
+        # the mean growth per period over the whole task (``stretch_rate`` of the points' maps)
+        "rate_task": float(rate),
+        "rate_e_folding_s": float(cfg.L / abs(np.log(float(rate)))) if 0 < float(rate) != 1 else float("inf"),
         "worst": {"point": int(idx[w]), "t_s": float(idx[w] * cfg.L),
                   "mode": dominant_mode(model, gains, cfg, op_w, joint_names)},
         "eigenvalues_worst": {"re": lam.real.tolist(), "im": lam.imag.tolist()},
@@ -400,8 +481,9 @@ def analyse(model, gains, q_d, cfg: RolloutConfig, n_points: int = DEFAULT_POINT
 
 __all__ = ["OperatingPoint", "operating_point", "operating_points", "point_indices", "period_map", "jacobian",
            "eigenvalues", "spectral_radii", "margin", "gain_margin", "delay_margin", "dominant_mode", "participation_factors",
-           "state_labels", "analyse",
-           "analysis_config", "plants_rho_max", "delay_radius"]
+           "state_labels", "analyse", "radii_and_rate",
+           "analysis_config", "plants_rho_max", "delay_radius", "stretch_rate", "periods_per_point",
+           "plants_stretch_rate"]
 
 
 def _plant_rho_max(model, gains, q_d, cfg, n_points):
@@ -414,6 +496,19 @@ def plants_rho_max(models, axes, gains, q_d, cfg: RolloutConfig, n_points: int =
     with vmap axes ``axes``, as ``tuning.montecarlo.sample_models`` makes), ``chunk`` plants per
     compiled call. Host-side; the operating points are each plant's own."""
     return over_plants(lambda mb: _batched_rho(mb, gains, q_d, axes=axes, cfg=cfg, n_points=n_points),
+                       models, axes, chunk)
+
+
+def _plant_stretch_rate(model, gains, q_d, cfg, n_points):
+    ops = operating_points(model, q_d, cfg, n_points)
+    As = jax.vmap(lambda op: jacobian(model, gains, cfg, op))(ops)
+    return stretch_rate(As, periods_per_point(q_d.shape[0] - 1, n_points))
+
+
+def plants_stretch_rate(models, axes, gains, q_d, cfg: RolloutConfig, n_points: int = 32, chunk: int = 64) -> np.ndarray:
+    """(N,) ``stretch_rate`` over q_d (K+1, n) of each of N sampled plants (as ``plants_rho_max``:
+    each plant at its own ``n_points`` operating points, ``chunk`` plants per compiled call)."""
+    return over_plants(lambda mb: _batched_stretch(mb, gains, q_d, axes=axes, cfg=cfg, n_points=n_points),
                        models, axes, chunk)
 
 
@@ -437,3 +532,9 @@ def over_plants(fn, models, axes, chunk: int, *batched):
 def _batched_rho(models, gains, q_d, *, axes, cfg, n_points):
     """(B,) ``_plant_rho_max`` of a batch of plants (vmap axes ``axes``, a static argument)."""
     return jax.vmap(lambda m: _plant_rho_max(m, gains, q_d, cfg, n_points), in_axes=(axes,))(models)
+
+
+@functools.partial(jax.jit, static_argnames=("axes", "cfg", "n_points"))
+def _batched_stretch(models, gains, q_d, *, axes, cfg, n_points):
+    """(B,) ``_plant_stretch_rate`` of a batch of plants."""
+    return jax.vmap(lambda m: _plant_stretch_rate(m, gains, q_d, cfg, n_points), in_axes=(axes,))(models)

@@ -283,6 +283,58 @@ def test_participation_factors_are_the_eigenvalue_sensitivities():
     np.testing.assert_allclose(p3, [0.0, 1.0, 0.0], atol=1e-12)
 
 
+def test_stretch_rate_is_the_growth_of_the_frozen_product():
+    """ρ(A_P^n ⋯ A_1^n)^(1/Pn) against numpy's own matrix powers and product (float64); a constant
+    map gives its own ρ; a switched pair of stable maps whose product grows reads > 1 where
+    max ρ(A_k) < 1; unchanged when the states are rescaled by 10 decades either way; a stretch
+    long enough to overflow a plain product (ρ 1.05 over 40 000 periods) stays finite."""
+    rng = np.random.default_rng(5)
+    m = 6
+    As = rng.normal(size=(3, m, m)) / 2.5
+    n = 7
+    Phi = np.eye(m)
+    for A in As:
+        Phi = np.linalg.matrix_power(A, n) @ Phi
+    want = np.max(np.abs(np.linalg.eigvals(Phi))) ** (1.0 / (3 * n))
+    assert float(stability.stretch_rate(jnp.asarray(As), n)) == pytest.approx(want, rel=1e-10)
+    rho0 = np.max(np.abs(np.linalg.eigvals(As[0])))
+    assert float(stability.stretch_rate(jnp.asarray(As[:1].repeat(4, 0)), 50)) == pytest.approx(rho0, rel=1e-10)
+    A1 = np.array([[0.5, 2.0], [0.0, 0.5]])  # each ρ = 0.5; A2 A1 has ρ 1.28 (switched-system growth)
+    A2 = A1.T.copy()
+    pair = jnp.asarray(np.stack([A1, A2]))
+    assert np.max(np.abs(np.linalg.eigvals(A1))) < 1 and np.max(np.abs(np.linalg.eigvals(A2))) < 1
+    r = float(stability.stretch_rate(pair, 1))
+    assert r == pytest.approx(np.max(np.abs(np.linalg.eigvals(A2 @ A1))) ** 0.5, rel=1e-12) and r > 1
+    D = 10.0 ** rng.uniform(-5, 5, m)  # states in Pa, rad, mA …
+    scaled = jnp.asarray(As * D[None, :, None] / D[None, None, :])
+    assert float(stability.stretch_rate(scaled, n)) == pytest.approx(want, rel=1e-8)
+    Q, _ = np.linalg.qr(rng.normal(size=(m, m)))
+    fast = jnp.asarray((1.05 * Q)[None].repeat(4, 0))  # 1.05^40000 overflows float64
+    assert float(stability.stretch_rate(fast, 10_000)) == pytest.approx(1.05, rel=1e-10)
+
+
+def test_plants_stretch_rate_per_plant_and_near_the_frozen_radii(small):
+    """Two sampled plants of the two-joint arm: the batched rate equals each plant's own product
+    of its maps; over a slowly varying stretch ρ̄ lies within the range of the frozen radii (up
+    to the O(1/n) coupling of the points' eigenvectors)."""
+    from tuning import montecarlo as mc
+
+    cfg, q_d, P = small.rcfg, small.ref.q_d, 8
+    spec = mc.parse_spec({})
+    models = mc.sample_models(small.model, spec, jax.random.PRNGKey(2), 2)
+    axes = mc.batch_axes(small.model, spec)
+    rates = stability.plants_stretch_rate(models, axes, small.gains, q_d, cfg, P, chunk=2)
+    n = stability.periods_per_point(q_d.shape[0] - 1, P)
+    for i in range(2):
+        m = jax.tree.map(lambda x, a: x if a is None else x[i], models, axes, is_leaf=lambda x: x is None)
+        ops = stability.operating_points(m, q_d, cfg, P)
+        As = np.stack([np.asarray(stability.jacobian(m, small.gains, cfg, jax.tree.map(lambda x: x[k], ops)))
+                       for k in range(P)])
+        rho = np.max(np.abs(np.linalg.eigvals(As)), axis=-1)
+        assert float(stability.stretch_rate(jnp.asarray(As), n)) == pytest.approx(rates[i], rel=1e-10)
+        assert rho.min() - 1e-4 <= rates[i] <= rho.max() + 1e-4, (rates[i], rho)
+
+
 def test_state_labels_name_the_period_maps_states(small):
     """One label per entry of ``period_map``'s state (with a delay FIFO too), each at its place:
     the q entries hold the operating point's q, the error history zeros, u(k-1) its current."""
@@ -319,3 +371,8 @@ def test_analyse_reports_the_worst_mode_its_states_and_margins(small):
     radii = lambda k: float(np.max(stability._radii_jit(small.model, small.gains._replace(m_bar=small.gains.m_bar * k),  # noqa: E731
                                                          small.rcfg, ops)))
     assert radii(0.99 * kappa) < 1.0 <= radii(1.02 * kappa)
+    # the task as a whole: the product of the same 24 maps, below 1 for this stable loop
+    As = jax.vmap(lambda op: stability.jacobian(small.model, small.gains, small.rcfg, op))(ops)
+    n = stability.periods_per_point(small.ref.q_d.shape[0] - 1, 24)
+    assert rep["rate_task"] == pytest.approx(float(stability.stretch_rate(As, n)), rel=1e-12) and rep["rate_task"] < 1.0
+    assert rep["rate_e_folding_s"] == pytest.approx(small.rcfg.L / -np.log(rep["rate_task"]), rel=1e-9)
