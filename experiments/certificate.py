@@ -138,6 +138,12 @@ def window_modes(models, axes, gains, q_d, rcfg, plants, n_points: int, joint_na
     return out
 
 
+def _agreement(m) -> str:
+    """(TP + TN) / N of a confusion matrix, 'n/a' over no plants."""
+    n = sum(m.values())
+    return f"{(m['tp'] + m['tn']) / n:.3f}" if n else "n/a (no plants)"
+
+
 def _matrix(unstable, truth):
     import numpy as np
 
@@ -203,6 +209,11 @@ def main(argv=None) -> int:
         rho = stability.plants_rho_max(models, axes, g, q_d, rcfg, args.points)
         rho_w = stability.plants_rho_max(models, axes, g, q_d[k_pulse:K_g + 1], rcfg, args.points)
         rate_w = stability.plants_stretch_rate(models, axes, g, q_d[k_pulse:K_g + 1], rcfg, args.points)
+        nonfinite = np.flatnonzero(~(np.isfinite(rho) & np.isfinite(rho_w) & np.isfinite(rate_w)))
+        if nonfinite.size:  # no verdict there: counted unstable (ρ = inf), never silently stable
+            print(f"m_bar x{f:g}: the linearised loop is not finite for plants {nonfinite.tolist()}: counted unstable",
+                  flush=True)
+            rho, rho_w, rate_w = (np.where(np.isfinite(x), x, np.inf) for x in (rho, rho_w, rate_w))
         t_cert = time.perf_counter() - t0
         t0 = time.perf_counter()
         sim = mc.evaluate(models, axes, g, q_d, p_d, rcfg, keys, chunk=64, noise=noise)
@@ -281,13 +292,13 @@ def main(argv=None) -> int:
                   f"(TP {mm['tp']} TN {mm['tn']} FP {mm['fp']} FN {mm['fn']})", flush=True)
         for t, mm in m_res.items():
             print(f"m_bar x{f:g} vs {t}, the {int(res.sum())} plants with |ln ρ| >= L / 5 s: agreement "
-                  f"{(mm['tp'] + mm['tn']) / max(int(res.sum()), 1):.3f} (TP {mm['tp']} TN {mm['tn']} FP {mm['fp']} "
+                  f"{_agreement(mm)} (TP {mm['tp']} TN {mm['tn']} FP {mm['fp']} "
                   f"FN {mm['fn']})", flush=True)
         for t, mm in m_prod.items():
             mr = m_prod_res[t]
             print(f"m_bar x{f:g} vs {t}, product over the stretch: agreement {(mm['tp'] + mm['tn']) / args.n:.3f} "
                   f"(TP {mm['tp']} TN {mm['tn']} FP {mm['fp']} FN {mm['fn']}); the {int(res_p.sum())} resolvable "
-                  f"{(mr['tp'] + mr['tn']) / max(int(res_p.sum()), 1):.3f} (TP {mr['tp']} TN {mr['tn']} FP {mr['fp']} "
+                  f"{_agreement(mr)} (TP {mr['tp']} TN {mr['tn']} FP {mr['fp']} "
                   f"FN {mr['fn']})", flush=True)
         print(f"   certificate {t_cert:.0f} s, whole-task simulation {t_sim:.0f} s, growth test {t_growth:.0f} s")
         for i, md in modes.items():

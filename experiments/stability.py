@@ -49,8 +49,12 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    rep = stability.analyse(run.model, gains, run.ref.q_d, run.rcfg, n_points=args.points,
-                            margins=not args.no_margins, joint_names=run.model.body.joint_names)
+    try:
+        rep = stability.analyse(run.model, gains, run.ref.q_d, run.rcfg, n_points=args.points,
+                                margins=not args.no_margins, joint_names=run.model.body.joint_names)
+    except ValueError as err:  # a task too short to linearise, or a non-finite linearisation
+        print(f"hydrojax stability: {err}", file=sys.stderr)
+        return 2
     rep["wall_s"] = time.perf_counter() - t0
     rep["gains"] = gains_io.gains_to_json(gains, run.rcfg.L, run.model.body.joint_names)
     print(report_text(rep))

@@ -448,11 +448,17 @@ def analyse(model, gains, q_d, cfg: RolloutConfig, n_points: int = DEFAULT_POINT
     rho_max, worst (index, t_s, dominant mode), stable (every ρ < 1), margin (1 − max ρ), and with
     ``margins``: gain_margin_m_bar, gain_margin_all, delay_margin_samples. ``stable`` is the frozen
     verdict (every point); rate_task, the piecewise-frozen product's mean growth per period over
-    the task (``stretch_rate``), says whether a perturbation grows over the task as a whole."""
+    the task (``stretch_rate``), says whether a perturbation grows over the task as a whole.
+    Raises ValueError when the one-period map is not finite at some point."""
     idx = point_indices(q_d.shape[0] - 1, n_points)
     ops = operating_points(model, q_d, cfg, n_points)
     rho, rate = _radii_rate_jit(model, gains, cfg, ops, periods_per_point(q_d.shape[0] - 1, n_points))
     rho = np.asarray(rho)
+    bad = np.flatnonzero(~np.isfinite(rho))
+    if bad.size:
+        raise ValueError(f"the linearised loop is not finite at {bad.size} of {len(rho)} operating points (the first "
+                         f"at t = {idx[bad[0]] * cfg.L:.2f} s): the plant or the gains give a non-finite one-period map "
+                         "there, so no spectral radius can be read")
     w = int(np.argmax(rho))
     op_w = jax.tree.map(lambda x: x[w], ops)
     lam = np.asarray(_eig_jit(model, gains, cfg, jax.tree.map(lambda x: x[w : w + 1], ops)))[0]

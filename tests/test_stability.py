@@ -376,3 +376,11 @@ def test_analyse_reports_the_worst_mode_its_states_and_margins(small):
     n = stability.periods_per_point(small.ref.q_d.shape[0] - 1, 24)
     assert rep["rate_task"] == pytest.approx(float(stability.stretch_rate(As, n)), rel=1e-12) and rep["rate_task"] < 1.0
     assert rep["rate_e_folding_s"] == pytest.approx(small.rcfg.L / -np.log(rep["rate_task"]), rel=1e-9)
+
+
+def test_analyse_names_a_non_finite_linearisation(small):
+    """A plant whose one-period map is not finite (an oil stiffness of NaN) is a clear error naming
+    how many operating points and where, not a report with NaN radii or a linear-algebra crash."""
+    bad = small.model.replace(hyd=small.model.hyd.replace(beta_e=small.model.hyd.beta_e * jnp.nan))
+    with pytest.raises(ValueError, match=r"not finite at 24 of 24 operating points \(the first at t = "):
+        stability.analyse(bad, small.gains, small.ref.q_d, small.rcfg, n_points=24, margins=False)
