@@ -207,8 +207,7 @@ def main(argv=None) -> int:
         g = run.gains._replace(m_bar=run.gains.m_bar * f)
         t0 = time.perf_counter()
         rho = stability.plants_rho_max(models, axes, g, q_d, rcfg, args.points)
-        rho_w = stability.plants_rho_max(models, axes, g, q_d[k_pulse:K_g + 1], rcfg, args.points)
-        rate_w = stability.plants_stretch_rate(models, axes, g, q_d[k_pulse:K_g + 1], rcfg, args.points)
+        rho_w, rate_w = stability.plants_rho_and_rate(models, axes, g, q_d[k_pulse:K_g + 1], rcfg, args.points)
         nonfinite = np.flatnonzero(~(np.isfinite(rho) & np.isfinite(rho_w) & np.isfinite(rate_w)))
         if nonfinite.size:  # no verdict there: counted unstable (ρ = inf), never silently stable
             print(f"m_bar x{f:g}: the linearised loop is not finite for plants {nonfinite.tolist()}: counted unstable",
@@ -232,12 +231,13 @@ def main(argv=None) -> int:
         # e-folding time of at most 5 s (closer to 1, a decay or growth changes a stretch's RMS by
         # less than e, and a stable mode's noise-driven variance is still building up over the window)
         res = np.abs(np.log(rho_w)) >= rcfg.L / 5.0
-        m_res = {t: _matrix(rho_w[res] >= 1.0, tr[res]) for t, tr in (("growth", grows), ("oscillation", oscillates))}
+        local = (("growth", grows), ("oscillation", oscillates))
+        m_res = {t: _matrix(rho_w[res] >= 1.0, tr[res]) for t, tr in local}
         # the second verdict: the piecewise-frozen product over the stretch (its mean growth per
         # period) instead of the worst frozen point
         res_p = np.abs(np.log(rate_w)) >= rcfg.L / 5.0
-        m_prod = {t: _matrix(rate_w >= 1.0, tr) for t, tr in (("growth", grows), ("oscillation", oscillates))}
-        m_prod_res = {t: _matrix(rate_w[res_p] >= 1.0, tr[res_p]) for t, tr in (("growth", grows), ("oscillation", oscillates))}
+        m_prod = {t: _matrix(rate_w >= 1.0, tr) for t, tr in local}
+        m_prod_res = {t: _matrix(rate_w[res_p] >= 1.0, tr[res_p]) for t, tr in local}
         for t in total:
             for k in total[t]:
                 total[t][k] += m[t][k]
@@ -296,7 +296,7 @@ def main(argv=None) -> int:
                   f"FN {mm['fn']})", flush=True)
         for t, mm in m_prod.items():
             mr = m_prod_res[t]
-            print(f"m_bar x{f:g} vs {t}, product over the stretch: agreement {(mm['tp'] + mm['tn']) / args.n:.3f} "
+            print(f"m_bar x{f:g} vs {t}, product over the stretch: agreement {_agreement(mm)} "
                   f"(TP {mm['tp']} TN {mm['tn']} FP {mm['fp']} FN {mm['fn']}); the {int(res_p.sum())} resolvable "
                   f"{_agreement(mr)} (TP {mr['tp']} TN {mr['tn']} FP {mr['fp']} "
                   f"FN {mr['fn']})", flush=True)

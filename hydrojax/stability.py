@@ -188,9 +188,14 @@ def jacobian(model: Model, gains: Gains, cfg: RolloutConfig, op: OperatingPoint,
     return jax.jacfwd(f)(x0)
 
 
+def jacobians(model, gains, cfg, ops: OperatingPoint, delay: int = 0):
+    """(P, m, m) A_k at every operating point of the batch ``ops``."""
+    return jax.vmap(lambda op: jacobian(model, gains, cfg, op, delay))(ops)
+
+
 def eigenvalues(model, gains, cfg, ops: OperatingPoint, delay: int = 0):
     """(P, m) complex eigenvalues of A_k at every operating point of the batch ``ops``."""
-    return jax.vmap(lambda op: jnp.linalg.eigvals(jacobian(model, gains, cfg, op, delay)))(ops)
+    return jnp.linalg.eigvals(jacobians(model, gains, cfg, ops, delay))
 
 
 def spectral_radii(model, gains, cfg, ops: OperatingPoint, delay: int = 0):
@@ -260,6 +265,12 @@ def stretch_rate(As, periods: int):
     return jnp.exp(log_rho / (periods * As.shape[0]))
 
 
+def e_folding_s(modulus: float, L: float) -> float:
+    """[s] time in which a mode of modulus |λ| per period L decays (|λ| < 1) or grows (> 1) by
+    e: L / |ln |λ||, inf at |λ| = 1 (or 0)."""
+    return float(L / abs(np.log(modulus))) if 0 < modulus != 1 else float("inf")
+
+
 def periods_per_point(K: int, n_points: int) -> int:
     """Periods each of ``point_indices(K, n_points)`` stands for in ``stretch_rate`` (≥ 1)."""
     return max(1, int(round(K / len(point_indices(K, n_points)))))
@@ -280,7 +291,7 @@ def margin(model, gains, cfg, ops: OperatingPoint, temperature: float = 1e-5):
 def radii_and_rate(model, gains, cfg, ops: OperatingPoint, periods: int):
     """((P,) ρ(A_k), () ``stretch_rate`` of the same maps held ``periods`` periods each): the
     frozen and the piecewise-frozen verdict from one batch of Jacobians."""
-    As = jax.vmap(lambda op: jacobian(model, gains, cfg, op))(ops)
+    As = jacobians(model, gains, cfg, ops)
     return jnp.max(jnp.abs(jnp.linalg.eigvals(As)), axis=-1), stretch_rate(As, periods)
 
 
@@ -430,8 +441,7 @@ def dominant_mode(model, gains, cfg, op: OperatingPoint, joint_names=None, state
     labels = state_labels(cfg, names)
     return {
         "modulus": float(abs(z)),
-        # [s] time for the mode to decay (|λ| < 1) or grow (> 1) by e: L / |ln |λ||
-        "e_folding_s": float(L / abs(np.log(abs(z)))) if 0 < abs(z) != 1 else float("inf"),
+        "e_folding_s": e_folding_s(abs(z), L),
         "frequency_hz": float(abs(np.angle(z)) / (2 * np.pi * L)),
         "damping_ratio": float(-s.real / abs(s)) if np.isfinite(abs(s)) and abs(s) > 0 else None,
         "joints": [names[j] for j in order if share[j] >= 0.3],
@@ -471,7 +481,7 @@ def analyse(model, gains, q_d, cfg: RolloutConfig, n_points: int = DEFAULT_POINT
         "stable": bool(rho.max() < 1.0),
         # the mean growth per period over the whole task (``stretch_rate`` of the points' maps)
         "rate_task": float(rate),
-        "rate_e_folding_s": float(cfg.L / abs(np.log(float(rate)))) if 0 < float(rate) != 1 else float("inf"),
+        "rate_e_folding_s": e_folding_s(float(rate), cfg.L),
         "worst": {"point": int(idx[w]), "t_s": float(idx[w] * cfg.L),
                   "mode": dominant_mode(model, gains, cfg, op_w, joint_names)},
         "eigenvalues_worst": {"re": lam.real.tolist(), "im": lam.imag.tolist()},
@@ -487,9 +497,9 @@ def analyse(model, gains, q_d, cfg: RolloutConfig, n_points: int = DEFAULT_POINT
 
 __all__ = ["OperatingPoint", "operating_point", "operating_points", "point_indices", "period_map", "jacobian",
            "eigenvalues", "spectral_radii", "margin", "gain_margin", "delay_margin", "dominant_mode", "participation_factors",
-           "state_labels", "analyse", "radii_and_rate",
+           "state_labels", "analyse", "radii_and_rate", "jacobians", "e_folding_s",
            "analysis_config", "plants_rho_max", "delay_radius", "stretch_rate", "periods_per_point",
-           "plants_stretch_rate"]
+           "plants_rho_and_rate"]
 
 
 def _plant_rho_max(model, gains, q_d, cfg, n_points):
@@ -505,16 +515,17 @@ def plants_rho_max(models, axes, gains, q_d, cfg: RolloutConfig, n_points: int =
                        models, axes, chunk)
 
 
-def _plant_stretch_rate(model, gains, q_d, cfg, n_points):
+def _plant_rho_and_rate(model, gains, q_d, cfg, n_points):
     ops = operating_points(model, q_d, cfg, n_points)
-    As = jax.vmap(lambda op: jacobian(model, gains, cfg, op))(ops)
-    return stretch_rate(As, periods_per_point(q_d.shape[0] - 1, n_points))
+    rho, rate = radii_and_rate(model, gains, cfg, ops, periods_per_point(q_d.shape[0] - 1, n_points))
+    return jnp.max(rho), rate
 
 
-def plants_stretch_rate(models, axes, gains, q_d, cfg: RolloutConfig, n_points: int = 32, chunk: int = 64) -> np.ndarray:
-    """(N,) ``stretch_rate`` over q_d (K+1, n) of each of N sampled plants (as ``plants_rho_max``:
-    each plant at its own ``n_points`` operating points, ``chunk`` plants per compiled call)."""
-    return over_plants(lambda mb: _batched_stretch(mb, gains, q_d, axes=axes, cfg=cfg, n_points=n_points),
+def plants_rho_and_rate(models, axes, gains, q_d, cfg: RolloutConfig, n_points: int = 32, chunk: int = 64):
+    """((N,) worst spectral radius, (N,) ``stretch_rate``) over q_d (K+1, n) of each of N sampled
+    plants, both verdicts from one batch of Jacobians per plant (as ``plants_rho_max``: each plant
+    at its own ``n_points`` operating points, ``chunk`` plants per compiled call). Host-side."""
+    return over_plants(lambda mb: _batched_rho_and_rate(mb, gains, q_d, axes=axes, cfg=cfg, n_points=n_points),
                        models, axes, chunk)
 
 
@@ -541,6 +552,6 @@ def _batched_rho(models, gains, q_d, *, axes, cfg, n_points):
 
 
 @functools.partial(jax.jit, static_argnames=("axes", "cfg", "n_points"))
-def _batched_stretch(models, gains, q_d, *, axes, cfg, n_points):
-    """(B,) ``_plant_stretch_rate`` of a batch of plants."""
-    return jax.vmap(lambda m: _plant_stretch_rate(m, gains, q_d, cfg, n_points), in_axes=(axes,))(models)
+def _batched_rho_and_rate(models, gains, q_d, *, axes, cfg, n_points):
+    """((B,), (B,)) ``_plant_rho_and_rate`` of a batch of plants."""
+    return jax.vmap(lambda m: _plant_rho_and_rate(m, gains, q_d, cfg, n_points), in_axes=(axes,))(models)

@@ -313,17 +313,17 @@ def test_stretch_rate_is_the_growth_of_the_frozen_product():
     assert float(stability.stretch_rate(fast, 10_000)) == pytest.approx(1.05, rel=1e-10)
 
 
-def test_plants_stretch_rate_per_plant_and_near_the_frozen_radii(small):
-    """Two sampled plants of the two-joint arm: the batched rate equals each plant's own product
-    of its maps; over a slowly varying stretch ρ̄ lies within the range of the frozen radii (up
-    to the O(1/n) coupling of the points' eigenvectors)."""
+def test_plants_rho_and_rate_per_plant_and_near_the_frozen_radii(small):
+    """Two sampled plants of the two-joint arm: the batched worst radius and rate equal each
+    plant's own max ρ(A_k) and product of its maps; over a slowly varying stretch ρ̄ lies within
+    the range of the frozen radii (up to the O(1/n) coupling of the points' eigenvectors)."""
     from tuning import montecarlo as mc
 
     cfg, q_d, P = small.rcfg, small.ref.q_d, 8
     spec = mc.parse_spec({})
     models = mc.sample_models(small.model, spec, jax.random.PRNGKey(2), 2)
     axes = mc.batch_axes(small.model, spec)
-    rates = stability.plants_stretch_rate(models, axes, small.gains, q_d, cfg, P, chunk=2)
+    worst, rates = stability.plants_rho_and_rate(models, axes, small.gains, q_d, cfg, P, chunk=2)
     n = stability.periods_per_point(q_d.shape[0] - 1, P)
     for i in range(2):
         m = jax.tree.map(lambda x, a: x if a is None else x[i], models, axes, is_leaf=lambda x: x is None)
@@ -332,6 +332,7 @@ def test_plants_stretch_rate_per_plant_and_near_the_frozen_radii(small):
                        for k in range(P)])
         rho = np.max(np.abs(np.linalg.eigvals(As)), axis=-1)
         assert float(stability.stretch_rate(jnp.asarray(As), n)) == pytest.approx(rates[i], rel=1e-10)
+        assert worst[i] == pytest.approx(rho.max(), rel=1e-10)
         assert rho.min() - 1e-4 <= rates[i] <= rho.max() + 1e-4, (rates[i], rho)
 
 
@@ -372,7 +373,7 @@ def test_analyse_reports_the_worst_mode_its_states_and_margins(small):
                                                          small.rcfg, ops)))
     assert radii(0.99 * kappa) < 1.0 <= radii(1.02 * kappa)
     # the task as a whole: the product of the same 24 maps, below 1 for this stable loop
-    As = jax.vmap(lambda op: stability.jacobian(small.model, small.gains, small.rcfg, op))(ops)
+    As = stability.jacobians(small.model, small.gains, small.rcfg, ops)
     n = stability.periods_per_point(small.ref.q_d.shape[0] - 1, 24)
     assert rep["rate_task"] == pytest.approx(float(stability.stretch_rate(As, n)), rel=1e-12) and rep["rate_task"] < 1.0
     assert rep["rate_e_folding_s"] == pytest.approx(small.rcfg.L / -np.log(rep["rate_task"]), rel=1e-9)
