@@ -117,7 +117,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="hydrojax montecarlo", description=__doc__.splitlines()[0],
                                  epilog=safety.exit_help("a gain set diverged on every plant (some plants "
                                                          "diverging is a result: diverged_fraction)"))
-    ap.add_argument("--config", help="TOML config; its [montecarlo] section sets the uncertainty (MONTECARLO.md)")
+    ap.add_argument("--config", help="TOML config; its [montecarlo] section sets the uncertainty (experiments/MONTECARLO.md in the repository)")
     ap.add_argument("--gains", action="append", default=[], help="gains.json to evaluate (repeatable)")
     ap.add_argument("--compare", nargs="+", default=[], metavar="GAINS", help="more gains.json files to compare")
     ap.add_argument("--tune", choices=("none", "nominal", "robust", "both"), default="none",
