@@ -2,8 +2,12 @@
 hysteresis (play / backlash operator) and joint Coulomb + Stribeck friction (MODEL.md, eq. 6).
 
 All functions are pure ``jax.numpy`` on (n,) arrays (or broadcastable scalars). The corners of the
-ideal piecewise-linear maps are rounded with a softplus of width ``smooth``:
+dead zone are rounded with a softplus of width ``smooth``:
     relu(x) ≈ s·softplus(x/s) = s·log(1 + exp(x/s)),  error ≤ s·log 2 (at x = 0), C∞.
+The play's corners are rounded with a quadratic over ±h instead (C¹, exactly relu for |x| ≥ h):
+a softplus is never exactly zero, and a play applied once per period integrates that remainder.
+With the arm's r = 0.15 mA and s = 0.05 mA, a softplus play followed an input held inside its
+band half-way in 5 periods (5 ms): a short lag, not a hysteresis.
 """
 
 from __future__ import annotations
@@ -37,12 +41,27 @@ def dead_zone(u: Array, width: Array, smooth: Array) -> Array:
     return _soft_relu(u - width, smooth) - _soft_relu(-u - width, smooth)
 
 
+def _corner_relu(x, h):
+    """max(x, 0) with its corner rounded by a quadratic over |x| < h: (x + h)²/(4h) there, C¹,
+    exactly 0 for x ≤ −h and exactly x for x ≥ h (at most h/4 above relu, at x = 0)."""
+    xc = jnp.clip(x, -h, h)  # the quadratic only where it is used: no 0/0 in its gradient
+    return jnp.where(x >= h, x, jnp.square(xc + h) / (4.0 * h))
+
+
+def play_corner(half_width: Array, smooth: Array) -> Array:
+    """(n,) [mA] the play's corner half-width h = min(s, r/2) (floored at 1e-9·s): at most half
+    the band, so the output holds exactly while |u − y_prev| ≤ r − h, for every r > 0."""
+    return jnp.maximum(jnp.minimum(smooth, 0.5 * half_width), 1e-9 * smooth)
+
+
 def play(u: Array, y_prev: Array, half_width: Array, smooth: Array) -> Array:
     """Discrete play (backlash) hysteresis operator, applied once per control period.
 
         y = y_prev + relu(u − r − y_prev) − relu(y_prev − u − r)
 
-    with relu(x) replaced by s·softplus(x/s) (equivalently y = y_prev + dead_zone(u − y_prev, r, s)).
+    with relu's corner rounded by a quadratic over ±h, h = ``play_corner(r, s)`` = min(s, r/2)
+    (``_corner_relu``). Inside the band, more than h from its edges, the output holds exactly,
+    as a real play does; for r = 0 the operator is the identity exactly (the two corners cancel).
 
     Args:
         u: (n,) [mA] input current at this period.
@@ -53,10 +72,11 @@ def play(u: Array, y_prev: Array, half_width: Array, smooth: Array) -> Array:
     Returns:
         (n,) [mA] new output y, to be fed back as ``y_prev`` next period.
         Smoothing residual: on a branch driven at a constant increment du per call the output lags
-        the input by r + s·log(1 − exp(−|du|/s)) instead of r (≈ r when |du| ≫ s, less than r when
-        |du| ≲ s); inside the band y creeps by at most s·exp(−r/s) per call.
+        the input by exactly r when |du| ≥ h, and by r − (√h − √|du|)² < r when |du| < h.
     """
-    return y_prev + dead_zone(u - y_prev, half_width, smooth)
+    h = play_corner(half_width, smooth)
+    x = u - y_prev
+    return y_prev + _corner_relu(x - half_width, h) - _corner_relu(-x - half_width, h)
 
 
 def friction(nl: Nonlinearities, v: Array) -> Array:

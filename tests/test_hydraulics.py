@@ -366,7 +366,7 @@ def test_dead_zone_shape():
 
 
 def test_play_triangle_wave_loop_width():
-    r, s, du = 0.2, 1e-3, 0.01  # [mA]; du ≫ s: the smoothing residual s·log(1 − e^(−du/s)) ≈ 4.5e-8
+    r, s, du = 0.2, 1e-3, 0.01  # [mA]; du ≥ the corner h = min(s, r/2): the lag is exactly r
     up = np.arange(0.0, 1.0 + du / 2, du)
     tri = np.concatenate([up, up[::-1][1:] , -up[1:], -up[::-1][1:], up[1:]])  # 0 → 1 → −1 → 1
     tri = np.concatenate([tri, tri[1:]])
@@ -384,9 +384,8 @@ def test_play_triangle_wave_loop_width():
     settled = (np.abs(tri - tri[last_turn]) > 2 * r + 2 * du) & (k > up.size)
     rising, falling = settled & (dtri > 0), settled & (dtri < 0)
     assert rising.sum() > 50 and falling.sum() > 50
-    lag_res = s * np.log(1 - np.exp(-du / s))
-    np.testing.assert_allclose(tri[rising] - y[rising], r + lag_res, atol=1e-9)
-    np.testing.assert_allclose(y[falling] - tri[falling], r + lag_res, atol=1e-9)
+    np.testing.assert_allclose(tri[rising] - y[rising], r, atol=1e-9)
+    np.testing.assert_allclose(y[falling] - tri[falling], r, atol=1e-9)
     # loop width: horizontal distance between the branches at equal output = sum of the two lags
     y_star = 0.3
     sel_r = rising & (y > 0) & (y < 0.7)
@@ -399,13 +398,32 @@ def test_play_triangle_wave_loop_width():
 
 
 def test_play_slow_input_smoothing_residual():
-    """With |du| ≲ s the lag is r + s·log(1 − e^(−du/s)) < r (documented closed form)."""
+    """On a branch driven at du per call the lag is r for du ≥ h and r − (√h − √du)² below
+    (documented closed form; h = min(s, r/2) = s here)."""
     r, s = 0.2, 0.01
     for du in (0.02, 0.005, 0.001):
         u = jnp.arange(0.0, 1.0, du)
         _, y = jax.lax.scan(lambda y, u: (nl_.play(u, y, r, s),) * 2, jnp.asarray(0.0), u)
         lag = float(u[-1] - y[-1])
-        np.testing.assert_allclose(lag, r + s * np.log(1 - np.exp(-du / s)), rtol=1e-6, atol=1e-9)
+        expect = r if du >= s else r - (np.sqrt(s) - np.sqrt(du)) ** 2
+        np.testing.assert_allclose(lag, expect, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("r", [0.15, 0.3, 0.02])
+def test_play_holds_inside_its_band(r):
+    """A real play holds its output while the input stays inside the band, however long: with
+    the arm's own numbers (s = 0.05 mA, r = 0.15 mA nominal, 0-0.3 mA sampled) an input held
+    half-way into the band for 10 000 periods leaves the output where it was. (A softplus play
+    of the same s followed it half-way within 5 periods at r = 0.15.) Width 0 is the identity."""
+    s = 0.05
+    u = jnp.full(10_000, r / 2)
+    _, y = jax.lax.scan(lambda y, u: (nl_.play(u, y, r, s),) * 2, jnp.asarray(0.0), u)
+    assert float(jnp.max(jnp.abs(y))) == 0.0
+    # past the band the output follows at the lag r (the input beyond the corner)
+    y1 = nl_.play(jnp.asarray(r + 0.5), jnp.asarray(0.0), r, s)
+    np.testing.assert_allclose(float(y1), 0.5, atol=1e-15)
+    uu = jnp.linspace(-1.0, 1.0, 41)
+    np.testing.assert_allclose(nl_.play(uu, jnp.zeros(41), 0.0, s), uu, atol=1e-15)
 
 
 def test_friction_shape():
