@@ -2,10 +2,10 @@
 
 For N plants of the Monte Carlo sampler (``tuning.montecarlo``, the [montecarlo] uncertainty and
 plant flags of the config: dead zone, hysteresis, friction and quantisation on) and a few gain
-sets that put plants on both sides of the edge (the default gains and m̄ scaled by
-``--factors``), the certificate's verdict (worst spectral radius < 1,
+sets that put plants on both sides of the edge (the default gains, or those of ``--gains``, and
+m̄ scaled by ``--factors``), the certificate's verdict (worst spectral radius < 1,
 ``hydrojax.stability.plants_rho_max``, each plant at its own operating points) is compared with
-two simulated truths of the full nonlinear plant:
+simulated truths of the full nonlinear plant:
 
 divergence   the rollout over the whole task trips the guard (non-finite, pressure past the
              relief valve, speed past 3× no-load, tracking error > 20 mm);
@@ -22,6 +22,11 @@ growth       local stability, what the certificate claims: the same rollout twic
              and would hold their difference at ~1 count however stable the loop (the
              certificate sees the quantiser as its straight-through identity too); the noise is
              kept, the same in both.
+visible      growth, and the two runs still differ by at least a count of the encoder over the
+             last 5 s (``VISIBLE_COUNTS``): a difference below one count is a motion that the
+             controller's (quantising) encoder does not see, 24 µrad on the arm's rotary joints,
+             and that does not matter at the millimetre (the stick-slip of the friction's Stribeck
+             branch on the light J6 is such a cycle).
 oscillation  growth, or the loop's own oscillation grew: in the run without the pulse, the RMS
              of each joint's per-period tracking-error increment over the last 5 s is at least
              ``OWN_GROWTH`` (2) times that over the last two thirds of the time before the pulse. An
@@ -40,7 +45,7 @@ outcome and the reason; for every plant the certificate calls unstable over the 
 the dominant mode at its worst point and the loop states that carry it (participation factors,
 ``hydrojax.stability.participation_factors``).
 
-    python -m experiments.certificate [--config F] [--n 256] [--factors 1 2] [--out DIR]
+    python -m experiments.certificate [--config F] [--gains G] [--n 256] [--factors 1 2] [--out DIR]
 
 Writes DIR/certificate.json (per plant ρ, growth and outcome, the matrices) and prints them.
 """
@@ -76,8 +81,8 @@ def explain(rho: float, diverged: bool, diverged_at_s, max_mm: float, growth: fl
 
 
 def growth_ratios(models, axes, gains, q_d, rcfg, keys, k_pulse: int, counts: float, noise: bool, chunk: int = 32):
-    """(N,) growth ratio of a reference pulse per sampled plant, (N,) own-oscillation ratio and
-    (N,) diverged: two rollouts of each plant over q_d (K+1, n), the second with ``counts``
+    """(N,) growth ratio of a reference pulse per sampled plant, (N,) own-oscillation ratio, (N,)
+    the pulse difference's RMS over the last 5 s [counts] and (N,) diverged: two rollouts of each plant over q_d (K+1, n), the second with ``counts``
     encoder counts added to every joint's reference at period ``k_pulse``; the growth ratio is the
     RMS of |Δq| (in counts, max over the joints) over the last 5 s against the RMS over the 5 s
     before them. The own-oscillation ratio is that of the first run alone: the RMS of the
@@ -85,7 +90,8 @@ def growth_ratios(models, axes, gains, q_d, rcfg, keys, k_pulse: int, counts: fl
     mode and hardly the slow error of the path) over the last 5 s against over the last two thirds
     of the time before the pulse, max over the joints. It sees an instability that the noise
     has already driven into a bounded cycle before the pulse, where the two runs' difference, a
-    phase of the same cycle, no longer grows."""
+    phase of the same cycle, no longer grows. The difference's size says whether the controller
+    can see it at all: below a count it is invisible to a (quantising) encoder."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -107,15 +113,16 @@ def growth_ratios(models, axes, gains, q_d, rcfg, keys, k_pulse: int, counts: fl
         rms = lambda x, axis=None: jnp.sqrt(jnp.mean(x * x, axis=axis))  # noqa: E731
         de = jnp.diff((a.q - q_d[1:]) / res, axis=0)  # (K-1, n) [counts per period]
         own = jnp.max(rms(de[-span:], 0) / rms(de[k_pulse - early:k_pulse - 1], 0))
-        return rms(d[-span:]) / rms(d[-2 * span:-span]), own, a.diverged | b.diverged
+        return rms(d[-span:]) / rms(d[-2 * span:-span]), own, rms(d[-span:]), a.diverged | b.diverged
 
     rcfg = dataclasses.replace(rcfg, plant=dataclasses.replace(rcfg.plant, quantise=False))  # module doc
     fn = jax.jit(jax.vmap(one, in_axes=(axes, 0)))
-    ratio, own, div = over_plants(fn, models, axes, chunk, keys)
-    return np.asarray(ratio), np.asarray(own), np.asarray(div, bool)
+    ratio, own, late, div = over_plants(fn, models, axes, chunk, keys)
+    return np.asarray(ratio), np.asarray(own), np.asarray(late), np.asarray(div, bool)
 
 
-TRUTHS = ("divergence", "growth", "oscillation")
+TRUTHS = ("divergence", "growth", "visible", "oscillation")
+VISIBLE_COUNTS = 1.0  # [counts] the pulse difference over the last 5 s that an encoder can see (module doc)
 OWN_GROWTH = 2.0  # [-] own-oscillation ratio (``growth_ratios``) that reads as a growing loop mode
 
 
@@ -156,8 +163,9 @@ def main(argv=None) -> int:
     ap.add_argument("--config", help="TOML config (default: built-in arm, paper's task, default uncertainty)")
     ap.add_argument("--n", type=int, default=256, help="sampled plants (default 256)")
     ap.add_argument("--seed", type=int, default=11)
+    ap.add_argument("--gains", help="gains.json whose m_bar the factors scale (default: the config's gains)")
     ap.add_argument("--factors", type=float, nargs="+", default=[1.0, 2.0],
-                    help="factors on the default m_bar (each a gain set)")
+                    help="factors on m_bar (each a gain set)")
     ap.add_argument("--at", type=float, default=3.0, help="[s] pulse time of the growth test (default 3)")
     ap.add_argument("--window", type=float, default=12.0, help="[s] simulated after the pulse (>= 10; default 12)")
     ap.add_argument("--pulse", type=float, default=20.0, help="pulse height in encoder counts (default 20)")
@@ -176,13 +184,18 @@ def main(argv=None) -> int:
     jax.config.update("jax_enable_x64", True)
     import numpy as np
 
-    from experiments import build, config
+    from experiments import build, config, gains_io
     from experiments.tune import montecarlo_setup
     from hydrojax import stability
     from tuning import montecarlo as mc
 
-    cfg = config.load(args.config)
-    run = build.build(cfg)
+    try:
+        cfg = config.load(args.config)
+        run = build.build(cfg)
+        base = gains_io.load_gains(args.gains, run.model.n, run.rcfg.L) if args.gains else run.gains
+    except (ValueError, FileNotFoundError) as err:
+        print(f"certificate: {err}", file=sys.stderr)
+        return 2
     spec, rcfg = montecarlo_setup(run, cfg)
     q_d, p_d = run.ref.q_d, run.ref.p_d
     if args.horizon > 0:
@@ -201,10 +214,11 @@ def main(argv=None) -> int:
     out = {"n": args.n, "seed": args.seed, "periods": int(q_d.shape[0] - 1), "points": args.points,
            "growth_test": {"pulse_s": args.at, "window_s": args.window, "pulse_counts": args.pulse,
                            "own_growth": OWN_GROWTH},
-           "plant": vars(rcfg.plant), "uncertain": list(spec.names), "gain_sets": {}}
+           "plant": vars(rcfg.plant), "uncertain": list(spec.names), "gains": args.gains or "default",
+           "visible_counts": VISIBLE_COUNTS, "gain_sets": {}}
     total = {t: {"tp": 0, "tn": 0, "fp": 0, "fn": 0} for t in TRUTHS}
     for f in args.factors:
-        g = run.gains._replace(m_bar=run.gains.m_bar * f)
+        g = base._replace(m_bar=base.m_bar * f)
         t0 = time.perf_counter()
         rho = stability.plants_rho_max(models, axes, g, q_d, rcfg, args.points)
         rho_w, rate_w = stability.plants_rho_and_rate(models, axes, g, q_d[k_pulse:K_g + 1], rcfg, args.points)
@@ -218,20 +232,21 @@ def main(argv=None) -> int:
         sim = mc.evaluate(models, axes, g, q_d, p_d, rcfg, keys, chunk=64, noise=noise)
         t_sim = time.perf_counter() - t0
         t0 = time.perf_counter()
-        growth, own, g_div = growth_ratios(models, axes, g, q_d[:K_g + 1], rcfg, keys, k_pulse, args.pulse, noise)
+        growth, own, late, g_div = growth_ratios(models, axes, g, q_d[:K_g + 1], rcfg, keys, k_pulse, args.pulse, noise)
         t_growth = time.perf_counter() - t0
         div = np.asarray(sim["diverged"], bool)
         grows = (growth >= 1.0) | g_div | ~np.isfinite(growth)
+        visible = grows & ((late >= VISIBLE_COUNTS) | ~np.isfinite(late))
         oscillates = grows | (own >= OWN_GROWTH) | ~np.isfinite(own)
         modes = window_modes(models, axes, g, q_d[k_pulse:K_g + 1], rcfg, np.flatnonzero(rho_w >= 1.0), args.points,
                              run.model.body.joint_names)
         m = {"divergence": _matrix(rho >= 1.0, div), "growth": _matrix(rho_w >= 1.0, grows),
-             "oscillation": _matrix(rho_w >= 1.0, oscillates)}
+             "visible": _matrix(rho_w >= 1.0, visible), "oscillation": _matrix(rho_w >= 1.0, oscillates)}
         # the plants whose worst mode the 5 s comparisons can resolve: |ln ρ| >= L / 5 s, an
         # e-folding time of at most 5 s (closer to 1, a decay or growth changes a stretch's RMS by
         # less than e, and a stable mode's noise-driven variance is still building up over the window)
         res = np.abs(np.log(rho_w)) >= rcfg.L / 5.0
-        local = (("growth", grows), ("oscillation", oscillates))
+        local = (("growth", grows), ("visible", visible), ("oscillation", oscillates))
         m_res = {t: _matrix(rho_w[res] >= 1.0, tr[res]) for t, tr in local}
         # the second verdict: the piecewise-frozen product over the stretch (its mean growth per
         # period) instead of the worst frozen point
@@ -257,13 +272,26 @@ def main(argv=None) -> int:
                        "but the time-varying loop contracts over the stretch as a whole (the pulse decayed)"
                        + ("; the dead zone, hysteresis and friction left out of the linearisation may add damping"
                           if rough else ""))
+            elif not rough:
+                why = "certificate stable but the pulse grew: the loop leaves the linear range (saturation, relief valve)"
+            elif late[i] < VISIBLE_COUNTS:
+                why = (f"certificate stable but the pulse grew, to {late[i]:.2g} counts: a cycle below one encoder count "
+                       "(with friction on, the stick-slip of its Stribeck branch), which the linearisation leaves out")
             else:
-                why = ("certificate stable but the pulse grew: "
-                       + ("a limit cycle of the dead zone / hysteresis / friction, which the linearisation leaves out"
-                          if rough else "the loop leaves the linear range (saturation, relief valve)"))
-            dis["growth"].append({"plant": int(i), "rho_window": float(rho_w[i]), "growth": float(growth[i]),
-                                  "own_oscillation": float(own[i]), "reason": why,
-                                  **({"mode": modes[int(i)]} if int(i) in modes else {})})
+                why = (f"certificate stable but the pulse grew, to {late[i]:.3g} counts: a limit cycle of the dead zone / "
+                       "hysteresis / friction (alone, the valve hysteresis makes most of them: a hunting of the integrating "
+                       "loop), which the linearisation leaves out")
+            entry = {"plant": int(i), "rho_window": float(rho_w[i]), "growth": float(growth[i]),
+                     "late_counts": float(late[i]), "own_oscillation": float(own[i]), "reason": why,
+                     **({"mode": modes[int(i)]} if int(i) in modes else {})}
+            dis["growth"].append(entry)
+            if (rho_w[i] >= 1.0) != visible[i]:
+                dis["visible"].append(entry)
+        for i in np.flatnonzero((rho_w >= 1.0) & grows & ~visible):  # certificate unstable, growth below a count
+            dis["visible"].append({"plant": int(i), "rho_window": float(rho_w[i]), "growth": float(growth[i]),
+                                   "late_counts": float(late[i]), "reason": (
+                                       f"certificate unstable and the pulse grew, but only to {late[i]:.2g} counts: "
+                                       "a cycle below what the encoder sees")})
         for i in np.flatnonzero((rho_w >= 1.0) != oscillates):
             why = ("certificate unstable, but neither the pulse nor the loop's own oscillation grew" if rho_w[i] >= 1.0
                    else "certificate stable, but the loop's own oscillation grew: "
@@ -281,7 +309,7 @@ def main(argv=None) -> int:
                         "rate_window": rate_w.tolist()},
             "certificate_s": t_cert, "simulation_s": t_sim, "growth_s": t_growth,
             "rho": rho.tolist(), "rho_window": rho_w.tolist(), "diverged": div.tolist(), "growth": growth.tolist(),
-            "own_oscillation": own.tolist(),
+            "own_oscillation": own.tolist(), "pulse_late_counts": late.tolist(),
             "max_error_mm": np.nanmax(np.asarray(sim["max"]), axis=1).tolist(), "disagreements": dis,
             "modes_window": {str(i): dict(md, grew=bool(grows[i]), own_oscillation=float(own[i]))
                              for i, md in modes.items()}}
@@ -300,6 +328,10 @@ def main(argv=None) -> int:
                   f"(TP {mm['tp']} TN {mm['tn']} FP {mm['fp']} FN {mm['fn']}); the {int(res_p.sum())} resolvable "
                   f"{_agreement(mr)} (TP {mr['tp']} TN {mr['tn']} FP {mr['fp']} "
                   f"FN {mr['fn']})", flush=True)
+        if grows.any():  # how large the difference that "grew" is: below a count no encoder sees it
+            decayed = f", {np.median(late[~grows]):.3g} where it decayed" if (~grows).any() else ""
+            print(f"   pulse difference over the last 5 s, median: {np.median(late[grows]):.3g} counts where it grew "
+                  f"({int(np.sum(grows & (late < 1.0)))} of {int(grows.sum())} below one count){decayed}", flush=True)
         print(f"   certificate {t_cert:.0f} s, whole-task simulation {t_sim:.0f} s, growth test {t_growth:.0f} s")
         for i, md in modes.items():
             print(f"   [mode] plant {i} ({'grew' if grows[i] else 'decayed'}, own oscillation x{own[i]:.2f}): "

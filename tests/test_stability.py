@@ -246,12 +246,14 @@ def test_delay_blocks_reproduce_the_period_map(small):
         np.testing.assert_allclose(built, direct, rtol=1e-9)
 
 
-def test_certificate_study_rejects_bad_arguments(capsys):
+def test_certificate_study_rejects_bad_arguments(capsys, tmp_path):
     from experiments import certificate
 
     for argv in (["--n", "0"], ["--window", "5"], ["--pulse", "0"], ["--factors", "-1"]):
         assert certificate.main(argv) == 2, argv
         assert "certificate:" in capsys.readouterr().err
+    assert certificate.main(["--gains", str(tmp_path / "none.json")]) == 2
+    assert "gains file not found" in capsys.readouterr().err
     # the reasons name the evidence: a bounded limit cycle is told from a damped pulse
     assert "limit cycle" in certificate.explain(1.001, False, None, 3.0, growth=2.0)
     assert "pulse decayed" in certificate.explain(1.001, False, None, 3.0, growth=0.5, rough=False)
