@@ -40,7 +40,10 @@ up over the window, so the study also gives the matrices over the plants outside
 ones a 12 s simulation can decide). Over the growth stretch the certificate gives two verdicts:
 the worst frozen point (max ρ(A_k) ≥ 1) and the piecewise-frozen product of the maps over the
 stretch (``hydrojax.stability.stretch_rate`` ≥ 1: a perturbation grows over the stretch as a
-whole). Every disagreement is listed with its ρ, growth ratio,
+whole). With the valve's play or dead zone on in the sampled plants, a third verdict adds their
+limit cycles (``hydrojax.hunting``, harmonic balance at ``HUNTING_POINTS`` points of the stretch):
+"with hunting" calls a plant unstable when the worst frozen point is, or when some joint is
+predicted to hunt in a cycle of a count or more. Every disagreement is listed with its ρ, growth ratio,
 outcome and the reason; for every plant the certificate calls unstable over the growth stretch,
 the dominant mode at its worst point and the loop states that carry it (participation factors,
 ``hydrojax.stability.participation_factors``).
@@ -145,6 +148,28 @@ def window_modes(models, axes, gains, q_d, rcfg, plants, n_points: int, joint_na
     return out
 
 
+HUNTING_POINTS = 2  # operating points of the stretch for the hunting verdict (the cycles hardly change along it)
+
+
+def plants_hunting(models, axes, gains, q_d, rcfg, n_points: int = HUNTING_POINTS):
+    """(N, n) the predicted valve cycle of each plant's joints [counts] (the largest over
+    ``n_points`` operating points of q_d; 0 where the joint does not hunt):
+    ``hydrojax.hunting.hunting`` with the plant flags of ``rcfg``."""
+    import jax
+    import numpy as np
+
+    from hydrojax import hunting, stability
+
+    N = next(x.shape[0] for x, a in zip(jax.tree.leaves(models), jax.tree.leaves(axes, is_leaf=lambda x: x is None))
+             if a == 0)
+    out = np.zeros((N, q_d.shape[-1]))
+    for i in range(N):
+        m = jax.tree.map(lambda x, a: x if a is None else x[i], models, axes, is_leaf=lambda x: x is None)
+        ops = stability.operating_points(m, q_d, rcfg, n_points)
+        out[i] = [0.0 if c is None else c["amplitude_counts"] for c in hunting.hunting(m, gains, rcfg, ops).values()]
+    return out
+
+
 def _agreement(m) -> str:
     """(TP + TN) / N of a confusion matrix, 'n/a' over no plants."""
     n = sum(m.values())
@@ -229,6 +254,11 @@ def main(argv=None) -> int:
             rho, rho_w, rate_w = (np.where(np.isfinite(x), x, np.inf) for x in (rho, rho_w, rate_w))
         t_cert = time.perf_counter() - t0
         t0 = time.perf_counter()
+        cycles = (plants_hunting(models, axes, g, q_d[k_pulse:K_g + 1], rcfg)
+                  if rcfg.plant.hysteresis or rcfg.plant.dead_zone else np.zeros((args.n, run.model.n)))
+        hunts = cycles.max(axis=1)
+        t_hunt = time.perf_counter() - t0
+        t0 = time.perf_counter()
         sim = mc.evaluate(models, axes, g, q_d, p_d, rcfg, keys, chunk=64, noise=noise)
         t_sim = time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -253,6 +283,9 @@ def main(argv=None) -> int:
         res_p = np.abs(np.log(rate_w)) >= rcfg.L / 5.0
         m_prod = {t: _matrix(rate_w >= 1.0, tr) for t, tr in local}
         m_prod_res = {t: _matrix(rate_w[res_p] >= 1.0, tr[res_p]) for t, tr in local}
+        # the third verdict: the frozen point, or a predicted valve cycle of a count or more
+        nl_unstable = (rho_w >= 1.0) | (hunts >= VISIBLE_COUNTS)
+        m_hunt = {t: _matrix(nl_unstable, tr) for t, tr in local}
         for t in total:
             for k in total[t]:
                 total[t][k] += m[t][k]
@@ -307,6 +340,8 @@ def main(argv=None) -> int:
                                        "agreement": {t: (mm["tp"] + mm["tn"]) / max(int(res_p.sum()), 1)
                                                      for t, mm in m_prod_res.items()}},
                         "rate_window": rate_w.tolist()},
+            "with_hunting": {"matrix": m_hunt, "agreement": {t: (mm["tp"] + mm["tn"]) / args.n for t, mm in m_hunt.items()},
+                             "cycle_counts": cycles.tolist(), "hunting_s": t_hunt},
             "certificate_s": t_cert, "simulation_s": t_sim, "growth_s": t_growth,
             "rho": rho.tolist(), "rho_window": rho_w.tolist(), "diverged": div.tolist(), "growth": growth.tolist(),
             "own_oscillation": own.tolist(), "pulse_late_counts": late.tolist(),
@@ -332,7 +367,14 @@ def main(argv=None) -> int:
             decayed = f", {np.median(late[~grows]):.3g} where it decayed" if (~grows).any() else ""
             print(f"   pulse difference over the last 5 s, median: {np.median(late[grows]):.3g} counts where it grew "
                   f"({int(np.sum(grows & (late < 1.0)))} of {int(grows.sum())} below one count){decayed}", flush=True)
-        print(f"   certificate {t_cert:.0f} s, whole-task simulation {t_sim:.0f} s, growth test {t_growth:.0f} s")
+        if rcfg.plant.hysteresis or rcfg.plant.dead_zone:
+            for t, mm in m_hunt.items():
+                print(f"m_bar x{f:g} vs {t}, with hunting (frozen point or a valve cycle >= {VISIBLE_COUNTS:g} count): "
+                      f"agreement {_agreement(mm)} (TP {mm['tp']} TN {mm['tn']} FP {mm['fp']} FN {mm['fn']}); "
+                      f"predicted cycles, median per joint: {np.round(np.median(cycles, axis=0)).tolist()} counts",
+                      flush=True)
+        print(f"   certificate {t_cert:.0f} s, hunting {t_hunt:.0f} s, whole-task simulation {t_sim:.0f} s, "
+              f"growth test {t_growth:.0f} s")
         for i, md in modes.items():
             print(f"   [mode] plant {i} ({'grew' if grows[i] else 'decayed'}, own oscillation x{own[i]:.2f}): "
                   f"{md['frequency_hz']:.2f} Hz, |λ| "

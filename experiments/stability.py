@@ -8,6 +8,11 @@ factor on m̄, and on all three knobs, that keeps every ρ < 1) and the delay ma
 of delay tolerated). Writes DIR/stability.json and DIR/stability.png (ρ along the path;
 eigenvalues of the worst point in the unit disc).
 
+The certificate leaves the valve's play (hysteresis) and dead zone out. Their limit cycles are
+predicted by harmonic balance (``hydrojax.hunting``) with the arm's own play and dead-zone widths
+switched on: per joint the frequency and size of the cycle the loop would hunt in on a real valve
+(``--hunting-points`` points; 0 skips it).
+
 Exit codes: 0 stable (every ρ < 1), 3 not stable (the report is still written), 2 bad input.
 """
 
@@ -28,9 +33,14 @@ def main(argv=None) -> int:
     ap.add_argument("--points", type=int, default=64, help="operating points along the task (default 64)")
     ap.add_argument("--out", default="out/stability", help="output folder (default out/stability)")
     ap.add_argument("--no-margins", action="store_true", help="skip the gain and delay margins")
+    ap.add_argument("--hunting-points", type=int, default=HUNTING_POINTS,
+                    help=f"operating points of the valve-hunting prediction (default {HUNTING_POINTS}; 0: skip it)")
     args = ap.parse_args(argv)
     if args.points < 2:
         print(f"hydrojax stability: --points: must be >= 2, got {args.points}", file=sys.stderr)
+        return 2
+    if args.hunting_points < 0:
+        print(f"hydrojax stability: --hunting-points: must be >= 0, got {args.hunting_points}", file=sys.stderr)
         return 2
 
     import jax
@@ -55,6 +65,8 @@ def main(argv=None) -> int:
     except ValueError as err:  # a task too short to linearise, or a non-finite linearisation
         print(f"hydrojax stability: {err}", file=sys.stderr)
         return 2
+    if args.hunting_points:
+        rep["hunting"] = valve_hunting(run, gains, args.hunting_points)
     rep["wall_s"] = time.perf_counter() - t0
     rep["gains"] = gains_io.gains_to_json(gains, run.rcfg.L, run.model.body.joint_names)
     print(report_text(rep))
@@ -66,6 +78,37 @@ def main(argv=None) -> int:
                                   f"({w['mode']['frequency_hz']:.1f} Hz, {', '.join(w['mode']['joints'])})")
     print(f"wrote {out / 'stability.json'}, {png} ({rep['wall_s']:.0f} s)")
     return 0 if rep["stable"] else 3
+
+
+HUNTING_POINTS = 8  # operating points of the hunting prediction (the cycles hardly change along the circle)
+
+
+def valve_hunting(run, gains, n_points: int = HUNTING_POINTS) -> dict:
+    """``hydrojax.hunting.hunting`` of a gain set on the task with the valve's play and dead zone
+    on (the arm's widths ``nl.hysteresis``, ``nl.dead_zone``), whatever [plant] says: the cycles a
+    real valve would hunt in. Returns {"valve": the widths [mA], "joints": per joint the cycle or
+    None}."""
+    import dataclasses
+
+    import numpy as np
+
+    from hydrojax import hunting, stability
+
+    cfg = dataclasses.replace(run.rcfg, plant=dataclasses.replace(run.rcfg.plant, hysteresis=True, dead_zone=True))
+    ops = stability.operating_points(run.model, run.ref.q_d, cfg, n_points)
+    nl = run.model.nl
+    return {"valve": {"play_mA": np.asarray(nl.hysteresis).tolist(), "dead_zone_mA": np.asarray(nl.dead_zone).tolist()},
+            "points": n_points, "joints": hunting.hunting(run.model, gains, cfg, ops, run.model.body.joint_names)}
+
+
+def hunting_text(h: dict) -> str:
+    """One line per hunting joint of ``valve_hunting``'s result (or that none hunts)."""
+    play, dz = h["valve"]["play_mA"], h["valve"]["dead_zone_mA"]
+    head = (f"valve hunting (play {min(play):.3g}-{max(play):.3g} mA, dead zone {min(dz):.3g}-{max(dz):.3g} mA, "
+            "as on the arm's valves; harmonic balance, hydrojax.hunting):")
+    rows = [f"  {name}: {c['frequency_hz']:.2f} Hz, ±{c['amplitude_counts']:.0f} counts ({c['amplitude']:.3g} rad or m), "
+            f"valve current ±{c['current_mA']:.2f} mA" for name, c in h["joints"].items() if c is not None]
+    return "\n".join([head] + (rows or ["  none: no joint's loop has a cycle"]))
 
 
 def report_text(rep: dict) -> str:
@@ -89,6 +132,8 @@ def report_text(rep: dict) -> str:
     if "gain_margin_m_bar" in rep:
         lines.append(f"gain margin: x{rep['gain_margin_m_bar']:.3g} on m_bar, x{rep['gain_margin_all']:.3g} on all "
                      f"three knobs; delay margin: {rep['delay_margin_samples']} extra samples")
+    if "hunting" in rep:
+        lines.append(hunting_text(rep["hunting"]))
     return "\n".join(lines)
 
 

@@ -174,6 +174,7 @@ CASES = [
     ("stab-gains-missing", ["stability", "--gains", "{d}/g.json"], {}, None, 2, r"g\.json"),
     ("stab-gains-not-json", ["stability", "--gains", "{d}/g.json"], {"g.json": "{not json"}, None, 2, r"g\.json"),
     ("stab-points-one", ["stability", "--points", "1"], {}, None, 2, r"--points: must be >= 2"),
+    ("stab-hunting-negative", ["stability", "--hunting-points", "-1"], {}, None, 2, r"--hunting-points: must be >= 0"),
     ("stab-bad-plant-key", ["stability", "--config", "{d}/c.toml"], {"c.toml": "[plant]\nrelief = 3\n"}, None, 2, r"plant\.relief"),
     ("val-samples-zero", ["validate", "--samples", "0"], {}, None, 2, r"--samples: must be an integer >= 1"),
     ("val-samples-negative", ["validate", "--samples", "-3"], {}, None, 2, r"--samples"),
