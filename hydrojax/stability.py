@@ -20,8 +20,10 @@ dead zone's and the play's slope is zero inside the band, which would hide every
 (outside it is one: the large-signal loop that diverges); friction's Stribeck branch has a
 negative slope at task speeds, which makes a light joint (J6: 0.64 kg m²) look violently unstable
 (ρ 1.2–1.7) where the nonlinear loop only sticks and slips in a bounded cycle. These three make
-limit cycles, not divergence; the certificate is about the loop that can diverge. Saturation is inactive at the operating points. The encoder's
-quantisation passes with its straight-through slope 1 (``sensors``); noise is zero.
+limit cycles, not divergence; the certificate is about the loop that can diverge. The valve's
+cycles (play and dead zone) are predicted by harmonic balance in ``hydrojax.hunting``.
+Saturation is inactive at the operating points. The encoder's quantisation passes with its
+straight-through slope 1 (``sensors``); noise is zero.
 
 Margins (``analyse``): the gain margin is the largest factor κ on m̄ (or on all three knobs
 m̄, ζ, ω_n together) keeping every ρ(A_k) < 1; the delay margin is the number of extra samples
