@@ -108,7 +108,7 @@ def hunting_text(h: dict) -> str:
             "as on the arm's valves; harmonic balance, hydrojax.hunting):")
     rows = [f"  {name}: {c['frequency_hz']:.2f} Hz, ±{c['amplitude_counts']:.0f} counts ({c['amplitude']:.3g} rad or m), "
             f"valve current ±{c['current_mA']:.2f} mA" for name, c in h["joints"].items() if c is not None]
-    return "\n".join([head] + (rows or ["  none: no joint's loop has a cycle"]))
+    return "\n".join([head] + (rows or ["  none predicted (no joint has a cycle, or the linear loop is unstable already)"]))
 
 
 def report_text(rep: dict) -> str:
