@@ -106,8 +106,15 @@ def hunting_text(h: dict) -> str:
     play, dz = h["valve"]["play_mA"], h["valve"]["dead_zone_mA"]
     head = (f"valve hunting (play {min(play):.3g}-{max(play):.3g} mA, dead zone {min(dz):.3g}-{max(dz):.3g} mA, "
             "as on the arm's valves; harmonic balance, hydrojax.hunting):")
-    rows = [f"  {name}: {c['frequency_hz']:.2f} Hz, ±{c['amplitude_counts']:.0f} counts ({c['amplitude']:.3g} rad or m), "
-            f"valve current ±{c['current_mA']:.2f} mA" for name, c in h["joints"].items() if c is not None]
+    def row(name, c):
+        line = (f"  {name}: {c['frequency_hz']:.2f} Hz, ±{c['amplitude_counts']:.0f} counts ({c['amplitude']:.3g} "
+                f"rad or m), valve current ±{c['current_mA']:.2f} mA")
+        if c["grows_from_mA"] > 0.01 * c["current_mA"]:  # the cycle needs a disturbance to start
+            line += (f" (grows from ±{c['grows_from_mA']:.2g} mA: a joint whose command never moves that much, "
+                     "as one the task holds still, may not start it)")
+        return line
+
+    rows = [row(name, c) for name, c in h["joints"].items() if c is not None]
     return "\n".join([head] + (rows or ["  none predicted (no joint has a cycle, or the linear loop is unstable already)"]))
 
 
