@@ -23,6 +23,12 @@ play on give the simulated cycle's frequency within 10 % and its amplitude withi
 (the describing function neglects the harmonics; it overestimated by 1.14–1.3× on J1, J3, J4, J6).
 Where the task moves a joint steadily its play stays on one branch and the cycle may not start;
 where it can (a joint at rest, noise) the prediction is the cycle's size.
+
+Known limits (experiments/CERTIFICATE.md, last section): with the dead zone in series it came out
+1.6–1.7× high in amplitude and about 30 % low in frequency on the moving circle; a joint the task
+holds still (J5) gets a large cycle that only grows from a disturbance it never sees
+(``grows_from_mA`` says so); where the linear loop itself is unstable at the point, the cycle found
+is the one the current limit bounds.
 """
 
 from __future__ import annotations
