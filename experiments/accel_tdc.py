@@ -130,7 +130,7 @@ def main(argv=None) -> int:
     try:
         cfg = config.load(args.config)
         run = build.build(cfg)
-        gains = gains_io.load_gains(args.gains, run.model.n, run.rcfg.L) if args.gains else run.gains
+        gains = gains_io.gains_for(run, args.gains)
         gains = gains._replace(m_bar=gains.m_bar * args.m_bar_scale)
         variants = {"tdc (eq. 7)": dataclasses.replace(run.rcfg, controller="tdc")}
         for f_c in args.cutoffs:

@@ -116,7 +116,8 @@ def growth_ratios(models, axes, gains, q_d, rcfg, keys, k_pulse: int, counts: fl
         rms = lambda x, axis=None: jnp.sqrt(jnp.mean(x * x, axis=axis))  # noqa: E731
         de = jnp.diff((a.q - q_d[1:]) / res, axis=0)  # (K-1, n) [counts per period]
         own = jnp.max(rms(de[-span:], 0) / rms(de[k_pulse - early:k_pulse - 1], 0))
-        return rms(d[-span:]) / rms(d[-2 * span:-span]), own, rms(d[-span:]), a.diverged | b.diverged
+        late = rms(d[-span:])
+        return late / rms(d[-2 * span:-span]), own, late, a.diverged | b.diverged
 
     rcfg = dataclasses.replace(rcfg, plant=dataclasses.replace(rcfg.plant, quantise=False))  # module doc
     fn = jax.jit(jax.vmap(one, in_axes=(axes, 0)))
@@ -140,7 +141,7 @@ def window_modes(models, axes, gains, q_d, rcfg, plants, n_points: int, joint_na
 
     out = {}
     for i in plants:
-        m = jax.tree.map(lambda x, a: x if a is None else x[i], models, axes, is_leaf=lambda x: x is None)
+        m = stability.plant_at(models, axes, i)
         ops = stability.operating_points(m, q_d, rcfg, n_points)
         w = int(np.argmax(np.asarray(stability._radii_jit(m, gains, rcfg, ops))))
         mode = stability.dominant_mode(m, gains, rcfg, jax.tree.map(lambda x: x[w], ops), joint_names)
@@ -155,16 +156,13 @@ def plants_hunting(models, axes, gains, q_d, rcfg, n_points: int = HUNTING_POINT
     """(N, n) the predicted valve cycle of each plant's joints [counts] (the largest over
     ``n_points`` operating points of q_d; 0 where the joint does not hunt):
     ``hydrojax.hunting.hunting`` with the plant flags of ``rcfg``."""
-    import jax
     import numpy as np
 
     from hydrojax import hunting, stability
 
-    N = next(x.shape[0] for x, a in zip(jax.tree.leaves(models), jax.tree.leaves(axes, is_leaf=lambda x: x is None))
-             if a == 0)
-    out = np.zeros((N, q_d.shape[-1]))
-    for i in range(N):
-        m = jax.tree.map(lambda x, a: x if a is None else x[i], models, axes, is_leaf=lambda x: x is None)
+    out = np.zeros((stability.n_plants(models, axes), q_d.shape[-1]))
+    for i in range(out.shape[0]):
+        m = stability.plant_at(models, axes, i)
         ops = stability.operating_points(m, q_d, rcfg, n_points)
         out[i] = [0.0 if c is None else c["amplitude_counts"] for c in hunting.hunting(m, gains, rcfg, ops).values()]
     return out
@@ -217,7 +215,7 @@ def main(argv=None) -> int:
     try:
         cfg = config.load(args.config)
         run = build.build(cfg)
-        base = gains_io.load_gains(args.gains, run.model.n, run.rcfg.L) if args.gains else run.gains
+        base = gains_io.gains_for(run, args.gains)
     except (ValueError, FileNotFoundError) as err:
         print(f"certificate: {err}", file=sys.stderr)
         return 2
@@ -242,6 +240,7 @@ def main(argv=None) -> int:
            "plant": vars(rcfg.plant), "uncertain": list(spec.names), "gains": args.gains or "default",
            "visible_counts": VISIBLE_COUNTS, "gain_sets": {}}
     total = {t: {"tp": 0, "tn": 0, "fp": 0, "fn": 0} for t in TRUTHS}
+    valve_nl = rcfg.plant.hysteresis or rcfg.plant.dead_zone  # the hunting verdict's nonlinearities
     for f in args.factors:
         g = base._replace(m_bar=base.m_bar * f)
         t0 = time.perf_counter()
@@ -255,7 +254,7 @@ def main(argv=None) -> int:
         t_cert = time.perf_counter() - t0
         t0 = time.perf_counter()
         cycles = (plants_hunting(models, axes, g, q_d[k_pulse:K_g + 1], rcfg)
-                  if rcfg.plant.hysteresis or rcfg.plant.dead_zone else np.zeros((args.n, run.model.n)))
+                  if valve_nl else np.zeros((args.n, run.model.n)))
         hunts = cycles.max(axis=1)
         t_hunt = time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -367,7 +366,7 @@ def main(argv=None) -> int:
             decayed = f", {np.median(late[~grows]):.3g} where it decayed" if (~grows).any() else ""
             print(f"   pulse difference over the last 5 s, median: {np.median(late[grows]):.3g} counts where it grew "
                   f"({int(np.sum(grows & (late < 1.0)))} of {int(grows.sum())} below one count){decayed}", flush=True)
-        if rcfg.plant.hysteresis or rcfg.plant.dead_zone:
+        if valve_nl:
             for t, mm in m_hunt.items():
                 print(f"m_bar x{f:g} vs {t}, with hunting (frozen point or a valve cycle >= {VISIBLE_COUNTS:g} count): "
                       f"agreement {_agreement(mm)} (TP {mm['tp']} TN {mm['tn']} FP {mm['fp']} FN {mm['fn']}); "

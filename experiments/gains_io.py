@@ -43,6 +43,12 @@ def save_gains(path, gains: Gains, L: float, joint_names=None, **extra) -> str:
     return str(path)
 
 
+def gains_for(run, path) -> Gains:
+    """The gains of a command's ``--gains`` file, checked against the run's arm (n joints) and
+    sampling time, or the run's own (config or default) gains without one."""
+    return load_gains(path, run.model.n, run.rcfg.L) if path else run.gains
+
+
 def load_gains(path, n: int, L: float | None = None) -> Gains:
     """Read m̄, ζ, ω_n (n,) from a gains.json; ValueError naming the file and key on bad content
     (FileNotFoundError when it is missing)."""

@@ -52,7 +52,7 @@ def main(argv=None) -> int:
     try:
         cfg = config.load(args.config)
         run = build.build(cfg)
-        gains = gains_io.load_gains(args.gains, run.model.n, run.rcfg.L) if args.gains else run.gains
+        gains = gains_io.gains_for(run, args.gains)
     except (ValueError, FileNotFoundError) as err:
         print(f"hydrojax stability: {err}", file=sys.stderr)
         return 2

@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hydrojax import nonlinearities, plant, stability
+from hydrojax import plant, stability
 from hydrojax.rollout import RolloutConfig
 from hydrojax.types import Model
 
@@ -81,15 +81,6 @@ def valve_describing_function(model: Model, opts, bias, amplitudes):
         return (b1 + 1j * a1) / a
 
     return jax.vmap(one)(amplitudes)
-
-
-def operating_current(model: Model, opts, op) -> jnp.ndarray:
-    """(n,) [mA] the valve current the controller outputs at an operating point: the linear
-    valve's u0, through the dead zone's inverse when that is on (as ``plant.rest_state``)."""
-    if not opts.dead_zone:
-        return op.u0
-    nl = model.nl
-    return nonlinearities.dead_zone_inverse(op.u0, nl.dead_zone, nl.smooth_u)
 
 
 def _loop_parts(Jc, Jp, n):
@@ -157,7 +148,8 @@ def hunting(model: Model, gains, cfg: RolloutConfig, ops, joint_names=None, ampl
     amps = jnp.asarray(grid)
     for p in range(Jc.shape[0]):
         op = jax.tree.map(lambda x: x[p], ops)
-        N = np.asarray(valve_describing_function(model, opts, operating_current(model, opts, op), amps))
+        # around the current the controller outputs there: the one that opens the valve to x_v
+        N = np.asarray(valve_describing_function(model, opts, plant.valve_current(model, opts, op.plant.x_v), amps))
         A, BC = _loop_parts(Jc[p], Jp[p], n)
         for j in range(n):
             # between the grid's amplitudes the describing function is interpolated in log a
@@ -174,4 +166,4 @@ def hunting(model: Model, gains, cfg: RolloutConfig, ops, joint_names=None, ampl
     return out
 
 
-__all__ = ["play_describing_function", "valve_describing_function", "operating_current", "hunting"]
+__all__ = ["play_describing_function", "valve_describing_function", "hunting"]

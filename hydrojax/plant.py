@@ -80,6 +80,16 @@ def state_derivative(model: Model, opts: PlantOptions, state: PlantState, x_cmd)
     )
 
 
+def valve_current(model: Model, opts: PlantOptions, x_v):
+    """(n,) [mA] the current whose valve map (without saturation and play) gives the spool opening
+    x_v (n,) [m]: x_v / K_v, through the inverse of the dead zone when that is on."""
+    u = x_v / model.hyd.K_v
+    if opts.dead_zone:
+        nl = model.nl
+        u = nonlinearities.dead_zone_inverse(u, nl.dead_zone, nl.smooth_u)
+    return u
+
+
 # compiled as one program (called on the host by every command and test; op by op it is ~30)
 @functools.partial(jax.jit, static_argnames="opts")
 def rest_state(model: Model, q, opts: PlantOptions = PlantOptions()) -> tuple[PlantState, jnp.ndarray]:
@@ -92,8 +102,4 @@ def rest_state(model: Model, q, opts: PlantOptions = PlantOptions()) -> tuple[Pl
     """
     P_L, x_v = hydraulics.holding_state(model.hyd, gravity_forces(model, q), flow=opts.flow,
                                         directional_eta=opts.directional_eta)
-    u0 = x_v / model.hyd.K_v
-    if opts.dead_zone:
-        nl = model.nl
-        u0 = nonlinearities.dead_zone_inverse(u0, nl.dead_zone, nl.smooth_u)
-    return PlantState(q=q, v=jnp.zeros_like(q), P_L=P_L, x_v=x_v), u0
+    return PlantState(q=q, v=jnp.zeros_like(q), P_L=P_L, x_v=x_v), valve_current(model, opts, x_v)

@@ -501,7 +501,7 @@ __all__ = ["OperatingPoint", "operating_point", "operating_points", "point_indic
            "eigenvalues", "spectral_radii", "margin", "gain_margin", "delay_margin", "dominant_mode", "participation_factors",
            "state_labels", "analyse", "radii_and_rate", "jacobians", "e_folding_s",
            "analysis_config", "plants_rho_max", "delay_radius", "stretch_rate", "periods_per_point",
-           "plants_rho_and_rate"]
+           "plants_rho_and_rate", "over_plants", "n_plants", "plant_at"]
 
 
 def _plant_rho_max(model, gains, q_d, cfg, n_points):
@@ -531,12 +531,22 @@ def plants_rho_and_rate(models, axes, gains, q_d, cfg: RolloutConfig, n_points: 
                        models, axes, chunk)
 
 
+def n_plants(models, axes) -> int:
+    """N of a sampled batch of plants (the leading axis of its batched leaves, vmap axes ``axes``)."""
+    return next(x.shape[0] for x, a in zip(jax.tree.leaves(models), jax.tree.leaves(axes, is_leaf=lambda x: x is None))
+                if a == 0)
+
+
+def plant_at(models, axes, i: int) -> Model:
+    """Plant i of a sampled batch (``axes`` as ``tuning.montecarlo.batch_axes``): one ``Model``."""
+    return jax.tree.map(lambda x, a: x if a is None else x[i], models, axes, is_leaf=lambda x: x is None)
+
+
 def over_plants(fn, models, axes, chunk: int, *batched):
     """``fn(models_chunk, *batched_chunks)`` over N plants in compiled calls of ``chunk`` plants
     (the last chunk padded by repeating its last plant, the padding cut off); ``batched``: arrays
     with a leading N. Returns fn's output (an array or a tuple of them) as numpy, N first."""
-    leaves = [x for x, a in zip(jax.tree.leaves(models), jax.tree.leaves(axes, is_leaf=lambda x: x is None)) if a == 0]
-    N = leaves[0].shape[0]
+    N = n_plants(models, axes)
     outs = []
     for lo in range(0, N, chunk):
         hi = min(lo + chunk, N)

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from experiments import config
+from hydrojax import stability
 from hydrojax.arm import default_arm, default_task
 from hydrojax.dynamics import tool_position
 from hydrojax.metrics import table1
@@ -79,7 +80,7 @@ def setup(sharded_proc):
 
 
 def _plant(models, axes, i):
-    return jax.tree.map(lambda x, a: x if a is None else x[i], models, axes, is_leaf=lambda x: x is None)
+    return stability.plant_at(models, axes, i)
 
 
 def test_sampler_reproducible_and_in_support(setup):

@@ -328,7 +328,7 @@ def test_plants_rho_and_rate_per_plant_and_near_the_frozen_radii(small):
     worst, rates = stability.plants_rho_and_rate(models, axes, small.gains, q_d, cfg, P, chunk=2)
     n = stability.periods_per_point(q_d.shape[0] - 1, P)
     for i in range(2):
-        m = jax.tree.map(lambda x, a: x if a is None else x[i], models, axes, is_leaf=lambda x: x is None)
+        m = stability.plant_at(models, axes, i)
         ops = stability.operating_points(m, q_d, cfg, P)
         As = np.stack([np.asarray(stability.jacobian(m, small.gains, cfg, jax.tree.map(lambda x: x[k], ops)))
                        for k in range(P)])
