@@ -85,7 +85,7 @@ HUNTING_POINTS = 8  # operating points of the hunting prediction (the cycles har
 
 def valve_hunting(run, gains, n_points: int = HUNTING_POINTS) -> dict:
     """``hydrojax.hunting.hunting`` of a gain set on the task with the valve's play and dead zone
-    on (the arm's widths ``nl.hysteresis``, ``nl.dead_zone``), whatever [plant] says: the cycles a
+    on (the arm's ``nl.hysteresis``, ``nl.threshold``, ``nl.dead_zone``), whatever [plant] says: the cycles a
     real valve would hunt in. Returns {"valve": the widths [mA], "joints": per joint the cycle or
     None}."""
     import dataclasses
@@ -97,14 +97,16 @@ def valve_hunting(run, gains, n_points: int = HUNTING_POINTS) -> dict:
     cfg = dataclasses.replace(run.rcfg, plant=dataclasses.replace(run.rcfg.plant, hysteresis=True, dead_zone=True))
     ops = stability.operating_points(run.model, run.ref.q_d, cfg, n_points)
     nl = run.model.nl
-    return {"valve": {"play_mA": np.asarray(nl.hysteresis).tolist(), "dead_zone_mA": np.asarray(nl.dead_zone).tolist()},
+    return {"valve": {"hysteresis_mA": np.asarray(nl.hysteresis).tolist(), "threshold_mA": np.asarray(nl.threshold).tolist(),
+                      "dead_zone_mA": np.asarray(nl.dead_zone).tolist()},
             "points": n_points, "joints": hunting.hunting(run.model, gains, cfg, ops, run.model.body.joint_names)}
 
 
 def hunting_text(h: dict) -> str:
     """One line per hunting joint of ``valve_hunting``'s result (or that none hunts)."""
-    play, dz = h["valve"]["play_mA"], h["valve"]["dead_zone_mA"]
-    head = (f"valve hunting (play {min(play):.3g}-{max(play):.3g} mA, dead zone {min(dz):.3g}-{max(dz):.3g} mA, "
+    hy, th, dz = h["valve"]["hysteresis_mA"], h["valve"]["threshold_mA"], h["valve"]["dead_zone_mA"]
+    span = lambda x: f"{min(x):.3g}" if min(x) == max(x) else f"{min(x):.3g}-{max(x):.3g}"  # noqa: E731
+    head = (f"valve hunting (hysteresis {span(hy)} mA, threshold {span(th)} mA, dead band ±{span(dz)} mA, "
             "as on the arm's valves; harmonic balance, hydrojax.hunting):")
     def row(name, c):
         line = (f"  {name}: {c['frequency_hz']:.2f} Hz, ±{c['amplitude_counts']:.0f} counts ({c['amplitude']:.3g} "

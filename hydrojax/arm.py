@@ -33,7 +33,7 @@ HYDRAULIC_KEYS = {
     "B_m": ("actuators", *_NONNEG), "P_relief": ("actuators", *_POS), "K_relief": ("actuators", *_POS),
 }
 NONLINEARITY_KEYS = {
-    "dead_zone": _NONNEG, "hysteresis": _NONNEG, "smooth_u": _POS, "F_c": _NONNEG, "F_s": _NONNEG,
+    "dead_zone": _NONNEG, "hysteresis": _NONNEG, "threshold": _NONNEG, "smooth_u": _POS, "F_c": _NONNEG, "F_s": _NONNEG,
     "v_s": _POS, "v_eps": _POS, "encoder_noise": _NONNEG, "encoder_res": _NONNEG,
 }
 
@@ -93,6 +93,9 @@ def build_model(body: RigidBody, params: dict) -> Model:
         if key not in nl_table:
             raise ValueError(f"[nonlinearities] {key}: missing")
         nl[key] = _array("nonlinearities", key, nl_table[key], n, check, what)
+    if np.any(np.asarray(nl["threshold"]) > np.asarray(nl["hysteresis"])):
+        raise ValueError("[nonlinearities] threshold: the valve's threshold must be <= its hysteresis (both [mA]: "
+                         "the current change that reverses the output, and the full loop width)")
     if np.any(np.asarray(nl["F_s"]) < np.asarray(nl["F_c"])):
         raise ValueError("[nonlinearities] F_s: static friction must be >= Coulomb friction F_c")
     hyd = Hydraulics(**hyd)

@@ -75,7 +75,7 @@ def valve_describing_function(model: Model, opts, bias, amplitudes):
             x_cmd, hys = plant.valve_input(model, opts, uk, hys)
             return hys, x_cmd / model.hyd.K_v
 
-        _, y = jax.lax.scan(step, bias, u)
+        _, y = jax.lax.scan(step, plant.valve_memory(opts, bias), u)
         y, ss, cc = y[-SAMPLES:], s[-SAMPLES:, None], c[-SAMPLES:, None]
         b1, a1 = 2 * jnp.mean(y * ss, 0), 2 * jnp.mean(y * cc, 0)
         return (b1 + 1j * a1) / a

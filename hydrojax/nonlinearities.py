@@ -1,5 +1,6 @@
 """The paper's main nonlinearities in smooth, differentiable forms: valve dead zone, valve
-hysteresis (play / backlash operator) and joint Coulomb + Stribeck friction (MODEL.md, eq. 6).
+hysteresis (a Prandtl–Ishlinskii superposition of play operators, with the data sheets' hysteresis
+and threshold as its two numbers) and joint Coulomb + Stribeck friction (MODEL.md, eq. 6).
 
 All functions are pure ``jax.numpy`` on (n,) arrays (or broadcastable scalars). The corners of the
 dead zone are rounded with a softplus of width ``smooth``:
@@ -77,6 +78,39 @@ def play(u: Array, y_prev: Array, half_width: Array, smooth: Array) -> Array:
     h = play_corner(half_width, smooth)
     x = u - y_prev
     return y_prev + _corner_relu(x - half_width, h) - _corner_relu(-x - half_width, h)
+
+
+def hysteresis_radii(width: Array, threshold: Array, plays: int) -> Array:
+    """(plays, n) [mA] half-widths r_i of the Prandtl–Ishlinskii operator's plays, from a valve's
+    data-sheet hysteresis H = ``width`` (n,) [mA] and threshold T = ``threshold`` (n,) [mA].
+
+    Data sheets (Moog, *Electrohydraulic valves: a technical look*, terminology) define
+    hysteresis as the difference of the input currents that give the same output on the rising
+    and the falling branch when the valve is cycled slowly over ± rated current (the full loop
+    width), and threshold as the current change that reverses the output. With equal weights
+    1/P and radii spaced evenly from T/2 to H − T/2, the operator has exactly these two numbers:
+    after a reversal nothing moves until the input has changed by 2 r_0 = T (threshold), and a
+    full-scale cycle's branches lie 2·mean(r_i) = H apart (hysteresis). A small cycle, of
+    amplitude a, sees only the plays with r_i < a: its loop is narrower than H (the torque
+    motor's minor loops), which a single play of half-width H/2 cannot give. A threshold above
+    the hysteresis is taken as the hysteresis (T ≤ H always: the loop is at least as wide as the
+    threshold); T = H is a single play of half-width H/2.
+    """
+    H = jnp.maximum(width, 0.0)
+    T = jnp.clip(threshold, 0.0, H)
+    frac = jnp.linspace(0.0, 1.0, plays)[:, None] if plays > 1 else jnp.full((1, 1), 0.5)
+    return 0.5 * T + frac * (H - T)
+
+
+def hysteresis(u: Array, memory: Array, radii: Array, smooth: Array) -> Array:
+    """Prandtl–Ishlinskii hysteresis: the mean of P plays (``play``) of half-widths ``radii``.
+
+    u: (n,) [mA] input current at this period. memory: (P, n) [mA] each play's previous output.
+    radii: (P, n) [mA] from ``hysteresis_radii``. smooth: (n,) [mA] corner smoothing.
+    Returns (y (n,) [mA] output, memory (P, n) [mA] updated).
+    """
+    memory = play(u[None], memory, radii, smooth[None])
+    return jnp.mean(memory, axis=0), memory
 
 
 def friction(nl: Nonlinearities, v: Array) -> Array:

@@ -1,8 +1,9 @@
 """The hydraulic arm as one ODE: valve → oil → actuator → rigid body (paper eq. 1–6).
 
 Two stages, each a pure function:
-  ``valve_input``       once per control period (discrete): current saturation, valve
-                        hysteresis (play operator, its own memory) and dead zone → spool command.
+  ``valve_input``       once per control period (discrete), or once per substep with the
+                        driver's dither: current saturation, valve hysteresis (Prandtl–Ishlinskii
+                        plays, their own memory) and dead zone → spool command.
   ``state_derivative``  continuous: spool lag, pressure dynamics (eq. 1+3 or eq. 4, with the
                         cross-port relief valves), torque (eq. 5), friction, forward dynamics (eq. 6).
 Which parts are on is set by the static ``PlantOptions``; ``rest_state`` is the exact holding
@@ -21,19 +22,41 @@ from hydrojax.dynamics import forward_dynamics, gravity_forces
 from hydrojax.types import Model, PlantOptions, PlantState
 
 
-def valve_input(model: Model, opts: PlantOptions, u, hys):
-    """Valve current → commanded spool displacement, once per control period.
+def valve_memory(opts: PlantOptions, u0):
+    """The valve's hysteresis memory at rest at the current u0 (n,) [mA]: every play's output at
+    u0, shape (opts.hysteresis_plays, n) with the hysteresis option, else u0 itself (unused)."""
+    if opts.hysteresis:
+        return jnp.broadcast_to(u0, (opts.hysteresis_plays,) + jnp.shape(u0))
+    return u0
 
-    u: (n,) [mA] controller output. hys: (n,) [mA] play-operator memory (previous output).
-    Returns x_cmd: (n,) [m] spool command K_v·u_eff, hys: (n,) [mA] updated memory.
+
+def valve_input(model: Model, opts: PlantOptions, u, hys):
+    """Valve current → commanded spool displacement, once per control period (per substep with
+    dither).
+
+    u: (n,) [mA] driver output (controller output plus dither). hys: the hysteresis memory
+    (``valve_memory``: (P, n) [mA] with the hysteresis option). Returns x_cmd: (n,) [m] spool
+    command K_v·u_eff, hys: updated memory.
     """
     u = hydraulics.saturate_current(model.hyd, u)
     nl = model.nl
     if opts.hysteresis:
-        u = hys = nonlinearities.play(u, hys, nl.hysteresis, nl.smooth_u)
+        radii = nonlinearities.hysteresis_radii(nl.hysteresis, nl.threshold, opts.hysteresis_plays)
+        u, hys = nonlinearities.hysteresis(u, hys, radii, nl.smooth_u)
     if opts.dead_zone:
         u = nonlinearities.dead_zone(u, nl.dead_zone, nl.smooth_u)
     return model.hyd.K_v * u, hys
+
+
+def dither(opts: PlantOptions, phase):
+    """() [mA] the valve driver's dither at ``phase`` [cycles]: ``opts.dither_mA`` times a sine,
+    square (sign of the sine) or triangle ((2/π)·asin of the sine) of unit peak."""
+    s = jnp.sin(2.0 * jnp.pi * phase)
+    if opts.dither_waveform == "square":
+        s = jnp.sign(s)
+    elif opts.dither_waveform == "triangle":
+        s = (2.0 / jnp.pi) * jnp.arcsin(jnp.clip(s, -1.0, 1.0))
+    return opts.dither_mA * s
 
 
 def joint_torque(model: Model, opts: PlantOptions, state: PlantState):
@@ -97,8 +120,8 @@ def rest_state(model: Model, q, opts: PlantOptions = PlantOptions()) -> tuple[Pl
 
     q: (n,). Returns the state and the valve current u0 (n,) [mA] that the controller must
     output to hold it: its spool opening balances the leakage (eq. 1 or eq. 4, as ``opts.flow``),
-    through the inverse of the dead zone when that is on; the play operator's memory is u0 itself
-    (the rollout starts it there), and friction and the relief valve are zero at rest.
+    through the inverse of the dead zone when that is on; every play of the hysteresis holds u0
+    (``valve_memory``: the rollout starts it there), and friction and the relief valve are zero at rest.
     """
     P_L, x_v = hydraulics.holding_state(model.hyd, gravity_forces(model, q), flow=opts.flow,
                                         directional_eta=opts.directional_eta)

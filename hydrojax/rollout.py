@@ -67,6 +67,10 @@ class RolloutConfig:
                              f"Nyquist frequency 1/(2L) = {0.5 / self.L:g} Hz, got {self.accel_filter_hz}")
         if self.segment < 0:
             raise ValueError(f"segment must be >= 0, got {self.segment}")
+        nyquist = 0.5 * self.plant.substeps / self.L
+        if self.plant.dither_mA > 0 and not self.plant.dither_hz < nyquist:
+            raise ValueError(f"plant.dither_hz must be below the substeps' Nyquist frequency substeps/(2L) = "
+                             f"{nyquist:g} Hz (raise plant.substeps), got {self.plant.dither_hz}")
 
 
 # The divergence guards, in the order of the rows of ``guard_flags`` (module doc).
@@ -78,7 +82,8 @@ class Carry(NamedTuple):
 
     plant: PlantState  # continuous plant state
     ctrl: object  # ControllerState of the control law
-    hys: jax.Array  # (n,) [mA] valve play-operator memory
+    hys: jax.Array  # (P, n) [mA] valve hysteresis memory (``plant.valve_memory``)
+    phase: jax.Array  # () [cycles] the driver's dither phase at the period's start, in [0, 1)
     diverged: jax.Array  # () bool, sticky
     tripped: jax.Array  # (len(GUARDS), n) bool: the guards of the first diverged period (else False)
 
@@ -141,7 +146,8 @@ def initial_carry(model: Model, gains: Gains, q0, cfg: RolloutConfig) -> Carry:
     state, u0 = plant.rest_state(model, q0, cfg.plant)
     init, _ = make_controller(cfg.controller, cfg.accel_filter_hz)
     ctrl = init(gains, cfg.L, jnp.zeros_like(q0), u0)
-    return Carry(plant=state, ctrl=ctrl, hys=u0, diverged=jnp.zeros((), bool),
+    return Carry(plant=state, ctrl=ctrl, hys=plant.valve_memory(cfg.plant, u0), phase=jnp.zeros((), u0.dtype),
+                 diverged=jnp.zeros((), bool),
                  tripped=jnp.zeros((len(GUARDS), q0.shape[-1]), bool))
 
 
@@ -153,22 +159,36 @@ def control_step(model: Model, gains: Gains, cfg: RolloutConfig, plant_state: Pl
     return update(gains, cfg.L, ctrl, e, model.hyd.u_max)
 
 
-def plant_step(model: Model, cfg: RolloutConfig, plant_state: PlantState, hys, u):
-    """Valve and plant over one period with u (n,) [mA] held: returns (plant state, valve memory)."""
-    x_cmd, hys = plant.valve_input(model, cfg.plant, u, hys)
-    return integrators.advance(model, cfg.plant, plant_state, x_cmd, cfg.L), hys
+def plant_step(model: Model, cfg: RolloutConfig, plant_state: PlantState, hys, u, phase=0.0):
+    """Valve and plant over one period with u (n,) [mA] held by the driver: returns (plant state,
+    valve memory). With dither (``cfg.plant.dither_mA``) the driver adds it to u at every substep,
+    from ``phase`` [cycles] at the period's start, and the valve map runs at every substep."""
+    opts = cfg.plant
+    if opts.dither_mA == 0:
+        x_cmd, hys = plant.valve_input(model, opts, u, hys)
+        return integrators.advance(model, opts, plant_state, x_cmd, cfg.L), hys
+    dt = cfg.L / opts.substeps
+
+    def substep(c, i):
+        s, h = c
+        x_cmd, h = plant.valve_input(model, opts, u + plant.dither(opts, phase + i * dt * opts.dither_hz), h)
+        return (integrators.step(model, opts, s, x_cmd, dt), h), None
+
+    return jax.lax.scan(substep, (plant_state, hys), jnp.arange(opts.substeps, dtype=u.dtype))[0]
 
 
 def control_period(model: Model, gains: Gains, cfg: RolloutConfig, carry: Carry, q_d, noise):
     """One period: measure, control, valve, plant. Returns (carry, per-period outputs)."""
     s = carry.plant
     u, ctrl = control_step(model, gains, cfg, s, carry.ctrl, q_d, noise)
-    new, hys = plant_step(model, cfg, s, carry.hys, u)
+    new, hys = plant_step(model, cfg, s, carry.hys, u, carry.phase)
     flags = guard_flags(model, cfg, new, ctrl.e1)
     diverged = carry.diverged | jnp.any(flags)
     keep = lambda a, b: jnp.where(diverged, a, b)
     new = jax.tree.map(keep, s, new)
-    carry = Carry(plant=new, ctrl=jax.tree.map(keep, carry.ctrl, ctrl), hys=keep(carry.hys, hys), diverged=diverged,
+    phase = jnp.mod(carry.phase + cfg.L * cfg.plant.dither_hz, 1.0) if cfg.plant.dither_mA else carry.phase
+    carry = Carry(plant=new, ctrl=jax.tree.map(keep, carry.ctrl, ctrl), hys=keep(carry.hys, hys), phase=phase,
+                  diverged=diverged,
                   tripped=jnp.where(carry.diverged, carry.tripped, flags))
     sat = jnp.abs(u) >= model.hyd.u_max
     return carry, (new.q, new.v, new.P_L, u, sat, diverged)

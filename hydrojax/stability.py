@@ -59,9 +59,10 @@ class OperatingPoint(NamedTuple):
 
 
 def analysis_config(cfg: RolloutConfig) -> RolloutConfig:
-    """The loop that is linearised: ``cfg`` without dead zone, hysteresis and friction (module doc)."""
+    """The loop that is linearised: ``cfg`` without dead zone, hysteresis, friction and the driver's
+    dither (module doc; the dither is far above the loop's modes and averages out of its map)."""
     return dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, dead_zone=False, hysteresis=False,
-                                                              friction=False))
+                                                              friction=False, dither_mA=0.0))
 
 
 def _pressure_for_torque(model: Model, cfg: RolloutConfig, tau, v, iterations: int = 12):

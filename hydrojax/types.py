@@ -12,6 +12,7 @@ convention), so gains m̄ are in mA/(rad/s²) or mA/(m/s²).
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Literal, NamedTuple, get_args
 
 import jax
@@ -132,8 +133,11 @@ class Hydraulics:
 class Nonlinearities:
     """Parameters of the paper's nonlinearities (all (n,)); each is switched on by ``PlantOptions``.
 
-        dead_zone: [mA] half-width of the valve dead band.
-        hysteresis: [mA] half-width of the valve's play (backlash) band.
+        dead_zone: [mA] half-width of the valve's null dead band (the spool's lap over K_v).
+        hysteresis: [mA] the valve's hysteresis as data sheets give it: the full width of the
+            loop between the rising and the falling branch, cycled over ± rated current.
+        threshold: [mA] the valve's threshold as data sheets give it: the current change that
+            reverses the output (≤ hysteresis; ``nonlinearities.hysteresis_radii``).
         smooth_u: [mA] smoothing width of the dead-zone / play corners.
         F_c: [N m or N] Coulomb friction level.
         F_s: [N m or N] static (breakaway) friction level, >= F_c.
@@ -147,6 +151,7 @@ class Nonlinearities:
 
     dead_zone: Array = None
     hysteresis: Array = None
+    threshold: Array = None
     smooth_u: Array = None
     F_c: Array = None
     F_s: Array = None
@@ -178,7 +183,9 @@ class Model:
 
 Flow = Literal["nonlinear", "linear"]
 Integrator = Literal["semi_implicit_euler", "rk4"]
+DitherWaveform = Literal["sine", "square", "triangle"]
 FLOWS = get_args(Flow)
+DITHER_WAVEFORMS = get_args(DitherWaveform)
 INTEGRATORS = get_args(Integrator)
 
 
@@ -202,6 +209,12 @@ class PlantOptions:
             ``noise_seed``) to the measured positions when no noise is passed to it.
         noise_seed: PRNG seed of that nominal encoder noise.
         dead_zone, hysteresis, friction: the paper's nonlinearities (off in the nominal plant).
+        hysteresis_plays: plays of the valve's Prandtl–Ishlinskii hysteresis (>= 2; the valve
+            memory is (hysteresis_plays, n)).
+        dither_mA: [mA] amplitude (peak) of the valve driver's dither, added to the current inside
+            the control period and resolved by the substeps (0: none).
+        dither_hz: [Hz] dither frequency, below the substeps' Nyquist frequency substeps/(2L).
+        dither_waveform: 'sine', 'square' or 'triangle'.
         integrator: 'semi_implicit_euler' or 'rk4'. substeps: plant steps per control period.
     """
 
@@ -215,6 +228,10 @@ class PlantOptions:
     dead_zone: bool = False
     hysteresis: bool = False
     friction: bool = False
+    hysteresis_plays: int = 4
+    dither_mA: float = 0.0
+    dither_hz: float = 0.0
+    dither_waveform: DitherWaveform = "sine"
     integrator: Integrator = "semi_implicit_euler"
     substeps: int = 1
 
@@ -227,6 +244,17 @@ class PlantOptions:
             raise ValueError(f"PlantOptions.substeps must be an integer >= 1, got {self.substeps!r}")
         if not (isinstance(self.noise_seed, int) and not isinstance(self.noise_seed, bool) and self.noise_seed >= 0):
             raise ValueError(f"PlantOptions.noise_seed must be an integer >= 0, got {self.noise_seed!r}")
+        if not (isinstance(self.hysteresis_plays, int) and not isinstance(self.hysteresis_plays, bool)
+                and 2 <= self.hysteresis_plays <= 64):
+            raise ValueError(f"PlantOptions.hysteresis_plays must be an integer in [2, 64], got {self.hysteresis_plays!r}")
+        if self.dither_waveform not in DITHER_WAVEFORMS:
+            raise ValueError(f"PlantOptions.dither_waveform must be one of {DITHER_WAVEFORMS}, got {self.dither_waveform!r}")
+        for name in ("dither_mA", "dither_hz"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"PlantOptions.{name} must be a finite number >= 0, got {v!r}")
+        if self.dither_mA > 0 and not self.dither_hz > 0:
+            raise ValueError(f"PlantOptions.dither_hz must be > 0 when dither_mA > 0, got {self.dither_hz!r}")
         for name in ("spool_lag", "relief", "directional_eta", "quantise", "encoder_noise", "dead_zone",
                      "hysteresis", "friction"):
             if not isinstance(getattr(self, name), bool):

@@ -21,7 +21,9 @@ def test_valve_describing_function_is_the_plays_closed_form():
     bias: its fundamental equals the ideal play's closed-form describing function (the play is
     shift-invariant, so the bias does not matter); a linear valve gives 1."""
     model = default_arm()
-    nl = dataclasses.replace(model.nl, hysteresis=jnp.full(model.n, 0.3), smooth_u=jnp.full(model.n, 1e-4))
+    # hysteresis = threshold = 0.6 mA: every play of the operator has half-width 0.3 mA (one play)
+    nl = dataclasses.replace(model.nl, hysteresis=jnp.full(model.n, 0.6), threshold=jnp.full(model.n, 0.6),
+                             smooth_u=jnp.full(model.n, 1e-4))
     model = dataclasses.replace(model, nl=nl)
     a = np.array([0.2, 0.31, 0.45, 0.6, 1.2, 3.0])  # [mA]; 0.2 < r: the output does not move
     N = np.asarray(hunting.valve_describing_function(model, PlantOptions(hysteresis=True), jnp.full(model.n, 0.7),
@@ -43,14 +45,15 @@ def at_rest():
 
 @pytest.mark.parametrize("joint,r", [(3, 0.3), (0, 0.15)])
 def test_predicted_cycle_is_the_simulated_one(at_rest, joint, r):
-    """The default gains at rest, the play of one joint on (J4 at 0.3 mA, J1 at its nominal
-    0.15 mA), kicked by 20 encoder counts: the loop hunts. The harmonic-balance prediction gives
+    """The default gains at rest, one joint's valve a single play of half-width r (hysteresis =
+    threshold = 2r; J4 at 0.3 mA, J1 at 0.15 mA), kicked by 20 encoder counts: the loop hunts. The harmonic-balance prediction gives
     the simulated cycle's frequency within 10 % and its amplitude within a factor 1.5 (measured
     1.14-1.3x: the describing function neglects the harmonics)."""
     model, gains, cfg, q_d = at_rest
     hyst = np.zeros(model.n)
-    hyst[joint] = r
-    model = dataclasses.replace(model, nl=dataclasses.replace(model.nl, hysteresis=jnp.asarray(hyst)))
+    hyst[joint] = 2 * r
+    model = dataclasses.replace(model, nl=dataclasses.replace(model.nl, hysteresis=jnp.asarray(hyst),
+                                                              threshold=jnp.asarray(hyst), smooth_u=jnp.full(model.n, 0.05)))
     res = float(model.nl.encoder_res[joint])
     kicked = q_d.at[1000:1100, joint].add(20 * res)
     tr = rollout_jit(model, gains, kicked, cfg)
@@ -96,7 +99,7 @@ def test_stability_command_reports_the_valve_cycles(tmp_path, capsys):
 
     assert cli.main(["stability", "--points", "4", "--no-margins", "--hunting-points", "1",
                      "--out", str(tmp_path)]) == 0
-    assert "valve hunting (play 0.15-0.15 mA, dead zone 0.3-0.3 mA" in capsys.readouterr().out
+    assert "valve hunting (hysteresis 0.1 mA, threshold 0.02 mA, dead band ±0.02 mA" in capsys.readouterr().out
     rep = json.loads((tmp_path / "stability.json").read_text())
     cycles = rep["hunting"]["joints"]
     assert len(cycles) == 6 and cycles["j1_base_yaw"]["frequency_hz"] > 0

@@ -49,7 +49,8 @@ def make_nl() -> Nonlinearities:
     a = lambda *x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
     return Nonlinearities(
         dead_zone=a(0.3, 0.3),
-        hysteresis=a(0.2, 0.2),
+        hysteresis=a(0.4, 0.4),
+        threshold=a(0.05, 0.05),
         smooth_u=a(0.01, 0.01),
         F_c=a(50.0, 400.0),
         F_s=a(80.0, 600.0),
@@ -395,6 +396,58 @@ def test_play_triangle_wave_loop_width():
     np.testing.assert_allclose(width, 2 * r, atol=1e-6)
     # at a turn the output holds still for 2r of input travel
     assert np.max(np.abs(y)) < 1.0 - r + 1e-6
+
+
+def _valve_hysteresis_response(u, H, T, plays=4, s=1e-4):
+    """Output of the valve's Prandtl–Ishlinskii hysteresis (data-sheet H, T [mA]) along u (K,)."""
+    radii = nl_.hysteresis_radii(jnp.asarray([H]), jnp.asarray([T]), plays)
+    step = lambda m, uk: (lambda y, m: (m, y[0]))(*nl_.hysteresis(uk[None], m, radii, jnp.asarray([s])))  # noqa: E731
+    _, y = jax.lax.scan(step, jnp.zeros((plays, 1)), jnp.asarray(u))
+    return np.asarray(y)
+
+
+@pytest.mark.parametrize("H,T", [(0.3, 0.05), (0.1, 0.02), (0.2, 0.2)])
+def test_valve_hysteresis_has_the_data_sheet_numbers(H, T):
+    """Cycled slowly over ± rated current (10 mA), the rising and falling branches lie exactly H
+    apart at equal output (data sheets' hysteresis: the full loop width); after a reversal the
+    output holds until the input has moved T, and moves once it has moved more (threshold)."""
+    du = 1e-3
+    up = np.arange(-10.0, 10.0 + du / 2, du)
+    u = np.concatenate([up, up[::-1][1:], up[1:]])  # −10 → 10 → −10 → 10 mA
+    y = _valve_hysteresis_response(u, H, T)
+    K = up.size
+    rise, fall = slice(2 * K - 2, 3 * K - 2), slice(K - 1, 2 * K - 1)
+    yr, ur = y[rise], u[rise]
+    yf, uf = y[fall][::-1], u[fall][::-1]  # increasing u
+    for y_star in (-5.0, 0.0, 3.0):
+        width = np.interp(y_star, yf, uf) - np.interp(y_star, yr, ur)
+        np.testing.assert_allclose(-width, H, atol=2 * du)
+    # threshold: reverse at +10 mA (index K − 1) and step down in increments of du
+    top = y[K - 1]
+    moved = np.flatnonzero(np.abs(y[K - 1:2 * K - 1] - top) > 1e-9)[0] * du
+    np.testing.assert_allclose(moved, T, atol=2 * du)
+
+
+def test_valve_hysteresis_minor_loops_are_narrower():
+    """A small cycle (± 0.05 mA around 1 mA) sees only the plays narrower than it: its loop is
+    narrower than the full-scale hysteresis H (the torque motor's minor loops), and a single play
+    (T = H) has none at this amplitude (it holds: the cycle is inside its band)."""
+    H, T, a = 0.3, 0.02, 0.05
+    th = np.linspace(0, 6 * np.pi, 6001)
+    u = np.concatenate([np.linspace(0, 1.0, 1001), 1.0 + a * np.sin(th)])
+    y = _valve_hysteresis_response(u, H, T)[-2000:]
+    assert 0.2 * a < y.max() - y.min() < 2 * a
+    single = _valve_hysteresis_response(u, H, H)[-2000:]
+    assert single.max() - single.min() < 1e-4 * a  # holds (up to where the sampled peaks fall)
+
+
+def test_valve_hysteresis_single_play_and_identity():
+    """T = H is one play of half-width H/2; H = T = 0 is the identity."""
+    u = np.concatenate([np.linspace(0, 2, 200), np.linspace(2, -1, 300)])
+    y = _valve_hysteresis_response(u, 0.4, 0.4)
+    ref = np.asarray(jax.lax.scan(lambda m, uk: (nl_.play(uk, m, 0.2, 1e-4),) * 2, jnp.asarray(0.0), jnp.asarray(u))[1])
+    np.testing.assert_allclose(y, ref, atol=1e-12)
+    np.testing.assert_allclose(_valve_hysteresis_response(u, 0.0, 0.0), u, atol=1e-12)
 
 
 def test_play_slow_input_smoothing_residual():

@@ -231,7 +231,7 @@ def start_state(model: Model, opts: PlantOptions, q0, v0, a0, P0, u_prev, has_P:
         if opts.friction:
             tau = tau + friction(model.nl, v0)
         P_L = tau / (model.hyd.eta * model.hyd.N * model.hyd.D)
-    hys = saturate_current(model.hyd, u_prev) + dh
+    hys = plant.valve_memory(opts, saturate_current(model.hyd, u_prev) + dh)
     x_cmd, _ = plant.valve_input(model, opts, u_prev, hys)
     return PlantState(q=q0 + dq, v=v0 + dv, P_L=P_L + dP, x_v=x_cmd), hys
 

@@ -13,7 +13,9 @@ its distribution:
     C_tm          hyd.C_tm                 factor on the nominal leakage; >= 0
     friction      nl.F_c and nl.F_s        one factor on both (keeps F_s >= F_c); >= 0
     dead_zone     nl.dead_zone             factor on the nominal dead band; >= 0
-    hysteresis    nl.hysteresis            factor on the nominal play band; >= 0
+    hysteresis    nl.hysteresis            factor on the nominal valve hysteresis (loop width); >= 0
+    threshold     nl.threshold             factor on the nominal valve threshold; >= 0 (a draw
+                                           above the plant's hysteresis acts as the hysteresis)
     encoder_noise nl.encoder_noise         factor on the nominal encoder noise std; >= 0
 
 Distributions (keys of one entry): ``dist = "uniform"`` (low, high), ``"truncnormal"`` (mean, std,
@@ -66,6 +68,7 @@ PARAMS = {
     "friction": ((("nl", "F_c"), ("nl", "F_s")), True, False, 0.0, False),
     "dead_zone": ((("nl", "dead_zone"),), True, False, 0.0, False),
     "hysteresis": ((("nl", "hysteresis"),), True, False, 0.0, False),
+    "threshold": ((("nl", "threshold"),), True, False, 0.0, False),
     "encoder_noise": ((("nl", "encoder_noise"),), True, False, 0.0, False),
 }
 UNITS = {"payload": "kg"}
@@ -83,8 +86,11 @@ DEFAULT_PARAMS = {
     "Cd_w": {"dist": "lognormal", "scale": 0.1, "per_joint": True},  # valve-to-valve spread
     "C_tm": {"dist": "lognormal", "scale": 0.5, "per_joint": True},  # wear: leakage spreads widely
     "friction": {"dist": "lognormal", "scale": 0.3, "per_joint": True},  # seals, temperature
-    "dead_zone": {"dist": "uniform", "low": 0.0, "high": 2.0, "per_joint": True},  # 0 .. 0.6 mA
-    "hysteresis": {"dist": "uniform", "low": 0.0, "high": 2.0, "per_joint": True},  # 0 .. 0.3 mA
+    # the valve within its class's data sheets (hydrojax/arms/ARM.md, "Valve"): lap 0 .. 2 um,
+    # hysteresis 0.3 .. 3 % (the catalogue maximum), threshold 0.05 .. 0.5 % (its maximum)
+    "dead_zone": {"dist": "uniform", "low": 0.0, "high": 2.5, "per_joint": True},  # 0 .. 0.05 mA
+    "hysteresis": {"dist": "uniform", "low": 0.3, "high": 3.0, "per_joint": True},  # 0.03 .. 0.3 mA
+    "threshold": {"dist": "uniform", "low": 0.25, "high": 2.5, "per_joint": True},  # 0.005 .. 0.05 mA
     "encoder_noise": {"dist": "uniform", "low": 0.5, "high": 2.0},  # 0.5e-5 .. 2e-5 rad
 }
 DISTS = {
