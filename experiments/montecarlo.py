@@ -309,6 +309,7 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
                 "saturated_periods": res["saturated"].tolist(), "diverged": res["diverged"].tolist(),
                 "diverged_at_s": [None if not d else float(k) * rcfg.L for d, k in zip(res["diverged"], res["diverged_at"])],
                 "diverged_by": [describe_trip(t, run.model.body.joint_names) for t in res["tripped"]],
+                "behaviour": res.get("behaviour"),
                 "rho_max": None if "rho_max" not in res else np.asarray(res["rho_max"]).tolist(),
                 "joint_max": _nan_list(res["joint_max"]),
             },
@@ -385,7 +386,8 @@ def _table(results: dict) -> str:
                 row += "".join(" | " + fmt(results[x]["summary"][stat][a][q]) for x in labels)
                 lines.append(row)
     for key, name in (("frac_max_under_1mm", "max < 1 mm (fraction)"), ("frac_max_under_2mm", "max < 2 mm (fraction)"),
-                      ("diverged_fraction", "diverged (fraction)"), ("saturated_periods_mean", "saturated periods (mean)"),
+                      ("diverged_fraction", "diverged (fraction)"), ("limit_cycle_fraction", "limit cycle (fraction)"),
+                      ("saturated_periods_mean", "saturated periods (mean)"),
                       ("certified_stable_fraction", "certified stable (fraction)"),
                       ("guard_use_worst", "worst joint error / guard")):
         lines.append(name.ljust(26) + "".join(" | " + fmt(results[x]["summary"].get(key)) for x in labels))

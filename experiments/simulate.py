@@ -71,6 +71,7 @@ def _run(args, cfg, out: Path) -> int:
     else:
         print(report.table1({"hydrojax": res["errors_mm"]}))
         print(report.phases_table({"hydrojax": res}))
+    print(report.behaviour_text(res["behaviour"]))
     print(f"saturated periods: {res['saturated_periods']} of {K}")
     gj = gains_io.gains_to_json(gains, run.rcfg.L, run.model.body.joint_names)
     print(report.gains_table(gj))
@@ -105,7 +106,7 @@ def _run(args, cfg, out: Path) -> int:
             figures.actuators(t, traj.u, traj.P_L, out / "actuators.png", u_max=run.model.hyd.u_max),
         ]
     print("wrote " + ", ".join(written))
-    return safety.EXIT_DIVERGED if res["diverged"] else 0
+    return safety.EXIT_DIVERGED if res["behaviour"]["verdict"] == "diverged" else 0
 
 
 if __name__ == "__main__":  # the same error path as ``hydrojax simulate``

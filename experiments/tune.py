@@ -128,14 +128,15 @@ def held_joints(run) -> list:
 
 
 def heldout_table(summ: dict) -> str:
-    lines = [f"{'held-out plants':<22} | {'diverged':>8} | {'max<2mm':>7} | {'median RMS x/y/z [mm]':>24} | "
+    lines = [f"{'held-out plants':<22} | {'diverged':>8} | {'cycling':>7} | {'max<2mm':>7} | {'median RMS x/y/z [mm]':>24} | "
              f"{'p95 max x/y/z [mm]':>24} | {'err/guard':>9}"]
     for label, s in summ.items():
         def trip(stat, q):
             v = [s[stat][a][q] for a in "xyz"]
             return "/".join("-" if x is None else f"{x:.3f}" for x in v)
 
-        lines.append(f"{label:<22} | {s['diverged_fraction']:>8.3f} | {s['frac_max_under_2mm']:>7.3f} | "
+        lines.append(f"{label:<22} | {s['diverged_fraction']:>8.3f} | {s.get('limit_cycle_fraction', 0.0):>7.3f} | "
+                     f"{s['frac_max_under_2mm']:>7.3f} | "
                      f"{trip('rms', 'median'):>24} | {trip('max', 'p95'):>24} | "
                      + (f"{s['guard_use_worst']:>9.3f}" if s.get("guard_use_worst") is not None else f"{'-':>9}"))
     for label, s in summ.items():
@@ -254,6 +255,7 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     for label, tab in (("before", tab0), ("after", tab1)):
         if tab["diverged"]:
             print(f"{label}: DIVERGED at {tab['diverged_at_s']:.2f} s, {tab['diverged_by']} (errors reported as NaN)")
+        print(f"{label}: " + report.behaviour_text(tab["behaviour"]))
     # one after the other: XLA:CPU programs run from more threads than the training's parts can
     # deadlock on 2 cores (seen once when the start gains' reports ran beside the training)
     t0 = time.perf_counter()
@@ -307,7 +309,7 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     safety.write_json(out / "results.json", results)
     print(f"\nwrote {out}/gains.json, results.json, loss.png, path.png, errors.png "
           f"({results['wall_s']['total']:.0f} s in all)")
-    return safety.EXIT_DIVERGED if tab1["diverged"] else 0
+    return safety.EXIT_DIVERGED if tab1["behaviour"]["verdict"] == "diverged" else 0
 
 
 def run_meta(cfg: dict) -> dict:

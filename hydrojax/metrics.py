@@ -1,9 +1,11 @@
 """Tracking metrics in the paper's Table-1 form: end-effector error per axis, RMS and max, in mm,
 and the tool-orientation error in mrad; for the whole task and, when a start-up ramp is given, for
-the ramp and the steady part separately."""
+the ramp and the steady part separately. And the loop's behaviour: whether it tracks, hunts in a
+bounded limit cycle (its amplitude and frequency per joint) or diverges (``cycle_*``)."""
 
 from __future__ import annotations
 
+import functools
 import time
 from typing import NamedTuple
 
@@ -64,6 +66,111 @@ def pose_errors(model, traj: Trajectory, ref: Reference):
 _pose_errors_jit = jax.jit(pose_errors)
 
 
+# --- limit cycle or divergence ------------------------------------------------------------------
+#
+# A bounded oscillation of the joint error is a limit cycle (the valve hunting, stick-slip); a
+# guard that trips (non-finite, pressure, speed, range, or the tracking error past ``e_guard``) or
+# an oscillation still doubling between the last two thirds of the run is a divergence. Measured
+# on the true joint error e = q_d − q (no encoder noise), high-passed by subtracting its
+# exponential mean over ``CYCLE_TAU_S`` (the task's own slow tracking error is no cycle), in the
+# middle and the last third of the run: the half peak-to-peak amplitude there, and the frequency
+# from the crossings of ± half the cycle threshold (a Schmitt trigger: quantisation and noise do
+# not count). One accumulator (``cycle_init``, ``cycle_update``), scanned with the rollout by the
+# Monte Carlo and over a stored trajectory by ``cycles``, so both report the same numbers.
+
+CYCLE_TAU_S = 2.0  # [s] time constant of the mean subtracted (corner 0.08 Hz; cycles of interest: 0.3-5 Hz)
+CYCLE_COUNTS = 5.0  # a cycle is at least this many encoder counts of amplitude (or 5 µm-class steps)
+GROWTH = 2.0  # a last-third amplitude this many times the middle third's, past e_guard / 4: still growing
+
+
+class CycleStats(NamedTuple):
+    """Running statistics of the high-passed joint error (all (n,) [rad or m] unless noted)."""
+
+    mean: jax.Array  # exponential mean of e
+    hi_mid: jax.Array  # max of e − mean over the middle third
+    lo_mid: jax.Array  # min over the middle third
+    hi_late: jax.Array  # max over the last third
+    lo_late: jax.Array  # min over the last third
+    side: jax.Array  # Schmitt trigger state −1, 0, +1
+    crossings: jax.Array  # (n,) int, trigger flips in the last third
+
+
+def cycle_init(n: int, dtype) -> CycleStats:
+    z = jnp.zeros(n, dtype)
+    big = jnp.full(n, jnp.inf, dtype)
+    return CycleStats(mean=z, hi_mid=-big, lo_mid=big, hi_late=-big, lo_late=big, side=z,
+                      crossings=jnp.zeros(n, jnp.int32))
+
+
+def cycle_threshold(model):
+    """(n,) [rad or m] the smallest amplitude called a cycle: CYCLE_COUNTS encoder counts (a joint
+    without quantisation: 1e-5 rad or m per count)."""
+    res = model.nl.encoder_res
+    return CYCLE_COUNTS * jnp.where(res > 0, res, 1e-5)
+
+
+def cycle_update(c: CycleStats, k, e, K: int, L: float, threshold) -> CycleStats:
+    """The statistics after period k (0..K−1) with true joint error e (n,) [rad or m]."""
+    mean = c.mean + (L / CYCLE_TAU_S) * (e - c.mean)
+    x = e - mean
+    mid = (k >= K // 3) & (k < 2 * K // 3)
+    late = k >= 2 * K // 3
+    h = 0.5 * threshold
+    up = (x > h) & (c.side <= 0)
+    down = (x < -h) & (c.side >= 0)
+    side = jnp.where(up, 1.0, jnp.where(down, -1.0, c.side)).astype(c.side.dtype)
+    flip = (up | down) & (c.side != 0) & late
+    return CycleStats(
+        mean=mean,
+        hi_mid=jnp.where(mid, jnp.maximum(c.hi_mid, x), c.hi_mid), lo_mid=jnp.where(mid, jnp.minimum(c.lo_mid, x), c.lo_mid),
+        hi_late=jnp.where(late, jnp.maximum(c.hi_late, x), c.hi_late),
+        lo_late=jnp.where(late, jnp.minimum(c.lo_late, x), c.lo_late),
+        side=side, crossings=c.crossings + flip.astype(jnp.int32))
+
+
+@functools.partial(jax.jit, static_argnames=("L",))
+def _cycles_of(threshold, e, L: float) -> CycleStats:
+    K, n = e.shape
+    step = lambda c, x: (cycle_update(c, x[0], x[1], K, L, threshold), None)  # noqa: E731
+    return jax.lax.scan(step, cycle_init(n, e.dtype), (jnp.arange(K), e))[0]
+
+
+def cycle_verdict(stats: CycleStats, K: int, L: float, threshold, diverged: bool, diverged_by, e_guard: float,
+                  joint_names=None) -> dict:
+    """Host side: {"verdict": "tracks" | "limit cycle" | "diverged", "reason", "joints": {name:
+    {"amplitude" [rad or m], "amplitude_counts", "frequency_hz", "growth"}} for every joint whose
+    last-third amplitude is a cycle}. ``diverged``/``diverged_by``: the rollout's guard."""
+    st = jax.tree.map(np.asarray, stats)
+    thr = np.asarray(threshold)
+    n = thr.shape[0]
+    names = joint_names or [f"J{j + 1}" for j in range(n)]
+    amp = np.where(np.isfinite(st.hi_late - st.lo_late), 0.5 * (st.hi_late - st.lo_late), 0.0)
+    amp_mid = np.where(np.isfinite(st.hi_mid - st.lo_mid), 0.5 * (st.hi_mid - st.lo_mid), 0.0)
+    late_s = max(K - 2 * K // 3, 1) * L
+    growth = amp / np.maximum(amp_mid, thr)
+    joints = {names[j]: {"amplitude": float(amp[j]), "amplitude_counts": float(amp[j] / thr[j] * CYCLE_COUNTS),
+                         "frequency_hz": float(st.crossings[j] / 2 / late_s), "growth": float(growth[j])}
+              for j in range(n) if amp[j] >= thr[j]}
+    if diverged:
+        return {"verdict": "diverged", "reason": f"the {diverged_by} guard" if diverged_by else "a guard", "joints": joints}
+    growing = [names[j] for j in range(n) if amp[j] >= thr[j] and growth[j] > GROWTH and amp[j] > e_guard / 4]
+    if growing:
+        return {"verdict": "diverged", "reason": f"tracking error still growing on {', '.join(growing)}", "joints": joints}
+    if joints:
+        return {"verdict": "limit cycle", "reason": f"bounded oscillation on {', '.join(joints)}", "joints": joints}
+    return {"verdict": "tracks", "reason": None, "joints": {}}
+
+
+def cycles(model, traj: Trajectory, q_d, rcfg) -> dict:
+    """``cycle_verdict`` of a stored rollout (q_d (K+1, n) its reference)."""
+    e = jnp.asarray(q_d[1:]) - traj.q
+    thr = cycle_threshold(model)
+    K = e.shape[0]
+    st = _cycles_of(thr, e, float(rcfg.L))
+    by = None if traj.tripped is None else describe_trip(traj.tripped, model.body.joint_names)
+    return cycle_verdict(st, K, float(rcfg.L), thr, bool(traj.diverged), by, rcfg.e_guard, list(model.body.joint_names))
+
+
 def _stats(e, axes):
     return {"rms": {a: float(r) for a, r in zip(axes, np.sqrt(np.mean(e**2, axis=0)))},
             "max": {a: float(m) for a, m in zip(axes, np.max(np.abs(e), axis=0))}}
@@ -117,7 +224,7 @@ def _summary(model, traj: Trajectory, ref: Reference, e, r, ramp_s):
 class Evaluation(NamedTuple):
     """One gain set on one plant and task (``evaluate``)."""
 
-    table: dict  # ``table1``: Table-1 errors, orientation, phases, saturation, divergence
+    table: dict  # ``table1``: Table-1 errors, orientation, phases, saturation, divergence; 'behaviour': ``cycles``
     traj: Trajectory  # the closed-loop rollout, K periods
     errors_mm: np.ndarray  # (K, 3) [mm] tool position error per period, world X, Y, Z
     compile_s: float  # [s] tracing and compiling the rollout (0 when it was compiled already)
@@ -136,5 +243,5 @@ def evaluate(model, gains, ref: Reference, rcfg, ramp_s: float | None = None, no
     traj = jax.block_until_ready(compiled(*args[:3], *args[4:]))
     t2 = time.perf_counter()
     e, r = (np.asarray(x) * 1e3 for x in _pose_errors_jit(model, traj, ref))  # once, for the table and errors_mm
-    return Evaluation(table=_summary(model, traj, ref, e, r, ramp_s), traj=traj, errors_mm=e, compile_s=t1 - t0,
-                      run_s=t2 - t1)
+    table = {**_summary(model, traj, ref, e, r, ramp_s), "behaviour": cycles(model, traj, ref.q_d, rcfg)}
+    return Evaluation(table=table, traj=traj, errors_mm=e, compile_s=t1 - t0, run_s=t2 - t1)

@@ -11,9 +11,10 @@ on, so a bad gain set gives a flagged, finite result instead of NaN. The range (
 |P_L| below ``p_guard`` × the relief valve's cracking pressure (its full-flow override is 10 %, so
 a working relief valve never lets P_L get there; without the relief option: × P_s); |v| below
 ``v_guard`` × the joint's no-load speed (the fastest the valve can drive it); q within the joint
-limits widened by ``q_margin``; the measured tracking error below ``e_guard`` (an arm 50 mm off a
-millimetre task is lost: with saturation and the relief valve an unstable loop ends in a bounded
-bang-bang oscillation, not in infinite states, and this is how it is caught). Which guard
+limits widened by ``q_margin``; the measured tracking error below ``e_guard`` (0.2 rad or m: an arm
+that far off a millimetre task is lost). Below that guard a bounded oscillation is a limit cycle,
+not a divergence: ``hydrojax.metrics.cycles`` tells them apart (amplitude and frequency per joint,
+and a cycle still doubling at the end of the run counts as diverged). Which guard
 tripped first, and on which joints, is kept (``GUARDS``, ``Carry.tripped``, ``Trajectory.tripped``,
 ``describe_trip``), so a flagged run says why.
 """
@@ -54,7 +55,7 @@ class RolloutConfig:
     p_guard: float = 1.25
     v_guard: float = 3.0
     q_margin: float = 0.5
-    e_guard: float = 0.02
+    e_guard: float = 0.2
     accel_filter_hz: float = DEFAULT_ACCEL_FILTER_HZ
 
     def __post_init__(self):

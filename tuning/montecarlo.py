@@ -53,6 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hydrojax.dynamics import tool_position
+from hydrojax.metrics import cycle_init, cycle_threshold, cycle_update, cycle_verdict
 from hydrojax.rollout import BLOCK, GUARDS, blocked_scan, control_period, describe_trip, initial_carry, pad_periods
 from hydrojax.types import Model
 from tuning import interrupt
@@ -381,6 +382,7 @@ class Metrics(NamedTuple):
     diverged_at: jax.Array  # () int, first diverged period or K
     tripped: jax.Array  # (len(rollout.GUARDS), n) bool: guard × joint of the first diverged period
     joint_max: jax.Array  # (n,) [rad or m] max |q_d − q| per joint (the tracking-error guard's measure, exact encoder)
+    cycles: object = None  # hydrojax.metrics.CycleStats of the joint error (limit cycle or divergence)
 
 
 def plant_metrics(model: Model, gains, q_d, p_d, rcfg, key, noise: bool = True) -> Metrics:
@@ -396,29 +398,32 @@ def plant_metrics(model: Model, gains, q_d, p_d, rcfg, key, noise: bool = True) 
     sigma = model.nl.encoder_noise
     z3 = jnp.zeros(3, q_d.dtype)
 
+    thr = cycle_threshold(model)
+
     def period(c, x):
-        carry, sq, mx, sat, first, jmx = c
+        carry, sq, mx, sat, first, jmx, cyc = c
         k, qd_k, pd_next, qd_next = x
         w = _noise_row(key, k, sigma) if noise else jnp.zeros_like(qd_k)
         carry, (q, _, _, _, s, _) = control_period(model, gains, rcfg, carry, qd_k, w)
         e = (tool_position(model, q) - pd_next) * 1e3
         first = jnp.where(carry.diverged & (first == K), k, first)
         new = (carry, sq + e * e, jnp.maximum(mx, jnp.abs(e)), sat + jnp.any(s).astype(jnp.int32), first,
-               jnp.maximum(jmx, jnp.abs(qd_next - q)))
+               jnp.maximum(jmx, jnp.abs(qd_next - q)), cycle_update(cyc, k, qd_next - q, K, rcfg.L, thr))
         return jax.tree.map(lambda a, b: jnp.where(k < K, a, b), new, c), None  # padded periods: no-ops
 
-    init = (carry, z3, z3, jnp.zeros((), jnp.int32), jnp.asarray(K, jnp.int32), jnp.zeros_like(q_d[0]))
+    init = (carry, z3, z3, jnp.zeros((), jnp.int32), jnp.asarray(K, jnp.int32), jnp.zeros_like(q_d[0]),
+            cycle_init(q_d.shape[1], q_d.dtype))
     # blocked: the innermost loop reads small slices of the reference (see rollout.BLOCK), padded
     # to whole blocks (one copy of the period in the program, as in the rollout)
     xs = pad_periods((q_d[:-1], p_d[1:], q_d[1:]), BLOCK)
     ks = jnp.arange(xs[0].shape[0], dtype=jnp.int32)
-    (carry, sq, mx, sat, first, jmx), _ = blocked_scan(period, init, (ks, *xs))
+    (carry, sq, mx, sat, first, jmx, cyc), _ = blocked_scan(period, init, (ks, *xs))
     bad = carry.diverged
     nan = jnp.full(3, jnp.nan, q_d.dtype)
     return Metrics(
         rms=jnp.where(bad, nan, jnp.sqrt(sq / K)), max=jnp.where(bad, nan, mx),
         saturated=sat, diverged=bad, diverged_at=first, tripped=carry.tripped,
-        joint_max=jnp.where(bad, jnp.full_like(jmx, jnp.nan), jmx),
+        joint_max=jnp.where(bad, jnp.full_like(jmx, jnp.nan), jmx), cycles=cyc,
     )
 
 
@@ -522,7 +527,7 @@ def evaluate(models: Model, axes: Model, gains, q_d, p_d, rcfg, keys, *, chunk: 
             interrupted = True
             break
         for f in Metrics._fields:
-            out[f].append(getattr(res, f)[: hi - lo])
+            out[f].append(jax.tree.map(lambda x: x[: hi - lo], getattr(res, f)))
         dt = time.perf_counter() - t0
         if lo == 0:
             t_first = dt
@@ -531,7 +536,15 @@ def evaluate(models: Model, axes: Model, gains, q_d, p_d, rcfg, keys, *, chunk: 
         if progress is not None:
             progress(hi, N, dt)
     empty = {"rms": (0, 3), "max": (0, 3), "tripped": (0, len(GUARDS), 0), "joint_max": (0, 0)}
+    cyc = out.pop("cycles")
     result = {f: np.concatenate(v) if v else np.zeros(empty.get(f, (0,))) for f, v in out.items()}
+    K = q_d.shape[0] - 1
+    thr = np.asarray(cycle_threshold(models))
+    cyc = jax.tree.map(lambda *xs: np.concatenate(xs), *cyc) if cyc else None
+    result["behaviour"] = [
+        cycle_verdict(jax.tree.map(lambda x, i=i: x[i], cyc), K, rcfg.L, thr[i] if thr.ndim == 2 else thr,
+                      bool(result["diverged"][i]), describe_trip(result["tripped"][i]), rcfg.e_guard)
+        for i in range(result["diverged"].shape[0])]
     result["interrupted"] = interrupted
     result["plants_done"] = int(result["diverged"].shape[0])
     result["compile_s"] = t_first
@@ -573,6 +586,10 @@ def summarise(res: dict, joint_names=None, e_guard=None) -> dict:
                             "worst": jm.max(axis=0).tolist()}
         if e_guard is not None:
             out["guard_use_worst"] = float(jm.max() / e_guard)
+    if "behaviour" in res:
+        v = [b["verdict"] for b in res["behaviour"]]
+        out["verdicts"] = {k: v.count(k) for k in ("tracks", "limit cycle", "diverged")}
+        out["limit_cycle_fraction"] = float(v.count("limit cycle") / len(v)) if v else 0.0
     if "tripped" in res:
         why = [describe_trip(t, joint_names) for t, d in zip(np.asarray(res["tripped"]), div) if d]
         out["diverged_by"] = {w: why.count(w) for w in sorted(set(why), key=lambda w: -why.count(w))}
