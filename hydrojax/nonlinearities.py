@@ -7,7 +7,7 @@ dead zone are rounded with a softplus of width ``smooth``:
     relu(x) ≈ s·softplus(x/s) = s·log(1 + exp(x/s)),  error ≤ s·log 2 (at x = 0), C∞.
 The play's corners are rounded with a quadratic over ±h instead (C¹, exactly relu for |x| ≥ h):
 a softplus is never exactly zero, and a play applied once per period integrates that remainder.
-With the arm's r = 0.15 mA and s = 0.05 mA, a softplus play followed an input held inside its
+With r = 0.15 mA and s = 0.05 mA, a softplus play followed an input held inside its
 band half-way in 5 periods (5 ms): a short lag, not a hysteresis.
 """
 

@@ -465,7 +465,7 @@ def test_play_slow_input_smoothing_residual():
 @pytest.mark.parametrize("r", [0.15, 0.3, 0.02])
 def test_play_holds_inside_its_band(r):
     """A real play holds its output while the input stays inside the band, however long: with
-    the arm's own numbers (s = 0.05 mA, r = 0.15 mA nominal, 0-0.3 mA sampled) an input held
+    s = 0.05 mA and r = 0.15, 0.3 and 0.02 mA (plays of the width of a valve's hysteresis) an input held
     half-way into the band for 10 000 periods leaves the output where it was. (A softplus play
     of the same s followed it half-way within 5 periods at r = 0.15.) Width 0 is the identity."""
     s = 0.05
