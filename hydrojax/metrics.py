@@ -150,10 +150,10 @@ def cycle_verdict(stats: CycleStats, K: int, L: float, threshold, diverged: bool
     growth = amp / np.maximum(amp_mid, thr)
     joints = {names[j]: {"amplitude": float(amp[j]), "amplitude_counts": float(amp[j] / thr[j] * CYCLE_COUNTS),
                          "frequency_hz": float(st.crossings[j] / 2 / late_s), "growth": float(growth[j])}
-              for j in range(n) if amp[j] >= thr[j]}
+              for j in range(n) if amp[j] >= thr[j] and st.crossings[j] >= 2}  # a full swing, not a drift
     if diverged:
         return {"verdict": "diverged", "reason": f"the {diverged_by} guard" if diverged_by else "a guard", "joints": joints}
-    growing = [names[j] for j in range(n) if amp[j] >= thr[j] and growth[j] > GROWTH and amp[j] > e_guard / 4]
+    growing = [name for name, c in joints.items() if c["growth"] > GROWTH and c["amplitude"] > e_guard / 4]
     if growing:
         return {"verdict": "diverged", "reason": f"tracking error still growing on {', '.join(growing)}", "joints": joints}
     if joints:
