@@ -70,7 +70,7 @@ OWN = {
         "heldout": {"plants": 32, "seed": 7},  # Monte Carlo check of start and tuned gains, whole task (0: none);
         # the 1024-plant study is hydrojax montecarlo --gains out/tune/gains.json
     },
-    # Monte Carlo robustness study: tuning.montecarlo.StudyConfig; experiments/montecarlo.py, MONTECARLO.md
+    # Monte Carlo robustness study: tuning.montecarlo.StudyConfig; experiments/montecarlo.py
     "montecarlo": {
         # PlantOptions flags the study switches on (over [plant]); the nominal plant has them off
         "plant": {"dead_zone": True, "hysteresis": True, "friction": True},

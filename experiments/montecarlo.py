@@ -5,18 +5,17 @@ modulus, line volume, valve coefficient, leakage, friction, dead zone, hysteresi
 ``tuning.montecarlo``), runs every gain set on all of them, vmapped and jit-compiled in chunks and
 sharded over every JAX device (``jax.sharding``, 1-D mesh 'plants'), and writes per-plant Table-1
 errors and their summaries to DIR/results.json with PNG figures (error CDFs per axis side by side,
-error against each uncertain parameter). Gain sets: the default (Chang & Jung) gains, every
-``--gains`` / ``--compare`` file, and with ``--tune`` gains tuned here on the nominal plant and
-robustly over the distribution (``tuning.robust``), both evaluated on the same held-out plants.
+error against each uncertain parameter). Gain sets: the default (Chang & Jung) gains and every
+``--gains`` / ``--compare`` file. It evaluates gain sets and does not tune them: ``hydrojax tune``
+is the robust tuning.
 
 Devices: on CPU the command splits the machine into one XLA host device per core it may use
 (``--host-devices K`` to choose K; it sets ``--xla_force_host_platform_device_count``), because one
-XLA CPU device runs a batch on one core: 2 devices gave 2.1× the plant-steps/s of 1 on 2 cores
-(PERF-NOTES); several hosts: ``--distributed`` with
-``--coordinator HOST:PORT --num-processes P --process-id I`` on every host (see
-experiments/MONTECARLO.md). XLA_FLAGS must be set before JAX is imported, so this command sets
-them itself (``--xla_cpu_experimental_ynn_fusion_type=`` removes the vmap throughput cliff at
-batch >= 32 on CPU, PERF-NOTES) unless the user has set XLA_FLAGS.
+XLA CPU device runs a batch on one core; several hosts: ``--distributed`` with
+``--coordinator HOST:PORT --num-processes P --process-id I`` on every host (docs/usage.md).
+XLA_FLAGS must be set before JAX is imported, so this command sets them itself
+(``--xla_cpu_experimental_ynn_fusion_type=`` removes the vmap throughput cliff at batch >= 32 on
+CPU) unless the user has set XLA_FLAGS.
 """
 
 from __future__ import annotations
@@ -117,7 +116,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="hydrojax montecarlo", description=__doc__.splitlines()[0],
                                  epilog=safety.exit_help("a gain set diverged on every plant (some plants "
                                                          "diverging is a result: diverged_fraction)"))
-    ap.add_argument("--config", help="TOML config; its [montecarlo] section sets the uncertainty (experiments/MONTECARLO.md in the repository)")
+    ap.add_argument("--config", help="TOML config; its [montecarlo] section sets the uncertainty (docs/usage.md in the repository)")
     ap.add_argument("--gains", action="append", default=[], help="gains.json to evaluate (repeatable)")
     ap.add_argument("--compare", nargs="+", default=[], metavar="GAINS", help="more gains.json files to compare")
     ap.add_argument("--tune", choices=("none", "nominal", "robust", "both"), default="none",

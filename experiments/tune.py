@@ -3,7 +3,7 @@
 Starts from the Chang & Jung defaults (the [gains] table of the arm, or the config's [controller]
 gains) and minimises, by default, the ROBUST objective (``tuning.robust.robust_objective``): the
 tracking loss on the nominal plant over the whole circle (nested-checkpointed reverse mode), plus
-the CVaR of the loss over a fixed batch of plants sampled from the [montecarlo] uncertainty
+a risk of the loss ([tuning.robust] risk, by default the entropic risk, a soft maximum) over a fixed batch of plants sampled from the [montecarlo] uncertainty
 (windows of the circle, nonlinearities on), plus a hinge that keeps the loop stable with m̄ ×
 [tuning.robust] margin_factor (the stated gain margin, ``hydrojax.stability``), plus a price on
 the integral rate Ki/Kp of the joints the task holds still ([tuning.robust] integral_weight: their

@@ -12,7 +12,7 @@ import sys
 
 # XLA's classic CPU kernel emitters instead of its newer fusion emitters: the same numbers (to
 # the last 1-3 digits of a rollout and of forward- and reverse-mode gradients), forward programs
-# compile 1.3-2x faster, and compiling is most of this suite's time (experiments/PERF-NOTES.md,
+# compile 1.3-2x faster, and compiling is most of this suite's time (docs/notes/PERF-NOTES.md,
 # "The test suite's time"). And LLVM at optimisation level 1 instead of 2: the 500-period
 # value+grad of test_tuning compiles 12 % faster (18.4-18.9 s against 21.0-21.7 s) and runs as
 # fast (79-80 ms), its gradient equal to 1e-15 relative; the whole suite's compile time fell by

@@ -8,7 +8,7 @@ Two ways to differentiate a closed-loop rollout with respect to P parameters:
            DiffTune-style tuners): no stored residuals and no recomputation, but a cost growing
            with P (≈ 1 + 0.55 P forward losses; 11× for the 18 gains of the 6-joint arm).
 ``auto`` takes forward mode up to ``FWD_MAX_PARAMS`` parameters, where 1 + 0.55 P stays below the
-reverse cost, and reverse mode above it (measurements: experiments/PERF-NOTES.md).
+reverse cost, and reverse mode above it (measured by ``python -m experiments.studies.bench_grad``).
 
 ``value_and_grad(loss_fn, mode)`` has the contract of ``tuning.optimise.value_and_grad``:
 ``loss_fn(θ, *args) -> (loss, aux)`` (args not differentiated, e.g. the iteration of a loss that

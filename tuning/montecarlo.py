@@ -2,7 +2,7 @@
 batches, and the vmapped (and device-sharded) closed-loop evaluation of a gain set on them.
 
 The uncertainty specification is the [montecarlo.params] table of a config (see
-``DEFAULT_PARAMS`` and experiments/MONTECARLO.md). Each entry names one uncertain quantity and
+``DEFAULT_PARAMS``; the config keys: docs/usage.md). Each entry names one uncertain quantity and
 its distribution:
 
     payload       body.payload_mass        absolute [kg]; support [0, ∞)
@@ -103,7 +103,7 @@ DTYPES = get_args(Dtype)
 class StudyConfig:
     """A Monte Carlo study's settings ([montecarlo], ``hydrojax montecarlo``): ``n`` plants drawn
     with PRNG ``seed`` (plants and encoder noise), ``chunk`` plants per device per compiled call
-    (throughput still rises past 100 on CPU; experiments/PERF-NOTES.md), the first ``horizon``
+    (throughput still rises past 100 on CPU), the first ``horizon``
     seconds of the task simulated (0: all of it), in ``dtype``, with each plant's encoder noise
     added to its measured positions (``encoder_noise``)."""
 

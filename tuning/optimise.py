@@ -1,6 +1,6 @@
 """Gradient-based gain tuning: one optimisation loop over the unconstrained gain parameters θ.
 
-Two step rules, chosen by ``OptConfig.method`` (measured side by side in experiments/TUNING-NOTES.md):
+Two step rules, chosen by ``OptConfig.method`` (compared side by side by ``python -m experiments.studies.compare_optimisers``):
 
 ``lbfgs`` (default): limited-memory BFGS (Nocedal & Wright, Numerical Optimization, alg. 7.4, the
     two-loop recursion, initial scaling sᵀy/yᵀy) with a backtracking line search on the Armijo
