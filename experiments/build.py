@@ -1,4 +1,5 @@
-"""From a merged config to the objects of a run: model, gains, reference, rollout config."""
+"""From a merged config to the objects of a run: model, gains, reference, rollout config, and the
+library arguments of its [tuning] and [montecarlo] sections."""
 
 from __future__ import annotations
 
@@ -151,3 +152,36 @@ def build(cfg: dict) -> Run:
     except ValueError as err:
         raise ConfigError(f"task: {err}") from None
     return Run(model, gains, task, ref, rcfg, cfg, time.perf_counter() - t0)
+
+
+# --- the library arguments of [tuning] and [montecarlo] ---------------------------------------
+
+HORIZON_KEYS = ("horizon", "segment", "windows", "window_s", "skip_s")  # of tuning.objective.nominal_loss
+
+
+def horizon(tcfg: dict) -> dict:
+    """The training-horizon keys of [tuning] as keywords of ``tuning.objective.nominal_loss``."""
+    return {k: tcfg[k] for k in HORIZON_KEYS}
+
+
+def make_bounds(tcfg: dict, gains0):
+    """``GainBounds`` of [tuning] (``tuning.params.make_bounds``); ``ConfigError`` naming the key."""
+    from tuning import params
+
+    try:
+        return params.make_bounds(gains0, tcfg["bound_factor"], tcfg["lo"], tcfg["hi"])
+    except ValueError as err:
+        msg = str(err)
+        raise ConfigError(f"tuning.{msg}" if msg.startswith(("lo.", "hi.")) else f"tuning bounds: {msg}") from None
+
+
+def montecarlo_setup(run: Run, cfg: dict):
+    """(spec, rcfg) of the [montecarlo] uncertainty: the parsed distributions and the loop choices
+    with the study's plant flags ([montecarlo.plant]) over [plant]."""
+    import dataclasses
+
+    from tuning import montecarlo as mc
+
+    mcc = cfg["montecarlo"]
+    spec = mc.parse_spec(mcc["params"])
+    return spec, dataclasses.replace(run.rcfg, plant=dataclasses.replace(run.rcfg.plant, **mcc["plant"]))

@@ -2,13 +2,12 @@
 
 Sections: [arm], [plant], [controller], [task], [tuning] (with [tuning.weights], [tuning.robust],
 [tuning.heldout], [tuning.lo], [tuning.hi]), [montecarlo] (with [montecarlo.plant],
-[montecarlo.params], [montecarlo.robust]).
+[montecarlo.params]).
 
 The library's dataclasses are the schema (``sections``): [plant] is ``PlantOptions``,
 [controller] ``RolloutConfig`` (kind, L, accel_filter_hz), the circle keys of [task]
 ``CircleTask``, the optimiser keys of [tuning] ``OptConfig``, [tuning.weights] ``LossWeights``,
-[tuning.robust] ``RobustConfig``, [montecarlo] ``StudyConfig``, [montecarlo.robust]
-``TuneConfig``. Their keys' defaults are the fields' defaults, their values are checked by
+[tuning.robust] ``RobustConfig``, [montecarlo] ``StudyConfig``. Their keys' defaults are the fields' defaults, their values are checked by
 constructing the class (``make``, which the commands use to build them), and the class's
 ValueError reaches the user as a ``ConfigError`` naming section and key. ``OWN`` holds the keys
 that are the config's alone (which arm, gains, tool path, bounds, horizon, held-out check).
@@ -77,7 +76,6 @@ OWN = {
         # one entry per uncertain parameter, each replacing that entry of
         # tuning.montecarlo.DEFAULT_PARAMS; dist = "none" switches one off
         "params": {},
-        "robust": {},  # robust tuning against the distribution (--tune): tuning.robust.TuneConfig
     },
 }
 OBJECTIVES = ("robust", "nominal")
@@ -94,7 +92,7 @@ def sections() -> dict:
     from tuning.losses import LossWeights
     from tuning.montecarlo import StudyConfig
     from tuning.optimise import OptConfig
-    from tuning.robust import RobustConfig, TuneConfig
+    from tuning.robust import RobustConfig
 
     def same(cls, *leave_out):
         return {name: name for name in _field_defaults(cls) if name not in leave_out}
@@ -107,7 +105,6 @@ def sections() -> dict:
         "tuning.weights": (LossWeights, same(LossWeights)),
         "tuning.robust": (RobustConfig, same(RobustConfig)),
         "montecarlo": (StudyConfig, same(StudyConfig)),
-        "montecarlo.robust": (TuneConfig, same(TuneConfig)),
     }
 
 

@@ -49,8 +49,9 @@ def write_toml(path, tables: dict, header: str = "") -> str:
         lines += ["", f"[{section}]"]
         for key, v in table.items():
             lines.append(f"{key} = {toml_value(v)}")
-    Path(path).write_text("\n".join(lines).lstrip("\n") + "\n")
-    return str(path)
+    from experiments.safety import write_text
+
+    return write_text(path, "\n".join(lines).lstrip("\n") + "\n")
 
 
 def identified_tables(params: dict, result, payload: float) -> dict:
@@ -84,7 +85,10 @@ def identified_tables(params: dict, result, payload: float) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="hydrojax identify", description=__doc__.splitlines()[0])
+    from experiments import safety
+
+    ap = argparse.ArgumentParser(prog="hydrojax identify", description=__doc__.splitlines()[0],
+                                 epilog=safety.exit_help(None))
     ap.add_argument("--log", action="append", required=True, metavar="F.csv", help="a logged run (repeat for more)")
     ap.add_argument("--config", help="TOML config: the arm ([arm]) and plant options ([plant]) to identify")
     ap.add_argument("--out", default="out/identify", help="output folder (default out/identify)")
@@ -103,16 +107,11 @@ def main(argv=None) -> int:
     import dataclasses
 
     from experiments import build, config
-    from hydrojax.arm import DEFAULT_PARAMS, load_params
     from hydrojax.runlog import read_log
     from hydrojax.types import PlantOptions
     from tuning import identify as idf
 
-    def fail(msg):
-        print(f"hydrojax identify: {msg}", file=sys.stderr)
-        return 2
-
-    try:
+    with safety.user_errors():
         cfg = config.load(args.config)
         model = build.make_model(cfg)
         opts = PlantOptions(**cfg["plant"])
@@ -121,17 +120,24 @@ def main(argv=None) -> int:
         icfg = idf.IdentConfig()
         if args.window is not None:
             if args.window < 2:
-                return fail(f"--window must be >= 2 periods, got {args.window}")
+                raise safety.UserError(f"--window must be >= 2 periods, got {args.window}")
             icfg = dataclasses.replace(icfg, window=args.window)
         if args.iterations is not None:
             if args.iterations < 0:
-                return fail(f"--iterations must be >= 0, got {args.iterations}")
+                raise safety.UserError(f"--iterations must be >= 0, got {args.iterations}")
             icfg = dataclasses.replace(icfg, iterations=args.iterations)
         icfg = dataclasses.replace(icfg, optimiser=args.optimiser)
         for name in names:
             idf.unknowns(model, (name,), opts)  # unknown names fail here, before any compilation
-    except (ValueError, FileNotFoundError) as err:
-        return fail(str(err))
+    with safety.locked_out(args.out, "identify") as out:
+        return _run(args, cfg, model, opts, logs, names, icfg, out)
+
+
+def _run(args, cfg, model, opts, logs, names, icfg, out: Path) -> int:
+    from experiments import safety
+    from hydrojax.arm import DEFAULT_PARAMS, load_params
+    from tuning import identify as idf
+
     L = logs[0].L
     if abs(L - cfg["controller"]["L"]) > 1e-9:
         print(f"note: the logs are sampled every {L * 1e3:g} ms; the config's controller.L is "
@@ -141,13 +147,9 @@ def main(argv=None) -> int:
           f"{'logged' if all(lg.P_L is not None for lg in logs) else 'not logged: from the inverse dynamics'}); "
           f"plant {opts}", flush=True)
     t0 = time.perf_counter()
-    try:
+    with safety.user_errors():
         res = idf.identify(model, opts, logs, names, icfg)
-    except ValueError as err:
-        return fail(str(err))
     fit_s = time.perf_counter() - t0
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
 
     w = max(len(r["name"]) for r in res.table)
     print(f"\n{'parameter':<{w}} | {'nominal':>11} | {'estimate':>11} | {'95 % interval':>25} | determined")
@@ -182,7 +184,7 @@ def main(argv=None) -> int:
         "plant": vars(opts),
         "config": cfg,
     }
-    (out / "results.json").write_text(json.dumps(results, indent=2, default=float))
+    safety.write_json(out / "results.json", results)
     written.append(str(out / "results.json"))
     if not args.no_figures:
         from experiments import figures
@@ -196,5 +198,7 @@ def main(argv=None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # the same error path as ``hydrojax identify``
+    from experiments.cli import run_command
+
+    sys.exit(run_command("identify", sys.argv[1:]))

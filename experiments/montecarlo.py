@@ -119,8 +119,6 @@ def main(argv=None) -> int:
     ap.add_argument("--config", help="TOML config; its [montecarlo] section sets the uncertainty (docs/usage.md in the repository)")
     ap.add_argument("--gains", action="append", default=[], help="gains.json to evaluate (repeatable)")
     ap.add_argument("--compare", nargs="+", default=[], metavar="GAINS", help="more gains.json files to compare")
-    ap.add_argument("--tune", choices=("none", "nominal", "robust", "both"), default="none",
-                    help="also tune gains here on the nominal plant and/or robustly ([montecarlo.robust])")
     ap.add_argument("--no-default", action="store_true", help="leave out the default (Chang & Jung) gains")
     ap.add_argument("--n", type=int, help="number of plants (default [montecarlo] n = 1024)")
     ap.add_argument("--seed", type=int, help="seed of the evaluation sample (default [montecarlo] seed)")
@@ -205,8 +203,8 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
         for path in paths:
             with safety.user_errors(flag):
                 files[_label(path, used)] = gains_io.load_gains(path, n, cfg["controller"]["L"])
-    if args.no_default and not files and args.tune == "none":
-        raise safety.UserError("--no-default: no gain set left to evaluate (give --gains, --compare or --tune)")
+    if args.no_default and not files:
+        raise safety.UserError("--no-default: no gain set left to evaluate (give --gains or --compare)")
     run = build.build(cfg)
     gain_sets = ({} if args.no_default else {"default": run.gains}) | files
     K = run.ref.q_d.shape[0] - 1
@@ -230,16 +228,6 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
     axes = mc.batch_axes(run.model, spec)
     keys = mc.plant_keys(key, n_plants)
 
-    tuned = {}
-    if args.tune != "none":
-        tuned = _tune(args.tune, run, spec, rcfg, config.make(cfg, "montecarlo.robust"), say)
-        for label, res in tuned.items():
-            gain_sets[label] = res["gains"]
-            if main_proc:
-                gains_io.save_gains(out / f"gains_{label}.json", res["gains"], rcfg.L, run.model.body.joint_names,
-                                    tuning={"steps": res["iterations"], "wall_s": res["wall_s"],
-                                            "final_risk": res["history"][-1]["risk"],
-                                            **mcc["robust"]})
     results = {}
     stopped = None  # (label, plants done) when Ctrl-C stopped the evaluation
     for label, gains in gain_sets.items():
@@ -288,7 +276,6 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
         "uncertainty": {d.name: {"dist": d.kind, "args": list(d.args), "per_joint": d.per_joint,
                                  "unit": mc.UNITS.get(d.name, "factor on nominal")} for d in spec.dists},
         "samples": {k: np.asarray(v).tolist() for k, v in factors.items()},
-        "tuning": {k: {key: v[key] for key in ("history", "wall_s", "compile_s")} for k, v in tuned.items()},
         "gain_sets": {},
         "config": cfg,
         "interrupted": None if stopped is None else {"gain_set": stopped[0], "plants_done": stopped[1],
@@ -343,32 +330,6 @@ def _shorten(cfg: dict, horizon: float) -> dict:
         return cfg
     rev = max(revolutions_for(max(horizon + 0.01, t["ramp"] / 2 + 1e-3), t["speed"], t["ramp"]), 1e-4)
     return {**cfg, "task": {**t, "revolutions": rev}}
-
-
-def _tune(which, run, spec, rcfg, tc, say):
-    """Gains tuned here (``tuning.robust.tune`` with the ``TuneConfig`` tc) on the nominal plant
-    and/or robustly over ``spec``: label → {gains, history (per-step records), iterations, wall_s,
-    compile_s}."""
-    from tuning import robust
-
-    length = robust.training_windows(run.ref, rcfg.L, tc.window, tc.windows)[0].q_d.shape[1] - 1
-    held = [j for j, h in zip(run.model.body.joint_names, robust.held_joints(run.model, run.ref.q_d, rcfg.L)) if h]
-    out = {}
-    labels = {"nominal": ["nominal-tuned"], "robust": ["robust-tuned"], "both": ["nominal-tuned", "robust-tuned"]}[which]
-    for label in labels:
-        is_robust = label == "robust-tuned"
-        say(f"tuning {label}: {tc.steps} Adam iterations (lr {tc.lr}), {tc.windows} windows of {length} periods"
-            + (f", {tc.batch} plants per step ({tc.risk}{', alpha ' + str(tc.alpha) if tc.risk == 'cvar' else ''},"
-               f" {'resampled' if tc.resample else 'fixed'}, seed {tc.seed})" if is_robust else ", nominal plant")
-            + (f"; integral rate of {', '.join(held)} priced at {tc.integral_weight:g} per e-fold"
-               if tc.integral_weight > 0 and held else ""))
-        gains, res = robust.tune(run.model, run.gains, run.ref, rcfg, tc, spec=spec if is_robust else None,
-                                 log=lambda line, label=label: say(f"  [{label}] {line}"))
-        wall_s = float(sum(res.history["seconds"]))
-        say(f"  [{label}] {wall_s:.1f} s (first evaluation incl. compile {res.compile_s:.1f} s)")
-        out[label] = {"gains": gains, "history": robust.step_records(res), "iterations": res.iterations,
-                      "wall_s": wall_s, "compile_s": res.compile_s}
-    return out
 
 
 def _table(results: dict) -> str:

@@ -1,4 +1,6 @@
-"""Tables printed by the commands: the paper's Table-1 form beside the paper's numbers."""
+"""What the commands print and write about a gain set: the paper's Table-1 form beside the paper's
+numbers, the gains, the phases of the task, and the stability report (the certificate and the
+valve's predicted limit cycles) that ``hydrojax stability`` and ``hydrojax tune`` share."""
 
 from __future__ import annotations
 
@@ -55,4 +57,68 @@ def phases_table(results: dict) -> str:
                 row += " ".join(f"{r['rms'][a]:>7.4f}" for a in ("rx", "ry", "rz")) + " | "
                 row += " ".join(f"{r['max'][a]:>7.4f}" for a in ("rx", "ry", "rz"))
             lines.append(row)
+    return "\n".join(lines)
+
+
+HUNTING_POINTS = 8  # operating points of the hunting prediction (the cycles hardly change along the circle)
+
+
+def valve_hunting(run, gains, n_points: int = HUNTING_POINTS) -> dict:
+    """``hydrojax.hunting.hunting`` of a gain set on the task with the valve's play and dead zone
+    on (the arm's widths ``nl.hysteresis``, ``nl.dead_zone``), whatever [plant] says: the cycles a
+    real valve would hunt in. Returns {"valve": the widths [mA], "joints": per joint the cycle or
+    None}."""
+    import dataclasses
+
+    import numpy as np
+
+    from hydrojax import hunting, stability
+
+    cfg = dataclasses.replace(run.rcfg, plant=dataclasses.replace(run.rcfg.plant, hysteresis=True, dead_zone=True))
+    ops = stability.operating_points(run.model, run.ref.q_d, cfg, n_points)
+    nl = run.model.nl
+    return {"valve": {"play_mA": np.asarray(nl.hysteresis).tolist(), "dead_zone_mA": np.asarray(nl.dead_zone).tolist()},
+            "points": n_points, "joints": hunting.hunting(run.model, gains, cfg, ops, run.model.body.joint_names)}
+
+
+def hunting_text(h: dict) -> str:
+    """One line per hunting joint of ``valve_hunting``'s result (or that none hunts)."""
+    play, dz = h["valve"]["play_mA"], h["valve"]["dead_zone_mA"]
+    head = (f"valve hunting (play {min(play):.3g}-{max(play):.3g} mA, dead zone {min(dz):.3g}-{max(dz):.3g} mA, "
+            "as on the arm's valves; harmonic balance, hydrojax.hunting):")
+    def row(name, c):
+        line = (f"  {name}: {c['frequency_hz']:.2f} Hz, ±{c['amplitude_counts']:.0f} counts ({c['amplitude']:.3g} "
+                f"rad or m), valve current ±{c['current_mA']:.2f} mA")
+        if c["grows_from_mA"] > 0.01 * c["current_mA"]:  # the cycle needs a disturbance to start
+            line += (f" (grows from ±{c['grows_from_mA']:.2g} mA: a joint whose command never moves that much, "
+                     "as one the task holds still, may not start it)")
+        return line
+
+    rows = [row(name, c) for name, c in h["joints"].items() if c is not None]
+    return "\n".join([head] + (rows or ["  none predicted (no joint has a cycle, or the linear loop is unstable already)"]))
+
+
+def report_text(rep: dict) -> str:
+    """Human-readable summary of ``hydrojax.stability.analyse``'s report."""
+    w = rep["worst"]
+    m = w["mode"]
+    verdict = "STABLE" if rep["stable"] else "NOT STABLE"
+    lines = [
+        f"{verdict}: max spectral radius {rep['rho_max']:.6f} over {len(rep['rho'])} points "
+        f"(margin 1 − ρ = {rep['margin']:+.2e}; {rep['state_size']} loop states)",
+        f"worst point t = {w['t_s']:.2f} s: dominant mode {m['frequency_hz']:.2f} Hz, |λ| = {m['modulus']:.6f} "
+        f"({'decays' if m['modulus'] < 1 else 'grows'} by e in {m['e_folding_s']:.3g} s), "
+        f"damping {m['damping_ratio']:.4f}, joints {', '.join(m['joints'])}",
+    ]
+    if "states" in m:  # participation factors: the loop states that carry the mode
+        lines.append("  carried by " + ", ".join(f"{k} {v:.2f}" for k, v in m["states"].items()))
+    if "rate_task" in rep:
+        r = rep["rate_task"]
+        lines.append(f"over the whole task: mean growth per period {r:.6f} (the product of the points' one-period "
+                     f"maps: a perturbation {'decays' if r < 1 else 'grows'} by e in {rep['rate_e_folding_s']:.3g} s)")
+    if "gain_margin_m_bar" in rep:
+        lines.append(f"gain margin: x{rep['gain_margin_m_bar']:.3g} on m_bar, x{rep['gain_margin_all']:.3g} on all "
+                     f"three knobs; delay margin: {rep['delay_margin_samples']} extra samples")
+    if "hunting" in rep:
+        lines.append(hunting_text(rep["hunting"]))
     return "\n".join(lines)

@@ -24,7 +24,6 @@ wall times), loss.png, path.png, errors.png, and checkpoint.npz (``--resume`` co
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import hashlib
 import json
 import sys
@@ -34,77 +33,18 @@ from pathlib import Path
 from experiments.config import OBJECTIVES  # no JAX imported: the command sets it up first
 
 
-def make_bounds(tcfg: dict, gains0):
-    """``GainBounds`` of [tuning] (``tuning.params.make_bounds``); ``ConfigError`` naming the key."""
-    from experiments.config import ConfigError
-    from tuning import params
-
-    try:
-        return params.make_bounds(gains0, tcfg["bound_factor"], tcfg["lo"], tcfg["hi"])
-    except ValueError as err:
-        msg = str(err)
-        raise ConfigError(f"tuning.{msg}" if msg.startswith(("lo.", "hi.")) else f"tuning bounds: {msg}") from None
-
-
-def make_loss(run, tcfg: dict, bounds, weights):
-    """θ → (loss, aux) of the nominal plant on the training horizon, and a description of it."""
-    from tuning import losses, params
-
-    L = run.rcfg.L
-    K = run.ref.q_d.shape[0] - 1
-    rcfg = dataclasses.replace(run.rcfg, segment=tcfg["segment"], plant=losses.training_plant(run.rcfg.plant))
-    if tcfg["horizon"] == "full":
-        desc = {"horizon": "full", "periods": K, "segment": rcfg.segment}
-        return (lambda th: losses.tracking_loss(run.model, params.to_gains(th, bounds), run.ref, rcfg, weights)), desc
-    length = int(round(tcfg["window_s"] / L))
-    skip = int(round(tcfg["skip_s"] / L))
-    wref = losses.windows(run.ref, tcfg["windows"], min(length, K))
-    desc = {"horizon": "windows", "windows": tcfg["windows"], "periods_each": min(length, K), "skip": skip,
-            "segment": rcfg.segment}
-    return (lambda th: losses.windowed_loss(run.model, params.to_gains(th, bounds), wref, rcfg, weights, skip)), desc
-
-
-def montecarlo_setup(run, cfg: dict):
-    """(spec, rcfg) of the [montecarlo] uncertainty: the parsed distributions and the loop choices
-    with the study's plant flags ([montecarlo.plant]) over [plant]."""
-    from tuning import montecarlo as mc
-
-    mcc = cfg["montecarlo"]
-    spec = mc.parse_spec(mcc["params"])
-    return spec, dataclasses.replace(run.rcfg, plant=dataclasses.replace(run.rcfg.plant, **mcc["plant"]))
-
-
-def make_robust_loss(run, cfg: dict, bounds, weights, nominal_loss):
-    """The terms of the default robust objective of [tuning.robust] around ``nominal_loss``
-    (``tuning.robust.robust_parts``: name → θ → (value, aux); ``tuning.robust.summed`` makes them
-    one loss), and its description."""
-    import numpy as np
-
-    from experiments import config
-    from tuning import params, robust
-
-    rc = config.make(cfg, "tuning.robust")  # tuning.robust.RobustConfig
-    spec, mrcfg = montecarlo_setup(run, cfg)
-    rspec = robust.make_spec(run.model, run.ref, run.rcfg, spec, mrcfg, rc, cfg["tuning"]["skip_s"], run.gains)
-    length = rspec.wref.q_d.shape[1] - 1
-    parts = robust.robust_parts(nominal_loss, run.model, lambda th: params.to_gains(th, bounds), weights, rspec)
-    priced = [j for j, w in zip(run.model.body.joint_names, np.broadcast_to(rspec.w_integral, (run.model.n,))) if w > 0]
-    desc = {**vars(rc), "periods_each": length, "priced_joints": priced,
-            "uncertain": list(spec.names), "plant": vars(mrcfg.plant)}
-    return parts, desc
-
-
 def heldout(run, cfg: dict, gain_sets: dict, say=print) -> dict:
     """Monte Carlo summary (``tuning.montecarlo.summarise``) of each gain set on [tuning.heldout]
     plants over the whole task; {} with 0 plants."""
     import jax
 
+    from experiments import build
     from tuning import montecarlo as mc
 
     h = cfg["tuning"]["heldout"]
     if h["plants"] == 0:
         return {}
-    spec, mrcfg = montecarlo_setup(run, cfg)
+    spec, mrcfg = build.montecarlo_setup(run, cfg)
     key = jax.random.PRNGKey(h["seed"])
     models = mc.sample_models(run.model, spec, key, h["plants"])
     axes = mc.batch_axes(run.model, spec)
@@ -192,9 +132,9 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     import numpy as np
 
     from experiments import build, config, gains_io, report, safety
-    from experiments.stability import report_text, valve_hunting
+    from experiments.report import report_text, valve_hunting
     from hydrojax import metrics, stability
-    from tuning import grad, interrupt, optimise, params, robust
+    from tuning import grad, interrupt, objective, optimise, params, robust
 
     ckpt = out / "checkpoint.npz"
     if args.resume and not ckpt.exists():
@@ -204,7 +144,7 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     safety.set_interrupt_hint(lambda: resume_hint(args, ckpt))
     run = build.build(cfg)
     tcfg = cfg["tuning"]
-    bounds = make_bounds(tcfg, run.gains)
+    bounds = build.make_bounds(tcfg, run.gains)
     opt_cfg = config.make(cfg, "tuning")  # tuning.optimise.OptConfig
     weights = config.make(cfg, "tuning.weights")  # tuning.losses.LossWeights, checked
     print(f"setup (model, IK of {run.ref.q_d.shape[0] - 1} periods): {run.setup_s:.1f} s", flush=True)
@@ -213,10 +153,12 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     ev0 = metrics.evaluate(run.model, run.gains, run.ref, run.rcfg, ramp_s=run.task.ramp)
     tab0, e0 = ev0.table, ev0.errors_mm
     eval_before_s = time.perf_counter() - t0
-    loss_fn, horizon = make_loss(run, tcfg, bounds, weights)
+    loss_fn, horizon = objective.nominal_loss(run.model, run.ref, run.rcfg, bounds, weights, **build.horizon(tcfg))
     robust_desc, compiled = None, None
     if tcfg["objective"] == "robust":  # its terms compiled and run side by side (tuning.grad.value_and_grad_parts)
-        parts, robust_desc = make_robust_loss(run, cfg, bounds, weights, loss_fn)
+        spec, mrcfg = build.montecarlo_setup(run, cfg)
+        parts, robust_desc = objective.robust_terms(run.model, run.ref, run.rcfg, run.gains, bounds, weights, loss_fn,
+                                                    spec, mrcfg, config.make(cfg, "tuning.robust"), tcfg["skip_s"])
         loss_fn = robust.summed(parts)
         compiled = grad.value_and_grad_parts(parts, robust.combine, opt_cfg.mode)
     meta = run_meta(cfg)

@@ -16,7 +16,7 @@ def test_every_dataclass_key_defaults_to_its_field_default():
     d = config.defaults()
     sections = config.sections()
     assert set(sections) >= {"plant", "controller", "task", "tuning", "tuning.weights", "tuning.robust",
-                             "montecarlo", "montecarlo.robust"}
+                             "montecarlo"}
     for dotted, (cls, keys) in sections.items():
         table = d
         for part in dotted.split("."):
@@ -34,7 +34,7 @@ def test_the_default_config_builds_each_default_object():
     from hydrojax.rollout import RolloutConfig
     from tuning.losses import LossWeights
     from tuning.montecarlo import StudyConfig
-    from tuning.robust import RobustConfig, TuneConfig
+    from tuning.robust import RobustConfig
 
     cfg = config.load()
     assert config.make(cfg, "tuning") == OptConfig()
@@ -42,7 +42,6 @@ def test_the_default_config_builds_each_default_object():
     assert config.make(cfg, "controller") == RolloutConfig()
     assert config.make(cfg, "tuning.robust") == RobustConfig()
     assert config.make(cfg, "montecarlo") == StudyConfig()
-    assert config.make(cfg, "montecarlo.robust") == TuneConfig()
     w, w0 = config.make(cfg, "tuning.weights"), LossWeights().checked()
     for name in LossWeights._fields:
         np.testing.assert_array_equal(np.asarray(getattr(w, name)), np.asarray(getattr(w0, name)), err_msg=name)
@@ -53,8 +52,7 @@ def test_the_default_config_builds_each_default_object():
     ("controller", "kind", "lqr"), ("task", "radius", -0.3), ("task", "plane", [[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]]),
     ("tuning", "lr", 0.0), ("tuning", "method", "bfgs"), ("tuning.weights", "sat_frac", 2.0),
     ("tuning.weights", "rms", [1.0, 2.0]), ("tuning.robust", "alpha", 0.0), ("tuning.robust", "risk", "worst"),
-    ("montecarlo", "chunk", 0), ("montecarlo", "dtype", "float16"), ("montecarlo.robust", "batch", 0),
-    ("montecarlo.robust", "bound_factor", 1.0), ("arm", "payload", -5.0), ("tuning", "bound_factor", 1.0),
+    ("montecarlo", "chunk", 0), ("montecarlo", "dtype", "float16"), ("arm", "payload", -5.0), ("tuning", "bound_factor", 1.0),
     ("tuning", "horizon", "half"), ("tuning.heldout", "plants", -1), ("task", "centre", [1.0, 2.0]),
 ])
 def test_a_bad_value_in_every_section_names_section_and_key(dotted, key, value):

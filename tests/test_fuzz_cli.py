@@ -143,7 +143,7 @@ CASES = [
                                "--process-id", "2"], {}, None, 2, r"--process-id: must be an integer >= 0 and below --num-processes"),
     ("mc-devices-too-many", ["montecarlo", "--devices", "999"], {}, None, 2, r"--devices: 999 asked for"),
     ("mc-host-devices-zero", ["montecarlo", "--host-devices", "0"], {}, None, 2, r"--host-devices: must be an integer >= 1"),
-    ("mc-tune-choice", ["montecarlo", "--tune", "all"], {}, None, 2, r"argument --tune: invalid choice"),
+    ("mc-tune-removed", ["montecarlo", "--tune", "robust"], {}, None, 2, r"unrecognized arguments: --tune robust"),
     ("mc-n-huge", ["montecarlo", "--n", "1000000000000", "--horizon", "0.01"], {"c.toml": SHORT}, None, 2, r"montecarlo\.n \(1,000,000,000,000 plants\): needs about"),
     ("mc-no-gain-set", ["montecarlo", "--no-default", "--config", "{d}/c.toml", "--horizon", "0.01"], {"c.toml": SHORT}, None, 2, r"--no-default: no gain set"),
     ("mc-gains-missing", ["montecarlo", "--config", "{d}/c.toml", "--gains", "{d}/g.json"], {"c.toml": SHORT}, None, 2, r"--gains: gains file not found"),
@@ -161,7 +161,7 @@ CASES = [
     ("mc-per-joint-payload", ["montecarlo", "--config", "{d}/c.toml"], {"c.toml": "[montecarlo.params]\npayload = {dist = \"uniform\", low = 0.0, high = 10.0, per_joint = true}\n"}, None, 2, r"montecarlo\.params\.payload\.per_joint"),
     ("mc-param-string", ["montecarlo", "--config", "{d}/c.toml"], {"c.toml": "[montecarlo.params]\nV_t = {dist = \"uniform\", low = \"a\", high = 1.0}\n"}, None, 2, r"montecarlo\.params\.V_t\.low: expected a finite number"),
     ("mc-dtype", ["montecarlo", "--config", "{d}/c.toml"], {"c.toml": "[montecarlo]\ndtype = \"float16\"\n"}, None, 2, r"montecarlo\.dtype"),
-    ("mc-robust-alpha", ["montecarlo", "--config", "{d}/c.toml"], {"c.toml": "[montecarlo.robust]\nalpha = 0.0\n"}, None, 2, r"montecarlo\.robust\.alpha"),
+    ("mc-robust-removed", ["montecarlo", "--config", "{d}/c.toml"], {"c.toml": "[montecarlo.robust]\nalpha = 0.25\n"}, None, 2, r"montecarlo\.robust: unknown key"),
     ("mc-plant-flag", ["montecarlo", "--config", "{d}/c.toml"], {"c.toml": "[montecarlo.plant]\ndead_zone = 1\n"}, None, 2, r"montecarlo\.plant\.dead_zone"),
     # --- validate
     # --- identify

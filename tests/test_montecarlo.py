@@ -222,8 +222,10 @@ def test_bad_specs_name_the_key(params, key):
 
 
 def test_bad_montecarlo_settings_name_the_key():
-    with pytest.raises(config.ConfigError, match=r"montecarlo\.robust\.risk"):
-        config.load(overrides={"montecarlo": {"robust": {"risk": "worst"}}})
+    # Monte Carlo evaluates gain sets and does not tune: its former tuning table is an unknown key
+    assert "robust" not in config.DEFAULTS["montecarlo"]
+    with pytest.raises(config.ConfigError, match=r"montecarlo\.robust: unknown key"):
+        config.load(overrides={"montecarlo": {"robust": {"risk": "mean"}}})
     with pytest.raises(config.ConfigError, match=r"montecarlo\.nn"):
         config.load(overrides={"montecarlo": {"nn": 3}})
     cfg = config.load(overrides={"montecarlo": {"params": {"payload": {"dist": "none"}}}})
@@ -257,51 +259,12 @@ def test_entropic_risk_lies_between_mean_and_max_with_softmax_gradient():
         risk_measure(x, "worst")
 
 
-def test_robust_tune_resamples_its_plants_in_the_one_loop():
-    """``tuning.robust.tune`` runs on ``tuning.optimise.optimise`` with a loss of (θ, step): traced
-    once for every iteration, and the risk it records at iteration k is the risk over the plants of
-    ``fold_in(key, k)`` at that iteration's θ, recomputed here outside the loop."""
+def test_the_robust_objective_prices_the_integral_rate_of_a_held_joint_alone():
+    """With a joint the task holds still (J2 of the two-joint arm, its reference constant),
+    ``make_spec`` prices that joint's integral rate alone, and the 'integral' term of ``hydrojax
+    tune``'s robust objective (``robust_parts``) is ``integral_price`` of it against the start
+    gains: zero there, and its gradient pulls the held joint's ω_n down and leaves the moving one's."""
     from tuning import params, robust
-    from tuning.losses import windowed_loss
-
-    from cases import two_joint_case
-
-    jax.config.update("jax_enable_x64", True)
-    # the loop's mechanics on the two-joint test arm (tests/cases.py): its programs compile 2-3x
-    # faster than the six-joint arm's
-    case = two_joint_case(K_TEST)
-    model, gains, ref, spec = case.model, case.gains, case.ref, mc.parse_spec({})
-    key = jax.random.PRNGKey(5)
-    rcfg0 = RolloutConfig()  # the smooth nominal plant: the loop's mechanics, not the nonlinearities (compiles ~4x faster)
-    # 10 periods: compiles fast; the held joints' integral price off (its own test below): the
-    # risk alone is recomputed here
-    tc = robust.TuneConfig(steps=2, batch=2, window=0.01, windows=2, lr=0.05, integral_weight=0.0)
-    tuned, res = robust.tune(model, gains, ref, rcfg0, tc, spec=spec, key=key)
-    assert res.traces == 1 and res.iterations == 2 and len(res.history["loss"]) == 3
-    assert res.history["theta"][0] != res.history["theta"][2]  # it moved
-    bounds = params.default_bounds(gains, 10.0)
-    wref, seg, skip = robust.training_windows(ref, rcfg0.L, 0.01, 2)
-    rcfg = RolloutConfig(segment=seg)
-    axes = mc.batch_axes(model, spec)
-    mean_loss = jax.jit(lambda g, models: jnp.mean(jax.vmap(lambda m: windowed_loss(m, g, wref, rcfg, skip=skip)[0],
-                                                            in_axes=(axes,))(models)))
-    for k in (0, 2):
-        th = params.unflatten(jnp.asarray(res.history["theta"][k]), model.n)
-        models = mc.sample_models(model, spec, jax.random.fold_in(key, k), 2)
-        assert res.history["loss"][k] == pytest.approx(float(mean_loss(params.to_gains(th, bounds), models)), rel=1e-9)
-    np.testing.assert_allclose(np.asarray(params.flatten(params.from_gains(tuned, bounds))),
-                               res.history["theta"][-1], rtol=1e-9, atol=1e-12)
-    recs = robust.step_records(res)
-    assert [r["step"] for r in recs] == [0, 1, 2] and recs[1]["risk"] == res.history["loss"][1]
-
-
-def test_robust_tune_prices_the_integral_rate_of_a_held_joint():
-    """With a joint the task holds still (J2 of the two-joint arm, its reference constant), the
-    tune loop's objective is the tracking loss plus ``integral_price`` of that joint alone: the
-    recorded objective at the step taken equals the two recomputed outside the loop, and the step
-    lowers the held joint's integral rate Ki/Kp (the price's pull; its tracking loss hardly sees it)."""
-    from tuning import params, robust
-    from tuning.losses import windowed_loss
 
     from cases import two_joint_case
 
@@ -311,14 +274,18 @@ def test_robust_tune_prices_the_integral_rate_of_a_held_joint():
     rcfg0 = RolloutConfig()
     held = robust.held_joints(model, ref.q_d, rcfg0.L)
     assert held.tolist() == [False, True]
-    tc = robust.TuneConfig(steps=1, window=0.01, windows=2, lr=0.05, integral_weight=0.1)
-    _, res = robust.tune(model, gains, ref, rcfg0, tc)
+    rc = robust.RobustConfig(plants=2, windows=1, window_s=0.01, margin_points=2, integral_weight=0.1)
+    rspec = robust.make_spec(model, ref, rcfg0, mc.parse_spec({}), rcfg0, rc, skip_s=0.0, gains0=gains)
+    np.testing.assert_array_equal(np.asarray(rspec.w_integral), [0.0, 0.1])
     bounds = params.default_bounds(gains, 10.0)
-    wref, seg, skip = robust.training_windows(ref, rcfg0.L, 0.01, 2)
-    g = [params.to_gains(params.unflatten(jnp.asarray(res.history["theta"][k]), model.n), bounds) for k in (0, 1)]
-    loss = float(windowed_loss(model, g[1], wref, RolloutConfig(segment=seg), skip=skip)[0])
-    price = float(robust.integral_price(g[1], robust.integral_rate(gains), 0.1 * held))
-    assert price != 0.0
-    assert res.history["loss"][1] == pytest.approx(loss + price, rel=1e-9)
-    rate = [np.asarray(robust.integral_rate(x)) for x in g]
-    assert rate[1][1] < rate[0][1] * 0.99
+    nominal = lambda th: (0.0 * th.m_bar[0], {"terms": {}})  # noqa: E731
+    parts = robust.robust_parts(nominal, model, lambda th: params.to_gains(th, bounds), None, rspec)
+    assert set(parts) == {"nominal", "risk", "margin", "integral"}
+    th0 = params.from_gains(gains, bounds)
+    assert float(parts["integral"](th0)[0]) == pytest.approx(0.0, abs=1e-12)  # the θ round trip rounds
+    g1 = gains._replace(omega_n=gains.omega_n * np.array([1.0, np.e]))
+    th1 = params.from_gains(g1, bounds)
+    price = float(robust.integral_price(g1, robust.integral_rate(gains), 0.1 * held))
+    assert float(parts["integral"](th1)[0]) == pytest.approx(price, rel=1e-12) and price == pytest.approx(0.1, rel=1e-9)
+    grad = jax.grad(lambda th: parts["integral"](th)[0])(th1)
+    assert float(grad.omega_n[1]) > 0 and float(grad.omega_n[0]) == 0.0

@@ -247,7 +247,7 @@ def test_delay_blocks_reproduce_the_period_map(small):
 
 
 def test_certificate_study_rejects_bad_arguments(capsys, tmp_path):
-    from experiments import certificate
+    from experiments.studies import certificate
 
     for argv in (["--n", "0"], ["--window", "5"], ["--pulse", "0"], ["--factors", "-1"]):
         assert certificate.main(argv) == 2, argv

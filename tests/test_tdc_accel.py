@@ -196,11 +196,11 @@ def test_closed_loop_with_noise(run):
 
 
 # ---------------------------------------------------------------------------------------------
-# the study's reductions (experiments/accel_tdc.py)
+# the study's reductions (experiments/studies/accel_tdc.py)
 
 
 def test_study_reductions_on_synthetic_signals(tmp_path):
-    from experiments import accel_tdc
+    from experiments.studies import accel_tdc
 
     u = np.array([[0.0, 1.0], [0.5, 1.0], [-0.5, 3.0]])  # increments [0.5, 0], [-1, 2]
     np.testing.assert_allclose(accel_tdc.chatter_ma(u), [np.sqrt((0.25 + 1.0) / 2), np.sqrt(2.0)], rtol=1e-15)

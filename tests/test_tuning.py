@@ -176,7 +176,7 @@ def test_params_round_trip_and_bounds_errors():
 
 
 def test_bad_tuning_config_is_a_clear_error():
-    from experiments import config, tune
+    from experiments import build, config
 
     with pytest.raises(config.ConfigError, match=r"tuning\.lo\.m_bar: bounds must be finite and > 0"):
         config.load(overrides={"tuning": {"lo": {"m_bar": -1.0}}})
@@ -191,7 +191,7 @@ def test_bad_tuning_config_is_a_clear_error():
     # a start gain outside explicit bounds
     cfg = config.load(overrides={"tuning": {"hi": {"omega_n": 10.0}}})
     with pytest.raises(config.ConfigError, match=r"start gain omega_n of joint 1 = 20.0 is not inside"):
-        tune.make_bounds(cfg["tuning"], default_gains(6))
+        build.make_bounds(cfg["tuning"], default_gains(6))
 
 
 def _quadratic(center, scales, diverge_above=None, floor=0.0):

@@ -1,23 +1,19 @@
-"""Robust gain tuning: m̄, ζ, ω_n minimising the mean or the CVaR of ``tracking_loss`` over a batch
-of plants sampled from the Monte Carlo uncertainty (``tuning.montecarlo``), and the nominal
-counterpart (the same loop on the nominal plant alone) for a like-for-like comparison.
+"""Robust gain tuning: the one robust objective, used by ``hydrojax tune``. Over a fixed batch of
+plants sampled from the Monte Carlo uncertainty (``tuning.montecarlo``) it adds to the nominal
+tracking loss a risk of the per-plant losses, a stability-margin hinge and a price on the integral
+rate of the joints the task holds still (``integral_price``); ``robust_parts`` gives the terms,
+``robust_objective`` their sum.
 
 The loss of one plant is ``tuning.losses.windowed_loss``: the mean tracking loss over a few short
 windows of the circle (each starting at rest on the path), so one step costs a few thousand
-plant-steps per plant, forward and reverse. Over the batch of B plants:
+plant-steps per plant, forward and reverse. Over the batch of B plants (``risk_measure``):
 
     risk = mean_b loss_b                          (risk = "mean")
     risk = mean of the ceil(α B) largest loss_b   (risk = "cvar": CVaR_α, the worst α tail)
+    risk = τ·log mean_b exp(loss_b/τ)             (risk = "entropic", the default: a soft maximum)
+    risk = max_b loss_b                           (risk = "max")
 
-The default objective of ``hydrojax tune`` (``robust_objective``, ``robust_parts``) adds to the
-nominal loss this risk over a fixed batch, a stability-margin hinge and a price on the integral
-rate of the joints the task holds still (``integral_price``).
-
-In ``tune`` (the older Adam study of ``hydrojax montecarlo --tune``, without the hinge and the
-price) the plants are resampled every step from ``fold_in(key, step)`` (``resample``) or drawn
-once. The gains are the unconstrained θ of ``tuning.params`` (log-sigmoid box around the start),
-stepped by the Adam method of ``tuning.optimise.optimise`` (global-norm clip → Adam; non-finite
-gradient entries zeroed), the one optimisation loop, which takes the loss as a function of (θ, step).
+The gains are the unconstrained θ of ``tuning.params``; ``tuning.optimise.optimise`` steps them.
 """
 
 from __future__ import annotations
@@ -31,10 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 from hydrojax.stability import DEFAULT_POINTS
 from tuning import montecarlo as mc
-from tuning.losses import LossWeights, training_plant, windowed_loss
+from tuning.losses import training_plant, windowed_loss
 from tuning.losses import windows as windows_of
-from tuning.optimise import OptConfig, optimise
-from tuning.params import default_bounds, from_gains, to_gains
 
 
 Risk = Literal["mean", "cvar", "entropic", "max"]
@@ -94,42 +88,6 @@ class RobustConfig:
         _check(self.margin_points >= 2, "margin_points", "must be >= 2", self.margin_points)
 
 
-@dataclasses.dataclass(frozen=True)
-class TuneConfig:
-    """The choices of ``tune`` ([montecarlo.robust], ``hydrojax montecarlo --tune``): ``steps``
-    Adam iterations at step ``lr`` on θ, gains kept in [g0/f, g0·f] (f = ``bound_factor``);
-    ``batch`` plants per iteration (``seed``: their PRNG seed, distinct from the evaluation
-    sample's), drawn anew every iteration (``resample``) or once; ``risk`` over them
-    (``risk_measure``, ``alpha`` for 'cvar'); ``windows`` windows of ``window`` seconds of the
-    task (``training_windows``); ``integral_weight`` [loss per e-fold]: the price of each held
-    joint's integral rate (``integral_price``, ``held_joints``; as in ``RobustConfig``), 0 to leave
-    it out."""
-
-    steps: int = 40
-    batch: int = 8
-    risk: Risk = "mean"
-    alpha: float = 0.25
-    resample: bool = True
-    seed: int = 1
-    window: float = 1.0
-    windows: int = 2
-    lr: float = 0.05
-    bound_factor: float = 10.0
-    integral_weight: float = INTEGRAL_WEIGHT
-
-    def __post_init__(self):
-        _check(self.risk in RISKS, "risk", f"must be one of {', '.join(map(repr, RISKS))}", self.risk)
-        _check(self.steps >= 0, "steps", "must be >= 0", self.steps)
-        _check(self.batch >= 1, "batch", "must be >= 1 plant", self.batch)
-        _check(0 < self.alpha <= 1, "alpha", "must be in (0, 1]", self.alpha)
-        _check(self.seed >= 0, "seed", "must be >= 0", self.seed)
-        _check(self.window > 0, "window", "must be > 0 s", self.window)
-        _check(self.windows >= 1, "windows", "must be >= 1", self.windows)
-        _check(self.lr > 0, "lr", "must be > 0", self.lr)
-        _check(self.bound_factor > 1, "bound_factor", "must be > 1", self.bound_factor)
-        _check(self.integral_weight >= 0, "integral_weight", "must be >= 0", self.integral_weight)
-
-
 def risk_measure(losses, risk: str = "mean", alpha: float = 0.25, temperature: float = TEMPERATURE):
     """() risk of a (B,) vector of per-plant losses:
 
@@ -151,83 +109,6 @@ def risk_measure(losses, risk: str = "mean", alpha: float = 0.25, temperature: f
         return jnp.max(losses)
     raise ValueError(f"risk must be one of {RISKS}, got {risk!r}")
 
-
-def training_windows(ref, L: float, window_s: float, windows: int):
-    """(wref, segment, skip) of ``tune``'s loss: ``windows`` windows of ``window_s`` seconds spread
-    over the task (``tuning.losses.windows``; at most the whole task), a checkpoint segment that
-    divides the window, whole blocks of ``rollout.BLOCK`` first (the rollout rounds a segment up
-    to whole blocks and pads the window to a multiple of it; 0: none), and the first fifth of each
-    window, its start-up transient, left out of the loss."""
-    K = ref.q_d.shape[0] - 1
-    length = min(int(round(window_s / L)), K)
-    seg = next((s for s in (200, 80, 40, 16, 8, 100, 50, 25, 10) if length % s == 0 and length > s), 0)
-    return windows_of(ref, windows, length), seg, length // 5
-
-
-def tune(model, gains0, ref, rcfg, cfg: TuneConfig = TuneConfig(), *, spec=None, key=None, clip=1.0,
-         weights=LossWeights(), log=False, checkpoint=None, resume=False):
-    """Tune gains on the nominal ``model`` (``spec`` None) or robustly over plants drawn from ``spec``:
-    ``cfg.steps`` Adam iterations of ``tuning.optimise.optimise`` (the one loop: a trial into a
-    non-finite risk is rejected there) on a loss of (θ, step) that draws its batch of plants from
-    ``fold_in(key, step)`` (``cfg.resample``) or from ``fold_in(key, 0)`` every time. The risk is
-    noisy from one batch to the next, so the convergence tests are off: the run takes ``steps``
-    iterations.
-
-    gains0: start ``Gains`` (n,) each; ref: the task's ``Reference``; rcfg: loop choices (its
-    segment is replaced by the windows'); cfg: the ``TuneConfig``; key: PRNG key of the training
-    plants (default ``PRNGKey(cfg.seed)``); log: ``optimise``'s progress lines (False: silent);
-    checkpoint, resume: ``optimise``'s (a resumed run draws the same plants: they depend on the
-    iteration alone).
-    The objective is the risk plus ``integral_price`` of the joints the task holds still
-    (``held_joints``) at ``cfg.integral_weight`` per e-fold of their integral rate against gains0's.
-    Returns (gains, result): the tuned ``Gains`` (the last iterate) and ``optimise.Result``, whose
-    history also holds per iteration 'loss_mean', 'loss_max' over the batch and
-    'plants_diverged'.
-    """
-    bounds = default_bounds(gains0, cfg.bound_factor)
-    wref, segment, skip = training_windows(ref, rcfg.L, cfg.window, cfg.windows)
-    rcfg = dataclasses.replace(rcfg, segment=segment)
-    robust = spec is not None and len(spec.dists) > 0
-    axes = mc.batch_axes(model, spec) if robust else None
-    key = jax.random.PRNGKey(cfg.seed) if key is None else key
-    w_integral = cfg.integral_weight * held_joints(model, ref.q_d, rcfg.L)
-    rate0 = integral_rate(gains0)
-
-    def plant_loss(m, gains):
-        return windowed_loss(m, gains, wref, rcfg, weights, skip)
-
-    def objective(theta, step):
-        gains = to_gains(theta, bounds)
-        if robust:
-            models = mc.sample_models(model, spec, jax.random.fold_in(key, step if cfg.resample else 0), cfg.batch)
-            losses, aux = jax.vmap(plant_loss, in_axes=(axes, None))(models, gains)
-        else:
-            loss, aux = plant_loss(model, gains)
-            losses, aux = loss[None], jax.tree.map(lambda x: x[None], aux)
-        r = risk_measure(losses, cfg.risk, cfg.alpha)
-        if np.any(w_integral > 0):
-            r = r + integral_price(gains, rate0, w_integral)
-        return r, {"rms_mm": jnp.sqrt(jnp.mean(aux["rms_mm"] ** 2, axis=0)), "max_mm": jnp.max(aux["max_mm"], axis=0),
-                   "diverged": ~jnp.isfinite(r), "loss_mean": jnp.mean(losses), "loss_max": jnp.max(losses),
-                   "plants_diverged": jnp.sum(aux["diverged"])}
-
-    opt = OptConfig(method="adam", iterations=cfg.steps, lr=cfg.lr, clip=clip, ftol=0.0, gtol=0.0,
-                    patience=cfg.steps + 1)
-    res = optimise(objective, from_gains(gains0, bounds), opt, log=log, stepped=True, checkpoint=checkpoint,
-                   resume=resume,
-                   record=("loss_mean", "loss_max", "plants_diverged"))
-    return to_gains(res.theta, bounds), res
-
-
-def step_records(res) -> list:
-    """``tune``'s history as one record per iteration, {"step", "risk", "loss_mean", "loss_max",
-    "diverged" (plants), "s"}: the form ``hydrojax montecarlo --tune`` writes."""
-    h = res.history
-    return [{"step": i, "risk": h["loss"][i], "loss_mean": h["loss_mean"][i], "loss_max": h["loss_max"][i],
-             "diverged": int(h["plants_diverged"][i]), "s": h["seconds"][i]} for i in range(len(h["loss"]))]
-
-
-# --- the robust tuning objective of ``hydrojax tune`` ----------------------------------------------
 
 class RobustSpec(NamedTuple):
     """What the default robust objective adds to the nominal loss (see ``robust_objective``).

@@ -1,6 +1,6 @@
 """Closing the loop: identify a hidden plant from one logged run, re-tune on it, compare.
 
-    python -m experiments.close_loop [--config C.toml] [--seed S] [--log-horizon S]
+    python -m experiments.studies.close_loop [--config C.toml] [--seed S] [--log-horizon S]
                                      [--horizon S] [--iterations N] [--out DIR] [--oracle]
 
 1. A hidden plant: one draw of the Monte Carlo sampler (tuning.montecarlo.parse_spec /
@@ -56,14 +56,13 @@ def hidden_plant(model, mc: dict, seed: int):
 def tune_gains(run, cfg: dict, iterations: int, out: Path, label: str):
     """Gains tuned on ``run`` (its model, reference, rollout config) with the [tuning] loss,
     bounds and optimiser of ``hydrojax tune``. Returns (gains, optimiser result)."""
-    from experiments import config
-    from experiments import tune as tune_cmd
-    from tuning import optimise, params
+    from experiments import build, config
+    from tuning import objective, optimise, params
 
     tcfg = cfg["tuning"]
-    bounds = tune_cmd.make_bounds(tcfg, run.gains)
+    bounds = build.make_bounds(tcfg, run.gains)
     weights = config.make(cfg, "tuning.weights")
-    loss_fn, _ = tune_cmd.make_loss(run, tcfg, bounds, weights)
+    loss_fn, _ = objective.nominal_loss(run.model, run.ref, run.rcfg, bounds, weights, **build.horizon(tcfg))
     opt_cfg = config.make(cfg, "tuning", iterations=iterations, checkpoint_every=max(iterations, 1))
     res = optimise.optimise(loss_fn, params.from_gains(run.gains, bounds), opt_cfg,
                             checkpoint=out / f"checkpoint_{label}.npz")
@@ -71,7 +70,7 @@ def tune_gains(run, cfg: dict, iterations: int, out: Path, label: str):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments.close_loop", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m experiments.studies.close_loop", description=__doc__.splitlines()[0])
     ap.add_argument("--config", help="TOML config (default: built-in arm, the paper's circle, default [montecarlo])")
     ap.add_argument("--seed", type=int, default=7, help="which hidden plant (Monte Carlo seed)")
     ap.add_argument("--log-horizon", type=float, default=4.0, help="[s] length of the logged run")
@@ -132,7 +131,7 @@ def main(argv=None) -> int:
     try:
         res = idf.identify(run.model, opts_h, [log], NAMES, idf.IdentConfig(window=args.window))
     except ValueError as err:  # a log too short for one window, a bad window: one line, exit 2
-        print(f"python -m experiments.close_loop: {err} (lengthen --log-horizon or shorten --window)", file=sys.stderr)
+        print(f"python -m experiments.studies.close_loop: {err} (lengthen --log-horizon or shorten --window)", file=sys.stderr)
         return 2
     ident_s = time.perf_counter() - t0
     model_id = idf.identified_model(run.model, res)
@@ -159,7 +158,7 @@ def main(argv=None) -> int:
     params = load_params(cfg["arm"]["params"] or DEFAULT_PARAMS)
     payload = next(r["estimate"] for r in res.table if r["parameter"] == "payload")
     write_toml(out / "identified.toml", identified_tables(params, res, payload),
-               "# experiments.close_loop: the identified hidden plant")
+               "# experiments.studies.close_loop: the identified hidden plant")
 
     # 4. tuning on the nominal and on the identified plant
     tuned, walls = {}, {}

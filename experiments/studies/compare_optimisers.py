@@ -8,7 +8,7 @@ are compiled (compilation is reported apart); the gradient-free methods evaluate
 ``--lam`` rollouts with one vmapped program. The best loss so far is recorded against wall time
 for each, plotted in one figure and written as JSON.
 
-    python -m experiments.compare_optimisers [--seconds 0] [--budget 120] [--lam 8] [--out out/compare_optimisers]
+    python -m experiments.studies.compare_optimisers [--seconds 0] [--budget 120] [--lam 8] [--out out/compare_optimisers]
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from pathlib import Path
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments.compare_optimisers", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m experiments.studies.compare_optimisers", description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=0.0, help="[s] simulated horizon (0: the whole circle)")
     ap.add_argument("--budget", type=float, default=120.0, help="[s] wall time per method, after compilation")
     ap.add_argument("--lam", type=int, default=8, help="population per generation (vmapped)")

@@ -14,7 +14,7 @@ radius of the linearised one-period map along the task) finds unstable: an insta
 grows slowly (e-folding in seconds) chatters only late in a long run, or hides below one encoder
 step, but it is there. The run is on the nominal plant with its encoder noise. The result is
 printed and written as JSON; the [gains] table of ``hydrojax/arms/hydraulic_arm.toml`` holds the
-values ``python -m experiments.default_gains`` produced.
+values ``python -m experiments.studies.default_gains`` produced.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from pathlib import Path
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments.default_gains", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m experiments.studies.default_gains", description=__doc__.splitlines()[0])
     ap.add_argument("--zeta", type=float, default=1.0)
     ap.add_argument("--omega-n", type=float, default=20.0, help="[rad/s]")
     ap.add_argument("--start", type=float, default=1e-4, help="first m̄ [mA/(rad/s²)]")

@@ -48,7 +48,7 @@ outcome and the reason; for every plant the certificate calls unstable over the 
 the dominant mode at its worst point and the loop states that carry it (participation factors,
 ``hydrojax.stability.participation_factors``).
 
-    python -m experiments.certificate [--config F] [--gains G] [--n 256] [--factors 1 2] [--out DIR]
+    python -m experiments.studies.certificate [--config F] [--gains G] [--n 256] [--factors 1 2] [--out DIR]
 
 Writes DIR/certificate.json (per plant ρ, growth and outcome, the matrices) and prints them.
 """
@@ -182,7 +182,7 @@ def _matrix(unstable, truth):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments.certificate", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m experiments.studies.certificate", description=__doc__.splitlines()[0])
     ap.add_argument("--config", help="TOML config (default: built-in arm, paper's task, default uncertainty)")
     ap.add_argument("--n", type=int, default=256, help="sampled plants (default 256)")
     ap.add_argument("--seed", type=int, default=11)
@@ -208,7 +208,6 @@ def main(argv=None) -> int:
     import numpy as np
 
     from experiments import build, config, gains_io
-    from experiments.tune import montecarlo_setup
     from hydrojax import stability
     from tuning import montecarlo as mc
 
@@ -219,7 +218,7 @@ def main(argv=None) -> int:
     except (ValueError, FileNotFoundError) as err:
         print(f"certificate: {err}", file=sys.stderr)
         return 2
-    spec, rcfg = montecarlo_setup(run, cfg)
+    spec, rcfg = build.montecarlo_setup(run, cfg)
     q_d, p_d = run.ref.q_d, run.ref.p_d
     if args.horizon > 0:
         K = min(q_d.shape[0] - 1, int(round(args.horizon / rcfg.L)))

@@ -15,7 +15,7 @@ noise realisation for every controller), and prints:
 
 A run that diverges reports NaN errors and the time it diverged.
 
-    python -m experiments.accel_tdc [--config F] [--gains G] [--m-bar-scale S] [--out D]
+    python -m experiments.studies.accel_tdc [--config F] [--gains G] [--m-bar-scale S] [--out D]
                                     [--cutoffs 10,30,100] [--seed S] [--horizon SECONDS]
 
 Writes D/results.json (default out/accel_tdc).
@@ -97,7 +97,7 @@ def errors_mm(e) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments.accel_tdc", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m experiments.studies.accel_tdc", description=__doc__.splitlines()[0])
     ap.add_argument("--config", help="TOML config (default: the built-in arm and the paper's task)")
     ap.add_argument("--gains", help="gains.json to use instead of the config's / default gains")
     ap.add_argument("--m-bar-scale", type=float, default=1.0,

@@ -7,7 +7,7 @@ against the forward loss on the same horizon, and reports peak resident memory
 (``ru_maxrss``) and XLA's compiled memory analysis (temporaries). Prints one JSON line per variant
 and writes them all to ``--out``.
 
-    python -m experiments.bench_grad [--seconds 72] [--variants rev0,rev1000,fwd1000]
+    python -m experiments.studies.bench_grad [--seconds 72] [--variants rev0,rev1000,fwd1000]
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ def _one(variant: str, seconds: float, repeat: int) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments.bench_grad", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m experiments.studies.bench_grad", description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=72.0, help="[s] swept time (the full circle: 72)")
     ap.add_argument("--variants", default="rev0,rev1000,fwd1000", help="comma list of rev<S>/fwd<S>, S = segment (0: none)")
     ap.add_argument("--repeat", type=int, default=2)
@@ -68,7 +68,7 @@ def main(argv=None) -> int:
         return 0
     rows = []
     for v in args.variants.split(","):
-        cmd = [sys.executable, "-m", "experiments.bench_grad", "--child", v, "--seconds", str(args.seconds),
+        cmd = [sys.executable, "-m", "experiments.studies.bench_grad", "--child", v, "--seconds", str(args.seconds),
                "--repeat", str(args.repeat)]
         p = subprocess.run(cmd, capture_output=True, text=True)
         if p.returncode != 0:

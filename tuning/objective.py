@@ -1,0 +1,56 @@
+"""The objective of ``hydrojax tune``: the nominal training loss of a gain set on the task, and
+the terms of the robust objective around it (``tuning.robust``, the one robust objective).
+
+Both are functions of the unconstrained gain parameters θ (``tuning.params``, mapped to gains
+inside ``bounds``): θ → (loss, aux), returned with a description of the horizon or the terms
+(plain data, written to results.json by the command).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from tuning import losses, params, robust
+
+
+def nominal_loss(model, ref, rcfg, bounds, weights, *, horizon: str = "full", segment: int = 1000,
+                 windows: int = 8, window_s: float = 4.0, skip_s: float = 0.5):
+    """(θ → (loss, aux), description) of the nominal plant on the training horizon.
+
+    model: the nominal ``Model``; ref: the task's ``Reference`` (K+1 samples); rcfg: loop choices
+    (``RolloutConfig``; its encoder made exact by ``losses.training_plant``); bounds: the
+    ``GainBounds`` of θ; weights: ``losses.LossWeights``. horizon 'full': ``losses.tracking_loss``
+    over the whole task, checkpointed every ``segment`` periods; 'windows': ``losses.windowed_loss``
+    over ``windows`` windows of ``window_s`` [s] each, the first ``skip_s`` [s] of each left out."""
+    L = rcfg.L
+    K = ref.q_d.shape[0] - 1
+    rcfg = dataclasses.replace(rcfg, segment=segment, plant=losses.training_plant(rcfg.plant))
+    if horizon == "full":
+        desc = {"horizon": "full", "periods": K, "segment": rcfg.segment}
+        return (lambda th: losses.tracking_loss(model, params.to_gains(th, bounds), ref, rcfg, weights)), desc
+    length = int(round(window_s / L))
+    skip = int(round(skip_s / L))
+    wref = losses.windows(ref, windows, min(length, K))
+    desc = {"horizon": "windows", "windows": windows, "periods_each": min(length, K), "skip": skip,
+            "segment": rcfg.segment}
+    return (lambda th: losses.windowed_loss(model, params.to_gains(th, bounds), wref, rcfg, weights, skip)), desc
+
+
+def robust_terms(model, ref, rcfg, gains0, bounds, weights, nominal, uncertainty, plant_rcfg,
+                 rc: robust.RobustConfig = robust.RobustConfig(), skip_s: float = 0.5):
+    """(parts, description): the terms of the robust objective of ``rc`` around ``nominal`` (the
+    nominal loss, θ → (loss, aux)), as ``robust.robust_parts`` gives them (name → θ → (value,
+    aux); ``robust.summed`` makes them one loss).
+
+    gains0: the start ``Gains`` (the integral price's reference); uncertainty: the
+    ``tuning.montecarlo.Spec`` the training plants are drawn from; plant_rcfg: the loop choices of
+    those plants (the study's nonlinearities on); skip_s [s]: each window's start-up left out."""
+    rspec = robust.make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc, skip_s, gains0)
+    length = rspec.wref.q_d.shape[1] - 1
+    parts = robust.robust_parts(nominal, model, lambda th: params.to_gains(th, bounds), weights, rspec)
+    priced = [j for j, w in zip(model.body.joint_names, np.broadcast_to(rspec.w_integral, (model.n,))) if w > 0]
+    desc = {**vars(rc), "periods_each": length, "priced_joints": priced,
+            "uncertain": list(uncertainty.names), "plant": vars(plant_rcfg.plant)}
+    return parts, desc
