@@ -623,7 +623,7 @@ def _run(args, out: Path) -> int:
     res["montecarlo_best_2dev_steps_per_s"] = max(ok) if ok else None
     res["bench_s"] = time.perf_counter() - t_start
     print("\n" + _table(res))
-    safety.write_json(out / "bench.json", res)
+    safety.write_json(out / "bench.json", res, with_provenance=True)
     print(f"\nwrote {out / 'bench.json'} ({res['bench_s']:.0f} s)")
     return 0
 

@@ -75,6 +75,24 @@ def _argparse_errors_as_user_errors():
         argparse.ArgumentParser.error = saved
 
 
+@contextlib.contextmanager
+def started(command: str, args, *, float64: bool = True, overrides: dict | None = None, flags: dict | None = None):
+    """The prologue a command shares once its arguments are parsed: JAX's precision (float64
+    unless ``float64`` is false), the config (``args.config`` merged over the defaults with
+    ``overrides``; ``flags``: the flag each overridden key stands for, so that an error names it),
+    checked, and the output folder ``args.out`` checked and locked for the run
+    (``safety.locked_out``). Yields (cfg, out). A bad input raises ``UserError``, which
+    ``run_command`` prints as one line."""
+    import jax
+
+    jax.config.update("jax_enable_x64", float64)
+    from experiments import config, safety
+
+    cfg = config.load(args.config, overrides, flags=flags)
+    with safety.locked_out(args.out, command) as out:
+        yield cfg, out
+
+
 def run_command(name: str, argv: list[str]) -> int:
     """Run command ``name`` with its arguments: the one error path of every command.
 
@@ -84,6 +102,7 @@ def run_command(name: str, argv: list[str]) -> int:
     from experiments import safety
 
     prog = f"hydrojax {name}"
+    safety.set_command_line(" ".join([prog, *argv]))
     try:
         with _argparse_errors_as_user_errors():
             module = importlib.import_module(COMMANDS[name][0])
@@ -103,6 +122,7 @@ def run_command(name: str, argv: list[str]) -> int:
         return safety.EXIT_INTERRUPTED
     finally:
         safety.set_interrupt_hint(None)
+        safety.set_command_line(None)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -101,18 +101,22 @@ def main(argv=None) -> int:
     ap.add_argument("--no-figures", action="store_true")
     args = ap.parse_args(argv)
 
-    import jax
+    from experiments.cli import started
 
-    jax.config.update("jax_enable_x64", True)
+    with started("identify", args) as (cfg, out):
+        return _run(args, cfg, out)
+
+
+def _run(args, cfg, out: Path) -> int:
     import dataclasses
 
-    from experiments import build, config
+    from experiments import build, safety
+    from hydrojax.arm import DEFAULT_PARAMS, load_params
     from hydrojax.runlog import read_log
     from hydrojax.types import PlantOptions
     from tuning import identify as idf
 
     with safety.user_errors():
-        cfg = config.load(args.config)
         model = build.make_model(cfg)
         opts = PlantOptions(**cfg["plant"])
         logs = [read_log(p, n=model.n) for p in args.log]
@@ -129,15 +133,6 @@ def main(argv=None) -> int:
         icfg = dataclasses.replace(icfg, optimiser=args.optimiser)
         for name in names:
             idf.unknowns(model, (name,), opts)  # unknown names fail here, before any compilation
-    with safety.locked_out(args.out, "identify") as out:
-        return _run(args, cfg, model, opts, logs, names, icfg, out)
-
-
-def _run(args, cfg, model, opts, logs, names, icfg, out: Path) -> int:
-    from experiments import safety
-    from hydrojax.arm import DEFAULT_PARAMS, load_params
-    from tuning import identify as idf
-
     L = logs[0].L
     if abs(L - cfg["controller"]["L"]) > 1e-9:
         print(f"note: the logs are sampled every {L * 1e3:g} ms; the config's controller.L is "
@@ -184,7 +179,7 @@ def _run(args, cfg, model, opts, logs, names, icfg, out: Path) -> int:
         "plant": vars(opts),
         "config": cfg,
     }
-    safety.write_json(out / "results.json", results)
+    safety.write_json(out / "results.json", results, with_provenance=True)
     written.append(str(out / "results.json"))
     if not args.no_figures:
         from experiments import figures

@@ -299,7 +299,7 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
                 "joint_max": _nan_list(res["joint_max"]),
             },
         }
-    safety.write_json(out / "results.json", doc, indent=1)
+    safety.write_json(out / "results.json", doc, indent=1, with_provenance=True)
     written = [str(out / "results.json")]
     if not args.no_figures and results:
         written += _figures(out, results, factors, spec)

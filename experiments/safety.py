@@ -225,13 +225,17 @@ def strict(obj, where: str = "", bad: list | None = None):
     raise TypeError(f"{where}: {type(obj).__name__} is not JSON-serialisable")
 
 
-def write_json(path, doc, indent=2) -> list:
+def write_json(path, doc, indent=2, with_provenance: bool = False) -> list:
     """Atomic strict-JSON write of ``doc``; a dict gets ``NON_FINITE_KEY``: the dotted paths of
-    the non-finite numbers written as null ([] when none). Returns that list."""
+    the non-finite numbers written as null ([] when none), and with ``with_provenance`` a
+    ``PROVENANCE_KEY`` block (``provenance()``: command line, commit, machine, date). Returns that
+    list."""
     bad: list = []
     clean = strict(doc, "", bad)
     if isinstance(clean, dict):
         clean[NON_FINITE_KEY] = bad
+        if with_provenance:
+            clean[PROVENANCE_KEY] = provenance()
     write_text(path, json.dumps(clean, indent=indent, allow_nan=False) + "\n")
     return bad
 
@@ -251,6 +255,59 @@ def save_figure(fig, path, **kw) -> str:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format=path.suffix.lstrip(".") or "png", **kw)
     return str(path)
+
+
+# --- where a result comes from --------------------------------------------------------------
+
+PROVENANCE_KEY = "provenance"  # a command's results JSON: what produced it, where and when
+_COMMAND = {"line": None}
+
+
+def set_command_line(line: str | None) -> None:
+    """The command line of the running command (``experiments.cli.run_command`` sets it), for
+    ``provenance``."""
+    _COMMAND["line"] = line
+
+
+def _git(*args) -> str | None:
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        r = subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return r.stdout.strip() if r.returncode == 0 else None
+
+
+def cpu_model() -> str:
+    """The CPU's model name (/proc/cpuinfo on Linux, else ``platform.processor()``), or 'unknown'."""
+    import platform
+
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if line.lower().startswith(("model name", "hardware", "cpu model")):
+                    return " ".join(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def provenance() -> dict:
+    """What produced a result, where and when: the command line, the source's git commit (None
+    outside a checkout) and whether the checkout had uncommitted changes, the CPU model and its
+    core count, the Python and JAX versions, and the UTC date and time."""
+    import platform
+    import sys
+
+    commit = _git("rev-parse", "HEAD")
+    status = _git("status", "--porcelain", "--untracked-files=no") if commit else None
+    jax = sys.modules.get("jax")
+    return {"command": _COMMAND["line"], "commit": commit, "dirty": bool(status) if commit else None,
+            "cpu": cpu_model(), "cores": os.cpu_count(), "python": platform.python_version(),
+            "jax": getattr(jax, "__version__", None),
+            "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
 
 # --- memory ----------------------------------------------------------------------------------
@@ -309,4 +366,5 @@ def interrupt_hint() -> str:
 __all__ = ["UserError", "Interrupted", "user_errors", "check_flag", "positive_int", "prepare_out", "locked_out",
            "atomic_path", "save_npz", "write_bytes", "write_text", "write_json", "strict", "save_figure", "available_memory",
            "check_memory", "set_interrupt_hint", "interrupt_hint", "EXIT_OK", "EXIT_FAILED", "EXIT_USAGE",
-           "EXIT_DIVERGED", "EXIT_INTERRUPTED", "EXIT_HELP", "exit_help", "NON_FINITE_KEY"]
+           "EXIT_DIVERGED", "EXIT_INTERRUPTED", "EXIT_HELP", "exit_help", "NON_FINITE_KEY", "PROVENANCE_KEY", "provenance",
+           "set_command_line", "cpu_model"]

@@ -28,14 +28,9 @@ def main(argv=None) -> int:
     ap.add_argument("--log", metavar="F.csv", help="also write the run as a log (t, q_j, u_j [mA], P_L_j; "
                     "the format hydrojax identify reads)")
     args = ap.parse_args(argv)
+    from experiments.cli import started
 
-    import jax
-
-    jax.config.update("jax_enable_x64", not args.float32)
-    from experiments import config
-
-    cfg = config.load(args.config)
-    with safety.locked_out(args.out, "simulate") as out:
+    with started("simulate", args, float64=not args.float32) as (cfg, out):
         return _run(args, cfg, out)
 
 
@@ -87,7 +82,7 @@ def _run(args, cfg, out: Path) -> int:
         "dtype": "float32" if args.float32 else "float64",
         "config": cfg,
     }
-    safety.write_json(out / "results.json", results)
+    safety.write_json(out / "results.json", results, with_provenance=True)
     gains_io.save_gains(out / "gains.json", gains, run.rcfg.L, run.model.body.joint_names)
     written = [str(out / "results.json"), str(out / "gains.json")]
     if args.log:

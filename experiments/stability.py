@@ -42,13 +42,9 @@ def main(argv=None) -> int:
     safety.check_flag("--points", args.points, args.points >= 2, "must be >= 2")
     safety.check_flag("--hunting-points", args.hunting_points, args.hunting_points >= 0, "must be >= 0")
 
-    import jax
+    from experiments.cli import started
 
-    jax.config.update("jax_enable_x64", True)
-    from experiments import config
-
-    cfg = config.load(args.config)
-    with safety.locked_out(args.out, "stability") as out:
+    with started("stability", args) as (cfg, out):
         return _run(args, cfg, out)
 
 
@@ -68,7 +64,7 @@ def _run(args, cfg, out: Path) -> int:
     rep["wall_s"] = time.perf_counter() - t0
     rep["gains"] = gains_io.gains_to_json(gains, run.rcfg.L, run.model.body.joint_names)
     print(report_text(rep))
-    safety.write_json(out / "stability.json", rep)
+    safety.write_json(out / "stability.json", rep, with_provenance=True)
     w = rep["worst"]
     png = figures.stability(rep["t_s"], rep["rho"], rep["eigenvalues_worst"]["re"], rep["eigenvalues_worst"]["im"],
                             out / "stability.png", worst_t=w["t_s"],

@@ -110,10 +110,7 @@ def main(argv=None) -> int:
     ap.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz")
     args = ap.parse_args(argv)
 
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    from experiments import config
+    from experiments.cli import started
 
     t_start = time.perf_counter()
     over, flags = {}, {}
@@ -123,8 +120,7 @@ def main(argv=None) -> int:
         over["objective"] = args.objective
     if args.heldout is not None:
         over["heldout"], flags["tuning.heldout.plants"] = {"plants": args.heldout}, "--heldout"
-    cfg = config.load(args.config, {"tuning": over} if over else None, flags=flags)
-    with safety.locked_out(args.out, "tune") as out:
+    with started("tune", args, overrides={"tuning": over} if over else None, flags=flags) as (cfg, out):
         return _run(args, cfg, out, t_start)
 
 
@@ -246,7 +242,7 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     }
     plot(out, res.history, run, e0, e1)
     results["wall_s"]["total"] = time.perf_counter() - t_start
-    safety.write_json(out / "results.json", results)
+    safety.write_json(out / "results.json", results, with_provenance=True)
     print(f"\nwrote {out}/gains.json, results.json, loss.png, path.png, errors.png "
           f"({results['wall_s']['total']:.0f} s in all)")
     return safety.EXIT_DIVERGED if tab1["diverged"] else 0

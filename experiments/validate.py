@@ -96,7 +96,7 @@ def _run(args, out) -> int:
         "quantities": {k: dict(e, passed=bool(e["max_rel"] <= TOL), what=DESCRIPTIONS[k]) for k, e in result.items()},
         "passed": not failed,
     }
-    safety.write_json(out / "validate.json", report)
+    safety.write_json(out / "validate.json", report, with_provenance=True)
     print(f"wrote {out / 'validate.json'} ({elapsed:.1f} s)")
     if failed:
         for k in failed:

@@ -212,8 +212,6 @@ def test_study_reductions_on_synthetic_signals(tmp_path):
     o = accel_tdc.oscillation(e, L, 1000, K - 1, ("a", "b"))
     assert o["joint"] == "b" and o["t_s"] == 3.0 and o["freq_hz"] == 22.0
     assert accel_tdc.oscillation(e, L, 0, 1500, ("a", "b")) is None  # shorter than two windows
-    accel_tdc.write_json_atomic(tmp_path / "r.json", {"x": 1})
-    assert (tmp_path / "r.json").read_text().strip().startswith("{") and len(list(tmp_path.iterdir())) == 1
     with pytest.raises(SystemExit):
         accel_tdc.main(["--cutoffs", "ten"])
     with pytest.raises(SystemExit):

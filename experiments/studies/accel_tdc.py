@@ -24,12 +24,11 @@ Writes D/results.json (default out/accel_tdc).
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
+
+from experiments import safety
 
 
 def _cutoffs(text: str) -> list[float]:
@@ -40,18 +39,6 @@ def _cutoffs(text: str) -> list[float]:
     if not vals or not all(v > 0 for v in vals):
         raise argparse.ArgumentTypeError(f"--cutoffs: every cut-off must be > 0 Hz, got {text!r}")
     return vals
-
-
-def write_json_atomic(path: Path, obj) -> None:
-    """``obj`` as JSON at ``path`` through a temporary file in the same folder and ``os.replace``."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
 
 
 def chatter_ma(u):
@@ -206,8 +193,7 @@ def main(argv=None) -> int:
         print(f"{k:<{width}} | " + " | ".join(f"{x:>{w}.4f}" for x, w in zip(r["chatter_mA"], cw)) + div)
 
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(out / "results.json", {
+    safety.write_json(out / "results.json", {
         "runs": results,
         "paper_table1_mm": report.PAPER_TABLE1,
         "periods": K, "L_s": run.rcfg.L, "m_bar_scale": args.m_bar_scale, "ramp_s": run.task.ramp, "seed": args.seed,
@@ -215,7 +201,7 @@ def main(argv=None) -> int:
         "joints": list(run.model.body.joint_names),
         "gains": gains_io.gains_to_json(gains, run.rcfg.L, run.model.body.joint_names),
         "config": cfg,
-    })
+    }, with_provenance=True)
     print(f"wrote {out / 'results.json'}")
     return 0
 

@@ -57,10 +57,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
+
+from experiments import safety
 
 
 def explain(rho: float, diverged: bool, diverged_at_s, max_mm: float, growth: float | None = None,
@@ -388,10 +389,7 @@ def main(argv=None) -> int:
         out["total"][t] = {**total[t], "agreement": (total[t]["tp"] + total[t]["tn"]) / n_all}
         print(f"all gain sets vs {t}: agreement {out['total'][t]['agreement']:.3f} over {n_all} plant runs "
               f"(TP {total[t]['tp']} TN {total[t]['tn']} FP {total[t]['fp']} FN {total[t]['fn']})")
-    Path(args.out).mkdir(parents=True, exist_ok=True)
-    tmp = Path(args.out) / "certificate.json.tmp"
-    tmp.write_text(json.dumps(out, indent=2))
-    tmp.replace(Path(args.out) / "certificate.json")
+    safety.write_json(Path(args.out) / "certificate.json", out, with_provenance=True)
     print(f"wrote {Path(args.out) / 'certificate.json'}")
     return 0
 

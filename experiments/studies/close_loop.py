@@ -27,10 +27,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
+
+from experiments import safety
 
 # identified: the hidden plant's sampled parameters (V_t only through beta_e / V_t, which the
 # replay cannot split: beta_e absorbs it) plus viscous friction; encoder noise is not a dynamic
@@ -191,7 +192,7 @@ def main(argv=None) -> int:
         "gains": {k: {f: np.asarray(getattr(v, f)).tolist() for f in v._fields} for k, v in tuned.items()},
         "wall_s": {"tuning": walls, "total": time.perf_counter() - t_all},
     }
-    (out / "results.json").write_text(json.dumps(results, indent=2, default=float))
+    safety.write_json(out / "results.json", results, with_provenance=True)
     print(f"wrote {out}/results.json, {out}/identified.toml ({results['wall_s']['total']:.0f} s in all)")
     return 0
 

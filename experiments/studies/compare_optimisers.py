@@ -14,10 +14,11 @@ for each, plotted in one figure and written as JSON.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
+
+from experiments import safety
 
 
 def main(argv=None) -> int:
@@ -106,10 +107,7 @@ def main(argv=None) -> int:
            "start_loss": start_loss, "compile_s": {"value_grad": compile_grad, "batch": compile_batch},
            "methods": rows, "curves": curves}
     d = Path(args.out)
-    d.mkdir(parents=True, exist_ok=True)
-    tmp = d / "compare_optimisers.json.tmp"
-    tmp.write_text(json.dumps(out, indent=2))
-    tmp.replace(d / "compare_optimisers.json")
+    safety.write_json(d / "compare_optimisers.json", out, with_provenance=True)
     figures.loss_vs_time(curves, d / "loss_vs_time.png", title=f"tuning loss, {K * run.rcfg.L:.0f} s of the circle, "
                          f"{args.budget:.0f} s each")
     print(f"horizon {K * run.rcfg.L:.1f} s ({K} periods); start loss {start_loss:.5g}; compile: value+grad "

@@ -25,6 +25,8 @@ import sys
 import time
 from pathlib import Path
 
+from experiments import safety
+
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.studies.default_gains", description=__doc__.splitlines()[0])
@@ -88,8 +90,7 @@ def main(argv=None) -> int:
         "Kp": np.asarray(pid.Kp).tolist(), "Ki": np.asarray(pid.Ki).tolist(), "Kd": np.asarray(pid.Kd).tolist(),
         "wall_s": time.perf_counter() - t0,
     }
-    Path(args.out).mkdir(parents=True, exist_ok=True)
-    (Path(args.out) / "default_gains.json").write_text(json.dumps(out, indent=2))
+    safety.write_json(Path(args.out) / "default_gains.json", out, with_provenance=True)
     print(json.dumps(out, indent=2))
     return 0
 

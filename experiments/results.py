@@ -1,0 +1,221 @@
+"""``python -m experiments.results``: docs/results.md, regenerated from the JSON the commands write.
+
+Reads the results JSON of each command behind a number the docs quote (``SOURCES``: simulate,
+validate, stability, montecarlo, bench, tune) under ``--from`` (default out/results/<name>/),
+and writes one row per claim (``CLAIMS``): the value, the command line that produced it, the
+source's git commit (``+`` when the checkout had uncommitted changes), the machine (CPU model,
+cores) and the UTC date, every field read from the JSON's ``provenance`` block
+(``experiments.safety.provenance``), none typed by hand. ``--run`` first runs the cheap commands
+itself on short horizons (one after the other, each in its own process and without the persistent
+compilation cache, so compile times are a cold start's: several minutes in all);
+``--run-all`` also runs
+``hydrojax tune`` on the full task (tens of minutes). A source that is missing is listed as not
+measured, its rows left out.
+
+Writes, into the ``--docs`` folder (default docs), results.json (the rows, with each value's key
+in its source JSON) and results.md (rendered from results.json alone: ``render``), atomically.
+
+    python -m experiments.results [--run | --run-all] [--from DIR] [--docs DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+
+class Source(NamedTuple):
+    """A command whose results JSON holds claims: the file under its folder, the ``hydrojax``
+    arguments ``--run`` gives it (its ``--out`` added), and whether ``--run`` runs it (else only
+    ``--run-all``)."""
+
+    file: str
+    argv: tuple
+    cheap: bool = True
+
+
+SOURCES = {
+    "simulate": Source("results.json", ("simulate", "--horizon", "10", "--no-figures")),
+    "validate": Source("validate.json", ("validate", "--samples", "8")),
+    "stability": Source("stability.json", ("stability", "--points", "16")),
+    "montecarlo": Source("results.json", ("montecarlo", "--n", "16", "--horizon", "5", "--no-figures")),
+    "bench": Source("bench.json", ("bench", "--short", "--dtype", "float64")),
+    "tune": Source("results.json", ("tune",), cheap=False),
+}
+
+
+class Claim(NamedTuple):
+    """One row: ``source``'s value at ``key`` (dotted, ``[i]`` for a list item), described by
+    ``what`` and printed with ``fmt``."""
+
+    source: str
+    what: str
+    key: str
+    fmt: str = ".4g"
+
+
+CLAIMS = (
+    *(Claim("simulate", f"{stat} tool error {a.upper()} [mm], default gains", f"errors_mm.{stat.lower()}.{a}", ".4f")
+      for stat in ("RMS", "max") for a in "xyz"),
+    Claim("simulate", "periods simulated (control period L_s [s] in the same JSON)", "periods", "d"),
+    Claim("simulate", "diverged", "diverged", ""),
+    Claim("simulate", "rollout run time [s] (after compiling)", "timing_s.run", ".3g"),
+    Claim("simulate", "rollout compile time [s]", "timing_s.compile", ".3g"),
+    Claim("simulate", "plant-steps per second", "plant_steps_per_s", ".3g"),
+    *(Claim("validate", f"max relative error against Pinocchio: {q}", f"quantities.{q}.max_rel", ".2e")
+      for q in ("fk", "tool_pose", "tool_jacobian", "M", "h", "g", "rnea", "aba")),
+    Claim("validate", "all quantities within the tolerance", "passed", ""),
+    Claim("stability", "default gains certified stable", "stable", ""),
+    Claim("stability", "max spectral radius along the task", "rho_max", ".6f"),
+    Claim("stability", "gain margin on m_bar [x]", "gain_margin_m_bar", ".3g"),
+    Claim("stability", "delay margin [extra samples]", "delay_margin_samples", ""),
+    Claim("montecarlo", "sampled plants", "plants", "d"),
+    Claim("montecarlo", "default gains: fraction of plants diverged", "gain_sets.default.summary.diverged_fraction", ".3g"),
+    Claim("montecarlo", "default gains: median max error Y [mm]", "gain_sets.default.summary.max.y.median", ".4f"),
+    Claim("montecarlo", "default gains: plant-steps per second, compiling included", "gain_sets.default.timing.plant_steps_per_s", ".3g"),
+    Claim("bench", "forward rollout [µs per control period]", "single[0].forward_us_per_step", ".3g"),
+    Claim("bench", "speed-up against a Python loop of Pinocchio aba + numpy hydraulics [x]",
+          "speedup_vs_pinocchio.float64", ".3g"),
+    Claim("bench", "Monte Carlo, the CPU split into two host devices [plant-steps/s]", "montecarlo_best_2dev_steps_per_s", ".3g"),
+    *(Claim("tune", f"after tuning: RMS tool error {a.upper()} [mm], whole task", f"after.errors_mm.rms.{a}", ".4f")
+      for a in "xyz"),
+    Claim("tune", "stopped by", "training.stopped", ""),
+    Claim("tune", "iterations", "training.iterations", "d"),
+    Claim("tune", "tuned gains certified stable", "stability.after.stable", ""),
+    Claim("tune", "tuned gains: gain margin on m_bar [x]", "stability.after.gain_margin_m_bar", ".3g"),
+    Claim("tune", "wall time in all [s]", "wall_s.total", ".3g"),
+)
+
+_KEY = re.compile(r"([^.\[\]]+)|\[(\d+)\]")
+
+
+def lookup(doc, key: str):
+    """The value at a dotted ``key`` of a JSON document (``a.b[0].c``); KeyError when absent."""
+    for name, index in _KEY.findall(key):
+        doc = doc[int(index)] if index else doc[name]
+    return doc
+
+
+def fmt(value, spec: str) -> str:
+    """A JSON value as the table prints it."""
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, str) or not spec:
+        return str(value)
+    return format(value, spec)
+
+
+def collect(root: Path) -> tuple[list, dict]:
+    """(rows, missing) from the results JSON under ``root``/<source>/: one row per claim whose
+    source exists; ``missing``: source → why it gave no rows."""
+    rows, missing, docs = [], {}, {}
+    for name, src in SOURCES.items():
+        path = root / name / src.file
+        try:
+            docs[name] = (path, json.loads(path.read_text(encoding="utf-8")))
+        except (OSError, ValueError) as err:
+            missing[name] = f"{path}: {type(err).__name__}"
+            continue
+        if "provenance" not in docs[name][1]:
+            missing[name] = f"{path}: no provenance block (written by an older version)"
+            del docs[name]
+    for c in CLAIMS:
+        if c.source not in docs:
+            continue
+        path, doc = docs[c.source]
+        try:
+            value = lookup(doc, c.key)
+        except (KeyError, IndexError, TypeError):
+            continue  # e.g. a gain set or a measurement that run did not make
+        p = doc["provenance"]
+        rows.append({"source": c.source, "file": str(path), "key": c.key, "what": c.what, "value": value,
+                     "text": fmt(value, c.fmt), "command": p["command"], "commit": p["commit"], "dirty": p["dirty"],
+                     "cpu": p["cpu"], "cores": p["cores"], "date": p["date"]})
+    return rows, missing
+
+
+def render(doc: dict) -> str:
+    """docs/results.md from the document ``main`` writes as docs/results.json (nothing else)."""
+    lines = ["# Results", "",
+             "Generated by `python -m experiments.results` from the JSON the commands wrote; do not edit by hand.",
+             "Each row: the value, the command that produced it, the commit of the code (`+`: with uncommitted",
+             "changes), the machine and the UTC date, as recorded in that JSON. Rerun the command (or",
+             "`python -m experiments.results --run`) to check a number; how the numbers came about is in",
+             "[`notes/`](notes/).", ""]
+    by_source: dict = {}
+    for row in doc["rows"]:
+        by_source.setdefault(row["source"], []).append(row)
+    for source, rows in by_source.items():
+        head = rows[0]
+        commit = (head["commit"] or "not a checkout")[:10] + ("+" if head["dirty"] else "")
+        lines += [f"## {source}", "",
+                  f"`{head['command']}` at commit `{commit}` on {head['cpu']} ({head['cores']} cores), "
+                  f"{head['date']}", "",
+                  "| claim | value |", "|---|---|"]
+        for row in rows:
+            assert (row["command"], row["commit"], row["date"]) == (head["command"], head["commit"], head["date"])
+            lines.append(f"| {row['what']} | {row['text']} |")
+        lines.append("")
+    if doc["missing"]:
+        lines += ["## Not measured", ""] + [f"- `{name}`: {why}" for name, why in doc["missing"].items()] + [""]
+    return "\n".join(lines)
+
+
+def run_sources(root: Path, names, timeout_s: float = 1800.0, say=print) -> dict:
+    """Run the ``hydrojax`` command of each source in ``names`` (one after the other, each in its
+    own process), writing to ``root``/<name>; name → exit status."""
+    status = {}
+    for name in names:
+        argv = [*SOURCES[name].argv, "--out", str(root / name)]
+        say(f"running: hydrojax {' '.join(argv)}", flush=True)
+        t0 = time.perf_counter()
+        try:  # without the persistent compilation cache: compile times are a cold start's
+            r = subprocess.run([sys.executable, "-m", "experiments.cli", *argv], timeout=timeout_s,
+                               stdout=subprocess.DEVNULL, env={**os.environ, "HYDROJAX_CACHE_DIR": ""})
+            status[name] = r.returncode
+        except subprocess.TimeoutExpired:
+            status[name] = None
+        say(f"  exit {status[name]} after {time.perf_counter() - t0:.0f} s", flush=True)
+    return status
+
+
+def main(argv=None) -> int:
+    from experiments import safety
+
+    ap = argparse.ArgumentParser(prog="python -m experiments.results", description=__doc__.splitlines()[0])
+    ap.add_argument("--run", action="store_true", help="first run the cheap commands (short horizons, a few minutes)")
+    ap.add_argument("--run-all", action="store_true", help="also run hydrojax tune on the full task (tens of minutes)")
+    ap.add_argument("--from", dest="root", default="out/results", help="folder of the commands' outputs (default out/results)")
+    ap.add_argument("--docs", default="docs", help="folder to write results.md and results.json to (default docs)")
+    args = ap.parse_args(argv)
+    root, docs = Path(args.root), Path(args.docs)
+    if args.run or args.run_all:
+        run_sources(root, [n for n, s in SOURCES.items() if s.cheap or args.run_all])
+    rows, missing = collect(root)
+    if not rows:
+        raise safety.UserError(f"--from {root}: no results JSON with a provenance block (run with --run)")
+    doc = {"rows": rows, "missing": missing}
+    safety.write_json(docs / "results.json", doc)
+    safety.write_text(docs / "results.md", render(doc))
+    print(f"wrote {docs / 'results.md'} and results.json: {len(rows)} rows"
+          + (f"; not measured: {', '.join(missing)}" if missing else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    from experiments import safety
+
+    try:
+        sys.exit(main())
+    except safety.UserError as err:
+        print(f"python -m experiments.results: {err}", file=sys.stderr)
+        sys.exit(safety.EXIT_USAGE)

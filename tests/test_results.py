@@ -1,0 +1,115 @@
+"""docs/results.md holds no hand-typed figure: it is rendered from docs/results.json, whose every
+row is a value read from a command's results JSON with that JSON's provenance, and a real
+command's output goes through ``experiments.results`` to a table whose numbers are all that
+command's."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from pathlib import Path
+
+import pytest
+
+from experiments import results
+
+ROOT = Path(__file__).resolve().parents[1]
+# a number as a token of its own: not a digit inside a word, a commit hash or a path
+NUMBER = re.compile(r"(?<![\w.])[-+]?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?(?![\w])")
+
+
+def numbers(text: str) -> list:
+    return [m.group(0) for m in NUMBER.finditer(text)]
+
+
+def json_tokens(doc) -> set:
+    """Every number of a JSON document, as written there and as each string's own tokens."""
+    out = set()
+    if isinstance(doc, dict):
+        for k, v in doc.items():
+            out |= set(numbers(str(k))) | json_tokens(v)
+    elif isinstance(doc, list):
+        for v in doc:
+            out |= json_tokens(v)
+    elif isinstance(doc, str):
+        out |= set(numbers(doc))
+    elif isinstance(doc, (int, float)) and not isinstance(doc, bool):
+        out.add(repr(doc))
+    return out
+
+
+def _numbers_from(md: str, doc) -> list:
+    """The numeric tokens of ``md`` that no value of ``doc`` accounts for: neither a number of it
+    printed with the token's own precision nor a token of one of its strings."""
+    tokens = json_tokens(doc)
+    values = [float(t) for t in tokens]
+    bad = []
+    for tok in numbers(md):
+        if tok in tokens:
+            continue
+        x = float(tok)
+        digits = len(tok.split("e")[0].split(".")[1]) if "." in tok.split("e")[0] else 0
+        if not any(math.isclose(v, x, rel_tol=0, abs_tol=0.5 * 10 ** -digits * (10 ** int(tok.split("e")[1]) if "e" in tok else 1))
+                   for v in values):
+            bad.append(tok)
+    return bad
+
+
+def test_docs_results_md_is_rendered_from_results_json_alone():
+    doc = json.loads((ROOT / "docs" / "results.json").read_text(encoding="utf-8"))
+    md = (ROOT / "docs" / "results.md").read_text(encoding="utf-8")
+    assert md == results.render(doc), "docs/results.md is not what python -m experiments.results renders"
+    assert doc["rows"], "no rows"
+    claims = {(c.source, c.key): c for c in results.CLAIMS}
+    for row in doc["rows"]:
+        c = claims[(row["source"], row["key"])]  # every row is a claim of the command's table
+        assert row["text"] == results.fmt(row["value"], c.fmt), row
+        assert row["command"].startswith("hydrojax " + row["source"]), row
+        for field in ("commit", "cpu", "cores", "date"):
+            assert row[field] not in (None, ""), (row["key"], field)
+    # the numbers of the table are the rows' values and provenance, not the claims' descriptions
+    assert not any(re.search(r"\d", c.what) for c in results.CLAIMS), "a number typed into a claim's description"
+    bad = _numbers_from(md, [{k: v for k, v in row.items() if k != "what"} for row in doc["rows"]] + [doc["missing"]])
+    assert not bad, f"numbers in docs/results.md that docs/results.json does not hold: {bad}"
+
+
+@pytest.mark.slow
+def test_a_command_output_becomes_rows_whose_numbers_are_all_that_commands(tmp_path, capsys):
+    """``hydrojax validate`` run for real, then ``experiments.results`` over its output: each row's
+    value is the one at its key in validate.json, the provenance is that JSON's, and every number
+    of the rendered table is a number of that JSON."""
+    import jax
+
+    from experiments import cli
+
+    try:
+        assert cli.main(["validate", "--samples", "2", "--out", str(tmp_path / "validate")]) == 0
+    finally:
+        jax.config.update("jax_enable_x64", True)
+    src = json.loads((tmp_path / "validate" / "validate.json").read_text())
+    p = src["provenance"]
+    assert p["command"] == f"hydrojax validate --samples 2 --out {tmp_path / 'validate'}"
+    assert p["cores"] >= 1 and p["cpu"] and re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ", p["date"])
+    rows, missing = results.collect(tmp_path)
+    assert {r["source"] for r in rows} == {"validate"} and "validate" not in missing
+    assert len(rows) == sum(c.source == "validate" for c in results.CLAIMS)
+    for row in rows:
+        assert row["value"] == results.lookup(src, row["key"])
+        assert (row["command"], row["commit"], row["cores"], row["date"]) == (p["command"], p["commit"], p["cores"], p["date"])
+    md = results.render({"rows": rows, "missing": {}})
+    assert not _numbers_from(md, src), "a number in the table that the command did not write"
+    # and the command-line entry point writes both files from that folder
+    assert results.main(["--from", str(tmp_path), "--docs", str(tmp_path / "docs")]) == 0
+    written = json.loads((tmp_path / "docs" / "results.json").read_text())
+    assert (tmp_path / "docs" / "results.md").read_text() == results.render(written)
+
+
+def test_lookup_and_fmt():
+    doc = {"a": {"b": [{"c": 1.5}]}, "ok": True}
+    assert results.lookup(doc, "a.b[0].c") == 1.5
+    with pytest.raises(KeyError):
+        results.lookup(doc, "a.x")
+    assert results.fmt(True, "") == "yes" and results.fmt(0.123456, ".3g") == "0.123" and results.fmt(None, ".3g") == "null"
+    assert _numbers_from("value 0.123 and 2", {"x": 0.12345, "y": "2 s"}) == []
+    assert _numbers_from("value 0.124", {"x": 0.12345}) == ["0.124"]
