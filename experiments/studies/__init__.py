@@ -1,1 +1,2 @@
-"""Studies: ``python -m experiments.studies.<name>`` scripts behind the numbers the docs quote."""
+"""The studies: flat scripts behind the numbers of the docs, each run as
+``python -m experiments.studies.<name>`` (its module doc says what it measures and writes)."""

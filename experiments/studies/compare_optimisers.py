@@ -8,20 +8,21 @@ are compiled (compilation is reported apart); the gradient-free methods evaluate
 ``--lam`` rollouts with one vmapped program. The best loss so far is recorded against wall time
 for each, plotted in one figure and written as JSON.
 
-    python -m experiments.compare_optimisers [--seconds 0] [--budget 120] [--lam 8] [--out out/compare_optimisers]
+    python -m experiments.studies.compare_optimisers [--seconds 0] [--budget 120] [--lam 8] [--out out/compare_optimisers]
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
+from experiments import safety
+
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments.compare_optimisers", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m experiments.studies.compare_optimisers", description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=0.0, help="[s] simulated horizon (0: the whole circle)")
     ap.add_argument("--budget", type=float, default=120.0, help="[s] wall time per method, after compilation")
     ap.add_argument("--lam", type=int, default=8, help="population per generation (vmapped)")
@@ -106,10 +107,7 @@ def main(argv=None) -> int:
            "start_loss": start_loss, "compile_s": {"value_grad": compile_grad, "batch": compile_batch},
            "methods": rows, "curves": curves}
     d = Path(args.out)
-    d.mkdir(parents=True, exist_ok=True)
-    tmp = d / "compare_optimisers.json.tmp"
-    tmp.write_text(json.dumps(out, indent=2))
-    tmp.replace(d / "compare_optimisers.json")
+    safety.write_json(d / "compare_optimisers.json", out, with_provenance=True)
     figures.loss_vs_time(curves, d / "loss_vs_time.png", title=f"tuning loss, {K * run.rcfg.L:.0f} s of the circle, "
                          f"{args.budget:.0f} s each")
     print(f"horizon {K * run.rcfg.L:.1f} s ({K} periods); start loss {start_loss:.5g}; compile: value+grad "
