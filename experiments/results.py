@@ -48,6 +48,7 @@ SOURCES = {
     "montecarlo": Source("results.json", ("montecarlo", "--n", "16", "--horizon", "5", "--no-figures")),
     "bench": Source("bench.json", ("bench", "--short", "--dtype", "float64")),
     "tune": Source("results.json", ("tune",), cheap=False),
+    "plausibility": Source("plausibility.json", ("-m", "experiments.studies.plausibility", "--n", "256"), cheap=False),
 }
 
 
@@ -91,6 +92,12 @@ CLAIMS = (
     Claim("tune", "tuned gains certified stable", "stability.after.stable", ""),
     Claim("tune", "tuned gains: gain margin on m_bar [x]", "stability.after.gain_margin_m_bar", ".3g"),
     Claim("tune", "wall time in all [s]", "wall_s.total", ".3g"),
+    Claim("plausibility", "sampled plants (default gains, whole task)", "plants", "d"),
+    *(Claim("plausibility", f"plants' RMS {a.upper()} [mm], {p}th percentile", f"rms.{a}.p{p}", ".3f")
+      for a in ("x", "y", "z", "3d") for p in (10, 50, 90)),
+    *(Claim("plausibility", f"Table 2's RMS {a.upper()}: percentile among the plants [%]", f"rms.{a}.table2_percentile", ".1f")
+      for a in ("x", "y", "z", "3d")),
+    Claim("plausibility", "Table 2's 3-D RMS between the plants' 10th and 90th percentile", "plausible", ""),
 )
 
 _KEY = re.compile(r"([^.\[\]]+)|\[(\d+)\]")
@@ -176,10 +183,12 @@ def run_sources(root: Path, names, timeout_s: float = 1800.0, say=print) -> dict
     status = {}
     for name in names:
         argv = [*SOURCES[name].argv, "--out", str(root / name)]
-        say(f"running: hydrojax {' '.join(argv)}", flush=True)
+        module = argv[0] == "-m"  # a study: python -m experiments.studies.<name>
+        say(f"running: {'python' if module else 'hydrojax'} {' '.join(argv)}", flush=True)
         t0 = time.perf_counter()
+        cmd = [sys.executable, *argv] if module else [sys.executable, "-m", "experiments.cli", *argv]
         try:  # without the persistent compilation cache: compile times are a cold start's
-            r = subprocess.run([sys.executable, "-m", "experiments.cli", *argv], timeout=timeout_s,
+            r = subprocess.run(cmd, timeout=timeout_s,
                                stdout=subprocess.DEVNULL, env={**os.environ, "HYDROJAX_CACHE_DIR": ""})
             status[name] = r.returncode
         except subprocess.TimeoutExpired:

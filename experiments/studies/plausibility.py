@@ -129,7 +129,7 @@ def main(argv=None) -> int:
         res = {"source": str(src), "gain_set": label, **compare(rms, mx, report.PAPER_TABLE2),
                "verdicts": sets[label]["summary"].get("verdicts")}
         print(text(res))
-        safety.write_json(out / "plausibility.json", res)
+        safety.write_json(out / "plausibility.json", res, with_provenance=True)
         print("wrote " + ", ".join([str(out / "plausibility.json"), figure(rms, res, out / "plausibility.png")]))
     return 0
 
