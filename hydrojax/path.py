@@ -8,12 +8,16 @@ Rx(roll), base axes; without them the orientation is held at that of q_nominal, 
   1. start from rest: the clock t_k = k L is mapped to path time with the circle's quintic ramp
      (``hydrojax.task.ramp_time``), so the tool starts at rest exactly on the path and the path
      itself is unchanged (the run lasts ramp/2 longer than the path);
-  2. resampling: the path is interpolated at those path times by piecewise cubic Hermite
-     interpolation (C¹; tangents by finite differences), so a coarse CSV gives no velocity jumps
-     at its samples;
+  2. resampling: the path is interpolated at those path times by shape-preserving piecewise
+     cubic Hermite interpolation (PCHIP: C¹, so a coarse CSV gives no velocity jumps at its
+     samples, and never beyond the box of the two samples it joins, however unevenly they are
+     spaced), checked to stay within 5 % of a segment's length (or 1 mm) of the straight segment
+     between its samples;
   3. inverse kinematics by ``hydrojax.task.solve_ik`` (per-sample orientation when given);
-  4. checks: every reference sample within 1 µm of its target (reach) and inside the joint
-     limits; the error names the first bad sample and the CSV line or segment it comes from.
+  4. checks: every reference sample within 1 µm of its target (reach), inside the joint
+     limits, and at joint speeds within 0.8 × the no-load speed (the valve fully open); the error
+     names the first bad sample and the CSV line or segment it comes from. Angles beyond 2π in a
+     CSV are refused as a likely slip into degrees.
 
 CSV format: a header line naming the columns t, x, y, z (any order, extra columns refused),
 optionally roll, pitch, yaw; one sample per line, time strictly increasing. Errors name the line.
@@ -158,6 +162,12 @@ def read_path_csv(path, ramp: float = 2.0) -> PathTask:
         i = bad[0] + 1
         raise PathError(f"{src}, line {rows[i]}: time t = {t[i]:g} s does not increase "
                         f"(previous sample t = {t[i - 1]:g} s); time must be strictly increasing")
+    if rot:
+        big = np.flatnonzero(np.any(np.abs(data[:, 4:7]) > 2 * np.pi, axis=1))
+        if big.size:
+            i = big[0]
+            raise PathError(f"{src}, line {rows[i]}: roll, pitch, yaw {data[i, 4:7].round(4).tolist()} beyond 2 pi: "
+                            "angles are in radians (degrees given?)")
     rpy = np.unwrap(data[:, 4:7], axis=0) if rot else None
     return PathTask(t=t, p=data[:, 1:4], rpy=rpy, ramp=ramp, source=src, rows=rows, row_kind="line")
 
@@ -235,22 +245,48 @@ def _vec3(x, where):
 
 
 def hermite(t, y, s):
-    """Piecewise cubic Hermite interpolation of samples y (N, d) at t (N,) onto s (M,), with
-    finite-difference tangents (one-sided at the ends); C¹, exact at the samples and on straight
-    lines at constant speed. s outside [t_0, t_N-1] is clamped. Returns (M, d)."""
+    """Shape-preserving piecewise cubic Hermite interpolation (PCHIP, Fritsch & Carlson 1980) of
+    samples y (N, d) at t (N,) onto s (M,), each coordinate apart; C¹ and exact at the samples and
+    on straight lines at constant speed. Tangents: the weighted harmonic mean of the two adjacent
+    secants where they have the same sign, 0 where a coordinate turns (an extremum), the secant at
+    the ends. So every coordinate stays between its two adjacent samples: the curve never leaves
+    the box of the two samples it joins, however unevenly they are spaced in time (a plain
+    finite-difference tangent overshoots by the ratio of adjacent intervals). s outside
+    [t_0, t_N-1] is clamped. Returns (M, d)."""
     t, y, s = np.asarray(t, float), np.asarray(y, float), np.clip(np.asarray(s, float), t[0], t[-1])
     h = np.diff(t)
     d = np.diff(y, axis=0) / h[:, None]
     m = np.empty_like(y)
     m[0], m[-1] = d[0], d[-1]
-    if len(t) > 2:  # weighted three-point derivative (exact for quadratics on a non-uniform grid)
-        w0, w1 = h[1:, None], h[:-1, None]
-        m[1:-1] = (w0 * d[:-1] + w1 * d[1:]) / (w0 + w1)
+    if len(t) > 2:
+        h0, h1 = h[:-1, None], h[1:, None]
+        w1, w2 = 2 * h1 + h0, h1 + 2 * h0
+        same = d[:-1] * d[1:] > 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            hm = (w1 + w2) / (w1 / d[:-1] + w2 / d[1:])
+        m[1:-1] = np.where(same, hm, 0.0)
     i = np.clip(np.searchsorted(t, s, side="right") - 1, 0, len(t) - 2)
     hi = h[i][:, None]
     x = ((s - t[i]) / h[i])[:, None]
     h00, h10, h01, h11 = 2 * x**3 - 3 * x**2 + 1, x**3 - 2 * x**2 + x, -2 * x**3 + 3 * x**2, x**3 - x**2
     return h00 * y[i] + h10 * hi * m[i] + h01 * y[i + 1] + h11 * hi * m[i + 1]
+
+
+#: how far the resampled path may stray from the straight segment between the two samples it joins:
+#: this fraction of the segment's length, or PATH_TOL_M, whichever is larger (a circle sampled every
+#: 10 degrees has its arcs 0.2 % of a chord off it; more means the samples do not say the shape)
+PATH_TOL_FRACTION = 0.05
+PATH_TOL_M = 1e-3
+#: fraction of a joint's no-load speed (the valve fully open) a reference may ask for
+SPEED_FRACTION = 0.8
+
+
+def _segment_distances(p, a, b):
+    """(M,) distance of points p (M, 3) from the segments a (M, 3) → b (M, 3)."""
+    ab = b - a
+    L2 = np.sum(ab * ab, axis=1)
+    u = np.clip(np.sum((p - a) * ab, axis=1) / np.where(L2 > 0, L2, 1.0), 0.0, 1.0)
+    return np.linalg.norm(p - (a + u[:, None] * ab), axis=1)
 
 
 def rpy_matrix(rpy):
@@ -289,10 +325,20 @@ def make_path_reference(model, task: PathTask, L: float, q_nominal) -> Reference
         R_d = jnp.asarray(rpy_matrix(hermite(task.t, task.rpy, s)), dtype)
     else:
         R_d = tool_pose(model, q_nominal)[:3, :3]
-    p_d = jnp.asarray(p_d, dtype)
-    q_d = solve_ik(model, p_d, R_d, q_nominal)
     # the sample each reference instant comes from (the last one at or before its path time)
     src = np.clip(np.searchsorted(task.t, s, side="right") - 1, 0, len(task.t) - 1)
+    seg = np.minimum(src, len(task.t) - 2)
+    a, b = task.p[seg], task.p[seg + 1]
+    off = _segment_distances(np.asarray(p_d), a, b)
+    allowed = np.maximum(PATH_TOL_FRACTION * np.linalg.norm(b - a, axis=1), PATH_TOL_M)
+    bad = np.flatnonzero(off > allowed * (1 + 1e-9))
+    if bad.size:
+        k = bad[0]
+        raise PathError(f"{task.where(src[k])} (path t = {s[k]:.3f} s): the resampled path leaves the straight segment "
+                        f"to the next sample by {off[k] * 1e3:.3g} mm (> {allowed[k] * 1e3:.3g} mm): sample the path "
+                        "more densely there")
+    p_d = jnp.asarray(p_d, dtype)
+    q_d = solve_ik(model, p_d, R_d, q_nominal)
     tol = 1e-6 if dtype == jnp.float64 else 1e-4
     dist = np.asarray(path_distances(model, q_d, p_d))
     bad = np.flatnonzero(~(dist <= tol))
@@ -317,6 +363,17 @@ def make_path_reference(model, task: PathTask, L: float, q_nominal) -> Reference
         j = int(np.flatnonzero(out[k])[0])
         raise PathError(f"{task.where(src[k])} (path t = {s[k]:.3f} s): joint {body.joint_names[j]} would reach "
                         f"{qd[k, j]:.4g}, outside its limits [{lo[j]:.4g}, {hi[j]:.4g}]")
+    from hydrojax.hydraulics import no_load_speed
+
+    v_max = SPEED_FRACTION * np.asarray(no_load_speed(model.hyd))
+    speed = np.abs(np.diff(qd, axis=0)) / L
+    fast = speed > v_max
+    if fast.any():
+        k = int(np.flatnonzero(fast.any(1))[0])
+        j = int(np.flatnonzero(fast[k])[0])
+        raise PathError(f"{task.where(src[k])} (path t = {s[k]:.3f} s): joint {body.joint_names[j]} would have to move at "
+                        f"{speed[k, j]:.3g} (rad or m)/s, above {SPEED_FRACTION:g} x its no-load speed {v_max[j] / SPEED_FRACTION:.3g}: "
+                        "slow the path down there")
     return Reference(t=jnp.asarray(t, dtype), p_d=p_d, R_d=R_d, q_d=q_d)
 
 

@@ -111,3 +111,54 @@ def test_a_circle_cut_to_a_duration_lasts_that_long():
     assert revolutions_for(72.0) == pytest.approx(1.0)  # the paper's circle: 72 s at 5 deg/s
     with pytest.raises(ValueError, match="no time to sweep"):
         revolutions_for(0.5, ramp=2.0)
+
+
+def test_uneven_samples_stay_inside_the_box_of_their_neighbours():
+    """Samples at t = 0, 0.05, 2.0 s (a 40:1 ratio of intervals): the resampled path stays inside
+    the box of the two samples it joins, in every coordinate (a finite-difference tangent
+    overshoots by tens of mm here), and is exact at the samples."""
+    t = np.array([0.0, 0.05, 2.0, 2.1])
+    y = np.array([[2.6, 0.0, 1.95], [2.62, 0.01, 1.95], [2.7, 0.2, 1.9], [2.71, 0.2, 1.9]])
+    s = np.linspace(0, 2.1, 4001)
+    p = hermite(t, y, s)
+    i = np.clip(np.searchsorted(t, s, side="right") - 1, 0, len(t) - 2)
+    lo, hi = np.minimum(y[i], y[i + 1]), np.maximum(y[i], y[i + 1])
+    assert np.all(p >= lo - 1e-12) and np.all(p <= hi + 1e-12)
+    np.testing.assert_allclose(hermite(t, y, t), y, atol=1e-15)
+
+
+def test_a_corner_stays_on_its_segments(tmp_path, arm):
+    """Three samples of a 90-degree corner 40 mm apart: each coordinate stops at the corner
+    sample (its tangent is 0 where it turns), so the path runs along the two straight segments."""
+    model, q_nom = arm
+    rows = ["t,x,y,z", "0,2.6,0,1.95", "1.6,2.64,0,1.95", "3.2,2.64,0.04,1.95"]
+    ref = make_path_reference(model, read_path_csv(_csv(tmp_path, "\n".join(rows) + "\n"), ramp=0.5), 1e-2, q_nom)
+    p = np.asarray(ref.p_d)
+    assert np.all(np.minimum(np.abs(p[:, 1]), np.abs(p[:, 0] - 2.64)) < 1e-9)
+
+
+def test_a_path_its_samples_do_not_describe_is_refused_naming_the_line(tmp_path, arm):
+    """A fast 40 mm step in x, then a slow diagonal: entering the diagonal, x still moves at the
+    pace of the step while y starts from rest, so the C¹ curve bows 18 mm off the 57 mm chord,
+    beyond the stated 5 %: refused, naming the line to sample more densely there."""
+    model, q_nom = arm
+    rows = ["t,x,y,z", "0,2.6,0,1.95", "0.4,2.64,0,1.95", "8.0,2.68,0.04,1.95", "8.4,2.68,0.08,1.95"]
+    task = read_path_csv(_csv(tmp_path, "\n".join(rows) + "\n"), ramp=0.5)
+    with pytest.raises(PathError, match=r"line 3 .*leaves the straight segment.*more densely"):
+        make_path_reference(model, task, 1e-2, q_nom)
+
+
+def test_angles_in_degrees_are_refused(tmp_path):
+    rows = ["t,x,y,z,roll,pitch,yaw", "0,2.6,0,1.95,180,0,0", "1,2.61,0,1.95,180,0,0"]
+    with pytest.raises(PathError, match=r"line 2: .*radians \(degrees given\?\)"):
+        read_path_csv(_csv(tmp_path, "\n".join(rows) + "\n"))
+
+
+def test_a_path_faster_than_the_arm_names_the_line(tmp_path, arm):
+    """A 0.5 m step in 0.1 s: the lift and the arm joints would have to move several times their
+    no-load speed; the error names the line and the joint."""
+    model, q_nom = arm
+    rows = ["t,x,y,z", "0,2.6,0,1.95", "1,2.6,0,1.95", "1.1,2.6,0,1.45", "2,2.6,0,1.45"]
+    task = read_path_csv(_csv(tmp_path, "\n".join(rows) + "\n"), ramp=0.2)
+    with pytest.raises(PathError, match=r"line [23] .*no-load speed"):
+        make_path_reference(model, task, 1e-2, q_nom)
