@@ -3,13 +3,17 @@
 semi-implicit Euler (symplectic Euler, order 1): the mechanical and the hydraulic halves of each
 actuator form an oscillator (pressure drives velocity, velocity drives pressure), so velocity is
 advanced first and the pressure and position use the new velocity. Stable for ω_h·dt < 2 where
-plain explicit Euler grows at every step. Three stiff parts are treated exactly or implicitly, so
+plain explicit Euler grows at every step. The stiff parts are treated exactly or implicitly, so
 that a 1 ms step stays stable with realistic numbers:
   * spool lag (τ_v ≈ 1-2 ms for the servo valves of ARM.md): exact for the held command,
     x_v⁺ = x_cmd + (x_v − x_cmd) exp(−dt/τ_v);
   * relief valve (4β_e K_relief/V_t·dt ≈ 7 at full opening): linearly implicit in P_L,
     ΔP_L = dt Ṗ_L / (1 + dt (4β_e/V_t) ∂Q_r/∂P_L);
-  * friction (F_s/v_eps·dt/J up to ~20 with the sharp Coulomb corner of ARM.md): linearly
+  * friction, sticking model (``friction_model = 'stick'``, the default): the velocity without
+    friction v* = v + dt M⁻¹(τ − h), then the implicit Coulomb/Stribeck impulse v⁺ = v* − dt M⁻¹F,
+    |F_j| ≤ the Stribeck level (F_s at rest), which stops a joint exactly when it can
+    (``hydrojax.stiction``); dissipative for any dt, the other velocity terms explicit;
+  * friction, smooth model (F_s/v_eps·dt/J up to ~20 with the sharp Coulomb corner of ARM.md): linearly
     implicit in v per joint, Δv = dt a / (1 + dt c/J_min), c = −∂τ_joint/∂v ≥ 0 (friction,
     viscous damping and the directional efficiency) and J_min ≤ M_ii a lower bound of the joint
     inertia (``nl.J_min``). For a joint of true inertia J ≥ J_min the update factor of that mode,
@@ -18,7 +22,8 @@ that a 1 ms step stays stable with realistic numbers:
     velocity terms are not stiff at 1 ms, ``hydraulics.ETA_V_REL``), since the correction's own
     dependence on v adds O(dt) damping of either sign to the lightly damped hydraulic modes.
 RK4 (order 4): the classic four-stage method, all terms explicit; with the relief valve or sharp
-friction on it needs substeps (dt ≲ 0.3 ms).
+friction on it needs substeps (dt ≲ 0.3 ms). It runs the smooth friction model only (the sticking
+model is a step of the semi-implicit method; ``PlantOptions`` refuses the combination).
 """
 
 from __future__ import annotations
@@ -26,23 +31,28 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from hydrojax import hydraulics, plant
+from hydrojax import hydraulics, plant, stiction
 from hydrojax.dynamics import forward_dynamics
 from hydrojax.types import Model, PlantOptions, PlantState
 
 
 def semi_implicit_euler(model: Model, opts: PlantOptions, state: PlantState, x_cmd, dt) -> PlantState:
     """One step of length dt [s]: v⁺ from a(q, v, P_L), then x_v⁺ (exact lag), P_L⁺ and q⁺ from v⁺."""
-    torque = lambda v: plant.joint_torque(model, opts, state._replace(v=v))  # noqa: E731 (elementwise in v)
-    if opts.friction:
-        tau, dtau = jax.jvp(torque, (state.v,), (jnp.ones_like(state.v),))
-        c = jnp.maximum(-dtau, 0.0)
+    if opts.friction and opts.friction_model == "stick":
+        # frictionless velocity, then the implicit Coulomb/Stribeck impulse (stiction module doc)
+        a = forward_dynamics(model, state.q, state.v, plant.drive_torque(model, opts, state))
+        v = stiction.step(model, state.q, state.v, state.v + dt * a, dt)
     else:
-        tau = torque(state.v)
-    a = forward_dynamics(model, state.q, state.v, tau)
-    if opts.friction:
-        a = a / (1.0 + dt * c / model.nl.J_min)
-    v = state.v + dt * a
+        torque = lambda v: plant.joint_torque(model, opts, state._replace(v=v))  # noqa: E731 (elementwise in v)
+        if opts.friction:
+            tau, dtau = jax.jvp(torque, (state.v,), (jnp.ones_like(state.v),))
+            c = jnp.maximum(-dtau, 0.0)
+        else:
+            tau = torque(state.v)
+        a = forward_dynamics(model, state.q, state.v, tau)
+        if opts.friction:
+            a = a / (1.0 + dt * c / model.nl.J_min)
+        v = state.v + dt * a
     if opts.spool_lag:
         x_v = x_cmd + (state.x_v - x_cmd) * jnp.exp(-dt / model.hyd.tau_v)
     else:

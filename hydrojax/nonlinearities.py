@@ -1,5 +1,6 @@
 """The paper's main nonlinearities in smooth, differentiable forms: valve dead zone, valve
-hysteresis (play / backlash operator) and joint Coulomb + Stribeck friction (MODEL.md, eq. 6).
+hysteresis (play / backlash operator) and joint Coulomb + Stribeck friction (MODEL.md, eq. 6;
+the sticking friction model's impulse step is ``hydrojax.stiction``).
 
 All functions are pure ``jax.numpy`` on (n,) arrays (or broadcastable scalars). The corners of the
 dead zone are rounded with a softplus of width ``smooth``:
@@ -79,8 +80,15 @@ def play(u: Array, y_prev: Array, half_width: Array, smooth: Array) -> Array:
     return y_prev + _corner_relu(x - half_width, h) - _corner_relu(-x - half_width, h)
 
 
+def stribeck_level(nl: Nonlinearities, v: Array) -> Array:
+    """(n,) [N m or N] the Stribeck friction level F_c + (F_s − F_c) exp(−(v/v_s)²): F_s at rest,
+    → F_c for |v| ≫ v_s. v: (n,) [rad/s or m/s] joint velocity."""
+    return nl.F_c + (nl.F_s - nl.F_c) * jnp.exp(-jnp.square(v / nl.v_s))
+
+
 def friction(nl: Nonlinearities, v: Array) -> Array:
-    """Joint Coulomb + Stribeck friction: F(v) = (F_c + (F_s − F_c) exp(−(v/v_s)²)) tanh(v/v_eps).
+    """Smooth joint Coulomb + Stribeck friction (``friction_model = 'smooth'``):
+    F(v) = (F_c + (F_s − F_c) exp(−(v/v_s)²)) tanh(v/v_eps).
 
     Sign convention: F has the sign of v; it OPPOSES motion, i.e. it is subtracted from the
     actuator torque in eq. 6: M q̈ + h = τ_m − B_m v − F(v).
@@ -90,10 +98,19 @@ def friction(nl: Nonlinearities, v: Array) -> Array:
         v: (n,) [rad/s or m/s] joint velocity.
 
     Returns:
-        (n,) [N m or N] friction torque/force, F(0) = 0, |F| → F_c for |v| ≫ v_s.
+        (n,) [N m or N] friction torque/force, F(0) = 0 (a joint at rest feels none, so it creeps
+        under any load: at |F| < F_s it slides at about v_eps·atanh(|F|/F_s)), |F| → F_c for
+        |v| ≫ v_s.
     """
-    level = nl.F_c + (nl.F_s - nl.F_c) * jnp.exp(-jnp.square(v / nl.v_s))
-    return level * jnp.tanh(v / nl.v_eps)
+    return stribeck_level(nl, v) * jnp.tanh(v / nl.v_eps)
+
+
+def sliding_friction(nl: Nonlinearities, v: Array) -> Array:
+    """(n,) [N m or N] the sticking model's friction while sliding (``friction_model = 'stick'``):
+    the Stribeck level times sgn(v), 0 at v = 0. At rest that model's friction is set-valued (any
+    force up to F_s, whatever holds the joint still); the integrator resolves it (``stiction``).
+    v: (n,) [rad/s or m/s] joint velocity."""
+    return stribeck_level(nl, v) * jnp.sign(v)
 
 
 def dead_zone_inverse(y: Array, width: Array, smooth: Array, iterations: int = 40) -> Array:

@@ -4,7 +4,8 @@ Two stages, each a pure function:
   ``valve_input``       once per control period (discrete): current saturation, valve
                         hysteresis (play operator, its own memory) and dead zone → spool command.
   ``state_derivative``  continuous: spool lag, pressure dynamics (eq. 1+3 or eq. 4, with the
-                        cross-port relief valves), torque (eq. 5), friction, forward dynamics (eq. 6).
+                        cross-port relief valves), torque (eq. 5), friction, forward dynamics (eq. 6)
+                        (the sticking friction's set-valued part at rest: in the integrator).
 Which parts are on is set by the static ``PlantOptions``; ``rest_state`` is the exact holding
 equilibrium of every combination of them.
 """
@@ -36,14 +37,32 @@ def valve_input(model: Model, opts: PlantOptions, u, hys):
     return model.hyd.K_v * u, hys
 
 
+def drive_torque(model: Model, opts: PlantOptions, state: PlantState):
+    """Actuator torque at the joints without friction: eq. 5 minus viscous damping (eq. 6).
+
+    Returns (n,) [N m or N]."""
+    v_dir = state.v if opts.directional_eta else None
+    return hydraulics.actuator_torque(model.hyd, state.P_L, v_dir) - model.hyd.B_m * state.v
+
+
+def friction_torque(model: Model, opts: PlantOptions, v):
+    """(n,) [N m or N] joint friction at velocity v (n,) (opposing it; zero without the option):
+    the smooth model's F(v), or the sticking model's sliding force (its set-valued part at v = 0
+    is resolved by the integrator, ``hydrojax.stiction``)."""
+    if not opts.friction:
+        return jnp.zeros_like(v)
+    if opts.friction_model == "smooth":
+        return nonlinearities.friction(model.nl, v)
+    return nonlinearities.sliding_friction(model.nl, v)
+
+
 def joint_torque(model: Model, opts: PlantOptions, state: PlantState):
     """Net actuator torque at the joints: eq. 5 minus viscous damping (eq. 6) minus friction.
 
     Returns (n,) [N m or N]."""
-    v_dir = state.v if opts.directional_eta else None
-    tau = hydraulics.actuator_torque(model.hyd, state.P_L, v_dir) - model.hyd.B_m * state.v
+    tau = drive_torque(model, opts, state)
     if opts.friction:
-        tau = tau - nonlinearities.friction(model.nl, state.v)
+        tau = tau - friction_torque(model, opts, state.v)
     return tau
 
 

@@ -40,9 +40,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hydrojax import hydraulics, nonlinearities
+from hydrojax import hydraulics
 from hydrojax.controllers import ControllerState, Gains, make_controller
 from hydrojax.dynamics import inverse_dynamics
+from hydrojax.plant import friction_torque
 from hydrojax.rollout import RolloutConfig, control_step, pad_periods, plant_step
 from hydrojax.types import Model, PlantState
 
@@ -100,7 +101,7 @@ def operating_point(model: Model, q_d, k, cfg: RolloutConfig) -> OperatingPoint:
     a = (q_d[k + 1] - 2 * q_d[k] + q_d[k - 1]) / L**2
     tau = inverse_dynamics(model, q, v, a) + model.hyd.B_m * v
     if cfg.plant.friction:
-        tau = tau + nonlinearities.friction(model.nl, v)
+        tau = tau + friction_torque(model, cfg.plant, v)
     P_L = _pressure_for_torque(model, cfg, tau, v)
     x_v = _spool_for_flow(model, cfg, P_L, v)
     return OperatingPoint(plant=PlantState(q=q, v=v, P_L=P_L, x_v=x_v), u0=x_v / model.hyd.K_v, q_d=q, k=k)

@@ -138,11 +138,12 @@ class Nonlinearities:
         F_c: [N m or N] Coulomb friction level.
         F_s: [N m or N] static (breakaway) friction level, >= F_c.
         v_s: [rad/s or m/s] Stribeck velocity.
-        v_eps: [rad/s or m/s] smoothing velocity of the friction sign (tanh(v / v_eps)).
+        v_eps: [rad/s or m/s] smoothing velocity of the smooth model's friction sign (tanh(v / v_eps)).
         encoder_noise: [rad or m] standard deviation of position measurement noise.
         encoder_res: [rad or m] encoder resolution (quantisation step; 0: none).
         J_min: [kg m² or kg] lower bound of the joint's inertia M_ii over the workspace (no
-            payload), used by the linearly implicit friction step; set by ``arm.build_model``.
+            payload), used by the linearly implicit step of the smooth friction model; set by
+            ``arm.build_model``.
     """
 
     dead_zone: Array = None
@@ -178,8 +179,10 @@ class Model:
 
 Flow = Literal["nonlinear", "linear"]
 Integrator = Literal["semi_implicit_euler", "rk4"]
+FrictionModel = Literal["stick", "smooth"]
 FLOWS = get_args(Flow)
 INTEGRATORS = get_args(Integrator)
+FRICTION_MODELS = get_args(FrictionModel)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -202,6 +205,10 @@ class PlantOptions:
             ``noise_seed``) to the measured positions when no noise is passed to it.
         noise_seed: PRNG seed of that nominal encoder noise.
         dead_zone, hysteresis, friction: the paper's nonlinearities (off in the nominal plant).
+        friction_model: 'stick' (default): Coulomb/Stribeck friction that holds a joint at rest up
+            to F_s, an implicit impulse in the semi-implicit Euler step (``hydrojax.stiction``;
+            not with 'rk4'); 'smooth': F(v) = level(v)·tanh(v/v_eps), zero at rest (a held joint
+            creeps), integrated linearly implicitly with ``nl.J_min``.
         integrator: 'semi_implicit_euler' or 'rk4'. substeps: plant steps per control period.
     """
 
@@ -215,6 +222,7 @@ class PlantOptions:
     dead_zone: bool = False
     hysteresis: bool = False
     friction: bool = False
+    friction_model: FrictionModel = "stick"
     integrator: Integrator = "semi_implicit_euler"
     substeps: int = 1
 
@@ -223,6 +231,13 @@ class PlantOptions:
             raise ValueError(f"PlantOptions.flow must be one of {FLOWS}, got {self.flow!r}")
         if self.integrator not in INTEGRATORS:
             raise ValueError(f"PlantOptions.integrator must be one of {INTEGRATORS}, got {self.integrator!r}")
+        if self.friction_model not in FRICTION_MODELS:
+            raise ValueError(f"PlantOptions.friction_model must be one of {FRICTION_MODELS}, "
+                             f"got {self.friction_model!r}")
+        if self.friction is True and self.friction_model == "stick" and self.integrator == "rk4":
+            raise ValueError("PlantOptions.friction_model 'stick' (sticking friction, an impulse of the "
+                             "semi-implicit Euler step) does not run with integrator 'rk4': use integrator "
+                             "'semi_implicit_euler', or friction_model 'smooth' with 'rk4'")
         if not (isinstance(self.substeps, int) and not isinstance(self.substeps, bool) and self.substeps >= 1):
             raise ValueError(f"PlantOptions.substeps must be an integer >= 1, got {self.substeps!r}")
         if not (isinstance(self.noise_seed, int) and not isinstance(self.noise_seed, bool) and self.noise_seed >= 0):

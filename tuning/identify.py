@@ -58,7 +58,6 @@ import optax
 from hydrojax import integrators, plant
 from hydrojax.dynamics import inverse_dynamics
 from hydrojax.hydraulics import saturate_current
-from hydrojax.nonlinearities import friction
 from hydrojax.types import Model, PlantOptions, PlantState
 from tuning.montecarlo import _get, _set
 
@@ -229,7 +228,7 @@ def start_state(model: Model, opts: PlantOptions, q0, v0, a0, P0, u_prev, has_P:
     else:
         tau = inverse_dynamics(model, q0, v0, a0) + model.hyd.B_m * v0
         if opts.friction:
-            tau = tau + friction(model.nl, v0)
+            tau = tau + plant.friction_torque(model, opts, v0)
         P_L = tau / (model.hyd.eta * model.hyd.N * model.hyd.D)
     hys = saturate_current(model.hyd, u_prev) + dh
     x_cmd, _ = plant.valve_input(model, opts, u_prev, hys)
