@@ -142,11 +142,12 @@ class Nonlinearities:
         F_c: [N m or N] Coulomb friction level.
         F_s: [N m or N] static (breakaway) friction level, >= F_c.
         v_s: [rad/s or m/s] Stribeck velocity.
-        v_eps: [rad/s or m/s] smoothing velocity of the friction sign (tanh(v / v_eps)).
+        v_eps: [rad/s or m/s] smoothing velocity of the smooth model's friction sign (tanh(v / v_eps)).
         encoder_noise: [rad or m] standard deviation of position measurement noise.
         encoder_res: [rad or m] encoder resolution (quantisation step; 0: none).
         J_min: [kg m² or kg] lower bound of the joint's inertia M_ii over the workspace (no
-            payload), used by the linearly implicit friction step; set by ``arm.build_model``.
+            payload), used by the linearly implicit step of the smooth friction model; set by
+            ``arm.build_model``.
     """
 
     dead_zone: Array = None
@@ -184,9 +185,11 @@ class Model:
 Flow = Literal["nonlinear", "linear"]
 Integrator = Literal["semi_implicit_euler", "rk4"]
 DitherWaveform = Literal["sine", "square", "triangle"]
+FrictionModel = Literal["stick", "smooth"]
 FLOWS = get_args(Flow)
 DITHER_WAVEFORMS = get_args(DitherWaveform)
 INTEGRATORS = get_args(Integrator)
+FRICTION_MODELS = get_args(FrictionModel)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -215,6 +218,10 @@ class PlantOptions:
             the control period and resolved by the substeps (0: none).
         dither_hz: [Hz] dither frequency, below the substeps' Nyquist frequency substeps/(2L).
         dither_waveform: 'sine', 'square' or 'triangle'.
+        friction_model: 'stick' (default): Coulomb/Stribeck friction that holds a joint at rest up
+            to F_s, an implicit impulse in the semi-implicit Euler step (``hydrojax.stiction``;
+            not with 'rk4'); 'smooth': F(v) = level(v)·tanh(v/v_eps), zero at rest (a held joint
+            creeps), integrated linearly implicitly with ``nl.J_min``.
         integrator: 'semi_implicit_euler' or 'rk4'. substeps: plant steps per control period.
     """
 
@@ -232,6 +239,7 @@ class PlantOptions:
     dither_mA: float = 0.0
     dither_hz: float = 0.0
     dither_waveform: DitherWaveform = "sine"
+    friction_model: FrictionModel = "stick"
     integrator: Integrator = "semi_implicit_euler"
     substeps: int = 1
 
@@ -240,6 +248,13 @@ class PlantOptions:
             raise ValueError(f"PlantOptions.flow must be one of {FLOWS}, got {self.flow!r}")
         if self.integrator not in INTEGRATORS:
             raise ValueError(f"PlantOptions.integrator must be one of {INTEGRATORS}, got {self.integrator!r}")
+        if self.friction_model not in FRICTION_MODELS:
+            raise ValueError(f"PlantOptions.friction_model must be one of {FRICTION_MODELS}, "
+                             f"got {self.friction_model!r}")
+        if self.friction is True and self.friction_model == "stick" and self.integrator == "rk4":
+            raise ValueError("PlantOptions.friction_model 'stick' (sticking friction, an impulse of the "
+                             "semi-implicit Euler step) does not run with integrator 'rk4': use integrator "
+                             "'semi_implicit_euler', or friction_model 'smooth' with 'rk4'")
         if not (isinstance(self.substeps, int) and not isinstance(self.substeps, bool) and self.substeps >= 1):
             raise ValueError(f"PlantOptions.substeps must be an integer >= 1, got {self.substeps!r}")
         if not (isinstance(self.noise_seed, int) and not isinstance(self.noise_seed, bool) and self.noise_seed >= 0):
