@@ -1,11 +1,7 @@
 """The paper's main nonlinearities in smooth, differentiable forms: valve dead zone, valve
-<<<<<<< HEAD
 hysteresis (a Prandtl–Ishlinskii superposition of play operators, with the data sheets' hysteresis
-and threshold as its two numbers) and joint Coulomb + Stribeck friction (MODEL.md, eq. 6).
-=======
-hysteresis (play / backlash operator) and joint Coulomb + Stribeck friction (MODEL.md, eq. 6;
-the sticking friction model's impulse step is ``hydrojax.stiction``).
->>>>>>> friction
+and threshold as its two numbers) and joint Coulomb + Stribeck friction (MODEL.md, eq. 6; the
+sticking friction model's impulse step is ``hydrojax.stiction``).
 
 All functions are pure ``jax.numpy`` on (n,) arrays (or broadcastable scalars). The corners of the
 dead zone are rounded with a softplus of width ``smooth``:
@@ -85,7 +81,6 @@ def play(u: Array, y_prev: Array, half_width: Array, smooth: Array) -> Array:
     return y_prev + _corner_relu(x - half_width, h) - _corner_relu(-x - half_width, h)
 
 
-<<<<<<< HEAD
 def hysteresis_radii(width: Array, threshold: Array, plays: int) -> Array:
     """(plays, n) [mA] half-widths r_i of the Prandtl–Ishlinskii operator's plays, from a valve's
     data-sheet hysteresis H = ``width`` (n,) [mA] and threshold T = ``threshold`` (n,) [mA].
@@ -117,12 +112,12 @@ def hysteresis(u: Array, memory: Array, radii: Array, smooth: Array) -> Array:
     """
     memory = play(u[None], memory, radii, smooth[None])
     return jnp.mean(memory, axis=0), memory
-=======
+
+
 def stribeck_level(nl: Nonlinearities, v: Array) -> Array:
     """(n,) [N m or N] the Stribeck friction level F_c + (F_s − F_c) exp(−(v/v_s)²): F_s at rest,
     → F_c for |v| ≫ v_s. v: (n,) [rad/s or m/s] joint velocity."""
     return nl.F_c + (nl.F_s - nl.F_c) * jnp.exp(-jnp.square(v / nl.v_s))
->>>>>>> friction
 
 
 def friction(nl: Nonlinearities, v: Array) -> Array:

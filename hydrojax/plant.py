@@ -49,7 +49,6 @@ def valve_input(model: Model, opts: PlantOptions, u, hys):
     return model.hyd.K_v * u, hys
 
 
-<<<<<<< HEAD
 def dither(opts: PlantOptions, phase):
     """() [mA] the valve driver's dither at ``phase`` [cycles]: ``opts.dither_mA`` times a sine,
     square (sign of the sine) or triangle ((2/π)·asin of the sine) of unit peak."""
@@ -59,7 +58,8 @@ def dither(opts: PlantOptions, phase):
     elif opts.dither_waveform == "triangle":
         s = (2.0 / jnp.pi) * jnp.arcsin(jnp.clip(s, -1.0, 1.0))
     return opts.dither_mA * s
-=======
+
+
 def drive_torque(model: Model, opts: PlantOptions, state: PlantState):
     """Actuator torque at the joints without friction: eq. 5 minus viscous damping (eq. 6).
 
@@ -77,7 +77,6 @@ def friction_torque(model: Model, opts: PlantOptions, v):
     if opts.friction_model == "smooth":
         return nonlinearities.friction(model.nl, v)
     return nonlinearities.sliding_friction(model.nl, v)
->>>>>>> friction
 
 
 def joint_torque(model: Model, opts: PlantOptions, state: PlantState):
