@@ -137,6 +137,82 @@ def stability(t, rho, eig_re, eig_im, path, title=None, worst_t=None):
     return _save(fig, path)
 
 
+def loop_margins(f_hz, Lj, margins_j: dict, t, disk, pm_along: dict, path, joint="", worst_t=None):
+    """The worst loop at the worst point, and the margins along the task (``hydrojax.margins``).
+
+    f_hz: (F,) [Hz]; Lj: (F,) complex loop-at-a-time transfer (negative-feedback convention);
+    margins_j: that loop's margins (``loop_margins``' per-joint dict, crossovers included);
+    t: (P,) [s]; disk: (P,) MIMO disk margin; pm_along: joint → (P,) phase margin [deg]."""
+    f, Lj = np.asarray(f_hz), np.asarray(Lj)
+    fig = Figure(figsize=(12, 8))
+    gs = fig.add_gridspec(2, 2)
+    am, aph = fig.add_subplot(gs[0, 0]), fig.add_subplot(gs[1, 0])
+    an, at = fig.add_subplot(gs[0, 1]), fig.add_subplot(gs[1, 1])
+    mag = 20 * np.log10(np.abs(Lj))
+    ph = np.degrees(np.unwrap(np.angle(Lj)))
+    ph -= 360.0 * np.round((ph[np.argmin(np.abs(mag))] - (-180.0 + (margins_j["pm_deg"] or 0.0))) / 360.0)
+    am.semilogx(f, mag, lw=1.2)
+    am.axhline(0.0, color="k", lw=0.8)
+    aph.semilogx(f, ph, lw=1.2)
+    for k in range(-3, 2):
+        aph.axhline(-180.0 + 360.0 * k, color="r", lw=0.8, ls="--")
+    if margins_j.get("fc_hz"):
+        fc = margins_j["fc_hz"]
+        am.axvline(fc, color="g", lw=0.8, ls=":")
+        aph.axvline(fc, color="g", lw=0.8, ls=":", label=f"PM {margins_j['pm_deg']:.1f} deg at {fc:.2f} Hz")
+    if margins_j.get("gm_f_hz"):
+        fg = margins_j["gm_f_hz"]
+        am.axvline(fg, color="m", lw=0.8, ls=":", label=f"GM {margins_j['gm_db']:.1f} dB at {fg:.1f} Hz")
+        aph.axvline(fg, color="m", lw=0.8, ls=":")
+    am.set_ylabel("|L| [dB]")
+    am.set_title(f"{joint}: loop broken at its valve current, the others closed", fontsize=9)
+    am.grid(alpha=0.3, which="both")
+    if margins_j.get("gm_f_hz"):
+        am.legend(fontsize=8)
+    aph.set_ylabel("arg L [deg]")
+    aph.set_xlabel("f [Hz]")
+    aph.grid(alpha=0.3, which="both")
+    aph.set_ylim(max(ph.min(), -540) - 20, min(ph.max(), 180) + 20)
+    if margins_j.get("fc_hz"):
+        aph.legend(fontsize=8)
+    th = np.linspace(0, 2 * np.pi, 400)
+    an.plot(-1 + np.cos(th), np.sin(th), "k-", lw=0.6, label="|1 + L| = 1")
+    a = margins_j["disk_margin"]
+    # the exclusion disk of the symmetric disk margin α_j: the points −1/f, |f−1|/|f+1|·2 ... as a
+    # circle: centre and radius of {−(2+δ)/(2−δ): |δ| = α} (real-axis ends (−(2+α)/(2−α), −(2−α)/(2+α)))
+    if a < 2:
+        lo, hi = -(2 + a) / (2 - a), -(2 - a) / (2 + a)
+        an.plot((lo + hi) / 2 + (hi - lo) / 2 * np.cos(th), (hi - lo) / 2 * np.sin(th), "r--", lw=0.8,
+                label=f"disk margin {a:.3f}")
+    keep = np.abs(Lj) < 4
+    an.plot(Lj.real[keep], Lj.imag[keep], ".", ms=1.5, label="L(e^{iωL}), |L| < 4")
+    an.plot([-1], [0], "r+", ms=10)
+    an.set_xlim(-3, 1)
+    an.set_ylim(-2, 2)
+    an.set_aspect("equal")
+    an.set_xlabel("Re L")
+    an.set_ylabel("Im L")
+    an.set_title("Nyquist near −1", fontsize=9)
+    an.legend(fontsize=7, loc="lower right")
+    an.grid(alpha=0.3)
+    t = np.asarray(t)
+    at.plot(t, np.asarray(disk), "k.-", lw=1, label="MIMO disk margin")
+    at.set_ylabel("disk margin α [-]")
+    at.set_xlabel("t [s]")
+    at2 = at.twinx()
+    for name, pm in pm_along.items():
+        at2.plot(t, pm, "-", lw=0.9, label=f"PM {name}")
+    at2.set_ylabel("phase margin [deg]")
+    if worst_t is not None:
+        at.axvline(worst_t, color="k", lw=0.8, ls=":")
+    h1, l1 = at.get_legend_handles_labels()
+    h2, l2 = at2.get_legend_handles_labels()
+    at.legend(h1 + h2, l1 + l2, fontsize=7, loc="best")
+    at.grid(alpha=0.3)
+    at.set_title("along the task", fontsize=9)
+    return _save(fig, path)
+
+
 def loss_vs_time(curves: dict, path, title=None):
     """Best loss so far against wall time, one line per method; curves: label → (seconds, best)."""
     fig, ax = _subplots(figsize=(7.5, 4.5))

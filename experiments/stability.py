@@ -8,6 +8,13 @@ factor on m̄, and on all three knobs, that keeps every ρ < 1) and the delay ma
 of delay tolerated). Writes DIR/stability.json and DIR/stability.png (ρ along the path;
 eigenvalues of the worst point in the unit disc).
 
+Loop margins as an engineer reads them (``hydrojax.margins``, from the same one-period maps): per
+joint, the loop broken at its valve current with the others closed, the gain margin [dB] at the
+phase crossover, the phase margin [deg] at the gain crossover and its frequency [Hz], and the
+loop-at-a-time disk margin; the MIMO symmetric disk margin at the valve inputs; at the point of
+the smallest disk margin and along the task. In stability.json under "loop_margins"; the worst
+loop's Bode and Nyquist plots in DIR/margins.png.
+
 The certificate leaves the valve's play (hysteresis) and dead zone out. Their limit cycles are
 predicted by harmonic balance (``hydrojax.hunting``) with the arm's own play and dead-zone widths
 switched on: per joint the frequency and size of the cycle the loop would hunt in on a real valve
@@ -32,7 +39,7 @@ def main(argv=None) -> int:
     ap.add_argument("--gains", help="gains.json to analyse instead of the config's / default gains")
     ap.add_argument("--points", type=int, default=64, help="operating points along the task (default 64)")
     ap.add_argument("--out", default="out/stability", help="output folder (default out/stability)")
-    ap.add_argument("--no-margins", action="store_true", help="skip the gain and delay margins")
+    ap.add_argument("--no-margins", action="store_true", help="skip the gain, delay and loop margins")
     ap.add_argument("--hunting-points", type=int, default=HUNTING_POINTS,
                     help=f"operating points of the valve-hunting prediction (default {HUNTING_POINTS}; 0: skip it)")
     args = ap.parse_args(argv)
@@ -65,6 +72,12 @@ def main(argv=None) -> int:
     except ValueError as err:  # a task too short to linearise, or a non-finite linearisation
         print(f"hydrojax stability: {err}", file=sys.stderr)
         return 2
+    if not args.no_margins:
+        try:
+            rep["loop_margins"] = loop_margin_report(run, gains, args.points)
+        except ValueError as err:  # a response that is not finite (a closed-loop pole on the unit circle)
+            print(f"hydrojax stability: loop margins: {err}", file=sys.stderr)
+            rep["loop_margins"] = {"error": str(err)}
     if args.hunting_points:
         rep["hunting"] = valve_hunting(run, gains, args.hunting_points)
     rep["wall_s"] = time.perf_counter() - t0
@@ -76,7 +89,11 @@ def main(argv=None) -> int:
                             out / "stability.png", worst_t=w["t_s"],
                             title=f"max ρ = {rep['rho_max']:.5f} at t = {w['t_s']:.1f} s "
                                   f"({w['mode']['frequency_hz']:.1f} Hz, {', '.join(w['mode']['joints'])})")
-    print(f"wrote {out / 'stability.json'}, {png} ({rep['wall_s']:.0f} s)")
+    written = [str(out / "stability.json"), str(png)]
+    lm = rep.get("loop_margins")
+    if lm and "error" not in lm:
+        written.append(str(margins_figure(run, gains, lm, out / "margins.png")))
+    print(f"wrote {', '.join(written)} ({rep['wall_s']:.0f} s)")
     return 0 if rep["stable"] else 3
 
 
@@ -99,6 +116,83 @@ def valve_hunting(run, gains, n_points: int = HUNTING_POINTS) -> dict:
     nl = run.model.nl
     return {"valve": {"play_mA": np.asarray(nl.hysteresis).tolist(), "dead_zone_mA": np.asarray(nl.dead_zone).tolist()},
             "points": n_points, "joints": hunting.hunting(run.model, gains, cfg, ops, run.model.body.joint_names)}
+
+
+def loop_margin_report(run, gains, n_points: int) -> dict:
+    """``hydrojax.margins.loop_margins`` of a gain set at the ``n_points`` operating points of the
+    task (those of ``hydrojax.stability.analyse``), with the points' times [s] added (``t_s``, and
+    the worst point's)."""
+    from hydrojax import margins, stability
+
+    q_d = run.ref.q_d
+    idx = stability.point_indices(q_d.shape[0] - 1, n_points)
+    ops = stability.operating_points(run.model, q_d, run.rcfg, n_points)
+    rep = margins.loop_margins(run.model, gains, run.rcfg, ops, joint_names=run.model.body.joint_names)
+    rep["t_s"] = (idx * run.rcfg.L).tolist()
+    rep["worst"]["t_s"] = float(idx[rep["worst"]["index"]] * run.rcfg.L)
+    for m in rep["min_along_task"].values():
+        for v in m.values():
+            if v is not None:
+                v["t_s"] = float(idx[v["index"]] * run.rcfg.L)
+    return rep
+
+
+def worst_loop(lm: dict) -> str:
+    """The joint whose loop has the smallest loop-at-a-time disk margin at the worst point."""
+    joints = lm["worst"]["joints"]
+    return min(joints, key=lambda k: joints[k]["disk_margin"])
+
+
+def margins_figure(run, gains, lm: dict, path):
+    """The worst loop's Bode and Nyquist plots at the worst point and the margins along the task
+    (``experiments.figures.loop_margins``)."""
+    import jax
+    import numpy as np
+
+    from experiments import figures
+    from hydrojax import margins, stability
+
+    names = list(run.model.body.joint_names)
+    ops = stability.operating_points(run.model, run.ref.q_d, run.rcfg, len(lm["t_s"]))
+    w = lm["worst"]["index"]
+    op = jax.tree.map(lambda x: x[w], ops)
+    f = margins.frequency_grid(run.rcfg.L)
+    Lj = margins.loop_response(run.model, gains, run.rcfg, op, f)
+    j = worst_loop(lm)
+    return figures.loop_margins(f, Lj[:, names.index(j)], lm["worst"]["joints"][j], lm["t_s"], lm["disk_margin"],
+                                {k: np.asarray([np.nan if x is None else x for x in v["pm_deg"]], float)
+                                 for k, v in lm["joints"].items()}, path, joint=j,
+                                worst_t=lm["worst"]["t_s"])
+
+
+def loop_margins_text(lm: dict) -> str:
+    """Per joint the loop margins at the worst point (and the smallest along the task), then the
+    MIMO disk margin, of ``loop_margin_report``'s result."""
+    if "error" in lm:
+        return f"loop margins: not available ({lm['error']})"
+    w = lm["worst"]
+    fmt = lambda x, spec: "none" if x is None else format(x, spec)  # noqa: E731
+    lines = [f"loop margins (loop broken at each joint's valve current, the others closed) at t = {w['t_s']:.2f} s, "
+             f"the point of the smallest disk margin" + ("" if w["stable"] else " (closed loop UNSTABLE there: the "
+                                                            "margins are not meaningful)") + ":",
+             f"  {'joint':<18} {'GM [dB]':>8} {'at [Hz]':>8} {'PM [deg]':>9} {'fc [Hz]':>8} {'disk':>6} "
+             f"{'(gain [dB], phase [deg])':>25} | smallest along the task: GM [dB], PM [deg]"]
+    for name, m in w["joints"].items():
+        red = f" (gain reduction {m['gm_reduction_db']:.1f} dB)" if m["gm_reduction_db"] is not None else ""
+        along = lm["min_along_task"][name]
+        lines.append(f"  {name:<18} {fmt(m['gm_db'], '8.2f')} {fmt(m['gm_f_hz'], '8.2f')} {fmt(m['pm_deg'], '9.2f')} "
+                     f"{fmt(m['fc_hz'], '8.3f')} {m['disk_margin']:6.3f} "
+                     f"{'(±' + fmt(m['disk_gain_db'][1], '.2f') + ', ±' + format(m['disk_phase_deg'], '.1f') + ')':>25}"
+                     f" | {fmt(along['gm_db'] and along['gm_db']['value'], '.2f')}, "
+                     f"{fmt(along['pm_deg'] and along['pm_deg']['value'], '.2f')}{red}")
+    a = min(lm["disk_margin"])
+    lines.append(f"  MIMO disk margin at the valve inputs (symmetric, all joints at once; a lower bound): "
+                 f"{w['disk_margin']:.4f} at {w['disk_f_hz']:.2f} Hz: gain ±{fmt(w['disk_gain_db'][1], '.2f')} dB, "
+                 f"phase ±{w['disk_phase_deg']:.1f} deg (smallest along the task {a:.4f})")
+    if not lm["all_stable"]:
+        lines.append(f"  closed loop unstable at {lm['stable'].count(False)} of {lm['points']} points: the margins "
+                     "there are not meaningful")
+    return "\n".join(lines)
 
 
 def hunting_text(h: dict) -> str:
@@ -139,6 +233,8 @@ def report_text(rep: dict) -> str:
     if "gain_margin_m_bar" in rep:
         lines.append(f"gain margin: x{rep['gain_margin_m_bar']:.3g} on m_bar, x{rep['gain_margin_all']:.3g} on all "
                      f"three knobs; delay margin: {rep['delay_margin_samples']} extra samples")
+    if "loop_margins" in rep:
+        lines.append(loop_margins_text(rep["loop_margins"]))
     if "hunting" in rep:
         lines.append(hunting_text(rep["hunting"]))
     return "\n".join(lines)

@@ -81,16 +81,18 @@ class InputLoop(NamedTuple):
     C: jax.Array  # (n, m) [mA / state] state → controller output u_k
 
 
-def from_blocks(Jc, Jp, n: int) -> InputLoop:
+def from_blocks(Jc, Jp, n: int, balance: bool = True) -> InputLoop:
     """``InputLoop`` from ``stability._blocks``' Jc (n + m_c, m) and Jp (m_p, m_p + n), balanced
-    (a diagonal similarity, Osborne's, which leaves the transfer function unchanged)."""
+    (a diagonal similarity, Osborne's, which leaves the transfer function unchanged) unless
+    ``balance`` is False (then in the states of ``stability.period_map``)."""
     mp = Jp.shape[0]
     m = Jc.shape[1]
     Jpx, Jpu = Jp[:, :mp], Jp[:, mp:]
     Ju, Jmem = Jc[:n], Jc[n:]
     A = jnp.concatenate([jnp.concatenate([Jpx, jnp.zeros((mp, m - mp), Jp.dtype)], axis=1), Jmem], axis=0)
     B = jnp.concatenate([Jpu, jnp.zeros((m - mp, n), Jp.dtype)], axis=0)
-    return balanced(InputLoop(A, B, Ju))
+    loop = InputLoop(A, B, Ju)
+    return balanced(loop) if balance else loop
 
 
 def balanced(loop: InputLoop) -> InputLoop:
@@ -413,33 +415,56 @@ def _joint_margins(pm: PointMargins, j: int, p: int) -> dict:
     return out
 
 
+def _check_grid(f_hz, L):
+    f_hz = np.asarray(f_hz, float)
+    if f_hz.ndim != 1 or f_hz.size < 3 or np.any(np.diff(f_hz) <= 0) or f_hz[0] <= 0:
+        raise ValueError("f_hz must be an increasing grid of >= 3 positive frequencies [Hz]")
+    if not np.isclose(f_hz[-1], 0.5 / L, rtol=1e-9):
+        raise ValueError(f"f_hz must end at the Nyquist frequency 1/(2L) = {0.5 / L:g} Hz, got {f_hz[-1]:g}")
+    return f_hz
+
+
 def loop_margins(model: Model, gains: Gains, cfg: RolloutConfig, ops: stability.OperatingPoint, f_hz=None,
                  joint_names=None, max_crossovers: int = MAX_CROSSOVERS) -> dict:
-    """Host-side report of the loop margins at every operating point of the batch ``ops``.
+    """Host-side report of the loop margins at every operating point of the batch ``ops``
+    (``report`` of their ``input_loops``, in one compiled program). f_hz: (F,) [Hz] grid ending at
+    the Nyquist frequency (default ``frequency_grid(cfg.L)``)."""
+    f_hz = _check_grid(frequency_grid(cfg.L) if f_hz is None else f_hz, cfg.L)
+    pm = _points_jit(model, gains, cfg, ops, jnp.asarray(f_hz), max_crossovers)
+    return _report(jax.tree.map(np.asarray, pm), f_hz, joint_names)
 
-    f_hz: (F,) [Hz] grid ending at the Nyquist frequency (default ``frequency_grid(cfg.L)``).
+
+@functools.partial(jax.jit, static_argnames=("max_crossovers",))
+def _loops_jit(loops, f_hz, L, max_crossovers):
+    return jax.vmap(lambda lp: point_margins(lp, f_hz, L, max_crossovers))(loops)
+
+
+def report(loops: InputLoop, L: float, f_hz=None, joint_names=None, max_crossovers: int = MAX_CROSSOVERS) -> dict:
+    """Host-side report of the loop margins of a batch of ``InputLoop`` (leading axis P) with
+    sampling time L [s] on the grid f_hz (F,) [Hz] (default ``frequency_grid(L)``).
+
     Returns a JSON-ready dict:
       - ``points``: P; ``grid``: the frequency grid's span and size; ``stable``: (P,) whether the
         closed loop is stable at each point (margins mean something only where it is);
       - ``disk_margin`` (P,): the MIMO symmetric disk margin α at the valve inputs (a lower bound,
         module doc), ``disk_f_hz`` (P,) where S − I/2 peaks;
-      - per joint along the task (P each): ``gm_db``, ``gm_reduction_db``, ``pm_deg``, ``fc_hz``,
-        ``disk_margin`` (loop-at-a-time α_j); None where a loop has no such crossover;
-      - ``worst``: the point of the smallest disk margin (``index`` into the batch), with the MIMO
-        margin as gain interval [dB] and phase [deg], and per joint the margins there (the
-        crossovers listed, ``_joint_margins``);
+      - ``joints``: per joint along the task (P each) ``gm_db``, ``gm_reduction_db``, ``pm_deg``,
+        ``fc_hz``, ``disk_margin`` (loop-at-a-time α_j); None where a loop has no such crossover;
+      - ``worst``: the point of the smallest disk margin (``index`` into the batch; the unstable
+        points first), with the MIMO margin as gain interval [dB] and phase [deg], and per joint
+        the margins there: ``gm_db`` (smallest positive) and ``gm_f_hz``, ``gm_reduction_db``
+        (negative, closest to 0) and its frequency, ``pm_deg`` (smallest |PM|) and ``fc_hz``,
+        ``disk_margin``, ``disk_gain_db``, ``disk_phase_deg``, every crossover listed;
       - ``min_along_task``: per joint the smallest gain margin, |phase margin| and α_j over the
         stable points, with the index of the point.
+    Raises ValueError when the response is not finite (a closed-loop pole on the unit circle).
     """
-    if f_hz is None:
-        f_hz = frequency_grid(cfg.L)
-    f_hz = np.asarray(f_hz, float)
-    if f_hz.ndim != 1 or f_hz.size < 3 or np.any(np.diff(f_hz) <= 0) or f_hz[0] <= 0:
-        raise ValueError("f_hz must be an increasing grid of >= 3 positive frequencies [Hz]")
-    if not np.isclose(f_hz[-1], 0.5 / cfg.L, rtol=1e-9):
-        raise ValueError(f"f_hz must end at the Nyquist frequency 1/(2L) = {0.5 / cfg.L:g} Hz, got {f_hz[-1]:g}")
-    pm = _points_jit(model, gains, cfg, ops, jnp.asarray(f_hz), max_crossovers)
-    pm = jax.tree.map(np.asarray, pm)
+    f_hz = _check_grid(frequency_grid(L) if f_hz is None else f_hz, L)
+    pm = _loops_jit(loops, jnp.asarray(f_hz), L, max_crossovers)
+    return _report(jax.tree.map(np.asarray, pm), f_hz, joint_names)
+
+
+def _report(pm: PointMargins, f_hz, joint_names) -> dict:
     P, n = pm.x.gain_f.shape[:2]
     names = list(joint_names) if joint_names is not None else [f"J{j + 1}" for j in range(n)]
     if not np.all(np.isfinite(pm.disk)):
@@ -552,5 +577,5 @@ def gain_margins_smooth(model, gains, cfg: RolloutConfig, ops, f_hz, temperature
 __all__ = ["InputLoop", "from_blocks", "balanced", "input_loop", "input_loops", "closed_loop", "frequency_grid",
            "frequency_response", "sensitivity", "loop_at_a_time", "mu_upper_bound", "disk_peaks", "disk_gain_db",
            "disk_phase_deg", "Crossovers", "crossovers", "phase_margin_deg", "gain_margin_db", "PointMargins",
-           "point_margins", "loop_response", "loop_margins", "disk_margin_smooth", "loop_disk_margins_smooth",
+           "point_margins", "loop_response", "loop_margins", "report", "disk_margin_smooth", "loop_disk_margins_smooth",
            "phase_margins_smooth", "gain_margins_smooth", "F_MIN", "PER_DECADE", "MAX_CROSSOVERS"]
