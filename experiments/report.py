@@ -111,6 +111,83 @@ def hunting_text(h: dict) -> str:
     return "\n".join([head] + (rows or ["  none predicted (no joint has a cycle, or the linear loop is unstable already)"]))
 
 
+def loop_margin_report(run, gains, n_points: int) -> dict:
+    """``hydrojax.margins.loop_margins`` of a gain set at the ``n_points`` operating points of the
+    task (those of ``hydrojax.stability.analyse``), with the points' times [s] added (``t_s``, and
+    the worst point's)."""
+    from hydrojax import margins, stability
+
+    q_d = run.ref.q_d
+    idx = stability.point_indices(q_d.shape[0] - 1, n_points)
+    ops = stability.operating_points(run.model, q_d, run.rcfg, n_points)
+    rep = margins.loop_margins(run.model, gains, run.rcfg, ops, joint_names=run.model.body.joint_names)
+    rep["t_s"] = (idx * run.rcfg.L).tolist()
+    rep["worst"]["t_s"] = float(idx[rep["worst"]["index"]] * run.rcfg.L)
+    for m in rep["min_along_task"].values():
+        for v in m.values():
+            if v is not None:
+                v["t_s"] = float(idx[v["index"]] * run.rcfg.L)
+    return rep
+
+
+def worst_loop(lm: dict) -> str:
+    """The joint whose loop has the smallest loop-at-a-time disk margin at the worst point."""
+    joints = lm["worst"]["joints"]
+    return min(joints, key=lambda k: joints[k]["disk_margin"])
+
+
+def margins_figure(run, gains, lm: dict, path):
+    """The worst loop's Bode and Nyquist plots at the worst point and the margins along the task
+    (``experiments.figures.loop_margins``)."""
+    import jax
+    import numpy as np
+
+    from experiments import figures
+    from hydrojax import margins, stability
+
+    names = list(run.model.body.joint_names)
+    ops = stability.operating_points(run.model, run.ref.q_d, run.rcfg, len(lm["t_s"]))
+    w = lm["worst"]["index"]
+    op = jax.tree.map(lambda x: x[w], ops)
+    f = margins.frequency_grid(run.rcfg.L)
+    Lj = margins.loop_response(run.model, gains, run.rcfg, op, f)
+    j = worst_loop(lm)
+    return figures.loop_margins(f, Lj[:, names.index(j)], lm["worst"]["joints"][j], lm["t_s"], lm["disk_margin"],
+                                {k: np.asarray([np.nan if x is None else x for x in v["pm_deg"]], float)
+                                 for k, v in lm["joints"].items()}, path, joint=j,
+                                worst_t=lm["worst"]["t_s"])
+
+
+def loop_margins_text(lm: dict) -> str:
+    """Per joint the loop margins at the worst point (and the smallest along the task), then the
+    MIMO disk margin, of ``loop_margin_report``'s result."""
+    if "error" in lm:
+        return f"loop margins: not available ({lm['error']})"
+    w = lm["worst"]
+    fmt = lambda x, spec: "none" if x is None else format(x, spec)  # noqa: E731
+    lines = [f"loop margins (loop broken at each joint's valve current, the others closed) at t = {w['t_s']:.2f} s, "
+             f"the point of the smallest disk margin" + ("" if w["stable"] else " (closed loop UNSTABLE there: the "
+                                                            "margins are not meaningful)") + ":",
+             f"  {'joint':<18} {'GM [dB]':>8} {'at [Hz]':>8} {'PM [deg]':>9} {'fc [Hz]':>8} {'disk':>6} "
+             f"{'(gain [dB], phase [deg])':>25} | smallest along the task: GM [dB], PM [deg]"]
+    for name, m in w["joints"].items():
+        red = f" (gain reduction {m['gm_reduction_db']:.1f} dB)" if m["gm_reduction_db"] is not None else ""
+        along = lm["min_along_task"][name]
+        lines.append(f"  {name:<18} {fmt(m['gm_db'], '8.2f')} {fmt(m['gm_f_hz'], '8.2f')} {fmt(m['pm_deg'], '9.2f')} "
+                     f"{fmt(m['fc_hz'], '8.3f')} {m['disk_margin']:6.3f} "
+                     f"{'(±' + fmt(m['disk_gain_db'][1], '.2f') + ', ±' + format(m['disk_phase_deg'], '.1f') + ')':>25}"
+                     f" | {fmt(along['gm_db'] and along['gm_db']['value'], '.2f')}, "
+                     f"{fmt(along['pm_deg'] and along['pm_deg']['value'], '.2f')}{red}")
+    a = min(lm["disk_margin"])
+    lines.append(f"  MIMO disk margin at the valve inputs (symmetric, all joints at once; a lower bound): "
+                 f"{w['disk_margin']:.4f} at {w['disk_f_hz']:.2f} Hz: gain ±{fmt(w['disk_gain_db'][1], '.2f')} dB, "
+                 f"phase ±{w['disk_phase_deg']:.1f} deg (smallest along the task {a:.4f})")
+    if not lm["all_stable"]:
+        lines.append(f"  closed loop unstable at {lm['stable'].count(False)} of {lm['points']} points: the margins "
+                     "there are not meaningful")
+    return "\n".join(lines)
+
+
 def report_text(rep: dict) -> str:
     """Human-readable summary of ``hydrojax.stability.analyse``'s report."""
     w = rep["worst"]
@@ -132,6 +209,8 @@ def report_text(rep: dict) -> str:
     if "gain_margin_m_bar" in rep:
         lines.append(f"gain margin: x{rep['gain_margin_m_bar']:.3g} on m_bar, x{rep['gain_margin_all']:.3g} on all "
                      f"three knobs; delay margin: {rep['delay_margin_samples']} extra samples")
+    if "loop_margins" in rep:
+        lines.append(loop_margins_text(rep["loop_margins"]))
     if "hunting" in rep:
         lines.append(hunting_text(rep["hunting"]))
     return "\n".join(lines)

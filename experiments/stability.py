@@ -8,6 +8,13 @@ factor on m̄, and on all three knobs, that keeps every ρ < 1) and the delay ma
 of delay tolerated). Writes DIR/stability.json and DIR/stability.png (ρ along the path;
 eigenvalues of the worst point in the unit disc).
 
+Loop margins as an engineer reads them (``hydrojax.margins``, from the same one-period maps): per
+joint, the loop broken at its valve current with the others closed, the gain margin [dB] at the
+phase crossover, the phase margin [deg] at the gain crossover and its frequency [Hz], and the
+loop-at-a-time disk margin; the MIMO symmetric disk margin at the valve inputs; at the point of
+the smallest disk margin and along the task. In stability.json under "loop_margins"; the worst
+loop's Bode and Nyquist plots in DIR/margins.png.
+
 The certificate leaves the valve's play (hysteresis) and dead zone out. Their limit cycles are
 predicted by harmonic balance (``hydrojax.hunting``) with the arm's own play and dead-zone widths
 switched on: per joint the frequency and size of the cycle the loop would hunt in on a real valve
@@ -23,7 +30,7 @@ import sys
 import time
 from pathlib import Path
 
-from experiments.report import HUNTING_POINTS, report_text, valve_hunting
+from experiments.report import HUNTING_POINTS, loop_margin_report, margins_figure, report_text, valve_hunting
 
 
 def main(argv=None) -> int:
@@ -35,7 +42,7 @@ def main(argv=None) -> int:
     ap.add_argument("--gains", help="gains.json to analyse instead of the config's / default gains")
     ap.add_argument("--points", type=int, default=64, help="operating points along the task (default 64)")
     ap.add_argument("--out", default="out/stability", help="output folder (default out/stability)")
-    ap.add_argument("--no-margins", action="store_true", help="skip the gain and delay margins")
+    ap.add_argument("--no-margins", action="store_true", help="skip the gain, delay and loop margins")
     ap.add_argument("--hunting-points", type=int, default=HUNTING_POINTS,
                     help=f"operating points of the valve-hunting prediction (default {HUNTING_POINTS}; 0: skip it)")
     args = ap.parse_args(argv)
@@ -59,6 +66,11 @@ def _run(args, cfg, out: Path) -> int:
     with safety.user_errors():  # a task too short to linearise, or a non-finite linearisation
         rep = stability.analyse(run.model, gains, run.ref.q_d, run.rcfg, n_points=args.points,
                                 margins=not args.no_margins, joint_names=run.model.body.joint_names)
+    if not args.no_margins:
+        try:
+            rep["loop_margins"] = loop_margin_report(run, gains, args.points)
+        except ValueError as err:  # a response that is not finite (a closed-loop pole on the unit circle)
+            rep["loop_margins"] = {"error": str(err)}
     if args.hunting_points:
         rep["hunting"] = valve_hunting(run, gains, args.hunting_points)
     rep["wall_s"] = time.perf_counter() - t0
