@@ -38,6 +38,9 @@ MARGIN_WIDTH = 1e-5  # [-] softplus width of the stability hinge in spectral rad
 # [loss per e-fold] price of a held joint's integral rate Ki/Kp (``integral_price``): ~2.5 % of
 # a tuned loss (~4) per e-fold, well above the stopping test's 0.2 % per iteration
 INTEGRAL_WEIGHT = 0.1
+# [loss per deg or dB] weight of the loop-margin hinges below their targets: 10° short of the
+# phase-margin target costs about twice a tuned nominal loss (~4)
+LOOP_MARGIN_WEIGHT = 1.0
 
 
 def _check(cond, name, what, value):
@@ -60,7 +63,13 @@ class RobustConfig:
     margin_points: operating points of the hinge along the task, the certificate's
         (``hydrojax.stability.DEFAULT_POINTS``), so that the stated margin holds where it is reported;
     integral_weight [loss per e-fold]: the price of each held joint's integral rate
-        (``integral_price``, ``held_joints``), 0 to leave it out.
+        (``integral_price``, ``held_joints``), 0 to leave it out;
+    pm_target_deg, gm_target_db: the loop margins an engineer signs off, per joint (the loop
+        broken at its valve current, the others closed; ``hydrojax.margins``): phase margin at
+        every gain crossover ≥ pm_target_deg [deg], gain margin at every phase crossover ≥
+        gm_target_db [dB], at ``loop_margin_points`` operating points of the nominal loop;
+        loop_margin_weight [loss per deg or dB]: the hinges' weight below target (0: left out);
+        loop_margin_width [deg or dB]: their softplus width.
     """
 
     plants: int = 8
@@ -77,13 +86,22 @@ class RobustConfig:
     margin_width: float = MARGIN_WIDTH
     margin_points: int = DEFAULT_POINTS
     integral_weight: float = INTEGRAL_WEIGHT
+    pm_target_deg: float = 45.0
+    gm_target_db: float = 6.0
+    loop_margin_weight: float = LOOP_MARGIN_WEIGHT
+    loop_margin_width: float = 1.0
+    loop_margin_points: int = 16
 
     def __post_init__(self):
         _check(self.risk in RISKS, "risk", f"must be one of {', '.join(map(repr, RISKS))}", self.risk)
         for k in ("plants", "windows", "window_s", "margin_factor", "rho_target", "temperature", "margin_width"):
             _check(getattr(self, k) > 0, k, "must be > 0", getattr(self, k))
-        for k in ("weight", "margin_weight", "seed", "integral_weight"):
+        for k in ("weight", "margin_weight", "seed", "integral_weight", "loop_margin_weight"):
             _check(getattr(self, k) >= 0, k, "must be >= 0", getattr(self, k))
+        _check(0 <= self.pm_target_deg < 90, "pm_target_deg", "must be in [0, 90) deg", self.pm_target_deg)
+        _check(0 <= self.gm_target_db <= 40, "gm_target_db", "must be in [0, 40] dB", self.gm_target_db)
+        _check(self.loop_margin_width > 0, "loop_margin_width", "must be > 0", self.loop_margin_width)
+        _check(self.loop_margin_points >= 1, "loop_margin_points", "must be >= 1", self.loop_margin_points)
         _check(0 < self.alpha <= 1, "alpha", "must be in (0, 1]", self.alpha)
         _check(self.margin_points >= 2, "margin_points", "must be >= 2", self.margin_points)
 
@@ -142,6 +160,12 @@ class RobustSpec(NamedTuple):
     margin_width: float = MARGIN_WIDTH
     w_integral: float = 0.0
     integral_ref: object = None
+    loop_ops: object = None
+    f_hz: object = None
+    pm_target_deg: float = 45.0
+    gm_target_db: float = 6.0
+    w_loop_margin: float = 0.0
+    loop_margin_width: float = 1.0
 
 
 def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = RobustConfig(),
@@ -154,7 +178,7 @@ def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = Robu
     hinge at rc.margin_points operating points of the nominal loop ``rcfg``; the price of integral
     action of the joints the task holds still (``held_joints``) against the start gains ``gains0``
     (required when rc.integral_weight > 0 and a joint is held)."""
-    from hydrojax import stability
+    from hydrojax import margins, stability
 
     K = ref.q_d.shape[0] - 1
     length = min(int(round(rc.window_s / rcfg.L)), K)
@@ -168,7 +192,10 @@ def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = Robu
         margin_factor=rc.margin_factor, rho_target=rc.rho_target, w_margin=rc.margin_weight,
         temperature=rc.temperature, margin_width=rc.margin_width,
         w_integral=rc.integral_weight * held_joints(model, ref.q_d, rcfg.L),
-        integral_ref=None if gains0 is None else integral_rate(gains0))
+        integral_ref=None if gains0 is None else integral_rate(gains0),
+        loop_ops=stability.operating_points(model, ref.q_d, rcfg, rc.loop_margin_points),
+        f_hz=jnp.asarray(margins.frequency_grid(rcfg.L)), pm_target_deg=rc.pm_target_deg,
+        gm_target_db=rc.gm_target_db, w_loop_margin=rc.loop_margin_weight, loop_margin_width=rc.loop_margin_width)
 
 
 def margin_penalty(model, gains, rcfg, ops, factor, rho_target, weight, width=MARGIN_WIDTH):
@@ -179,6 +206,23 @@ def margin_penalty(model, gains, rcfg, ops, factor, rho_target, weight, width=MA
     g = gains._replace(m_bar=gains.m_bar * factor)
     rho = 1.0 - stability.margin(model, g, rcfg, ops)
     return weight * width * jax.nn.softplus((rho - rho_target) / width), rho
+
+
+def loop_margin_penalty(model, gains, rcfg, ops, f_hz, pm_target_deg, gm_target_db, weight, width=1.0):
+    """(penalty, (pm (n,) [deg], gm (n,) [dB])): ``weight`` · width · Σ_j [softplus((PM* − pm_j)/width)
+    + softplus((GM* − gm_j)/width)], pm and gm the smooth per-joint phase and gain margins over
+    the operating points ``ops`` (``hydrojax.margins.phase_margins_smooth``, ``gain_margins_smooth``:
+    soft-minima, so below the smallest margin along the task). A joint without a crossover has
+    no such margin to lose (it counts as the target met)."""
+    from hydrojax import margins
+
+    pm = margins.phase_margins_smooth(model, gains, rcfg, ops, f_hz)
+    gm, _ = margins.gain_margins_smooth(model, gains, rcfg, ops, f_hz)
+    pm_ok = jnp.where(jnp.isfinite(pm), pm, pm_target_deg + 10 * width)
+    gm_ok = jnp.where(jnp.isfinite(gm), gm, gm_target_db + 10 * width)
+    pen = jnp.sum(jax.nn.softplus((pm_target_deg - pm_ok) / width)) * (pm_target_deg > 0)
+    pen = pen + jnp.sum(jax.nn.softplus((gm_target_db - gm_ok) / width)) * (gm_target_db > 0)
+    return weight * width * pen, (pm, gm)
 
 
 def held_joints(model, q_d, L: float) -> np.ndarray:
@@ -214,8 +258,9 @@ def robust_parts(nominal_loss, model, gains_of, weights, spec: RobustSpec) -> di
     """The terms of the robust objective as separate functions of θ, each θ → (value, aux):
     'nominal' (``nominal_loss`` itself), 'risk' (w_risk · risk over the batch of sampled plants,
     each the mean windowed tracking loss; aux 'plant_losses' (B,), 'plants_diverged') and
-    'margin' (the stability-margin hinge; aux 'rho_margin', the smooth max ρ at κ m̄) and
-    'integral' (``integral_price``); a term of weight 0 is left out. ``summed`` makes them one
+    'margin' (the stability-margin hinge; aux 'rho_margin', the smooth max ρ at κ m̄),
+    'integral' (``integral_price``) and 'loop_margin' (the phase- and gain-margin hinges,
+    ``loop_margin_penalty``; aux 'pm_deg', 'gm_db' per joint); a term of weight 0 is left out. ``summed`` makes them one
     function of θ (``combine`` adds their outputs); ``tuning.grad.value_and_grad_parts`` compiles
     and runs them side by side (they share nothing but θ)."""
 
@@ -234,6 +279,12 @@ def robust_parts(nominal_loss, model, gains_of, weights, spec: RobustSpec) -> di
     def integral(theta):
         return integral_price(gains_of(theta), spec.integral_ref, spec.w_integral), {}
 
+    def loop_margin(theta):
+        pen, (pm, gm) = loop_margin_penalty(model, gains_of(theta), spec.margin_rcfg, spec.loop_ops, spec.f_hz,
+                                            spec.pm_target_deg, spec.gm_target_db, spec.w_loop_margin,
+                                            spec.loop_margin_width)
+        return pen, {"pm_deg": pm, "gm_db": gm}
+
     parts = {"nominal": nominal_loss}
     if spec.w_risk > 0:
         parts["risk"] = risk
@@ -243,6 +294,8 @@ def robust_parts(nominal_loss, model, gains_of, weights, spec: RobustSpec) -> di
         if spec.integral_ref is None:
             raise ValueError("w_integral > 0 needs integral_ref, the start gains' integral rates (make_spec's gains0)")
         parts["integral"] = integral
+    if spec.w_loop_margin > 0 and spec.loop_ops is not None:
+        parts["loop_margin"] = loop_margin
     return parts
 
 

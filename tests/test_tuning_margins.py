@@ -1,0 +1,71 @@
+"""The loop-margin hinges of the robust objective (``tuning.robust.loop_margin_penalty``): their
+gradient against central differences, and a gain set short of the phase-margin target costing
+more than the same gains moved inside it (float64, the two-joint test arm)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cases import two_joint_case
+from hydrojax import margins, stability
+from hydrojax.controllers import Gains
+from tuning import losses, robust
+
+
+@pytest.fixture(scope="module")
+def setup():
+    case = two_joint_case(600)
+    ops = stability.operating_points(case.model, case.ref.q_d, case.rcfg, 2)
+    f = jnp.asarray(margins.frequency_grid(case.rcfg.L, per_decade=40))
+    return case, ops, f
+
+
+def _pm(case, ops, f, gains):
+    return np.asarray(jax.jit(lambda g: margins.phase_margins_smooth(case.model, g, case.rcfg, ops, f))(gains))
+
+
+def _penalty(case, ops, f, pm_target=45.0, gm_target=6.0):
+    return lambda g: robust.loop_margin_penalty(case.model, g, case.rcfg, ops, f, pm_target, gm_target, 1.0)[0]
+
+
+def test_loop_margin_hinges_gradient_matches_central_differences(setup):
+    """Targets set above the loops' margins, so both hinges are active on both joints."""
+    case, ops, f = setup
+    pm = _pm(case, ops, f, case.gains)
+    fun = _penalty(case, ops, f, pm_target=float(pm.max()) + 20.0, gm_target=40.0)
+    val, grad = jax.jit(jax.value_and_grad(fun))(case.gains)
+    assert float(val) > 1.0
+    fj = jax.jit(fun)
+    for name in Gains._fields:
+        x = np.asarray(getattr(case.gains, name))
+        for i in range(x.size):
+            step = 1e-5 * abs(x[i])
+            up, dn = x.copy(), x.copy()
+            up[i] += step
+            dn[i] -= step
+            fd = (float(fj(case.gains._replace(**{name: jnp.asarray(up)})))
+                  - float(fj(case.gains._replace(**{name: jnp.asarray(dn)})))) / (2 * step)
+            g = float(np.asarray(getattr(grad, name))[i])
+            assert np.isfinite(g)
+            np.testing.assert_allclose(g, fd, rtol=2e-4, atol=1e-9 * float(val) / abs(x[i]), err_msg=f"d/d{name}[{i}]")
+
+
+def test_gains_short_of_the_phase_margin_target_cost_more_than_inside_it(setup):
+    """Raising ω_n moves the integral corner ω_n/2ζ up through the crossover and takes the phase
+    margin below 45°; the same gains with ω_n moved back so that every loop has ≥ 45° pay no
+    hinge, and the tracking loss plus the hinge ranks them as an engineer would."""
+    case, ops, f = setup
+    hot = case.gains._replace(omega_n=case.gains.omega_n * 4.0)
+    pm_hot = _pm(case, ops, f, hot)
+    assert pm_hot.min() < 45.0, pm_hot
+    scale = 4.0
+    while _pm(case, ops, f, case.gains._replace(omega_n=case.gains.omega_n * scale)).min() < 47.0 and scale > 0.05:
+        scale *= 0.8
+    inside = case.gains._replace(omega_n=case.gains.omega_n * scale)
+    assert _pm(case, ops, f, inside).min() >= 45.0
+    pen = jax.jit(_penalty(case, ops, f))
+    track = jax.jit(lambda g: losses.tracking_loss(case.model, g, case.ref, case.rcfg, losses.LossWeights())[0])
+    cost_hot, cost_inside = float(track(hot) + pen(hot)), float(track(inside) + pen(inside))
+    assert float(pen(inside)) < 0.05 * float(pen(hot))
+    assert cost_hot > cost_inside, (cost_hot, cost_inside)
