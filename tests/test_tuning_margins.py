@@ -52,20 +52,23 @@ def test_loop_margin_hinges_gradient_matches_central_differences(setup):
 
 
 def test_gains_short_of_the_phase_margin_target_cost_more_than_inside_it(setup):
-    """Raising ω_n moves the integral corner ω_n/2ζ up through the crossover and takes the phase
-    margin below 45°; the same gains with ω_n moved back so that every loop has ≥ 45° pay no
-    hinge, and the tracking loss plus the hinge ranks them as an engineer would."""
+    """The default gains of the two joints have phase margins near 21° (the crossover sits in
+    the hydraulic resonance); raising ζ (more proportional action, Kp = 2ζω_n·Kd) moves both
+    loops inside 45° of phase margin and 6 dB of gain margin. The gain set short of the target
+    pays the hinge, the one inside pays (almost) none, and tracking loss plus hinge ranks the
+    violating set above the one inside."""
     case, ops, f = setup
-    hot = case.gains._replace(omega_n=case.gains.omega_n * 4.0)
-    pm_hot = _pm(case, ops, f, hot)
-    assert pm_hot.min() < 45.0, pm_hot
-    scale = 4.0
-    while _pm(case, ops, f, case.gains._replace(omega_n=case.gains.omega_n * scale)).min() < 47.0 and scale > 0.05:
-        scale *= 0.8
-    inside = case.gains._replace(omega_n=case.gains.omega_n * scale)
-    assert _pm(case, ops, f, inside).min() >= 45.0
+    gm = jax.jit(lambda g: margins.gain_margins_smooth(case.model, g, case.rcfg, ops, f)[0])
+    short = case.gains
+    assert _pm(case, ops, f, short).min() < 45.0
+    scale = 1.0
+    inside = short
+    while scale < 64 and not (_pm(case, ops, f, inside).min() >= 47.0 and np.asarray(gm(inside)).min() >= 7.0):
+        scale *= 2.0
+        inside = short._replace(zeta=short.zeta * scale)
+    assert _pm(case, ops, f, inside).min() >= 45.0 and np.asarray(gm(inside)).min() >= 6.0, scale
     pen = jax.jit(_penalty(case, ops, f))
     track = jax.jit(lambda g: losses.tracking_loss(case.model, g, case.ref, case.rcfg, losses.LossWeights())[0])
-    cost_hot, cost_inside = float(track(hot) + pen(hot)), float(track(inside) + pen(inside))
-    assert float(pen(inside)) < 0.05 * float(pen(hot))
-    assert cost_hot > cost_inside, (cost_hot, cost_inside)
+    assert float(pen(inside)) < 0.05 * float(pen(short))
+    cost_short, cost_inside = float(track(short) + pen(short)), float(track(inside) + pen(inside))
+    assert cost_short > cost_inside, (cost_short, cost_inside)
