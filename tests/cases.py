@@ -64,11 +64,17 @@ def _axis_rotation(axis, angle) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
 
 
-@functools.lru_cache(maxsize=None)
 def two_joint_arm() -> Model:
-    """The built-in arm with joints 3-6 locked at its nominal posture: each becomes a fixed joint
+    """``locked_arm(TWO_JOINTS)``: the built-in arm's base yaw and lift, joints 3-6 locked."""
+    return locked_arm(TWO_JOINTS)
+
+
+@functools.lru_cache(maxsize=None)
+def locked_arm(keep: int) -> Model:
+    """The built-in arm with joints keep+1..6 locked at its nominal posture: each becomes a fixed joint
     whose origin carries the locked rotation, and the URDF loader merges the links beyond it into
-    the lift's carriage (payload included). The first two rows of the arm's actuator tables.
+    the last kept joint's body (payload included). The first ``keep`` rows of the arm's actuator
+    tables. ``locked_arm(1)`` is the base yaw alone, a single joint of constant inertia.
 
     Closed-loop programs of this arm compile 2-3x faster than the six-joint arm's (a 500-period
     reverse-mode value+grad: 12 s against 32 s) and run 5x faster, while taking every code path
@@ -83,17 +89,21 @@ def two_joint_arm() -> Model:
     q_nom = np.asarray(default_task()["q_nominal"], float)
     tree = ET.parse(DEFAULT_URDF)
     moving = [j for j in tree.getroot().iter("joint") if j.get("type") != "fixed"]
-    for j, q in zip(moving[TWO_JOINTS:], q_nom[TWO_JOINTS:]):
-        assert j.get("type") in ("revolute", "continuous"), j.get("name")
+    for j, q in zip(moving[keep:], q_nom[keep:]):
+        assert j.get("type") in ("revolute", "continuous", "prismatic"), j.get("name")
         origin = j.find("origin")
         R = rpy_to_matrix([float(x) for x in origin.get("rpy", "0 0 0").split()])
         axis = [float(x) for x in j.find("axis").get("xyz").split()]
-        origin.set("rpy", " ".join(repr(x) for x in _rpy(R @ _axis_rotation(axis, q))))
+        if j.get("type") == "prismatic":  # the locked slide's offset along its axis
+            xyz = np.asarray([float(x) for x in origin.get("xyz", "0 0 0").split()])
+            origin.set("xyz", " ".join(repr(float(x)) for x in xyz + R @ (np.asarray(axis) * q)))
+        else:
+            origin.set("rpy", " ".join(repr(x) for x in _rpy(R @ _axis_rotation(axis, q))))
         j.set("type", "fixed")
         for tag in ("axis", "limit"):
             if j.find(tag) is not None:
                 j.remove(j.find(tag))
-    params = two_joint_params()
+    params = two_joint_params(keep)
     mass, p = payload_of(params)
     with tempfile.TemporaryDirectory() as d:
         path = pathlib.Path(d) / "two_joint_arm.urdf"
@@ -102,14 +112,15 @@ def two_joint_arm() -> Model:
     return build_model(body, params)
 
 
-def two_joint_params() -> dict:
+def two_joint_params(keep: int = TWO_JOINTS) -> dict:
     """The built-in arm's parameter tables (``hydrojax.arm.load_params`` form) cut to the
-    two-joint arm: the first two values of every per-joint list (a fresh copy per call)."""
+    two-joint arm (or ``locked_arm(keep)``): the first ``keep`` values of every per-joint list (a
+    fresh copy per call)."""
     from hydrojax.arm import load_params
 
     params = load_params()
     for section in ("actuators", "nonlinearities"):
-        params[section] = {k: (v[:TWO_JOINTS] if isinstance(v, list) else v) for k, v in params[section].items()}
+        params[section] = {k: (v[:keep] if isinstance(v, list) else v) for k, v in params[section].items()}
     return params
 
 
