@@ -247,9 +247,11 @@ def test_spring_driven_joint_sticks_and_slips_with_the_classic_cycle():
 
 def test_closed_loop_gradient_with_sticking_friction_matches_central_differences():
     """Two-joint arm, 0.3 s of the joint motion from rest with sticking friction on (the joints
-    start stuck and break away): d(Σ e²)/d(m̄, ζ, ω_n) by reverse and forward mode against central
-    differences (relative step 1e-6; the loss is continuous and piecewise smooth, and no stick/slip
-    switch falls between ±h here)."""
+    start stuck, break away and stick again: about 60 % of the periods at rest):
+    d(Σ e²)/d(m̄, ζ, ω_n) by reverse and forward mode against central differences (relative step
+    1e-6). The discrete loop is continuous and piecewise smooth in the gains (how far a joint
+    breaks away is continuous in what pushes it), so the differences agree wherever no stick/slip
+    switch falls between ±h, as here."""
     from hydrojax.controllers import Gains
     from hydrojax.rollout import rollout
 
@@ -271,7 +273,7 @@ def test_closed_loop_gradient_with_sticking_friction_matches_central_differences
     np.testing.assert_allclose(fwd, rev, rtol=1e-9, atol=1e-12 * np.abs(rev).max())
     traj = jax.jit(lambda g: rollout(case.model, g, case.ref.q_d, rcfg))(case.gains)
     stuck = np.asarray(traj.v) == 0.0
-    assert stuck[:5].all() and not stuck[-50:].any(), "the run starts stuck and breaks away"
+    assert stuck[:5].all() and stuck.mean() > 0.3 and not stuck.all(axis=0).any(), "the run sticks and slips"
     fd = np.zeros_like(rev)
     x = np.asarray(x0)
     for i in range(x.size):
@@ -282,7 +284,7 @@ def test_closed_loop_gradient_with_sticking_friction_matches_central_differences
     names = [f"{k}[J{j + 1}]" for k in Gains._fields for j in range(2)]
     rel = np.abs(rev - fd) / np.maximum(np.abs(fd), 1e-3 * np.abs(fd).max())
     worst = int(np.argmax(rel))
-    assert rel[worst] < 1e-4, f"dL/d{names[worst]}: AD {rev[worst]:.8e} vs FD {fd[worst]:.8e} (rel {rel[worst]:.1e})"
+    assert rel[worst] < 1e-5, f"dL/d{names[worst]}: AD {rev[worst]:.8e} vs FD {fd[worst]:.8e} (rel {rel[worst]:.1e})"
 
 
 def test_bad_friction_model_and_rk4_with_stick_are_clear_errors():
