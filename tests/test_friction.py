@@ -131,12 +131,17 @@ def test_a_free_joint_stops_in_the_closed_form_time_and_stays(joint, stribeck):
 
 # --- coupled joints held by the real actuators ---------------------------------------------------
 
-@pytest.mark.parametrize("arm", ["two_joint", "builtin"])
-def test_held_arm_below_static_friction_does_not_drift(arm):
+def _as(dtype, tree):
+    return jax.tree.map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
+
+
+@pytest.mark.parametrize("arm, dtype", [("two_joint", jnp.float64), ("builtin", jnp.float64),
+                                        ("two_joint", jnp.float32)])
+def test_held_arm_below_static_friction_does_not_drift(arm, dtype):
     """The nominal plant (nonlinear valve, spool lag, relief, directional efficiency) at rest, its
     pressures holding gravity plus 0.8 F_s (alternating sign) on every joint, the spools at the
     openings that balance the leakage: over 10 s no joint moves by an encoder count. Two-joint arm,
-    and the built-in arm with its 250 kg payload (joints coupled through M)."""
+    and the built-in arm with its 250 kg payload (joints coupled through M); float32 too."""
     if arm == "two_joint":
         m, q0 = locked_arm(2), q_nominal()[:2]
     else:
@@ -144,13 +149,14 @@ def test_held_arm_below_static_friction_does_not_drift(arm):
     n = m.n
     extra = 0.8 * m.nl.F_s * jnp.asarray([(-1.0) ** j for j in range(n)])
     P_L, x_v = hydraulics.holding_state(m.hyd, gravity_forces(m, q0) + extra, directional_eta=True)
-    s0 = PlantState(q=q0, v=jnp.zeros(n), P_L=P_L, x_v=x_v)
-    q, v = _simulate(m, STICK, s0, x_v, 10_000)
-    drift = np.max(np.abs(np.asarray(q) - np.asarray(q0)), axis=0)
+    m, s0 = _as(dtype, (m, PlantState(q=q0, v=jnp.zeros(n), P_L=P_L, x_v=x_v)))
+    q, v = _simulate(m, STICK, s0, s0.x_v, 10_000)
+    assert q.dtype == dtype
+    drift = np.max(np.abs(np.asarray(q, np.float64) - np.asarray(s0.q, np.float64)), axis=0)
     assert np.all(drift < _counts(n)), f"drift per joint over 10 s: {drift}"
     # the smooth model under the same load creeps
-    qs, _ = _simulate(m, dataclasses.replace(STICK, friction_model="smooth"), s0, x_v, 2_000)
-    assert np.any(np.abs(np.asarray(qs[-1]) - np.asarray(q0)) > 10 * _counts(n))
+    qs, _ = _simulate(m, dataclasses.replace(STICK, friction_model="smooth"), s0, s0.x_v, 2_000)
+    assert np.any(np.abs(np.asarray(qs[-1], np.float64) - np.asarray(s0.q, np.float64)) > 10 * _counts(n))
 
 
 # --- the impulse: dissipation and the box QP -----------------------------------------------------
