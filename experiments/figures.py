@@ -178,8 +178,8 @@ def loop_margins(f_hz, Lj, margins_j: dict, t, disk, pm_along: dict, path, joint
     th = np.linspace(0, 2 * np.pi, 400)
     an.plot(-1 + np.cos(th), np.sin(th), "k-", lw=0.6, label="|1 + L| = 1")
     a = margins_j["disk_margin"]
-    # the exclusion disk of the symmetric disk margin α_j: the points −1/f, |f−1|/|f+1|·2 ... as a
-    # circle: centre and radius of {−(2+δ)/(2−δ): |δ| = α} (real-axis ends (−(2+α)/(2−α), −(2−α)/(2+α)))
+    # the symmetric disk margin α_j as the disk L must avoid: the critical points −1/f of the
+    # perturbed loop f L, f = (2 + δ)/(2 − δ), |δ| ≤ α, fill the disk through −(2+α)/(2−α) and −(2−α)/(2+α)
     if a < 2:
         lo, hi = -(2 + a) / (2 - a), -(2 - a) / (2 + a)
         an.plot((lo + hi) / 2 + (hi - lo) / 2 * np.cos(th), (hi - lo) / 2 * np.sin(th), "r--", lw=0.8,

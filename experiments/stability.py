@@ -73,11 +73,7 @@ def main(argv=None) -> int:
         print(f"hydrojax stability: {err}", file=sys.stderr)
         return 2
     if not args.no_margins:
-        try:
-            rep["loop_margins"] = loop_margin_report(run, gains, args.points)
-        except ValueError as err:  # a response that is not finite (a closed-loop pole on the unit circle)
-            print(f"hydrojax stability: loop margins: {err}", file=sys.stderr)
-            rep["loop_margins"] = {"error": str(err)}
+        rep["loop_margins"] = loop_margin_report(run, gains, args.points)
     if args.hunting_points:
         rep["hunting"] = valve_hunting(run, gains, args.hunting_points)
     rep["wall_s"] = time.perf_counter() - t0
@@ -121,13 +117,17 @@ def valve_hunting(run, gains, n_points: int = HUNTING_POINTS) -> dict:
 def loop_margin_report(run, gains, n_points: int) -> dict:
     """``hydrojax.margins.loop_margins`` of a gain set at the ``n_points`` operating points of the
     task (those of ``hydrojax.stability.analyse``), with the points' times [s] added (``t_s``, and
-    the worst point's)."""
+    the worst point's); {"error": why} when no margin can be read (a response that is not finite:
+    a closed-loop pole on the unit circle)."""
     from hydrojax import margins, stability
 
     q_d = run.ref.q_d
     idx = stability.point_indices(q_d.shape[0] - 1, n_points)
     ops = stability.operating_points(run.model, q_d, run.rcfg, n_points)
-    rep = margins.loop_margins(run.model, gains, run.rcfg, ops, joint_names=run.model.body.joint_names)
+    try:
+        rep = margins.loop_margins(run.model, gains, run.rcfg, ops, joint_names=run.model.body.joint_names)
+    except ValueError as err:
+        return {"error": str(err)}
     rep["t_s"] = (idx * run.rcfg.L).tolist()
     rep["worst"]["t_s"] = float(idx[rep["worst"]["index"]] * run.rcfg.L)
     for m in rep["min_along_task"].values():

@@ -192,7 +192,7 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     import numpy as np
 
     from experiments import build, config, gains_io, report, safety
-    from experiments.stability import report_text, valve_hunting
+    from experiments.stability import loop_margin_report, report_text, valve_hunting
     from hydrojax import metrics, stability
     from tuning import grad, interrupt, optimise, params, robust
 
@@ -261,6 +261,7 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     for label, g in (("before", run.gains), ("after", gains1)):
         stab[label] = stability.analyse(run.model, g, run.ref.q_d, run.rcfg, n_points=stability.DEFAULT_POINTS,
                                         joint_names=run.model.body.joint_names)
+        stab[label]["loop_margins"] = loop_margin_report(run, g, stability.DEFAULT_POINTS)
         stab[label]["hunting"] = valve_hunting(run, g)
         print(f"stability {label}: " + report_text(stab[label]).replace("\n", "\n  "))
     stab_s = time.perf_counter() - t0
@@ -287,7 +288,7 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
         "before": tab0,
         "after": tab1,
         "stability": {k: {kk: v[kk] for kk in ("rho_max", "margin", "stable", "worst", "gain_margin_m_bar",
-                                                "gain_margin_all", "delay_margin_samples", "hunting")}
+                                                "gain_margin_all", "delay_margin_samples", "loop_margins", "hunting")}
                       for k, v in stab.items()},
         "heldout": held,
         "held_joints": held_still,

@@ -135,6 +135,19 @@ def _cdtype(dtype):
     return jnp.result_type(dtype, jnp.complex64)
 
 
+def _map(fn, x, core: int):
+    """fn applied to x (…, *core dims) over all its leading axes one item at a time (``lax.map``),
+    never batched: the CPU's LAPACK kernels (LU, SVD, eigenvalues) split a batch over the intra-op
+    thread pool and wait for it, and two such batched calls running side by side can each hold a
+    pool thread the other waits for (seen as a hang on 2 cores); one matrix per call runs inline.
+    So nothing here is vmapped over matrices that go to LAPACK (and a caller should map over
+    plants or points with ``lax.map`` too)."""
+    lead = x.shape[: x.ndim - core]
+    flat = x.reshape((-1,) + x.shape[x.ndim - core:])
+    out = jax.lax.map(fn, flat)
+    return jax.tree.map(lambda o: o.reshape(lead + o.shape[1:]), out)
+
+
 def frequency_response(loop: InputLoop, f_hz, L):
     """(F, n, n) complex G(z) = C (zI − A)⁻¹ B at z = e^{i 2π f L} for f_hz (F,) [Hz] (the loop
     closes with w = y: L_i = −G in the negative-feedback convention)."""
@@ -142,14 +155,14 @@ def frequency_response(loop: InputLoop, f_hz, L):
     z = jnp.exp(1j * 2.0 * jnp.pi * jnp.asarray(f_hz, loop.A.dtype) * L).astype(cd)
     eye = jnp.eye(loop.A.shape[-1], dtype=cd)
     B = loop.B.astype(cd)
-    X = jax.vmap(lambda zz: jnp.linalg.solve(zz * eye - loop.A.astype(cd), B))(z)
-    return jnp.einsum("im,fmj->fij", loop.C.astype(cd), X)
+    A, C = loop.A.astype(cd), loop.C.astype(cd)
+    return _map(lambda zz: C @ jnp.linalg.solve(zz * eye - A, B), z, 0)
 
 
 def sensitivity(G):
     """(…, n, n) input sensitivity S = (I + L_i)⁻¹ = (I − G)⁻¹ of a response G (…, n, n)."""
     eye = jnp.eye(G.shape[-1], dtype=G.dtype)
-    return jnp.linalg.inv(eye - G)
+    return _map(lambda g: jnp.linalg.inv(eye - g), G, 2)
 
 
 def loop_at_a_time(G):
@@ -161,7 +174,7 @@ def loop_at_a_time(G):
 
 def _sigma_max(M):
     """(…,) largest singular value of M (…, n, n)."""
-    return jnp.linalg.svd(M, compute_uv=False)[..., 0]
+    return _map(lambda m: jnp.linalg.svd(m, compute_uv=False)[0], M, 2)
 
 
 def mu_upper_bound(M):
@@ -172,8 +185,7 @@ def mu_upper_bound(M):
         d = stability._balance(jnp.where(nz, jnp.abs(jnp.where(nz, Mf, 1.0)), 0.0))
         return jnp.minimum(_sigma_max(Mf), _sigma_max(Mf * d[None, :] / d[:, None]))
 
-    flat = M.reshape((-1,) + M.shape[-2:])
-    return jax.vmap(one)(flat).reshape(M.shape[:-2])
+    return _map(one, M, 2)
 
 
 def disk_peaks(G):
@@ -364,7 +376,7 @@ def point_margins(loop: InputLoop, f_hz, L, max_crossovers: int = MAX_CROSSOVERS
 @functools.partial(jax.jit, static_argnames=("cfg", "max_crossovers"))
 def _points_jit(model, gains, cfg, ops, f_hz, max_crossovers):
     loops = input_loops(model, gains, cfg, ops)
-    return jax.vmap(lambda lp: point_margins(lp, f_hz, cfg.L, max_crossovers))(loops)
+    return jax.lax.map(lambda lp: point_margins(lp, f_hz, cfg.L, max_crossovers), loops)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
@@ -436,7 +448,7 @@ def loop_margins(model: Model, gains: Gains, cfg: RolloutConfig, ops: stability.
 
 @functools.partial(jax.jit, static_argnames=("max_crossovers",))
 def _loops_jit(loops, f_hz, L, max_crossovers):
-    return jax.vmap(lambda lp: point_margins(lp, f_hz, L, max_crossovers))(loops)
+    return jax.lax.map(lambda lp: point_margins(lp, f_hz, L, max_crossovers), loops)
 
 
 def report(loops: InputLoop, L: float, f_hz=None, joint_names=None, max_crossovers: int = MAX_CROSSOVERS) -> dict:
@@ -530,20 +542,20 @@ def disk_margin_smooth(model, gains, cfg: RolloutConfig, ops, f_hz, temperature:
     temperature·log(P F)), so it lies below the grid's disk margin. Differentiable in the gains
     (distinct largest singular values)."""
     loops = input_loops(model, gains, cfg, ops)
-    mu = jax.vmap(lambda lp: disk_peaks(frequency_response(lp, f_hz, cfg.L))[0])(loops)  # (P, F)
+    mu = jax.lax.map(lambda lp: disk_peaks(frequency_response(lp, f_hz, cfg.L))[0], loops)  # (P, F)
     return 1.0 / _smax(mu.ravel(), temperature)
 
 
 def loop_disk_margins_smooth(model, gains, cfg: RolloutConfig, ops, f_hz, temperature: float = 1e-3):
     """(n,) smooth loop-at-a-time disk margins α_j = 1 / smax over (P, F) of |S_jj − 1/2|."""
     loops = input_loops(model, gains, cfg, ops)
-    mjj = jax.vmap(lambda lp: disk_peaks(frequency_response(lp, f_hz, cfg.L))[1])(loops)  # (P, F, n)
+    mjj = jax.lax.map(lambda lp: disk_peaks(frequency_response(lp, f_hz, cfg.L))[1], loops)  # (P, F, n)
     return 1.0 / _smax(mjj.reshape(-1, mjj.shape[-1]), temperature, axis=0)
 
 
 def _smooth_crossovers(model, gains, cfg, ops, f_hz, max_crossovers):
     loops = input_loops(model, gains, cfg, ops)
-    return jax.vmap(lambda lp: crossovers(lp, jnp.asarray(f_hz), cfg.L, max_crossovers))(loops)
+    return jax.lax.map(lambda lp: crossovers(lp, jnp.asarray(f_hz), cfg.L, max_crossovers), loops)
 
 
 def phase_margins_smooth(model, gains, cfg: RolloutConfig, ops, f_hz, temperature: float = 1.0,

@@ -215,7 +215,8 @@ def _balance(A, sweeps: int = 12):
     def sweep(_, d):
         B = off * d[None, :] / d[:, None]
         r, c = B.sum(axis=1), B.sum(axis=0)
-        return d * jnp.where((r > 0) & (c > 0), jnp.sqrt(r / jnp.where(c > 0, c, 1.0)), 1.0)
+        ok = (r > 0) & (c > 0)  # a state without off-diagonal entries keeps its scale (and a finite gradient)
+        return d * jnp.sqrt(jnp.where(ok, r / jnp.where(ok, c, 1.0), 1.0))
 
     return jax.lax.fori_loop(0, sweeps, sweep, jnp.ones(A.shape[-1], A.dtype))
 
