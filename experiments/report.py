@@ -114,13 +114,17 @@ def hunting_text(h: dict) -> str:
 def loop_margin_report(run, gains, n_points: int) -> dict:
     """``hydrojax.margins.loop_margins`` of a gain set at the ``n_points`` operating points of the
     task (those of ``hydrojax.stability.analyse``), with the points' times [s] added (``t_s``, and
-    the worst point's)."""
+    the worst point's); {"error": why} when no margin can be read (a response that is not finite:
+    a closed-loop pole on the unit circle)."""
     from hydrojax import margins, stability
 
     q_d = run.ref.q_d
     idx = stability.point_indices(q_d.shape[0] - 1, n_points)
     ops = stability.operating_points(run.model, q_d, run.rcfg, n_points)
-    rep = margins.loop_margins(run.model, gains, run.rcfg, ops, joint_names=run.model.body.joint_names)
+    try:
+        rep = margins.loop_margins(run.model, gains, run.rcfg, ops, joint_names=run.model.body.joint_names)
+    except ValueError as err:
+        return {"error": str(err)}
     rep["t_s"] = (idx * run.rcfg.L).tolist()
     rep["worst"]["t_s"] = float(idx[rep["worst"]["index"]] * run.rcfg.L)
     for m in rep["min_along_task"].values():

@@ -231,7 +231,7 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
         "before": tab0,
         "after": tab1,
         "stability": {k: {kk: v[kk] for kk in ("rho_max", "margin", "stable", "worst", "gain_margin_m_bar",
-                                                "gain_margin_all", "delay_margin_samples", "hunting")}
+                                                "gain_margin_all", "delay_margin_samples", "loop_margins", "hunting")}
                       for k, v in stab.items()},
         "heldout": held,
         "held_joints": held_still,
