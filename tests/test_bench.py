@@ -19,6 +19,7 @@ def short_run():
     return build.build(config.load(overrides=bench._overrides(0.2)))
 
 
+@pytest.mark.slow
 def test_pinocchio_loop_matches_rollout(short_run):
     """The Python loop of pin.aba + numpy hydraulics is the same closed loop as the JAX rollout."""
     r = short_run
@@ -30,6 +31,7 @@ def test_pinocchio_loop_matches_rollout(short_run):
     assert np.max(np.abs(q_pin[-1] - q_pin[0])) > 1e-6, "the arm should move over the horizon"
 
 
+@pytest.mark.slow
 def test_pinocchio_loop_with_substeps(short_run):
     import dataclasses
 
@@ -41,6 +43,7 @@ def test_pinocchio_loop_with_substeps(short_run):
     assert np.max(np.abs(q_pin - np.asarray(traj.q))) < bench.PIN_TOL
 
 
+@pytest.mark.slow
 def test_kernel_count_reports_the_loop_body(short_run):
     r = short_run
     # the shapes of test_pinocchio_loop_matches_rollout (K = 300): the compile cache has the program
@@ -49,6 +52,7 @@ def test_kernel_count_reports_the_loop_body(short_run):
     assert len(k["while_bodies"]) >= 1 and all(n > 0 for n in k["while_bodies"]) and k["total"] >= max(k["while_bodies"])
 
 
+@pytest.mark.slow
 def test_short_mode_runs(tmp_path):
     assert bench.main(["--short", "--out", str(tmp_path)]) == 0
     res = json.loads((tmp_path / "bench.json").read_text())

@@ -46,6 +46,7 @@ def test_reference_reproduces_the_circle(run):
     assert np.max(np.abs(np.asarray(run.ref.q_d[1] - run.ref.q_d[0]))) < 1e-8
 
 
+@pytest.mark.slow
 def test_unreachable_circle_is_a_clear_error(run):
     task = CircleTask(centre=(9.0, 0.0, 1.0), radius=0.3, revolutions=0.001)
     with pytest.raises(ValueError, match="misses the circle|joint limits"):
@@ -108,6 +109,7 @@ def test_blocked_rollout_equals_one_plain_scan(small):
     assert bool(got.diverged) == bool(np.any(div))
 
 
+@pytest.mark.slow
 def test_error_shrinks_when_gains_grow(run):
     """Within the stable range, a larger m̄ (all PID gains scale with it) tracks better."""
     errs = []
@@ -118,6 +120,7 @@ def test_error_shrinks_when_gains_grow(run):
     assert errs[0] > errs[1] > errs[2], errs
 
 
+@pytest.mark.slow
 def test_destabilising_gains_are_flagged(run):
     g = Gains(m_bar=run.gains.m_bar * 300, zeta=run.gains.zeta * 0.05, omega_n=run.gains.omega_n * 20)
     tr = rollout_jit(run.model, g, run.ref.q_d, run.rcfg)
@@ -191,6 +194,7 @@ def test_shipped_configs_load():
         config.load(f)
 
 
+@pytest.mark.slow
 def test_simulate_command_writes_results(tmp_path):
     from experiments import simulate
 

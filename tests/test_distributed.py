@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 # 3 plants, one per device per call (2 calls, the last padded), 50 control periods of the circle's start
@@ -42,6 +43,7 @@ def _wait(p, what):
     return out
 
 
+@pytest.mark.slow
 def test_two_processes_equal_one(tmp_path):
     port = _free_port()
     dist = [_start(["--distributed", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",

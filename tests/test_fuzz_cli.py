@@ -23,6 +23,8 @@ import pytest
 from experiments import cli
 from experiments.safety import LOCK_NAME, NON_FINITE_KEY
 
+pytestmark = pytest.mark.slow  # the commands end to end, in-process: bad inputs, Ctrl-C, diverged runs
+
 SHORT = "[task]\nrevolutions = 0.002\nramp = 0.05\n"  # ~0.06 s of the circle
 ARM_TOML = (cli.Path(__file__).resolve().parents[1] / "hydrojax" / "arms" / "hydraulic_arm.toml").read_text()
 GOOD_GAINS = {"m_bar": [0.0032, 0.0128, 0.0032, 0.0032, 0.0008, 0.0016], "zeta": [1.0] * 6, "omega_n": [20.0] * 6}
@@ -310,6 +312,7 @@ def test_random_valid_configs_give_no_nan(seed, tmp_path, capsys):
     assert all(math.isfinite(res["errors_mm"][s][a]) for s in ("rms", "max") for a in "xyz")
 
 
+@pytest.mark.slow
 def test_random_valid_montecarlo_gives_no_nan(tmp_path, capsys):
     """A small study with random (valid) numbers in every entry of the default uncertainty: every
     per-plant number finite (null only for a diverged plant), the document strict JSON. The

@@ -42,6 +42,7 @@ def at_rest():
 
 
 @pytest.mark.parametrize("joint,r", [(3, 0.3), (0, 0.15)])
+@pytest.mark.slow
 def test_predicted_cycle_is_the_simulated_one(at_rest, joint, r):
     """The default gains at rest, the play of one joint on (J4 at 0.3 mA, J1 at its nominal
     0.15 mA), kicked by 20 encoder counts: the loop hunts. The harmonic-balance prediction gives
@@ -69,6 +70,7 @@ def test_predicted_cycle_is_the_simulated_one(at_rest, joint, r):
     assert others == [], f"joints without play predicted to hunt: {others}"
 
 
+@pytest.mark.slow
 def test_loop_assembly_is_the_certificates_map(at_rest):
     """The rank-one assembly of the loop from the Jacobian blocks, valve slope 1, is the one-period
     map that the certificate linearises (``stability.jacobian``), to rounding."""
@@ -80,6 +82,7 @@ def test_loop_assembly_is_the_certificates_map(at_rest):
     np.testing.assert_allclose(A, A_ref, rtol=0, atol=1e-12 * np.abs(A_ref).max())
 
 
+@pytest.mark.slow
 def test_no_valve_nonlinearity_no_cycle(at_rest):
     model, gains, cfg, q_d = at_rest
     cfg = dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, hysteresis=False))
@@ -87,6 +90,7 @@ def test_no_valve_nonlinearity_no_cycle(at_rest):
     assert all(v is None for v in hunting.hunting(model, gains, cfg, ops).values())
 
 
+@pytest.mark.slow
 def test_stability_command_reports_the_valve_cycles(tmp_path, capsys):
     """``hydrojax stability`` predicts the cycles with the arm's own play and dead zone on (they
     are off in the nominal plant it linearises) and writes them to stability.json."""

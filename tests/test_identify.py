@@ -20,6 +20,8 @@ from hydrojax.types import PlantOptions
 from tuning import identify as idf
 from tuning.montecarlo import plant_noise
 
+pytestmark = pytest.mark.slow  # one identification fit of a logged run, shared by the module (a long compile)
+
 NAMES = ("beta_e", "Cd_w", "B_m", "payload", "nl.hysteresis")  # hysteresis: off in this plant, no information
 TRUE = {"beta_e": [0.8, 1.2], "Cd_w": [1.1, 0.9], "B_m": [1.5, 0.7], "payload": [0.8], "nl.hysteresis": [1.0] * 2}
 SIGMA_P = 2e4  # [Pa] pressure sensor noise
@@ -53,6 +55,7 @@ def setup():
     return model, short, long, truth
 
 
+@pytest.mark.slow
 def test_recovers_the_perturbed_plant_within_its_intervals(setup):
     _, short, long, truth = setup
     for res in (short, long):

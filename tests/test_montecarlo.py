@@ -83,6 +83,7 @@ def _plant(models, axes, i):
     return stability.plant_at(models, axes, i)
 
 
+@pytest.mark.slow
 def test_sampler_reproducible_and_in_support(setup):
     model, _, _, spec, _ = setup
     key = jax.random.PRNGKey(7)
@@ -117,6 +118,7 @@ def test_sampler_reproducible_and_in_support(setup):
     assert models.hyd.rho is model.hyd.rho, "unsampled leaves are the nominal ones (broadcast by vmap)"
 
 
+@pytest.mark.slow
 def test_vmapped_batch_equals_plants_one_by_one(setup):
     model, gains, ref, spec, (models, axes, keys, res) = setup
     N, K = N_TEST, K_TEST
@@ -140,6 +142,7 @@ def test_vmapped_batch_equals_plants_one_by_one(setup):
     assert s["guard_use_worst"] == res["joint_max"].max() / 0.5
 
 
+@pytest.mark.slow
 def test_diverging_plant_is_flagged_and_isolated(setup):
     model, gains, ref, spec, _ = setup
     key = jax.random.PRNGKey(5)
@@ -185,6 +188,7 @@ SHARD_SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_sharded_over_two_host_devices_equals_unsharded(setup, sharded_proc):
     """Each chunk of 2 plants split one per forced host device, against the unsharded batch."""
     *_, (models, axes, keys, res) = setup

@@ -91,6 +91,7 @@ def test_parity_builtin_arm(arm):
     _assert_parity(result, f"built-in arm {urdf.name} (payload {float(model.body.payload_mass):g} kg, armature N² J_m)")
 
 
+@pytest.mark.slow
 def test_parity_random_chain(chain):
     body, path, info = chain
     result = compare(body, path, n_samples=SAMPLES, seed=7)
@@ -131,6 +132,7 @@ def test_loader_merges_fixed_joints_like_pinocchio(chain, pin_reference):
     np.testing.assert_allclose(np.asarray(bare.tool_p), tool.translation, atol=1e-12, err_msg=f"tool_p, {path.name}")
 
 
+@pytest.mark.slow
 def test_mass_matrix_symmetric_positive_definite(chain):
     body, path, _ = chain
     states = [jnp.asarray(x) for x in sample_states(body, SAMPLES, seed=7)]
@@ -152,6 +154,7 @@ def chain3(tmp_path_factory):
     return _load_chain(tmp_path_factory, CHAINS[0])
 
 
+@pytest.mark.slow
 def test_jit_and_vmap_match_unbatched_calls(chain3):
     """jit(vmap) of every dynamics function (through the bridge's quantities) == unbatched eager calls."""
     body, path, _ = chain3
@@ -210,11 +213,13 @@ def _check_gradient(model, seed, what):
     assert err_fd <= 1e-6, f"d(aba)/dq on {what}: jacfwd vs central finite differences rel err {err_fd:.3e}"
 
 
+@pytest.mark.slow
 def test_forward_dynamics_gradient_wrt_q(chain3):
     body, path, _ = chain3
     _check_gradient(body, 9, path.name)
 
 
+@pytest.mark.slow
 def test_forward_dynamics_gradient_builtin_arm(arm):
     model, urdf = arm
     _check_gradient(model, 2, f"built-in arm {urdf.name}")
@@ -284,6 +289,7 @@ def test_axis_frame_is_a_rotation_onto_the_joint_axis(axis):
     np.testing.assert_allclose(A[:, 2], a, atol=1e-15)
 
 
+@pytest.mark.slow
 def test_two_joint_test_arm_is_the_built_in_arm_with_its_wrist_locked():
     """The tests' two-joint arm (tests/cases.py) is the built-in arm with joints 3-6 held at the
     nominal posture: the same mass matrix block, gravity and bias forces of joints 1-2, and tool

@@ -51,6 +51,7 @@ def test_nan_and_missing_column_name_line_and_column(tmp_path):
         read_path_csv(p)
 
 
+@pytest.mark.slow
 def test_unreachable_point_names_the_line(tmp_path, arm):
     model, q_nom = arm
     rows = ["t,x,y,z"] + [f"{0.1 * i:.1f},{2.6 + 0.01 * i},0,1.95" for i in range(5)]
@@ -60,6 +61,7 @@ def test_unreachable_point_names_the_line(tmp_path, arm):
         make_path_reference(model, task, 1e-2, q_nom)
 
 
+@pytest.mark.slow
 def test_path_reference_starts_at_rest_on_the_path(tmp_path, arm):
     model, q_nom = arm
     task = segments_path([2.6, -0.15, 1.95], [{"line": [2.7, -0.15, 1.95], "speed": 0.025},

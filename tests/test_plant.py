@@ -25,6 +25,7 @@ def q_nom():
     return jnp.asarray(hydrojax.arm.default_task()["q_nominal"])
 
 
+@pytest.mark.slow
 def test_rest_state_is_an_equilibrium(model, q_nom):
     s, u0 = plant.rest_state(model, q_nom)
     x_cmd = model.hyd.K_v * u0
@@ -52,6 +53,7 @@ def _integrator_loop(opts):
 
 
 @pytest.mark.parametrize("name,order", [("semi_implicit_euler", 1.0), ("rk4", 4.0)])
+@pytest.mark.slow
 def test_integrator_order(model, q_nom, name, order):
     """Slope of log(error) against log(dt) matches the method's order (diffrax-style check).
 
@@ -71,6 +73,7 @@ def test_integrator_order(model, q_nom, name, order):
     assert abs(slope - order) < 0.3, (name, slope, errs)
 
 
+@pytest.mark.slow
 def test_hydraulic_mode_from_full_plant(model, q_nom):
     """Linearise the full plant at rest: its fastest oscillatory mode matches
     sqrt(4 β_e (D N)² η / (V_t J)) with J = M_ii + N² J_m for the joint that dominates it
@@ -95,6 +98,7 @@ def test_hydraulic_mode_from_full_plant(model, q_nom):
     assert abs(w[-1] - w_h.max()) / w_h.max() < 0.1, (w[-3:], w_h)
 
 
+@pytest.mark.slow
 def test_plant_step_gradients(model, q_nom):
     """check_grads (fwd and rev) of one semi-implicit step w.r.t. a scaled state and the oil
     stiffness, supply pressure and payload (a rigid-body leaf)."""

@@ -68,6 +68,7 @@ def test_nan_and_bad_time_are_named(tmp_path):
         read_log(tmp_path / "nope.csv")
 
 
+@pytest.mark.slow
 def test_simulate_writes_a_log_that_identify_reads(tmp_path, capsys):
     from experiments import identify, simulate
 

@@ -58,6 +58,7 @@ def test_linearisation_equals_central_differences(small):
     assert err <= 1e-6, f"‖A − FD‖/‖A‖ = {err:.2e}"
 
 
+@pytest.mark.slow
 def test_certificate_agrees_with_simulation(run):
     """A gain set that diverges in simulation has ρ > 1 where it diverges; a stable one ρ < 1
     everywhere (and does not diverge)."""
@@ -104,6 +105,7 @@ def test_margin_gradient_matches_central_differences(small):
     assert np.linalg.norm(g - fd) / scale <= 1e-5, (g, fd)
 
 
+@pytest.mark.slow
 def test_stability_command_rejects_bad_gains_file(tmp_path, capsys):
     from experiments import cli
 
@@ -136,6 +138,7 @@ OPTION_SETS = [
 
 
 @pytest.mark.parametrize("opts", OPTION_SETS, ids=lambda o: ",".join(k for k, v in vars(o).items() if v is True) + "," + o.flow)
+@pytest.mark.slow
 def test_rest_stays_rest(run, q_nom, opts):
     """Zero reference motion for 1 s keeps the arm at rest for every plant option (drift ≤ 1e-9)."""
     q_d = jnp.broadcast_to(q_nom, (1001, q_nom.shape[0]))
@@ -145,6 +148,7 @@ def test_rest_stays_rest(run, q_nom, opts):
     assert drift <= 1e-9, f"drift {drift:.3g} rad with {opts}"
 
 
+@pytest.mark.slow
 def test_quantised_encoder_at_rest_on_a_count(run, q_nom):
     """With the quantised encoder a start exactly on an encoder count is rest too."""
     res = np.asarray(run.model.nl.encoder_res)
@@ -154,6 +158,7 @@ def test_quantised_encoder_at_rest_on_a_count(run, q_nom):
     assert float(jnp.max(jnp.abs(tr.q - q0))) <= 1e-9
 
 
+@pytest.mark.slow
 def test_relief_valve_bounds_the_load_pressure(run, q_nom):
     """Full valve opening against a joint moving the other way at its no-load speed: without the
     relief valve P_L overshoots the supply; with it |P_L| stays below P_relief + 10 % (the
@@ -191,6 +196,7 @@ def test_relief_flow_closed_form(run):
             assert float(dQ[0]) == pytest.approx(float(g) * 1.0, rel=1e-9, abs=1e-30)
 
 
+@pytest.mark.slow
 def test_friction_is_coulomb_at_task_speed(run):
     """At each moving joint's RMS speed on the task, friction is within 5 % of F_c."""
     qd = np.asarray(run.ref.q_d)
@@ -224,6 +230,7 @@ def _energy_run(model, opts, q0, v0, T=0.5, dt=5e-5):
     return float(jax.jit(energy)(s0)), np.asarray(es)  # jit: one program, not ~70 op-by-op ones
 
 
+@pytest.mark.slow
 def test_no_energy_created_with_the_valve_closed(run, q_nom):
     """Valve closed, lossless otherwise: with the directional efficiency the energy never grows;
     with the constant efficiency of eq. 5 it does (the load drives the motor backwards at times)."""
@@ -235,6 +242,7 @@ def test_no_energy_created_with_the_valve_closed(run, q_nom):
     assert esc.max() > e0c * 1.01
 
 
+@pytest.mark.slow
 def test_delay_blocks_reproduce_the_period_map(small):
     """The loop assembled from the Jacobian blocks with d extra samples of delay has the spectral
     radius of the directly linearised delayed map (d = 0 and 2), at 24 points."""
@@ -246,6 +254,7 @@ def test_delay_blocks_reproduce_the_period_map(small):
         np.testing.assert_allclose(built, direct, rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_certificate_study_rejects_bad_arguments(capsys, tmp_path):
     from experiments.studies import certificate
 
@@ -285,6 +294,7 @@ def test_participation_factors_are_the_eigenvalue_sensitivities():
     np.testing.assert_allclose(p3, [0.0, 1.0, 0.0], atol=1e-12)
 
 
+@pytest.mark.slow
 def test_stretch_rate_is_the_growth_of_the_frozen_product():
     """ρ(A_P^n ⋯ A_1^n)^(1/Pn) against numpy's own matrix powers and product (float64); a constant
     map gives its own ρ; a switched pair of stable maps whose product grows reads > 1 where
@@ -315,6 +325,7 @@ def test_stretch_rate_is_the_growth_of_the_frozen_product():
     assert float(stability.stretch_rate(fast, 10_000)) == pytest.approx(1.05, rel=1e-10)
 
 
+@pytest.mark.slow
 def test_plants_rho_and_rate_per_plant_and_near_the_frozen_radii(small):
     """Two sampled plants of the two-joint arm: the batched worst radius and rate equal each
     plant's own max ρ(A_k) and product of its maps; over a slowly varying stretch ρ̄ lies within
@@ -355,6 +366,7 @@ def test_state_labels_name_the_period_maps_states(small):
         assert x0[labels.index(f"{name} e(k-3)")] == 0.0
 
 
+@pytest.mark.slow
 def test_analyse_reports_the_worst_mode_its_states_and_margins(small):
     """The report of a stable gain set: its worst mode is the largest eigenvalue at the worst
     point (the modulus equals ρ_max), with its e-folding time L / |ln ρ|, the loop states that
@@ -381,6 +393,7 @@ def test_analyse_reports_the_worst_mode_its_states_and_margins(small):
     assert rep["rate_e_folding_s"] == pytest.approx(small.rcfg.L / -np.log(rep["rate_task"]), rel=1e-9)
 
 
+@pytest.mark.slow
 def test_analyse_names_a_non_finite_linearisation(small):
     """A plant whose one-period map is not finite (an oil stiffness of NaN) is a clear error naming
     how many operating points and where, not a report with NaN radii or a linear-algebra crash."""

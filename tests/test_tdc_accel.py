@@ -178,6 +178,7 @@ def run():
     return circle_case(revolutions_for(HORIZON, 20.0), speed=20.0, ramp=0.1)
 
 
+@pytest.mark.slow
 def test_closed_loop_with_noise(run):
     """Under the arm's encoder noise tdc_accel (a low cut-off, 10 Hz) tracks about as eq. 7 does,
     without diverging, and its cut-off reaches the loop (the currents differ from eq. 7's)."""

@@ -72,6 +72,7 @@ def _random_gains(run, seed):
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.slow
 def test_gradient_matches_central_differences(run, setup, seed):
     """dL/d(m̄, ζ, ω_n) from reverse mode vs central differences, component by component."""
     bounds, (vg, _) = setup["bounds"], setup["rev"]
@@ -108,6 +109,7 @@ def test_gradient_matches_central_differences(run, setup, seed):
     assert rel[worst] <= 1e-5, f"dL/d{names[worst]}: AD {grad_g[worst]:.10e} vs FD {fd[worst]:.10e} (rel {rel[worst]:.2e})"
 
 
+@pytest.mark.slow
 def test_forward_reverse_and_checkpointed_gradients_agree(run, setup):
     th0 = params.from_gains(_random_gains(run, 7), setup["bounds"])
     (l_rev, _), g_rev = setup["rev"][0](th0)
@@ -121,6 +123,7 @@ def test_forward_reverse_and_checkpointed_gradients_agree(run, setup):
     np.testing.assert_allclose(g_seg, g_rev, rtol=1e-11, atol=1e-13 * scale, err_msg="dL/dθ, segment=96 vs plain")
 
 
+@pytest.mark.slow
 def test_tuning_lowers_loss_and_resume_is_exact(setup, tmp_path):
     f, compiled = setup["f"], setup["rev"]
     th0 = jax.tree.map(jnp.zeros_like, setup["bounds"].lo)  # θ = 0: the defaults
@@ -142,6 +145,7 @@ def test_tuning_lowers_loss_and_resume_is_exact(setup, tmp_path):
     assert compiled[1]() == 1, "value+grad retraced"
 
 
+@pytest.mark.slow
 def test_diverging_loss_is_finite_with_finite_gradient(run, setup):
     th = jax.tree.map(jnp.zeros_like, setup["bounds"].lo)
     th = th._replace(m_bar=th.m_bar + 8.0, omega_n=th.omega_n + 8.0)  # m̄, ω_n ≈ 1000×: blows up at ~50 ms
@@ -288,6 +292,7 @@ def test_a_step_into_divergence_is_rejected():
         assert not any(r.history["diverged"]) and np.asarray(params.flatten(r.theta))[0] <= 0.3
 
 
+@pytest.mark.slow
 def test_lbfgs_tunes_the_closed_loop_and_stops_by_a_test(setup):
     """On the short closed-loop horizon the default loop lowers the loss and stops by its
     convergence test, not the cap."""
@@ -298,6 +303,7 @@ def test_lbfgs_tunes_the_closed_loop_and_stops_by_a_test(setup):
     assert res.best_loss < 0.7 * res.history["loss"][0]
 
 
+@pytest.mark.slow
 def test_robust_objective_gradient_matches_central_differences(run):
     """Entropic risk (the default) over 2 sampled plants (windows) + the stability-margin hinge
     (active: target below the loop's ρ) + the price of the held joints' integral rate: reverse mode
@@ -345,6 +351,7 @@ def test_robust_objective_gradient_matches_central_differences(run):
         assert err <= 1e-5, f"along a random direction: AD {ad:.10e} vs FD {fd:.10e} (|Δ|/‖∇‖ = {err:.2e})"
 
 
+@pytest.mark.slow
 def test_integral_price_is_a_constant_price_per_e_fold_of_ki_over_kp(circle):
     """The price of integral action against its closed form: Σ_j w_j log(r_j/r0_j) with
     r = Ki/Kp of the PID form (tdc_to_pid), zero at the start, d/d log ω_n = w_j = −d/d log ζ and
@@ -371,6 +378,7 @@ def test_integral_price_is_a_constant_price_per_e_fold_of_ki_over_kp(circle):
     np.testing.assert_array_equal(grad.m_bar, 0.0)
 
 
+@pytest.mark.slow
 def test_windows_of_a_path_with_an_orientation_per_sample(run):
     """A reference whose orientation changes along the path (R_d per sample, as on this arm's
     motion) is windowed with its orientations: the windowed loss equals the mean of the tracking
