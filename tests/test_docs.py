@@ -172,3 +172,25 @@ def test_library_and_commands_do_not_cite_the_notes():
             if NOTE_NAME.search((ROOT / f).read_text(encoding="utf-8")):
                 citing.add(f)
     assert citing == NOTE_CITES_PENDING, f"modules citing a note by path: {sorted(citing)}"
+
+
+# files that still name a study by its module path before the studies moved to
+# experiments/studies/ (the plant's files, to be reworded with their next change)
+MODULE_CITES_PENDING = {"hydrojax/arm.py", "hydrojax/arms/hydraulic_arm.toml"}
+
+
+def test_every_python_m_module_named_anywhere_exists():
+    """``python -m experiments.<...>`` in any tracked source, config or document names a module
+    that exists (the notes excepted: they are history)."""
+    import importlib.util
+
+    if not (ROOT / ".git").exists():
+        return
+    stale = {}
+    for f in _tracked():
+        if not f.endswith((".py", ".md", ".toml")) or f.startswith("docs/notes/"):
+            continue
+        for name in re.findall(r"python -m\s+(experiments(?:\.[A-Za-z_]+)+)", (ROOT / f).read_text(encoding="utf-8")):
+            if importlib.util.find_spec(name) is None:
+                stale.setdefault(f, set()).add(name)
+    assert set(stale) == MODULE_CITES_PENDING, f"files naming a module that does not exist: {stale}"

@@ -70,7 +70,7 @@ def test_nan_and_bad_time_are_named(tmp_path):
 
 @pytest.mark.slow
 def test_simulate_writes_a_log_that_identify_reads(tmp_path, capsys):
-    from experiments import identify, simulate
+    from experiments import cli, simulate
 
     log = tmp_path / "run.csv"
     assert simulate.main(["--horizon", "0.05", "--log", str(log), "--out", str(tmp_path / "sim"), "--no-figures"]) == 0
@@ -79,7 +79,9 @@ def test_simulate_writes_a_log_that_identify_reads(tmp_path, capsys):
     assert np.all(np.diff(lg.q[:, 0]) != 0) or np.ptp(lg.q, axis=0).max() > 0  # the arm moved
     bad = tmp_path / "bad.csv"
     bad.write_text(log.read_text().replace("q_3,", "q_x,", 1))
-    assert identify.main(["--log", str(bad), "--out", str(tmp_path / "id")]) == 2
-    assert "unknown columns ['q_x']" in capsys.readouterr().err
-    assert identify.main(["--log", str(log), "--params", "beta_e,nope", "--out", str(tmp_path / "id")]) == 2
+    # a bad log or parameter is one line on the commands' one error path, exit 2
+    assert cli.main(["identify", "--log", str(bad), "--out", str(tmp_path / "id")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("hydrojax identify: ") and "unknown columns ['q_x']" in err
+    assert cli.main(["identify", "--log", str(log), "--params", "beta_e,nope", "--out", str(tmp_path / "id")]) == 2
     assert "unknown parameter 'nope'" in capsys.readouterr().err
