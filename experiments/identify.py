@@ -23,35 +23,18 @@ claimed; its estimate stays near the nominal value.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
 from pathlib import Path
 
 
-def toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(float(v)) if isinstance(v, float) else str(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {v!r} to TOML")
-
-
 def write_toml(path, tables: dict, header: str = "") -> str:
-    """Write {section: {key: value}} (one level of tables, values numbers / strings / lists)."""
-    lines = [header.rstrip()] if header else []
-    for section, table in tables.items():
-        lines += ["", f"[{section}]"]
-        for key, v in table.items():
-            lines.append(f"{key} = {toml_value(v)}")
-    from experiments.safety import write_text
+    """Write {section: {key: value}} atomically as TOML (``experiments.config.to_toml``, the writer
+    of ``hydrojax config show``), after the ``header`` comment lines."""
+    from experiments import config, safety
 
-    return write_text(path, "\n".join(lines).lstrip("\n") + "\n")
+    return safety.write_text(path, (header.rstrip() + "\n\n" if header else "") + config.to_toml(tables) + "\n")
 
 
 def identified_tables(params: dict, result, payload: float) -> dict:
