@@ -197,6 +197,7 @@ def loop_margins(f_hz, Lj, margins_j: dict, t, disk, pm_along: dict, path, joint
     an.grid(alpha=0.3)
     t = np.asarray(t)
     at.plot(t, np.asarray(disk), "k.-", lw=1, label="MIMO disk margin")
+    at.set_ylim(0.0, 1.3 * float(np.max(disk)))
     at.set_ylabel("disk margin α [-]")
     at.set_xlabel("t [s]")
     at2 = at.twinx()

@@ -124,10 +124,12 @@ def loop_margin_report(run, gains, n_points: int) -> dict:
     q_d = run.ref.q_d
     idx = stability.point_indices(q_d.shape[0] - 1, n_points)
     ops = stability.operating_points(run.model, q_d, run.rcfg, n_points)
+    t0 = time.perf_counter()
     try:
         rep = margins.loop_margins(run.model, gains, run.rcfg, ops, joint_names=run.model.body.joint_names)
     except ValueError as err:
         return {"error": str(err)}
+    rep["wall_s"] = time.perf_counter() - t0  # compile included
     rep["t_s"] = (idx * run.rcfg.L).tolist()
     rep["worst"]["t_s"] = float(idx[rep["worst"]["index"]] * run.rcfg.L)
     for m in rep["min_along_task"].values():
