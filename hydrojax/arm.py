@@ -162,7 +162,7 @@ def default_task() -> dict:
 
 def gains_table(params: dict | None = None) -> dict:
     """The [gains] table of an actuator TOML (built-in: found by the Chang & Jung procedure,
-    ``python -m experiments.default_gains``): {m_bar, zeta, omega_n: list} for the keys present,
+    ``python -m experiments.studies.default_gains``): {m_bar, zeta, omega_n: list} for the keys present,
     each 1 or n values; {} when the table has none."""
     table = (load_params() if params is None else params).get("gains", {})
     return {k: list(np.atleast_1d(table[k])) for k in ("m_bar", "zeta", "omega_n") if k in table}

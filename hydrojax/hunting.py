@@ -24,7 +24,7 @@ play on give the simulated cycle's frequency within 10 % and its amplitude withi
 Where the task moves a joint steadily its play stays on one branch and the cycle may not start;
 where it can (a joint at rest, noise) the prediction is the cycle's size.
 
-Known limits (experiments/CERTIFICATE.md, last section): with the dead zone in series it came out
+Known limits (measured against the certificate study, ``experiments.studies.certificate``): with the dead zone in series it came out
 1.6–1.7× high in amplitude and about 30 % low in frequency on the moving circle; a joint the task
 holds still (J5) gets a large cycle that only grows from a disturbance it never sees
 (``grows_from_mA`` says so); where the linear loop itself is unstable at the point, the cycle found

@@ -248,7 +248,7 @@ def _tangent_everywhere(carry: Carry, gains: Gains) -> Carry:
     growing, and does so again in each of the three nested scans (segments, blocks, periods);
     after one period every entry depends on the gains anyway, so starting from "all" gives the
     same program after one trace per scan (tracing the robust objective's value+grad: measured
-    22.7 s → 10.0 s, experiments/PERF-NOTES.md)."""
+    22.7 s → 10.0 s)."""
     zero = 0.0 * sum(jnp.sum(g) for g in jax.tree.leaves(gains))
     return jax.tree.map(lambda x: x + zero.astype(x.dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, carry)
 
@@ -257,7 +257,7 @@ def _tangent_everywhere(carry: Carry, gains: Gains) -> Carry:
 # only when every buffer the body touches is <= 512 bytes (its thunk executor's sequential
 # threshold); otherwise each kernel goes through dependency tracking, ~3x the cost of a small
 # kernel. One loop over all K periods touches the (K, n) output arrays; blocks of 8 periods keep
-# the body's buffers at 8 x 6 float64 = 384 bytes (experiments/PERF-NOTES.md: 1.4-1.6x on the rollout).
+# the body's buffers at 8 x 6 float64 = 384 bytes (measured 1.4-1.6x on the rollout).
 BLOCK = 8
 
 
@@ -300,6 +300,5 @@ def effective_segment(K: int, segment: int) -> int:
     """Periods per checkpointed segment that ``rollout`` uses for K periods: ``segment`` rounded
     up to whole blocks of ``BLOCK`` when 0 < segment < K, else 0 (a single plain scan). Whole
     blocks keep the periods inside a segment in the blocked loop: a segment of 100 or 250 periods
-    ran as one unblocked scan, its value+grad twice as long as at 1000 (experiments/PERF-NOTES.md,
-    round 4)."""
+    ran as one unblocked scan, its value+grad twice as long as at 1000 (measured)."""
     return -(-segment // BLOCK) * BLOCK if 0 < segment < K else 0

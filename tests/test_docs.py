@@ -87,7 +87,7 @@ NOTES = {p.name for p in NOTES_DIR.glob("*.md")}
 NOTE_NAME = re.compile(r"\b(?:[A-Z][A-Z-]*NOTES|CERTIFICATE|MONTECARLO|RELIABILITY)\.md\b")
 # library modules that still cite a dated note by its path (the plant's modules, to be reworded
 # with their next change): the test below fails when this set is larger or smaller than the truth
-NOTE_CITES_PENDING = {"hydrojax/rollout.py", "hydrojax/hunting.py", "hydrojax/rbda/aligned.py", "hydrojax/spatial.py"}
+NOTE_CITES_PENDING = set()
 
 
 def _readme() -> str:
@@ -176,7 +176,7 @@ def test_library_and_commands_do_not_cite_the_notes():
 
 # files that still name a study by its module path before the studies moved to
 # experiments/studies/ (the plant's files, to be reworded with their next change)
-MODULE_CITES_PENDING = {"hydrojax/arm.py", "hydrojax/arms/hydraulic_arm.toml"}
+MODULE_CITES_PENDING = set()
 
 
 def test_every_python_m_module_named_anywhere_exists():

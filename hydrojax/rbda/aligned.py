@@ -15,7 +15,7 @@ Representation (Featherstone, RBDA §2.8, §2.13):
     (the same 36 multiplications as its 3×3 blocks, one kernel instead of several), but carried
     to the parent by the block formula of ``inertia_t`` (two 3×3 rotations and a shift by r),
     not by two dense 6×6 products.
-Measured against the alternatives (pure 3×3 blocks, scalars): experiments/PERF-NOTES.md.
+Measured against the alternatives (pure 3×3 blocks, scalars) by ``hydrojax bench``.
 
 The constants depend on the model's arrays only, so inside a ``lax.scan`` over periods (model
 closed over) XLA hoists them out of the loop; they cost nothing per period.
