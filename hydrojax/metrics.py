@@ -79,7 +79,7 @@ _pose_errors_jit = jax.jit(pose_errors)
 # Monte Carlo and over a stored trajectory by ``cycles``, so both report the same numbers.
 
 CYCLE_TAU_S = 2.0  # [s] time constant of the mean subtracted (corner 0.08 Hz; cycles of interest: 0.3-5 Hz)
-CYCLE_COUNTS = 5.0  # a cycle is at least this many encoder counts of amplitude (or 5 µm-class steps)
+CYCLE_COUNTS = 5.0  # a cycle is at least this many encoder counts of amplitude (``cycle_threshold``)
 GROWTH = 2.0  # a last-third amplitude this many times the middle third's, past e_guard / 4: still growing
 
 
@@ -103,10 +103,11 @@ def cycle_init(n: int, dtype) -> CycleStats:
 
 
 def cycle_threshold(model):
-    """(n,) [rad or m] the smallest amplitude called a cycle: CYCLE_COUNTS encoder counts (a joint
-    without quantisation: 1e-5 rad or m per count)."""
+    """(n,) [rad or m] the smallest amplitude called a cycle: CYCLE_COUNTS encoder counts, a count
+    taken as at least 1e-5 rad or m (the lift's 1 µm transducer sees cycles no tool point would:
+    5 µm of lift is no hunting)."""
     res = model.nl.encoder_res
-    return CYCLE_COUNTS * jnp.where(res > 0, res, 1e-5)
+    return CYCLE_COUNTS * jnp.maximum(res, 1e-5)
 
 
 def cycle_update(c: CycleStats, k, e, K: int, L: float, threshold) -> CycleStats:
