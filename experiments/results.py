@@ -62,6 +62,9 @@ class Claim(NamedTuple):
     fmt: str = ".4g"
 
 
+_AXES = (("x", "X"), ("y", "Y"), ("z", "Z"), ("3d", "in space"))
+_DECILES = ((10, "lower decile"), (50, "median"), (90, "upper decile"))
+
 CLAIMS = (
     *(Claim("simulate", f"{stat} tool error {a.upper()} [mm], default gains", f"errors_mm.{stat.lower()}.{a}", ".4f")
       for stat in ("RMS", "max") for a in "xyz"),
@@ -93,11 +96,12 @@ CLAIMS = (
     Claim("tune", "tuned gains: gain margin on m_bar [x]", "stability.after.gain_margin_m_bar", ".3g"),
     Claim("tune", "wall time in all [s]", "wall_s.total", ".3g"),
     Claim("plausibility", "sampled plants (default gains, whole task)", "plants", "d"),
-    *(Claim("plausibility", f"plants' RMS {a.upper()} [mm], {p}th percentile", f"rms.{a}.p{p}", ".3f")
-      for a in ("x", "y", "z", "3d") for p in (10, 50, 90)),
-    *(Claim("plausibility", f"Table 2's RMS {a.upper()}: percentile among the plants [%]", f"rms.{a}.table2_percentile", ".1f")
-      for a in ("x", "y", "z", "3d")),
-    Claim("plausibility", "Table 2's 3-D RMS between the plants' 10th and 90th percentile", "plausible", ""),
+    *(Claim("plausibility", f"plants' RMS tool error {name} [mm], {q}", f"rms.{a}.p{p}", ".3f")
+      for a, name in _AXES for p, q in _DECILES),
+    *(Claim("plausibility", f"the real arm's RMS tool error {name} (the paper's experiment): its percentile among "
+            "the plants [%]", f"rms.{a}.table2_percentile", ".1f") for a, name in _AXES),
+    Claim("plausibility", "the real arm's RMS error in space lies between the plants' lower and upper decile",
+          "plausible", ""),
 )
 
 _KEY = re.compile(r"([^.\[\]]+)|\[(\d+)\]")

@@ -60,9 +60,10 @@ def test_linearisation_equals_central_differences(small):
 
 @pytest.mark.slow
 def test_certificate_agrees_with_simulation(run):
-    """A gain set that diverges in simulation has ρ > 1 where it diverges; a stable one ρ < 1
-    everywhere (and does not diverge)."""
-    cfg = run.rcfg
+    """A gain set that diverges in simulation (its tracking error past 20 mm, the point where an
+    arm on a millimetre task is lost) has ρ > 1 where it diverges; a stable one ρ < 1 everywhere
+    (and does not diverge)."""
+    cfg = dataclasses.replace(run.rcfg, e_guard=0.02)
     ops = stability.operating_points(run.model, run.ref.q_d, cfg, 24)
     idx = stability.point_indices(run.ref.q_d.shape[0] - 1, 24)
     for factor in (16.0, 32.0, 64.0):  # the first factor on m_bar that diverges within the horizon
