@@ -284,7 +284,7 @@ def test_the_robust_objective_prices_the_integral_rate_of_a_held_joint_alone():
     bounds = params.default_bounds(gains, 10.0)
     nominal = lambda th: (0.0 * th.m_bar[0], {"terms": {}})  # noqa: E731
     parts = robust.robust_parts(nominal, model, lambda th: params.to_gains(th, bounds), None, rspec)
-    assert set(parts) == {"nominal", "risk", "margin", "integral", "loop_margin"}
+    assert set(parts) == {"nominal", "risk", "margin", "integral"}
     th0 = params.from_gains(gains, bounds)
     assert float(parts["integral"](th0)[0]) == pytest.approx(0.0, abs=1e-12)  # the θ round trip rounds
     g1 = gains._replace(omega_n=gains.omega_n * np.array([1.0, np.e]))

@@ -38,9 +38,11 @@ MARGIN_WIDTH = 1e-5  # [-] softplus width of the stability hinge in spectral rad
 # [loss per e-fold] price of a held joint's integral rate Ki/Kp (``integral_price``): ~2.5 % of
 # a tuned loss (~4) per e-fold, well above the stopping test's 0.2 % per iteration
 INTEGRAL_WEIGHT = 0.1
-# [loss per deg or dB] weight of the loop-margin hinges below their targets: 10° short of the
-# phase-margin target costs about twice a tuned nominal loss (~4)
-LOOP_MARGIN_WEIGHT = 1.0
+# [loss per deg or dB] weight of the loop-margin hinges below their targets when switched on
+# (``loop_margin_weight``; off by default: at 1 per degree, 45° and 6 dB on every joint pulled the
+# default run to the margins at the cost of 2.5x the nominal RMS Y error, and J5's 7.5° did not
+# reach 45° within 18 iterations)
+LOOP_MARGIN_WEIGHT = 0.0
 
 
 def _check(cond, name, what, value):
@@ -68,7 +70,8 @@ class RobustConfig:
         broken at its valve current, the others closed; ``hydrojax.margins``): phase margin at
         every gain crossover ≥ pm_target_deg [deg], gain margin at every phase crossover ≥
         gm_target_db [dB], at ``loop_margin_points`` operating points of the nominal loop;
-        loop_margin_weight [loss per deg or dB]: the hinges' weight below target (0: left out);
+        loop_margin_weight [loss per deg or dB]: the hinges' weight below target (0, the default:
+        left out; 1 makes 10° short of the phase-margin target cost about twice a tuned loss);
         loop_margin_width [deg or dB]: their softplus width.
     """
 
