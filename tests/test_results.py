@@ -65,7 +65,9 @@ def test_docs_results_md_is_rendered_from_results_json_alone():
     for row in doc["rows"]:
         c = claims[(row["source"], row["key"])]  # every row is a claim of the command's table
         assert row["text"] == results.fmt(row["value"], c.fmt), row
-        assert row["command"].startswith("hydrojax " + row["source"]), row
+        argv = results.SOURCES[row["source"]].argv
+        made_by = " ".join(argv[:2]) if argv[0] == "-m" else "hydrojax " + row["source"]  # a study: -m module
+        assert row["command"].replace("python -m", "-m", 1).startswith(made_by), row
         for field in ("commit", "cpu", "cores", "date"):
             assert row[field] not in (None, ""), (row["key"], field)
     # the numbers of the table are the rows' values and provenance, not the claims' descriptions

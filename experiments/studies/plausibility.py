@@ -104,6 +104,8 @@ def main(argv=None) -> int:
     ap.add_argument("--from", dest="source", metavar="RESULTS", help="a hydrojax montecarlo results.json to read instead of running")
     ap.add_argument("--out", default="out/plausibility", help="output folder (default out/plausibility)")
     args = ap.parse_args(argv)
+    safety.set_command_line(" ".join(["python -m experiments.studies.plausibility",
+                                      *(sys.argv[1:] if argv is None else argv)]))
     if args.n < 1:
         raise safety.UserError(f"--n: must be >= 1 plant, got {args.n}")
     with safety.locked_out(args.out, "plausibility") as out:
