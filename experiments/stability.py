@@ -66,11 +66,8 @@ def _run(args, cfg, out: Path) -> int:
     with safety.user_errors():  # a task too short to linearise, or a non-finite linearisation
         rep = stability.analyse(run.model, gains, run.ref.q_d, run.rcfg, n_points=args.points,
                                 margins=not args.no_margins, joint_names=run.model.body.joint_names)
-    if not args.no_margins:
-        try:
-            rep["loop_margins"] = loop_margin_report(run, gains, args.points)
-        except ValueError as err:  # a response that is not finite (a closed-loop pole on the unit circle)
-            rep["loop_margins"] = {"error": str(err)}
+    if not args.no_margins:  # {"error": why} when no margin can be read
+        rep["loop_margins"] = loop_margin_report(run, gains, args.points)
     if args.hunting_points:
         rep["hunting"] = valve_hunting(run, gains, args.hunting_points)
     rep["wall_s"] = time.perf_counter() - t0

@@ -202,10 +202,8 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
         stab[label] = stability.analyse(run.model, g, run.ref.q_d, run.rcfg, n_points=stability.DEFAULT_POINTS,
                                         joint_names=run.model.body.joint_names)
         stab[label]["hunting"] = valve_hunting(run, g)
-        try:  # the margins an engineer signs off: gain [dB] and phase [deg] per joint, the disk margin
-            stab[label]["loop_margins"] = loop_margin_report(run, g, 16)
-        except ValueError as err:  # a response that is not finite (a closed-loop pole on the unit circle)
-            stab[label]["loop_margins"] = {"error": str(err)}
+        # the margins an engineer signs off: gain [dB] and phase [deg] per joint, the disk margin
+        stab[label]["loop_margins"] = loop_margin_report(run, g, 16)
         print(f"stability {label}: " + report_text(stab[label]).replace("\n", "\n  "))
     stab_s = time.perf_counter() - t0
     t0 = time.perf_counter()

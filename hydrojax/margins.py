@@ -558,6 +558,21 @@ def _smooth_crossovers(model, gains, cfg, ops, f_hz, max_crossovers):
     return jax.lax.map(lambda lp: crossovers(lp, jnp.asarray(f_hz), cfg.L, max_crossovers), loops)
 
 
+def _pm_smooth(X: Crossovers, temperature):
+    pm = jnp.abs(phase_margin_deg(X.gain_L))  # (P, n, K)
+    return _softmin(jnp.moveaxis(pm, 1, 0).reshape(pm.shape[1], -1),
+                    jnp.moveaxis(X.gain_valid, 1, 0).reshape(pm.shape[1], -1), temperature, axis=1)
+
+
+def _gm_smooth(X: Crossovers, temperature):
+    safe = jnp.where(X.phase_valid, X.phase_L, -0.5)  # (P, n, K + 1)
+    gm = jnp.moveaxis(gain_margin_db(safe), 1, 0).reshape(X.phase_L.shape[1], -1)
+    v = jnp.moveaxis(X.phase_valid, 1, 0).reshape(gm.shape)
+    up = _softmin(gm, v & (gm > 0), temperature, axis=1)
+    down = -_softmin(-gm, v & (gm < 0), temperature, axis=1)
+    return up, down
+
+
 def phase_margins_smooth(model, gains, cfg: RolloutConfig, ops, f_hz, temperature: float = 1.0,
                          max_crossovers: int = MAX_CROSSOVERS):
     """(n,) [deg] smooth phase margins: per joint the soft-min (``temperature`` [deg]) of |PM| over
@@ -565,10 +580,7 @@ def phase_margins_smooth(model, gains, cfg: RolloutConfig, ops, f_hz, temperatur
     without a crossover. Each crossover's frequency moves with the gains (implicit derivative),
     so the gradient is the phase margin's total derivative while the set of crossovers stays the
     same (a crossover that appears or disappears changes the soft-min by a step)."""
-    X = _smooth_crossovers(model, gains, cfg, ops, f_hz, max_crossovers)  # (P, n, K)
-    pm = jnp.abs(phase_margin_deg(X.gain_L))
-    return _softmin(jnp.moveaxis(pm, 1, 0).reshape(pm.shape[1], -1),
-                    jnp.moveaxis(X.gain_valid, 1, 0).reshape(pm.shape[1], -1), temperature, axis=1)
+    return _pm_smooth(_smooth_crossovers(model, gains, cfg, ops, f_hz, max_crossovers), temperature)
 
 
 def gain_margins_smooth(model, gains, cfg: RolloutConfig, ops, f_hz, temperature: float = 0.1,
@@ -577,17 +589,19 @@ def gain_margins_smooth(model, gains, cfg: RolloutConfig, ops, f_hz, temperature
     soft-min (``temperature`` [dB]) of the positive ones (the gain may grow by that much; +inf
     when there is none) and the soft-max of the negative ones (the gain-reduction margin; −inf
     when none)."""
-    X = _smooth_crossovers(model, gains, cfg, ops, f_hz, max_crossovers)  # (P, n, K + 1)
-    safe = jnp.where(X.phase_valid, X.phase_L, -0.5)
-    gm = jnp.moveaxis(gain_margin_db(safe), 1, 0).reshape(X.phase_L.shape[1], -1)
-    v = jnp.moveaxis(X.phase_valid, 1, 0).reshape(gm.shape)
-    up = _softmin(gm, v & (gm > 0), temperature, axis=1)
-    down = -_softmin(-gm, v & (gm < 0), temperature, axis=1)
-    return up, down
+    return _gm_smooth(_smooth_crossovers(model, gains, cfg, ops, f_hz, max_crossovers), temperature)
+
+
+def phase_and_gain_margins_smooth(model, gains, cfg: RolloutConfig, ops, f_hz, pm_temperature: float = 1.0,
+                                  gm_temperature: float = 0.1, max_crossovers: int = MAX_CROSSOVERS):
+    """(pm (n,) [deg], (gm_up (n,), gm_down (n,)) [dB]): ``phase_margins_smooth`` and
+    ``gain_margins_smooth`` from one computation of the loops' crossovers."""
+    X = _smooth_crossovers(model, gains, cfg, ops, f_hz, max_crossovers)
+    return _pm_smooth(X, pm_temperature), _gm_smooth(X, gm_temperature)
 
 
 __all__ = ["InputLoop", "from_blocks", "balanced", "input_loop", "input_loops", "closed_loop", "frequency_grid",
            "frequency_response", "sensitivity", "loop_at_a_time", "mu_upper_bound", "disk_peaks", "disk_gain_db",
            "disk_phase_deg", "Crossovers", "crossovers", "phase_margin_deg", "gain_margin_db", "PointMargins",
            "point_margins", "loop_response", "loop_margins", "report", "disk_margin_smooth", "loop_disk_margins_smooth",
-           "phase_margins_smooth", "gain_margins_smooth", "F_MIN", "PER_DECADE", "MAX_CROSSOVERS"]
+           "phase_margins_smooth", "gain_margins_smooth", "phase_and_gain_margins_smooth", "F_MIN", "PER_DECADE", "MAX_CROSSOVERS"]

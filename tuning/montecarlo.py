@@ -540,10 +540,11 @@ def evaluate(models: Model, axes: Model, gains, q_d, p_d, rcfg, keys, *, chunk: 
     result = {f: np.concatenate(v) if v else np.zeros(empty.get(f, (0,))) for f, v in out.items()}
     K = q_d.shape[0] - 1
     thr = np.asarray(cycle_threshold(models))
+    names = list(models.body.joint_names)
     cyc = jax.tree.map(lambda *xs: np.concatenate(xs), *cyc) if cyc else None
     result["behaviour"] = [
         cycle_verdict(jax.tree.map(lambda x, i=i: x[i], cyc), K, rcfg.L, thr[i] if thr.ndim == 2 else thr,
-                      bool(result["diverged"][i]), describe_trip(result["tripped"][i]), rcfg.e_guard)
+                      bool(result["diverged"][i]), describe_trip(result["tripped"][i], names), rcfg.e_guard, names)
         for i in range(result["diverged"].shape[0])]
     result["interrupted"] = interrupted
     result["plants_done"] = int(result["diverged"].shape[0])

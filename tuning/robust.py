@@ -184,6 +184,7 @@ def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = Robu
     from hydrojax import margins, stability
 
     K = ref.q_d.shape[0] - 1
+    loop_on = rc.loop_margin_weight > 0
     length = min(int(round(rc.window_s / rcfg.L)), K)
     skip = min(int(round(skip_s / rcfg.L)), length - 1)
     return RobustSpec(
@@ -196,8 +197,9 @@ def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = Robu
         temperature=rc.temperature, margin_width=rc.margin_width,
         w_integral=rc.integral_weight * held_joints(model, ref.q_d, rcfg.L),
         integral_ref=None if gains0 is None else integral_rate(gains0),
-        loop_ops=stability.operating_points(model, ref.q_d, rcfg, rc.loop_margin_points),
-        f_hz=jnp.asarray(margins.frequency_grid(rcfg.L)), pm_target_deg=rc.pm_target_deg,
+        # the loop-margin hinges' points and grid only when they are on (off by default)
+        loop_ops=stability.operating_points(model, ref.q_d, rcfg, rc.loop_margin_points) if loop_on else None,
+        f_hz=jnp.asarray(margins.frequency_grid(rcfg.L)) if loop_on else None, pm_target_deg=rc.pm_target_deg,
         gm_target_db=rc.gm_target_db, w_loop_margin=rc.loop_margin_weight, loop_margin_width=rc.loop_margin_width)
 
 
@@ -214,13 +216,11 @@ def margin_penalty(model, gains, rcfg, ops, factor, rho_target, weight, width=MA
 def loop_margin_penalty(model, gains, rcfg, ops, f_hz, pm_target_deg, gm_target_db, weight, width=1.0):
     """(penalty, (pm (n,) [deg], gm (n,) [dB])): ``weight`` · width · Σ_j [softplus((PM* − pm_j)/width)
     + softplus((GM* − gm_j)/width)], pm and gm the smooth per-joint phase and gain margins over
-    the operating points ``ops`` (``hydrojax.margins.phase_margins_smooth``, ``gain_margins_smooth``:
-    soft-minima, so below the smallest margin along the task). A joint without a crossover has
+    the operating points ``ops`` (``hydrojax.margins.phase_and_gain_margins_smooth``: soft-minima, so below the smallest margin along the task). A joint without a crossover has
     no such margin to lose (it counts as the target met)."""
     from hydrojax import margins
 
-    pm = margins.phase_margins_smooth(model, gains, rcfg, ops, f_hz)
-    gm, _ = margins.gain_margins_smooth(model, gains, rcfg, ops, f_hz)
+    pm, (gm, _) = margins.phase_and_gain_margins_smooth(model, gains, rcfg, ops, f_hz)
     pm_ok = jnp.where(jnp.isfinite(pm), pm, pm_target_deg + 10 * width)
     gm_ok = jnp.where(jnp.isfinite(gm), gm, gm_target_db + 10 * width)
     pen = jnp.sum(jax.nn.softplus((pm_target_deg - pm_ok) / width)) * (pm_target_deg > 0)
