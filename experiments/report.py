@@ -65,7 +65,9 @@ def phases_table(results: dict) -> str:
 def behaviour_text(b: dict) -> str:
     """One line for ``hydrojax.metrics.cycles``' verdict, then one per cycling joint (amplitude in
     encoder counts and rad or m, frequency, growth between the last two thirds of the run)."""
-    head = {"tracks": "loop: tracks (no joint cycles by 5 encoder counts or more)",
+    from hydrojax.metrics import CYCLE_COUNTS
+
+    head = {"tracks": f"loop: tracks (no joint cycles by {CYCLE_COUNTS:g} encoder counts or more)",
             "limit cycle": "loop: LIMIT CYCLE (bounded)",
             "diverged": f"loop: DIVERGED ({b['reason']})"}[b["verdict"]]
     rows = [f"  {name}: ±{c['amplitude_counts']:.0f} counts (±{c['amplitude']:.3g} rad or m) at {c['frequency_hz']:.2f} Hz, "

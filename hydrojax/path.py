@@ -39,6 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hydrojax.dynamics import tool_pose
+from hydrojax.hydraulics import no_load_speed
 from hydrojax.task import Reference, path_distances, ramp_time, solve_ik
 
 REQUIRED = ("t", "x", "y", "z")
@@ -363,8 +364,6 @@ def make_path_reference(model, task: PathTask, L: float, q_nominal) -> Reference
         j = int(np.flatnonzero(out[k])[0])
         raise PathError(f"{task.where(src[k])} (path t = {s[k]:.3f} s): joint {body.joint_names[j]} would reach "
                         f"{qd[k, j]:.4g}, outside its limits [{lo[j]:.4g}, {hi[j]:.4g}]")
-    from hydrojax.hydraulics import no_load_speed
-
     v_max = SPEED_FRACTION * np.asarray(no_load_speed(model.hyd))
     speed = np.abs(np.diff(qd, axis=0)) / L
     fast = speed > v_max

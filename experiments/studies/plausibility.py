@@ -137,11 +137,10 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from experiments.cli import run_command  # noqa: F401  (the commands' error path)
     from experiments import safety
 
     try:
         sys.exit(main(sys.argv[1:]))
     except safety.UserError as err:
-        print(f"plausibility: {err}", file=sys.stderr)
+        print(f"python -m experiments.studies.plausibility: {err}", file=sys.stderr)
         sys.exit(safety.EXIT_USAGE)
