@@ -40,8 +40,8 @@ MARGIN_WIDTH = 1e-5  # [-] softplus width of the stability hinge in spectral rad
 INTEGRAL_WEIGHT = 0.1
 # [loss per deg or dB] weight of the loop-margin hinges below their targets when switched on
 # (``loop_margin_weight``; off by default: at 1 per degree, 45° and 6 dB on every joint pulled the
-# default run to the margins at the cost of 2.5x the nominal RMS Y error, and J5's 7.5° did not
-# reach 45° within 18 iterations)
+# default run to the margins at the cost of 2.5x the nominal RMS Y error, and its loss stalled near
+# 58 from 184 by iteration 18, far from the targets met)
 LOOP_MARGIN_WEIGHT = 0.0
 
 
