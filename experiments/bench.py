@@ -4,11 +4,13 @@ Measured after compilation (compile time reported apart), on the paper's 72 s ci
 (73 000 control periods of 1 ms, ramp included) with the built-in arm and default gains:
 
   forward     one closed-loop rollout (``rollout_jit``): plant-steps/s, real-time factor, kernels
-              per loop body, flops per control period (XLA cost analysis, ``period_flops``);
+              per loop body, flops per control period (XLA cost analysis, ``period_flops``), HLO
+              instructions and thunks executed per period and per innermost loop body with its
+              loop-state leaves (``hlo_counts``), leaves of the rollout's ``Carry``;
   grad        value + gradient of ``tuning.losses.tracking_loss`` w.r.t. the gains over the full
               circle, nested checkpointing (``RolloutConfig.segment``): time, ratio to the forward
-              rollout and to the forward loss, XLA temporaries (compiled memory analysis) and the
-              process's max RSS;
+              rollout and to the forward loss, HLO instructions per period, XLA temporaries
+              (compiled memory analysis) and the process's max RSS;
   pinocchio   the loop a user would otherwise write: Python over the periods, ``pin.aba`` plus
               numpy hydraulics (eq. 1 with hydrojax's smoothing, eq. 3, eq. 5, semi-implicit
               Euler, TDC eq. 7 with its one-sample delay and saturation). The first periods of
@@ -155,6 +157,105 @@ def count_kernels(compiled) -> dict:
     return {"total": txt.count(" fusion("), "while_bodies": per_body}
 
 
+# HLO instructions that cost nothing at run time on XLA:CPU (views of buffers, no thunk)
+FREE_OPS = frozenset({"parameter", "get-tuple-element", "tuple", "bitcast", "constant", "after-all"})
+
+
+def _hlo_computations(text: str) -> tuple:
+    """(entry name, {computation: [(opcode, called computations, trip count or None, result
+    shape)]}) of an HLO module's text (``compiled.as_text()`` or ``as_text(dialect="hlo")``)."""
+    import re
+
+    comps, cur, entry = {}, None, None
+    for line in text.split("\n"):
+        head = re.match(r"(ENTRY )?%?([\w.\-]+) .*\{\s*$", line)
+        if head and not line.startswith(" "):
+            cur = comps.setdefault(head.group(2), [])
+            entry = head.group(2) if head.group(1) else entry
+            continue
+        m = re.match(r"\s+(?:ROOT )?%?[\w.\-]+ = (.+?) ([a-z][\w\-]*)\(", line)
+        if cur is None or not m:
+            continue
+        called = []
+        for key in ("condition", "body", "calls", "to_apply"):
+            called += re.findall(rf"\b{key}=%?([\w.\-]+)", line)
+        for group in re.findall(r"branch_computations=\{([^}]*)\}", line):
+            called += [c.strip().lstrip("%") for c in group.split(",")]
+        trip = re.search(r'"known_trip_count":\{"n":"(\d+)"', line)
+        cur.append((m.group(2), called, int(trip.group(1)) if trip else None, m.group(1)))
+    return entry, comps
+
+
+def hlo_counts(text: str) -> dict:
+    """Instruction counts of an HLO module's text: the cost model of a loop on XLA:CPU (a few ns
+    per executed instruction, more per top-level kernel).
+
+      instructions  every instruction but the free ones (``FREE_OPS``: parameters, tuple element
+                    views, constants), a fusion counted by the instructions fused into it;
+      thunks        top-level instructions, each one kernel or copy at run time (a fusion is one);
+      executed_instructions, executed_thunks: the same summed over one run from the entry, each
+                    loop's body and condition times its trip count (XLA's ``known_trip_count``;
+                    1 where unknown);
+      loops         per while loop: ``trips``, its body's ``instructions`` and ``thunks`` per
+                    iteration, ``tuple_elements`` (leaves of the loop state: the carry, the inputs
+                    and outputs it slices, hoisted loop invariants) and ``innermost`` (no loop in
+                    its body).
+    """
+    import re
+
+    entry, comps = _hlo_computations(text)
+    memo: dict = {}
+
+    def cost(name: str, top: bool) -> tuple:
+        """(instructions, thunks, executed instructions, executed thunks, has a loop) of one
+        run of computation ``name`` (``top``: its instructions are thunks, not fused)."""
+        if (name, top) not in memo:
+            ins = th = ex_i = ex_t = 0
+            loop = False
+            for op, called, trip, _ in comps.get(name, []):
+                if op in FREE_OPS:
+                    continue
+                if op == "while":
+                    loop = True
+                    for c in called:
+                        ex_i, ex_t = ex_i + (trip or 1) * cost(c, True)[2], ex_t + (trip or 1) * cost(c, True)[3]
+                elif op == "fusion":
+                    i = cost(called[0], False)[0]
+                    ins, th, ex_i, ex_t = ins + i, th + top, ex_i + i, ex_t + top
+                elif op in ("call", "conditional") and called:
+                    for c in called:  # both branches of a conditional counted: an upper bound
+                        ci, ct, cei, cet, cl = cost(c, top)
+                        ins, th, ex_i, ex_t, loop = ins + ci, th + ct, ex_i + cei, ex_t + cet, loop or cl
+                else:
+                    ins, th, ex_i, ex_t = ins + 1, th + top, ex_i + 1, ex_t + top
+            memo[(name, top)] = (ins, th, ex_i, ex_t, loop)
+        return memo[(name, top)]
+
+    loops = []
+    for instrs in comps.values():
+        for op, called, trip, shape in instrs:
+            if op == "while":
+                body = called[1] if len(called) > 1 else called[0]  # condition=, body= in that order
+                bi, bt, _, _, inner = cost(body, True)
+                loops.append({"trips": trip, "instructions": bi, "thunks": bt, "innermost": not inner,
+                              "tuple_elements": len(re.findall(r"\w+\[[\d,]*\]", shape))})
+    _, _, ex_i, ex_t, _ = cost(entry, True) if entry else (0, 0, 0, 0, False)
+    return {"executed_instructions": ex_i, "executed_thunks": ex_t, "loops": loops}
+
+
+def loop_summary(compiled, periods: int) -> dict:
+    """``hlo_counts`` of a compiled program reduced to the figures per control period:
+    instructions and thunks executed per period (the whole run / ``periods``), and per innermost
+    loop (the period or its substeps, the holding state's Newton steps) the body's instructions
+    and its state's leaves."""
+    c = hlo_counts(compiled.as_text())
+    inner = [lp for lp in c["loops"] if lp["innermost"]]
+    return {"instructions_per_period": c["executed_instructions"] / periods,
+            "thunks_per_period": c["executed_thunks"] / periods,
+            "body_instructions": [lp["instructions"] for lp in inner],
+            "body_tuple_elements": [lp["tuple_elements"] for lp in inner], "loops": c["loops"]}
+
+
 def period_flops(model, gains, q_d, rcfg) -> dict:
     """XLA cost analysis of one control period compiled alone (``flops_period_program``) and of
     its loop-invariant part, the joint-aligned chain constants (``flops_invariant``), which XLA
@@ -280,6 +381,10 @@ def child_single(cache: str, dtype: str, repeat: int, segment: int, pin_periods:
     fwd = rollout_jit.lower(model, gains, ref.q_d, rcfg).compile()
     res["forward_compile_s"] = time.perf_counter() - t0
     res["kernels"] = count_kernels(fwd)
+    res["hlo"] = loop_summary(fwd, K)
+    from hydrojax.rollout import initial_carry
+
+    res["carry_leaves"] = len(jax.tree.leaves(initial_carry(model, gains, ref.q_d[0], rcfg)))
     res.update(period_flops(model, gains, ref.q_d, rcfg))
     res["loop_max_buffer_bytes"] = loop_buffers(fwd)
     traj = fwd(model, gains, ref.q_d)
@@ -351,7 +456,8 @@ def _value_and_grad(model, gains, ref, rcfg, segment: int, repeat: int, forward_
     gflat = np.concatenate([np.ravel(x) for x in jax.tree.leaves(grad)])
     if not np.all(np.isfinite(gflat)):
         raise AssertionError("non-finite gradient of the loss")
-    res.update(grad_compile_s=t["compile_s"], grad_s=t["best_s"], grad_median_s=t["median_s"])
+    res.update(grad_compile_s=t["compile_s"], grad_s=t["best_s"], grad_median_s=t["median_s"],
+               grad_hlo=loop_summary(vg, K))
     res.update(loss_value=float(value), grad=[float(x) for x in gflat], grad_ratio_forward=res["grad_s"] / forward_s,
                grad_ratio_loss=res["grad_s"] / res["loss_s"], grad_xla_temp_MB=t["temp_MB"])
     return res
@@ -476,6 +582,11 @@ def _child(args: list, env_extra: dict | None = None) -> dict:
     return _collect(_spawn(args, env_extra), args)
 
 
+def _hlo_line(h: dict) -> str:
+    return (f"{h['instructions_per_period']:,.0f} instructions and {h['thunks_per_period']:.0f} thunks executed per period; "
+            f"innermost loop bodies {h['body_instructions']} instructions, loop-state leaves {h['body_tuple_elements']}")
+
+
 def _table(res: dict) -> str:
     out = []
     for s in res["single"]:
@@ -486,10 +597,13 @@ def _table(res: dict) -> str:
                    f"kernels per loop body {s['kernels']['while_bodies']}, largest loop-state buffer "
                    f"{s.get('loop_max_buffer_bytes', '?')} B; {s.get('flops_per_period', float('nan')):,.0f} flops per period "
                    f"(+{s.get('flops_invariant', float('nan')):,.0f} loop-invariant)")
+        if "hlo" in s:
+            out.append(f"[{d}] forward HLO: {_hlo_line(s['hlo'])}; Carry pytree leaves {s['carry_leaves']}")
         if "grad_s" in s:
             out.append(f"[{d}] value+grad ({s['loss']}, segment {s['segment']}): {s['grad_s']:.3f} s = "
                        f"{s['grad_ratio_forward']:.2f}x forward rollout, {s['grad_ratio_loss']:.2f}x forward loss; "
                        f"XLA temp {s['grad_xla_temp_MB']:.1f} MB; process max RSS {s['max_rss_MB']:.0f} MB; compile {s['grad_compile_s']:.1f} s")
+            out.append(f"[{d}] value+grad HLO: {_hlo_line(s['grad_hlo'])}")
         if "pin_us_per_step" in s:
             out.append(f"[{d}] Pinocchio+numpy loop: {s['pin_us_per_step']:.2f} us/step (best of {len(s.get('pin_runs_s', [1]))} "
                        f"runs of {s['pin_periods']} periods, "

@@ -63,3 +63,112 @@ def test_short_mode_runs(tmp_path):
     for m in res["montecarlo"]:
         assert "rows" in m, m.get("error")
         assert all(r["steps_per_s"] > 0 and r["diverged"] == 0 for r in m["rows"])
+
+
+# The compiled HLO of the tiny scan below (XLA:CPU, jax 0.10), cut to what the counter reads: the
+# loop body runs a copy and three fusions (the counter's add, a*2+b, sin b): 4 thunks, 6
+# instructions (copy, add, broadcast, multiply, add, sine); 5 trips, 3 loop-state leaves.
+TINY_HLO = """HloModule jit_f, is_scheduled=true
+
+%fused_computation (param_0.1: f64[3], param_1.1: f64[3]) -> f64[3] {
+  %param_1.1 = f64[3]{0} parameter(1)
+  %constant.1 = f64[] constant(2)
+  %broadcast.2 = f64[3]{0} broadcast(%constant.1), dimensions={}
+  %mul.2 = f64[3]{0} multiply(%param_1.1, %broadcast.2)
+  %param_0.1 = f64[3]{0} parameter(0)
+  ROOT %add.2 = f64[3]{0} add(%mul.2, %param_0.1)
+}
+
+%wrapped_add_computation (param_0.2: s64[], param_1.2: s64[]) -> s64[] {
+  %param_0.2 = s64[] parameter(0)
+  %param_1.2 = s64[] parameter(1)
+  ROOT %add.4 = s64[] add(%param_0.2, %param_1.2)
+}
+
+%wrapped_sine_computation (param_0.3: f64[3]) -> f64[3] {
+  %param_0.3 = f64[3]{0} parameter(0)
+  ROOT %sin.2 = f64[3]{0} sine(%param_0.3)
+}
+
+%region_0.2 (arg_tuple.1: (s64[], f64[3], f64[3])) -> (s64[], f64[3], f64[3]) {
+  %arg_tuple.1 = (s64[], f64[3]{0}, f64[3]{0}) parameter(0)
+  %constant.4 = s64[] constant(1)
+  %get-tuple-element.8 = f64[3]{0} get-tuple-element(%arg_tuple.1), index=2
+  %get-tuple-element.7 = f64[3]{0} get-tuple-element(%arg_tuple.1), index=1
+  %get-tuple-element.6 = s64[] get-tuple-element(%arg_tuple.1), index=0
+  %copy.5 = f64[3]{0} copy(%get-tuple-element.8)
+  %wrapped_add = s64[] fusion(%get-tuple-element.6, %constant.4), kind=kLoop, calls=%wrapped_add_computation
+  %multiply_add_fusion = f64[3]{0} fusion(%copy.5, %get-tuple-element.7), kind=kLoop, calls=%fused_computation
+  %wrapped_sine = f64[3]{0} fusion(%copy.5), kind=kLoop, calls=%wrapped_sine_computation
+  ROOT %tuple.6 = (s64[], f64[3]{0}, f64[3]{0}) tuple(%wrapped_add, %multiply_add_fusion, %wrapped_sine)
+}
+
+%wrapped_compare_computation (param_0.4: s64[], param_1.3: s64[]) -> pred[] {
+  %param_0.4 = s64[] parameter(0)
+  %param_1.3 = s64[] parameter(1)
+  ROOT %lt.0 = pred[] compare(%param_0.4, %param_1.3), direction=LT
+}
+
+%region_1.3 (arg_tuple.3: (s64[], f64[3], f64[3])) -> pred[] {
+  %arg_tuple.3 = (s64[], f64[3]{0}, f64[3]{0}) parameter(0)
+  %constant.6 = s64[] constant(5)
+  %get-tuple-element.9 = s64[] get-tuple-element(%arg_tuple.3), index=0
+  ROOT %wrapped_compare = pred[] fusion(%get-tuple-element.9, %constant.6), kind=kLoop, calls=%wrapped_compare_computation
+}
+
+%while.6_computation (tuple.7: (s64[], f64[3], f64[3])) -> (s64[], f64[3], f64[3]) {
+  %tuple.7 = (s64[], f64[3]{0}, f64[3]{0}) parameter(0)
+  ROOT %while.0 = (s64[], f64[3]{0}, f64[3]{0}) while(%tuple.7), condition=%region_1.3, body=%region_0.2, backend_config={"known_trip_count":{"n":"5"}}
+}
+
+ENTRY %main.4 (x.1: f64[3], y.1: f64[3]) -> (f64[3], f64[3]) {
+  %x.1 = f64[3]{0} parameter(0)
+  %y.1 = f64[3]{0} parameter(1)
+  %constant.7 = s64[] constant(0)
+  %copy.9 = f64[3]{0} copy(%x.1)
+  %copy.10 = f64[3]{0} copy(%y.1)
+  %copy.11 = s64[] copy(%constant.7)
+  %tuple.2 = (s64[], f64[3]{0}, f64[3]{0}) tuple(%copy.11, %copy.9, %copy.10)
+  %call = (s64[], f64[3]{0}, f64[3]{0}) call(%tuple.2), to_apply=%while.6_computation
+  %while.9 = f64[3]{0} get-tuple-element(%call), index=2
+  %while.8 = f64[3]{0} get-tuple-element(%call), index=1
+  ROOT %tuple.5 = (f64[3]{0}, f64[3]{0}) tuple(%while.8, %while.9)
+}
+"""
+
+
+def test_hlo_counts_a_known_module():
+    """Counted by hand from TINY_HLO: body 6 instructions in 4 thunks, condition 1 in 1; the
+    entry's 3 copies once, the body and the condition 5 times each."""
+    c = bench.hlo_counts(TINY_HLO)
+    assert c["loops"] == [{"trips": 5, "instructions": 6, "thunks": 4, "innermost": True, "tuple_elements": 3}]
+    assert c["executed_instructions"] == 3 + 5 * (6 + 1)
+    assert c["executed_thunks"] == 3 + 5 * (4 + 1)
+
+
+def test_hlo_counts_grow_with_the_loop_body():
+    """Compiled for real: each extra sine in a scan's body is one more instruction per iteration
+    (a sine is neither fused away nor folded), and nesting the scan multiplies by the trips."""
+    import jax
+    import jax.numpy as jnp
+
+    def program(n_sin: int, outer: int):
+        def body(c, _):
+            a, b = c
+            for _ in range(n_sin):
+                b = jnp.sin(b)
+            return (a * 2.0, b), None  # the sines feed one output: one fusion, not duplicated
+
+        inner = lambda c, _: (jax.lax.scan(body, c, None, length=7)[0], None)  # noqa: E731
+        f = lambda x, y: jax.lax.scan(inner, (x, y), None, length=outer)[0]  # noqa: E731
+        return bench.hlo_counts(jax.jit(f).lower(jnp.ones(3), jnp.ones(3)).compile().as_text())
+
+    one, three = program(1, 1), program(3, 1)
+    (l1,), (l3,) = ([lp for lp in c["loops"] if lp["innermost"]] for c in (one, three))
+    assert l3["instructions"] - l1["instructions"] == 2, (l1, l3)
+    assert l1["trips"] == 7 and l1["tuple_elements"] >= 3
+    assert three["executed_instructions"] - one["executed_instructions"] == 7 * 2
+    nested = program(1, 4)
+    (ln,) = [lp for lp in nested["loops"] if lp["innermost"]]
+    assert ln["instructions"] == l1["instructions"]
+    assert nested["executed_instructions"] >= 4 * 7 * l1["instructions"]
