@@ -24,7 +24,8 @@ Measured after compilation (compile time reported apart), on the paper's 72 s ci
               printed);
   steps       (full mode) accuracy kept by 1 substep of 1 ms semi-implicit Euler against finer
               steps and RK4;
-  segments    (full mode) checkpoint segment length against gradient time and memory.
+  segments    (full mode) checkpoint segment length (0: every period's carry stored) against
+              gradient time, memory and thunks per period.
 
 float32 and float64 both (``--dtype``); their difference is reported as the max tool-position
 difference [mm] over the circle. Every part that needs its own JAX set-up (dtype, device
@@ -477,10 +478,11 @@ def child_grad(cache: str, dtype: str, repeat: int, segment: int) -> dict:
     K = ref.q_d.shape[0] - 1
     seg = effective_segment(K, segment)
     gcfg = dataclasses.replace(rcfg, segment=seg)
-    _, t = compile_and_time(jax.value_and_grad(lambda g: tracking_loss(model, g, ref, gcfg, LossWeights())[0]),
-                            (gains,), repeat)
+    vg, t = compile_and_time(jax.value_and_grad(lambda g: tracking_loss(model, g, ref, gcfg, LossWeights())[0]),
+                             (gains,), repeat)
     return {"dtype": dtype, "segment": seg, "periods": K, "grad_s": t["best_s"], "grad_median_s": t["median_s"],
-            "grad_compile_s": t["compile_s"], "grad_xla_temp_MB": t["temp_MB"], "max_rss_MB": peak_rss_mb()}
+            "grad_compile_s": t["compile_s"], "grad_xla_temp_MB": t["temp_MB"], "max_rss_MB": peak_rss_mb(),
+            "hlo": loop_summary(vg, K)}
 
 
 def child_mc(cache: str, dtype: str, repeat: int, batches: list, horizons: list) -> dict:
@@ -621,8 +623,10 @@ def _table(res: dict) -> str:
         if "error" in g:
             out.append(f"[segments] {g['error']}")
             continue
-        out.append(f"[{g['dtype']}] grad, segment {g['segment']:5d}: {g['grad_s']:.3f} s, XLA temp {g['grad_xla_temp_MB']:.1f} MB, "
-                   f"fresh-process max RSS {g['max_rss_MB']:.0f} MB")
+        ratio = f" = {g['grad_ratio_loss']:.2f}x forward loss" if "grad_ratio_loss" in g else ""
+        out.append(f"[{g['dtype']}] grad, segment {g['segment']:5d}: {g['grad_s']:.3f} s{ratio}, XLA temp {g['grad_xla_temp_MB']:.1f} MB, "
+                   f"fresh-process max RSS {g['max_rss_MB']:.0f} MB, compile {g['grad_compile_s']:.0f} s, "
+                   f"{g['hlo']['thunks_per_period']:.0f} thunks per period")
     for m in res.get("montecarlo", []):
         if "error" in m:
             out.append(f"[montecarlo] {m['error']}")
@@ -700,7 +704,7 @@ def _run(args, out: Path) -> int:
         jobs.append(("single", ["--child", "single", "--cache", c, "--dtype", d, "--out", str(out), "--repeat",
                                 str(repeat), "--arg", json.dumps(kw)], {}))
     if not short:
-        for S in (250, 1000, 3650):
+        for S in (0, 250, 1000, 3650):
             jobs.append(("segments", ["--child", "grad", "--cache", c, "--dtype", "float64", "--repeat", "2",
                                       "--arg", json.dumps({"segment": S})], {}))
     for d in mc_dtypes:
@@ -715,12 +719,15 @@ def _run(args, out: Path) -> int:
     # short mode: every child at once (timings are then only indicative); full: one after the other
     procs = [_spawn(a, e) for _, a, e in jobs] if short else [None] * len(jobs)
     for (kind, a, e), p in zip(jobs, procs):
+        t_child = time.perf_counter()
         try:
             r = _collect(p, a) if p is not None else _child(a, e)
         except RuntimeError as err:
             if kind == "single":
                 raise
             r = {"error": str(err), "args": a, "xla_flags": e.get("XLA_FLAGS", "")}
+        # wall time of the child from its start (short mode: all run at once, so from the common start)
+        r["child_wall_s"] = time.perf_counter() - (t_start if short else t_child)
         if kind == "steps":
             res["steps"] = r
         else:
@@ -735,6 +742,10 @@ def _run(args, out: Path) -> int:
         res["float32_vs_float64_joint"] = float(np.max(np.abs(a["q"] - b["q"])))
     ok = [r["steps_per_s"] for m in res["montecarlo"] if "rows" in m and m["devices"] == 2 for r in m["rows"]]
     res["montecarlo_best_2dev_steps_per_s"] = max(ok) if ok else None
+    loss64 = next((s["loss_s"] for s in res["single"] if s["dtype"] == "float64" and "loss_s" in s), None)
+    for g in res["segments"]:
+        if "grad_s" in g and loss64:  # the forward loss of the float64 single child, same run
+            g["grad_ratio_loss"] = g["grad_s"] / loss64
     res["bench_s"] = time.perf_counter() - t_start
     print("\n" + _table(res))
     safety.write_json(out / "bench.json", res, with_provenance=True)

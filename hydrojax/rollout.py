@@ -37,9 +37,10 @@ class RolloutConfig:
     """Static choices of the loop (hashable: changing one recompiles).
 
     controller: one of ``hydrojax.controllers.KINDS``. L: [s] sampling time. plant: ``PlantOptions``.
-    segment: control periods per checkpointed segment (0: no checkpointing; see tuning), rounded
-        up to whole blocks of ``BLOCK`` (``effective_segment``); K need not be a multiple of it
-        (the last segment is padded).
+    segment: control periods per checkpointed segment (0: one segment, the carry entering every
+        period stored for reverse mode: K × a few hundred bytes; see tuning), rounded up to whole
+        blocks of ``BLOCK`` (``effective_segment``); K need not be a multiple of it (the last
+        segment is padded). Every period is checkpointed either way (``rollout``).
     p_guard: [-] |P_L| beyond p_guard × P_relief (× P_s without relief) counts as divergence.
     v_guard: [-] |v| beyond v_guard × the joint's no-load speed counts as divergence.
     q_margin: [rad or m] beyond the joint limits counts as divergence.
@@ -220,16 +221,19 @@ def rollout(model: Model, gains: Gains, q_d, cfg: RolloutConfig = RolloutConfig(
     # doubled the compile time of a rollout and of its gradient; the padded periods repeat the
     # last reference row, come after every kept output, and so change neither values nor gradients).
     xs = pad_periods((q_d[:-1], noise), S or BLOCK)
+    # every period checkpointed: reverse mode stores the carry entering each period (a few
+    # hundred bytes) and recomputes the period's residuals from it in the backward loop. Storing
+    # the residuals themselves (hundreds of leaves, each its own stacked buffer and update per
+    # period) made value+grad 5.5x slower (1 200 periods, measured by ``hydrojax bench``). No cost
+    # without differentiation. prevent_cse=False inside a scan, as jax.checkpoint's docs advise
+    # (the scan already keeps XLA from merging the recomputation away; ~10 % faster).
+    step = jax.checkpoint(period, prevent_cse=False)
     if S:
-        # nested checkpointing: the backward pass stores one carry per segment and recomputes
-        # each segment's periods (themselves checkpointed) from it. prevent_cse=False inside a
-        # scan, as jax.checkpoint's docs advise (the scan already keeps XLA from merging the
-        # recomputation away; ~10 % faster).
-        step = jax.checkpoint(period, prevent_cse=False)
+        # nested: one carry stored per segment, each segment's periods recomputed from it
         inner = lambda c, x: blocked_scan(step, c, x)  # noqa: E731 (S is whole blocks)
         end, ys = _in_chunks(jax.checkpoint(inner, prevent_cse=False), carry, xs, S)
     else:
-        end, ys = blocked_scan(period, carry, xs)
+        end, ys = blocked_scan(step, carry, xs)
     ys = jax.tree.map(lambda y: y[:K], ys)
     q, v, P_L, u, sat, div = ys
     first = jnp.where(jnp.any(div), jnp.argmax(div), K)
