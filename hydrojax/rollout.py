@@ -192,8 +192,7 @@ def control_period(model: Model, gains: Gains, cfg: RolloutConfig, carry: Carry,
     carry = Carry(plant=new, ctrl=jax.tree.map(keep, carry.ctrl, ctrl), hys=keep(carry.hys, hys), phase=phase,
                   diverged=diverged,
                   tripped=jnp.where(carry.diverged, carry.tripped, flags))
-    sat = jnp.abs(u) >= model.hyd.u_max
-    return carry, (new.q, new.v, new.P_L, u, sat, diverged)
+    return carry, (new.q, new.v, new.P_L, u, saturated(model, u), diverged)
 
 
 def rollout(model: Model, gains: Gains, q_d, cfg: RolloutConfig = RolloutConfig(), noise=None) -> Trajectory:
@@ -213,8 +212,15 @@ def rollout(model: Model, gains: Gains, q_d, cfg: RolloutConfig = RolloutConfig(
             noise = sensors.noise(jax.random.PRNGKey(cfg.plant.noise_seed), K, sigma)
         else:
             noise = jnp.zeros_like(q_d[1:])
-    carry = _tangent_everywhere(initial_carry(model, gains, q_d[0], cfg), gains)
-    period = lambda c, x: control_period(model, gains, cfg, c, *x)
+    carry = (_tangent_everywhere(initial_carry(model, gains, q_d[0], cfg), gains), jnp.zeros((), jnp.int32))
+
+    def period(c, x):
+        # stored per period: q, v, P_L, u; the saturation flags follow from u, and the first
+        # diverged period is the count of periods before it (``diverged`` is sticky): two
+        # stacked outputs fewer in the loop
+        c, ok = c
+        c, (q, v, P_L, u, _, div) = control_period(model, gains, cfg, c, *x)
+        return (c, ok + (~div).astype(jnp.int32)), (q, v, P_L, u)
     S = effective_segment(K, cfg.segment)
     # K is padded up to whole blocks (segments) and the outputs cut back to K: one copy of the
     # period in the compiled program instead of two (a tail loop for the K % BLOCK left over
@@ -234,12 +240,17 @@ def rollout(model: Model, gains: Gains, q_d, cfg: RolloutConfig = RolloutConfig(
         end, ys = _in_chunks(jax.checkpoint(inner, prevent_cse=False), carry, xs, S)
     else:
         end, ys = blocked_scan(step, carry, xs)
-    ys = jax.tree.map(lambda y: y[:K], ys)
-    q, v, P_L, u, sat, div = ys
-    first = jnp.where(jnp.any(div), jnp.argmax(div), K)
-    # a trip in a padded period (after K) is not one of the task's
-    return Trajectory(q=q, v=v, P_L=P_L, u=u, saturated=sat, diverged=jnp.any(div), diverged_at=first,
-                      tripped=end.tripped & jnp.any(div))
+    q, v, P_L, u = jax.tree.map(lambda y: y[:K], ys)
+    end, ok = end
+    # a divergence in a padded period (after K) is not one of the task's
+    diverged = ok < K
+    return Trajectory(q=q, v=v, P_L=P_L, u=u, saturated=saturated(model, u), diverged=diverged,
+                      diverged_at=jnp.minimum(ok, K), tripped=end.tripped & diverged)
+
+
+def saturated(model: Model, u):
+    """(..., n) bool: the commanded current u (..., n) [mA] at or beyond the limit u_max."""
+    return jnp.abs(u) >= model.hyd.u_max
 
 
 rollout_jit = jax.jit(rollout, static_argnames=("cfg",))
