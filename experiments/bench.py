@@ -18,8 +18,8 @@ Measured after compilation (compile time reported apart), on the paper's 72 s ci
               process (both see the same load); the ratio is reported best-vs-best and as the
               median of the per-round ratios; it is checked to agree with the JAX rollout
               (float64: max joint difference < 1e-9 rad);
-  montecarlo  ``tuning.montecarlo.evaluate`` (vmapped, sharded over host devices) for batches
-              1 … 4096, 1 and 2 host devices, default XLA flags and
+  montecarlo  ``tuning.montecarlo.evaluate`` (vmapped, sharded over host devices): batches 256
+              and 4096 on 2 host devices per dtype; in float64 also 4096 on 1 device and with
               ``--xla_cpu_experimental_ynn_fusion_type=`` (horizons shorten with the batch:
               printed);
   steps       (full mode) accuracy kept by 1 substep of 1 ms semi-implicit Euler against finer
@@ -46,6 +46,7 @@ import sys
 import time
 from pathlib import Path
 
+SEGMENTS = (0, 1000, 3650)  # checkpoint segment lengths of the full mode's gradient children
 PIN_TOL = 1e-9  # [rad or m] float64 agreement of the Pinocchio loop and the JAX rollout
 YNN_OFF = "--xla_cpu_experimental_ynn_fusion_type="
 
@@ -365,7 +366,7 @@ def pinocchio_loop(model, gains, q_d, rcfg, K: int):
 
 
 def child_single(cache: str, dtype: str, repeat: int, segment: int, pin_periods: int, outdir: str,
-                 grad: bool = True) -> dict:
+                 grad: bool = True, flops: bool = True) -> dict:
     """Forward rollout, value+grad of the loss, and (float64) the Pinocchio loop, one dtype."""
     import jax
     import numpy as np
@@ -386,7 +387,8 @@ def child_single(cache: str, dtype: str, repeat: int, segment: int, pin_periods:
     from hydrojax.rollout import initial_carry
 
     res["carry_leaves"] = len(jax.tree.leaves(initial_carry(model, gains, ref.q_d[0], rcfg)))
-    res.update(period_flops(model, gains, ref.q_d, rcfg))
+    if flops:
+        res.update(period_flops(model, gains, ref.q_d, rcfg))
     res["loop_max_buffer_bytes"] = loop_buffers(fwd)
     traj = fwd(model, gains, ref.q_d)
     if traj.q.dtype != np.dtype(dtype):
@@ -597,8 +599,9 @@ def _table(res: dict) -> str:
                    f"(median {s['forward_median_s'] * 1e3:.1f}), {s['forward_steps_per_s']:,.0f} plant-steps/s, "
                    f"{s['forward_us_per_step']:.2f} us/step, real-time x{s['forward_rtf']:.0f}; compile {s['forward_compile_s']:.1f} s; "
                    f"kernels per loop body {s['kernels']['while_bodies']}, largest loop-state buffer "
-                   f"{s.get('loop_max_buffer_bytes', '?')} B; {s.get('flops_per_period', float('nan')):,.0f} flops per period "
-                   f"(+{s.get('flops_invariant', float('nan')):,.0f} loop-invariant)")
+                   f"{s.get('loop_max_buffer_bytes', '?')} B; " + (
+                       f"{s['flops_per_period']:,.0f} flops per period (+{s['flops_invariant']:,.0f} loop-invariant)"
+                       if "flops_per_period" in s else "flops per period: full mode only"))
         if "hlo" in s:
             out.append(f"[{d}] forward HLO: {_hlo_line(s['hlo'])}; Carry pytree leaves {s['carry_leaves']}")
         if "grad_s" in s:
@@ -649,8 +652,8 @@ def main(argv=None) -> int:
 
     ap = argparse.ArgumentParser(prog="hydrojax bench", description=__doc__.splitlines()[0],
                                  epilog=safety.exit_help(None))
-    ap.add_argument("--short", action="store_true", help="quick mode (about a minute on 2 cores, most of it compiling): "
-                    "short horizons, one small Monte Carlo batch, no value+grad")
+    ap.add_argument("--short", action="store_true", help="quick mode (under a minute on 2 cores, most of it compiling): "
+                    "short horizons, one small Monte Carlo batch, no value+grad, no flop count")
     ap.add_argument("--out", default="out/bench", help="output folder (default out/bench)")
     ap.add_argument("--dtype", default="both", choices=("float32", "float64", "both"))
     ap.add_argument("--repeat", type=int, default=None, help="timed repeats per measurement (best reported)")
@@ -694,25 +697,32 @@ def _run(args, out: Path) -> int:
     c = str(cache)
     segment = 0 if short else 1000  # short: 1200 periods, plain reverse mode
     pin_periods = 200 if short else 5000
-    mc_batches = [8] if short else [1, 16, 64, 256, 1024, 4096]  # short: one program
-    # horizons shorten with the batch (printed per row); the short mode: 50 periods
-    mc_horizons = [50] if short else [max(250, min(5000, 32000 // B)) for B in mc_batches]
-    mc_dtypes, flag_sets = (dtypes[:1], [""]) if short else (dtypes, ["", YNN_OFF])
+    # Monte Carlo runs (dtype, devices, XLA flags, batches): every program is a compile of ~25 s
+    # CPU, most of the child's time, so the full mode keeps a few: 2 devices at a small and a
+    # large batch per dtype, 1 device and the YNN flag off at the large batch in float64
+    if short:
+        mc_runs = [(dtypes[0], 2, "", [8])]  # one program
+    else:
+        mc_runs = [(d, 2, "", [256, 4096]) for d in dtypes]
+        if "float64" in dtypes:
+            mc_runs += [("float64", 1, "", [4096]), ("float64", 2, YNN_OFF, [4096])]
     jobs = []  # (kind, args, extra env)
-    for i, d in enumerate(dtypes):
-        kw = {"segment": segment, "pin_periods": pin_periods, "grad": not short}  # short: no grad (its compile alone > 15 s)
+    for d in dtypes:
+        # value+grad in float64 (the dtype of tuning), full mode (its compile alone is > 15 s);
+        # flops per period in full mode (compiling the period alone: ~14 s CPU)
+        kw = {"segment": segment, "pin_periods": pin_periods, "grad": not short and d == "float64", "flops": not short}
         jobs.append(("single", ["--child", "single", "--cache", c, "--dtype", d, "--out", str(out), "--repeat",
                                 str(repeat), "--arg", json.dumps(kw)], {}))
     if not short:
-        for S in (0, 250, 1000, 3650):
+        for S in SEGMENTS:
             jobs.append(("segments", ["--child", "grad", "--cache", c, "--dtype", "float64", "--repeat", "2",
                                       "--arg", json.dumps({"segment": S})], {}))
-    for d in mc_dtypes:
-        for nd in ((2,) if short else (1, 2)):
-            for fl in flag_sets:
-                flags = " ".join(x for x in (fl, f"--xla_force_host_platform_device_count={nd}" if nd > 1 else "") if x)
-                jobs.append(("montecarlo", ["--child", "mc", "--cache", c, "--dtype", d, "--repeat", str(repeat), "--arg",
-                                            json.dumps({"batches": mc_batches, "horizons": mc_horizons})], {"XLA_FLAGS": flags}))
+    for d, nd, fl, batches in mc_runs:
+        # horizons shorten with the batch (printed per row); the short mode: 50 periods
+        horizons = [50] if short else [max(250, min(5000, 32000 // B)) for B in batches]
+        flags = " ".join(x for x in (fl, f"--xla_force_host_platform_device_count={nd}" if nd > 1 else "") if x)
+        jobs.append(("montecarlo", ["--child", "mc", "--cache", c, "--dtype", d, "--repeat", str(repeat), "--arg",
+                                    json.dumps({"batches": batches, "horizons": horizons})], {"XLA_FLAGS": flags}))
     if not short:
         jobs.append(("steps", ["--child", "steps", "--cache", c, "--arg", json.dumps({"seconds": 10.0})], {}))
     res.update(segments=[], montecarlo=[])
@@ -760,7 +770,8 @@ def _run_child(args) -> int:
     jax.config.update("jax_enable_x64", args.dtype != "float32")
     repeat = args.repeat or 2
     if args.child == "single":
-        r = child_single(args.cache, args.dtype, repeat, kw["segment"], kw["pin_periods"], args.out, kw.get("grad", True))
+        r = child_single(args.cache, args.dtype, repeat, kw["segment"], kw["pin_periods"], args.out, kw.get("grad", True),
+                         kw.get("flops", True))
     elif args.child == "grad":
         r = child_grad(args.cache, args.dtype, repeat, kw["segment"])
     elif args.child == "mc":
