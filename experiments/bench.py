@@ -46,7 +46,7 @@ import sys
 import time
 from pathlib import Path
 
-SEGMENTS = (0, 1000, 3650)  # checkpoint segment lengths of the full mode's gradient children
+SEGMENTS = (0, 3650)  # checkpoint segment lengths of the full mode's gradient children (1000: the float64 single's)
 PIN_TOL = 1e-9  # [rad or m] float64 agreement of the Pinocchio loop and the JAX rollout
 YNN_OFF = "--xla_cpu_experimental_ynn_fusion_type="
 
@@ -628,7 +628,8 @@ def _table(res: dict) -> str:
             continue
         ratio = f" = {g['grad_ratio_loss']:.2f}x forward loss" if "grad_ratio_loss" in g else ""
         out.append(f"[{g['dtype']}] grad, segment {g['segment']:5d}: {g['grad_s']:.3f} s{ratio}, XLA temp {g['grad_xla_temp_MB']:.1f} MB, "
-                   f"fresh-process max RSS {g['max_rss_MB']:.0f} MB, compile {g['grad_compile_s']:.0f} s, "
+                   f"{'max RSS of ' + g['rss_of'] if 'rss_of' in g else 'fresh-process max RSS'} {g['max_rss_MB']:.0f} MB, "
+                   f"compile {g['grad_compile_s']:.0f} s, "
                    f"{g['hlo']['thunks_per_period']:.0f} thunks per period")
     for m in res.get("montecarlo", []):
         if "error" in m:
@@ -698,19 +699,19 @@ def _run(args, out: Path) -> int:
     segment = 0 if short else 1000  # short: 1200 periods, plain reverse mode
     pin_periods = 200 if short else 5000
     # Monte Carlo runs (dtype, devices, XLA flags, batches): every program is a compile of ~25 s
-    # CPU, most of the child's time, so the full mode keeps a few: 2 devices at a small and a
-    # large batch per dtype, 1 device and the YNN flag off at the large batch in float64
+    # CPU, most of the child's time, so the full mode keeps a few, all on 2 devices: batches 256
+    # and 4096 in the first dtype, 4096 in the other and with the YNN flag off
     if short:
         mc_runs = [(dtypes[0], 2, "", [8])]  # one program
     else:
-        mc_runs = [(d, 2, "", [256, 4096]) for d in dtypes]
-        if "float64" in dtypes:
-            mc_runs += [("float64", 1, "", [4096]), ("float64", 2, YNN_OFF, [4096])]
+        mc_runs = [(dtypes[0], 2, "", [256, 4096])] + [(d, 2, "", [4096]) for d in dtypes[1:]]
+        mc_runs.append((dtypes[0], 2, YNN_OFF, [4096]))
     jobs = []  # (kind, args, extra env)
     for d in dtypes:
         # value+grad in float64 (the dtype of tuning), full mode (its compile alone is > 15 s);
-        # flops per period in full mode (compiling the period alone: ~14 s CPU)
-        kw = {"segment": segment, "pin_periods": pin_periods, "grad": not short and d == "float64", "flops": not short}
+        # flops per period in full mode, one dtype (compiling the period alone: ~14 s CPU)
+        kw = {"segment": segment, "pin_periods": pin_periods, "grad": not short and d == "float64",
+              "flops": not short and d == dtypes[0]}  # the same program in either dtype: counted once
         jobs.append(("single", ["--child", "single", "--cache", c, "--dtype", d, "--out", str(out), "--repeat",
                                 str(repeat), "--arg", json.dumps(kw)], {}))
     if not short:
@@ -726,8 +727,10 @@ def _run(args, out: Path) -> int:
     if not short:
         jobs.append(("steps", ["--child", "steps", "--cache", c, "--arg", json.dumps({"seconds": 10.0})], {}))
     res.update(segments=[], montecarlo=[])
-    # short mode: every child at once (timings are then only indicative); full: one after the other
-    procs = [_spawn(a, e) for _, a, e in jobs] if short else [None] * len(jobs)
+    # short mode: every child at once (timings are then only indicative); full: one after the other,
+    # except the integration-step child (accuracy; its times per period are then indicative),
+    # which runs beside the others from the start
+    procs = [_spawn(a, e) if short or kind == "steps" else None for kind, a, e in jobs]
     for (kind, a, e), p in zip(jobs, procs):
         t_child = time.perf_counter()
         try:
@@ -736,8 +739,8 @@ def _run(args, out: Path) -> int:
             if kind == "single":
                 raise
             r = {"error": str(err), "args": a, "xla_flags": e.get("XLA_FLAGS", "")}
-        # wall time of the child from its start (short mode: all run at once, so from the common start)
-        r["child_wall_s"] = time.perf_counter() - (t_start if short else t_child)
+        # wall time of the child from its start (one started with the others: from the common start)
+        r["child_wall_s"] = time.perf_counter() - (t_start if p is not None else t_child)
         if kind == "steps":
             res["steps"] = r
         else:
@@ -752,7 +755,14 @@ def _run(args, out: Path) -> int:
         res["float32_vs_float64_joint"] = float(np.max(np.abs(a["q"] - b["q"])))
     ok = [r["steps_per_s"] for m in res["montecarlo"] if "rows" in m and m["devices"] == 2 for r in m["rows"]]
     res["montecarlo_best_2dev_steps_per_s"] = max(ok) if ok else None
-    loss64 = next((s["loss_s"] for s in res["single"] if s["dtype"] == "float64" and "loss_s" in s), None)
+    s64 = next((s for s in res["single"] if s["dtype"] == "float64" and "grad_s" in s), None)
+    loss64 = s64["loss_s"] if s64 else None
+    if s64 and not short:  # the single's value+grad is the row of its segment length
+        res["segments"].append({"dtype": "float64", "segment": s64["segment"], "periods": s64["periods"],
+                                "grad_s": s64["grad_s"], "grad_median_s": s64["grad_median_s"],
+                                "grad_compile_s": s64["grad_compile_s"], "grad_xla_temp_MB": s64["grad_xla_temp_MB"],
+                                "max_rss_MB": s64["max_rss_MB"], "rss_of": "the float64 single child", "hlo": s64["grad_hlo"]})
+        res["segments"].sort(key=lambda g: g.get("segment", -1))
     for g in res["segments"]:
         if "grad_s" in g and loss64:  # the forward loss of the float64 single child, same run
             g["grad_ratio_loss"] = g["grad_s"] / loss64

@@ -172,3 +172,21 @@ def test_hlo_counts_grow_with_the_loop_body():
     (ln,) = [lp for lp in nested["loops"] if lp["innermost"]]
     assert ln["instructions"] == l1["instructions"]
     assert nested["executed_instructions"] >= 4 * 7 * l1["instructions"]
+
+
+@pytest.mark.slow
+def test_reverse_mode_stores_a_carry_per_period_not_every_residual(short_run):
+    """value+grad of a rollout without segments: the period is checkpointed, so the loops carry
+    the period's state (tens of leaves) and not one stacked buffer per residual (810 leaves and
+    1 231 thunks per period before the period was checkpointed)."""
+    import jax
+
+    from hydrojax.rollout import rollout
+
+    r = short_run
+    K = 64
+    q_d = r.ref.q_d[: K + 1]
+    loss = lambda g: jax.numpy.sum(rollout(r.model, g, q_d, r.rcfg).q ** 2)  # noqa: E731
+    c = bench.loop_summary(jax.jit(jax.value_and_grad(loss)).lower(r.gains).compile(), K)
+    assert max(c["body_tuple_elements"]) < 300, c["body_tuple_elements"]
+    assert c["thunks_per_period"] < 800, c["thunks_per_period"]
