@@ -72,3 +72,17 @@ def test_gains_short_of_the_phase_margin_target_cost_more_than_inside_it(setup):
     assert float(pen(inside)) < 0.05 * float(pen(short))
     cost_short, cost_inside = float(track(short) + pen(short)), float(track(inside) + pen(inside))
     assert cost_short > cost_inside, (cost_short, cost_inside)
+
+
+def test_a_loop_whose_crossover_is_off_the_grid_misses_the_phase_margin_target(setup):
+    """Gains so small that |L_j| < 1 over the whole grid: the type-2 loop's gain crossover lies
+    below the grid's lowest frequency, where its phase is near −180°. The smooth phase margin
+    reads +inf there (no crossover found); the hinge must count it as a phase margin of 0 (the
+    full price, softplus(45)·1 per joint), not as met."""
+    case, ops, f = setup
+    f_high = f[f > 1.0]  # a grid from 1 Hz: the crossover of the tiny gains lies below it
+    tiny = case.gains._replace(m_bar=case.gains.m_bar * 1e-3, omega_n=case.gains.omega_n * 0.1)
+    pm = _pm(case, ops, f_high, tiny)
+    assert np.all(np.isinf(pm)), pm
+    pen = float(robust.loop_margin_penalty(case.model, tiny, case.rcfg, ops, f_high, 45.0, 0.0, 1.0)[0])
+    np.testing.assert_allclose(pen, case.model.n * float(jax.nn.softplus(45.0)), rtol=1e-9)

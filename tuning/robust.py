@@ -216,12 +216,19 @@ def margin_penalty(model, gains, rcfg, ops, factor, rho_target, weight, width=MA
 def loop_margin_penalty(model, gains, rcfg, ops, f_hz, pm_target_deg, gm_target_db, weight, width=1.0):
     """(penalty, (pm (n,) [deg], gm (n,) [dB])): ``weight`` · width · Σ_j [softplus((PM* − pm_j)/width)
     + softplus((GM* − gm_j)/width)], pm and gm the smooth per-joint phase and gain margins over
-    the operating points ``ops`` (``hydrojax.margins.phase_and_gain_margins_smooth``: soft-minima, so below the smallest margin along the task). A joint without a crossover has
-    no such margin to lose (it counts as the target met)."""
+    the operating points ``ops`` (``hydrojax.margins.phase_and_gain_margins_smooth``: soft-minima,
+    so below the smallest margin along the task).
+
+    A joint whose gain crossover is not found on the grid counts as a phase margin of 0 (the
+    target missed): the TDC-PID on a valve is a type-2 loop, |L_j| → ∞ at low frequency, so a
+    crossover exists; missing from the grid it lies below ``f_hz[0]``, where the phase is near
+    −180°, or above the Nyquist frequency, or the response is not finite. Left as "met", a search
+    finds those gains (they track by centimetres). A joint without a phase crossover of positive
+    gain margin has no gain margin to lose (it counts as met)."""
     from hydrojax import margins
 
     pm, (gm, _) = margins.phase_and_gain_margins_smooth(model, gains, rcfg, ops, f_hz)
-    pm_ok = jnp.where(jnp.isfinite(pm), pm, pm_target_deg + 10 * width)
+    pm_ok = jnp.where(jnp.isfinite(pm), pm, 0.0)
     gm_ok = jnp.where(jnp.isfinite(gm), gm, gm_target_db + 10 * width)
     pen = jnp.sum(jax.nn.softplus((pm_target_deg - pm_ok) / width)) * (pm_target_deg > 0)
     pen = pen + jnp.sum(jax.nn.softplus((gm_target_db - gm_ok) / width)) * (gm_target_db > 0)
