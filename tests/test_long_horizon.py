@@ -1,0 +1,48 @@
+"""The long-horizon training loss: one 20 s window with the valve's play on, checkpointed in
+segments, as the robust objective runs it when its windows are long enough for a valve cycle to
+build (``tuning.robust.make_spec``). Its gradient must be finite and match central differences
+(float64, the two-joint test arm with hysteresis and threshold on)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cases import two_joint_case
+from hydrojax.controllers import Gains
+from hydrojax.types import PlantOptions
+from tuning import losses, robust
+
+pytestmark = pytest.mark.slow
+
+PERIODS = 20_000  # 20 s at L = 1 ms
+
+
+def test_long_window_gradient_with_the_valve_play_matches_central_differences():
+    case = two_joint_case(PERIODS, plant=PlantOptions(hysteresis=True, quantise=False))
+    rcfg = dataclasses.replace(case.rcfg, segment=robust.window_segment(PERIODS))
+    assert 0 < rcfg.segment < PERIODS  # checkpointed, as the robust objective runs a long window
+    wref = losses.windows(case.ref, 1, PERIODS)
+    skip = 500
+
+    def flat_loss(x):
+        return losses.windowed_loss(case.model, Gains(*jnp.split(x, 3)), wref, rcfg, losses.LossWeights(), skip)[0]
+
+    x0 = jnp.concatenate(list(case.gains))
+    f = jax.jit(flat_loss)
+    val, rev = jax.jit(jax.value_and_grad(flat_loss))(x0)
+    rev = np.asarray(rev)
+    assert np.isfinite(float(val)) and np.all(np.isfinite(rev))
+    x = np.asarray(x0)
+    fd = np.zeros_like(rev)
+    for i in range(x.size):
+        h = 1e-6 * x[i]
+        e = np.zeros_like(x)
+        e[i] = h
+        fd[i] = (float(f(jnp.asarray(x + e))) - float(f(jnp.asarray(x - e)))) / (2 * h)
+    names = [f"{k}[J{j + 1}]" for k in Gains._fields for j in range(2)]
+    rel = np.abs(rev - fd) / np.maximum(np.abs(fd), 1e-3 * np.abs(fd).max())
+    worst = int(np.argmax(rel))
+    assert rel[worst] < 1e-4, f"dL/d{names[worst]}: AD {rev[worst]:.8e} vs FD {fd[worst]:.8e} (rel {rel[worst]:.1e})"
