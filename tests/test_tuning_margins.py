@@ -86,3 +86,17 @@ def test_a_loop_whose_crossover_is_off_the_grid_misses_the_phase_margin_target(s
     assert np.all(np.isinf(pm)), pm
     pen = float(robust.loop_margin_penalty(case.model, tiny, case.rcfg, ops, f_high, 45.0, 0.0, 1.0)[0])
     np.testing.assert_allclose(pen, case.model.n * float(jax.nn.softplus(45.0)), rtol=1e-9)
+
+
+def test_per_joint_targets_at_the_gains_own_margins_cost_softplus_zero_each(setup):
+    """Per-joint targets (the floor 'start': each joint held to its own start margin) set at the
+    gains' own smooth margins: every hinge sits at its knee, softplus(0)·width = log 2 each; a
+    gain set that loses phase margin on one joint costs more."""
+    case, ops, f = setup
+    pm, (gm, _) = jax.jit(lambda g: margins.phase_and_gain_margins_smooth(case.model, g, case.rcfg, ops, f))(case.gains)
+    assert np.all(np.isfinite(pm)) and np.all(np.isfinite(gm))
+    pen = jax.jit(lambda g: robust.loop_margin_penalty(case.model, g, case.rcfg, ops, f, pm, gm, 1.0)[0])
+    np.testing.assert_allclose(float(pen(case.gains)), 2 * case.model.n * np.log(2.0), rtol=1e-9)
+    worse = case.gains._replace(m_bar=case.gains.m_bar * jnp.array([0.5, 1.0]))  # less loop gain: less PM on J1
+    assert _pm(case, ops, f, worse)[0] < float(pm[0]) - 1.0
+    assert float(pen(worse)) > float(pen(case.gains)) + 0.5

@@ -51,6 +51,11 @@ def robust_terms(model, ref, rcfg, gains0, bounds, weights, nominal, uncertainty
     length = rspec.wref.q_d.shape[1] - 1
     parts = robust.robust_parts(nominal, model, lambda th: params.to_gains(th, bounds), weights, rspec)
     priced = [j for j, w in zip(model.body.joint_names, np.broadcast_to(rspec.w_integral, (model.n,))) if w > 0]
-    desc = {**vars(rc), "periods_each": length, "priced_joints": priced,
+    targets = {}
+    if "loop_margin" in parts:  # the per-joint targets the hinges hold (the floor 'start' lowers some)
+        targets = {"loop_margin_targets": {
+            "pm_deg": np.broadcast_to(np.asarray(rspec.pm_target_deg, float), (model.n,)).tolist(),
+            "gm_db": np.broadcast_to(np.asarray(rspec.gm_target_db, float), (model.n,)).tolist()}}
+    desc = {**vars(rc), **targets, "periods_each": length, "priced_joints": priced,
             "uncertain": list(uncertainty.names), "plant": vars(plant_rcfg.plant)}
     return parts, desc

@@ -33,6 +33,8 @@ from tuning.losses import windows as windows_of
 
 Risk = Literal["mean", "cvar", "entropic", "max"]
 RISKS = get_args(Risk)
+Floor = Literal["target", "start"]
+FLOORS = get_args(Floor)
 TEMPERATURE = 1.0  # [loss units, mm-equivalent] τ of the entropic risk
 # [periods] segment of the checkpointed rollout of a long training window (``window_segment``)
 WINDOW_SEGMENT = 1000
@@ -74,7 +76,10 @@ class RobustConfig:
         gm_target_db [dB], at ``loop_margin_points`` operating points of the nominal loop;
         loop_margin_weight [loss per deg or dB]: the hinges' weight below target (0, the default:
         left out; 1 makes 10° short of the phase-margin target cost about twice a tuned loss);
-        loop_margin_width [deg or dB]: their softplus width.
+        loop_margin_width [deg or dB]: their softplus width; loop_margin_floor: 'target' (each
+        joint held to the targets) or 'start' (each joint held to the smaller of the target and
+        the start gains' own margin: the tuned gains may not lose margin where the start gains
+        are short of the target, and must keep the target where they meet it).
     """
 
     plants: int = 8
@@ -96,6 +101,7 @@ class RobustConfig:
     loop_margin_weight: float = LOOP_MARGIN_WEIGHT
     loop_margin_width: float = 1.0
     loop_margin_points: int = 16
+    loop_margin_floor: Floor = "target"
 
     def __post_init__(self):
         _check(self.risk in RISKS, "risk", f"must be one of {', '.join(map(repr, RISKS))}", self.risk)
@@ -107,6 +113,8 @@ class RobustConfig:
         _check(0 <= self.gm_target_db <= 40, "gm_target_db", "must be in [0, 40] dB", self.gm_target_db)
         _check(self.loop_margin_width > 0, "loop_margin_width", "must be > 0", self.loop_margin_width)
         _check(self.loop_margin_points >= 1, "loop_margin_points", "must be >= 1", self.loop_margin_points)
+        _check(self.loop_margin_floor in FLOORS, "loop_margin_floor", f"must be one of {', '.join(map(repr, FLOORS))}",
+               self.loop_margin_floor)
         _check(0 < self.alpha <= 1, "alpha", "must be in (0, 1]", self.alpha)
         _check(self.margin_points >= 2, "margin_points", "must be >= 2", self.margin_points)
 
@@ -167,8 +175,8 @@ class RobustSpec(NamedTuple):
     integral_ref: object = None
     loop_ops: object = None
     f_hz: object = None
-    pm_target_deg: float = 45.0
-    gm_target_db: float = 6.0
+    pm_target_deg: object = 45.0
+    gm_target_db: object = 6.0
     w_loop_margin: float = 0.0
     loop_margin_width: float = 1.0
 
@@ -187,6 +195,14 @@ def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = Robu
 
     K = ref.q_d.shape[0] - 1
     loop_on = rc.loop_margin_weight > 0
+    loop_ops = stability.operating_points(model, ref.q_d, rcfg, rc.loop_margin_points) if loop_on else None
+    f_hz = jnp.asarray(margins.frequency_grid(rcfg.L)) if loop_on else None
+    pm_t, gm_t = rc.pm_target_deg, rc.gm_target_db
+    if loop_on and rc.loop_margin_floor == "start":
+        if gains0 is None:
+            raise ValueError("loop_margin_floor = 'start' needs the start gains (make_spec's gains0)")
+        pm0, (gm0, _) = jax.jit(lambda g: margins.phase_and_gain_margins_smooth(model, g, rcfg, loop_ops, f_hz))(gains0)
+        pm_t, gm_t = (jnp.minimum(t, jnp.where(jnp.isfinite(m), m, t)) for t, m in ((pm_t, pm0), (gm_t, gm0)))
     length = min(int(round(rc.window_s / rcfg.L)), K)
     skip = min(int(round(skip_s / rcfg.L)), length - 1)
     return RobustSpec(
@@ -201,9 +217,7 @@ def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = Robu
         w_integral=rc.integral_weight * held_joints(model, ref.q_d, rcfg.L),
         integral_ref=None if gains0 is None else integral_rate(gains0),
         # the loop-margin hinges' points and grid only when they are on (off by default)
-        loop_ops=stability.operating_points(model, ref.q_d, rcfg, rc.loop_margin_points) if loop_on else None,
-        f_hz=jnp.asarray(margins.frequency_grid(rcfg.L)) if loop_on else None, pm_target_deg=rc.pm_target_deg,
-        gm_target_db=rc.gm_target_db, w_loop_margin=rc.loop_margin_weight, loop_margin_width=rc.loop_margin_width)
+        loop_ops=loop_ops, f_hz=f_hz, pm_target_deg=pm_t, gm_target_db=gm_t, w_loop_margin=rc.loop_margin_weight, loop_margin_width=rc.loop_margin_width)
 
 
 def window_segment(length: int) -> int:
@@ -225,8 +239,9 @@ def margin_penalty(model, gains, rcfg, ops, factor, rho_target, weight, width=MA
 
 
 def loop_margin_penalty(model, gains, rcfg, ops, f_hz, pm_target_deg, gm_target_db, weight, width=1.0):
-    """(penalty, (pm (n,) [deg], gm (n,) [dB])): ``weight`` · width · Σ_j [softplus((PM* − pm_j)/width)
-    + softplus((GM* − gm_j)/width)], pm and gm the smooth per-joint phase and gain margins over
+    """(penalty, (pm (n,) [deg], gm (n,) [dB])): ``weight`` · width · Σ_j [softplus((PM*_j − pm_j)/width)
+    + softplus((GM*_j − gm_j)/width)], the targets PM* [deg] and GM* [dB] one number or one per
+    joint (n,) (a target of 0 leaves that hinge out), pm and gm the smooth per-joint phase and gain margins over
     the operating points ``ops`` (``hydrojax.margins.phase_and_gain_margins_smooth``: soft-minima,
     so below the smallest margin along the task).
 
@@ -241,8 +256,8 @@ def loop_margin_penalty(model, gains, rcfg, ops, f_hz, pm_target_deg, gm_target_
     pm, (gm, _) = margins.phase_and_gain_margins_smooth(model, gains, rcfg, ops, f_hz)
     pm_ok = jnp.where(jnp.isfinite(pm), pm, 0.0)
     gm_ok = jnp.where(jnp.isfinite(gm), gm, gm_target_db + 10 * width)
-    pen = jnp.sum(jax.nn.softplus((pm_target_deg - pm_ok) / width)) * (pm_target_deg > 0)
-    pen = pen + jnp.sum(jax.nn.softplus((gm_target_db - gm_ok) / width)) * (gm_target_db > 0)
+    pen = jnp.sum(jax.nn.softplus((pm_target_deg - pm_ok) / width) * (jnp.asarray(pm_target_deg) > 0))
+    pen = pen + jnp.sum(jax.nn.softplus((gm_target_db - gm_ok) / width) * (jnp.asarray(gm_target_db) > 0))
     return weight * width * pen, (pm, gm)
 
 
