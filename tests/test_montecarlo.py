@@ -278,7 +278,9 @@ def test_the_robust_objective_prices_the_integral_rate_of_a_held_joint_alone():
     rcfg0 = RolloutConfig()
     held = robust.held_joints(model, ref.q_d, rcfg0.L)
     assert held.tolist() == [False, True]
-    rc = robust.RobustConfig(plants=2, windows=1, window_s=0.01, margin_points=2, integral_weight=0.1)
+    # the loop-margin hinges left out: this test is about the integral price
+    rc = robust.RobustConfig(plants=2, windows=1, window_s=0.01, margin_points=2, integral_weight=0.1,
+                             loop_margin_weight=0.0)
     rspec = robust.make_spec(model, ref, rcfg0, mc.parse_spec({}), rcfg0, rc, skip_s=0.0, gains0=gains)
     np.testing.assert_array_equal(np.asarray(rspec.w_integral), [0.0, 0.1])
     bounds = params.default_bounds(gains, 10.0)

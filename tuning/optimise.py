@@ -73,7 +73,7 @@ class OptConfig:
     mode: 'rev' | 'fwd' gradient."""
 
     method: Method = "lbfgs"
-    iterations: int = 60
+    iterations: int = 30
     ftol: float = 2e-3
     gtol: float = 1e-4
     patience: int = 3

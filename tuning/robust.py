@@ -42,11 +42,13 @@ MARGIN_WIDTH = 1e-5  # [-] softplus width of the stability hinge in spectral rad
 # [loss per e-fold] price of a held joint's integral rate Ki/Kp (``integral_price``): ~2.5 % of
 # a tuned loss (~4) per e-fold, well above the stopping test's 0.2 % per iteration
 INTEGRAL_WEIGHT = 0.1
-# [loss per deg or dB] weight of the loop-margin hinges below their targets when switched on
-# (``loop_margin_weight``; off by default: at 1 per degree, 45° and 6 dB on every joint pulled the
-# default run to the margins at the cost of 2.5x the nominal RMS Y error, and its loss stalled near
-# 58 from 184 by iteration 18, far from the targets met)
-LOOP_MARGIN_WEIGHT = 0.0
+# [loss per deg or dB] weight of the loop-margin hinges below their targets (``loop_margin_weight``):
+# 1 makes 10° short of a target cost about twice a tuned loss. Held to 45° and 6 dB on every joint
+# (floor 'target') the default run's loss stalled near 60 from 177, the hinges most of it, at
+# 2.5x the nominal RMS Y error; held to the start gains' margins where they are short of the
+# targets (floor 'start', the default), the tuned gains kept or raised every joint's phase margin
+# and beat the start gains on the held-out plants' median and p95 (docs/usage.md)
+LOOP_MARGIN_WEIGHT = 1.0
 
 
 def _check(cond, name, what, value):
@@ -74,8 +76,8 @@ class RobustConfig:
         broken at its valve current, the others closed; ``hydrojax.margins``): phase margin at
         every gain crossover ≥ pm_target_deg [deg], gain margin at every phase crossover ≥
         gm_target_db [dB], at ``loop_margin_points`` operating points of the nominal loop;
-        loop_margin_weight [loss per deg or dB]: the hinges' weight below target (0, the default:
-        left out; 1 makes 10° short of the phase-margin target cost about twice a tuned loss);
+        loop_margin_weight [loss per deg or dB]: the hinges' weight below target (0: left out;
+        the default 1 makes 10° short of the phase-margin target cost about twice a tuned loss);
         loop_margin_width [deg or dB]: their softplus width; loop_margin_floor: 'target' (each
         joint held to the targets) or 'start' (each joint held to the smaller of the target and
         the start gains' own margin: the tuned gains may not lose margin where the start gains
@@ -101,7 +103,7 @@ class RobustConfig:
     loop_margin_weight: float = LOOP_MARGIN_WEIGHT
     loop_margin_width: float = 1.0
     loop_margin_points: int = 16
-    loop_margin_floor: Floor = "target"
+    loop_margin_floor: Floor = "start"
 
     def __post_init__(self):
         _check(self.risk in RISKS, "risk", f"must be one of {', '.join(map(repr, RISKS))}", self.risk)
