@@ -383,17 +383,18 @@ def child_mc(cache: str, dtype: str, repeat: int, batches: list, horizons: list)
     import numpy as np
 
     from tuning import montecarlo as mc
+    from tuning import plants
 
     model, gains, ref, rcfg = _load(cache, dtype)
-    spec = mc.parse_spec({})
+    spec = plants.parse_spec({})
     nd = len(jax.devices())
-    mesh = mc.device_mesh() if nd > 1 else None
+    mesh = plants.device_mesh() if nd > 1 else None
     rows = []
     for B, K in zip(batches, horizons):
         K = min(K, ref.q_d.shape[0] - 1)
-        models = mc.sample_models(model, spec, jax.random.PRNGKey(0), B)
-        axes = mc.batch_axes(model, spec)
-        keys = mc.plant_keys(jax.random.PRNGKey(1), B)
+        models = plants.sample_models(model, spec, jax.random.PRNGKey(0), B)
+        axes = plants.batch_axes(model, spec)
+        keys = plants.plant_keys(jax.random.PRNGKey(1), B)
         args = (models, axes, gains, ref.q_d[: K + 1], ref.p_d[: K + 1], rcfg, keys)
         t0 = time.perf_counter()
         mc.evaluate(*args, chunk=B, mesh=mesh)

@@ -175,13 +175,17 @@ def make_bounds(tcfg: dict, gains0):
         raise ConfigError(f"tuning.{msg}" if msg.startswith(("lo.", "hi.")) else f"tuning bounds: {msg}") from None
 
 
-def montecarlo_setup(run: Run, cfg: dict):
-    """(spec, rcfg) of the [montecarlo] uncertainty: the parsed distributions and the loop choices
-    with the study's plant flags ([montecarlo.plant]) over [plant]."""
+def study_rcfg(rcfg: RolloutConfig, cfg: dict) -> RolloutConfig:
+    """The loop choices of the sampled plants: ``rcfg`` with the study's plant flags
+    ([montecarlo.plant]) over [plant]."""
     import dataclasses
 
-    from tuning import montecarlo as mc
+    return dataclasses.replace(rcfg, plant=dataclasses.replace(rcfg.plant, **cfg["montecarlo"]["plant"]))
 
-    mcc = cfg["montecarlo"]
-    spec = mc.parse_spec(mcc["params"])
-    return spec, dataclasses.replace(run.rcfg, plant=dataclasses.replace(run.rcfg.plant, **mcc["plant"]))
+
+def montecarlo_setup(run: Run, cfg: dict):
+    """(spec, rcfg) of the [montecarlo] uncertainty: the parsed distributions
+    (``tuning.plants.parse_spec``) and the loop choices of the sampled plants (``study_rcfg``)."""
+    from tuning import plants
+
+    return plants.parse_spec(cfg["montecarlo"]["params"]), study_rcfg(run.rcfg, cfg)

@@ -74,7 +74,7 @@ OWN = {
         # PlantOptions flags the study switches on (over [plant]); the nominal plant has them off
         "plant": {"dead_zone": True, "hysteresis": True, "friction": True},
         # one entry per uncertain parameter, each replacing that entry of
-        # tuning.montecarlo.DEFAULT_PARAMS; dist = "none" switches one off
+        # tuning.plants.DEFAULT_PARAMS; dist = "none" switches one off
         "params": {},
     },
 }
@@ -327,7 +327,7 @@ def _validate_montecarlo(mc):
     for flag, v in mc["plant"].items():
         if not isinstance(v, bool):
             raise ConfigError(f"montecarlo.plant.{flag}: expected true or false, got {v!r}")
-    from tuning.montecarlo import parse_spec  # the distributions' own checks (ValueError naming the key)
+    from tuning.plants import parse_spec  # the distributions' own checks (ValueError naming the key)
 
     try:
         parse_spec(mc["params"])

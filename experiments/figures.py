@@ -287,7 +287,7 @@ def error_cdf(results: dict, path):
 def error_vs_params(results: dict, factors: dict, path):
     """Max tool error (worst axis) of every plant against each sampled parameter, one colour per
     gain set, diverged plants as black crosses at the top. results: as ``error_cdf``; factors:
-    name → (N,) or per joint (N, n) draws (``tuning.montecarlo.sample_factors``; per joint: their
+    name → (N,) or per joint (N, n) draws (``tuning.plants.sample_factors``; per joint: their
     mean is the abscissa)."""
     names = list(factors)
     cols = min(5, len(names))

@@ -21,7 +21,6 @@ CPU) unless the user has set XLA_FLAGS.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import contextlib
 import math
 import os
@@ -156,14 +155,14 @@ def main(argv=None) -> int:
                       flags={f"montecarlo.{k}": f"--{k}" for k in given})
     f32 = args.float32 or cfg["montecarlo"]["dtype"] == "float32"
     jax.config.update("jax_enable_x64", not f32)
-    from tuning import montecarlo as mc
+    from tuning import plants
 
     main_proc = jax.process_index() == 0
     say = (lambda *a, **k: print(*a, **k, flush=True)) if main_proc else (lambda *a, **k: None)
     if args.devices is not None and args.devices > len(jax.devices()):
         raise safety.UserError(f"--devices: {args.devices} asked for, {len(jax.devices())} available "
                                f"(--host-devices K splits the CPU into K)")
-    spec = mc.parse_spec(cfg["montecarlo"]["params"])
+    spec = plants.parse_spec(cfg["montecarlo"]["params"])
     with contextlib.ExitStack() as stack:
         out = stack.enter_context(safety.locked_out(args.out, "montecarlo")) if main_proc else Path(args.out)
         return _run(args, cfg, out, note, spec, f32, say, main_proc)
@@ -184,12 +183,11 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
 
     from experiments import build, gains_io, safety
     from hydrojax.rollout import describe_trip
-    from tuning import interrupt
+    from tuning import interrupt, plants
     from tuning import montecarlo as mc
 
     from experiments import config
 
-    mcc = cfg["montecarlo"]
     study = config.make(cfg, "montecarlo")  # tuning.montecarlo.StudyConfig
     n_plants, seed, chunk_per_device, horizon = study.n, study.seed, study.chunk, study.horizon
     cfg = _shorten(cfg, horizon)
@@ -211,10 +209,10 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
     if horizon > 0:
         K = min(K, int(round(horizon / run.rcfg.L)))
     q_d, p_d = run.ref.q_d[: K + 1], run.ref.p_d[: K + 1]
-    opts = dataclasses.replace(run.rcfg.plant, **mcc["plant"])
-    rcfg = dataclasses.replace(run.rcfg, plant=opts)
+    rcfg = build.study_rcfg(run.rcfg, cfg)
+    opts = rcfg.plant
     devices = jax.devices()[: args.devices] if args.devices else jax.devices()
-    mesh = mc.device_mesh(devices) if len(devices) > 1 else None
+    mesh = plants.device_mesh(devices) if len(devices) > 1 else None
     chunk = chunk_per_device * len(devices)
     say(note)
     say(f"montecarlo: {n_plants} plants, seed {seed}, {K} control periods ({K * rcfg.L:g} s of the circle), "
@@ -223,10 +221,10 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
     say("uncertain: " + ", ".join(f"{d.name} {d.kind}{d.args}{' per joint' if d.per_joint else ''}" for d in spec.dists))
 
     key = jax.random.PRNGKey(seed)
-    factors = mc.sample_factors(spec, key, n_plants, n, q_d.dtype)
-    models = mc.apply_factors(run.model, spec, factors)
-    axes = mc.batch_axes(run.model, spec)
-    keys = mc.plant_keys(key, n_plants)
+    factors = plants.sample_factors(spec, key, n_plants, n, q_d.dtype)
+    models = plants.apply_factors(run.model, spec, factors)
+    axes = plants.batch_axes(run.model, spec)
+    keys = plants.plant_keys(key, n_plants)
 
     results = {}
     stopped = None  # (label, plants done) when Ctrl-C stopped the evaluation
@@ -246,10 +244,8 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
         wall = time.perf_counter() - t0
         summary = mc.summarise(res, run.model.body.joint_names, rcfg.e_guard)
         if not args.no_certificate and not res["interrupted"]:
-            from hydrojax import stability
-
             t1 = time.perf_counter()
-            res["rho_max"] = stability.plants_rho_max(models, axes, gains, q_d, rcfg, 16)
+            res["rho_max"] = mc.plants_rho_max(models, axes, gains, q_d, rcfg, 16)
             summary["certified_stable_fraction"] = float(np.mean(res["rho_max"] < 1.0))
             summary["rho_max"] = {"median": float(np.median(res["rho_max"])), "worst": float(np.max(res["rho_max"]))}
             say(f"  [{label}] stability certificate of every plant (16 points each): {time.perf_counter() - t1:.1f} s, "
@@ -274,7 +270,7 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
         "xla_flags": os.environ.get("XLA_FLAGS", ""), "chunk": chunk, "plant": vars(opts),
         "controller": rcfg.controller, "L_s": rcfg.L, "encoder_noise": study.encoder_noise,
         "uncertainty": {d.name: {"dist": d.kind, "args": list(d.args), "per_joint": d.per_joint,
-                                 "unit": mc.UNITS.get(d.name, "factor on nominal")} for d in spec.dists},
+                                 "unit": plants.UNITS.get(d.name, "factor on nominal")} for d in spec.dists},
         "samples": {k: np.asarray(v).tolist() for k, v in factors.items()},
         "gain_sets": {},
         "config": cfg,

@@ -40,15 +40,16 @@ def heldout(run, cfg: dict, gain_sets: dict, say=print) -> dict:
 
     from experiments import build
     from tuning import montecarlo as mc
+    from tuning import plants
 
     h = cfg["tuning"]["heldout"]
     if h["plants"] == 0:
         return {}
     spec, mrcfg = build.montecarlo_setup(run, cfg)
     key = jax.random.PRNGKey(h["seed"])
-    models = mc.sample_models(run.model, spec, key, h["plants"])
-    axes = mc.batch_axes(run.model, spec)
-    keys = mc.plant_keys(key, h["plants"])
+    models = plants.sample_models(run.model, spec, key, h["plants"])
+    axes = plants.batch_axes(run.model, spec)
+    keys = plants.plant_keys(key, h["plants"])
     out = {}
     for label, g in gain_sets.items():
         t0 = time.perf_counter()

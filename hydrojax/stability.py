@@ -44,7 +44,7 @@ from hydrojax import hydraulics
 from hydrojax.controllers import ControllerState, Gains, make_controller
 from hydrojax.dynamics import inverse_dynamics
 from hydrojax.plant import friction_torque
-from hydrojax.rollout import RolloutConfig, control_step, pad_periods, plant_step
+from hydrojax.rollout import RolloutConfig, control_step, plant_step
 from hydrojax.types import Model, PlantState
 
 DEFAULT_POINTS = 64
@@ -503,70 +503,20 @@ def analyse(model, gains, q_d, cfg: RolloutConfig, n_points: int = DEFAULT_POINT
 __all__ = ["OperatingPoint", "operating_point", "operating_points", "point_indices", "period_map", "jacobian",
            "eigenvalues", "spectral_radii", "margin", "gain_margin", "delay_margin", "dominant_mode", "participation_factors",
            "state_labels", "analyse", "radii_and_rate", "jacobians", "e_folding_s",
-           "analysis_config", "plants_rho_max", "delay_radius", "stretch_rate", "periods_per_point",
-           "plants_rho_and_rate", "over_plants", "n_plants", "plant_at"]
+           "analysis_config", "plant_rho_max", "delay_radius", "stretch_rate", "periods_per_point",
+           "plant_rho_and_rate"]
 
 
-def _plant_rho_max(model, gains, q_d, cfg, n_points):
+def plant_rho_max(model, gains, q_d, cfg: RolloutConfig, n_points: int = 32):
+    """() worst spectral radius ρ(A_k) of one plant along q_d (K+1, n), at its own ``n_points``
+    operating points (a batch of plants: ``tuning.montecarlo.plants_rho_max``)."""
     ops = operating_points(model, q_d, cfg, n_points)
     return jnp.max(spectral_radii(model, gains, cfg, ops))
 
 
-def plants_rho_max(models, axes, gains, q_d, cfg: RolloutConfig, n_points: int = 32, chunk: int = 64) -> np.ndarray:
-    """(N,) worst spectral radius along the task of each of N sampled plants (a batched ``Model``
-    with vmap axes ``axes``, as ``tuning.montecarlo.sample_models`` makes), ``chunk`` plants per
-    compiled call. Host-side; the operating points are each plant's own."""
-    return over_plants(lambda mb: _batched_rho(mb, gains, q_d, axes=axes, cfg=cfg, n_points=n_points),
-                       models, axes, chunk)
-
-
-def _plant_rho_and_rate(model, gains, q_d, cfg, n_points):
+def plant_rho_and_rate(model, gains, q_d, cfg: RolloutConfig, n_points: int = 32):
+    """(() worst spectral radius, () ``stretch_rate``) of one plant along q_d (K+1, n), both from
+    one batch of Jacobians at its own ``n_points`` operating points."""
     ops = operating_points(model, q_d, cfg, n_points)
     rho, rate = radii_and_rate(model, gains, cfg, ops, periods_per_point(q_d.shape[0] - 1, n_points))
     return jnp.max(rho), rate
-
-
-def plants_rho_and_rate(models, axes, gains, q_d, cfg: RolloutConfig, n_points: int = 32, chunk: int = 64):
-    """((N,) worst spectral radius, (N,) ``stretch_rate``) over q_d (K+1, n) of each of N sampled
-    plants, both verdicts from one batch of Jacobians per plant (as ``plants_rho_max``: each plant
-    at its own ``n_points`` operating points, ``chunk`` plants per compiled call). Host-side."""
-    return over_plants(lambda mb: _batched_rho_and_rate(mb, gains, q_d, axes=axes, cfg=cfg, n_points=n_points),
-                       models, axes, chunk)
-
-
-def n_plants(models, axes) -> int:
-    """N of a sampled batch of plants (the leading axis of its batched leaves, vmap axes ``axes``)."""
-    return next(x.shape[0] for x, a in zip(jax.tree.leaves(models), jax.tree.leaves(axes, is_leaf=lambda x: x is None))
-                if a == 0)
-
-
-def plant_at(models, axes, i: int) -> Model:
-    """Plant i of a sampled batch (``axes`` as ``tuning.montecarlo.batch_axes``): one ``Model``."""
-    return jax.tree.map(lambda x, a: x if a is None else x[i], models, axes, is_leaf=lambda x: x is None)
-
-
-def over_plants(fn, models, axes, chunk: int, *batched):
-    """``fn(models_chunk, *batched_chunks)`` over N plants in compiled calls of ``chunk`` plants
-    (the last chunk padded by repeating its last plant, the padding cut off); ``batched``: arrays
-    with a leading N. Returns fn's output (an array or a tuple of them) as numpy, N first."""
-    N = n_plants(models, axes)
-    outs = []
-    for lo in range(0, N, chunk):
-        hi = min(lo + chunk, N)
-        mb = jax.tree.map(lambda x, a: x if a is None else pad_periods(x[lo:hi], chunk), models, axes,
-                          is_leaf=lambda x: x is None)
-        out = fn(mb, *(pad_periods(b[lo:hi], chunk) for b in batched))
-        outs.append(jax.tree.map(lambda o: np.asarray(o)[: hi - lo], out))
-    return jax.tree.map(lambda *o: np.concatenate(o), *outs)
-
-
-@functools.partial(jax.jit, static_argnames=("axes", "cfg", "n_points"))
-def _batched_rho(models, gains, q_d, *, axes, cfg, n_points):
-    """(B,) ``_plant_rho_max`` of a batch of plants (vmap axes ``axes``, a static argument)."""
-    return jax.vmap(lambda m: _plant_rho_max(m, gains, q_d, cfg, n_points), in_axes=(axes,))(models)
-
-
-@functools.partial(jax.jit, static_argnames=("axes", "cfg", "n_points"))
-def _batched_rho_and_rate(models, gains, q_d, *, axes, cfg, n_points):
-    """((B,), (B,)) ``_plant_rho_and_rate`` of a batch of plants."""
-    return jax.vmap(lambda m: _plant_rho_and_rate(m, gains, q_d, cfg, n_points), in_axes=(axes,))(models)

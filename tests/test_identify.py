@@ -18,7 +18,7 @@ from hydrojax.controllers import Gains
 from hydrojax.rollout import RolloutConfig, rollout_jit
 from hydrojax.types import PlantOptions
 from tuning import identify as idf
-from tuning.montecarlo import plant_noise
+from hydrojax.sensors import noise as plant_noise
 
 pytestmark = pytest.mark.slow  # one identification fit of a logged run, shared by the module (a long compile)
 

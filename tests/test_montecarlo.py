@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from experiments import config
-from hydrojax import stability
+from hydrojax import sensors
 from hydrojax.arm import default_arm, default_task
 from hydrojax.dynamics import tool_position
 from hydrojax.metrics import table1
@@ -27,6 +27,7 @@ from hydrojax.rollout import RolloutConfig, rollout_jit
 from hydrojax.task import Reference
 from hydrojax.types import PlantOptions
 from tuning import montecarlo as mc
+from tuning import plants
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RCFG = RolloutConfig(plant=PlantOptions(dead_zone=True, hysteresis=True, friction=True))
@@ -54,9 +55,10 @@ def make_case():
     model = default_arm()
     gains = Gains(*(jnp.asarray(GAINS[k]) for k in Gains._fields))
     ref = short_reference(model, K_TEST)
-    spec = mc.parse_spec({})
+    spec = plants.parse_spec({})
     key = jax.random.PRNGKey(SEED)
-    models, axes, keys = mc.sample_models(model, spec, key, N_TEST), mc.batch_axes(model, spec), mc.plant_keys(key, N_TEST)
+    models, axes = plants.sample_models(model, spec, key, N_TEST), plants.batch_axes(model, spec)
+    keys = plants.plant_keys(key, N_TEST)
     return model, gains, ref, spec, models, axes, keys
 
 
@@ -80,19 +82,19 @@ def setup(sharded_proc):
 
 
 def _plant(models, axes, i):
-    return stability.plant_at(models, axes, i)
+    return plants.plant_at(models, axes, i)
 
 
 @pytest.mark.slow
 def test_sampler_reproducible_and_in_support(setup):
     model, _, _, spec, _ = setup
     key = jax.random.PRNGKey(7)
-    a = mc.sample_factors(spec, key, 200, model.n)
-    b = mc.sample_factors(spec, key, 200, model.n)
-    c = mc.sample_factors(spec, jax.random.PRNGKey(8), 200, model.n)
-    first = mc.sample_factors(spec, key, 20, model.n)
-    last = mc.sample_factors(spec, key, 300, model.n)
-    assert set(a) == set(mc.PARAMS), "every parameter of the default spec is sampled"
+    a = plants.sample_factors(spec, key, 200, model.n)
+    b = plants.sample_factors(spec, key, 200, model.n)
+    c = plants.sample_factors(spec, jax.random.PRNGKey(8), 200, model.n)
+    first = plants.sample_factors(spec, key, 20, model.n)
+    last = plants.sample_factors(spec, key, 300, model.n)
+    assert set(a) == set(plants.PARAMS), "every parameter of the default spec is sampled"
     for name in a:
         np.testing.assert_array_equal(a[name], b[name], err_msg=f"{name}: same seed, different draws")
         assert not np.array_equal(a[name], c[name]), f"{name}: another seed gave the same draws"
@@ -104,12 +106,12 @@ def test_sampler_reproducible_and_in_support(setup):
         assert a[name].min() > 0, f"{name}: factor must be > 0"
     for name in ("C_tm", "friction", "dead_zone", "hysteresis", "encoder_noise"):
         assert a[name].min() >= 0, f"{name}: factor must be >= 0"
-    lo, hi = mc.DEFAULT_PARAMS["P_s"]["low"], mc.DEFAULT_PARAMS["P_s"]["high"]
+    lo, hi = plants.DEFAULT_PARAMS["P_s"]["low"], plants.DEFAULT_PARAMS["P_s"]["high"]
     assert lo <= a["P_s"].min() and a["P_s"].max() <= hi, "truncated normal left [low, high]"
     assert 0.5 < np.exp(np.log(a["beta_e"]).mean()) < 2.0, "lognormal factor not centred near 1"
 
-    models = mc.sample_models(model, spec, key, 200)
-    axes = mc.batch_axes(model, spec)
+    models = plants.sample_models(model, spec, key, 200)
+    axes = plants.batch_axes(model, spec)
     np.testing.assert_array_equal(models.body.payload_mass, a["payload"])
     np.testing.assert_allclose(models.hyd.beta_e, a["beta_e"] * model.hyd.beta_e, rtol=1e-15)
     np.testing.assert_allclose(models.hyd.P_s, a["P_s"] * model.hyd.P_s, rtol=1e-15)
@@ -125,7 +127,7 @@ def test_vmapped_batch_equals_plants_one_by_one(setup):
     assert res["rms"].shape == (N, 3) and res["chunk"] == CHUNK
     for i in range(N):
         m = _plant(models, axes, i)
-        noise = mc.plant_noise(keys[i], K, m.nl.encoder_noise)
+        noise = sensors.noise(keys[i], K, m.nl.encoder_noise)
         assert float(jnp.std(noise)) > 0
         traj = rollout_jit(m, gains, ref.q_d, RCFG, noise)
         t1 = table1(m, traj, ref)
@@ -147,9 +149,9 @@ def test_diverging_plant_is_flagged_and_isolated(setup):
     model, gains, ref, spec, _ = setup
     key = jax.random.PRNGKey(5)
     N = 4
-    models = mc.sample_models(model, spec, key, N)
-    axes = mc.batch_axes(model, spec)
-    keys = mc.plant_keys(key, N)
+    models = plants.sample_models(model, spec, key, N)
+    axes = plants.batch_axes(model, spec)
+    keys = plants.plant_keys(key, N)
     good = mc.evaluate(models, axes, gains, ref.q_d, ref.p_d, RCFG, keys, chunk=CHUNK)  # same compiled fn
     # plant 2: bulk modulus ×1e6, a hydraulic mode far beyond what a 1 ms explicit step can hold
     bad_models = models.replace(hyd=models.hyd.replace(beta_e=models.hyd.beta_e.at[2].multiply(1e6)))
@@ -179,8 +181,9 @@ SHARD_SCRIPT = textwrap.dedent(
     sys.path.insert(0, "tests")
     from test_montecarlo import CHUNK, RCFG, make_case
     from tuning import montecarlo as mc
+    from tuning import plants
     model, gains, ref, spec, models, axes, keys = make_case()
-    res = mc.evaluate(models, axes, gains, ref.q_d, ref.p_d, RCFG, keys, chunk=CHUNK, mesh=mc.device_mesh())
+    res = mc.evaluate(models, axes, gains, ref.q_d, ref.p_d, RCFG, keys, chunk=CHUNK, mesh=plants.device_mesh())
     print(json.dumps({"chunk": res["chunk"], "devices": len(jax.devices()),
                       **{f: [float(x).hex() for x in res[f].ravel()] for f in ("rms", "max")},
                       **{f: res[f].astype(int).tolist() for f in ("saturated", "diverged")}}))
@@ -220,7 +223,7 @@ def test_sharded_over_two_host_devices_equals_unsharded(setup, sharded_proc):
 )
 def test_bad_specs_name_the_key(params, key):
     with pytest.raises(ValueError, match=key.replace(".", r"\.")):
-        mc.parse_spec(params)
+        plants.parse_spec(params)
     with pytest.raises(config.ConfigError, match=key.replace(".", r"\.")):
         config.load(overrides={"montecarlo": {"params": params}})
 
@@ -233,7 +236,7 @@ def test_bad_montecarlo_settings_name_the_key():
     with pytest.raises(config.ConfigError, match=r"montecarlo\.nn"):
         config.load(overrides={"montecarlo": {"nn": 3}})
     cfg = config.load(overrides={"montecarlo": {"params": {"payload": {"dist": "none"}}}})
-    assert "payload" not in mc.parse_spec(cfg["montecarlo"]["params"]).names
+    assert "payload" not in plants.parse_spec(cfg["montecarlo"]["params"]).names
 
 
 def test_cvar_is_the_mean_of_the_worst_tail():
@@ -279,7 +282,7 @@ def test_the_robust_objective_prices_the_integral_rate_of_a_held_joint_alone():
     held = robust.held_joints(model, ref.q_d, rcfg0.L)
     assert held.tolist() == [False, True]
     rc = robust.RobustConfig(plants=2, windows=1, window_s=0.01, margin_points=2, integral_weight=0.1)
-    rspec = robust.make_spec(model, ref, rcfg0, mc.parse_spec({}), rcfg0, rc, skip_s=0.0, gains0=gains)
+    rspec = robust.make_spec(model, ref, rcfg0, plants.parse_spec({}), rcfg0, rc, skip_s=0.0, gains0=gains)
     np.testing.assert_array_equal(np.asarray(rspec.w_integral), [0.0, 0.1])
     bounds = params.default_bounds(gains, 10.0)
     nominal = lambda th: (0.0 * th.m_bar[0], {"terms": {}})  # noqa: E731

@@ -332,15 +332,16 @@ def test_plants_rho_and_rate_per_plant_and_near_the_frozen_radii(small):
     plant's own max ρ(A_k) and product of its maps; over a slowly varying stretch ρ̄ lies within
     the range of the frozen radii (up to the O(1/n) coupling of the points' eigenvectors)."""
     from tuning import montecarlo as mc
+    from tuning import plants
 
     cfg, q_d, P = small.rcfg, small.ref.q_d, 8
-    spec = mc.parse_spec({})
-    models = mc.sample_models(small.model, spec, jax.random.PRNGKey(2), 2)
-    axes = mc.batch_axes(small.model, spec)
-    worst, rates = stability.plants_rho_and_rate(models, axes, small.gains, q_d, cfg, P, chunk=2)
+    spec = plants.parse_spec({})
+    models = plants.sample_models(small.model, spec, jax.random.PRNGKey(2), 2)
+    axes = plants.batch_axes(small.model, spec)
+    worst, rates = mc.plants_rho_and_rate(models, axes, small.gains, q_d, cfg, P, chunk=2)
     n = stability.periods_per_point(q_d.shape[0] - 1, P)
     for i in range(2):
-        m = stability.plant_at(models, axes, i)
+        m = plants.plant_at(models, axes, i)
         ops = stability.operating_points(m, q_d, cfg, P)
         As = np.stack([np.asarray(stability.jacobian(m, small.gains, cfg, jax.tree.map(lambda x: x[k], ops)))
                        for k in range(P)])

@@ -41,7 +41,7 @@ from hydrojax.controllers import (
 )
 from hydrojax.controllers.tdc_accel import filter_pole, lowpass
 from hydrojax.rollout import RolloutConfig, rollout_jit
-from tuning.montecarlo import plant_noise
+from hydrojax.sensors import noise as plant_noise
 
 
 def _numpy_filtered_reference(m_bar, zeta, omega_n, L, e0, u0, es, u_max, f_c):

@@ -310,17 +310,17 @@ def test_robust_objective_gradient_matches_central_differences(run):
     against central differences (float64). The nominal term is the
     tracking loss checked above, left out here (a zero) to keep the program small."""
     from hydrojax import stability
-    from tuning import montecarlo as mc
+    from tuning import plants
     from tuning import robust
 
     bounds = params.default_bounds(run.gains, 10.0)
     w = losses.LossWeights()
-    spec = mc.parse_spec({})
-    models = mc.sample_models(run.model, spec, jax.random.PRNGKey(3), 2)
+    spec = plants.parse_spec({})
+    models = plants.sample_models(run.model, spec, jax.random.PRNGKey(3), 2)
     opts = dataclasses.replace(run.rcfg.plant, dead_zone=True, hysteresis=True, friction=True)
     wref = losses.windows(run.ref, 1, 150)
     ops = stability.operating_points(run.model, run.ref.q_d, run.rcfg, 3)
-    rspec = robust.RobustSpec(models=models, axes=mc.batch_axes(run.model, spec), wref=wref,
+    rspec = robust.RobustSpec(models=models, axes=plants.batch_axes(run.model, spec), wref=wref,
                               rcfg=dataclasses.replace(run.rcfg, plant=opts), skip=10, risk="entropic", alpha=0.5,
                               w_risk=1.0, ops=ops, margin_rcfg=run.rcfg, margin_factor=2.0, rho_target=0.99,
                               w_margin=100.0, temperature=0.5,

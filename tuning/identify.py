@@ -59,7 +59,7 @@ from hydrojax import integrators, plant
 from hydrojax.dynamics import inverse_dynamics
 from hydrojax.hydraulics import saturate_current
 from hydrojax.types import Model, PlantOptions, PlantState
-from tuning.montecarlo import _get, _set
+from tuning.plants import get_leaf, map_plants, set_leaf
 
 # name -> (Model paths scaled together, per joint?, PlantOptions flag that must be on or None)
 PARAMS = {
@@ -112,7 +112,7 @@ def _param_entry(name: str, model: Model):
         return PARAMS[name]
     parts = tuple(name.split("."))
     try:
-        leaf = _get(model, parts)
+        leaf = get_leaf(model, parts)
     except AttributeError:
         leaf = None
     if len(parts) != 2 or leaf is None or not hasattr(leaf, "ndim"):
@@ -127,7 +127,7 @@ def unknowns(model: Model, names, opts: PlantOptions):
     jn = model.body.joint_names
     for name in names:
         paths, per_joint, flag = _param_entry(name, model)
-        nominal = np.asarray(_get(model, paths[0]), float)
+        nominal = np.asarray(get_leaf(model, paths[0]), float)
         idx = range(model.n) if per_joint else [None]
         for j in idx:
             label = f"{name}[{jn[j]}]" if j is not None else name
@@ -149,13 +149,13 @@ def apply(model: Model, unk, theta, bound: float | None = None) -> Model:
         paths, per_joint, _ = _param_entry(name, model)
         ii = [i for i, u in enumerate(unk) if u.name == name]
         for path in paths:
-            leaf = _get(model, path)
+            leaf = get_leaf(model, path)
             if per_joint:
                 js = jnp.asarray([unk[i].joint for i in ii])
                 leaf = leaf * jnp.ones_like(leaf).at[js].set(f[jnp.asarray(ii)].astype(leaf.dtype))
             else:
                 leaf = leaf * f[ii[0]].astype(leaf.dtype)
-            model = _set(model, path, leaf)
+            model = set_leaf(model, path, leaf)
     return model
 
 
@@ -309,17 +309,9 @@ def _blk_chunk(static, model, phi, D, w, sq, sp):
 
 
 def _chunked(fn, static, model, phi, D, w, sq, sp):
-    """fn over the windows in chunks of CHUNK (the last one padded with window 0 and cut),
-    results concatenated along the window axis."""
-    B = D.shape[0]
-    outs = []
-    for s in range(0, B, CHUNK):
-        idx = np.arange(s, s + CHUNK)
-        valid = int(np.sum(idx < B))
-        idx = np.where(idx < B, idx, 0)
-        out = fn(static, model, phi, D[idx], jax.tree.map(lambda x: x[idx], w), sq, sp)
-        outs.append(jax.tree.map(lambda x: x[:valid], out))
-    return jax.tree.map(lambda *xs: jnp.concatenate(xs), *outs)
+    """fn over the windows in chunks of CHUNK (``tuning.plants.map_plants``, every leaf of (D, w)
+    batched: the last chunk padded and cut), results concatenated along the window axis."""
+    return map_plants(lambda dw: fn(static, model, phi, *dw, sq, sp), (D, w), 0, chunk=CHUNK).out
 
 
 class Blocks(NamedTuple):

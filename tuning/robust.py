@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from hydrojax.stability import DEFAULT_POINTS
-from tuning import montecarlo as mc
+from tuning import plants as mc  # the batch of sampled plants (sample_models, batch_axes)
 from tuning.losses import training_plant, windowed_loss
 from tuning.losses import windows as windows_of
 

@@ -112,7 +112,7 @@ def main(argv=None) -> int:
     from experiments import build, config, gains_io, report
     from hydrojax import metrics
     from hydrojax.rollout import rollout_jit
-    from tuning.montecarlo import plant_noise
+    from hydrojax.sensors import noise as plant_noise
 
     try:
         cfg = config.load(args.config)

@@ -1,10 +1,10 @@
 """The stability certificate against simulation: confusion matrices over sampled plants.
 
-For N plants of the Monte Carlo sampler (``tuning.montecarlo``, the [montecarlo] uncertainty and
+For N plants of the Monte Carlo sampler (``tuning.plants``, the [montecarlo] uncertainty and
 plant flags of the config: dead zone, hysteresis, friction and quantisation on) and a few gain
 sets that put plants on both sides of the edge (the default gains, or those of ``--gains``, and
 m̄ scaled by ``--factors``), the certificate's verdict (worst spectral radius < 1,
-``hydrojax.stability.plants_rho_max``, each plant at its own operating points) is compared with
+``tuning.montecarlo.plants_rho_max``, each plant at its own operating points) is compared with
 simulated truths of the full nonlinear plant:
 
 divergence   the rollout over the whole task trips the guard (non-finite, pressure past the
@@ -101,8 +101,8 @@ def growth_ratios(models, axes, gains, q_d, rcfg, keys, k_pulse: int, counts: fl
     import numpy as np
 
     from hydrojax.rollout import rollout
-    from hydrojax.stability import over_plants
-    from tuning import montecarlo as mc
+    from hydrojax.sensors import noise as encoder_noise
+    from tuning import plants
 
     K = q_d.shape[0] - 1
     span = int(round(5.0 / rcfg.L))
@@ -110,7 +110,7 @@ def growth_ratios(models, axes, gains, q_d, rcfg, keys, k_pulse: int, counts: fl
 
     def one(model, key):
         res = model.nl.encoder_res
-        w = mc.plant_noise(key, K, model.nl.encoder_noise) if noise else jnp.zeros_like(q_d[1:])
+        w = encoder_noise(key, K, model.nl.encoder_noise) if noise else jnp.zeros_like(q_d[1:])
         a = rollout(model, gains, q_d, rcfg, w)
         b = rollout(model, gains, q_d.at[k_pulse].add(counts * res), rcfg, w)
         d = jnp.max(jnp.abs(b.q - a.q) / res, axis=1)  # (K,) [counts]
@@ -122,7 +122,7 @@ def growth_ratios(models, axes, gains, q_d, rcfg, keys, k_pulse: int, counts: fl
 
     rcfg = dataclasses.replace(rcfg, plant=dataclasses.replace(rcfg.plant, quantise=False))  # module doc
     fn = jax.jit(jax.vmap(one, in_axes=(axes, 0)))
-    ratio, own, late, div = over_plants(fn, models, axes, chunk, keys)
+    ratio, own, late, div = plants.map_plants(fn, models, axes, keys, chunk=chunk).out
     return np.asarray(ratio), np.asarray(own), np.asarray(late), np.asarray(div, bool)
 
 
@@ -139,10 +139,11 @@ def window_modes(models, axes, gains, q_d, rcfg, plants, n_points: int, joint_na
     import numpy as np
 
     from hydrojax import stability
+    from tuning.plants import plant_at
 
     out = {}
     for i in plants:
-        m = stability.plant_at(models, axes, i)
+        m = plant_at(models, axes, i)
         ops = stability.operating_points(m, q_d, rcfg, n_points)
         w = int(np.argmax(np.asarray(stability._radii_jit(m, gains, rcfg, ops))))
         mode = stability.dominant_mode(m, gains, rcfg, jax.tree.map(lambda x: x[w], ops), joint_names)
@@ -160,10 +161,11 @@ def plants_hunting(models, axes, gains, q_d, rcfg, n_points: int = HUNTING_POINT
     import numpy as np
 
     from hydrojax import hunting, stability
+    from tuning.plants import n_plants, plant_at
 
-    out = np.zeros((stability.n_plants(models, axes), q_d.shape[-1]))
+    out = np.zeros((n_plants(models, axes), q_d.shape[-1]))
     for i in range(out.shape[0]):
-        m = stability.plant_at(models, axes, i)
+        m = plant_at(models, axes, i)
         ops = stability.operating_points(m, q_d, rcfg, n_points)
         out[i] = [0.0 if c is None else c["amplitude_counts"] for c in hunting.hunting(m, gains, rcfg, ops).values()]
     return out
@@ -209,8 +211,8 @@ def main(argv=None) -> int:
     import numpy as np
 
     from experiments import build, config, gains_io
-    from hydrojax import stability
     from tuning import montecarlo as mc
+    from tuning import plants
 
     try:
         cfg = config.load(args.config)
@@ -225,9 +227,9 @@ def main(argv=None) -> int:
         K = min(q_d.shape[0] - 1, int(round(args.horizon / rcfg.L)))
         q_d, p_d = q_d[: K + 1], p_d[: K + 1]
     key = jax.random.PRNGKey(args.seed)
-    models = mc.sample_models(run.model, spec, key, args.n)
-    axes = mc.batch_axes(run.model, spec)
-    keys = mc.plant_keys(key, args.n)
+    models = plants.sample_models(run.model, spec, key, args.n)
+    axes = plants.batch_axes(run.model, spec)
+    keys = plants.plant_keys(key, args.n)
     k_pulse = int(round(args.at / rcfg.L))
     K_g = k_pulse + int(round(args.window / rcfg.L))
     if K_g > q_d.shape[0] - 1:
@@ -244,8 +246,8 @@ def main(argv=None) -> int:
     for f in args.factors:
         g = base._replace(m_bar=base.m_bar * f)
         t0 = time.perf_counter()
-        rho = stability.plants_rho_max(models, axes, g, q_d, rcfg, args.points)
-        rho_w, rate_w = stability.plants_rho_and_rate(models, axes, g, q_d[k_pulse:K_g + 1], rcfg, args.points)
+        rho = mc.plants_rho_max(models, axes, g, q_d, rcfg, args.points)
+        rho_w, rate_w = mc.plants_rho_and_rate(models, axes, g, q_d[k_pulse:K_g + 1], rcfg, args.points)
         nonfinite = np.flatnonzero(~(np.isfinite(rho) & np.isfinite(rho_w) & np.isfinite(rate_w)))
         if nonfinite.size:  # no verdict there: counted unstable (ρ = inf), never silently stable
             print(f"m_bar x{f:g}: the linearised loop is not finite for plants {nonfinite.tolist()}: counted unstable",

@@ -3,7 +3,7 @@
     python -m experiments.studies.close_loop [--config C.toml] [--seed S] [--log-horizon S]
                                      [--horizon S] [--iterations N] [--out DIR] [--oracle]
 
-1. A hidden plant: one draw of the Monte Carlo sampler (tuning.montecarlo.parse_spec /
+1. A hidden plant: one draw of the Monte Carlo sampler (tuning.plants.parse_spec /
    sample_models over the config's [montecarlo] table), with the study's nonlinearities on
    ([montecarlo] plant: dead zone, hysteresis, friction) and its own encoder noise.
 2. One logged run on it: the task (the config's circle or path, its first --log-horizon
@@ -26,7 +26,6 @@ each gain set, wall times) and DIR/identified.toml. Short horizons make it a smo
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -43,14 +42,14 @@ def hidden_plant(model, mc: dict, seed: int):
     """(hidden Model, its sampled factors): plant 0 of the Monte Carlo sample of ``seed``."""
     import jax
 
-    from tuning import montecarlo as mcl
+    from tuning import plants
 
-    spec = mcl.parse_spec(mc["params"])
+    spec = plants.parse_spec(mc["params"])
     key = jax.random.PRNGKey(seed)
-    models = mcl.sample_models(model, spec, key, 1)
-    axes = mcl.batch_axes(model, spec)
-    hidden = jax.tree.map(lambda ax, x: x if ax is None else x[0], axes, models, is_leaf=lambda x: x is None)
-    factors = {k: v[0].tolist() for k, v in mcl.sample_factors(spec, key, 1, model.n).items()}
+    models = plants.sample_models(model, spec, key, 1)
+    axes = plants.batch_axes(model, spec)
+    hidden = plants.plant_at(models, axes, 0)
+    factors = {k: v[0].tolist() for k, v in plants.sample_factors(spec, key, 1, model.n).items()}
     return hidden, factors
 
 
@@ -95,7 +94,8 @@ def main(argv=None) -> int:
     from hydrojax.arm import DEFAULT_PARAMS, load_params
     from hydrojax.rollout import rollout_jit
     from tuning import identify as idf
-    from tuning.montecarlo import _get, plant_noise
+    from hydrojax.sensors import noise as plant_noise
+    from tuning.plants import get_leaf
 
     t_all = time.perf_counter()
     out = Path(args.out)
@@ -105,9 +105,8 @@ def main(argv=None) -> int:
     L = run.rcfg.L
     if args.horizon > 0:
         run = run._replace(ref=build.truncate(run.ref, args.horizon, L))
-    flags = {k: v for k, v in cfg["montecarlo"]["plant"].items()}
-    opts_h = dataclasses.replace(run.rcfg.plant, **flags)
-    rcfg_h = dataclasses.replace(run.rcfg, plant=opts_h)
+    rcfg_h = build.study_rcfg(run.rcfg, cfg)
+    opts_h = rcfg_h.plant
     hidden, hidden_factors = hidden_plant(run.model, cfg["montecarlo"], args.seed)
     print(f"hidden plant: Monte Carlo draw of seed {args.seed}, plant options {opts_h}")
     for k, v in hidden_factors.items():
@@ -142,7 +141,7 @@ def main(argv=None) -> int:
     eff = hidden.replace(hyd=hidden.hyd.replace(beta_e=hidden.hyd.beta_e * run.model.hyd.V_t / hidden.hyd.V_t))
     for row in res.table:
         paths = idf.PARAMS[row["parameter"]][0] if row["parameter"] in idf.PARAMS else (tuple(row["parameter"].split(".")),)
-        val = np.asarray(_get(eff, paths[0]), float)
+        val = np.asarray(get_leaf(eff, paths[0]), float)
         truth[row["name"]] = float(val[row["joint"]] if row["joint"] is not None else val)
     print(f"\nidentification ({ident_s:.0f} s, {res.fit['iterations']} iterations):")
     w = max(len(r["name"]) for r in res.table)
