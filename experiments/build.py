@@ -63,7 +63,7 @@ def make_gains(cfg: dict, n: int) -> Gains:
     arm_params = load_params(cfg["arm"]["params"] or DEFAULT_PARAMS)
     dflt = gains_table(arm_params) or gains_table()
     vals = {}
-    for key in ("m_bar", "zeta", "omega_n"):
+    for key in Gains._fields:
         if not np.size(c[key]) and key not in dflt:
             raise ConfigError(f"controller.{key}: required (the arm's parameter table has no [gains] {key})")
         v = np.atleast_1d(np.asarray(c[key] if np.size(c[key]) else dflt[key], dtype=float))

@@ -64,7 +64,7 @@ def load_gains(path, n: int, L: float | None = None) -> Gains:
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a JSON object with m_bar, zeta, omega_n, got {type(data).__name__}")
     vals = {}
-    for key in ("m_bar", "zeta", "omega_n"):
+    for key in Gains._fields:
         if key not in data:
             raise ValueError(f"{path}: missing key {key!r}")
         raw = data[key]

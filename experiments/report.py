@@ -35,7 +35,9 @@ def table1(columns: dict) -> str:
 
 def gains_table(gains_json: dict) -> str:
     """Per-joint m̄, ζ, ω_n and Kp, Ki, Kd as a text table."""
-    keys = ("m_bar", "zeta", "omega_n", "Kp", "Ki", "Kd")
+    from hydrojax.controllers import Gains, PIDGains
+
+    keys = (*Gains._fields, *PIDGains._fields)
     n = len(gains_json["m_bar"])
     lines = ["joint | " + " | ".join(f"{k:>10}" for k in keys)]
     for j in range(n):

@@ -164,8 +164,10 @@ def gains_table(params: dict | None = None) -> dict:
     """The [gains] table of an actuator TOML (built-in: found by the Chang & Jung procedure,
     ``python -m experiments.studies.default_gains``): {m_bar, zeta, omega_n: list} for the keys present,
     each 1 or n values; {} when the table has none."""
+    from hydrojax.controllers import Gains
+
     table = (load_params() if params is None else params).get("gains", {})
-    return {k: list(np.atleast_1d(table[k])) for k in ("m_bar", "zeta", "omega_n") if k in table}
+    return {k: list(np.atleast_1d(table[k])) for k in Gains._fields if k in table}
 
 
 def default_gains(n: int = 6, params: dict | None = None):

@@ -323,7 +323,7 @@ def test_api_and_config_say_the_same_about_a_payload():
 
 
 def test_uncertainty_plausibility():
-    from tuning.montecarlo import DEFAULT_PARAMS, parse_dist, parse_spec
+    from tuning.plants import DEFAULT_PARAMS, parse_dist, parse_spec
 
     parse_spec({})  # the defaults pass
     for name, entry in DEFAULT_PARAMS.items():
