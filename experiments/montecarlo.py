@@ -2,7 +2,7 @@
 
 Draws N plants from the [montecarlo] uncertainty of the config (payload, supply pressure, bulk
 modulus, line volume, valve coefficient, leakage, friction, dead zone, hysteresis, encoder noise;
-``tuning.montecarlo``), runs every gain set on all of them, vmapped and jit-compiled in chunks and
+``tuning.plants``), runs every gain set on all of them, vmapped and jit-compiled in chunks and
 sharded over every JAX device (``jax.sharding``, 1-D mesh 'plants'), and writes per-plant Table-1
 errors and their summaries to DIR/results.json with PNG figures (error CDFs per axis side by side,
 error against each uncertain parameter). Gain sets: the default (Chang & Jung) gains and every

@@ -428,12 +428,9 @@ def map_plants(fn, models, axes, *batched, chunk: int, shared=(), mesh=None, int
     interruptible: a Ctrl-C under ``tuning.interrupt.watching()`` stops the map after the
     finished chunks (``Mapped.interrupted``); otherwise it raises as usual.
     progress: optional callable(done, N, seconds) after each chunk."""
+    N = n_plants((models, *batched), (axes, *(0,) * len(batched)))
     leaves, tree = jax.tree.flatten(models)
     ax = _leaf_axes(axes, models)
-    sizes = [np.shape(x)[0] for x, a in zip(leaves, ax) if a == 0] + [np.shape(jax.tree.leaves(b)[0])[0] for b in batched]
-    if not sizes or len(set(sizes)) != 1:
-        raise ValueError(f"map_plants: the batched leaves need one leading size N, got {sorted(set(sizes)) or 'none'}")
-    N = sizes[0]
     nd = 1 if mesh is None else mesh.devices.size
     chunk = -(-min(chunk, -(-N // nd) * nd) // nd) * nd  # at most N, a multiple of the device count
     if mesh is not None:
