@@ -45,7 +45,7 @@ def robust_terms(model, ref, rcfg, gains0, bounds, weights, nominal, uncertainty
     aux); ``robust.summed`` makes them one loss).
 
     gains0: the start ``Gains`` (the integral price's reference); uncertainty: the
-    ``tuning.montecarlo.Spec`` the training plants are drawn from; plant_rcfg: the loop choices of
+    ``tuning.plants.Spec`` the training plants are drawn from; plant_rcfg: the loop choices of
     those plants (the study's nonlinearities on); skip_s [s]: each window's start-up left out."""
     rspec = robust.make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc, skip_s, gains0)
     length = rspec.wref.q_d.shape[1] - 1

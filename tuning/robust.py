@@ -1,5 +1,5 @@
 """Robust gain tuning: the one robust objective, used by ``hydrojax tune``. Over a fixed batch of
-plants sampled from the Monte Carlo uncertainty (``tuning.montecarlo``) it adds to the nominal
+plants sampled from the Monte Carlo uncertainty (``tuning.plants``) it adds to the nominal
 tracking loss a risk of the per-plant losses, a stability-margin hinge and a price on the integral
 rate of the joints the task holds still (``integral_price``); ``robust_parts`` gives the terms,
 ``robust_objective`` their sum.
@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from hydrojax.stability import DEFAULT_POINTS
-from tuning import montecarlo as mc
+from tuning import plants as mc  # the batch of sampled plants (sample_models, batch_axes)
 from tuning.losses import training_plant, windowed_loss
 from tuning.losses import windows as windows_of
 
@@ -146,7 +146,7 @@ def risk_measure(losses, risk: str = "mean", alpha: float = 0.25, temperature: f
 class RobustSpec(NamedTuple):
     """What the default robust objective adds to the nominal loss (see ``robust_objective``).
 
-    models, axes: a fixed batch of B sampled plants and its vmap axes (``tuning.montecarlo``);
+    models, axes: a fixed batch of B sampled plants and its vmap axes (``tuning.plants``);
     wref: the training windows (``tuning.losses.windows``), each plant's loss is their mean;
     rcfg: loop choices for the sampled plants (their nonlinearities on); risk, alpha: 'mean' |
     'cvar' | 'max' over the batch; w_risk: weight of that risk term; ops: stability operating
@@ -186,7 +186,7 @@ class RobustSpec(NamedTuple):
 def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = RobustConfig(),
               skip_s: float = 0.5, gains0=None) -> RobustSpec:
     """The ``RobustSpec`` of the choices ``rc`` on the task ``ref`` (a ``Reference``):
-    rc.plants plants drawn from ``uncertainty`` (a ``tuning.montecarlo.Spec``) with
+    rc.plants plants drawn from ``uncertainty`` (a ``tuning.plants.Spec``) with
     PRNGKey(rc.seed), simulated with the loop choices ``plant_rcfg`` (the study's
     nonlinearities on) and the exact encoder (``tuning.losses.training_plant``) on rc.windows
     windows of rc.window_s seconds, the first ``skip_s`` seconds of each left out; the margin
