@@ -542,8 +542,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.child:
         return _run_child(args)
-    safety.positive_int("--repeat", args.repeat)
-    with safety.locked_out(args.out, "bench") as out:
+    safety.positive_int("--repeat", args.repeat, most=1000)
+    from experiments.cli import started
+
+    with started("bench", args, config=False) as (_, out):
         return _run(args, out)
 
 

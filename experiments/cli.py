@@ -76,37 +76,54 @@ def _argparse_errors_as_user_errors():
 
 
 @contextlib.contextmanager
-def started(command: str, args, *, float64: bool = True, overrides: dict | None = None, flags: dict | None = None):
-    """The prologue a command shares once its arguments are parsed: JAX's precision (float64
-    unless ``float64`` is false), the config (``args.config`` merged over the defaults with
-    ``overrides``; ``flags``: the flag each overridden key stands for, so that an error names it),
-    checked, and the output folder ``args.out`` checked and locked for the run
-    (``safety.locked_out``). Yields (cfg, out). A bad input raises ``UserError``, which
-    ``run_command`` prints as one line."""
+def started(command: str, args, *, float64=True, overrides: dict | None = None, flags: dict | None = None,
+            lock: bool = True, out_files: dict | None = None, config: bool = True):
+    """The prologue every command and study shares once its arguments are parsed, before any work:
+
+    1. the config: ``args.config`` (when the command has one) merged over the defaults with
+       ``overrides`` (``flags``: the flag each overridden key stands for, so that an error names
+       it), checked (``config=False``: none loaded, ``cfg`` is None);
+    2. JAX's precision: float64 unless ``float64`` is false (a callable: of the config);
+    3. the output files named by ``out_files`` ({flag: path or None}, e.g. ``{"--log": args.log}``)
+       checked (their folder a writable folder, not under a file);
+    4. the output folder ``args.out`` checked and locked for the run (``safety.locked_out``;
+       ``lock=False``: a process that writes nothing, e.g. a distributed worker).
+
+    command: the name of a ``hydrojax`` command or a study's program. Yields (cfg, out). A bad
+    input raises ``UserError``, which ``run_main`` prints as one line."""
     import jax
 
-    jax.config.update("jax_enable_x64", float64)
-    from experiments import config, safety
+    from experiments import config as config_mod
+    from experiments import safety
 
-    cfg = config.load(args.config, overrides, flags=flags)
+    if not callable(float64):
+        jax.config.update("jax_enable_x64", bool(float64))
+    cfg = config_mod.load(getattr(args, "config", None), overrides, flags=flags) if config else None
+    if callable(float64):
+        jax.config.update("jax_enable_x64", bool(float64(cfg)))
+    for flag, path in (out_files or {}).items():
+        if path is not None:
+            safety.prepare_out_file(path, flag)
+    if not lock:
+        yield cfg, Path(args.out)
+        return
     with safety.locked_out(args.out, command) as out:
         yield cfg, out
 
 
-def run_command(name: str, argv: list[str]) -> int:
-    """Run command ``name`` with its arguments: the one error path of every command.
+def run_main(prog: str, main, argv: list[str]) -> int:
+    """``main(argv)`` under the one error path of every command and study (``prog``: how it is
+    typed, e.g. ``hydrojax tune``).
 
-    A ``UserError`` (bad file, key, value, flag or checkpoint) is one line
-    ``hydrojax <command>: <reason>`` on stderr and exit 2; Ctrl-C is one line saying what was
-    kept and how to resume, exit 130; any other exception is a bug and keeps its traceback."""
+    A ``UserError`` (bad file, key, value, flag or checkpoint) is one line ``<prog>: <reason>`` on
+    stderr and exit 2; Ctrl-C is one line saying what was kept and how to resume, exit 130; any
+    other exception is a bug and keeps its traceback."""
     from experiments import safety
 
-    prog = f"hydrojax {name}"
     safety.set_command_line(" ".join([prog, *argv]))
     try:
         with _argparse_errors_as_user_errors():
-            module = importlib.import_module(COMMANDS[name][0])
-            return int(module.main(argv) or 0)
+            return int(main(argv) or 0)
     except safety.UserError as err:
         print(f"{prog}: {err}", file=sys.stderr, flush=True)
         return safety.EXIT_USAGE
@@ -123,6 +140,22 @@ def run_command(name: str, argv: list[str]) -> int:
     finally:
         safety.set_interrupt_hint(None)
         safety.set_command_line(None)
+
+
+def run_command(name: str, argv: list[str]) -> int:
+    """Run command ``name`` with its arguments under the one error path (``run_main``)."""
+    return run_main(f"hydrojax {name}", lambda a: importlib.import_module(COMMANDS[name][0]).main(a), argv)
+
+
+def study_prog(name: str) -> str:
+    return f"python -m experiments.studies.{name}"
+
+
+def run_study(name: str, argv: list[str] | None = None) -> int:
+    """Run the study ``experiments/studies/<name>.py`` under the one error path (``run_main``),
+    as ``python -m experiments.studies.<name>`` does."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    return run_main(study_prog(name), lambda a: importlib.import_module(f"experiments.studies.{name}").main(a), argv)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import contextlib
 import math
 import os
 import sys
@@ -147,26 +146,24 @@ def main(argv=None) -> int:
     if args.distributed:
         _init_distributed(jax, args)
 
-    from experiments import config
+    from experiments.cli import started
 
     # flags go through the checks of the config keys they override
     given = {"n": args.n, "seed": args.seed, "chunk": args.chunk, "horizon": args.horizon}
     overrides = {"montecarlo": {k: v for k, v in given.items() if v is not None}}
-    cfg = config.load(args.config, overrides if overrides["montecarlo"] else None,
-                      flags={f"montecarlo.{k}": f"--{k}" for k in given})
-    f32 = args.float32 or cfg["montecarlo"]["dtype"] == "float32"
-    jax.config.update("jax_enable_x64", not f32)
-    from tuning import montecarlo as mc
-
+    f32 = lambda cfg: args.float32 or cfg["montecarlo"]["dtype"] == "float32"  # noqa: E731
     main_proc = jax.process_index() == 0
-    say = (lambda *a, **k: print(*a, **k, flush=True)) if main_proc else (lambda *a, **k: None)
-    if args.devices is not None and args.devices > len(jax.devices()):
-        raise safety.UserError(f"--devices: {args.devices} asked for, {len(jax.devices())} available "
-                               f"(--host-devices K splits the CPU into K)")
-    spec = mc.parse_spec(cfg["montecarlo"]["params"])
-    with contextlib.ExitStack() as stack:
-        out = stack.enter_context(safety.locked_out(args.out, "montecarlo")) if main_proc else Path(args.out)
-        return _run(args, cfg, out, note, spec, f32, say, main_proc)
+    with started("montecarlo", args, float64=lambda cfg: not f32(cfg),
+                 overrides=overrides if overrides["montecarlo"] else None,
+                 flags={f"montecarlo.{k}": f"--{k}" for k in given}, lock=main_proc) as (cfg, out):
+        say = (lambda *a, **k: print(*a, **k, flush=True)) if main_proc else (lambda *a, **k: None)
+        if args.devices is not None and args.devices > len(jax.devices()):
+            raise safety.UserError(f"--devices: {args.devices} asked for, {len(jax.devices())} available "
+                                   f"(--host-devices K splits the CPU into K)")
+        from tuning import montecarlo as mc
+
+        spec = mc.parse_spec(cfg["montecarlo"]["params"])
+        return _run(args, cfg, out, note, spec, f32(cfg), say, main_proc)
 
 
 def montecarlo_bytes(N: int, n: int, spec) -> int:
@@ -182,12 +179,9 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
     import jax
     import numpy as np
 
-    from experiments import build, gains_io, safety
-    from hydrojax.rollout import describe_trip
+    from experiments import build, config, gains_io, safety
     from tuning import interrupt
     from tuning import montecarlo as mc
-
-    from experiments import config
 
     mcc = cfg["montecarlo"]
     study = config.make(cfg, "montecarlo")  # tuning.montecarlo.StudyConfig
@@ -229,45 +223,90 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
     keys = mc.plant_keys(key, n_plants)
 
     results = {}
-    stopped = None  # (label, plants done) when Ctrl-C stopped the evaluation
-    for label, gains in gain_sets.items():
-        t0 = time.perf_counter()
+    # Ctrl-C at any moment (under interrupt.watching(): the first one only sets a flag, except inside
+    # an abortable() computation, which it abandons): the plants finished so far are written.
+    # stopped: {"gain_set", "plants_done", "during"} once a Ctrl-C came
+    stopped = None
+    with interrupt.watching():
+        for label, gains in gain_sets.items():
+            t0 = time.perf_counter()
 
-        def progress(done, total, dt, label=label):
-            say(f"  [{label}] {done}/{total} plants, chunk {dt:.2f} s, elapsed {time.perf_counter() - t0:.1f} s")
+            def progress(done, total, dt, label=label):
+                say(f"  [{label}] {done}/{total} plants, chunk {dt:.2f} s, elapsed {time.perf_counter() - t0:.1f} s")
 
-        with interrupt.watching():
             res = mc.evaluate(models, axes, gains, q_d, p_d, rcfg, keys, chunk=chunk, mesh=mesh,
                               noise=study.encoder_noise, progress=progress)
-        if res["interrupted"]:
-            stopped = (label, res["plants_done"])
-            if res["plants_done"] == 0:
-                break
-        wall = time.perf_counter() - t0
-        summary = mc.summarise(res, run.model.body.joint_names, rcfg.e_guard)
-        if not args.no_certificate and not res["interrupted"]:
-            from hydrojax import stability
+            if res["interrupted"] or interrupt.requested():  # during the evaluation, or after its last plant
+                stopped = {"gain_set": label, "plants_done": res["plants_done"],
+                           "during": "evaluation" if res["interrupted"] else "after the evaluation"}
+                if res["plants_done"] == 0:
+                    break
+            wall = time.perf_counter() - t0
+            summary = mc.summarise(res, run.model.body.joint_names, rcfg.e_guard)
+            if not args.no_certificate and stopped is None:
+                from hydrojax import stability
 
-            t1 = time.perf_counter()
-            res["rho_max"] = stability.plants_rho_max(models, axes, gains, q_d, rcfg, 16)
-            summary["certified_stable_fraction"] = float(np.mean(res["rho_max"] < 1.0))
-            summary["rho_max"] = {"median": float(np.median(res["rho_max"])), "worst": float(np.max(res["rho_max"]))}
-            say(f"  [{label}] stability certificate of every plant (16 points each): {time.perf_counter() - t1:.1f} s, "
-                f"{summary['certified_stable_fraction']:.3f} certified stable")
-        steps = res["plants_done"] * K * rcfg.plant.substeps
-        later = n_plants - res["chunk"]
-        rate = later * K * rcfg.plant.substeps / res["run_s"] if later > 0 and res["run_s"] > 0 else None
-        results[label] = {"res": res, "summary": summary, "wall_s": wall, "compile_and_first_chunk_s": res["compile_s"],
-                          "plant_steps": steps, "plant_steps_per_s": steps / wall,
-                          "plant_steps_per_s_after_compile": rate}
-        say(f"[{label}] {wall:.1f} s wall ({steps / wall / 1e6:.3f} M plant-steps/s overall"
-            + (f", {rate / 1e6:.3f} M/s after the first chunk" if rate else "") + ")")
-        if stopped:
-            break
-    if results:
-        say(_table(results))
-    if not main_proc:
-        return 0
+                t1 = time.perf_counter()
+                try:
+                    with interrupt.abortable():  # a Ctrl-C drops the certificate, not the plants
+                        rho = stability.plants_rho_max(models, axes, gains, q_d, rcfg, 16)
+                except KeyboardInterrupt:
+                    stopped = {"gain_set": label, "plants_done": res["plants_done"], "during": "certificate"}
+                else:
+                    res["rho_max"] = rho
+                    summary["certified_stable_fraction"] = float(np.mean(res["rho_max"] < 1.0))
+                    summary["rho_max"] = {"median": float(np.median(res["rho_max"])),
+                                          "worst": float(np.max(res["rho_max"]))}
+                    say(f"  [{label}] stability certificate of every plant (16 points each): "
+                        f"{time.perf_counter() - t1:.1f} s, {summary['certified_stable_fraction']:.3f} certified stable")
+            steps = res["plants_done"] * K * rcfg.plant.substeps
+            later = n_plants - res["chunk"]
+            rate = later * K * rcfg.plant.substeps / res["run_s"] if later > 0 and res["run_s"] > 0 else None
+            results[label] = {"res": res, "summary": summary, "wall_s": wall,
+                              "compile_and_first_chunk_s": res["compile_s"], "plant_steps": steps,
+                              "plant_steps_per_s": steps / wall, "plant_steps_per_s_after_compile": rate}
+            say(f"[{label}] {wall:.1f} s wall ({steps / wall / 1e6:.3f} M plant-steps/s overall"
+                + (f", {rate / 1e6:.3f} M/s after the first chunk" if rate else "") + ")")
+            if stopped is None and interrupt.requested():  # a Ctrl-C during the bookkeeping above
+                stopped = {"gain_set": label, "plants_done": res["plants_done"], "during": "summary"}
+            if stopped:
+                break
+        if results:
+            say(_table(results))
+        if not main_proc:
+            return 0
+        written = _write(args, out, results, gain_sets, factors, spec, stopped, run, rcfg, opts, devices, chunk,
+                         n_plants, seed, K, f32, study, cfg, say)
+        if stopped is None and interrupt.requested():  # during the writing (the files are whole)
+            stopped = {"gain_set": list(results)[-1], "plants_done": results[list(results)[-1]]["res"]["plants_done"],
+                       "during": "writing the results"}
+    say("wrote " + ", ".join(written))
+    if stopped is not None:
+        what = {"evaluation": "evaluated", "after the evaluation": "evaluated", "certificate": "evaluated (their stability certificate was skipped)",
+                "summary": "evaluated", "writing the results": "evaluated"}[stopped["during"]]
+        left = [g for g in gain_sets if g not in results]
+        raise safety.Interrupted(f"{stopped['plants_done']} of {n_plants} plants of gain set {stopped['gain_set']!r} "
+                                 f"{what}" + (f", gain set(s) {', '.join(map(repr, left))} not evaluated" if left else "")
+                                 + f"; partial results in {out / 'results.json'} (run again to complete)")
+    all_diverged = [label for label, r in results.items() if r["res"]["diverged"].size and r["res"]["diverged"].all()]
+    if all_diverged:
+        say(f"gain set(s) {', '.join(all_diverged)} diverged on every plant")
+        return safety.EXIT_DIVERGED
+    return 0
+
+
+def _write(args, out, results, gain_sets, factors, spec, stopped, run, rcfg, opts, devices, chunk, n_plants, seed, K,
+           f32, study, cfg, say) -> list:
+    """results.json (atomic, strict) and the figures of the gain sets evaluated so far; the written
+    paths. A Ctrl-C during the figures leaves them out (results.json is written first)."""
+    import jax
+    import numpy as np
+
+    from experiments import gains_io, safety
+    from hydrojax.rollout import describe_trip
+    from tuning import interrupt
+    from tuning import montecarlo as mc
+
     doc = {
         "plants": n_plants, "seed": seed, "periods": K, "horizon_s": K * rcfg.L, "dtype": "float32" if f32 else "float64",
         "devices": len(devices), "processes": jax.process_count(), "platform": devices[0].platform,
@@ -278,8 +317,9 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
         "samples": {k: np.asarray(v).tolist() for k, v in factors.items()},
         "gain_sets": {},
         "config": cfg,
-        "interrupted": None if stopped is None else {"gain_set": stopped[0], "plants_done": stopped[1],
-                                                     "not_evaluated": [g for g in gain_sets if g not in results]},
+        "interrupted": None if stopped is None else {
+            "gain_set": stopped["gain_set"], "plants_done": stopped["plants_done"],
+            "not_evaluated": [g for g in gain_sets if g not in results], "during": stopped["during"]},
     }
     for label, r in results.items():
         res = r["res"]
@@ -302,17 +342,13 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
         }
     safety.write_json(out / "results.json", doc, indent=1, with_provenance=True)
     written = [str(out / "results.json")]
-    if not args.no_figures and results:
-        written += _figures(out, results, factors, spec)
-    say("wrote " + ", ".join(written))
-    if stopped is not None:
-        raise safety.Interrupted(f"{stopped[1]} of {n_plants} plants of gain set {stopped[0]!r} evaluated; "
-                                 f"partial results in {out / 'results.json'} (run again to complete)")
-    all_diverged = [label for label, r in results.items() if r["res"]["diverged"].size and r["res"]["diverged"].all()]
-    if all_diverged:
-        say(f"gain set(s) {', '.join(all_diverged)} diverged on every plant")
-        return safety.EXIT_DIVERGED
-    return 0
+    if not args.no_figures and results and not interrupt.requested():
+        try:
+            with interrupt.abortable():
+                written += _figures(out, results, factors, spec)
+        except KeyboardInterrupt:
+            say("figures left out (Ctrl-C)")
+    return written
 
 
 def _nan_list(a):

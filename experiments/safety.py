@@ -86,10 +86,47 @@ def check_flag(flag: str, value, ok: bool, what: str):
     return value
 
 
-def positive_int(flag: str, value, allow_none: bool = True):
+MAX_INT = 2**31 - 1  # the largest count or seed a flag or config key takes (XLA's loops and shapes are int32)
+
+
+def positive_int(flag: str, value, allow_none: bool = True, most: int = MAX_INT):
     if value is None and allow_none:
         return None
-    return check_flag(flag, value, isinstance(value, int) and value >= 1, "must be an integer >= 1")
+    check_flag(flag, value, isinstance(value, int) and value >= 1, "must be an integer >= 1")
+    return check_flag(flag, value, value <= most, f"must be at most {most}")
+
+
+def int_flag(flag: str, value, least: int = 0, most: int = MAX_INT):
+    """``value`` when it is an integer in [least, most], else ``UserError`` naming ``flag``."""
+    check_flag(flag, value, isinstance(value, int) and not isinstance(value, bool), "must be an integer")
+    check_flag(flag, value, value >= least, f"must be >= {least}")
+    return check_flag(flag, value, value <= most, f"must be at most {most}")
+
+
+def number_flag(flag: str, value, *, least: float | None = None, above: float | None = None,
+                most: float | None = None):
+    """``value`` when it is a finite number, >= ``least``, > ``above`` and <= ``most`` (those
+    given), else ``UserError`` naming ``flag`` (nan and inf never pass)."""
+    if value is None:
+        return None
+    check_flag(flag, value, isinstance(value, (int, float)) and math.isfinite(value), "must be a finite number")
+    if least is not None:
+        check_flag(flag, value, value >= least, f"must be >= {least:g}")
+    if above is not None:
+        check_flag(flag, value, value > above, f"must be > {above:g}")
+    if most is not None:
+        check_flag(flag, value, value <= most, f"must be <= {most:g}")
+    return value
+
+
+def horizon_flag(flag: str, value, L: float, zero_means: str = "all of the task"):
+    """[s] a horizon flag: 0 (``zero_means``) or a finite number of seconds of at least one control
+    period ``L``; ``UserError`` naming ``flag`` otherwise."""
+    number_flag(flag, value, least=0.0)
+    if 0 < value < L:
+        raise UserError(f"{flag}: {value:g} s is shorter than one control period (controller.L = {L * 1e3:g} ms); "
+                        f"give at least {L:g} s, or 0 for {zero_means}")
+    return value
 
 
 # --- the output folder ---------------------------------------------------------------------
@@ -104,6 +141,21 @@ def _pid_alive(pid: int) -> bool:
     except PermissionError:
         return True  # someone else's live process
     return True
+
+
+def prepare_out_file(path, flag: str) -> Path:
+    """An output file's path, its folder created and checked as ``prepare_out`` checks ``--out``;
+    ``UserError`` naming ``flag`` when the path is a folder. Call before any computation."""
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{flag} {path}: is a folder, expected a file name")
+    parent = path.parent if str(path.parent) else Path(".")
+    try:
+        prepare_out(parent, flag)
+    except UserError as err:
+        reason = str(err)[len(f"{flag} {parent}: "):]
+        raise UserError(f"{flag} {path}: its folder {parent} {reason}") from None
+    return path
 
 
 def prepare_out(path, flag: str = "--out") -> Path:
@@ -125,13 +177,20 @@ def prepare_out(path, flag: str = "--out") -> Path:
     return out
 
 
+def program(command: str) -> str:
+    """How a command is typed: ``hydrojax tune`` for a command name, a study's ``python -m ...`` as
+    it is."""
+    return command if " " in command else f"hydrojax {command}"
+
+
 @contextlib.contextmanager
-def locked_out(path, command: str, flag: str = "--out"):
+def locked_out(path, command: str, flag: str = "--out", lock_name: str = LOCK_NAME):
     """``prepare_out`` and an exclusive lock on it for the duration: a second run on the same folder
-    is refused with a ``UserError``; a lock left by a process that no longer runs is taken over."""
+    is refused with a ``UserError``; a lock left by a process that no longer runs is taken over.
+    command: a ``hydrojax`` command's name or a study's program (``program``)."""
     out = prepare_out(path, flag)
-    lock = out / LOCK_NAME
-    me = {"pid": os.getpid(), "host": socket.gethostname(), "command": command,
+    lock = out / lock_name
+    me = {"pid": os.getpid(), "host": socket.gethostname(), "command": command, "prog": program(command),
           "started": time.strftime("%Y-%m-%d %H:%M:%S")}
     for _ in range(3):
         try:
@@ -144,7 +203,7 @@ def locked_out(path, command: str, flag: str = "--out"):
                 other, pid, host = {}, -1, ""
             if host == me["host"] and _pid_alive(pid) or host not in ("", me["host"]):
                 raise UserError(
-                    f"{flag} {out}: in use by another run (hydrojax {other.get('command', '?')}, pid {pid}"
+                    f"{flag} {out}: in use by another run ({other.get('prog') or program(str(other.get('command', '?')))}, pid {pid}"
                     f"{' on ' + host if host != me['host'] else ''}, since {other.get('started', '?')}); wait for it "
                     f"to finish or choose another {flag} (remove {lock} if that run is gone)") from None
             with contextlib.suppress(FileNotFoundError):
@@ -363,7 +422,8 @@ def interrupt_hint() -> str:
         return ""
 
 
-__all__ = ["UserError", "Interrupted", "user_errors", "check_flag", "positive_int", "prepare_out", "locked_out",
+__all__ = ["UserError", "Interrupted", "user_errors", "check_flag", "positive_int", "int_flag", "number_flag",
+           "horizon_flag", "MAX_INT", "program", "prepare_out", "prepare_out_file", "locked_out",
            "atomic_path", "save_npz", "write_bytes", "write_text", "write_json", "strict", "save_figure", "available_memory",
            "check_memory", "set_interrupt_hint", "interrupt_hint", "EXIT_OK", "EXIT_FAILED", "EXIT_USAGE",
            "EXIT_DIVERGED", "EXIT_INTERRUPTED", "EXIT_HELP", "exit_help", "NON_FINITE_KEY", "PROVENANCE_KEY", "provenance",

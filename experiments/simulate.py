@@ -30,7 +30,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from experiments.cli import started
 
-    with started("simulate", args, float64=not args.float32) as (cfg, out):
+    with started("simulate", args, float64=not args.float32, out_files={"--log": args.log}) as (cfg, out):
         return _run(args, cfg, out)
 
 
@@ -40,13 +40,13 @@ def _run(args, cfg, out: Path) -> int:
     from experiments import build, figures, gains_io, report, safety
     from hydrojax import metrics
 
-    if args.gains:  # checked before the reference's inverse kinematics (the first computation)
+    # checked before the reference's inverse kinematics (the first computation)
+    safety.horizon_flag("--horizon", args.horizon, cfg["controller"]["L"])
+    if args.gains:
         with safety.user_errors("--gains"):
             gains = gains_io.load_gains(args.gains, build.make_model(cfg).n, cfg["controller"]["L"])
     run = build.build(cfg)
     gains = gains if args.gains else run.gains
-    if args.horizon < 0:
-        raise safety.UserError(f"--horizon: must be >= 0 s, got {args.horizon}")
     if args.horizon > 0:
         run = run._replace(ref=build.truncate(run.ref, args.horizon, run.rcfg.L))
     K = run.ref.q_d.shape[0] - 1

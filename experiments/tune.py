@@ -129,8 +129,7 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     import numpy as np
 
     from experiments import build, config, gains_io, report, safety
-    from experiments.report import loop_margin_report, report_text, valve_hunting
-    from hydrojax import metrics, stability
+    from hydrojax import metrics
     from tuning import grad, interrupt, objective, optimise, params, robust
 
     ckpt = out / "checkpoint.npz"
@@ -181,11 +180,77 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     train_s = time.perf_counter() - t0
     gains1 = params.to_gains(res.best_theta, bounds)
     print(f"stopped by: {res.stopped} after {res.iterations} iterations, {res.evaluations} evaluations, {train_s:.0f} s")
+    L = run.rcfg.L
+    start = {k: np.asarray(v).tolist() for k, v in run.gains._asdict().items()}
+    # the work so far, written before the reports: a Ctrl-C from here on keeps the tuned gains
+    gains_io.save_gains(out / "gains.json", gains1, L, run.model.body.joint_names, start=start)
+    per_it = res.history["seconds"]
+    results = {
+        "before": tab0, "after": None, "stability": {}, "heldout": {}, "held_joints": [],
+        "paper_table1_mm": report.PAPER_TABLE1,
+        "training": {**horizon, "objective": tcfg["objective"], "robust": robust_desc, "iterations": res.iterations,
+                     "evaluations": res.evaluations, "stopped": res.stopped, "best_loss": res.best_loss,
+                     "mode": opt_cfg.mode, "method": opt_cfg.method, "optimiser": vars(opt_cfg)},
+        "history": res.history,
+        "wall_s": {"setup": run.setup_s, "evaluation_before": eval_before_s, "evaluation_after": None,
+                   "compile_first_evaluation": res.compile_s, "per_iteration": per_it,
+                   "per_iteration_median": float(np.median(per_it[1:])) if len(per_it) > 1 else None,
+                   "training": train_s, "stability": None, "heldout": None, "total": None},
+        "config": cfg,
+    }
+    try:  # Ctrl-C in a report: what is done so far is written (results.json, "interrupted")
+        with interrupt.watching():
+            tab1 = _reports(run, cfg, gains1, tab0, e0, robust_desc, res, out, results)
+    except _Stopped as stop:
+        results["interrupted"] = {"during": stop.stage}
+        results["wall_s"]["total"] = time.perf_counter() - t_start
+        safety.write_json(out / "results.json", results, with_provenance=True)
+        raise safety.Interrupted(f"the training had finished ({res.iterations} iterations): tuned gains in "
+                                 f"{out / 'gains.json'}; stopped during {stop.stage}, the reports so far in "
+                                 f"{out / 'results.json'}") from None
+    results["wall_s"]["total"] = time.perf_counter() - t_start
+    safety.write_json(out / "results.json", results, with_provenance=True)
+    print(f"\nwrote {out}/gains.json, results.json, loss.png, path.png, errors.png "
+          f"({results['wall_s']['total']:.0f} s in all)")
+    return safety.EXIT_DIVERGED if tab1["behaviour"]["verdict"] == "diverged" else 0
+
+
+class _Stopped(Exception):
+    """Ctrl-C during a report after the training; ``stage``: which one."""
+
+    def __init__(self, stage: str):
+        super().__init__(stage)
+        self.stage = stage
+
+
+def _stage(stage: str, fn):
+    """``fn()``, abandoned at once by a Ctrl-C (``tuning.interrupt.abortable``): ``_Stopped(stage)``;
+    a Ctrl-C that came between two stages stops before this one."""
+    from tuning import interrupt
+
+    if interrupt.requested():
+        raise _Stopped(stage)
+    try:
+        with interrupt.abortable():
+            return fn()
+    except KeyboardInterrupt:
+        raise _Stopped(stage) from None
+
+
+def _reports(run, cfg, gains1, tab0, e0, robust_desc, res, out: Path, results: dict) -> dict:
+    """The reports on the tuned gains, each filled into ``results`` as it is done: the whole
+    task's errors, the stability certificates and loop margins of the start and tuned gains, the
+    held-out Monte Carlo, the figures. Returns the tuned gains' table."""
+    from experiments import report
+    from experiments.report import loop_margin_report, report_text, valve_hunting
+    from hydrojax import metrics, stability
 
     t0 = time.perf_counter()
-    ev1 = metrics.evaluate(run.model, gains1, run.ref, run.rcfg, ramp_s=run.task.ramp)
+    ev1 = _stage("the evaluation of the tuned gains", lambda: metrics.evaluate(run.model, gains1, run.ref, run.rcfg,
+                                                                                 ramp_s=run.task.ramp))
     tab1, e1 = ev1.table, ev1.errors_mm
-    eval_after_s = time.perf_counter() - t0
+    results["after"] = tab1
+    results["wall_s"]["evaluation_after"] = time.perf_counter() - t0
 
     print()
     print(report.table1({"before (Chang & Jung)": tab0["errors_mm"], "after (tuned)": tab1["errors_mm"]}))
@@ -197,19 +262,28 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     # one after the other: XLA:CPU programs run from more threads than the training's parts can
     # deadlock on 2 cores (seen once when the start gains' reports ran beside the training)
     t0 = time.perf_counter()
-    stab = {}
     for label, g in (("before", run.gains), ("after", gains1)):
-        stab[label] = stability.analyse(run.model, g, run.ref.q_d, run.rcfg, n_points=stability.DEFAULT_POINTS,
-                                        joint_names=run.model.body.joint_names)
-        stab[label]["hunting"] = valve_hunting(run, g)
-        # the margins an engineer signs off: gain [dB] and phase [deg] per joint, the disk margin
-        stab[label]["loop_margins"] = loop_margin_report(run, g, 16)
-        print(f"stability {label}: " + report_text(stab[label]).replace("\n", "\n  "))
-    stab_s = time.perf_counter() - t0
+        def analyse(g=g):
+            rep = stability.analyse(run.model, g, run.ref.q_d, run.rcfg, n_points=stability.DEFAULT_POINTS,
+                                    joint_names=run.model.body.joint_names)
+            rep["hunting"] = valve_hunting(run, g)
+            # the margins an engineer signs off: gain [dB] and phase [deg] per joint, the disk margin
+            rep["loop_margins"] = loop_margin_report(run, g, 16)
+            return rep
+
+        rep = _stage(f"the stability certificate of the {label} gains", analyse)
+        results["stability"][label] = {kk: rep[kk] for kk in ("rho_max", "margin", "stable", "worst", "gain_margin_m_bar",
+                                                                "gain_margin_all", "delay_margin_samples", "loop_margins",
+                                                                "hunting")}
+        print(f"stability {label}: " + report_text(rep).replace("\n", "\n  "))
+    results["wall_s"]["stability"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    held = heldout(run, cfg, {"before (Chang & Jung)": run.gains, "after (tuned)": gains1})
-    held_s = time.perf_counter() - t0
+    held = _stage("the held-out Monte Carlo", lambda: heldout(run, cfg, {"before (Chang & Jung)": run.gains,
+                                                                         "after (tuned)": gains1}))
+    results["heldout"] = held
+    results["wall_s"]["heldout"] = time.perf_counter() - t0
     held_still = held_joints(run)
+    results["held_joints"] = held_still
     if held_still:
         priced = bool(robust_desc) and robust_desc["integral_weight"] > 0
         print(f"note: the task holds {', '.join(held_still)} still (reference speed below the Stribeck velocity): "
@@ -220,36 +294,8 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
               + "the held-out check and hydrojax montecarlo see the hunting (their 'diverged_by' names the joint)")
     if held:
         print(heldout_table(held))
-
-    per_it = res.history["seconds"]
-    L = run.rcfg.L
-    start = {k: np.asarray(v).tolist() for k, v in run.gains._asdict().items()}
-    gains_io.save_gains(out / "gains.json", gains1, L, run.model.body.joint_names, start=start)
-    results = {
-        "before": tab0,
-        "after": tab1,
-        "stability": {k: {kk: v[kk] for kk in ("rho_max", "margin", "stable", "worst", "gain_margin_m_bar",
-                                                "gain_margin_all", "delay_margin_samples", "loop_margins", "hunting")}
-                      for k, v in stab.items()},
-        "heldout": held,
-        "held_joints": held_still,
-        "paper_table1_mm": report.PAPER_TABLE1,
-        "training": {**horizon, "objective": tcfg["objective"], "robust": robust_desc, "iterations": res.iterations,
-                     "evaluations": res.evaluations, "stopped": res.stopped, "best_loss": res.best_loss,
-                     "mode": opt_cfg.mode, "method": opt_cfg.method, "optimiser": vars(opt_cfg)},
-        "history": res.history,
-        "wall_s": {"setup": run.setup_s, "evaluation_before": eval_before_s, "evaluation_after": eval_after_s,
-                   "compile_first_evaluation": res.compile_s, "per_iteration": per_it,
-                   "per_iteration_median": float(np.median(per_it[1:])) if len(per_it) > 1 else None,
-                   "training": train_s, "stability": stab_s, "heldout": held_s, "total": None},
-        "config": cfg,
-    }
-    plot(out, res.history, run, e0, e1)
-    results["wall_s"]["total"] = time.perf_counter() - t_start
-    safety.write_json(out / "results.json", results, with_provenance=True)
-    print(f"\nwrote {out}/gains.json, results.json, loss.png, path.png, errors.png "
-          f"({results['wall_s']['total']:.0f} s in all)")
-    return safety.EXIT_DIVERGED if tab1["behaviour"]["verdict"] == "diverged" else 0
+    _stage("the figures", lambda: plot(out, res.history, run, e0, e1))
+    return tab1
 
 
 def run_meta(cfg: dict) -> dict:
@@ -281,14 +327,27 @@ def check_resume(ckpt: Path, meta: dict) -> None:
                         f"delete it, choose another --out, or run without --resume")
 
 
+def resume_argv(args) -> list:
+    """The command line that goes on from this run's checkpoint: ``--resume`` and every flag the
+    checkpoint's config depends on or the run was given (config, objective, iterations, held-out
+    plants), paths made absolute (it runs from any folder)."""
+    argv = ["hydrojax", "tune", "--resume", "--out", str(Path(args.out).resolve())]
+    if args.config:
+        argv += ["--config", str(Path(args.config).resolve())]
+    for flag, value in (("--objective", args.objective), ("--iterations", args.iterations),
+                        ("--heldout", args.heldout)):
+        if value is not None:
+            argv += [flag, str(value)]
+    return argv
+
+
 def resume_hint(args, ckpt: Path) -> str:
-    """What to type to go on from ``ckpt``."""
+    """What to type to go on from ``ckpt`` (shell-quoted: it runs as printed)."""
+    import shlex
+
     if not ckpt.exists():
         return "no checkpoint written yet (nothing to resume)"
-    cmd = "hydrojax tune --resume --out " + str(args.out)
-    cmd += f" --config {args.config}" if args.config else ""
-    cmd += f" --iterations {args.iterations}" if args.iterations is not None else ""
-    return f"checkpoint {ckpt}; resume with: {cmd}"
+    return f"checkpoint {ckpt}; resume with: {shlex.join(resume_argv(args))}"
 
 
 if __name__ == "__main__":  # the same error path as ``hydrojax tune``

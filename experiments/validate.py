@@ -56,16 +56,13 @@ def main(argv=None) -> int:
     parser.add_argument("--payload", type=float, default=None, help="payload [kg] (default: the built-in arm's)")
     args = parser.parse_args(argv)
     safety.positive_int("--samples", args.samples)
-    safety.check_flag("--seed", args.seed, args.seed >= 0, "must be >= 0")
+    safety.int_flag("--seed", args.seed)
 
-    import jax
+    from experiments.cli import started
 
-    jax.config.update("jax_enable_x64", True)  # a command, not a library import: float64 here
-    from experiments import config
-
-    if args.payload is not None:  # the check of the config key it stands for
-        config.load(overrides={"arm": {"payload": args.payload}}, flags={"arm.payload": "--payload"})
-    with safety.locked_out(args.out, "validate") as out:
+    # float64 (a command, not a library import); --payload through the check of the key it stands for
+    over = {"arm": {"payload": args.payload}} if args.payload is not None else None
+    with started("validate", args, overrides=over, flags={"arm.payload": "--payload"}) as (_, out):
         return _run(args, out)
 
 

@@ -257,12 +257,15 @@ def test_delay_blocks_reproduce_the_period_map(small):
 
 @pytest.mark.slow
 def test_certificate_study_rejects_bad_arguments(capsys, tmp_path):
+    from experiments import cli
     from experiments.studies import certificate
 
-    for argv in (["--n", "0"], ["--window", "5"], ["--pulse", "0"], ["--factors", "-1"]):
-        assert certificate.main(argv) == 2, argv
-        assert "certificate:" in capsys.readouterr().err
-    assert certificate.main(["--gains", str(tmp_path / "none.json")]) == 2
+    prog = cli.study_prog("certificate")
+    for argv, flag in ((["--n", "0"], "--n"), (["--window", "5"], "--window"), (["--pulse", "0"], "--pulse"),
+                       (["--factors", "-1"], "--factors"), (["--at", "nan"], "--at"), (["--horizon", "inf"], "--horizon")):
+        assert cli.run_study("certificate", argv + ["--out", str(tmp_path / "o")]) == 2, argv
+        assert capsys.readouterr().err.strip().splitlines()[-1].startswith(f"{prog}: {flag}: "), argv
+    assert cli.run_study("certificate", ["--gains", str(tmp_path / "none.json"), "--out", str(tmp_path / "o")]) == 2
     assert "gains file not found" in capsys.readouterr().err
     # the reasons name the evidence: a bounded limit cycle is told from a damped pulse
     assert "limit cycle" in certificate.explain(1.001, False, None, 3.0, growth=2.0)

@@ -36,8 +36,8 @@ def _cutoffs(text: str) -> list[float]:
         vals = [float(v) for v in text.split(",") if v.strip()]
     except ValueError:
         raise argparse.ArgumentTypeError(f"--cutoffs: expected comma-separated numbers in Hz, got {text!r}") from None
-    if not vals or not all(v > 0 for v in vals):
-        raise argparse.ArgumentTypeError(f"--cutoffs: every cut-off must be > 0 Hz, got {text!r}")
+    if not vals or not all(0 < v < float("inf") for v in vals):
+        raise argparse.ArgumentTypeError(f"--cutoffs: every cut-off must be a finite number > 0 Hz, got {text!r}")
     return vals
 
 
@@ -96,11 +96,16 @@ def main(argv=None) -> int:
     ap.add_argument("--horizon", type=float, default=0.0,
                     help="simulated seconds of the task (default 0: the whole task)")
     args = ap.parse_args(argv)
-    if args.horizon < 0:
-        ap.error(f"--horizon: must be >= 0 s, got {args.horizon}")
-    if not args.m_bar_scale > 0:
-        ap.error(f"--m-bar-scale: must be > 0, got {args.m_bar_scale}")
+    from experiments.cli import started, study_prog
 
+    safety.number_flag("--m-bar-scale", args.m_bar_scale, above=0.0)
+    safety.int_flag("--seed", args.seed)
+    with started(study_prog("accel_tdc"), args) as (cfg, out):
+        safety.horizon_flag("--horizon", args.horizon, cfg["controller"]["L"])
+        return _run(args, cfg, out)
+
+
+def _run(args, cfg, out: Path) -> int:
     import dataclasses
 
     import jax
@@ -114,17 +119,13 @@ def main(argv=None) -> int:
     from hydrojax.rollout import rollout_jit
     from tuning.montecarlo import plant_noise
 
-    try:
-        cfg = config.load(args.config)
+    with safety.user_errors():
         run = build.build(cfg)
         gains = gains_io.gains_for(run, args.gains)
         gains = gains._replace(m_bar=gains.m_bar * args.m_bar_scale)
         variants = {"tdc (eq. 7)": dataclasses.replace(run.rcfg, controller="tdc")}
         for f_c in args.cutoffs:
             variants[f"accel {f_c:g} Hz"] = dataclasses.replace(run.rcfg, controller="tdc_accel", accel_filter_hz=f_c)
-    except (ValueError, FileNotFoundError) as err:
-        print(f"accel_tdc: {err}", file=sys.stderr)
-        return 2
 
     ref = run.ref
     K = ref.q_d.shape[0] - 1
@@ -192,7 +193,6 @@ def main(argv=None) -> int:
         div = f"  diverged at {r['diverged_at_s']:.2f} s" if r["diverged"] else ""
         print(f"{k:<{width}} | " + " | ".join(f"{x:>{w}.4f}" for x, w in zip(r["chatter_mA"], cw)) + div)
 
-    out = Path(args.out)
     safety.write_json(out / "results.json", {
         "runs": results,
         "paper_table1_mm": report.PAPER_TABLE1,
@@ -206,5 +206,7 @@ def main(argv=None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # the one error path of the commands
+    from experiments.cli import run_study
+
+    sys.exit(run_study("accel_tdc"))

@@ -66,6 +66,27 @@ def main(argv=None) -> int:
     if args.child:
         print(json.dumps(_one(args.child, args.seconds, args.repeat)), flush=True)
         return 0
+    from experiments import safety
+    from experiments.cli import study_prog
+
+    safety.number_flag("--seconds", args.seconds, above=0.0, most=1e6)
+    safety.positive_int("--repeat", args.repeat, most=1000)
+    out = safety.prepare_out_file(args.out, "--out")
+    # --out is a JSON file the rows are appended to (the commands' prologue is for an output
+    # folder): its folder checked, and the file locked by a lock of its own name beside it
+    with safety.locked_out(out.parent, study_prog("bench_grad"), "--out", lock_name=f".{out.name}.lock"):
+        return _run(args, out)
+
+
+def _run(args, out: Path) -> int:
+    from experiments import safety
+
+    old = []
+    if out.exists():  # rows of earlier runs, kept: read before any work
+        with safety.user_errors(f"--out {out}"):
+            old = json.loads(out.read_text(encoding="utf-8"))
+            if not isinstance(old, list):
+                raise ValueError(f"expected a JSON list of rows, got {type(old).__name__}")
     rows = []
     for v in args.variants.split(","):
         cmd = [sys.executable, "-m", "experiments.studies.bench_grad", "--child", v, "--seconds", str(args.seconds),
@@ -78,13 +99,11 @@ def main(argv=None) -> int:
             row = json.loads(p.stdout.strip().splitlines()[-1])
         print(json.dumps(row), flush=True)
         rows.append(row)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    old = json.loads(Path(args.out).read_text()) if Path(args.out).exists() else []
-    from experiments.safety import write_text
-
-    write_text(args.out, json.dumps(old + rows, indent=2))
+    safety.write_text(out, json.dumps(safety.strict(old + rows), indent=2, allow_nan=False) + "\n")
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # the one error path of the commands
+    from experiments.cli import run_study
+
+    sys.exit(run_study("bench_grad"))

@@ -197,12 +197,22 @@ def main(argv=None) -> int:
     ap.add_argument("--horizon", type=float, default=0.0, help="[s] simulated part of the task (0: all)")
     ap.add_argument("--out", default="out/certificate")
     args = ap.parse_args(argv)
-    if (args.n < 1 or args.points < 2 or any(f <= 0 for f in args.factors) or args.horizon < 0 or args.at <= 0
-            or args.window < 10 or args.pulse <= 0):
-        print("certificate: --n >= 1, --points >= 2, --factors > 0, --horizon >= 0, --at > 0, --window >= 10, "
-              "--pulse > 0", file=sys.stderr)
-        return 2
+    from experiments.cli import started, study_prog
 
+    safety.positive_int("--n", args.n)
+    safety.int_flag("--points", args.points, least=2, most=100_000)
+    safety.int_flag("--seed", args.seed)
+    for f in args.factors:
+        safety.number_flag("--factors", f, above=0.0)
+    safety.number_flag("--at", args.at, above=0.0)
+    safety.number_flag("--window", args.window, least=10.0)
+    safety.number_flag("--pulse", args.pulse, above=0.0)
+    with started(study_prog("certificate"), args) as (cfg, outdir):
+        safety.horizon_flag("--horizon", args.horizon, cfg["controller"]["L"])
+        return _run(args, cfg, outdir)
+
+
+def _run(args, cfg, outdir: Path) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -212,13 +222,9 @@ def main(argv=None) -> int:
     from hydrojax import stability
     from tuning import montecarlo as mc
 
-    try:
-        cfg = config.load(args.config)
+    with safety.user_errors():
         run = build.build(cfg)
         base = gains_io.gains_for(run, args.gains)
-    except (ValueError, FileNotFoundError) as err:
-        print(f"certificate: {err}", file=sys.stderr)
-        return 2
     spec, rcfg = build.montecarlo_setup(run, cfg)
     q_d, p_d = run.ref.q_d, run.ref.p_d
     if args.horizon > 0:
@@ -231,8 +237,8 @@ def main(argv=None) -> int:
     k_pulse = int(round(args.at / rcfg.L))
     K_g = k_pulse + int(round(args.window / rcfg.L))
     if K_g > q_d.shape[0] - 1:
-        print(f"certificate: --at + --window ({args.at + args.window:g} s) is longer than the task", file=sys.stderr)
-        return 2
+        raise safety.UserError(f"--at + --window: {args.at + args.window:g} s is longer than the task "
+                               f"({(q_d.shape[0] - 1) * rcfg.L:g} s)")
     noise = cfg["montecarlo"]["encoder_noise"]
     out = {"n": args.n, "seed": args.seed, "periods": int(q_d.shape[0] - 1), "points": args.points,
            "growth_test": {"pulse_s": args.at, "window_s": args.window, "pulse_counts": args.pulse,
@@ -389,10 +395,12 @@ def main(argv=None) -> int:
         out["total"][t] = {**total[t], "agreement": (total[t]["tp"] + total[t]["tn"]) / n_all}
         print(f"all gain sets vs {t}: agreement {out['total'][t]['agreement']:.3f} over {n_all} plant runs "
               f"(TP {total[t]['tp']} TN {total[t]['tn']} FP {total[t]['fp']} FN {total[t]['fn']})")
-    safety.write_json(Path(args.out) / "certificate.json", out, with_provenance=True)
-    print(f"wrote {Path(args.out) / 'certificate.json'}")
+    safety.write_json(outdir / "certificate.json", out, with_provenance=True)
+    print(f"wrote {outdir / 'certificate.json'}")
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # the one error path of the commands
+    from experiments.cli import run_study
+
+    sys.exit(run_study("certificate"))

@@ -83,7 +83,20 @@ def main(argv=None) -> int:
     ap.add_argument("--oracle", action="store_true", help="also tune on the hidden plant itself")
     ap.add_argument("--out", default="out/close_loop")
     args = ap.parse_args(argv)
+    from experiments.cli import started, study_prog
 
+    safety.int_flag("--seed", args.seed)
+    safety.number_flag("--log-horizon", args.log_horizon, above=0.0)
+    safety.int_flag("--iterations", args.iterations, least=0, most=100_000)
+    safety.int_flag("--window", args.window, least=2)
+    safety.number_flag("--pressure-noise", args.pressure_noise, least=0.0)
+    with started(study_prog("close_loop"), args) as (cfg, out):
+        safety.horizon_flag("--horizon", args.horizon, cfg["controller"]["L"])
+        safety.horizon_flag("--log-horizon", args.log_horizon, cfg["controller"]["L"])
+        return _run(args, cfg, out)
+
+
+def _run(args, cfg, out: Path) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -98,10 +111,8 @@ def main(argv=None) -> int:
     from tuning.montecarlo import _get, plant_noise
 
     t_all = time.perf_counter()
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    cfg = config.load(args.config)
-    run = build.build(cfg)
+    with safety.user_errors():
+        run = build.build(cfg)
     L = run.rcfg.L
     if args.horizon > 0:
         run = run._replace(ref=build.truncate(run.ref, args.horizon, L))
@@ -132,8 +143,7 @@ def main(argv=None) -> int:
     try:
         res = idf.identify(run.model, opts_h, [log], NAMES, idf.IdentConfig(window=args.window))
     except ValueError as err:  # a log too short for one window, a bad window: one line, exit 2
-        print(f"python -m experiments.studies.close_loop: {err} (lengthen --log-horizon or shorten --window)", file=sys.stderr)
-        return 2
+        raise safety.UserError(f"{' '.join(str(err).split())} (lengthen --log-horizon or shorten --window)") from None
     ident_s = time.perf_counter() - t0
     model_id = idf.identified_model(run.model, res)
     truth = {}
@@ -197,5 +207,7 @@ def main(argv=None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # the one error path of the commands
+    from experiments.cli import run_study
+
+    sys.exit(run_study("close_loop"))

@@ -29,10 +29,17 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="out/compare_optimisers")
     args = ap.parse_args(argv)
-    if args.budget <= 0 or args.lam < 2 or args.seconds < 0:
-        print("compare_optimisers: --budget > 0, --lam >= 2, --seconds >= 0", file=sys.stderr)
-        return 2
+    from experiments.cli import started, study_prog
 
+    safety.number_flag("--budget", args.budget, above=0.0)
+    safety.int_flag("--lam", args.lam, least=2, most=4096)
+    safety.int_flag("--seed", args.seed)
+    safety.number_flag("--seconds", args.seconds, least=0.0, most=1e6)
+    with started(study_prog("compare_optimisers"), args, config=False) as (_, d):
+        return _run(args, d)
+
+
+def _run(args, d: Path) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -106,7 +113,6 @@ def main(argv=None) -> int:
     out = {"horizon_s": K * run.rcfg.L, "periods": K, "lam": args.lam, "budget_s": args.budget,
            "start_loss": start_loss, "compile_s": {"value_grad": compile_grad, "batch": compile_batch},
            "methods": rows, "curves": curves}
-    d = Path(args.out)
     safety.write_json(d / "compare_optimisers.json", out, with_provenance=True)
     figures.loss_vs_time(curves, d / "loss_vs_time.png", title=f"tuning loss, {K * run.rcfg.L:.0f} s of the circle, "
                          f"{args.budget:.0f} s each")
@@ -124,5 +130,7 @@ def _run_for(optimise_fn, loss_fn, th0, opt, compiled, budget, log):
     return optimise_fn(loss_fn, th0, opt, log=log, compiled=compiled, time_budget=budget)
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # the one error path of the commands
+    from experiments.cli import run_study
+
+    sys.exit(run_study("compare_optimisers"))

@@ -37,7 +37,18 @@ def main(argv=None) -> int:
     ap.add_argument("--window", type=float, default=73.0, help="[s] simulated window of the circle (default: all of it)")
     ap.add_argument("--out", default="out/default_gains")
     args = ap.parse_args(argv)
+    from experiments.cli import started, study_prog
 
+    safety.number_flag("--zeta", args.zeta, above=0.0)
+    safety.number_flag("--omega-n", args.omega_n, above=0.0)
+    safety.number_flag("--start", args.start, above=0.0)
+    safety.number_flag("--chatter", args.chatter, above=0.0)
+    safety.number_flag("--window", args.window, above=0.0, most=1e6)
+    with started(study_prog("default_gains"), args, config=False) as (_, out):
+        return _run(args, out)
+
+
+def _run(args, outdir) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -90,10 +101,12 @@ def main(argv=None) -> int:
         "Kp": np.asarray(pid.Kp).tolist(), "Ki": np.asarray(pid.Ki).tolist(), "Kd": np.asarray(pid.Kd).tolist(),
         "wall_s": time.perf_counter() - t0,
     }
-    safety.write_json(Path(args.out) / "default_gains.json", out, with_provenance=True)
-    print(json.dumps(out, indent=2))
+    safety.write_json(outdir / "default_gains.json", out, with_provenance=True)
+    print(json.dumps(safety.strict(out), indent=2, allow_nan=False))
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # the one error path of the commands
+    from experiments.cli import run_study
+
+    sys.exit(run_study("default_gains"))

@@ -104,11 +104,11 @@ def main(argv=None) -> int:
     ap.add_argument("--from", dest="source", metavar="RESULTS", help="a hydrojax montecarlo results.json to read instead of running")
     ap.add_argument("--out", default="out/plausibility", help="output folder (default out/plausibility)")
     args = ap.parse_args(argv)
-    safety.set_command_line(" ".join(["python -m experiments.studies.plausibility",
-                                      *(sys.argv[1:] if argv is None else argv)]))
-    if args.n < 1:
-        raise safety.UserError(f"--n: must be >= 1 plant, got {args.n}")
-    with safety.locked_out(args.out, "plausibility") as out:
+    from experiments.cli import started, study_prog
+
+    safety.positive_int("--n", args.n)
+    safety.int_flag("--seed", args.seed)
+    with started(study_prog("plausibility"), args) as (_, out):
         if args.source:
             src = Path(args.source)
         else:
@@ -136,11 +136,7 @@ def main(argv=None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    from experiments import safety
+if __name__ == "__main__":  # the one error path of the commands
+    from experiments.cli import run_study
 
-    try:
-        sys.exit(main(sys.argv[1:]))
-    except safety.UserError as err:
-        print(f"python -m experiments.studies.plausibility: {err}", file=sys.stderr)
-        sys.exit(safety.EXIT_USAGE)
+    sys.exit(run_study("plausibility"))
