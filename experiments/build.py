@@ -86,6 +86,7 @@ def make_task(cfg: dict, n: int):
         raise ConfigError("task.centre and task.q_nominal: required for an arm other than the built-in one")
     if len(q_nom) != n:
         raise ConfigError(f"task.q_nominal: expected {n} values, got {len(q_nom)}")
+    _unit_slips(t, centre, q_nom)
     try:
         if t["path"]:
             task = read_path_csv(t["path"], ramp=t["ramp"])
@@ -96,6 +97,42 @@ def make_task(cfg: dict, n: int):
     except ValueError as err:
         raise ConfigError(f"task: {err}" if not t["path"] else str(err)) from None
     return task, jnp.asarray(q_nom, dtype=float)
+
+
+MAX_RADIUS = 5.0  # [m] a circle radius beyond this is no arm's task: a length in mm
+MAX_COORD = 50.0  # [m] a point this far from the base is no arm's workspace: a length in mm
+
+
+def _unit_slips(t: dict, centre, q_nom) -> None:
+    """``ConfigError`` for the values of [task] that only a unit slip gives: a length in mm (the
+    config takes m) or a joint position in degrees (it takes rad; m for a prismatic joint)."""
+    import math
+
+    if not (t["path"] or t["segments"]) and t["radius"] > MAX_RADIUS:
+        raise ConfigError(f"task.radius: {t['radius']:g} m is larger than any arm's circle (> {MAX_RADIUS:g} m): "
+                          f"it looks like mm; give it in m ({t['radius']:g} mm = {t['radius'] * 1e-3:g} m)")
+    for key, pts in (("task.centre", centre), ("task.start", t["start"])):
+        for i, x in enumerate(pts or []):
+            if abs(x) > MAX_COORD:
+                raise ConfigError(f"{key}[{i}]: {x:g} m is farther than any arm reaches "
+                                  f"(> {MAX_COORD:g} m): it looks like mm; give it in m")
+    for j, q in enumerate(q_nom):
+        if abs(float(q)) > 2 * math.pi:
+            raise ConfigError(f"task.q_nominal[{j}]: {float(q):g} is beyond one turn (2 pi rad): joint positions are in "
+                              f"rad (m for a prismatic joint); it looks like degrees ({float(q):g} deg = "
+                              f"{math.radians(float(q)):.6g} rad)")
+
+
+def check(cfg: dict):
+    """Every check of ``build`` short of solving the inverse kinematics of the task: the arm files,
+    the gains, the task (a tool path file read), the rollout config, the task's memory. Returns
+    (model, task, rcfg)."""
+    model = make_model(cfg)
+    make_gains(cfg, model.n)
+    task, _ = make_task(cfg, model.n)
+    rcfg = make_rollout_config(cfg)
+    check_task_memory(task.duration, rcfg.L, model.n)
+    return model, task, rcfg
 
 
 def make_ref(model, task, L: float, q_nom) -> Reference:

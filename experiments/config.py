@@ -196,6 +196,25 @@ def _check_numbers(key, value, default):
             raise ConfigError(f"{key}[{i}]: must be finite, got {item}")
 
 
+MAX_INT = 2**31 - 1  # the largest integer an integer key takes (counts, seeds, substeps: XLA's int32)
+MAX_EXACT = 2**53  # an integer beyond this is no number a float key means (a float64 loses its digits)
+
+
+def _check_sizes(key: str, value) -> None:
+    """Every integer of a user's table (any depth) small enough for a float64: a 400-digit integer
+    is a slip, refused naming the key (not an overflow later)."""
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _check_sizes(f"{key}.{k}" if key else str(k), v)
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            _check_sizes(f"{key}[{i}]", v)
+    elif isinstance(value, int) and not isinstance(value, bool) and abs(value) > MAX_EXACT:
+        digits = len(str(abs(value)))
+        raise ConfigError(f"{key}: {value if digits <= 24 else f'a {digits}-digit integer'} is too large "
+                          f"(integers up to {MAX_INT} for a count, 2^53 for a number)")
+
+
 def _check_type(key, value, default):
     if isinstance(default, bool):
         ok = isinstance(value, bool)
@@ -217,6 +236,8 @@ def _check_type(key, value, default):
         _check_numbers(key, value, default)
     if isinstance(value, float) and not np.isfinite(value):
         raise ConfigError(f"{key}: must be finite, got {value}")
+    if isinstance(default, int) and not isinstance(default, bool) and abs(value) > MAX_INT:
+        raise ConfigError(f"{key}: {value} is too large (at most {MAX_INT})")
 
 
 def merge(base: dict, user: dict, prefix: str = "", schema: dict | None = None) -> dict:
@@ -263,6 +284,7 @@ def load(path=None, overrides: dict | None = None, flags: dict | None = None) ->
             except OSError as err:
                 raise ConfigError(f"{path}: cannot read ({err.strerror or err})") from None
             try:
+                _check_sizes("", user)
                 cfg = merge(cfg, user)
             except ConfigError as err:
                 raise ConfigError(f"{path}: {err}") from None
@@ -270,6 +292,7 @@ def load(path=None, overrides: dict | None = None, flags: dict | None = None) ->
             if tp and not Path(tp).is_absolute():  # a tool path relative to the config file
                 cfg["task"]["path"] = str((path.parent / tp).resolve())  # absolute: a shown config works anywhere
         if overrides:
+            _check_sizes("", overrides)
             cfg = merge(cfg, overrides)
         _validate(cfg)
     except ConfigError as err:
@@ -320,6 +343,10 @@ def _validate(cfg):
     if c != [] and (not isinstance(c, list) or len(c) != 3):
         raise ConfigError(f"task.centre: expected 3 numbers [m], got {c!r}")
     _validate_montecarlo(cfg["montecarlo"])
+    h, L = cfg["montecarlo"]["horizon"], cfg["controller"]["L"]
+    if 0 < h < L:
+        raise ConfigError(f"montecarlo.horizon: {h:g} s is shorter than one control period (controller.L = "
+                          f"{L * 1e3:g} ms); give at least {L:g} s, or 0 for the whole task")
     _validate_tuning(cfg["tuning"])
 
 
@@ -406,14 +433,22 @@ def to_toml(cfg: dict, prefix: str = "") -> str:
 
 def main(argv=None) -> int:
     """``hydrojax config show [--config F]``: the effective config (built-in defaults merged with
-    the file, checked as every command checks it) printed as TOML, a file to start from."""
+    the file) printed as TOML, a file to start from; checked as every command checks it before its
+    computation (``experiments.build.check``: the keys, the arm files, the gains, the task, its
+    memory), all but the inverse kinematics of the task, which only a run solves."""
     import argparse
 
     ap = argparse.ArgumentParser(prog="hydrojax config", description="the effective config (defaults merged "
-                                 "with a file) as TOML; exit 2 on a config error")
+                                 "with a file) as TOML, checked as the commands check it before they compute (all "
+                                 "but the inverse kinematics of the task); exit 2 on a config error")
     sub = ap.add_subparsers(dest="action", required=True)
     show = sub.add_parser("show", help="print the effective config as TOML (redirect it to a file to start one)")
     show.add_argument("--config", help="TOML config to merge over the defaults (default: none)")
     args = ap.parse_args(argv)
-    print(to_toml(load(args.config)))
+    from experiments import build, safety
+
+    cfg = load(args.config)
+    with safety.user_errors():
+        build.check(cfg)
+    print(to_toml(cfg))
     return 0

@@ -63,23 +63,55 @@ def load_gains(path, n: int, L: float | None = None) -> Gains:
         raise ValueError(f"{path}: not valid JSON (not UTF-8 text: {err.reason} at byte {err.start})") from None
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a JSON object with m_bar, zeta, omega_n, got {type(data).__name__}")
-    vals = {}
-    for key in ("m_bar", "zeta", "omega_n"):
-        if key not in data:
-            raise ValueError(f"{path}: missing key {key!r}")
-        raw = data[key]
-        if not isinstance(raw, list) or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in raw):
-            raise ValueError(f"{path}: {key} must be a list of {n} numbers (one per joint), got {raw!r}")
-        v = np.asarray(raw, dtype=float)
-        if v.shape != (n,):
-            raise ValueError(f"{path}: {key} must have {n} values (one per joint), got {v.size}")
-        vals[key] = jnp.asarray(v)
-    gains = Gains(**vals)
-    file_L = data.get("L", 1e-3)
-    if L is None and (isinstance(file_L, bool) or not isinstance(file_L, (int, float))):
-        raise ValueError(f"{path}: L must be a number [s], got {file_L!r}")
+    vals = {key: _numbers(path, data, key, n, required=True) for key in ("m_bar", "zeta", "omega_n")}
+    gains = Gains(**{k: jnp.asarray(v) for k, v in vals.items()})
+    file_L = data.get("L", 1e-3 if L is None else L)
+    if isinstance(file_L, bool) or not isinstance(file_L, (int, float)) or not (0 < file_L < 1e3):
+        raise ValueError(f"{path}: L must be a number of seconds > 0, got {file_L!r}")
     try:
         check_gains(gains, L if L is not None else file_L)
     except ValueError as err:
         raise ValueError(f"{path}: {err}") from None
+    _check_pid(path, data, vals, float(file_L), n)
     return gains
+
+
+PID_RTOL = 1e-6  # relative disagreement of a file's Kp, Ki, Kd with its m_bar, zeta, omega_n that is refused
+
+
+def _numbers(path, data: dict, key: str, n: int, required: bool):
+    """(n,) float array of ``data[key]``; ValueError naming the file and key when it is missing,
+    not a list of n numbers, or holds a number too large for a float."""
+    if key not in data:
+        if required:
+            raise ValueError(f"{path}: missing key {key!r}")
+        return None
+    raw = data[key]
+    if not isinstance(raw, list) or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in raw):
+        raise ValueError(f"{path}: {key} must be a list of {n} numbers (one per joint), got {raw!r}")
+    for j, x in enumerate(raw):
+        if isinstance(x, int) and abs(x) > 1e300:  # a float64 would overflow (or lose it silently)
+            raise ValueError(f"{path}: {key}[{j}]: a {len(str(abs(x)))}-digit integer is too large for a gain")
+    v = np.asarray(raw, dtype=float)
+    if v.shape != (n,):
+        raise ValueError(f"{path}: {key} must have {n} values (one per joint), got {v.size}")
+    return v
+
+
+def _check_pid(path, data: dict, vals: dict, L: float, n: int) -> None:
+    """A file that also gives Kp, Ki, Kd (``gains_to_json`` writes them, for a real controller):
+    they must be the PID form (eq. 9) of its m_bar, zeta, omega_n at its L, since hydrojax uses
+    m_bar, zeta, omega_n and would silently ignore an edited Kp. ValueError naming the first
+    disagreement."""
+    pid = tdc_to_pid(Gains(**{k: np.asarray(v) for k, v in vals.items()}), L)
+    for key in ("Kp", "Ki", "Kd"):
+        given = _numbers(path, data, key, n, required=False)
+        if given is None:
+            continue
+        want = np.asarray(getattr(pid, key), dtype=float)
+        bad = np.flatnonzero(~(np.abs(given - want) <= PID_RTOL * np.abs(want)))
+        if bad.size:
+            j = int(bad[0])
+            raise ValueError(f"{path}: {key}[{j}] = {given[j]:.6g} disagrees with m_bar, zeta, omega_n "
+                             f"({want[j]:.6g} at L = {L:g} s, eq. 9); hydrojax uses m_bar, zeta, omega_n: "
+                             f"correct them (or delete Kp, Ki, Kd, which are written for a real controller only)")

@@ -1,7 +1,7 @@
 """``hydrojax identify``: estimate the uncertain plant parameters from logged runs.
 
     hydrojax identify --log F.csv [--log G.csv ...] [--config C.toml] [--out DIR]
-                      [--params beta_e,Cd_w,...] [--window N] [--iterations N]
+                      [--params beta_e,Cd_w,...] [--window N] [--iterations N] [--max-windows N]
 
 Replays each log's valve currents open loop through the plant of the config (its [arm] and
 [plant] sections: the options must match the arm the logs come from, e.g. friction and dead zone
@@ -9,7 +9,11 @@ on to identify them), in windows of N periods started from the logged state (mul
 shooting), and fits log-factors on the nominal parameters by Levenberg-Marquardt (or optax
 L-BFGS, ``--optimiser lbfgs``) on exact forward-mode derivatives (tuning/identify.py). Logs:
 columns t, q_1..q_n, u_1..u_n [mA], optional P_L_1..P_L_n [Pa], uniform sampling (hydrojax/
-runlog.py; ``hydrojax simulate --log`` writes one).
+runlog.py; ``hydrojax simulate --log`` writes one), sampled at the config's controller.L. A log no
+run of the arm can give (currents beyond twice the valve's rating, positions outside the joints'
+ranges, speeds beyond twice the no-load speed: a unit slip) is refused naming its line and
+column. Progress (iteration, cost, seconds per iteration, estimated time) is printed as the fit
+goes; ``--max-windows N`` fits a long log in minutes on N evenly spaced windows.
 
 Writes DIR/identified.toml (the actuator table of the arm with the estimates, same format as
 hydrojax/arms/hydraulic_arm.toml), DIR/config.toml (an [arm] and [plant] section that uses it,
@@ -80,6 +84,9 @@ def main(argv=None) -> int:
                          "also any Model leaf such as hyd.tau_v, nl.hysteresis)")
     ap.add_argument("--window", type=int, default=None, help="periods per shooting window (default 500)")
     ap.add_argument("--iterations", type=int, default=None, help="optimiser iterations per fit (default 30)")
+    ap.add_argument("--max-windows", type=int, default=None, metavar="N",
+                    help="fit at most N windows, evenly spaced over the logs (default: all; a long log in minutes, "
+                         "with wider intervals)")
     ap.add_argument("--optimiser", choices=("lm", "lbfgs"), default="lm")
     ap.add_argument("--no-figures", action="store_true")
     args = ap.parse_args(argv)
@@ -95,38 +102,42 @@ def _run(args, cfg, out: Path) -> int:
 
     from experiments import build, safety
     from hydrojax.arm import DEFAULT_PARAMS, load_params
-    from hydrojax.runlog import read_log
+    from hydrojax.runlog import check_plausible, read_log
     from hydrojax.types import PlantOptions
     from tuning import identify as idf
 
+    icfg = idf.IdentConfig()
+    for flag, key, least in (("--window", "window", 2), ("--iterations", "iterations", 0), ("--max-windows", "max_windows", 1)):
+        value = getattr(args, key)
+        if value is not None:
+            icfg = dataclasses.replace(icfg, **{key: safety.int_flag(flag, value, least=least, most=10**7)})
+    icfg = dataclasses.replace(icfg, optimiser=args.optimiser)
+    names = tuple(x.strip() for x in args.params.split(",") if x.strip()) if args.params else idf.DEFAULT_NAMES
+    twice = sorted({x for x in names if names.count(x) > 1})
+    if twice:
+        raise safety.UserError(f"--params: {', '.join(twice)} given twice (each parameter is fitted once)")
+    if not names:
+        raise safety.UserError(f"--params: no parameter named in {args.params!r}")
     with safety.user_errors():
         model = build.make_model(cfg)
         opts = PlantOptions(**cfg["plant"])
-        logs = [read_log(p, n=model.n) for p in args.log]
-        names = tuple(x.strip() for x in args.params.split(",") if x.strip()) if args.params else idf.DEFAULT_NAMES
-        icfg = idf.IdentConfig()
-        if args.window is not None:
-            if args.window < 2:
-                raise safety.UserError(f"--window must be >= 2 periods, got {args.window}")
-            icfg = dataclasses.replace(icfg, window=args.window)
-        if args.iterations is not None:
-            if args.iterations < 0:
-                raise safety.UserError(f"--iterations must be >= 0, got {args.iterations}")
-            icfg = dataclasses.replace(icfg, iterations=args.iterations)
-        icfg = dataclasses.replace(icfg, optimiser=args.optimiser)
+        logs = []
+        for p in args.log:
+            logs.append(read_log(p, n=model.n))
+            check_plausible(logs[-1], model, cfg["controller"]["L"])  # currents, positions, speeds, period
         for name in names:
             idf.unknowns(model, (name,), opts)  # unknown names fail here, before any compilation
     L = logs[0].L
-    if abs(L - cfg["controller"]["L"]) > 1e-9:
-        print(f"note: the logs are sampled every {L * 1e3:g} ms; the config's controller.L is "
-              f"{cfg['controller']['L'] * 1e3:g} ms (the replay uses the logs' period)")
     rows = sum(lg.q.shape[0] for lg in logs)
     print(f"logs: {len(logs)} ({rows} rows, {rows * L:.1f} s at {L * 1e3:g} ms; pressures "
           f"{'logged' if all(lg.P_L is not None for lg in logs) else 'not logged: from the inverse dynamics'}); "
           f"plant {opts}", flush=True)
     t0 = time.perf_counter()
-    with safety.user_errors():
-        res = idf.identify(model, opts, logs, names, icfg)
+    windows = sum((lg.q.shape[0] - 1) // icfg.window for lg in logs)
+    if icfg.max_windows and windows > icfg.max_windows:
+        print(f"fitting {icfg.max_windows} of the {windows} windows (--max-windows), evenly spaced", flush=True)
+    with safety.user_errors():  # a log too short for a window, a numerical failure: one line naming what failed
+        res = idf.identify(model, opts, logs, names, icfg, progress=lambda line: print("  " + line, flush=True))
     fit_s = time.perf_counter() - t0
 
     w = max(len(r["name"]) for r in res.table)

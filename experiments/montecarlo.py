@@ -277,13 +277,14 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
             return 0
         written = _write(args, out, results, gain_sets, factors, spec, stopped, run, rcfg, opts, devices, chunk,
                          n_plants, seed, K, f32, study, cfg, say)
-        if stopped is None and interrupt.requested():  # during the writing (the files are whole)
-            stopped = {"gain_set": list(results)[-1], "plants_done": results[list(results)[-1]]["res"]["plants_done"],
-                       "during": "writing the results"}
+        late = stopped is None and interrupt.requested()  # while writing: results.json is whole and complete
     say("wrote " + ", ".join(written))
+    if late:
+        raise safety.Interrupted(f"every plant evaluated, results in {out / 'results.json'}; "
+                                 + ("the figures were left out" if not args.no_figures else "nothing left out"))
     if stopped is not None:
-        what = {"evaluation": "evaluated", "after the evaluation": "evaluated", "certificate": "evaluated (their stability certificate was skipped)",
-                "summary": "evaluated", "writing the results": "evaluated"}[stopped["during"]]
+        what = {"evaluation": "evaluated", "after the evaluation": "evaluated",
+                "certificate": "evaluated (their stability certificate was skipped)", "summary": "evaluated"}[stopped["during"]]
         left = [g for g in gain_sets if g not in results]
         raise safety.Interrupted(f"{stopped['plants_done']} of {n_plants} plants of gain set {stopped['gain_set']!r} "
                                  f"{what}" + (f", gain set(s) {', '.join(map(repr, left))} not evaluated" if left else "")

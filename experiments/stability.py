@@ -46,8 +46,8 @@ def main(argv=None) -> int:
     ap.add_argument("--hunting-points", type=int, default=HUNTING_POINTS,
                     help=f"operating points of the valve-hunting prediction (default {HUNTING_POINTS}; 0: skip it)")
     args = ap.parse_args(argv)
-    safety.check_flag("--points", args.points, args.points >= 2, "must be >= 2")
-    safety.check_flag("--hunting-points", args.hunting_points, args.hunting_points >= 0, "must be >= 0")
+    safety.int_flag("--points", args.points, least=2, most=100_000)
+    safety.int_flag("--hunting-points", args.hunting_points, least=0, most=100_000)
 
     from experiments.cli import started
 

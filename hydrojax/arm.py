@@ -38,6 +38,30 @@ NONLINEARITY_KEYS = {
 }
 
 
+# Values no real arm has, that a unit slip gives: key → (least, most) in SI units (None: no bound),
+# what the quantity is, and the unit the value then looks like it is in.
+UNIT_SLIPS = {
+    "P_s": (1e5, None, "a supply pressure [Pa] below 1 bar", "bar (210 bar = 2.1e7 Pa)"),
+    "P_relief": (1e5, None, "a relief pressure [Pa] below 1 bar", "bar (231 bar = 2.31e7 Pa)"),
+    "beta_e": (1e6, None, "a bulk modulus [Pa] below 10 bar (oil: about 1.6e9 Pa)", "bar or MPa (1 MPa = 1e6 Pa)"),
+    "K_v": (None, 1e-2, "a spool stroke per current [m/mA] over 1 cm per mA", "mm/mA (0.04 mm/mA = 4e-5 m/mA)"),
+}
+
+
+def _unit_slip(section: str, key: str, arr) -> None:
+    """ValueError when ``arr`` is outside the range of ``UNIT_SLIPS[key]``, naming the likely unit."""
+    if key not in UNIT_SLIPS:
+        return
+    least, most, what, unit = UNIT_SLIPS[key]
+    a = np.atleast_1d(np.asarray(arr, dtype=float))
+    bad = np.flatnonzero((a < least) if least is not None else (a > most))
+    if bad.size:
+        j = int(bad[0])
+        at = f" (joint {j + 1})" if a.size > 1 else ""
+        raise ValueError(f"[{section}] {key}: {a[j]:g}{at} is {what}: it looks like a value in {unit}; "
+                         f"give it in SI units")
+
+
 def load_params(path=DEFAULT_PARAMS) -> dict:
     """Read an actuator-parameter TOML (schema of ``arms/hydraulic_arm.toml``)."""
     path = Path(path)
@@ -83,6 +107,7 @@ def build_model(body: RigidBody, params: dict) -> Model:
         if key not in table:
             raise ValueError(f"[{section}] {key}: missing")
         hyd[key] = _array(section, key, table[key], None if section == "supply" else n, check, what)
+        _unit_slip(section, key, hyd[key])
     for section, keys in (("supply", ("P_s", "rho")), ("actuators", tuple(k for k, v in HYDRAULIC_KEYS.items() if v[0] == "actuators")), ("nonlinearities", tuple(NONLINEARITY_KEYS))):
         unknown = set(params.get(section, {})) - set(keys)
         if unknown:

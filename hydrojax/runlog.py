@@ -27,13 +27,19 @@ class LogError(ValueError):
 
 
 class RunLog(NamedTuple):
-    """t: (K,) [s]; q: (K, n) [rad or m]; u: (K, n) [mA]; P_L: (K, n) [Pa] or None; source: file."""
+    """t: (K,) [s]; q: (K, n) [rad or m]; u: (K, n) [mA]; P_L: (K, n) [Pa] or None; source: file;
+    lines: (K,) the file's line number of each row (None: row k is line k + 2)."""
 
     t: np.ndarray
     q: np.ndarray
     u: np.ndarray
     P_L: np.ndarray | None
     source: str = "log"
+    lines: np.ndarray | None = None
+
+    def line(self, k: int) -> int:
+        """The file's line number of row k."""
+        return int(self.lines[k]) if self.lines is not None else int(k) + 2
 
     @property
     def n(self) -> int:
@@ -83,14 +89,15 @@ def read_log(path, n: int | None = None, rtol_dt: float = 1e-6) -> RunLog:
     path = Path(path)
     src = str(path)
     if not path.is_file():
-        raise LogError(f"log file not found: {path}")
-    with open(path, newline="") as f:
-        reader = csv.reader(f)
-        header = next(reader, None)
-        if header is None:
-            raise LogError(f"{src}: empty file (expected a header t, q_1..q_n, u_1..u_n[, P_L_1..P_L_n])")
-        header = [h.strip() for h in header]
-        rows = list(reader)
+        raise LogError(f"log file not found: {path}" + (" (a folder)" if path.is_dir() else ""))
+    lines = _text(path).splitlines()
+    # blank lines (a trailing newline too many, a gap) are skipped; the others keep their numbers
+    numbered = [(i + 1, ln) for i, ln in enumerate(lines) if ln.strip()]
+    if not numbered:
+        raise LogError(f"{src}: empty file (expected a header t, q_1..q_n, u_1..u_n[, P_L_1..P_L_n])")
+    parsed = list(csv.reader([ln for _, ln in numbered]))
+    header = [h.strip() for h in parsed[0]]
+    rows, row_lines = parsed[1:], [i for i, _ in numbered[1:]]
     if "t" not in header:
         raise LogError(f"{src}, line 1: missing column t")
     dup = sorted({h for h in header if header.count(h) > 1})
@@ -128,7 +135,7 @@ def read_log(path, n: int | None = None, rtol_dt: float = 1e-6) -> RunLog:
         raise LogError(f"{src}: no data rows")
     data = np.empty((len(rows), len(names)))
     for i, row in enumerate(rows):
-        line = i + 2
+        line = row_lines[i]
         if len(row) != len(header):
             raise LogError(f"{src}, line {line}: {len(row)} fields, the header has {len(header)}")
         for c, (name, j) in enumerate(zip(names, idx)):
@@ -147,11 +154,79 @@ def read_log(path, n: int | None = None, rtol_dt: float = 1e-6) -> RunLog:
     bad = np.flatnonzero(~(np.abs(dt - L) <= rtol_dt * L + 1e-12)) if L > 0 else np.arange(len(dt))
     if bad.size:
         i = bad[0] + 1
-        raise LogError(f"{src}, line {i + 2}, column t: t = {t[i]:.9g} s after {t[i - 1]:.9g} s; the sampling must be "
-                       f"uniform and increasing (period {L:.6g} s)")
+        raise LogError(f"{src}, line {row_lines[i]}, column t: t = {t[i]:.9g} s after {t[i - 1]:.9g} s; the sampling "
+                       f"must be uniform and increasing (period {L:.6g} s)")
     q, u = data[:, 1:1 + n], data[:, 1 + n:1 + 2 * n]
     P_L = data[:, 1 + 2 * n:] if nP else None
-    return RunLog(t=t, q=q, u=u, P_L=P_L, source=src)
+    return RunLog(t=t, q=q, u=u, P_L=P_L, source=src, lines=np.asarray(row_lines))
+
+
+def _text(path: Path) -> str:
+    """The file as text: UTF-8 (an optional byte-order mark, as spreadsheets write, dropped);
+    ``LogError`` naming the encoding otherwise (UTF-16, or a byte that is not UTF-8, with its line)."""
+    raw = path.read_bytes()
+    if raw.startswith((b"\xff\xfe", b"\xfe\xff")):
+        raise LogError(f"{path}: UTF-16 text (byte-order mark {raw[:2].hex(' ')}); save the log as UTF-8 (or ASCII) CSV")
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        line = raw[:err.start].count(b"\n") + 1
+        raise LogError(f"{path}, line {line}: not UTF-8 text (byte 0x{raw[err.start]:02x} at offset {err.start}); "
+                       "save the log as UTF-8 (or ASCII) CSV") from None
+
+
+# plausibility at the host boundary: a log that no run of this arm can have (a unit slip, another
+# arm's log, a wrong column) is refused naming the column and line, instead of being fitted
+U_FACTOR = 2.0  # |u| beyond this times the valve's rated current u_max: not a current in mA
+Q_MARGIN = 0.05  # [rad or m] beyond the joint's range
+SPEED_FACTOR = 2.0  # joint speeds beyond this times the no-load speed (full valve opening)
+SPEED_SPAN_S = 0.01  # [s] speeds are read over this span (the encoder noise averaged out)
+
+
+def check_plausible(log: RunLog, model, L: float | None = None) -> None:
+    """``LogError`` when ``log`` cannot come from a run of ``model`` sampled every ``L`` [s]:
+    a current beyond ``U_FACTOR`` × the valve's rating u_max [mA], a position outside the joint's
+    range [q_min, q_max] (± ``Q_MARGIN``; one that fits in degrees is said to), a speed beyond
+    ``SPEED_FACTOR`` × the no-load speed, or a sample period other than ``L`` (the controller's,
+    which the replay runs at). Each message names the file, line and column."""
+    from hydrojax.hydraulics import no_load_speed
+
+    src, n = log.source, log.n
+    if L is not None and abs(log.L - L) > 1e-6 * L:
+        raise LogError(f"{src}, column t: sampled every {log.L * 1e3:.6g} ms, the config's controller.L is "
+                       f"{L * 1e3:.6g} ms; set controller.L = {log.L:.9g} in the config, or give a log of this arm's "
+                       "controller period")
+    u_max = np.broadcast_to(np.asarray(model.hyd.u_max, float), (n,))
+    over = np.abs(log.u) > U_FACTOR * u_max
+    if over.any():
+        k, j = np.argwhere(over)[0]
+        raise LogError(f"{src}, line {log.line(k)}, column u_{j + 1}: {log.u[k, j]:g} mA is "
+                       f"{abs(log.u[k, j]) / u_max[j]:.3g} times the valve's rated current ({u_max[j]:g} mA); "
+                       "the currents must be in mA")
+    lo, hi = (np.asarray(getattr(model.body, x), float) for x in ("q_min", "q_max"))
+    out = (log.q < lo - Q_MARGIN) | (log.q > hi + Q_MARGIN)
+    if out.any():
+        k, j = np.argwhere(out)[0]
+        x, unit = log.q[k, j], "m" if model.body.joint_types[j] == "P" else "rad"
+        hint = ""
+        if unit == "rad" and np.all((np.radians(log.q[:, j]) >= lo[j] - Q_MARGIN) & (np.radians(log.q[:, j]) <= hi[j] + Q_MARGIN)):
+            hint = f"; it looks like degrees ({x:g} deg = {np.radians(x):.6g} rad): give the positions in rad"
+        elif unit == "m" and np.all((log.q[:, j] * 1e-3 >= lo[j] - Q_MARGIN) & (log.q[:, j] * 1e-3 <= hi[j] + Q_MARGIN)):
+            hint = "; it looks like mm: give the positions in m"
+        raise LogError(f"{src}, line {log.line(k)}, column q_{j + 1}: {x:g} {unit} is outside joint {j + 1}'s range "
+                       f"[{lo[j]:g}, {hi[j]:g}] {unit}{hint}")
+    m = max(1, int(round(SPEED_SPAN_S / log.L)))
+    if log.q.shape[0] > m:
+        v = (log.q[m:] - log.q[:-m]) / (m * log.L)
+        v_max = SPEED_FACTOR * np.broadcast_to(np.asarray(no_load_speed(model.hyd), float), (n,))
+        fast = np.abs(v) > v_max
+        if fast.any():
+            k, j = np.argwhere(fast)[0]
+            unit = "m/s" if model.body.joint_types[j] == "P" else "rad/s"
+            raise LogError(f"{src}, line {log.line(k + m)}, column q_{j + 1}: the joint moves at {abs(v[k, j]):.3g} {unit} "
+                           f"over {m * log.L * 1e3:g} ms, {abs(v[k, j]) / v_max[j] * SPEED_FACTOR:.3g} times its no-load "
+                           f"speed ({v_max[j] / SPEED_FACTOR:.3g} {unit}, the valve fully open): no run of this arm; "
+                           "check the column's unit and the t column")
 
 
 def _last(header, j):

@@ -361,6 +361,6 @@ def test_ctrl_c_in_montecarlo_keeps_the_finished_plants(tmp_path, capsys, monkey
     assert re.search(r"hydrojax montecarlo: interrupted; 2 of 3 plants of gain set 'default' evaluated; partial results",
                      err.strip().splitlines()[-1])
     doc = _strict_load(tmp_path / "results.json")
-    assert doc["interrupted"] == {"gain_set": "default", "plants_done": 2, "not_evaluated": []}
+    assert doc["interrupted"] == {"gain_set": "default", "plants_done": 2, "not_evaluated": [], "during": "evaluation"}
     assert len(doc["gain_sets"]["default"]["per_plant"]["rms_mm"]) == 2
     assert not (tmp_path / LOCK_NAME).exists()

@@ -48,6 +48,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import time
 from typing import NamedTuple
 
 import jax
@@ -85,7 +86,8 @@ class IdentConfig:
     (LM only; keeps parameters the logs barely inform near their nominal values, negligible for
     determined ones; the reported intervals are from the data alone); bound: |θ| limit
     (log-factor); flag_factor: an interval wider than this factor on a side, or an estimate
-    within 10 % of the bound, counts as undetermined."""
+    within 10 % of the bound, counts as undetermined; max_windows: fit at most this many windows,
+    evenly spaced over the logs (0: all; a long log fitted in minutes, with wider intervals)."""
 
     window: int = 500
     sg_half: int = 20
@@ -96,6 +98,7 @@ class IdentConfig:
     reweight: int = 1
     bound: float = math.log(20.0)
     flag_factor: float = 2.0
+    max_windows: int = 0
 
 
 class Unknown(NamedTuple):
@@ -197,8 +200,9 @@ def local_fit(q, half: int, L: float):
     return v, a
 
 
-def make_windows(logs, window: int, sg_half: int) -> Windows:
-    """Cut logs (``RunLog``) into windows of ``window`` periods (the last partial one dropped)."""
+def make_windows(logs, window: int, sg_half: int, max_windows: int = 0) -> Windows:
+    """Cut logs (``RunLog``) into windows of ``window`` periods (the last partial one dropped);
+    with ``max_windows`` > 0, at most that many of them, evenly spaced over the logs."""
     parts = []
     has_P = all(lg.P_L is not None for lg in logs)
     for lg in logs:
@@ -215,6 +219,8 @@ def make_windows(logs, window: int, sg_half: int) -> Windows:
                 P0=lg.P_L[s] if has_P else np.full(lg.n, np.nan),
                 u_prev=lg.u[max(s - 1, 0)], u=lg.u[s:s + window], q=lg.q[rows],
                 P=lg.P_L[rows] if has_P else np.zeros_like(lg.q[rows]), t=lg.t[rows]))
+    if 0 < max_windows < len(parts):
+        parts = [parts[i] for i in np.unique(np.round(np.linspace(0, len(parts) - 1, max_windows)).astype(int))]
     stack = {k: jnp.asarray(np.stack([p[k] for p in parts])) for k in parts[0]}
     return Windows(**stack)
 
@@ -434,10 +440,24 @@ def _lbfgs(cost):
     return run
 
 
-def identify(model: Model, opts: PlantOptions, logs, names=DEFAULT_NAMES, cfg: IdentConfig = IdentConfig()) -> Result:
+def identify(model: Model, opts: PlantOptions, logs, names=DEFAULT_NAMES, cfg: IdentConfig = IdentConfig(),
+             progress=None) -> Result:
     """Estimate the unknowns of ``names`` from ``logs`` (list of ``RunLog``) with the plant of
     ``model`` (nominal values) and ``opts``. Module doc for the method. All logs must share the
-    sampling period and the joint count of the model."""
+    sampling period and the joint count of the model. progress: callable taking a line, called
+    after each iteration (iteration, cost, seconds per iteration, estimated time of the fit).
+
+    A numerical failure (a replay that is not finite at the nominal values, a linear algebra that
+    does not converge) is a ValueError saying what was being solved."""
+    try:
+        return _identify(model, opts, logs, names, cfg, progress)
+    except np.linalg.LinAlgError as err:
+        raise ValueError(f"identify: the least-squares fit failed while solving the Gauss-Newton normal equations of "
+                         f"the parameters ({err}); the logs may not excite them, or hold values far from this plant: "
+                         f"fit fewer parameters, or check the logs' units and the config's [arm] and [plant]") from None
+
+
+def _identify(model, opts, logs, names, cfg, progress) -> Result:
     n = model.n
     for lg in logs:
         if lg.n != n:
@@ -450,7 +470,7 @@ def identify(model: Model, opts: PlantOptions, logs, names=DEFAULT_NAMES, cfg: I
     if not unk:
         raise ValueError("identify: nothing to identify (" + "; ".join(f"{k}: {v}" for k, v in skipped.items()) + ")")
     has_P = all(lg.P_L is not None for lg in logs)
-    w = make_windows(logs, cfg.window, cfg.sg_half)
+    w = make_windows(logs, cfg.window, cfg.sg_half, cfg.max_windows)
     dtype = w.q.dtype
     B = w.q.shape[0]
     p = len(unk)
@@ -475,20 +495,33 @@ def identify(model: Model, opts: PlantOptions, logs, names=DEFAULT_NAMES, cfg: I
 
     phi = jnp.zeros(p, dtype)
     D = jnp.zeros((B, k), dtype)
+    t0 = time.perf_counter()
     before_q, before_P = rms(res_jit(phi, D, sig_q, sig_P), sig_q, sig_P)
+    if not (np.all(np.isfinite(before_q)) and (before_P is None or np.all(np.isfinite(before_P)))):
+        raise ValueError("identify: the replay of the logged currents at the nominal parameters is not finite (the "
+                         "plant diverges within a window): shorten --window, or check the logs against the config's "
+                         "[arm] and [plant]")
+    if progress:
+        progress(f"replay of {B} windows compiled and run: {time.perf_counter() - t0:.1f} s")
     history = []
     if cfg.optimiser == "lbfgs":
         minimise = _lbfgs(lambda z, x0, P, sq, sp: _precond_cost(pb, w, clamp, p, B, k, x0, P, z, sq, sp))
-    for _ in range(1 + cfg.reweight):
+    for r in range(1 + cfg.reweight):
+        say = None if progress is None else (lambda line, r=r: progress(f"fit {r + 1}/{1 + cfg.reweight}: {line}"))
         if cfg.optimiser == "lm":
             phi, D, hist = _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sig_q, sig_P, cfg.iterations,
-                                                1.0 / cfg.prior_log_std**2)
+                                                1.0 / cfg.prior_log_std**2, progress=say)
         else:  # optax L-BFGS in coordinates that make the Gauss-Newton metric block-wise the identity
             bl = blk_jit(clamp(phi), D, sig_q, sig_P)
             S, _, _ = reduced(bl)
             P = (jnp.asarray(_inv_sqrt(S), dtype), jnp.asarray(_inv_sqrt(np.asarray(bl.E)), dtype))
             x0 = jnp.concatenate([phi, D.reshape(-1)])
+            t1 = time.perf_counter()
             z, hist = minimise(jnp.zeros_like(x0), (x0, P, sig_q, sig_P), cfg.iterations)
+            if say:
+                dt = time.perf_counter() - t1
+                say(f"{len(hist) - 1} L-BFGS iterations, cost {hist[-1]:.6g}, {dt:.1f} s "
+                    f"({dt / max(len(hist) - 1, 1):.2f} s/iteration)")
             x = x0 + _apply_precond(P, z, p, B, k)
             phi, D = x[:p], x[p:].reshape(B, k)
         history.append(hist)
@@ -545,10 +578,12 @@ def identify(model: Model, opts: PlantOptions, logs, names=DEFAULT_NAMES, cfg: I
                   D=np.asarray(D))
 
 
-def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: int, prior_w: float = 0.0):
+def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: int, prior_w: float = 0.0,
+                         progress=None):
     """Levenberg-Marquardt on ½ rᵀr + ½ prior_w |phi|² over (θ, D) with the block normal
     equations; θ = clamp(phi) (the step is taken in phi, where the clamp's slope is ≈ 1).
-    Returns (phi, D, costs)."""
+    progress(line) after each iteration. Returns (phi, D, costs)."""
+    t_start = time.perf_counter()
     cost = lambda ph, DD: 0.5 * (float(np.sum(np.asarray(res_jit(clamp(ph), DD, sq, sp)) ** 2))  # noqa: E731
                                  + prior_w * float(np.sum(np.asarray(ph) ** 2)))
     c = cost(phi, D)
@@ -571,6 +606,10 @@ def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: in
         phi, D, c = ph2, D2, c2
         hist.append(c)
         mu = max(mu / 10.0, 1e-9)
+        if progress:
+            it, per = len(hist) - 1, (time.perf_counter() - t_start) / (len(hist) - 1)
+            progress(f"iteration {it}/{iterations}, cost {c:.6g}, {per:.2f} s/iteration, "
+                     f"at most about {per * iterations:.0f} s for the fit ({per * (iterations - it):.0f} s left)")
         # converged: the residuals are whitened, so the cost is ½χ² and a drop below 1e-3 moves
         # the estimates by far less than their standard deviations (Δχ² = 1 is one σ)
         if rel < 1e-9 or drop < 1e-3:
