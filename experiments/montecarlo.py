@@ -137,7 +137,7 @@ def main(argv=None) -> int:
                     help="skip each plant's stability certificate (worst spectral radius along the task)")
     args = ap.parse_args(argv)
 
-    safety.positive_int("--host-devices", args.host_devices)
+    safety.positive_int("--host-devices", args.host_devices, most=4096)
     safety.positive_int("--devices", args.devices)
     _check_distributed_flags(args)
     note = _set_xla_flags(args.host_devices)

@@ -224,11 +224,7 @@ def main(argv=None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    from experiments import safety
+if __name__ == "__main__":  # the one error path of the commands
+    from experiments.cli import run_main
 
-    try:
-        sys.exit(main())
-    except safety.UserError as err:
-        print(f"python -m experiments.results: {err}", file=sys.stderr)
-        sys.exit(safety.EXIT_USAGE)
+    sys.exit(run_main("python -m experiments.results", main, sys.argv[1:]))

@@ -61,6 +61,7 @@ def _run(args, cfg, out: Path) -> int:
 
     with safety.user_errors():
         run = build.build(cfg)
+    with safety.user_errors("--gains"):
         gains = gains_io.gains_for(run, args.gains)
     t0 = time.perf_counter()
     with safety.user_errors():  # a task too short to linearise, or a non-finite linearisation

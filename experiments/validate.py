@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="out/validate", help="output folder (default out/validate)")
     parser.add_argument("--payload", type=float, default=None, help="payload [kg] (default: the built-in arm's)")
     args = parser.parse_args(argv)
-    safety.positive_int("--samples", args.samples)
+    safety.positive_int("--samples", args.samples, most=1_000_000)
     safety.int_flag("--seed", args.seed)
 
     from experiments.cli import started

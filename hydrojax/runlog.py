@@ -150,12 +150,15 @@ def read_log(path, n: int | None = None, rtol_dt: float = 1e-6) -> RunLog:
         raise LogError(f"{src}: a log needs at least 3 rows, got {len(rows)}")
     t = data[:, 0]
     dt = np.diff(t)
-    L = (t[-1] - t[0]) / (len(t) - 1)
+    L = float(np.median(dt))  # the period most rows keep: a dropped or repeated row is then the one named
     bad = np.flatnonzero(~(np.abs(dt - L) <= rtol_dt * L + 1e-12)) if L > 0 else np.arange(len(dt))
     if bad.size:
         i = bad[0] + 1
-        raise LogError(f"{src}, line {row_lines[i]}, column t: t = {t[i]:.9g} s after {t[i - 1]:.9g} s; the sampling "
-                       f"must be uniform and increasing (period {L:.6g} s)")
+        gap = dt[i - 1] / L if L > 0 else 0.0
+        why = (f"; {round(gap)} periods: {round(gap) - 1} row(s) missing before this line"
+               if gap > 1.5 and abs(gap - round(gap)) < 1e-3 else "")
+        raise LogError(f"{src}, line {row_lines[i]}, column t: t = {t[i]:.9g} s after {t[i - 1]:.9g} s{why}; the "
+                       f"sampling must be uniform and increasing (period {L:.6g} s)")
     q, u = data[:, 1:1 + n], data[:, 1 + n:1 + 2 * n]
     P_L = data[:, 1 + 2 * n:] if nP else None
     return RunLog(t=t, q=q, u=u, P_L=P_L, source=src, lines=np.asarray(row_lines))

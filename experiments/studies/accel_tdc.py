@@ -121,8 +121,10 @@ def _run(args, cfg, out: Path) -> int:
 
     with safety.user_errors():
         run = build.build(cfg)
+    with safety.user_errors("--gains"):
         gains = gains_io.gains_for(run, args.gains)
-        gains = gains._replace(m_bar=gains.m_bar * args.m_bar_scale)
+    gains = gains._replace(m_bar=gains.m_bar * args.m_bar_scale)
+    with safety.user_errors("--cutoffs"):
         variants = {"tdc (eq. 7)": dataclasses.replace(run.rcfg, controller="tdc")}
         for f_c in args.cutoffs:
             variants[f"accel {f_c:g} Hz"] = dataclasses.replace(run.rcfg, controller="tdc_accel", accel_filter_hz=f_c)

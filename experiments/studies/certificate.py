@@ -224,6 +224,7 @@ def _run(args, cfg, outdir: Path) -> int:
 
     with safety.user_errors():
         run = build.build(cfg)
+    with safety.user_errors("--gains"):
         base = gains_io.gains_for(run, args.gains)
     spec, rcfg = build.montecarlo_setup(run, cfg)
     q_d, p_d = run.ref.q_d, run.ref.p_d
