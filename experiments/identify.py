@@ -118,6 +118,12 @@ def _run(args, cfg, out: Path) -> int:
         raise safety.UserError(f"--params: {', '.join(twice)} given twice (each parameter is fitted once)")
     if not names:
         raise safety.UserError(f"--params: no parameter named in {args.params!r}")
+    seen = {}
+    for p in args.log:  # the same run twice would count its evidence twice
+        key = Path(p).resolve()
+        if key in seen:
+            raise safety.UserError(f"--log: {p} given twice (as {seen[key]} before)")
+        seen[key] = p
     with safety.user_errors():
         model = build.make_model(cfg)
         opts = PlantOptions(**cfg["plant"])

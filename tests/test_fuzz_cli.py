@@ -146,7 +146,7 @@ CASES = [
     ("mc-devices-too-many", ["montecarlo", "--devices", "999"], {}, None, 2, r"--devices: 999 asked for"),
     ("mc-host-devices-zero", ["montecarlo", "--host-devices", "0"], {}, None, 2, r"--host-devices: must be an integer >= 1"),
     ("mc-tune-removed", ["montecarlo", "--tune", "robust"], {}, None, 2, r"unrecognized arguments: --tune robust"),
-    ("mc-n-huge", ["montecarlo", "--n", "1000000000000", "--horizon", "0.01"], {"c.toml": SHORT}, None, 2, r"montecarlo\.n \(1,000,000,000,000 plants\): needs about"),
+    ("mc-n-huge", ["montecarlo", "--n", "2000000000", "--horizon", "0.01"], {"c.toml": SHORT}, None, 2, r"montecarlo\.n \(2,000,000,000 plants\): needs about"),
     ("mc-no-gain-set", ["montecarlo", "--no-default", "--config", "{d}/c.toml", "--horizon", "0.01"], {"c.toml": SHORT}, None, 2, r"--no-default: no gain set"),
     ("mc-gains-missing", ["montecarlo", "--config", "{d}/c.toml", "--gains", "{d}/g.json"], {"c.toml": SHORT}, None, 2, r"--gains: gains file not found"),
     ("mc-compare-shape", ["montecarlo", "--config", "{d}/c.toml", "--compare", "{d}/g.json"], {"c.toml": SHORT, "g.json": {**GOOD_GAINS, "m_bar": [0.003]}}, None, 2, r"--compare: .*m_bar must have 6 values"),

@@ -140,6 +140,7 @@ LOGS = [
     ("id-speed-unreachable", ID, {"l.csv": _log(edit=_jump)}, None, 2, r"line 72, column q_1: the joint moves at 50 rad/s over 10 ms, 192 times its no-load speed"),
     ("id-period-not-the-config", ID, {"l.csv": _log(L=2e-3)}, None, 2, r"l\.csv, column t: sampled every 2 ms, the config's controller\.L is 1 ms; set controller\.L = 0\.002"),
     ("id-params-twice", ID + ["--params", "beta_e,Cd_w,beta_e"], {"l.csv": _log()}, None, 2, r"--params: beta_e given twice"),
+    ("id-log-twice", ID + ["--log", "{d}/./l.csv"], {"l.csv": _log()}, None, 2, r"--log: .*/\./l\.csv given twice \(as .*/l\.csv before\)"),
     ("id-params-empty", ID + ["--params", " , "], {"l.csv": _log()}, None, 2, r"--params: no parameter named"),
     ("id-max-windows-zero", ID + ["--max-windows", "0"], {"l.csv": _log()}, None, 2, r"--max-windows: must be >= 1"),
     ("id-window-too-long", ID + ["--window", "100000000"], {"l.csv": _log()}, None, 2, r"--window: must be at most 10000000"),

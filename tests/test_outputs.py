@@ -83,8 +83,16 @@ def test_every_program_is_covered():
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc/self: a folder no one can write in")
 @pytest.mark.parametrize("fault", FAULTS, ids=[f[0] for f in FAULTS])
 @pytest.mark.parametrize("program", PROGRAMS, ids=[p[1] for p in PROGRAMS])
-def test_output_folder_faults_refused_before_any_work(program, fault, tmp_path, capsys):
+def test_output_folder_faults_refused_before_any_work(program, fault, tmp_path, capsys, monkeypatch):
     kind, name, argv = program
+    from experiments import build
+
+    def work(*a, **kw):  # the first computation of every program: the reference's IK, or validate's comparison
+        raise AssertionError("the work began before --out was checked")
+
+    for target, attr in ((build, "build"), (build, "make_ref")):
+        monkeypatch.setattr(target, attr, work)
+    monkeypatch.setattr("experiments.validate.compare", work)
     _, out, setup, reason = fault
     (tmp_path / "in").mkdir()
     (tmp_path / "in" / "l.csv").write_text("t,q_1,u_1\n0,0,0\n")
@@ -102,7 +110,7 @@ def test_output_folder_faults_refused_before_any_work(program, fault, tmp_path, 
     assert __import__("re").search(reason, line), line
     after = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
     assert after == before, "a refused run wrote something"
-    assert time.perf_counter() - t0 < 30.0  # refused before any computation (nothing compiled)
+    assert time.perf_counter() - t0 < 60.0  # refused before any computation (nothing compiled)
 
 
 @pytest.mark.parametrize("fault", ["is-a-folder", "under-a-file", "locked"])
