@@ -265,12 +265,14 @@ def test_identify_on_a_subset_of_windows_shows_progress_and_writes_strict_json(t
                      "--no-figures"]) == 0
     capsys.readouterr()
     rc = cli.main(["identify", "--log", str(log), "--params", "beta_e,payload", "--window", "100", "--max-windows", "2",
-                   "--iterations", "2", "--no-figures", "--out", str(out)])
+                   "--iterations", "3", "--no-figures", "--out", str(out)])
     got = capsys.readouterr()
     assert rc == 0, got.err
     assert "fitting 2 of the 5 windows (--max-windows), evenly spaced" in got.out
-    assert re.search(r"fit 1/2: iteration 1/2, cost [0-9.e+-]+, [0-9.]+ s/iteration, at most about \d+ s for the fit",
-                     got.out), got.out
+    assert re.search(r"fit 1/2: iteration 1/3, cost [0-9.e+-]+, [0-9.]+ s \(compilation included\)", got.out), got.out
+    later = re.findall(r"fit [12]/2: iteration [23]/3, .*", got.out)  # when the fit went on (it may converge first)
+    assert all(re.fullmatch(r"fit [12]/2: iteration [23]/3, cost [0-9.e+-]+, [0-9.]+ s/iteration, at most about \d+ s "
+                            r"for the fit \(\d+ s left\)", x) for x in later), later
     doc = json.loads((out / "results.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in results.json"))
     assert doc["fit"]["windows"] == 2
     for i, row in enumerate(doc["parameters"]):

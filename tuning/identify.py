@@ -583,7 +583,7 @@ def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: in
     """Levenberg-Marquardt on ½ rᵀr + ½ prior_w |phi|² over (θ, D) with the block normal
     equations; θ = clamp(phi) (the step is taken in phi, where the clamp's slope is ≈ 1).
     progress(line) after each iteration. Returns (phi, D, costs)."""
-    t_start = time.perf_counter()
+    t_start, t_first = time.perf_counter(), 0.0
     cost = lambda ph, DD: 0.5 * (float(np.sum(np.asarray(res_jit(clamp(ph), DD, sq, sp)) ** 2))  # noqa: E731
                                  + prior_w * float(np.sum(np.asarray(ph) ** 2)))
     c = cost(phi, D)
@@ -607,9 +607,14 @@ def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: in
         hist.append(c)
         mu = max(mu / 10.0, 1e-9)
         if progress:
-            it, per = len(hist) - 1, (time.perf_counter() - t_start) / (len(hist) - 1)
-            progress(f"iteration {it}/{iterations}, cost {c:.6g}, {per:.2f} s/iteration, "
-                     f"at most about {per * iterations:.0f} s for the fit ({per * (iterations - it):.0f} s left)")
+            it, now = len(hist) - 1, time.perf_counter()
+            if it == 1:  # the first iteration compiles the normal equations' program: timed apart
+                t_first = now - t_start
+                progress(f"iteration 1/{iterations}, cost {c:.6g}, {t_first:.2f} s (compilation included)")
+            else:
+                per = (now - t_start - t_first) / (it - 1)
+                progress(f"iteration {it}/{iterations}, cost {c:.6g}, {per:.2f} s/iteration, at most about "
+                         f"{t_first + per * (iterations - 1):.0f} s for the fit ({per * (iterations - it):.0f} s left)")
         # converged: the residuals are whitened, so the cost is ½χ² and a drop below 1e-3 moves
         # the estimates by far less than their standard deviations (Δχ² = 1 is one σ)
         if rel < 1e-9 or drop < 1e-3:
