@@ -143,3 +143,20 @@ def two_joint_case(periods: int, plant: PlantOptions = PlantOptions(), amplitude
     ref = Reference(t=jnp.asarray(t), p_d=T[:, :3, 3], R_d=T[:, :3, :3], q_d=q_d)
     gains = Gains(*(g[:TWO_JOINTS] for g in default_gains(6)))
     return Case(model, gains, None, ref, rcfg)
+
+
+def assert_gain_gradient_matches_fd(f, x0, grad, n: int, rtol: float, rel_step: float = 1e-6):
+    """Central differences of f (flat gains (3n,) → () loss, jit-compiled) at x0 (3n,) with a
+    step of ``rel_step`` × each gain against ``grad`` (3n,): the worst relative error, each entry
+    relative to max(|fd|, 1e-3 · max |fd|), below ``rtol``; the message names the gain and joint."""
+    grad = np.asarray(grad)
+    x = np.asarray(x0)
+    fd = np.zeros_like(grad)
+    for i in range(x.size):
+        e = np.zeros_like(x)
+        e[i] = rel_step * x[i]
+        fd[i] = (float(f(jnp.asarray(x + e))) - float(f(jnp.asarray(x - e)))) / (2 * e[i])
+    names = [f"{k}[J{j + 1}]" for k in Gains._fields for j in range(n)]
+    rel = np.abs(grad - fd) / np.maximum(np.abs(fd), 1e-3 * np.abs(fd).max())
+    worst = int(np.argmax(rel))
+    assert rel[worst] < rtol, f"dL/d{names[worst]}: AD {grad[worst]:.8e} vs FD {fd[worst]:.8e} (rel {rel[worst]:.1e})"

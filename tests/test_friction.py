@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from scipy import integrate, optimize
 
-from cases import locked_arm, q_nominal, two_joint_case
+from cases import assert_gain_gradient_matches_fd, locked_arm, q_nominal, two_joint_case
 from hydrojax import hydraulics, integrators, nonlinearities, plant, stiction
 from hydrojax.arm import default_arm
 from hydrojax.dynamics import forward_dynamics, gravity_forces, mass_matrix
@@ -280,17 +280,7 @@ def test_closed_loop_gradient_with_sticking_friction_matches_central_differences
     traj = jax.jit(lambda g: rollout(case.model, g, case.ref.q_d, rcfg))(case.gains)
     stuck = np.asarray(traj.v) == 0.0
     assert stuck[:5].all() and stuck.mean() > 0.3 and not stuck.all(axis=0).any(), "the run sticks and slips"
-    fd = np.zeros_like(rev)
-    x = np.asarray(x0)
-    for i in range(x.size):
-        h = 1e-6 * x[i]
-        e = np.zeros_like(x)
-        e[i] = h
-        fd[i] = (float(f(jnp.asarray(x + e))) - float(f(jnp.asarray(x - e)))) / (2 * h)
-    names = [f"{k}[J{j + 1}]" for k in Gains._fields for j in range(2)]
-    rel = np.abs(rev - fd) / np.maximum(np.abs(fd), 1e-3 * np.abs(fd).max())
-    worst = int(np.argmax(rel))
-    assert rel[worst] < 1e-5, f"dL/d{names[worst]}: AD {rev[worst]:.8e} vs FD {fd[worst]:.8e} (rel {rel[worst]:.1e})"
+    assert_gain_gradient_matches_fd(f, x0, rev, 2, rtol=1e-5)
 
 
 def test_bad_friction_model_and_rk4_with_stick_are_clear_errors():

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cases import two_joint_case
+from cases import assert_gain_gradient_matches_fd, two_joint_case
 from hydrojax.controllers import Gains
 from hydrojax.types import PlantOptions
 from tuning import losses, robust
@@ -35,14 +35,4 @@ def test_long_window_gradient_with_the_valve_play_matches_central_differences():
     val, rev = jax.jit(jax.value_and_grad(flat_loss))(x0)
     rev = np.asarray(rev)
     assert np.isfinite(float(val)) and np.all(np.isfinite(rev))
-    x = np.asarray(x0)
-    fd = np.zeros_like(rev)
-    for i in range(x.size):
-        h = 1e-6 * x[i]
-        e = np.zeros_like(x)
-        e[i] = h
-        fd[i] = (float(f(jnp.asarray(x + e))) - float(f(jnp.asarray(x - e)))) / (2 * h)
-    names = [f"{k}[J{j + 1}]" for k in Gains._fields for j in range(2)]
-    rel = np.abs(rev - fd) / np.maximum(np.abs(fd), 1e-3 * np.abs(fd).max())
-    worst = int(np.argmax(rel))
-    assert rel[worst] < 1e-4, f"dL/d{names[worst]}: AD {rev[worst]:.8e} vs FD {fd[worst]:.8e} (rel {rel[worst]:.1e})"
+    assert_gain_gradient_matches_fd(f, x0, rev, 2, rtol=1e-4)
