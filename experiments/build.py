@@ -63,7 +63,7 @@ def make_gains(cfg: dict, n: int) -> Gains:
     arm_params = load_params(cfg["arm"]["params"] or DEFAULT_PARAMS)
     dflt = gains_table(arm_params) or gains_table()
     vals = {}
-    for key in ("m_bar", "zeta", "omega_n"):
+    for key in Gains._fields:
         if not np.size(c[key]) and key not in dflt:
             raise ConfigError(f"controller.{key}: required (the arm's parameter table has no [gains] {key})")
         v = np.atleast_1d(np.asarray(c[key] if np.size(c[key]) else dflt[key], dtype=float))
@@ -86,6 +86,7 @@ def make_task(cfg: dict, n: int):
         raise ConfigError("task.centre and task.q_nominal: required for an arm other than the built-in one")
     if len(q_nom) != n:
         raise ConfigError(f"task.q_nominal: expected {n} values, got {len(q_nom)}")
+    _unit_slips(t, centre, q_nom)
     try:
         if t["path"]:
             task = read_path_csv(t["path"], ramp=t["ramp"])
@@ -96,6 +97,42 @@ def make_task(cfg: dict, n: int):
     except ValueError as err:
         raise ConfigError(f"task: {err}" if not t["path"] else str(err)) from None
     return task, jnp.asarray(q_nom, dtype=float)
+
+
+MAX_RADIUS = 5.0  # [m] a circle radius beyond this is no arm's task: a length in mm
+MAX_COORD = 50.0  # [m] a point this far from the base is no arm's workspace: a length in mm
+
+
+def _unit_slips(t: dict, centre, q_nom) -> None:
+    """``ConfigError`` for the values of [task] that only a unit slip gives: a length in mm (the
+    config takes m) or a joint position in degrees (it takes rad; m for a prismatic joint)."""
+    import math
+
+    if not (t["path"] or t["segments"]) and t["radius"] > MAX_RADIUS:
+        raise ConfigError(f"task.radius: {t['radius']:g} m is larger than any arm's circle (> {MAX_RADIUS:g} m): "
+                          f"it looks like mm; give it in m ({t['radius']:g} mm = {t['radius'] * 1e-3:g} m)")
+    for key, pts in (("task.centre", centre), ("task.start", t["start"])):
+        for i, x in enumerate(pts or []):
+            if abs(x) > MAX_COORD:
+                raise ConfigError(f"{key}[{i}]: {x:g} m is farther than any arm reaches "
+                                  f"(> {MAX_COORD:g} m): it looks like mm; give it in m")
+    for j, q in enumerate(q_nom):
+        if abs(float(q)) > 2 * math.pi:
+            raise ConfigError(f"task.q_nominal[{j}]: {float(q):g} is beyond one turn (2 pi rad): joint positions are in "
+                              f"rad (m for a prismatic joint); it looks like degrees ({float(q):g} deg = "
+                              f"{math.radians(float(q)):.6g} rad)")
+
+
+def check(cfg: dict):
+    """Every check of ``build`` short of solving the inverse kinematics of the task: the arm files,
+    the gains, the task (a tool path file read), the rollout config, the task's memory. Returns
+    (model, task, rcfg)."""
+    model = make_model(cfg)
+    make_gains(cfg, model.n)
+    task, _ = make_task(cfg, model.n)
+    rcfg = make_rollout_config(cfg)
+    check_task_memory(task.duration, rcfg.L, model.n)
+    return model, task, rcfg
 
 
 def make_ref(model, task, L: float, q_nom) -> Reference:
@@ -175,13 +212,17 @@ def make_bounds(tcfg: dict, gains0):
         raise ConfigError(f"tuning.{msg}" if msg.startswith(("lo.", "hi.")) else f"tuning bounds: {msg}") from None
 
 
-def montecarlo_setup(run: Run, cfg: dict):
-    """(spec, rcfg) of the [montecarlo] uncertainty: the parsed distributions and the loop choices
-    with the study's plant flags ([montecarlo.plant]) over [plant]."""
+def study_rcfg(rcfg: RolloutConfig, cfg: dict) -> RolloutConfig:
+    """The loop choices of the sampled plants: ``rcfg`` with the study's plant flags
+    ([montecarlo.plant]) over [plant]."""
     import dataclasses
 
-    from tuning import montecarlo as mc
+    return dataclasses.replace(rcfg, plant=dataclasses.replace(rcfg.plant, **cfg["montecarlo"]["plant"]))
 
-    mcc = cfg["montecarlo"]
-    spec = mc.parse_spec(mcc["params"])
-    return spec, dataclasses.replace(run.rcfg, plant=dataclasses.replace(run.rcfg.plant, **mcc["plant"]))
+
+def montecarlo_setup(run: Run, cfg: dict):
+    """(spec, rcfg) of the [montecarlo] uncertainty: the parsed distributions
+    (``tuning.plants.parse_spec``) and the loop choices of the sampled plants (``study_rcfg``)."""
+    from tuning import plants
+
+    return plants.parse_spec(cfg["montecarlo"]["params"]), study_rcfg(run.rcfg, cfg)

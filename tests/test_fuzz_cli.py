@@ -146,7 +146,7 @@ CASES = [
     ("mc-devices-too-many", ["montecarlo", "--devices", "999"], {}, None, 2, r"--devices: 999 asked for"),
     ("mc-host-devices-zero", ["montecarlo", "--host-devices", "0"], {}, None, 2, r"--host-devices: must be an integer >= 1"),
     ("mc-tune-removed", ["montecarlo", "--tune", "robust"], {}, None, 2, r"unrecognized arguments: --tune robust"),
-    ("mc-n-huge", ["montecarlo", "--n", "1000000000000", "--horizon", "0.01"], {"c.toml": SHORT}, None, 2, r"montecarlo\.n \(1,000,000,000,000 plants\): needs about"),
+    ("mc-n-huge", ["montecarlo", "--n", "2000000000", "--horizon", "0.01"], {"c.toml": SHORT}, None, 2, r"montecarlo\.n \(2,000,000,000 plants\): needs about"),
     ("mc-no-gain-set", ["montecarlo", "--no-default", "--config", "{d}/c.toml", "--horizon", "0.01"], {"c.toml": SHORT}, None, 2, r"--no-default: no gain set"),
     ("mc-gains-missing", ["montecarlo", "--config", "{d}/c.toml", "--gains", "{d}/g.json"], {"c.toml": SHORT}, None, 2, r"--gains: gains file not found"),
     ("mc-compare-shape", ["montecarlo", "--config", "{d}/c.toml", "--compare", "{d}/g.json"], {"c.toml": SHORT, "g.json": {**GOOD_GAINS, "m_bar": [0.003]}}, None, 2, r"--compare: .*m_bar must have 6 values"),
@@ -361,6 +361,6 @@ def test_ctrl_c_in_montecarlo_keeps_the_finished_plants(tmp_path, capsys, monkey
     assert re.search(r"hydrojax montecarlo: interrupted; 2 of 3 plants of gain set 'default' evaluated; partial results",
                      err.strip().splitlines()[-1])
     doc = _strict_load(tmp_path / "results.json")
-    assert doc["interrupted"] == {"gain_set": "default", "plants_done": 2, "not_evaluated": []}
+    assert doc["interrupted"] == {"gain_set": "default", "plants_done": 2, "not_evaluated": [], "during": "evaluation"}
     assert len(doc["gain_sets"]["default"]["per_plant"]["rms_mm"]) == 2
     assert not (tmp_path / LOCK_NAME).exists()

@@ -257,12 +257,15 @@ def test_delay_blocks_reproduce_the_period_map(small):
 
 @pytest.mark.slow
 def test_certificate_study_rejects_bad_arguments(capsys, tmp_path):
+    from experiments import cli
     from experiments.studies import certificate
 
-    for argv in (["--n", "0"], ["--window", "5"], ["--pulse", "0"], ["--factors", "-1"]):
-        assert certificate.main(argv) == 2, argv
-        assert "certificate:" in capsys.readouterr().err
-    assert certificate.main(["--gains", str(tmp_path / "none.json")]) == 2
+    prog = cli.study_prog("certificate")
+    for argv, flag in ((["--n", "0"], "--n"), (["--window", "5"], "--window"), (["--pulse", "0"], "--pulse"),
+                       (["--factors", "-1"], "--factors"), (["--at", "nan"], "--at"), (["--horizon", "inf"], "--horizon")):
+        assert cli.run_study("certificate", argv + ["--out", str(tmp_path / "o")]) == 2, argv
+        assert capsys.readouterr().err.strip().splitlines()[-1].startswith(f"{prog}: {flag}: "), argv
+    assert cli.run_study("certificate", ["--gains", str(tmp_path / "none.json"), "--out", str(tmp_path / "o")]) == 2
     assert "gains file not found" in capsys.readouterr().err
     # the reasons name the evidence: a bounded limit cycle is told from a damped pulse
     assert "limit cycle" in certificate.explain(1.001, False, None, 3.0, growth=2.0)
@@ -332,15 +335,16 @@ def test_plants_rho_and_rate_per_plant_and_near_the_frozen_radii(small):
     plant's own max ρ(A_k) and product of its maps; over a slowly varying stretch ρ̄ lies within
     the range of the frozen radii (up to the O(1/n) coupling of the points' eigenvectors)."""
     from tuning import montecarlo as mc
+    from tuning import plants
 
     cfg, q_d, P = small.rcfg, small.ref.q_d, 8
-    spec = mc.parse_spec({})
-    models = mc.sample_models(small.model, spec, jax.random.PRNGKey(2), 2)
-    axes = mc.batch_axes(small.model, spec)
-    worst, rates = stability.plants_rho_and_rate(models, axes, small.gains, q_d, cfg, P, chunk=2)
+    spec = plants.parse_spec({})
+    models = plants.sample_models(small.model, spec, jax.random.PRNGKey(2), 2)
+    axes = plants.batch_axes(small.model, spec)
+    worst, rates = mc.plants_rho_and_rate(models, axes, small.gains, q_d, cfg, P, chunk=2)
     n = stability.periods_per_point(q_d.shape[0] - 1, P)
     for i in range(2):
-        m = stability.plant_at(models, axes, i)
+        m = plants.plant_at(models, axes, i)
         ops = stability.operating_points(m, q_d, cfg, P)
         As = np.stack([np.asarray(stability.jacobian(m, small.gains, cfg, jax.tree.map(lambda x: x[k], ops)))
                        for k in range(P)])

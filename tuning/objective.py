@@ -45,12 +45,17 @@ def robust_terms(model, ref, rcfg, gains0, bounds, weights, nominal, uncertainty
     aux); ``robust.summed`` makes them one loss).
 
     gains0: the start ``Gains`` (the integral price's reference); uncertainty: the
-    ``tuning.montecarlo.Spec`` the training plants are drawn from; plant_rcfg: the loop choices of
+    ``tuning.plants.Spec`` the training plants are drawn from; plant_rcfg: the loop choices of
     those plants (the study's nonlinearities on); skip_s [s]: each window's start-up left out."""
     rspec = robust.make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc, skip_s, gains0)
     length = rspec.wref.q_d.shape[1] - 1
     parts = robust.robust_parts(nominal, model, lambda th: params.to_gains(th, bounds), weights, rspec)
     priced = [j for j, w in zip(model.body.joint_names, np.broadcast_to(rspec.w_integral, (model.n,))) if w > 0]
-    desc = {**vars(rc), "periods_each": length, "priced_joints": priced,
+    targets = {}
+    if "loop_margin" in parts:  # the per-joint targets the hinges hold (the floor 'start' lowers some)
+        targets = {"loop_margin_targets": {
+            "pm_deg": np.broadcast_to(np.asarray(rspec.pm_target_deg, float), (model.n,)).tolist(),
+            "gm_db": np.broadcast_to(np.asarray(rspec.gm_target_db, float), (model.n,)).tolist()}}
+    desc = {**vars(rc), **targets, "periods_each": length, "priced_joints": priced,
             "uncertain": list(uncertainty.names), "plant": vars(plant_rcfg.plant)}
     return parts, desc

@@ -1,5 +1,5 @@
 """Robust gain tuning: the one robust objective, used by ``hydrojax tune``. Over a fixed batch of
-plants sampled from the Monte Carlo uncertainty (``tuning.montecarlo``) it adds to the nominal
+plants sampled from the Monte Carlo uncertainty (``tuning.plants``) it adds to the nominal
 tracking loss a risk of the per-plant losses, a stability-margin hinge and a price on the integral
 rate of the joints the task holds still (``integral_price``); ``robust_parts`` gives the terms,
 ``robust_objective`` their sum.
@@ -26,23 +26,29 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from hydrojax.stability import DEFAULT_POINTS
-from tuning import montecarlo as mc
+from tuning import plants as mc  # the batch of sampled plants (sample_models, batch_axes)
 from tuning.losses import training_plant, windowed_loss
 from tuning.losses import windows as windows_of
 
 
 Risk = Literal["mean", "cvar", "entropic", "max"]
 RISKS = get_args(Risk)
+Floor = Literal["target", "start"]
+FLOORS = get_args(Floor)
 TEMPERATURE = 1.0  # [loss units, mm-equivalent] τ of the entropic risk
+# [periods] segment of the checkpointed rollout of a long training window (``window_segment``)
+WINDOW_SEGMENT = 1000
 MARGIN_WIDTH = 1e-5  # [-] softplus width of the stability hinge in spectral radius
 # [loss per e-fold] price of a held joint's integral rate Ki/Kp (``integral_price``): ~2.5 % of
 # a tuned loss (~4) per e-fold, well above the stopping test's 0.2 % per iteration
 INTEGRAL_WEIGHT = 0.1
-# [loss per deg or dB] weight of the loop-margin hinges below their targets when switched on
-# (``loop_margin_weight``; off by default: at 1 per degree, 45° and 6 dB on every joint pulled the
-# default run to the margins at the cost of 2.5x the nominal RMS Y error, and its loss stalled near
-# 58 from 184 by iteration 18, far from the targets met)
-LOOP_MARGIN_WEIGHT = 0.0
+# [loss per deg or dB] weight of the loop-margin hinges below their targets (``loop_margin_weight``):
+# 1 makes 10° short of a target cost about twice a tuned loss. Held to 45° and 6 dB on every joint
+# (floor 'target') the default run's loss stalled near 60 from 177, the hinges most of it, at
+# 2.5x the nominal RMS Y error; held to the start gains' margins where they are short of the
+# targets (floor 'start', the default), the tuned gains kept or raised every joint's phase margin
+# and beat the start gains on the held-out plants' median and p95 (docs/usage.md)
+LOOP_MARGIN_WEIGHT = 1.0
 
 
 def _check(cond, name, what, value):
@@ -70,9 +76,12 @@ class RobustConfig:
         broken at its valve current, the others closed; ``hydrojax.margins``): phase margin at
         every gain crossover ≥ pm_target_deg [deg], gain margin at every phase crossover ≥
         gm_target_db [dB], at ``loop_margin_points`` operating points of the nominal loop;
-        loop_margin_weight [loss per deg or dB]: the hinges' weight below target (0, the default:
-        left out; 1 makes 10° short of the phase-margin target cost about twice a tuned loss);
-        loop_margin_width [deg or dB]: their softplus width.
+        loop_margin_weight [loss per deg or dB]: the hinges' weight below target (0: left out;
+        the default 1 makes 10° short of the phase-margin target cost about twice a tuned loss);
+        loop_margin_width [deg or dB]: their softplus width; loop_margin_floor: 'target' (each
+        joint held to the targets) or 'start' (each joint held to the smaller of the target and
+        the start gains' own margin: the tuned gains may not lose margin where the start gains
+        are short of the target, and must keep the target where they meet it).
     """
 
     plants: int = 8
@@ -94,6 +103,7 @@ class RobustConfig:
     loop_margin_weight: float = LOOP_MARGIN_WEIGHT
     loop_margin_width: float = 1.0
     loop_margin_points: int = 16
+    loop_margin_floor: Floor = "start"
 
     def __post_init__(self):
         _check(self.risk in RISKS, "risk", f"must be one of {', '.join(map(repr, RISKS))}", self.risk)
@@ -105,6 +115,8 @@ class RobustConfig:
         _check(0 <= self.gm_target_db <= 40, "gm_target_db", "must be in [0, 40] dB", self.gm_target_db)
         _check(self.loop_margin_width > 0, "loop_margin_width", "must be > 0", self.loop_margin_width)
         _check(self.loop_margin_points >= 1, "loop_margin_points", "must be >= 1", self.loop_margin_points)
+        _check(self.loop_margin_floor in FLOORS, "loop_margin_floor", f"must be one of {', '.join(map(repr, FLOORS))}",
+               self.loop_margin_floor)
         _check(0 < self.alpha <= 1, "alpha", "must be in (0, 1]", self.alpha)
         _check(self.margin_points >= 2, "margin_points", "must be >= 2", self.margin_points)
 
@@ -134,7 +146,7 @@ def risk_measure(losses, risk: str = "mean", alpha: float = 0.25, temperature: f
 class RobustSpec(NamedTuple):
     """What the default robust objective adds to the nominal loss (see ``robust_objective``).
 
-    models, axes: a fixed batch of B sampled plants and its vmap axes (``tuning.montecarlo``);
+    models, axes: a fixed batch of B sampled plants and its vmap axes (``tuning.plants``);
     wref: the training windows (``tuning.losses.windows``), each plant's loss is their mean;
     rcfg: loop choices for the sampled plants (their nonlinearities on); risk, alpha: 'mean' |
     'cvar' | 'max' over the batch; w_risk: weight of that risk term; ops: stability operating
@@ -165,8 +177,8 @@ class RobustSpec(NamedTuple):
     integral_ref: object = None
     loop_ops: object = None
     f_hz: object = None
-    pm_target_deg: float = 45.0
-    gm_target_db: float = 6.0
+    pm_target_deg: object = 45.0
+    gm_target_db: object = 6.0
     w_loop_margin: float = 0.0
     loop_margin_width: float = 1.0
 
@@ -174,7 +186,7 @@ class RobustSpec(NamedTuple):
 def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = RobustConfig(),
               skip_s: float = 0.5, gains0=None) -> RobustSpec:
     """The ``RobustSpec`` of the choices ``rc`` on the task ``ref`` (a ``Reference``):
-    rc.plants plants drawn from ``uncertainty`` (a ``tuning.montecarlo.Spec``) with
+    rc.plants plants drawn from ``uncertainty`` (a ``tuning.plants.Spec``) with
     PRNGKey(rc.seed), simulated with the loop choices ``plant_rcfg`` (the study's
     nonlinearities on) and the exact encoder (``tuning.losses.training_plant``) on rc.windows
     windows of rc.window_s seconds, the first ``skip_s`` seconds of each left out; the margin
@@ -185,12 +197,21 @@ def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = Robu
 
     K = ref.q_d.shape[0] - 1
     loop_on = rc.loop_margin_weight > 0
+    loop_ops = stability.operating_points(model, ref.q_d, rcfg, rc.loop_margin_points) if loop_on else None
+    f_hz = jnp.asarray(margins.frequency_grid(rcfg.L)) if loop_on else None
+    pm_t, gm_t = rc.pm_target_deg, rc.gm_target_db
+    if loop_on and rc.loop_margin_floor == "start":
+        if gains0 is None:
+            raise ValueError("loop_margin_floor = 'start' needs the start gains (make_spec's gains0)")
+        pm0, (gm0, _) = jax.jit(lambda g: margins.phase_and_gain_margins_smooth(model, g, rcfg, loop_ops, f_hz))(gains0)
+        pm_t, gm_t = (jnp.minimum(t, jnp.where(jnp.isfinite(m), m, t)) for t, m in ((pm_t, pm0), (gm_t, gm0)))
     length = min(int(round(rc.window_s / rcfg.L)), K)
     skip = min(int(round(skip_s / rcfg.L)), length - 1)
     return RobustSpec(
         models=mc.sample_models(model, uncertainty, jax.random.PRNGKey(rc.seed), rc.plants),
         axes=mc.batch_axes(model, uncertainty), wref=windows_of(ref, rc.windows, length),
-        rcfg=dataclasses.replace(plant_rcfg, segment=0, plant=training_plant(plant_rcfg.plant)), skip=skip,
+        rcfg=dataclasses.replace(plant_rcfg, segment=window_segment(length), plant=training_plant(plant_rcfg.plant)),
+        skip=skip,
         risk=rc.risk, alpha=rc.alpha, w_risk=rc.weight,
         ops=stability.operating_points(model, ref.q_d, rcfg, rc.margin_points), margin_rcfg=rcfg,
         margin_factor=rc.margin_factor, rho_target=rc.rho_target, w_margin=rc.margin_weight,
@@ -198,9 +219,15 @@ def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = Robu
         w_integral=rc.integral_weight * held_joints(model, ref.q_d, rcfg.L),
         integral_ref=None if gains0 is None else integral_rate(gains0),
         # the loop-margin hinges' points and grid only when they are on (off by default)
-        loop_ops=stability.operating_points(model, ref.q_d, rcfg, rc.loop_margin_points) if loop_on else None,
-        f_hz=jnp.asarray(margins.frequency_grid(rcfg.L)) if loop_on else None, pm_target_deg=rc.pm_target_deg,
-        gm_target_db=rc.gm_target_db, w_loop_margin=rc.loop_margin_weight, loop_margin_width=rc.loop_margin_width)
+        loop_ops=loop_ops, f_hz=f_hz, pm_target_deg=pm_t, gm_target_db=gm_t, w_loop_margin=rc.loop_margin_weight, loop_margin_width=rc.loop_margin_width)
+
+
+def window_segment(length: int) -> int:
+    """Periods per checkpointed segment of a training window of ``length`` periods: 0 (one plain
+    scan, every period's residuals kept) up to 2·``WINDOW_SEGMENT`` periods, ``WINDOW_SEGMENT``
+    beyond, so that a 20 s window's reverse pass keeps one carry per segment instead of 20 000
+    periods' residuals per plant (``hydrojax.rollout``'s nested checkpointing)."""
+    return 0 if length <= 2 * WINDOW_SEGMENT else WINDOW_SEGMENT
 
 
 def margin_penalty(model, gains, rcfg, ops, factor, rho_target, weight, width=MARGIN_WIDTH):
@@ -214,17 +241,25 @@ def margin_penalty(model, gains, rcfg, ops, factor, rho_target, weight, width=MA
 
 
 def loop_margin_penalty(model, gains, rcfg, ops, f_hz, pm_target_deg, gm_target_db, weight, width=1.0):
-    """(penalty, (pm (n,) [deg], gm (n,) [dB])): ``weight`` · width · Σ_j [softplus((PM* − pm_j)/width)
-    + softplus((GM* − gm_j)/width)], pm and gm the smooth per-joint phase and gain margins over
-    the operating points ``ops`` (``hydrojax.margins.phase_and_gain_margins_smooth``: soft-minima, so below the smallest margin along the task). A joint without a crossover has
-    no such margin to lose (it counts as the target met)."""
+    """(penalty, (pm (n,) [deg], gm (n,) [dB])): ``weight`` · width · Σ_j [softplus((PM*_j − pm_j)/width)
+    + softplus((GM*_j − gm_j)/width)], the targets PM* [deg] and GM* [dB] one number or one per
+    joint (n,) (a target of 0 leaves that hinge out), pm and gm the smooth per-joint phase and gain margins over
+    the operating points ``ops`` (``hydrojax.margins.phase_and_gain_margins_smooth``: soft-minima,
+    so below the smallest margin along the task).
+
+    A joint whose gain crossover is not found on the grid counts as a phase margin of 0 (the
+    target missed): the TDC-PID on a valve is a type-2 loop, |L_j| → ∞ at low frequency, so a
+    crossover exists; missing from the grid it lies below ``f_hz[0]``, where the phase is near
+    −180°, or above the Nyquist frequency, or the response is not finite. Left as "met", a search
+    finds those gains (they track by centimetres). A joint without a phase crossover of positive
+    gain margin has no gain margin to lose (it counts as met)."""
     from hydrojax import margins
 
     pm, (gm, _) = margins.phase_and_gain_margins_smooth(model, gains, rcfg, ops, f_hz)
-    pm_ok = jnp.where(jnp.isfinite(pm), pm, pm_target_deg + 10 * width)
+    pm_ok = jnp.where(jnp.isfinite(pm), pm, 0.0)
     gm_ok = jnp.where(jnp.isfinite(gm), gm, gm_target_db + 10 * width)
-    pen = jnp.sum(jax.nn.softplus((pm_target_deg - pm_ok) / width)) * (pm_target_deg > 0)
-    pen = pen + jnp.sum(jax.nn.softplus((gm_target_db - gm_ok) / width)) * (gm_target_db > 0)
+    pen = jnp.sum(jax.nn.softplus((pm_target_deg - pm_ok) / width) * (jnp.asarray(pm_target_deg) > 0))
+    pen = pen + jnp.sum(jax.nn.softplus((gm_target_db - gm_ok) / width) * (jnp.asarray(gm_target_db) > 0))
     return weight * width * pen, (pm, gm)
 
 
