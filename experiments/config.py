@@ -63,7 +63,7 @@ OWN = {
         "windows": 8,  # number of windows (horizon = 'windows')
         "window_s": 4.0,  # [s] length of each window
         "skip_s": 0.5,  # [s] start-up transient of a window left out of the loss (also of the robust windows)
-        "segment": 1000,  # control periods per checkpointed segment (0: one segment, every period's carry stored)
+        "segment": 0,  # control periods per checkpointed segment (0: every period's carry stored: ~2x faster, less memory)
         "weights": {},  # tuning.losses.LossWeights
         "robust": {},  # objective = 'robust': tuning.robust.RobustConfig
         "heldout": {"plants": 32, "seed": 7},  # Monte Carlo check of start and tuned gains, whole task (0: none);

@@ -1,7 +1,8 @@
-"""The long-horizon training loss: one 20 s window with the valve's play on, checkpointed in
-segments, as the robust objective runs it when its windows are long enough for a valve cycle to
-build (``tuning.robust.make_spec``). Its gradient must be finite and match central differences
-(float64, the two-joint test arm with hysteresis and threshold on)."""
+"""The long-horizon training loss: one 20 s window with the valve's play on, as the robust
+objective runs it when its windows are long enough for a valve cycle to build
+(``tuning.robust.make_spec``: segment 0, ``hydrojax.rollout`` checkpointing every period). Its
+gradient must be finite and match central differences (float64, the two-joint test arm with
+hysteresis and threshold on)."""
 
 import dataclasses
 
@@ -13,7 +14,7 @@ import pytest
 from cases import assert_gain_gradient_matches_fd, two_joint_case
 from hydrojax.controllers import Gains
 from hydrojax.types import PlantOptions
-from tuning import losses, robust
+from tuning import losses
 
 pytestmark = pytest.mark.slow
 
@@ -22,8 +23,7 @@ PERIODS = 20_000  # 20 s at L = 1 ms
 
 def test_long_window_gradient_with_the_valve_play_matches_central_differences():
     case = two_joint_case(PERIODS, plant=PlantOptions(hysteresis=True, quantise=False))
-    rcfg = dataclasses.replace(case.rcfg, segment=robust.window_segment(PERIODS))
-    assert 0 < rcfg.segment < PERIODS  # checkpointed, as the robust objective runs a long window
+    rcfg = dataclasses.replace(case.rcfg, segment=0)
     wref = losses.windows(case.ref, 1, PERIODS)
     skip = 500
 

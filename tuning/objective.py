@@ -15,7 +15,7 @@ import numpy as np
 from tuning import losses, params, robust
 
 
-def nominal_loss(model, ref, rcfg, bounds, weights, *, horizon: str = "full", segment: int = 1000,
+def nominal_loss(model, ref, rcfg, bounds, weights, *, horizon: str = "full", segment: int = 0,
                  windows: int = 8, window_s: float = 4.0, skip_s: float = 0.5):
     """(θ → (loss, aux), description) of the nominal plant on the training horizon.
 

@@ -36,8 +36,6 @@ RISKS = get_args(Risk)
 Floor = Literal["target", "start"]
 FLOORS = get_args(Floor)
 TEMPERATURE = 1.0  # [loss units, mm-equivalent] τ of the entropic risk
-# [periods] segment of the checkpointed rollout of a long training window (``window_segment``)
-WINDOW_SEGMENT = 1000
 MARGIN_WIDTH = 1e-5  # [-] softplus width of the stability hinge in spectral radius
 # [loss per e-fold] price of a held joint's integral rate Ki/Kp (``integral_price``): ~2.5 % of
 # a tuned loss (~4) per e-fold, well above the stopping test's 0.2 % per iteration
@@ -210,7 +208,7 @@ def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = Robu
     return RobustSpec(
         models=mc.sample_models(model, uncertainty, jax.random.PRNGKey(rc.seed), rc.plants),
         axes=mc.batch_axes(model, uncertainty), wref=windows_of(ref, rc.windows, length),
-        rcfg=dataclasses.replace(plant_rcfg, segment=window_segment(length), plant=training_plant(plant_rcfg.plant)),
+        rcfg=dataclasses.replace(plant_rcfg, segment=0, plant=training_plant(plant_rcfg.plant)),
         skip=skip,
         risk=rc.risk, alpha=rc.alpha, w_risk=rc.weight,
         ops=stability.operating_points(model, ref.q_d, rcfg, rc.margin_points), margin_rcfg=rcfg,
@@ -220,14 +218,6 @@ def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = Robu
         integral_ref=None if gains0 is None else integral_rate(gains0),
         # the loop-margin hinges' points and grid only when they are on (off by default)
         loop_ops=loop_ops, f_hz=f_hz, pm_target_deg=pm_t, gm_target_db=gm_t, w_loop_margin=rc.loop_margin_weight, loop_margin_width=rc.loop_margin_width)
-
-
-def window_segment(length: int) -> int:
-    """Periods per checkpointed segment of a training window of ``length`` periods: 0 (one plain
-    scan, every period's residuals kept) up to 2·``WINDOW_SEGMENT`` periods, ``WINDOW_SEGMENT``
-    beyond, so that a 20 s window's reverse pass keeps one carry per segment instead of 20 000
-    periods' residuals per plant (``hydrojax.rollout``'s nested checkpointing)."""
-    return 0 if length <= 2 * WINDOW_SEGMENT else WINDOW_SEGMENT
 
 
 def margin_penalty(model, gains, rcfg, ops, factor, rho_target, weight, width=MARGIN_WIDTH):
