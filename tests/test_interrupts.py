@@ -65,14 +65,14 @@ def _after_last_plant(monkeypatch):
 
 
 def _in_the_certificate(monkeypatch):
-    from hydrojax import stability
+    from tuning import montecarlo as mc
 
     def plants_rho_max(*a, **kw):
         _sigint()
         time.sleep(5.0)  # abandoned at once, not after 5 s
         raise AssertionError("the certificate went on after Ctrl-C")
 
-    monkeypatch.setattr(stability, "plants_rho_max", plants_rho_max)
+    monkeypatch.setattr(mc, "plants_rho_max", plants_rho_max)
 
 
 def _in_a_gc_callback(monkeypatch):

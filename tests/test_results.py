@@ -100,7 +100,9 @@ def test_a_command_output_becomes_rows_whose_numbers_are_all_that_commands(tmp_p
         assert row["value"] == results.lookup(src, row["key"])
         assert (row["command"], row["commit"], row["cores"], row["date"]) == (p["command"], p["commit"], p["cores"], p["date"])
     md = results.render({"rows": rows, "missing": {}})
-    assert not _numbers_from(md, src), "a number in the table that the command did not write"
+    # the commit is shown by its first 10 hex digits, which can read as a number (e.g. 0780536e37)
+    shown = md.replace(f"`{(p['commit'] or '')[:10]}", "`")
+    assert not _numbers_from(shown, src), "a number in the table that the command did not write"
     # and the command-line entry point writes both files from that folder
     assert results.main(["--from", str(tmp_path), "--docs", str(tmp_path / "docs")]) == 0
     written = json.loads((tmp_path / "docs" / "results.json").read_text())
