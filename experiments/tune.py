@@ -61,6 +61,13 @@ def heldout(run, cfg: dict, gain_sets: dict, say=print) -> dict:
     return out
 
 
+def loop_margin_text(targets: dict) -> str:
+    """The loop-margin hinges' per-joint targets (``tuning.objective.robust_terms``) in one clause."""
+    pm = "/".join(f"{x:.0f}" for x in targets["pm_deg"])
+    gm = "/".join(f"{x:.1f}" for x in targets["gm_db"])
+    return f", loop margins held per joint (smooth minima along the task) to PM >= {pm} deg, GM >= {gm} dB"
+
+
 def held_joints(run) -> list:
     """Names of the joints the task holds still (``tuning.robust.held_joints``)."""
     from tuning import robust
@@ -163,6 +170,7 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     print(f"objective: {tcfg['objective']}; training on {horizon}" + (f"; robust {robust_desc['plants']} plants "
           f"({robust_desc['risk']}), gain margin x{robust_desc['margin_factor']:g} on m_bar"
           + (f", integral rate of {', '.join(robust_desc['priced_joints'])} priced" if robust_desc["priced_joints"] else "")
+          + (loop_margin_text(robust_desc["loop_margin_targets"]) if robust_desc.get("loop_margin_targets") else "")
           if robust_desc else ""),
           flush=True)
     print(f"optimiser: {opt_cfg.method}, {opt_cfg.iterations} iterations at most, stops when the loss falls by less "
