@@ -160,3 +160,19 @@ def assert_gain_gradient_matches_fd(f, x0, grad, n: int, rtol: float, rel_step: 
     rel = np.abs(grad - fd) / np.maximum(np.abs(fd), 1e-3 * np.abs(fd).max())
     worst = int(np.argmax(rel))
     assert rel[worst] < rtol, f"dL/d{names[worst]}: AD {grad[worst]:.8e} vs FD {fd[worst]:.8e} (rel {rel[worst]:.1e})"
+
+
+def write_files(d: pathlib.Path, files: dict) -> None:
+    """Write a fuzz case's files under d: name → bytes (as is), a dict or list (as JSON) or text
+    (with ``{d}`` replaced by the folder)."""
+    import json
+
+    for name, content in files.items():
+        p = d / name
+        p.parent.mkdir(parents=True, exist_ok=True)
+        if isinstance(content, bytes):
+            p.write_bytes(content)
+        elif isinstance(content, (dict, list)):
+            p.write_text(json.dumps(content))
+        else:
+            p.write_text(content.replace("{d}", str(d)))

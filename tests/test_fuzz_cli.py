@@ -20,6 +20,7 @@ import jax
 import numpy as np
 import pytest
 
+from cases import write_files
 from experiments import cli
 from experiments.safety import LOCK_NAME, NON_FINITE_KEY
 
@@ -208,15 +209,7 @@ def _keep_float64():
 
 def _prepare(d, files, setup):
     (d / "o").mkdir()
-    for name, content in files.items():
-        p = d / name
-        p.parent.mkdir(parents=True, exist_ok=True)
-        if isinstance(content, bytes):
-            p.write_bytes(content)
-        elif isinstance(content, (dict, list)):
-            p.write_text(json.dumps(content))
-        else:
-            p.write_text(content.replace("{d}", str(d)))
+    write_files(d, files)
     if setup is not None:
         setup(d)
 

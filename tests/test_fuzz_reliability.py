@@ -22,6 +22,7 @@ import jax
 import numpy as np
 import pytest
 
+from cases import write_files
 from experiments import cli
 from experiments.safety import LOCK_NAME
 
@@ -162,15 +163,7 @@ def _keep_float64():
 
 
 def _run(tmp_path, capsys, argv, files):
-    for name, content in files.items():
-        p = tmp_path / name
-        p.parent.mkdir(parents=True, exist_ok=True)
-        if isinstance(content, bytes):
-            p.write_bytes(content)
-        elif isinstance(content, (dict, list)):
-            p.write_text(json.dumps(content))
-        else:
-            p.write_text(content.replace("{d}", str(tmp_path)))
+    write_files(tmp_path, files)
     argv = [a.replace("{d}", str(tmp_path)) for a in argv]
     if argv[0] != "config" and "--out" not in argv:
         argv += ["--out", str(tmp_path / "o")]
