@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from hydrojax.stability import DEFAULT_POINTS
-from tuning import plants as mc  # the batch of sampled plants (sample_models, batch_axes)
+from tuning import plants
 from tuning.losses import training_plant, windowed_loss
 from tuning.losses import windows as windows_of
 
@@ -206,8 +206,8 @@ def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = Robu
     length = min(int(round(rc.window_s / rcfg.L)), K)
     skip = min(int(round(skip_s / rcfg.L)), length - 1)
     return RobustSpec(
-        models=mc.sample_models(model, uncertainty, jax.random.PRNGKey(rc.seed), rc.plants),
-        axes=mc.batch_axes(model, uncertainty), wref=windows_of(ref, rc.windows, length),
+        models=plants.sample_models(model, uncertainty, jax.random.PRNGKey(rc.seed), rc.plants),
+        axes=plants.batch_axes(model, uncertainty), wref=windows_of(ref, rc.windows, length),
         rcfg=dataclasses.replace(plant_rcfg, segment=0, plant=training_plant(plant_rcfg.plant)),
         skip=skip,
         risk=rc.risk, alpha=rc.alpha, w_risk=rc.weight,
@@ -216,8 +216,9 @@ def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = Robu
         temperature=rc.temperature, margin_width=rc.margin_width,
         w_integral=rc.integral_weight * held_joints(model, ref.q_d, rcfg.L),
         integral_ref=None if gains0 is None else integral_rate(gains0),
-        # the loop-margin hinges' points and grid only when they are on (off by default)
-        loop_ops=loop_ops, f_hz=f_hz, pm_target_deg=pm_t, gm_target_db=gm_t, w_loop_margin=rc.loop_margin_weight, loop_margin_width=rc.loop_margin_width)
+        # the loop-margin hinges' points and grid only when they are on (loop_margin_weight > 0)
+        loop_ops=loop_ops, f_hz=f_hz, pm_target_deg=pm_t, gm_target_db=gm_t, w_loop_margin=rc.loop_margin_weight,
+        loop_margin_width=rc.loop_margin_width)
 
 
 def margin_penalty(model, gains, rcfg, ops, factor, rho_target, weight, width=MARGIN_WIDTH):
