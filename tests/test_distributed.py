@@ -17,6 +17,20 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 # 3 plants, one per device per call (2 calls, the last padded), 50 control periods of the circle's start
 ARGS = ["--n", "3", "--chunk", "1", "--horizon", "0.05", "--seed", "5", "--no-figures", "--no-certificate"]
+# the linear plant with the valve's nonlinearities off: the gather does not depend on what the
+# plants are, and this program compiles in half the time of the study's nonlinear one (three
+# processes compile it side by side)
+PLANT = """[plant]
+flow = "linear"
+spool_lag = false
+relief = false
+directional_eta = false
+
+[montecarlo.plant]
+dead_zone = false
+hysteresis = false
+friction = false
+"""
 
 
 def _free_port() -> int:
@@ -26,9 +40,12 @@ def _free_port() -> int:
 
 
 def _start(args, out, cache):
+    config = out.parent / "plant.toml"
+    if not config.exists():
+        config.write_text(PLANT)
     env = dict(os.environ, HYDROJAX_CACHE_DIR=str(cache), JAX_PLATFORMS="cpu")
     env.pop("XLA_FLAGS", None)  # the command sets its own
-    cmd = [sys.executable, "-m", "experiments.cli", "montecarlo", *ARGS, *args, "--out", str(out)]
+    cmd = [sys.executable, "-m", "experiments.cli", "montecarlo", *ARGS, "--config", str(config), *args, "--out", str(out)]
     return subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
