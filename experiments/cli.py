@@ -35,6 +35,31 @@ COMMANDS = {
 NO_CACHE = {"bench"}  # commands that measure compilation
 
 
+def available_cores() -> int:
+    """CPU cores this process may run on (the affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def set_xla_flags(host_devices: int | None = None, extra: tuple = ()) -> str:
+    """XLA_FLAGS for this process, set before JAX is imported (JAX reads them once): ``extra``
+    flags and ``--xla_force_host_platform_device_count`` (``host_devices``; None: one XLA host
+    device per available core, because one XLA CPU device runs a batch of plants on one core).
+    A user's own XLA_FLAGS are kept as they are (only the device count is added when they have
+    none). Returns a note for the log."""
+    host_devices = available_cores() if host_devices is None else host_devices
+    if "jax" in sys.modules:
+        return "jax already imported: XLA_FLAGS left as they are"
+    user = os.environ.get("XLA_FLAGS")
+    flags = list(extra) if user is None else user.split()
+    if host_devices > 1 and not any(f.startswith("--xla_force_host_platform_device_count") for f in flags):
+        flags.append(f"--xla_force_host_platform_device_count={host_devices}")
+    os.environ["XLA_FLAGS"] = " ".join(flags)
+    return f"XLA_FLAGS={os.environ['XLA_FLAGS']!r}" + (" (user's)" if user is not None else "")
+
+
 def compile_cache_dir() -> str | None:
     """Folder of the persistent compilation cache, or None when switched off."""
     if "HYDROJAX_CACHE_DIR" in os.environ:

@@ -35,30 +35,6 @@ DISTRIBUTED_FLAGS = (("--coordinator", "coordinator", "coordinator_address"),
                      ("--process-id", "process_id", "process_id"))
 
 
-def available_cores() -> int:
-    """CPU cores this process may run on (the affinity mask where the OS has one)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):
-        return max(1, os.cpu_count() or 1)
-
-
-def _set_xla_flags(host_devices: int | None) -> str:
-    """XLA_FLAGS for this process (before JAX is imported); returns a note for the log.
-    host_devices None: one host device per available core."""
-    host_devices = available_cores() if host_devices is None else host_devices
-    if "jax" in sys.modules:
-        return "jax already imported: XLA_FLAGS left as they are"
-    user = os.environ.get("XLA_FLAGS")
-    flags = [] if user is None else user.split()
-    if user is None:
-        flags.append(YNN_FLAG)
-    if host_devices > 1 and not any(f.startswith("--xla_force_host_platform_device_count") for f in flags):
-        flags.append(f"--xla_force_host_platform_device_count={host_devices}")
-    os.environ["XLA_FLAGS"] = " ".join(flags)
-    return f"XLA_FLAGS={os.environ['XLA_FLAGS']!r}" + (" (user's)" if user is not None else "")
-
-
 def _check_distributed_flags(args) -> None:
     """--coordinator HOST:PORT, --num-processes P >= 1 and 0 <= --process-id < P, only with
     --distributed (a clear error before anything waits for the other processes)."""
@@ -139,7 +115,9 @@ def main(argv=None) -> int:
     safety.positive_int("--host-devices", args.host_devices, most=4096)
     safety.positive_int("--devices", args.devices)
     _check_distributed_flags(args)
-    note = _set_xla_flags(args.host_devices)
+    from experiments.cli import set_xla_flags
+
+    note = set_xla_flags(args.host_devices, (YNN_FLAG,))
     import jax
 
     if args.distributed:

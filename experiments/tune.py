@@ -35,7 +35,8 @@ from experiments.config import OBJECTIVES  # no JAX imported: the command sets i
 
 def heldout(run, cfg: dict, gain_sets: dict, say=print) -> dict:
     """Monte Carlo summary (``tuning.montecarlo.summarise``) of each gain set on [tuning.heldout]
-    plants over the whole task; {} with 0 plants."""
+    plants over the whole task, split over the JAX devices (``main`` makes one XLA host device per
+    core: one device runs a batch on one core); {} with 0 plants."""
     import jax
 
     from experiments import build
@@ -50,10 +51,11 @@ def heldout(run, cfg: dict, gain_sets: dict, say=print) -> dict:
     models = plants.sample_models(run.model, spec, key, h["plants"])
     axes = plants.batch_axes(run.model, spec)
     keys = plants.plant_keys(key, h["plants"])
+    mesh = plants.device_mesh() if len(jax.devices()) > 1 else None
     out = {}
     for label, g in gain_sets.items():
         t0 = time.perf_counter()
-        res = mc.evaluate(models, axes, g, run.ref.q_d, run.ref.p_d, mrcfg, keys, chunk=64,
+        res = mc.evaluate(models, axes, g, run.ref.q_d, run.ref.p_d, mrcfg, keys, chunk=64, mesh=mesh,
                           noise=cfg["montecarlo"]["encoder_noise"])
         out[label] = mc.summarise(res, run.model.body.joint_names, mrcfg.e_guard)
         out[label]["wall_s"] = time.perf_counter() - t0
@@ -119,8 +121,9 @@ def main(argv=None) -> int:
     ap.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz")
     args = ap.parse_args(argv)
 
-    from experiments.cli import started
+    from experiments.cli import set_xla_flags, started
 
+    set_xla_flags()  # before JAX: one host device per core, for the held-out plants
     t_start = time.perf_counter()
     over, flags = {}, {}
     if args.iterations is not None:

@@ -41,8 +41,9 @@ def test_compile_cache_switched_off_by_an_empty_dir():
 
 FLAGS = """
 import json, os
-from experiments import montecarlo as m
-note = m._set_xla_flags({hd})
+from experiments import cli as m
+from experiments.montecarlo import YNN_FLAG
+note = m.set_xla_flags({hd}, (YNN_FLAG,))
 print(json.dumps({{"flags": os.environ.get("XLA_FLAGS", ""), "cores": m.available_cores(), "note": note}}))
 """
 
