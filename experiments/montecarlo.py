@@ -350,10 +350,12 @@ def _table(results: dict) -> str:
     head = f"{'over plants':<26}" + "".join(f" | {x:>{w}}" for x in labels)
     lines = [head, "-" * len(head)]
     fmt = lambda v: f"{v:>{w}.4f}" if v is not None else f"{'-':>{w}}"
-    for stat in ("rms", "max"):
-        for a in "xyz":
-            for q in ("mean", "median", "p95", "worst"):
-                row = f"{stat.upper()} {a.upper()} {q} [mm]".ljust(26)
+    for stat, axes in (("rms", ("x", "y", "z", "3d")), ("max", ("x", "y", "z", "any"))):
+        for a in axes:
+            for q in ("mean", "median", "p95", "p99", "worst"):
+                if a not in results[labels[0]]["summary"][stat]:  # a summary from before the 3-D rows
+                    continue
+                row = f"{stat.upper()} {a.upper() if len(a) == 1 else a} {q} [mm]".ljust(26)
                 row += "".join(" | " + fmt(results[x]["summary"][stat][a][q]) for x in labels)
                 lines.append(row)
     for key, name in (("frac_max_under_1mm", "max < 1 mm (fraction)"), ("frac_max_under_2mm", "max < 2 mm (fraction)"),

@@ -169,6 +169,11 @@ def test_diverging_plant_is_flagged_and_isolated(setup):
     assert sum(s["diverged_by"].values()) == 1, s["diverged_by"]
     assert s["frac_max_under_2mm"] <= 0.75, "a diverged plant counts as over every threshold"
     assert np.isfinite(s["max"]["z"]["worst"])
+    ok = [0, 1, 3]
+    assert s["rms"]["3d"]["worst"] == pytest.approx(np.max(np.linalg.norm(bad["rms"][ok], axis=1)), rel=1e-12)
+    assert s["max"]["any"]["median"] == pytest.approx(np.median(np.max(bad["max"][ok], axis=1)), rel=1e-12)
+    assert s["max"]["y"]["p99"] == pytest.approx(np.percentile(bad["max"][ok, 1], 99), rel=1e-12)
+    assert s["max"]["y"]["p95"] <= s["max"]["y"]["p99"] <= s["max"]["y"]["worst"]
     assert np.isnan(bad["joint_max"][2]).all() and np.isfinite(s["joint_max"]["worst"]).all()
 
 

@@ -170,7 +170,8 @@ def evaluate(models: Model, axes: Model, gains, q_d, p_d, rcfg, keys, *, chunk: 
 
 def summarise(res: dict, joint_names=None, e_guard=None) -> dict:
     """Summaries over plants of ``evaluate``'s output: per axis and statistic (rms / max) the mean,
-    median, p95 and worst over the plants that did not diverge, the fractions of all plants whose
+    median, p95, p99 and worst over the plants that did not diverge (and the same of each plant's
+    3-D RMS error, 'rms' '3d', and of its largest axis's max error, 'max' 'any'), the fractions of all plants whose
     max error (largest axis) is under 1 mm and under 2 mm (a diverged plant counts as over), the
     fraction diverged, the mean saturated periods and, with ``evaluate``'s 'tripped', the diverged
     plants counted by what stopped them ('diverged_by': {"tracking error on J5": 1, ...}). With
@@ -181,16 +182,18 @@ def summarise(res: dict, joint_names=None, e_guard=None) -> dict:
     div = np.asarray(res["diverged"], bool)
     ok = ~div
     out = {"plants": int(div.size), "diverged_fraction": float(div.mean()) if div.size else 0.0}
+    def stats(col):
+        if not col.size:
+            return {"mean": None, "median": None, "p95": None, "p99": None, "worst": None}
+        return {"mean": float(col.mean()), "median": float(np.median(col)), "p95": float(np.percentile(col, 95)),
+                "p99": float(np.percentile(col, 99)), "worst": float(col.max())}
+
     for stat in ("rms", "max"):
         e = np.asarray(res[stat])[ok]
-        out[stat] = {}
-        for j, a in enumerate("xyz"):
-            col = e[:, j]
-            out[stat][a] = (
-                {"mean": float(col.mean()), "median": float(np.median(col)),
-                 "p95": float(np.percentile(col, 95)), "worst": float(col.max())}
-                if col.size else {"mean": None, "median": None, "p95": None, "worst": None}
-            )
+        out[stat] = {a: stats(e[:, j]) for j, a in enumerate("xyz")}
+    # the 3-D RMS error sqrt(RMS_x² + RMS_y² + RMS_z²) and the largest axis's max error of each plant
+    out["rms"]["3d"] = stats(np.sqrt(np.sum(np.asarray(res["rms"])[ok] ** 2, axis=1)))
+    out["max"]["any"] = stats(np.max(np.asarray(res["max"])[ok], axis=1))
     worst_axis = np.where(div, np.inf, np.nanmax(np.where(div[:, None], 0.0, np.asarray(res["max"])), axis=1)) if div.size else np.zeros(0)
     out["frac_max_under_1mm"] = float(np.mean(worst_axis < 1.0)) if div.size else 0.0
     out["frac_max_under_2mm"] = float(np.mean(worst_axis < 2.0)) if div.size else 0.0
