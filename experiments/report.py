@@ -16,8 +16,10 @@ PAPER_TABLE2 = {  # experiment, error in mm (Table 2)
 }
 
 
-def table1(columns: dict) -> str:
-    """columns: label → errors_mm dict {"rms": {x,y,z}, "max": {x,y,z}} → a text table."""
+def table1(columns: dict, rms_3d: bool = False) -> str:
+    """columns: label → errors_mm dict {"rms": {x,y,z}, "max": {x,y,z}} → a text table; with
+    ``rms_3d`` a last row of each column's "rms_3d" entry (the 3-D RMS error; '-' where a column,
+    such as the paper's, has none)."""
     cols = dict(columns)
     cols.setdefault("paper Table 1 (sim)", PAPER_TABLE1)
     width = max(12, *(len(k) for k in cols))
@@ -30,6 +32,9 @@ def table1(columns: dict) -> str:
                 v = c[stat][ax]
                 row += f" | {v:>{width}.4f}"
             lines.append(row)
+    if rms_3d:
+        lines.append(f"{'RMS 3-D':<12}" + "".join(f" | {c['rms_3d']:>{width}.4f}" if "rms_3d" in c else f" | {'-':>{width}}"
+                                                  for c in cols.values()))
     return "\n".join(lines)
 
 
