@@ -315,3 +315,31 @@ def error_vs_params(results: dict, factors: dict, path):
     axs[0, 0].legend(fontsize=7, markerscale=3)
     fig.suptitle("Max tool error against each uncertain parameter (x: diverged)")
     return _save(fig, path)
+
+
+def close_loop(rms_3d: dict, path):
+    """Each hidden plant's RMS 3-D tool error under each gain set, bars side by side per plant
+    (``experiments.studies.close_loop``). rms_3d: label → (N,) [mm], one value per plant (a
+    diverged run: inf or NaN, drawn as a cross at the top)."""
+    labels = list(rms_3d)
+    vals = np.asarray([rms_3d[k] for k in labels], dtype=float)  # (sets, N)
+    n_sets, N = vals.shape
+    ok = np.isfinite(vals)
+    top = 1.1 * np.max(vals[ok]) if ok.any() else 1.0
+    fig, ax = _subplots(1, 1, figsize=(max(6.0, 0.9 * N + 2.0), 4.2))
+    width = 0.8 / n_sets
+    x = np.arange(N)
+    for s, label in enumerate(labels):
+        xs = x - 0.4 + width * (s + 0.5)
+        ax.bar(xs[ok[s]], vals[s][ok[s]], width, label=label, color=f"C{s}")
+        if (~ok[s]).any():
+            ax.scatter(xs[~ok[s]], np.full((~ok[s]).sum(), top), marker="x", color=f"C{s}", zorder=3)
+    ax.set_xticks(x)
+    ax.set_xticklabels([str(i) for i in range(N)])
+    ax.set_xlabel("hidden plant")
+    ax.set_ylabel("RMS 3-D tool error [mm]")
+    ax.set_ylim(0, top * 1.05)
+    ax.grid(True, axis="y", alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("Gain sets on each hidden plant, whole task, encoder noise on (x: diverged)")
+    return _save(fig, path)
