@@ -1,26 +1,39 @@
-"""Closing the loop: identify a hidden plant from one logged run, re-tune on it, compare.
+"""Closing the loop over hidden plants: identify each from one logged run, re-tune on it, compare.
 
-    python -m experiments.studies.close_loop [--config C.toml] [--seed S] [--log-horizon S]
-                                     [--horizon S] [--iterations N] [--out DIR] [--oracle]
+    python -m experiments.studies.close_loop [--config C.toml] [--plants N] [--seed S]
+                                     [--log-horizon S] [--horizon S] [--iterations N]
+                                     [--tune-horizon full|windows] [--max-windows N]
+                                     [--out DIR] [--oracle] [--no-figure]
 
-1. A hidden plant: one draw of the Monte Carlo sampler (tuning.plants.parse_spec /
-   sample_models over the config's [montecarlo] table), with the study's nonlinearities on
-   ([montecarlo] plant: dead zone, hysteresis, friction) and its own encoder noise.
-2. One logged run on it: the task (the config's circle or path, its first --log-horizon
-   seconds) under the default gains, positions as the encoder saw them (noise included),
-   currents, and load pressures with ``--pressure-noise`` [Pa] of sensor noise (``--no-pressures``:
-   positions and currents only).
-3. Identification (tuning.identify) of the parameters in ``NAMES`` on the nominal arm with the
-   same plant options.
-4. Tuning (the tuning library, ``tune_gains`` below: the same loss, bounds and optimiser as
-   ``hydrojax tune``) on the first --horizon seconds of the task, once on the nominal plant
-   and once on the identified plant (``--oracle``: also on the hidden plant itself).
-5. Evaluation of defaults and each tuned gain set on the hidden plant, encoder noise included,
-   over the same --horizon: the paper's Table-1 form.
+1. Hidden plants: --plants draws (default 8) of the Monte Carlo sampler (tuning.plants.parse_spec
+   / sample_models over the config's [montecarlo] table) from a seed of their own (--seed,
+   default 2024: robust training draws from 1, the held-out checks from 7 and 99), with the
+   study's nonlinearities on ([montecarlo] plant: dead zone, hysteresis, friction) and each
+   plant's own encoder noise.
+2. Tuning on the nominal plant, once: the same gain set for every hidden plant. ``make_tuner``:
+   the nominal tracking loss (tuning.objective.nominal_loss) with the [tuning] bounds, weights and
+   optimiser of ``hydrojax tune``, at most --iterations iterations, on the evaluation horizon of
+   the task: all of it (--tune-horizon full) or the [tuning] windows spread over it
+   (--tune-horizon windows, the default: with the study's nonlinearities on, one value+grad of the
+   whole task costs several times that of the windows).
+3. Per hidden plant: one logged run (the first --log-horizon seconds of the task, default 20 s,
+   under the default gains; positions as the encoder saw them, noise included, currents, and load
+   pressures with ``--pressure-noise`` [Pa] of sensor noise; ``--no-pressures``: positions and
+   currents only); identification (tuning.identify) of the parameters in ``NAMES`` on the nominal
+   arm with the same plant options, on at most --max-windows windows of the log; tuning on the
+   identified plant with the same loss (``--oracle``: also on the hidden plant itself). One
+   compiled value+grad serves every plant: the model is its argument.
+4. Every gain set (defaults, tuned on nominal, tuned on identified) on each hidden plant, encoder
+   noise included, over --horizon (default 0: the whole task): the paper's Table-1 form per plant;
+   then the medians across plants (a diverged run counts as the worst), which gain set has the
+   lowest RMS 3-D error on each plant, and on how many plants the gains tuned on the identified
+   plant beat those tuned on the nominal one.
 
-Writes DIR/results.json (the hidden factors, the identification table, the Table-1 errors of
-each gain set, wall times) and DIR/identified.toml. Short horizons make it a smoke run
-(minutes); the figures of a study need the full task and more iterations.
+Writes DIR/results.json after every plant ("plants_done" of "plants"; per plant the hidden
+factors, the identification table and its summary, the Table-1 errors of each gain set; the
+medians, the wins; wall times), per plant i DIR/hidden_run_<i>.csv (the logged run) and
+DIR/identified_<i>.toml, and at the end DIR/close_loop.png (each plant's RMS 3-D error of each
+gain set). Ctrl-C drops the plant in flight: results.json keeps the plants finished, exit 130.
 """
 
 from __future__ import annotations
@@ -36,58 +49,221 @@ from experiments import safety
 # replay cannot split: beta_e absorbs it) plus viscous friction; encoder noise is not a dynamic
 # parameter
 NAMES = ("beta_e", "C_tm", "Cd_w", "F_c", "B_m", "dead_zone", "nl.hysteresis", "hyd.P_s", "payload")
+DEFAULTS, NOMINAL, IDENTIFIED, ORACLE = "defaults", "tuned on nominal", "tuned on identified", "tuned on hidden"
+SEED = 2024  # robust training draws its plants from seed 1, the held-out checks from 7 and 99
+MAX_PLANTS = 10_000
+STATS = tuple((s, a) for s in ("rms", "max") for a in "xyz") + (("rms_3d", None),)  # the Table-1 entries
 
 
-def hidden_plant(model, mc: dict, seed: int):
-    """(hidden Model, its sampled factors): plant 0 of the Monte Carlo sample of ``seed``."""
+def hidden_plants(model, mc: dict, seed: int, N: int):
+    """(N hidden ``Model``s, their sampled factors: per plant name → number or (n,) list): plants
+    0..N−1 of the Monte Carlo sample of ``seed`` over ``mc['params']`` (plant i does not depend on
+    N beyond i)."""
     import jax
 
     from tuning import plants
 
     spec = plants.parse_spec(mc["params"])
     key = jax.random.PRNGKey(seed)
-    models = plants.sample_models(model, spec, key, 1)
+    models = plants.sample_models(model, spec, key, N)
     axes = plants.batch_axes(model, spec)
-    hidden = plants.plant_at(models, axes, 0)
-    factors = {k: v[0].tolist() for k, v in plants.sample_factors(spec, key, 1, model.n).items()}
-    return hidden, factors
+    factors = {k: v.tolist() for k, v in plants.sample_factors(spec, key, N, model.n).items()}
+    return ([canonical(plants.plant_at(models, axes, i)) for i in range(N)],
+            [{k: v[i] for k, v in factors.items()} for i in range(N)])
 
 
-def tune_gains(run, cfg: dict, iterations: int, out: Path, label: str):
-    """Gains tuned on ``run`` (its model, reference, rollout config) with the [tuning] loss,
-    bounds and optimiser of ``hydrojax tune``. Returns (gains, optimiser result)."""
+def canonical(model):
+    """``model`` with every leaf a strongly typed array of its own dtype: the nominal arm, a
+    sampled plant and an identified one then have the same abstract values, and a function
+    compiled for one runs the others without retracing."""
+    import jax
+    import jax.numpy as jnp
+
+    return jax.tree.map(lambda x: jnp.asarray(x, jnp.asarray(x).dtype), model)
+
+
+def make_tuner(model0, ref, rcfg, gains0, cfg: dict, iterations: int, horizon: str):
+    """(tune, description of the loss). ``tune(model, log=None) -> (gains, optimiser result)``
+    tunes ``gains0`` on ``model`` along ``ref`` with the loop choices ``rcfg``: the nominal
+    tracking loss (``tuning.objective.nominal_loss``; ``horizon`` 'full', or 'windows': the
+    [tuning] windows) with the [tuning] bounds, weights and optimiser of ``hydrojax tune``, at most
+    ``iterations``. The calls share one compiled value+grad (θ, model) → ((loss, aux), grad),
+    compiled at the first call and for no other model of the structure of ``model0`` (the
+    optimiser's trace guard raises if one retraced)."""
+    import functools
+
     from experiments import build, config
-    from tuning import objective, optimise, params
+    from tuning import grad, objective, optimise, params
 
     tcfg = cfg["tuning"]
-    bounds = build.make_bounds(tcfg, run.gains)
+    bounds = build.make_bounds(tcfg, gains0)
     weights = config.make(cfg, "tuning.weights")
-    loss_fn, _ = objective.nominal_loss(run.model, run.ref, run.rcfg, bounds, weights, **build.horizon(tcfg))
-    opt_cfg = config.make(cfg, "tuning", iterations=iterations, checkpoint_every=max(iterations, 1))
-    res = optimise.optimise(loss_fn, params.from_gains(run.gains, bounds), opt_cfg,
-                            checkpoint=out / f"checkpoint_{label}.npz")
-    return params.to_gains(res.best_theta, bounds), res
+    kw = {**build.horizon(tcfg), "horizon": horizon}
+
+    def loss(theta, model):
+        return objective.nominal_loss(model, ref, rcfg, bounds, weights, **kw)[0](theta)
+
+    opt_cfg = config.make(cfg, "tuning", iterations=iterations)
+    compiled = grad.value_and_grad(loss, opt_cfg.mode)
+    theta0 = params.from_gains(gains0, bounds)
+
+    def tune(model, log=None):
+        model = canonical(model)
+        vg, traces = compiled
+        res = optimise.optimise(functools.partial(loss, model=model), theta0, opt_cfg, log=log,
+                                compiled=(lambda theta: vg(theta, model), traces))
+        return params.to_gains(res.best_theta, bounds), res
+
+    return tune, objective.nominal_loss(model0, ref, rcfg, bounds, weights, **kw)[1]
+
+
+def logged_run(hidden, gains, ref, rcfg, key, path, pressures: bool, pressure_noise: float, rng_seed):
+    """One run of ``gains`` on ``hidden`` along ``ref`` with ``rcfg``, logged as a controller
+    logs it (``hydrojax.runlog``): positions as the encoder saw them (noise from ``key``), valve
+    currents, and with ``pressures`` the load pressures plus ``pressure_noise`` [Pa] of Gaussian
+    noise (numpy generator of ``rng_seed``). Written to ``path`` (CSV) and read back: the
+    ``RunLog``."""
+    import numpy as np
+
+    from hydrojax import plant, runlog
+    from hydrojax.rollout import rollout_jit
+    from hydrojax.sensors import noise as plant_noise
+
+    K = ref.q_d.shape[0] - 1
+    noise = plant_noise(key, K, hidden.nl.encoder_noise)
+    traj = rollout_jit(hidden, gains, ref.q_d, rcfg, noise)
+    P0 = plant.rest_state(hidden, ref.q_d[0], rcfg.plant)[0].P_L
+    t, q, u, P = runlog.log_from_rollout(ref.t, ref.q_d[0], P0, traj, noise=noise, pressures=pressures)
+    if P is not None:
+        P = P + pressure_noise * np.random.default_rng(rng_seed).standard_normal(P.shape)
+    return runlog.read_log(runlog.write_log(path, t, q, u, P), n=hidden.n)
+
+
+def true_values(res, hidden, nominal) -> dict:
+    """Row name → the hidden plant's value of each identified parameter (the replay sees beta_e
+    only through beta_e / V_t: the hidden beta_e at the nominal volume)."""
+    import numpy as np
+
+    from tuning import identify as idf
+    from tuning.plants import get_leaf
+
+    eff = hidden.replace(hyd=hidden.hyd.replace(beta_e=hidden.hyd.beta_e * nominal.hyd.V_t / hidden.hyd.V_t))
+    out = {}
+    for row in res.table:
+        paths = idf.PARAMS[row["parameter"]][0] if row["parameter"] in idf.PARAMS else (tuple(row["parameter"].split(".")),)
+        val = np.asarray(get_leaf(eff, paths[0]), float)
+        out[row["name"]] = float(val[row["joint"]] if row["joint"] is not None else val)
+    return out
+
+
+def identification_text(table: list) -> str:
+    """The identification table (rows of ``tuning.identify``'s result with 'true' and
+    'true_inside_ci95' added) as text."""
+    import numpy as np
+
+    w = max(len(r["name"]) for r in table)
+    lines = [f"{'parameter':<{w}} | {'nominal':>10} | {'true':>10} | {'estimate':>10} | {'95 % interval':>24} | in? | determined"]
+    for r in table:
+        lo, hi = r["ci95"]
+        ci = f"[{lo:.4g}, {hi:.4g}]" if np.isfinite(hi) else "(no information)"
+        lines.append(f"{r['name']:<{w}} | {r['nominal']:10.4g} | {r['true']:10.4g} | {r['estimate']:10.4g} | {ci:>24} | "
+                     f"{'yes' if r['true_inside_ci95'] else 'NO':>3} | {'yes' if r['determined'] else 'no'}")
+    return "\n".join(lines)
+
+
+def identification_summary(table: list) -> dict:
+    """Counts of the identification table: unknowns, determined, and how many true values lie
+    inside their 95 % interval (of all, of the determined)."""
+    det = [r for r in table if r["determined"]]
+    return {"unknowns": len(table), "determined": len(det),
+            "true_inside_ci95": sum(r["true_inside_ci95"] for r in table),
+            "determined_true_inside_ci95": sum(r["true_inside_ci95"] for r in det)}
+
+
+def evaluate_on(hidden, gain_sets: dict, ref, rcfg, noise) -> dict:
+    """Label → ``hydrojax.metrics.evaluate`` table of each gain set rolled out on ``hidden`` along
+    ``ref`` with ``rcfg`` and the (K, n) encoder noise ``noise``."""
+    from hydrojax import metrics
+
+    return {label: metrics.evaluate(hidden, g, ref, rcfg, noise=noise).table for label, g in gain_sets.items()}
+
+
+def _value(errors_mm: dict, stat: str, axis) -> float:
+    """One Table-1 entry, a diverged run's (NaN) as +inf: the worst."""
+    import math
+
+    v = errors_mm[stat] if axis is None else errors_mm[stat][axis]
+    return math.inf if v is None or math.isnan(v) else float(v)
+
+
+def medians(per_plant: list) -> dict:
+    """Label → Table-1 form {"rms": {x, y, z}, "max": {x, y, z}, "rms_3d"} of the medians across
+    plants of each entry (``per_plant``: per plant label → errors_mm; a diverged run counts as +inf)."""
+    import numpy as np
+
+    out = {}
+    for label in per_plant[0]:
+        col = {"rms": {}, "max": {}}
+        for stat, axis in STATS:
+            m = float(np.median([_value(p[label], stat, axis) for p in per_plant]))
+            if axis is None:
+                col[stat] = m
+            else:
+                col[stat][axis] = m
+        out[label] = col
+    return out
+
+
+def winner(errors: dict) -> str:
+    """The label of the lowest RMS 3-D error (label → errors_mm; the first on a tie)."""
+    return min(errors, key=lambda k: _value(errors[k], "rms_3d", None))
+
+
+def summary_text(per_plant: list, meds: dict) -> str:
+    """One line per plant (its index, the RMS 3-D error of each gain set, the winner, whether
+    tuning on the identified plant beat tuning on the nominal one), then the medians' Table 1."""
+    from experiments import report
+
+    labels = list(meds)
+    w = max(12, *(len(k) for k in labels))
+    head = f"{'plant':>5} | " + " | ".join(f"{k:>{w}}" for k in labels) + f" | {'lowest RMS 3-D':<{w}} | identified < nominal"
+    lines = ["RMS 3-D tool error on each hidden plant [mm]:", head, "-" * len(head)]
+    for p in per_plant:
+        e = p["errors_mm"]
+        lines.append(f"{p['index']:>5} | " + " | ".join(f"{_value(e[k], 'rms_3d', None):>{w}.4f}" for k in labels)
+                     + f" | {p['winner']:<{w}} | {'yes' if p['identified_beats_nominal'] else 'no'}")
+    beats = sum(p["identified_beats_nominal"] for p in per_plant)
+    lines += ["", f"medians across {len(per_plant)} plants:", report.table1(meds, rms_3d=True), "",
+              f"tuned on identified beats tuned on nominal (RMS 3-D) on {beats} of {len(per_plant)} plants"]
+    return "\n".join(lines)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.studies.close_loop", description=__doc__.splitlines()[0])
     ap.add_argument("--config", help="TOML config (default: built-in arm, the paper's circle, default [montecarlo])")
-    ap.add_argument("--seed", type=int, default=7, help="which hidden plant (Monte Carlo seed)")
-    ap.add_argument("--log-horizon", type=float, default=4.0, help="[s] length of the logged run")
-    ap.add_argument("--horizon", type=float, default=8.0, help="[s] tuning and evaluation horizon (0: the whole task)")
-    ap.add_argument("--iterations", type=int, default=10, help="tuning iterations per gain set")
+    ap.add_argument("--plants", type=int, default=8, help="hidden plants")
+    ap.add_argument("--seed", type=int, default=SEED, help="Monte Carlo seed of the hidden plants")
+    ap.add_argument("--log-horizon", type=float, default=20.0, help="[s] length of each logged run")
+    ap.add_argument("--horizon", type=float, default=0.0, help="[s] tuning and evaluation horizon (0: the whole task)")
+    ap.add_argument("--iterations", type=int, default=15, help="tuning iterations per gain set")
+    ap.add_argument("--tune-horizon", choices=("full", "windows"), default="windows",
+                    help="the tuning loss over all of the horizon, or over the [tuning] windows spread over it")
     ap.add_argument("--window", type=int, default=500, help="identification window [periods]")
+    ap.add_argument("--max-windows", type=int, default=8, help="identification windows at most, evenly spaced (0: all)")
     ap.add_argument("--pressure-noise", type=float, default=5e4, help="[Pa] std of the logged pressures' noise")
     ap.add_argument("--no-pressures", action="store_true", help="log positions and currents only")
-    ap.add_argument("--oracle", action="store_true", help="also tune on the hidden plant itself")
+    ap.add_argument("--oracle", action="store_true", help="also tune on each hidden plant itself")
+    ap.add_argument("--no-figure", action="store_true", help="no close_loop.png")
     ap.add_argument("--out", default="out/close_loop")
     args = ap.parse_args(argv)
     from experiments.cli import started, study_prog
 
+    safety.int_flag("--plants", args.plants, least=1, most=MAX_PLANTS)
     safety.int_flag("--seed", args.seed)
     safety.number_flag("--log-horizon", args.log_horizon, above=0.0)
     safety.int_flag("--iterations", args.iterations, least=0, most=100_000)
     safety.int_flag("--window", args.window, least=2)
+    safety.int_flag("--max-windows", args.max_windows, least=0)
     safety.number_flag("--pressure-noise", args.pressure_noise, least=0.0)
     with started(study_prog("close_loop"), args) as (cfg, out):
         safety.horizon_flag("--horizon", args.horizon, cfg["controller"]["L"])
@@ -99,111 +275,195 @@ def _run(args, cfg, out: Path) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import numpy as np
 
-    from experiments import build, config, report
-    from experiments.identify import identified_tables, write_toml
-    from hydrojax import metrics, plant, runlog
-    from hydrojax.arm import DEFAULT_PARAMS, load_params
-    from hydrojax.rollout import rollout_jit
-    from tuning import identify as idf
-    from hydrojax.sensors import noise as plant_noise
-    from tuning.plants import get_leaf
+    from experiments import build
+    from tuning import interrupt
 
     t_all = time.perf_counter()
     with safety.user_errors():
         run = build.build(cfg)
-    L = run.rcfg.L
     if args.horizon > 0:
-        run = run._replace(ref=build.truncate(run.ref, args.horizon, L))
+        run = run._replace(ref=build.truncate(run.ref, args.horizon, run.rcfg.L))
     rcfg_h = build.study_rcfg(run.rcfg, cfg)
-    opts_h = rcfg_h.plant
-    hidden, hidden_factors = hidden_plant(run.model, cfg["montecarlo"], args.seed)
-    print(f"hidden plant: Monte Carlo draw of seed {args.seed}, plant options {opts_h}")
-    for k, v in hidden_factors.items():
-        print(f"  {k:<14} {np.round(v, 3).tolist()}")
+    with safety.user_errors("[montecarlo] params"):
+        hidden, factors = hidden_plants(run.model, cfg["montecarlo"], args.seed, args.plants)
+    print(f"{args.plants} hidden plants: Monte Carlo draws of seed {args.seed}, plant options {rcfg_h.plant}; "
+          f"task {float(run.ref.t[-1]):.1f} s, logged runs {args.log_horizon:g} s", flush=True)
+    study = {"args": args, "cfg": cfg, "out": out, "run": run, "rcfg_h": rcfg_h, "hidden": hidden,
+             "factors": factors, "t_all": t_all, "setup_s": time.perf_counter() - t_all}
+    with interrupt.watching():
+        return _study(**study)
 
-    # 2. one logged run on the hidden plant (default gains, encoder noise as the controller saw it)
+
+def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all, setup_s) -> int:
+    import jax
+    import numpy as np
+
+    from experiments import build, gains_io, report
+    from experiments.identify import identified_tables, write_toml
+    from hydrojax.arm import DEFAULT_PARAMS, load_params
+    from hydrojax.sensors import noise as plant_noise
+    from tuning import identify as idf
+    from tuning import interrupt
+
+    L, names = run.rcfg.L, run.model.body.joint_names
+    gj = lambda g: gains_io.gains_to_json(g, L, names)  # noqa: E731
+    arm_params = load_params(cfg["arm"]["params"] or DEFAULT_PARAMS)
     ref_log = build.truncate(run.ref, args.log_horizon, L)
-    K = ref_log.q_d.shape[0] - 1
-    noise = plant_noise(jax.random.fold_in(jax.random.PRNGKey(args.seed), 1), K, hidden.nl.encoder_noise)
-    traj = rollout_jit(hidden, run.gains, ref_log.q_d, rcfg_h, noise)
-    P0 = plant.rest_state(hidden, ref_log.q_d[0], rcfg_h.plant)[0].P_L
-    t, q, u, P = runlog.log_from_rollout(ref_log.t, ref_log.q_d[0], P0, traj, noise=noise,
-                                         pressures=not args.no_pressures)
-    if P is not None:
-        P = P + args.pressure_noise * np.random.default_rng(args.seed).standard_normal(P.shape)
-    log_path = runlog.write_log(out / "hidden_run.csv", t, q, u, P)
-    log = runlog.read_log(log_path, n=run.model.n)
-    print(f"logged {K} periods ({args.log_horizon:g} s) to {log_path}", flush=True)
-
-    # 3. identification on the nominal arm, same plant options
-    t0 = time.perf_counter()
-    try:
-        res = idf.identify(run.model, opts_h, [log], NAMES, idf.IdentConfig(window=args.window))
-    except ValueError as err:  # a log too short for one window, a bad window: one line, exit 2
-        raise safety.UserError(f"{' '.join(str(err).split())} (lengthen --log-horizon or shorten --window)") from None
-    ident_s = time.perf_counter() - t0
-    model_id = idf.identified_model(run.model, res)
-    truth = {}
-    # the replay sees beta_e only through beta_e / V_t: the true value to compare is the hidden
-    # beta_e at the nominal volume
-    eff = hidden.replace(hyd=hidden.hyd.replace(beta_e=hidden.hyd.beta_e * run.model.hyd.V_t / hidden.hyd.V_t))
-    for row in res.table:
-        paths = idf.PARAMS[row["parameter"]][0] if row["parameter"] in idf.PARAMS else (tuple(row["parameter"].split(".")),)
-        val = np.asarray(get_leaf(eff, paths[0]), float)
-        truth[row["name"]] = float(val[row["joint"]] if row["joint"] is not None else val)
-    print(f"\nidentification ({ident_s:.0f} s, {res.fit['iterations']} iterations):")
-    w = max(len(r["name"]) for r in res.table)
-    print(f"{'parameter':<{w}} | {'nominal':>10} | {'true':>10} | {'estimate':>10} | {'95 % interval':>24} | in? | determined")
-    for r in res.table:
-        lo, hi = r["ci95"]
-        tv = truth[r["name"]]
-        inside = lo <= tv <= hi
-        ci = f"[{lo:.4g}, {hi:.4g}]" if np.isfinite(hi) else "(no information)"
-        r["true"] = tv
-        r["true_inside_ci95"] = bool(inside)
-        print(f"{r['name']:<{w}} | {r['nominal']:10.4g} | {tv:10.4g} | {r['estimate']:10.4g} | {ci:>24} | "
-              f"{'yes' if inside else 'NO':>3} | {'yes' if r['determined'] else 'no'}")
-    params = load_params(cfg["arm"]["params"] or DEFAULT_PARAMS)
-    payload = next(r["estimate"] for r in res.table if r["parameter"] == "payload")
-    write_toml(out / "identified.toml", identified_tables(params, res, payload),
-               "# experiments.studies.close_loop: the identified hidden plant")
-
-    # 4. tuning on the nominal and on the identified plant
-    tuned, walls = {}, {}
-    cases = [("nominal", run), ("identified", run._replace(model=model_id, rcfg=rcfg_h))]
-    if args.oracle:
-        cases.append(("hidden (oracle)", run._replace(model=hidden, rcfg=rcfg_h)))
-    for label, r in cases:
-        t0 = time.perf_counter()
-        print(f"\ntuning on the {label} plant ({args.iterations} iterations, {r.ref.t[-1]:.1f} s)", flush=True)
-        tuned[label], _ = tune_gains(r, cfg, args.iterations, out, label.split()[0])
-        walls[label] = time.perf_counter() - t0
-
-    # 5. every gain set on the hidden plant, its encoder noise included
     Ke = run.ref.q_d.shape[0] - 1
-    noise_e = plant_noise(jax.random.fold_in(jax.random.PRNGKey(args.seed), 2), Ke, hidden.nl.encoder_noise)
-    table, rows = {}, {}
-    for label, g in [("defaults", run.gains)] + [(f"tuned on {k}", v) for k, v in tuned.items()]:
-        tab = metrics.evaluate(hidden, g, run.ref, rcfg_h, noise=noise_e).table
-        rows[label] = tab
-        table[label] = tab["errors_mm"]
-    print(f"\nall gain sets on the hidden plant, first {run.ref.t[-1]:.1f} s of the task (encoder noise on):")
-    print(report.table1(table))
-    results = {
-        "hidden": {"seed": args.seed, "factors": hidden_factors, "plant": vars(opts_h)},
-        "log": {"path": log_path, "seconds": args.log_horizon, "pressures": not args.no_pressures,
-                "pressure_noise_Pa": None if args.no_pressures else args.pressure_noise},
-        "identification": {"parameters": res.table, "not_identified": res.skipped, "fit": res.fit, "seconds": ident_s},
-        "evaluation_horizon_s": float(run.ref.t[-1]), "tuning_iterations": args.iterations,
-        "table1_on_hidden": rows,
-        "gains": {k: {f: np.asarray(getattr(v, f)).tolist() for f in v._fields} for k, v in tuned.items()},
-        "wall_s": {"tuning": walls, "total": time.perf_counter() - t_all},
-    }
-    safety.write_json(out / "results.json", results, with_provenance=True)
-    print(f"wrote {out}/results.json, {out}/identified.toml ({results['wall_s']['total']:.0f} s in all)")
+    doc = {"plants": args.plants, "plants_done": 0, "seed": args.seed, "plant": vars(rcfg_h.plant),
+           "uncertainty": cfg["montecarlo"]["params"],
+           "log": {"seconds": float(ref_log.t[-1]), "pressures": not args.no_pressures,
+                   "pressure_noise_Pa": None if args.no_pressures else args.pressure_noise},
+           "identification": {"names": list(NAMES), "window": args.window, "max_windows": args.max_windows},
+           "evaluation_horizon_s": float(run.ref.t[-1]), "per_plant": [], "medians": None, "wins": None,
+           "identified_beats_nominal": None, "interrupted": None, "config": cfg}
+    walls = {"setup": setup_s}
+
+    def write():
+        doc["wall_s"] = {**walls, "total": time.perf_counter() - t_all}
+        safety.write_json(out / "results.json", doc, indent=1, with_provenance=True)
+
+    def stop(during: str, plant: int | None = None) -> int:
+        doc["interrupted"] = {"during": during, "plant": plant}
+        write()
+        raise safety.Interrupted(f"{doc['plants_done']} of {args.plants} plants done (stopped during {during}); "
+                                 f"partial results in {out / 'results.json'}")
+
+    # 1. the nominal plant's gains: one tuning for every hidden plant
+    tune_nom, desc = make_tuner(run.model, run.ref, run.rcfg, run.gains, cfg, args.iterations, args.tune_horizon)
+    tune_id, _ = make_tuner(run.model, run.ref, rcfg_h, run.gains, cfg, args.iterations, args.tune_horizon)
+    doc["tuning"] = {"loss": "tuning.objective.nominal_loss", **desc, "iterations_max": args.iterations}
+    print(f"\ntuning on the nominal plant ({args.iterations} iterations at most, loss over {desc})", flush=True)
+    t0 = time.perf_counter()
+    try:  # a Ctrl-C in the first value+grad raises; in an iteration it stops the optimiser
+        g_nom, res_nom = tune_nom(run.model)
+    except KeyboardInterrupt:
+        res_nom = None
+    walls["tuning_on_nominal"] = time.perf_counter() - t0
+    if res_nom is None or res_nom.stopped == "interrupted":
+        return stop("the tuning on the nominal plant")
+    doc["tuned_on_nominal"] = {"gains": gj(g_nom), "stopped": res_nom.stopped, "iterations": res_nom.iterations,
+                               "evaluations": res_nom.evaluations, "first_evaluation_s": res_nom.compile_s, "traces": res_nom.traces,
+                               "wall_s": walls["tuning_on_nominal"]}
+    print(f"  {res_nom.iterations} iterations ({res_nom.stopped}), {walls['tuning_on_nominal']:.0f} s "
+          f"(first value+grad, compiling included: {res_nom.compile_s:.1f} s)", flush=True)
+
+    walls["per_plant"] = []
+    for i, (hid, fac) in enumerate(zip(hidden, factors)):
+        if interrupt.requested():
+            return stop("the bookkeeping between plants", i)
+        t_p = time.perf_counter()
+        w = {}
+        print(f"\n=== hidden plant {i + 1}/{args.plants} (index {i}) ===", flush=True)
+        for k, v in fac.items():
+            print(f"  {k:<14} {np.round(v, 3).tolist()}")
+        key = jax.random.fold_in(jax.random.PRNGKey(args.seed), i)
+        try:
+            with interrupt.abortable():  # logging, identification and evaluation: a Ctrl-C drops the plant
+                t0 = time.perf_counter()
+                log = logged_run(hid, run.gains, ref_log, rcfg_h, jax.random.fold_in(key, 1), out / f"hidden_run_{i}.csv",
+                                 not args.no_pressures, args.pressure_noise, [args.seed, i])
+                w["log"] = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                try:
+                    res = idf.identify(run.model, rcfg_h.plant, [log], NAMES,
+                                       idf.IdentConfig(window=args.window, max_windows=args.max_windows))
+                except ValueError as err:  # a log too short for one window, a bad window: one line, exit 2
+                    raise safety.UserError(f"{' '.join(str(err).split())} (lengthen --log-horizon or shorten "
+                                           "--window)") from None
+                w["identification"] = time.perf_counter() - t0
+        except KeyboardInterrupt:
+            return stop("the logged run or the identification", i)
+        truth = true_values(res, hid, run.model)
+        for r in res.table:
+            lo, hi = r["ci95"]
+            r["true"] = truth[r["name"]]
+            r["true_inside_ci95"] = bool(lo <= r["true"] <= hi)
+        summ = identification_summary(res.table)
+        print(f"identification ({w['identification']:.0f} s, {res.fit['windows']} windows, iterations "
+              f"{res.fit['iterations']}): {summ['determined']} of {summ['unknowns']} determined, "
+              f"{summ['determined_true_inside_ci95']} of those inside their 95 % interval", flush=True)
+        print(identification_text(res.table))
+        model_id = idf.identified_model(run.model, res)
+        payload = next(r["estimate"] for r in res.table if r["parameter"] == "payload")
+        write_toml(out / f"identified_{i}.toml", identified_tables(arm_params, res, payload),
+                   f"# experiments.studies.close_loop: hidden plant {i}, identified")
+
+        tuned = {}
+        for label, model in [(IDENTIFIED, model_id)] + ([(ORACLE, hid)] if args.oracle else []):
+            print(f"tuning on the {label.split(' on ')[1]} plant", flush=True)
+            t0 = time.perf_counter()
+            try:
+                g, r_ = tune_id(model)
+            except KeyboardInterrupt:
+                r_ = None
+            w[label] = time.perf_counter() - t0
+            if r_ is None or r_.stopped == "interrupted":
+                return stop(f"the tuning on plant {i}'s {label.split(' on ')[1]} model", i)
+            tuned[label] = (g, r_)
+            print(f"  {r_.iterations} iterations ({r_.stopped}), {w[label]:.0f} s (first value+grad "
+                  f"{r_.compile_s:.1f} s)", flush=True)
+
+        gain_sets = {DEFAULTS: run.gains, NOMINAL: g_nom} | {k: v[0] for k, v in tuned.items()}
+        t0 = time.perf_counter()
+        noise_e = plant_noise(jax.random.fold_in(key, 2), Ke, hid.nl.encoder_noise)
+        try:
+            with interrupt.abortable():
+                tables = evaluate_on(hid, gain_sets, run.ref, rcfg_h, noise_e)
+        except KeyboardInterrupt:
+            return stop(f"the evaluation on plant {i}", i)
+        w["evaluation"] = time.perf_counter() - t0
+        w["total"] = time.perf_counter() - t_p
+        errors = {k: t["errors_mm"] for k, t in tables.items()}
+        print(f"every gain set on hidden plant {i}, {float(run.ref.t[-1]):.1f} s of the task (encoder noise on):")
+        print(report.table1(errors, rms_3d=True), flush=True)
+        entry = {
+            "index": i, "factors": fac,
+            "identification": {"summary": summ, "parameters": res.table, "not_identified": res.skipped,
+                               "fit": res.fit, "seconds": w["identification"]},
+            "tuned": {k: {"gains": gj(g), "stopped": r_.stopped, "iterations": r_.iterations,
+                          "evaluations": r_.evaluations, "first_evaluation_s": r_.compile_s, "traces": r_.traces,
+                          "wall_s": w[k]}
+                      for k, (g, r_) in tuned.items()},
+            "table1_on_hidden": tables, "errors_mm": errors, "winner": winner(errors),
+            "identified_beats_nominal": _value(errors[IDENTIFIED], "rms_3d", None) < _value(errors[NOMINAL], "rms_3d", None),
+            "wall_s": w,
+        }
+        doc["per_plant"].append(entry)
+        walls["per_plant"].append(w)
+        doc["plants_done"] = i + 1
+        _tally(doc)
+        write()
+        print(f"plant {i}: RMS 3-D " + ", ".join(f"{k} {_value(e, 'rms_3d', None):.4f}" for k, e in errors.items())
+              + f" mm; lowest: {entry['winner']}; {w['total']:.0f} s (log {w['log']:.0f}, identification "
+              f"{w['identification']:.0f}, tuning {w[IDENTIFIED]:.0f}, evaluation {w['evaluation']:.0f}); "
+              f"results.json: {i + 1} of {args.plants} plants", flush=True)
+
+    print("\n" + summary_text(doc["per_plant"], doc["medians"]))
+    written = [str(out / "results.json")]
+    if not args.no_figure and not interrupt.requested():
+        from experiments import figures
+
+        try:
+            with interrupt.abortable():
+                written.append(figures.close_loop({k: [_value(p["errors_mm"][k], "rms_3d", None) for p in doc["per_plant"]]
+                                                   for k in doc["medians"]}, out / "close_loop.png"))
+        except KeyboardInterrupt:
+            print("figure left out (Ctrl-C)")
+    write()
+    print(f"wrote {', '.join(written)} ({doc['wall_s']['total']:.0f} s in all)")
+    if interrupt.requested():
+        raise safety.Interrupted(f"every plant done, results in {out / 'results.json'}")
     return 0
+
+
+def _tally(doc: dict) -> None:
+    """The medians and the wins of the plants done so far, into ``doc``."""
+    per = doc["per_plant"]
+    doc["medians"] = medians([p["errors_mm"] for p in per])
+    doc["wins"] = {k: sum(p["winner"] == k for p in per) for k in doc["medians"]}
+    doc["identified_beats_nominal"] = sum(p["identified_beats_nominal"] for p in per)
 
 
 if __name__ == "__main__":  # the one error path of the commands
