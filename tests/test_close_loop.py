@@ -1,0 +1,100 @@
+"""The closing-the-loop study (experiments/studies/close_loop.py): its reductions on made-up
+tables, and the multi-plant path end to end on a tiny task (two hidden plants, a few hundred
+control periods, one tuning iteration)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import jax
+import numpy as np
+import pytest
+
+from experiments import cli, figures
+from experiments.studies import close_loop as cl
+
+SHORT = "[task]\nrevolutions = 0.002\nramp = 0.05\n"  # ~0.2 s of the circle (tests/test_fuzz_cli.py's)
+
+
+def _errors(rms, mx, rms_3d):
+    return {"rms": dict(zip("xyz", rms)), "max": dict(zip("xyz", mx)), "rms_3d": rms_3d}
+
+
+def test_medians_winner_and_summary_count_a_diverged_run_as_the_worst(tmp_path):
+    nan = math.nan
+    per = [{"a": _errors((1, 2, 3), (4, 5, 6), 4.0), "b": _errors((0.5, 1, 1), (2, 2, 2), 1.5)},
+           {"a": _errors((2, 2, 2), (3, 3, 3), 3.5), "b": _errors((nan,) * 3, (nan,) * 3, nan)},  # b diverged
+           {"a": _errors((3, 1, 1), (5, 5, 5), 3.3), "b": _errors((1, 1, 1), (1, 1, 1), 1.7)}]
+    med = cl.medians(per)
+    assert med["a"]["rms"]["x"] == 2.0 and med["a"]["max"]["z"] == 5.0 and med["a"]["rms_3d"] == 3.5
+    assert med["b"]["rms_3d"] == 1.7 and med["b"]["rms"]["x"] == 1.0  # the diverged plant sorts last, not first
+    assert [cl.winner(p) for p in per] == ["b", "a", "b"]
+    rows = [{"index": i, "errors_mm": p, "winner": cl.winner(p), "identified_beats_nominal": i != 1}
+            for i, p in enumerate(per)]
+    text = cl.summary_text(rows, med)
+    assert "on 2 of 3 plants" in text and "RMS 3-D" in text and " inf " in text
+    path = figures.close_loop({k: [cl._value(p[k], "rms_3d", None) for p in per] for k in med}, tmp_path / "f.png")
+    assert (tmp_path / "f.png").stat().st_size > 1000 and path.endswith("f.png")
+
+
+@pytest.mark.slow
+def test_two_hidden_plants_end_to_end(tmp_path, capsys, monkeypatch):
+    """--plants 2: results.json after each plant, per-plant Table 1 of every gain set, medians
+    that are the medians of the per-plant values, the nominal gains tuned once and the same object
+    on every plant, one compiled value+grad for both identified plants, the figure."""
+    (tmp_path / "c.toml").write_text(SHORT)
+    out = tmp_path / "o"
+    monkeypatch.setattr(cl, "NAMES", ("beta_e", "payload"))  # a small identification: compiled in seconds
+    seen, calls = [], {}
+    real_evaluate, real_make_tuner = cl.evaluate_on, cl.make_tuner
+
+    def evaluate_on(hidden, gain_sets, *a):
+        done = json.loads((out / "results.json").read_text())["plants_done"] if seen else 0
+        seen.append((dict(gain_sets), done))  # results.json on disk holds every plant before this one
+        return real_evaluate(hidden, gain_sets, *a)
+
+    def make_tuner(model0, ref, rcfg, *a):
+        tune, desc = real_make_tuner(model0, ref, rcfg, *a)
+        name = "identified" if rcfg.plant.friction else "nominal"  # the study's plant options are on
+
+        def counted(model, log=None):
+            calls[name] = calls.get(name, 0) + 1
+            return tune(model, log=log)
+        return counted, desc
+
+    monkeypatch.setattr(cl, "evaluate_on", evaluate_on)
+    monkeypatch.setattr(cl, "make_tuner", make_tuner)
+    rc = cli.run_study("close_loop", ["--config", str(tmp_path / "c.toml"), "--plants", "2", "--log-horizon", "0.1",
+                                      "--window", "20", "--max-windows", "2", "--iterations", "1",
+                                      "--tune-horizon", "full", "--out", str(out)])
+    jax.config.update("jax_enable_x64", True)
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    doc = json.loads((out / "results.json").read_text(), parse_constant=lambda c: pytest.fail(c))
+    assert doc["plants"] == doc["plants_done"] == 2 and doc["interrupted"] is None
+    assert [p["index"] for p in doc["per_plant"]] == [0, 1]
+    assert [d for _, d in seen] == [0, 1]  # written after plant 0, before plant 1 was evaluated
+    assert calls == {"nominal": 1, "identified": 2}
+    assert seen[0][0][cl.NOMINAL] is seen[1][0][cl.NOMINAL]  # one gain set tuned on nominal, for both plants
+    assert seen[0][0][cl.IDENTIFIED] is not seen[1][0][cl.IDENTIFIED]
+    assert doc["per_plant"][0]["factors"] != doc["per_plant"][1]["factors"]  # two different hidden plants
+    assert doc["per_plant"][1]["tuned"][cl.IDENTIFIED]["traces"] == 1  # plant 1 reused plant 0's program
+    labels = [cl.DEFAULTS, cl.NOMINAL, cl.IDENTIFIED]
+    for p in doc["per_plant"]:
+        assert list(p["table1_on_hidden"]) == labels
+        assert p["winner"] == min(labels, key=lambda k: p["errors_mm"][k]["rms_3d"])
+        assert p["identification"]["summary"]["unknowns"] == len(p["identification"]["parameters"]) > 0
+        assert (out / f"hidden_run_{p['index']}.csv").exists() and (out / f"identified_{p['index']}.toml").exists()
+    for k in labels:
+        for stat, axis in cl.STATS:
+            vals = [p["errors_mm"][k][stat] if axis is None else p["errors_mm"][k][stat][axis] for p in doc["per_plant"]]
+            got = doc["medians"][k][stat] if axis is None else doc["medians"][k][stat][axis]
+            assert got == pytest.approx(float(np.median(vals)), rel=1e-12), (k, stat, axis)
+    assert sum(doc["wins"].values()) == 2
+    beats = sum(p["errors_mm"][cl.IDENTIFIED]["rms_3d"] < p["errors_mm"][cl.NOMINAL]["rms_3d"] for p in doc["per_plant"])
+    assert doc["identified_beats_nominal"] == beats
+    assert doc["tuned_on_nominal"]["gains"]["m_bar"] and "provenance" in doc
+    assert len(doc["wall_s"]["per_plant"]) == 2
+    assert (out / "close_loop.png").stat().st_size > 1000
+    assert f"beats tuned on nominal (RMS 3-D) on {beats} of 2 plants" in captured.out
