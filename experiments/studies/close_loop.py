@@ -3,6 +3,7 @@
     python -m experiments.studies.close_loop [--config C.toml] [--plants N] [--seed S]
                                      [--log-horizon S] [--horizon S] [--iterations N]
                                      [--tune-horizon full|windows] [--max-windows N]
+                                     [--ident-iterations N]
                                      [--out DIR] [--oracle] [--no-figure]
 
 1. Hidden plants: --plants draws (default 8) of the Monte Carlo sampler (tuning.plants.parse_spec
@@ -20,7 +21,8 @@
    under the default gains; positions as the encoder saw them, noise included, currents, and load
    pressures with ``--pressure-noise`` [Pa] of sensor noise; ``--no-pressures``: positions and
    currents only); identification (tuning.identify) of the parameters in ``NAMES`` on the nominal
-   arm with the same plant options, on at most --max-windows windows of the log; tuning on the
+   arm with the same plant options, on at most --max-windows windows of the log (default 4, with
+   --ident-iterations Levenberg-Marquardt iterations per fit, default 10); tuning on the
    identified plant with the same loss (``--oracle``: also on the hidden plant itself). One
    compiled value+grad serves every plant: the model is its argument.
 4. Every gain set (defaults, tuned on nominal, tuned on identified) on each hidden plant, encoder
@@ -249,7 +251,8 @@ def main(argv=None) -> int:
     ap.add_argument("--tune-horizon", choices=("full", "windows"), default="windows",
                     help="the tuning loss over all of the horizon, or over the [tuning] windows spread over it")
     ap.add_argument("--window", type=int, default=500, help="identification window [periods]")
-    ap.add_argument("--max-windows", type=int, default=8, help="identification windows at most, evenly spaced (0: all)")
+    ap.add_argument("--max-windows", type=int, default=4, help="identification windows at most, evenly spaced (0: all)")
+    ap.add_argument("--ident-iterations", type=int, default=10, help="Levenberg-Marquardt iterations per identification fit")
     ap.add_argument("--pressure-noise", type=float, default=5e4, help="[Pa] std of the logged pressures' noise")
     ap.add_argument("--no-pressures", action="store_true", help="log positions and currents only")
     ap.add_argument("--oracle", action="store_true", help="also tune on each hidden plant itself")
@@ -264,6 +267,7 @@ def main(argv=None) -> int:
     safety.int_flag("--iterations", args.iterations, least=0, most=100_000)
     safety.int_flag("--window", args.window, least=2)
     safety.int_flag("--max-windows", args.max_windows, least=0)
+    safety.int_flag("--ident-iterations", args.ident_iterations, least=1, most=100_000)
     safety.number_flag("--pressure-noise", args.pressure_noise, least=0.0)
     with started(study_prog("close_loop"), args) as (cfg, out):
         safety.horizon_flag("--horizon", args.horizon, cfg["controller"]["L"])
@@ -285,17 +289,17 @@ def _run(args, cfg, out: Path) -> int:
     if args.horizon > 0:
         run = run._replace(ref=build.truncate(run.ref, args.horizon, run.rcfg.L))
     rcfg_h = build.study_rcfg(run.rcfg, cfg)
-    with safety.user_errors("[montecarlo] params"):
+    with safety.user_errors():
         hidden, factors = hidden_plants(run.model, cfg["montecarlo"], args.seed, args.plants)
     print(f"{args.plants} hidden plants: Monte Carlo draws of seed {args.seed}, plant options {rcfg_h.plant}; "
           f"task {float(run.ref.t[-1]):.1f} s, logged runs {args.log_horizon:g} s", flush=True)
-    study = {"args": args, "cfg": cfg, "out": out, "run": run, "rcfg_h": rcfg_h, "hidden": hidden,
-             "factors": factors, "t_all": t_all, "setup_s": time.perf_counter() - t_all}
     with interrupt.watching():
-        return _study(**study)
+        return _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all)
 
 
-def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all, setup_s) -> int:
+def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
+    """Steps 2-4 of the module doc over the ``hidden`` plants (their sampled ``factors``), under
+    ``tuning.interrupt.watching()``; results.json after every plant. Returns the exit status."""
     import jax
     import numpy as np
 
@@ -315,10 +319,11 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all, setup_s) -> int:
            "uncertainty": cfg["montecarlo"]["params"],
            "log": {"seconds": float(ref_log.t[-1]), "pressures": not args.no_pressures,
                    "pressure_noise_Pa": None if args.no_pressures else args.pressure_noise},
-           "identification": {"names": list(NAMES), "window": args.window, "max_windows": args.max_windows},
+           "identification": {"names": list(NAMES), "window": args.window, "max_windows": args.max_windows,
+                              "iterations_per_fit": args.ident_iterations},
            "evaluation_horizon_s": float(run.ref.t[-1]), "per_plant": [], "medians": None, "wins": None,
            "identified_beats_nominal": None, "interrupted": None, "config": cfg}
-    walls = {"setup": setup_s}
+    walls = {"setup": time.perf_counter() - t_all}
 
     def write():
         doc["wall_s"] = {**walls, "total": time.perf_counter() - t_all}
@@ -344,8 +349,8 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all, setup_s) -> int:
     if res_nom is None or res_nom.stopped == "interrupted":
         return stop("the tuning on the nominal plant")
     doc["tuned_on_nominal"] = {"gains": gj(g_nom), "stopped": res_nom.stopped, "iterations": res_nom.iterations,
-                               "evaluations": res_nom.evaluations, "first_evaluation_s": res_nom.compile_s, "traces": res_nom.traces,
-                               "wall_s": walls["tuning_on_nominal"]}
+                               "evaluations": res_nom.evaluations, "first_evaluation_s": res_nom.compile_s,
+                               "traces": res_nom.traces, "wall_s": walls["tuning_on_nominal"]}
     print(f"  {res_nom.iterations} iterations ({res_nom.stopped}), {walls['tuning_on_nominal']:.0f} s "
           f"(first value+grad, compiling included: {res_nom.compile_s:.1f} s)", flush=True)
 
@@ -368,7 +373,8 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all, setup_s) -> int:
                 t0 = time.perf_counter()
                 try:
                     res = idf.identify(run.model, rcfg_h.plant, [log], NAMES,
-                                       idf.IdentConfig(window=args.window, max_windows=args.max_windows))
+                                       idf.IdentConfig(window=args.window, max_windows=args.max_windows,
+                                                       iterations=args.ident_iterations))
                 except ValueError as err:  # a log too short for one window, a bad window: one line, exit 2
                     raise safety.UserError(f"{' '.join(str(err).split())} (lengthen --log-horizon or shorten "
                                            "--window)") from None
