@@ -1,7 +1,8 @@
 """``python -m experiments.results``: docs/results.md, regenerated from the JSON the commands write.
 
 Reads the results JSON of each command behind a number the docs quote (``SOURCES``: simulate,
-validate, stability, montecarlo, bench, tune) under ``--from`` (default out/results/<name>/),
+validate, stability, montecarlo, bench, tune, and the studies plausibility and close_loop) under
+``--from`` (default out/results/<name>/),
 and writes one row per claim (``CLAIMS``): the value, the command line that produced it, the
 source's git commit (``+`` when the checkout had uncommitted changes), the machine (CPU model,
 cores) and the UTC date, every field read from the JSON's ``provenance`` block
@@ -9,7 +10,7 @@ cores) and the UTC date, every field read from the JSON's ``provenance`` block
 itself on short horizons (one after the other, each in its own process and without the persistent
 compilation cache, so compile times are a cold start's: several minutes in all);
 ``--run-all`` also runs
-``hydrojax tune`` on the full task (tens of minutes). A source that is missing is listed as not
+``hydrojax tune`` on the full task and the long studies (tens of minutes each). A source that is missing is listed as not
 measured, its rows left out.
 
 Writes, into the ``--docs`` folder (default docs), results.json (the rows, with each value's key
@@ -49,6 +50,7 @@ SOURCES = {
     "bench": Source("bench.json", ("bench", "--short", "--dtype", "float64")),
     "tune": Source("results.json", ("tune",), cheap=False),
     "plausibility": Source("plausibility.json", ("-m", "experiments.studies.plausibility", "--n", "256"), cheap=False),
+    "close_loop": Source("results.json", ("-m", "experiments.studies.close_loop"), cheap=False),
 }
 
 
@@ -102,6 +104,14 @@ CLAIMS = (
             "the plants [%]", f"rms.{a}.table2_percentile", ".1f") for a, name in _AXES),
     Claim("plausibility", "the real arm's RMS error in space lies between the plants' lower and upper decile",
           "plausible", ""),
+    Claim("close_loop", "hidden plants, each identified from one logged run", "plants_done", "d"),
+    *(Claim("close_loop", f"median over the hidden plants: RMS tool error in space [mm], {label}",
+            f"medians.{label}.rms_3d", ".4f") for label in ("defaults", "tuned on nominal", "tuned on identified")),
+    *(Claim("close_loop", f"median over the hidden plants: max tool error {a.upper()} [mm], {label}",
+            f"medians.{label}.max.{a}", ".4f") for label in ("tuned on nominal", "tuned on identified") for a in "xyz"),
+    Claim("close_loop", "hidden plants where the gains tuned on the identified plant beat those tuned on the nominal "
+          "one (RMS error in space)", "identified_beats_nominal", "d"),
+    Claim("close_loop", "wall time in all [s]", "wall_s.total", ".3g"),
 )
 
 _KEY = re.compile(r"([^.\[\]]+)|\[(\d+)\]")
