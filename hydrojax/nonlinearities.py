@@ -99,7 +99,7 @@ def hysteresis_radii(width: Array, threshold: Array, plays: int) -> Array:
     """
     H = jnp.maximum(width, 0.0)
     T = jnp.clip(threshold, 0.0, H)
-    frac = jnp.linspace(0.0, 1.0, plays)[:, None] if plays > 1 else jnp.full((1, 1), 0.5)
+    frac = jnp.linspace(0.0, 1.0, plays, dtype=H.dtype)[:, None] if plays > 1 else jnp.full((1, 1), 0.5, H.dtype)
     return 0.5 * T + frac * (H - T)
 
 
