@@ -24,6 +24,11 @@ that a 1 ms step stays stable with realistic numbers:
 RK4 (order 4): the classic four-stage method, all terms explicit; with the relief valve or sharp
 friction on it needs substeps (dt ≲ 0.3 ms). It runs the smooth friction model only (the sticking
 model is a step of the semi-implicit method; ``PlantOptions`` refuses the combination).
+Float32 (``step_compensated``, ``advance_compensated``): the joint positions are summed in
+compensated arithmetic, their rounding error carried as a second term. The other states need not
+be: on the paper's ideal plant over the whole circle, rounding P_L, v, x_v or the controller's
+memory to float32 after every period moved the tool by at most 2e-5 mm from float64, rounding the
+positions by 0.013 mm (measured in float64 with that one rounding added).
 """
 
 from __future__ import annotations
@@ -38,6 +43,11 @@ from hydrojax.types import Model, PlantOptions, PlantState
 
 def semi_implicit_euler(model: Model, opts: PlantOptions, state: PlantState, x_cmd, dt) -> PlantState:
     """One step of length dt [s]: v⁺ from a(q, v, P_L), then x_v⁺ (exact lag), P_L⁺ and q⁺ from v⁺."""
+    return _semi_implicit_euler(model, opts, state, x_cmd, dt)[0]
+
+
+def _semi_implicit_euler(model: Model, opts: PlantOptions, state: PlantState, x_cmd, dt):
+    """``semi_implicit_euler``'s step and its position increment dq = dt v⁺ (n,): (state, dq)."""
     if opts.friction and opts.friction_model == "stick":
         # frictionless velocity, then the implicit Coulomb/Stribeck impulse (stiction module doc)
         a = forward_dynamics(model, state.q, state.v, plant.drive_torque(model, opts, state))
@@ -66,11 +76,17 @@ def semi_implicit_euler(model: Model, opts: PlantOptions, state: PlantState, x_c
         dP = dt * (rate - gain * Q_r) / (1.0 + dt * gain * dQ_r)
     else:
         dP = dt * rate
-    return PlantState(q=state.q + dt * v, v=v, P_L=state.P_L + dP, x_v=x_v)
+    dq = dt * v
+    return PlantState(q=state.q + dq, v=v, P_L=state.P_L + dP, x_v=x_v), dq
 
 
 def rk4(model: Model, opts: PlantOptions, state: PlantState, x_cmd, dt) -> PlantState:
     """One classic Runge-Kutta step of length dt [s]."""
+    return _rk4(model, opts, state, x_cmd, dt)[0]
+
+
+def _rk4(model: Model, opts: PlantOptions, state: PlantState, x_cmd, dt):
+    """``rk4``'s step and its position increment dq = dt (k1 + 2 k2 + 2 k3 + k4)_q / 6: (state, dq)."""
     f = lambda s: plant.state_derivative(model, opts, s, x_cmd)
     axpy = lambda a, x, y: jax.tree.map(lambda xi, yi: yi + a * xi, x, y)
     k1 = f(state)
@@ -78,10 +94,11 @@ def rk4(model: Model, opts: PlantOptions, state: PlantState, x_cmd, dt) -> Plant
     k3 = f(axpy(dt / 2, k2, state))
     k4 = f(axpy(dt, k3, state))
     incr = jax.tree.map(lambda a, b, c, d: (a + 2 * b + 2 * c + d) / 6, k1, k2, k3, k4)
-    return axpy(dt, incr, state)
+    return axpy(dt, incr, state), dt * incr.q
 
 
 INTEGRATORS = {"semi_implicit_euler": semi_implicit_euler, "rk4": rk4}
+_WITH_INCREMENT = {"semi_implicit_euler": _semi_implicit_euler, "rk4": _rk4}
 
 
 def step(model: Model, opts: PlantOptions, state: PlantState, x_cmd, dt) -> PlantState:
@@ -96,3 +113,34 @@ def advance(model: Model, opts: PlantOptions, state: PlantState, x_cmd, L) -> Pl
         return step(model, opts, state, x_cmd, dt)
     body = lambda s, _: (step(model, opts, s, x_cmd, dt), None)
     return jax.lax.scan(body, state, None, length=opts.substeps)[0]
+
+
+def two_sum(a, b):
+    """(s, err): s = fl(a + b) and its rounding error, a + b = s + err exactly (Knuth's TwoSum: any
+    magnitudes, no branch; elementwise)."""
+    s = a + b
+    bb = s - a
+    return s, (a - (s - bb)) + (b - bb)
+
+
+def step_compensated(model: Model, opts: PlantOptions, state: PlantState, q_lo, x_cmd, dt):
+    """``step`` with the joint positions summed in compensated arithmetic: the position is
+    state.q + q_lo, q_lo (n,) [rad or m] the part of the earlier increments that rounding to
+    state.q's precision dropped (Kahan / TwoSum summation); the plant sees state.q. In float32 a
+    1 ms increment dt·v ≈ 1e-5 rad added to q ≈ 1 rad keeps only ~7 of its 24 bits, and the
+    rounding, biased while v changes slowly, moved the arm by up to 7e-6 rad (0.01 mm at the
+    tool) from float64 over the circle; with the compensated sum q + q_lo keeps the increments'
+    own precision. In float64 state.q is the plain sum to the bit. Returns (state, q_lo)."""
+    new, dq = _WITH_INCREMENT[opts.integrator](model, opts, state, x_cmd, dt)
+    q, q_lo = two_sum(state.q, dq + q_lo)
+    return new._replace(q=q), q_lo
+
+
+def advance_compensated(model: Model, opts: PlantOptions, state: PlantState, q_lo, x_cmd, L):
+    """``advance`` with ``step_compensated``: one control period L [s] of ``opts.substeps`` steps,
+    the positions summed in compensated arithmetic. Returns (state, q_lo)."""
+    dt = L / opts.substeps
+    if opts.substeps == 1:
+        return step_compensated(model, opts, state, q_lo, x_cmd, dt)
+    body = lambda c, _: (step_compensated(model, opts, *c, x_cmd, dt), None)
+    return jax.lax.scan(body, (state, q_lo), None, length=opts.substeps)[0]

@@ -17,6 +17,10 @@ not a divergence: ``hydrojax.metrics.cycles`` tells them apart (amplitude and fr
 and a cycle still doubling at the end of the run counts as diverged). Which guard
 tripped first, and on which joints, is kept (``GUARDS``, ``Carry.tripped``, ``Trajectory.tripped``,
 ``describe_trip``), so a flagged run says why.
+
+Float32: a rollout in float32 sums the joint positions in compensated arithmetic (``compensates``,
+``Carry.q_lo``; ``RolloutConfig.compensated``), which keeps its tool path within ~2e-3 mm of
+float64's over the whole circle (plain float32 sums: 0.01 mm); float64 rollouts are unchanged.
 """
 
 from __future__ import annotations
@@ -47,6 +51,9 @@ class RolloutConfig:
     e_guard: [rad or m] a measured tracking error |q_d − q_meas| beyond it counts as divergence.
     accel_filter_hz: [Hz] acceleration low-pass cut-off of controller 'tdc_accel' (> 0, and
         below the Nyquist frequency 1/(2L) when that controller is chosen).
+    compensated: a rollout in a float type narrower than float64 (float32) sums the joint
+        positions in compensated arithmetic (``compensates``; False: plain sums, to compare).
+        Float64 rollouts never do: their numbers are the same either way.
     """
 
     controller: Kind = "tdc"
@@ -58,6 +65,7 @@ class RolloutConfig:
     q_margin: float = 0.5
     e_guard: float = 0.2
     accel_filter_hz: float = DEFAULT_ACCEL_FILTER_HZ
+    compensated: bool = True
 
     def __post_init__(self):
         if not self.L > 0:
@@ -88,6 +96,7 @@ class Carry(NamedTuple):
     phase: jax.Array  # () [cycles] the driver's dither phase at the period's start, in [0, 1)
     diverged: jax.Array  # () bool, sticky
     tripped: jax.Array  # (len(GUARDS), n) bool: the guards of the first diverged period (else False)
+    q_lo: jax.Array | None = None  # (n,) [rad or m] compensation of plant.q (``compensates``), else None
 
 
 class Trajectory(NamedTuple):
@@ -143,6 +152,13 @@ def describe_trip(tripped, joint_names=None) -> str | None:
                      for i, g in enumerate(GUARDS) if t[i].any())
 
 
+def compensates(cfg: RolloutConfig, dtype) -> bool:
+    """Whether a rollout in float ``dtype`` sums the joint positions in compensated arithmetic
+    (``integrators.advance_compensated``): with ``cfg.compensated`` and a type narrower than
+    float64 (static: decided at trace time)."""
+    return cfg.compensated and jnp.finfo(dtype).bits < 64
+
+
 def initial_carry(model: Model, gains: Gains, q0, cfg: RolloutConfig) -> Carry:
     """The arm at rest at q0 with holding pressures; controller memory for a clean start."""
     state, u0 = plant.rest_state(model, q0, cfg.plant)
@@ -150,7 +166,8 @@ def initial_carry(model: Model, gains: Gains, q0, cfg: RolloutConfig) -> Carry:
     ctrl = init(gains, cfg.L, jnp.zeros_like(q0), u0)
     return Carry(plant=state, ctrl=ctrl, hys=plant.valve_memory(cfg.plant, u0), phase=jnp.zeros((), u0.dtype),
                  diverged=jnp.zeros((), bool),
-                 tripped=jnp.zeros((len(GUARDS), q0.shape[-1]), bool))
+                 tripped=jnp.zeros((len(GUARDS), q0.shape[-1]), bool),
+                 q_lo=jnp.zeros_like(state.q) if compensates(cfg, state.q.dtype) else None)
 
 
 def control_step(model: Model, gains: Gains, cfg: RolloutConfig, plant_state: PlantState, ctrl, q_d, noise):
@@ -165,25 +182,36 @@ def plant_step(model: Model, cfg: RolloutConfig, plant_state: PlantState, hys, u
     """Valve and plant over one period with u (n,) [mA] held by the driver: returns (plant state,
     valve memory). With dither (``cfg.plant.dither_mA``) the driver adds it to u at every substep,
     from ``phase`` [cycles] at the period's start, and the valve map runs at every substep."""
+    s, _, hys = _plant_step(model, cfg, plant_state, None, hys, u, phase)
+    return s, hys
+
+
+def _plant_step(model: Model, cfg: RolloutConfig, plant_state: PlantState, q_lo, hys, u, phase):
+    """``plant_step`` with the positions' compensation q_lo (n,) (``compensates``; None: plain
+    sums): returns (plant state, q_lo, valve memory)."""
     opts = cfg.plant
     if opts.dither_mA == 0:
         x_cmd, hys = plant.valve_input(model, opts, u, hys)
-        return integrators.advance(model, opts, plant_state, x_cmd, cfg.L), hys
+        if q_lo is None:
+            return integrators.advance(model, opts, plant_state, x_cmd, cfg.L), None, hys
+        return *integrators.advance_compensated(model, opts, plant_state, q_lo, x_cmd, cfg.L), hys
     dt = cfg.L / opts.substeps
 
     def substep(c, i):
-        s, h = c
+        s, lo, h = c
         x_cmd, h = plant.valve_input(model, opts, u + plant.dither(opts, phase + i * dt * opts.dither_hz), h)
-        return (integrators.step(model, opts, s, x_cmd, dt), h), None
+        if lo is None:
+            return (integrators.step(model, opts, s, x_cmd, dt), None, h), None
+        return (*integrators.step_compensated(model, opts, s, lo, x_cmd, dt), h), None
 
-    return jax.lax.scan(substep, (plant_state, hys), jnp.arange(opts.substeps, dtype=u.dtype))[0]
+    return jax.lax.scan(substep, (plant_state, q_lo, hys), jnp.arange(opts.substeps, dtype=u.dtype))[0]
 
 
 def control_period(model: Model, gains: Gains, cfg: RolloutConfig, carry: Carry, q_d, noise):
     """One period: measure, control, valve, plant. Returns (carry, per-period outputs)."""
     s = carry.plant
     u, ctrl = control_step(model, gains, cfg, s, carry.ctrl, q_d, noise)
-    new, hys = plant_step(model, cfg, s, carry.hys, u, carry.phase)
+    new, q_lo, hys = _plant_step(model, cfg, s, carry.q_lo, carry.hys, u, carry.phase)
     flags = guard_flags(model, cfg, new, ctrl.e1)
     diverged = carry.diverged | jnp.any(flags)
     keep = lambda a, b: jnp.where(diverged, a, b)
@@ -191,7 +219,8 @@ def control_period(model: Model, gains: Gains, cfg: RolloutConfig, carry: Carry,
     phase = jnp.mod(carry.phase + cfg.L * cfg.plant.dither_hz, 1.0) if cfg.plant.dither_mA else carry.phase
     carry = Carry(plant=new, ctrl=jax.tree.map(keep, carry.ctrl, ctrl), hys=keep(carry.hys, hys), phase=phase,
                   diverged=diverged,
-                  tripped=jnp.where(carry.diverged, carry.tripped, flags))
+                  tripped=jnp.where(carry.diverged, carry.tripped, flags),
+                  q_lo=None if q_lo is None else keep(carry.q_lo, q_lo))
     return carry, (new.q, new.v, new.P_L, u, saturated(model, u), diverged)
 
 
