@@ -20,8 +20,13 @@ from hydrojax.types import Model, PlantOptions
 
 
 def noise_row(key, k, sigma):
-    """(n,) [rad or m] encoder noise of period k: sigma · N(0, 1) drawn from fold_in(key, k)."""
-    return sigma * jax.random.normal(jax.random.fold_in(key, k), sigma.shape, sigma.dtype)
+    """(n,) [rad or m] encoder noise of period k: sigma · N(0, 1) drawn from fold_in(key, k).
+
+    The normal numbers are drawn in the widest float type enabled (float64 under
+    ``jax_enable_x64``) and rounded to sigma's type: a float32 run then sees the noise of the
+    float64 run of the same key (to rounding), not another sample."""
+    z = jax.random.normal(jax.random.fold_in(key, k), sigma.shape, jax.dtypes.canonicalize_dtype(jnp.float64))
+    return sigma * z.astype(sigma.dtype)
 
 
 def noise(key, K: int, sigma):
