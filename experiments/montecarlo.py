@@ -122,7 +122,11 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, help="seed of the evaluation sample (default [montecarlo] seed)")
     ap.add_argument("--chunk", type=int, help="plants per device per compiled call (default [montecarlo] chunk = 128)")
     ap.add_argument("--horizon", type=float, help="[s] simulate only the first SECONDS of the circle")
-    ap.add_argument("--float32", action="store_true", help="float32 instead of float64")
+    ap.add_argument("--dtype", choices=("float64", "float32"),
+                    help="precision of the plants' closed loop (default [montecarlo] dtype = float64); float32: "
+                         "the compensated float32 rollout (faster at large batches); sampling, the reference and "
+                         "the stability certificate stay float64")
+    ap.add_argument("--float32", action="store_true", help="the same as --dtype float32")
     ap.add_argument("--host-devices", type=int,
                     help="split the CPU into this many XLA host devices (default: one per available core)")
     ap.add_argument("--devices", type=int, help="use only the first this-many devices (default all)")
@@ -148,11 +152,16 @@ def main(argv=None) -> int:
     from experiments.cli import started
 
     # flags go through the checks of the config keys they override
-    given = {"n": args.n, "seed": args.seed, "chunk": args.chunk, "horizon": args.horizon}
+    if args.float32 and args.dtype == "float64":
+        raise safety.UserError("--float32 and --dtype float64: give one of them")
+    given = {"n": args.n, "seed": args.seed, "chunk": args.chunk, "horizon": args.horizon,
+             "dtype": "float32" if args.float32 else args.dtype}
     overrides = {"montecarlo": {k: v for k, v in given.items() if v is not None}}
-    f32 = lambda cfg: args.float32 or cfg["montecarlo"]["dtype"] == "float32"  # noqa: E731
+    f32 = lambda cfg: cfg["montecarlo"]["dtype"] == "float32"  # noqa: E731
     main_proc = jax.process_index() == 0
-    with started("montecarlo", args, float64=lambda cfg: not f32(cfg),
+    # float64 on either way: a float32 study samples, solves the reference and certifies in
+    # float64 and runs only the plants' closed loop in float32 (``_run``)
+    with started("montecarlo", args, float64=True,
                  overrides=overrides if overrides["montecarlo"] else None,
                  flags={f"montecarlo.{k}": f"--{k}" for k in given}, lock=main_proc) as (cfg, out):
         say = (lambda *a, **k: print(*a, **k, flush=True)) if main_proc else (lambda *a, **k: None)
@@ -210,7 +219,7 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
     chunk = chunk_per_device * len(devices)
     say(note)
     say(f"montecarlo: {n_plants} plants, seed {seed}, {K} control periods ({K * rcfg.L:g} s of the circle), "
-        f"{'float32' if f32 else 'float64'}, plant {opts}, {len(devices)} device(s) "
+        f"{'float32 (closed loop)' if f32 else 'float64'}, plant {opts}, {len(devices)} device(s) "
         f"[{devices[0].platform}] over {jax.process_count()} process(es), chunk {chunk}")
     say("uncertain: " + ", ".join(f"{d.name} {d.kind}{d.args}{' per joint' if d.per_joint else ''}" for d in spec.dists))
 
@@ -219,6 +228,10 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
     models = plants.apply_factors(run.model, spec, factors)
     axes = plants.batch_axes(run.model, spec)
     keys = plants.plant_keys(key, n_plants)
+    # the closed loop in the study's dtype: the float64 plants, reference and noise rounded to
+    # float32 (so plant i is the float64 study's plant i); the certificate stays float64
+    loop_dtype = np.float32 if f32 else np.float64
+    loop_models, loop_q_d, loop_p_d = mc.cast((models, q_d, p_d), loop_dtype)
 
     results = {}
     # Ctrl-C at any moment (under interrupt.watching(): the first one only sets a flag, except inside
@@ -232,7 +245,7 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
             def progress(done, total, dt, label=label):
                 say(f"  [{label}] {done}/{total} plants, chunk {dt:.2f} s, elapsed {time.perf_counter() - t0:.1f} s")
 
-            res = mc.evaluate(models, axes, gains, q_d, p_d, rcfg, keys, chunk=chunk, mesh=mesh,
+            res = mc.evaluate(loop_models, axes, mc.cast(gains, loop_dtype), loop_q_d, loop_p_d, rcfg, keys, chunk=chunk, mesh=mesh,
                               noise=study.encoder_noise, progress=progress)
             if res["interrupted"] or interrupt.requested():  # during the evaluation, or after its last plant
                 stopped = {"gain_set": label, "plants_done": res["plants_done"],

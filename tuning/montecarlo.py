@@ -8,6 +8,7 @@ Public API:
     batch_metrics(models, gains, q_d, p_d, keys, axes=, rcfg=) -> Metrics  B plants, vmapped, jit
     evaluate(models, axes, gains, q_d, p_d, rcfg, keys, ...) -> dict       N plants, chunked, sharded
     summarise(per_plant, joint_names) -> dict       mean / median / p95 / worst, fractions, what stopped diverged plants
+    cast(tree, dtype) -> tree                       every floating-point leaf in dtype (a float32 study's closed loop)
     plants_rho_max(models, axes, gains, q_d, cfg) -> (N,)                  worst spectral radius of each plant
     plants_rho_and_rate(models, axes, gains, q_d, cfg) -> ((N,), (N,))     and its stretch rate
 """
@@ -40,8 +41,10 @@ class StudyConfig:
     """A Monte Carlo study's settings ([montecarlo], ``hydrojax montecarlo``): ``n`` plants drawn
     with PRNG ``seed`` (plants and encoder noise), ``chunk`` plants per device per compiled call
     (throughput still rises past 100 on CPU), the first ``horizon``
-    seconds of the task simulated (0: all of it), in ``dtype``, with each plant's encoder noise
-    added to its measured positions (``encoder_noise``)."""
+    seconds of the task simulated (0: all of it), the plants' closed loop in ``dtype`` (float32:
+    the float64 plants, reference and noise rounded to float32 and run by the compensated float32
+    rollout, ``hydrojax.rollout.compensates``), with each plant's encoder noise added to its
+    measured positions (``encoder_noise``)."""
 
     seed: int = 0
     n: int = 1024
@@ -209,6 +212,11 @@ def summarise(res: dict, joint_names=None, e_guard=None) -> dict:
         why = [describe_trip(t, joint_names) for t, d in zip(np.asarray(res["tripped"]), div) if d]
         out["diverged_by"] = {w: why.count(w) for w in sorted(set(why), key=lambda w: -why.count(w))}
     return out
+
+
+def cast(tree, dtype):
+    """``tree`` (any pytree) with every floating-point leaf in ``dtype``; other leaves unchanged."""
+    return jax.tree.map(lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.result_type(x), jnp.floating) else x, tree)
 
 
 # --- the stability certificate of each plant (``hydrojax.stability``, vmapped) --------------------
