@@ -19,16 +19,21 @@ Measured after compilation (compile time reported apart), on the paper's 72 s ci
               median of the per-round ratios; it is checked to agree with the JAX rollout
               (float64: max joint difference < 1e-9 rad);
   montecarlo  ``tuning.montecarlo.evaluate`` (vmapped, sharded over host devices): batches 256
-              and 4096 on 2 host devices per dtype; in float64 also 4096 on 1 device and with
-              ``--xla_cpu_experimental_ynn_fusion_type=`` (horizons shorten with the batch:
-              printed);
+              (first dtype) and 4096 on 2 host devices, 4096 also with
+              ``--xla_cpu_experimental_ynn_fusion_type=``, in each dtype (horizons shorten with
+              the batch: printed);
   steps       (full mode) accuracy kept by 1 substep of 1 ms semi-implicit Euler against finer
               steps and RK4;
   segments    (full mode) checkpoint segment length (0: every period's carry stored) against
               gradient time, memory and thunks per period.
 
-float32 and float64 both (``--dtype``); their difference is reported as the max tool-position
-difference [mm] over the circle. Every part that needs its own JAX set-up (dtype, device
+float32 and float64 both (``--dtype``); a float32 rollout sums the joint positions in compensated
+arithmetic (``hydrojax.rollout.compensates``), and the difference of the two is reported as the
+max tool-position difference [mm] over the circle (full mode: also that of the plain float32
+sums, ``RolloutConfig(compensated=False)``). Monte Carlo batches of 4096 run in either dtype with
+XLA's default flags and with ``--xla_cpu_experimental_ynn_fusion_type=`` (what ``hydrojax
+montecarlo`` sets): with the default flags XLA:CPU hands the batched 6-vector reductions to its
+YNN library, where float32 ran slower than float64. Every part that needs its own JAX set-up (dtype, device
 count, XLA flags, a fresh RSS) runs in a subprocess of this module; the reference (IK of the
 circle) is solved once and handed over in a .npz. Prints a table, writes DIR/bench.json.
 
@@ -366,8 +371,10 @@ def pinocchio_loop(model, gains, q_d, rcfg, K: int):
 
 
 def child_single(cache: str, dtype: str, repeat: int, segment: int, pin_periods: int, outdir: str,
-                 grad: bool = True, flops: bool = True) -> dict:
-    """Forward rollout, value+grad of the loss, and (float64) the Pinocchio loop, one dtype."""
+                 grad: bool = True, flops: bool = True, plain: bool = False) -> dict:
+    """Forward rollout, value+grad of the loss, and (float64) the Pinocchio loop, one dtype;
+    ``plain`` (float32): also the rollout with plain float32 position sums, its trajectory saved
+    for the comparison with float64."""
     import jax
     import numpy as np
 
@@ -402,6 +409,12 @@ def child_single(cache: str, dtype: str, repeat: int, segment: int, pin_periods:
     from experiments.safety import save_npz
 
     save_npz(Path(outdir) / f"traj_{dtype}.npz", q=np.asarray(traj.q, np.float64), p=np.asarray(p, np.float64))
+    if plain:
+        import dataclasses
+
+        q = rollout_jit(model, gains, ref.q_d, dataclasses.replace(rcfg, compensated=False)).q
+        p = jax.jit(jax.vmap(lambda q: tool_position(model, q)))(q)
+        save_npz(Path(outdir) / f"traj_{dtype}_plain.npz", q=np.asarray(q, np.float64), p=np.asarray(p, np.float64))
 
     if grad:
         res.update(_value_and_grad(model, gains, ref, rcfg, segment, repeat, best))
@@ -621,8 +634,12 @@ def _table(res: dict) -> str:
     for k, v in res.get("speedup_vs_pinocchio", {}).items():
         out.append(f"speed vs Pinocchio loop [{k}]: {v:.1f}x")
     if "float32_vs_float64_tool_mm" in res:
-        out.append(f"float32 vs float64: max tool-position difference {res['float32_vs_float64_tool_mm']:.4f} mm, "
-                   f"max joint difference {res['float32_vs_float64_joint']:.2e} rad")
+        out.append(f"float32 (compensated position sums) vs float64: max tool-position difference "
+                   f"{res['float32_vs_float64_tool_mm']:.4f} mm, max joint difference {res['float32_vs_float64_joint']:.2e} rad")
+    if "float32_plain_vs_float64_tool_mm" in res:
+        out.append(f"float32 (plain sums) vs float64: max tool-position difference "
+                   f"{res['float32_plain_vs_float64_tool_mm']:.4f} mm, max joint difference "
+                   f"{res['float32_plain_vs_float64_joint']:.2e} rad")
     for g in res.get("segments", []):
         if "error" in g:
             out.append(f"[segments] {g['error']}")
@@ -703,18 +720,20 @@ def _run(args, out: Path) -> int:
     pin_periods = 200 if short else 5000
     # Monte Carlo runs (dtype, devices, XLA flags, batches): every program is a compile of ~25 s
     # CPU, most of the child's time, so the full mode keeps a few, all on 2 devices: batches 256
-    # and 4096 in the first dtype, 4096 in the other and with the YNN flag off
+    # and 4096 in the first dtype, 4096 in the other, and 4096 with the YNN flag off in each (the
+    # dtypes compared under the same flags: with YNN on, float32 ran slower than float64)
     if short:
         mc_runs = [(dtypes[0], 2, "", [8])]  # one program
     else:
         mc_runs = [(dtypes[0], 2, "", [256, 4096])] + [(d, 2, "", [4096]) for d in dtypes[1:]]
-        mc_runs.append((dtypes[0], 2, YNN_OFF, [4096]))
+        mc_runs += [(d, 2, YNN_OFF, [4096]) for d in dtypes]
     jobs = []  # (kind, args, extra env)
     for d in dtypes:
         # value+grad in float64 (the dtype of tuning), full mode (its compile alone is > 15 s);
         # flops per period in full mode, one dtype (compiling the period alone: ~14 s CPU)
         kw = {"segment": segment, "pin_periods": pin_periods, "grad": not short and d == "float64",
-              "flops": not short and d == dtypes[0]}  # the same program in either dtype: counted once
+              "flops": not short and d == dtypes[0],  # the same program in either dtype: counted once
+              "plain": not short and d == "float32" and len(dtypes) == 2}  # plain float32 sums, compared
         jobs.append(("single", ["--child", "single", "--cache", c, "--dtype", d, "--out", str(out), "--repeat",
                                 str(repeat), "--arg", json.dumps(kw)], {}))
     if not short:
@@ -756,6 +775,10 @@ def _run(args, out: Path) -> int:
         a, b = (np.load(out / f"traj_{d}.npz") for d in dtypes)
         res["float32_vs_float64_tool_mm"] = float(np.max(np.linalg.norm(a["p"] - b["p"], axis=1)) * 1e3)
         res["float32_vs_float64_joint"] = float(np.max(np.abs(a["q"] - b["q"])))
+        if (out / "traj_float32_plain.npz").exists() and not short:
+            c = np.load(out / "traj_float32_plain.npz")
+            res["float32_plain_vs_float64_tool_mm"] = float(np.max(np.linalg.norm(c["p"] - a["p"], axis=1)) * 1e3)
+            res["float32_plain_vs_float64_joint"] = float(np.max(np.abs(c["q"] - a["q"])))
     ok = [r["steps_per_s"] for m in res["montecarlo"] if "rows" in m and m["devices"] == 2 for r in m["rows"]]
     res["montecarlo_best_2dev_steps_per_s"] = max(ok) if ok else None
     s64 = next((s for s in res["single"] if s["dtype"] == "float64" and "grad_s" in s), None)
@@ -784,7 +807,7 @@ def _run_child(args) -> int:
     repeat = args.repeat or 2
     if args.child == "single":
         r = child_single(args.cache, args.dtype, repeat, kw["segment"], kw["pin_periods"], args.out, kw.get("grad", True),
-                         kw.get("flops", True))
+                         kw.get("flops", True), kw.get("plain", False))
     elif args.child == "grad":
         r = child_grad(args.cache, args.dtype, repeat, kw["segment"])
     elif args.child == "mc":
