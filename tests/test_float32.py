@@ -6,7 +6,7 @@ A float32 rollout sums the joint positions in compensated arithmetic (``hydrojax
 float32 sums. Measured over the first 1 200 periods (float64 enabled, the same encoder noise: the
 noise is drawn in float64 and rounded): max tool-position difference to float64 2.6e-4 mm
 compensated, 3.7e-3 mm plain; over the whole circle (73 000 periods) 1.7e-3 mm against 1.0e-2 mm
-(``python -m experiments.studies.float32``). ``TOL_MM`` lies between the two at 1 200 periods, ~4x
+(``python -m experiments.studies.precision``). ``TOL_MM`` lies between the two at 1 200 periods, ~4x
 above the one and ~4x below the other, so the test fails if the compensation stops working.
 The float64 numbers themselves are held by ``tests/test_period_regression.py``.
 """
