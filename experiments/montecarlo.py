@@ -245,8 +245,8 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
             def progress(done, total, dt, label=label):
                 say(f"  [{label}] {done}/{total} plants, chunk {dt:.2f} s, elapsed {time.perf_counter() - t0:.1f} s")
 
-            res = mc.evaluate(loop_models, axes, mc.cast(gains, loop_dtype), loop_q_d, loop_p_d, rcfg, keys, chunk=chunk, mesh=mesh,
-                              noise=study.encoder_noise, progress=progress)
+            res = mc.evaluate(loop_models, axes, mc.cast(gains, loop_dtype), loop_q_d, loop_p_d, rcfg, keys,
+                              chunk=chunk, mesh=mesh, noise=study.encoder_noise, progress=progress)
             if res["interrupted"] or interrupt.requested():  # during the evaluation, or after its last plant
                 stopped = {"gain_set": label, "plants_done": res["plants_done"],
                            "during": "evaluation" if res["interrupted"] else "after the evaluation"}

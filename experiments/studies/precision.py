@@ -142,7 +142,8 @@ def speed(run, B: int, K: int, rounds: int) -> dict:
     progs = {}
     for name, dt in (("float64", jnp.float64), ("float32", jnp.float32)):
         m, g, q_d, p_d = mc.cast((models, run.gains, run.ref.q_d[: K + 1], run.ref.p_d[: K + 1]), dt)
-        fn = jax.jit(lambda m, k, g=g, q_d=q_d, p_d=p_d: mc.batch_metrics.__wrapped__(m, g, q_d, p_d, k, axes=axes, rcfg=rcfg))
+        fn = jax.jit(lambda m, k, g=g, q_d=q_d, p_d=p_d: mc.batch_metrics.__wrapped__(m, g, q_d, p_d, k, axes=axes,
+                                                                                      rcfg=rcfg))
         t0 = time.perf_counter()
         c = fn.lower(m, keys).compile()
         progs[name] = (c, m, {"compile_s": time.perf_counter() - t0, "hlo_by_type": _hlo_types(c)})
