@@ -32,7 +32,7 @@ COMMANDS = {
 }
 
 
-NO_CACHE = {"bench"}  # commands that measure compilation
+NO_CACHE = {"bench", "bench_grad"}  # commands and studies that measure compilation
 
 
 def available_cores() -> int:
@@ -180,6 +180,7 @@ def run_study(name: str, argv: list[str] | None = None) -> int:
     """Run the study ``experiments/studies/<name>.py`` under the one error path (``run_main``),
     as ``python -m experiments.studies.<name>`` does."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    use_compile_cache(name)  # the commands' persistent cache (the studies compile the same programs)
     return run_main(study_prog(name), lambda a: importlib.import_module(f"experiments.studies.{name}").main(a), argv)
 
 
