@@ -1,17 +1,20 @@
 """The closing-the-loop study (experiments/studies/close_loop.py): its reductions on made-up
-tables, and the multi-plant path end to end on a tiny task (two hidden plants, a few hundred
-control periods, one tuning iteration)."""
+tables, its loop under Ctrl-C with the costly stages faked, and the multi-plant path end to end
+on a tiny task (two hidden plants, a few hundred control periods, one tuning iteration)."""
 
 from __future__ import annotations
 
 import json
 import math
+import os
+import signal
+import types
 
 import jax
 import numpy as np
 import pytest
 
-from experiments import cli, figures
+from experiments import cli, figures, safety
 from experiments.studies import close_loop as cl
 
 SHORT = "[task]\nrevolutions = 0.002\nramp = 0.05\n"  # ~0.2 s of the circle (tests/test_fuzz_cli.py's)
@@ -98,3 +101,49 @@ def test_two_hidden_plants_end_to_end(tmp_path, capsys, monkeypatch):
     assert len(doc["wall_s"]["per_plant"]) == 2
     assert (out / "close_loop.png").stat().st_size > 1000
     assert f"beats tuned on nominal (RMS 3-D) on {beats} of 2 plants" in captured.out
+
+
+def test_ctrl_c_keeps_the_plants_done(tmp_path, capsys, monkeypatch):
+    """The study's loop with its costly stages faked (tuning, logged run, identification,
+    evaluation): a Ctrl-C in plant 1's evaluation leaves results.json with plant 0 (and its
+    medians), says what was kept, exit 130; the nominal gains were tuned once."""
+    import tuning.identify as idf
+
+    (tmp_path / "c.toml").write_text(SHORT)
+    out, tuned = tmp_path / "o", []
+
+    def make_tuner(model0, ref, rcfg, gains0, *a):
+        def tune(model, log=None):
+            g = type(gains0)(*(x * (1.0 + 0.1 * len(tuned)) for x in gains0))  # a new gain set per call
+            tuned.append(g)
+            return g, types.SimpleNamespace(stopped="iterations", iterations=1, evaluations=2, compile_s=0.0, traces=1)
+        return tune, {"horizon": "windows"}
+
+    row = {"name": "payload", "parameter": "payload", "joint": None, "nominal": 250.0, "estimate": 200.0,
+           "factor": 0.8, "ci95": [190.0, 210.0], "determined": True}
+    ident = types.SimpleNamespace(table=[row], skipped={}, fit={"windows": 1, "iterations": [1]}, sigma_q=[0.0] * 6)
+    seen = []
+
+    def evaluate_on(hidden, gain_sets, *a):
+        seen.append(gain_sets)
+        if len(seen) == 2:
+            os.kill(os.getpid(), signal.SIGINT)  # inside the study's abortable evaluation: dropped at once
+        e = lambda v: {"errors_mm": {"rms": dict.fromkeys("xyz", v), "max": dict.fromkeys("xyz", 2 * v), "rms_3d": v}}  # noqa: E731
+        return {k: e(1.0 + i) for i, k in enumerate(gain_sets)}
+
+    monkeypatch.setattr(cl, "make_tuner", make_tuner)
+    monkeypatch.setattr(cl, "logged_run", lambda *a, **k: None)
+    monkeypatch.setattr(cl, "evaluate_on", evaluate_on)
+    monkeypatch.setattr(idf, "identify", lambda *a, **k: ident)
+    monkeypatch.setattr(idf, "identified_model", lambda model, res: model)
+    rc = cli.run_study("close_loop", ["--config", str(tmp_path / "c.toml"), "--plants", "3", "--out", str(out)])
+    jax.config.update("jax_enable_x64", True)
+    err = capsys.readouterr().err
+    assert rc == safety.EXIT_INTERRUPTED, err
+    assert "1 of 3 plants done" in err.strip().splitlines()[-1] and "Traceback" not in err, err
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["plants_done"] == 1 and [p["index"] for p in doc["per_plant"]] == [0]
+    assert doc["interrupted"] == {"during": "the evaluation on plant 1", "plant": 1}
+    assert doc["medians"][cl.DEFAULTS]["rms_3d"] == 1.0 and doc["wins"] == {cl.DEFAULTS: 1, cl.NOMINAL: 0, cl.IDENTIFIED: 0}
+    assert len(tuned) == 3 and seen[0][cl.NOMINAL] is seen[1][cl.NOMINAL] is tuned[0]  # nominal once, then one per plant
+    assert not (out / "close_loop.png").exists() and not (out / safety.LOCK_NAME).exists()

@@ -36,6 +36,13 @@ factors, the identification table and its summary, the Table-1 errors of each ga
 medians, the wins; wall times), per plant i DIR/hidden_run_<i>.csv (the logged run) and
 DIR/identified_<i>.toml, and at the end DIR/close_loop.png (each plant's RMS 3-D error of each
 gain set). Ctrl-C drops the plant in flight: results.json keeps the plants finished, exit 130.
+
+Cost: compiling (the identification's programs, the two tuning losses' value+grad, the
+rollouts) happens once, on the first plant; each further plant is mostly its identification
+(the Levenberg-Marquardt iterations over the windows' exact forward-mode derivatives), then its
+tuning. The defaults take most of an hour on a 2-core CPU; --max-windows, --ident-iterations and
+--iterations trade the identification's and the tuning's convergence for time, --plants 2
+--log-horizon 4 --horizon 8 makes a smoke run.
 """
 
 from __future__ import annotations
