@@ -34,12 +34,13 @@ from typing import NamedTuple
 
 class Source(NamedTuple):
     """A command whose results JSON holds claims: the file under its folder, the ``hydrojax``
-    arguments ``--run`` gives it (its ``--out`` added), and whether ``--run`` runs it (else only
-    ``--run-all``)."""
+    arguments ``--run`` gives it (its ``--out`` added), whether ``--run`` runs it (else only
+    ``--run-all``), and how long a run may take [s] before it is stopped."""
 
     file: str
     argv: tuple
     cheap: bool = True
+    timeout_s: float = 1800.0
 
 
 SOURCES = {
@@ -50,7 +51,7 @@ SOURCES = {
     "bench": Source("bench.json", ("bench", "--short", "--dtype", "float64")),
     "tune": Source("results.json", ("tune",), cheap=False),
     "plausibility": Source("plausibility.json", ("-m", "experiments.studies.plausibility", "--n", "256"), cheap=False),
-    "close_loop": Source("results.json", ("-m", "experiments.studies.close_loop"), cheap=False),
+    "close_loop": Source("results.json", ("-m", "experiments.studies.close_loop"), cheap=False, timeout_s=7200.0),
 }
 
 
@@ -191,9 +192,10 @@ def render(doc: dict) -> str:
     return "\n".join(lines)
 
 
-def run_sources(root: Path, names, timeout_s: float = 1800.0, say=print) -> dict:
+def run_sources(root: Path, names, say=print) -> dict:
     """Run the ``hydrojax`` command of each source in ``names`` (one after the other, each in its
-    own process), writing to ``root``/<name>; name → exit status."""
+    own process, stopped after its ``timeout_s``), writing to ``root``/<name>; name → exit status
+    (None: stopped)."""
     status = {}
     for name in names:
         argv = [*SOURCES[name].argv, "--out", str(root / name)]
@@ -202,7 +204,7 @@ def run_sources(root: Path, names, timeout_s: float = 1800.0, say=print) -> dict
         t0 = time.perf_counter()
         cmd = [sys.executable, *argv] if module else [sys.executable, "-m", "experiments.cli", *argv]
         try:  # without the persistent compilation cache: compile times are a cold start's
-            r = subprocess.run(cmd, timeout=timeout_s,
+            r = subprocess.run(cmd, timeout=SOURCES[name].timeout_s,
                                stdout=subprocess.DEVNULL, env={**os.environ, "HYDROJAX_CACHE_DIR": ""})
             status[name] = r.returncode
         except subprocess.TimeoutExpired:
