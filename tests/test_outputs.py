@@ -32,7 +32,7 @@ COMMANDS = {
     "validate": ["validate"],
     "bench": ["bench", "--short"],
 }
-STUDIES = ["accel_tdc", "certificate", "close_loop", "compare_optimisers", "default_gains", "plausibility"]
+STUDIES = ["accel_tdc", "certificate", "close_loop", "compare_optimisers", "default_gains", "plausibility", "precision"]
 FILE_OUT = ["bench_grad"]  # a study whose --out is a file (JSON rows appended)
 
 

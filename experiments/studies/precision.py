@@ -202,7 +202,7 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=5, help="timed rounds per dtype (default 5)")
     ap.add_argument("--out", default="out/precision", help="output folder (default out/precision)")
     args = ap.parse_args(argv)
-    from experiments.cli import started, study_prog
+    from experiments.cli import set_xla_flags, started, study_prog
 
     safety.number_flag("--horizon", args.horizon, least=0.0, most=1e5)
     for flag, v in (("--plants", args.plants), ("--speed-plants", args.speed_plants)):
@@ -210,7 +210,7 @@ def main(argv=None) -> int:
     safety.positive_int("--speed-periods", args.speed_periods, most=10 ** 6)
     safety.positive_int("--rounds", args.rounds, most=1000)
     # the XLA flags of hydrojax montecarlo (its speed is measured), on one host device
-    note = montecarlo._set_xla_flags(1)
+    note = set_xla_flags(1, (montecarlo.YNN_FLAG,))
     with started(study_prog("precision"), args, config=False) as (_, out):
         print(note, flush=True)
         nominal_run, ideal_run = _runs(args.horizon)
