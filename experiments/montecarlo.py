@@ -366,8 +366,6 @@ def _table(results: dict) -> str:
     for stat, axes in (("rms", ("x", "y", "z", "3d")), ("max", ("x", "y", "z", "any"))):
         for a in axes:
             for q in ("mean", "median", "p95", "p99", "worst"):
-                if a not in results[labels[0]]["summary"][stat]:  # a summary from before the 3-D rows
-                    continue
                 row = f"{stat.upper()} {a.upper() if len(a) == 1 else a} {q} [mm]".ljust(26)
                 row += "".join(" | " + fmt(results[x]["summary"][stat][a][q]) for x in labels)
                 lines.append(row)

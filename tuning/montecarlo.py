@@ -7,7 +7,7 @@ Public API:
     plant_metrics(model, gains, q_d, p_d, rcfg, key, noise) -> Metrics     one plant, streaming Table-1 errors
     batch_metrics(models, gains, q_d, p_d, keys, axes=, rcfg=) -> Metrics  B plants, vmapped, jit
     evaluate(models, axes, gains, q_d, p_d, rcfg, keys, ...) -> dict       N plants, chunked, sharded
-    summarise(per_plant, joint_names) -> dict       mean / median / p95 / worst, fractions, what stopped diverged plants
+    summarise(per_plant, joint_names) -> dict       mean / median / p95 / p99 / worst (and 3-D), fractions, what stopped diverged plants
     cast(tree, dtype) -> tree                       every floating-point leaf in dtype (a float32 study's closed loop)
     plants_rho_max(models, axes, gains, q_d, cfg) -> (N,)                  worst spectral radius of each plant
     plants_rho_and_rate(models, axes, gains, q_d, cfg) -> ((N,), (N,))     and its stretch rate
