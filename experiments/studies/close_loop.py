@@ -74,9 +74,10 @@ def hidden_plants(model, mc: dict, seed: int, N: int):
 
     spec = plants.parse_spec(mc["params"])
     key = jax.random.PRNGKey(seed)
-    models = plants.sample_models(model, spec, key, N)
+    draws = plants.sample_factors(spec, key, N, model.n, plants.get_leaf(model, ("hyd", "beta_e")).dtype)
+    models = plants.apply_factors(model, spec, draws)  # what sample_models does, from the one draw
     axes = plants.batch_axes(model, spec)
-    factors = {k: v.tolist() for k, v in plants.sample_factors(spec, key, N, model.n).items()}
+    factors = {k: v.tolist() for k, v in draws.items()}
     return ([canonical(plants.plant_at(models, axes, i)) for i in range(N)],
             [{k: v[i] for k, v in factors.items()} for i in range(N)])
 
