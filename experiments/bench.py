@@ -515,9 +515,7 @@ def child_mc(cache: str, dtype: str, repeat: int, batches: list, horizons: list)
     rows = []
     for B, K in zip(batches, horizons):
         K = min(K, ref.q_d.shape[0] - 1)
-        models = plants.sample_models(model, spec, jax.random.PRNGKey(0), B)
-        axes = plants.batch_axes(model, spec)
-        keys = plants.plant_keys(jax.random.PRNGKey(1), B)
+        _, models, axes, keys = plants.sample(model, spec, jax.random.PRNGKey(0), B, noise_key=jax.random.PRNGKey(1))
         args = (models, axes, gains, ref.q_d[: K + 1], ref.p_d[: K + 1], rcfg, keys)
         t0 = time.perf_counter()
         mc.evaluate(*args, chunk=B, mesh=mesh)

@@ -202,10 +202,7 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
     say("uncertain: " + ", ".join(f"{d.name} {d.kind}{d.args}{' per joint' if d.per_joint else ''}" for d in spec.dists))
 
     key = jax.random.PRNGKey(seed)
-    factors = plants.sample_factors(spec, key, n_plants, n, q_d.dtype)
-    models = plants.apply_factors(run.model, spec, factors)
-    axes = plants.batch_axes(run.model, spec)
-    keys = plants.plant_keys(key, n_plants)
+    factors, models, axes, keys = plants.sample(run.model, spec, key, n_plants, dtype=q_d.dtype)
     # the closed loop in the study's dtype: the float64 plants, reference and noise rounded to
     # float32 (so plant i is the float64 study's plant i); the certificate stays float64
     loop_dtype = np.float32 if f32 else np.float64

@@ -48,9 +48,7 @@ def heldout(run, cfg: dict, gain_sets: dict, say=print) -> dict:
         return {}
     spec, mrcfg = build.montecarlo_setup(run, cfg)
     key = jax.random.PRNGKey(h["seed"])
-    models = plants.sample_models(run.model, spec, key, h["plants"])
-    axes = plants.batch_axes(run.model, spec)
-    keys = plants.plant_keys(key, h["plants"])
+    _, models, axes, keys = plants.sample(run.model, spec, key, h["plants"])
     mesh = plants.device_mesh() if len(jax.devices()) > 1 else None
     out = {}
     for label, g in gain_sets.items():

@@ -81,3 +81,24 @@ def test_ctrl_c_keeps_the_finished_chunks_only_when_interruptible():
         assert interrupt.requested()
     assert not got.interrupted and got.done == N
     np.testing.assert_allclose(got.out, want, rtol=1e-12)
+
+
+def test_sample_is_sample_models_with_its_axes_and_noise_keys():
+    """``plants.sample`` gives the plants of ``sample_models``, their factors (plant i's leaf is
+    its factor times the nominal one), ``batch_axes`` and ``plant_keys`` of the noise key."""
+    from experiments import build
+    from experiments import config as config_mod
+
+    model = build.make_model(config_mod.load(None))
+    spec = plants.parse_spec({})
+    key, noise = jax.random.PRNGKey(3), jax.random.PRNGKey(4)
+    s = plants.sample(model, spec, key, 5, noise_key=noise)
+    ref = plants.sample_models(model, spec, key, 5)
+    for a, b in zip(jax.tree.leaves(s.models), jax.tree.leaves(ref)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert jax.tree.structure(s.axes) == jax.tree.structure(plants.batch_axes(model, spec))
+    np.testing.assert_array_equal(np.asarray(s.keys), np.asarray(plants.plant_keys(noise, 5)))
+    np.testing.assert_array_equal(np.asarray(plants.sample(model, spec, key, 5).keys),
+                                  np.asarray(plants.plant_keys(key, 5)))
+    beta = np.asarray(plants.get_leaf(s.models, ("hyd", "beta_e")))  # per joint: (N, n) factors
+    np.testing.assert_allclose(beta, np.asarray(s.factors["beta_e"]) * np.asarray(model.hyd.beta_e), rtol=1e-15)

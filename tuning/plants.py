@@ -40,6 +40,7 @@ Public API:
     sample_models(model, spec, key, N) -> Model     the two above
     batch_axes(model, spec) -> Model                vmap in_axes pytree: 0 on sampled leaves, None elsewhere
     plant_keys(key, N) -> (N, 2)                    per-plant encoder-noise keys (``hydrojax.sensors.noise``)
+    sample(model, spec, key, N) -> Sample           all four: factors, models, axes, noise keys (what a study draws)
     n_plants(models, axes), plant_at(models, axes, i)   N of a batch, and its plant i as one Model
     get_leaf(model, path), set_leaf(model, path, x)     a Model leaf by its path ("hyd", "beta_e")
     device_mesh(devices) -> Mesh                    the 1-D mesh 'plants' that map_plants splits a chunk over
@@ -324,6 +325,26 @@ def sample_models(model: Model, spec: Spec, key, N: int) -> Model:
     """N perturbed copies of ``model`` (leading batch axis on the sampled leaves only), drawn from
     ``spec`` with the PRNG ``key``; reproducible from the key. vmap with ``batch_axes(model, spec)``."""
     return apply_factors(model, spec, sample_factors(spec, key, N, model.n, get_leaf(model, ("hyd", "beta_e")).dtype))
+
+
+class Sample(NamedTuple):
+    """N sampled plants, as every study of many plants uses them: ``factors`` (``sample_factors``:
+    name -> (N,) or (N, n)), ``models`` (``apply_factors``), their vmap ``axes`` (``batch_axes``)
+    and per-plant noise ``keys`` (N, 2) (``plant_keys``)."""
+    factors: dict
+    models: Model
+    axes: Model
+    keys: jax.Array
+
+
+def sample(model: Model, spec: Spec, key, N: int, noise_key=None, dtype=None) -> Sample:
+    """Plants 0..N−1 of ``spec`` drawn with ``key`` (the plants of ``sample_models(model, spec,
+    key, N)``) and their noise keys from ``noise_key`` (default: ``key``); ``dtype`` of the
+    draws, default that of the model."""
+    dtype = get_leaf(model, ("hyd", "beta_e")).dtype if dtype is None else dtype
+    factors = sample_factors(spec, key, N, model.n, dtype)
+    return Sample(factors, apply_factors(model, spec, factors), batch_axes(model, spec),
+                  plant_keys(key if noise_key is None else noise_key, N))
 
 
 def batch_axes(model: Model, spec: Spec) -> Model:

@@ -234,9 +234,7 @@ def _run(args, cfg, outdir: Path) -> int:
         K = min(q_d.shape[0] - 1, int(round(args.horizon / rcfg.L)))
         q_d, p_d = q_d[: K + 1], p_d[: K + 1]
     key = jax.random.PRNGKey(args.seed)
-    models = plants.sample_models(run.model, spec, key, args.n)
-    axes = plants.batch_axes(run.model, spec)
-    keys = plants.plant_keys(key, args.n)
+    _, models, axes, keys = plants.sample(run.model, spec, key, args.n)
     k_pulse = int(round(args.at / rcfg.L))
     K_g = k_pulse + int(round(args.window / rcfg.L))
     if K_g > q_d.shape[0] - 1:

@@ -74,9 +74,7 @@ def hidden_plants(model, mc: dict, seed: int, N: int):
 
     spec = plants.parse_spec(mc["params"])
     key = jax.random.PRNGKey(seed)
-    draws = plants.sample_factors(spec, key, N, model.n, plants.get_leaf(model, ("hyd", "beta_e")).dtype)
-    models = plants.apply_factors(model, spec, draws)  # what sample_models does, from the one draw
-    axes = plants.batch_axes(model, spec)
+    draws, models, axes, _ = plants.sample(model, spec, key, N)
     factors = {k: v.tolist() for k, v in draws.items()}
     return ([canonical(plants.plant_at(models, axes, i)) for i in range(N)],
             [{k: v[i] for k, v in factors.items()} for i in range(N)])

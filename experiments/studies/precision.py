@@ -88,9 +88,9 @@ def _batch(run, B: int, flags: dict):
     from tuning import plants
 
     spec = plants.parse_spec({})
-    models = plants.sample_models(run.model, spec, jax.random.PRNGKey(0), B)
+    _, models, axes, keys = plants.sample(run.model, spec, jax.random.PRNGKey(0), B, noise_key=jax.random.PRNGKey(1))
     rcfg = dataclasses.replace(run.rcfg, plant=dataclasses.replace(run.rcfg.plant, **flags))
-    return models, plants.batch_axes(run.model, spec), plants.plant_keys(jax.random.PRNGKey(1), B), rcfg
+    return models, axes, keys, rcfg
 
 
 def sampled(run, B: int, flags: dict) -> dict:
