@@ -18,6 +18,10 @@ from experiments import cli, figures, safety
 from experiments.studies import close_loop as cl
 
 SHORT = "[task]\nrevolutions = 0.002\nramp = 0.05\n"  # ~0.2 s of the circle (tests/test_fuzz_cli.py's)
+# the end-to-end run without the hidden plants' valve play and friction: the same study path,
+# half its compile time (the identified plant's value+grad 23 s against 51 s, its identification
+# 26 s against 63 s; 2026-12-20, 2-core CPU)
+LINEAR_STUDY = "[montecarlo.plant]\ndead_zone = false\nhysteresis = false\nfriction = false\n"
 
 
 def _errors(rms, mx, rms_3d):
@@ -46,10 +50,10 @@ def test_two_hidden_plants_end_to_end(tmp_path, capsys, monkeypatch):
     """--plants 2: results.json after each plant, per-plant Table 1 of every gain set, medians
     that are the medians of the per-plant values, the nominal gains tuned once and the same object
     on every plant, one compiled value+grad for both identified plants, the figure."""
-    (tmp_path / "c.toml").write_text(SHORT)
+    (tmp_path / "c.toml").write_text(SHORT + LINEAR_STUDY)
     out = tmp_path / "o"
     monkeypatch.setattr(cl, "NAMES", ("beta_e", "payload"))  # a small identification: compiled in seconds
-    seen, calls = [], {}
+    seen, calls, made = [], {}, []
     real_evaluate, real_make_tuner = cl.evaluate_on, cl.make_tuner
 
     def evaluate_on(hidden, gain_sets, *a):
@@ -59,7 +63,8 @@ def test_two_hidden_plants_end_to_end(tmp_path, capsys, monkeypatch):
 
     def make_tuner(model0, ref, rcfg, *a):
         tune, desc = real_make_tuner(model0, ref, rcfg, *a)
-        name = "identified" if rcfg.plant.friction else "nominal"  # the study's plant options are on
+        name = ("nominal", "identified")[len(made)]  # the study makes the nominal tuner first
+        made.append(name)
 
         def counted(model, log=None):
             calls[name] = calls.get(name, 0) + 1
@@ -78,7 +83,7 @@ def test_two_hidden_plants_end_to_end(tmp_path, capsys, monkeypatch):
     assert doc["plants"] == doc["plants_done"] == 2 and doc["interrupted"] is None
     assert [p["index"] for p in doc["per_plant"]] == [0, 1]
     assert [d for _, d in seen] == [0, 1]  # written after plant 0, before plant 1 was evaluated
-    assert calls == {"nominal": 1, "identified": 2}
+    assert made == ["nominal", "identified"] and calls == {"nominal": 1, "identified": 2}
     assert seen[0][0][cl.NOMINAL] is seen[1][0][cl.NOMINAL]  # one gain set tuned on nominal, for both plants
     assert seen[0][0][cl.IDENTIFIED] is not seen[1][0][cl.IDENTIFIED]
     assert doc["per_plant"][0]["factors"] != doc["per_plant"][1]["factors"]  # two different hidden plants
