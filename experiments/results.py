@@ -91,6 +91,7 @@ CLAIMS = (
     Claim("bench", "speed-up against a Python loop of Pinocchio aba + numpy hydraulics [x]",
           "speedup_vs_pinocchio.float64", ".3g"),
     Claim("bench", "Monte Carlo, the CPU split into two host devices [plant-steps/s]", "montecarlo_best_2dev_steps_per_s", ".3g"),
+    Claim("bench", "the bench's own wall time [s], compiling included", "bench_s", ".3g"),
     *(Claim("tune", f"after tuning: RMS tool error {a.upper()} [mm], whole task", f"after.errors_mm.rms.{a}", ".4f")
       for a in "xyz"),
     Claim("tune", "stopped by", "training.stopped", ""),
