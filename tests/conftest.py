@@ -13,11 +13,12 @@ import sys
 # XLA's classic CPU kernel emitters instead of its newer fusion emitters: the same numbers (to
 # the last 1-3 digits of a rollout and of forward- and reverse-mode gradients), forward programs
 # compile 1.3-2x faster, and compiling is most of this suite's time (docs/notes/PERF-NOTES.md,
-# "The test suite's time"). And LLVM at optimisation level 1 instead of 2: the 500-period
-# value+grad of test_tuning compiles 12 % faster (18.4-18.9 s against 21.0-21.7 s) and runs as
-# fast (79-80 ms), its gradient equal to 1e-15 relative; the whole suite's compile time fell by
-# about a fifth (2026-12-18). Set before JAX starts its CPU backend; a user's own value is kept.
-for _flag in ("--xla_cpu_use_fusion_emitters=false", "--xla_backend_optimization_level=1"):
+# "The test suite's time"). And LLVM at optimisation level 0 instead of 2: compiling is most of
+# each test, and at level 0 a margin gradient, the certificate against simulation and the
+# closed-loop file took 96 s against 179 s at level 1 (2026-12-20, cold cache, one process; level 1
+# had been 12 % faster to compile than 2 on 2026-12-18). Set before JAX starts its CPU backend;
+# a user's own value is kept.
+for _flag in ("--xla_cpu_use_fusion_emitters=false", "--xla_backend_optimization_level=0"):
     if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _flag).strip()
 
