@@ -108,11 +108,7 @@ def step(model: Model, opts: PlantOptions, state: PlantState, x_cmd, dt) -> Plan
 
 def advance(model: Model, opts: PlantOptions, state: PlantState, x_cmd, L) -> PlantState:
     """One control period L [s]: ``opts.substeps`` steps of L / substeps at the held command."""
-    dt = L / opts.substeps
-    if opts.substeps == 1:
-        return step(model, opts, state, x_cmd, dt)
-    body = lambda s, _: (step(model, opts, s, x_cmd, dt), None)
-    return jax.lax.scan(body, state, None, length=opts.substeps)[0]
+    return advance_compensated(model, opts, state, None, x_cmd, L)[0]
 
 
 def two_sum(a, b):
@@ -130,7 +126,10 @@ def step_compensated(model: Model, opts: PlantOptions, state: PlantState, q_lo, 
     1 ms increment dt·v ≈ 1e-5 rad added to q ≈ 1 rad keeps only ~7 of its 24 bits, and the
     rounding, biased while v changes slowly, moved the arm by up to 7e-6 rad (0.01 mm at the
     tool) from float64 over the circle; with the compensated sum q + q_lo keeps the increments'
-    own precision. In float64 state.q is the plain sum to the bit. Returns (state, q_lo)."""
+    own precision. In float64 state.q is the plain sum to the bit. q_lo None: the plain ``step``
+    (no compensation carried). Returns (state, q_lo)."""
+    if q_lo is None:
+        return step(model, opts, state, x_cmd, dt), None
     new, dq = _WITH_INCREMENT[opts.integrator](model, opts, state, x_cmd, dt)
     q, q_lo = two_sum(state.q, dq + q_lo)
     return new._replace(q=q), q_lo
@@ -138,7 +137,8 @@ def step_compensated(model: Model, opts: PlantOptions, state: PlantState, q_lo, 
 
 def advance_compensated(model: Model, opts: PlantOptions, state: PlantState, q_lo, x_cmd, L):
     """``advance`` with ``step_compensated``: one control period L [s] of ``opts.substeps`` steps,
-    the positions summed in compensated arithmetic. Returns (state, q_lo)."""
+    the positions summed in compensated arithmetic (q_lo None: plain sums, ``advance``'s steps).
+    Returns (state, q_lo)."""
     dt = L / opts.substeps
     if opts.substeps == 1:
         return step_compensated(model, opts, state, q_lo, x_cmd, dt)

@@ -192,16 +192,12 @@ def _plant_step(model: Model, cfg: RolloutConfig, plant_state: PlantState, q_lo,
     opts = cfg.plant
     if opts.dither_mA == 0:
         x_cmd, hys = plant.valve_input(model, opts, u, hys)
-        if q_lo is None:
-            return integrators.advance(model, opts, plant_state, x_cmd, cfg.L), None, hys
         return *integrators.advance_compensated(model, opts, plant_state, q_lo, x_cmd, cfg.L), hys
     dt = cfg.L / opts.substeps
 
     def substep(c, i):
         s, lo, h = c
         x_cmd, h = plant.valve_input(model, opts, u + plant.dither(opts, phase + i * dt * opts.dither_hz), h)
-        if lo is None:
-            return (integrators.step(model, opts, s, x_cmd, dt), None, h), None
         return (*integrators.step_compensated(model, opts, s, lo, x_cmd, dt), h), None
 
     return jax.lax.scan(substep, (plant_state, q_lo, hys), jnp.arange(opts.substeps, dtype=u.dtype))[0]
