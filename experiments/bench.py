@@ -80,22 +80,19 @@ def _overrides(seconds: float | None) -> dict:
 
 def _load(cache: str, dtype: str):
     """(model, gains, ref, rcfg) from the config and the cached reference, cast to ``dtype``."""
-    import jax
-    import jax.numpy as jnp
     import numpy as np
 
     from experiments import build, config
     from hydrojax.task import Reference
+    from tuning.montecarlo import cast
 
     z = np.load(cache, allow_pickle=False)
     cfg = config.load(overrides=json.loads(str(z["overrides"])))
     model = build.make_model(cfg)
     gains = build.make_gains(cfg, model.n)
     rcfg = build.make_rollout_config(cfg)
-    dt = np.float64 if dtype == "float64" else np.float32
-    cast = lambda x: jnp.asarray(np.asarray(x, dtype=dt)) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x
-    model, gains = jax.tree.map(cast, model), jax.tree.map(cast, gains)
-    ref = Reference(t=cast(z["t"]), p_d=cast(z["p_d"]), R_d=cast(z["R_d"]), q_d=cast(z["q_d"]))
+    ref = Reference(t=z["t"], p_d=z["p_d"], R_d=z["R_d"], q_d=z["q_d"])
+    model, gains, ref = cast((model, gains, ref), np.float64 if dtype == "float64" else np.float32)
     return model, gains, ref, rcfg
 
 
