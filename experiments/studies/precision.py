@@ -40,10 +40,12 @@ import sys
 import time
 from collections import Counter
 
+from experiments.config import OWN
+
 PERTURB_RAD = 1e-8  # [rad] the float64 reference moved by this: the sensitivity floor of "sampled"
 IDEAL_PLANT = {"spool_lag": False, "relief": False, "directional_eta": False, "quantise": False,
                "encoder_noise": False}
-MC_PLANT = {"dead_zone": True, "hysteresis": True, "friction": True}
+MC_PLANT = OWN["montecarlo"]["plant"]  # the Monte Carlo study's nonlinearities, [montecarlo.plant]'s defaults
 
 
 def _runs(horizon: float):
@@ -220,7 +222,8 @@ def main(argv=None) -> int:
             print(f"{plant} plant done", flush=True)
         if args.plants:
             no_hys = {**MC_PLANT, "hysteresis": False}
-            for label, flags in (("dead zone, hysteresis, friction", MC_PLANT), ("dead zone, friction", no_hys)):
+            for flags in (MC_PLANT, no_hys):
+                label = ", ".join(k.replace("_", " ") for k, on in flags.items() if on)
                 res["sampled"][label] = sampled(nominal_run, args.plants, flags)
                 print(f"sampled plants ({label}) done", flush=True)
         if args.speed_plants:
