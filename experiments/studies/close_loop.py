@@ -282,10 +282,6 @@ def main(argv=None) -> int:
 
 
 def _run(args, cfg, out: Path) -> int:
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-
     from experiments import build
     from tuning import interrupt
 
