@@ -24,11 +24,6 @@ PERIODS = 1200
 TOL_MM = 1e-3  # [mm] max |tool position float32 − float64| over PERIODS periods
 
 
-def _f32(tree):
-    return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32) if jnp.issubdtype(jnp.result_type(x), jnp.floating) else x,
-                        tree)
-
-
 def test_compensated_sum_keeps_the_increments_that_float32_drops():
     """20 000 increments of ~1e-5 onto 1.0 (a joint angle at 1 ms steps): plain float32 sums
     drift by ~1e-5 (about half of each increment's last bits lost, with a bias), the TwoSum
@@ -52,6 +47,7 @@ def test_float32_compensated_rollout_tracks_float64_and_plain_float32_does_not()
     from hydrojax.dynamics import tool_position
     from hydrojax.rollout import compensates, rollout_jit
     from hydrojax.task import revolutions_for
+    from tuning.montecarlo import cast
 
     run = build.build(config.load(overrides={"task": {"revolutions": revolutions_for(0.3)}}))
     model, gains, q_d, rcfg = run.model, run.gains, run.ref.q_d[: PERIODS + 1], run.rcfg
@@ -61,7 +57,7 @@ def test_float32_compensated_rollout_tracks_float64_and_plain_float32_does_not()
     ref = tool(rollout_jit(model, gains, q_d, rcfg).q)
     diff = {}
     for name, cfg in (("compensated", rcfg), ("plain", dataclasses.replace(rcfg, compensated=False))):
-        traj = rollout_jit(*_f32((model, gains, q_d)), cfg)
+        traj = rollout_jit(*cast((model, gains, q_d), jnp.float32), cfg)
         assert traj.q.dtype == jnp.float32 and traj.P_L.dtype == jnp.float32, name
         assert not bool(traj.diverged), name
         diff[name] = float(jnp.max(jnp.linalg.norm(tool(traj.q.astype(jnp.float64)) - ref, axis=1))) * 1e3
