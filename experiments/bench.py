@@ -89,7 +89,7 @@ def _load(cache: str, dtype: str):
     z = np.load(cache, allow_pickle=False)
     cfg = config.load(overrides=json.loads(str(z["overrides"])))
     model = build.make_model(cfg)
-    gains = build.make_gains(cfg, model.n)
+    gains = build.make_gains(cfg, model.n, model.hyd)
     rcfg = build.make_rollout_config(cfg)
     ref = Reference(t=z["t"], p_d=z["p_d"], R_d=z["R_d"], q_d=z["q_d"])
     model, gains, ref = cast((model, gains, ref), np.float64 if dtype == "float64" else np.float32)
@@ -320,24 +320,29 @@ def pinocchio_loop(model, gains, q_d, rcfg, K: int):
     if pm.nq != pm.nv:
         raise ValueError("the Pinocchio baseline assumes 1-DOF joints with nq == nv")
 
-    def flow(x_v, P_L):  # eq. 1, smoothed as hydrojax.hydraulics.valve_flow
-        dP = P_s - np.tanh(x_v / x_eps) * P_L
-        return Cd_w * x_v * dP / (dP * dP + p_eps * p_eps) ** 0.25 / sq_rho
+    K_c0 = np.maximum(f(h.K_c) - C_tm, 0.0)  # the valve's null leakage (hydraulics.null_leakage)
+    x_c = np.maximum(2.0 * K_c0 * np.sqrt(rho * P_s) / Cd_w, 1e-12)
 
-    # start at rest at q_d[0], holding pressures (hydraulics.holding_state: closed form + 3 Newton)
+    def flow(x_v, P_L):  # eq. 1, smoothed as hydrojax.hydraulics.valve_flow, less the null leakage
+        dP = P_s - np.tanh(x_v / x_eps) * P_L
+        return Cd_w * x_v * dP / (dP * dP + p_eps * p_eps) ** 0.25 / sq_rho - K_c0 * P_L / (1.0 + (x_v / x_c) ** 2)
+
+    # start at rest at q_d[0], holding pressures (hydraulics.holding_state: closed form + 6 Newton)
     q = f(q_d[0]).copy()
     v = np.zeros_like(q)
     P_L = pin.computeGeneralizedGravity(pm, data, q) / etaND
     leak = C_tm * P_L
-    x_v = leak * sq_rho / (Cd_w * np.sqrt(np.maximum(P_s - np.abs(P_L), p_eps)))
+    x_v = np.maximum(f(h.K_c), C_tm) * P_L * sq_rho / (Cd_w * np.sqrt(np.maximum(P_s - np.abs(P_L), p_eps)))
     dg_min = 0.1 * Cd_w * np.sqrt(p_eps / rho)
-    for _ in range(3):
+    for _ in range(6):
         th = np.tanh(x_v / x_eps)
         dP = P_s - th * P_L
         s = dP * dP + p_eps * p_eps
         root = dP / s**0.25
         droot = (0.5 * dP * dP + p_eps * p_eps) / s**1.25
-        dQ = Cd_w / sq_rho * (root + x_v * droot * (-P_L * (1.0 - th * th) / x_eps))
+        g = 1.0 / (1.0 + (x_v / x_c) ** 2)
+        dQ = (Cd_w / sq_rho * (root + x_v * droot * (-P_L * (1.0 - th * th) / x_eps))
+              + 2.0 * K_c0 * P_L * x_v * g * g / x_c**2)
         x_v = x_v - (flow(x_v, P_L) - leak) / np.maximum(dQ, dg_min)
     u_prev = x_v / K_v
     e1 = e2 = e3 = np.zeros_like(q)

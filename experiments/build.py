@@ -11,7 +11,7 @@ import numpy as np
 
 import hydrojax
 from hydrojax.arm import DEFAULT_PARAMS, DEFAULT_URDF, build_model, default_task, gains_table, load_params, payload_of  # noqa: F401
-from hydrojax.controllers import Gains, check_gains
+from hydrojax.controllers import FEEDBACK, Gains, GainsFF, check_gains
 from hydrojax.rollout import RolloutConfig
 from hydrojax.path import PathTask, make_path_reference, read_path_csv, segments_path
 from hydrojax.task import CircleTask, Reference, make_reference
@@ -58,12 +58,17 @@ def _reason(err: BaseException) -> str:
     return str(err)
 
 
-def make_gains(cfg: dict, n: int) -> Gains:
+def make_gains(cfg: dict, n: int, hyd=None) -> Gains:
+    """The start ``Gains`` of [controller] (the arm's [gains] table where a key is empty), with the
+    feed-forward coefficients of [controller] feedforward (``ff``; empty: the default of
+    ``hydrojax.controllers.feedforward.default_coefficient`` from the actuators ``hyd``)."""
+    from hydrojax.controllers import feedforward
+
     c = cfg["controller"]
     arm_params = load_params(cfg["arm"]["params"] or DEFAULT_PARAMS)
     dflt = gains_table(arm_params) or gains_table()
     vals = {}
-    for key in Gains._fields:
+    for key in FEEDBACK:
         if not np.size(c[key]) and key not in dflt:
             raise ConfigError(f"controller.{key}: required (the arm's parameter table has no [gains] {key})")
         v = np.atleast_1d(np.asarray(c[key] if np.size(c[key]) else dflt[key], dtype=float))
@@ -72,7 +77,22 @@ def make_gains(cfg: dict, n: int) -> Gains:
         if v.shape != (n,):
             raise ConfigError(f"controller.{key}: expected 1 or {n} values, got {v.size}")
         vals[key] = jnp.asarray(v)
-    gains = Gains(**vals)
+    kind = c.get("feedforward", "none")
+    if np.size(c["ff"]) and kind == "none":
+        raise ConfigError("controller.ff: feed-forward coefficients given, but controller.feedforward is 'none' "
+                          "(set it to 'velocity' or 'model', or remove ff)")
+    if kind != "none":
+        v = np.atleast_1d(np.asarray(c["ff"], dtype=float)) if np.size(c["ff"]) else None
+        if v is None:
+            if hyd is None:
+                raise ValueError("make_gains: the default feed-forward coefficients need the actuators (hyd)")
+            v = np.asarray(feedforward.default_coefficient(kind, hyd), dtype=float)
+        elif v.size == 1:
+            v = np.full(n, v[0])
+        if v.shape != (n,):
+            raise ConfigError(f"controller.ff: expected 1 or {n} values, got {v.size}")
+        vals["ff"] = jnp.asarray(v)
+    gains = (GainsFF if "ff" in vals else Gains)(**vals)
     check_gains(gains, c["L"])
     return gains
 
@@ -128,7 +148,7 @@ def check(cfg: dict):
     the gains, the task (a tool path file read), the rollout config, the task's memory. Returns
     (model, task, rcfg)."""
     model = make_model(cfg)
-    make_gains(cfg, model.n)
+    make_gains(cfg, model.n, model.hyd)
     task, _ = make_task(cfg, model.n)
     rcfg = make_rollout_config(cfg)
     check_task_memory(task.duration, rcfg.L, model.n)
@@ -147,7 +167,8 @@ def truncate(ref: Reference, horizon: float, L: float) -> Reference:
     K = ref.q_d.shape[0] - 1
     k = min(K, max(1, int(round(horizon / L))))
     R_d = ref.R_d if ref.R_d.ndim == 2 else ref.R_d[: k + 1]
-    return Reference(t=ref.t[: k + 1], p_d=ref.p_d[: k + 1], R_d=R_d, q_d=ref.q_d[: k + 1])
+    return Reference(t=ref.t[: k + 1], p_d=ref.p_d[: k + 1], R_d=R_d, q_d=ref.q_d[: k + 1],
+                     ff=None if ref.ff is None else ref.ff[:k])
 
 
 def make_rollout_config(cfg: dict) -> RolloutConfig:
@@ -180,7 +201,7 @@ def build(cfg: dict) -> Run:
     """Everything a run needs; the IK of the reference is solved here (once)."""
     t0 = time.perf_counter()
     model = make_model(cfg)
-    gains = make_gains(cfg, model.n)
+    gains = make_gains(cfg, model.n, model.hyd)
     task, q_nom = make_task(cfg, model.n)
     rcfg = make_rollout_config(cfg)
     check_task_memory(task.duration, rcfg.L, model.n)
@@ -188,6 +209,12 @@ def build(cfg: dict) -> Run:
         ref = make_ref(model, task, rcfg.L, q_nom)
     except ValueError as err:
         raise ConfigError(f"task: {err}") from None
+    if rcfg.feedforward == "model":  # the nominal inversion along the task, once (the sampled plants' runs share it)
+        import jax
+
+        from hydrojax.controllers import feedforward
+
+        ref = ref._replace(ff=jax.jit(feedforward.basis, static_argnums=(0, 3))("model", model, ref.q_d, rcfg))
     return Run(model, gains, task, ref, rcfg, cfg, time.perf_counter() - t0)
 
 

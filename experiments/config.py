@@ -5,7 +5,7 @@ Sections: [arm], [plant], [controller], [task], [tuning] (with [tuning.weights],
 [montecarlo.params]).
 
 The library's dataclasses are the schema (``sections``): [plant] is ``PlantOptions``,
-[controller] ``RolloutConfig`` (kind, L, accel_filter_hz), the circle keys of [task]
+[controller] ``RolloutConfig`` (kind, L, accel_filter_hz, feedforward), the circle keys of [task]
 ``CircleTask``, the optimiser keys of [tuning] ``OptConfig``, [tuning.weights] ``LossWeights``,
 [tuning.robust] ``RobustConfig``, [montecarlo] ``StudyConfig``. Their keys' defaults are the fields' defaults, their values are checked by
 constructing the class (``make``, which the commands use to build them), and the class's
@@ -43,6 +43,9 @@ OWN = {
         "m_bar": [],  # empty: the arm's [gains] table (built-in: hydrojax/arms/hydraulic_arm.toml)
         "zeta": [],
         "omega_n": [],
+        # feed-forward coefficients per joint when feedforward is 'velocity' (k_ff [mA/(rad/s)]) or
+        # 'model' (scale [-]); empty: the actuator's 1/K_vel, or 1 (hydrojax.controllers.feedforward)
+        "ff": [],
     },
     "task": {  # radius, speed [deg/s], revolutions, ramp [s], plane: hydrojax.task.CircleTask
         # a tool path instead of the circle (hydrojax/path.py): a CSV file (t, x, y, z [s, m],
@@ -57,8 +60,8 @@ OWN = {
     "tuning": {  # the optimiser: tuning.optimise.OptConfig; experiments/tune.py
         "objective": "robust",  # one of OBJECTIVES: nominal loss + risk over sampled plants + stability margin, or nominal only
         "bound_factor": 10.0,  # box [g0/f, g0·f] around the start gains, unless lo/hi are given (tuning.params.make_bounds)
-        "lo": {"m_bar": [], "zeta": [], "omega_n": []},  # explicit lower bounds (1 or n values)
-        "hi": {"m_bar": [], "zeta": [], "omega_n": []},  # explicit upper bounds (1 or n values)
+        "lo": {"m_bar": [], "zeta": [], "omega_n": [], "ff": []},  # explicit lower bounds (1 or n values)
+        "hi": {"m_bar": [], "zeta": [], "omega_n": [], "ff": []},  # explicit upper bounds (1 or n values)
         "horizon": "full",  # one of HORIZONS: the whole task, or vmapped shorter windows
         "windows": 8,  # number of windows (horizon = 'windows')
         "window_s": 4.0,  # [s] length of each window
@@ -99,7 +102,8 @@ def sections() -> dict:
 
     return {
         "plant": (PlantOptions, same(PlantOptions)),
-        "controller": (RolloutConfig, {"kind": "controller", "L": "L", "accel_filter_hz": "accel_filter_hz"}),
+        "controller": (RolloutConfig, {"kind": "controller", "L": "L", "accel_filter_hz": "accel_filter_hz",
+                                       "feedforward": "feedforward"}),
         "task": (CircleTask, {k: k for k in ("radius", "speed", "revolutions", "ramp", "plane")}),
         "tuning": (OptConfig, same(OptConfig, "c1", "max_trials")),
         "tuning.weights": (LossWeights, same(LossWeights)),
@@ -328,7 +332,7 @@ def _validate(cfg):
         check_payload_mass(cfg["arm"]["payload"], "arm.payload")
     except ValueError as err:
         raise ConfigError(str(err)) from None
-    for key in ("m_bar", "zeta", "omega_n"):
+    for key in ("m_bar", "zeta", "omega_n", "ff"):
         vals = np.atleast_1d(np.asarray(cfg["controller"][key], dtype=float))
         if vals.size and not (np.all(np.isfinite(vals)) and np.all(vals > 0)):
             raise ConfigError(f"controller.{key}: every value must be finite and > 0, got {cfg['controller'][key]}")

@@ -343,3 +343,36 @@ def close_loop(rms_3d: dict, path):
     ax.legend(fontsize=8)
     ax.set_title("Gain sets on each hidden plant, whole task, encoder noise on (x: diverged)")
     return _save(fig, path)
+
+
+def front(rows: list, path):
+    """The accuracy–margin front of ``hydrojax tune --front``: per controller (feed-forward kind),
+    the held-out p95 of the max error and the nominal 3-D RMS error against the smallest phase
+    margin the tuned gains met along the task, each point labelled with its target; the default
+    gains of each controller as an open marker."""
+    fig, (a1, a2) = _subplots(1, 2, figsize=(11, 4.2))
+    kinds = list(dict.fromkeys(r["feedforward"] for r in rows))
+    for i, kind in enumerate(kinds):
+        rs = [r for r in rows if r["feedforward"] == kind and r.get("pm_met_deg") is not None]
+        if not rs:
+            continue
+        col = f"C{i}"
+        x = [r["pm_met_deg"] for r in rs]
+        for ax, key, lab in ((a1, "heldout_max_p95_mm", "held-out p95 of max error [mm]"),
+                             (a2, "nominal_rms_3d_mm", "nominal 3-D RMS error [mm]")):
+            y = [r.get(key) for r in rs]
+            ax.plot(x, [np.nan if v is None else v for v in y], "o-", color=col, label=f"feed-forward {kind}")
+            for xi, yi, r in zip(x, y, rs):
+                if yi is not None:
+                    ax.annotate(f"{r['pm_target_deg']:g}°", (xi, yi), textcoords="offset points", xytext=(4, 4),
+                                fontsize=7, color=col)
+            d = rs[0].get("defaults", {})
+            if d.get(key) is not None and d.get("pm_met_deg") is not None:
+                ax.plot([d["pm_met_deg"]], [d[key]], "s", mfc="none", color=col, label=f"defaults ({kind})")
+            ax.set_xlabel("smallest phase margin met along the task [deg]")
+            ax.set_ylabel(lab)
+            ax.set_yscale("log")
+            ax.grid(True, which="both", alpha=0.3)
+    a1.legend(fontsize=8)
+    a1.set_title("accuracy against margin: pick a point")
+    return _save(fig, path)

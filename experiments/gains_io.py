@@ -1,4 +1,5 @@
-"""Gains on disk: ``gains.json`` with m̄, ζ, ω_n and the equivalent PID gains at L (eq. 9),
+"""Gains on disk: ``gains.json`` with m̄, ζ, ω_n and the equivalent PID gains at L (eq. 9), and
+the feed-forward (its kind and per-joint coefficients ``ff``, ``hydrojax.controllers.feedforward``),
 ready for a real controller; and reading it back with validation."""
 
 from __future__ import annotations
@@ -9,7 +10,8 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from hydrojax.controllers import Gains, check_gains, tdc_to_pid
+from hydrojax.controllers import FEEDBACK, Gains, check_gains, tdc_to_pid, with_ff
+from hydrojax.controllers import feedforward as ff_
 
 UNITS = {
     "m_bar": "mA/(rad/s^2) (prismatic joint: mA/(m/s^2))",
@@ -22,36 +24,51 @@ UNITS = {
 }
 
 
-def gains_to_json(gains: Gains, L: float, joint_names=None, **extra) -> dict:
+FF_LAWS = {
+    "velocity": "u_ff(k) = ff * (q_d(k+1) - q_d(k)) / L, added to u(k) (the feedback memory keeps u(k) - u_ff(k))",
+    "model": "u_ff(k) = ff * (valve current of the nominal model's inversion at q_d(k)), added to u(k)",
+}
+
+
+def gains_to_json(gains: Gains, L: float, joint_names=None, feedforward: str = "none", **extra) -> dict:
+    """The JSON object of a gain set: m̄, ζ, ω_n, their PID form at L, L, the joints, the units and
+    the law; with a feed-forward ('velocity' or 'model') its kind, coefficients ``ff`` and law."""
     pid = tdc_to_pid(gains, L)
-    out = {k: np.asarray(v, dtype=float).tolist() for k, v in gains._asdict().items()}
+    out = {k: np.asarray(getattr(gains, k), dtype=float).tolist() for k in FEEDBACK}
     out.update({k: np.asarray(v, dtype=float).tolist() for k, v in pid._asdict().items()})
     out["L"] = float(L)
     if joint_names is not None:
         out["joints"] = list(joint_names)
-    out["units"] = UNITS
+    out["units"] = dict(UNITS)
     out["law"] = "u(k) = u(k-1) + L*Kd*[(e1-2e2+e3)/L^2 + (Kp/Kd)(e1-e2)/L + (Ki/Kd) e1], e = q_d - q (paper eq. 8, 9)"
+    out["feedforward"] = feedforward
+    if feedforward != "none":
+        out["ff"] = np.asarray(gains.ff, dtype=float).tolist()
+        out["units"]["ff"] = ff_.UNITS[feedforward]
+        out["ff_law"] = FF_LAWS[feedforward]
     out.update(extra)
     return out
 
 
-def save_gains(path, gains: Gains, L: float, joint_names=None, **extra) -> str:
+def save_gains(path, gains: Gains, L: float, joint_names=None, feedforward: str = "none", **extra) -> str:
     """Atomic strict-JSON write of ``gains_to_json`` to ``path``."""
     from experiments import safety
 
-    safety.write_json(path, gains_to_json(gains, L, joint_names, **extra))
+    safety.write_json(path, gains_to_json(gains, L, joint_names, feedforward, **extra))
     return str(path)
 
 
 def gains_for(run, path) -> Gains:
-    """The gains of a command's ``--gains`` file, checked against the run's arm (n joints) and
-    sampling time, or the run's own (config or default) gains without one."""
-    return load_gains(path, run.model.n, run.rcfg.L) if path else run.gains
+    """The gains of a command's ``--gains`` file, checked against the run's arm (n joints),
+    sampling time and feed-forward, or the run's own (config or default) gains without one."""
+    return load_gains(path, run.model.n, run.rcfg.L, run.rcfg.feedforward) if path else run.gains
 
 
-def load_gains(path, n: int, L: float | None = None) -> Gains:
-    """Read m̄, ζ, ω_n (n,) from a gains.json; ValueError naming the file and key on bad content
-    (FileNotFoundError when it is missing)."""
+def load_gains(path, n: int, L: float | None = None, feedforward: str | None = None) -> Gains:
+    """Read m̄, ζ, ω_n (n,) (and ``ff`` with a feed-forward) from a gains.json; ValueError naming
+    the file and key on bad content, and when the file's feed-forward ('none' when it names
+    none) is not the run's ``feedforward`` (None: take the file's) (FileNotFoundError when it is
+    missing)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"gains file not found: {path}" + (" (a folder)" if path.is_dir() else ""))
@@ -63,8 +80,15 @@ def load_gains(path, n: int, L: float | None = None) -> Gains:
         raise ValueError(f"{path}: not valid JSON (not UTF-8 text: {err.reason} at byte {err.start})") from None
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a JSON object with m_bar, zeta, omega_n, got {type(data).__name__}")
-    vals = {key: _numbers(path, data, key, n, required=True) for key in Gains._fields}
-    gains = Gains(**{k: jnp.asarray(v) for k, v in vals.items()})
+    vals = {key: _numbers(path, data, key, n, required=True) for key in FEEDBACK}
+    kind = data.get("feedforward", "none")
+    if kind not in ff_.FEEDFORWARDS:
+        raise ValueError(f"{path}: feedforward must be one of {', '.join(map(repr, ff_.FEEDFORWARDS))}, got {kind!r}")
+    if feedforward is not None and kind != feedforward:
+        raise ValueError(f"{path}: made for feed-forward {kind!r}, but the config's controller.feedforward is "
+                         f"{feedforward!r}: set controller.feedforward = {kind!r}, or use gains made for {feedforward!r}")
+    ff = _numbers(path, data, "ff", n, required=kind != "none") if kind != "none" else None
+    gains = with_ff(Gains(**{k: jnp.asarray(v) for k, v in vals.items()}), None if ff is None else jnp.asarray(ff))
     file_L = data.get("L", 1e-3 if L is None else L)
     if isinstance(file_L, bool) or not isinstance(file_L, (int, float)) or not (0 < file_L < 1e3):
         raise ValueError(f"{path}: L must be a number of seconds > 0, got {file_L!r}")

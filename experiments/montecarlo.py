@@ -190,6 +190,7 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
     if horizon > 0:
         K = min(K, int(round(horizon / run.rcfg.L)))
     q_d, p_d = run.ref.q_d[: K + 1], run.ref.p_d[: K + 1]
+    ff = None if run.ref.ff is None else run.ref.ff[:K]  # the nominal plant's feed-forward basis ('model')
     rcfg = build.study_rcfg(run.rcfg, cfg)
     opts = rcfg.plant
     devices = jax.devices()[: args.devices] if args.devices else jax.devices()
@@ -206,7 +207,7 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
     # the closed loop in the study's dtype: the float64 plants, reference and noise rounded to
     # float32 (so plant i is the float64 study's plant i); the certificate stays float64
     loop_dtype = np.float32 if f32 else np.float64
-    loop_models, loop_q_d, loop_p_d = mc.cast((models, q_d, p_d), loop_dtype)
+    loop_models, loop_q_d, loop_p_d, loop_ff = mc.cast((models, q_d, p_d, ff), loop_dtype)
 
     results = {}
     # Ctrl-C at any moment (under interrupt.watching(): the first one only sets a flag, except inside
@@ -221,7 +222,7 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
                 say(f"  [{label}] {done}/{total} plants, chunk {dt:.2f} s, elapsed {time.perf_counter() - t0:.1f} s")
 
             res = mc.evaluate(loop_models, axes, mc.cast(gains, loop_dtype), loop_q_d, loop_p_d, rcfg, keys,
-                              chunk=chunk, mesh=mesh, noise=study.encoder_noise, progress=progress)
+                              chunk=chunk, mesh=mesh, noise=study.encoder_noise, progress=progress, ff=loop_ff)
             if res["interrupted"] or interrupt.requested():  # during the evaluation, or after its last plant
                 stopped = {"gain_set": label, "plants_done": res["plants_done"],
                            "during": "evaluation" if res["interrupted"] else "after the evaluation"}
@@ -310,7 +311,7 @@ def _write(args, out, results, gain_sets, factors, spec, stopped, run, rcfg, opt
         res = r["res"]
         doc["gain_sets"][label] = {
             "plants_done": res["plants_done"],
-            "gains": gains_io.gains_to_json(gain_sets[label], rcfg.L, run.model.body.joint_names),
+            "gains": gains_io.gains_to_json(gain_sets[label], rcfg.L, run.model.body.joint_names, rcfg.feedforward),
             "summary": r["summary"],
             "timing": {"wall_s": r["wall_s"], "compile_and_first_chunk_s": r["compile_and_first_chunk_s"],
                        "plant_steps": r["plant_steps"], "plant_steps_per_s": r["plant_steps_per_s"],

@@ -42,7 +42,7 @@ def gains_table(gains_json: dict) -> str:
     """Per-joint m̄, ζ, ω_n and Kp, Ki, Kd as a text table."""
     from hydrojax.controllers import Gains, PIDGains
 
-    keys = (*Gains._fields, *PIDGains._fields)
+    keys = (*(k for k in Gains._fields if k in gains_json), *PIDGains._fields)
     n = len(gains_json["m_bar"])
     lines = ["joint | " + " | ".join(f"{k:>10}" for k in keys)]
     for j in range(n):

@@ -68,7 +68,7 @@ def _run(args, cfg, out: Path) -> int:
         print(report.phases_table({"hydrojax": res}))
     print(report.behaviour_text(res["behaviour"]))
     print(f"saturated periods: {res['saturated_periods']} of {K}")
-    gj = gains_io.gains_to_json(gains, run.rcfg.L, run.model.body.joint_names)
+    gj = gains_io.gains_to_json(gains, run.rcfg.L, run.model.body.joint_names, run.rcfg.feedforward)
     print(report.gains_table(gj))
 
     results = {
@@ -84,7 +84,7 @@ def _run(args, cfg, out: Path) -> int:
         "config": cfg,
     }
     safety.write_json(out / "results.json", results, with_provenance=True)
-    gains_io.save_gains(out / "gains.json", gains, run.rcfg.L, run.model.body.joint_names)
+    gains_io.save_gains(out / "gains.json", gains, run.rcfg.L, run.model.body.joint_names, run.rcfg.feedforward)
     written = [str(out / "results.json"), str(out / "gains.json")]
     if args.log:
         from hydrojax import plant, runlog

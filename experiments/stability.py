@@ -72,7 +72,7 @@ def _run(args, cfg, out: Path) -> int:
     if args.hunting_points:
         rep["hunting"] = valve_hunting(run, gains, args.hunting_points)
     rep["wall_s"] = time.perf_counter() - t0
-    rep["gains"] = gains_io.gains_to_json(gains, run.rcfg.L, run.model.body.joint_names)
+    rep["gains"] = gains_io.gains_to_json(gains, run.rcfg.L, run.model.body.joint_names, run.rcfg.feedforward)
     print(report_text(rep))
     safety.write_json(out / "stability.json", rep, with_provenance=True)
     w = rep["worst"]

@@ -53,7 +53,7 @@ def heldout(run, cfg: dict, gain_sets: dict, say=print) -> dict:
     out = {}
     for label, g in gain_sets.items():
         t0 = time.perf_counter()
-        res = mc.evaluate(models, axes, g, run.ref.q_d, run.ref.p_d, mrcfg, keys, chunk=64, mesh=mesh,
+        res = mc.evaluate(models, axes, g, run.ref.q_d, run.ref.p_d, mrcfg, keys, chunk=64, mesh=mesh, ff=run.ref.ff,
                           noise=cfg["montecarlo"]["encoder_noise"])
         out[label] = mc.summarise(res, run.model.body.joint_names, mrcfg.e_guard)
         out[label]["wall_s"] = time.perf_counter() - t0
@@ -117,6 +117,14 @@ def main(argv=None) -> int:
     ap.add_argument("--heldout", type=int, default=None,
                     help="held-out Monte Carlo plants (default [tuning.heldout] plants; 0: none)")
     ap.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz")
+    ap.add_argument("--front", action="store_true",
+                    help="the accuracy-margin front: the robust tune at each phase-margin target of --front-pm, "
+                         "every joint held to it (and to [tuning.robust] gm_target_db), for each controller of "
+                         "--front-feedforward; writes DIR/front.json, DIR/front.png and one folder per point")
+    ap.add_argument("--front-pm", default=",".join(f"{x:g}" for x in FRONT_PM_DEG),
+                    help="phase-margin targets [deg] of --front, comma-separated (default %(default)s)")
+    ap.add_argument("--front-feedforward", default=",".join(FRONT_FEEDFORWARDS),
+                    help="controllers of --front ([controller] feedforward), comma-separated (default %(default)s)")
     args = ap.parse_args(argv)
 
     from experiments.cli import set_xla_flags, started
@@ -130,8 +138,122 @@ def main(argv=None) -> int:
         over["objective"] = args.objective
     if args.heldout is not None:
         over["heldout"], flags["tuning.heldout.plants"] = {"plants": args.heldout}, "--heldout"
+    front_pm, front_ff = parse_front(args, ap)
     with started("tune", args, overrides={"tuning": over} if over else None, flags=flags) as (cfg, out):
+        if args.front:
+            return run_front(args, cfg, out, front_pm, front_ff)
         return _run(args, cfg, out, t_start)
+
+
+FRONT_PM_DEG = (30.0, 40.0, 45.0, 50.0, 60.0)  # [deg] the phase-margin targets of --front
+FRONT_FEEDFORWARDS = ("none", "velocity")
+
+
+def parse_front(args, ap):
+    """(pm targets, feed-forward kinds) of --front-pm and --front-feedforward; ``ap.error`` (exit 2)
+    on a bad list, and on --front with --resume or --objective nominal."""
+    from hydrojax.controllers.feedforward import FEEDFORWARDS
+
+    try:
+        pm = tuple(float(x) for x in args.front_pm.split(","))
+    except ValueError:
+        ap.error(f"--front-pm: expected comma-separated numbers [deg], got {args.front_pm!r}")
+    if not pm or not all(0 < x < 90 for x in pm):
+        ap.error(f"--front-pm: every target must be in (0, 90) deg, got {args.front_pm!r}")
+    ff = tuple(x.strip() for x in args.front_feedforward.split(","))
+    if not ff or any(x not in FEEDFORWARDS for x in ff):
+        ap.error(f"--front-feedforward: each must be one of {', '.join(FEEDFORWARDS)}, got {args.front_feedforward!r}")
+    if args.front and args.resume:
+        ap.error("--front runs several tunes from the start gains: it does not --resume")
+    if args.front and args.objective == "nominal":
+        ap.error("--front holds the loop margins with the robust objective's hinges: not with --objective nominal")
+    return pm, ff
+
+
+def front_row(kind: str, pm_target: float, results: dict) -> dict:
+    """One point of the front from a tune's results.json: the nominal 3-D RMS and max error of the
+    tuned gains, the held-out p50/p95/p99 of the max error (largest axis) and the fraction under
+    2 mm, the smallest phase and gain margin met over the joints along the task; and the same of
+    the default gains ('defaults')."""
+    def point(tab, held, stab):
+        lm = (stab or {}).get("loop_margins", {}).get("min_along_task", {})
+        pms = [v["pm_deg"]["value"] for v in lm.values() if v.get("pm_deg")]
+        gms = [v["gm_db"]["value"] for v in lm.values() if v.get("gm_db")]
+        e = (tab or {}).get("errors_mm", {})
+        mx = held.get("max", {}).get("any", {}) if held else {}
+        return {"nominal_rms_3d_mm": e.get("rms_3d"), "nominal_max_mm": max(e["max"].values()) if e.get("max") else None,
+                "heldout_max_p50_mm": mx.get("median"), "heldout_max_p95_mm": mx.get("p95"),
+                "heldout_max_p99_mm": mx.get("p99"),
+                "heldout_under_2mm": held.get("frac_max_under_2mm") if held else None,
+                "heldout_diverged": held.get("diverged_fraction") if held else None,
+                "pm_met_deg": min(pms) if pms else None, "gm_met_db": min(gms) if gms else None}
+
+    held = results.get("heldout", {})
+    row = {"feedforward": kind, "pm_target_deg": pm_target,
+           **point(results.get("after"), held.get("after (tuned)"), results.get("stability", {}).get("after")),
+           "defaults": point(results.get("before"), held.get("before (Chang & Jung)"),
+                             results.get("stability", {}).get("before")),
+           "stopped": results.get("training", {}).get("stopped"), "iterations": results.get("training", {}).get("iterations")}
+    tuned = results.get("training", {})
+    row["gains"] = tuned.get("gains")
+    return row
+
+
+def front_table(rows: list) -> str:
+    def f(x, fmt=".3f"):
+        return "-" if x is None else format(x, fmt)
+
+    head = (f"{'feed-forward':<12} {'PM target':>9} | {'RMS 3-D':>8} {'max':>7} | {'held-out max p50':>16} {'p95':>7} "
+            f"{'p99':>7} {'<2mm':>5} | {'PM met':>7} {'GM met':>7}")
+    lines = [head, "-" * len(head)]
+    shown = set()
+    for r in rows:
+        for label, p in ((f"{r['pm_target_deg']:g}", r), ("defaults", r["defaults"])):
+            if label == "defaults" and r["feedforward"] in shown:
+                continue
+            lines.append(f"{r['feedforward']:<12} {label:>9} | {f(p['nominal_rms_3d_mm'], '.4f'):>8} "
+                         f"{f(p['nominal_max_mm']):>7} | {f(p['heldout_max_p50_mm']):>16} {f(p['heldout_max_p95_mm']):>7} "
+                         f"{f(p['heldout_max_p99_mm']):>7} {f(p['heldout_under_2mm'], '.2f'):>5} | "
+                         f"{f(p['pm_met_deg'], '.1f'):>7} {f(p['gm_met_db'], '.2f'):>7}")
+        shown.add(r["feedforward"])
+    return "\n".join(lines)
+
+
+def run_front(args, cfg: dict, out: Path, pm_targets, kinds) -> int:
+    """``--front``: for each feed-forward kind and phase-margin target, the default robust tune
+    (``_run``) with every joint held to the target (``loop_margin_floor = 'target'``: the front
+    says what a margin costs, so no joint keeps the start gains' smaller margin), written to
+    DIR/<kind>_pm<target>/; the table of ``front_row``s after each point (DIR/front.json, written
+    as it grows: nothing done is lost), and DIR/front.png. Exit 3 when a point's tuned gains
+    diverged on the whole task."""
+    import copy
+
+    from experiments import figures, safety
+
+    rows, worst = [], 0
+    for kind in kinds:
+        for pm in pm_targets:
+            c = copy.deepcopy(cfg)
+            if c["controller"].get("feedforward", "none") != kind:
+                c["controller"]["ff"] = []
+            c["controller"]["feedforward"] = kind
+            c["tuning"]["robust"] = {**c["tuning"]["robust"], "pm_target_deg": pm, "loop_margin_floor": "target"}
+            sub = out / f"{kind}_pm{pm:g}"
+            sub.mkdir(parents=True, exist_ok=True)
+            print(f"\n=== front: feed-forward {kind}, phase-margin target {pm:g} deg ({sub}) ===", flush=True)
+            worst = max(worst, _run(args, c, sub, time.perf_counter()))
+            results = json.loads((sub / "results.json").read_text(encoding="utf-8"))
+            results.setdefault("training", {})["gains"] = json.loads((sub / "gains.json").read_text(encoding="utf-8"))
+            rows.append(front_row(kind, pm, results))
+            safety.write_json(out / "front.json", {"rows": rows, "pm_targets_deg": list(pm_targets),
+                                                   "gm_target_db": c["tuning"]["robust"].get("gm_target_db", 6.0),
+                                                   "feedforward": list(kinds)}, with_provenance=True)
+    print("\naccuracy-margin front (nominal whole task; held-out plants' max error on any axis; margins: the smallest "
+          "over the joints along the task)")
+    print(front_table(rows))
+    figures.front(rows, out / "front.png")
+    print(f"\nwrote {out}/front.json, front.png and one folder per point")
+    return worst
 
 
 def _run(args, cfg, out: Path, t_start: float) -> int:
@@ -158,7 +280,8 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     ev0 = metrics.evaluate(run.model, run.gains, run.ref, run.rcfg, ramp_s=run.task.ramp)
     tab0, e0 = ev0.table, ev0.errors_mm
     eval_before_s = time.perf_counter() - t0
-    loss_fn, horizon = objective.nominal_loss(run.model, run.ref, run.rcfg, bounds, weights, **build.horizon(tcfg))
+    loss_fn, horizon = objective.nominal_loss(run.model, run.ref, run.rcfg, bounds, weights, **build.horizon(tcfg),
+                                              gains0=run.gains)
     robust_desc, compiled = None, None
     if tcfg["objective"] == "robust":  # its terms compiled and run side by side (tuning.grad.value_and_grad_parts)
         spec, mrcfg = build.montecarlo_setup(run, cfg)
@@ -191,9 +314,9 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     gains1 = params.to_gains(res.best_theta, bounds)
     print(f"stopped by: {res.stopped} after {res.iterations} iterations, {res.evaluations} evaluations, {train_s:.0f} s")
     L = run.rcfg.L
-    start = {k: np.asarray(v).tolist() for k, v in run.gains._asdict().items()}
+    start = {k: np.asarray(v).tolist() for k, v in run.gains._asdict().items() if v is not None}
     # the work so far, written before the reports: a Ctrl-C from here on keeps the tuned gains
-    gains_io.save_gains(out / "gains.json", gains1, L, run.model.body.joint_names, start=start)
+    gains_io.save_gains(out / "gains.json", gains1, L, run.model.body.joint_names, run.rcfg.feedforward, start=start)
     per_it = res.history["seconds"]
     results = {
         "before": tab0, "after": None, "stability": {}, "heldout": {}, "held_joints": [],

@@ -199,11 +199,11 @@ def default_gains(n: int = 6, params: dict | None = None):
     """The arm's default TDC ``Gains`` ((n,) each) from its [gains] table (``gains_table``; one
     value: the same on every joint). ValueError when a gain is missing or has neither 1 nor n
     values."""
-    from hydrojax.controllers import Gains
+    from hydrojax.controllers import FEEDBACK, Gains
 
     table = gains_table(params)
     vals = {}
-    for key in Gains._fields:
+    for key in FEEDBACK:
         if key not in table:
             raise ValueError(f"[gains] {key}: missing")
         v = np.atleast_1d(np.asarray(table[key], dtype=float))

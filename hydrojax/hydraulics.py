@@ -18,6 +18,16 @@ Smoothing of the orifice law (eq. 1), chosen so that values and gradients exist 
     after an integration overshoot) it is negative, i.e. the flow reverses, which physically
     pushes P_L back inside (−P_s, P_s). The unsmoothed root would be NaN there.
 Both smoothing widths can be overridden per call (``x_eps``, ``p_eps``).
+
+Null leakage (``null_leakage``): a critically lapped servo valve leaks across its lands at null
+(radial clearance), so its flow-pressure coefficient there is not 0 but K_c0 = K_c − C_tm, the
+valve part of the table's linearised K_c (Merritt, *Hydraulic Control Systems*, 1967, §5.4: the
+null leakage coefficient of a practical critical-centre valve; the table's K_c comes from the
+class's null pressure gain K_p = K_q0/K_c0). ``valve_flow`` subtracts K_c0 P_L / (1 + (x_v/x_c)²):
+the leakage path closes as the metering edge opens, over the opening x_c = 2 K_c0 sqrt(ρ P_s)/C_d w
+at which the orifice's own coefficient C_d w |x_v| / (2 sqrt(ρ P_s)) equals K_c0. At null the
+nonlinear valve then has exactly the linearised valve's K_c − C_tm; away from null the orifice's
+coefficient takes over (``valve_coefficients`` gives both).
 """
 
 from __future__ import annotations
@@ -61,8 +71,25 @@ def _default_eps(hyd: Hydraulics, x_eps, p_eps):
     return x_eps, p_eps
 
 
+def null_leakage(hyd: Hydraulics) -> tuple[Array, Array]:
+    """(K_c0 (n,) [m³/(s Pa)], x_c (n,) [m]): the valve's null leakage coefficient K_c0 =
+    max(K_c − C_tm, 0) and the opening x_c = 2 K_c0 sqrt(ρ P_s)/(C_d w) over which its leakage
+    path closes (module doc). x_c is floored at 1e-12 m so that K_c0 = 0 (no null leakage)
+    stays finite."""
+    K_c0 = jnp.maximum(hyd.K_c - hyd.C_tm, 0.0)
+    x_c = jnp.maximum(2.0 * K_c0 * jnp.sqrt(hyd.rho * hyd.P_s) / hyd.Cd_w, 1e-12)
+    return K_c0, x_c
+
+
+def _leak_shape(x_v, x_c):
+    """g(x_v) = 1 / (1 + (x_v/x_c)²): 1 at null, → 0 as the spool opens."""
+    r = x_v / x_c
+    return 1.0 / (1.0 + r * r)
+
+
 def valve_flow(hyd: Hydraulics, x_v: Array, P_L: Array, *, x_eps=None, p_eps=None) -> Array:
-    """Load flow of the servo valve, paper eq. 1 (smoothed): Q_L = C_d w x_v sqrt((P_s − sgn(x_v) P_L)/ρ).
+    """Load flow of the servo valve, paper eq. 1 (smoothed) less the null leakage (module doc):
+    Q_L = C_d w x_v sqrt((P_s − sgn(x_v) P_L)/ρ) − K_c0 P_L / (1 + (x_v/x_c)²).
 
     Args:
         hyd: actuator parameters (uses P_s, rho, Cd_w; K_v, u_max for the default x_eps).
@@ -77,14 +104,16 @@ def valve_flow(hyd: Hydraulics, x_v: Array, P_L: Array, *, x_eps=None, p_eps=Non
     """
     x_eps, p_eps = _default_eps(hyd, x_eps, p_eps)
     dP = hyd.P_s - _smooth_sign(x_v, x_eps) * P_L
-    return hyd.Cd_w * x_v * _signed_sqrt(dP, p_eps) / jnp.sqrt(hyd.rho)
+    K_c0, x_c = null_leakage(hyd)
+    return hyd.Cd_w * x_v * _signed_sqrt(dP, p_eps) / jnp.sqrt(hyd.rho) - K_c0 * P_L * _leak_shape(x_v, x_c)
 
 
 def valve_coefficients(hyd: Hydraulics, x_v0: Array, P_L0: Array) -> tuple[Array, Array]:
-    """Flow gain and flow-pressure coefficient of eq. 2 at an operating point, from the exact eq. 1.
+    """Flow gain and flow-pressure coefficient of eq. 2 at an operating point, from the exact eq. 1
+    with the null leakage K_c0 P_L g(x_v), g = 1/(1 + (x_v/x_c)²) (``null_leakage``):
 
-        K_q = ∂Q_L/∂x_v = C_d w sqrt((P_s − sgn(x_v0) P_L0)/ρ)
-        K_c = −∂Q_L/∂P_L = C_d w |x_v0| / (2 sqrt(ρ (P_s − sgn(x_v0) P_L0)))
+        K_q = ∂Q_L/∂x_v = C_d w sqrt((P_s − sgn(x_v0) P_L0)/ρ) + 2 K_c0 P_L0 x_v0 g² / x_c²
+        K_c = −∂Q_L/∂P_L = C_d w |x_v0| / (2 sqrt(ρ (P_s − sgn(x_v0) P_L0))) + K_c0 g(x_v0)
 
     Args:
         hyd: actuator parameters (P_s, rho, Cd_w).
@@ -94,14 +123,17 @@ def valve_coefficients(hyd: Hydraulics, x_v0: Array, P_L0: Array) -> tuple[Array
     Returns:
         K_q: (n,) [m²/s] flow gain; at x_v0 = 0 (where eq. 1 has a kink in x_v if P_L0 ≠ 0) sgn(0)
             = 0 is used, giving the null-point gain C_d w sqrt(P_s/ρ).
-        K_c: (n,) [m³/(s Pa)] valve flow-pressure coefficient (leakage not included).
+        K_c: (n,) [m³/(s Pa)] valve flow-pressure coefficient, the null leakage included (K_c0 at
+            null), the actuator's leakage C_tm not.
         The pressure drop P_s − sgn(x_v0) P_L0 is floored at 1e-4·P_s, so the result stays finite
         (but is no longer the exact derivative) outside the valid range |P_L0| < P_s.
     """
     dP = jnp.maximum(hyd.P_s - jnp.sign(x_v0) * P_L0, P_EPS_REL * hyd.P_s)
     K_q = hyd.Cd_w * jnp.sqrt(dP / hyd.rho)
     K_c = hyd.Cd_w * jnp.abs(x_v0) / (2.0 * jnp.sqrt(hyd.rho * dP))
-    return K_q, K_c
+    K_c0, x_c = null_leakage(hyd)
+    g = _leak_shape(x_v0, x_c)
+    return K_q + 2.0 * K_c0 * P_L0 * x_v0 * g * g / (x_c * x_c), K_c + K_c0 * g
 
 
 def null_flow_gain(hyd: Hydraulics) -> Array:
@@ -232,12 +264,12 @@ def holding_state(hyd: Hydraulics, tau: Array, *, flow: str = "nonlinear", direc
     """Equilibrium at rest (v = 0) producing joint torque ``tau``: inverse of eq. 5, then flow = leakage.
 
         P_L = tau / (η N D)        (eq. 5; at rest the directional efficiency is η^0 = 1: tau / (N D))
-        nonlinear: C_d w x_v sqrt((P_s − |P_L|)/ρ) = C_tm P_L   (eq. 1 = eq. 3 at rest)
-                   ⇒ x_v = C_tm P_L sqrt(ρ) / (C_d w sqrt(P_s − |P_L|))
+        nonlinear: Q_L(x_v, P_L) = C_tm P_L                    (eq. 1 = eq. 3 at rest)
+                   ⇒ x_v ≈ K_c P_L sqrt(ρ) / (C_d w sqrt(P_s − |P_L|))   (the null leakage's full K_c)
         linear:    K_q0 x_v = K_c P_L                           (eq. 4 at rest)
 
-    The nonlinear closed form is exact for the unsmoothed eq. 1. It is then polished by three
-    Newton steps on the smoothed ``valve_flow`` (same x_eps, p_eps), so that the nonlinear
+    The nonlinear closed form (exact for the unsmoothed eq. 1 with the null leakage at its null
+    value) is polished by six Newton steps on the smoothed ``valve_flow`` (same x_eps, p_eps), so that the nonlinear
     ``pressure_rate`` is 0 at (x_v, P_L, v = 0) to rounding: the smooth sign tanh(x_v/x_eps)
     matters here because the leakage-balancing opening is below x_eps for |P_L| ≲ 2 % of P_s with
     typical leakage. The correction is below 1e-3 of x_v; without it a rollout would start with a
@@ -262,8 +294,8 @@ def holding_state(hyd: Hydraulics, tau: Array, *, flow: str = "nonlinear", direc
         return P_L, hyd.K_c * P_L / null_flow_gain(hyd)
     leak = hyd.C_tm * P_L
     root = jnp.sqrt(jnp.maximum(hyd.P_s - jnp.abs(P_L), p_eps))
-    x_v = leak * jnp.sqrt(hyd.rho) / (hyd.Cd_w * root)
-    return P_L, spool_for_flow(hyd, leak, P_L, x_v, 3, x_eps=x_eps, p_eps=p_eps)
+    x_v = jnp.maximum(hyd.K_c, hyd.C_tm) * P_L * jnp.sqrt(hyd.rho) / (hyd.Cd_w * root)
+    return P_L, spool_for_flow(hyd, leak, P_L, x_v, 6, x_eps=x_eps, p_eps=p_eps)
 
 
 def spool_for_flow(hyd: Hydraulics, Q: Array, P_L: Array, x0: Array, iterations: int, *, x_eps=None,

@@ -235,9 +235,9 @@ class Evaluation(NamedTuple):
 def evaluate(model, gains, ref: Reference, rcfg, ramp_s: float | None = None, noise=None) -> Evaluation:
     """Roll out ``gains`` (``Gains``, (n,) each) on ``model`` along the task ``ref`` with the loop
     choices ``rcfg`` (``hydrojax.rollout.rollout_jit``; ``noise``: its optional (K, n) encoder
-    noise) and summarise it (``table1``, with the ramp / steady phases when ``ramp_s`` > 0).
+    noise; ``ref.ff``: the feed-forward basis) and summarise it (``table1``, with the ramp / steady phases when ``ramp_s`` > 0).
     Compile and run time are measured apart: the rollout is compiled ahead of time."""
-    args = (model, gains, ref.q_d, rcfg) + (() if noise is None else (noise,))
+    args = (model, gains, ref.q_d, rcfg, noise, ref.ff)
     t0 = time.perf_counter()
     compiled = rollout_jit.lower(*args).compile()
     t1 = time.perf_counter()

@@ -33,6 +33,8 @@ import jax.numpy as jnp
 
 from hydrojax import hydraulics, integrators, plant, sensors
 from hydrojax.controllers import DEFAULT_ACCEL_FILTER_HZ, KINDS, Gains, Kind, make_controller
+from hydrojax.controllers import feedforward as ff_
+from hydrojax.controllers.feedforward import FEEDFORWARDS, FeedForward
 from hydrojax.types import Model, PlantOptions, PlantState
 
 
@@ -54,6 +56,8 @@ class RolloutConfig:
     compensated: a rollout in a float type narrower than float64 (float32) sums the joint
         positions in compensated arithmetic (``compensates``; False: plain sums, to compare).
         Float64 rollouts never do: their numbers are the same either way.
+    feedforward: 'none' (the paper's controller), 'velocity' or 'model': the feed-forward current
+        c ⊙ b(k) added to the law's output (``hydrojax.controllers.feedforward``; c = ``Gains.ff``).
     """
 
     controller: Kind = "tdc"
@@ -66,10 +70,13 @@ class RolloutConfig:
     e_guard: float = 0.2
     accel_filter_hz: float = DEFAULT_ACCEL_FILTER_HZ
     compensated: bool = True
+    feedforward: FeedForward = "none"
 
     def __post_init__(self):
         if not self.L > 0:
             raise ValueError(f"L (sampling time) must be > 0 s, got {self.L}")
+        if self.feedforward not in FEEDFORWARDS:
+            raise ValueError(f"feedforward must be one of {', '.join(map(repr, FEEDFORWARDS))}, got {self.feedforward!r}")
         if self.controller not in KINDS:
             raise ValueError(f"controller must be one of {KINDS}, got {self.controller!r}")
         if not self.accel_filter_hz > 0 or (self.controller == "tdc_accel" and not self.accel_filter_hz < 0.5 / self.L):
@@ -159,23 +166,27 @@ def compensates(cfg: RolloutConfig, dtype) -> bool:
     return cfg.compensated and jnp.finfo(dtype).bits < 64
 
 
-def initial_carry(model: Model, gains: Gains, q0, cfg: RolloutConfig) -> Carry:
-    """The arm at rest at q0 with holding pressures; controller memory for a clean start."""
+def initial_carry(model: Model, gains: Gains, q0, cfg: RolloutConfig, u_ff0=None) -> Carry:
+    """The arm at rest at q0 with holding pressures; controller memory for a clean start: the
+    feedback part holds the holding current less the first feed-forward current u_ff0 (n,) [mA]
+    (None: no feed-forward), so the applied current starts at the holding current."""
     state, u0 = plant.rest_state(model, q0, cfg.plant)
     init, _ = make_controller(cfg.controller, cfg.accel_filter_hz)
-    ctrl = init(gains, cfg.L, jnp.zeros_like(q0), u0)
+    ctrl = init(gains, cfg.L, jnp.zeros_like(q0), u0 if u_ff0 is None else u0 - u_ff0)
     return Carry(plant=state, ctrl=ctrl, hys=plant.valve_memory(cfg.plant, u0), phase=jnp.zeros((), u0.dtype),
                  diverged=jnp.zeros((), bool),
                  tripped=jnp.zeros((len(GUARDS), q0.shape[-1]), bool),
                  q_lo=jnp.zeros_like(state.q) if compensates(cfg, state.q.dtype) else None)
 
 
-def control_step(model: Model, gains: Gains, cfg: RolloutConfig, plant_state: PlantState, ctrl, q_d, noise):
+def control_step(model: Model, gains: Gains, cfg: RolloutConfig, plant_state: PlantState, ctrl, q_d, noise,
+                 u_ff=None):
     """Measure and control: the encoder reading of ``plant_state.q`` (with ``noise`` (n,)), the
-    error e_k = q_d − q_meas, and the control law's u(k) (n,) [mA]. Returns (u, new ctrl memory)."""
+    error e_k = q_d − q_meas, and the control law's u(k) (n,) [mA] with the feed-forward current
+    u_ff (n,) [mA] added (None: none). Returns (u, new ctrl memory)."""
     _, update = make_controller(cfg.controller, cfg.accel_filter_hz)
     e = q_d - sensors.measure(model, cfg.plant, plant_state.q, noise)
-    return update(gains, cfg.L, ctrl, e, model.hyd.u_max)
+    return update(gains, cfg.L, ctrl, e, model.hyd.u_max, u_ff)
 
 
 def plant_step(model: Model, cfg: RolloutConfig, plant_state: PlantState, hys, u, phase=0.0):
@@ -203,10 +214,11 @@ def _plant_step(model: Model, cfg: RolloutConfig, plant_state: PlantState, q_lo,
     return jax.lax.scan(substep, (plant_state, q_lo, hys), jnp.arange(opts.substeps, dtype=u.dtype))[0]
 
 
-def control_period(model: Model, gains: Gains, cfg: RolloutConfig, carry: Carry, q_d, noise):
-    """One period: measure, control, valve, plant. Returns (carry, per-period outputs)."""
+def control_period(model: Model, gains: Gains, cfg: RolloutConfig, carry: Carry, q_d, noise, u_ff=None):
+    """One period: measure, control (u_ff (n,) [mA]: the period's feed-forward current, or None),
+    valve, plant. Returns (carry, per-period outputs)."""
     s = carry.plant
-    u, ctrl = control_step(model, gains, cfg, s, carry.ctrl, q_d, noise)
+    u, ctrl = control_step(model, gains, cfg, s, carry.ctrl, q_d, noise, u_ff)
     new, q_lo, hys = _plant_step(model, cfg, s, carry.q_lo, carry.hys, u, carry.phase)
     flags = guard_flags(model, cfg, new, ctrl.e1)
     diverged = carry.diverged | jnp.any(flags)
@@ -220,24 +232,97 @@ def control_period(model: Model, gains: Gains, cfg: RolloutConfig, carry: Carry,
     return carry, (new.q, new.v, new.P_L, u, saturated(model, u), diverged)
 
 
-def rollout(model: Model, gains: Gains, q_d, cfg: RolloutConfig = RolloutConfig(), noise=None) -> Trajectory:
+def feedforward_currents(model: Model, gains: Gains, q_d, cfg: RolloutConfig, ff=None):
+    """(K, n) [mA] the feed-forward current c ⊙ b(k) of each period (``cfg.feedforward``; None for
+    'none'): c = ``gains.ff`` (n,), b = ``ff`` (K, n), the basis of
+    ``hydrojax.controllers.feedforward.basis``; ff None: that basis computed here from q_d and
+    ``model`` (right for the nominal plant; a sampled plant's run passes the nominal basis)."""
+    if cfg.feedforward == "none":
+        return None
+    if getattr(gains, "ff", None) is None:
+        raise ValueError(f"feedforward {cfg.feedforward!r} needs gains with feed-forward coefficients (GainsFF)")
+    b = ff_.basis(cfg.feedforward, model, q_d, cfg) if ff is None else ff
+    return gains.ff * b.astype(q_d.dtype)
+
+
+def noise_or_default(model: Model, q_d, cfg: RolloutConfig, noise, first=0):
+    """``noise`` (K, n), else the plant's own encoder noise (seed ``cfg.plant.noise_seed``) of the
+    task's periods from ``first`` on when ``cfg.plant.encoder_noise``, else zeros."""
+    if noise is not None:
+        return noise
+    K = q_d.shape[0] - 1
+    if cfg.plant.encoder_noise:
+        return sensors.noise(jax.random.PRNGKey(cfg.plant.noise_seed), K, model.nl.encoder_noise.astype(q_d.dtype), first)
+    return jnp.zeros_like(q_d[1:])
+
+
+def start_carry(model: Model, gains: Gains, q_d, cfg: RolloutConfig, u_ff, start: Carry | None) -> Carry:
+    """The carry a rollout starts from: at rest at q_d[0] (``initial_carry``; start None), or the
+    closed-loop state ``start`` of a run in progress (``carries_at``: its ctrl.u_prev the applied
+    current, turned here into the feedback part less this run's first feed-forward current; its
+    divergence flags cleared)."""
+    u_ff0 = None if u_ff is None else u_ff[0]
+    if start is None:
+        return initial_carry(model, gains, q_d[0], cfg, u_ff0)
+    ctrl = start.ctrl if u_ff0 is None else start.ctrl._replace(u_prev=start.ctrl.u_prev - u_ff0)
+    return start._replace(ctrl=ctrl, diverged=jnp.zeros((), bool), tripped=jnp.zeros_like(start.tripped))
+
+
+def carries_at(model: Model, gains: Gains, q_d, cfg: RolloutConfig, starts, noise=None, ff=None) -> Carry:
+    """The closed-loop state entering each period of ``starts`` (W,) (host ints, 0 ≤ k < K) of a
+    rollout of ``gains`` along q_d (K+1, n) from rest, as a ``Carry`` with a leading (W,) axis:
+    where a window of the task that starts on the moving arm starts (``rollout``'s ``start``).
+    Its ctrl.u_prev is the current applied in period k−1 (the feedback part plus that period's
+    feed-forward), so a window with other feed-forward coefficients starts from the same current.
+    A run that diverged before a start gives its frozen last state there. noise, ff: as ``rollout``."""
+    import numpy as np
+
+    starts = np.asarray(starts, dtype=int)
+    K = q_d.shape[0] - 1
+    noise = noise_or_default(model, q_d, cfg, noise)
+    u_ff = feedforward_currents(model, gains, q_d, cfg, ff)
+    carry = start_carry(model, gains, q_d, cfg, u_ff, None)
+    sel = jnp.asarray(starts)
+    buf = jax.tree.map(lambda x: jnp.broadcast_to(x, (len(starts), *jnp.shape(x))), carry)
+    # the applied current entering period k: the feedback memory plus the feed-forward of k − 1
+    prev_ff = None if u_ff is None else jnp.concatenate([u_ff[:1], u_ff[:-1]])
+    n_run = int(starts.max()) if starts.size else 0
+
+    def period(c, x):
+        carry, buf = c
+        k, qd, w = x[:3]
+        applied = carry if prev_ff is None else carry._replace(ctrl=carry.ctrl._replace(u_prev=carry.ctrl.u_prev + x[3]))
+        hit = sel == k
+        buf = jax.tree.map(lambda b, a: jnp.where(hit.reshape((-1,) + (1,) * jnp.ndim(a)), a, b), buf, applied)
+        carry, _ = control_period(model, gains, cfg, carry, qd, w, None if u_ff is None else x[4])
+        return (carry, buf), None
+
+    ks = jnp.arange(K, dtype=jnp.int32)
+    xs = (ks, q_d[:-1], noise) + (() if u_ff is None else (prev_ff, u_ff))
+    xs = jax.tree.map(lambda a: a[: n_run + 1], xs)
+    (_, buf), _ = jax.lax.scan(period, (carry, buf), xs)
+    return buf
+
+
+def rollout(model: Model, gains: Gains, q_d, cfg: RolloutConfig = RolloutConfig(), noise=None, ff=None,
+            start: Carry | None = None, first=0) -> Trajectory:
     """Closed-loop simulation along joint references.
 
-    model: the plant. gains: TDC gains (n,) each. q_d: (K+1, n) joint references at t_k = k L;
-    the arm starts at rest at q_d[0]. cfg: static loop choices. noise: optional (K, n) encoder
-    noise added to the measured positions; None: the plant's own encoder noise
-    (``sensors.noise`` with seed ``cfg.plant.noise_seed``) when ``cfg.plant.encoder_noise``, else
-    none. Returns a ``Trajectory`` of K periods.
+    model: the plant. gains: TDC gains (n,) each (with ``ff`` coefficients when
+    ``cfg.feedforward`` is not 'none'). q_d: (K+1, n) joint references at t_k = k L; the arm
+    starts at rest at q_d[0], or in the closed-loop state ``start`` (a ``Carry`` of
+    ``carries_at``: a window of a task that starts on the moving arm). cfg: static loop choices.
+    noise: optional (K, n) encoder noise added to the measured positions; None: the plant's own
+    encoder noise (``sensors.noise`` with seed ``cfg.plant.noise_seed``) when
+    ``cfg.plant.encoder_noise``, else none; ``first``: the period of the task q_d[0] is at (a
+    window's, ``start``), whose noise the window sees (may be traced). ff: optional (K, n)
+    feed-forward basis (``feedforward_currents``). Returns a ``Trajectory`` of K periods.
     Pure and jit-able (``rollout_jit`` is the compiled entry point).
     """
     K = q_d.shape[0] - 1
-    if noise is None:
-        if cfg.plant.encoder_noise:
-            sigma = model.nl.encoder_noise.astype(q_d.dtype)
-            noise = sensors.noise(jax.random.PRNGKey(cfg.plant.noise_seed), K, sigma)
-        else:
-            noise = jnp.zeros_like(q_d[1:])
-    carry = (_tangent_everywhere(initial_carry(model, gains, q_d[0], cfg), gains), jnp.zeros((), jnp.int32))
+    noise = noise_or_default(model, q_d, cfg, noise, first)
+    u_ff = feedforward_currents(model, gains, q_d, cfg, ff)
+    carry = (_tangent_everywhere(start_carry(model, gains, q_d, cfg, u_ff, start), gains), jnp.zeros((), jnp.int32))
 
     def period(c, x):
         # stored per period: q, v, P_L, u; the saturation flags follow from u, and the first
@@ -251,7 +336,7 @@ def rollout(model: Model, gains: Gains, q_d, cfg: RolloutConfig = RolloutConfig(
     # period in the compiled program instead of two (a tail loop for the K % BLOCK left over
     # doubled the compile time of a rollout and of its gradient; the padded periods repeat the
     # last reference row, come after every kept output, and so change neither values nor gradients).
-    xs = pad_periods((q_d[:-1], noise), S or BLOCK)
+    xs = pad_periods((q_d[:-1], noise) + (() if u_ff is None else (u_ff,)), S or BLOCK)
     # every period checkpointed: reverse mode stores the carry entering each period (a few
     # hundred bytes) and recomputes the period's residuals from it in the backward loop. Storing
     # the residuals themselves (hundreds of leaves, each its own stacked buffer and update per

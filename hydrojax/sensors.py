@@ -29,9 +29,11 @@ def noise_row(key, k, sigma):
     return sigma * z.astype(sigma.dtype)
 
 
-def noise(key, K: int, sigma):
-    """(K, n) [rad or m] encoder noise of K periods (row k = ``noise_row(key, k, sigma)``)."""
-    return jax.vmap(lambda k: noise_row(key, k, sigma))(jnp.arange(K))
+def noise(key, K: int, sigma, first=0):
+    """(K, n) [rad or m] encoder noise of K periods from period ``first`` on (row i =
+    ``noise_row(key, first + i, sigma)``; ``first`` may be traced): a window of a task from its
+    period ``first`` sees the noise the whole run saw there."""
+    return jax.vmap(lambda k: noise_row(key, first + k, sigma))(jnp.arange(K))
 
 
 def quantise(x, res):

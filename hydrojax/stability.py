@@ -308,7 +308,7 @@ _eig_jit = jax.jit(eigenvalues, static_argnames=("cfg", "delay"))
 def _scaled(gains: Gains, kappa: float, which: str) -> Gains:
     if which == "m_bar":
         return gains._replace(m_bar=gains.m_bar * kappa)
-    return Gains(*(g * kappa for g in gains))
+    return gains._replace(m_bar=gains.m_bar * kappa, zeta=gains.zeta * kappa, omega_n=gains.omega_n * kappa)
 
 
 def gain_margin(model, gains, cfg, ops, which: str = "m_bar", kappa_max: float = 100.0, grid: int = 41,

@@ -89,12 +89,15 @@ class Reference(NamedTuple):
     t: (K+1,) [s]; p_d: (K+1, 3) [m] target tool positions; R_d: (3, 3) target tool orientation,
     or (K+1, 3, 3) one per sample on a path whose orientation varies (``hydrojax.path``);
     q_d: (K+1, n) [rad or m] joint references from inverse kinematics.
+    ff: None, or (K, n) the feed-forward basis of each period (``hydrojax.controllers.feedforward``,
+    computed on the nominal plant), which a run on a sampled plant or a window passes on.
     """
 
     t: jax.Array
     p_d: jax.Array
     R_d: jax.Array
     q_d: jax.Array
+    ff: jax.Array | None = None
 
 
 def ramp_time(t, ramp: float):

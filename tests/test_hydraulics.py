@@ -85,7 +85,7 @@ def blocked_closed_form(hyd, x_v):
     "x_v", [np.array([3e-6, -1e-5]), np.array([1e-5, 4e-5]), np.array([-4e-5, 3e-6])]
 )
 def test_blocked_actuator_settles_at_closed_form_pressure(x_v):
-    hyd = make_hyd()
+    hyd = make_hyd().replace(K_c=make_hyd().C_tm)  # eq. 1 alone: no null leakage (K_c0 = K_c − C_tm = 0)
     x_v = jnp.asarray(x_v)
     dt, steps = 1e-3, 20000  # explicit Euler: its fixed point is the root of Ṗ_L = 0
 
@@ -103,11 +103,15 @@ def test_blocked_actuator_settles_at_closed_form_pressure(x_v):
 # ------------------------------------------------------------- linearisation (eq. 2, 4)
 
 
-def test_linear_and_nonlinear_agree_to_first_order_near_null():
-    hyd = make_hyd()
-    # null-point linearisation: the valve's own K_c is 0 at x_v = 0, so K_c(total) = C_tm
-    hyd_lin = hyd.replace(K_c=hyd.C_tm)
-    errs, xis = [], [0.1, 0.05, 0.025, 0.0125]
+@pytest.mark.parametrize("null_leak", [False, True])
+def test_linear_and_nonlinear_agree_to_first_order_near_null(null_leak):
+    """The linearised valve (eq. 4, K_c the total flow-pressure coefficient) is the nonlinear one's
+    first order at null: with null leakage the nonlinear valve's K_c at null is the table's K_c
+    (valve K_c0 + actuator C_tm); without (K_c = C_tm) it is C_tm."""
+    hyd = make_hyd() if null_leak else make_hyd().replace(K_c=make_hyd().C_tm)
+    hyd_lin = hyd
+    # with null leakage the second-order terms scale with x_v/x_c (x_c ≈ 0.2 of the stroke here)
+    errs, xis = [], ([0.02, 0.01, 0.005, 0.0025] if null_leak else [0.1, 0.05, 0.025, 0.0125])
     for xi in xis:
         x_v = xi * STROKE * jnp.array([1.0, -0.7])
         P_L = xi * P_S * jnp.array([0.5, 0.3])
@@ -149,7 +153,35 @@ def test_valve_coefficients_at_null_point():
     K_q, K_c = hy.valve_coefficients(hyd, jnp.zeros(2), jnp.zeros(2))
     np.testing.assert_allclose(K_q, np.asarray(hyd.Cd_w) * np.sqrt(P_S / RHO), rtol=1e-14)
     np.testing.assert_allclose(hy.null_flow_gain(hyd), K_q, rtol=1e-14)
+    # the valve's null leakage: the table's K_c less the actuator's leakage C_tm
+    np.testing.assert_allclose(K_c, np.asarray(hyd.K_c) - np.asarray(hyd.C_tm), rtol=1e-14)
+    K_q, K_c = hy.valve_coefficients(hyd.replace(K_c=hyd.C_tm), jnp.zeros(2), jnp.zeros(2))
     np.testing.assert_array_equal(K_c, 0.0)
+
+
+@pytest.mark.parametrize("P_frac", [0.0, 0.3, -0.6])
+def test_null_leakage_coefficient_against_finite_differences(P_frac):
+    """K_c = −∂Q_L/∂P_L of the nonlinear valve by central differences, at null and across the
+    opening where the leakage path closes (x/x_c from 0 to 30): it starts at the table's valve
+    part K_c − C_tm and ends at the orifice's own C_d w |x_v| / (2 sqrt(ρ ΔP)), within 1 % beyond
+    x/x_c = 30 (the leakage left, 1/(1 + 900), is 0.1 % of K_c0)."""
+    hyd = make_hyd()
+    K_c0, x_c = (np.asarray(a) for a in hy.null_leakage(hyd))
+    P0 = P_frac * P_S * np.ones(2)
+    Q = lambda x, p: np.asarray(hy.valve_flow(hyd, jnp.asarray(x), jnp.asarray(p)))  # noqa: E731
+    hp = 1e-6 * P_S
+    for r in (0.0, 0.5, 1.0, 3.0, 30.0):
+        x0 = r * x_c * np.array([1.0, -1.0]) if r else np.zeros(2)
+        fd = -(Q(x0, P0 + hp) - Q(x0, P0 - hp)) / (2 * hp)
+        _, K_c = hy.valve_coefficients(hyd, jnp.asarray(x0), jnp.asarray(P0))
+        if r == 0.0 and P_frac == 0.0:
+            np.testing.assert_allclose(fd, K_c0, rtol=1e-6)
+        if abs(r) >= 1.0:  # away from the smooth sign's corner (x_eps ≪ x_c): the closed form holds
+            assert relerr(K_c, fd) < 1e-5, f"x/x_c = {r}: K_c {K_c} vs finite differences {fd}"
+        if r == 30.0:
+            dP = P_S - np.sign(x0) * P0
+            orifice = np.asarray(hyd.Cd_w) * np.abs(x0) / (2 * np.sqrt(RHO * dP))
+            assert relerr(fd, orifice) < 1e-2, f"far from null {fd} vs the orifice's {orifice}"
 
 
 # -------------------------------------------------------------- hydraulic natural frequency
@@ -342,10 +374,14 @@ def test_holding_state_is_an_equilibrium(tau):
     rate = hy.pressure_rate(hyd, x_v, P_L, jnp.zeros(2))
     leak_rate = 4 * hyd.beta_e / hyd.V_t * hyd.C_tm * P_L  # each of the balanced terms
     assert np.all(np.abs(rate) < 1e-9 * np.abs(leak_rate)), f"Ṗ_L at hold {rate} vs leakage term {leak_rate}"
-    # independent check with the exact (unsmoothed) eq. 1: the opening balances the leakage
+    # independent check with the exact (unsmoothed) eq. 1 less the null leakage K_c0 P_L/(1 + (x_v/x_c)²),
+    # K_c0 = K_c − C_tm, x_c = 2 K_c0 sqrt(ρ P_s)/C_d w: the opening balances the actuator's leakage
+    K_c0 = np.asarray(hyd.K_c) - np.asarray(hyd.C_tm)
+    x_c = 2 * K_c0 * np.sqrt(RHO * P_S) / np.asarray(hyd.Cd_w)
+    # (relative to the orifice flow, which the smooth sign perturbs)
     Q_exact = np.asarray(hyd.Cd_w) * x_v * np.sqrt((P_S - np.abs(P_L)) / RHO)
     tol = 1e-7 if np.all(np.abs(x_v) > 12 * 1e-3 * STROKE) else 1e-3  # smooth-sign zone |x_v| ≲ x_eps
-    assert relerr(Q_exact, np.asarray(hyd.C_tm) * P_L) < tol
+    assert relerr(Q_exact, np.asarray(hyd.C_tm) * P_L + K_c0 * P_L / (1 + (np.asarray(x_v) / x_c) ** 2)) < tol
     assert np.all(np.isfinite(jax.jit(jax.jacfwd(lambda t: hy.holding_state(hyd, t)[1]))(jnp.asarray(tau))))
 
 

@@ -142,48 +142,77 @@ def loss_from_trajectory(model, traj, ref: Reference, weights: LossWeights, skip
     return loss, aux
 
 
-def tracking_loss(model, gains, ref: Reference, cfg: RolloutConfig, weights: LossWeights = LossWeights(), skip: int = 0):
+def tracking_loss(model, gains, ref: Reference, cfg: RolloutConfig, weights: LossWeights = LossWeights(), skip: int = 0,
+                  start=None):
     """Closed-loop loss of gains along a reference. Pure JAX (jit/grad/vmap over any argument but
     ``cfg`` and ``skip``, which are static).
 
-    model: the plant; gains: ``Gains`` of (n,); ref: ``Reference`` with K+1 samples; cfg: loop
-    choices (``cfg.segment`` > 0 checkpoints the rollout for long horizons); weights: see
-    ``LossWeights``; skip: periods excluded from the error terms at the start.
+    model: the plant; gains: ``Gains`` of (n,); ref: ``Reference`` with K+1 samples (its ``ff``,
+    the feed-forward basis, passed on); cfg: loop choices (``cfg.segment`` > 0 checkpoints the
+    rollout for long horizons); weights: see ``LossWeights``; skip: periods excluded from the
+    error terms at the start; start: the closed-loop ``Carry`` the run starts from
+    (``hydrojax.rollout.carries_at``; None: at rest at ref.q_d[0]), with the encoder noise of the
+    task's periods from ref.t[0]/L on (``hydrojax.rollout.rollout``'s ``first``).
     Returns (loss: () [mm-equivalent], aux: dict with rms_mm (3,), max_mm (3,) [mm], diverged (),
     diverged_at (), saturated () periods, chatter_mA2 (), terms (dict of the loss terms)).
     """
-    traj = rollout(model, gains, ref.q_d, cfg)
+    # a window started on the moving arm sees the encoder noise of its periods of the task
+    first = 0 if start is None else jnp.round(ref.t[0] / cfg.L).astype(jnp.int32)
+    traj = rollout(model, gains, ref.q_d, cfg, ff=ref.ff, start=start, first=first)
     return loss_from_trajectory(model, traj, ref, weights, skip)
 
 
-def windows(ref: Reference, n_windows: int, length: int, first: int = 0) -> Reference:
-    """A batch of ``n_windows`` sub-references of ``length`` periods (length+1 samples) with start
-    indices evenly spread over [first, K − length]; a leading batch axis on every field, R_d
-    included when the path gives one orientation per sample ((K+1, 3, 3) → (B, length+1, 3, 3)),
-    a constant (3, 3) R_d shared. Host-side (numpy slicing); each window's rollout starts at rest
-    at its first sample."""
-    K = ref.q_d.shape[0] - 1
+def window_starts(K: int, n_windows: int, length: int, first: int = 0) -> np.ndarray:
+    """(n_windows,) int: the first periods of ``windows``' windows, evenly spread over [first, K − length]."""
     if not 0 < length <= K - first:
         raise ValueError(f"window length must be in 1..{K - first} periods, got {length}")
     if n_windows < 1:
         raise ValueError(f"n_windows must be >= 1, got {n_windows}")
-    starts = np.linspace(first, K - length, n_windows).round().astype(int)
+    return np.linspace(first, K - length, n_windows).round().astype(int)
+
+
+def windows(ref: Reference, n_windows: int, length: int, first: int = 0) -> Reference:
+    """A batch of ``n_windows`` sub-references of ``length`` periods (length+1 samples) starting at
+    ``window_starts``; a leading batch axis on every field, R_d included when the path gives one
+    orientation per sample ((K+1, 3, 3) → (B, length+1, 3, 3)), a constant (3, 3) R_d shared, the
+    feed-forward basis ff (K, n) → (B, length, n). Host-side (numpy slicing). A window's rollout
+    starts at rest at its first sample unless given the task's closed-loop state there
+    (``start_states``; ``windowed_loss``'s ``starts``)."""
+    K = ref.q_d.shape[0] - 1
+    starts = window_starts(K, n_windows, length, first)
     idx = starts[:, None] + np.arange(length + 1)[None, :]
     return Reference(
         t=jnp.asarray(np.asarray(ref.t)[idx]),
         p_d=jnp.asarray(np.asarray(ref.p_d)[idx]),
         R_d=ref.R_d if ref.R_d.ndim == 2 else jnp.asarray(np.asarray(ref.R_d)[idx]),
         q_d=jnp.asarray(np.asarray(ref.q_d)[idx]),
+        ff=None if ref.ff is None else jnp.asarray(np.asarray(ref.ff)[idx[:, :-1]]),
     )
 
 
-def windowed_loss(model, gains, wref: Reference, cfg: RolloutConfig, weights: LossWeights = LossWeights(), skip: int = 0):
-    """Mean of ``tracking_loss`` over a batch of windows (``windows``), the rollouts vmapped.
-    Cheaper than the full circle; the tuned gains are to be evaluated on the full circle.
-    aux: rms_mm (3,) = sqrt(mean over windows of RMS²), max_mm (3,) = max over windows,
-    diverged = any window diverged."""
-    f = lambda w: tracking_loss(model, gains, w, cfg, weights, skip)  # noqa: E731
-    loss, aux = jax.vmap(f, in_axes=(Reference(0, 0, 0 if wref.R_d.ndim == 4 else None, 0),))(wref)
+def start_states(model, gains, ref: Reference, cfg: RolloutConfig, n_windows: int, length: int, first: int = 0):
+    """The closed-loop state of the task at the start of each of ``windows``' windows: a ``Carry``
+    with a leading (n_windows,) axis (``hydrojax.rollout.carries_at``), of a run of ``gains`` (the
+    start gains) along the whole ``ref`` from rest on ``model`` with the loop choices ``cfg``, so
+    a window starts on the moving arm (joint states, pressures, spool, valve memory, the
+    controller's memory) instead of at rest while the reference is already moving. A window at
+    the task's start starts at rest, as the task does. Jit-able over model and gains."""
+    from hydrojax.rollout import carries_at
+
+    K = ref.q_d.shape[0] - 1
+    return carries_at(model, gains, ref.q_d, cfg, window_starts(K, n_windows, length, first), ff=ref.ff)
+
+
+def windowed_loss(model, gains, wref: Reference, cfg: RolloutConfig, weights: LossWeights = LossWeights(), skip: int = 0,
+                  starts=None):
+    """Mean of ``tracking_loss`` over a batch of windows (``windows``), the rollouts vmapped, each
+    from its closed-loop state ``starts`` (a ``Carry`` with a leading window axis, ``start_states``;
+    None: each window at rest). Cheaper than the full circle; the tuned gains are to be evaluated
+    on the full circle. aux: rms_mm (3,) = sqrt(mean over windows of RMS²), max_mm (3,) = max over
+    windows, diverged = any window diverged."""
+    f = lambda w, s: tracking_loss(model, gains, w, cfg, weights, skip, s)  # noqa: E731
+    axes = Reference(0, 0, 0 if wref.R_d.ndim == 4 else None, 0, None if wref.ff is None else 0)
+    loss, aux = jax.vmap(f, in_axes=(axes, None if starts is None else 0))(wref, starts)
     out = {
         "rms_mm": jnp.sqrt(jnp.mean(aux["rms_mm"] ** 2, axis=0)),
         "rms_mrad": jnp.sqrt(jnp.mean(aux["rms_mrad"] ** 2, axis=0)),
@@ -197,4 +226,5 @@ def windowed_loss(model, gains, wref: Reference, cfg: RolloutConfig, weights: Lo
     return jnp.mean(loss), out
 
 
-__all__ = ["LossWeights", "tracking_loss", "windowed_loss", "windows", "loss_from_trajectory", "errors_mm"]
+__all__ = ["LossWeights", "tracking_loss", "windowed_loss", "windows", "window_starts", "start_states",
+           "loss_from_trajectory", "errors_mm"]

@@ -5,7 +5,7 @@ devices) and linearised (the stability certificate of each plant), and the summa
 Public API:
     StudyConfig                                     the [montecarlo] settings of a study
     plant_metrics(model, gains, q_d, p_d, rcfg, key, noise) -> Metrics     one plant, streaming Table-1 errors
-    batch_metrics(models, gains, q_d, p_d, keys, axes=, rcfg=) -> Metrics  B plants, vmapped, jit
+    batch_metrics(models, gains, q_d, p_d, ff, keys, axes=, rcfg=) -> Metrics  B plants, vmapped, jit
     evaluate(models, axes, gains, q_d, p_d, rcfg, keys, ...) -> dict       N plants, chunked, sharded
     summarise(per_plant, joint_names) -> dict       mean / median / p95 / p99 / worst (and 3-D), fractions, what stopped diverged plants
     cast(tree, dtype) -> tree                       every floating-point leaf in dtype (a float32 study's closed loop)
@@ -26,7 +26,8 @@ import numpy as np
 from hydrojax import stability
 from hydrojax.dynamics import tool_position
 from hydrojax.metrics import cycle_init, cycle_threshold, cycle_update, cycle_verdict
-from hydrojax.rollout import BLOCK, GUARDS, blocked_scan, control_period, describe_trip, initial_carry, pad_periods
+from hydrojax.rollout import (BLOCK, GUARDS, blocked_scan, control_period, describe_trip, feedforward_currents,
+                             initial_carry, pad_periods)
 from hydrojax.sensors import noise_row
 from hydrojax.types import Model
 from tuning import plants
@@ -77,16 +78,19 @@ class Metrics(NamedTuple):
     cycles: object = None  # hydrojax.metrics.CycleStats of the joint error (limit cycle or divergence)
 
 
-def plant_metrics(model: Model, gains, q_d, p_d, rcfg, key, noise: bool = True) -> Metrics:
+def plant_metrics(model: Model, gains, q_d, p_d, rcfg, key, noise: bool = True, ff=None) -> Metrics:
     """One closed-loop run reduced on the fly to Table-1 metrics (nothing of size K is stored).
 
     The same periods as ``hydrojax.rollout.rollout`` (it scans the same ``control_period``), so the
     result equals ``metrics.table1(rollout(model, gains, q_d, rcfg, sensors.noise(key, K, σ)))``
     up to rounding. q_d: (K+1, n), p_d: (K+1, 3) [m] reference; key: this plant's noise key;
-    noise: static, False for noise-free measurements. Diverged plants report NaN errors.
+    noise: static, False for noise-free measurements. ff: the (K, n) feed-forward basis of the
+    nominal plant (``hydrojax.rollout.feedforward_currents``; None: computed from q_d and this
+    ``model``, right for 'velocity' and for the nominal plant). Diverged plants report NaN errors.
     """
     K = q_d.shape[0] - 1
-    carry = initial_carry(model, gains, q_d[0], rcfg)
+    u_ff = feedforward_currents(model, gains, q_d, rcfg, ff)
+    carry = initial_carry(model, gains, q_d[0], rcfg, None if u_ff is None else u_ff[0])
     sigma = model.nl.encoder_noise
     z3 = jnp.zeros(3, q_d.dtype)
 
@@ -94,9 +98,9 @@ def plant_metrics(model: Model, gains, q_d, p_d, rcfg, key, noise: bool = True) 
 
     def period(c, x):
         carry, sq, mx, sat, first, jmx, cyc = c
-        k, qd_k, pd_next, qd_next = x
+        k, qd_k, pd_next, qd_next = x[:4]
         w = noise_row(key, k, sigma) if noise else jnp.zeros_like(qd_k)
-        carry, (q, _, _, _, s, _) = control_period(model, gains, rcfg, carry, qd_k, w)
+        carry, (q, _, _, _, s, _) = control_period(model, gains, rcfg, carry, qd_k, w, None if u_ff is None else x[4])
         e = (tool_position(model, q) - pd_next) * 1e3
         first = jnp.where(carry.diverged & (first == K), k, first)
         new = (carry, sq + e * e, jnp.maximum(mx, jnp.abs(e)), sat + jnp.any(s).astype(jnp.int32), first,
@@ -107,7 +111,7 @@ def plant_metrics(model: Model, gains, q_d, p_d, rcfg, key, noise: bool = True) 
             cycle_init(q_d.shape[1], q_d.dtype))
     # blocked: the innermost loop reads small slices of the reference (see rollout.BLOCK), padded
     # to whole blocks (one copy of the period in the program, as in the rollout)
-    xs = pad_periods((q_d[:-1], p_d[1:], q_d[1:]), BLOCK)
+    xs = pad_periods((q_d[:-1], p_d[1:], q_d[1:]) + (() if u_ff is None else (u_ff,)), BLOCK)
     ks = jnp.arange(xs[0].shape[0], dtype=jnp.int32)
     (carry, sq, mx, sat, first, jmx, cyc), _ = blocked_scan(period, init, (ks, *xs))
     bad = carry.diverged
@@ -120,20 +124,21 @@ def plant_metrics(model: Model, gains, q_d, p_d, rcfg, key, noise: bool = True) 
 
 
 @functools.partial(jax.jit, static_argnames=("axes", "rcfg", "noise", "out_sharding"))
-def batch_metrics(models, gains, q_d, p_d, keys, *, axes: Model, rcfg, noise: bool = True, out_sharding=None) -> Metrics:
+def batch_metrics(models, gains, q_d, p_d, ff, keys, *, axes: Model, rcfg, noise: bool = True, out_sharding=None) -> Metrics:
     """``plant_metrics`` of a batch of B plants, vmapped: models batched by ``axes`` (a ``Model``
     with 0 on the batched leaves, None elsewhere; hashable, so a static argument), gains and
-    reference shared, keys (B, 2). Compiled once per (axes, loop config, noise, shapes).
+    reference and the feed-forward basis ff ((K, n) or None) shared, keys (B, 2). Compiled once
+    per (axes, loop config, noise, shapes).
     out_sharding: optional sharding of every output (the inputs' shardings are the arrays'
     own: ``tuning.plants.map_plants`` places them)."""
-    out = jax.vmap(lambda m, k: plant_metrics(m, gains, q_d, p_d, rcfg, k, noise), in_axes=(axes, 0))(models, keys)
+    out = jax.vmap(lambda m, k: plant_metrics(m, gains, q_d, p_d, rcfg, k, noise, ff), in_axes=(axes, 0))(models, keys)
     if out_sharding is not None:
         out = jax.tree.map(lambda o: jax.lax.with_sharding_constraint(o, out_sharding), out)
     return out
 
 
 def evaluate(models: Model, axes: Model, gains, q_d, p_d, rcfg, keys, *, chunk: int = 64, mesh=None,
-             noise: bool = True, progress=None) -> dict:
+             noise: bool = True, progress=None, ff=None) -> dict:
     """Metrics of N sampled plants under one gain set, ``chunk`` plants per compiled call
     (``tuning.plants.map_plants`` of ``batch_metrics``).
 
@@ -141,7 +146,9 @@ def evaluate(models: Model, axes: Model, gains, q_d, p_d, rcfg, keys, *, chunk: 
     (n,) each, shared; q_d (K+1, n), p_d (K+1, 3) the reference; keys: (N, 2) noise keys
     (``tuning.plants.plant_keys``). mesh: a 1-D ``Mesh`` ('plants') to split each chunk over its
     devices (the chunk is rounded up to a multiple of the device count), or None for the default
-    device. progress: optional callable(done, N, seconds) after each chunk.
+    device. progress: optional callable(done, N, seconds) after each chunk. ff: the (K, n)
+    feed-forward basis of the NOMINAL plant when ``rcfg.feedforward`` is 'model'
+    (``hydrojax.controllers.feedforward.basis``; the controller knows the nominal plant only).
     Returns numpy arrays: rms (N, 3), max (N, 3) [mm], saturated (N,), diverged (N,),
     diverged_at (N,), tripped (N, len(GUARDS), n) (``hydrojax.rollout.describe_trip``), joint_max
     (N, n) [rad or m] (NaN where diverged), plus 'compile_s' and 'run_s' (wall time of the first and later chunks).
@@ -149,7 +156,7 @@ def evaluate(models: Model, axes: Model, gains, q_d, p_d, rcfg, keys, *, chunk: 
     hold the first 'plants_done' < N plants and 'interrupted' is True.
     """
     fn = functools.partial(batch_metrics, axes=axes, rcfg=rcfg, noise=noise, out_sharding=plants.plant_sharding(mesh))
-    run = plants.map_plants(fn, models, axes, np.asarray(keys), chunk=chunk, shared=(gains, q_d, p_d), mesh=mesh,
+    run = plants.map_plants(fn, models, axes, np.asarray(keys), chunk=chunk, shared=(gains, q_d, p_d, ff), mesh=mesh,
                             interruptible=True, progress=progress)
     empty = {"rms": (0, 3), "max": (0, 3), "tripped": (0, len(GUARDS), 0), "joint_max": (0, 0)}
     got = run.out

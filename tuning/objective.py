@@ -10,32 +10,38 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import numpy as np
 
 from tuning import losses, params, robust
 
 
 def nominal_loss(model, ref, rcfg, bounds, weights, *, horizon: str = "full", segment: int = 0,
-                 windows: int = 8, window_s: float = 4.0, skip_s: float = 0.5):
+                 windows: int = 8, window_s: float = 4.0, skip_s: float = 0.5, gains0=None):
     """(θ → (loss, aux), description) of the nominal plant on the training horizon.
 
     model: the nominal ``Model``; ref: the task's ``Reference`` (K+1 samples); rcfg: loop choices
     (``RolloutConfig``; its encoder made exact by ``losses.training_plant``); bounds: the
     ``GainBounds`` of θ; weights: ``losses.LossWeights``. horizon 'full': ``losses.tracking_loss``
     over the whole task, checkpointed every ``segment`` periods; 'windows': ``losses.windowed_loss``
-    over ``windows`` windows of ``window_s`` [s] each, the first ``skip_s`` [s] of each left out."""
+    over ``windows`` windows of ``window_s`` [s] each, the first ``skip_s`` [s] of each left out,
+    each starting from the task's closed-loop state at its start under the start gains ``gains0``
+    (``losses.start_states``; required for 'windows')."""
     L = rcfg.L
     K = ref.q_d.shape[0] - 1
     rcfg = dataclasses.replace(rcfg, segment=segment, plant=losses.training_plant(rcfg.plant))
     if horizon == "full":
         desc = {"horizon": "full", "periods": K, "segment": rcfg.segment}
         return (lambda th: losses.tracking_loss(model, params.to_gains(th, bounds), ref, rcfg, weights)), desc
-    length = int(round(window_s / L))
+    if gains0 is None:
+        raise ValueError("horizon 'windows' needs the start gains (gains0): each window starts on the moving arm")
+    length = min(int(round(window_s / L)), K)
     skip = int(round(skip_s / L))
-    wref = losses.windows(ref, windows, min(length, K))
-    desc = {"horizon": "windows", "windows": windows, "periods_each": min(length, K), "skip": skip,
-            "segment": rcfg.segment}
-    return (lambda th: losses.windowed_loss(model, params.to_gains(th, bounds), wref, rcfg, weights, skip)), desc
+    wref = losses.windows(ref, windows, length)
+    starts = jax.jit(losses.start_states, static_argnums=(3, 4, 5))(model, gains0, ref, rcfg, windows, length)
+    desc = {"horizon": "windows", "windows": windows, "periods_each": length, "skip": skip,
+            "segment": rcfg.segment, "start": "the task's closed-loop state under the start gains"}
+    return (lambda th: losses.windowed_loss(model, params.to_gains(th, bounds), wref, rcfg, weights, skip, starts)), desc
 
 
 def robust_terms(model, ref, rcfg, gains0, bounds, weights, nominal, uncertainty, plant_rcfg,

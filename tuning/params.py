@@ -7,7 +7,9 @@ real θ through a sigmoid in log space,
 
 so an optimiser steps θ freely while g stays positive and bounded, and equal steps in θ near the
 middle of the box are equal *relative* changes of the gain (the gains span decades: m̄ ~ 1e-3,
-ω_n ~ 10). θ is a ``Gains``-shaped pytree of (n,) arrays, the pytree optax sees.
+ω_n ~ 10). θ is a ``Gains``-shaped pytree of (n,) arrays, the pytree optax sees; its ``ff`` (the
+feed-forward coefficients, ``hydrojax.controllers.feedforward``) is None for the paper's controller
+and otherwise tuned in its own box like the others (k_ff > 0, a model scale > 0).
 """
 
 from __future__ import annotations
@@ -18,7 +20,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hydrojax.controllers import Gains
+from hydrojax.controllers import Gains, GainsFF
+
+
+def fields(gains) -> tuple:
+    """The names of the fields of ``gains``: m_bar, zeta, omega_n (``Gains``), and ff (``GainsFF``)."""
+    return type(gains)._fields
+
+
+def _map(fn, *gs):
+    """The gains (of the first one's type) of fn(field of each of gs) for every field."""
+    return type(gs[0])(**{k: fn(*(getattr(g, k) for g in gs)) for k in fields(gs[0])})
 
 
 class GainBounds(NamedTuple):
@@ -38,7 +50,9 @@ def check_bounds(bounds: GainBounds) -> GainBounds:
     if not isinstance(bounds, GainBounds):
         raise ValueError(f"bounds must be a GainBounds(lo, hi), got {type(bounds).__name__}")
     shape = None
-    for name in Gains._fields:
+    if fields(bounds.lo) != fields(bounds.hi):
+        raise ValueError(f"bounds: lo has {fields(bounds.lo)}, hi {fields(bounds.hi)}")
+    for name in fields(bounds.lo):
         lo = np.asarray(getattr(bounds.lo, name), dtype=float)
         hi = np.asarray(getattr(bounds.hi, name), dtype=float)
         if lo.ndim != 1 or lo.shape != hi.shape:
@@ -68,13 +82,13 @@ def default_bounds(gains0: Gains, factor=10.0) -> GainBounds:
     """The box [g0/factor, g0·factor] around a gain set (factor > 1, one number or a ``Gains`` of
     per-gain factors, each a scalar or (n,)). The start g0 then sits at θ = 0 (the box centre in
     log space)."""
-    f = factor if isinstance(factor, Gains) else Gains(factor, factor, factor)
-    for name in Gains._fields:
+    f = factor if isinstance(factor, (Gains, GainsFF)) else GainsFF(factor, factor, factor, factor)
+    for name in fields(gains0):
         fx = np.asarray(getattr(f, name), dtype=float)
         if not np.all(np.isfinite(fx) & (fx > 1)):
             raise ValueError(f"bound factor of {name} must be finite and > 1, got {fx.tolist()}")
-    lo = Gains(*(jnp.asarray(g) / jnp.asarray(getattr(f, k)) for k, g in zip(Gains._fields, gains0)))
-    hi = Gains(*(jnp.asarray(g) * jnp.asarray(getattr(f, k)) for k, g in zip(Gains._fields, gains0)))
+    lo = type(gains0)(**{k: jnp.asarray(getattr(gains0, k)) / jnp.asarray(getattr(f, k)) for k in fields(gains0)})
+    hi = type(gains0)(**{k: jnp.asarray(getattr(gains0, k)) * jnp.asarray(getattr(f, k)) for k in fields(gains0)})
     return check_bounds(GainBounds(lo=lo, hi=hi))
 
 
@@ -86,7 +100,7 @@ def to_gains(theta: Gains, bounds: GainBounds) -> Gains:
         # clip: exp(log hi) may round just past hi where the sigmoid saturates (|θ| ≳ 37)
         return jnp.clip(jnp.exp(a + (b - a) * jax.nn.sigmoid(t)), lo, hi)
 
-    return Gains(*map(one, theta, bounds.lo, bounds.hi))
+    return _map(one, theta, bounds.lo, bounds.hi)
 
 
 def from_gains(gains: Gains, bounds: GainBounds) -> Gains:
@@ -97,7 +111,7 @@ def from_gains(gains: Gains, bounds: GainBounds) -> Gains:
         s = (jnp.log(g) - a) / (b - a)
         return jnp.log(s) - jnp.log1p(-s)  # logit
 
-    return Gains(*map(one, gains, bounds.lo, bounds.hi))
+    return _map(one, gains, bounds.lo, bounds.hi)
 
 
 def check_bound_tables(lo: dict | None, hi: dict | None) -> None:
@@ -133,7 +147,7 @@ def make_bounds(gains0: Gains, factor: float = 10.0, lo: dict | None = None, hi:
     check_bound_tables(lo, hi)
     n = np.asarray(gains0.m_bar).shape[0]
     box = {"lo": {}, "hi": {}}
-    for key in Gains._fields:
+    for key in fields(gains0):
         g0 = np.asarray(getattr(gains0, key), dtype=float)
         for side, table, dflt in (("lo", lo or {}, g0 / factor), ("hi", hi or {}, g0 * factor)):
             v = np.atleast_1d(np.asarray(table.get(key, []), dtype=float))
@@ -144,14 +158,14 @@ def make_bounds(gains0: Gains, factor: float = 10.0, lo: dict | None = None, hi:
             elif v.shape != (n,):
                 raise ValueError(f"{side}.{key}: expected 1 or {n} values, got {v.size}")
             box[side][key] = jnp.asarray(v)
-    bounds = check_bounds(GainBounds(lo=Gains(**box["lo"]), hi=Gains(**box["hi"])))
+    bounds = check_bounds(GainBounds(lo=type(gains0)(**box["lo"]), hi=type(gains0)(**box["hi"])))
     inside(gains0, bounds)
     return bounds
 
 
 def inside(gains: Gains, bounds: GainBounds) -> None:
     """Host-side check that every gain lies strictly inside its box; ValueError naming gain and joint."""
-    for name in Gains._fields:
+    for name in fields(bounds.lo):
         g = np.asarray(getattr(gains, name), dtype=float)
         lo = np.asarray(getattr(bounds.lo, name), dtype=float)
         hi = np.asarray(getattr(bounds.hi, name), dtype=float)
@@ -163,13 +177,16 @@ def inside(gains: Gains, bounds: GainBounds) -> None:
 
 
 def flatten(theta: Gains):
-    """``Gains`` of (n,) → (3n,) vector [m̄..., ζ..., ω_n...] (for forward mode / gradient-free search)."""
+    """``Gains`` of (n,) → (3n,) vector [m̄..., ζ..., ω_n...], (4n,) with the feed-forward's [..., ff...]
+    (for forward mode / gradient-free search)."""
     return jnp.concatenate([jnp.ravel(x) for x in theta])
 
 
 def unflatten(x, n: int) -> Gains:
-    """(3n,) vector → ``Gains`` of (n,); inverse of ``flatten``."""
+    """(3n,) vector → ``Gains`` of (n,), (4n,) → ``GainsFF``; inverse of ``flatten``."""
+    if x.shape[0] == 4 * n:
+        return GainsFF(x[:n], x[n : 2 * n], x[2 * n : 3 * n], x[3 * n :])
     return Gains(x[:n], x[n : 2 * n], x[2 * n : 3 * n])
 
 
-__all__ = ["GainBounds", "check_bounds", "check_bound_tables", "make_bounds", "default_bounds", "to_gains", "from_gains", "inside", "flatten", "unflatten"]
+__all__ = ["fields", "GainBounds", "check_bounds", "check_bound_tables", "make_bounds", "default_bounds", "to_gains", "from_gains", "inside", "flatten", "unflatten"]

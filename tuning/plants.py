@@ -94,9 +94,11 @@ DEFAULT_PARAMS = {
     "C_tm": {"dist": "lognormal", "scale": 0.5, "per_joint": True},  # wear: leakage spreads widely
     "friction": {"dist": "lognormal", "scale": 0.3, "per_joint": True},  # seals, temperature
     # the valve within its class's data sheets (hydrojax/arms/ARM.md, "Valve"): lap 0 .. 2 um,
-    # hysteresis 0.3 .. 3 % (the catalogue maximum), threshold 0.05 .. 0.5 % (its maximum)
+    # hysteresis log-normal about 0.8 % with the catalogue maximum 3 % at the 99th percentile
+    # (ln(3/0.8) = 2.326 σ: σ = 0.568; most valves in service sit well inside the maximum, a worn
+    # one near it), threshold 0.05 .. 0.5 % (its maximum)
     "dead_zone": {"dist": "uniform", "low": 0.0, "high": 2.5, "per_joint": True},  # 0 .. 0.05 mA
-    "hysteresis": {"dist": "uniform", "low": 0.3, "high": 3.0, "per_joint": True},  # 0.03 .. 0.3 mA
+    "hysteresis": {"dist": "lognormal", "scale": 0.568, "median": 0.8, "per_joint": True},  # median 0.08 mA, p99 0.3 mA
     "threshold": {"dist": "uniform", "low": 0.25, "high": 2.5, "per_joint": True},  # 0.005 .. 0.05 mA
     "encoder_noise": {"dist": "uniform", "low": 0.5, "high": 2.0},  # 0.5e-5 .. 2e-5 rad
 }

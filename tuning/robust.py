@@ -5,7 +5,9 @@ rate of the joints the task holds still (``integral_price``); ``robust_parts`` g
 ``robust_objective`` their sum.
 
 The loss of one plant is ``tuning.losses.windowed_loss``: the mean tracking loss over a few short
-windows of the circle (each starting at rest on the path), so one step costs a few thousand
+windows of the circle, each starting from that plant's closed-loop state at the window's start
+under the start gains (``tuning.losses.start_states``: on the moving arm, as the whole run is
+there, not at rest while the reference moves on), so one step costs a few thousand
 plant-steps per plant, forward and reverse. Over the batch of B plants (``risk_measure``):
 
     risk = mean_b loss_b                          (risk = "mean")
@@ -27,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from hydrojax.stability import DEFAULT_POINTS
 from tuning import plants
-from tuning.losses import training_plant, windowed_loss
+from tuning.losses import start_states, training_plant, windowed_loss
 from tuning.losses import windows as windows_of
 
 
@@ -146,6 +148,8 @@ class RobustSpec(NamedTuple):
 
     models, axes: a fixed batch of B sampled plants and its vmap axes (``tuning.plants``);
     wref: the training windows (``tuning.losses.windows``), each plant's loss is their mean;
+    starts: each plant's closed-loop state at each window's start (a ``Carry`` of (B, W, ...),
+    ``tuning.losses.start_states`` of the start gains on that plant), or None (at rest);
     rcfg: loop choices for the sampled plants (their nonlinearities on); risk, alpha: 'mean' |
     'cvar' | 'max' over the batch; w_risk: weight of that risk term; ops: stability operating
     points of the nominal plant (``hydrojax.stability.operating_points``) and margin_rcfg its loop
@@ -171,6 +175,7 @@ class RobustSpec(NamedTuple):
     w_margin: float
     temperature: float = TEMPERATURE
     margin_width: float = MARGIN_WIDTH
+    starts: object = None
     w_integral: float = 0.0
     integral_ref: object = None
     loop_ops: object = None
@@ -205,10 +210,16 @@ def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = Robu
         pm_t, gm_t = (jnp.minimum(t, jnp.where(jnp.isfinite(m), m, t)) for t, m in ((pm_t, pm0), (gm_t, gm0)))
     length = min(int(round(rc.window_s / rcfg.L)), K)
     skip = min(int(round(skip_s / rcfg.L)), length - 1)
+    models = plants.sample_models(model, uncertainty, jax.random.PRNGKey(rc.seed), rc.plants)
+    axes = plants.batch_axes(model, uncertainty)
+    train_rcfg = dataclasses.replace(plant_rcfg, segment=0, plant=training_plant(plant_rcfg.plant))
+    starts = None
+    if gains0 is not None:  # each window from the task's closed-loop state on that plant under the start gains
+        starts = jax.jit(jax.vmap(lambda m, g, r: start_states(m, g, r, train_rcfg, rc.windows, length),
+                                  in_axes=(axes, None, None)))(models, gains0, ref)
     return RobustSpec(
-        models=plants.sample_models(model, uncertainty, jax.random.PRNGKey(rc.seed), rc.plants),
-        axes=plants.batch_axes(model, uncertainty), wref=windows_of(ref, rc.windows, length),
-        rcfg=dataclasses.replace(plant_rcfg, segment=0, plant=training_plant(plant_rcfg.plant)),
+        models=models, axes=axes, wref=windows_of(ref, rc.windows, length), starts=starts,
+        rcfg=train_rcfg,
         skip=skip,
         risk=rc.risk, alpha=rc.alpha, w_risk=rc.weight,
         ops=stability.operating_points(model, ref.q_d, rcfg, rc.margin_points), margin_rcfg=rcfg,
@@ -295,8 +306,8 @@ def robust_parts(nominal_loss, model, gains_of, weights, spec: RobustSpec) -> di
 
     def risk(theta):
         gains = gains_of(theta)
-        per, paux = jax.vmap(lambda m: windowed_loss(m, gains, spec.wref, spec.rcfg, weights, spec.skip),
-                             in_axes=(spec.axes,))(spec.models)
+        per, paux = jax.vmap(lambda m, s: windowed_loss(m, gains, spec.wref, spec.rcfg, weights, spec.skip, s),
+                             in_axes=(spec.axes, None if spec.starts is None else 0))(spec.models, spec.starts)
         r = spec.w_risk * risk_measure(per, spec.risk, spec.alpha, spec.temperature)
         return r, {"plant_losses": per, "plants_diverged": jnp.sum(paux["diverged"])}
 

@@ -106,7 +106,7 @@ def make_tuner(model0, ref, rcfg, gains0, cfg: dict, iterations: int, horizon: s
     tcfg = cfg["tuning"]
     bounds = build.make_bounds(tcfg, gains0)
     weights = config.make(cfg, "tuning.weights")
-    kw = {**build.horizon(tcfg), "horizon": horizon}
+    kw = {**build.horizon(tcfg), "horizon": horizon, "gains0": gains0}
 
     def loss(theta, model):
         return objective.nominal_loss(model, ref, rcfg, bounds, weights, **kw)[0](theta)

@@ -110,7 +110,7 @@ def sampled(run, B: int, flags: dict) -> dict:
     got = {}
     for name, (dt, comp, dq) in variants.items():
         args = mc.cast((models, run.gains, q_d + dq, p_d), dt)
-        r = mc.batch_metrics(args[0], args[1], args[2], args[3], keys, axes=axes,
+        r = mc.batch_metrics(args[0], args[1], args[2], args[3], None, keys, axes=axes,
                              rcfg=dataclasses.replace(rcfg, compensated=comp))
         got[name] = (np.asarray(r.rms, np.float64), np.asarray(r.diverged))
     ref, div = got["float64"]
@@ -144,7 +144,7 @@ def speed(run, B: int, K: int, rounds: int) -> dict:
     progs = {}
     for name, dt in (("float64", jnp.float64), ("float32", jnp.float32)):
         m, g, q_d, p_d = mc.cast((models, run.gains, run.ref.q_d[: K + 1], run.ref.p_d[: K + 1]), dt)
-        fn = jax.jit(lambda m, k, g=g, q_d=q_d, p_d=p_d: mc.batch_metrics.__wrapped__(m, g, q_d, p_d, k, axes=axes,
+        fn = jax.jit(lambda m, k, g=g, q_d=q_d, p_d=p_d: mc.batch_metrics.__wrapped__(m, g, q_d, p_d, None, k, axes=axes,
                                                                                       rcfg=rcfg))
         t0 = time.perf_counter()
         c = fn.lower(m, keys).compile()

@@ -7,6 +7,7 @@ e = q_d − q in rad (m for prismatic joints), sampling time ``L`` in s (may be 
 
 Public API:
     Gains(m_bar, zeta, omega_n), PIDGains(Kp, Ki, Kd)     gain pytrees, fields (n,)
+    GainsFF(m_bar, zeta, omega_n, ff), with_ff(gains, ff)  gains with feed-forward coefficients
     tdc_to_pid(gains, L) -> PIDGains                      eq. 9
     pid_to_tdc(pid, L) -> Gains                           inverse of eq. 9
     check_gains(gains, L) -> None                         host-side validator (ValueError)
@@ -30,7 +31,7 @@ from __future__ import annotations
 
 from typing import Literal, get_args
 
-from hydrojax.controllers.gains import Gains, PIDGains, check_gains, pid_to_tdc, tdc_to_pid
+from hydrojax.controllers.gains import FEEDBACK, Gains, GainsFF, PIDGains, check_gains, pid_to_tdc, tdc_to_pid, with_ff
 from hydrojax.controllers.pid import init as pid_init
 from hydrojax.controllers.pid import position_init as pid_position_init
 from hydrojax.controllers.pid import position_update as pid_position_update
@@ -57,8 +58,9 @@ def make_controller(kind: str, accel_filter_hz: float = DEFAULT_ACCEL_FILTER_HZ)
     Returns:
         init(gains: Gains, L, e0, u0) -> ControllerState  (clean start; gains used by
             "pid_position" only, to set the integral so that the law reproduces u0)
-        update(gains: Gains, L, state, e_k, u_max) -> (u_k, new_state); the PID kinds convert
-            the gains with ``tdc_to_pid(gains, L)`` inside.
+        update(gains: Gains, L, state, e_k, u_max, u_ff=None) -> (u_k, new_state); the PID kinds
+            convert the gains with ``tdc_to_pid(gains, L)`` inside; u_ff [mA]: the feed-forward
+            current added to the output (the memory keeps the feedback part).
     Raises:
         ValueError for an unknown kind or a cut-off that is not > 0.
     """
@@ -74,8 +76,8 @@ def make_controller(kind: str, accel_filter_hz: float = DEFAULT_ACCEL_FILTER_HZ)
         def init(gains, L, e0, u0):
             return pid_init(e0, u0)
 
-        def update(gains, L, state, e_k, u_max):
-            return pid_update(tdc_to_pid(gains, L), L, state, e_k, u_max)
+        def update(gains, L, state, e_k, u_max, u_ff=None):
+            return pid_update(tdc_to_pid(gains, L), L, state, e_k, u_max, u_ff)
 
         return init, update
     if kind == "pid_position":
@@ -83,8 +85,8 @@ def make_controller(kind: str, accel_filter_hz: float = DEFAULT_ACCEL_FILTER_HZ)
         def init(gains, L, e0, u0):
             return pid_position_init(tdc_to_pid(gains, L), L, e0, u0)
 
-        def update(gains, L, state, e_k, u_max):
-            return pid_position_update(tdc_to_pid(gains, L), L, state, e_k, u_max)
+        def update(gains, L, state, e_k, u_max, u_ff=None):
+            return pid_position_update(tdc_to_pid(gains, L), L, state, e_k, u_max, u_ff)
 
         return init, update
     if kind == "tdc_accel":
@@ -92,8 +94,8 @@ def make_controller(kind: str, accel_filter_hz: float = DEFAULT_ACCEL_FILTER_HZ)
         def init(gains, L, e0, u0):
             return tdc_accel_init(e0, u0)
 
-        def update(gains, L, state, e_k, u_max):
-            return tdc_accel_update(gains, L, state, e_k, u_max, accel_filter_hz)
+        def update(gains, L, state, e_k, u_max, u_ff=None):
+            return tdc_accel_update(gains, L, state, e_k, u_max, accel_filter_hz, u_ff)
 
         return init, update
     raise ValueError(f"unknown controller kind {kind!r}; expected one of {KINDS}")
@@ -101,6 +103,9 @@ def make_controller(kind: str, accel_filter_hz: float = DEFAULT_ACCEL_FILTER_HZ)
 
 __all__ = [
     "Gains",
+    "GainsFF",
+    "with_ff",
+    "FEEDBACK",
     "PIDGains",
     "tdc_to_pid",
     "pid_to_tdc",

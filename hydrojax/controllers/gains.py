@@ -29,6 +29,28 @@ class Gains(NamedTuple):
     omega_n: Array  # (n,) [rad/s] natural frequency ω_n of the desired error dynamics
 
 
+class GainsFF(NamedTuple):
+    """TDC gains with the feed-forward coefficient per joint of ``RolloutConfig.feedforward``
+    (``hydrojax.controllers.feedforward``): ``ff`` is k_ff [mA/(rad/s) or mA/(m/s)] of 'velocity',
+    the scale [-] of 'model'. Every function of ``Gains`` takes it (they read the fields by name);
+    the paper's controller without feed-forward uses ``Gains``."""
+
+    m_bar: Array  # (n,) [mA/(rad/s²)]
+    zeta: Array  # (n,) [-]
+    omega_n: Array  # (n,) [rad/s]
+    ff: Array  # (n,) feed-forward coefficient
+
+
+FEEDBACK = Gains._fields  # the fields of the feedback law (eq. 7); ``GainsFF`` adds the feed-forward's ``ff``
+
+
+def with_ff(gains, ff) -> "Gains | GainsFF":
+    """``gains``' feedback fields with feed-forward coefficients ff (n,) (``GainsFF``), or as
+    ``Gains`` when ff is None."""
+    fb = {k: getattr(gains, k) for k in FEEDBACK}
+    return Gains(**fb) if ff is None else GainsFF(**fb, ff=ff)
+
+
 class PIDGains(NamedTuple):
     """PID gains of eq. 8/10, one entry per joint."""
 
@@ -78,7 +100,7 @@ def check_gains(gains: Gains, L) -> None:
         ValueError naming the offending gain (``m_bar``, ``zeta``, ``omega_n`` or ``L``) and the
         joint indices at fault.
     """
-    if not isinstance(gains, Gains):
+    if not isinstance(gains, (Gains, GainsFF)):
         raise ValueError(f"gains must be a Gains(m_bar, zeta, omega_n), got {type(gains).__name__}")
     L_np = np.asarray(L)
     if L_np.shape != ():
@@ -86,7 +108,7 @@ def check_gains(gains: Gains, L) -> None:
     if not (np.isfinite(L_np) and L_np > 0):
         raise ValueError(f"L (sampling time [s]) must be finite and > 0, got {L_np.item()!r}")
     shapes = {}
-    for name in Gains._fields:
+    for name in type(gains)._fields:
         x = np.asarray(getattr(gains, name))
         if x.ndim != 1:
             raise ValueError(f"gain {name} must have shape (n,), got shape {x.shape}")
@@ -99,4 +121,4 @@ def check_gains(gains: Gains, L) -> None:
                 f"{x[bad].tolist()}"
             )
     if len(set(shapes.values())) != 1:
-        raise ValueError(f"gains m_bar, zeta, omega_n must share one shape (n,), got {shapes}")
+        raise ValueError(f"gains {', '.join(shapes)} must share one shape (n,), got {shapes}")

@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 
 from hydrojax.controllers.gains import PIDGains
-from hydrojax.controllers.tdc import ControllerState, _shift
+from hydrojax.controllers.tdc import ControllerState, _add, _shift
 from hydrojax.controllers.tdc import init as _clean_init
 
 Array = jax.Array
@@ -61,7 +61,7 @@ def init(e0, u0) -> ControllerState:
     return _clean_init(e0, u0)
 
 
-def update(pid: PIDGains, L, state: ControllerState, e_k, u_max) -> tuple[Array, ControllerState]:
+def update(pid: PIDGains, L, state: ControllerState, e_k, u_max, u_ff=None) -> tuple[Array, ControllerState]:
     """One velocity-form PID step (eq. 8) with saturation and velocity-form anti-windup.
 
     Args:
@@ -80,8 +80,8 @@ def update(pid: PIDGains, L, state: ControllerState, e_k, u_max) -> tuple[Array,
         + (pid.Kp / pid.Kd) * (e1 - e2) / L
         + (pid.Ki / pid.Kd) * e1
     )
-    u_k = jnp.clip(state.u_prev + du, -u_max, u_max)
-    return u_k, _shift(state, u_k, jnp.asarray(e_k, dtype=e1.dtype), state.integ)
+    u_k = jnp.clip(_add(state.u_prev + du, u_ff), -u_max, u_max)  # u_ff: feed-forward, as in tdc.update
+    return u_k, _shift(state, _add(u_k, u_ff, -1.0), jnp.asarray(e_k, dtype=e1.dtype), state.integ)
 
 
 def position_init(pid: PIDGains, L, e0, u0) -> ControllerState:
@@ -102,7 +102,7 @@ def position_init(pid: PIDGains, L, e0, u0) -> ControllerState:
 
 
 def position_update(
-    pid: PIDGains, L, state: ControllerState, e_k, u_max
+    pid: PIDGains, L, state: ControllerState, e_k, u_max, u_ff=None
 ) -> tuple[Array, ControllerState]:
     """One position-form PID step (eq. 10 discretised) with conditional-integration anti-windup.
 
@@ -120,8 +120,9 @@ def position_update(
     e1, e2 = state.e1, state.e2
     integ_new = state.integ + L * e1  # rectangular (backward Euler) integral
     u_unsat = pid.Kp * e1 + pid.Ki * integ_new + pid.Kd * (e1 - e2) / L
+    u_unsat = _add(u_unsat, u_ff)  # the feed-forward [mA], as in tdc.update
     u_k = jnp.clip(u_unsat, -u_max, u_max)
     excess = u_unsat - u_k  # nonzero only where clipped
     hold = (excess != 0) & (jnp.sign(pid.Ki * e1) == jnp.sign(excess))
     integ = jnp.where(hold, state.integ, integ_new)
-    return u_k, _shift(state, u_k, jnp.asarray(e_k, dtype=e1.dtype), integ)
+    return u_k, _shift(state, _add(u_k, u_ff, -1.0), jnp.asarray(e_k, dtype=e1.dtype), integ)

@@ -55,13 +55,18 @@ def init(e0, u0) -> ControllerState:
     return ControllerState(u_prev=u0, e1=e0, e2=e0, e3=e0, integ=jnp.zeros_like(e0))
 
 
+def _add(x, u_ff, sign: float = 1.0):
+    """x + sign · u_ff, or x itself when there is no feed-forward (u_ff None: no op in the program)."""
+    return x if u_ff is None else x + sign * u_ff
+
+
 def _shift(state: ControllerState, u_k: Array, e_k: Array, integ: Array) -> ControllerState:
     """Memory shift after a control step: e(k) enters, e(k−3) leaves, u(k) becomes u(k−1);
     ``acc`` is kept (a law that filters replaces it)."""
     return ControllerState(u_prev=u_k, e1=e_k, e2=state.e1, e3=state.e2, integ=integ, acc=state.acc)
 
 
-def update(gains: Gains, L, state: ControllerState, e_k, u_max) -> tuple[Array, ControllerState]:
+def update(gains: Gains, L, state: ControllerState, e_k, u_max, u_ff=None) -> tuple[Array, ControllerState]:
     """One TDC step (eq. 7) with saturation and velocity-form anti-windup.
 
     Args:
@@ -70,9 +75,12 @@ def update(gains: Gains, L, state: ControllerState, e_k, u_max) -> tuple[Array, 
         state: memory holding u(k−1), e(k−1), e(k−2), e(k−3).
         e_k: (n,) [rad] newest measured error; used from the next step on (one-sample delay).
         u_max: (n,) or () [mA] current limit; u(k) is clipped to [−u_max, u_max].
+        u_ff: (n,) or None [mA] feed-forward current of period k (``hydrojax.controllers.feedforward``),
+            added to the law's output: u(k) = clip(u_fb(k−1) + Δu + u_ff(k)).
     Returns:
         u_k: (n,) [mA] saturated current u(k) to apply during the coming period.
-        new_state: memory shifted by one step, storing the clipped u_k as u_prev.
+        new_state: memory shifted by one step, storing the feedback part of the clipped u_k,
+            u_k − u_ff, as u_prev (without feed-forward: the clipped u_k itself).
     """
     e1, e2, e3 = state.e1, state.e2, state.e3
     du = gains.m_bar * (
@@ -80,5 +88,5 @@ def update(gains: Gains, L, state: ControllerState, e_k, u_max) -> tuple[Array, 
         + 2.0 * gains.zeta * gains.omega_n * (e1 - e2) / L
         + gains.omega_n**2 * e1
     )
-    u_k = jnp.clip(state.u_prev + du, -u_max, u_max)
-    return u_k, _shift(state, u_k, jnp.asarray(e_k, dtype=e1.dtype), state.integ)
+    u_k = jnp.clip(_add(state.u_prev + du, u_ff), -u_max, u_max)
+    return u_k, _shift(state, _add(u_k, u_ff, -1.0), jnp.asarray(e_k, dtype=e1.dtype), state.integ)

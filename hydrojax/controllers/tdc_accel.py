@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 
 from hydrojax.controllers.gains import Gains
-from hydrojax.controllers.tdc import ControllerState, _shift
+from hydrojax.controllers.tdc import ControllerState, _add, _shift
 from hydrojax.controllers.tdc import init as _clean_init
 
 Array = jax.Array
@@ -88,7 +88,8 @@ def init(e0, u0) -> ControllerState:
 
 
 def update(
-    gains: Gains, L, state: ControllerState, e_k, u_max, accel_filter_hz: float = DEFAULT_ACCEL_FILTER_HZ
+    gains: Gains, L, state: ControllerState, e_k, u_max, accel_filter_hz: float = DEFAULT_ACCEL_FILTER_HZ,
+    u_ff=None,
 ) -> tuple[Array, ControllerState]:
     """One step of TDC with the filtered measured acceleration, saturation and anti-windup.
 
@@ -107,6 +108,6 @@ def update(
     e1, e2, e3 = state.e1, state.e2, state.e3
     acc = lowpass(state.acc, (e1 - 2.0 * e2 + e3) / L**2, filter_pole(accel_filter_hz, L))
     du = gains.m_bar * (acc + 2.0 * gains.zeta * gains.omega_n * (e1 - e2) / L + gains.omega_n**2 * e1)
-    u_k = jnp.clip(state.u_prev + du, -u_max, u_max)
-    new = _shift(state, u_k, jnp.asarray(e_k, dtype=e1.dtype), state.integ)
+    u_k = jnp.clip(_add(state.u_prev + du, u_ff), -u_max, u_max)  # u_ff: feed-forward, as in tdc.update
+    new = _shift(state, _add(u_k, u_ff, -1.0), jnp.asarray(e_k, dtype=e1.dtype), state.integ)
     return u_k, new._replace(acc=acc)
