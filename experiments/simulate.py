@@ -52,7 +52,7 @@ def _run(args, cfg, out: Path) -> int:
     K = run.ref.q_d.shape[0] - 1
     print(f"task: {run.task.describe()}, "
           f"{K} control periods of {run.rcfg.L * 1e3:g} ms, payload {cfg['arm']['payload']:g} kg, "
-          f"P_s {float(run.model.hyd.P_s) / 1e5:g} bar, controller {run.rcfg.controller}, plant {run.rcfg.plant}")
+          f"P_s {float(run.model.hyd.P_s) / 1e5:g} bar, controller {run.rcfg.controller} (feed-forward {run.rcfg.feedforward}), plant {run.rcfg.plant}")
     print(f"setup (arm, IK of the reference): {run.setup_s:.1f} s", flush=True)
 
     ev = metrics.evaluate(run.model, gains, run.ref, run.rcfg, ramp_s=run.task.ramp)

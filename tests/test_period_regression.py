@@ -7,6 +7,11 @@ options) and the float64 trajectory of the first 1 200 periods of the circle as 
 computed them before the period was restructured (``python tests/test_period_regression.py
 --write`` at that commit wrote it; rewrite it only from a commit whose period is trusted). A
 faster period must give the same trajectory to 1e-12 (relative to each quantity's scale).
+
+The reference predates the valve's null leakage (``hydraulics.null_leakage``, K_c0 = K_c − C_tm):
+its plants are replayed with K_c = C_tm, which switches the leakage term off exactly, so the
+trajectory checks the period's program on the physics it was written with; the null leakage has
+its own tests against closed forms and finite differences (tests/test_hydraulics.py).
 """
 
 from __future__ import annotations
@@ -71,6 +76,7 @@ def _load(z, plant: str):
     shape = build.make_model(config.load())  # the pytree structure; every leaf comes from the file
     leaves, tree = jax.tree.flatten(shape)
     model = jax.tree.unflatten(tree, [z[f"{plant}/model/{i}"] for i in range(len(leaves))])
+    model = model.replace(hyd=model.hyd.replace(K_c=model.hyd.C_tm))  # no null leakage, as when it was written
     gains = Gains(*(z[f"{plant}/gains/{k}"] for k in ("m_bar", "zeta", "omega_n")))
     cfg = json.loads(str(z[f"{plant}/rcfg"]))
     rcfg = RolloutConfig(**{**cfg, "plant": PlantOptions(**cfg["plant"])})

@@ -391,6 +391,6 @@ def test_windows_of_a_path_with_an_orientation_per_sample(run):
     loss, aux = jax.jit(lambda g: losses.windowed_loss(run.model, g, wref, run.rcfg, w, skip=5))(run.gains)
     one = jax.jit(lambda g, r: losses.tracking_loss(run.model, g, r, run.rcfg, w, skip=5)[0])
     starts = (100, run.ref.q_d.shape[0] - 1 - 60)
-    by_hand = [float(one(run.gains, Reference(*(x[s:s + 61] for x in run.ref)))) for s in starts]
+    by_hand = [float(one(run.gains, Reference(*(x[s:s + 61] for x in run.ref[:4])))) for s in starts]  # t, p_d, R_d, q_d
     np.testing.assert_allclose(float(loss), np.mean(by_hand), rtol=1e-12)
     assert not bool(aux["diverged"])

@@ -9,6 +9,7 @@ periods it scores (after ``skip``) against the RMS of the whole run over the sam
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -17,7 +18,8 @@ import pytest
 
 from experiments import build, config
 from hydrojax.controllers import feedforward, with_ff
-from hydrojax.rollout import carries_at, rollout, rollout_jit
+from hydrojax.rollout import carries_at, rollout_jit
+from hydrojax.task import Reference
 from tuning import losses, plants
 
 pytestmark = pytest.mark.slow
@@ -45,17 +47,24 @@ def _stretch_rms(model, traj, ref, starts, length, skip):
     return np.stack([np.sqrt(np.mean(e[s + skip:s + length] ** 2, axis=0)) for s in starts])
 
 
-def _window_rms(model, gains, ref, rcfg, starts_state, length, skip):
-    wref = losses.windows(ref, WINDOWS, length)
-    f = jax.jit(jax.vmap(lambda w, s: losses.tracking_loss(model, gains, w, rcfg, losses.LossWeights(), skip, s)[1]["rms_mm"],
-                         in_axes=(losses_axes(wref), None if starts_state is None else 0)))
-    return np.asarray(f(wref, starts_state))
+@functools.partial(jax.jit, static_argnames=("rcfg", "length", "skip", "moving"))
+def _window_rms(model, gains, ref, rcfg, length, skip, moving):
+    """(W, 3) [mm] each window's RMS error (``tracking_loss``'s aux) from its start state on the
+    moving arm (``start_states``) or at rest; one program per loop config for every plant."""
+    wref = _wref(ref, length)
+    starts = losses.start_states(model, gains, ref, rcfg, WINDOWS, length) if moving else None
+    axes = Reference(0, 0, 0 if wref.R_d.ndim == 4 else None, 0, None if wref.ff is None else 0)
+    f = jax.vmap(lambda w, s: losses.tracking_loss(model, gains, w, rcfg, losses.LossWeights(), skip, s)[1]["rms_mm"],
+                 in_axes=(axes, 0 if moving else None))
+    return f(wref, starts)
 
 
-def losses_axes(wref):
-    from hydrojax.task import Reference
-
-    return Reference(0, 0, 0 if wref.R_d.ndim == 4 else None, 0, None if wref.ff is None else 0)
+def _wref(ref, length):
+    """``losses.windows`` of a traced reference: its slices (the window starts are host ints)."""
+    K = ref.q_d.shape[0] - 1
+    idx = losses.window_starts(K, WINDOWS, length)[:, None] + np.arange(length + 1)[None, :]
+    return Reference(t=ref.t[idx], p_d=ref.p_d[idx], R_d=ref.R_d if ref.R_d.ndim == 2 else ref.R_d[idx],
+                     q_d=ref.q_d[idx], ff=None if ref.ff is None else ref.ff[idx[:, :-1]])
 
 
 def _check(model, gains, ref, rcfg, label):
@@ -65,8 +74,9 @@ def _check(model, gains, ref, rcfg, label):
     starts = losses.window_starts(K, WINDOWS, length)
     traj = rollout_jit(model, gains, ref.q_d, rcfg)
     whole = _stretch_rms(model, traj, ref, starts, length, skip)
-    moving = _window_rms(model, gains, ref, rcfg, losses.start_states(model, gains, ref, rcfg, WINDOWS, length), length, skip)
-    rest = _window_rms(model, gains, ref, rcfg, None, length, skip)
+    moving = np.asarray(_window_rms(model, gains, ref, rcfg, length, skip, True))
+    rest = np.asarray(_window_rms(model, gains, ref, rcfg, length, skip, False))
+    np.testing.assert_allclose(np.asarray(_wref(ref, length).q_d), np.asarray(losses.windows(ref, WINDOWS, length).q_d))
     rel = np.abs(moving - whole) / whole
     assert np.all(rel < 0.10), f"{label}: window RMS {moving} vs the whole run's {whole} (relative {rel})"
     # the windows after the start (the first starts at rest, as the task does) differ when started at rest
@@ -99,8 +109,8 @@ def test_windows_with_feed_forward_start_from_the_applied_current(setup):
     # the state at a start carries the applied current: u_prev of carries_at is the run's u(k-1)
     K = ref.q_d.shape[0] - 1
     k = K // 2
-    c = carries_at(run.model, g, ref.q_d, rcfg, [k])
-    traj = rollout(run.model, g, ref.q_d, rcfg)
+    c = jax.jit(carries_at, static_argnums=(3, 4))(run.model, g, ref.q_d, rcfg, (k,))
+    traj = rollout_jit(run.model, g, ref.q_d, rcfg)
     np.testing.assert_allclose(np.asarray(c.ctrl.u_prev[0]), np.clip(np.asarray(traj.u[k - 1]),
                                -np.asarray(run.model.hyd.u_max), np.asarray(run.model.hyd.u_max)), rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(np.asarray(c.plant.q[0]), np.asarray(traj.q[k - 1]), rtol=0, atol=1e-12)
