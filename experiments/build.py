@@ -145,14 +145,31 @@ def _unit_slips(t: dict, centre, q_nom) -> None:
 
 def check(cfg: dict):
     """Every check of ``build`` short of solving the inverse kinematics of the task: the arm files,
-    the gains, the task (a tool path file read), the rollout config, the task's memory. Returns
-    (model, task, rcfg)."""
+    the gains, the task (a tool path file read), the rollout config against the arm, the task's
+    memory and length. Returns (model, task, rcfg)."""
     model = make_model(cfg)
     make_gains(cfg, model.n, model.hyd)
     task, _ = make_task(cfg, model.n)
     rcfg = make_rollout_config(cfg)
-    check_task_memory(task.duration, rcfg.L, model.n)
+    check_against_arm(rcfg, model)
+    check_task_memory(task.duration, rcfg.L, model.n, rcfg.plant.substeps)
     return model, task, rcfg
+
+
+DITHER_MAX = 0.25  # of the rated current: a valve driver's dither is a few per cent of it (servo and
+# proportional valve drivers, hydrojax.types.PlantOptions.dither_mA; the built-in arm's: 3 %); a
+# quarter of it is far outside the class
+
+
+def check_against_arm(rcfg: RolloutConfig, model: Model) -> None:
+    """``ConfigError`` for [plant] values that are out of range for this arm's valves
+    (``hydrojax.types.Hydraulics.u_max``, the rated current): a dither beyond ``DITHER_MAX`` of it."""
+    u_max = float(np.min(np.asarray(model.hyd.u_max)))
+    d = rcfg.plant.dither_mA
+    if d > DITHER_MAX * u_max:
+        raise ConfigError(f"plant.dither_mA: {d:g} mA is {d / u_max:.3g} times the valves' rated current "
+                          f"({u_max:g} mA, [actuators] u_max); a valve driver's dither is a few per cent of it: "
+                          f"give at most {DITHER_MAX * u_max:g} mA")
 
 
 def make_ref(model, task, L: float, q_nom) -> Reference:
@@ -184,11 +201,16 @@ def task_bytes(periods: int, n: int) -> int:
     return int(periods) * 8 * (2 * (13 + n + 4 * n + 3) + 12 * n)
 
 
-def check_task_memory(duration: float, L: float, n: int) -> None:
-    """``ConfigError`` when the task's arrays would not fit in the available memory."""
+def check_task_memory(duration: float, L: float, n: int, substeps: int = 1) -> None:
+    """``ConfigError`` when the task's arrays would not fit in the available memory, or its rollout
+    would take more than ``config.MAX_PLANT_STEPS`` plant steps (periods × substeps)."""
     from experiments import safety
 
     periods = duration / L
+    if periods * substeps > config.MAX_PLANT_STEPS:
+        raise ConfigError(f"plant.substeps: {substeps} substeps per period over the task's {periods:,.0f} control periods "
+                          f"is {periods * substeps:.3g} plant steps per rollout, more than {config.MAX_PLANT_STEPS:.0e} "
+                          "(hours at the least); lower plant.substeps or shorten the task")
     try:
         safety.check_memory(task_bytes(int(min(periods, 1e18)), n),
                             f"task ({periods:,.0f} control periods of {L * 1e3:g} ms: {duration:g} s)",
@@ -204,7 +226,8 @@ def build(cfg: dict) -> Run:
     gains = make_gains(cfg, model.n, model.hyd)
     task, q_nom = make_task(cfg, model.n)
     rcfg = make_rollout_config(cfg)
-    check_task_memory(task.duration, rcfg.L, model.n)
+    check_against_arm(rcfg, model)
+    check_task_memory(task.duration, rcfg.L, model.n, rcfg.plant.substeps)
     try:
         ref = make_ref(model, task, rcfg.L, q_nom)
     except ValueError as err:

@@ -352,6 +352,50 @@ def _validate(cfg):
         raise ConfigError(f"montecarlo.horizon: {h:g} s is shorter than one control period (controller.L = "
                           f"{L * 1e3:g} ms); give at least {L:g} s, or 0 for the whole task")
     _validate_tuning(cfg["tuning"])
+    _validate_together(cfg)
+
+
+MIN_PLANT_STEP = 1e-6  # [s] a plant step below 1 µs (controller.L / substeps) resolves nothing: the
+# fastest mode of the actuators (hydrojax.types.Hydraulics: the oil column, ~100 Hz; the spool, tau_v
+# ~ 1 ms) is thousands of such steps; the run would take hours
+MAX_PLANT_STEPS = 10**10  # plant steps of one rollout of the task (periods × substeps): hours at ~1e6 steps/s
+
+
+def _validate_together(cfg):
+    """Options that are each valid but not together, with the defaults they combine with: the
+    plant's substeps against the control period and the task's length, the dither against the
+    substeps' Nyquist frequency, [montecarlo.plant]'s flags over [plant] (the sampled plants of
+    ``montecarlo`` and of ``tune``'s robust objective), the training windows against their skip
+    and the control period."""
+    p, L = cfg["plant"], cfg["controller"]["L"]
+    step = L / p["substeps"]
+    if step < MIN_PLANT_STEP * (1 - 1e-9):
+        raise ConfigError(f"plant.substeps: {p['substeps']} substeps of controller.L = {L * 1e3:g} ms is a plant step "
+                          f"of {step:.3g} s, below {MIN_PLANT_STEP * 1e6:g} µs (it resolves nothing and would run for "
+                          f"hours); give at most {math.floor(L / MIN_PLANT_STEP * (1 + 1e-9))}")
+    nyquist = 0.5 * p["substeps"] / L
+    if p["dither_mA"] > 0 and not p["dither_hz"] < nyquist:
+        raise ConfigError(f"plant.dither_hz: {p['dither_hz']:g} Hz is not below the substeps' Nyquist frequency "
+                          f"substeps/(2 controller.L) = {nyquist:g} Hz (plant.substeps = {p['substeps']}); raise "
+                          f"plant.substeps to at least {math.floor(2 * p['dither_hz'] * L) + 1} or lower the dither")
+    study = {**p, **cfg["montecarlo"]["plant"]}
+    if study["friction"] and study["friction_model"] == "stick" and study["integrator"] == "rk4":
+        raise ConfigError(f"plant.integrator: 'rk4' does not run with sticking friction (friction_model 'stick', an "
+                          f"impulse of the semi-implicit Euler step), which the sampled plants of montecarlo and of "
+                          f"tune's robust objective switch on (montecarlo.plant.friction, true by default); use integrator 'semi_implicit_euler', "
+                          f"plant.friction_model = 'smooth', or montecarlo.plant.friction = false")
+    t = cfg["tuning"]
+    windows = []
+    if t["horizon"] == "windows":
+        windows.append(("tuning.window_s", t["window_s"]))
+    if t["objective"] == "robust":
+        windows.append(("tuning.robust.window_s", t["robust"]["window_s"]))
+    for key, w in windows:
+        if not w - t["skip_s"] >= L:
+            raise ConfigError(f"{key}: a window of {w:g} s leaves less than one control period ({L * 1e3:g} ms) after "
+                              f"its skipped start-up (tuning.skip_s = {t['skip_s']:g} s): nothing to train on; "
+                              f"lengthen the window or shorten tuning.skip_s")
+
 
 
 def _validate_montecarlo(mc):

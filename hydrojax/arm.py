@@ -48,6 +48,16 @@ UNIT_SLIPS = {
 }
 
 
+# The valve's widths [mA] against its rated current u_max, from the class of the built-in arm's valves
+# (Moog G761/D761 class servo valves, ARM.md "Valve": hysteresis < 3 % and threshold < 0.5 % of rated
+# current, a null dead band of a fraction of a per cent): far outside it, by a factor of ten or more,
+# a value is no such valve (a slip of unit or of key), refused. Key → (most, what the class has).
+VALVE_WIDTHS = (
+    ("dead_zone", 0.25, "a servo or proportional valve's null dead band (half-width) is a few per cent at most"),
+    ("hysteresis", 0.30, "a servo valve's hysteresis (full loop width) is under 3 % of it"),
+)
+
+
 def _unit_slip(section: str, key: str, arr) -> None:
     """ValueError when ``arr`` is outside the range of ``UNIT_SLIPS[key]``, naming the likely unit."""
     if key not in UNIT_SLIPS:
@@ -121,6 +131,14 @@ def build_model(body: RigidBody, params: dict) -> Model:
     if np.any(np.asarray(nl["threshold"]) > np.asarray(nl["hysteresis"])):
         raise ValueError("[nonlinearities] threshold: the valve's threshold must be <= its hysteresis (both [mA]: "
                          "the current change that reverses the output, and the full loop width)")
+    u_max = np.broadcast_to(np.asarray(hyd["u_max"], float), (n,))
+    for key, most, what in VALVE_WIDTHS:
+        over = np.flatnonzero(np.asarray(nl[key]) > most * u_max)
+        if over.size:
+            j = int(over[0])
+            raise ValueError(f"[nonlinearities] {key}: {float(nl[key][j]):g} mA (joint {j + 1}) is "
+                             f"{float(nl[key][j]) / u_max[j]:.3g} times the valve's rated current ({u_max[j]:g} mA, "
+                             f"[actuators] u_max); {what}: at most {most:.0%} of it ({most * u_max[j]:g} mA)")
     if np.any(np.asarray(nl["F_s"]) < np.asarray(nl["F_c"])):
         raise ValueError("[nonlinearities] F_s: static friction must be >= Coulomb friction F_c")
     hyd = Hydraulics(**hyd)
