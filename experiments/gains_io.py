@@ -59,16 +59,20 @@ def save_gains(path, gains: Gains, L: float, joint_names=None, feedforward: str 
 
 
 def gains_for(run, path) -> Gains:
-    """The gains of a command's ``--gains`` file, checked against the run's arm (n joints),
-    sampling time and feed-forward, or the run's own (config or default) gains without one."""
-    return load_gains(path, run.model.n, run.rcfg.L, run.rcfg.feedforward) if path else run.gains
+    """The gains of a command's ``--gains`` file, checked against the run's arm (n joints, their
+    names), sampling time and feed-forward, or the run's own (config or default) gains without one."""
+    if not path:
+        return run.gains
+    return load_gains(path, run.model.n, run.rcfg.L, run.rcfg.feedforward, joint_names=run.model.body.joint_names)
 
 
-def load_gains(path, n: int, L: float | None = None, feedforward: str | None = None) -> Gains:
+def load_gains(path, n: int, L: float | None = None, feedforward: str | None = None, joint_names=None) -> Gains:
     """Read m̄, ζ, ω_n (n,) (and ``ff`` with a feed-forward) from a gains.json; ValueError naming
     the file and key on bad content, and when the file's feed-forward ('none' when it names
     none) is not the run's ``feedforward`` (None: take the file's) (FileNotFoundError when it is
-    missing)."""
+    missing). The file's control period ``L`` and joint names ``joints`` (``gains_to_json``
+    writes both; a file without them is taken as made for this run) must be the run's ``L`` and
+    ``joint_names`` when those are given."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"gains file not found: {path}" + (" (a folder)" if path.is_dir() else ""))
@@ -92,6 +96,7 @@ def load_gains(path, n: int, L: float | None = None, feedforward: str | None = N
     file_L = data.get("L", 1e-3 if L is None else L)
     if isinstance(file_L, bool) or not isinstance(file_L, (int, float)) or not (0 < file_L < 1e3):
         raise ValueError(f"{path}: L must be a number of seconds > 0, got {file_L!r}")
+    _check_made_for(path, data, float(file_L), L, joint_names)
     try:
         check_gains(gains, L if L is not None else file_L)
     except ValueError as err:
@@ -139,3 +144,22 @@ def _check_pid(path, data: dict, vals: dict, L: float, n: int) -> None:
             raise ValueError(f"{path}: {key}[{j}] = {given[j]:.6g} disagrees with m_bar, zeta, omega_n "
                              f"({want[j]:.6g} at L = {L:g} s, eq. 9); hydrojax uses m_bar, zeta, omega_n: "
                              f"correct them (or delete Kp, Ki, Kd, which are written for a real controller only)")
+
+
+def _check_made_for(path, data: dict, file_L: float, L: float | None, joint_names) -> None:
+    """ValueError when the file was made for another control period or another joint order than
+    the run's (the gains are per joint, and tuned at their L)."""
+    if L is not None and abs(file_L - L) > 1e-9 * L:
+        raise ValueError(f"{path}: L = {file_L:g} s, but the config's controller.L is {L:g} s: these gains were made "
+                         f"for another control period; retune at {L:g} s, or set controller.L = {file_L:g}")
+    if "joints" not in data or joint_names is None:
+        return
+    names, want = data["joints"], [str(x) for x in joint_names]
+    if not isinstance(names, list) or not all(isinstance(x, str) for x in names):
+        raise ValueError(f"{path}: joints must be a list of joint names, got {names!r}")
+    if names != want:
+        j = next((i for i, (a, b) in enumerate(zip(names, want)) if a != b), min(len(names), len(want)))
+        got = names[j] if j < len(names) else "(none)"
+        raise ValueError(f"{path}: joints[{j}] is {got!r}, the arm's joint {j + 1} is "
+                         f"{want[j] if j < len(want) else '(none)'!r}: these gains were made for another arm or joint "
+                         f"order (the arm's joints: {', '.join(want)})")

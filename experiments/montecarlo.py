@@ -173,7 +173,8 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
     n_plants, seed, chunk_per_device, horizon = study.n, study.seed, study.chunk, study.horizon
     cfg = _shorten(cfg, horizon)
     # every input checked before the reference's inverse kinematics (the first computation)
-    n = build.make_model(cfg).n
+    names = build.make_model(cfg).body.joint_names
+    n = len(names)
     safety.check_memory(montecarlo_bytes(n_plants, n, spec), f"montecarlo.n ({n_plants:,} plants)",
                         "sample fewer plants (--n) and run several seeds")
     files = {}
@@ -181,7 +182,7 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
     for flag, paths in (("--gains", args.gains), ("--compare", args.compare)):
         for path in paths:
             with safety.user_errors(flag):
-                files[_label(path, used)] = gains_io.load_gains(path, n, cfg["controller"]["L"])
+                files[_label(path, used)] = gains_io.load_gains(path, n, cfg["controller"]["L"], joint_names=names)
     if args.no_default and not files:
         raise safety.UserError("--no-default: no gain set left to evaluate (give --gains or --compare)")
     run = build.build(cfg)

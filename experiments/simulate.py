@@ -44,7 +44,9 @@ def _run(args, cfg, out: Path) -> int:
     safety.horizon_flag("--horizon", args.horizon, cfg["controller"]["L"])
     if args.gains:
         with safety.user_errors("--gains"):
-            gains = gains_io.load_gains(args.gains, build.make_model(cfg).n, cfg["controller"]["L"])
+            model = build.make_model(cfg)
+            gains = gains_io.load_gains(args.gains, model.n, cfg["controller"]["L"],
+                                        joint_names=model.body.joint_names)
     run = build.build(cfg)
     gains = gains if args.gains else run.gains
     if args.horizon > 0:

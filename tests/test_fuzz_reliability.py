@@ -200,15 +200,15 @@ def test_refused_with_one_clear_line(case, tmp_path, capsys):
 
 
 def test_a_gains_file_as_tune_writes_it_is_accepted(tmp_path):
-    """The other side of the Kp/Ki/Kd check: ``save_gains`` output (Kp, Ki, Kd at its L) loads, at
-    any L of the run (the file's PID gains are checked at the file's own L)."""
+    """The other side of the Kp/Ki/Kd check: ``save_gains`` output (Kp, Ki, Kd at its L) loads at
+    the L it was made for (a run of another L refuses it: tests/test_fuzz_third_round.py)."""
     from experiments import gains_io
     from hydrojax.controllers import Gains
 
     g = Gains(*(jax.numpy.asarray(GOOD[k]) for k in ("m_bar", "zeta", "omega_n")))
     for L in (1e-3, 2e-3):
         gains_io.save_gains(tmp_path / "g.json", g, L)
-        back = gains_io.load_gains(tmp_path / "g.json", 6, 1e-3)
+        back = gains_io.load_gains(tmp_path / "g.json", 6, L)
         np.testing.assert_array_equal(np.asarray(back.m_bar), GOOD["m_bar"])
     assert gains_io.load_gains(tmp_path / "g.json", 6, None).zeta.shape == (6,)
 
