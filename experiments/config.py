@@ -438,6 +438,17 @@ def _validate_tuning(t):
         raise ConfigError(re.sub(r"\b(lo|hi)\.", r"tuning.\1.", str(err))) from None
 
 
+def check_replay(cfg: dict) -> None:
+    """``ConfigError`` for the [plant] options ``identify`` cannot honour: it replays each logged
+    current held over its period (``opts.substeps`` plant steps, as a run does), but a log does not
+    record the valve driver's dither, so a dither would be left out of the replay."""
+    p = cfg["plant"]
+    if p["dither_mA"] > 0:
+        raise ConfigError(f"plant.dither_mA: {p['dither_mA']:g} mA of dither is not replayed by identify (a log records "
+                          "the controller's current, not the driver's dither inside the period); set plant.dither_mA "
+                          "= 0 to identify, and identify from logs of runs without dither")
+
+
 # --- the effective config as TOML (``hydrojax config show``) --------------------------------------
 
 def _toml_value(v) -> str:

@@ -100,7 +100,7 @@ def main(argv=None) -> int:
 def _run(args, cfg, out: Path) -> int:
     import dataclasses
 
-    from experiments import build, safety
+    from experiments import build, config, safety
     from hydrojax.arm import DEFAULT_PARAMS, load_params
     from hydrojax.runlog import check_plausible, read_log
     from hydrojax.types import PlantOptions
@@ -126,6 +126,7 @@ def _run(args, cfg, out: Path) -> int:
         seen[key] = p
     with safety.user_errors():
         model = build.make_model(cfg)
+        config.check_replay(cfg)  # [plant] options the replay cannot honour
         opts = PlantOptions(**cfg["plant"])
         logs = []
         for p in args.log:

@@ -7,13 +7,15 @@ One row per control period k, at t_k = t_0 + k L:
 t [s]; q_j [rad or m] the joint position the controller measured at t_k; u_j [mA] the valve
 current it commanded for the period [t_k, t_k+1) (before the amplifier's saturation); P_L_j [Pa]
 the load pressure at t_k (optional: a real arm may have no pressure sensors). SI units throughout,
-mA for the current. The sampling must be uniform (the period is the identification's L).
+mA for the current. The sampling must be uniform (the period is the identification's L); the clock
+may start anywhere (a controller's time since boot): ``read_log`` times the rows from the first.
 """
 
 from __future__ import annotations
 
 import csv
 import math
+from decimal import Decimal
 import os
 import tempfile
 from pathlib import Path
@@ -148,7 +150,10 @@ def read_log(path, n: int | None = None, rtol_dt: float = 1e-6) -> RunLog:
             data[i, c] = x
     if len(rows) < 3:
         raise LogError(f"{src}: a log needs at least 3 rows, got {len(rows)}")
-    t = data[:, 0]
+    # the clock from the first row, in exact decimal arithmetic: a controller's clock need not start
+    # at 0 (seconds since boot or since 1970, where a float64 keeps too few digits of a 1 ms step)
+    t0 = Decimal(rows[0][idx[0]].strip())
+    data[:, 0] = t = np.array([float(Decimal(row[idx[0]].strip()) - t0) for row in rows])
     dt = np.diff(t)
     L = float(np.median(dt))  # the period most rows keep: a dropped or repeated row is then the one named
     bad = np.flatnonzero(~(np.abs(dt - L) <= rtol_dt * L + 1e-12)) if L > 0 else np.arange(len(dt))
@@ -157,8 +162,8 @@ def read_log(path, n: int | None = None, rtol_dt: float = 1e-6) -> RunLog:
         gap = dt[i - 1] / L if L > 0 else 0.0
         why = (f"; {round(gap)} periods: {round(gap) - 1} row(s) missing before this line"
                if gap > 1.5 and abs(gap - round(gap)) < 1e-3 else "")
-        raise LogError(f"{src}, line {row_lines[i]}, column t: t = {t[i]:.9g} s after {t[i - 1]:.9g} s{why}; the "
-                       f"sampling must be uniform and increasing (period {L:.6g} s)")
+        raise LogError(f"{src}, line {row_lines[i]}, column t: t = {rows[i][idx[0]].strip()} s after "
+                       f"{rows[i - 1][idx[0]].strip()} s{why}; the sampling must be uniform and increasing (period {L:.6g} s)")
     q, u = data[:, 1:1 + n], data[:, 1 + n:1 + 2 * n]
     P_L = data[:, 1 + 2 * n:] if nP else None
     return RunLog(t=t, q=q, u=u, P_L=P_L, source=src, lines=np.asarray(row_lines))
@@ -190,7 +195,8 @@ def check_plausible(log: RunLog, model, L: float | None = None) -> None:
     """``LogError`` when ``log`` cannot come from a run of ``model`` sampled every ``L`` [s]:
     a current beyond ``U_FACTOR`` × the valve's rating u_max [mA], a position outside the joint's
     range [q_min, q_max] (± ``Q_MARGIN``; one that fits in degrees is said to), a speed beyond
-    ``SPEED_FACTOR`` × the no-load speed, or a sample period other than ``L`` (the controller's,
+    ``SPEED_FACTOR`` × the no-load speed, load pressures that are not in Pa (``_check_pressures``),
+    or a sample period other than ``L`` (the controller's,
     which the replay runs at). Each message names the file, line and column."""
     from hydrojax.hydraulics import no_load_speed
 
@@ -218,6 +224,8 @@ def check_plausible(log: RunLog, model, L: float | None = None) -> None:
             hint = "; it looks like mm: give the positions in m"
         raise LogError(f"{src}, line {log.line(k)}, column q_{j + 1}: {x:g} {unit} is outside joint {j + 1}'s range "
                        f"[{lo[j]:g}, {hi[j]:g}] {unit}{hint}")
+    if log.P_L is not None:
+        _check_pressures(log, model)
     m = max(1, int(round(SPEED_SPAN_S / log.L)))
     if log.q.shape[0] > m:
         v = (log.q[m:] - log.q[:-m]) / (m * log.L)
@@ -230,6 +238,31 @@ def check_plausible(log: RunLog, model, L: float | None = None) -> None:
                            f"over {m * log.L * 1e3:g} ms, {abs(v[k, j]) / v_max[j] * SPEED_FACTOR:.3g} times its no-load "
                            f"speed ({v_max[j] / SPEED_FACTOR:.3g} {unit}, the valve fully open): no run of this arm; "
                            "check the column's unit and the t column")
+
+
+P_FACTOR = 1.5  # |P_L| beyond this times the highest pressure the circuit holds (P_s, P_relief): not Pa
+P_FLOOR = 1e-3  # a log whose largest |P_L| is below this times P_s (0.2 bar at 210 bar): not Pa
+
+
+def _check_pressures(log: RunLog, model) -> None:
+    """``LogError`` when the P_L columns are not load pressures in Pa of ``model``'s actuators
+    (``hydrojax.types.Hydraulics``: |P_L| stays below the supply pressure P_s, the relief valves
+    crack at P_relief): a value beyond ``P_FACTOR`` × the larger of them, or a log whose largest
+    pressure is below ``P_FLOOR`` × P_s (in bar, MPa or psi; or no sensor, written as zeros)."""
+    src, n = log.source, log.n
+    P_s = float(np.max(np.asarray(model.hyd.P_s, float)))
+    top = np.maximum(P_s, np.broadcast_to(np.asarray(model.hyd.P_relief, float), (n,)))
+    over = np.abs(log.P_L) > P_FACTOR * top
+    if over.any():
+        k, j = np.argwhere(over)[0]
+        raise LogError(f"{src}, line {log.line(k)}, column P_L_{j + 1}: {log.P_L[k, j]:g} Pa is {abs(log.P_L[k, j]) / P_s:.3g} "
+                       f"times the supply pressure ({P_s:g} Pa): no load pressure of this arm; the pressures must be in Pa")
+    peak = float(np.max(np.abs(log.P_L)))
+    if peak < P_FLOOR * P_s:
+        k, j = np.unravel_index(int(np.argmax(np.abs(log.P_L))), log.P_L.shape)
+        raise LogError(f"{src}, line {log.line(k)}, column P_L_{j + 1}: the largest load pressure of the log is {peak:g} Pa, "
+                       f"{peak / P_s:.2g} of the supply pressure ({P_s:g} Pa = {P_s / 1e5:g} bar): it looks like bar, MPa or "
+                       "psi; the pressures must be in Pa (leave the P_L columns out when they were not measured)")
 
 
 def _last(header, j):
