@@ -80,7 +80,9 @@ _pose_errors_jit = jax.jit(pose_errors)
 
 CYCLE_TAU_S = 2.0  # [s] time constant of the mean subtracted (corner 0.08 Hz; cycles of interest: 0.3-5 Hz)
 CYCLE_COUNTS = 5.0  # a cycle is at least this many encoder counts of amplitude (``cycle_threshold``)
-GROWTH = 2.0  # a last-third amplitude this many times the middle third's, past e_guard / 4: still growing
+GROWTH = 2.0  # a last-third amplitude this many times the middle third's (or the cycle threshold): still growing
+SATURATED = 0.5  # a run with a valve at its current limit in this fraction of its periods or more is held by the
+# limit, not by its gains: its oscillation is bounded by the saturation, it is no limit cycle of a stable loop
 
 
 class CycleStats(NamedTuple):
@@ -137,10 +139,15 @@ def _cycles_of(threshold, e, L: float) -> CycleStats:
 
 
 def cycle_verdict(stats: CycleStats, K: int, L: float, threshold, diverged: bool, diverged_by, e_guard: float,
-                  joint_names=None) -> dict:
+                  joint_names=None, saturated: int = 0) -> dict:
     """Host side: {"verdict": "tracks" | "limit cycle" | "diverged", "reason", "joints": {name:
     {"amplitude" [rad or m], "amplitude_counts", "frequency_hz", "growth"}} for every joint whose
-    last-third amplitude is a cycle}. ``diverged``/``diverged_by``: the rollout's guard."""
+    last-third amplitude is a cycle}. ``diverged``/``diverged_by``: the rollout's guard;
+    ``saturated``: the periods (of K) with a valve at its current limit. The one rule of every
+    command (docs/usage.md): diverged when a guard tripped, when a cycle still grows (its last-third
+    amplitude more than ``GROWTH`` times the middle third's), or when the valves saturate in
+    ``SATURATED`` of the run or more; else a limit cycle when a joint oscillates; else tracks.
+    ``e_guard`` is kept for the callers (the guard itself trips in the rollout)."""
     st = jax.tree.map(np.asarray, stats)
     thr = np.asarray(threshold)
     n = thr.shape[0]
@@ -154,9 +161,14 @@ def cycle_verdict(stats: CycleStats, K: int, L: float, threshold, diverged: bool
               for j in range(n) if amp[j] >= thr[j] and st.crossings[j] >= 2}  # a full swing, not a drift
     if diverged:
         return {"verdict": "diverged", "reason": f"the {diverged_by} guard" if diverged_by else "a guard", "joints": joints}
-    growing = [name for name, c in joints.items() if c["growth"] > GROWTH and c["amplitude"] > e_guard / 4]
+    growing = [name for name, c in joints.items() if c["growth"] > GROWTH]
     if growing:
-        return {"verdict": "diverged", "reason": f"tracking error still growing on {', '.join(growing)}", "joints": joints}
+        g = max(joints[name]["growth"] for name in growing)
+        return {"verdict": "diverged", "reason": f"oscillation still growing on {', '.join(growing)} (x{g:.3g} from the "
+                f"middle to the last third of the run)", "joints": joints}
+    if K and saturated >= SATURATED * K:
+        return {"verdict": "diverged", "reason": f"valves at their current limit in {saturated / K:.0%} of the periods: "
+                "the loop is held by the saturation, not by its gains", "joints": joints}
     if joints:
         return {"verdict": "limit cycle", "reason": f"bounded oscillation on {', '.join(joints)}", "joints": joints}
     return {"verdict": "tracks", "reason": None, "joints": {}}
@@ -169,7 +181,9 @@ def cycles(model, traj: Trajectory, q_d, rcfg) -> dict:
     K = e.shape[0]
     st = _cycles_of(thr, e, float(rcfg.L))
     by = None if traj.tripped is None else describe_trip(traj.tripped, model.body.joint_names)
-    return cycle_verdict(st, K, float(rcfg.L), thr, bool(traj.diverged), by, rcfg.e_guard, list(model.body.joint_names))
+    saturated = int(np.asarray(traj.saturated).any(axis=1).sum())  # as table1's saturated_periods
+    return cycle_verdict(st, K, float(rcfg.L), thr, bool(traj.diverged), by, rcfg.e_guard, list(model.body.joint_names),
+                         saturated)
 
 
 def _stats(e, axes):

@@ -168,7 +168,8 @@ def evaluate(models: Model, axes: Model, gains, q_d, p_d, rcfg, keys, *, chunk: 
     cyc = None if got is None else got.cycles
     result["behaviour"] = [
         cycle_verdict(jax.tree.map(lambda x, i=i: x[i], cyc), K, rcfg.L, thr[i] if thr.ndim == 2 else thr,
-                      bool(result["diverged"][i]), describe_trip(result["tripped"][i], names), rcfg.e_guard, names)
+                      bool(result["diverged"][i]), describe_trip(result["tripped"][i], names), rcfg.e_guard, names,
+                      int(result["saturated"][i]))
         for i in range(result["diverged"].shape[0])]
     result["interrupted"] = run.interrupted
     result["plants_done"] = int(result["diverged"].shape[0])
