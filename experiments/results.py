@@ -15,6 +15,8 @@ measured, its rows left out.
 
 Writes, into the ``--docs`` folder (default docs), results.json (the rows, with each value's key
 in its source JSON) and results.md (rendered from results.json alone: ``render``), atomically.
+Exit status: 0 written; 1 written, but a command that ``--run`` ran failed (named on stderr); 2 bad
+input (no usable results JSON, a ``--docs`` folder that cannot be written to).
 
     python -m experiments.results [--run | --run-all] [--from DIR] [--docs DIR]
 """
@@ -132,25 +134,48 @@ def fmt(value, spec: str) -> str:
         return "null"
     if isinstance(value, bool):
         return "yes" if value else "no"
-    if isinstance(value, str) or not spec:
+    if isinstance(value, str) or not spec or not isinstance(value, (int, float)):
         return str(value)
-    return format(value, spec)
+    try:
+        return format(value, spec)
+    except ValueError:  # e.g. a float where the claim expects an integer (a file of another version)
+        return str(value)
+
+
+PROVENANCE_FIELDS = ("command", "commit", "dirty", "cpu", "cores", "date")  # what a row quotes
+
+
+def _read(path: Path):
+    """(doc, None) for a results JSON with a whole provenance block, else (None, why not)."""
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return None, f"{path}: not found"
+    except (OSError, ValueError) as err:
+        return None, f"{path}: not readable JSON ({type(err).__name__}: {' '.join(str(err).split())})"
+    if not isinstance(doc, dict):
+        return None, f"{path}: expected a JSON object, got {type(doc).__name__}"
+    p = doc.get("provenance")
+    if p is None:
+        return None, f"{path}: no provenance block (written by an older version)"
+    lacking = [k for k in PROVENANCE_FIELDS if not isinstance(p, dict) or k not in p]
+    if lacking:
+        return None, f"{path}: incomplete provenance block (no {', '.join(lacking)})"
+    return doc, None
 
 
 def collect(root: Path) -> tuple[list, dict]:
     """(rows, missing) from the results JSON under ``root``/<source>/: one row per claim whose
-    source exists; ``missing``: source → why it gave no rows."""
+    source exists; ``missing``: source → why it gave no rows (missing, not JSON, not an object,
+    no or an incomplete provenance block)."""
     rows, missing, docs = [], {}, {}
     for name, src in SOURCES.items():
         path = root / name / src.file
-        try:
-            docs[name] = (path, json.loads(path.read_text(encoding="utf-8")))
-        except (OSError, ValueError) as err:
-            missing[name] = f"{path}: {type(err).__name__}"
-            continue
-        if "provenance" not in docs[name][1]:
-            missing[name] = f"{path}: no provenance block (written by an older version)"
-            del docs[name]
+        doc, why = _read(path)
+        if why:
+            missing[name] = why
+        else:
+            docs[name] = (path, doc)
     for c in CLAIMS:
         if c.source not in docs:
             continue
@@ -224,17 +249,31 @@ def main(argv=None) -> int:
     ap.add_argument("--docs", default="docs", help="folder to write results.md and results.json to (default docs)")
     args = ap.parse_args(argv)
     root, docs = Path(args.root), Path(args.docs)
+    if root.exists() and not root.is_dir():
+        raise safety.UserError(f"--from {root}: exists and is not a folder")
+    safety.prepare_out(docs, "--docs")  # before any run: a folder we can write to
+    failed = {}
     if args.run or args.run_all:
-        run_sources(root, [n for n, s in SOURCES.items() if s.cheap or args.run_all])
+        status = run_sources(root, [n for n, s in SOURCES.items() if s.cheap or args.run_all])
+        failed = {n: c for n, c in status.items() if c not in (safety.EXIT_OK, safety.EXIT_DIVERGED)}
     rows, missing = collect(root)
     if not rows:
-        raise safety.UserError(f"--from {root}: no results JSON with a provenance block (run with --run)")
+        raise safety.UserError(f"--from {root}: no results JSON with a provenance block (run with --run)"
+                               + (f"; every command run failed ({_failures(failed)})" if failed else ""))
     doc = {"rows": rows, "missing": missing}
     safety.write_json(docs / "results.json", doc)
     safety.write_text(docs / "results.md", render(doc))
     print(f"wrote {docs / 'results.md'} and results.json: {len(rows)} rows"
           + (f"; not measured: {', '.join(missing)}" if missing else ""))
+    if failed:
+        print(f"python -m experiments.results: {len(failed)} of the commands run failed ({_failures(failed)}); "
+              "their rows are those of earlier runs, if any", file=sys.stderr)
+        return safety.EXIT_FAILED
     return 0
+
+
+def _failures(failed: dict) -> str:
+    return ", ".join(f"{n}: {'stopped after its time limit' if c is None else f'exit {c}'}" for n, c in failed.items())
 
 
 if __name__ == "__main__":  # the one error path of the commands

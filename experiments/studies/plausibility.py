@@ -53,6 +53,47 @@ def compare(rms_mm, max_mm, table2: dict) -> dict:
     return out
 
 
+def read_montecarlo(src, flag: str):
+    """(gain set, rms (N, 3), max (N, 3) [mm], verdicts) of a ``hydrojax montecarlo`` results.json:
+    its 'default' gain set (else its first); ``UserError`` naming ``flag``, the file and what it
+    lacks when it is no such file (not JSON, another command's, a partial one, no plant evaluated)."""
+    from experiments import safety
+
+    where = f"{flag} {src}"
+    try:
+        doc = json.loads(Path(src).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise safety.UserError(f"{where}: file not found") from None
+    except (OSError, ValueError) as err:
+        raise safety.UserError(f"{where}: not a readable JSON file ({' '.join(str(err).split())})") from None
+    sets = doc.get("gain_sets") if isinstance(doc, dict) else None
+    if not isinstance(sets, dict) or not sets:
+        raise safety.UserError(f"{where}: no gain_sets: not the results.json of hydrojax montecarlo")
+    label = "default" if "default" in sets else next(iter(sets))
+    gs = sets[label]
+    per = gs.get("per_plant") if isinstance(gs, dict) else None
+    nan = float("nan")
+    out = []
+    for key in ("rms_mm", "max_mm"):
+        rows = per.get(key) if isinstance(per, dict) else None
+        ok = isinstance(rows, list) and all(
+            isinstance(r, list) and len(r) == 3
+            and all(v is None or (isinstance(v, (int, float)) and not isinstance(v, bool)) for v in r) for r in rows)
+        if not ok:
+            raise safety.UserError(f"{where}: gain_sets.{label}.per_plant.{key}: expected one [x, y, z] row of numbers "
+                                   "[mm] per plant (a results.json of hydrojax montecarlo)")
+        out.append([[nan if v is None else float(v) for v in r] for r in rows])
+    rms, mx = out
+    if len(rms) != len(mx):
+        raise safety.UserError(f"{where}: gain_sets.{label}.per_plant: {len(rms)} rms_mm rows but {len(mx)} max_mm rows")
+    finite = [r for r, m in zip(rms, mx) if all(v == v for v in r + m)]
+    if not finite:
+        raise safety.UserError(f"{where}: gain set {label!r} has no plant with finite errors "
+                               f"({len(rms)} plants, every one diverged or none evaluated): nothing to compare")
+    summary = gs.get("summary")
+    return label, rms, mx, summary.get("verdicts") if isinstance(summary, dict) else None
+
+
 def text(res: dict) -> str:
     lines = [f"Table 2 (the real arm) against {res['plants'] - res['diverged']} sampled plants "
              f"({res['diverged']} diverged, left out), default gains, whole task [mm]:",
@@ -89,7 +130,9 @@ def figure(rms_mm, res: dict, path: Path) -> str:
     ax.legend(loc="lower right")
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    from experiments import safety
+
+    safety.save_figure(fig, path, dpi=120)  # atomic: never a half-written figure
     plt.close(fig)
     return str(path)
 
@@ -120,16 +163,8 @@ def main(argv=None) -> int:
             if code not in (0, safety.EXIT_DIVERGED):
                 return code
             src = out / "montecarlo" / "results.json"
-        with safety.user_errors(str(src)):
-            doc = json.loads(Path(src).read_text())
-            sets = doc["gain_sets"]
-            label = "default" if "default" in sets else next(iter(sets))
-            per = sets[label]["per_plant"]
-        nan = float("nan")
-        rms = [[nan if v is None else v for v in r] for r in per["rms_mm"]]
-        mx = [[nan if v is None else v for v in r] for r in per["max_mm"]]
-        res = {"source": str(src), "gain_set": label, **compare(rms, mx, report.PAPER_TABLE2),
-               "verdicts": sets[label]["summary"].get("verdicts")}
+        label, rms, mx, verdicts = read_montecarlo(src, "--from" if args.source else "montecarlo")
+        res = {"source": str(src), "gain_set": label, **compare(rms, mx, report.PAPER_TABLE2), "verdicts": verdicts}
         print(text(res))
         safety.write_json(out / "plausibility.json", res, with_provenance=True)
         print("wrote " + ", ".join([str(out / "plausibility.json"), figure(rms, res, out / "plausibility.png")]))
