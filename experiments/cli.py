@@ -141,30 +141,70 @@ def run_main(prog: str, main, argv: list[str]) -> int:
     typed, e.g. ``hydrojax tune``).
 
     A ``UserError`` (bad file, key, value, flag or checkpoint) is one line ``<prog>: <reason>`` on
-    stderr and exit 2; Ctrl-C is one line saying what was kept and how to resume, exit 130; any
-    other exception is a bug and keeps its traceback."""
+    stderr and exit 2; Ctrl-C (SIGINT) or SIGTERM, at any moment, is one line saying what was kept
+    and how to resume, exit 130 (143 for SIGTERM), also when the signal came where the command
+    could not stop (``tuning.interrupt.handled``); any other exception is a bug and keeps its
+    traceback."""
     from experiments import safety
+    from tuning import interrupt
 
     safety.set_command_line(" ".join([prog, *argv]))
     try:
-        with _argparse_errors_as_user_errors():
-            return int(main(argv) or 0)
-    except safety.UserError as err:
-        print(f"{prog}: {err}", file=sys.stderr, flush=True)
-        return safety.EXIT_USAGE
-    except safety.Interrupted as err:
-        print(f"{prog}: interrupted; {err}", file=sys.stderr, flush=True)
-        return safety.EXIT_INTERRUPTED
-    except BrokenPipeError:  # the reader went away (``hydrojax config show | head``): not an error
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
-    except KeyboardInterrupt:
-        hint = safety.interrupt_hint()
-        print(f"\n{prog}: interrupted" + (f"; {hint}" if hint else ""), file=sys.stderr, flush=True)
-        return safety.EXIT_INTERRUPTED
+        with interrupt.handled():
+            try:
+                with _argparse_errors_as_user_errors():
+                    code = int(main(argv) or 0)
+            except safety.UserError as err:
+                print(f"{prog}: {err}", file=sys.stderr, flush=True)
+                return safety.EXIT_USAGE
+            except safety.Interrupted as err:
+                return _interrupted(prog, f"interrupted; {err}")
+            except BrokenPipeError:  # the reader went away (``hydrojax config show | head``): not an error
+                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+                return 0
+            except KeyboardInterrupt:
+                hint = safety.interrupt_hint()
+                return _interrupted(prog, "\n" * (interrupt.received() != SIGTERM) + "interrupted"
+                                    + (f"; {hint}" if hint else ""))
+            if interrupt.received() is not None:  # it came where the command could not stop
+                return _interrupted(prog, "interrupted (the signal came where the command could not stop; it went "
+                                    "on to its end, and what it wrote is whole)")
+            return code
     finally:
         safety.set_interrupt_hint(None)
         safety.set_command_line(None)
+
+
+SIGTERM = 15  # signal.SIGTERM on every platform the commands run on
+
+
+def _interrupted(prog: str, message: str) -> int:
+    """Print ``<prog>: <message>`` (naming SIGTERM when it was that) and return 130, or 143 for
+    SIGTERM (128 + the signal number, as a shell reports it)."""
+    from experiments import safety
+    from tuning import interrupt
+
+    term = interrupt.received() == SIGTERM
+    lead = message[: len(message) - len(message.lstrip("\n"))]
+    body = message.lstrip("\n")
+    if term:
+        body = body.replace("interrupted", "terminated (SIGTERM)", 1)
+    print(f"{lead}{prog}: {body}", file=sys.stderr, flush=True)
+    return safety.EXIT_TERMINATED if term else safety.EXIT_INTERRUPTED
+
+
+def program_exit(code: int) -> int:
+    """A program's exit: after an interrupt, straight out (``os._exit``) once the streams are
+    flushed, so that no library's teardown runs on a half-stopped state (XLA's threads have been
+    seen to crash there); every file the command writes is whole and closed by then."""
+    from experiments import safety
+
+    if code in (safety.EXIT_INTERRUPTED, safety.EXIT_TERMINATED):
+        for f in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):
+                f.flush()
+        os._exit(code)
+    return code
 
 
 def run_command(name: str, argv: list[str]) -> int:
@@ -178,14 +218,20 @@ def study_prog(name: str) -> str:
 
 def run_study(name: str, argv: list[str] | None = None) -> int:
     """Run the study ``experiments/studies/<name>.py`` under the one error path (``run_main``),
-    as ``python -m experiments.studies.<name>`` does."""
+    as ``python -m experiments.studies.<name>`` does (``argv`` None: as that program, which exits at
+    once after an interrupt, ``program_exit``)."""
+    program = argv is None
     argv = list(sys.argv[1:] if argv is None else argv)
     use_compile_cache(name)  # the commands' persistent cache (the studies compile the same programs)
-    return run_main(study_prog(name), lambda a: importlib.import_module(f"experiments.studies.{name}").main(a), argv)
+    code = run_main(study_prog(name), lambda a: importlib.import_module(f"experiments.studies.{name}").main(a), argv)
+    return program_exit(code) if program else code
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
+    """``hydrojax <command>``; ``argv`` None: the program's own (it then exits at once after an
+    interrupt, ``program_exit``)."""
+    if argv is None:
+        return program_exit(main(sys.argv[1:]))
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
         width = max(map(len, COMMANDS))
         lines = [f"  {name:<{width}}  {doc}" for name, (_, doc) in COMMANDS.items()]

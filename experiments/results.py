@@ -277,6 +277,6 @@ def _failures(failed: dict) -> str:
 
 
 if __name__ == "__main__":  # the one error path of the commands
-    from experiments.cli import run_main
+    from experiments.cli import program_exit, run_main
 
-    sys.exit(run_main("python -m experiments.results", main, sys.argv[1:]))
+    sys.exit(program_exit(run_main("python -m experiments.results", main, sys.argv[1:])))

@@ -27,7 +27,8 @@ EXIT_OK = 0
 EXIT_FAILED = 1  # a check failed (validate)
 EXIT_USAGE = 2  # bad input: one line naming the file, key or flag
 EXIT_DIVERGED = 3  # the results are written, but the run diverged
-EXIT_INTERRUPTED = 130  # Ctrl-C
+EXIT_INTERRUPTED = 130  # Ctrl-C (SIGINT)
+EXIT_TERMINATED = 143  # SIGTERM (128 + 15, as a shell reports it)
 
 
 def exit_help(diverged: str | None = "the run diverged") -> str:
@@ -36,7 +37,7 @@ def exit_help(diverged: str | None = "the run diverged") -> str:
     parts = ["0 done", "2 bad input (one line on stderr naming the file, key or flag)"]
     if diverged:
         parts.append(f"3 {diverged} (its results are still written, non-finite numbers as null)")
-    parts.append("130 interrupted (Ctrl-C)")
+    parts.append("130 interrupted (Ctrl-C), 143 terminated (SIGTERM)")
     return "exit status: " + "; ".join(parts) + "."
 
 
@@ -426,5 +427,5 @@ __all__ = ["UserError", "Interrupted", "user_errors", "check_flag", "positive_in
            "horizon_flag", "MAX_INT", "program", "prepare_out", "prepare_out_file", "locked_out",
            "atomic_path", "save_npz", "write_bytes", "write_text", "write_json", "strict", "save_figure", "available_memory",
            "check_memory", "set_interrupt_hint", "interrupt_hint", "EXIT_OK", "EXIT_FAILED", "EXIT_USAGE",
-           "EXIT_DIVERGED", "EXIT_INTERRUPTED", "EXIT_HELP", "exit_help", "NON_FINITE_KEY", "PROVENANCE_KEY", "provenance",
+           "EXIT_DIVERGED", "EXIT_INTERRUPTED", "EXIT_TERMINATED", "EXIT_HELP", "exit_help", "NON_FINITE_KEY", "PROVENANCE_KEY", "provenance",
            "set_command_line", "cpu_model"]

@@ -13,7 +13,7 @@ joint, the loop broken at its valve current with the others closed, the gain mar
 phase crossover, the phase margin [deg] at the gain crossover and its frequency [Hz], and the
 loop-at-a-time disk margin; the MIMO symmetric disk margin at the valve inputs; at the point of
 the smallest disk margin and along the task. In stability.json under "loop_margins"; the worst
-loop's Bode and Nyquist plots in DIR/margins.png.
+loop's Bode and Nyquist plots in DIR/margins.png (not with --no-margins, nor when no margin can be read).
 
 The certificate leaves the valve's play (hysteresis) and dead zone out. Their limit cycles are
 predicted by harmonic balance (``hydrojax.hunting``) with the arm's own play and dead-zone widths
@@ -80,7 +80,11 @@ def _run(args, cfg, out: Path) -> int:
                             out / "stability.png", worst_t=w["t_s"],
                             title=f"max ρ = {rep['rho_max']:.5f} at t = {w['t_s']:.1f} s "
                                   f"({w['mode']['frequency_hz']:.1f} Hz, {', '.join(w['mode']['joints'])})")
-    print(f"wrote {out / 'stability.json'}, {png} ({rep['wall_s']:.0f} s)")
+    written = [str(out / "stability.json"), png]
+    lm = rep.get("loop_margins")
+    if lm and "error" not in lm:  # the worst loop's Bode and Nyquist plots (none when no margin could be read)
+        written.append(margins_figure(run, gains, lm, out / "margins.png"))
+    print(f"wrote {', '.join(written)} ({rep['wall_s']:.0f} s)")
     return 0 if rep["stable"] else 3
 
 

@@ -1,0 +1,141 @@
+"""SIGINT and SIGTERM at several moments of the commands: exit 130 (SIGINT) or 143 (SIGTERM), one
+line on stderr, no traceback, no half-written file, no lock left; never a signal dropped (one that
+lands in a garbage-collector callback is sent again, ``tuning.interrupt.handled``).
+
+Early moments (while JAX is imported, while the arm and task are built) compile nothing; the late
+ones (in the figures, after the results are written) run a tiny task and are marked slow.
+tests/test_interrupts.py has Ctrl-C inside montecarlo's and tune's own loops.
+"""
+
+from __future__ import annotations
+
+import gc
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import pytest
+
+from experiments import cli
+from experiments.safety import LOCK_NAME
+
+SHORT = "[task]\nrevolutions = 0.002\nramp = 0.05\n"
+ROOT = Path(__file__).resolve().parents[1]
+CODE = {signal.SIGINT: 130, signal.SIGTERM: 143}
+
+
+@pytest.fixture(autouse=True)
+def _keep_float64():
+    yield
+    jax.config.update("jax_enable_x64", True)
+
+
+def _send(sig):
+    os.kill(os.getpid(), sig)
+
+
+def _no_debris(out: Path):
+    """No lock and no temporary file of an atomic write left in ``out``."""
+    if out.exists():
+        left = [p.name for p in out.iterdir() if p.name == LOCK_NAME or p.name.endswith(".tmp")]
+        assert not left, left
+
+
+def _last_line(err: str) -> str:
+    assert "Traceback" not in err and "Exception ignored" not in err, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    return lines[-1]
+
+
+def _in_build(sig, gc_callback=False):
+    """A hook on ``experiments.build.build`` (the arm, the task's IK: before any compiling) that sends
+    ``sig``; with ``gc_callback`` from inside a garbage-collector callback (where an exception raised
+    by a signal handler is printed and dropped)."""
+    from experiments import build
+
+    real = build.build
+
+    def hooked(cfg):
+        if gc_callback:
+            def cb(phase, info):
+                if phase == "start":
+                    _send(sig)
+
+            gc.callbacks.append(cb)
+            try:
+                gc.collect()
+            finally:
+                gc.callbacks.remove(cb)
+        else:
+            _send(sig)
+        time.sleep(2.0)  # abandoned at once (or at the latest when the signal is sent again)
+        return real(cfg)
+
+    return build, hooked
+
+
+@pytest.mark.parametrize("command", ["simulate", "stability", "tune", "montecarlo"])
+@pytest.mark.parametrize("sig,gc_callback", [(signal.SIGINT, False), (signal.SIGTERM, False), (signal.SIGINT, True)],
+                         ids=["sigint", "sigterm", "sigint-in-gc-callback"])
+def test_a_signal_before_compiling_ends_the_command(command, sig, gc_callback, tmp_path, capsys, monkeypatch):
+    build, hooked = _in_build(sig, gc_callback)
+    monkeypatch.setattr(build, "build", hooked)
+    (tmp_path / "c.toml").write_text(SHORT)
+    out = tmp_path / "o"
+    t0 = time.perf_counter()
+    rc = cli.main([command, "--config", str(tmp_path / "c.toml"), "--out", str(out)])
+    last = _last_line(capsys.readouterr().err)
+    assert rc == CODE[sig], last
+    word = "terminated (SIGTERM)" if sig == signal.SIGTERM else "interrupted"
+    assert last.startswith(f"hydrojax {command}: {word}"), last
+    assert time.perf_counter() - t0 < 30.0  # it did not go on to compile and run the task
+    assert not any(p.suffix in (".json", ".png", ".npz") for p in out.iterdir()), list(out.iterdir())
+    _no_debris(out)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
+def test_a_signal_in_simulate_s_figures_keeps_the_results_whole(sig, tmp_path, capsys, monkeypatch):
+    """Late: the results are written, the figures are not (none half-written)."""
+    import json
+
+    from experiments import figures
+
+    def errors(*a, **kw):
+        _send(sig)
+        time.sleep(2.0)
+        raise AssertionError("the figures went on after the signal")
+
+    monkeypatch.setattr(figures, "errors", errors)
+    (tmp_path / "c.toml").write_text(SHORT)
+    out = tmp_path / "o"
+    rc = cli.main(["simulate", "--config", str(tmp_path / "c.toml"), "--horizon", "0.1", "--out", str(out)])
+    last = _last_line(capsys.readouterr().err)
+    assert rc == CODE[sig], last
+    json.loads((out / "results.json").read_text())  # whole
+    assert not (out / "errors.png").exists() and not (out / "actuators.png").exists()
+    _no_debris(out)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("command", ["simulate", "tune"])
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
+def test_a_signal_while_the_program_starts_ends_it_cleanly(command, sig, tmp_path):
+    """The program itself (a subprocess), signalled while it imports JAX and builds the task: the
+    exit status, one line, nothing written but the folder."""
+    (tmp_path / "c.toml").write_text(SHORT)
+    out = tmp_path / "o"
+    p = subprocess.Popen([sys.executable, "-m", "experiments.cli", command, "--config", str(tmp_path / "c.toml"),
+                          "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env={**os.environ, "HYDROJAX_CACHE_DIR": ""})
+    time.sleep(1.0)
+    p.send_signal(sig)
+    _, err = p.communicate(timeout=120)
+    last = _last_line(err)
+    assert p.returncode == CODE[sig], err
+    assert last.startswith(f"hydrojax {command}: "), last
+    _no_debris(out)
