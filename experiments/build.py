@@ -207,16 +207,18 @@ def check_task_memory(duration: float, L: float, n: int, substeps: int = 1) -> N
     from experiments import safety
 
     periods = duration / L
-    if periods * substeps > config.MAX_PLANT_STEPS:
-        raise ConfigError(f"plant.substeps: {substeps} substeps per period over the task's {periods:,.0f} control periods "
-                          f"is {periods * substeps:.3g} plant steps per rollout, more than {config.MAX_PLANT_STEPS:.0e} "
-                          "(hours at the least); lower plant.substeps or shorten the task")
     try:
         safety.check_memory(task_bytes(int(min(periods, 1e18)), n),
                             f"task ({periods:,.0f} control periods of {L * 1e3:g} ms: {duration:g} s)",
                             "shorten it (task.revolutions, task.speed) or lengthen controller.L")
     except safety.UserError as err:
         raise ConfigError(str(err)) from None
+    if periods * substeps > config.MAX_PLANT_STEPS:
+        key = "plant.substeps" if substeps > 1 else "task"
+        raise ConfigError(f"{key}: {periods:,.0f} control periods of {L * 1e3:g} ms ({duration:g} s) × {substeps} plant "
+                          f"substeps is {periods * substeps:.3g} plant steps per rollout, more than "
+                          f"{config.MAX_PLANT_STEPS:.0e} (an hour or more); shorten the task (task.revolutions, "
+                          "task.speed) or lower plant.substeps")
 
 
 def build(cfg: dict) -> Run:

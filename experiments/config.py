@@ -358,7 +358,7 @@ def _validate(cfg):
 MIN_PLANT_STEP = 1e-6  # [s] a plant step below 1 µs (controller.L / substeps) resolves nothing: the
 # fastest mode of the actuators (hydrojax.types.Hydraulics: the oil column, ~100 Hz; the spool, tau_v
 # ~ 1 ms) is thousands of such steps; the run would take hours
-MAX_PLANT_STEPS = 10**10  # plant steps of one rollout of the task (periods × substeps): hours at ~1e6 steps/s
+MAX_PLANT_STEPS = 10**9  # plant steps of one rollout of the task (periods × substeps): an hour or more on a CPU
 
 
 def _validate_together(cfg):
