@@ -109,14 +109,21 @@ class PathTask:
                 "samples": int(self.t.shape[0]), "orientation": "per sample" if self.rpy is not None else "held"}
 
 
+MAX_COORD = 50.0  # [m] a tool point this far from the base is no arm's workspace (a length in mm)
+
+
 def read_path_csv(path, ramp: float = 2.0) -> PathTask:
     """A ``PathTask`` from a CSV file (see the module doc); ``PathError`` naming the line if bad."""
     path = Path(path)
     if not path.is_file():
         raise PathError(f"path file not found: {path}")
-    with open(path, newline="") as f:
-        lines = list(csv.reader(f))
     src = str(path)
+    try:  # UTF-8, with the byte-order mark a spreadsheet writes dropped
+        with open(path, newline="", encoding="utf-8-sig") as f:
+            lines = list(csv.reader(f))
+    except UnicodeDecodeError as err:
+        raise PathError(f"{src}: not UTF-8 text ({err.reason} at byte {err.start}); save the path as UTF-8 (or ASCII) "
+                        "CSV") from None
     # skip blank lines, keep file line numbers
     numbered = [(i + 1, row) for i, row in enumerate(lines) if any(c.strip() for c in row)]
     if not numbered:
@@ -163,6 +170,11 @@ def read_path_csv(path, ramp: float = 2.0) -> PathTask:
         i = bad[0] + 1
         raise PathError(f"{src}, line {rows[i]}: time t = {t[i]:g} s does not increase "
                         f"(previous sample t = {t[i - 1]:g} s); time must be strictly increasing")
+    far = np.flatnonzero(np.any(np.abs(data[:, 1:4]) > MAX_COORD, axis=1))
+    if far.size:
+        i = far[0]
+        raise PathError(f"{src}, line {rows[i]}: x, y, z {data[i, 1:4].round(4).tolist()} m: farther than any arm "
+                        f"reaches (> {MAX_COORD:g} m from the base): positions are in m (mm given?)")
     if rot:
         big = np.flatnonzero(np.any(np.abs(data[:, 4:7]) > 2 * np.pi, axis=1))
         if big.size:

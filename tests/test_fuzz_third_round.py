@@ -3,6 +3,7 @@ format and checks of tests/test_fuzz_reliability.py: the exit code, one line ``<
 <reason>`` naming the file, key, flag, line or column, no traceback, no lock left behind):
 
 - units and ranges: load pressures not in Pa, a controller clock that does not start at 0 (accepted),
+  a tool path CSV in mm or not in UTF-8,
   valve dead band and hysteresis against the rated current, a dither beyond the driver's class, plant
   steps below a microsecond, training windows shorter than their skip;
 - options that contradict each other (``config show`` refusing what the commands refuse): rk4 with
@@ -97,6 +98,9 @@ UNITS = [
     ("show-substeps-at-a-fast-L", SHOW, {"c.toml": "[controller]\nL = 1e-4\n[plant]\nsubsteps = 500\n"}, 2, r"plant step of 2e-07 s, below 1 µs .*give at most 100$"),
     ("show-plant-steps-too-many", SHOW, {"c.toml": "[plant]\nsubsteps = 1000\n[task]\nrevolutions = 20.0\n"}, 2,
      r"plant\.substeps: 1,44\d,\d\d\d control periods of 1 ms \(14\d\d(\.\d+)? s\) × 1000 plant substeps is 1\.44e\+09 plant steps per rollout, more than 1e\+09"),
+    ("show-path-csv-in-mm", SHOW, {"c.toml": "[task]\npath = \"p.csv\"\n", "p.csv": "t,x,y,z\n0,2600,0,1950\n1,2610,0,1950\n"}, 2,
+     r"p\.csv, line 2: x, y, z \[2600\.0, 0\.0, 1950\.0\] m: farther than any arm reaches \(> 50 m from the base\): positions are in m \(mm given\?\)"),
+    ("sim-path-csv-latin1", SIM_CFG, {"c.toml": "[task]\npath = \"p.csv\"\n", "p.csv": b"t,x,y,z\n0,2.6,0,1.95\xb0\n"}, 2, r"p\.csv: not UTF-8 text \(invalid start byte at byte 20\)"),
     ("tune-robust-window-under-skip", ["tune", "--config", "{d}/c.toml"], {"c.toml": "[tuning.robust]\nwindow_s = 0.4\n"}, 2,
      r"tuning\.robust\.window_s: a window of 0\.4 s leaves less than one control period \(1 ms\) after its skipped start-up \(tuning\.skip_s = 0\.5 s\)"),
     ("tune-window-skip-leaves-half-a-period", ["tune", "--config", "{d}/c.toml"], {"c.toml": "[tuning]\nhorizon = \"windows\"\nwindow_s = 0.5005\nobjective = \"nominal\"\n"}, 2,

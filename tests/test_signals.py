@@ -97,6 +97,48 @@ def test_a_signal_before_compiling_ends_the_command(command, sig, gc_callback, t
     _no_debris(out)
 
 
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
+def test_a_signal_while_identify_reads_its_logs_ends_it(sig, tmp_path, capsys, monkeypatch):
+    from hydrojax import runlog
+
+    def read_log(*a, **kw):
+        _send(sig)
+        time.sleep(2.0)
+        raise AssertionError("identify went on after the signal")
+
+    monkeypatch.setattr(runlog, "read_log", read_log)
+    (tmp_path / "l.csv").write_text("t,q_1,u_1\n0,0,0\n")
+    out = tmp_path / "o"
+    rc = cli.main(["identify", "--log", str(tmp_path / "l.csv"), "--out", str(out)])
+    last = _last_line(capsys.readouterr().err)
+    assert rc == CODE[sig] and last.startswith("hydrojax identify: "), last
+    _no_debris(out)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
+def test_a_signal_in_stability_s_margins_figure_keeps_the_report_whole(sig, tmp_path, capsys, monkeypatch):
+    import json
+
+    from experiments import stability
+
+    def margins_figure(*a, **kw):
+        _send(sig)
+        time.sleep(2.0)
+        raise AssertionError("the figure went on after the signal")
+
+    monkeypatch.setattr(stability, "margins_figure", margins_figure)
+    (tmp_path / "c.toml").write_text(SHORT)
+    out = tmp_path / "o"
+    rc = cli.main(["stability", "--config", str(tmp_path / "c.toml"), "--points", "4", "--hunting-points", "0",
+                   "--out", str(out)])
+    last = _last_line(capsys.readouterr().err)
+    assert rc == CODE[sig], last
+    json.loads((out / "stability.json").read_text())
+    assert not (out / "margins.png").exists()
+    _no_debris(out)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
 def test_a_signal_in_simulate_s_figures_keeps_the_results_whole(sig, tmp_path, capsys, monkeypatch):
