@@ -151,7 +151,7 @@ def check(cfg: dict):
     make_gains(cfg, model.n, model.hyd)
     task, _ = make_task(cfg, model.n)
     rcfg = make_rollout_config(cfg)
-    check_against_arm(rcfg, model)
+    check_against_arm(rcfg, model, cfg)
     check_task_memory(task.duration, rcfg.L, model.n, rcfg.plant.substeps)
     return model, task, rcfg
 
@@ -161,15 +161,38 @@ DITHER_MAX = 0.25  # of the rated current: a valve driver's dither is a few per 
 # quarter of it is far outside the class
 
 
-def check_against_arm(rcfg: RolloutConfig, model: Model) -> None:
-    """``ConfigError`` for [plant] values that are out of range for this arm's valves
-    (``hydrojax.types.Hydraulics.u_max``, the rated current): a dither beyond ``DITHER_MAX`` of it."""
-    u_max = float(np.min(np.asarray(model.hyd.u_max)))
+def check_against_arm(rcfg: RolloutConfig, model: Model, cfg: dict | None = None) -> None:
+    """``ConfigError`` for values that are out of range for this arm's valves
+    (``hydrojax.types.Hydraulics.u_max``, the rated current): a [plant] dither beyond
+    ``DITHER_MAX`` of it, or a [montecarlo.params] factor on the dead band or hysteresis whose
+    largest draw (a bounded distribution's ``high``) is beyond the actuator table's limits
+    (``hydrojax.arm.VALVE_WIDTHS``)."""
+    from hydrojax.arm import VALVE_WIDTHS
+
+    u = np.asarray(model.hyd.u_max, float)
+    u_max = float(np.min(u))
     d = rcfg.plant.dither_mA
     if d > DITHER_MAX * u_max:
         raise ConfigError(f"plant.dither_mA: {d:g} mA is {d / u_max:.3g} times the valves' rated current "
                           f"({u_max:g} mA, [actuators] u_max); a valve driver's dither is a few per cent of it: "
                           f"give at most {DITHER_MAX * u_max:g} mA")
+    if cfg is None:
+        return
+    from tuning.plants import parse_spec
+
+    dists = {d.name: d for d in parse_spec(cfg["montecarlo"]["params"]).dists}  # with the defaults
+    for key, most, what in VALVE_WIDTHS:
+        d = dists.get(key)
+        if d is None or d.kind not in ("uniform", "truncnormal"):  # bounded draws only
+            continue
+        high = d.args[-1]
+        nominal = np.asarray(getattr(model.nl, key), float)
+        worst = float(np.max(high * nominal / (most * np.broadcast_to(u, nominal.shape))))
+        if worst > 1:
+            given = "" if key in cfg["montecarlo"]["params"] else " (the default)"
+            raise ConfigError(f"montecarlo.params.{key}.high: a factor of {high:g}{given} on the arm's {key} draws up to "
+                              f"{worst * most:.3g} times the valve's rated current; {what}: at most {most:.0%} of it "
+                              f"(a factor of at most {high / worst:.3g} on this arm)")
 
 
 def make_ref(model, task, L: float, q_nom) -> Reference:
@@ -228,7 +251,7 @@ def build(cfg: dict) -> Run:
     gains = make_gains(cfg, model.n, model.hyd)
     task, q_nom = make_task(cfg, model.n)
     rcfg = make_rollout_config(cfg)
-    check_against_arm(rcfg, model)
+    check_against_arm(rcfg, model, cfg)
     check_task_memory(task.duration, rcfg.L, model.n, rcfg.plant.substeps)
     try:
         ref = make_ref(model, task, rcfg.L, q_nom)

@@ -124,6 +124,10 @@ TOGETHER = [
     ("sim-gains-of-another-arm", ["simulate", "--gains", "{d}/g.json"], {"g.json": _gains(joints=["base", "shoulder", "elbow", "w1", "w2", "w3"])}, 2, r"joints\[0\] is 'base'"),
     ("sim-gains-joints-a-string", ["simulate", "--gains", "{d}/g.json"], {"g.json": _gains(joints="j1_base_yaw")}, 2, r"g\.json: joints must be a list of joint names"),
     ("sim-gains-one-joint-missing", ["simulate", "--gains", "{d}/g.json"], {"g.json": _gains(joints=JOINTS[:5])}, 2, r"joints\[5\] is '\(none\)', the arm's joint 6 is 'j6_tool_roll'"),
+    ("show-sampled-hysteresis-beyond-the-class", SHOW, _params("hysteresis", "2.0"), 2,
+     r"montecarlo\.params\.hysteresis\.high: a factor of 3 \(the default\) on the arm's hysteresis draws up to 0\.6 times the valve's rated current.*a factor of at most 1\.5 on this arm"),
+    ("mc-sampled-dead-band-beyond-the-class", ["montecarlo", "--config", "{d}/c.toml"], {"c.toml": "[montecarlo.params]\ndead_zone = {dist = \"uniform\", low = 0.0, high = 20.0, per_joint = true}\n[arm]\nparams = \"{d}/p.toml\"\n", "p.toml": _arm_key("dead_zone", "0.2")}, 2,
+     r"montecarlo\.params\.dead_zone\.high: a factor of 20 on the arm's dead_zone draws up to 0\.4 times"),
     ("show-robust-window-under-skip", SHOW, {"c.toml": "[tuning]\nskip_s = 2.5\n"}, 2, r"tuning\.robust\.window_s: a window of 2 s leaves less"),
 ]
 
