@@ -166,6 +166,10 @@ def run_main(prog: str, main, argv: list[str]) -> int:
                 hint = safety.interrupt_hint()
                 return _interrupted(prog, "\n" * (interrupt.received() != SIGTERM) + "interrupted"
                                     + (f"; {hint}" if hint else ""))
+            except Exception as err:  # an interrupt that a library turned into its own error (an import)
+                if interrupt.received() is None or not _caused_by_interrupt(err):
+                    raise
+                return _interrupted(prog, "\n" * (interrupt.received() != SIGTERM) + "interrupted")
             if interrupt.received() is not None:  # it came where the command could not stop
                 return _interrupted(prog, "interrupted (the signal came where the command could not stop; it went "
                                     "on to its end, and what it wrote is whole)")
@@ -176,6 +180,18 @@ def run_main(prog: str, main, argv: list[str]) -> int:
 
 
 SIGTERM = 15  # signal.SIGTERM on every platform the commands run on
+
+
+def _caused_by_interrupt(err: BaseException) -> bool:
+    """Whether ``err`` was raised while a ``KeyboardInterrupt`` unwound (numpy's and jaxlib's
+    extensions turn one during their import into an ImportError)."""
+    seen = set()
+    while err is not None and id(err) not in seen:
+        if isinstance(err, KeyboardInterrupt):
+            return True
+        seen.add(id(err))
+        err = err.__cause__ or err.__context__
+    return False
 
 
 def _interrupted(prog: str, message: str) -> int:

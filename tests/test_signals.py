@@ -181,3 +181,25 @@ def test_a_signal_while_the_program_starts_ends_it_cleanly(command, sig, tmp_pat
     assert p.returncode == CODE[sig], err
     assert last.startswith(f"hydrojax {command}: "), last
     _no_debris(out)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
+def test_an_interrupt_a_library_turned_into_its_own_error_is_an_interrupt(sig, capsys):
+    """numpy's and jaxlib's extensions turn a KeyboardInterrupt during their import into an
+    ImportError; any other error stays a bug with its traceback."""
+
+    def main(argv):
+        try:
+            _send(sig)
+            time.sleep(2.0)
+        except KeyboardInterrupt as err:
+            raise ImportError("numpy._core.multiarray failed to import") from err
+
+    rc = cli.run_main("hydrojax simulate", main, [])
+    assert rc == CODE[sig] and _last_line(capsys.readouterr().err).startswith("hydrojax simulate: "), rc
+
+    def buggy(argv):
+        raise ImportError("a real bug")
+
+    with pytest.raises(ImportError, match="a real bug"):
+        cli.run_main("hydrojax simulate", buggy, [])
