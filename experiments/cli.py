@@ -158,28 +158,24 @@ def run_main(prog: str, main, argv: list[str]) -> int:
                 print(f"{prog}: {err}", file=sys.stderr, flush=True)
                 return safety.EXIT_USAGE
             except safety.Interrupted as err:
-                return _interrupted(prog, f"interrupted; {err}")
+                return _interrupted(prog, f"; {err}", newline=False)
             except BrokenPipeError:  # the reader went away (``hydrojax config show | head``): not an error
                 os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
                 return 0
             except KeyboardInterrupt:
                 hint = safety.interrupt_hint()
-                return _interrupted(prog, "\n" * (interrupt.received() != SIGTERM) + "interrupted"
-                                    + (f"; {hint}" if hint else ""))
+                return _interrupted(prog, f"; {hint}" if hint else "")
             except Exception as err:  # an interrupt that a library turned into its own error (an import)
                 if interrupt.received() is None or not _caused_by_interrupt(err):
                     raise
-                return _interrupted(prog, "\n" * (interrupt.received() != SIGTERM) + "interrupted")
+                return _interrupted(prog)
             if interrupt.received() is not None:  # it came where the command could not stop
-                return _interrupted(prog, "interrupted (the signal came where the command could not stop; it went "
-                                    "on to its end, and what it wrote is whole)")
+                return _interrupted(prog, " (the signal came where the command could not stop; it went on to its "
+                                    "end, and what it wrote is whole)", newline=False)
             return code
     finally:
         safety.set_interrupt_hint(None)
         safety.set_command_line(None)
-
-
-SIGTERM = 15  # signal.SIGTERM on every platform the commands run on
 
 
 def _caused_by_interrupt(err: BaseException) -> bool:
@@ -194,18 +190,18 @@ def _caused_by_interrupt(err: BaseException) -> bool:
     return False
 
 
-def _interrupted(prog: str, message: str) -> int:
-    """Print ``<prog>: <message>`` (naming SIGTERM when it was that) and return 130, or 143 for
-    SIGTERM (128 + the signal number, as a shell reports it)."""
+def _interrupted(prog: str, detail: str = "", newline: bool = True) -> int:
+    """Print ``<prog>: interrupted<detail>`` (``terminated (SIGTERM)`` for SIGTERM; ``newline``:
+    on a line of its own after the terminal's ^C) and return 130, or 143 for SIGTERM (128 + the
+    signal number, as a shell reports it)."""
+    import signal
+
     from experiments import safety
     from tuning import interrupt
 
-    term = interrupt.received() == SIGTERM
-    lead = message[: len(message) - len(message.lstrip("\n"))]
-    body = message.lstrip("\n")
-    if term:
-        body = body.replace("interrupted", "terminated (SIGTERM)", 1)
-    print(f"{lead}{prog}: {body}", file=sys.stderr, flush=True)
+    term = interrupt.received() == signal.SIGTERM
+    lead = "\n" if newline and not term else ""
+    print(f"{lead}{prog}: {'terminated (SIGTERM)' if term else 'interrupted'}{detail}", file=sys.stderr, flush=True)
     return safety.EXIT_TERMINATED if term else safety.EXIT_INTERRUPTED
 
 
