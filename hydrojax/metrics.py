@@ -69,8 +69,9 @@ _pose_errors_jit = jax.jit(pose_errors)
 # --- limit cycle or divergence ------------------------------------------------------------------
 #
 # A bounded oscillation of the joint error is a limit cycle (the valve hunting, stick-slip); a
-# guard that trips (non-finite, pressure, speed, range, or the tracking error past ``e_guard``) or
-# an oscillation still doubling between the last two thirds of the run is a divergence. Measured
+# guard that trips (non-finite, pressure, speed, range, or the tracking error past ``e_guard``), an
+# oscillation still doubling between the last two thirds of the run, or a run with the valves at their
+# current limit half of it (an unstable loop held by the saturation) is a divergence. Measured
 # on the true joint error e = q_d − q (no encoder noise), high-passed by subtracting its
 # exponential mean over ``CYCLE_TAU_S`` (the task's own slow tracking error is no cycle), in the
 # middle and the last third of the run: the half peak-to-peak amplitude there, and the frequency
