@@ -376,11 +376,13 @@ def test_outputs_every_documented_file_is_written_by_its_command():
 
 
 @pytest.mark.slow
-def test_outputs_stability_writes_what_the_docs_list(tmp_path, capsys):
+@pytest.mark.parametrize("command,flags", [("stability", ["--points", "4", "--hunting-points", "0"]),
+                                           ("simulate", ["--horizon", "0.1"])])
+def test_outputs_a_command_writes_what_the_docs_list(command, flags, tmp_path, capsys):
     (tmp_path / "c.toml").write_text("[task]\nrevolutions = 0.002\nramp = 0.05\n")
-    rc = cli.main(["stability", "--config", str(tmp_path / "c.toml"), "--points", "4", "--hunting-points", "0",
-                   "--out", str(tmp_path / "o")])
+    rc = cli.main([command, "--config", str(tmp_path / "c.toml"), *flags, "--out", str(tmp_path / "o")])
     assert rc in (0, 3), capsys.readouterr().err
-    for name in _documented_outputs()["stability"]:
+    for name in _documented_outputs()[command]:
         assert (tmp_path / "o" / name).stat().st_size > 0, name
-    json.loads((tmp_path / "o" / "stability.json").read_text())
+        if name.endswith(".json"):
+            json.loads((tmp_path / "o" / name).read_text())
