@@ -81,6 +81,7 @@ OWN = {
         "params": {},
     },
 }
+FILE_KEYS = (("arm.urdf", "a URDF file"), ("arm.params", "an actuator table (TOML)"), ("task.path", "a tool path (CSV)"))
 OBJECTIVES = ("robust", "nominal")
 HORIZONS = ("full", "windows")
 
@@ -279,8 +280,10 @@ def load(path=None, overrides: dict | None = None, flags: dict | None = None) ->
             if not path.is_file():
                 raise ConfigError(f"config file not found: {path}")
             try:
-                with open(path, "rb") as f:
-                    user = tomllib.load(f)
+                raw = path.read_bytes()
+                if raw.startswith((b"\xff\xfe", b"\xfe\xff")):
+                    raise ConfigError(f"{path}: UTF-16 text (byte-order mark {raw[:2].hex(' ')}); save the config as UTF-8")
+                user = tomllib.loads(raw.decode("utf-8-sig"))  # a byte-order mark, as some editors write, dropped
             except tomllib.TOMLDecodeError as err:
                 raise ConfigError(f"{path}: not valid TOML ({err})") from None
             except UnicodeDecodeError as err:
@@ -336,6 +339,11 @@ def _validate(cfg):
         vals = np.atleast_1d(np.asarray(cfg["controller"][key], dtype=float))
         if vals.size and not (np.all(np.isfinite(vals)) and np.all(vals > 0)):
             raise ConfigError(f"controller.{key}: every value must be finite and > 0, got {cfg['controller'][key]}")
+    for key, what in FILE_KEYS:
+        section, name = key.split(".")
+        f = cfg[section][name]
+        if f and Path(f).is_dir():
+            raise ConfigError(f"{key}: {f} is a folder, expected {what}")
     t = cfg["task"]
     if t["path"] and t["segments"]:
         raise ConfigError("task.path and task.segments: give one of them, not both")

@@ -193,6 +193,9 @@ def locked_out(path, command: str, flag: str = "--out", lock_name: str = LOCK_NA
     lock = out / lock_name
     me = {"pid": os.getpid(), "host": socket.gethostname(), "command": command, "prog": program(command),
           "started": time.strftime("%Y-%m-%d %H:%M:%S")}
+    if lock.is_dir() or lock.is_symlink() and not lock.exists():
+        raise UserError(f"{flag} {out}: {lock} is a {'folder' if lock.is_dir() else 'broken link'}, not a lock "
+                        f"hydrojax wrote; remove it or choose another {flag}")
     for _ in range(3):
         try:
             fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)

@@ -3,7 +3,8 @@ format and checks of tests/test_fuzz_reliability.py: the exit code, one line ``<
 <reason>`` naming the file, key, flag, line or column, no traceback, no lock left behind):
 
 - units and ranges: load pressures not in Pa, a controller clock that does not start at 0 (accepted),
-  a tool path CSV in mm or not in UTF-8,
+  a tool path CSV in mm or not in UTF-8, a config in UTF-16 or with a byte-order mark (read), a folder
+  given for a file (arm.urdf, task.path, the output folder's lock),
   valve dead band and hysteresis against the rated current, a dither beyond the driver's class, plant
   steps below a microsecond, training windows shorter than their skip;
 - options that contradict each other (``config show`` refusing what the commands refuse): rk4 with
@@ -101,6 +102,11 @@ UNITS = [
     ("show-path-csv-in-mm", SHOW, {"c.toml": "[task]\npath = \"p.csv\"\n", "p.csv": "t,x,y,z\n0,2600,0,1950\n1,2610,0,1950\n"}, 2,
      r"p\.csv, line 2: x, y, z \[2600\.0, 0\.0, 1950\.0\] m: farther than any arm reaches \(> 50 m from the base\): positions are in m \(mm given\?\)"),
     ("sim-path-csv-latin1", SIM_CFG, {"c.toml": "[task]\npath = \"p.csv\"\n", "p.csv": b"t,x,y,z\n0,2.6,0,1.95\xb0\n"}, 2, r"p\.csv: not UTF-8 text \(invalid start byte at byte 20\)"),
+    ("show-config-utf16", SHOW, {"c.toml": "[task]\nradius = 0.3\n".encode("utf-16")}, 2, r"c\.toml: UTF-16 text \(byte-order mark ff fe\); save the config as UTF-8"),
+    ("show-config-bom-then-bad-key", SHOW, {"c.toml": b"\xef\xbb\xbf[task]\nradius = 300.0\n"}, 2, r"task\.radius: 300 m is larger than any arm's circle"),
+    ("show-urdf-a-folder", SHOW, {"c.toml": "[arm]\nurdf = \"{d}/arm\"\n", "arm/x.urdf": "<robot/>"}, 2, r"c\.toml: arm\.urdf: .*/arm is a folder, expected a URDF file"),
+    ("sim-path-a-folder", SIM_CFG, {"c.toml": "[task]\npath = \"paths\"\n", "paths/a.csv": "t,x,y,z\n"}, 2, r"task\.path: .*/paths is a folder, expected a tool path \(CSV\)"),
+    ("sim-lock-a-folder", ["simulate", "--out", "{d}/o2"], {"o2/.hydrojax.lock/x": "1"}, 2, r"--out .*/o2: .*/o2/\.hydrojax\.lock is a folder, not a lock hydrojax wrote"),
     ("tune-robust-window-under-skip", ["tune", "--config", "{d}/c.toml"], {"c.toml": "[tuning.robust]\nwindow_s = 0.4\n"}, 2,
      r"tuning\.robust\.window_s: a window of 0\.4 s leaves less than one control period \(1 ms\) after its skipped start-up \(tuning\.skip_s = 0\.5 s\)"),
     ("tune-window-skip-leaves-half-a-period", ["tune", "--config", "{d}/c.toml"], {"c.toml": "[tuning]\nhorizon = \"windows\"\nwindow_s = 0.5005\nobjective = \"nominal\"\n"}, 2,
