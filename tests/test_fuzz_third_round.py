@@ -130,8 +130,8 @@ TOGETHER = [
     ("sim-gains-of-another-arm", ["simulate", "--gains", "{d}/g.json"], {"g.json": _gains(joints=["base", "shoulder", "elbow", "w1", "w2", "w3"])}, 2, r"joints\[0\] is 'base'"),
     ("sim-gains-joints-a-string", ["simulate", "--gains", "{d}/g.json"], {"g.json": _gains(joints="j1_base_yaw")}, 2, r"g\.json: joints must be a list of joint names"),
     ("sim-gains-one-joint-missing", ["simulate", "--gains", "{d}/g.json"], {"g.json": _gains(joints=JOINTS[:5])}, 2, r"joints\[5\] is '\(none\)', the arm's joint 6 is 'j6_tool_roll'"),
-    ("show-sampled-hysteresis-beyond-the-class", SHOW, _params("hysteresis", "2.0"), 2,
-     r"montecarlo\.params\.hysteresis\.high: a factor of 3 \(the default\) on the arm's hysteresis draws up to 0\.6 times the valve's rated current.*a factor of at most 1\.5 on this arm"),
+    ("show-sampled-dead-band-beyond-the-class", SHOW, _params("dead_zone", "1.2"), 2,
+     r"montecarlo\.params\.dead_zone\.high: a factor of 2\.5 \(the default\) on the arm's dead_zone draws up to 0\.3 times the valve's rated current.*a factor of at most 2\.08 on this arm"),
     ("mc-sampled-dead-band-beyond-the-class", ["montecarlo", "--config", "{d}/c.toml"], {"c.toml": "[montecarlo.params]\ndead_zone = {dist = \"uniform\", low = 0.0, high = 20.0, per_joint = true}\n[arm]\nparams = \"{d}/p.toml\"\n", "p.toml": _arm_key("dead_zone", "0.2")}, 2,
      r"montecarlo\.params\.dead_zone\.high: a factor of 20 on the arm's dead_zone draws up to 0\.4 times"),
     ("show-robust-window-under-skip", SHOW, {"c.toml": "[tuning]\nskip_s = 2.5\n"}, 2, r"tuning\.robust\.window_s: a window of 2 s leaves less"),
@@ -266,10 +266,10 @@ def test_gains_as_the_commands_write_them_load_for_their_own_run(tmp_path):
 
     g = Gains(*(jax.numpy.asarray(GAINS[k]) for k in ("m_bar", "zeta", "omega_n")))
     gains_io.save_gains(tmp_path / "g.json", g, 1e-3, JOINTS)
-    back = gains_io.load_gains(tmp_path / "g.json", 6, 1e-3, JOINTS)
+    back = gains_io.load_gains(tmp_path / "g.json", 6, 1e-3, joint_names=JOINTS)
     np.testing.assert_array_equal(np.asarray(back.omega_n), GAINS["omega_n"])
     with pytest.raises(ValueError, match=r"joints\[1\] is 'j2_lift', the arm's joint 2 is 'j3_shoulder_pitch'"):
-        gains_io.load_gains(tmp_path / "g.json", 6, 1e-3, [JOINTS[0], *JOINTS[2:], JOINTS[1]])
+        gains_io.load_gains(tmp_path / "g.json", 6, 1e-3, joint_names=[JOINTS[0], *JOINTS[2:], JOINTS[1]])
 
 
 def test_results_lists_a_partial_file_and_formats_a_foreign_value(tmp_path, capsys):
