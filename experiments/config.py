@@ -282,7 +282,8 @@ def load(path=None, overrides: dict | None = None, flags: dict | None = None) ->
             try:
                 raw = path.read_bytes()
                 if raw.startswith((b"\xff\xfe", b"\xfe\xff")):
-                    raise ConfigError(f"{path}: UTF-16 text (byte-order mark {raw[:2].hex(' ')}); save the config as UTF-8")
+                    raise ConfigError(f"{path}: not valid TOML (UTF-16 text, byte-order mark {raw[:2].hex(' ')}); save "
+                                      "the config as UTF-8")
                 user = tomllib.loads(raw.decode("utf-8-sig"))  # a byte-order mark, as some editors write, dropped
             except tomllib.TOMLDecodeError as err:
                 raise ConfigError(f"{path}: not valid TOML ({err})") from None
@@ -377,10 +378,10 @@ def _validate_together(cfg):
     and the control period."""
     p, L = cfg["plant"], cfg["controller"]["L"]
     step = L / p["substeps"]
-    if step < MIN_PLANT_STEP * (1 - 1e-9):
+    if p["substeps"] > 1 and step < MIN_PLANT_STEP * (1 - 1e-9):  # (a tiny L alone: the task's memory check)
         raise ConfigError(f"plant.substeps: {p['substeps']} substeps of controller.L = {L * 1e3:g} ms is a plant step "
                           f"of {step:.3g} s, below {MIN_PLANT_STEP * 1e6:g} µs (it resolves nothing and would run for "
-                          f"hours); give at most {math.floor(L / MIN_PLANT_STEP * (1 + 1e-9))}")
+                          f"hours); give at most {max(1, math.floor(L / MIN_PLANT_STEP * (1 + 1e-9)))}")
     nyquist = 0.5 * p["substeps"] / L
     if p["dither_mA"] > 0 and not p["dither_hz"] < nyquist:
         raise ConfigError(f"plant.dither_hz: {p['dither_hz']:g} Hz is not below the substeps' Nyquist frequency "

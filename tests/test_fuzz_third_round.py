@@ -102,7 +102,7 @@ UNITS = [
     ("show-path-csv-in-mm", SHOW, {"c.toml": "[task]\npath = \"p.csv\"\n", "p.csv": "t,x,y,z\n0,2600,0,1950\n1,2610,0,1950\n"}, 2,
      r"p\.csv, line 2: x, y, z \[2600\.0, 0\.0, 1950\.0\] m: farther than any arm reaches \(> 50 m from the base\): positions are in m \(mm given\?\)"),
     ("sim-path-csv-latin1", SIM_CFG, {"c.toml": "[task]\npath = \"p.csv\"\n", "p.csv": b"t,x,y,z\n0,2.6,0,1.95\xb0\n"}, 2, r"p\.csv: not UTF-8 text \(invalid start byte at byte 20\)"),
-    ("show-config-utf16", SHOW, {"c.toml": "[task]\nradius = 0.3\n".encode("utf-16")}, 2, r"c\.toml: UTF-16 text \(byte-order mark ff fe\); save the config as UTF-8"),
+    ("show-config-utf16", SHOW, {"c.toml": "[task]\nradius = 0.3\n".encode("utf-16")}, 2, r"c\.toml: not valid TOML \(UTF-16 text, byte-order mark ff fe\); save the config as UTF-8"),
     ("show-config-bom-then-bad-key", SHOW, {"c.toml": b"\xef\xbb\xbf[task]\nradius = 300.0\n"}, 2, r"task\.radius: 300 m is larger than any arm's circle"),
     ("show-urdf-a-folder", SHOW, {"c.toml": "[arm]\nurdf = \"{d}/arm\"\n", "arm/x.urdf": "<robot/>"}, 2, r"c\.toml: arm\.urdf: .*/arm is a folder, expected a URDF file"),
     ("sim-path-a-folder", SIM_CFG, {"c.toml": "[task]\npath = \"paths\"\n", "paths/a.csv": "t,x,y,z\n"}, 2, r"task\.path: .*/paths is a folder, expected a tool path \(CSV\)"),
