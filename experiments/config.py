@@ -81,6 +81,7 @@ OWN = {
         "params": {},
     },
 }
+FILE_KEYS = (("arm.urdf", "a URDF file"), ("arm.params", "an actuator table (TOML)"), ("task.path", "a tool path (CSV)"))
 OBJECTIVES = ("robust", "nominal")
 HORIZONS = ("full", "windows")
 
@@ -279,8 +280,11 @@ def load(path=None, overrides: dict | None = None, flags: dict | None = None) ->
             if not path.is_file():
                 raise ConfigError(f"config file not found: {path}")
             try:
-                with open(path, "rb") as f:
-                    user = tomllib.load(f)
+                raw = path.read_bytes()
+                if raw.startswith((b"\xff\xfe", b"\xfe\xff")):
+                    raise ConfigError(f"{path}: not valid TOML (UTF-16 text, byte-order mark {raw[:2].hex(' ')}); save "
+                                      "the config as UTF-8")
+                user = tomllib.loads(raw.decode("utf-8-sig"))  # a byte-order mark, as some editors write, dropped
             except tomllib.TOMLDecodeError as err:
                 raise ConfigError(f"{path}: not valid TOML ({err})") from None
             except UnicodeDecodeError as err:
@@ -336,6 +340,11 @@ def _validate(cfg):
         vals = np.atleast_1d(np.asarray(cfg["controller"][key], dtype=float))
         if vals.size and not (np.all(np.isfinite(vals)) and np.all(vals > 0)):
             raise ConfigError(f"controller.{key}: every value must be finite and > 0, got {cfg['controller'][key]}")
+    for key, what in FILE_KEYS:
+        section, name = key.split(".")
+        f = cfg[section][name]
+        if f and Path(f).is_dir():
+            raise ConfigError(f"{key}: {f} is a folder, expected {what}")
     t = cfg["task"]
     if t["path"] and t["segments"]:
         raise ConfigError("task.path and task.segments: give one of them, not both")
@@ -352,6 +361,50 @@ def _validate(cfg):
         raise ConfigError(f"montecarlo.horizon: {h:g} s is shorter than one control period (controller.L = "
                           f"{L * 1e3:g} ms); give at least {L:g} s, or 0 for the whole task")
     _validate_tuning(cfg["tuning"])
+    _validate_together(cfg)
+
+
+MIN_PLANT_STEP = 1e-6  # [s] a plant step below 1 µs (controller.L / substeps) resolves nothing: the
+# fastest mode of the actuators (hydrojax.types.Hydraulics: the oil column, ~100 Hz; the spool, tau_v
+# ~ 1 ms) is thousands of such steps; the run would take hours
+MAX_PLANT_STEPS = 10**9  # plant steps of one rollout of the task (periods × substeps): an hour or more on a CPU
+
+
+def _validate_together(cfg):
+    """Options that are each valid but not together, with the defaults they combine with: the
+    plant's substeps against the control period and the task's length, the dither against the
+    substeps' Nyquist frequency, [montecarlo.plant]'s flags over [plant] (the sampled plants of
+    ``montecarlo`` and of ``tune``'s robust objective), the training windows against their skip
+    and the control period."""
+    p, L = cfg["plant"], cfg["controller"]["L"]
+    step = L / p["substeps"]
+    if p["substeps"] > 1 and step < MIN_PLANT_STEP * (1 - 1e-9):  # (a tiny L alone: the task's memory check)
+        raise ConfigError(f"plant.substeps: {p['substeps']} substeps of controller.L = {L * 1e3:g} ms is a plant step "
+                          f"of {step:.3g} s, below {MIN_PLANT_STEP * 1e6:g} µs (it resolves nothing and would run for "
+                          f"hours); give at most {max(1, math.floor(L / MIN_PLANT_STEP * (1 + 1e-9)))}")
+    nyquist = 0.5 * p["substeps"] / L
+    if p["dither_mA"] > 0 and not p["dither_hz"] < nyquist:
+        raise ConfigError(f"plant.dither_hz: {p['dither_hz']:g} Hz is not below the substeps' Nyquist frequency "
+                          f"substeps/(2 controller.L) = {nyquist:g} Hz (plant.substeps = {p['substeps']}); raise "
+                          f"plant.substeps to at least {math.floor(2 * p['dither_hz'] * L) + 1} or lower the dither")
+    study = {**p, **cfg["montecarlo"]["plant"]}
+    if study["friction"] and study["friction_model"] == "stick" and study["integrator"] == "rk4":
+        raise ConfigError(f"plant.integrator: 'rk4' does not run with sticking friction (friction_model 'stick', an "
+                          f"impulse of the semi-implicit Euler step), which the sampled plants of montecarlo and of "
+                          f"tune's robust objective switch on (montecarlo.plant.friction, true by default); use integrator 'semi_implicit_euler', "
+                          f"plant.friction_model = 'smooth', or montecarlo.plant.friction = false")
+    t = cfg["tuning"]
+    windows = []
+    if t["horizon"] == "windows":
+        windows.append(("tuning.window_s", t["window_s"]))
+    if t["objective"] == "robust":
+        windows.append(("tuning.robust.window_s", t["robust"]["window_s"]))
+    for key, w in windows:
+        if not w - t["skip_s"] >= L:
+            raise ConfigError(f"{key}: a window of {w:g} s leaves less than one control period ({L * 1e3:g} ms) after "
+                              f"its skipped start-up (tuning.skip_s = {t['skip_s']:g} s): nothing to train on; "
+                              f"lengthen the window or shorten tuning.skip_s")
+
 
 
 def _validate_montecarlo(mc):
@@ -392,6 +445,17 @@ def _validate_tuning(t):
         check_bound_tables(t["lo"], t["hi"])
     except ValueError as err:  # its messages name 'lo.<gain>' / 'hi.<gain>', keys of [tuning]
         raise ConfigError(re.sub(r"\b(lo|hi)\.", r"tuning.\1.", str(err))) from None
+
+
+def check_replay(cfg: dict) -> None:
+    """``ConfigError`` for the [plant] options ``identify`` cannot honour: it replays each logged
+    current held over its period (``opts.substeps`` plant steps, as a run does), but a log does not
+    record the valve driver's dither, so a dither would be left out of the replay."""
+    p = cfg["plant"]
+    if p["dither_mA"] > 0:
+        raise ConfigError(f"plant.dither_mA: {p['dither_mA']:g} mA of dither is not replayed by identify (a log records "
+                          "the controller's current, not the driver's dither inside the period); set plant.dither_mA "
+                          "= 0 to identify, and identify from logs of runs without dither")
 
 
 # --- the effective config as TOML (``hydrojax config show``) --------------------------------------
