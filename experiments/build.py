@@ -14,6 +14,7 @@ from hydrojax.arm import DEFAULT_PARAMS, DEFAULT_URDF, build_model, default_task
 from hydrojax.controllers import Gains, check_gains
 from hydrojax.rollout import RolloutConfig
 from hydrojax.path import PathTask, make_path_reference, read_path_csv, segments_path
+from hydrojax.joint_path import JointTask, make_joint_reference, read_joint_csv
 from hydrojax.task import CircleTask, Reference, make_reference
 from hydrojax.types import Model
 from experiments import config
@@ -22,7 +23,7 @@ from experiments.config import ConfigError
 class Run(NamedTuple):
     model: Model
     gains: Gains
-    task: CircleTask | PathTask
+    task: CircleTask | PathTask | JointTask
     ref: Reference
     rcfg: RolloutConfig
     cfg: dict
@@ -88,14 +89,16 @@ def make_task(cfg: dict, n: int):
         raise ConfigError(f"task.q_nominal: expected {n} values, got {len(q_nom)}")
     _unit_slips(t, centre, q_nom)
     try:
-        if t["path"]:
+        if t["joints"]:
+            task = read_joint_csv(t["joints"], n)
+        elif t["path"]:
             task = read_path_csv(t["path"], ramp=t["ramp"])
         elif t["segments"]:
             task = segments_path(t["start"], t["segments"], ramp=t["ramp"])
         else:
             task = config.make(cfg, "task", centre=tuple(centre), plane=tuple(tuple(a) for a in t["plane"]))
     except ValueError as err:
-        raise ConfigError(f"task: {err}" if not t["path"] else str(err)) from None
+        raise ConfigError(f"task: {err}" if not (t["path"] or t["joints"]) else str(err)) from None
     return task, jnp.asarray(q_nom, dtype=float)
 
 
@@ -136,7 +139,9 @@ def check(cfg: dict):
 
 
 def make_ref(model, task, L: float, q_nom) -> Reference:
-    """The ``Reference`` of a circle or a tool path (IK solved and checked)."""
+    """The ``Reference`` of a circle or a tool path (IK solved and checked), or of joint references."""
+    if isinstance(task, JointTask):
+        return make_joint_reference(model, task, L, jnp.asarray(q_nom).dtype)
     if isinstance(task, PathTask):
         return make_path_reference(model, task, L, q_nom)
     return make_reference(model, task, L, q_nom)
@@ -188,6 +193,8 @@ def build(cfg: dict) -> Run:
         ref = make_ref(model, task, rcfg.L, q_nom)
     except ValueError as err:
         raise ConfigError(f"task: {err}") from None
+    if isinstance(task, JointTask):
+        task = task.with_tool(model)  # its tool path, for the figures
     return Run(model, gains, task, ref, rcfg, cfg, time.perf_counter() - t0)
 
 

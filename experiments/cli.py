@@ -25,6 +25,7 @@ COMMANDS = {
     "tune": ("experiments.tune", "tune the TDC gains (m_bar, zeta, omega_n) by gradient descent on the circle"),
     "simulate": ("experiments.simulate", "run the paper's circle task and print the Table-1 errors"),
     "bench": ("experiments.bench", "speed of rollout, gradient and Monte Carlo against a Pinocchio loop (float32/64)"),
+    "excite": ("experiments.excite", "design an identification experiment (joint multi-sines) and its expected intervals"),
     "identify": ("experiments.identify", "estimate uncertain plant parameters from logged runs (with 95 % intervals)"),
     "montecarlo": ("experiments.montecarlo", "robustness of gain sets over sampled plants (vmap, sharded over devices)"),
     "stability": ("experiments.stability", "stability certificate of a gain set: spectral radius along the task, margins"),

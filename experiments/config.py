@@ -49,6 +49,10 @@ OWN = {
         # optional roll, pitch, yaw [rad]; relative to the config file's folder), or line and arc
         # segments from ``start``; the circle keys are then unused (ramp and q_nominal are)
         "path": "",
+        # joint references instead of a tool path (hydrojax/joint_path.py): a CSV file (t, q_1..q_n
+        # [s, rad or m]; relative to the config file's folder), followed without inverse kinematics
+        # (hydrojax excite writes one); the circle keys, ramp and the tool-path keys are then unused
+        "joints": "",
         "segments": [],  # [{line = [x, y, z], speed = v}, {arc = [cx, cy, cz], angle = deg, speed = v}, ...]
         "start": [],  # [m] first point of the segments
         "centre": [],  # empty: the arm's [task] table
@@ -288,9 +292,10 @@ def load(path=None, overrides: dict | None = None, flags: dict | None = None) ->
                 cfg = merge(cfg, user)
             except ConfigError as err:
                 raise ConfigError(f"{path}: {err}") from None
-            tp = cfg["task"]["path"]
-            if tp and not Path(tp).is_absolute():  # a tool path relative to the config file
-                cfg["task"]["path"] = str((path.parent / tp).resolve())  # absolute: a shown config works anywhere
+            for key in ("path", "joints"):
+                tp = cfg["task"][key]
+                if tp and not Path(tp).is_absolute():  # a tool path relative to the config file
+                    cfg["task"][key] = str((path.parent / tp).resolve())  # absolute: a shown config works anywhere
         if overrides:
             _check_sizes("", overrides)
             cfg = merge(cfg, overrides)
@@ -335,6 +340,8 @@ def _validate(cfg):
     t = cfg["task"]
     if t["path"] and t["segments"]:
         raise ConfigError("task.path and task.segments: give one of them, not both")
+    if t["joints"] and (t["path"] or t["segments"]):
+        raise ConfigError("task.joints: give joint references or a tool path (task.path, task.segments), not both")
     if t["segments"] and len(t["start"]) != 3:
         raise ConfigError(f"task.start: expected the 3 coordinates [m] of the segments' first point, got {t['start']!r}")
     if t["start"] and not t["segments"]:

@@ -60,6 +60,7 @@ from hydrojax import integrators, plant
 from hydrojax.dynamics import inverse_dynamics
 from hydrojax.hydraulics import saturate_current
 from hydrojax.types import Model, PlantOptions, PlantState
+from tuning import ident_stats
 from tuning.plants import get_leaf, map_plants, set_leaf
 
 # name -> (Model paths scaled together, per joint?, PlantOptions flag that must be on or None)
@@ -70,6 +71,8 @@ PARAMS = {
     "F_c": ((("nl", "F_c"), ("nl", "F_s")), True, "friction"),  # Coulomb level; breakaway F_s keeps its ratio
     "B_m": ((("hyd", "B_m"),), True, None),
     "dead_zone": ((("nl", "dead_zone"),), True, "dead_zone"),
+    "hysteresis": ((("nl", "hysteresis"),), True, "hysteresis"),  # valve loop width (data-sheet hysteresis)
+    "threshold": ((("nl", "threshold"),), True, "hysteresis"),  # current change that reverses the valve
     "payload": ((("body", "payload_mass"),), False, None),
 }
 DEFAULT_NAMES = tuple(PARAMS)
@@ -472,6 +475,7 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
     static = (unk, opts, L, has_P, cfg.bound)
     sig_q = jnp.maximum(jnp.asarray(model.nl.encoder_noise, dtype), 1e-7)
     sig_P = jnp.full((n,), cfg.sigma_P, dtype)
+    sig_q0, sig_P0 = sig_q, sig_P  # the sensors' noise: what the residuals would be without model error
     clamp = lambda phi: cfg.bound * jnp.tanh(phi / cfg.bound)  # noqa: E731 (|θ| < bound, smooth)
 
     res_jit = lambda phi, D, sq, sp: _chunked(_res_chunk, static, model, phi, D, w, sq, sp)  # noqa: E731
@@ -523,25 +527,43 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
             sig_P = jnp.asarray(np.maximum(new_P, 1e-6), dtype)
     theta = clamp(phi)
     # Gauss-Newton / Fisher information at the estimate with the residual scales of the fit;
-    # the window start corrections marginalised (Schur complement)
+    # the window start corrections marginalised (Schur complement); then the covariance robust
+    # to correlated residuals (tuning.ident_stats)
     bl = blk_jit(theta, D, sig_q, sig_P)
     m_res = int(np.prod(w.q.shape)) * (2 if has_P else 1)
     k_eff = (NC if opts.hysteresis else NC - 1) * n  # the play memory is no unknown without hysteresis
     dof = max(m_res - p - B * k_eff, 1)
-    s2 = float(np.sum(np.asarray(bl.rr))) / dof  # residual variance of the whitened fit (≈ 1)
-    S, _, _ = reduced(bl)
-    lam, V = np.linalg.eigh(S)
-    keep = lam > 1e-12 * max(lam.max(), 1e-300)
-    inv = np.where(keep, 1.0 / np.where(keep, lam, 1.0), 0.0)
-    var = np.einsum("ij,j,ij->i", V, inv, V) * s2
+    s2 = float(np.sum(np.asarray(bl.rr))) / dof  # residual variance of the whitened fit (≈ 1 by the reweighting)
+    S, _, Ei = reduced(bl)
+    S_pinv, keep, V = ident_stats.pinv_psd(S)
+    var_gn = np.diag(S_pinv) * s2
     # a parameter with weight on a direction of no information has no finite variance
     null_w = np.sqrt(np.sum(V[:, ~keep] ** 2, axis=1)) if (~keep).any() else np.zeros(p)
-    std = np.where(null_w > 1e-6, np.inf, np.sqrt(var))
+    finite = null_w <= 1e-6
+    r_all = np.asarray(res_jit(theta, D, sig_q, sig_P))  # (B, W·n·c) whitened
+    Wp = w.q.shape[1]
+    jn = model.body.joint_names
+    white = {f"q[{jn[j]}]": ident_stats.whiteness(r_all[:, :Wp * n].reshape(B, Wp, n)[:, :, j]) for j in range(n)}
+    if has_P:
+        white |= {f"P_L[{jn[j]}]": ident_stats.whiteness(r_all[:, Wp * n:].reshape(B, Wp, n)[:, :, j])
+                  for j in range(n)}
+    tau = max(v["correlation_time_samples"] for v in white.values())
+    if B >= ident_stats.MIN_WINDOWS_PER_PARAM * int(keep.sum()):
+        cov = ident_stats.window_sandwich(S_pinv, ident_stats.window_scores(bl.g, bl.C, Ei, bl.h))
+        method = f"window sandwich over {B} windows (cluster-robust), at least the Gauss-Newton variance"
+        var = np.maximum(np.diag(cov), var_gn)
+    else:
+        cov = S_pinv * s2 * tau
+        method = (f"Gauss-Newton x residual correlation time {tau:.3g} samples ({B} windows: too few for the "
+                  f"window sandwich of {int(keep.sum())} parameters)")
+        var = np.diag(cov)
+    std = np.where(finite, np.sqrt(np.maximum(var, 0.0)), np.inf)
     after_q, after_P = rms(res_jit(theta, D, jnp.ones(n, dtype), jnp.ones(n, dtype)), np.ones(n), np.ones(n))
     th = np.asarray(theta)
-    Cv = (V * inv) @ V.T
-    dC = np.sqrt(np.maximum(np.diag(Cv), 1e-300))
-    corr = Cv / np.outer(dC, dC)
+    dC = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+    corr = cov / np.outer(dC, dC)
+    labels = [u.label for u in unk]
+    sloppy = ident_stats.sloppy_pairs(cov, th, labels, [u.nominal for u in unk], finite)
     table = []
     for i, u in enumerate(unk):
         if np.isfinite(std[i]):
@@ -555,12 +577,24 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
         strongest = max(others, default=(float("nan"), None))
         table.append({"name": u.label, "parameter": u.name, "joint": u.joint, "nominal": u.nominal,
                       "estimate": u.nominal * math.exp(th[i]), "factor": math.exp(th[i]),
-                      "ci95": [lo, hi], "std_log": float(std[i]), "determined": determined, "at_bound": bool(at_bound),
+                      "ci95": [lo, hi], "std_log": float(std[i]),
+                      "std_log_gauss_newton": float(math.sqrt(var_gn[i])) if finite[i] else math.inf,
+                      "determined": determined, "at_bound": bool(at_bound),
+                      "sloppy_with": [q["pair"][1 - q["pair"].index(u.label)] for q in sloppy if u.label in q["pair"]],
                       "most_correlated": {"with": strongest[1], "abs_corr": strongest[0]}})
     fit = {"windows": B, "periods_per_window": cfg.window, "L_s": L, "residuals": m_res,
            "unknowns": p, "start_corrections": B * k_eff, "pressures_logged": has_P, "optimiser": cfg.optimiser,
            "iterations": [len(h) - 1 for h in history], "cost": [h[-1] if h else None for h in history],
            "residual_variance_whitened": s2,
+           # σ is re-estimated from the residuals (the fit's weights); the sensor noise is what they
+           # would be without model error: a ratio far above 1 is model error, not noise
+           "sigma_q_sensor": np.asarray(sig_q0).tolist(), "sigma_q_estimated": np.asarray(sig_q).tolist(),
+           "model_error_ratio_q": (np.asarray(sig_q) / np.asarray(sig_q0)).tolist(),
+           "sigma_P_sensor_Pa": np.asarray(sig_P0).tolist() if has_P else None,
+           "sigma_P_estimated_Pa": np.asarray(sig_P).tolist() if has_P else None,
+           "model_error_ratio_P": (np.asarray(sig_P) / np.asarray(sig_P0)).tolist() if has_P else None,
+           "whiteness": white, "residuals_white": all(v["white"] for v in white.values()),
+           "correlation_time_samples": tau, "covariance": method, "sloppy_pairs": sloppy,
            "rms_q_before": before_q.tolist(), "rms_q_after": after_q.tolist(),
            "rms_P_before_Pa": None if before_P is None else before_P.tolist(),
            "rms_P_after_Pa": None if after_P is None else after_P.tolist(),
@@ -568,6 +602,39 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
     return Result(theta=th, std=std, unknowns=unk, skipped=skipped, table=table, fit=fit,
                   sigma_q=np.asarray(sig_q), sigma_P=np.asarray(sig_P) if has_P else None, windows=w,
                   D=np.asarray(D))
+
+
+def expected_intervals(model: Model, opts: PlantOptions, logs, names=DEFAULT_NAMES, cfg: IdentConfig = IdentConfig(),
+                       sigma_P: float | None = None) -> dict:
+    """What a log would determine, before it is fitted: the Gauss-Newton information of ``logs``
+    (list of ``RunLog``, e.g. a noiseless simulation of a designed experiment) at the nominal
+    values of ``model``, white residuals at the sensor noise (positions: the model's encoder
+    noise; pressures: ``sigma_P`` [Pa], default ``cfg.sigma_P``), start corrections marginalised.
+    So the intervals are the best the experiment can give: model error widens them
+    (``identify`` reports both). Returns {"unknowns": [Unknown], "skipped": {label: why},
+    "std_log": (p,) (inf: no information), "ci95": [[lo, hi]] values, "determined": [bool]
+    (the rule of ``identify``), "windows": B}."""
+    n = model.n
+    unk, skipped = unknowns(model, names, opts)
+    if not unk:
+        raise ValueError("identify: nothing to identify (" + "; ".join(f"{k}: {v}" for k, v in skipped.items()) + ")")
+    unk = tuple(unk)
+    has_P = all(lg.P_L is not None for lg in logs)
+    w = make_windows(logs, cfg.window, cfg.sg_half, cfg.max_windows)
+    dtype = w.q.dtype
+    B, p = w.q.shape[0], len(unk)
+    static = (unk, opts, logs[0].L, has_P, cfg.bound)
+    sig_q = jnp.maximum(jnp.asarray(model.nl.encoder_noise, dtype), 1e-7)
+    sig_P = jnp.full((n,), cfg.sigma_P if sigma_P is None else sigma_P, dtype)
+    bl = _chunked(_blk_chunk, static, model, jnp.zeros(p, dtype), jnp.zeros((B, NC * n), dtype), w, sig_q, sig_P)
+    S, _, _ = reduced(bl)
+    S_pinv, keep, V = ident_stats.pinv_psd(S)
+    null_w = np.sqrt(np.sum(V[:, ~keep] ** 2, axis=1)) if (~keep).any() else np.zeros(p)
+    std = np.where(null_w <= 1e-6, np.sqrt(np.maximum(np.diag(S_pinv), 0.0)), np.inf)
+    ci = [[u.nominal * math.exp(-min(Z95 * s, 700)), u.nominal * math.exp(min(Z95 * s, 700))] if np.isfinite(s)
+          else [0.0, math.inf] for u, s in zip(unk, std)]
+    det = [bool(np.isfinite(s) and Z95 * s <= math.log(cfg.flag_factor)) for s in std]
+    return {"unknowns": list(unk), "skipped": skipped, "std_log": std, "ci95": ci, "determined": det, "windows": B}
 
 
 def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: int, prior_w: float = 0.0,
