@@ -181,6 +181,10 @@ def _run(args, cfg, out: Path) -> int:
     }
     safety.write_json(out / "results.json", results, with_provenance=True)
     written.append(str(out / "results.json"))
+    from tuning import posterior
+
+    safety.write_json(out / posterior.FILE, posterior.to_json(res), with_provenance=True)
+    written.append(str(out / posterior.FILE))
     if not args.no_figures:
         from experiments import figures
 

@@ -41,14 +41,18 @@ def heldout(run, cfg: dict, gain_sets: dict, say=print) -> dict:
 
     from experiments import build
     from tuning import montecarlo as mc
-    from tuning import plants
+    from tuning import plants, posterior
 
     h = cfg["tuning"]["heldout"]
     if h["plants"] == 0:
         return {}
     spec, mrcfg = build.montecarlo_setup(run, cfg)
     key = jax.random.PRNGKey(h["seed"])
-    _, models, axes, keys = plants.sample(run.model, spec, key, h["plants"])
+    post = posterior.load(cfg)
+    if post is None:
+        _, models, axes, keys = plants.sample(run.model, spec, key, h["plants"])
+    else:  # a config from identify: held-out draws of its posterior (tuning.posterior)
+        (models, axes), keys = posterior.draws(run.model, post, h["plants"], h["seed"]), plants.plant_keys(key, h["plants"])
     mesh = plants.device_mesh() if len(jax.devices()) > 1 else None
     out = {}
     for label, g in gain_sets.items():
@@ -139,7 +143,7 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
 
     from experiments import build, config, gains_io, report, safety
     from hydrojax import metrics
-    from tuning import grad, interrupt, objective, optimise, params, robust
+    from tuning import grad, interrupt, objective, optimise, params, posterior, robust
 
     ckpt = out / "checkpoint.npz"
     if args.resume and not ckpt.exists():
@@ -149,6 +153,8 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     safety.set_interrupt_hint(lambda: resume_hint(args, ckpt))
     run = build.build(cfg)
     tcfg = cfg["tuning"]
+    with safety.user_errors():
+        post = posterior.load(cfg)  # a config written by hydrojax identify: tune over its posterior
     bounds = build.make_bounds(tcfg, run.gains)
     opt_cfg = config.make(cfg, "tuning")  # tuning.optimise.OptConfig
     weights = config.make(cfg, "tuning.weights")  # tuning.losses.LossWeights, checked
@@ -162,8 +168,14 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     robust_desc, compiled = None, None
     if tcfg["objective"] == "robust":  # its terms compiled and run side by side (tuning.grad.value_and_grad_parts)
         spec, mrcfg = build.montecarlo_setup(run, cfg)
+        rc = config.make(cfg, "tuning.robust")
+        batch = None if post is None else posterior.draws(run.model, post, rc.plants, rc.seed)
         parts, robust_desc = objective.robust_terms(run.model, run.ref, run.rcfg, run.gains, bounds, weights, loss_fn,
-                                                    spec, mrcfg, config.make(cfg, "tuning.robust"), tcfg["skip_s"])
+                                                    spec, mrcfg, rc, tcfg["skip_s"], plants_batch=batch)
+        if post is not None:
+            robust_desc["posterior"] = post.source
+            print(f"plants: {rc.plants} draws of the identified posterior ({post.source}) instead of the "
+                  "[montecarlo] prior", flush=True)
         loss_fn = robust.summed(parts)
         compiled = grad.value_and_grad_parts(parts, robust.combine, opt_cfg.mode)
     meta = run_meta(cfg)
@@ -193,7 +205,9 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     L = run.rcfg.L
     start = {k: np.asarray(v).tolist() for k, v in run.gains._asdict().items()}
     # the work so far, written before the reports: a Ctrl-C from here on keeps the tuned gains
-    gains_io.save_gains(out / "gains.json", gains1, L, run.model.body.joint_names, start=start)
+    # (on a posterior the start gains, until the guard after the reports accepts the tuned ones)
+    gains_io.save_gains(out / "gains.json", gains1 if post is None else run.gains, L, run.model.body.joint_names,
+                        start=start)
     per_it = res.history["seconds"]
     results = {
         "before": tab0, "after": None, "stability": {}, "heldout": {}, "held_joints": [],
@@ -215,9 +229,19 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
         results["interrupted"] = {"during": stop.stage}
         results["wall_s"]["total"] = time.perf_counter() - t_start
         safety.write_json(out / "results.json", results, with_provenance=True)
-        raise safety.Interrupted(f"the training had finished ({res.iterations} iterations): tuned gains in "
+        raise safety.Interrupted(f"the training had finished ({res.iterations} iterations): "
+                                 f"{'tuned' if post is None else 'start (the guard had not run)'} gains in "
                                  f"{out / 'gains.json'}; stopped during {stop.stage}, the reports so far in "
                                  f"{out / 'results.json'}") from None
+    if post is not None:  # retuning on identified plants: keep the start gains unless the tuned ones are better
+        ok, why = posterior.guard(results["stability"].get("after"), results["heldout"], "before (Chang & Jung)",
+                                  "after (tuned)")
+        results["guard"] = {"accepted": ok, "why": why}
+        if ok:
+            gains_io.save_gains(out / "gains.json", gains1, L, run.model.body.joint_names, start=start)
+            print(f"guard: tuned gains written ({why})")
+        else:
+            print(f"guard: the START gains are kept in gains.json: {why}")
     results["wall_s"]["total"] = time.perf_counter() - t_start
     safety.write_json(out / "results.json", results, with_provenance=True)
     print(f"\nwrote {out}/gains.json, results.json, loss.png, path.png, errors.png "

@@ -118,8 +118,8 @@ def whiteness(x, lags: int = LB_LAGS, max_lag: int = MAX_LAG) -> dict:
 def sloppy_pairs(cov, theta, labels, nominals, finite, threshold: float = SLOPPY) -> list:
     """Pairs of parameters whose estimates correlate beyond ``threshold`` (|corr|), each with the
     combination the data do determine: the eigen-direction (a, b) of the pair's 2×2 covariance
-    with the smaller variance, i.e. the product value_i^a · value_j^b (a, b normalised so that
-    max(|a|, |b|) = 1), its estimate relative to the nominal product, the 95 % factor of that
+    with the smaller variance, i.e. the product value_i^a · value_j^b (a, b scaled so that
+    the larger in magnitude is +1), its estimate relative to the nominal product, the 95 % factor of that
     product, and the 95 % factor along the undetermined direction. cov (p, p) of the log-factors
     theta (p,); finite (p,) bool: parameters with a finite variance."""
     from tuning.identify import Z95
@@ -136,7 +136,7 @@ def sloppy_pairs(cov, theta, labels, nominals, finite, threshold: float = SLOPPY
             c2 = cov[np.ix_([i, j], [i, j])]
             lam, V = np.linalg.eigh(c2)
             good, bad = V[:, 0], V[:, 1]
-            good = good / np.max(np.abs(good))
+            good = good / good[np.argmax(np.abs(good))]  # the larger exponent +1
             s_good = math.sqrt(max(float(good @ c2 @ good), 0.0))
             s_bad = math.sqrt(max(float(lam[1]), 0.0))
             comb = float(good @ np.asarray(theta)[[i, j]])

@@ -393,7 +393,8 @@ class Result(NamedTuple):
     (start corrections marginalised; inf: not determined); unknowns; skipped (label -> reason);
     table: list of per-parameter dicts (the results.json entries); fit: dict of residual
     statistics; sigma_q, sigma_P: (n,) post-fit residual scales; windows, D: the shooting
-    windows and their start corrections."""
+    windows and their start corrections; cov: (p, p) covariance of θ behind ``std`` (its diagonal
+    raised to the Gauss-Newton variance where that is larger; rows of undetermined θ not meaningful)."""
 
     theta: np.ndarray
     std: np.ndarray
@@ -405,6 +406,7 @@ class Result(NamedTuple):
     sigma_P: np.ndarray | None
     windows: Windows
     D: np.ndarray
+    cov: np.ndarray | None = None
 
 
 def _lbfgs(cost):
@@ -635,6 +637,13 @@ def expected_intervals(model: Model, opts: PlantOptions, logs, names=DEFAULT_NAM
           else [0.0, math.inf] for u, s in zip(unk, std)]
     det = [bool(np.isfinite(s) and Z95 * s <= math.log(cfg.flag_factor)) for s in std]
     return {"unknowns": list(unk), "skipped": skipped, "std_log": std, "ci95": ci, "determined": det, "windows": B}
+
+
+def _with_diagonal(cov, var):
+    """cov (p, p) rescaled so that its diagonal is var (p,), the correlations kept."""
+    d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+    f = np.sqrt(np.maximum(var, 0.0)) / d
+    return cov * np.outer(f, f)
 
 
 def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: int, prior_w: float = 0.0,

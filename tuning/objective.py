@@ -39,15 +39,16 @@ def nominal_loss(model, ref, rcfg, bounds, weights, *, horizon: str = "full", se
 
 
 def robust_terms(model, ref, rcfg, gains0, bounds, weights, nominal, uncertainty, plant_rcfg,
-                 rc: robust.RobustConfig = robust.RobustConfig(), skip_s: float = 0.5):
+                 rc: robust.RobustConfig = robust.RobustConfig(), skip_s: float = 0.5, plants_batch=None):
     """(parts, description): the terms of the robust objective of ``rc`` around ``nominal`` (the
     nominal loss, θ → (loss, aux)), as ``robust.robust_parts`` gives them (name → θ → (value,
     aux); ``robust.summed`` makes them one loss).
 
     gains0: the start ``Gains`` (the integral price's reference); uncertainty: the
     ``tuning.plants.Spec`` the training plants are drawn from; plant_rcfg: the loop choices of
-    those plants (the study's nonlinearities on); skip_s [s]: each window's start-up left out."""
-    rspec = robust.make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc, skip_s, gains0)
+    those plants (the study's nonlinearities on); skip_s [s]: each window's start-up left out;
+    plants_batch: (models, axes) trained on instead of draws of ``uncertainty``."""
+    rspec = robust.make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc, skip_s, gains0, plants_batch)
     length = rspec.wref.q_d.shape[1] - 1
     parts = robust.robust_parts(nominal, model, lambda th: params.to_gains(th, bounds), weights, rspec)
     priced = [j for j, w in zip(model.body.joint_names, np.broadcast_to(rspec.w_integral, (model.n,))) if w > 0]

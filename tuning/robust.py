@@ -182,7 +182,7 @@ class RobustSpec(NamedTuple):
 
 
 def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = RobustConfig(),
-              skip_s: float = 0.5, gains0=None) -> RobustSpec:
+              skip_s: float = 0.5, gains0=None, plants_batch=None) -> RobustSpec:
     """The ``RobustSpec`` of the choices ``rc`` on the task ``ref`` (a ``Reference``):
     rc.plants plants drawn from ``uncertainty`` (a ``tuning.plants.Spec``) with
     PRNGKey(rc.seed), simulated with the loop choices ``plant_rcfg`` (the study's
@@ -190,7 +190,8 @@ def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = Robu
     windows of rc.window_s seconds, the first ``skip_s`` seconds of each left out; the margin
     hinge at rc.margin_points operating points of the nominal loop ``rcfg``; the price of integral
     action of the joints the task holds still (``held_joints``) against the start gains ``gains0``
-    (required when rc.integral_weight > 0 and a joint is held)."""
+    (required when rc.integral_weight > 0 and a joint is held). plants_batch: (models, axes) to
+    train on instead of the draws from ``uncertainty`` (e.g. ``tuning.posterior.draws``)."""
     from hydrojax import margins, stability
 
     K = ref.q_d.shape[0] - 1
@@ -205,9 +206,11 @@ def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = Robu
         pm_t, gm_t = (jnp.minimum(t, jnp.where(jnp.isfinite(m), m, t)) for t, m in ((pm_t, pm0), (gm_t, gm0)))
     length = min(int(round(rc.window_s / rcfg.L)), K)
     skip = min(int(round(skip_s / rcfg.L)), length - 1)
+    if plants_batch is None:
+        plants_batch = (plants.sample_models(model, uncertainty, jax.random.PRNGKey(rc.seed), rc.plants),
+                        plants.batch_axes(model, uncertainty))
     return RobustSpec(
-        models=plants.sample_models(model, uncertainty, jax.random.PRNGKey(rc.seed), rc.plants),
-        axes=plants.batch_axes(model, uncertainty), wref=windows_of(ref, rc.windows, length),
+        models=plants_batch[0], axes=plants_batch[1], wref=windows_of(ref, rc.windows, length),
         rcfg=dataclasses.replace(plant_rcfg, segment=0, plant=training_plant(plant_rcfg.plant)),
         skip=skip,
         risk=rc.risk, alpha=rc.alpha, w_risk=rc.weight,

@@ -1,0 +1,130 @@
+"""Tuning on what was identified: plants drawn from the identification's posterior, and the guard
+that keeps the start gains unless the tuned ones are certified stable and better on those draws.
+
+``hydrojax identify`` writes DIR/posterior.json beside DIR/identified.toml: per unknown its label,
+parameter, joint and log-factor estimate, and the covariance of the log-factors (the window-
+robust one of ``tuning.identify``). A config whose [arm] params is such an identified.toml
+(``load``) is tuned over ``draws``: the identified arm with every identified parameter scaled by
+exp(δ), δ ~ N(0, Cov) over the parameters with a finite variance (a Laplace approximation of the
+posterior, Cholesky of the eigen-clipped covariance), and δ uniform in ±log(``UNDETERMINED``)
+for the ones without information (identify counts an interval wider than that factor as
+undetermined). These draws replace the [montecarlo] prior in the robust objective and in the
+held-out check; the parameters identify does not fit (supply pressure, volumes, encoder noise)
+stay at the identified arm's values.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from tuning.plants import get_leaf, set_leaf
+
+UNDETERMINED = 2.0  # factor of the uniform draw of a parameter without information (identify's flag_factor)
+FILE = "posterior.json"
+
+
+class Posterior(NamedTuple):
+    """labels (p,); parameters (p,) names of ``tuning.identify.PARAMS`` or Model leaves; joints (p,)
+    int or None; cov (p, p) covariance of the log-factors (rows and columns of the parameters
+    without information: 0); finite (p,) bool; source: the file."""
+
+    labels: list
+    parameters: list
+    joints: list
+    cov: np.ndarray
+    finite: np.ndarray
+    source: str
+
+
+def to_json(result) -> dict:
+    """The posterior.json content of a ``tuning.identify.Result`` (its ``cov``, ``std``)."""
+    finite = np.isfinite(result.std)
+    cov = np.where(np.outer(finite, finite), np.nan_to_num(result.cov, nan=0.0, posinf=0.0, neginf=0.0), 0.0)
+    return {"labels": [u.label for u in result.unknowns], "parameters": [u.name for u in result.unknowns],
+            "joints": [u.joint for u in result.unknowns], "theta": np.asarray(result.theta).tolist(),
+            "finite": finite.tolist(), "cov_log": cov.tolist(),
+            "note": "log-factor covariance of the identified parameters around the identified arm (identified.toml)"}
+
+
+def load(cfg: dict) -> Posterior | None:
+    """The posterior beside the config's [arm] params file (``FILE``), or None when there is none
+    (a config that does not come from ``hydrojax identify``). ValueError when the file is unreadable."""
+    params = cfg["arm"]["params"]
+    if not params:
+        return None
+    path = Path(params).parent / FILE
+    if not path.is_file():
+        return None
+    try:
+        d = json.loads(path.read_text())
+        cov = np.asarray(d["cov_log"], float)
+        finite = np.asarray(d["finite"], bool)
+        labels = list(d["labels"])
+        if cov.shape != (len(labels), len(labels)) or finite.shape != (len(labels),):
+            raise ValueError("shapes of labels, finite and cov_log disagree")
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"{path}: not a posterior written by hydrojax identify ({err})") from None
+    return Posterior(labels, list(d["parameters"]), list(d["joints"]), cov, finite, str(path))
+
+
+def _paths(model, name):
+    from tuning.identify import _param_entry
+
+    return _param_entry(name, model)[0]
+
+
+def draws(model, post: Posterior, N: int, seed: int):
+    """(models, axes): N plants around ``model`` (the identified arm) from the posterior (module
+    doc), as ``tuning.plants.sample_models`` gives a batch: the drawn leaves with a leading axis N,
+    and the vmap ``in_axes`` (0 on those leaves, None elsewhere). Reproducible from ``seed``."""
+    import jax
+
+    rng = np.random.default_rng(seed)
+    p = len(post.labels)
+    lam, V = np.linalg.eigh(0.5 * (post.cov + post.cov.T))
+    A = V * np.sqrt(np.clip(lam, 0.0, None))  # Cov = A Aᵀ (negative round-off clipped)
+    delta = rng.standard_normal((N, p)) @ A.T
+    wide = rng.uniform(-math.log(UNDETERMINED), math.log(UNDETERMINED), (N, p))
+    delta = np.where(post.finite, delta, wide)
+    axes = jax.tree.map(lambda _: None, model)
+    factors = {}  # path -> (N,) + leaf shape factors
+    for i, (name, j) in enumerate(zip(post.parameters, post.joints)):
+        for path in _paths(model, name):
+            leaf = np.asarray(get_leaf(model, path))
+            f = factors.setdefault(path, np.ones((N,) + leaf.shape))
+            if j is None:
+                f *= np.exp(delta[:, i]).reshape((N,) + (1,) * leaf.ndim)
+            else:
+                f[:, j] *= np.exp(delta[:, i])
+    for path, f in factors.items():
+        leaf = get_leaf(model, path)
+        model = set_leaf(model, path, (jnp.asarray(f, leaf.dtype) * leaf[None]).astype(leaf.dtype))
+        axes = set_leaf(axes, path, 0)
+    return model, axes
+
+
+def guard(stability_after: dict, held: dict, before: str, after: str) -> tuple[bool, str]:
+    """(accept, why): accept the tuned gains only if their stability certificate holds
+    (``stability_after['stable']``) and, on the held-out posterior draws ``held`` (label →
+    ``tuning.montecarlo.summarise``), they diverge on no more plants than the start gains and
+    have the lower median 3-D RMS error."""
+    if not stability_after or not stability_after.get("stable"):
+        return False, "the tuned gains' stability certificate does not hold"
+    if before not in held or after not in held:
+        return False, "no held-out posterior draws to compare on ([tuning.heldout] plants = 0)"
+    b, a = held[before], held[after]
+    if a["diverged_fraction"] > b["diverged_fraction"]:
+        return False, (f"the tuned gains diverge on {a['diverged_fraction']:.0%} of the posterior draws, the start "
+                       f"gains on {b['diverged_fraction']:.0%}")
+    mb, ma = b["rms"]["3d"]["median"], a["rms"]["3d"]["median"]
+    if mb is not None and (ma is None or not ma < mb):
+        return False, (f"the tuned gains' median 3-D RMS error on the posterior draws is {ma} mm, not below the start "
+                       f"gains' {mb:.4g} mm")
+    return True, (f"certified stable; median 3-D RMS on {a['plants']} posterior draws {ma:.4g} mm against the start "
+                  f"gains' {mb:.4g} mm")
