@@ -1,0 +1,78 @@
+"""Tuning over the identified posterior: the draws have the identification's covariance (F_c
+carries F_s), parameters without information stay within identify's factor 2, the file
+round-trips from a config's [arm] params folder, and the guard accepts only stable and better
+gains."""
+
+import json
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from hydrojax.arm import default_arm
+from tuning import identify as idf
+from tuning import posterior
+from tuning.plants import get_leaf
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return default_arm()
+
+
+def _result(arm):
+    from hydrojax.types import PlantOptions
+
+    unk, _ = idf.unknowns(arm, ("Cd_w", "F_c", "payload"), PlantOptions(friction=True))
+    p = len(unk)
+    rng = np.random.default_rng(0)
+    A = rng.standard_normal((p, p)) * 0.05
+    cov = A @ A.T + 1e-4 * np.eye(p)
+    std = np.sqrt(np.diag(cov))
+    std[3] = np.inf  # Cd_w[J4]: no information
+    return SimpleNamespace(unknowns=unk, theta=np.zeros(p), std=std, cov=cov), cov
+
+
+def test_draws_have_the_posterior_covariance(tmp_path, arm):
+    res, cov = _result(arm)
+    (tmp_path / posterior.FILE).write_text(json.dumps(posterior.to_json(res)))
+    post = posterior.load({"arm": {"params": str(tmp_path / "identified.toml")}})
+    assert post is not None and post.labels == [u.label for u in res.unknowns]
+    N = 4000
+    models, axes = posterior.draws(arm, post, N, seed=3)
+    logs = []
+    for u in res.unknowns:
+        path = idf.PARAMS[u.name][0][0]
+        val = np.asarray(get_leaf(models, path))
+        nom = np.asarray(get_leaf(arm, path))
+        logs.append(np.log(val[:, u.joint] / nom[u.joint]) if u.joint is not None else np.log(val / nom))
+    logs = np.asarray(logs).T  # (N, p)
+    fin = np.isfinite(res.std)
+    emp = np.cov(logs[:, fin].T)
+    ref = cov[np.ix_(fin, fin)]
+    assert np.max(np.abs(emp - ref)) < 0.1 * np.max(np.diag(ref)), np.max(np.abs(emp - ref))
+    und = logs[:, ~fin]
+    assert np.all(np.abs(und) <= math.log(posterior.UNDETERMINED)) and np.std(und) > 0.3
+    # F_c draws carry the breakaway F_s with the same factor
+    fc, fs = np.asarray(models.nl.F_c), np.asarray(models.nl.F_s)
+    np.testing.assert_allclose(fs / fc, np.broadcast_to(np.asarray(arm.nl.F_s) / np.asarray(arm.nl.F_c), fc.shape), rtol=1e-12)
+    assert get_leaf(axes, ("hyd", "Cd_w")) == 0 and get_leaf(axes, ("hyd", "beta_e")) is None
+    assert posterior.load({"arm": {"params": ""}}) is None
+    assert posterior.load({"arm": {"params": str(tmp_path / "sub" / "x.toml")}}) is None
+
+
+def test_guard_keeps_the_start_gains_unless_stable_and_better():
+    def summ(med, div=0.0):
+        return {"plants": 8, "diverged_fraction": div, "rms": {"3d": {"median": med}}}
+
+    ok, why = posterior.guard({"stable": True}, {"b": summ(1.0), "a": summ(0.8)}, "b", "a")
+    assert ok, why
+    ok, why = posterior.guard({"stable": False}, {"b": summ(1.0), "a": summ(0.8)}, "b", "a")
+    assert not ok and "stability" in why
+    ok, why = posterior.guard({"stable": True}, {"b": summ(1.0), "a": summ(1.1)}, "b", "a")
+    assert not ok and "not below" in why
+    ok, why = posterior.guard({"stable": True}, {"b": summ(1.0), "a": summ(0.5, 0.125)}, "b", "a")
+    assert not ok and "diverge" in why
+    ok, why = posterior.guard({"stable": True}, {}, "b", "a")
+    assert not ok and "no held-out" in why
