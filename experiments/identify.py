@@ -17,9 +17,11 @@ goes; ``--max-windows N`` fits a long log in minutes on N evenly spaced windows.
 
 Writes DIR/identified.toml (the actuator table of the arm with the estimates, same format as
 hydrojax/arms/hydraulic_arm.toml), DIR/config.toml (an [arm] and [plant] section that uses it,
-payload included), DIR/results.json (per parameter: nominal, estimate, 95 % interval from the
-Gauss-Newton information, determined or not; the fit residuals before and after) and
-DIR/fit.png (logged against replayed joints, before and after the fit). A parameter the logs do
+payload included; ``hydrojax tune --config DIR/config.toml`` tunes over the posterior),
+DIR/results.json (per parameter: nominal, estimate, 95 % interval robust to correlated
+residuals, determined or not; the fit residuals before and after, σ estimated against the
+sensor noise, the whiteness test, the sloppy pairs), DIR/posterior.json (the log-factors'
+covariance: ``tuning.posterior``) and DIR/fit.png (logged against replayed joints, before and after the fit). A parameter the logs do
 not determine (interval wider than a factor 2 either side, or no information) is flagged, not
 claimed; its estimate stays near the nominal value.
 """
@@ -69,6 +71,28 @@ def identified_tables(params: dict, result, payload: float) -> dict:
                 vals[row["joint"]] = float(vals[row["joint"]]) * f
                 out[section][key] = [float(x) for x in vals]
     return out
+
+
+def model_error_text(fit: dict, joint_names) -> str:
+    """The fit's model-error report (``tuning.identify`` fit statistics) as text: per channel the
+    estimated residual σ against the sensor's noise, the whiteness test, the covariance used for
+    the intervals, and the sloppy pairs with the combination the data determine."""
+    lines = ["residual sigma per joint, estimated / sensor noise (1: the fit reaches the noise; above: model error):"]
+    lines.append("  positions: " + ", ".join(f"{j} {r:.3g}" for j, r in zip(joint_names, fit["model_error_ratio_q"])))
+    if fit.get("model_error_ratio_P"):
+        lines.append("  pressures: " + ", ".join(f"{j} {r:.3g}" for j, r in zip(joint_names, fit["model_error_ratio_P"])))
+    bad = {k: v for k, v in fit["whiteness"].items() if not v["white"]}
+    lines.append(f"whiteness (Ljung-Box, {next(iter(fit['whiteness'].values()))['ljung_box_lags']} lags, 5 %): "
+                 + ("every channel white" if not bad else f"{len(bad)} of {len(fit['whiteness'])} channels NOT white: "
+                    + ", ".join(f"{k} (lag-1 {v['lag1_autocorrelation']:.2f}, correlation time "
+                                f"{v['correlation_time_samples']:.3g} samples)" for k, v in bad.items())))
+    lines.append(f"intervals: {fit['covariance']}")
+    for q in fit["sloppy_pairs"]:
+        lines.append(f"sloppy pair {q['pair'][0]} / {q['pair'][1]} (correlation {q['corr']:+.3f}): the data determine "
+                     f"{q['determined']} = {q['value']:.4g} (x{q['factor_on_nominal']:.4g} on nominal, 95 % within a "
+                     f"factor {q['ci95_factor']:.4g}); the other direction within a factor "
+                     f"{q['undetermined_direction_ci95_factor']:.3g}")
+    return "\n".join(lines)
 
 
 def main(argv=None) -> int:
@@ -160,6 +184,7 @@ def _run(args, cfg, out: Path) -> int:
           f"{f['start_corrections']} window-start corrections, {f['iterations']} iterations, {fit_s:.1f} s")
     print("RMS replay error per joint before -> after [mrad or mm]: " + ", ".join(
         f"{a * 1e3:.3g} -> {b * 1e3:.3g}" for a, b in zip(f["rms_q_before"], f["rms_q_after"])))
+    print(model_error_text(f, model.body.joint_names))
 
     params_path = cfg["arm"]["params"] or DEFAULT_PARAMS
     params = load_params(params_path)

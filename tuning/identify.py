@@ -35,12 +35,21 @@ each channel's σ is set to its RMS residual and the fit is repeated (iterativel
 The windows are evaluated in compiled chunks of ``CHUNK``, so logs of any length reuse one program.
 
 Intervals: Gauss-Newton / Fisher information F = JᵀJ of the whitened residuals at the estimate
-(J by forward mode), times the residual variance; the start corrections marginalised (the θ
-block of F⁻¹ = inverse of the Schur complement); eigenvalues below 1e-12·max count as no
-information (infinite variance for every parameter with weight on them). 95 % interval on θ: θ̂ ± 1.96 σ_θ, mapped to
-values (asymmetric). A parameter whose interval spans more than a factor ``flag_factor`` on
-either side, or whose nominal is 0 (no factor can move it), or that the plant options switch off,
-is reported ``determined = False``: the estimate stays near the nominal, but it is not claimed.
+(J by forward mode), the start corrections marginalised (the θ block of F⁻¹ = inverse of the
+Schur complement); eigenvalues below 1e-12·max count as no information (infinite variance for
+every parameter with weight on them). Residuals with model error are correlated over tens to
+hundreds of samples, so F⁻¹ overstates the data; the variance reported is the window sandwich
+(cluster-robust over the shooting windows) or, with fewer than 2 windows per parameter, F⁻¹
+times the residual variance and the residuals' correlation time, never below the Gauss-Newton
+variance (``tuning.ident_stats``). 95 % interval on θ: θ̂ ± 1.96 σ_θ, mapped to values
+(asymmetric). A parameter whose interval spans more than a factor ``flag_factor`` on either
+side, or whose nominal is 0 (no factor can move it), or that the plant options switch off, is
+reported ``determined = False``: the estimate stays near the nominal, but it is not claimed.
+
+Model error is reported, not hidden (``fit``): σ per channel after the fit (the weights of the
+reweighted fit) beside the sensor noise it started from (their ratio is the model error), the
+whiteness test of each channel's residuals, and the pairs correlated beyond 0.9 with the
+combination the data determine.
 """
 
 from __future__ import annotations
