@@ -63,6 +63,24 @@ def main(argv=None) -> int:
         return _run(args, cfg, out)
 
 
+def design(model, q_c, L: float, duration: float, f_min: float = 0.2, f_max: float = 2.0,
+           range_fraction: float = 0.3, speed_fraction: float = 0.2):
+    """The multi-sine experiment around the pose q_c (n,) [rad or m] (module doc; tuning/excite.py):
+    t (K+1,) [s], q_d (K+1, n) joint references, amplitudes (n,), unit signals x (K+1, n) and the
+    joints' frequencies [Hz]. ValueError for a band or duration that cannot excite every joint."""
+    import numpy as np
+
+    from hydrojax.hydraulics import no_load_speed
+    from tuning import excite
+
+    K = int(round(duration / L))
+    t, x, freqs = excite.multisine(K, L, model.n, f_min, f_max, fade=1.0)
+    q_c = np.asarray(q_c, float)
+    amp = excite.amplitudes(x, L, q_c, np.asarray(model.body.q_min), np.asarray(model.body.q_max),
+                            np.asarray(no_load_speed(model.hyd)), range_fraction, speed_fraction)
+    return t, q_c + amp * x, amp, x, freqs
+
+
 def _run(args, cfg, out: Path) -> int:
     import copy
     import dataclasses
@@ -72,10 +90,9 @@ def _run(args, cfg, out: Path) -> int:
     from experiments import build, safety
     from experiments.identify import write_toml
     from hydrojax import plant, runlog
-    from hydrojax.hydraulics import no_load_speed
     from hydrojax.joint_path import make_joint_reference, read_joint_csv, write_joint_csv
     from hydrojax.rollout import rollout_jit
-    from tuning import excite, identify as idf
+    from tuning import identify as idf
 
     with safety.user_errors():
         model = build.make_model(cfg)
@@ -88,10 +105,9 @@ def _run(args, cfg, out: Path) -> int:
     L = rcfg.L
     K = int(round(args.duration / L))
     with safety.user_errors():
-        t, x, freqs = excite.multisine(K, L, model.n, args.f_min, args.f_max, fade=1.0)
-        q_c = np.asarray(q_c, float)
-        amp = excite.amplitudes(x, L, q_c, np.asarray(model.body.q_min), np.asarray(model.body.q_max),
-                                np.asarray(no_load_speed(model.hyd)), args.range_fraction, args.speed_fraction)
+        t, _, amp, x, freqs = design(model, q_c, L, args.duration, args.f_min, args.f_max, args.range_fraction,
+                                     args.speed_fraction)
+    q_c = np.asarray(q_c, float)
     jn = model.body.joint_names
     csv_path = out / "excitation.csv"
     for attempt in range(5):

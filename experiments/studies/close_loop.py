@@ -3,7 +3,8 @@
     python -m experiments.studies.close_loop [--config C.toml] [--plants N] [--seed S]
                                      [--log-horizon S] [--horizon S] [--iterations N]
                                      [--tune-horizon full|windows] [--max-windows N]
-                                     [--ident-iterations N]
+                                     [--ident-iterations N] [--experiment excite|task]
+                                     [--guard-draws N] [--coverage-only]
                                      [--out DIR] [--oracle] [--no-figure]
 
 1. Hidden plants: --plants draws (default 8) of the Monte Carlo sampler (tuning.plants.parse_spec
@@ -17,14 +18,21 @@
    the task: all of it (--tune-horizon full) or the [tuning] windows spread over it
    (--tune-horizon windows, the default: with the study's nonlinearities on, one value+grad of the
    whole task costs several times that of the windows).
-3. Per hidden plant: one logged run (the first --log-horizon seconds of the task, default 20 s,
-   under the default gains; positions as the encoder saw them, noise included, currents, and load
-   pressures with ``--pressure-noise`` [Pa] of sensor noise; ``--no-pressures``: positions and
-   currents only); identification (tuning.identify) of the parameters in ``NAMES`` on the nominal
-   arm with the same plant options, on at most --max-windows windows of the log (default 4, with
-   --ident-iterations Levenberg-Marquardt iterations per fit, default 10); tuning on the
-   identified plant with the same loss (``--oracle``: also on the hidden plant itself). One
-   compiled value+grad serves every plant: the model is its argument.
+3. Per hidden plant: one logged run (--experiment excite, the default: the designed multi-sine
+   of ``hydrojax excite`` around task.q_nominal, --log-horizon seconds, default 8; --experiment
+   task: the first --log-horizon seconds of the task), under the default gains; positions as the
+   encoder saw them, noise included, currents, and load pressures with ``--pressure-noise`` [Pa]
+   of sensor noise (``--no-pressures``: positions and currents only); identification
+   (tuning.identify) of the parameters in ``NAMES`` on the nominal arm with the same plant
+   options, on all windows of the log (--max-windows N: at most N), --ident-iterations
+   Levenberg-Marquardt iterations per fit (default 20); each row gets the truth, whether its
+   95 % interval holds it and its z = log(estimate / truth) / σ. Then tuning on the identified
+   plant with the same loss (``--oracle``: also on the hidden plant itself), and the guard of
+   ``hydrojax tune`` (``tuning.posterior.guard``: the tuned gains kept only if certified stable on
+   the identified plant and better than the defaults on --guard-draws draws of the
+   identification's posterior, else the defaults). One compiled value+grad serves every plant:
+   the model is its argument. ``--coverage-only``: identification alone, and the coverage table
+   (per parameter: covered, of how many determined, median |z|).
 4. Every gain set (defaults, tuned on nominal, tuned on identified) on each hidden plant, encoder
    noise included, over --horizon (default 0: the whole task): the paper's Table-1 form per plant;
    then the medians across plants (a diverged run counts as the worst), which gain set has the
@@ -57,7 +65,7 @@ from experiments import safety
 # identified: the hidden plant's sampled parameters (V_t only through beta_e / V_t, which the
 # replay cannot split: beta_e absorbs it) plus viscous friction; encoder noise is not a dynamic
 # parameter
-NAMES = ("beta_e", "C_tm", "Cd_w", "F_c", "B_m", "dead_zone", "nl.hysteresis", "hyd.P_s", "payload")
+NAMES = ("beta_e", "C_tm", "Cd_w", "F_c", "B_m", "dead_zone", "hysteresis", "threshold", "hyd.P_s", "payload")
 DEFAULTS, NOMINAL, IDENTIFIED, ORACLE = "defaults", "tuned on nominal", "tuned on identified", "tuned on hidden"
 SEED = 2024  # robust training draws its plants from seed 1, the held-out checks from 7 and 99
 MAX_PLANTS = 10_000
@@ -246,21 +254,161 @@ def summary_text(per_plant: list, meds: dict) -> str:
     return "\n".join(lines)
 
 
+def experiment_reference(run, cfg: dict, args):
+    """The ``Reference`` of the designed experiment (``experiments.excite.design`` around
+    task.q_nominal, --log-horizon seconds, the defaults of ``hydrojax excite``) on the nominal arm."""
+    from experiments import build, excite
+    from hydrojax.joint_path import JointTask, make_joint_reference
+
+    _, q_c = build.make_task(cfg, run.model.n)
+    t, q_d, _, _, _ = excite.design(run.model, q_c, run.rcfg.L, args.log_horizon)
+    return make_joint_reference(run.model, JointTask(t=t, q=q_d, source="designed excitation"), run.rcfg.L)
+
+
+def identify_plant(args, run, rcfg_h, hid, key, i, out, ref_log):
+    """Plant ``hid``'s logged run of ``ref_log`` and its identification (``tuning.identify`` of
+    ``NAMES``), the truth and the z-score of each row added: (result, wall times)."""
+    import math
+    import time
+
+    from tuning import identify as idf
+
+    w = {}
+    t0 = time.perf_counter()
+    log = logged_run(hid, run.gains, ref_log, rcfg_h, key, out / f"hidden_run_{i}.csv",
+                     not args.no_pressures, args.pressure_noise, [args.seed, i])
+    w["log"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    try:
+        res = idf.identify(run.model, rcfg_h.plant, [log], NAMES,
+                           idf.IdentConfig(window=args.window, max_windows=args.max_windows,
+                                           iterations=args.ident_iterations),
+                           progress=lambda line: print("  " + line, flush=True))
+    except ValueError as err:  # a log too short for one window, a bad window: one line, exit 2
+        raise safety.UserError(f"{' '.join(str(err).split())} (lengthen --log-horizon or shorten --window)") from None
+    w["identification"] = time.perf_counter() - t0
+    truth = true_values(res, hid, run.model)
+    for r in res.table:
+        lo, hi = r["ci95"]
+        r["true"] = truth[r["name"]]
+        r["true_inside_ci95"] = bool(lo <= r["true"] <= hi)
+        ok = math.isfinite(r["std_log"]) and r["true"] > 0 and r["estimate"] > 0
+        r["z"] = math.log(r["estimate"] / r["true"]) / r["std_log"] if ok else None
+    return res, w
+
+
+def guard_on_posterior(model_id, res, gains0, gains1, ref, rcfg, draws: int, seed: int, cert_rcfg=None):
+    """(accept, why) of ``tuning.posterior.guard`` for the gains ``gains1`` tuned on the identified
+    plant ``model_id`` against the start gains ``gains0``: the certificate of ``gains1`` on
+    ``model_id`` (``hydrojax.stability.analyse``) and both gain sets on ``draws`` plants from the
+    identification's posterior (``res``) over ``ref`` with the loop choices ``rcfg``, encoder noise
+    on; the certificate with ``cert_rcfg`` (default ``rcfg``; hydrojax tune certifies the config's
+    loop)."""
+    import jax
+
+    from hydrojax import stability
+    from tuning import montecarlo as mc
+    from tuning import plants, posterior
+
+    post = posterior.Posterior(**{k: v for k, v in _posterior_fields(res).items()})
+    models, axes = posterior.draws(model_id, post, draws, seed)
+    keys = plants.plant_keys(jax.random.PRNGKey(seed), draws)
+    held = {}
+    for label, g in (("start", gains0), ("tuned", gains1)):
+        held[label] = mc.summarise(mc.evaluate(models, axes, g, ref.q_d, ref.p_d, rcfg, keys, chunk=draws),
+                                   model_id.body.joint_names, rcfg.e_guard)
+    cert = stability.analyse(model_id, gains1, ref.q_d, cert_rcfg or rcfg, n_points=stability.DEFAULT_POINTS)
+    return posterior.guard(cert, held, "start", "tuned")
+
+
+def _posterior_fields(res) -> dict:
+    """``tuning.posterior.Posterior`` fields of an identification result (``posterior.to_json``)."""
+    import numpy as np
+
+    from tuning import posterior
+
+    d = posterior.to_json(res)
+    return {"labels": d["labels"], "parameters": d["parameters"], "joints": d["joints"],
+            "cov": np.asarray(d["cov_log"]), "finite": np.asarray(d["finite"]), "source": "identification"}
+
+
+def coverage_table(per_plant: list) -> dict:
+    """Per parameter name (beta_e, F_c, ...): over the plants' determined rows, how many have the
+    truth inside their 95 % interval, of how many, and the median |z| (z = log(estimate / truth)
+    / σ_log); and the totals ("all")."""
+    import numpy as np
+
+    rows = [r for p in per_plant for r in p["identification"]["parameters"] if r["determined"]]
+    out = {}
+    for name in list(dict.fromkeys(r["parameter"] for r in rows)) + ["all"]:
+        sel = [r for r in rows if name == "all" or r["parameter"] == name]
+        z = [abs(r["z"]) for r in sel if r.get("z") is not None]
+        out[name] = {"determined": len(sel), "covered": sum(r["true_inside_ci95"] for r in sel),
+                     "median_abs_z": float(np.median(z)) if z else None}
+    return out
+
+
+def coverage_text(table: dict) -> str:
+    lines = [f"{'parameter':<14} | {'covered':>7} | {'of':>4} | median |z|"]
+    for k, v in table.items():
+        mz = f"{v['median_abs_z']:.3g}" if v["median_abs_z"] is not None else "-"
+        lines.append(f"{k:<14} | {v['covered']:>7} | {v['determined']:>4} | {mz}")
+    return "\n".join(lines)
+
+
+def _coverage_study(args, out, run, rcfg_h, hidden, ref_log, doc, write, stop, walls) -> int:
+    """--coverage-only: per hidden plant its logged experiment and identification; the coverage
+    table after every plant (results.json "coverage")."""
+    import jax
+
+    from tuning import interrupt
+
+    walls["per_plant"] = []
+    for i, hid in enumerate(hidden):
+        print(f"\n=== hidden plant {i + 1}/{args.plants} (index {i}) ===", flush=True)
+        key = jax.random.fold_in(jax.random.PRNGKey(args.seed), i)
+        try:
+            with interrupt.abortable():
+                res, w = identify_plant(args, run, rcfg_h, hid, jax.random.fold_in(key, 1), i, out, ref_log)
+        except KeyboardInterrupt:
+            return stop("the logged run or the identification", i)
+        summ = identification_summary(res.table)
+        print(identification_text(res.table))
+        print(f"plant {i}: {summ['determined']} of {summ['unknowns']} determined, {summ['determined_true_inside_ci95']} "
+              f"inside; identification {w['identification']:.0f} s", flush=True)
+        doc["per_plant"].append({"index": i, "identification": {"summary": summ, "parameters": res.table,
+                                                                "fit": res.fit, "seconds": w["identification"]},
+                                 "wall_s": w})
+        walls["per_plant"].append(w)
+        doc["plants_done"] = i + 1
+        doc["coverage"] = coverage_table(doc["per_plant"])
+        write()
+        print(coverage_text(doc["coverage"]), flush=True)
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.studies.close_loop", description=__doc__.splitlines()[0])
     ap.add_argument("--config", help="TOML config (default: built-in arm, the paper's circle, default [montecarlo])")
     ap.add_argument("--plants", type=int, default=8, help="hidden plants")
     ap.add_argument("--seed", type=int, default=SEED, help="Monte Carlo seed of the hidden plants")
-    ap.add_argument("--log-horizon", type=float, default=20.0, help="[s] length of each logged run")
+    ap.add_argument("--log-horizon", type=float, default=8.0, help="[s] length of each logged run (default 8)")
     ap.add_argument("--horizon", type=float, default=0.0, help="[s] tuning and evaluation horizon (0: the whole task)")
     ap.add_argument("--iterations", type=int, default=15, help="tuning iterations per gain set")
     ap.add_argument("--tune-horizon", choices=("full", "windows"), default="windows",
                     help="the tuning loss over all of the horizon, or over the [tuning] windows spread over it")
     ap.add_argument("--window", type=int, default=500, help="identification window [periods]")
-    ap.add_argument("--max-windows", type=int, default=4, help="identification windows at most, evenly spaced (0: all)")
-    ap.add_argument("--ident-iterations", type=int, default=10, help="Levenberg-Marquardt iterations per identification fit")
+    ap.add_argument("--max-windows", type=int, default=0, help="identification windows at most, evenly spaced (0: all, the default)")
+    ap.add_argument("--ident-iterations", type=int, default=20, help="Levenberg-Marquardt iterations per identification fit")
     ap.add_argument("--pressure-noise", type=float, default=5e4, help="[Pa] std of the logged pressures' noise")
     ap.add_argument("--no-pressures", action="store_true", help="log positions and currents only")
+    ap.add_argument("--experiment", choices=("excite", "task"), default="excite",
+                    help="the logged run: the designed multi-sine of hydrojax excite (default) or the first "
+                         "--log-horizon seconds of the task")
+    ap.add_argument("--guard-draws", type=int, default=8,
+                    help="posterior draws the guard compares the identified tuning with the defaults on (0: no guard)")
+    ap.add_argument("--coverage-only", action="store_true",
+                    help="identify only (no tuning, no evaluation): the coverage of the 95 %% intervals")
     ap.add_argument("--oracle", action="store_true", help="also tune on each hidden plant itself")
     ap.add_argument("--no-figure", action="store_true", help="no close_loop.png")
     ap.add_argument("--out", default="out/close_loop")
@@ -274,6 +422,7 @@ def main(argv=None) -> int:
     safety.int_flag("--window", args.window, least=2)
     safety.int_flag("--max-windows", args.max_windows, least=0)
     safety.int_flag("--ident-iterations", args.ident_iterations, least=1, most=100_000)
+    safety.int_flag("--guard-draws", args.guard_draws, least=0, most=4096)
     safety.number_flag("--pressure-noise", args.pressure_noise, least=0.0)
     with started(study_prog("close_loop"), args) as (cfg, out):
         safety.horizon_flag("--horizon", args.horizon, cfg["controller"]["L"])
@@ -315,7 +464,7 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
     L, names = run.rcfg.L, run.model.body.joint_names
     gj = lambda g: gains_io.gains_to_json(g, L, names)  # noqa: E731
     arm_params = load_params(cfg["arm"]["params"] or DEFAULT_PARAMS)
-    ref_log = build.truncate(run.ref, args.log_horizon, L)
+    ref_log = experiment_reference(run, cfg, args) if args.experiment == "excite" else build.truncate(run.ref, args.log_horizon, L)
     Ke = run.ref.q_d.shape[0] - 1
     doc = {"plants": args.plants, "plants_done": 0, "seed": args.seed, "plant": vars(rcfg_h.plant),
            "uncertainty": cfg["montecarlo"]["params"],
@@ -337,6 +486,8 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
         raise safety.Interrupted(f"{doc['plants_done']} of {args.plants} plants done (stopped during {during}); "
                                  f"partial results in {out / 'results.json'}")
 
+    if args.coverage_only:
+        return _coverage_study(args, out, run, rcfg_h, hidden, ref_log, doc, write, stop, walls)
     # 1. the nominal plant's gains: one tuning for every hidden plant
     tune_nom, desc = make_tuner(run.model, run.ref, run.rcfg, run.gains, cfg, args.iterations, args.tune_horizon)
     tune_id, _ = make_tuner(run.model, run.ref, rcfg_h, run.gains, cfg, args.iterations, args.tune_horizon)
@@ -361,33 +512,15 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
         if interrupt.requested():
             return stop("the bookkeeping between plants", i)
         t_p = time.perf_counter()
-        w = {}
         print(f"\n=== hidden plant {i + 1}/{args.plants} (index {i}) ===", flush=True)
         for k, v in fac.items():
             print(f"  {k:<14} {np.round(v, 3).tolist()}")
         key = jax.random.fold_in(jax.random.PRNGKey(args.seed), i)
         try:
             with interrupt.abortable():  # logging, identification and evaluation: a Ctrl-C drops the plant
-                t0 = time.perf_counter()
-                log = logged_run(hid, run.gains, ref_log, rcfg_h, jax.random.fold_in(key, 1), out / f"hidden_run_{i}.csv",
-                                 not args.no_pressures, args.pressure_noise, [args.seed, i])
-                w["log"] = time.perf_counter() - t0
-                t0 = time.perf_counter()
-                try:
-                    res = idf.identify(run.model, rcfg_h.plant, [log], NAMES,
-                                       idf.IdentConfig(window=args.window, max_windows=args.max_windows,
-                                                       iterations=args.ident_iterations))
-                except ValueError as err:  # a log too short for one window, a bad window: one line, exit 2
-                    raise safety.UserError(f"{' '.join(str(err).split())} (lengthen --log-horizon or shorten "
-                                           "--window)") from None
-                w["identification"] = time.perf_counter() - t0
+                res, w = identify_plant(args, run, rcfg_h, hid, jax.random.fold_in(key, 1), i, out, ref_log)
         except KeyboardInterrupt:
             return stop("the logged run or the identification", i)
-        truth = true_values(res, hid, run.model)
-        for r in res.table:
-            lo, hi = r["ci95"]
-            r["true"] = truth[r["name"]]
-            r["true_inside_ci95"] = bool(lo <= r["true"] <= hi)
         summ = identification_summary(res.table)
         print(f"identification ({w['identification']:.0f} s, {res.fit['windows']} windows, iterations "
               f"{res.fit['iterations']}): {summ['determined']} of {summ['unknowns']} determined, "
@@ -413,6 +546,19 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
             print(f"  {r_.iterations} iterations ({r_.stopped}), {w[label]:.0f} s (first value+grad "
                   f"{r_.compile_s:.1f} s)", flush=True)
 
+        if args.guard_draws > 0:  # retuning that never hurts: the guard of hydrojax tune on the posterior
+            t0 = time.perf_counter()
+            try:
+                with interrupt.abortable():
+                    ok, why = guard_on_posterior(model_id, res, run.gains, tuned[IDENTIFIED][0], run.ref, rcfg_h,
+                                                 args.guard_draws, args.seed + i, run.rcfg)
+            except KeyboardInterrupt:
+                return stop(f"the guard on plant {i}", i)
+            w["guard"] = time.perf_counter() - t0
+            print(f"guard ({w['guard']:.0f} s): {'tuned gains kept' if ok else 'START gains kept'}: {why}", flush=True)
+            if not ok:
+                tuned[IDENTIFIED] = (run.gains, tuned[IDENTIFIED][1])
+            w["guard_accepted"], w["guard_why"] = ok, why
         gain_sets = {DEFAULTS: run.gains, NOMINAL: g_nom} | {k: v[0] for k, v in tuned.items()}
         t0 = time.perf_counter()
         noise_e = plant_noise(jax.random.fold_in(key, 2), Ke, hid.nl.encoder_noise)
@@ -472,6 +618,7 @@ def _tally(doc: dict) -> None:
     doc["medians"] = medians([p["errors_mm"] for p in per])
     doc["wins"] = {k: sum(p["winner"] == k for p in per) for k in doc["medians"]}
     doc["identified_beats_nominal"] = sum(p["identified_beats_nominal"] for p in per)
+    doc["coverage"] = coverage_table(per)
 
 
 if __name__ == "__main__":  # the one error path of the commands
