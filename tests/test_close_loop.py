@@ -75,7 +75,8 @@ def test_two_hidden_plants_end_to_end(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(cl, "make_tuner", make_tuner)
     rc = cli.run_study("close_loop", ["--config", str(tmp_path / "c.toml"), "--plants", "2", "--log-horizon", "0.1",
                                       "--window", "20", "--max-windows", "2", "--iterations", "1",
-                                      "--tune-horizon", "full", "--out", str(out)])
+                                      "--tune-horizon", "full", "--experiment", "task", "--guard-draws", "0",
+                                      "--out", str(out)])
     jax.config.update("jax_enable_x64", True)
     captured = capsys.readouterr()
     assert rc == 0, captured.err
@@ -141,7 +142,8 @@ def test_ctrl_c_keeps_the_plants_done(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(cl, "evaluate_on", evaluate_on)
     monkeypatch.setattr(idf, "identify", lambda *a, **k: ident)
     monkeypatch.setattr(idf, "identified_model", lambda model, res: model)
-    rc = cli.run_study("close_loop", ["--config", str(tmp_path / "c.toml"), "--plants", "3", "--out", str(out)])
+    rc = cli.run_study("close_loop", ["--config", str(tmp_path / "c.toml"), "--plants", "3", "--experiment", "task",
+                                      "--guard-draws", "0", "--out", str(out)])
     jax.config.update("jax_enable_x64", True)
     err = capsys.readouterr().err
     assert rc == safety.EXIT_INTERRUPTED, err

@@ -292,7 +292,7 @@ def identify_plant(args, run, rcfg_h, hid, key, i, out, ref_log):
         lo, hi = r["ci95"]
         r["true"] = truth[r["name"]]
         r["true_inside_ci95"] = bool(lo <= r["true"] <= hi)
-        ok = math.isfinite(r["std_log"]) and r["true"] > 0 and r["estimate"] > 0
+        ok = math.isfinite(r.get("std_log", math.inf)) and r["true"] > 0 and r["estimate"] > 0
         r["z"] = math.log(r["estimate"] / r["true"]) / r["std_log"] if ok else None
     return res, w
 
