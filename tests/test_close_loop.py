@@ -154,3 +154,18 @@ def test_ctrl_c_keeps_the_plants_done(tmp_path, capsys, monkeypatch):
     assert doc["medians"][cl.DEFAULTS]["rms_3d"] == 1.0 and doc["wins"] == {cl.DEFAULTS: 1, cl.NOMINAL: 0, cl.IDENTIFIED: 0}
     assert len(tuned) == 3 and seen[0][cl.NOMINAL] is seen[1][cl.NOMINAL] is tuned[0]  # nominal once, then one per plant
     assert not (out / "close_loop.png").exists() and not (out / safety.LOCK_NAME).exists()
+
+
+def test_coverage_table_counts_the_determined_rows_and_their_median_z():
+    def row(param, joint, inside, z, det=True):
+        return {"parameter": param, "name": f"{param}[{joint}]", "determined": det, "true_inside_ci95": inside, "z": z}
+
+    per = [{"identification": {"parameters": [row("beta_e", 1, True, 0.5), row("beta_e", 2, False, -3.0),
+                                              row("payload", 0, True, 1.0), row("C_tm", 1, False, 9.0, det=False)]}},
+           {"identification": {"parameters": [row("beta_e", 1, True, -1.5), row("payload", 0, False, 2.5)]}}]
+    tab = cl.coverage_table(per)
+    assert tab["beta_e"] == {"determined": 3, "covered": 2, "median_abs_z": 1.5}
+    assert tab["payload"] == {"determined": 2, "covered": 1, "median_abs_z": 1.75}
+    assert "C_tm" not in tab  # never determined: not counted
+    assert tab["all"]["determined"] == 5 and tab["all"]["covered"] == 3 and tab["all"]["median_abs_z"] == 1.5
+    assert "beta_e" in cl.coverage_text(tab)
