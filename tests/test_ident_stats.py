@@ -82,3 +82,15 @@ def test_sloppy_pair_reports_the_determined_combination():
     assert math.log(q["ci95_factor"]) == pytest.approx(1.959964 * math.sqrt(2) * s_good, rel=1e-6)
     assert q["value"] == pytest.approx(2.0 * 3.0 * math.exp(0.05), rel=1e-9)
     assert st.sloppy_pairs(np.diag([1.0, 1.0]), np.zeros(2), ["a", "b"], [1, 1], np.array([True, True])) == []
+
+
+def test_newey_west_is_the_long_run_variance_of_ar1_scores_and_the_cluster_sum_at_full_bandwidth():
+    rng = np.random.default_rng(4)
+    rho, B, W = 0.8, 200, 400
+    s = ar1(rng, (B, W), rho)[..., None]  # (B, W, 1) unit variance
+    lrv = st.newey_west(s, 4 * 9)[0, 0] / (B * W)  # τ = (1 + ρ)/(1 − ρ) = 9
+    assert lrv == pytest.approx((1 + rho) / (1 - rho), rel=0.15)
+    full = st.newey_west(s, W)
+    np.testing.assert_allclose(full, np.einsum("bp,bq->pq", s.sum(1), s.sum(1)), rtol=1e-12)
+    cov, var, how = st.robust_covariance(np.eye(1) / (B * W), 1.0, s, 9.0, 1)
+    assert var[0] >= cov[0, 0] and "Newey-West" in how and "sandwich" in how

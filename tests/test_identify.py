@@ -70,6 +70,10 @@ def test_recovers_the_perturbed_plant_within_its_intervals(setup):
         assert abs(res.fit["residual_variance_whitened"] - 1) < 0.05
         assert np.all(np.asarray(res.fit["rms_q_after"]) < 1.2 * np.asarray(setup[0].nl.encoder_noise))
         assert np.all(np.asarray(res.fit["rms_q_before"]) > 3 * np.asarray(res.fit["rms_q_after"]))
+        # no model error here: σ estimated at the sensor noise, and the intervals no narrower than Gauss-Newton's
+        assert np.all(np.asarray(res.fit["model_error_ratio_q"]) < 1.2)
+        assert "Newey-West" in res.fit["covariance"] and len(res.fit["whiteness"]) == 2 * TWO_JOINTS
+        assert all(r["std_log"] >= r["std_log_gauss_newton"] * (1 - 1e-12) for r in rows)
 
 
 def test_intervals_shrink_with_a_longer_log(setup):

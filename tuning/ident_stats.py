@@ -3,23 +3,20 @@ whiteness test of the residuals, and the combinations that sloppy parameter pair
 
 All host-side numpy on the normal-equation blocks the fit has already formed (no new Jacobian).
 
-Covariance (``window_sandwich``): the residuals of a replay with model error are far from white
-(lag-1 autocorrelation 0.7-0.99 measured on nonlinear plants), so the Gauss-Newton information
-JᵀJ overstates the data by about the correlation time. The shooting windows are nearly
-independent of each other (each starts from its own logged state, with its own start
-corrections), so the window is the natural block: the cluster-robust ("sandwich", Liang-Zeger
-1986; Cameron & Miller 2015, *A practitioner's guide to cluster-robust inference*, eq. 11)
-covariance
+Covariance (``robust_covariance``): the residuals of a replay with model error are far from
+white (lag-1 autocorrelation 0.7-0.99 measured on nonlinear plants), so the Gauss-Newton
+information JᵀJ overstates the data by about the correlation time. The estimate θ̂ solves
+Σ_t s_t(θ̂) = 0 over the per-period scores s_t (start corrections profiled out), so its
+covariance is the sandwich S⁺ Ω S⁺ with Ω the long-run covariance of the scores: Newey-West
+(Bartlett kernel, Newey & West 1987) within each window, with a bandwidth of a few residual
+correlation times, the windows independent (each starts from its own logged state, with its own
+start corrections). With many windows the cluster-robust window sandwich (Liang & Zeger 1986;
+Cameron & Miller 2015, *A practitioner's guide to cluster-robust inference*)
 
     Cov(θ) = B/(B−1) · S⁺ (Σ_b ĝ_b ĝ_bᵀ) S⁺,   ĝ_b = g_b − C_b E_b⁺ h_b − mean,
 
-with S the Schur complement of the start corrections and ĝ_b window b's score of θ with its
-start corrections profiled out. It is consistent whatever the correlation inside a window, but
-needs many more windows than parameters (it has rank ≤ B − 1): with fewer than
-``MIN_WINDOWS_PER_PARAM`` · p windows the Gauss-Newton variance inflated by the residuals'
-integrated correlation time (``whiteness``) is used instead (a Bartlett / Newey-West-type
-long-run-variance factor, exact for a score with the residuals' correlation). Either way the
-reported variance is never below the Gauss-Newton one times the residual variance.
+is a second estimate that needs no bandwidth; each parameter's variance is the largest of
+these and the Gauss-Newton one.
 """
 
 from __future__ import annotations
@@ -150,3 +147,48 @@ def sloppy_pairs(cov, theta, labels, nominals, finite, threshold: float = SLOPPY
                 "undetermined_direction_ci95_factor": math.exp(min(Z95 * s_bad, 700.0)),
             })
     return out
+
+
+def newey_west(scores, bandwidth: int):
+    """(p, p) long-run covariance Σ_b Ω_b of per-period scores (B, W, p), windows independent, each
+    window's Ω_b the Bartlett-kernel (Newey-West) estimate of bandwidth ℓ = ``bandwidth`` periods,
+    computed as overlapping batch means (Meketon & Schmeiser 1984; equal to Bartlett up to edge
+    terms): Ω_b = W / (W − ℓ + 1) · (1/ℓ) Σ_t b_t b_tᵀ, b_t the sum of ℓ consecutive scores; ℓ ≥ W
+    gives the window's total score outer product (the cluster estimate, uncentred)."""
+    s = np.asarray(scores, float)
+    B, W, p = s.shape
+    ell = int(max(1, min(bandwidth, W)))
+    c = np.concatenate([np.zeros((B, 1, p)), np.cumsum(s, axis=1)], axis=1)
+    b = c[:, ell:] - c[:, :-ell]  # (B, W − ℓ + 1, p)
+    return W / (W - ell + 1) / ell * np.einsum("btp,btq->pq", b, b)
+
+
+NW_BANDWIDTH = 4.0  # Newey-West bandwidth in residual correlation times (Bartlett's bias ~ τ/ℓ)
+
+
+def robust_covariance(S_pinv, s2: float, scores, tau: float, rank: int):
+    """(cov (p, p), var (p,), description): the covariance of θ robust to correlated residuals,
+    from S⁺ (p, p) (inverse information of the whitened fit), the whitened residual variance s2,
+    the per-period scores (B, W, p) (``tuning.identify.time_scores``), the residuals' correlation
+    time τ [periods] and the information's rank. cov = S⁺ Ω S⁺ with Ω the Newey-West long-run
+    covariance of the scores (bandwidth ⌈``NW_BANDWIDTH`` τ⌉, windows independent); var, its
+    diagonal, raised to the Gauss-Newton s2·S⁺, to the window sandwich where there are at least
+    ``MIN_WINDOWS_PER_PARAM`` windows per parameter, and to s2·τ·S⁺ where there are fewer
+    independent batches (B·W/ℓ) than that (Ω then has too few terms to fill every direction)."""
+    s = np.asarray(scores)
+    B, W, _ = s.shape
+    ell = int(min(W, math.ceil(NW_BANDWIDTH * tau)))
+    cov = S_pinv @ newey_west(s, ell) @ S_pinv
+    var = np.maximum(np.diag(cov), np.diag(S_pinv) * s2)
+    parts = [f"Newey-West within windows (bandwidth {ell} periods = {NW_BANDWIDTH:g} x correlation time {tau:.3g}), "
+             f"{B} windows independent; at least the Gauss-Newton variance"]
+    if B >= MIN_WINDOWS_PER_PARAM * rank:
+        sand = window_sandwich(S_pinv, s.sum(1))
+        var = np.maximum(var, np.diag(sand))
+        parts.append(f"and the window sandwich over {B} windows")
+    batches = B * W / ell
+    if batches < MIN_WINDOWS_PER_PARAM * rank:
+        var = np.maximum(var, np.diag(S_pinv) * s2 * tau)
+        parts.append(f"and the Gauss-Newton variance x correlation time ({batches:.0f} independent batches for "
+                     f"{rank} parameters)")
+    return cov, var, ", ".join(parts)

@@ -38,10 +38,9 @@ Intervals: Gauss-Newton / Fisher information F = JᵀJ of the whitened residuals
 (J by forward mode), the start corrections marginalised (the θ block of F⁻¹ = inverse of the
 Schur complement); eigenvalues below 1e-12·max count as no information (infinite variance for
 every parameter with weight on them). Residuals with model error are correlated over tens to
-hundreds of samples, so F⁻¹ overstates the data; the variance reported is the window sandwich
-(cluster-robust over the shooting windows) or, with fewer than 2 windows per parameter, F⁻¹
-times the residual variance and the residuals' correlation time, never below the Gauss-Newton
-variance (``tuning.ident_stats``). 95 % interval on θ: θ̂ ± 1.96 σ_θ, mapped to values
+hundreds of samples, so F⁻¹ overstates the data; the covariance reported is the sandwich
+S⁻¹ Ω S⁻¹ with Ω the Newey-West long-run covariance of the per-period scores (windows
+independent), never below the Gauss-Newton variance (``tuning.ident_stats.robust_covariance``). 95 % interval on θ: θ̂ ± 1.96 σ_θ, mapped to values
 (asymmetric). A parameter whose interval spans more than a factor ``flag_factor`` on either
 side, or whose nominal is 0 (no factor can move it), or that the plant options switch off, is
 reported ``determined = False``: the estimate stays near the nominal, but it is not claimed.
@@ -326,6 +325,11 @@ def _blk_chunk(static, model, phi, D, w, sq, sp):
     return blocks(Problem(model, *static), phi, D, w, sq, sp)
 
 
+@functools.partial(jax.jit, static_argnums=(0,))
+def _scores_chunk(static, model, phi, D, w, sq, sp):
+    return time_scores(Problem(model, *static), phi, D, w, sq, sp)
+
+
 def _chunked(fn, static, model, phi, D, w, sq, sp):
     """fn over the windows in chunks of CHUNK (``tuning.plants.map_plants``, every leaf of (D, w)
     batched: the last chunk padded and cut), results concatenated along the window axis."""
@@ -357,6 +361,30 @@ def blocks(pb: Problem, phi, D, w: Windows, sig_q, sig_P) -> Blocks:
         J = jax.jacfwd(f)(x)
         Jt, Jd = J[:, :p], J[:, p:]
         return Blocks(Jt.T @ Jt, Jt.T @ Jd, Jd.T @ Jd, Jt.T @ r, Jd.T @ r, r @ r)
+
+    return jax.vmap(one)(D, w)
+
+
+def time_scores(pb: Problem, phi, D, w: Windows, sig_q, sig_P):
+    """(B, W, p) score of θ per window and period, the window's start corrections profiled out:
+    s_t = Σ_rows of period t J̃ᵀr, J̃ = J_θ − J_δ (J_δᵀJ_δ)⁺ J_δᵀJ_θ (so Σ_t s_t is the window's
+    ``ident_stats.window_scores`` entry). The input of the Newey-West covariance."""
+    p = phi.shape[0]
+    n = w.q.shape[-1]
+
+    def one(d, w1):
+        f = lambda x: window_residual(pb, x[:p], x[p:], w1, sig_q, sig_P)  # noqa: E731
+        x = jnp.concatenate([phi, d])
+        r = f(x)
+        J = jax.jacfwd(f)(x)
+        Jt, Jd = J[:, :p], J[:, p:]
+        E = Jd.T @ Jd
+        lam, V = jnp.linalg.eigh(E)
+        keep = lam > 1e-12 * jnp.maximum(lam.max(), 1e-300)
+        Ei = (V * jnp.where(keep, 1.0 / jnp.where(keep, lam, 1.0), 0.0)) @ V.T
+        Jtil = Jt - Jd @ (Ei @ (Jd.T @ Jt))
+        W = w1.q.shape[0]
+        return (Jtil * r[:, None]).reshape(-1, W, n, p).sum((0, 2))  # rows: [channel, period, joint]
 
     return jax.vmap(one)(D, w)
 
@@ -545,7 +573,7 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
     k_eff = (NC if opts.hysteresis else NC - 1) * n  # the play memory is no unknown without hysteresis
     dof = max(m_res - p - B * k_eff, 1)
     s2 = float(np.sum(np.asarray(bl.rr))) / dof  # residual variance of the whitened fit (≈ 1 by the reweighting)
-    S, _, Ei = reduced(bl)
+    S, _, _ = reduced(bl)
     S_pinv, keep, V = ident_stats.pinv_psd(S)
     var_gn = np.diag(S_pinv) * s2
     # a parameter with weight on a direction of no information has no finite variance
@@ -559,15 +587,8 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
         white |= {f"P_L[{jn[j]}]": ident_stats.whiteness(r_all[:, Wp * n:].reshape(B, Wp, n)[:, :, j])
                   for j in range(n)}
     tau = max(v["correlation_time_samples"] for v in white.values())
-    if B >= ident_stats.MIN_WINDOWS_PER_PARAM * int(keep.sum()):
-        cov = ident_stats.window_sandwich(S_pinv, ident_stats.window_scores(bl.g, bl.C, Ei, bl.h))
-        method = f"window sandwich over {B} windows (cluster-robust), at least the Gauss-Newton variance"
-        var = np.maximum(np.diag(cov), var_gn)
-    else:
-        cov = S_pinv * s2 * tau
-        method = (f"Gauss-Newton x residual correlation time {tau:.3g} samples ({B} windows: too few for the "
-                  f"window sandwich of {int(keep.sum())} parameters)")
-        var = np.diag(cov)
+    scores = np.asarray(_chunked(_scores_chunk, static, model, theta, D, w, sig_q, sig_P))  # (B, W, p)
+    cov, var, method = ident_stats.robust_covariance(S_pinv, s2, scores, tau, int(keep.sum()))
     std = np.where(finite, np.sqrt(np.maximum(var, 0.0)), np.inf)
     after_q, after_P = rms(res_jit(theta, D, jnp.ones(n, dtype), jnp.ones(n, dtype)), np.ones(n), np.ones(n))
     th = np.asarray(theta)
