@@ -98,7 +98,10 @@ class IdentConfig:
     determined ones; the reported intervals are from the data alone); bound: |θ| limit
     (log-factor); flag_factor: an interval wider than this factor on a side, or an estimate
     within 10 % of the bound, counts as undetermined; max_windows: fit at most this many windows,
-    evenly spaced over the logs (0: all; a long log fitted in minutes, with wider intervals)."""
+    evenly spaced over the logs (0: all; a long log fitted in minutes, with wider intervals);
+    warm_windows: the first fit (LM, with reweight ≥ 1) on at most this many windows, evenly spaced
+    (0: all): most of the iterations then cost a fraction, and the fits on all windows start near
+    the optimum (the estimates and intervals are those of the last fit, on all windows)."""
 
     window: int = 500
     sg_half: int = 20
@@ -110,6 +113,7 @@ class IdentConfig:
     bound: float = math.log(20.0)
     flag_factor: float = 2.0
     max_windows: int = 0
+    warm_windows: int = 4
 
 
 class Unknown(NamedTuple):
@@ -541,9 +545,21 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
     history = []
     if cfg.optimiser == "lbfgs":
         minimise = _lbfgs(lambda z, x0, P, sq, sp: _precond_cost(pb, w, clamp, p, B, k, x0, P, z, sq, sp))
+    sub = None  # the warm start: the first fit on a few evenly spaced windows (the same compiled chunks)
+    if cfg.optimiser == "lm" and cfg.reweight > 0 and 0 < cfg.warm_windows < B:
+        sub = np.unique(np.round(np.linspace(0, B - 1, cfg.warm_windows)).astype(int))
     for r in range(1 + cfg.reweight):
-        say = None if progress is None else (lambda line, r=r: progress(f"fit {r + 1}/{1 + cfg.reweight}: {line}"))
-        if cfg.optimiser == "lm":
+        say = None if progress is None else (lambda line, r=r: progress(
+            f"fit {r + 1}/{1 + cfg.reweight}" + (f" (warm start, {len(sub)} of {B} windows)" if r == 0 and sub is not None
+                                                  else "") + f": {line}"))
+        if cfg.optimiser == "lm" and r == 0 and sub is not None:
+            ws = jax.tree.map(lambda x: x[sub], w)
+            res_s = lambda ph, DD, sq, sp: _chunked(_res_chunk, static, model, ph, DD, ws, sq, sp)  # noqa: E731
+            blk_s = lambda ph, DD, sq, sp: _chunked(_blk_chunk, static, model, ph, DD, ws, sq, sp)  # noqa: E731
+            phi, D_s, hist = _levenberg_marquardt(res_s, blk_s, clamp, phi, D[sub], sig_q, sig_P, cfg.iterations,
+                                                  1.0 / cfg.prior_log_std**2, progress=say)
+            D = D.at[sub].set(D_s)
+        elif cfg.optimiser == "lm":
             phi, D, hist = _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sig_q, sig_P, cfg.iterations,
                                                 1.0 / cfg.prior_log_std**2, progress=say)
         else:  # optax L-BFGS in coordinates that make the Gauss-Newton metric block-wise the identity
@@ -560,7 +576,10 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
             x = x0 + _apply_precond(P, z, p, B, k)
             phi, D = x[:p], x[p:].reshape(B, k)
         history.append(hist)
-        new_q, new_P = rms(res_jit(clamp(phi), D, sig_q, sig_P), sig_q, sig_P)
+        if r == 0 and sub is not None:  # σ from the windows fitted (the others' start corrections are not yet)
+            new_q, new_P = rms(res_s(clamp(phi), D[sub], sig_q, sig_P), sig_q, sig_P)
+        else:
+            new_q, new_P = rms(res_jit(clamp(phi), D, sig_q, sig_P), sig_q, sig_P)
         sig_q = jnp.asarray(np.maximum(new_q, 1e-12), dtype)  # each channel weighted by its own noise level
         if has_P:
             sig_P = jnp.asarray(np.maximum(new_P, 1e-6), dtype)
