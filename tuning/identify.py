@@ -608,6 +608,7 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
     tau = max(v["correlation_time_samples"] for v in white.values())
     scores = np.asarray(_chunked(_scores_chunk, static, model, theta, D, w, sig_q, sig_P))  # (B, W, p)
     cov, var, method = ident_stats.robust_covariance(S_pinv, s2, scores, tau, int(keep.sum()))
+    cov = _with_diagonal(cov, var)  # the correlations of the Newey-West estimate, the variances reported
     std = np.where(finite, np.sqrt(np.maximum(var, 0.0)), np.inf)
     after_q, after_P = rms(res_jit(theta, D, jnp.ones(n, dtype), jnp.ones(n, dtype)), np.ones(n), np.ones(n))
     th = np.asarray(theta)
