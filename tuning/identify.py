@@ -653,7 +653,7 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
            "information_rank": int(keep.sum())}
     return Result(theta=th, std=std, unknowns=unk, skipped=skipped, table=table, fit=fit,
                   sigma_q=np.asarray(sig_q), sigma_P=np.asarray(sig_P) if has_P else None, windows=w,
-                  D=np.asarray(D))
+                  D=np.asarray(D), cov=cov)
 
 
 def expected_intervals(model: Model, opts: PlantOptions, logs, names=DEFAULT_NAMES, cfg: IdentConfig = IdentConfig(),
