@@ -114,7 +114,7 @@ def make_tuner(model0, ref, rcfg, gains0, cfg: dict, iterations: int, horizon: s
     tcfg = cfg["tuning"]
     bounds = build.make_bounds(tcfg, gains0)
     weights = config.make(cfg, "tuning.weights")
-    kw = {**build.horizon(tcfg), "horizon": horizon}
+    kw = {**build.horizon(tcfg), "horizon": horizon, "gains0": gains0}
 
     def loss(theta, model):
         return objective.nominal_loss(model, ref, rcfg, bounds, weights, **kw)[0](theta)
@@ -315,7 +315,7 @@ def guard_on_posterior(model_id, res, gains0, gains1, ref, rcfg, draws: int, see
     keys = plants.plant_keys(jax.random.PRNGKey(seed), draws)
     held = {}
     for label, g in (("start", gains0), ("tuned", gains1)):
-        held[label] = mc.summarise(mc.evaluate(models, axes, g, ref.q_d, ref.p_d, rcfg, keys, chunk=draws),
+        held[label] = mc.summarise(mc.evaluate(models, axes, g, ref.q_d, ref.p_d, rcfg, keys, chunk=draws, ff=ref.ff),
                                    model_id.body.joint_names, rcfg.e_guard)
     cert = stability.analyse(model_id, gains1, ref.q_d, cert_rcfg or rcfg, n_points=stability.DEFAULT_POINTS)
     return posterior.guard(cert, held, "start", "tuned")
