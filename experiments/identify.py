@@ -87,11 +87,15 @@ def model_error_text(fit: dict, joint_names) -> str:
                     + ", ".join(f"{k} (lag-1 {v['lag1_autocorrelation']:.2f}, correlation time "
                                 f"{v['correlation_time_samples']:.3g} samples)" for k, v in bad.items())))
     lines.append(f"intervals: {fit['covariance']}")
-    for q in fit["sloppy_pairs"]:
+    pairs = sorted(fit["sloppy_pairs"], key=lambda q: -abs(q["corr"]))
+    if len(pairs) > 8:
+        lines.append(f"{len(pairs)} sloppy pairs (|correlation| > 0.9), the 8 strongest (all in results.json):")
+    for q in pairs[:8]:
         lines.append(f"sloppy pair {q['pair'][0]} / {q['pair'][1]} (correlation {q['corr']:+.3f}): the data determine "
                      f"{q['determined']} = {q['value']:.4g} (x{q['factor_on_nominal']:.4g} on nominal, 95 % within a "
-                     f"factor {q['ci95_factor']:.4g}); the other direction within a factor "
-                     f"{q['undetermined_direction_ci95_factor']:.3g}")
+                     f"factor {q['ci95_factor']:.4g}); the other direction "
+                     + (f"within a factor {q['undetermined_direction_ci95_factor']:.3g}"
+                        if q["undetermined_direction_ci95_factor"] < 1e3 else "undetermined"))
     return "\n".join(lines)
 
 

@@ -84,6 +84,18 @@ def test_intervals_shrink_with_a_longer_log(setup):
     assert np.all(lg < 0.9 * s), lg / s  # twice the data: about 1/sqrt(2)
 
 
+def test_posterior_holds_the_reported_intervals(setup):
+    from tuning import posterior
+
+    _, short, _, _ = setup
+    d = posterior.to_json(short)
+    cov = np.asarray(d["cov_log"], float)
+    fin = np.asarray(d["finite"])
+    assert np.all(np.isfinite(cov)) and fin.tolist() == [r["determined"] for r in short.table]
+    np.testing.assert_allclose(np.sqrt(np.diag(cov))[fin], [r["std_log"] for r in short.table if r["determined"]],
+                               rtol=1e-9)
+
+
 def test_undeterminable_parameter_is_flagged(setup):
     _, short, _, _ = setup
     hys = [r for r in short.table if r["parameter"] == "nl.hysteresis"]

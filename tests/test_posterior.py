@@ -31,7 +31,8 @@ def _result(arm):
     cov = A @ A.T + 1e-4 * np.eye(p)
     std = np.sqrt(np.diag(cov))
     std[3] = np.inf  # Cd_w[J4]: no information
-    return SimpleNamespace(unknowns=unk, theta=np.zeros(p), std=std, cov=cov), cov
+    table = [{"determined": bool(np.isfinite(x))} for x in std]
+    return SimpleNamespace(unknowns=unk, theta=np.zeros(p), std=std, cov=cov, table=table), cov
 
 
 def test_draws_have_the_posterior_covariance(tmp_path, arm):

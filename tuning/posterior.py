@@ -5,10 +5,9 @@ that keeps the start gains unless the tuned ones are certified stable and better
 parameter, joint and log-factor estimate, and the covariance of the log-factors (the window-
 robust one of ``tuning.identify``). A config whose [arm] params is such an identified.toml
 (``load``) is tuned over ``draws``: the identified arm with every identified parameter scaled by
-exp(δ), δ ~ N(0, Cov) over the parameters with a finite variance (a Laplace approximation of the
-posterior, Cholesky of the eigen-clipped covariance), and δ uniform in ±log(``UNDETERMINED``)
-for the ones without information (identify counts an interval wider than that factor as
-undetermined). These draws replace the [montecarlo] prior in the robust objective and in the
+exp(δ), δ ~ N(0, Cov) over the determined parameters (a Laplace approximation of the posterior,
+the eigen-clipped covariance's square root), and δ uniform in ±log(``UNDETERMINED``) for the
+undetermined ones (identify's interval wider than that factor on a side, or no information). These draws replace the [montecarlo] prior in the robust objective and in the
 held-out check; the parameters identify does not fit (supply pressure, volumes, encoder noise)
 stay at the identified arm's values.
 """
@@ -31,8 +30,8 @@ FILE = "posterior.json"
 
 class Posterior(NamedTuple):
     """labels (p,); parameters (p,) names of ``tuning.identify.PARAMS`` or Model leaves; joints (p,)
-    int or None; cov (p, p) covariance of the log-factors (rows and columns of the parameters
-    without information: 0); finite (p,) bool; source: the file."""
+    int or None; cov (p, p) covariance of the log-factors (rows and columns of the undetermined
+    parameters: 0); finite (p,) bool: determined (drawn from cov); source: the file."""
 
     labels: list
     parameters: list
@@ -44,7 +43,11 @@ class Posterior(NamedTuple):
 
 def to_json(result) -> dict:
     """The posterior.json content of a ``tuning.identify.Result`` (its ``cov``, ``std``)."""
-    finite = np.isfinite(result.std)
+    if result.cov is None:
+        raise ValueError("the identification result has no covariance")
+    # the determined parameters (interval within identify's factor on either side) drawn from the
+    # covariance; the others, whose variance may be finite but huge, uniformly within that factor
+    finite = np.isfinite(result.std) & np.asarray([bool(r["determined"]) for r in result.table])
     cov = np.where(np.outer(finite, finite), np.nan_to_num(result.cov, nan=0.0, posinf=0.0, neginf=0.0), 0.0)
     return {"labels": [u.label for u in result.unknowns], "parameters": [u.name for u in result.unknowns],
             "joints": [u.joint for u in result.unknowns], "theta": np.asarray(result.theta).tolist(),
@@ -68,6 +71,8 @@ def load(cfg: dict) -> Posterior | None:
         labels = list(d["labels"])
         if cov.shape != (len(labels), len(labels)) or finite.shape != (len(labels),):
             raise ValueError("shapes of labels, finite and cov_log disagree")
+        if not np.all(np.isfinite(cov)):
+            raise ValueError("cov_log has values that are not finite numbers")
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise ValueError(f"{path}: not a posterior written by hydrojax identify ({err})") from None
     return Posterior(labels, list(d["parameters"]), list(d["joints"]), cov, finite, str(path))
