@@ -216,13 +216,19 @@ def build(cfg: dict) -> Run:
         raise ConfigError(f"task: {err}") from None
     if isinstance(task, JointTask):
         task = task.with_tool(model)  # its tool path, for the figures
-    if rcfg.feedforward == "model":  # the nominal inversion along the task, once (the sampled plants' runs share it)
-        import jax
+    return Run(model, gains, task, with_feedforward(model, ref, rcfg), rcfg, cfg, time.perf_counter() - t0)
 
-        from hydrojax.controllers import feedforward
 
-        ref = ref._replace(ff=jax.jit(feedforward.basis, static_argnums=(0, 3))("model", model, ref.q_d, rcfg))
-    return Run(model, gains, task, ref, rcfg, cfg, time.perf_counter() - t0)
+def with_feedforward(model, ref: Reference, rcfg: RolloutConfig) -> Reference:
+    """``ref`` with its feed-forward basis (``ref.ff``) where the controller's feed-forward is the
+    nominal model inversion (computed once along the task: the sampled plants' runs share it)."""
+    if rcfg.feedforward != "model":
+        return ref
+    import jax
+
+    from hydrojax.controllers import feedforward
+
+    return ref._replace(ff=jax.jit(feedforward.basis, static_argnums=(0, 3))("model", model, ref.q_d, rcfg))
 
 
 # --- the library arguments of [tuning] and [montecarlo] ---------------------------------------

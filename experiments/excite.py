@@ -96,7 +96,7 @@ def _run(args, cfg, out: Path) -> int:
 
     with safety.user_errors():
         model = build.make_model(cfg)
-        gains = build.make_gains(cfg, model.n)
+        gains = build.make_gains(cfg, model.n, model.hyd)
         _, q_c = build.make_task(cfg, model.n)
         rcfg = build.study_rcfg(build.make_rollout_config(cfg), cfg)
         names = tuple(x.strip() for x in args.params.split(",") if x.strip()) if args.params else idf.DEFAULT_NAMES
@@ -114,8 +114,8 @@ def _run(args, cfg, out: Path) -> int:
         q_d = q_c + amp * x
         write_joint_csv(csv_path, t, q_d)
         with safety.user_errors():
-            ref = make_joint_reference(model, read_joint_csv(csv_path, model.n), L)
-        traj = rollout_jit(model, gains, ref.q_d, rcfg)
+            ref = build.with_feedforward(model, make_joint_reference(model, read_joint_csv(csv_path, model.n), L), rcfg)
+        traj = rollout_jit(model, gains, ref.q_d, rcfg, ff=ref.ff)
         sat = int(np.asarray(traj.saturated).any(axis=1).sum())
         if bool(traj.diverged):
             raise safety.UserError("the excitation diverges on the nominal arm under the config's gains: give "

@@ -262,7 +262,8 @@ def experiment_reference(run, cfg: dict, args):
 
     _, q_c = build.make_task(cfg, run.model.n)
     t, q_d, _, _, _ = excite.design(run.model, q_c, run.rcfg.L, args.log_horizon)
-    return make_joint_reference(run.model, JointTask(t=t, q=q_d, source="designed excitation"), run.rcfg.L)
+    return build.with_feedforward(run.model, make_joint_reference(run.model, JointTask(t=t, q=q_d, source="designed "
+                                                                                "excitation"), run.rcfg.L), run.rcfg)
 
 
 def identify_plant(args, run, rcfg_h, hid, key, i, out, ref_log):
