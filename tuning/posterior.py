@@ -129,7 +129,8 @@ def guard(stability_after: dict, held: dict, before: str, after: str) -> tuple[b
                        f"gains on {b['diverged_fraction']:.0%}")
     mb, ma = b["rms"]["3d"]["median"], a["rms"]["3d"]["median"]
     if mb is not None and (ma is None or not ma < mb):
-        return False, (f"the tuned gains' median 3-D RMS error on the posterior draws is {ma} mm, not below the start "
+        shown = "undefined (every draw diverged)" if ma is None else f"{ma:.4g} mm"
+        return False, (f"the tuned gains' median 3-D RMS error on the posterior draws is {shown}, not below the start "
                        f"gains' {mb:.4g} mm")
     return True, (f"certified stable; median 3-D RMS on {a['plants']} posterior draws {ma:.4g} mm against the start "
                   f"gains' {mb:.4g} mm")
