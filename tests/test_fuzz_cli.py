@@ -172,6 +172,13 @@ CASES = [
     ("id-log-missing", ["identify", "--log", "{d}/nope.csv"], {}, None, 2, r"nope\.csv"),
     ("id-log-no-columns", ["identify", "--log", "{d}/l.csv"], {"l.csv": "t,x\n0,1\n"}, None, 2, r"l\.csv"),
     ("id-config-missing", ["identify", "--log", "{d}/l.csv", "--config", "{d}/nope.toml"], {"l.csv": "t\n0\n"}, None, 2, r"nope\.toml|l\.csv"),
+    # --- excite
+    ("ex-duration-zero", ["excite", "--duration", "0"], {}, None, 2, r"--duration: must be > 0"),
+    ("ex-band-crossed", ["excite", "--f-min", "2", "--f-max", "1"], {}, None, 2, r"--f-max: must be > 2"),
+    ("ex-range-fraction", ["excite", "--range-fraction", "1.5"], {}, None, 2, r"--range-fraction: must be <= 1"),
+    ("ex-config-missing", ["excite", "--config", "{d}/nope.toml"], {}, None, 2, r"config file not found: .*nope\.toml"),
+    ("ex-joints-and-path", ["excite", "--config", "{d}/c.toml"], {"c.toml": "[task]\njoints = \"j.csv\"\npath = \"p.csv\"\n"},
+     None, 2, r"task\.joints: give joint references or a tool path"),
     # --- stability
     ("stab-config-missing", ["stability", "--config", "{d}/nope.toml"], {}, None, 2, r"config file not found: .*nope\.toml"),
     ("stab-gains-missing", ["stability", "--gains", "{d}/g.json"], {}, None, 2, r"g\.json"),

@@ -29,6 +29,7 @@ COMMANDS = {
     "stability": ["stability"],
     "montecarlo": ["montecarlo"],
     "identify": ["identify", "--log", "{d}/in/l.csv"],
+    "excite": ["excite"],
     "validate": ["validate"],
     "bench": ["bench", "--short"],
 }
