@@ -87,6 +87,9 @@ def model_error_text(fit: dict, joint_names) -> str:
                     + ", ".join(f"{k} (lag-1 {v['lag1_autocorrelation']:.2f}, correlation time "
                                 f"{v['correlation_time_samples']:.3g} samples)" for k, v in bad.items())))
     lines.append(f"intervals: {fit['covariance']}")
+    if not fit.get("converged", True):
+        lines.append(f"NOT CONVERGED: the last fit stopped at the iteration cap ({fit['iterations'][-1]}); the intervals "
+                     "assume a converged fit: raise --iterations")
     pairs = sorted(fit["sloppy_pairs"], key=lambda q: -abs(q["corr"]))
     if len(pairs) > 8:
         lines.append(f"{len(pairs)} sloppy pairs (|correlation| > 0.9), the 8 strongest (all in results.json):")

@@ -637,6 +637,8 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
     fit = {"windows": B, "periods_per_window": cfg.window, "L_s": L, "residuals": m_res,
            "unknowns": p, "start_corrections": B * k_eff, "pressures_logged": has_P, "optimiser": cfg.optimiser,
            "iterations": [len(h) - 1 for h in history], "cost": [h[-1] if h else None for h in history],
+           # the last fit stopped by its convergence test (or found no descent), not by the iteration cap
+           "converged": bool(len(history[-1]) - 1 < cfg.iterations),
            "residual_variance_whitened": s2,
            # σ is re-estimated from the residuals (the fit's weights); the sensor noise is what they
            # would be without model error: a ratio far above 1 is model error, not noise
