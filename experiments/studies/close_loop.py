@@ -25,7 +25,7 @@
    of sensor noise (``--no-pressures``: positions and currents only); identification
    (tuning.identify) of the parameters in ``NAMES`` on the nominal arm with the same plant
    options, on all windows of the log (--max-windows N: at most N), --ident-iterations
-   Levenberg-Marquardt iterations per fit (default 20); each row gets the truth, whether its
+   Levenberg-Marquardt iterations per fit (default 40); each row gets the truth, whether its
    95 % interval holds it and its z = log(estimate / truth) / σ. Then tuning on the identified
    plant with the same loss (``--oracle``: also on the hidden plant itself), and the guard of
    ``hydrojax tune`` (``tuning.posterior.guard``: the tuned gains kept only if certified stable on
@@ -400,7 +400,8 @@ def main(argv=None) -> int:
                     help="the tuning loss over all of the horizon, or over the [tuning] windows spread over it")
     ap.add_argument("--window", type=int, default=500, help="identification window [periods]")
     ap.add_argument("--max-windows", type=int, default=0, help="identification windows at most, evenly spaced (0: all, the default)")
-    ap.add_argument("--ident-iterations", type=int, default=20, help="Levenberg-Marquardt iterations per identification fit")
+    ap.add_argument("--ident-iterations", type=int, default=40,
+                    help="Levenberg-Marquardt iterations per identification fit (default 40)")
     ap.add_argument("--pressure-noise", type=float, default=5e4, help="[Pa] std of the logged pressures' noise")
     ap.add_argument("--no-pressures", action="store_true", help="log positions and currents only")
     ap.add_argument("--experiment", choices=("excite", "task"), default="excite",
