@@ -14,6 +14,7 @@ from hydrojax.arm import DEFAULT_PARAMS, DEFAULT_URDF, build_model, default_task
 from hydrojax.controllers import FEEDBACK, Gains, GainsFF, check_gains
 from hydrojax.rollout import RolloutConfig
 from hydrojax.path import PathTask, make_path_reference, read_path_csv, segments_path
+from hydrojax.joint_path import JointTask, make_joint_reference, read_joint_csv
 from hydrojax.task import CircleTask, Reference, make_reference
 from hydrojax.types import Model
 from experiments import config
@@ -22,7 +23,7 @@ from experiments.config import ConfigError
 class Run(NamedTuple):
     model: Model
     gains: Gains
-    task: CircleTask | PathTask
+    task: CircleTask | PathTask | JointTask
     ref: Reference
     rcfg: RolloutConfig
     cfg: dict
@@ -108,14 +109,16 @@ def make_task(cfg: dict, n: int):
         raise ConfigError(f"task.q_nominal: expected {n} values, got {len(q_nom)}")
     _unit_slips(t, centre, q_nom)
     try:
-        if t["path"]:
+        if t["joints"]:
+            task = read_joint_csv(t["joints"], n)
+        elif t["path"]:
             task = read_path_csv(t["path"], ramp=t["ramp"])
         elif t["segments"]:
             task = segments_path(t["start"], t["segments"], ramp=t["ramp"])
         else:
             task = config.make(cfg, "task", centre=tuple(centre), plane=tuple(tuple(a) for a in t["plane"]))
     except ValueError as err:
-        raise ConfigError(f"task: {err}" if not t["path"] else str(err)) from None
+        raise ConfigError(f"task: {err}" if not (t["path"] or t["joints"]) else str(err)) from None
     return task, jnp.asarray(q_nom, dtype=float)
 
 
@@ -196,7 +199,9 @@ def check_against_arm(rcfg: RolloutConfig, model: Model, cfg: dict | None = None
 
 
 def make_ref(model, task, L: float, q_nom) -> Reference:
-    """The ``Reference`` of a circle or a tool path (IK solved and checked)."""
+    """The ``Reference`` of a circle or a tool path (IK solved and checked), or of joint references."""
+    if isinstance(task, JointTask):
+        return make_joint_reference(model, task, L, jnp.asarray(q_nom).dtype)
     if isinstance(task, PathTask):
         return make_path_reference(model, task, L, q_nom)
     return make_reference(model, task, L, q_nom)
@@ -257,13 +262,21 @@ def build(cfg: dict) -> Run:
         ref = make_ref(model, task, rcfg.L, q_nom)
     except ValueError as err:
         raise ConfigError(f"task: {err}") from None
-    if rcfg.feedforward == "model":  # the nominal inversion along the task, once (the sampled plants' runs share it)
-        import jax
+    if isinstance(task, JointTask):
+        task = task.with_tool(model)  # its tool path, for the figures
+    return Run(model, gains, task, with_feedforward(model, ref, rcfg), rcfg, cfg, time.perf_counter() - t0)
 
-        from hydrojax.controllers import feedforward
 
-        ref = ref._replace(ff=jax.jit(feedforward.basis, static_argnums=(0, 3))("model", model, ref.q_d, rcfg))
-    return Run(model, gains, task, ref, rcfg, cfg, time.perf_counter() - t0)
+def with_feedforward(model, ref: Reference, rcfg: RolloutConfig) -> Reference:
+    """``ref`` with its feed-forward basis (``ref.ff``) where the controller's feed-forward is the
+    nominal model inversion (computed once along the task: the sampled plants' runs share it)."""
+    if rcfg.feedforward != "model":
+        return ref
+    import jax
+
+    from hydrojax.controllers import feedforward
+
+    return ref._replace(ff=jax.jit(feedforward.basis, static_argnums=(0, 3))("model", model, ref.q_d, rcfg))
 
 
 # --- the library arguments of [tuning] and [montecarlo] ---------------------------------------

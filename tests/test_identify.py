@@ -70,6 +70,10 @@ def test_recovers_the_perturbed_plant_within_its_intervals(setup):
         assert abs(res.fit["residual_variance_whitened"] - 1) < 0.05
         assert np.all(np.asarray(res.fit["rms_q_after"]) < 1.2 * np.asarray(setup[0].nl.encoder_noise))
         assert np.all(np.asarray(res.fit["rms_q_before"]) > 3 * np.asarray(res.fit["rms_q_after"]))
+        # no model error here: σ estimated at the sensor noise, and the intervals no narrower than Gauss-Newton's
+        assert np.all(np.asarray(res.fit["model_error_ratio_q"]) < 1.2)
+        assert "Newey-West" in res.fit["covariance"] and len(res.fit["whiteness"]) == 2 * TWO_JOINTS
+        assert all(r["std_log"] >= r["std_log_gauss_newton"] * (1 - 1e-12) for r in rows)
 
 
 def test_intervals_shrink_with_a_longer_log(setup):
@@ -78,6 +82,18 @@ def test_intervals_shrink_with_a_longer_log(setup):
     lg = np.array([r["std_log"] for r in long.table if r["determined"]])
     assert s.shape == lg.shape
     assert np.all(lg < 0.9 * s), lg / s  # twice the data: about 1/sqrt(2)
+
+
+def test_posterior_holds_the_reported_intervals(setup):
+    from tuning import posterior
+
+    _, short, _, _ = setup
+    d = posterior.to_json(short)
+    cov = np.asarray(d["cov_log"], float)
+    fin = np.asarray(d["finite"])
+    assert np.all(np.isfinite(cov)) and fin.tolist() == [r["determined"] for r in short.table]
+    np.testing.assert_allclose(np.sqrt(np.diag(cov))[fin], [r["std_log"] for r in short.table if r["determined"]],
+                               rtol=1e-9)
 
 
 def test_undeterminable_parameter_is_flagged(setup):

@@ -35,12 +35,20 @@ each channel's σ is set to its RMS residual and the fit is repeated (iterativel
 The windows are evaluated in compiled chunks of ``CHUNK``, so logs of any length reuse one program.
 
 Intervals: Gauss-Newton / Fisher information F = JᵀJ of the whitened residuals at the estimate
-(J by forward mode), times the residual variance; the start corrections marginalised (the θ
-block of F⁻¹ = inverse of the Schur complement); eigenvalues below 1e-12·max count as no
-information (infinite variance for every parameter with weight on them). 95 % interval on θ: θ̂ ± 1.96 σ_θ, mapped to
-values (asymmetric). A parameter whose interval spans more than a factor ``flag_factor`` on
-either side, or whose nominal is 0 (no factor can move it), or that the plant options switch off,
-is reported ``determined = False``: the estimate stays near the nominal, but it is not claimed.
+(J by forward mode), the start corrections marginalised (the θ block of F⁻¹ = inverse of the
+Schur complement); eigenvalues below 1e-12·max count as no information (infinite variance for
+every parameter with weight on them). Residuals with model error are correlated over tens to
+hundreds of samples, so F⁻¹ overstates the data; the covariance reported is the sandwich
+S⁻¹ Ω S⁻¹ with Ω the Newey-West long-run covariance of the per-period scores (windows
+independent), never below the Gauss-Newton variance (``tuning.ident_stats.robust_covariance``). 95 % interval on θ: θ̂ ± 1.96 σ_θ, mapped to values
+(asymmetric). A parameter whose interval spans more than a factor ``flag_factor`` on either
+side, or whose nominal is 0 (no factor can move it), or that the plant options switch off, is
+reported ``determined = False``: the estimate stays near the nominal, but it is not claimed.
+
+Model error is reported, not hidden (``fit``): σ per channel after the fit (the weights of the
+reweighted fit) beside the sensor noise it started from (their ratio is the model error), the
+whiteness test of each channel's residuals, and the pairs correlated beyond 0.9 with the
+combination the data determine.
 """
 
 from __future__ import annotations
@@ -60,6 +68,7 @@ from hydrojax import integrators, plant
 from hydrojax.dynamics import inverse_dynamics
 from hydrojax.hydraulics import saturate_current
 from hydrojax.types import Model, PlantOptions, PlantState
+from tuning import ident_stats
 from tuning.plants import get_leaf, map_plants, set_leaf
 
 # name -> (Model paths scaled together, per joint?, PlantOptions flag that must be on or None)
@@ -70,6 +79,8 @@ PARAMS = {
     "F_c": ((("nl", "F_c"), ("nl", "F_s")), True, "friction"),  # Coulomb level; breakaway F_s keeps its ratio
     "B_m": ((("hyd", "B_m"),), True, None),
     "dead_zone": ((("nl", "dead_zone"),), True, "dead_zone"),
+    "hysteresis": ((("nl", "hysteresis"),), True, "hysteresis"),  # valve loop width (data-sheet hysteresis)
+    "threshold": ((("nl", "threshold"),), True, "hysteresis"),  # current change that reverses the valve
     "payload": ((("body", "payload_mass"),), False, None),
 }
 DEFAULT_NAMES = tuple(PARAMS)
@@ -87,7 +98,10 @@ class IdentConfig:
     determined ones; the reported intervals are from the data alone); bound: |θ| limit
     (log-factor); flag_factor: an interval wider than this factor on a side, or an estimate
     within 10 % of the bound, counts as undetermined; max_windows: fit at most this many windows,
-    evenly spaced over the logs (0: all; a long log fitted in minutes, with wider intervals)."""
+    evenly spaced over the logs (0: all; a long log fitted in minutes, with wider intervals);
+    warm_windows: the first fit (LM, with reweight ≥ 1) on at most this many windows, evenly spaced
+    (0: all): most of the iterations then cost a fraction, and the fits on all windows start near
+    the optimum (the estimates and intervals are those of the last fit, on all windows)."""
 
     window: int = 500
     sg_half: int = 20
@@ -99,6 +113,7 @@ class IdentConfig:
     bound: float = math.log(20.0)
     flag_factor: float = 2.0
     max_windows: int = 0
+    warm_windows: int = 4
 
 
 class Unknown(NamedTuple):
@@ -314,6 +329,11 @@ def _blk_chunk(static, model, phi, D, w, sq, sp):
     return blocks(Problem(model, *static), phi, D, w, sq, sp)
 
 
+@functools.partial(jax.jit, static_argnums=(0,))
+def _scores_chunk(static, model, phi, D, w, sq, sp):
+    return time_scores(Problem(model, *static), phi, D, w, sq, sp)
+
+
 def _chunked(fn, static, model, phi, D, w, sq, sp):
     """fn over the windows in chunks of CHUNK (``tuning.plants.map_plants``, every leaf of (D, w)
     batched: the last chunk padded and cut), results concatenated along the window axis."""
@@ -345,6 +365,30 @@ def blocks(pb: Problem, phi, D, w: Windows, sig_q, sig_P) -> Blocks:
         J = jax.jacfwd(f)(x)
         Jt, Jd = J[:, :p], J[:, p:]
         return Blocks(Jt.T @ Jt, Jt.T @ Jd, Jd.T @ Jd, Jt.T @ r, Jd.T @ r, r @ r)
+
+    return jax.vmap(one)(D, w)
+
+
+def time_scores(pb: Problem, phi, D, w: Windows, sig_q, sig_P):
+    """(B, W, p) score of θ per window and period, the window's start corrections profiled out:
+    s_t = Σ_rows of period t J̃ᵀr, J̃ = J_θ − J_δ (J_δᵀJ_δ)⁺ J_δᵀJ_θ (so Σ_t s_t is the window's
+    ``ident_stats.window_scores`` entry). The input of the Newey-West covariance."""
+    p = phi.shape[0]
+    n = w.q.shape[-1]
+
+    def one(d, w1):
+        f = lambda x: window_residual(pb, x[:p], x[p:], w1, sig_q, sig_P)  # noqa: E731
+        x = jnp.concatenate([phi, d])
+        r = f(x)
+        J = jax.jacfwd(f)(x)
+        Jt, Jd = J[:, :p], J[:, p:]
+        E = Jd.T @ Jd
+        lam, V = jnp.linalg.eigh(E)
+        keep = lam > 1e-12 * jnp.maximum(lam.max(), 1e-300)
+        Ei = (V * jnp.where(keep, 1.0 / jnp.where(keep, lam, 1.0), 0.0)) @ V.T
+        Jtil = Jt - Jd @ (Ei @ (Jd.T @ Jt))
+        W = w1.q.shape[0]
+        return (Jtil * r[:, None]).reshape(-1, W, n, p).sum((0, 2))  # rows: [channel, period, joint]
 
     return jax.vmap(one)(D, w)
 
@@ -390,7 +434,8 @@ class Result(NamedTuple):
     (start corrections marginalised; inf: not determined); unknowns; skipped (label -> reason);
     table: list of per-parameter dicts (the results.json entries); fit: dict of residual
     statistics; sigma_q, sigma_P: (n,) post-fit residual scales; windows, D: the shooting
-    windows and their start corrections."""
+    windows and their start corrections; cov: (p, p) covariance of θ behind ``std`` (its diagonal
+    raised to the Gauss-Newton variance where that is larger; rows of undetermined θ not meaningful)."""
 
     theta: np.ndarray
     std: np.ndarray
@@ -402,6 +447,7 @@ class Result(NamedTuple):
     sigma_P: np.ndarray | None
     windows: Windows
     D: np.ndarray
+    cov: np.ndarray | None = None
 
 
 def _lbfgs(cost):
@@ -472,6 +518,7 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
     static = (unk, opts, L, has_P, cfg.bound)
     sig_q = jnp.maximum(jnp.asarray(model.nl.encoder_noise, dtype), 1e-7)
     sig_P = jnp.full((n,), cfg.sigma_P, dtype)
+    sig_q0, sig_P0 = sig_q, sig_P  # the sensors' noise: what the residuals would be without model error
     clamp = lambda phi: cfg.bound * jnp.tanh(phi / cfg.bound)  # noqa: E731 (|θ| < bound, smooth)
 
     res_jit = lambda phi, D, sq, sp: _chunked(_res_chunk, static, model, phi, D, w, sq, sp)  # noqa: E731
@@ -498,9 +545,21 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
     history = []
     if cfg.optimiser == "lbfgs":
         minimise = _lbfgs(lambda z, x0, P, sq, sp: _precond_cost(pb, w, clamp, p, B, k, x0, P, z, sq, sp))
+    sub = None  # the warm start: the first fit on a few evenly spaced windows (the same compiled chunks)
+    if cfg.optimiser == "lm" and cfg.reweight > 0 and 0 < cfg.warm_windows < B:
+        sub = np.unique(np.round(np.linspace(0, B - 1, cfg.warm_windows)).astype(int))
     for r in range(1 + cfg.reweight):
-        say = None if progress is None else (lambda line, r=r: progress(f"fit {r + 1}/{1 + cfg.reweight}: {line}"))
-        if cfg.optimiser == "lm":
+        say = None if progress is None else (lambda line, r=r: progress(
+            f"fit {r + 1}/{1 + cfg.reweight}" + (f" (warm start, {len(sub)} of {B} windows)" if r == 0 and sub is not None
+                                                  else "") + f": {line}"))
+        if cfg.optimiser == "lm" and r == 0 and sub is not None:
+            ws = jax.tree.map(lambda x: x[sub], w)
+            res_s = lambda ph, DD, sq, sp: _chunked(_res_chunk, static, model, ph, DD, ws, sq, sp)  # noqa: E731
+            blk_s = lambda ph, DD, sq, sp: _chunked(_blk_chunk, static, model, ph, DD, ws, sq, sp)  # noqa: E731
+            phi, D_s, hist = _levenberg_marquardt(res_s, blk_s, clamp, phi, D[sub], sig_q, sig_P, cfg.iterations,
+                                                  1.0 / cfg.prior_log_std**2, progress=say)
+            D = D.at[sub].set(D_s)
+        elif cfg.optimiser == "lm":
             phi, D, hist = _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sig_q, sig_P, cfg.iterations,
                                                 1.0 / cfg.prior_log_std**2, progress=say)
         else:  # optax L-BFGS in coordinates that make the Gauss-Newton metric block-wise the identity
@@ -517,31 +576,46 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
             x = x0 + _apply_precond(P, z, p, B, k)
             phi, D = x[:p], x[p:].reshape(B, k)
         history.append(hist)
-        new_q, new_P = rms(res_jit(clamp(phi), D, sig_q, sig_P), sig_q, sig_P)
+        if r == 0 and sub is not None:  # σ from the windows fitted (the others' start corrections are not yet)
+            new_q, new_P = rms(res_s(clamp(phi), D[sub], sig_q, sig_P), sig_q, sig_P)
+        else:
+            new_q, new_P = rms(res_jit(clamp(phi), D, sig_q, sig_P), sig_q, sig_P)
         sig_q = jnp.asarray(np.maximum(new_q, 1e-12), dtype)  # each channel weighted by its own noise level
         if has_P:
             sig_P = jnp.asarray(np.maximum(new_P, 1e-6), dtype)
     theta = clamp(phi)
     # Gauss-Newton / Fisher information at the estimate with the residual scales of the fit;
-    # the window start corrections marginalised (Schur complement)
+    # the window start corrections marginalised (Schur complement); then the covariance robust
+    # to correlated residuals (tuning.ident_stats)
     bl = blk_jit(theta, D, sig_q, sig_P)
     m_res = int(np.prod(w.q.shape)) * (2 if has_P else 1)
     k_eff = (NC if opts.hysteresis else NC - 1) * n  # the play memory is no unknown without hysteresis
     dof = max(m_res - p - B * k_eff, 1)
-    s2 = float(np.sum(np.asarray(bl.rr))) / dof  # residual variance of the whitened fit (≈ 1)
+    s2 = float(np.sum(np.asarray(bl.rr))) / dof  # residual variance of the whitened fit (≈ 1 by the reweighting)
     S, _, _ = reduced(bl)
-    lam, V = np.linalg.eigh(S)
-    keep = lam > 1e-12 * max(lam.max(), 1e-300)
-    inv = np.where(keep, 1.0 / np.where(keep, lam, 1.0), 0.0)
-    var = np.einsum("ij,j,ij->i", V, inv, V) * s2
+    S_pinv, keep, V = ident_stats.pinv_psd(S)
+    var_gn = np.diag(S_pinv) * s2
     # a parameter with weight on a direction of no information has no finite variance
     null_w = np.sqrt(np.sum(V[:, ~keep] ** 2, axis=1)) if (~keep).any() else np.zeros(p)
-    std = np.where(null_w > 1e-6, np.inf, np.sqrt(var))
+    finite = null_w <= 1e-6
+    r_all = np.asarray(res_jit(theta, D, sig_q, sig_P))  # (B, W·n·c) whitened
+    Wp = w.q.shape[1]
+    jn = model.body.joint_names
+    white = {f"q[{jn[j]}]": ident_stats.whiteness(r_all[:, :Wp * n].reshape(B, Wp, n)[:, :, j]) for j in range(n)}
+    if has_P:
+        white |= {f"P_L[{jn[j]}]": ident_stats.whiteness(r_all[:, Wp * n:].reshape(B, Wp, n)[:, :, j])
+                  for j in range(n)}
+    tau = max(v["correlation_time_samples"] for v in white.values())
+    scores = np.asarray(_chunked(_scores_chunk, static, model, theta, D, w, sig_q, sig_P))  # (B, W, p)
+    cov, var, method = ident_stats.robust_covariance(S_pinv, s2, scores, tau, int(keep.sum()))
+    cov = _with_diagonal(cov, var)  # the correlations of the Newey-West estimate, the variances reported
+    std = np.where(finite, np.sqrt(np.maximum(var, 0.0)), np.inf)
     after_q, after_P = rms(res_jit(theta, D, jnp.ones(n, dtype), jnp.ones(n, dtype)), np.ones(n), np.ones(n))
     th = np.asarray(theta)
-    Cv = (V * inv) @ V.T
-    dC = np.sqrt(np.maximum(np.diag(Cv), 1e-300))
-    corr = Cv / np.outer(dC, dC)
+    dC = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+    corr = cov / np.outer(dC, dC)
+    labels = [u.label for u in unk]
+    sloppy = ident_stats.sloppy_pairs(cov, th, labels, [u.nominal for u in unk], finite)
     table = []
     for i, u in enumerate(unk):
         if np.isfinite(std[i]):
@@ -555,19 +629,73 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
         strongest = max(others, default=(float("nan"), None))
         table.append({"name": u.label, "parameter": u.name, "joint": u.joint, "nominal": u.nominal,
                       "estimate": u.nominal * math.exp(th[i]), "factor": math.exp(th[i]),
-                      "ci95": [lo, hi], "std_log": float(std[i]), "determined": determined, "at_bound": bool(at_bound),
+                      "ci95": [lo, hi], "std_log": float(std[i]),
+                      "std_log_gauss_newton": float(math.sqrt(var_gn[i])) if finite[i] else math.inf,
+                      "determined": determined, "at_bound": bool(at_bound),
+                      "sloppy_with": [q["pair"][1 - q["pair"].index(u.label)] for q in sloppy if u.label in q["pair"]],
                       "most_correlated": {"with": strongest[1], "abs_corr": strongest[0]}})
     fit = {"windows": B, "periods_per_window": cfg.window, "L_s": L, "residuals": m_res,
            "unknowns": p, "start_corrections": B * k_eff, "pressures_logged": has_P, "optimiser": cfg.optimiser,
            "iterations": [len(h) - 1 for h in history], "cost": [h[-1] if h else None for h in history],
+           # the last fit stopped by its convergence test (or found no descent), not by the iteration cap
+           "converged": bool(len(history[-1]) - 1 < cfg.iterations),
            "residual_variance_whitened": s2,
+           # σ is re-estimated from the residuals (the fit's weights); the sensor noise is what they
+           # would be without model error: a ratio far above 1 is model error, not noise
+           "sigma_q_sensor": np.asarray(sig_q0).tolist(), "sigma_q_estimated": np.asarray(sig_q).tolist(),
+           "model_error_ratio_q": (np.asarray(sig_q) / np.asarray(sig_q0)).tolist(),
+           "sigma_P_sensor_Pa": np.asarray(sig_P0).tolist() if has_P else None,
+           "sigma_P_estimated_Pa": np.asarray(sig_P).tolist() if has_P else None,
+           "model_error_ratio_P": (np.asarray(sig_P) / np.asarray(sig_P0)).tolist() if has_P else None,
+           "whiteness": white, "residuals_white": all(v["white"] for v in white.values()),
+           "correlation_time_samples": tau, "covariance": method, "sloppy_pairs": sloppy,
            "rms_q_before": before_q.tolist(), "rms_q_after": after_q.tolist(),
            "rms_P_before_Pa": None if before_P is None else before_P.tolist(),
            "rms_P_after_Pa": None if after_P is None else after_P.tolist(),
            "information_rank": int(keep.sum())}
     return Result(theta=th, std=std, unknowns=unk, skipped=skipped, table=table, fit=fit,
                   sigma_q=np.asarray(sig_q), sigma_P=np.asarray(sig_P) if has_P else None, windows=w,
-                  D=np.asarray(D))
+                  D=np.asarray(D), cov=cov)
+
+
+def expected_intervals(model: Model, opts: PlantOptions, logs, names=DEFAULT_NAMES, cfg: IdentConfig = IdentConfig(),
+                       sigma_P: float | None = None) -> dict:
+    """What a log would determine, before it is fitted: the Gauss-Newton information of ``logs``
+    (list of ``RunLog``, e.g. a noiseless simulation of a designed experiment) at the nominal
+    values of ``model``, white residuals at the sensor noise (positions: the model's encoder
+    noise; pressures: ``sigma_P`` [Pa], default ``cfg.sigma_P``), start corrections marginalised.
+    So the intervals are the best the experiment can give: model error widens them
+    (``identify`` reports both). Returns {"unknowns": [Unknown], "skipped": {label: why},
+    "std_log": (p,) (inf: no information), "ci95": [[lo, hi]] values, "determined": [bool]
+    (the rule of ``identify``), "windows": B}."""
+    n = model.n
+    unk, skipped = unknowns(model, names, opts)
+    if not unk:
+        raise ValueError("identify: nothing to identify (" + "; ".join(f"{k}: {v}" for k, v in skipped.items()) + ")")
+    unk = tuple(unk)
+    has_P = all(lg.P_L is not None for lg in logs)
+    w = make_windows(logs, cfg.window, cfg.sg_half, cfg.max_windows)
+    dtype = w.q.dtype
+    B, p = w.q.shape[0], len(unk)
+    static = (unk, opts, logs[0].L, has_P, cfg.bound)
+    sig_q = jnp.maximum(jnp.asarray(model.nl.encoder_noise, dtype), 1e-7)
+    sig_P = jnp.full((n,), cfg.sigma_P if sigma_P is None else sigma_P, dtype)
+    bl = _chunked(_blk_chunk, static, model, jnp.zeros(p, dtype), jnp.zeros((B, NC * n), dtype), w, sig_q, sig_P)
+    S, _, _ = reduced(bl)
+    S_pinv, keep, V = ident_stats.pinv_psd(S)
+    null_w = np.sqrt(np.sum(V[:, ~keep] ** 2, axis=1)) if (~keep).any() else np.zeros(p)
+    std = np.where(null_w <= 1e-6, np.sqrt(np.maximum(np.diag(S_pinv), 0.0)), np.inf)
+    ci = [[u.nominal * math.exp(-min(Z95 * s, 700)), u.nominal * math.exp(min(Z95 * s, 700))] if np.isfinite(s)
+          else [0.0, math.inf] for u, s in zip(unk, std)]
+    det = [bool(np.isfinite(s) and Z95 * s <= math.log(cfg.flag_factor)) for s in std]
+    return {"unknowns": list(unk), "skipped": skipped, "std_log": std, "ci95": ci, "determined": det, "windows": B}
+
+
+def _with_diagonal(cov, var):
+    """cov (p, p) rescaled so that its diagonal is var (p,), the correlations kept."""
+    d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+    f = np.sqrt(np.maximum(var, 0.0)) / d
+    return cov * np.outer(f, f)
 
 
 def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: int, prior_w: float = 0.0,

@@ -187,7 +187,7 @@ class RobustSpec(NamedTuple):
 
 
 def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = RobustConfig(),
-              skip_s: float = 0.5, gains0=None) -> RobustSpec:
+              skip_s: float = 0.5, gains0=None, plants_batch=None) -> RobustSpec:
     """The ``RobustSpec`` of the choices ``rc`` on the task ``ref`` (a ``Reference``):
     rc.plants plants drawn from ``uncertainty`` (a ``tuning.plants.Spec``) with
     PRNGKey(rc.seed), simulated with the loop choices ``plant_rcfg`` (the study's
@@ -195,7 +195,8 @@ def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = Robu
     windows of rc.window_s seconds, the first ``skip_s`` seconds of each left out; the margin
     hinge at rc.margin_points operating points of the nominal loop ``rcfg``; the price of integral
     action of the joints the task holds still (``held_joints``) against the start gains ``gains0``
-    (required when rc.integral_weight > 0 and a joint is held)."""
+    (required when rc.integral_weight > 0 and a joint is held). plants_batch: (models, axes) to
+    train on instead of the draws from ``uncertainty`` (e.g. ``tuning.posterior.draws``)."""
     from hydrojax import margins, stability
 
     K = ref.q_d.shape[0] - 1
@@ -210,8 +211,10 @@ def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = Robu
         pm_t, gm_t = (jnp.minimum(t, jnp.where(jnp.isfinite(m), m, t)) for t, m in ((pm_t, pm0), (gm_t, gm0)))
     length = min(int(round(rc.window_s / rcfg.L)), K)
     skip = min(int(round(skip_s / rcfg.L)), length - 1)
-    models = plants.sample_models(model, uncertainty, jax.random.PRNGKey(rc.seed), rc.plants)
-    axes = plants.batch_axes(model, uncertainty)
+    if plants_batch is None:
+        plants_batch = (plants.sample_models(model, uncertainty, jax.random.PRNGKey(rc.seed), rc.plants),
+                        plants.batch_axes(model, uncertainty))
+    models, axes = plants_batch
     train_rcfg = dataclasses.replace(plant_rcfg, segment=0, plant=training_plant(plant_rcfg.plant))
     starts = None
     if gains0 is not None:  # each window from the task's closed-loop state on that plant under the start gains
