@@ -35,7 +35,9 @@ XLA's default flags and with ``--xla_cpu_experimental_ynn_fusion_type=`` (what `
 montecarlo`` sets): with the default flags XLA:CPU hands the batched 6-vector reductions to its
 YNN library, where float32 ran slower than float64. Every part that needs its own JAX set-up (dtype, device
 count, XLA flags, a fresh RSS) runs in a subprocess of this module; the reference (IK of the
-circle) is solved once and handed over in a .npz. Prints a table, writes DIR/bench.json.
+circle) is solved once and handed over in a .npz. Prints a table, writes DIR/bench.json (at its top
+level the headline figures, ``headline``: the interleaved median speed-up against Pinocchio, the
+value+grad/forward-loss ratio, the best Monte Carlo plant-steps/s per dtype).
 
     hydrojax bench [--short] [--out out/bench] [--dtype float32|float64|both]
 """
@@ -628,6 +630,14 @@ def _table(res: dict) -> str:
                        f"{s['speedup_interleaved_best']:.1f}x best, {s['speedup_interleaved_median']:.1f}x median of the rounds")
     for k, v in res.get("speedup_vs_pinocchio", {}).items():
         out.append(f"speed vs Pinocchio loop [{k}]: {v:.1f}x")
+    if res.get("speedup_interleaved_median") is not None:
+        out.append(f"headline: forward {res['speedup_interleaved_median']:.2f}x the Pinocchio loop (median of the "
+                   f"interleaved rounds)")
+    if res.get("value_grad_over_forward_loss") is not None:
+        out.append(f"headline: value+grad {res['value_grad_over_forward_loss']:.2f}x the forward loss (same child)")
+    for d, v in (res.get("montecarlo_best_steps_per_s") or {}).items():
+        if v is not None:
+            out.append(f"headline: best Monte Carlo {d}: {v:,.0f} plant-steps/s")
     if "float32_vs_float64_tool_mm" in res:
         out.append(f"float32 (compensated position sums) vs float64: max tool-position difference "
                    f"{res['float32_vs_float64_tool_mm']:.4f} mm, max joint difference {res['float32_vs_float64_joint']:.2e} rad")
@@ -659,6 +669,28 @@ def _table(res: dict) -> str:
             out.append(f"   {r['integrator']:20s} x{r['substeps']:2d} (dt {r['dt_ms']:.2f} ms): max |dq| {r['max_joint_diff_rad']:.2e} rad, "
                        f"max tool diff {r['max_tool_diff_mm']:.4f} mm, {r['us_per_period']:.2f} us/period")
     return "\n".join(out)
+
+
+def headline(res: dict) -> dict:
+    """The bench's headline figures, each from one run of this bench (none typed in):
+    ``speedup_interleaved_median`` (and ``_best``): the float64 JAX rollout against the Pinocchio
+    loop, the median (best) of the per-round ratios of the interleaved rounds in one child;
+    ``value_grad_over_forward_loss``: value+grad of the loss over the forward loss, float64, both
+    timed in the same child (None where the mode ran no value+grad, e.g. ``--short``);
+    ``montecarlo_best_steps_per_s``: {dtype: the best plant-steps/s of any Monte Carlo row of that
+    dtype, any devices and flags} (None for a dtype none of whose children ran)."""
+    pin = next((s for s in res["single"] if "speedup_interleaved_median" in s), None)
+    s64 = next((s for s in res["single"] if s["dtype"] == "float64" and "grad_ratio_loss" in s), None)
+    best = {}
+    for m in res.get("montecarlo", []):
+        if "rows" in m and "dtype" in m:
+            rates = [r["steps_per_s"] for r in m["rows"]]
+            best[m["dtype"]] = max([best.get(m["dtype"]) or 0.0, *rates])
+    dtypes = sorted({s["dtype"] for s in res["single"]} | set(best))
+    return {"speedup_interleaved_median": pin["speedup_interleaved_median"] if pin else None,
+            "speedup_interleaved_best": pin["speedup_interleaved_best"] if pin else None,
+            "value_grad_over_forward_loss": s64["grad_ratio_loss"] if s64 else None,
+            "montecarlo_best_steps_per_s": {d: best.get(d) for d in dtypes}}
 
 
 def main(argv=None) -> int:
@@ -787,6 +819,7 @@ def _run(args, out: Path) -> int:
     for g in res["segments"]:
         if "grad_s" in g and loss64:  # the forward loss of the float64 single child, same run
             g["grad_ratio_loss"] = g["grad_s"] / loss64
+    res.update(headline(res))
     res["bench_s"] = time.perf_counter() - t_start
     print("\n" + _table(res))
     safety.write_json(out / "bench.json", res, with_provenance=True)

@@ -63,6 +63,30 @@ def test_short_mode_runs(tmp_path):
     for m in res["montecarlo"]:
         assert "rows" in m, m.get("error")
         assert all(r["steps_per_s"] > 0 and r["diverged"] == 0 for r in m["rows"])
+    # the headline figures at top level, from this run's own children
+    assert res["speedup_interleaved_median"] == s64["speedup_interleaved_median"] > 0
+    assert res["value_grad_over_forward_loss"] is None  # the short mode times no value+grad
+    best = res["montecarlo_best_steps_per_s"]
+    assert set(best) == {"float32", "float64"}
+    assert best["float64"] == max(r["steps_per_s"] for m in res["montecarlo"] if m["dtype"] == "float64" for r in m["rows"])
+
+
+def test_headline_figures_come_from_the_run():
+    """``bench.headline``: the interleaved median ratio and the value+grad ratio of the float64
+    child, the best Monte Carlo rate per dtype over every child of that dtype."""
+    res = {"single": [{"dtype": "float32"},
+                      {"dtype": "float64", "speedup_interleaved_median": 7.1, "speedup_interleaved_best": 7.4,
+                       "grad_ratio_loss": 4.9}],
+           "montecarlo": [{"dtype": "float64", "rows": [{"steps_per_s": 2.0e5}, {"steps_per_s": 5.8e5}]},
+                          {"dtype": "float64", "rows": [{"steps_per_s": 3.0e5}]},
+                          {"dtype": "float32", "rows": [{"steps_per_s": 8.2e5}]},
+                          {"error": "child failed", "xla_flags": ""}]}
+    h = bench.headline(res)
+    assert h == {"speedup_interleaved_median": 7.1, "speedup_interleaved_best": 7.4,
+                 "value_grad_over_forward_loss": 4.9,
+                 "montecarlo_best_steps_per_s": {"float32": 8.2e5, "float64": 5.8e5}}
+    h = bench.headline({"single": [{"dtype": "float64"}], "montecarlo": []})
+    assert h["speedup_interleaved_median"] is None and h["montecarlo_best_steps_per_s"] == {"float64": None}
 
 
 # The compiled HLO of the tiny scan below (XLA:CPU, jax 0.10), cut to what the counter reads: the
