@@ -15,6 +15,7 @@ redundant: lift + three pitch joints in the vertical plane).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
@@ -220,7 +221,7 @@ def _max_path_distance(model, q_d, p_d):
     return jnp.max(path_distances(model, q_d, p_d))
 
 
-@jax.jit(static_argnames=("task", "K"))
+@functools.partial(jax.jit, static_argnames=("task", "K"))  # jax < 0.7 has no jax.jit(**kw) decorator form
 def _targets(model, task: CircleTask, K: int, L, q_nominal):
     """t (K+1,) [s], p_d (K+1, 3) [m] circle targets, R_d (3, 3) target tool orientation."""
     t = jnp.arange(K + 1, dtype=L.dtype) * L
