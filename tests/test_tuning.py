@@ -274,6 +274,36 @@ def test_parts_run_side_by_side_equal_the_single_program():
     np.testing.assert_allclose(float(g.m_bar[0]), 2.0 * (0.3 - float(c[0])), rtol=1e-14)
 
 
+def test_parts_compile_one_after_another_then_run_side_by_side():
+    """The first call traces (and compiles) the parts in turn in the calling thread, one at a time;
+    a later call with θ of the same shapes compiles nothing more; θ of new shapes compiles again
+    one part at a time."""
+    import threading
+
+    from tuning import grad, robust
+
+    seen = []  # (part, thread) at each trace
+
+    def part(name, k):
+        def f(th):
+            seen.append((name, threading.current_thread()))
+            return jnp.sum(k * th.m_bar ** 2 + th.zeta), ({"terms": {}} if name == "nominal" else {})
+        return f
+
+    parts = {name: part(name, k) for k, name in enumerate(("nominal", "risk", "margin"), start=1)}
+    fn, traces = grad.value_and_grad_parts(parts, robust.combine, "rev")
+    th = Gains(jnp.full(6, 0.3), jnp.linspace(0.0, 0.5, 6), jnp.full(6, -0.2))
+    fn(th)
+    assert [n for n, _ in seen] == ["nominal", "risk", "margin"]
+    assert all(t is threading.main_thread() for _, t in seen)
+    (loss, _), g = fn(th)
+    assert traces() == 1 and len(seen) == 3
+    np.testing.assert_allclose(float(loss), sum(k * 6 * 0.09 for k in (1, 2, 3)) + 3 * 1.5, rtol=1e-14)
+    th2 = Gains(jnp.full(3, 0.3), jnp.zeros(3), jnp.zeros(3))
+    fn(th2)
+    assert [n for n, _ in seen[3:]] == ["nominal", "risk", "margin"] and all(t is threading.main_thread() for _, t in seen)
+
+
 def test_a_step_into_divergence_is_rejected():
     """The minimum (θ₀ = 1) lies beyond a divergence edge at θ₀ = 0.3: every accepted point stays
     stable, trials past the edge are counted as rejected, and the run ends at the edge."""

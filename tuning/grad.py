@@ -67,31 +67,44 @@ def value_and_grad(loss_fn: Callable, mode: str = "auto"):
     return jax.jit(f), lambda: count[0]
 
 
+def _signature(theta) -> tuple:
+    """What a jit-compiled program of θ is keyed by: θ's tree structure, shapes and dtypes."""
+    leaves, tree = jax.tree.flatten(theta)
+    return tree, tuple((np.shape(x), jnp.result_type(x)) for x in leaves)
+
+
 def value_and_grad_parts(parts: dict, combine: Callable, mode: str = "auto"):
     """``value_and_grad`` of ``combine({name: part(θ)})`` for a loss that is a sum of parts
     (``parts``: name → θ → (value, aux); ``combine``: their outputs → (loss, aux), the loss being
-    the sum of the values), with each part compiled and run as its own program, the parts side by
-    side in threads.
+    the sum of the values), with each part compiled as its own program: the parts compile one
+    after another, then run side by side in threads.
 
-    Why: XLA compiles one program on one thread, and the rollouts of one program run one after
-    the other. The robust objective's parts (the nominal circle, the sampled plants, the margin)
-    share nothing but θ. As separate programs they compile in parallel (the first call takes about
-    the slowest part's compile time, not the sum) and run on separate cores (JAX releases the
-    GIL while a program runs). The gradient is the sum of the parts' gradients, so the values are
-    those of the single program up to the order of floating-point sums; a non-finite gradient
-    entry is zeroed per part, so one term's NaN does not wipe the others' gradient there.
+    Why: the robust objective's parts (the nominal circle, the sampled plants, the margins) share
+    nothing but θ. Compiling them at once (one thread each) held every compilation's memory at the
+    same moment, the tune's peak resident memory; one after the other the peak is that of the
+    largest (at the cost of the sum of the compile times on a machine with cores to spare). Once
+    compiled (the first call with θ of a given structure, shapes and dtypes), the programs run on
+    separate cores (JAX releases the GIL while a program runs). The gradient is the sum of the
+    parts' gradients, so the values are those of the single program up to the order of
+    floating-point sums; a non-finite gradient entry is zeroed per part, so one term's NaN does
+    not wipe the others' gradient there.
 
     Returns (fn, traces) with the contract of ``value_and_grad``; ``traces()`` is the largest
     trace count of any part."""
     from concurrent.futures import ThreadPoolExecutor
 
     fns = {name: value_and_grad(f, mode) for name, f in parts.items()}
+    compiled = set()  # the θ signatures every part has been compiled for
 
     def run(theta):
-        # a pool per call (a few threads against seconds of work): nothing outlives the call
-        with ThreadPoolExecutor(max_workers=len(fns), thread_name_prefix="loss-part") as pool:
-            futures = {name: pool.submit(lambda f=f: jax.block_until_ready(f[0](theta))) for name, f in fns.items()}
-            outs = {name: fut.result() for name, fut in futures.items()}
+        key = _signature(theta)
+        if key not in compiled:  # compile (and run) each part in turn: one compilation at a time
+            outs = {name: jax.block_until_ready(f[0](theta)) for name, f in fns.items()}
+            compiled.add(key)
+        else:  # a pool per call (a few threads against seconds of work): nothing outlives the call
+            with ThreadPoolExecutor(max_workers=len(fns), thread_name_prefix="loss-part") as pool:
+                futures = {name: pool.submit(lambda f=f: jax.block_until_ready(f[0](theta))) for name, f in fns.items()}
+                outs = {name: fut.result() for name, fut in futures.items()}
         loss, aux = combine({name: o[0] for name, o in outs.items()})
         g = jax.tree.map(lambda *gs: sum(gs), *(o[1] for o in outs.values()))
         if isinstance(aux, dict):
