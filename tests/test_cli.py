@@ -52,7 +52,12 @@ print(json.dumps({{"flags": os.environ.get("XLA_FLAGS", ""), "cores": m.availabl
 def test_montecarlo_host_devices(hd):
     r = _fresh(FLAGS.format(hd=hd), {})
     want = r["cores"] if hd is None else hd
-    assert "--xla_cpu_experimental_ynn_fusion_type=" in r["flags"]
+    from experiments import cli
+
+    # the YNN flag where the installed jaxlib knows it (an unknown flag aborts XLA)
+    assert ("--xla_cpu_experimental_ynn_fusion_type=" in r["flags"]) == cli.known_flag("--xla_cpu_experimental_ynn_fusion_type=")
+    # the classic CPU runtime where the installed jaxlib has it
+    assert all(f in r["flags"].split() for f in cli.runtime_flags())
     if want > 1:
         assert f"--xla_force_host_platform_device_count={want}" in r["flags"]
     else:
@@ -62,3 +67,20 @@ def test_montecarlo_host_devices(hd):
 def test_montecarlo_leaves_the_users_xla_flags_alone():
     r = _fresh(FLAGS.format(hd=None), {"XLA_FLAGS": "--xla_force_host_platform_device_count=5"})
     assert r["flags"] == "--xla_force_host_platform_device_count=5" and "user" in r["note"]
+
+
+@pytest.mark.parametrize("version, classic, ynn", [((0, 6), True, False), ((0, 4), True, False),
+                                                    ((0, 7), False, True), ((0, 10), False, True)])
+def test_runtime_flags_follow_the_installed_jaxlib(monkeypatch, version, classic, ynn):
+    """The classic CPU runtime on a jaxlib that has it (<= 0.6), none on a newer one; a flag the
+    jaxlib does not know is left out; a user's own choice of the runtime is kept."""
+    from experiments import cli
+
+    monkeypatch.setattr(cli, "jaxlib_version", lambda: version)
+    assert (cli.THUNK_RUNTIME_OFF in cli.runtime_flags()) == classic
+    assert cli.known_flag("--xla_cpu_experimental_ynn_fusion_type=") == ynn
+    assert cli.known_flag("--xla_force_host_platform_device_count=2")
+    got = cli.with_runtime_flags("--xla_force_host_platform_device_count=2")
+    assert got == "--xla_force_host_platform_device_count=2" + (f" {cli.THUNK_RUNTIME_OFF}" if classic else "")
+    assert cli.with_runtime_flags(None) == (cli.THUNK_RUNTIME_OFF if classic else None)
+    assert cli.with_runtime_flags("--xla_cpu_use_thunk_runtime=true") == "--xla_cpu_use_thunk_runtime=true"
