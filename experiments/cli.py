@@ -65,8 +65,8 @@ def jaxlib_version() -> tuple:
 
 def runtime_flags() -> tuple:
     """The XLA flags hydrojax sets for the installed jaxlib whatever the command: the classic CPU
-    runtime (``THUNK_RUNTIME_OFF``) where jaxlib still has it (its scans run several times faster
-    on this model: docs/notes/PERF-NOTES.md, round 6); none on a newer jaxlib."""
+    runtime (``THUNK_RUNTIME_OFF``) where jaxlib still has it (``python -m
+    experiments.studies.runtimes`` measures both runtimes side by side); none on a newer jaxlib."""
     v = jaxlib_version()
     return (THUNK_RUNTIME_OFF,) if (0, 4) <= v <= LAST_CLASSIC_RUNTIME else ()
 
