@@ -32,7 +32,7 @@ COMMANDS = {
     "validate": ["validate"],
     "bench": ["bench", "--short"],
 }
-STUDIES = ["accel_tdc", "certificate", "close_loop", "compare_optimisers", "default_gains", "plausibility", "precision"]
+STUDIES = ["accel_tdc", "certificate", "close_loop", "compare_optimisers", "default_gains", "plausibility", "precision", "runtimes"]
 FILE_OUT = ["bench_grad"]  # a study whose --out is a file (JSON rows appended)
 
 
@@ -162,6 +162,6 @@ def test_strict_json_everywhere_in_the_sources():
                     loose.append(f"{path.relative_to(root)}:{node.lineno}")
     # the allowed ones: child -> parent lines, the lock file (pid, host, dates), the TOML writer's strings,
     # a checkpoint's state (numbers of the optimiser, read back by json.loads)
-    allowed_files = {"experiments/bench.py", "experiments/studies/bench_grad.py", "experiments/safety.py",
+    allowed_files = {"experiments/bench.py", "experiments/studies/bench_grad.py", "experiments/studies/runtimes.py", "experiments/safety.py",
                      "experiments/config.py", "tuning/optimise.py", "experiments/tune.py"}
     assert [x for x in loose if x.split(":")[0] not in allowed_files] == []

@@ -132,7 +132,8 @@ def _figures(kind: str, r: dict) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.studies.runtimes", description=__doc__.splitlines()[0])
-    ap.add_argument("--python", action="append", required=True, help="an interpreter (twice: A and B)")
+    ap.add_argument("--python", action="append", default=None,
+                    help="an interpreter (twice: A and B; default: this one alone)")
     ap.add_argument("--flags", action="append", default=[], help="PYTHON=XLA_FLAGS for one interpreter")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--repeat", type=int, default=3, help="timed calls per measurement in a child (best kept)")
@@ -147,9 +148,14 @@ def main(argv=None) -> int:
     if args.child == "objective":
         print(json.dumps(child_objective(args.config, args.repeat)), flush=True)
         return 0
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    pys = args.python
+    from experiments.cli import started, study_prog
+
+    with started(study_prog("runtimes"), args, config=False) as (_, out):
+        return _run(args, Path(out))
+
+
+def _run(args, out: Path) -> int:
+    pys = args.python or [sys.executable]
     given = dict(f.split("=", 1) for f in args.flags)
     info = {}
     for py in pys:
@@ -161,12 +167,10 @@ def main(argv=None) -> int:
         if base is None:
             base = THUNK_OFF if obeys else ""
         info[py] = {"jax": ver, "flags": base, "ynn_flag": _has_flag(py, YNN_OFF)}
-    print(json.dumps(info, indent=1), flush=True)
+    for py, i in info.items():
+        print(f"{py}: jax, jaxlib {i['jax']}; XLA_FLAGS {i['flags']!r}; knows the YNN flag: {i['ynn_flag']}", flush=True)
 
     # the reference (IK of the circle) once, in this interpreter, as the bench caches it
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
     import numpy as np
 
     from experiments import bench, build, config, safety
@@ -235,5 +239,9 @@ def main(argv=None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # the one error path of the commands
+    from experiments.cli import run_study
+
+    if "--child" in sys.argv:  # a child prints one JSON line for its parent
+        sys.exit(main())
+    sys.exit(run_study("runtimes"))
