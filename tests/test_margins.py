@@ -286,11 +286,11 @@ def test_default_gains_margins_are_finite_and_consistent(arm):
 
 # --- smooth margins: gradients against central differences -----------------------------------------
 
-def _fd_check(fun, gains, h=1e-6, rtol=1e-5):
+def _fd_check(fun, gains, h=1e-6, rtol=1e-5, f=None):
     """jax.grad of fun (gains → scalar) against central differences per gain component (relative
-    step h)."""
+    step h) of ``f`` (a compiled program equal to fun; default ``jax.jit(fun)``)."""
     val, grad = jax.jit(jax.value_and_grad(fun))(gains)
-    f = jax.jit(fun)
+    f = jax.jit(fun) if f is None else f
     assert np.isfinite(float(val))
     for name in Gains._fields:
         g = np.asarray(getattr(grad, name))
@@ -322,9 +322,13 @@ def test_smooth_disk_margins_gradient(smooth_setup):
 
 
 def test_smooth_phase_and_gain_margins_gradient_and_values(smooth_setup):
+    """The soft-minima the tune's loop-margin hinges use (``phase_and_gain_margins_smooth``, one
+    computation of the crossovers, as tuning.robust calls it): within their bounds of the exact
+    margins, and their gradient against central differences. Two programs: the margins, and
+    their value and gradient (the central differences run the first)."""
     small, ops, f = smooth_setup
-    pm = jax.jit(lambda g: margins.phase_margins_smooth(small.model, g, small.rcfg, ops, f))(small.gains)
-    up, _ = jax.jit(lambda g: margins.gain_margins_smooth(small.model, g, small.rcfg, ops, f))(small.gains)
+    both = jax.jit(lambda g: margins.phase_and_gain_margins_smooth(small.model, g, small.rcfg, ops, f))
+    pm, (up, _) = both(small.gains)
     loops = margins.input_loops(small.model, small.gains, small.rcfg, ops)
     rep = margins.report(loops, L, f_hz=np.asarray(f))
     for j, name in enumerate(rep["joints"]):
@@ -333,6 +337,8 @@ def test_smooth_phase_and_gain_margins_gradient_and_values(smooth_setup):
         # a soft-min: below the smallest, by at most temperature · log(count)
         assert min(pms) - 1.0 * np.log(16) <= float(pm[j]) <= min(pms) + 1e-9, (name, pm[j], pms)
         assert min(gms) - 0.1 * np.log(18) <= float(up[j]) <= min(gms) + 1e-9, (name, up[j], gms)
-    fun = lambda g: (jnp.sum(margins.phase_margins_smooth(small.model, g, small.rcfg, ops, f))  # noqa: E731
-                     + jnp.sum(margins.gain_margins_smooth(small.model, g, small.rcfg, ops, f)[0]))
-    _fd_check(fun, small.gains)
+    def fun(g):
+        pm, (up, _) = margins.phase_and_gain_margins_smooth(small.model, g, small.rcfg, ops, f)
+        return jnp.sum(pm) + jnp.sum(up)
+
+    _fd_check(fun, small.gains, f=lambda g: (lambda pm, gm: np.sum(pm) + np.sum(gm[0]))(*both(g)))
