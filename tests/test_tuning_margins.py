@@ -21,8 +21,13 @@ def setup():
     return case, ops, f
 
 
+# one program for every call of _pm with arrays of the same shapes (a jit of a new lambda per call
+# traced and compiled the margins anew each time)
+_pm_program = jax.jit(margins.phase_margins_smooth, static_argnames=("cfg",))
+
+
 def _pm(case, ops, f, gains):
-    return np.asarray(jax.jit(lambda g: margins.phase_margins_smooth(case.model, g, case.rcfg, ops, f))(gains))
+    return np.asarray(_pm_program(case.model, gains, case.rcfg, ops, f))
 
 
 def _penalty(case, ops, f, pm_target=45.0, gm_target=6.0):

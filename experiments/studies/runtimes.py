@@ -151,10 +151,10 @@ def main(argv=None) -> int:
     from experiments.cli import started, study_prog
 
     with started(study_prog("runtimes"), args, config=False) as (_, out):
-        return _run(args, Path(out))
+        return _study(args, Path(out))
 
 
-def _run(args, out: Path) -> int:
+def _study(args, out: Path) -> int:
     pys = args.python or [sys.executable]
     given = dict(f.split("=", 1) for f in args.flags)
     info = {}
