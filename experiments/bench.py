@@ -575,16 +575,13 @@ def child_steps(cache: str, seconds: float) -> dict:
 
 def _spawn(args: list, env_extra: dict | None = None):
     """Start ``python -m experiments.bench <args>`` in a fresh process (its own XLA flags)."""
-    from experiments.cli import known_flag, with_runtime_flags
+    from experiments.cli import known_flag
 
     env = dict(os.environ)
     env.pop("XLA_FLAGS", None)
     env.update(env_extra or {})
-    # the flags hydrojax sets for the installed jaxlib (the classic CPU runtime where it has one),
-    # less those it does not know
-    flags = with_runtime_flags(" ".join(f for f in env.get("XLA_FLAGS", "").split() if known_flag(f)) or None)
-    if flags is not None:
-        env["XLA_FLAGS"] = flags
+    if "XLA_FLAGS" in env:  # less the flags the installed jaxlib does not know (it would abort)
+        env["XLA_FLAGS"] = " ".join(f for f in env["XLA_FLAGS"].split() if known_flag(f))
     root = str(Path(__file__).resolve().parent.parent)
     env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
     return subprocess.Popen([sys.executable, "-m", "experiments.bench", *args], stdout=subprocess.PIPE,

@@ -43,11 +43,6 @@ def available_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-# XLA:CPU's classic runtime (one compiled function per program) instead of the thunk runtime (one
-# small kernel call per fused instruction group, the default since jaxlib 0.4.32): jaxlib obeys
-# this flag up to 0.6.x; from 0.7 the classic runtime is gone (0.10 ignores the flag with a warning)
-THUNK_RUNTIME_OFF = "--xla_cpu_use_thunk_runtime=false"
-LAST_CLASSIC_RUNTIME = (0, 6)  # the last jaxlib minor version that has the classic CPU runtime
 # flags an older jaxlib does not know (an unknown flag in XLA_FLAGS aborts XLA): {flag: first
 # jaxlib (major, minor) known to have it}; 0.6.2 lacks the YNN flag, 0.10.2 has it
 NEWER_FLAGS = {"--xla_cpu_experimental_ynn_fusion_type": (0, 7)}
@@ -63,38 +58,10 @@ def jaxlib_version() -> tuple:
         return (0, 0)
 
 
-def runtime_flags() -> tuple:
-    """The XLA flags hydrojax sets for the installed jaxlib whatever the command: the classic CPU
-    runtime (``THUNK_RUNTIME_OFF``) where jaxlib still has it (``python -m
-    experiments.studies.runtimes`` measures both runtimes side by side); none on a newer jaxlib."""
-    v = jaxlib_version()
-    return (THUNK_RUNTIME_OFF,) if (0, 4) <= v <= LAST_CLASSIC_RUNTIME else ()
-
-
 def known_flag(flag: str) -> bool:
     """Whether the installed jaxlib knows XLA flag ``flag`` (as far as ``NEWER_FLAGS`` says)."""
     first = NEWER_FLAGS.get(flag.split("=")[0])
     return first is None or jaxlib_version() >= first
-
-
-def with_runtime_flags(flags: str | None) -> str | None:
-    """XLA_FLAGS ``flags`` (None: unset) with ``runtime_flags()`` added, unless they name the
-    flag already (``--xla_cpu_use_thunk_runtime=true`` keeps the thunk runtime)."""
-    extra = [f for f in runtime_flags() if f.split("=")[0] not in (flags or "")]
-    if not extra:
-        return flags
-    return " ".join([*(flags or "").split(), *extra])
-
-
-def use_runtime_flags() -> str | None:
-    """``with_runtime_flags`` applied to this process's XLA_FLAGS, before JAX is imported (every
-    command and study does this first). Returns the XLA_FLAGS set."""
-    if "jax" in sys.modules:
-        return os.environ.get("XLA_FLAGS")
-    flags = with_runtime_flags(os.environ.get("XLA_FLAGS"))
-    if flags is not None:
-        os.environ["XLA_FLAGS"] = flags
-    return flags
 
 
 def set_xla_flags(host_devices: int | None = None, extra: tuple = ()) -> str:
@@ -107,10 +74,8 @@ def set_xla_flags(host_devices: int | None = None, extra: tuple = ()) -> str:
     if "jax" in sys.modules:
         return "jax already imported: XLA_FLAGS left as they are"
     user = os.environ.get("XLA_FLAGS")
-    if user is not None and set(user.split()) <= set(runtime_flags()):  # hydrojax's own, not the user's
-        user = None
-    extra = [f for f in extra if known_flag(f)]
-    flags = [*extra, *runtime_flags()] if user is None else user.split()
+    extra = [f for f in extra if known_flag(f)]  # e.g. the YNN flag on a jaxlib without it
+    flags = list(extra) if user is None else user.split()
     if host_devices > 1 and not any(f.startswith("--xla_force_host_platform_device_count") for f in flags):
         flags.append(f"--xla_force_host_platform_device_count={host_devices}")
     os.environ["XLA_FLAGS"] = " ".join(flags)
@@ -237,7 +202,6 @@ def run_study(name: str, argv: list[str] | None = None) -> int:
     """Run the study ``experiments/studies/<name>.py`` under the one error path (``run_main``),
     as ``python -m experiments.studies.<name>`` does."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    use_runtime_flags()
     use_compile_cache(name)  # the commands' persistent cache (the studies compile the same programs)
     return run_main(study_prog(name), lambda a: importlib.import_module(f"experiments.studies.{name}").main(a), argv)
 
@@ -252,7 +216,6 @@ def main(argv: list[str] | None = None) -> int:
             print(f"\nhydrojax: unknown command {argv[0]!r}", file=sys.stderr)
             return 2
         return 0
-    use_runtime_flags()
     use_compile_cache(argv[0])
     return run_command(argv[0], argv[1:])
 

@@ -18,11 +18,7 @@ import sys
 # closed-loop file took 96 s against 179 s at level 1 (2026-12-20, cold cache, one process; level 1
 # had been 12 % faster to compile than 2 on 2026-12-18). Set before JAX starts its CPU backend;
 # a user's own value is kept.
-# And, on a jaxlib that still has it (<= 0.6), XLA:CPU's classic runtime, as the commands set it
-# (experiments.cli.runtime_flags).
-from experiments.cli import runtime_flags  # noqa: E402  (imports no JAX)
-
-for _flag in ("--xla_cpu_use_fusion_emitters=false", "--xla_backend_optimization_level=0", *runtime_flags()):
+for _flag in ("--xla_cpu_use_fusion_emitters=false", "--xla_backend_optimization_level=0"):
     if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _flag).strip()
 

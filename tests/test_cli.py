@@ -56,8 +56,6 @@ def test_montecarlo_host_devices(hd):
 
     # the YNN flag where the installed jaxlib knows it (an unknown flag aborts XLA)
     assert ("--xla_cpu_experimental_ynn_fusion_type=" in r["flags"]) == cli.known_flag("--xla_cpu_experimental_ynn_fusion_type=")
-    # the classic CPU runtime where the installed jaxlib has it
-    assert all(f in r["flags"].split() for f in cli.runtime_flags())
     if want > 1:
         assert f"--xla_force_host_platform_device_count={want}" in r["flags"]
     else:
@@ -69,18 +67,12 @@ def test_montecarlo_leaves_the_users_xla_flags_alone():
     assert r["flags"] == "--xla_force_host_platform_device_count=5" and "user" in r["note"]
 
 
-@pytest.mark.parametrize("version, classic, ynn", [((0, 6), True, False), ((0, 4), True, False),
-                                                    ((0, 7), False, True), ((0, 10), False, True)])
-def test_runtime_flags_follow_the_installed_jaxlib(monkeypatch, version, classic, ynn):
-    """The classic CPU runtime on a jaxlib that has it (<= 0.6), none on a newer one; a flag the
-    jaxlib does not know is left out; a user's own choice of the runtime is kept."""
+@pytest.mark.parametrize("version, ynn", [((0, 4), False), ((0, 6), False), ((0, 7), True), ((0, 10), True)])
+def test_flags_an_older_jaxlib_does_not_know_are_left_out(monkeypatch, version, ynn):
+    """An unknown flag in XLA_FLAGS aborts XLA: the YNN flag only where the jaxlib has it (0.6.2
+    has not), every other flag always."""
     from experiments import cli
 
     monkeypatch.setattr(cli, "jaxlib_version", lambda: version)
-    assert (cli.THUNK_RUNTIME_OFF in cli.runtime_flags()) == classic
     assert cli.known_flag("--xla_cpu_experimental_ynn_fusion_type=") == ynn
     assert cli.known_flag("--xla_force_host_platform_device_count=2")
-    got = cli.with_runtime_flags("--xla_force_host_platform_device_count=2")
-    assert got == "--xla_force_host_platform_device_count=2" + (f" {cli.THUNK_RUNTIME_OFF}" if classic else "")
-    assert cli.with_runtime_flags(None) == (cli.THUNK_RUNTIME_OFF if classic else None)
-    assert cli.with_runtime_flags("--xla_cpu_use_thunk_runtime=true") == "--xla_cpu_use_thunk_runtime=true"
