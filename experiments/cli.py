@@ -44,6 +44,27 @@ def available_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+# flags an older jaxlib does not know (an unknown flag in XLA_FLAGS aborts XLA): {flag: first
+# jaxlib (major, minor) known to have it}; 0.6.2 lacks the YNN flag, 0.10.2 has it
+NEWER_FLAGS = {"--xla_cpu_experimental_ynn_fusion_type": (0, 7)}
+
+
+def jaxlib_version() -> tuple:
+    """(major, minor) of the installed jaxlib, read without importing JAX; (0, 0) if unknown."""
+    from importlib import metadata
+
+    try:
+        return tuple(int(x) for x in metadata.version("jaxlib").split(".")[:2])
+    except (metadata.PackageNotFoundError, ValueError):
+        return (0, 0)
+
+
+def known_flag(flag: str) -> bool:
+    """Whether the installed jaxlib knows XLA flag ``flag`` (as far as ``NEWER_FLAGS`` says)."""
+    first = NEWER_FLAGS.get(flag.split("=")[0])
+    return first is None or jaxlib_version() >= first
+
+
 def set_xla_flags(host_devices: int | None = None, extra: tuple = ()) -> str:
     """XLA_FLAGS for this process, set before JAX is imported (JAX reads them once): ``extra``
     flags and ``--xla_force_host_platform_device_count`` (``host_devices``; None: one XLA host
@@ -54,6 +75,7 @@ def set_xla_flags(host_devices: int | None = None, extra: tuple = ()) -> str:
     if "jax" in sys.modules:
         return "jax already imported: XLA_FLAGS left as they are"
     user = os.environ.get("XLA_FLAGS")
+    extra = [f for f in extra if known_flag(f)]  # e.g. the YNN flag on a jaxlib without it
     flags = list(extra) if user is None else user.split()
     if host_devices > 1 and not any(f.startswith("--xla_force_host_platform_device_count") for f in flags):
         flags.append(f"--xla_force_host_platform_device_count={host_devices}")

@@ -52,7 +52,10 @@ print(json.dumps({{"flags": os.environ.get("XLA_FLAGS", ""), "cores": m.availabl
 def test_montecarlo_host_devices(hd):
     r = _fresh(FLAGS.format(hd=hd), {})
     want = r["cores"] if hd is None else hd
-    assert "--xla_cpu_experimental_ynn_fusion_type=" in r["flags"]
+    from experiments import cli
+
+    # the YNN flag where the installed jaxlib knows it (an unknown flag aborts XLA)
+    assert ("--xla_cpu_experimental_ynn_fusion_type=" in r["flags"]) == cli.known_flag("--xla_cpu_experimental_ynn_fusion_type=")
     if want > 1:
         assert f"--xla_force_host_platform_device_count={want}" in r["flags"]
     else:
@@ -62,3 +65,14 @@ def test_montecarlo_host_devices(hd):
 def test_montecarlo_leaves_the_users_xla_flags_alone():
     r = _fresh(FLAGS.format(hd=None), {"XLA_FLAGS": "--xla_force_host_platform_device_count=5"})
     assert r["flags"] == "--xla_force_host_platform_device_count=5" and "user" in r["note"]
+
+
+@pytest.mark.parametrize("version, ynn", [((0, 4), False), ((0, 6), False), ((0, 7), True), ((0, 10), True)])
+def test_flags_an_older_jaxlib_does_not_know_are_left_out(monkeypatch, version, ynn):
+    """An unknown flag in XLA_FLAGS aborts XLA: the YNN flag only where the jaxlib has it (0.6.2
+    has not), every other flag always."""
+    from experiments import cli
+
+    monkeypatch.setattr(cli, "jaxlib_version", lambda: version)
+    assert cli.known_flag("--xla_cpu_experimental_ynn_fusion_type=") == ynn
+    assert cli.known_flag("--xla_force_host_platform_device_count=2")
