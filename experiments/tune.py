@@ -289,7 +289,7 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     loss_fn, horizon = objective.nominal_loss(run.model, run.ref, run.rcfg, bounds, weights, **build.horizon(tcfg),
                                               gains0=run.gains)
     robust_desc, compiled = None, None
-    if tcfg["objective"] == "robust":  # its terms compiled and run side by side (tuning.grad.value_and_grad_parts)
+    if tcfg["objective"] == "robust":  # its terms compiled one after another, then run side by side (tuning.grad.value_and_grad_parts)
         spec, mrcfg = build.montecarlo_setup(run, cfg)
         rc = config.make(cfg, "tuning.robust")
         batch = None if post is None else posterior.draws(run.model, post, rc.plants, rc.seed)

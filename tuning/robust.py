@@ -304,8 +304,9 @@ def robust_parts(nominal_loss, model, gains_of, weights, spec: RobustSpec) -> di
     'margin' (the stability-margin hinge; aux 'rho_margin', the smooth max ρ at κ m̄),
     'integral' (``integral_price``) and 'loop_margin' (the phase- and gain-margin hinges,
     ``loop_margin_penalty``; aux 'pm_deg', 'gm_db' per joint); a term of weight 0 is left out. ``summed`` makes them one
-    function of θ (``combine`` adds their outputs); ``tuning.grad.value_and_grad_parts`` compiles
-    and runs them side by side (they share nothing but θ)."""
+    function of θ (``combine`` adds their outputs); ``tuning.grad.value_and_grad_parts`` compiles them
+    one after another (one compilation's memory at a time) and runs them side by side (they share
+    nothing but θ)."""
 
     def risk(theta):
         gains = gains_of(theta)
