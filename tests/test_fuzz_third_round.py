@@ -377,6 +377,13 @@ def test_outputs_every_documented_file_is_written_by_its_command():
     for command, files in docs.items():
         assert files, command
         src = (ROOT / (cli.COMMANDS[command][0].replace(".", "/") + ".py")).read_text()
+        # a name the command takes from a library module's constant (identify writes
+        # tuning.posterior.FILE, the one name tune reads) counts where that module defines it
+        for pkg, names in re.findall(r"from (tuning|experiments|hydrojax) import ([\w, ]+)", src):
+            for mod in (x.strip() for x in names.split(",")):
+                f = ROOT / pkg / f"{mod}.py"
+                if f.is_file() and f"{mod}.FILE" in src:
+                    src += f.read_text()
         for name in files:
             assert f'"{name}"' in src or f"'{name}'" in src, f"{command}: {name} is in the docs, not written by {command}"
 
