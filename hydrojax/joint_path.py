@@ -26,8 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hydrojax.dynamics import tool_pose
-from hydrojax.hydraulics import no_load_speed
-from hydrojax.path import SPEED_FRACTION, PathError, hermite
+from hydrojax.path import PathError, check_joint_motion, hermite
 from hydrojax.task import Reference
 
 
@@ -151,23 +150,7 @@ def make_joint_reference(model, task: JointTask, L: float, dtype=jnp.float64) ->
     t = np.arange(K + 1) * L
     qd = hermite(task.t, task.q, task.t[0] + t)
     src = np.clip(np.searchsorted(task.t, task.t[0] + t, side="right") - 1, 0, len(task.t) - 1)
-    body = model.body
-    lo, hi = np.asarray(body.q_min), np.asarray(body.q_max)
-    out = (qd < lo) | (qd > hi)
-    if out.any():
-        k = int(np.flatnonzero(out.any(1))[0])
-        j = int(np.flatnonzero(out[k])[0])
-        raise PathError(f"{task.where(src[k])} (t = {t[k]:.3f} s): joint {body.joint_names[j]} would reach "
-                        f"{qd[k, j]:.4g}, outside its limits [{lo[j]:.4g}, {hi[j]:.4g}]")
-    v_max = SPEED_FRACTION * np.asarray(no_load_speed(model.hyd))
-    speed = np.abs(np.diff(qd, axis=0)) / L
-    fast = speed > v_max
-    if fast.any():
-        k = int(np.flatnonzero(fast.any(1))[0])
-        j = int(np.flatnonzero(fast[k])[0])
-        raise PathError(f"{task.where(src[k])} (t = {t[k]:.3f} s): joint {body.joint_names[j]} would have to move at "
-                        f"{speed[k, j]:.3g} (rad or m)/s, above {SPEED_FRACTION:g} x its no-load speed "
-                        f"{v_max[j] / SPEED_FRACTION:.3g}")
+    check_joint_motion(model, qd, L, lambda k: f"{task.where(src[k])} (t = {t[k]:.3f} s)")
     q_d = jnp.asarray(qd, dtype)
     p_d, R_d = _tool_frames(model, q_d)
     return Reference(t=jnp.asarray(t, dtype), p_d=p_d, R_d=R_d, q_d=q_d)

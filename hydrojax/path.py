@@ -367,14 +367,21 @@ def make_path_reference(model, task: PathTask, L: float, q_nominal) -> Reference
             k = bad[0]
             raise PathError(f"{task.where(src[k])} (path t = {s[k]:.3f} s): tool orientation out of reach "
                             f"(misses by {np.degrees(rot[k]):.3g} deg)")
+    check_joint_motion(model, np.asarray(q_d), L, lambda k: f"{task.where(src[k])} (path t = {s[k]:.3f} s)")
+    return Reference(t=jnp.asarray(t, dtype), p_d=p_d, R_d=R_d, q_d=q_d)
+
+
+def check_joint_motion(model, qd, L: float, where) -> None:
+    """``PathError`` naming ``where(k)`` (the line or segment of reference row k) when a row of the
+    joint references qd (K+1, n) is outside a joint's limits, or a period's speed |Δq|/L is above
+    ``SPEED_FRACTION`` × the joint's no-load speed."""
     body = model.body
     lo, hi = np.asarray(body.q_min), np.asarray(body.q_max)
-    qd = np.asarray(q_d)
     out = (qd < lo) | (qd > hi)
     if out.any():
         k = int(np.flatnonzero(out.any(1))[0])
         j = int(np.flatnonzero(out[k])[0])
-        raise PathError(f"{task.where(src[k])} (path t = {s[k]:.3f} s): joint {body.joint_names[j]} would reach "
+        raise PathError(f"{where(k)}: joint {body.joint_names[j]} would reach "
                         f"{qd[k, j]:.4g}, outside its limits [{lo[j]:.4g}, {hi[j]:.4g}]")
     v_max = SPEED_FRACTION * np.asarray(no_load_speed(model.hyd))
     speed = np.abs(np.diff(qd, axis=0)) / L
@@ -382,10 +389,9 @@ def make_path_reference(model, task: PathTask, L: float, q_nominal) -> Reference
     if fast.any():
         k = int(np.flatnonzero(fast.any(1))[0])
         j = int(np.flatnonzero(fast[k])[0])
-        raise PathError(f"{task.where(src[k])} (path t = {s[k]:.3f} s): joint {body.joint_names[j]} would have to move at "
+        raise PathError(f"{where(k)}: joint {body.joint_names[j]} would have to move at "
                         f"{speed[k, j]:.3g} (rad or m)/s, above {SPEED_FRACTION:g} x its no-load speed {v_max[j] / SPEED_FRACTION:.3g}: "
                         "slow the path down there")
-    return Reference(t=jnp.asarray(t, dtype), p_d=p_d, R_d=R_d, q_d=q_d)
 
 
 @jax.jit
