@@ -353,17 +353,22 @@ class Blocks(NamedTuple):
     rr: jax.Array
 
 
+def _window_jacobians(pb: Problem, phi, d, w1, sig_q, sig_P):
+    """(r, J_θ, J_δ) of one window at (phi, d): its weighted residuals and their Jacobians in the
+    parameters θ (p columns) and the window's start corrections δ, by forward mode."""
+    p = phi.shape[0]
+    f = lambda x: window_residual(pb, x[:p], x[p:], w1, sig_q, sig_P)  # noqa: E731
+    x = jnp.concatenate([phi, d])
+    J = jax.jacfwd(f)(x)
+    return f(x), J[:, :p], J[:, p:]
+
+
 def blocks(pb: Problem, phi, D, w: Windows, sig_q, sig_P) -> Blocks:
     """``Blocks`` at (phi, D), by forward mode per window (p + 4n tangents: each window's
     corrections touch only its own residuals, so no dense Jacobian of all windows is formed)."""
-    p = phi.shape[0]
 
     def one(d, w1):
-        f = lambda x: window_residual(pb, x[:p], x[p:], w1, sig_q, sig_P)  # noqa: E731
-        x = jnp.concatenate([phi, d])
-        r = f(x)
-        J = jax.jacfwd(f)(x)
-        Jt, Jd = J[:, :p], J[:, p:]
+        r, Jt, Jd = _window_jacobians(pb, phi, d, w1, sig_q, sig_P)
         return Blocks(Jt.T @ Jt, Jt.T @ Jd, Jd.T @ Jd, Jt.T @ r, Jd.T @ r, r @ r)
 
     return jax.vmap(one)(D, w)
@@ -377,11 +382,7 @@ def time_scores(pb: Problem, phi, D, w: Windows, sig_q, sig_P):
     n = w.q.shape[-1]
 
     def one(d, w1):
-        f = lambda x: window_residual(pb, x[:p], x[p:], w1, sig_q, sig_P)  # noqa: E731
-        x = jnp.concatenate([phi, d])
-        r = f(x)
-        J = jax.jacfwd(f)(x)
-        Jt, Jd = J[:, :p], J[:, p:]
+        r, Jt, Jd = _window_jacobians(pb, phi, d, w1, sig_q, sig_P)
         E = Jd.T @ Jd
         lam, V = jnp.linalg.eigh(E)
         keep = lam > 1e-12 * jnp.maximum(lam.max(), 1e-300)
