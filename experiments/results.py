@@ -6,7 +6,7 @@ validate, stability, montecarlo, bench, tune, and the studies plausibility and c
 and writes one row per claim (``CLAIMS``): the value, the command line that produced it, the
 source's git commit (``+`` when the checkout had uncommitted changes), the machine (CPU model,
 cores) and the UTC date, every field read from the JSON's ``provenance`` block
-(``experiments.safety.provenance``), none typed by hand. ``--run`` first runs the cheap commands
+(``experiments.runtime.provenance.provenance``), none typed by hand. ``--run`` first runs the cheap commands
 itself on short horizons (one after the other, each in its own process and without the persistent
 compilation cache, so compile times are a cold start's: several minutes in all);
 ``--run-all`` also runs
@@ -228,7 +228,7 @@ def run_sources(root: Path, names, say=print) -> dict:
         module = argv[0] == "-m"  # a study: python -m experiments.studies.<name>
         say(f"running: {'python' if module else 'hydrojax'} {' '.join(argv)}", flush=True)
         t0 = time.perf_counter()
-        cmd = [sys.executable, *argv] if module else [sys.executable, "-m", "experiments.cli", *argv]
+        cmd = [sys.executable, *argv] if module else [sys.executable, "-m", "experiments.commands.cli", *argv]
         try:  # without the persistent compilation cache: compile times are a cold start's
             r = subprocess.run(cmd, timeout=SOURCES[name].timeout_s,
                                stdout=subprocess.DEVNULL, env={**os.environ, "HYDROJAX_CACHE_DIR": ""})
@@ -240,7 +240,7 @@ def run_sources(root: Path, names, say=print) -> dict:
 
 
 def main(argv=None) -> int:
-    from experiments import safety
+    from experiments.runtime import errors, files
 
     ap = argparse.ArgumentParser(prog="python -m experiments.results", description=__doc__.splitlines()[0])
     ap.add_argument("--run", action="store_true", help="first run the cheap commands (short horizons, a few minutes)")
@@ -250,25 +250,25 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     root, docs = Path(args.root), Path(args.docs)
     if root.exists() and not root.is_dir():
-        raise safety.UserError(f"--from {root}: exists and is not a folder")
-    safety.prepare_out(docs, "--docs")  # before any run: a folder we can write to
+        raise errors.UserError(f"--from {root}: exists and is not a folder")
+    files.prepare_out(docs, "--docs")  # before any run: a folder we can write to
     failed = {}
     if args.run or args.run_all:
         status = run_sources(root, [n for n, s in SOURCES.items() if s.cheap or args.run_all])
-        failed = {n: c for n, c in status.items() if c not in (safety.EXIT_OK, safety.EXIT_DIVERGED)}
+        failed = {n: c for n, c in status.items() if c not in (errors.EXIT_OK, errors.EXIT_DIVERGED)}
     rows, missing = collect(root)
     if not rows:
-        raise safety.UserError(f"--from {root}: no results JSON with a provenance block (run with --run)"
+        raise errors.UserError(f"--from {root}: no results JSON with a provenance block (run with --run)"
                                + (f"; every command run failed ({_failures(failed)})" if failed else ""))
     doc = {"rows": rows, "missing": missing}
-    safety.write_json(docs / "results.json", doc)
-    safety.write_text(docs / "results.md", render(doc))
+    files.write_json(docs / "results.json", doc)
+    files.write_text(docs / "results.md", render(doc))
     print(f"wrote {docs / 'results.md'} and results.json: {len(rows)} rows"
           + (f"; not measured: {', '.join(missing)}" if missing else ""))
     if failed:
         print(f"python -m experiments.results: {len(failed)} of the commands run failed ({_failures(failed)}); "
               "their rows are those of earlier runs, if any", file=sys.stderr)
-        return safety.EXIT_FAILED
+        return errors.EXIT_FAILED
     return 0
 
 
@@ -277,6 +277,6 @@ def _failures(failed: dict) -> str:
 
 
 if __name__ == "__main__":  # the one error path of the commands
-    from experiments.cli import program_exit, run_main
+    from experiments.runtime.session import program_exit, run_main
 
     sys.exit(program_exit(run_main("python -m experiments.results", main, sys.argv[1:])))

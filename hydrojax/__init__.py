@@ -3,7 +3,7 @@
 from hydrojax import dynamics
 from hydrojax.arm import default_arm
 from hydrojax.types import Hydraulics, Model, Nonlinearities, PlantOptions, PlantState, RigidBody
-from hydrojax.urdf import URDFError, load_urdf
+from hydrojax.io.urdf import URDFError, load_urdf
 
 __all__ = [
     "dynamics",

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hydrojax.types import Hydraulics, Model, Nonlinearities, RigidBody
-from hydrojax.urdf import URDFError, check_payload_mass, check_payload_p, load_urdf
+from hydrojax.io.urdf import URDFError, check_payload_mass, check_payload_p, load_urdf
 
 ARMS = Path(__file__).parent / "arms"
 DEFAULT_URDF = ARMS / "hydraulic_arm.urdf"

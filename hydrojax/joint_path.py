@@ -16,16 +16,15 @@ joint speeds within ``hydrojax.path.SPEED_FRACTION`` of the no-load speed (the v
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import math
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from hydrojax.dynamics import tool_pose
+from hydrojax.io.tables import read_rows
 from hydrojax.path import PathError, check_joint_motion, hermite
 from hydrojax.task import Reference
 
@@ -82,13 +81,7 @@ def read_joint_csv(path, n: int, joint_names=None) -> JointTask:
     """A ``JointTask`` from a CSV file (module doc) for an arm of n joints (their names
     ``joint_names`` (n,) also accepted as the column names when given); ``PathError`` naming the
     line if bad."""
-    path = Path(path)
-    if not path.is_file():
-        raise PathError(f"joint reference file not found: {path}")
-    with open(path, newline="") as f:
-        lines = list(csv.reader(f))
-    src = str(path)
-    numbered = [(i + 1, row) for i, row in enumerate(lines) if any(c.strip() for c in row)]
+    src, numbered = read_rows(path, PathError, "joint reference")
     if not numbered:
         raise PathError(f"{src}: empty file (expected a header line t, q_1, ..., q_{n})")
     head_line, header = numbered[0]

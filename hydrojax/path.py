@@ -29,10 +29,8 @@ Segments (``segments_path``): from a start point, a list of ``{line = [x, y, z],
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import math
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -40,6 +38,7 @@ import numpy as np
 
 from hydrojax.dynamics import tool_pose
 from hydrojax.hydraulics import no_load_speed
+from hydrojax.io.tables import read_rows
 from hydrojax.task import Reference, path_distances, ramp_time, solve_ik
 
 REQUIRED = ("t", "x", "y", "z")
@@ -114,18 +113,7 @@ MAX_COORD = 50.0  # [m] a tool point this far from the base is no arm's workspac
 
 def read_path_csv(path, ramp: float = 2.0) -> PathTask:
     """A ``PathTask`` from a CSV file (see the module doc); ``PathError`` naming the line if bad."""
-    path = Path(path)
-    if not path.is_file():
-        raise PathError(f"path file not found: {path}")
-    src = str(path)
-    try:  # UTF-8, with the byte-order mark a spreadsheet writes dropped
-        with open(path, newline="", encoding="utf-8-sig") as f:
-            lines = list(csv.reader(f))
-    except UnicodeDecodeError as err:
-        raise PathError(f"{src}: not UTF-8 text ({err.reason} at byte {err.start}); save the path as UTF-8 (or ASCII) "
-                        "CSV") from None
-    # skip blank lines, keep file line numbers
-    numbered = [(i + 1, row) for i, row in enumerate(lines) if any(c.strip() for c in row)]
+    src, numbered = read_rows(path, PathError, "path", byte_line=False)
     if not numbered:
         raise PathError(f"{src}: empty file (expected a header line with columns t, x, y, z)")
     head_line, header = numbered[0]

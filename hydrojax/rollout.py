@@ -13,7 +13,7 @@ a working relief valve never lets P_L get there; without the relief option: × P
 ``v_guard`` × the joint's no-load speed (the fastest the valve can drive it); q within the joint
 limits widened by ``q_margin``; the measured tracking error below ``e_guard`` (0.2 rad or m: an arm
 that far off a millimetre task is lost). Below that guard a bounded oscillation is a limit cycle,
-not a divergence: ``hydrojax.metrics.cycles`` tells them apart (amplitude and frequency per joint,
+not a divergence: ``hydrojax.analysis.metrics.cycles`` tells them apart (amplitude and frequency per joint,
 and a cycle still doubling at the end of the run counts as diverged). Which guard
 tripped first, and on which joints, is kept (``GUARDS``, ``Carry.tripped``, ``Trajectory.tripped``,
 ``describe_trip``), so a flagged run says why.

@@ -6,7 +6,7 @@ with σ = ``nl.encoder_noise`` and the resolution r = ``nl.encoder_res`` [rad or
 (r = 0: no quantisation). Quantisation is a staircase whose derivative is zero almost
 everywhere; a gradient through it would say that the controller does not see the arm at all. It
 is therefore written straight-through: the value is the staircase, the derivative is 1 (the
-staircase's mean slope), so gradients and the linearisation of the loop (``hydrojax.stability``)
+staircase's mean slope), so gradients and the linearisation of the loop (``hydrojax.analysis.stability``)
 see the feedback path. Noise rows are drawn per period from ``fold_in(key, k)``, so a run of K
 periods and the first K' < K periods of a longer run see the same noise.
 """

@@ -84,7 +84,7 @@ def locked_arm(keep: int) -> Model:
     import xml.etree.ElementTree as ET
 
     from hydrojax.arm import DEFAULT_URDF, build_model, payload_of
-    from hydrojax.urdf import load_urdf, rpy_to_matrix
+    from hydrojax.io.urdf import load_urdf, rpy_to_matrix
 
     q_nom = np.asarray(default_task()["q_nominal"], float)
     tree = ET.parse(DEFAULT_URDF)

@@ -10,13 +10,16 @@ import json
 import numpy as np
 import pytest
 
-from experiments import bench, build, config
+from experiments.commands import bench
+from experiments.lab import bench_children, hlo
+from experiments.runtime import build, config
+from hydrojax.reference import numpy_plant
 from hydrojax.rollout import rollout_jit
 
 
 @pytest.fixture(scope="module")
 def short_run():
-    return build.build(config.load(overrides=bench._overrides(0.2)))
+    return build.build(config.load(overrides=bench_children.overrides(0.2)))
 
 
 @pytest.mark.slow
@@ -25,9 +28,9 @@ def test_pinocchio_loop_matches_rollout(short_run):
     r = short_run
     K = 300
     traj = rollout_jit(r.model, r.gains, r.ref.q_d[: K + 1], r.rcfg)
-    q_pin, _ = bench.pinocchio_loop(r.model, r.gains, r.ref.q_d, r.rcfg, K)
+    q_pin, _ = numpy_plant.pinocchio_loop(r.model, r.gains, r.ref.q_d, r.rcfg, K)
     diff = np.max(np.abs(q_pin - np.asarray(traj.q)))
-    assert diff < bench.PIN_TOL, f"max joint difference Pinocchio loop vs rollout: {diff:.3e} rad"
+    assert diff < bench_children.PIN_TOL, f"max joint difference Pinocchio loop vs rollout: {diff:.3e} rad"
     assert np.max(np.abs(q_pin[-1] - q_pin[0])) > 1e-6, "the arm should move over the horizon"
 
 
@@ -39,8 +42,8 @@ def test_pinocchio_loop_with_substeps(short_run):
     K = 100
     rcfg = dataclasses.replace(r.rcfg, plant=dataclasses.replace(r.rcfg.plant, substeps=3))
     traj = rollout_jit(r.model, r.gains, r.ref.q_d[: K + 1], rcfg)
-    q_pin, _ = bench.pinocchio_loop(r.model, r.gains, r.ref.q_d, rcfg, K)
-    assert np.max(np.abs(q_pin - np.asarray(traj.q))) < bench.PIN_TOL
+    q_pin, _ = numpy_plant.pinocchio_loop(r.model, r.gains, r.ref.q_d, rcfg, K)
+    assert np.max(np.abs(q_pin - np.asarray(traj.q))) < bench_children.PIN_TOL
 
 
 @pytest.mark.slow
@@ -48,7 +51,7 @@ def test_kernel_count_reports_the_loop_body(short_run):
     r = short_run
     # the shapes of test_pinocchio_loop_matches_rollout (K = 300): the compile cache has the program
     c = rollout_jit.lower(r.model, r.gains, r.ref.q_d[:301], r.rcfg).compile()
-    k = bench.count_kernels(c)
+    k = hlo.count_kernels(c)
     assert len(k["while_bodies"]) >= 1 and all(n > 0 for n in k["while_bodies"]) and k["total"] >= max(k["while_bodies"])
 
 
@@ -57,7 +60,7 @@ def test_short_mode_runs(tmp_path):
     assert bench.main(["--short", "--out", str(tmp_path)]) == 0
     res = json.loads((tmp_path / "bench.json").read_text())
     s64 = next(s for s in res["single"] if s["dtype"] == "float64")
-    assert s64["pin_max_joint_diff"] < bench.PIN_TOL
+    assert s64["pin_max_joint_diff"] < bench_children.PIN_TOL
     assert {s["dtype"] for s in res["single"]} == {"float32", "float64"}
     assert res["float32_vs_float64_tool_mm"] >= 0.0
     for m in res["montecarlo"]:
@@ -164,7 +167,7 @@ ENTRY %main.4 (x.1: f64[3], y.1: f64[3]) -> (f64[3], f64[3]) {
 def test_hlo_counts_a_known_module():
     """Counted by hand from TINY_HLO: body 6 instructions in 4 thunks, condition 1 in 1; the
     entry's 3 copies once, the body and the condition 5 times each."""
-    c = bench.hlo_counts(TINY_HLO)
+    c = hlo.hlo_counts(TINY_HLO)
     assert c["loops"] == [{"trips": 5, "instructions": 6, "thunks": 4, "innermost": True, "tuple_elements": 3}]
     assert c["executed_instructions"] == 3 + 5 * (6 + 1)
     assert c["executed_thunks"] == 3 + 5 * (4 + 1)
@@ -185,7 +188,7 @@ def test_hlo_counts_grow_with_the_loop_body():
 
         inner = lambda c, _: (jax.lax.scan(body, c, None, length=7)[0], None)  # noqa: E731
         f = lambda x, y: jax.lax.scan(inner, (x, y), None, length=outer)[0]  # noqa: E731
-        return bench.hlo_counts(jax.jit(f).lower(jnp.ones(3), jnp.ones(3)).compile().as_text())
+        return hlo.hlo_counts(jax.jit(f).lower(jnp.ones(3), jnp.ones(3)).compile().as_text())
 
     one, three = program(1, 1), program(3, 1)
     (l1,), (l3,) = ([lp for lp in c["loops"] if lp["innermost"]] for c in (one, three))
@@ -211,6 +214,6 @@ def test_reverse_mode_stores_a_carry_per_period_not_every_residual(short_run):
     K = 64
     q_d = r.ref.q_d[: K + 1]
     loss = lambda g: jax.numpy.sum(rollout(r.model, g, q_d, r.rcfg).q ** 2)  # noqa: E731
-    c = bench.loop_summary(jax.jit(jax.value_and_grad(loss)).lower(r.gains).compile(), K)
+    c = hlo.loop_summary(jax.jit(jax.value_and_grad(loss)).lower(r.gains).compile(), K)
     assert max(c["body_tuple_elements"]) < 300, c["body_tuple_elements"]
     assert c["thunks_per_period"] < 800, c["thunks_per_period"]

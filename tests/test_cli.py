@@ -10,6 +10,8 @@ import sys
 
 import pytest
 
+from experiments.runtime import session
+
 
 def _fresh(code: str, env: dict) -> dict:
     full = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_", "HYDROJAX_"))}
@@ -20,8 +22,8 @@ def _fresh(code: str, env: dict) -> dict:
 
 CACHE = """
 import json, os, sys
-from experiments import cli
-got = {c: cli.use_compile_cache(c) for c in ("bench", "tune")}
+from experiments.runtime import session
+got = {c: session.use_compile_cache(c) for c in ("bench", "tune")}
 print(json.dumps({"got": got, "env": os.environ.get("JAX_COMPILATION_CACHE_DIR"), "jax": "jax" in sys.modules}))
 """
 
@@ -41,10 +43,10 @@ def test_compile_cache_switched_off_by_an_empty_dir():
 
 FLAGS = """
 import json, os
-from experiments import cli as m
-from experiments.montecarlo import YNN_FLAG
-note = m.set_xla_flags({hd}, (YNN_FLAG,))
-print(json.dumps({{"flags": os.environ.get("XLA_FLAGS", ""), "cores": m.available_cores(), "note": note}}))
+from experiments.runtime import session
+from experiments.runtime.session import YNN_FLAG
+note = session.set_xla_flags({hd}, (YNN_FLAG,))
+print(json.dumps({{"flags": os.environ.get("XLA_FLAGS", ""), "cores": session.available_cores(), "note": note}}))
 """
 
 
@@ -52,10 +54,9 @@ print(json.dumps({{"flags": os.environ.get("XLA_FLAGS", ""), "cores": m.availabl
 def test_montecarlo_host_devices(hd):
     r = _fresh(FLAGS.format(hd=hd), {})
     want = r["cores"] if hd is None else hd
-    from experiments import cli
 
     # the YNN flag where the installed jaxlib knows it (an unknown flag aborts XLA)
-    assert ("--xla_cpu_experimental_ynn_fusion_type=" in r["flags"]) == cli.known_flag("--xla_cpu_experimental_ynn_fusion_type=")
+    assert ("--xla_cpu_experimental_ynn_fusion_type=" in r["flags"]) == session.known_flag("--xla_cpu_experimental_ynn_fusion_type=")
     if want > 1:
         assert f"--xla_force_host_platform_device_count={want}" in r["flags"]
     else:
@@ -71,8 +72,7 @@ def test_montecarlo_leaves_the_users_xla_flags_alone():
 def test_flags_an_older_jaxlib_does_not_know_are_left_out(monkeypatch, version, ynn):
     """An unknown flag in XLA_FLAGS aborts XLA: the YNN flag only where the jaxlib has it (0.6.2
     has not), every other flag always."""
-    from experiments import cli
 
-    monkeypatch.setattr(cli, "jaxlib_version", lambda: version)
-    assert cli.known_flag("--xla_cpu_experimental_ynn_fusion_type=") == ynn
-    assert cli.known_flag("--xla_force_host_platform_device_count=2")
+    monkeypatch.setattr(session, "jaxlib_version", lambda: version)
+    assert session.known_flag("--xla_cpu_experimental_ynn_fusion_type=") == ynn
+    assert session.known_flag("--xla_force_host_platform_device_count=2")

@@ -14,7 +14,8 @@ import jax
 import numpy as np
 import pytest
 
-from experiments import cli, figures, safety
+from experiments.runtime import session
+from experiments.runtime import figures, errors, files
 from experiments.studies import close_loop as cl
 
 SHORT = "[task]\nrevolutions = 0.002\nramp = 0.05\n"  # ~0.2 s of the circle (tests/test_fuzz_cli.py's)
@@ -73,7 +74,7 @@ def test_two_hidden_plants_end_to_end(tmp_path, capsys, monkeypatch):
 
     monkeypatch.setattr(cl, "evaluate_on", evaluate_on)
     monkeypatch.setattr(cl, "make_tuner", make_tuner)
-    rc = cli.run_study("close_loop", ["--config", str(tmp_path / "c.toml"), "--plants", "2", "--log-horizon", "0.1",
+    rc = session.run_study("close_loop", ["--config", str(tmp_path / "c.toml"), "--plants", "2", "--log-horizon", "0.1",
                                       "--window", "20", "--max-windows", "2", "--iterations", "1",
                                       "--tune-horizon", "full", "--experiment", "task", "--guard-draws", "0",
                                       "--out", str(out)])
@@ -142,18 +143,18 @@ def test_ctrl_c_keeps_the_plants_done(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(cl, "evaluate_on", evaluate_on)
     monkeypatch.setattr(idf, "identify", lambda *a, **k: ident)
     monkeypatch.setattr(idf, "identified_model", lambda model, res: model)
-    rc = cli.run_study("close_loop", ["--config", str(tmp_path / "c.toml"), "--plants", "3", "--experiment", "task",
+    rc = session.run_study("close_loop", ["--config", str(tmp_path / "c.toml"), "--plants", "3", "--experiment", "task",
                                       "--guard-draws", "0", "--out", str(out)])
     jax.config.update("jax_enable_x64", True)
     err = capsys.readouterr().err
-    assert rc == safety.EXIT_INTERRUPTED, err
+    assert rc == errors.EXIT_INTERRUPTED, err
     assert "1 of 3 plants done" in err.strip().splitlines()[-1] and "Traceback" not in err, err
     doc = json.loads((out / "results.json").read_text())
     assert doc["plants_done"] == 1 and [p["index"] for p in doc["per_plant"]] == [0]
     assert doc["interrupted"] == {"during": "the evaluation on plant 1", "plant": 1}
     assert doc["medians"][cl.DEFAULTS]["rms_3d"] == 1.0 and doc["wins"] == {cl.DEFAULTS: 1, cl.NOMINAL: 0, cl.IDENTIFIED: 0}
     assert len(tuned) == 3 and seen[0][cl.NOMINAL] is seen[1][cl.NOMINAL] is tuned[0]  # nominal once, then one per plant
-    assert not (out / "close_loop.png").exists() and not (out / safety.LOCK_NAME).exists()
+    assert not (out / "close_loop.png").exists() and not (out / files.LOCK_NAME).exists()
 
 
 def test_coverage_table_counts_the_determined_rows_and_their_median_z():

@@ -10,9 +10,9 @@ import pytest
 from hydrojax.task import revolutions_for
 
 from cases import circle_case, q_nominal, two_joint_case
-from experiments import build, config
-from experiments.config import ConfigError
-from hydrojax import metrics
+from experiments.runtime import build, config
+from experiments.runtime.config import ConfigError
+from hydrojax.analysis import metrics
 from hydrojax.controllers import Gains
 from hydrojax.rollout import RolloutConfig, rollout_jit
 from hydrojax.task import CircleTask, ik_residual, make_reference
@@ -188,7 +188,7 @@ def test_config_file_errors(tmp_path):
 def test_shipped_configs_load():
     from pathlib import Path
 
-    files = sorted((Path(build.__file__).parent / "configs").glob("*.toml"))
+    files = sorted((Path(build.__file__).parents[1] / "configs").glob("*.toml"))
     assert files, "experiments/configs/ ships at least the paper's task"
     for f in files:
         config.load(f)
@@ -196,7 +196,7 @@ def test_shipped_configs_load():
 
 @pytest.mark.slow
 def test_simulate_command_writes_results(tmp_path):
-    from experiments import simulate
+    from experiments.commands import simulate
 
     cfg = tmp_path / "short.toml"
     cfg.write_text("[task]\nrevolutions = 0.01\nramp = 0.2\n")

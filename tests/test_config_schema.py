@@ -7,9 +7,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from experiments import config
+from experiments.runtime import config
 from hydrojax.types import PlantOptions
-from tuning.optimise import OptConfig
+from tuning.solvers.optimise import OptConfig
 
 
 def test_every_dataclass_key_defaults_to_its_field_default():
@@ -67,7 +67,7 @@ def test_a_bad_value_in_every_section_names_section_and_key(dotted, key, value):
 def test_robust_defaults_are_the_library_defaults():
     """The margin hinge checks the certificate's own operating points, and the risk's temperature
     and the hinge's width are RobustSpec's defaults."""
-    from hydrojax.stability import DEFAULT_POINTS
+    from hydrojax.analysis.stability import DEFAULT_POINTS
     from tuning.robust import RobustSpec
 
     r = config.DEFAULTS["tuning"]["robust"]
@@ -82,9 +82,9 @@ def test_config_show_prints_toml_that_loads_back_to_the_same_config(tmp_path, ca
     import tomllib
     from pathlib import Path
 
-    from experiments import cli
+    from experiments.commands import cli
 
-    shipped = sorted(Path(config.__file__).parent.joinpath("configs").glob("*.toml"))
+    shipped = sorted(Path(config.__file__).parents[1].joinpath("configs").glob("*.toml"))
     assert shipped, "no shipped configs found"
     for src in [None, *shipped]:
         want = config.load(src)
@@ -97,7 +97,7 @@ def test_config_show_prints_toml_that_loads_back_to_the_same_config(tmp_path, ca
 
 
 def test_config_show_bad_file_is_a_usage_error(tmp_path, capsys):
-    from experiments import cli
+    from experiments.commands import cli
 
     bad = tmp_path / "bad.toml"
     bad.write_text("[plant]\nsubsteps = 0\n")

@@ -1,4 +1,4 @@
-"""A limit cycle is not a divergence: the cycle accumulator (``hydrojax.metrics``) on synthetic
+"""A limit cycle is not a divergence: the cycle accumulator (``hydrojax.analysis.metrics``) on synthetic
 joint errors of known amplitude, frequency and growth, and the valve driver's dither."""
 
 import dataclasses
@@ -8,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hydrojax import metrics, plant
+from hydrojax import plant
+from hydrojax.analysis import metrics
 from hydrojax.rollout import RolloutConfig
 from hydrojax.types import PlantOptions
 

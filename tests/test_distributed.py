@@ -45,7 +45,7 @@ def _start(args, out, cache):
         config.write_text(PLANT)
     env = dict(os.environ, HYDROJAX_CACHE_DIR=str(cache), JAX_PLATFORMS="cpu")
     env.pop("XLA_FLAGS", None)  # the command sets its own
-    cmd = [sys.executable, "-m", "experiments.cli", "montecarlo", *ARGS, "--config", str(config), *args, "--out", str(out)]
+    cmd = [sys.executable, "-m", "experiments.commands.cli", "montecarlo", *ARGS, "--config", str(config), *args, "--out", str(out)]
     return subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 

@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 HELP_SCRIPT = """
 import contextlib, io, json, sys
-from experiments import cli
+from experiments.commands import cli
 out = {}
 for name in cli.COMMANDS:
     buf = io.StringIO()
@@ -40,7 +40,7 @@ def test_every_command_help_works_outside_the_checkout(tmp_path):
                        env={"PATH": "/usr/bin:/bin", "HOME": str(tmp_path), "JAX_PLATFORMS": "cpu"})
     assert r.returncode == 0, r.stderr[-2000:]
     helps = json.loads(r.stdout.strip().splitlines()[-1])
-    from experiments import cli
+    from experiments.commands import cli
 
     assert set(helps) == set(cli.COMMANDS) | {"(top)"}
     for name, (code, text) in helps.items():
@@ -115,7 +115,7 @@ def test_readme_quick_start_is_the_two_lines():
 
 
 def test_every_command_the_readme_lists_exists_and_every_command_is_listed():
-    from experiments import cli
+    from experiments.commands import cli
 
     text = _readme()
     listed = set(re.findall(r"^\| `hydrojax ([a-z]+)", text, re.M))

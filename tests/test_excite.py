@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from cases import q_nominal
-from experiments import build, config
+from experiments.runtime import build, config
 from hydrojax.arm import default_arm
 from hydrojax.dynamics import tool_pose
 from hydrojax.hydraulics import no_load_speed

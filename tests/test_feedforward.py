@@ -141,7 +141,7 @@ def test_feed_forward_coefficients_are_tuned_in_their_own_box(case):
 def test_gains_file_carries_the_feed_forward(tmp_path, case):
     """gains.json holds the kind and the coefficients; reading it back for another kind is an error
     that names both; the paper's controller's file has no coefficients."""
-    from experiments import gains_io
+    from experiments.runtime import gains_io
 
     g = with_ff(case.gains, feedforward.velocity_coefficient(case.model.hyd))
     p = tmp_path / "gains.json"

@@ -43,7 +43,7 @@ def test_compensated_sum_keeps_the_increments_that_float32_drops():
 
 @pytest.mark.slow  # three rollouts compiled: ~40 s on 2 cores
 def test_float32_compensated_rollout_tracks_float64_and_plain_float32_does_not():
-    from experiments import build, config
+    from experiments.runtime import build, config
     from hydrojax.dynamics import tool_position
     from hydrojax.rollout import compensates, rollout_jit
     from hydrojax.task import revolutions_for

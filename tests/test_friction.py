@@ -17,7 +17,7 @@ import pytest
 from scipy import integrate, optimize
 
 from cases import assert_gain_gradient_matches_fd, locked_arm, q_nominal, two_joint_case
-from hydrojax import hydraulics, integrators, nonlinearities, plant, stiction
+from hydrojax import hydraulics, integrators, nonlinearities, stiction
 from hydrojax.arm import default_arm
 from hydrojax.dynamics import forward_dynamics, gravity_forces, mass_matrix
 from hydrojax.rollout import RolloutConfig

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from experiments import tune
+from experiments.commands import tune
 
 
 def _results(rms, mx, p95, pms, gms):
@@ -50,7 +50,7 @@ def test_front_row_of_a_run_without_reports():
     (["--front", "--objective", "nominal"], "robust objective"),
 ])
 def test_front_flags_refused_before_computing(flags, what, tmp_path):
-    p = subprocess.run([sys.executable, "-m", "experiments.cli", "tune", "--out", str(tmp_path / "o"), *flags],
+    p = subprocess.run([sys.executable, "-m", "experiments.commands.cli", "tune", "--out", str(tmp_path / "o"), *flags],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 2, p.stderr
     assert what in p.stderr

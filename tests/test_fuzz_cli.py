@@ -1,4 +1,4 @@
-"""Bad inputs to every command, run in-process through ``experiments.cli.main``.
+"""Bad inputs to every command, run in-process through ``experiments.commands.cli.main``.
 
 Each case of ``CASES`` writes its files into a fresh folder, runs one command line and checks: the
 exit code, one line on stderr of the form ``hydrojax <command>: ...`` that names the offending
@@ -15,19 +15,20 @@ import json
 import math
 import os
 import re
+from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
-
 from cases import write_files
-from experiments import cli
-from experiments.safety import LOCK_NAME, NON_FINITE_KEY
+
+from experiments.commands import cli
+from experiments.runtime.files import LOCK_NAME, NON_FINITE_KEY
 
 pytestmark = pytest.mark.slow  # the commands end to end, in-process: bad inputs, Ctrl-C, diverged runs
 
 SHORT = "[task]\nrevolutions = 0.002\nramp = 0.05\n"  # ~0.06 s of the circle
-ARM_TOML = (cli.Path(__file__).resolve().parents[1] / "hydrojax" / "arms" / "hydraulic_arm.toml").read_text()
+ARM_TOML = (Path(__file__).resolve().parents[1] / "hydrojax" / "arms" / "hydraulic_arm.toml").read_text()
 GOOD_GAINS = {"m_bar": [0.0032, 0.0128, 0.0032, 0.0032, 0.0008, 0.0016], "zeta": [1.0] * 6, "omega_n": [20.0] * 6}
 
 

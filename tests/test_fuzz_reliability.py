@@ -1,5 +1,5 @@
 """Second round of bad inputs, one group per kind of fault a new user makes, run in-process through
-``experiments.cli`` like tests/test_fuzz_cli.py (same case format, same checks: the exit code, one
+``experiments.commands.cli`` like tests/test_fuzz_cli.py (same case format, same checks: the exit code, one
 line ``<program>: <where>: <reason>`` naming the file, key, flag, line or column, no traceback, no
 lock left behind).
 
@@ -17,16 +17,18 @@ from __future__ import annotations
 
 import json
 import re
+from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
-
 from cases import write_files
-from experiments import cli
-from experiments.safety import LOCK_NAME
 
-ARM_TOML = (cli.Path(__file__).resolve().parents[1] / "hydrojax" / "arms" / "hydraulic_arm.toml").read_text()
+from experiments.commands import cli
+from experiments.runtime import session
+from experiments.runtime.files import LOCK_NAME
+
+ARM_TOML = (Path(__file__).resolve().parents[1] / "hydrojax" / "arms" / "hydraulic_arm.toml").read_text()
 GOOD = {"m_bar": [0.0016, 0.0064, 0.0016, 0.0016, 0.0001, 0.0008], "zeta": [1.0] * 6, "omega_n": [20.0] * 6}
 BIG = int("7" * 400)  # a 400-digit integer
 Q_NOM = [0.0, 0.501087, -0.962551, 0.962551, 0.0, 0.0]  # the built-in arm's start pose [rad, m, rad ...]
@@ -172,14 +174,14 @@ def _run(tmp_path, capsys, argv, files):
         argv += ["--out", str(tmp_path / "o")]
     capsys.readouterr()
     if argv[0].startswith("studies."):  # python -m experiments.studies.<name>
-        rc = cli.run_study(argv[0].split(".", 1)[1], argv[1:])
+        rc = session.run_study(argv[0].split(".", 1)[1], argv[1:])
     else:
         rc = cli.main(argv)
     return rc, capsys.readouterr().err
 
 
 def _prog(argv) -> str:
-    return cli.study_prog(argv[0].split(".", 1)[1]) if argv[0].startswith("studies.") else f"hydrojax {argv[0]}"
+    return session.study_prog(argv[0].split(".", 1)[1]) if argv[0].startswith("studies.") else f"hydrojax {argv[0]}"
 
 
 def test_every_kind_has_new_cases():
@@ -202,7 +204,7 @@ def test_refused_with_one_clear_line(case, tmp_path, capsys):
 def test_a_gains_file_as_tune_writes_it_is_accepted(tmp_path):
     """The other side of the Kp/Ki/Kd check: ``save_gains`` output (Kp, Ki, Kd at its L) loads at
     the L it was made for (a run of another L refuses it: tests/test_fuzz_third_round.py)."""
-    from experiments import gains_io
+    from experiments.runtime import gains_io
     from hydrojax.controllers import Gains
 
     g = Gains(*(jax.numpy.asarray(GOOD[k]) for k in ("m_bar", "zeta", "omega_n")))
@@ -214,7 +216,7 @@ def test_a_gains_file_as_tune_writes_it_is_accepted(tmp_path):
 
 
 def test_a_log_with_blank_lines_and_a_bom_reads_as_without(tmp_path):
-    from hydrojax import runlog
+    from hydrojax.io import runlog
 
     (tmp_path / "a.csv").write_bytes(_log())
     (tmp_path / "b.csv").write_bytes(_log(blank_at=(3, 50), head=b"\xef\xbb\xbf"))
@@ -237,7 +239,7 @@ def test_identify_maps_a_linear_algebra_failure_to_what_was_solved(monkeypatch):
 
 
 def test_a_subset_of_windows_is_evenly_spaced():
-    from hydrojax.runlog import RunLog
+    from hydrojax.io.runlog import RunLog
     from tuning import identify as idf
 
     K, n = 1001, 2

@@ -29,8 +29,9 @@ import numpy as np
 import pytest
 
 from cases import write_files
-from experiments import cli
-from experiments.safety import LOCK_NAME
+from experiments.commands import cli
+from experiments.runtime import session
+from experiments.runtime.files import LOCK_NAME
 
 ROOT = Path(__file__).resolve().parents[1]
 ARM_TOML = (ROOT / "hydrojax" / "arms" / "hydraulic_arm.toml").read_text()
@@ -182,7 +183,7 @@ def _keep_float64():
 def _prog(argv) -> str:
     if argv[0] == "results":
         return "python -m experiments.results"
-    return cli.study_prog(argv[0].split(".", 1)[1]) if argv[0].startswith("studies.") else f"hydrojax {argv[0]}"
+    return session.study_prog(argv[0].split(".", 1)[1]) if argv[0].startswith("studies.") else f"hydrojax {argv[0]}"
 
 
 def _run(tmp_path, capsys, argv, files):
@@ -194,9 +195,9 @@ def _run(tmp_path, capsys, argv, files):
     if argv[0] == "results":
         from experiments import results
 
-        rc = cli.run_main(_prog(argv), results.main, argv[1:])
+        rc = session.run_main(_prog(argv), results.main, argv[1:])
     elif argv[0].startswith("studies."):
-        rc = cli.run_study(argv[0].split(".", 1)[1], argv[1:])
+        rc = session.run_study(argv[0].split(".", 1)[1], argv[1:])
     else:
         rc = cli.main(argv)
     return rc, capsys.readouterr()
@@ -249,7 +250,7 @@ def test_config_show_refuses_what_the_commands_refuse(tmp_path, capsys):
 
 
 def test_a_log_clock_that_does_not_start_at_0_reads_as_one_that_does(tmp_path):
-    from hydrojax import runlog
+    from hydrojax.io import runlog
 
     for name, t0 in (("a", "0"), ("b", "1766384000.000"), ("c", "86400.5")):
         (tmp_path / f"{name}.csv").write_bytes(_log(t0=t0, P=HELD))
@@ -261,7 +262,7 @@ def test_a_log_clock_that_does_not_start_at_0_reads_as_one_that_does(tmp_path):
 
 
 def test_gains_as_the_commands_write_them_load_for_their_own_run(tmp_path):
-    from experiments import gains_io
+    from experiments.runtime import gains_io
     from hydrojax.controllers import Gains
 
     g = Gains(*(jax.numpy.asarray(GAINS[k]) for k in ("m_bar", "zeta", "omega_n")))
@@ -277,7 +278,7 @@ def test_results_lists_a_partial_file_and_formats_a_foreign_value(tmp_path, caps
                            "r/stability/stability.json": {"stable": True, "provenance": {"command": "x", "date": "d"}}})
     from experiments import results
 
-    rc = cli.run_main("python -m experiments.results", results.main, ["--from", str(tmp_path / "r"), "--docs", str(tmp_path / "docs")])
+    rc = session.run_main("python -m experiments.results", results.main, ["--from", str(tmp_path / "r"), "--docs", str(tmp_path / "docs")])
     assert rc == 0, capsys.readouterr().err
     md = (tmp_path / "docs" / "results.md").read_text()
     assert "| periods simulated (control period L_s [s] in the same JSON) | 12.5 |" in md
@@ -295,11 +296,11 @@ def test_results_run_exits_1_when_a_command_it_ran_failed(tmp_path, capsys, monk
 
     monkeypatch.setattr(results, "run_sources", run_sources)
     argv = ["--run", "--from", str(tmp_path / "r"), "--docs", str(tmp_path / "docs")]
-    rc = cli.run_main("python -m experiments.results", results.main, argv)
+    rc = session.run_main("python -m experiments.results", results.main, argv)
     last = capsys.readouterr().err.strip().splitlines()[-1]
     assert rc == 2 and "every command run failed (simulate: exit 2, validate: exit 2" in last, last
     write_files(tmp_path, {"r/simulate/results.json": _results_doc()})  # an earlier run's results
-    rc = cli.run_main("python -m experiments.results", results.main, argv)
+    rc = session.run_main("python -m experiments.results", results.main, argv)
     last = capsys.readouterr().err.strip().splitlines()[-1]
     assert rc == 1 and re.search(r"\d+ of the commands run failed \(simulate: exit 2", last), last
     assert (tmp_path / "docs" / "results.md").exists()
@@ -313,7 +314,7 @@ THR = 5 * RES_COUNT  # metrics.CYCLE_COUNTS counts
 
 
 def _verdict(e, saturated=0):
-    from hydrojax import metrics
+    from hydrojax.analysis import metrics
 
     e = jax.numpy.asarray(e)
     thr = jax.numpy.full(e.shape[1], THR)
@@ -345,7 +346,7 @@ def test_verdict_of_a_stored_run_counts_its_saturated_periods():
     Monte Carlo does per plant (tuning.montecarlo.evaluate)."""
     from types import SimpleNamespace
 
-    from hydrojax import metrics
+    from hydrojax.analysis import metrics
 
     K, n = 3000, 2
     q_d = np.zeros((K + 1, n))

@@ -1,4 +1,4 @@
-"""Valve limit cycles by harmonic balance (``hydrojax.hunting``): the valve's describing function
+"""Valve limit cycles by harmonic balance (``hydrojax.analysis.hunting``): the valve's describing function
 against the play's closed form, and the predicted cycle against a simulation of the full loop."""
 
 import dataclasses
@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hydrojax import hunting, stability
+from hydrojax.analysis import hunting, stability
 from hydrojax.arm import default_arm, default_gains
 from hydrojax.rollout import RolloutConfig, rollout_jit
 from hydrojax.types import PlantOptions
@@ -99,7 +99,7 @@ def test_stability_command_reports_the_valve_cycles(tmp_path, capsys):
     are off in the nominal plant it linearises) and writes them to stability.json."""
     import json
 
-    from experiments import cli
+    from experiments.commands import cli
 
     assert cli.main(["stability", "--points", "4", "--no-margins", "--hunting-points", "1",
                      "--out", str(tmp_path)]) == 0

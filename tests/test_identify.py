@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from cases import TWO_JOINTS, q_nominal, two_joint_arm, two_joint_params
-from experiments.identify import identified_tables, write_toml
-from hydrojax import plant, runlog
+from experiments.runtime.toml_writer import identified_tables, write_toml
+from hydrojax import plant
+from hydrojax.io import runlog
 from hydrojax.arm import build_model, default_gains, load_params
 from hydrojax.controllers import Gains
 from hydrojax.rollout import RolloutConfig, rollout_jit

@@ -20,8 +20,8 @@ import time
 import jax
 import pytest
 
-from experiments import cli
-from experiments.safety import LOCK_NAME, NON_FINITE_KEY
+from experiments.commands import cli
+from experiments.runtime.files import LOCK_NAME, NON_FINITE_KEY
 
 pytestmark = pytest.mark.slow  # the commands end to end, in-process
 
@@ -98,7 +98,7 @@ def _in_a_gc_callback(monkeypatch):
 
 
 def _in_the_figures(monkeypatch):
-    from experiments import montecarlo
+    from experiments.commands import montecarlo
 
     def figures(*a, **kw):
         _sigint()
@@ -151,8 +151,8 @@ def test_tune_resume_line_runs_as_printed_and_a_ctrl_c_in_the_reports_keeps_the_
     """Ctrl-C during iteration 2 of 3: exit 130 and a ``--resume`` line; that line, split as a shell
     splits it and run as printed from another folder, resumes the checkpoint (no 'another config'
     refusal) and trains to the end; a Ctrl-C in the stability certificate then keeps the tuned gains (gains.json) and the reports done so far (results.json, 'interrupted')."""
-    from hydrojax import stability
-    from tuning import optimise
+    from hydrojax.analysis import stability
+    from tuning.solvers import optimise
 
     (tmp_path / "my config.toml").write_text(TUNE)  # a space in the path: the line must quote it
     real = optimise.optimise

@@ -1,9 +1,8 @@
-"""Loop margins (``hydrojax.margins``) against independent references: the closed forms of a
+"""Loop margins (``hydrojax.analysis.margins``) against independent references: the closed forms of a
 hand-built discrete loop (a valve-driven joint: position the integral of the flow through a
 first-order spool lag, the TDC-PID of eq. 7 written out), the closed loop's eigenvalues at the
 margins, the Schur complement of the MIMO loop, and central differences of the smooth margins."""
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -13,7 +12,7 @@ from scipy.linalg import expm
 from scipy.optimize import brentq, minimize_scalar
 
 from cases import circle_case, two_joint_case
-from hydrojax import margins, stability
+from hydrojax.analysis import margins, response, smooth_margins, stability
 from hydrojax.controllers import Gains
 from hydrojax.task import revolutions_for
 
@@ -42,7 +41,7 @@ def joint_loop(m_bar=M_BAR, zeta=ZETA, omega_n=OMEGA_N):
     A[4, 3] = A[5, 4] = 1.0  # the shift
     B = np.zeros((6, 1))
     B[:2] = Bd
-    return margins.InputLoop(jnp.asarray(A), jnp.asarray(B), jnp.asarray(c[None, :]))
+    return response.InputLoop(jnp.asarray(A), jnp.asarray(B), jnp.asarray(c[None, :]))
 
 
 def closed_form_L(z, m_bar=M_BAR, zeta=ZETA, omega_n=OMEGA_N):
@@ -70,8 +69,8 @@ def joint():
 
 def test_frequency_response_equals_the_closed_form():
     loop = joint_loop()
-    f = margins.frequency_grid(L, per_decade=40)
-    Lj = np.asarray(margins.loop_at_a_time(margins.frequency_response(margins.balanced(loop), f, L)))[:, 0]
+    f = response.frequency_grid(L, per_decade=40)
+    Lj = np.asarray(response.loop_at_a_time(response.frequency_response(response.balanced(loop), f, L)))[:, 0]
     ref = closed_form_L(_z(f))
     err = np.max(np.abs(Lj - ref) / np.abs(ref))
     assert err < 1e-8, f"max relative error of L(e^(iwL)) against the closed form: {err:.2e}"
@@ -182,7 +181,7 @@ def test_bad_grid_is_refused():
     with pytest.raises(ValueError, match="increasing"):
         margins.report(batch, L, f_hz=np.array([1.0, 0.5, 500.0]))
     with pytest.raises(ValueError, match="f_min"):
-        margins.frequency_grid(L, f_min=600.0)
+        response.frequency_grid(L, f_min=600.0)
 
 
 # --- the MIMO loop of the arm -------------------------------------------------------------------------
@@ -195,7 +194,7 @@ def small():
 @pytest.fixture(scope="module")
 def small_loops(small):
     ops = stability.operating_points(small.model, small.ref.q_d, small.rcfg, 2)
-    loops = jax.jit(margins.input_loops, static_argnames="cfg")(small.model, small.gains, small.rcfg, ops)
+    loops = jax.jit(response.input_loops, static_argnames="cfg")(small.model, small.gains, small.rcfg, ops)
     return ops, loops
 
 
@@ -206,11 +205,11 @@ def test_closed_input_loop_is_the_one_period_map(small, small_loops):
     op = jax.tree.map(lambda x: x[1], ops)
     A = np.asarray(stability.jacobian(small.model, small.gains, small.rcfg, op))
     Jc, Jp = stability._blocks(small.model, small.gains, small.rcfg, op)
-    raw = margins.from_blocks(Jc, Jp, small.model.n, balance=False)
-    np.testing.assert_allclose(np.asarray(margins.closed_loop(raw)), A, rtol=1e-12, atol=1e-12 * np.abs(A).max())
+    raw = response.from_blocks(Jc, Jp, small.model.n, balance=False)
+    np.testing.assert_allclose(np.asarray(response.closed_loop(raw)), A, rtol=1e-12, atol=1e-12 * np.abs(A).max())
     f = np.array([0.05, 1.0, 30.0, 499.0])
     lp = jax.tree.map(lambda x: x[1], loops)
-    G_raw, G_bal = (np.asarray(margins.frequency_response(x, f, L)) for x in (raw, lp))
+    G_raw, G_bal = (np.asarray(response.frequency_response(x, f, L)) for x in (raw, lp))
     np.testing.assert_allclose(G_bal, G_raw, rtol=1e-7, atol=1e-9 * np.abs(G_raw).max())
 
 
@@ -219,7 +218,7 @@ def test_loop_at_a_time_equals_the_loop_built_with_the_others_closed(small_loops
     _, loops = small_loops
     lp = jax.tree.map(lambda x: np.asarray(x[0]), loops)
     f = np.array([0.05, 0.7, 3.0, 17.0, 120.0, 480.0])
-    got = np.asarray(margins.loop_at_a_time(margins.frequency_response(jax.tree.map(jnp.asarray, lp), f, L)))
+    got = np.asarray(response.loop_at_a_time(response.frequency_response(jax.tree.map(jnp.asarray, lp), f, L)))
     n = lp.B.shape[1]
     for j in range(n):
         o = [i for i in range(n) if i != j]
@@ -249,7 +248,7 @@ def test_mu_bound_lies_between_its_lower_bounds_and_the_largest_singular_value()
     rng = np.random.default_rng(3)
     M = rng.normal(size=(20, 4, 4)) + 1j * rng.normal(size=(20, 4, 4))
     M = M * np.geomspace(1e-3, 1e3, 4)[None, :, None]  # badly scaled rows: D helps
-    mu = np.asarray(margins.mu_upper_bound(jnp.asarray(M)))
+    mu = np.asarray(response.mu_upper_bound(jnp.asarray(M)))
     sig = np.linalg.norm(M, 2, axis=(1, 2))
     rho = np.max(np.abs(np.linalg.eigvals(M)), axis=1)
     diag = np.max(np.abs(np.diagonal(M, axis1=1, axis2=2)), axis=1)
@@ -279,9 +278,9 @@ def test_default_gains_margins_are_finite_and_consistent(arm):
         # the MIMO disk margin (a lower bound) never exceeds a loop-at-a-time one
         assert np.all(alpha <= np.asarray(m["disk_margin"]) * (1 + 1e-12)), name
         # a disk margin is a guaranteed gain and phase margin: below the loop's own
-        ga = margins.disk_gain_db(np.asarray(m["disk_margin"]))[1]
+        ga = response.disk_gain_db(np.asarray(m["disk_margin"]))[1]
         assert np.all(ga <= np.asarray(m["gm_db"]) + 1e-9), name
-        assert np.all(margins.disk_phase_deg(np.asarray(m["disk_margin"])) <= np.asarray(m["pm_deg"]) + 1e-9), name
+        assert np.all(response.disk_phase_deg(np.asarray(m["disk_margin"])) <= np.asarray(m["pm_deg"]) + 1e-9), name
 
 
 # --- smooth margins: gradients against central differences -----------------------------------------
@@ -310,14 +309,14 @@ def _fd_check(fun, gains, h=1e-6, rtol=1e-5, f=None):
 @pytest.fixture(scope="module")
 def smooth_setup(small):
     ops = stability.operating_points(small.model, small.ref.q_d, small.rcfg, 2)
-    f = jnp.asarray(margins.frequency_grid(L, per_decade=40))
+    f = jnp.asarray(response.frequency_grid(L, per_decade=40))
     return small, ops, f
 
 
 def test_smooth_disk_margins_gradient(smooth_setup):
     small, ops, f = smooth_setup
-    fun = lambda g: (margins.disk_margin_smooth(small.model, g, small.rcfg, ops, f)  # noqa: E731
-                     + jnp.sum(margins.loop_disk_margins_smooth(small.model, g, small.rcfg, ops, f)))
+    fun = lambda g: (smooth_margins.disk_margin_smooth(small.model, g, small.rcfg, ops, f)  # noqa: E731
+                     + jnp.sum(smooth_margins.loop_disk_margins_smooth(small.model, g, small.rcfg, ops, f)))
     _fd_check(fun, small.gains)
 
 
@@ -327,9 +326,9 @@ def test_smooth_phase_and_gain_margins_gradient_and_values(smooth_setup):
     margins, and their gradient against central differences. Two programs: the margins, and
     their value and gradient (the central differences run the first)."""
     small, ops, f = smooth_setup
-    both = jax.jit(lambda g: margins.phase_and_gain_margins_smooth(small.model, g, small.rcfg, ops, f))
+    both = jax.jit(lambda g: smooth_margins.phase_and_gain_margins_smooth(small.model, g, small.rcfg, ops, f))
     pm, (up, _) = both(small.gains)
-    loops = margins.input_loops(small.model, small.gains, small.rcfg, ops)
+    loops = response.input_loops(small.model, small.gains, small.rcfg, ops)
     rep = margins.report(loops, L, f_hz=np.asarray(f))
     for j, name in enumerate(rep["joints"]):
         pms = [abs(x) for x in rep["joints"][name]["pm_deg"]]
@@ -338,7 +337,7 @@ def test_smooth_phase_and_gain_margins_gradient_and_values(smooth_setup):
         assert min(pms) - 1.0 * np.log(16) <= float(pm[j]) <= min(pms) + 1e-9, (name, pm[j], pms)
         assert min(gms) - 0.1 * np.log(18) <= float(up[j]) <= min(gms) + 1e-9, (name, up[j], gms)
     def fun(g):
-        pm, (up, _) = margins.phase_and_gain_margins_smooth(small.model, g, small.rcfg, ops, f)
+        pm, (up, _) = smooth_margins.phase_and_gain_margins_smooth(small.model, g, small.rcfg, ops, f)
         return jnp.sum(pm) + jnp.sum(up)
 
     _fd_check(fun, small.gains, f=lambda g: (lambda pm, gm: np.sum(pm) + np.sum(gm[0]))(*both(g)))

@@ -18,11 +18,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import config
+from experiments.runtime import config
 from hydrojax import sensors
 from hydrojax.arm import default_arm, default_task
 from hydrojax.dynamics import tool_position
-from hydrojax.metrics import table1
+from hydrojax.analysis.metrics import table1
 from hydrojax.rollout import RolloutConfig, rollout_jit
 from hydrojax.task import Reference
 from hydrojax.types import PlantOptions

@@ -2,7 +2,7 @@
 same way before any work.
 
 Every ``hydrojax`` command that writes files and every study under ``experiments/studies`` is run
-in-process (``experiments.cli.run_command`` / ``run_study``, the path ``hydrojax <command>`` and
+in-process (``experiments.commands.cli.run_command`` / ``run_study``, the path ``hydrojax <command>`` and
 ``python -m experiments.studies.<name>`` take) against each fault of ``FAULTS``: ``--out`` is a
 file, lies under a file, cannot be written, or is locked by a live run. Each must end with exit 2
 and one line ``<program>: --out <path>: <reason>``, leave no lock and no file behind, and do so
@@ -16,11 +16,13 @@ import os
 import socket
 import sys
 import time
+from pathlib import Path
 
 import jax
 import pytest
 
-from experiments import cli, safety
+from experiments.commands import cli
+from experiments.runtime import errors, files, session
 
 # the command lines (before --out): each would run its whole work if --out were fine
 COMMANDS = {
@@ -39,7 +41,7 @@ FILE_OUT = ["bench_grad"]  # a study whose --out is a file (JSON rows appended)
 
 def _live_lock(folder):
     folder.mkdir(parents=True, exist_ok=True)
-    (folder / safety.LOCK_NAME).write_text(json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
+    (folder / files.LOCK_NAME).write_text(json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
                                                        "command": "tune", "started": "now"}))
 
 
@@ -60,7 +62,7 @@ def _keep_float64():
 
 def _run(kind, name, argv, capsys):
     capsys.readouterr()
-    rc = cli.run_command(argv[0], argv[1:]) if kind == "command" else cli.run_study(name, argv)
+    rc = cli.run_command(argv[0], argv[1:]) if kind == "command" else session.run_study(name, argv)
     return rc, capsys.readouterr().err
 
 
@@ -76,7 +78,7 @@ PROGRAMS = list(_programs())
 
 def test_every_program_is_covered():
     """Every command that writes files and every study module is in this matrix."""
-    studies = {p.stem for p in (cli.Path(cli.__file__).parent / "studies").glob("*.py") if p.stem != "__init__"}
+    studies = {p.stem for p in (Path(cli.__file__).parents[1] / "studies").glob("*.py") if p.stem != "__init__"}
     assert studies == set(STUDIES) | set(FILE_OUT)
     assert set(COMMANDS) == set(cli.COMMANDS) - {"config"}  # config show prints to stdout only
 
@@ -86,14 +88,14 @@ def test_every_program_is_covered():
 @pytest.mark.parametrize("program", PROGRAMS, ids=[p[1] for p in PROGRAMS])
 def test_output_folder_faults_refused_before_any_work(program, fault, tmp_path, capsys, monkeypatch):
     kind, name, argv = program
-    from experiments import build
+    from experiments.runtime import build
 
     def work(*a, **kw):  # the first computation of every program: the reference's IK, or validate's comparison
         raise AssertionError("the work began before --out was checked")
 
     for target, attr in ((build, "build"), (build, "make_ref")):
         monkeypatch.setattr(target, attr, work)
-    monkeypatch.setattr("experiments.validate.compare", work)
+    monkeypatch.setattr("experiments.commands.validate.compare", work)
     _, out, setup, reason = fault
     (tmp_path / "in").mkdir()
     (tmp_path / "in" / "l.csv").write_text("t,q_1,u_1\n0,0,0\n")
@@ -104,9 +106,9 @@ def test_output_folder_faults_refused_before_any_work(program, fault, tmp_path, 
     t0 = time.perf_counter()
     rc, err = _run(kind, name, [a.replace("{d}", str(tmp_path)) for a in argv] + ["--out", out], capsys)
     assert "Traceback" not in err, err
-    assert rc == safety.EXIT_USAGE, err
+    assert rc == errors.EXIT_USAGE, err
     line = err.strip().splitlines()[-1]
-    prog = f"hydrojax {argv[0]}" if kind == "command" else cli.study_prog(name)
+    prog = f"hydrojax {argv[0]}" if kind == "command" else session.study_prog(name)
     assert line.startswith(f"{prog}: --out {out}: "), line
     assert __import__("re").search(reason, line), line
     after = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
@@ -122,11 +124,11 @@ def test_a_study_whose_out_is_a_file(fault, tmp_path, capsys):
            "locked": tmp_path / "dir" / "rows.json"}[fault]
     if fault == "locked":
         (tmp_path / "dir" / ".rows.json.lock").write_text(json.dumps(
-            {"pid": os.getpid(), "host": socket.gethostname(), "command": cli.study_prog("bench_grad")}))
+            {"pid": os.getpid(), "host": socket.gethostname(), "command": session.study_prog("bench_grad")}))
     rc, err = _run("study", "bench_grad", ["--out", str(out)], capsys)
     assert rc == 2 and "Traceback" not in err, err
     line = err.strip().splitlines()[-1]
-    assert line.startswith(f"{cli.study_prog('bench_grad')}: --out {out if fault != 'locked' else out.parent}"), line
+    assert line.startswith(f"{session.study_prog('bench_grad')}: --out {out if fault != 'locked' else out.parent}"), line
     assert {"is-a-folder": "is a folder", "under-a-file": "exists and is not a folder",
             "locked": "in use by another run (python -m experiments.studies.bench_grad"}[fault] in line
 
@@ -147,10 +149,10 @@ def test_simulate_log_checked_with_the_out_folder(fault, tmp_path, capsys):
 def test_strict_json_everywhere_in_the_sources():
     """No JSON written by hand: every ``json.dump`` / ``json.dumps`` in the package either goes to
     a parent process (the bench's and studies' child lines, read by ``json.loads``) or is strict
-    (``allow_nan=False``); files go through ``safety.write_json`` (strict, ``non_finite``)."""
+    (``allow_nan=False``); files go through ``files.write_json`` (strict, ``non_finite``)."""
     import ast
 
-    root = cli.Path(cli.__file__).resolve().parents[1]
+    root = Path(cli.__file__).resolve().parents[2]
     loose = []
     for path in [*root.glob("experiments/**/*.py"), *root.glob("tuning/*.py"), *root.glob("hydrojax/**/*.py")]:
         tree = ast.parse(path.read_text())
@@ -163,6 +165,6 @@ def test_strict_json_everywhere_in_the_sources():
                     loose.append(f"{path.relative_to(root)}:{node.lineno}")
     # the allowed ones: child -> parent lines, the lock file (pid, host, dates), the TOML writer's strings,
     # a checkpoint's state (numbers of the optimiser, read back by json.loads)
-    allowed_files = {"experiments/bench.py", "experiments/studies/bench_grad.py", "experiments/studies/runtimes.py", "experiments/safety.py",
-                     "experiments/config.py", "tuning/optimise.py", "experiments/tune.py"}
+    allowed_files = {"experiments/commands/bench.py", "experiments/studies/bench_grad.py", "experiments/studies/runtimes.py", "experiments/runtime/files.py",
+                     "experiments/runtime/config.py", "experiments/runtime/toml_writer.py", "experiments/lab/bench_children.py", "tuning/solvers/optimise.py", "experiments/commands/tune.py"}
     assert [x for x in loose if x.split(":")[0] not in allowed_files] == []

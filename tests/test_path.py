@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 
 from cases import q_nominal
-from experiments import build, config
+from experiments.runtime import build, config
 from hydrojax.arm import default_arm
 from hydrojax.path import PathError, hermite, make_path_reference, read_path_csv, segments_path
 from hydrojax.task import CircleTask, ik_residual, revolutions_for
 
-CONFIGS = build.__file__.rsplit("/", 1)[0] + "/configs"
+CONFIGS = build.__file__.rsplit("/", 2)[0] + "/configs"
 
 
 def _csv(tmp_path, text, name="p.csv"):

@@ -39,7 +39,7 @@ RTOL = 1e-12  # [-] of each field's largest magnitude over the run
 def _inputs(plant: str):
     """(model, gains, q_d, rcfg) of the circle's first PERIODS periods on ``plant`` (built from the
     configuration, for --write)."""
-    from experiments import build, config
+    from experiments.runtime import build, config
     from hydrojax.task import revolutions_for
 
     run = build.build(config.load(overrides={"task": {"revolutions": revolutions_for(0.3)}, "plant": PLANTS[plant]}))
@@ -68,7 +68,7 @@ def write():
 
 
 def _load(z, plant: str):
-    from experiments import build, config
+    from experiments.runtime import build, config
     from hydrojax.controllers import Gains
     from hydrojax.rollout import RolloutConfig
     from hydrojax.types import PlantOptions

@@ -86,8 +86,8 @@ def test_ctrl_c_keeps_the_finished_chunks_only_when_interruptible():
 def test_sample_is_sample_models_with_its_axes_and_noise_keys():
     """``plants.sample`` gives the plants of ``sample_models``, their factors (plant i's leaf is
     its factor times the nominal one), ``batch_axes`` and ``plant_keys`` of the noise key."""
-    from experiments import build
-    from experiments import config as config_mod
+    from experiments.runtime import build
+    from experiments.runtime import config as config_mod
 
     model = build.make_model(config_mod.load(None))
     spec = plants.parse_spec({})

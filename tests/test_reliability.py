@@ -22,9 +22,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import cli, safety
+from experiments.commands import cli
+from experiments.runtime import errors, files
 from hydrojax.controllers import Gains
-from tuning import interrupt, optimise
+from tuning import interrupt
+from tuning.solvers import optimise
 
 TARGET = Gains(jnp.array([1.0, -2.0, 0.5]), jnp.array([0.3, 0.0, -1.0]), jnp.array([2.0, 1.0, -0.5]))
 
@@ -170,7 +172,7 @@ def fake_command(monkeypatch):
 
 def test_cli_maps_outcomes_to_exit_codes(fake_command, capsys):
     def interrupted(argv):
-        safety.set_interrupt_hint(lambda: "resume with: hydrojax fake --resume")
+        errors.set_interrupt_hint(lambda: "resume with: hydrojax fake --resume")
         raise KeyboardInterrupt
 
     fake_command.main = interrupted
@@ -178,7 +180,7 @@ def test_cli_maps_outcomes_to_exit_codes(fake_command, capsys):
     assert capsys.readouterr().err.strip() == "hydrojax fake: interrupted; resume with: hydrojax fake --resume"
 
     def stopped(argv):
-        raise safety.Interrupted("stopped after iteration 3; resume with ...")
+        raise errors.Interrupted("stopped after iteration 3; resume with ...")
 
     fake_command.main = stopped
     assert cli.main(["fake"]) == 130
@@ -202,13 +204,13 @@ def test_cli_maps_outcomes_to_exit_codes(fake_command, capsys):
 
 
 def test_user_errors_names_file_and_reason(tmp_path):
-    with pytest.raises(safety.UserError, match=r"^--gains: .*nope\.json: No such file"):
-        with safety.user_errors("--gains"):
+    with pytest.raises(errors.UserError, match=r"^--gains: .*nope\.json: No such file"):
+        with errors.user_errors("--gains"):
             open(tmp_path / "nope.json")
     with pytest.raises(ValueError) as exc:
-        with safety.user_errors():
+        with errors.user_errors():
             raise ValueError("x: bad\n   value")
-    assert isinstance(exc.value, safety.UserError) and str(exc.value) == "x: bad value"
+    assert isinstance(exc.value, errors.UserError) and str(exc.value) == "x: bad value"
 
 
 # --- the output folder -----------------------------------------------------------------------
@@ -220,55 +222,55 @@ def _dead_pid():
 
 
 def test_lock_refuses_a_live_run_and_takes_over_a_stale_one(tmp_path):
-    lock = tmp_path / safety.LOCK_NAME
-    with safety.locked_out(tmp_path, "tune"):
+    lock = tmp_path / files.LOCK_NAME
+    with files.locked_out(tmp_path, "tune"):
         assert json.loads(lock.read_text())["pid"] == os.getpid()
-        with pytest.raises(safety.UserError, match=r"--out .*in use by another run \(hydrojax tune, pid"):
-            with safety.locked_out(tmp_path, "simulate"):
+        with pytest.raises(errors.UserError, match=r"--out .*in use by another run \(hydrojax tune, pid"):
+            with files.locked_out(tmp_path, "simulate"):
                 pass
     assert not lock.exists()
     lock.write_text(json.dumps({"pid": _dead_pid(), "host": socket.gethostname(), "command": "tune"}))
-    with safety.locked_out(tmp_path, "tune"):  # stale: taken over
+    with files.locked_out(tmp_path, "tune"):  # stale: taken over
         assert json.loads(lock.read_text())["pid"] == os.getpid()
     assert not lock.exists()
     lock.write_text("garbage")  # unreadable: taken over
-    with safety.locked_out(tmp_path, "tune"):
+    with files.locked_out(tmp_path, "tune"):
         pass
     lock.write_text(json.dumps({"pid": 1, "host": "another-host", "command": "tune"}))
-    with pytest.raises(safety.UserError, match="on another-host"):
-        with safety.locked_out(tmp_path, "tune"):
+    with pytest.raises(errors.UserError, match="on another-host"):
+        with files.locked_out(tmp_path, "tune"):
             pass
 
 
 def test_out_folder_checked(tmp_path):
     (tmp_path / "f").write_text("")
-    with pytest.raises(safety.UserError, match="exists and is not a folder"):
-        safety.prepare_out(tmp_path / "f")
-    with pytest.raises(safety.UserError, match="cannot create the folder"):
-        safety.prepare_out(tmp_path / "f" / "sub")
-    assert safety.prepare_out(tmp_path / "a" / "b").is_dir()
+    with pytest.raises(errors.UserError, match="exists and is not a folder"):
+        files.prepare_out(tmp_path / "f")
+    with pytest.raises(errors.UserError, match="cannot create the folder"):
+        files.prepare_out(tmp_path / "f" / "sub")
+    assert files.prepare_out(tmp_path / "a" / "b").is_dir()
 
 
 # --- atomic, strict outputs ------------------------------------------------------------------
 
 def test_write_json_is_strict_and_lists_the_non_finite(tmp_path):
     p = tmp_path / "r.json"
-    bad = safety.write_json(p, {"a": float("nan"), "b": [1.0, np.inf, np.float32(2.5)], "c": {"d": np.array([1.0, -np.inf])},
+    bad = files.write_json(p, {"a": float("nan"), "b": [1.0, np.inf, np.float32(2.5)], "c": {"d": np.array([1.0, -np.inf])},
                                 "e": np.int64(3), "f": jnp.asarray(0.5)})
     doc = json.loads(p.read_text(), parse_constant=lambda c: pytest.fail(f"{c} in strict JSON"))
     assert doc == {"a": None, "b": [1.0, None, 2.5], "c": {"d": [1.0, None]}, "e": 3, "f": 0.5,
-                   safety.NON_FINITE_KEY: ["a", "b[1]", "c.d[1]"]}
+                   files.NON_FINITE_KEY: ["a", "b[1]", "c.d[1]"]}
     assert bad == ["a", "b[1]", "c.d[1]"]
     assert oct(p.stat().st_mode & 0o777) != "0o600"  # not the temporary file's private mode
 
 
 def test_failed_write_leaves_the_old_file(tmp_path):
     p = tmp_path / "r.json"
-    safety.write_json(p, {"v": 1})
+    files.write_json(p, {"v": 1})
     with pytest.raises(TypeError):
-        safety.write_json(p, {"v": object()})
+        files.write_json(p, {"v": object()})
     with pytest.raises(RuntimeError):
-        with safety.atomic_path(p) as tmp:
+        with files.atomic_path(p) as tmp:
             tmp.write_text("half")
             raise RuntimeError("interrupted in the middle")
     assert json.loads(p.read_text())["v"] == 1
@@ -276,7 +278,7 @@ def test_failed_write_leaves_the_old_file(tmp_path):
 
 
 def test_figures_written_atomically(tmp_path):
-    from experiments import figures
+    from experiments.runtime import figures
 
     path = figures.loss_curve([3.0, 2.0, 1.0], tmp_path / "loss.png")
     assert open(path, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
@@ -284,16 +286,16 @@ def test_figures_written_atomically(tmp_path):
 
 
 def test_memory_check_names_the_size():
-    with pytest.raises(safety.UserError, match=r"task: needs about 2 GB of arrays, more than the 1 GB .*; shorten"):
-        safety.check_memory(2e9, "task", "shorten it", available=10**9)
-    safety.check_memory(1e8, "task", "shorten it", available=10**9)
+    with pytest.raises(errors.UserError, match=r"task: needs about 2 GB of arrays, more than the 1 GB .*; shorten"):
+        errors.check_memory(2e9, "task", "shorten it", available=10**9)
+    errors.check_memory(1e8, "task", "shorten it", available=10**9)
 
 
 # --- the Python API's physical inputs -----------------------------------------------------------
 
 def test_payload_checks_of_the_python_api(builtin_urdf):
     import hydrojax
-    from hydrojax.urdf import URDFError
+    from hydrojax.io.urdf import URDFError
 
     for bad, pattern in (([np.nan, 0.0, 0.0], "payload_p: expected 3 finite numbers"), ((1.0, 2.0), "payload_p"),
                          ("abc", "payload_p")):
@@ -313,7 +315,7 @@ def test_payload_checks_of_the_python_api(builtin_urdf):
 
 def test_api_and_config_say_the_same_about_a_payload():
     import hydrojax
-    from experiments import config
+    from experiments.runtime import config
 
     with pytest.raises(ValueError) as api:
         hydrojax.default_arm(-5.0)

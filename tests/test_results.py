@@ -83,7 +83,7 @@ def test_a_command_output_becomes_rows_whose_numbers_are_all_that_commands(tmp_p
     of the rendered table is a number of that JSON."""
     import jax
 
-    from experiments import cli
+    from experiments.commands import cli
 
     try:
         assert cli.main(["validate", "--samples", "2", "--out", str(tmp_path / "validate")]) == 0

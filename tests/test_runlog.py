@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from hydrojax.runlog import LogError, columns, read_log, write_log
+from hydrojax.io.runlog import LogError, columns, read_log, write_log
 
 
 def _log(rng, K=20, n=6, pressures=True):
@@ -70,7 +70,7 @@ def test_nan_and_bad_time_are_named(tmp_path):
 
 @pytest.mark.slow
 def test_simulate_writes_a_log_that_identify_reads(tmp_path, capsys):
-    from experiments import cli, simulate
+    from experiments.commands import cli, simulate
 
     log = tmp_path / "run.csv"
     assert simulate.main(["--horizon", "0.05", "--log", str(log), "--out", str(tmp_path / "sim"), "--no-figures"]) == 0

@@ -20,8 +20,9 @@ from pathlib import Path
 import jax
 import pytest
 
-from experiments import cli
-from experiments.safety import LOCK_NAME
+from experiments.commands import cli
+from experiments.runtime import session
+from experiments.runtime.files import LOCK_NAME
 
 SHORT = "[task]\nrevolutions = 0.002\nramp = 0.05\n"
 ROOT = Path(__file__).resolve().parents[1]
@@ -52,10 +53,10 @@ def _last_line(err: str) -> str:
 
 
 def _in_build(sig, gc_callback=False):
-    """A hook on ``experiments.build.build`` (the arm, the task's IK: before any compiling) that sends
+    """A hook on ``experiments.runtime.build.build`` (the arm, the task's IK: before any compiling) that sends
     ``sig``; with ``gc_callback`` from inside a garbage-collector callback (where an exception raised
     by a signal handler is printed and dropped)."""
-    from experiments import build
+    from experiments.runtime import build
 
     real = build.build
 
@@ -99,7 +100,7 @@ def test_a_signal_before_compiling_ends_the_command(command, sig, gc_callback, t
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
 def test_a_signal_while_identify_reads_its_logs_ends_it(sig, tmp_path, capsys, monkeypatch):
-    from hydrojax import runlog
+    from hydrojax.io import runlog
 
     def read_log(*a, **kw):
         _send(sig)
@@ -120,7 +121,7 @@ def test_a_signal_while_identify_reads_its_logs_ends_it(sig, tmp_path, capsys, m
 def test_a_signal_in_stability_s_margins_figure_keeps_the_report_whole(sig, tmp_path, capsys, monkeypatch):
     import json
 
-    from experiments import stability
+    from experiments.commands import stability
 
     def margins_figure(*a, **kw):
         _send(sig)
@@ -145,7 +146,7 @@ def test_a_signal_in_simulate_s_figures_keeps_the_results_whole(sig, tmp_path, c
     """Late: the results are written, the figures are not (none half-written)."""
     import json
 
-    from experiments import figures
+    from experiments.runtime import figures
 
     def errors(*a, **kw):
         _send(sig)
@@ -171,7 +172,7 @@ def test_a_signal_while_the_program_starts_ends_it_cleanly(command, sig, tmp_pat
     exit status, one line, nothing written but the folder."""
     (tmp_path / "c.toml").write_text(SHORT)
     out = tmp_path / "o"
-    p = subprocess.Popen([sys.executable, "-m", "experiments.cli", command, "--config", str(tmp_path / "c.toml"),
+    p = subprocess.Popen([sys.executable, "-m", "experiments.commands.cli", command, "--config", str(tmp_path / "c.toml"),
                           "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          env={**os.environ, "HYDROJAX_CACHE_DIR": ""})
     time.sleep(1.0)
@@ -195,11 +196,11 @@ def test_an_interrupt_a_library_turned_into_its_own_error_is_an_interrupt(sig, c
         except KeyboardInterrupt as err:
             raise ImportError("numpy._core.multiarray failed to import") from err
 
-    rc = cli.run_main("hydrojax simulate", main, [])
+    rc = session.run_main("hydrojax simulate", main, [])
     assert rc == CODE[sig] and _last_line(capsys.readouterr().err).startswith("hydrojax simulate: "), rc
 
     def buggy(argv):
         raise ImportError("a real bug")
 
     with pytest.raises(ImportError, match="a real bug"):
-        cli.run_main("hydrojax simulate", buggy, [])
+        session.run_main("hydrojax simulate", buggy, [])

@@ -11,7 +11,8 @@ import pytest
 from hydrojax.task import revolutions_for
 
 from cases import circle_case, q_nominal, two_joint_case
-from hydrojax import hydraulics, integrators, nonlinearities, stability
+from hydrojax import hydraulics, integrators, nonlinearities
+from hydrojax.analysis import stability
 from hydrojax.dynamics import mass_matrix
 from hydrojax.rollout import RolloutConfig, rollout_jit
 from hydrojax.types import PlantOptions, PlantState
@@ -108,7 +109,7 @@ def test_margin_gradient_matches_central_differences(small):
 
 @pytest.mark.slow
 def test_stability_command_rejects_bad_gains_file(tmp_path, capsys):
-    from experiments import cli
+    from experiments.commands import cli
 
     bad = tmp_path / "gains.json"
     bad.write_text("{not json")
@@ -257,15 +258,15 @@ def test_delay_blocks_reproduce_the_period_map(small):
 
 @pytest.mark.slow
 def test_certificate_study_rejects_bad_arguments(capsys, tmp_path):
-    from experiments import cli
+    from experiments.runtime import session
     from experiments.studies import certificate
 
-    prog = cli.study_prog("certificate")
+    prog = session.study_prog("certificate")
     for argv, flag in ((["--n", "0"], "--n"), (["--window", "5"], "--window"), (["--pulse", "0"], "--pulse"),
                        (["--factors", "-1"], "--factors"), (["--at", "nan"], "--at"), (["--horizon", "inf"], "--horizon")):
-        assert cli.run_study("certificate", argv + ["--out", str(tmp_path / "o")]) == 2, argv
+        assert session.run_study("certificate", argv + ["--out", str(tmp_path / "o")]) == 2, argv
         assert capsys.readouterr().err.strip().splitlines()[-1].startswith(f"{prog}: {flag}: "), argv
-    assert cli.run_study("certificate", ["--gains", str(tmp_path / "none.json"), "--out", str(tmp_path / "o")]) == 2
+    assert session.run_study("certificate", ["--gains", str(tmp_path / "none.json"), "--out", str(tmp_path / "o")]) == 2
     assert "gains file not found" in capsys.readouterr().err
     # the reasons name the evidence: a bounded limit cycle is told from a damped pulse
     assert "limit cycle" in certificate.explain(1.001, False, None, 3.0, growth=2.0)

@@ -27,8 +27,8 @@ from test_controllers import (
 )
 
 from cases import circle_case
-from experiments import build, config
-from experiments.config import ConfigError
+from experiments.runtime import build, config
+from experiments.runtime.config import ConfigError
 from hydrojax.controllers import (
     DEFAULT_ACCEL_FILTER_HZ,
     KINDS,

@@ -18,7 +18,8 @@ from cases import circle_case, two_joint_case
 from hydrojax.arm import default_gains
 from hydrojax.controllers import Gains
 from hydrojax.types import PlantOptions
-from tuning import losses, optimise, params
+from tuning import losses, params
+from tuning.solvers import optimise
 
 K_SHORT = 500  # control periods (0.5 s at L = 1 ms)
 
@@ -180,7 +181,7 @@ def test_params_round_trip_and_bounds_errors():
 
 
 def test_bad_tuning_config_is_a_clear_error():
-    from experiments import build, config
+    from experiments.runtime import build, config
 
     with pytest.raises(config.ConfigError, match=r"tuning\.lo\.m_bar: bounds must be finite and > 0"):
         config.load(overrides={"tuning": {"lo": {"m_bar": -1.0}}})
@@ -339,7 +340,7 @@ def test_robust_objective_gradient_matches_central_differences(run):
     (active: target below the loop's ρ) + the price of the held joints' integral rate: reverse mode
     against central differences (float64). The nominal term is the
     tracking loss checked above, left out here (a zero) to keep the program small."""
-    from hydrojax import stability
+    from hydrojax.analysis import stability
     from tuning import plants
     from tuning import robust
 

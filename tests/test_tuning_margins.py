@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from cases import two_joint_case
-from hydrojax import margins, stability
+from hydrojax.analysis import response, smooth_margins, stability
 from hydrojax.controllers import Gains
 from tuning import losses, robust
 
@@ -17,13 +17,13 @@ from tuning import losses, robust
 def setup():
     case = two_joint_case(600)
     ops = stability.operating_points(case.model, case.ref.q_d, case.rcfg, 2)
-    f = jnp.asarray(margins.frequency_grid(case.rcfg.L, per_decade=40))
+    f = jnp.asarray(response.frequency_grid(case.rcfg.L, per_decade=40))
     return case, ops, f
 
 
 # one program for every call of _pm with arrays of the same shapes (a jit of a new lambda per call
 # traced and compiled the margins anew each time)
-_pm_program = jax.jit(margins.phase_margins_smooth, static_argnames=("cfg",))
+_pm_program = jax.jit(smooth_margins.phase_margins_smooth, static_argnames=("cfg",))
 
 
 def _pm(case, ops, f, gains):
@@ -63,7 +63,7 @@ def test_gains_short_of_the_phase_margin_target_cost_more_than_inside_it(setup):
     pays the hinge, the one inside pays (almost) none, and tracking loss plus hinge ranks the
     violating set above the one inside."""
     case, ops, f = setup
-    gm = jax.jit(lambda g: margins.gain_margins_smooth(case.model, g, case.rcfg, ops, f)[0])
+    gm = jax.jit(lambda g: smooth_margins.gain_margins_smooth(case.model, g, case.rcfg, ops, f)[0])
     short = case.gains
     assert _pm(case, ops, f, short).min() < 45.0
     scale = 1.0
@@ -98,7 +98,7 @@ def test_per_joint_targets_at_the_gains_own_margins_cost_softplus_zero_each(setu
     gains' own smooth margins: every hinge sits at its knee, softplus(0)·width = log 2 each; a
     gain set that loses phase margin on one joint costs more."""
     case, ops, f = setup
-    pm, (gm, _) = jax.jit(lambda g: margins.phase_and_gain_margins_smooth(case.model, g, case.rcfg, ops, f))(case.gains)
+    pm, (gm, _) = jax.jit(lambda g: smooth_margins.phase_and_gain_margins_smooth(case.model, g, case.rcfg, ops, f))(case.gains)
     assert np.all(np.isfinite(pm)) and np.all(np.isfinite(gm))
     pen = jax.jit(lambda g: robust.loop_margin_penalty(case.model, g, case.rcfg, ops, f, pm, gm, 1.0)[0])
     np.testing.assert_allclose(float(pen(case.gains)), 2 * case.model.n * np.log(2.0), rtol=1e-9)

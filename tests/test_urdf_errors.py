@@ -17,7 +17,7 @@ import random_urdf as ru
 
 @pytest.fixture
 def URDFError():
-    from hydrojax.urdf import URDFError
+    from hydrojax.io.urdf import URDFError
 
     assert issubclass(URDFError, ValueError)
     return URDFError

@@ -12,11 +12,10 @@ import dataclasses
 import functools
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import build, config
+from experiments.runtime import build, config
 from hydrojax.controllers import feedforward, with_ff
 from hydrojax.rollout import carries_at, rollout_jit
 from hydrojax.task import Reference

@@ -12,7 +12,7 @@ signal power for a given peak). The sum is faded in and out with the quintic smo
 Amplitude per joint: the largest with the peak excursion within ``range_fraction`` of the room
 to the nearer joint limit and the peak speed within ``speed_fraction`` of the no-load speed (the
 valve fully open; the rest of the valve is left to the controller's feedback). The caller checks
-the valve currents on a simulation and scales down (``experiments.excite``).
+the valve currents on a simulation and scales down (``experiments.commands.excite``).
 """
 
 from __future__ import annotations
@@ -69,3 +69,18 @@ def amplitudes(x, L: float, q_c, q_min, q_max, v_max, range_fraction: float, spe
         raise ValueError(f"excitation: joint {j + 1} of the pose is at or beyond its limit (no room to move)")
     peak_v = np.max(np.abs(np.diff(x, axis=0)), axis=0) / L
     return np.minimum(range_fraction * room, speed_fraction * np.asarray(v_max) / np.maximum(peak_v, 1e-12))
+
+
+def design(model, q_c, L: float, duration: float, f_min: float = 0.2, f_max: float = 2.0,
+           range_fraction: float = 0.3, speed_fraction: float = 0.2):
+    """The multi-sine experiment around the pose q_c (n,) [rad or m] (module doc):
+    t (K+1,) [s], q_d (K+1, n) joint references, amplitudes (n,), unit signals x (K+1, n) and the
+    joints' frequencies [Hz]. ValueError for a band or duration that cannot excite every joint."""
+    from hydrojax.hydraulics import no_load_speed
+
+    K = int(round(duration / L))
+    t, x, freqs = multisine(K, L, model.n, f_min, f_max, fade=1.0)
+    q_c = np.asarray(q_c, float)
+    amp = amplitudes(x, L, q_c, np.asarray(model.body.q_min), np.asarray(model.body.q_max),
+                            np.asarray(no_load_speed(model.hyd)), range_fraction, speed_fraction)
+    return t, q_c + amp * x, amp, x, freqs

@@ -10,7 +10,7 @@ Two ways to differentiate a closed-loop rollout with respect to P parameters:
 ``auto`` takes forward mode up to ``FWD_MAX_PARAMS`` parameters, where 1 + 0.55 P stays below the
 reverse cost, and reverse mode above it (measured by ``python -m experiments.studies.bench_grad``).
 
-``value_and_grad(loss_fn, mode)`` has the contract of ``tuning.optimise.value_and_grad``:
+``value_and_grad(loss_fn, mode)`` has the contract of ``tuning.solvers.optimise.value_and_grad``:
 ``loss_fn(θ, *args) -> (loss, aux)`` (args not differentiated, e.g. the iteration of a loss that
 resamples its plants); returns (jit-compiled (θ, *args) → ((loss, aux), grad), traces) with the
 non-finite gradient entries zeroed (a dict aux gets their count as 'grad_nonfinite'),

@@ -25,6 +25,7 @@ import math
 
 import numpy as np
 
+Z95 = 1.959963984540054  # the standard normal's two-sided 95 % quantile
 MIN_WINDOWS_PER_PARAM = 2.0  # below B = 2p the window sandwich is too noisy to use (rank ≤ B − 1)
 SLOPPY = 0.9  # |correlation| above this: the pair is reported as the combination the data determine
 MAX_LAG = 200  # [samples] longest lag of the autocorrelation (the correlation times measured: 17-200)
@@ -119,7 +120,6 @@ def sloppy_pairs(cov, theta, labels, nominals, finite, threshold: float = SLOPPY
     the larger in magnitude is +1), its estimate relative to the nominal product, the 95 % factor of that
     product, and the 95 % factor along the undetermined direction. cov (p, p) of the log-factors
     theta (p,); finite (p,) bool: parameters with a finite variance."""
-    from tuning.identify import Z95
 
     cov = np.asarray(cov)
     d = np.sqrt(np.maximum(np.diag(cov), 1e-300))

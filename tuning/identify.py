@@ -3,7 +3,7 @@ open-loop replay of the logged currents (multiple shooting), with Gauss-Newton i
 
 Model: the plant stage of the rollout, ``hydrojax.plant.valve_input`` then
 ``hydrojax.integrators.advance`` once per control period inside ``lax.scan``, driven by the
-logged valve currents u_k (open loop: no controller). The log (``hydrojax.runlog``) is cut into
+logged valve currents u_k (open loop: no controller). The log (``hydrojax.io.runlog``) is cut into
 windows of W periods (multiple shooting); each window starts from the logged state at its first
 row and predicts the next W rows:
 
@@ -69,6 +69,7 @@ from hydrojax.dynamics import inverse_dynamics
 from hydrojax.hydraulics import saturate_current
 from hydrojax.types import Model, PlantOptions, PlantState
 from tuning import ident_stats
+from tuning.ident_stats import Z95
 from tuning.plants import get_leaf, map_plants, set_leaf
 
 # name -> (Model paths scaled together, per joint?, PlantOptions flag that must be on or None)
@@ -84,7 +85,6 @@ PARAMS = {
     "payload": ((("body", "payload_mass"),), False, None),
 }
 DEFAULT_NAMES = tuple(PARAMS)
-Z95 = 1.959963984540054
 
 
 @dataclasses.dataclass(frozen=True)

@@ -22,7 +22,7 @@ receives signals; in other threads both helpers do nothing. A loop that is not u
 
 SIGTERM is handled as Ctrl-C everywhere (``SIGNALS``); ``received()`` says which signal came, so
 that a command exits 130 for SIGINT and 143 for SIGTERM. Under ``handled()`` (every command, from
-``experiments.cli.run_main``) both raise ``KeyboardInterrupt`` outside ``watching()``, and one that
+``experiments.runtime.session.run_main``) both raise ``KeyboardInterrupt`` outside ``watching()``, and one that
 lands where Python cannot raise it (a garbage-collector callback, a ``__del__``: printed and
 dropped as "Exception ignored") is sent again, to land in the code that was running.
 """

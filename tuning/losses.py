@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hydrojax.metrics import pose_errors, tool_errors
+from hydrojax.analysis.metrics import pose_errors, tool_errors
 from hydrojax.rollout import RolloutConfig, rollout
 from hydrojax.task import Reference
 

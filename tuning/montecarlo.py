@@ -23,9 +23,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hydrojax import stability
+from hydrojax.analysis import stability
 from hydrojax.dynamics import tool_position
-from hydrojax.metrics import cycle_init, cycle_threshold, cycle_update, cycle_verdict
+from hydrojax.analysis.metrics import cycle_init, cycle_threshold, cycle_update, cycle_verdict
 from hydrojax.rollout import (BLOCK, GUARDS, blocked_scan, control_period, describe_trip, feedforward_currents,
                              initial_carry, pad_periods)
 from hydrojax.sensors import noise_row
@@ -66,7 +66,7 @@ class StudyConfig:
 
 
 class Metrics(NamedTuple):
-    """Per plant (a batch adds a leading axis): Table-1 errors in mm, as ``hydrojax.metrics.table1``."""
+    """Per plant (a batch adds a leading axis): Table-1 errors in mm, as ``hydrojax.analysis.metrics.table1``."""
 
     rms: jax.Array  # (3,) [mm] RMS tool error X, Y, Z over the K periods
     max: jax.Array  # (3,) [mm] max |tool error| X, Y, Z
@@ -75,7 +75,7 @@ class Metrics(NamedTuple):
     diverged_at: jax.Array  # () int, first diverged period or K
     tripped: jax.Array  # (len(rollout.GUARDS), n) bool: guard × joint of the first diverged period
     joint_max: jax.Array  # (n,) [rad or m] max |q_d − q| per joint (the tracking-error guard's measure, exact encoder)
-    cycles: object = None  # hydrojax.metrics.CycleStats of the joint error (limit cycle or divergence)
+    cycles: object = None  # hydrojax.analysis.metrics.CycleStats of the joint error (limit cycle or divergence)
 
 
 def plant_metrics(model: Model, gains, q_d, p_d, rcfg, key, noise: bool = True, ff=None) -> Metrics:
@@ -230,11 +230,11 @@ def cast(tree, dtype):
     return jax.tree.map(lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.result_type(x), jnp.floating) else x, tree)
 
 
-# --- the stability certificate of each plant (``hydrojax.stability``, vmapped) --------------------
+# --- the stability certificate of each plant (``hydrojax.analysis.stability``, vmapped) --------------------
 
 def plants_rho_max(models, axes, gains, q_d, cfg, n_points: int = 32, chunk: int = 64) -> np.ndarray:
     """(N,) worst spectral radius along q_d (K+1, n) of each of N sampled plants
-    (``hydrojax.stability.plant_rho_max``, each plant at its own ``n_points`` operating points),
+    (``hydrojax.analysis.stability.plant_rho_max``, each plant at its own ``n_points`` operating points),
     ``chunk`` plants per compiled call. Host-side."""
     fn = functools.partial(_batched_rho, axes=axes, cfg=cfg, n_points=n_points)
     return plants.map_plants(fn, models, axes, chunk=chunk, shared=(gains, q_d)).out
@@ -243,7 +243,7 @@ def plants_rho_max(models, axes, gains, q_d, cfg, n_points: int = 32, chunk: int
 def plants_rho_and_rate(models, axes, gains, q_d, cfg, n_points: int = 32, chunk: int = 64):
     """((N,) worst spectral radius, (N,) ``stretch_rate``) over q_d (K+1, n) of each of N sampled
     plants, both verdicts from one batch of Jacobians per plant
-    (``hydrojax.stability.plant_rho_and_rate``; as ``plants_rho_max`` otherwise). Host-side."""
+    (``hydrojax.analysis.stability.plant_rho_and_rate``; as ``plants_rho_max`` otherwise). Host-side."""
     fn = functools.partial(_batched_rho_and_rate, axes=axes, cfg=cfg, n_points=n_points)
     return plants.map_plants(fn, models, axes, chunk=chunk, shared=(gains, q_d)).out
 

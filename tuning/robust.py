@@ -15,7 +15,7 @@ plant-steps per plant, forward and reverse. Over the batch of B plants (``risk_m
     risk = τ·log mean_b exp(loss_b/τ)             (risk = "entropic", the default: a soft maximum)
     risk = max_b loss_b                           (risk = "max")
 
-The gains are the unconstrained θ of ``tuning.params``; ``tuning.optimise.optimise`` steps them.
+The gains are the unconstrained θ of ``tuning.params``; ``tuning.solvers.optimise.optimise`` steps them.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from typing import Literal, NamedTuple, get_args
 import jax
 import jax.numpy as jnp
 import numpy as np
-from hydrojax.stability import DEFAULT_POINTS
+from hydrojax.analysis.stability import DEFAULT_POINTS
 from tuning import plants
 from tuning.losses import start_states, training_plant, windowed_loss
 from tuning.losses import windows as windows_of
@@ -69,11 +69,11 @@ class RobustConfig:
         spectral radius]: the hinge's weight above the target (close to a hard constraint);
     margin_width: the hinge's softplus width in spectral radius (inactive ~5 widths below target);
     margin_points: operating points of the hinge along the task, the certificate's
-        (``hydrojax.stability.DEFAULT_POINTS``), so that the stated margin holds where it is reported;
+        (``hydrojax.analysis.stability.DEFAULT_POINTS``), so that the stated margin holds where it is reported;
     integral_weight [loss per e-fold]: the price of each held joint's integral rate
         (``integral_price``, ``held_joints``), 0 to leave it out;
     pm_target_deg, gm_target_db: the loop margins an engineer signs off, per joint (the loop
-        broken at its valve current, the others closed; ``hydrojax.margins``): phase margin at
+        broken at its valve current, the others closed; ``hydrojax.analysis.margins``): phase margin at
         every gain crossover ≥ pm_target_deg [deg], gain margin at every phase crossover ≥
         gm_target_db [dB], at ``loop_margin_points`` operating points of the nominal loop;
         loop_margin_weight [loss per deg or dB]: the hinges' weight below target (0: left out;
@@ -152,7 +152,7 @@ class RobustSpec(NamedTuple):
     ``tuning.losses.start_states`` of the start gains on that plant), or None (at rest);
     rcfg: loop choices for the sampled plants (their nonlinearities on); risk, alpha: 'mean' |
     'cvar' | 'max' over the batch; w_risk: weight of that risk term; ops: stability operating
-    points of the nominal plant (``hydrojax.stability.operating_points``) and margin_rcfg its loop
+    points of the nominal plant (``hydrojax.analysis.stability.operating_points``) and margin_rcfg its loop
     choices; margin_factor: the
     factor κ on m̄ at which the loop must still be stable (the stated gain margin); rho_target:
     spectral radius it must stay below there; w_margin: [loss per unit ρ] weight of the hinge;
@@ -197,17 +197,17 @@ def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = Robu
     action of the joints the task holds still (``held_joints``) against the start gains ``gains0``
     (required when rc.integral_weight > 0 and a joint is held). plants_batch: (models, axes) to
     train on instead of the draws from ``uncertainty`` (e.g. ``tuning.posterior.draws``)."""
-    from hydrojax import margins, stability
+    from hydrojax.analysis import response, smooth_margins, stability
 
     K = ref.q_d.shape[0] - 1
     loop_on = rc.loop_margin_weight > 0
     loop_ops = stability.operating_points(model, ref.q_d, rcfg, rc.loop_margin_points) if loop_on else None
-    f_hz = jnp.asarray(margins.frequency_grid(rcfg.L)) if loop_on else None
+    f_hz = jnp.asarray(response.frequency_grid(rcfg.L)) if loop_on else None
     pm_t, gm_t = rc.pm_target_deg, rc.gm_target_db
     if loop_on and rc.loop_margin_floor == "start":
         if gains0 is None:
             raise ValueError("loop_margin_floor = 'start' needs the start gains (make_spec's gains0)")
-        pm0, (gm0, _) = jax.jit(lambda g: margins.phase_and_gain_margins_smooth(model, g, rcfg, loop_ops, f_hz))(gains0)
+        pm0, (gm0, _) = jax.jit(lambda g: smooth_margins.phase_and_gain_margins_smooth(model, g, rcfg, loop_ops, f_hz))(gains0)
         pm_t, gm_t = (jnp.minimum(t, jnp.where(jnp.isfinite(m), m, t)) for t, m in ((pm_t, pm0), (gm_t, gm0)))
     length = min(int(round(rc.window_s / rcfg.L)), K)
     skip = min(int(round(skip_s / rcfg.L)), length - 1)
@@ -237,8 +237,8 @@ def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = Robu
 
 def margin_penalty(model, gains, rcfg, ops, factor, rho_target, weight, width=MARGIN_WIDTH):
     """(penalty, ρ_smax): ``weight`` · softplus((ρ_smax − ρ_target)/width)·width, ρ_smax the smooth
-    max spectral radius (``hydrojax.stability.margin``) of the loop with m̄ × ``factor``."""
-    from hydrojax import stability
+    max spectral radius (``hydrojax.analysis.stability.margin``) of the loop with m̄ × ``factor``."""
+    from hydrojax.analysis import stability
 
     g = gains._replace(m_bar=gains.m_bar * factor)
     rho = 1.0 - stability.margin(model, g, rcfg, ops)
@@ -249,7 +249,7 @@ def loop_margin_penalty(model, gains, rcfg, ops, f_hz, pm_target_deg, gm_target_
     """(penalty, (pm (n,) [deg], gm (n,) [dB])): ``weight`` · width · Σ_j [softplus((PM*_j − pm_j)/width)
     + softplus((GM*_j − gm_j)/width)], the targets PM* [deg] and GM* [dB] one number or one per
     joint (n,) (a target of 0 leaves that hinge out), pm and gm the smooth per-joint phase and gain margins over
-    the operating points ``ops`` (``hydrojax.margins.phase_and_gain_margins_smooth``: soft-minima,
+    the operating points ``ops`` (``hydrojax.analysis.smooth_margins.phase_and_gain_margins_smooth``: soft-minima,
     so below the smallest margin along the task).
 
     A joint whose gain crossover is not found on the grid counts as a phase margin of 0 (the
@@ -258,9 +258,9 @@ def loop_margin_penalty(model, gains, rcfg, ops, f_hz, pm_target_deg, gm_target_
     −180°, or above the Nyquist frequency, or the response is not finite. Left as "met", a search
     finds those gains (they track by centimetres). A joint without a phase crossover of positive
     gain margin has no gain margin to lose (it counts as met)."""
-    from hydrojax import margins
+    from hydrojax.analysis import smooth_margins
 
-    pm, (gm, _) = margins.phase_and_gain_margins_smooth(model, gains, rcfg, ops, f_hz)
+    pm, (gm, _) = smooth_margins.phase_and_gain_margins_smooth(model, gains, rcfg, ops, f_hz)
     pm_ok = jnp.where(jnp.isfinite(pm), pm, 0.0)
     gm_ok = jnp.where(jnp.isfinite(gm), gm, gm_target_db + 10 * width)
     pen = jnp.sum(jax.nn.softplus((pm_target_deg - pm_ok) / width) * (jnp.asarray(pm_target_deg) > 0))

@@ -28,7 +28,7 @@ import sys
 import time
 from pathlib import Path
 
-from experiments import safety
+from experiments.runtime import errors, files
 
 
 def _cutoffs(text: str) -> list[float]:
@@ -96,12 +96,12 @@ def main(argv=None) -> int:
     ap.add_argument("--horizon", type=float, default=0.0,
                     help="simulated seconds of the task (default 0: the whole task)")
     args = ap.parse_args(argv)
-    from experiments.cli import started, study_prog
+    from experiments.runtime.session import started, study_prog
 
-    safety.number_flag("--m-bar-scale", args.m_bar_scale, above=0.0)
-    safety.int_flag("--seed", args.seed)
+    errors.number_flag("--m-bar-scale", args.m_bar_scale, above=0.0)
+    errors.int_flag("--seed", args.seed)
     with started(study_prog("accel_tdc"), args) as (cfg, out):
-        safety.horizon_flag("--horizon", args.horizon, cfg["controller"]["L"])
+        errors.horizon_flag("--horizon", args.horizon, cfg["controller"]["L"])
         return _run(args, cfg, out)
 
 
@@ -114,17 +114,17 @@ def _run(args, cfg, out: Path) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from experiments import build, config, gains_io, report
-    from hydrojax import metrics
+    from experiments.runtime import build, gains_io, report
+    from hydrojax.analysis import metrics
     from hydrojax.rollout import rollout_jit
     from hydrojax.sensors import noise as plant_noise
 
-    with safety.user_errors():
+    with errors.user_errors():
         run = build.build(cfg)
-    with safety.user_errors("--gains"):
+    with errors.user_errors("--gains"):
         gains = gains_io.gains_for(run, args.gains)
     gains = gains._replace(m_bar=gains.m_bar * args.m_bar_scale)
-    with safety.user_errors("--cutoffs"):
+    with errors.user_errors("--cutoffs"):
         variants = {"tdc (eq. 7)": dataclasses.replace(run.rcfg, controller="tdc")}
         for f_c in args.cutoffs:
             variants[f"accel {f_c:g} Hz"] = dataclasses.replace(run.rcfg, controller="tdc_accel", accel_filter_hz=f_c)
@@ -195,7 +195,7 @@ def _run(args, cfg, out: Path) -> int:
         div = f"  diverged at {r['diverged_at_s']:.2f} s" if r["diverged"] else ""
         print(f"{k:<{width}} | " + " | ".join(f"{x:>{w}.4f}" for x, w in zip(r["chatter_mA"], cw)) + div)
 
-    safety.write_json(out / "results.json", {
+    files.write_json(out / "results.json", {
         "runs": results,
         "paper_table1_mm": report.PAPER_TABLE1,
         "periods": K, "L_s": run.rcfg.L, "m_bar_scale": args.m_bar_scale, "ramp_s": run.task.ramp, "seed": args.seed,
@@ -209,6 +209,6 @@ def _run(args, cfg, out: Path) -> int:
 
 
 if __name__ == "__main__":  # the one error path of the commands
-    from experiments.cli import run_study
+    from experiments.runtime.session import run_study
 
     sys.exit(run_study("accel_tdc"))

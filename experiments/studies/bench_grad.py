@@ -25,8 +25,8 @@ def _one(variant: str, seconds: float, repeat: int) -> dict:
     jax.config.update("jax_enable_x64", True)
     import dataclasses
 
-    from experiments import build, config
-    from experiments.bench import compile_and_time, peak_rss_mb
+    from experiments.runtime import build, config
+    from experiments.lab.hlo import compile_and_time, peak_rss_mb
     from hydrojax.rollout import effective_segment
     from tuning import losses, params
 
@@ -66,24 +66,24 @@ def main(argv=None) -> int:
     if args.child:
         print(json.dumps(_one(args.child, args.seconds, args.repeat)), flush=True)
         return 0
-    from experiments import safety
-    from experiments.cli import study_prog
+    from experiments.runtime import errors, files
+    from experiments.runtime.session import study_prog
 
-    safety.number_flag("--seconds", args.seconds, above=0.0, most=1e6)
-    safety.positive_int("--repeat", args.repeat, most=1000)
-    out = safety.prepare_out_file(args.out, "--out")
+    errors.number_flag("--seconds", args.seconds, above=0.0, most=1e6)
+    errors.positive_int("--repeat", args.repeat, most=1000)
+    out = files.prepare_out_file(args.out, "--out")
     # --out is a JSON file the rows are appended to (the commands' prologue is for an output
     # folder): its folder checked, and the file locked by a lock of its own name beside it
-    with safety.locked_out(out.parent, study_prog("bench_grad"), "--out", lock_name=f".{out.name}.lock"):
+    with files.locked_out(out.parent, study_prog("bench_grad"), "--out", lock_name=f".{out.name}.lock"):
         return _run(args, out)
 
 
 def _run(args, out: Path) -> int:
-    from experiments import safety
+    from experiments.runtime import errors, files
 
     old = []
     if out.exists():  # rows of earlier runs, kept: read before any work
-        with safety.user_errors(f"--out {out}"):
+        with errors.user_errors(f"--out {out}"):
             old = json.loads(out.read_text(encoding="utf-8"))
             if not isinstance(old, list):
                 raise ValueError(f"expected a JSON list of rows, got {type(old).__name__}")
@@ -99,11 +99,11 @@ def _run(args, out: Path) -> int:
             row = json.loads(p.stdout.strip().splitlines()[-1])
         print(json.dumps(row), flush=True)
         rows.append(row)
-    safety.write_text(out, json.dumps(safety.strict(old + rows), indent=2, allow_nan=False) + "\n")
+    files.write_text(out, json.dumps(files.strict(old + rows), indent=2, allow_nan=False) + "\n")
     return 0
 
 
 if __name__ == "__main__":  # the one error path of the commands
-    from experiments.cli import run_study
+    from experiments.runtime.session import run_study
 
     sys.exit(run_study("bench_grad"))

@@ -39,14 +39,14 @@ changes a stretch's RMS by less than e, and a stable one's noise-driven variance
 up over the window, so the study also gives the matrices over the plants outside that band (the
 ones a 12 s simulation can decide). Over the growth stretch the certificate gives two verdicts:
 the worst frozen point (max ρ(A_k) ≥ 1) and the piecewise-frozen product of the maps over the
-stretch (``hydrojax.stability.stretch_rate`` ≥ 1: a perturbation grows over the stretch as a
+stretch (``hydrojax.analysis.stability.stretch_rate`` ≥ 1: a perturbation grows over the stretch as a
 whole). With the valve's play or dead zone on in the sampled plants, a third verdict adds their
-limit cycles (``hydrojax.hunting``, harmonic balance at ``HUNTING_POINTS`` points of the stretch):
+limit cycles (``hydrojax.analysis.hunting``, harmonic balance at ``HUNTING_POINTS`` points of the stretch):
 "with hunting" calls a plant unstable when the worst frozen point is, or when some joint is
 predicted to hunt in a cycle of a count or more. Every disagreement is listed with its ρ, growth ratio,
 outcome and the reason; for every plant the certificate calls unstable over the growth stretch,
 the dominant mode at its worst point and the loop states that carry it (participation factors,
-``hydrojax.stability.participation_factors``).
+``hydrojax.analysis.stability.participation_factors``).
 
     python -m experiments.studies.certificate [--config F] [--gains G] [--n 256] [--factors 1 2] [--out DIR]
 
@@ -61,7 +61,7 @@ import sys
 import time
 from pathlib import Path
 
-from experiments import safety
+from experiments.runtime import errors, files
 
 
 def explain(rho: float, diverged: bool, diverged_at_s, max_mm: float, growth: float | None = None,
@@ -132,13 +132,13 @@ OWN_GROWTH = 2.0  # [-] own-oscillation ratio (``growth_ratios``) that reads as 
 
 
 def window_modes(models, axes, gains, q_d, rcfg, plants, n_points: int, joint_names) -> dict:
-    """plant index → the dominant mode (``hydrojax.stability.dominant_mode``: frequency, the loop
+    """plant index → the dominant mode (``hydrojax.analysis.stability.dominant_mode``: frequency, the loop
     states that carry it) at the worst of ``n_points`` operating points of q_d, for each of
     ``plants``: which state crosses 1 where the certificate says unstable."""
     import jax
     import numpy as np
 
-    from hydrojax import stability
+    from hydrojax.analysis import stability
     from tuning.plants import plant_at
 
     out = {}
@@ -157,10 +157,10 @@ HUNTING_POINTS = 2  # operating points of the stretch for the hunting verdict (t
 def plants_hunting(models, axes, gains, q_d, rcfg, n_points: int = HUNTING_POINTS):
     """(N, n) the predicted valve cycle of each plant's joints [counts] (the largest over
     ``n_points`` operating points of q_d; 0 where the joint does not hunt):
-    ``hydrojax.hunting.hunting`` with the plant flags of ``rcfg``."""
+    ``hydrojax.analysis.hunting.hunting`` with the plant flags of ``rcfg``."""
     import numpy as np
 
-    from hydrojax import hunting, stability
+    from hydrojax.analysis import hunting, stability
     from tuning.plants import n_plants, plant_at
 
     out = np.zeros((n_plants(models, axes), q_d.shape[-1]))
@@ -199,18 +199,18 @@ def main(argv=None) -> int:
     ap.add_argument("--horizon", type=float, default=0.0, help="[s] simulated part of the task (0: all)")
     ap.add_argument("--out", default="out/certificate")
     args = ap.parse_args(argv)
-    from experiments.cli import started, study_prog
+    from experiments.runtime.session import started, study_prog
 
-    safety.positive_int("--n", args.n)
-    safety.int_flag("--points", args.points, least=2, most=100_000)
-    safety.int_flag("--seed", args.seed)
+    errors.positive_int("--n", args.n)
+    errors.int_flag("--points", args.points, least=2, most=100_000)
+    errors.int_flag("--seed", args.seed)
     for f in args.factors:
-        safety.number_flag("--factors", f, above=0.0)
-    safety.number_flag("--at", args.at, above=0.0)
-    safety.number_flag("--window", args.window, least=10.0)
-    safety.number_flag("--pulse", args.pulse, above=0.0)
+        errors.number_flag("--factors", f, above=0.0)
+    errors.number_flag("--at", args.at, above=0.0)
+    errors.number_flag("--window", args.window, least=10.0)
+    errors.number_flag("--pulse", args.pulse, above=0.0)
     with started(study_prog("certificate"), args) as (cfg, outdir):
-        safety.horizon_flag("--horizon", args.horizon, cfg["controller"]["L"])
+        errors.horizon_flag("--horizon", args.horizon, cfg["controller"]["L"])
         return _run(args, cfg, outdir)
 
 
@@ -220,13 +220,13 @@ def _run(args, cfg, outdir: Path) -> int:
     jax.config.update("jax_enable_x64", True)
     import numpy as np
 
-    from experiments import build, config, gains_io
+    from experiments.runtime import build, gains_io
     from tuning import montecarlo as mc
     from tuning import plants
 
-    with safety.user_errors():
+    with errors.user_errors():
         run = build.build(cfg)
-    with safety.user_errors("--gains"):
+    with errors.user_errors("--gains"):
         base = gains_io.gains_for(run, args.gains)
     spec, rcfg = build.montecarlo_setup(run, cfg)
     q_d, p_d = run.ref.q_d, run.ref.p_d
@@ -238,7 +238,7 @@ def _run(args, cfg, outdir: Path) -> int:
     k_pulse = int(round(args.at / rcfg.L))
     K_g = k_pulse + int(round(args.window / rcfg.L))
     if K_g > q_d.shape[0] - 1:
-        raise safety.UserError(f"--at + --window: {args.at + args.window:g} s is longer than the task "
+        raise errors.UserError(f"--at + --window: {args.at + args.window:g} s is longer than the task "
                                f"({(q_d.shape[0] - 1) * rcfg.L:g} s)")
     noise = cfg["montecarlo"]["encoder_noise"]
     out = {"n": args.n, "seed": args.seed, "periods": int(q_d.shape[0] - 1), "points": args.points,
@@ -396,12 +396,12 @@ def _run(args, cfg, outdir: Path) -> int:
         out["total"][t] = {**total[t], "agreement": (total[t]["tp"] + total[t]["tn"]) / n_all}
         print(f"all gain sets vs {t}: agreement {out['total'][t]['agreement']:.3f} over {n_all} plant runs "
               f"(TP {total[t]['tp']} TN {total[t]['tn']} FP {total[t]['fp']} FN {total[t]['fn']})")
-    safety.write_json(outdir / "certificate.json", out, with_provenance=True)
+    files.write_json(outdir / "certificate.json", out, with_provenance=True)
     print(f"wrote {outdir / 'certificate.json'}")
     return 0
 
 
 if __name__ == "__main__":  # the one error path of the commands
-    from experiments.cli import run_study
+    from experiments.runtime.session import run_study
 
     sys.exit(run_study("certificate"))

@@ -60,7 +60,7 @@ import sys
 import time
 from pathlib import Path
 
-from experiments import safety
+from experiments.runtime import errors, files
 
 # identified: the hidden plant's sampled parameters (V_t only through beta_e / V_t, which the
 # replay cannot split: beta_e absorbs it) plus viscous friction; encoder noise is not a dynamic
@@ -108,8 +108,9 @@ def make_tuner(model0, ref, rcfg, gains0, cfg: dict, iterations: int, horizon: s
     optimiser's trace guard raises if one retraced)."""
     import functools
 
-    from experiments import build, config
-    from tuning import grad, objective, optimise, params
+    from experiments.runtime import build, config
+    from tuning import grad, objective, params
+    from tuning.solvers import optimise
 
     tcfg = cfg["tuning"]
     bounds = build.make_bounds(tcfg, gains0)
@@ -135,13 +136,14 @@ def make_tuner(model0, ref, rcfg, gains0, cfg: dict, iterations: int, horizon: s
 
 def logged_run(hidden, gains, ref, rcfg, key, path, pressures: bool, pressure_noise: float, rng_seed):
     """One run of ``gains`` on ``hidden`` along ``ref`` with ``rcfg``, logged as a controller
-    logs it (``hydrojax.runlog``): positions as the encoder saw them (noise from ``key``), valve
+    logs it (``hydrojax.io.runlog``): positions as the encoder saw them (noise from ``key``), valve
     currents, and with ``pressures`` the load pressures plus ``pressure_noise`` [Pa] of Gaussian
     noise (numpy generator of ``rng_seed``). Written to ``path`` (CSV) and read back: the
     ``RunLog``."""
     import numpy as np
 
-    from hydrojax import plant, runlog
+    from hydrojax import plant
+    from hydrojax.io import runlog
     from hydrojax.rollout import rollout_jit
     from hydrojax.sensors import noise as plant_noise
 
@@ -197,9 +199,9 @@ def identification_summary(table: list) -> dict:
 
 
 def evaluate_on(hidden, gain_sets: dict, ref, rcfg, noise) -> dict:
-    """Label → ``hydrojax.metrics.evaluate`` table of each gain set rolled out on ``hidden`` along
+    """Label → ``hydrojax.analysis.metrics.evaluate`` table of each gain set rolled out on ``hidden`` along
     ``ref`` with ``rcfg`` and the (K, n) encoder noise ``noise``."""
-    from hydrojax import metrics
+    from hydrojax.analysis import metrics
 
     return {label: metrics.evaluate(hidden, g, ref, rcfg, noise=noise).table for label, g in gain_sets.items()}
 
@@ -238,7 +240,7 @@ def winner(errors: dict) -> str:
 def summary_text(per_plant: list, meds: dict) -> str:
     """One line per plant (its index, the RMS 3-D error of each gain set, the winner, whether
     tuning on the identified plant beat tuning on the nominal one), then the medians' Table 1."""
-    from experiments import report
+    from experiments.runtime import report
 
     labels = list(meds)
     w = max(12, *(len(k) for k in labels))
@@ -255,9 +257,10 @@ def summary_text(per_plant: list, meds: dict) -> str:
 
 
 def experiment_reference(run, cfg: dict, args):
-    """The ``Reference`` of the designed experiment (``experiments.excite.design`` around
+    """The ``Reference`` of the designed experiment (``tuning.excite.design`` around
     task.q_nominal, --log-horizon seconds, the defaults of ``hydrojax excite``) on the nominal arm."""
-    from experiments import build, excite
+    from tuning import excite
+    from experiments.runtime import build
     from hydrojax.joint_path import JointTask, make_joint_reference
 
     _, q_c = build.make_task(cfg, run.model.n)
@@ -286,7 +289,7 @@ def identify_plant(args, run, rcfg_h, hid, key, i, out, ref_log):
                                            iterations=args.ident_iterations),
                            progress=lambda line: print("  " + line, flush=True))
     except ValueError as err:  # a log too short for one window, a bad window: one line, exit 2
-        raise safety.UserError(f"{' '.join(str(err).split())} (lengthen --log-horizon or shorten --window)") from None
+        raise errors.UserError(f"{' '.join(str(err).split())} (lengthen --log-horizon or shorten --window)") from None
     w["identification"] = time.perf_counter() - t0
     truth = true_values(res, hid, run.model)
     for r in res.table:
@@ -301,13 +304,13 @@ def identify_plant(args, run, rcfg_h, hid, key, i, out, ref_log):
 def guard_on_posterior(model_id, res, gains0, gains1, ref, rcfg, draws: int, seed: int, cert_rcfg=None):
     """(accept, why) of ``tuning.posterior.guard`` for the gains ``gains1`` tuned on the identified
     plant ``model_id`` against the start gains ``gains0``: the certificate of ``gains1`` on
-    ``model_id`` (``hydrojax.stability.analyse``) and both gain sets on ``draws`` plants from the
+    ``model_id`` (``hydrojax.analysis.stability.analyse``) and both gain sets on ``draws`` plants from the
     identification's posterior (``res``) over ``ref`` with the loop choices ``rcfg``, encoder noise
     on; the certificate with ``cert_rcfg`` (default ``rcfg``; hydrojax tune certifies the config's
     loop)."""
     import jax
 
-    from hydrojax import stability
+    from hydrojax.analysis import stability
     from tuning import montecarlo as mc
     from tuning import plants, posterior
 
@@ -415,34 +418,34 @@ def main(argv=None) -> int:
     ap.add_argument("--no-figure", action="store_true", help="no close_loop.png")
     ap.add_argument("--out", default="out/close_loop")
     args = ap.parse_args(argv)
-    from experiments.cli import started, study_prog
+    from experiments.runtime.session import started, study_prog
 
-    safety.int_flag("--plants", args.plants, least=1, most=MAX_PLANTS)
-    safety.int_flag("--seed", args.seed)
-    safety.number_flag("--log-horizon", args.log_horizon, above=0.0)
-    safety.int_flag("--iterations", args.iterations, least=0, most=100_000)
-    safety.int_flag("--window", args.window, least=2)
-    safety.int_flag("--max-windows", args.max_windows, least=0)
-    safety.int_flag("--ident-iterations", args.ident_iterations, least=1, most=100_000)
-    safety.int_flag("--guard-draws", args.guard_draws, least=0, most=4096)
-    safety.number_flag("--pressure-noise", args.pressure_noise, least=0.0)
+    errors.int_flag("--plants", args.plants, least=1, most=MAX_PLANTS)
+    errors.int_flag("--seed", args.seed)
+    errors.number_flag("--log-horizon", args.log_horizon, above=0.0)
+    errors.int_flag("--iterations", args.iterations, least=0, most=100_000)
+    errors.int_flag("--window", args.window, least=2)
+    errors.int_flag("--max-windows", args.max_windows, least=0)
+    errors.int_flag("--ident-iterations", args.ident_iterations, least=1, most=100_000)
+    errors.int_flag("--guard-draws", args.guard_draws, least=0, most=4096)
+    errors.number_flag("--pressure-noise", args.pressure_noise, least=0.0)
     with started(study_prog("close_loop"), args) as (cfg, out):
-        safety.horizon_flag("--horizon", args.horizon, cfg["controller"]["L"])
-        safety.horizon_flag("--log-horizon", args.log_horizon, cfg["controller"]["L"])
+        errors.horizon_flag("--horizon", args.horizon, cfg["controller"]["L"])
+        errors.horizon_flag("--log-horizon", args.log_horizon, cfg["controller"]["L"])
         return _run(args, cfg, out)
 
 
 def _run(args, cfg, out: Path) -> int:
-    from experiments import build
+    from experiments.runtime import build
     from tuning import interrupt
 
     t_all = time.perf_counter()
-    with safety.user_errors():
+    with errors.user_errors():
         run = build.build(cfg)
     if args.horizon > 0:
         run = run._replace(ref=build.truncate(run.ref, args.horizon, run.rcfg.L))
     rcfg_h = build.study_rcfg(run.rcfg, cfg)
-    with safety.user_errors():
+    with errors.user_errors():
         hidden, factors = hidden_plants(run.model, cfg["montecarlo"], args.seed, args.plants)
     print(f"{args.plants} hidden plants: Monte Carlo draws of seed {args.seed}, plant options {rcfg_h.plant}; "
           f"task {float(run.ref.t[-1]):.1f} s, logged runs {args.log_horizon:g} s", flush=True)
@@ -456,8 +459,8 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
     import jax
     import numpy as np
 
-    from experiments import build, gains_io, report
-    from experiments.identify import identified_tables, write_toml
+    from experiments.runtime import build, gains_io, report
+    from experiments.runtime.toml_writer import identified_tables, write_toml
     from hydrojax.arm import DEFAULT_PARAMS, load_params
     from hydrojax.sensors import noise as plant_noise
     from tuning import identify as idf
@@ -480,12 +483,12 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
 
     def write():
         doc["wall_s"] = {**walls, "total": time.perf_counter() - t_all}
-        safety.write_json(out / "results.json", doc, indent=1, with_provenance=True)
+        files.write_json(out / "results.json", doc, indent=1, with_provenance=True)
 
     def stop(during: str, plant: int | None = None) -> int:
         doc["interrupted"] = {"during": during, "plant": plant}
         write()
-        raise safety.Interrupted(f"{doc['plants_done']} of {args.plants} plants done (stopped during {during}); "
+        raise errors.Interrupted(f"{doc['plants_done']} of {args.plants} plants done (stopped during {during}); "
                                  f"partial results in {out / 'results.json'}")
 
     if args.coverage_only:
@@ -571,9 +574,9 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
             return stop(f"the evaluation on plant {i}", i)
         w["evaluation"] = time.perf_counter() - t0
         w["total"] = time.perf_counter() - t_p
-        errors = {k: t["errors_mm"] for k, t in tables.items()}
+        errs_mm = {k: t["errors_mm"] for k, t in tables.items()}
         print(f"every gain set on hidden plant {i}, {float(run.ref.t[-1]):.1f} s of the task (encoder noise on):")
-        print(report.table1(errors, rms_3d=True), flush=True)
+        print(report.table1(errs_mm, rms_3d=True), flush=True)
         entry = {
             "index": i, "factors": fac,
             "identification": {"summary": summ, "parameters": res.table, "not_identified": res.skipped,
@@ -582,8 +585,8 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
                           "evaluations": r_.evaluations, "first_evaluation_s": r_.compile_s, "traces": r_.traces,
                           "wall_s": w[k]}
                       for k, (g, r_) in tuned.items()},
-            "table1_on_hidden": tables, "errors_mm": errors, "winner": winner(errors),
-            "identified_beats_nominal": _value(errors[IDENTIFIED], "rms_3d", None) < _value(errors[NOMINAL], "rms_3d", None),
+            "table1_on_hidden": tables, "errors_mm": errs_mm, "winner": winner(errs_mm),
+            "identified_beats_nominal": _value(errs_mm[IDENTIFIED], "rms_3d", None) < _value(errs_mm[NOMINAL], "rms_3d", None),
             "wall_s": w,
         }
         doc["per_plant"].append(entry)
@@ -591,7 +594,7 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
         doc["plants_done"] = i + 1
         _tally(doc)
         write()
-        print(f"plant {i}: RMS 3-D " + ", ".join(f"{k} {_value(e, 'rms_3d', None):.4f}" for k, e in errors.items())
+        print(f"plant {i}: RMS 3-D " + ", ".join(f"{k} {_value(e, 'rms_3d', None):.4f}" for k, e in errs_mm.items())
               + f" mm; lowest: {entry['winner']}; {w['total']:.0f} s (log {w['log']:.0f}, identification "
               f"{w['identification']:.0f}, tuning {w[IDENTIFIED]:.0f}, evaluation {w['evaluation']:.0f}); "
               f"results.json: {i + 1} of {args.plants} plants", flush=True)
@@ -599,7 +602,7 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
     print("\n" + summary_text(doc["per_plant"], doc["medians"]))
     written = [str(out / "results.json")]
     if not args.no_figure and not interrupt.requested():
-        from experiments import figures
+        from experiments.runtime import figures
 
         try:
             with interrupt.abortable():
@@ -610,7 +613,7 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
     write()
     print(f"wrote {', '.join(written)} ({doc['wall_s']['total']:.0f} s in all)")
     if interrupt.requested():
-        raise safety.Interrupted(f"every plant done, results in {out / 'results.json'}")
+        raise errors.Interrupted(f"every plant done, results in {out / 'results.json'}")
     return 0
 
 
@@ -624,6 +627,6 @@ def _tally(doc: dict) -> None:
 
 
 if __name__ == "__main__":  # the one error path of the commands
-    from experiments.cli import run_study
+    from experiments.runtime.session import run_study
 
     sys.exit(run_study("close_loop"))

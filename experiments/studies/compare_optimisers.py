@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from experiments import safety
+from experiments.runtime import errors, files
 
 
 def main(argv=None) -> int:
@@ -29,12 +29,12 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="out/compare_optimisers")
     args = ap.parse_args(argv)
-    from experiments.cli import started, study_prog
+    from experiments.runtime.session import started, study_prog
 
-    safety.number_flag("--budget", args.budget, above=0.0)
-    safety.int_flag("--lam", args.lam, least=2, most=4096)
-    safety.int_flag("--seed", args.seed)
-    safety.number_flag("--seconds", args.seconds, least=0.0, most=1e6)
+    errors.number_flag("--budget", args.budget, above=0.0)
+    errors.int_flag("--lam", args.lam, least=2, most=4096)
+    errors.int_flag("--seed", args.seed)
+    errors.number_flag("--seconds", args.seconds, least=0.0, most=1e6)
     with started(study_prog("compare_optimisers"), args, config=False) as (_, d):
         return _run(args, d)
 
@@ -46,9 +46,10 @@ def _run(args, d: Path) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from experiments import build, config, figures
+    from experiments.runtime import build, config, figures
     from hydrojax.task import CircleTask, revolutions_for
-    from tuning import gradient_free, losses, optimise, params
+    from tuning import losses, params
+    from tuning.solvers import gradient_free, optimise
 
     over = {}
     if args.seconds > 0:  # at least 0.1 s of sweep after the default ramp
@@ -113,7 +114,7 @@ def _run(args, d: Path) -> int:
     out = {"horizon_s": K * run.rcfg.L, "periods": K, "lam": args.lam, "budget_s": args.budget,
            "start_loss": start_loss, "compile_s": {"value_grad": compile_grad, "batch": compile_batch},
            "methods": rows, "curves": curves}
-    safety.write_json(d / "compare_optimisers.json", out, with_provenance=True)
+    files.write_json(d / "compare_optimisers.json", out, with_provenance=True)
     figures.loss_vs_time(curves, d / "loss_vs_time.png", title=f"tuning loss, {K * run.rcfg.L:.0f} s of the circle, "
                          f"{args.budget:.0f} s each")
     print(f"horizon {K * run.rcfg.L:.1f} s ({K} periods); start loss {start_loss:.5g}; compile: value+grad "
@@ -131,6 +132,6 @@ def _run_for(optimise_fn, loss_fn, th0, opt, compiled, budget, log):
 
 
 if __name__ == "__main__":  # the one error path of the commands
-    from experiments.cli import run_study
+    from experiments.runtime.session import run_study
 
     sys.exit(run_study("compare_optimisers"))

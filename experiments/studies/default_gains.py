@@ -9,7 +9,7 @@ Step 3 is done per joint (the others held), doubling m̄ from ``--start``; the d
 "chatter": an RMS current increment |u(k) − u(k−1)| over the second half of the run above
 ``--chatter`` mA, a diverged or saturating run, or a joint RMS error that no longer falls by at
 least 2 % (a slow limit cycle, e.g. of the wrist, raises the error before it shows in the
-current increments), or a loop that the stability certificate (``hydrojax.stability``: spectral
+current increments), or a loop that the stability certificate (``hydrojax.analysis.stability``: spectral
 radius of the linearised one-period map along the task) finds unstable: an instability that
 grows slowly (e-folding in seconds) chatters only late in a long run, or hides below one encoder
 step, but it is there. The run is on the nominal plant with its encoder noise. The result is
@@ -23,9 +23,8 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path
 
-from experiments import safety
+from experiments.runtime import errors, files
 
 
 def main(argv=None) -> int:
@@ -37,13 +36,13 @@ def main(argv=None) -> int:
     ap.add_argument("--window", type=float, default=73.0, help="[s] simulated window of the circle (default: all of it)")
     ap.add_argument("--out", default="out/default_gains")
     args = ap.parse_args(argv)
-    from experiments.cli import started, study_prog
+    from experiments.runtime.session import started, study_prog
 
-    safety.number_flag("--zeta", args.zeta, above=0.0)
-    safety.number_flag("--omega-n", args.omega_n, above=0.0)
-    safety.number_flag("--start", args.start, above=0.0)
-    safety.number_flag("--chatter", args.chatter, above=0.0)
-    safety.number_flag("--window", args.window, above=0.0, most=1e6)
+    errors.number_flag("--zeta", args.zeta, above=0.0)
+    errors.number_flag("--omega-n", args.omega_n, above=0.0)
+    errors.number_flag("--start", args.start, above=0.0)
+    errors.number_flag("--chatter", args.chatter, above=0.0)
+    errors.number_flag("--window", args.window, above=0.0, most=1e6)
     with started(study_prog("default_gains"), args, config=False) as (_, out):
         return _run(args, out)
 
@@ -55,8 +54,8 @@ def _run(args, outdir) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from experiments import build, config
-    from hydrojax import stability
+    from experiments.runtime import build, config
+    from hydrojax.analysis import stability
     from hydrojax.controllers import Gains, tdc_to_pid
     from hydrojax.rollout import rollout_jit
 
@@ -101,12 +100,12 @@ def _run(args, outdir) -> int:
         "Kp": np.asarray(pid.Kp).tolist(), "Ki": np.asarray(pid.Ki).tolist(), "Kd": np.asarray(pid.Kd).tolist(),
         "wall_s": time.perf_counter() - t0,
     }
-    safety.write_json(outdir / "default_gains.json", out, with_provenance=True)
-    print(json.dumps(safety.strict(out), indent=2, allow_nan=False))
+    files.write_json(outdir / "default_gains.json", out, with_provenance=True)
+    print(json.dumps(files.strict(out), indent=2, allow_nan=False))
     return 0
 
 
 if __name__ == "__main__":  # the one error path of the commands
-    from experiments.cli import run_study
+    from experiments.runtime.session import run_study
 
     sys.exit(run_study("default_gains"))

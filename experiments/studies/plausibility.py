@@ -57,18 +57,18 @@ def read_montecarlo(src, flag: str):
     """(gain set, rms (N, 3), max (N, 3) [mm], verdicts) of a ``hydrojax montecarlo`` results.json:
     its 'default' gain set (else its first); ``UserError`` naming ``flag``, the file and what it
     lacks when it is no such file (not JSON, another command's, a partial one, no plant evaluated)."""
-    from experiments import safety
+    from experiments.runtime import errors
 
     where = f"{flag} {src}"
     try:
         doc = json.loads(Path(src).read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise safety.UserError(f"{where}: file not found") from None
+        raise errors.UserError(f"{where}: file not found") from None
     except (OSError, ValueError) as err:
-        raise safety.UserError(f"{where}: not a readable JSON file ({' '.join(str(err).split())})") from None
+        raise errors.UserError(f"{where}: not a readable JSON file ({' '.join(str(err).split())})") from None
     sets = doc.get("gain_sets") if isinstance(doc, dict) else None
     if not isinstance(sets, dict) or not sets:
-        raise safety.UserError(f"{where}: no gain_sets: not the results.json of hydrojax montecarlo")
+        raise errors.UserError(f"{where}: no gain_sets: not the results.json of hydrojax montecarlo")
     label = "default" if "default" in sets else next(iter(sets))
     gs = sets[label]
     per = gs.get("per_plant") if isinstance(gs, dict) else None
@@ -80,15 +80,15 @@ def read_montecarlo(src, flag: str):
             isinstance(r, list) and len(r) == 3
             and all(v is None or (isinstance(v, (int, float)) and not isinstance(v, bool)) for v in r) for r in rows)
         if not ok:
-            raise safety.UserError(f"{where}: gain_sets.{label}.per_plant.{key}: expected one [x, y, z] row of numbers "
+            raise errors.UserError(f"{where}: gain_sets.{label}.per_plant.{key}: expected one [x, y, z] row of numbers "
                                    "[mm] per plant (a results.json of hydrojax montecarlo)")
         out.append([[nan if v is None else float(v) for v in r] for r in rows])
     rms, mx = out
     if len(rms) != len(mx):
-        raise safety.UserError(f"{where}: gain_sets.{label}.per_plant: {len(rms)} rms_mm rows but {len(mx)} max_mm rows")
+        raise errors.UserError(f"{where}: gain_sets.{label}.per_plant: {len(rms)} rms_mm rows but {len(mx)} max_mm rows")
     finite = [r for r, m in zip(rms, mx) if all(v == v for v in r + m)]
     if not finite:
-        raise safety.UserError(f"{where}: gain set {label!r} has no plant with finite errors "
+        raise errors.UserError(f"{where}: gain set {label!r} has no plant with finite errors "
                                f"({len(rms)} plants, every one diverged or none evaluated): nothing to compare")
     summary = gs.get("summary")
     return label, rms, mx, summary.get("verdicts") if isinstance(summary, dict) else None
@@ -130,15 +130,15 @@ def figure(rms_mm, res: dict, path: Path) -> str:
     ax.legend(loc="lower right")
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
-    from experiments import safety
+    from experiments.runtime import files
 
-    safety.save_figure(fig, path, dpi=120)  # atomic: never a half-written figure
+    files.save_figure(fig, path, dpi=120)  # atomic: never a half-written figure
     plt.close(fig)
     return str(path)
 
 
 def main(argv=None) -> int:
-    from experiments import report, safety
+    from experiments.runtime import report, errors, files
 
     ap = argparse.ArgumentParser(prog="python -m experiments.studies.plausibility", description=__doc__.splitlines()[0])
     ap.add_argument("--config", help="TOML config whose [montecarlo] sets the uncertainty (default: built-in)")
@@ -147,31 +147,33 @@ def main(argv=None) -> int:
     ap.add_argument("--from", dest="source", metavar="RESULTS", help="a hydrojax montecarlo results.json to read instead of running")
     ap.add_argument("--out", default="out/plausibility", help="output folder (default out/plausibility)")
     args = ap.parse_args(argv)
-    from experiments.cli import started, study_prog
+    from experiments.runtime.session import started, study_prog
 
-    safety.positive_int("--n", args.n)
-    safety.int_flag("--seed", args.seed)
+    errors.positive_int("--n", args.n)
+    errors.int_flag("--seed", args.seed)
     with started(study_prog("plausibility"), args) as (_, out):
         if args.source:
             src = Path(args.source)
         else:
-            from experiments import montecarlo
+            import subprocess
+            import sys
 
             mc_args = ["--n", str(args.n), "--seed", str(args.seed), "--no-certificate", "--no-figures",
                        "--out", str(out / "montecarlo")] + (["--config", args.config] if args.config else [])
-            code = montecarlo.main(mc_args)
-            if code not in (0, safety.EXIT_DIVERGED):
+            # the command as a user runs it (its own process: its XLA flags and host devices)
+            code = subprocess.run([sys.executable, "-m", "experiments.commands.cli", "montecarlo", *mc_args]).returncode
+            if code not in (0, errors.EXIT_DIVERGED):
                 return code
             src = out / "montecarlo" / "results.json"
         label, rms, mx, verdicts = read_montecarlo(src, "--from" if args.source else "montecarlo")
         res = {"source": str(src), "gain_set": label, **compare(rms, mx, report.PAPER_TABLE2), "verdicts": verdicts}
         print(text(res))
-        safety.write_json(out / "plausibility.json", res, with_provenance=True)
+        files.write_json(out / "plausibility.json", res, with_provenance=True)
         print("wrote " + ", ".join([str(out / "plausibility.json"), figure(rms, res, out / "plausibility.png")]))
     return 0
 
 
 if __name__ == "__main__":  # the one error path of the commands
-    from experiments.cli import run_study
+    from experiments.runtime.session import run_study
 
     sys.exit(run_study("plausibility"))

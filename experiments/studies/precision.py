@@ -40,7 +40,7 @@ import sys
 import time
 from collections import Counter
 
-from experiments.config import OWN
+from experiments.runtime.config import OWN
 
 PERTURB_RAD = 1e-8  # [rad] the float64 reference moved by this: the sensitivity floor of "sampled"
 IDEAL_PLANT = {"spool_lag": False, "relief": False, "directional_eta": False, "quantise": False,
@@ -50,7 +50,7 @@ MC_PLANT = OWN["montecarlo"]["plant"]  # the Monte Carlo study's nonlinearities,
 
 def _runs(horizon: float):
     """(nominal run, ideal run) of the built-in config cut to ``horizon`` s (0: the whole task)."""
-    from experiments import build, config
+    from experiments.runtime import build, config
     from hydrojax.task import revolutions_for
 
     task = {"task": {"revolutions": revolutions_for(horizon)}} if horizon > 0 else {}
@@ -194,7 +194,7 @@ def text(res: dict) -> str:
 
 
 def main(argv=None) -> int:
-    from experiments import montecarlo, safety
+    from experiments.runtime import errors, files
 
     ap = argparse.ArgumentParser(prog="python -m experiments.studies.precision", description=__doc__.splitlines()[0])
     ap.add_argument("--horizon", type=float, default=0.0, help="[s] of the circle (default 0: the whole task)")
@@ -204,15 +204,15 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=5, help="timed rounds per dtype (default 5)")
     ap.add_argument("--out", default="out/precision", help="output folder (default out/precision)")
     args = ap.parse_args(argv)
-    from experiments.cli import set_xla_flags, started, study_prog
+    from experiments.runtime.session import YNN_FLAG, set_xla_flags, started, study_prog
 
-    safety.number_flag("--horizon", args.horizon, least=0.0, most=1e5)
+    errors.number_flag("--horizon", args.horizon, least=0.0, most=1e5)
     for flag, v in (("--plants", args.plants), ("--speed-plants", args.speed_plants)):
-        safety.int_flag(flag, v, least=0, most=4096)
-    safety.positive_int("--speed-periods", args.speed_periods, most=10 ** 6)
-    safety.positive_int("--rounds", args.rounds, most=1000)
+        errors.int_flag(flag, v, least=0, most=4096)
+    errors.positive_int("--speed-periods", args.speed_periods, most=10 ** 6)
+    errors.positive_int("--rounds", args.rounds, most=1000)
     # the XLA flags of hydrojax montecarlo (its speed is measured), on one host device
-    note = set_xla_flags(1, (montecarlo.YNN_FLAG,))
+    note = set_xla_flags(1, (YNN_FLAG,))
     with started(study_prog("precision"), args, config=False) as (_, out):
         print(note, flush=True)
         nominal_run, ideal_run = _runs(args.horizon)
@@ -229,12 +229,12 @@ def main(argv=None) -> int:
         if args.speed_plants:
             res["speed"] = speed(nominal_run, args.speed_plants, args.speed_periods, args.rounds)
         print(text(res))
-        safety.write_json(out / "precision.json", res, with_provenance=True)
+        files.write_json(out / "precision.json", res, with_provenance=True)
         print(f"wrote {out / 'precision.json'}")
     return 0
 
 
 if __name__ == "__main__":  # the one error path of the commands
-    from experiments.cli import run_study
+    from experiments.runtime.session import run_study
 
     sys.exit(run_study("precision"))

@@ -9,10 +9,10 @@ own jax, this checkout on its path), alternating the interpreters round by round
 each child a fresh process, and reports per quantity the median over the rounds of each and of
 the per-round ratios A/B (the rounds alternate so that both see the same load):
 
-  single     ``experiments.bench`` child ``single``, float64, the paper's plant on ``--seconds`` of
+  single     ``experiments.commands.bench`` child ``single``, float64, the paper's plant on ``--seconds`` of
              the circle: forward rollout (µs per period, compile), the forward loss, value+grad
              of the loss (reverse mode, ``--segment``) and their compiles;
-  mc         ``experiments.bench`` child ``mc`` in float64 and float32 on 2 host devices:
+  mc         ``experiments.commands.bench`` child ``mc`` in float64 and float32 on 2 host devices:
              ``tuning.montecarlo.evaluate`` plant-steps/s per batch (``--batches``);
   objective  the default ``hydrojax tune``'s robust objective (``--config``, default config):
              its parts built as the command builds them, ``tuning.grad.value_and_grad_parts``;
@@ -39,9 +39,10 @@ import sys
 import time
 from pathlib import Path
 
+from experiments.runtime.session import YNN_FLAG
+
 ROOT = Path(__file__).resolve().parents[2]
 THUNK_OFF = "--xla_cpu_use_thunk_runtime=false"
-YNN_OFF = "--xla_cpu_experimental_ynn_fusion_type="
 
 
 def child_objective(config: str | None, repeat: int) -> dict:
@@ -49,8 +50,8 @@ def child_objective(config: str | None, repeat: int) -> dict:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from experiments import build, config as config_mod
-    from experiments.bench import peak_rss_mb
+    from experiments.runtime import build, config as config_mod
+    from experiments.lab.hlo import peak_rss_mb
     from tuning import grad, objective, params, robust
 
     t0 = time.perf_counter()
@@ -148,7 +149,7 @@ def main(argv=None) -> int:
     if args.child == "objective":
         print(json.dumps(child_objective(args.config, args.repeat)), flush=True)
         return 0
-    from experiments.cli import started, study_prog
+    from experiments.runtime.session import started, study_prog
 
     with started(study_prog("runtimes"), args, config=False) as (_, out):
         return _study(args, Path(out))
@@ -166,19 +167,20 @@ def _study(args, out: Path) -> int:
         obeys = thunk and tuple(int(x) for x in ver.split()[0].split(".")[:2]) < (0, 7)
         if base is None:
             base = THUNK_OFF if obeys else ""
-        info[py] = {"jax": ver, "flags": base, "ynn_flag": _has_flag(py, YNN_OFF)}
+        info[py] = {"jax": ver, "flags": base, "ynn_flag": _has_flag(py, YNN_FLAG)}
     for py, i in info.items():
         print(f"{py}: jax, jaxlib {i['jax']}; XLA_FLAGS {i['flags']!r}; knows the YNN flag: {i['ynn_flag']}", flush=True)
 
     # the reference (IK of the circle) once, in this interpreter, as the bench caches it
     import numpy as np
 
-    from experiments import bench, build, config, safety
+    from experiments.lab.bench_children import overrides
+    from experiments.runtime import build, config, files
 
-    ov = bench._overrides(args.seconds)
+    ov = overrides(args.seconds)
     run = build.build(config.load(overrides=ov))
     cache = out / "reference.npz"
-    safety.save_npz(cache, t=np.asarray(run.ref.t), p_d=np.asarray(run.ref.p_d), R_d=np.asarray(run.ref.R_d),
+    files.save_npz(cache, t=np.asarray(run.ref.t), p_d=np.asarray(run.ref.p_d), R_d=np.asarray(run.ref.R_d),
                     q_d=np.asarray(run.ref.q_d), overrides=json.dumps(ov))
     batches = [int(b) for b in args.batches.split(",")]
     c, rep = str(cache), str(args.repeat)
@@ -186,11 +188,11 @@ def _study(args, out: Path) -> int:
     def child_args(kind):
         if kind == "single":
             kw = {"segment": args.segment, "pin_periods": 0, "grad": True, "flops": False, "plain": False}
-            return ["-m", "experiments.bench", "--child", "single", "--cache", c, "--dtype", "float64", "--out", str(out),
+            return ["-m", "experiments.commands.bench", "--child", "single", "--cache", c, "--dtype", "float64", "--out", str(out),
                     "--repeat", rep, "--arg", json.dumps(kw)]
         if kind in ("mc64", "mc32"):
             d = "float64" if kind == "mc64" else "float32"
-            return ["-m", "experiments.bench", "--child", "mc", "--cache", c, "--dtype", d, "--repeat", rep, "--arg",
+            return ["-m", "experiments.commands.bench", "--child", "mc", "--cache", c, "--dtype", d, "--repeat", rep, "--arg",
                     json.dumps({"batches": batches, "horizons": [250] * len(batches)})]
         a = ["-m", "experiments.studies.runtimes", "--python", "-", "--child", "objective", "--repeat", rep]
         return a + (["--config", args.config] if args.config else [])
@@ -198,7 +200,7 @@ def _study(args, out: Path) -> int:
     def flags_for(py, kind):
         f = info[py]["flags"].split()
         if kind.startswith("mc"):
-            f += ["--xla_force_host_platform_device_count=2"] + ([YNN_OFF] if info[py]["ynn_flag"] else [])
+            f += ["--xla_force_host_platform_device_count=2"] + ([YNN_FLAG] if info[py]["ynn_flag"] else [])
         return " ".join(f)
 
     kinds = args.parts.split(",")
@@ -232,7 +234,7 @@ def _study(args, out: Path) -> int:
         rb = f"{row['B_median']:12.4g}   A/B {row['ratio_A_over_B_median']:.3f} ({row['ratio_min']:.3f}-{row['ratio_max']:.3f})" \
             if row["B_median"] is not None else ""
         print(f"{row['figure']:34s} {row['A_median']:12.4g} {rb}")
-    safety.write_json(out / "runtimes.json", {"interpreters": info, "rounds": args.rounds, "seconds": args.seconds,
+    files.write_json(out / "runtimes.json", {"interpreters": info, "rounds": args.rounds, "seconds": args.seconds,
                                               "segment": args.segment, "batches": batches, "table": table,
                                               "children": results}, with_provenance=True)
     print(f"wrote {out / 'runtimes.json'}")
@@ -240,7 +242,7 @@ def _study(args, out: Path) -> int:
 
 
 if __name__ == "__main__":  # the one error path of the commands
-    from experiments.cli import run_study
+    from experiments.runtime.session import run_study
 
     if "--child" in sys.argv:  # a child prints one JSON line for its parent
         sys.exit(main())

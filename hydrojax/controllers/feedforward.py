@@ -23,7 +23,7 @@ c beside m̄, ζ, ω_n. The feedback memory keeps its own part (u − u_ff, the 
 velocity-form laws acting on the total), and a run that starts at rest starts the feedback part
 at the holding current less u_ff(0) (``hydrojax.rollout.initial_carry``): no jolt.
 
-A real controller loads c per joint (``experiments.gains_io``) and computes b from its own
+A real controller loads c per joint (``experiments.runtime.gains_io``) and computes b from its own
 reference (velocity) or from the same inversion of its model (model).
 """
 
@@ -53,21 +53,6 @@ def velocity_coefficient(hyd) -> jax.Array:
     return hyd.D * hyd.N / (null_flow_gain(hyd) * hyd.K_v)
 
 
-def model_basis(model, q_d, cfg) -> jax.Array:
-    """(K, n) [mA] the valve current of the nominal model's inversion at each period k of the
-    reference q_d (K+1, n): ``hydrojax.stability.operating_point`` at k (the inverse dynamics'
-    torque with the viscous damping, the pressure of that torque, the spool opening that passes
-    the swept flow plus leakage and relief at that pressure; the loop linearised without the
-    valve's and joints' nonlinearities, which the controller does not model), k clipped to
-    1..K−1 at the ends. ``model``: the NOMINAL model (the controller's, never a sampled plant)."""
-    from hydrojax import stability
-
-    K = q_d.shape[0] - 1
-    acfg = stability.analysis_config(cfg)
-    ks = jnp.clip(jnp.arange(K), 1, K - 1)
-    return jax.vmap(lambda k: stability.operating_point(model, q_d, k, acfg).u0)(ks)
-
-
 def basis(kind: str, model, q_d, cfg):
     """(K, n) feed-forward basis b of ``kind`` along q_d (K+1, n) (module doc; None for 'none'):
     'velocity' the reference speed [rad/s or m/s], 'model' the nominal inversion's current [mA]
@@ -77,6 +62,8 @@ def basis(kind: str, model, q_d, cfg):
     if kind == "velocity":
         return velocity_basis(q_d) / cfg.L
     if kind == "model":
+        from hydrojax.analysis.operating import model_basis
+
         return model_basis(model, q_d, cfg)
     raise ValueError(f"feedforward must be one of {', '.join(map(repr, FEEDFORWARDS))}, got {kind!r}")
 
@@ -92,5 +79,5 @@ def default_coefficient(kind: str, hyd):
     raise ValueError(f"feedforward must be one of {', '.join(map(repr, FEEDFORWARDS))}, got {kind!r}")
 
 
-__all__ = ["FEEDFORWARDS", "FeedForward", "UNITS", "basis", "default_coefficient", "model_basis", "velocity_basis",
+__all__ = ["FEEDFORWARDS", "FeedForward", "UNITS", "basis", "default_coefficient", "velocity_basis",
            "velocity_coefficient"]

@@ -14,10 +14,10 @@ from pathlib import Path
 
 
 def main(argv=None) -> int:
-    from experiments import safety
+    from experiments.runtime import errors
 
     ap = argparse.ArgumentParser(prog="hydrojax simulate", description=__doc__.splitlines()[0],
-                                 epilog=safety.exit_help("the rollout diverged"))
+                                 epilog=errors.exit_help("the rollout diverged"))
     ap.add_argument("--config", help="TOML config (default: the built-in arm and the paper's task)")
     ap.add_argument("--gains", help="gains.json to use instead of the config's / default gains")
     ap.add_argument("--out", default="out/simulate", help="output folder (default out/simulate)")
@@ -28,7 +28,7 @@ def main(argv=None) -> int:
     ap.add_argument("--log", metavar="F.csv", help="also write the run as a log (t, q_j, u_j [mA], P_L_j; "
                     "the format hydrojax identify reads)")
     args = ap.parse_args(argv)
-    from experiments.cli import started
+    from experiments.runtime.session import started
 
     with started("simulate", args, float64=not args.float32, out_files={"--log": args.log}) as (cfg, out):
         return _run(args, cfg, out)
@@ -37,13 +37,13 @@ def main(argv=None) -> int:
 def _run(args, cfg, out: Path) -> int:
     import numpy as np
 
-    from experiments import build, figures, gains_io, report, safety
-    from hydrojax import metrics
+    from experiments.runtime import build, figures, gains_io, report, errors, files
+    from hydrojax.analysis import metrics
 
     # checked before the reference's inverse kinematics (the first computation)
-    safety.horizon_flag("--horizon", args.horizon, cfg["controller"]["L"])
+    errors.horizon_flag("--horizon", args.horizon, cfg["controller"]["L"])
     if args.gains:
-        with safety.user_errors("--gains"):
+        with errors.user_errors("--gains"):
             model = build.make_model(cfg)
             gains = gains_io.load_gains(args.gains, model.n, cfg["controller"]["L"],
                                         joint_names=model.body.joint_names)
@@ -85,11 +85,12 @@ def _run(args, cfg, out: Path) -> int:
         "dtype": "float32" if args.float32 else "float64",
         "config": cfg,
     }
-    safety.write_json(out / "results.json", results, with_provenance=True)
+    files.write_json(out / "results.json", results, with_provenance=True)
     gains_io.save_gains(out / "gains.json", gains, run.rcfg.L, run.model.body.joint_names, run.rcfg.feedforward)
     written = [str(out / "results.json"), str(out / "gains.json")]
     if args.log:
-        from hydrojax import plant, runlog
+        from hydrojax import plant
+        from hydrojax.io import runlog
 
         P_L0 = plant.rest_state(run.model, run.ref.q_d[0], run.rcfg.plant)[0].P_L
         written.append(runlog.write_log(args.log, *runlog.log_from_rollout(run.ref.t, run.ref.q_d[0], P_L0, traj)))
@@ -103,10 +104,10 @@ def _run(args, cfg, out: Path) -> int:
             figures.actuators(t, traj.u, traj.P_L, out / "actuators.png", u_max=run.model.hyd.u_max),
         ]
     print("wrote " + ", ".join(written))
-    return safety.EXIT_DIVERGED if res["behaviour"]["verdict"] == "diverged" else 0
+    return errors.EXIT_DIVERGED if res["behaviour"]["verdict"] == "diverged" else 0
 
 
 if __name__ == "__main__":  # the same error path as ``hydrojax simulate``
-    from experiments.cli import run_command
+    from experiments.commands.cli import run_command
 
     sys.exit(run_command("simulate", sys.argv[1:]))

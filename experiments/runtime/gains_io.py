@@ -52,9 +52,9 @@ def gains_to_json(gains: Gains, L: float, joint_names=None, feedforward: str = "
 
 def save_gains(path, gains: Gains, L: float, joint_names=None, feedforward: str = "none", **extra) -> str:
     """Atomic strict-JSON write of ``gains_to_json`` to ``path``."""
-    from experiments import safety
+    from experiments.runtime import files
 
-    safety.write_json(path, gains_to_json(gains, L, joint_names, feedforward, **extra))
+    files.write_json(path, gains_to_json(gains, L, joint_names, feedforward, **extra))
     return str(path)
 
 

@@ -13,15 +13,16 @@ may start anywhere (a controller's time since boot): ``read_log`` times the rows
 
 from __future__ import annotations
 
-import csv
 import math
-from decimal import Decimal
 import os
 import tempfile
+from decimal import Decimal
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
+
+from hydrojax.io.tables import read_rows
 
 
 class LogError(ValueError):
@@ -88,18 +89,11 @@ def read_log(path, n: int | None = None, rtol_dt: float = 1e-6) -> RunLog:
 
     Raises ``LogError`` naming the column (missing, unknown, NaN / not a number with its line),
     the joint count, or the line where the time is not uniformly increasing."""
-    path = Path(path)
-    src = str(path)
-    if not path.is_file():
-        raise LogError(f"log file not found: {path}" + (" (a folder)" if path.is_dir() else ""))
-    lines = _text(path).splitlines()
-    # blank lines (a trailing newline too many, a gap) are skipped; the others keep their numbers
-    numbered = [(i + 1, ln) for i, ln in enumerate(lines) if ln.strip()]
+    src, numbered = read_rows(path, LogError, "log")
     if not numbered:
         raise LogError(f"{src}: empty file (expected a header t, q_1..q_n, u_1..u_n[, P_L_1..P_L_n])")
-    parsed = list(csv.reader([ln for _, ln in numbered]))
-    header = [h.strip() for h in parsed[0]]
-    rows, row_lines = parsed[1:], [i for i, _ in numbered[1:]]
+    header = [h.strip() for h in numbered[0][1]]
+    rows, row_lines = [r for _, r in numbered[1:]], [i for i, _ in numbered[1:]]
     if "t" not in header:
         raise LogError(f"{src}, line 1: missing column t")
     dup = sorted({h for h in header if header.count(h) > 1})
@@ -167,20 +161,6 @@ def read_log(path, n: int | None = None, rtol_dt: float = 1e-6) -> RunLog:
     q, u = data[:, 1:1 + n], data[:, 1 + n:1 + 2 * n]
     P_L = data[:, 1 + 2 * n:] if nP else None
     return RunLog(t=t, q=q, u=u, P_L=P_L, source=src, lines=np.asarray(row_lines))
-
-
-def _text(path: Path) -> str:
-    """The file as text: UTF-8 (an optional byte-order mark, as spreadsheets write, dropped);
-    ``LogError`` naming the encoding otherwise (UTF-16, or a byte that is not UTF-8, with its line)."""
-    raw = path.read_bytes()
-    if raw.startswith((b"\xff\xfe", b"\xfe\xff")):
-        raise LogError(f"{path}: UTF-16 text (byte-order mark {raw[:2].hex(' ')}); save the log as UTF-8 (or ASCII) CSV")
-    try:
-        return raw.decode("utf-8-sig")
-    except UnicodeDecodeError as err:
-        line = raw[:err.start].count(b"\n") + 1
-        raise LogError(f"{path}, line {line}: not UTF-8 text (byte 0x{raw[err.start]:02x} at offset {err.start}); "
-                       "save the log as UTF-8 (or ASCII) CSV") from None
 
 
 # plausibility at the host boundary: a log that no run of this arm can have (a unit slip, another

@@ -35,44 +35,6 @@ import time
 from pathlib import Path
 
 
-def write_toml(path, tables: dict, header: str = "") -> str:
-    """Write {section: {key: value}} atomically as TOML (``experiments.config.to_toml``, the writer
-    of ``hydrojax config show``), after the ``header`` comment lines."""
-    from experiments import config, safety
-
-    return safety.write_text(path, (header.rstrip() + "\n\n" if header else "") + config.to_toml(tables) + "\n")
-
-
-def identified_tables(params: dict, result, payload: float) -> dict:
-    """The parameter tables (``hydrojax.arm.load_params`` form) with the estimates in place."""
-    import copy
-
-    import numpy as np
-
-    from hydrojax.arm import HYDRAULIC_KEYS
-    from tuning.identify import PARAMS
-
-    out = copy.deepcopy(params)
-    out.setdefault("payload", {})["mass"] = payload
-    for row in result.table:
-        paths = PARAMS[row["parameter"]][0] if row["parameter"] in PARAMS else (tuple(row["parameter"].split(".")),)
-        for path in paths:
-            if path == ("body", "payload_mass"):
-                out["payload"]["mass"] = row["estimate"]
-                continue
-            key = path[1]
-            section = HYDRAULIC_KEYS[key][0] if path[0] == "hyd" else "nonlinearities"
-            vals = out[section][key]
-            f = row["factor"]
-            if row["joint"] is None:
-                out[section][key] = (np.asarray(vals, float) * f).tolist() if isinstance(vals, list) else float(vals) * f
-            else:
-                vals = list(np.broadcast_to(np.asarray(vals, float), (len(result.sigma_q),)))
-                vals[row["joint"]] = float(vals[row["joint"]]) * f
-                out[section][key] = [float(x) for x in vals]
-    return out
-
-
 def model_error_text(fit: dict, joint_names) -> str:
     """The fit's model-error report (``tuning.identify`` fit statistics) as text: per channel the
     estimated residual σ against the sensor's noise, the whiteness test, the covariance used for
@@ -103,10 +65,10 @@ def model_error_text(fit: dict, joint_names) -> str:
 
 
 def main(argv=None) -> int:
-    from experiments import safety
+    from experiments.runtime import errors
 
     ap = argparse.ArgumentParser(prog="hydrojax identify", description=__doc__.splitlines()[0],
-                                 epilog=safety.exit_help(None))
+                                 epilog=errors.exit_help(None))
     ap.add_argument("--log", action="append", required=True, metavar="F.csv", help="a logged run (repeat for more)")
     ap.add_argument("--config", help="TOML config: the arm ([arm]) and plant options ([plant]) to identify")
     ap.add_argument("--out", default="out/identify", help="output folder (default out/identify)")
@@ -122,7 +84,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-figures", action="store_true")
     args = ap.parse_args(argv)
 
-    from experiments.cli import started
+    from experiments.runtime.session import started
 
     with started("identify", args) as (cfg, out):
         return _run(args, cfg, out)
@@ -131,9 +93,10 @@ def main(argv=None) -> int:
 def _run(args, cfg, out: Path) -> int:
     import dataclasses
 
-    from experiments import build, config, safety
+    from experiments.runtime import build, config, errors, files
+    from experiments.runtime.toml_writer import identified_tables, write_toml
     from hydrojax.arm import DEFAULT_PARAMS, load_params
-    from hydrojax.runlog import check_plausible, read_log
+    from hydrojax.io.runlog import check_plausible, read_log
     from hydrojax.types import PlantOptions
     from tuning import identify as idf
 
@@ -141,21 +104,21 @@ def _run(args, cfg, out: Path) -> int:
     for flag, key, least in (("--window", "window", 2), ("--iterations", "iterations", 0), ("--max-windows", "max_windows", 1)):
         value = getattr(args, key)
         if value is not None:
-            icfg = dataclasses.replace(icfg, **{key: safety.int_flag(flag, value, least=least, most=10**7)})
+            icfg = dataclasses.replace(icfg, **{key: errors.int_flag(flag, value, least=least, most=10**7)})
     icfg = dataclasses.replace(icfg, optimiser=args.optimiser)
     names = tuple(x.strip() for x in args.params.split(",") if x.strip()) if args.params else idf.DEFAULT_NAMES
     twice = sorted({x for x in names if names.count(x) > 1})
     if twice:
-        raise safety.UserError(f"--params: {', '.join(twice)} given twice (each parameter is fitted once)")
+        raise errors.UserError(f"--params: {', '.join(twice)} given twice (each parameter is fitted once)")
     if not names:
-        raise safety.UserError(f"--params: no parameter named in {args.params!r}")
+        raise errors.UserError(f"--params: no parameter named in {args.params!r}")
     seen = {}
     for p in args.log:  # the same run twice would count its evidence twice
         key = Path(p).resolve()
         if key in seen:
-            raise safety.UserError(f"--log: {p} given twice (as {seen[key]} before)")
+            raise errors.UserError(f"--log: {p} given twice (as {seen[key]} before)")
         seen[key] = p
-    with safety.user_errors():
+    with errors.user_errors():
         model = build.make_model(cfg)
         config.check_replay(cfg)  # [plant] options the replay cannot honour
         opts = PlantOptions(**cfg["plant"])
@@ -174,7 +137,7 @@ def _run(args, cfg, out: Path) -> int:
     windows = sum((lg.q.shape[0] - 1) // icfg.window for lg in logs)
     if icfg.max_windows and windows > icfg.max_windows:
         print(f"fitting {icfg.max_windows} of the {windows} windows (--max-windows), evenly spaced", flush=True)
-    with safety.user_errors():  # a log too short for a window, a numerical failure: one line naming what failed
+    with errors.user_errors():  # a log too short for a window, a numerical failure: one line naming what failed
         res = idf.identify(model, opts, logs, names, icfg, progress=lambda line: print("  " + line, flush=True))
     fit_s = time.perf_counter() - t0
 
@@ -212,14 +175,14 @@ def _run(args, cfg, out: Path) -> int:
         "plant": vars(opts),
         "config": cfg,
     }
-    safety.write_json(out / "results.json", results, with_provenance=True)
+    files.write_json(out / "results.json", results, with_provenance=True)
     written.append(str(out / "results.json"))
     from tuning import posterior
 
-    safety.write_json(out / posterior.FILE, posterior.to_json(res), with_provenance=True)
+    files.write_json(out / posterior.FILE, posterior.to_json(res), with_provenance=True)
     written.append(str(out / posterior.FILE))
     if not args.no_figures:
-        from experiments import figures
+        from experiments.runtime import figures
 
         has_P = f["pressures_logged"]
         before = idf.simulated(model, opts, None, res.windows, L, has_P)
@@ -231,6 +194,6 @@ def _run(args, cfg, out: Path) -> int:
 
 
 if __name__ == "__main__":  # the same error path as ``hydrojax identify``
-    from experiments.cli import run_command
+    from experiments.commands.cli import run_command
 
     sys.exit(run_command("identify", sys.argv[1:]))

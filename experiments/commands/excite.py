@@ -33,10 +33,10 @@ from pathlib import Path
 
 
 def main(argv=None) -> int:
-    from experiments import safety
+    from experiments.runtime import errors
 
     ap = argparse.ArgumentParser(prog="hydrojax excite", description=__doc__.splitlines()[0],
-                                 epilog=safety.exit_help(None))
+                                 epilog=errors.exit_help(None))
     ap.add_argument("--config", help="TOML config: the arm, gains and pose (task.q_nominal) to excite")
     ap.add_argument("--out", default="out/excite", help="output folder (default out/excite)")
     ap.add_argument("--duration", type=float, default=8.0, help="[s] length of the experiment (default 8)")
@@ -50,35 +50,17 @@ def main(argv=None) -> int:
     ap.add_argument("--window", type=int, default=500, help="identification window [periods] (default 500)")
     ap.add_argument("--pressure-noise", type=float, default=5e4, help="[Pa] pressure sensor noise (default 0.5 bar)")
     args = ap.parse_args(argv)
-    safety.number_flag("--duration", args.duration, above=0.0)
-    safety.number_flag("--f-min", args.f_min, above=0.0)
-    safety.number_flag("--f-max", args.f_max, above=args.f_min)
-    safety.number_flag("--range-fraction", args.range_fraction, above=0.0, most=1.0)
-    safety.number_flag("--speed-fraction", args.speed_fraction, above=0.0, most=0.8)
-    safety.number_flag("--pressure-noise", args.pressure_noise, above=0.0)
-    safety.int_flag("--window", args.window, least=2)
-    from experiments.cli import started
+    errors.number_flag("--duration", args.duration, above=0.0)
+    errors.number_flag("--f-min", args.f_min, above=0.0)
+    errors.number_flag("--f-max", args.f_max, above=args.f_min)
+    errors.number_flag("--range-fraction", args.range_fraction, above=0.0, most=1.0)
+    errors.number_flag("--speed-fraction", args.speed_fraction, above=0.0, most=0.8)
+    errors.number_flag("--pressure-noise", args.pressure_noise, above=0.0)
+    errors.int_flag("--window", args.window, least=2)
+    from experiments.runtime.session import started
 
     with started("excite", args) as (cfg, out):
         return _run(args, cfg, out)
-
-
-def design(model, q_c, L: float, duration: float, f_min: float = 0.2, f_max: float = 2.0,
-           range_fraction: float = 0.3, speed_fraction: float = 0.2):
-    """The multi-sine experiment around the pose q_c (n,) [rad or m] (module doc; tuning/excite.py):
-    t (K+1,) [s], q_d (K+1, n) joint references, amplitudes (n,), unit signals x (K+1, n) and the
-    joints' frequencies [Hz]. ValueError for a band or duration that cannot excite every joint."""
-    import numpy as np
-
-    from hydrojax.hydraulics import no_load_speed
-    from tuning import excite
-
-    K = int(round(duration / L))
-    t, x, freqs = excite.multisine(K, L, model.n, f_min, f_max, fade=1.0)
-    q_c = np.asarray(q_c, float)
-    amp = excite.amplitudes(x, L, q_c, np.asarray(model.body.q_min), np.asarray(model.body.q_max),
-                            np.asarray(no_load_speed(model.hyd)), range_fraction, speed_fraction)
-    return t, q_c + amp * x, amp, x, freqs
 
 
 def _run(args, cfg, out: Path) -> int:
@@ -87,14 +69,16 @@ def _run(args, cfg, out: Path) -> int:
 
     import numpy as np
 
-    from experiments import build, safety
-    from experiments.identify import write_toml
-    from hydrojax import plant, runlog
+    from experiments.runtime import build, errors, files
+    from experiments.runtime.toml_writer import write_toml
+    from hydrojax import plant
+    from hydrojax.io import runlog
     from hydrojax.joint_path import make_joint_reference, read_joint_csv, write_joint_csv
     from hydrojax.rollout import rollout_jit
+    from tuning import excite
     from tuning import identify as idf
 
-    with safety.user_errors():
+    with errors.user_errors():
         model = build.make_model(cfg)
         gains = build.make_gains(cfg, model.n, model.hyd)
         _, q_c = build.make_task(cfg, model.n)
@@ -104,8 +88,8 @@ def _run(args, cfg, out: Path) -> int:
             idf.unknowns(model, (name,), rcfg.plant)
     L = rcfg.L
     K = int(round(args.duration / L))
-    with safety.user_errors():
-        t, _, amp, x, freqs = design(model, q_c, L, args.duration, args.f_min, args.f_max, args.range_fraction,
+    with errors.user_errors():
+        t, _, amp, x, freqs = excite.design(model, q_c, L, args.duration, args.f_min, args.f_max, args.range_fraction,
                                      args.speed_fraction)
     q_c = np.asarray(q_c, float)
     jn = model.body.joint_names
@@ -113,12 +97,12 @@ def _run(args, cfg, out: Path) -> int:
     for attempt in range(5):
         q_d = q_c + amp * x
         write_joint_csv(csv_path, t, q_d)
-        with safety.user_errors():
+        with errors.user_errors():
             ref = build.with_feedforward(model, make_joint_reference(model, read_joint_csv(csv_path, model.n), L), rcfg)
         traj = rollout_jit(model, gains, ref.q_d, rcfg, ff=ref.ff)
         sat = int(np.asarray(traj.saturated).any(axis=1).sum())
         if bool(traj.diverged):
-            raise safety.UserError("the excitation diverges on the nominal arm under the config's gains: give "
+            raise errors.UserError("the excitation diverges on the nominal arm under the config's gains: give "
                                    "stabilising gains ([controller] or hydrojax tune) first")
         print(f"design {attempt + 1}: amplitudes " + ", ".join(f"{j} {a:.3g}" for j, a in zip(jn, amp))
               + f" (rad or m); saturated periods {sat} of {K}", flush=True)
@@ -126,13 +110,13 @@ def _run(args, cfg, out: Path) -> int:
             break
         amp = 0.7 * amp
     else:
-        raise safety.UserError("the valve still saturates after scaling the excitation down 4 times: lower "
+        raise errors.UserError("the valve still saturates after scaling the excitation down 4 times: lower "
                                "--speed-fraction or --range-fraction")
     P0 = plant.rest_state(model, ref.q_d[0], rcfg.plant)[0].P_L
     lt, lq, lu, lP = runlog.log_from_rollout(ref.t, ref.q_d[0], P0, traj)
     log = runlog.RunLog(lt, lq, lu, lP, "simulated excitation")
     icfg = idf.IdentConfig(window=args.window, sigma_P=args.pressure_noise)
-    with safety.user_errors():
+    with errors.user_errors():
         exp = idf.expected_intervals(model, rcfg.plant, [log], names, icfg)
 
     ecfg = copy.deepcopy(cfg)
@@ -158,7 +142,7 @@ def _run(args, cfg, out: Path) -> int:
     for label, why in exp["skipped"].items():
         print(f"{label:<{w}} | not identifiable: {why}")
     print(f"{sum(r['determined'] for r in rows)} of {len(rows)} parameters expected to be determined")
-    safety.write_json(out / "expected.json", {
+    files.write_json(out / "expected.json", {
         "duration_s": args.duration, "L_s": L, "pose": q_c.tolist(), "amplitudes": amp.tolist(),
         "frequencies_Hz": {j: f.tolist() for j, f in zip(jn, freqs)}, "saturated_periods": sat,
         "window": args.window, "windows": exp["windows"], "pressure_noise_Pa": args.pressure_noise,
@@ -169,6 +153,6 @@ def _run(args, cfg, out: Path) -> int:
 
 
 if __name__ == "__main__":  # the same error path as ``hydrojax excite``
-    from experiments.cli import run_command
+    from experiments.commands.cli import run_command
 
     sys.exit(run_command("excite", sys.argv[1:]))

@@ -1,14 +1,14 @@
 """``hydrojax stability``: a stability certificate of a gain set on the task, before any long run.
 
 Linearises the discrete closed loop (plant, valve, controller memory with its one-sample delay)
-with ``jax.jacfwd`` at ``--points`` operating points along the task (``hydrojax.stability``) and
+with ``jax.jacfwd`` at ``--points`` operating points along the task (``hydrojax.analysis.stability``) and
 reports, per point, the spectral radius ρ of the one-period map; the worst point with its
 dominant mode (frequency in Hz, damping, the joints that move most); the gain margin (largest
 factor on m̄, and on all three knobs, that keeps every ρ < 1) and the delay margin (extra samples
 of delay tolerated). Writes DIR/stability.json and DIR/stability.png (ρ along the path;
 eigenvalues of the worst point in the unit disc).
 
-Loop margins as an engineer reads them (``hydrojax.margins``, from the same one-period maps): per
+Loop margins as an engineer reads them (``hydrojax.analysis.margins``, from the same one-period maps): per
 joint, the loop broken at its valve current with the others closed, the gain margin [dB] at the
 phase crossover, the phase margin [deg] at the gain crossover and its frequency [Hz], and the
 loop-at-a-time disk margin; the MIMO symmetric disk margin at the valve inputs; at the point of
@@ -16,7 +16,7 @@ the smallest disk margin and along the task. In stability.json under "loop_margi
 loop's Bode and Nyquist plots in DIR/margins.png (not with --no-margins, nor when no margin can be read).
 
 The certificate leaves the valve's play (hysteresis) and dead zone out. Their limit cycles are
-predicted by harmonic balance (``hydrojax.hunting``) with the arm's own play and dead-zone widths
+predicted by harmonic balance (``hydrojax.analysis.hunting``) with the arm's own play and dead-zone widths
 switched on: per joint the frequency and size of the cycle the loop would hunt in on a real valve
 (``--hunting-points`` points; 0 skips it).
 
@@ -30,11 +30,12 @@ import sys
 import time
 from pathlib import Path
 
-from experiments.report import HUNTING_POINTS, loop_margin_report, margins_figure, report_text, valve_hunting
+from experiments.runtime.figures import margins_figure
+from experiments.runtime.report import HUNTING_POINTS, report_text
 
 
 def main(argv=None) -> int:
-    from experiments import safety
+    from experiments.runtime import errors
 
     ap = argparse.ArgumentParser(prog="hydrojax stability", description=__doc__.splitlines()[0],
                                  epilog="exit codes: 0 stable, 3 not stable (report written), 2 bad input")
@@ -46,35 +47,37 @@ def main(argv=None) -> int:
     ap.add_argument("--hunting-points", type=int, default=HUNTING_POINTS,
                     help=f"operating points of the valve-hunting prediction (default {HUNTING_POINTS}; 0: skip it)")
     args = ap.parse_args(argv)
-    safety.int_flag("--points", args.points, least=2, most=100_000)
-    safety.int_flag("--hunting-points", args.hunting_points, least=0, most=100_000)
+    errors.int_flag("--points", args.points, least=2, most=100_000)
+    errors.int_flag("--hunting-points", args.hunting_points, least=0, most=100_000)
 
-    from experiments.cli import started
+    from experiments.runtime.session import started
 
     with started("stability", args) as (cfg, out):
         return _run(args, cfg, out)
 
 
 def _run(args, cfg, out: Path) -> int:
-    from experiments import build, figures, gains_io, safety
-    from hydrojax import stability
+    from experiments.runtime import build, figures, gains_io, errors, files
+    from hydrojax.analysis import stability
+    from hydrojax.analysis.hunting import task_hunting
+    from hydrojax.analysis.margins import task_margins
 
-    with safety.user_errors():
+    with errors.user_errors():
         run = build.build(cfg)
-    with safety.user_errors("--gains"):
+    with errors.user_errors("--gains"):
         gains = gains_io.gains_for(run, args.gains)
     t0 = time.perf_counter()
-    with safety.user_errors():  # a task too short to linearise, or a non-finite linearisation
+    with errors.user_errors():  # a task too short to linearise, or a non-finite linearisation
         rep = stability.analyse(run.model, gains, run.ref.q_d, run.rcfg, n_points=args.points,
                                 margins=not args.no_margins, joint_names=run.model.body.joint_names)
     if not args.no_margins:  # {"error": why} when no margin can be read
-        rep["loop_margins"] = loop_margin_report(run, gains, args.points)
+        rep["loop_margins"] = task_margins(run.model, gains, run.rcfg, run.ref.q_d, args.points)
     if args.hunting_points:
-        rep["hunting"] = valve_hunting(run, gains, args.hunting_points)
+        rep["hunting"] = task_hunting(run.model, gains, run.rcfg, run.ref.q_d, args.hunting_points)
     rep["wall_s"] = time.perf_counter() - t0
     rep["gains"] = gains_io.gains_to_json(gains, run.rcfg.L, run.model.body.joint_names, run.rcfg.feedforward)
     print(report_text(rep))
-    safety.write_json(out / "stability.json", rep, with_provenance=True)
+    files.write_json(out / "stability.json", rep, with_provenance=True)
     w = rep["worst"]
     png = figures.stability(rep["t_s"], rep["rho"], rep["eigenvalues_worst"]["re"], rep["eigenvalues_worst"]["im"],
                             out / "stability.png", worst_t=w["t_s"],
@@ -89,6 +92,6 @@ def _run(args, cfg, out: Path) -> int:
 
 
 if __name__ == "__main__":  # the same error path as ``hydrojax stability``
-    from experiments.cli import run_command
+    from experiments.commands.cli import run_command
 
     sys.exit(run_command("stability", sys.argv[1:]))

@@ -1,6 +1,6 @@
 """Limit cycles of the valve nonlinearities ("hunting") by harmonic balance.
 
-The certificate (``hydrojax.stability``) linearises the loop with the valve's play (hysteresis)
+The certificate (``hydrojax.analysis.stability``) linearises the loop with the valve's play (hysteresis)
 and dead zone left out: their slope inside the band is zero, so they have no useful small-signal
 model. They do make the loop hunt. An integrating loop (TDC's u(k) = u(k−1) + …, on a valve
 whose flow integrates to position) with a play in the valve has its lightly damped low-frequency
@@ -39,7 +39,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hydrojax import plant, stability
+from hydrojax import plant
+from hydrojax.analysis import stability
 from hydrojax.rollout import RolloutConfig
 from hydrojax.types import Model
 
@@ -167,3 +168,22 @@ def hunting(model: Model, gains, cfg: RolloutConfig, ops, joint_names=None, ampl
 
 
 __all__ = ["play_describing_function", "valve_describing_function", "hunting"]
+
+
+def task_hunting(model, gains, cfg, q_d, n_points: int) -> dict:
+    """``hunting`` of a gain set along the joint references q_d (K+1, n) with the valve's play and
+    dead zone on (the arm's ``nl.hysteresis``, ``nl.threshold``, ``nl.dead_zone``), whatever
+    ``cfg.plant`` says: the cycles a real valve would hunt in, at ``n_points`` operating points.
+    Returns {"valve": the widths [mA], "points": n_points, "joints": per joint the cycle or None}."""
+    import dataclasses
+
+    import numpy as np
+
+    from hydrojax.analysis.operating import operating_points
+
+    cfg = dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, hysteresis=True, dead_zone=True))
+    ops = operating_points(model, q_d, cfg, n_points)
+    nl = model.nl
+    return {"valve": {"hysteresis_mA": np.asarray(nl.hysteresis).tolist(), "threshold_mA": np.asarray(nl.threshold).tolist(),
+                      "dead_zone_mA": np.asarray(nl.dead_zone).tolist()},
+            "points": n_points, "joints": hunting(model, gains, cfg, ops, model.body.joint_names)}

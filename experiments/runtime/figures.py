@@ -15,7 +15,7 @@ AXES = ("X", "Y", "Z")
 
 def _save(fig, path):
     """Write ``fig`` to ``path`` atomically (temporary file, then rename) and close it."""
-    from experiments.safety import save_figure
+    from experiments.runtime.files import save_figure
 
     fig.tight_layout()
     return save_figure(fig, path, dpi=110)
@@ -107,7 +107,7 @@ def loss_curve(history, path, ylabel="loss"):
 
 def stability(t, rho, eig_re, eig_im, path, title=None, worst_t=None):
     """Spectral radius of the one-period map along the task, and the eigenvalues of the worst
-    point in the unit disc (``hydrojax.stability.analyse``)."""
+    point in the unit disc (``hydrojax.analysis.stability.analyse``)."""
     fig, (a1, a2) = _subplots(1, 2, figsize=(11, 4.5), gridspec_kw={"width_ratios": [1.6, 1]})
     rho = np.asarray(rho)
     a1.plot(t, rho, ".-", lw=1)
@@ -138,7 +138,7 @@ def stability(t, rho, eig_re, eig_im, path, title=None, worst_t=None):
 
 
 def loop_margins(f_hz, Lj, margins_j: dict, t, disk, pm_along: dict, path, joint="", worst_t=None):
-    """The worst loop at the worst point, and the margins along the task (``hydrojax.margins``).
+    """The worst loop at the worst point, and the margins along the task (``hydrojax.analysis.margins``).
 
     f_hz: (F,) [Hz]; Lj: (F,) complex loop-at-a-time transfer (negative-feedback convention);
     margins_j: that loop's margins (``loop_margins``' per-joint dict, crossovers included);
@@ -376,3 +376,30 @@ def front(rows: list, path):
     a1.legend(fontsize=8)
     a1.set_title("accuracy against margin: pick a point")
     return _save(fig, path)
+
+
+def margins_figure(run, gains, lm: dict, path):
+    """The worst loop's Bode and Nyquist plots at the worst point and the margins along the task
+    (``loop_margins``)."""
+    import jax
+    import numpy as np
+
+    from hydrojax.analysis import response, stability
+
+    names = list(run.model.body.joint_names)
+    ops = stability.operating_points(run.model, run.ref.q_d, run.rcfg, len(lm["t_s"]))
+    w = lm["worst"]["index"]
+    op = jax.tree.map(lambda x: x[w], ops)
+    f = response.frequency_grid(run.rcfg.L)
+    Lj = response.loop_response(run.model, gains, run.rcfg, op, f)
+    j = worst_loop(lm)
+    return loop_margins(f, Lj[:, names.index(j)], lm["worst"]["joints"][j], lm["t_s"], lm["disk_margin"],
+                                {k: np.asarray([np.nan if x is None else x for x in v["pm_deg"]], float)
+                                 for k, v in lm["joints"].items()}, path, joint=j,
+                                worst_t=lm["worst"]["t_s"])
+
+
+def worst_loop(lm: dict) -> str:
+    """The joint whose loop has the smallest loop-at-a-time disk margin at the worst point."""
+    joints = lm["worst"]["joints"]
+    return min(joints, key=lambda k: joints[k]["disk_margin"])

@@ -17,8 +17,8 @@ from hydrojax.path import PathTask, make_path_reference, read_path_csv, segments
 from hydrojax.joint_path import JointTask, make_joint_reference, read_joint_csv
 from hydrojax.task import CircleTask, Reference, make_reference
 from hydrojax.types import Model
-from experiments import config
-from experiments.config import ConfigError
+from experiments.runtime import config
+from experiments.runtime.config import ConfigError
 
 class Run(NamedTuple):
     model: Model
@@ -232,14 +232,14 @@ def task_bytes(periods: int, n: int) -> int:
 def check_task_memory(duration: float, L: float, n: int, substeps: int = 1) -> None:
     """``ConfigError`` when the task's arrays would not fit in the available memory, or its rollout
     would take more than ``config.MAX_PLANT_STEPS`` plant steps (periods × substeps)."""
-    from experiments import safety
+    from experiments.runtime import errors
 
     periods = duration / L
     try:
-        safety.check_memory(task_bytes(int(min(periods, 1e18)), n),
+        errors.check_memory(task_bytes(int(min(periods, 1e18)), n),
                             f"task ({periods:,.0f} control periods of {L * 1e3:g} ms: {duration:g} s)",
                             "shorten it (task.revolutions, task.speed) or lengthen controller.L")
-    except safety.UserError as err:
+    except errors.UserError as err:
         raise ConfigError(str(err)) from None
     if periods * substeps > config.MAX_PLANT_STEPS:
         key = "plant.substeps" if substeps > 1 else "task"

@@ -4,7 +4,6 @@ valve's predicted limit cycles) that ``hydrojax stability`` and ``hydrojax tune`
 
 from __future__ import annotations
 
-import time
 
 PAPER_TABLE1 = {  # simulation, error in mm (Kim & Lee, Table 1)
     "rms": {"x": 0.0423, "y": 0.0322, "z": 0.4835},
@@ -51,7 +50,7 @@ def gains_table(gains_json: dict) -> str:
 
 
 def phases_table(results: dict) -> str:
-    """results: label → ``hydrojax.metrics.table1`` dict → whole / ramp / steady rows, position
+    """results: label → ``hydrojax.analysis.metrics.table1`` dict → whole / ramp / steady rows, position
     [mm] and tool orientation [mrad], RMS and max per axis."""
     head = (f"{'':<24} {'part':<7} | {'RMS X':>7} {'RMS Y':>7} {'RMS Z':>7} | {'max X':>7} {'max Y':>7} {'max Z':>7}"
             f" [mm] | {'RMS rx':>7} {'RMS ry':>7} {'RMS rz':>7} | {'max rx':>7} {'max ry':>7} {'max rz':>7} [mrad]")
@@ -70,9 +69,9 @@ def phases_table(results: dict) -> str:
 
 
 def behaviour_text(b: dict) -> str:
-    """One line for ``hydrojax.metrics.cycles``' verdict, then one per cycling joint (amplitude in
+    """One line for ``hydrojax.analysis.metrics.cycles``' verdict, then one per cycling joint (amplitude in
     encoder counts and rad or m, frequency, growth between the last two thirds of the run)."""
-    from hydrojax.metrics import CYCLE_COUNTS
+    from hydrojax.analysis.metrics import CYCLE_COUNTS
 
     head = {"tracks": f"loop: tracks (no joint cycles by {CYCLE_COUNTS:g} encoder counts or more)",
             "limit cycle": "loop: LIMIT CYCLE (bounded)",
@@ -85,31 +84,12 @@ def behaviour_text(b: dict) -> str:
 HUNTING_POINTS = 8  # operating points of the hunting prediction (the cycles hardly change along the circle)
 
 
-def valve_hunting(run, gains, n_points: int = HUNTING_POINTS) -> dict:
-    """``hydrojax.hunting.hunting`` of a gain set on the task with the valve's play and dead zone
-    on (the arm's ``nl.hysteresis``, ``nl.threshold``, ``nl.dead_zone``), whatever [plant] says: the cycles a
-    real valve would hunt in. Returns {"valve": the widths [mA], "joints": per joint the cycle or
-    None}."""
-    import dataclasses
-
-    import numpy as np
-
-    from hydrojax import hunting, stability
-
-    cfg = dataclasses.replace(run.rcfg, plant=dataclasses.replace(run.rcfg.plant, hysteresis=True, dead_zone=True))
-    ops = stability.operating_points(run.model, run.ref.q_d, cfg, n_points)
-    nl = run.model.nl
-    return {"valve": {"hysteresis_mA": np.asarray(nl.hysteresis).tolist(), "threshold_mA": np.asarray(nl.threshold).tolist(),
-                      "dead_zone_mA": np.asarray(nl.dead_zone).tolist()},
-            "points": n_points, "joints": hunting.hunting(run.model, gains, cfg, ops, run.model.body.joint_names)}
-
-
 def hunting_text(h: dict) -> str:
-    """One line per hunting joint of ``valve_hunting``'s result (or that none hunts)."""
+    """One line per hunting joint of ``hydrojax.analysis.hunting.task_hunting``'s result (or that none hunts)."""
     hy, th, dz = h["valve"]["hysteresis_mA"], h["valve"]["threshold_mA"], h["valve"]["dead_zone_mA"]
     span = lambda x: f"{min(x):.3g}" if min(x) == max(x) else f"{min(x):.3g}-{max(x):.3g}"  # noqa: E731
     head = (f"valve hunting (hysteresis {span(hy)} mA, threshold {span(th)} mA, dead band ±{span(dz)} mA, "
-            "as on the arm's valves; harmonic balance, hydrojax.hunting):")
+            "as on the arm's valves; harmonic balance, hydrojax.analysis.hunting):")
     def row(name, c):
         line = (f"  {name}: {c['frequency_hz']:.2f} Hz, ±{c['amplitude_counts']:.0f} counts ({c['amplitude']:.3g} "
                 f"rad or m), valve current ±{c['current_mA']:.2f} mA")
@@ -122,62 +102,9 @@ def hunting_text(h: dict) -> str:
     return "\n".join([head] + (rows or ["  none predicted (no joint has a cycle, or the linear loop is unstable already)"]))
 
 
-def loop_margin_report(run, gains, n_points: int) -> dict:
-    """``hydrojax.margins.loop_margins`` of a gain set at the ``n_points`` operating points of the
-    task (those of ``hydrojax.stability.analyse``), with the points' times [s] added (``t_s``, and
-    the worst point's); {"error": why} when no margin can be read (a response that is not finite:
-    a closed-loop pole on the unit circle)."""
-    from hydrojax import margins, stability
-
-    q_d = run.ref.q_d
-    idx = stability.point_indices(q_d.shape[0] - 1, n_points)
-    ops = stability.operating_points(run.model, q_d, run.rcfg, n_points)
-    t0 = time.perf_counter()
-    try:
-        rep = margins.loop_margins(run.model, gains, run.rcfg, ops, joint_names=run.model.body.joint_names)
-    except ValueError as err:
-        return {"error": str(err)}
-    rep["wall_s"] = time.perf_counter() - t0  # compile included
-    rep["t_s"] = (idx * run.rcfg.L).tolist()
-    rep["worst"]["t_s"] = float(idx[rep["worst"]["index"]] * run.rcfg.L)
-    for m in rep["min_along_task"].values():
-        for v in m.values():
-            if v is not None:
-                v["t_s"] = float(idx[v["index"]] * run.rcfg.L)
-    return rep
-
-
-def worst_loop(lm: dict) -> str:
-    """The joint whose loop has the smallest loop-at-a-time disk margin at the worst point."""
-    joints = lm["worst"]["joints"]
-    return min(joints, key=lambda k: joints[k]["disk_margin"])
-
-
-def margins_figure(run, gains, lm: dict, path):
-    """The worst loop's Bode and Nyquist plots at the worst point and the margins along the task
-    (``experiments.figures.loop_margins``)."""
-    import jax
-    import numpy as np
-
-    from experiments import figures
-    from hydrojax import margins, stability
-
-    names = list(run.model.body.joint_names)
-    ops = stability.operating_points(run.model, run.ref.q_d, run.rcfg, len(lm["t_s"]))
-    w = lm["worst"]["index"]
-    op = jax.tree.map(lambda x: x[w], ops)
-    f = margins.frequency_grid(run.rcfg.L)
-    Lj = margins.loop_response(run.model, gains, run.rcfg, op, f)
-    j = worst_loop(lm)
-    return figures.loop_margins(f, Lj[:, names.index(j)], lm["worst"]["joints"][j], lm["t_s"], lm["disk_margin"],
-                                {k: np.asarray([np.nan if x is None else x for x in v["pm_deg"]], float)
-                                 for k, v in lm["joints"].items()}, path, joint=j,
-                                worst_t=lm["worst"]["t_s"])
-
-
 def loop_margins_text(lm: dict) -> str:
     """Per joint the loop margins at the worst point (and the smallest along the task), then the
-    MIMO disk margin, of ``loop_margin_report``'s result."""
+    MIMO disk margin, of ``hydrojax.analysis.margins.task_margins``'s result."""
     if "error" in lm:
         return f"loop margins: not available ({lm['error']})"
     w = lm["worst"]
@@ -206,7 +133,7 @@ def loop_margins_text(lm: dict) -> str:
 
 
 def report_text(rep: dict) -> str:
-    """Human-readable summary of ``hydrojax.stability.analyse``'s report."""
+    """Human-readable summary of ``hydrojax.analysis.stability.analyse``'s report."""
     w = rep["worst"]
     m = w["mode"]
     verdict = "STABLE" if rep["stable"] else "NOT STABLE"

@@ -1,14 +1,13 @@
-"""The ``hydrojax`` command line: ``hydrojax <command> [options]``.
-
-Each command lives in its own module under ``experiments`` with a ``main(argv) -> int``.
+"""What every command and study does before and around its work: the XLA flags, the persistent
+compilation cache, float64, the config loaded (``started``), and the one error path
+(``run_main``: user errors, interrupts, exit codes).
 
 Compiled programs are kept between runs in a persistent XLA compilation cache (JAX's own), so the
-second ``hydrojax tune`` or ``simulate`` of the same arm, task and horizon skips compilation
-(value+grad of the full circle: ~25 s): ``$HYDROJAX_CACHE_DIR``, else
-``$XDG_CACHE_HOME/hydrojax/xla`` or ``~/.cache/hydrojax/xla``; ``HYDROJAX_CACHE_DIR=`` (empty)
-switches it off. ``hydrojax bench`` never uses it (it measures compile time). The folder grows
-by a few MB per distinct program (delete it at will); JAX's size cap would need the ``filelock``
-package, not worth a dependency here.
+second ``hydrojax tune`` or ``simulate`` of the same arm, task and horizon skips compilation:
+``$HYDROJAX_CACHE_DIR``, else ``$XDG_CACHE_HOME/hydrojax/xla`` or ``~/.cache/hydrojax/xla``;
+``HYDROJAX_CACHE_DIR=`` (empty) switches it off. ``hydrojax bench`` never uses it (it measures
+compile time). The folder grows by a few MB per distinct program (delete it at will); JAX's size
+cap would need the ``filelock`` package, not worth a dependency here.
 """
 
 from __future__ import annotations
@@ -20,19 +19,8 @@ import os
 import sys
 from pathlib import Path
 
-COMMANDS = {
-    "validate": ("experiments.validate", "compare the JAX rigid-body dynamics with Pinocchio"),
-    "tune": ("experiments.tune", "tune the TDC gains (m_bar, zeta, omega_n) by gradient descent on the circle"),
-    "simulate": ("experiments.simulate", "run the paper's circle task and print the Table-1 errors"),
-    "bench": ("experiments.bench", "speed of rollout, gradient and Monte Carlo against a Pinocchio loop (float32/64)"),
-    "excite": ("experiments.excite", "design an identification experiment (joint multi-sines) and its expected intervals"),
-    "identify": ("experiments.identify", "estimate uncertain plant parameters from logged runs (with 95 % intervals)"),
-    "montecarlo": ("experiments.montecarlo", "robustness of gain sets over sampled plants (vmap, sharded over devices)"),
-    "stability": ("experiments.stability", "stability certificate of a gain set: spectral radius along the task, margins"),
-    "config": ("experiments.config", "show the effective config (defaults merged with a file) as TOML"),
-}
 
-
+YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type="  # XLA:CPU's batched reductions off its YNN library (float32 ran slower there)
 NO_CACHE = {"bench", "bench_grad"}  # commands and studies that measure compilation
 
 
@@ -110,7 +98,7 @@ def _argparse_errors_as_user_errors():
     """argparse's errors (an unknown flag, a value of the wrong type) as ``UserError`` while a
     command parses its arguments: one line, exit 2, like every other bad input (``--help`` is
     untouched)."""
-    from experiments.safety import UserError
+    from experiments.runtime.errors import UserError
 
     def error(self, message):
         raise UserError(" ".join(message.split()))
@@ -134,15 +122,15 @@ def started(command: str, args, *, float64=True, overrides: dict | None = None, 
     2. JAX's precision: float64 unless ``float64`` is false (a callable: of the config);
     3. the output files named by ``out_files`` ({flag: path or None}, e.g. ``{"--log": args.log}``)
        checked (their folder a writable folder, not under a file);
-    4. the output folder ``args.out`` checked and locked for the run (``safety.locked_out``;
+    4. the output folder ``args.out`` checked and locked for the run (``files.locked_out``;
        ``lock=False``: a process that writes nothing, e.g. a distributed worker).
 
     command: the name of a ``hydrojax`` command or a study's program. Yields (cfg, out). A bad
     input raises ``UserError``, which ``run_main`` prints as one line."""
     import jax
 
-    from experiments import config as config_mod
-    from experiments import safety
+    from experiments.runtime import config as config_mod
+    from experiments.runtime import files
 
     if not callable(float64):
         jax.config.update("jax_enable_x64", bool(float64))
@@ -151,11 +139,11 @@ def started(command: str, args, *, float64=True, overrides: dict | None = None, 
         jax.config.update("jax_enable_x64", bool(float64(cfg)))
     for flag, path in (out_files or {}).items():
         if path is not None:
-            safety.prepare_out_file(path, flag)
+            files.prepare_out_file(path, flag)
     if not lock:
         yield cfg, Path(args.out)
         return
-    with safety.locked_out(args.out, command) as out:
+    with files.locked_out(args.out, command) as out:
         yield cfg, out
 
 
@@ -168,25 +156,25 @@ def run_main(prog: str, main, argv: list[str]) -> int:
     and how to resume, exit 130 (143 for SIGTERM), also when the signal came where the command
     could not stop (``tuning.interrupt.handled``); any other exception is a bug and keeps its
     traceback."""
-    from experiments import safety
+    from experiments.runtime import errors, provenance
     from tuning import interrupt
 
-    safety.set_command_line(" ".join([prog, *argv]))
+    provenance.set_command_line(" ".join([prog, *argv]))
     try:
         with interrupt.handled():
             try:
                 with _argparse_errors_as_user_errors():
                     code = int(main(argv) or 0)
-            except safety.UserError as err:
+            except errors.UserError as err:
                 print(f"{prog}: {err}", file=sys.stderr, flush=True)
-                return safety.EXIT_USAGE
-            except safety.Interrupted as err:
+                return errors.EXIT_USAGE
+            except errors.Interrupted as err:
                 return _interrupted(prog, f"; {err}", newline=False)
             except BrokenPipeError:  # the reader went away (``hydrojax config show | head``): not an error
                 os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
                 return 0
             except KeyboardInterrupt:
-                hint = safety.interrupt_hint()
+                hint = errors.interrupt_hint()
                 return _interrupted(prog, f"; {hint}" if hint else "")
             except Exception as err:  # an interrupt that a library turned into its own error (an import)
                 if interrupt.received() is None or not _caused_by_interrupt(err):
@@ -197,8 +185,8 @@ def run_main(prog: str, main, argv: list[str]) -> int:
                                     "end, and what it wrote is whole)", newline=False)
             return code
     finally:
-        safety.set_interrupt_hint(None)
-        safety.set_command_line(None)
+        errors.set_interrupt_hint(None)
+        provenance.set_command_line(None)
 
 
 def _caused_by_interrupt(err: BaseException) -> bool:
@@ -219,32 +207,27 @@ def _interrupted(prog: str, detail: str = "", newline: bool = True) -> int:
     signal number, as a shell reports it)."""
     import signal
 
-    from experiments import safety
+    from experiments.runtime import errors
     from tuning import interrupt
 
     term = interrupt.received() == signal.SIGTERM
     lead = "\n" if newline and not term else ""
     print(f"{lead}{prog}: {'terminated (SIGTERM)' if term else 'interrupted'}{detail}", file=sys.stderr, flush=True)
-    return safety.EXIT_TERMINATED if term else safety.EXIT_INTERRUPTED
+    return errors.EXIT_TERMINATED if term else errors.EXIT_INTERRUPTED
 
 
 def program_exit(code: int) -> int:
     """A program's exit: after an interrupt, straight out (``os._exit``) once the streams are
     flushed, so that no library's teardown runs on a half-stopped state (XLA's threads have been
     seen to crash there); every file the command writes is whole and closed by then."""
-    from experiments import safety
+    from experiments.runtime import errors
 
-    if code in (safety.EXIT_INTERRUPTED, safety.EXIT_TERMINATED):
+    if code in (errors.EXIT_INTERRUPTED, errors.EXIT_TERMINATED):
         for f in (sys.stdout, sys.stderr):
             with contextlib.suppress(Exception):
                 f.flush()
         os._exit(code)
     return code
-
-
-def run_command(name: str, argv: list[str]) -> int:
-    """Run command ``name`` with its arguments under the one error path (``run_main``)."""
-    return run_main(f"hydrojax {name}", lambda a: importlib.import_module(COMMANDS[name][0]).main(a), argv)
 
 
 def study_prog(name: str) -> str:
@@ -260,24 +243,3 @@ def run_study(name: str, argv: list[str] | None = None) -> int:
     use_compile_cache(name)  # the commands' persistent cache (the studies compile the same programs)
     code = run_main(study_prog(name), lambda a: importlib.import_module(f"experiments.studies.{name}").main(a), argv)
     return program_exit(code) if program else code
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``hydrojax <command>``; ``argv`` None: the program's own (it then exits at once after an
-    interrupt, ``program_exit``)."""
-    if argv is None:
-        return program_exit(main(sys.argv[1:]))
-    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
-        width = max(map(len, COMMANDS))
-        lines = [f"  {name:<{width}}  {doc}" for name, (_, doc) in COMMANDS.items()]
-        print("usage: hydrojax <command> [options]\n\ncommands:\n" + "\n".join(lines))
-        if argv and argv[0] not in ("-h", "--help"):
-            print(f"\nhydrojax: unknown command {argv[0]!r}", file=sys.stderr)
-            return 2
-        return 0
-    use_compile_cache(argv[0])
-    return run_command(argv[0], argv[1:])
-
-
-if __name__ == "__main__":
-    sys.exit(main())

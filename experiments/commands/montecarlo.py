@@ -27,7 +27,6 @@ import sys
 import time
 from pathlib import Path
 
-YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type="
 DISTRIBUTED_TIMEOUT_S = 300  # [s] how long a process waits for the others to join
 # the --distributed flags: (flag, attribute of the parsed args, keyword of jax.distributed.initialize)
 DISTRIBUTED_FLAGS = (("--coordinator", "coordinator", "coordinator_address"),
@@ -38,19 +37,19 @@ DISTRIBUTED_FLAGS = (("--coordinator", "coordinator", "coordinator_address"),
 def _check_distributed_flags(args) -> None:
     """--coordinator HOST:PORT, --num-processes P >= 1 and 0 <= --process-id < P, only with
     --distributed (a clear error before anything waits for the other processes)."""
-    from experiments import safety
+    from experiments.runtime import errors
 
     given = [flag for flag, attr, _ in DISTRIBUTED_FLAGS if getattr(args, attr) is not None]
     if given and not args.distributed:
-        raise safety.UserError(f"{', '.join(given)}: only with --distributed")
+        raise errors.UserError(f"{', '.join(given)}: only with --distributed")
     if args.coordinator is not None:
         host, _, port = args.coordinator.rpartition(":")
         ok = bool(host) and port.isdigit() and 1 <= int(port) <= 65535
-        safety.check_flag("--coordinator", args.coordinator, ok, "must be HOST:PORT (port 1-65535)")
-    safety.positive_int("--num-processes", args.num_processes)
+        errors.check_flag("--coordinator", args.coordinator, ok, "must be HOST:PORT (port 1-65535)")
+    errors.positive_int("--num-processes", args.num_processes)
     if args.process_id is not None:
         ok = args.process_id >= 0 and (args.num_processes is None or args.process_id < args.num_processes)
-        safety.check_flag("--process-id", args.process_id, ok,
+        errors.check_flag("--process-id", args.process_id, ok,
                           "must be an integer >= 0 and below --num-processes")
 
 
@@ -58,7 +57,7 @@ def _init_distributed(jax, args) -> None:
     """``jax.distributed.initialize`` with the flags given (the rest detected by JAX, e.g. under
     SLURM); its refusals become one clear line. A coordinator that never answers ends the process
     after the timeout with JAX's own abort (raised in C++, it cannot be caught here)."""
-    from experiments import safety
+    from experiments.runtime import errors
 
     kw = {key: getattr(args, attr) for _, attr, key in DISTRIBUTED_FLAGS if getattr(args, attr) is not None}
     where = f"coordinator {args.coordinator}" if args.coordinator else "the cluster's coordinator"
@@ -69,7 +68,7 @@ def _init_distributed(jax, args) -> None:
         jax.distributed.initialize(**kw, initialization_timeout=DISTRIBUTED_TIMEOUT_S)
     except (ValueError, RuntimeError) as err:  # XlaRuntimeError is a RuntimeError
         text = " ".join(str(err).split())[:300]
-        raise safety.UserError(f"--distributed: {text} (give --coordinator HOST:PORT, --num-processes and "
+        raise errors.UserError(f"--distributed: {text} (give --coordinator HOST:PORT, --num-processes and "
                                f"--process-id unless the cluster provides them)") from None
 
 
@@ -85,10 +84,10 @@ def _label(path: str, used: set) -> str:
 
 
 def main(argv=None) -> int:
-    from experiments import safety
+    from experiments.runtime import errors
 
     ap = argparse.ArgumentParser(prog="hydrojax montecarlo", description=__doc__.splitlines()[0],
-                                 epilog=safety.exit_help("a gain set diverged on every plant (some plants "
+                                 epilog=errors.exit_help("a gain set diverged on every plant (some plants "
                                                          "diverging is a result: diverged_fraction)"))
     ap.add_argument("--config", help="TOML config; its [montecarlo] section sets the uncertainty (docs/usage.md in the repository)")
     ap.add_argument("--gains", action="append", default=[], help="gains.json to evaluate (repeatable)")
@@ -116,10 +115,10 @@ def main(argv=None) -> int:
                     help="skip each plant's stability certificate (worst spectral radius along the task)")
     args = ap.parse_args(argv)
 
-    safety.positive_int("--host-devices", args.host_devices, most=4096)
-    safety.positive_int("--devices", args.devices)
+    errors.positive_int("--host-devices", args.host_devices, most=4096)
+    errors.positive_int("--devices", args.devices)
     _check_distributed_flags(args)
-    from experiments.cli import set_xla_flags
+    from experiments.runtime.session import YNN_FLAG, set_xla_flags
 
     note = set_xla_flags(args.host_devices, (YNN_FLAG,))
     import jax
@@ -127,11 +126,11 @@ def main(argv=None) -> int:
     if args.distributed:
         _init_distributed(jax, args)
 
-    from experiments.cli import started
+    from experiments.runtime.session import started
 
     # flags go through the checks of the config keys they override
     if args.float32 and args.dtype == "float64":
-        raise safety.UserError("--float32 and --dtype float64: give one of them")
+        raise errors.UserError("--float32 and --dtype float64: give one of them")
     given = {"n": args.n, "seed": args.seed, "chunk": args.chunk, "horizon": args.horizon,
              "dtype": "float32" if args.float32 else args.dtype}
     overrides = {"montecarlo": {k: v for k, v in given.items() if v is not None}}
@@ -144,7 +143,7 @@ def main(argv=None) -> int:
                  flags={f"montecarlo.{k}": f"--{k}" for k in given}, lock=main_proc) as (cfg, out):
         say = (lambda *a, **k: print(*a, **k, flush=True)) if main_proc else (lambda *a, **k: None)
         if args.devices is not None and args.devices > len(jax.devices()):
-            raise safety.UserError(f"--devices: {args.devices} asked for, {len(jax.devices())} available "
+            raise errors.UserError(f"--devices: {args.devices} asked for, {len(jax.devices())} available "
                                    f"(--host-devices K splits the CPU into K)")
         from tuning import plants
 
@@ -165,7 +164,7 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
     import jax
     import numpy as np
 
-    from experiments import build, config, gains_io, safety
+    from experiments.runtime import build, config, errors, gains_io
     from tuning import interrupt, plants
     from tuning import montecarlo as mc
 
@@ -175,16 +174,16 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
     # every input checked before the reference's inverse kinematics (the first computation)
     names = build.make_model(cfg).body.joint_names
     n = len(names)
-    safety.check_memory(montecarlo_bytes(n_plants, n, spec), f"montecarlo.n ({n_plants:,} plants)",
+    errors.check_memory(montecarlo_bytes(n_plants, n, spec), f"montecarlo.n ({n_plants:,} plants)",
                         "sample fewer plants (--n) and run several seeds")
     files = {}
     used = set() if args.no_default else {"default"}
     for flag, paths in (("--gains", args.gains), ("--compare", args.compare)):
         for path in paths:
-            with safety.user_errors(flag):
+            with errors.user_errors(flag):
                 files[_label(path, used)] = gains_io.load_gains(path, n, cfg["controller"]["L"], joint_names=names)
     if args.no_default and not files:
-        raise safety.UserError("--no-default: no gain set left to evaluate (give --gains or --compare)")
+        raise errors.UserError("--no-default: no gain set left to evaluate (give --gains or --compare)")
     run = build.build(cfg)
     gain_sets = ({} if args.no_default else {"default": run.gains}) | files
     K = run.ref.q_d.shape[0] - 1
@@ -266,19 +265,19 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
         late = stopped is None and interrupt.requested()  # while writing: results.json is whole and complete
     say("wrote " + ", ".join(written))
     if late:
-        raise safety.Interrupted(f"every plant evaluated, results in {out / 'results.json'}; "
+        raise errors.Interrupted(f"every plant evaluated, results in {out / 'results.json'}; "
                                  + ("the figures were left out" if not args.no_figures else "nothing left out"))
     if stopped is not None:
         what = {"evaluation": "evaluated", "after the evaluation": "evaluated",
                 "certificate": "evaluated (their stability certificate was skipped)", "summary": "evaluated"}[stopped["during"]]
         left = [g for g in gain_sets if g not in results]
-        raise safety.Interrupted(f"{stopped['plants_done']} of {n_plants} plants of gain set {stopped['gain_set']!r} "
+        raise errors.Interrupted(f"{stopped['plants_done']} of {n_plants} plants of gain set {stopped['gain_set']!r} "
                                  f"{what}" + (f", gain set(s) {', '.join(map(repr, left))} not evaluated" if left else "")
                                  + f"; partial results in {out / 'results.json'} (run again to complete)")
     all_diverged = [label for label, r in results.items() if r["res"]["diverged"].size and r["res"]["diverged"].all()]
     if all_diverged:
         say(f"gain set(s) {', '.join(all_diverged)} diverged on every plant")
-        return safety.EXIT_DIVERGED
+        return errors.EXIT_DIVERGED
     return 0
 
 
@@ -289,10 +288,9 @@ def _write(args, out, results, gain_sets, factors, spec, stopped, run, rcfg, opt
     import jax
     import numpy as np
 
-    from experiments import gains_io, safety
+    from experiments.runtime import gains_io, files
     from hydrojax.rollout import describe_trip
     from tuning import interrupt, plants
-    from tuning import montecarlo as mc
 
     doc = {
         "plants": n_plants, "seed": seed, "periods": K, "horizon_s": K * rcfg.L, "dtype": "float32" if f32 else "float64",
@@ -327,7 +325,7 @@ def _write(args, out, results, gain_sets, factors, spec, stopped, run, rcfg, opt
                 "joint_max": _nan_list(res["joint_max"]),
             },
         }
-    safety.write_json(out / "results.json", doc, indent=1, with_provenance=True)
+    files.write_json(out / "results.json", doc, indent=1, with_provenance=True)
     written = [str(out / "results.json")]
     if not args.no_figures and results and not interrupt.requested():
         try:
@@ -381,7 +379,7 @@ def _table(results: dict) -> str:
 
 
 def _figures(out: Path, results: dict, factors: dict, spec) -> list:
-    from experiments import figures
+    from experiments.runtime import figures
 
     per_plant = {label: res["res"] for label, res in results.items()}
     written = [figures.error_cdf(per_plant, out / "error_cdf.png")]
@@ -392,6 +390,6 @@ def _figures(out: Path, results: dict, factors: dict, spec) -> list:
 
 
 if __name__ == "__main__":  # the same error path as ``hydrojax montecarlo``
-    from experiments.cli import run_command
+    from experiments.commands.cli import run_command
 
     sys.exit(run_command("montecarlo", sys.argv[1:]))

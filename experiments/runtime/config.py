@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.safety import UserError
+from experiments.runtime.errors import UserError
 
 # The keys that belong to the config alone (what to build, not how a library object behaves). A
 # value's type is the type the key accepts; a list means "one number or one per joint". The other
@@ -61,7 +61,7 @@ OWN = {
         "centre": [],  # empty: the arm's [task] table
         "q_nominal": [],
     },
-    "tuning": {  # the optimiser: tuning.optimise.OptConfig; experiments/tune.py
+    "tuning": {  # the optimiser: tuning.solvers.optimise.OptConfig; experiments/commands/tune.py
         "objective": "robust",  # one of OBJECTIVES: nominal loss + risk over sampled plants + stability margin, or nominal only
         "bound_factor": 10.0,  # box [g0/f, g0·f] around the start gains, unless lo/hi are given (tuning.params.make_bounds)
         "lo": {"m_bar": [], "zeta": [], "omega_n": [], "ff": []},  # explicit lower bounds (1 or n values)
@@ -76,7 +76,7 @@ OWN = {
         "heldout": {"plants": 32, "seed": 7},  # Monte Carlo check of start and tuned gains, whole task (0: none);
         # the 1024-plant study is hydrojax montecarlo --gains out/tune/gains.json
     },
-    # Monte Carlo robustness study: tuning.montecarlo.StudyConfig; experiments/montecarlo.py
+    # Monte Carlo robustness study: tuning.montecarlo.StudyConfig; experiments/commands/montecarlo.py
     "montecarlo": {
         # PlantOptions flags the study switches on (over [plant]); the nominal plant has them off
         "plant": {"dead_zone": True, "hysteresis": True, "friction": True},
@@ -99,7 +99,7 @@ def sections() -> dict:
     from hydrojax.types import PlantOptions
     from tuning.losses import LossWeights
     from tuning.montecarlo import StudyConfig
-    from tuning.optimise import OptConfig
+    from tuning.solvers.optimise import OptConfig
     from tuning.robust import RobustConfig
 
     def same(cls, *leave_out):
@@ -335,7 +335,7 @@ def _validate(cfg):
     """Every dataclass section by its class (``make``), then the config's own keys."""
     for dotted in sections():
         make(cfg, dotted)
-    from hydrojax.urdf import check_payload_mass  # one check, one message, for the API and the config
+    from hydrojax.io.urdf import check_payload_mass  # one check, one message, for the API and the config
 
     try:
         check_payload_mass(cfg["arm"]["payload"], "arm.payload")
@@ -413,7 +413,6 @@ def _validate_together(cfg):
                               f"lengthen the window or shorten tuning.skip_s")
 
 
-
 def _validate_montecarlo(mc):
     for flag, v in mc["plant"].items():
         if not isinstance(v, bool):
@@ -467,63 +466,4 @@ def check_replay(cfg: dict) -> None:
 
 # --- the effective config as TOML (``hydrojax config show``) --------------------------------------
 
-def _toml_value(v) -> str:
-    import json
 
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        return repr(v) if math.isfinite(v) else ("nan" if math.isnan(v) else ("inf" if v > 0 else "-inf"))
-    if isinstance(v, str):
-        return json.dumps(v, ensure_ascii=False)  # a TOML basic string: JSON's escapes are TOML's
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
-    raise TypeError(f"no TOML form for {type(v).__name__} {v!r}")
-
-
-def _toml_key(k: str) -> str:
-    import re
-
-    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else _toml_value(k)
-
-
-def to_toml(cfg: dict, prefix: str = "") -> str:
-    """A config dict as TOML text that ``load`` reads back to the same dict: the keys of a table
-    first, then its non-empty sub-tables as [section.sub] headers."""
-    lines = []
-    tables = {k: v for k, v in cfg.items() if isinstance(v, dict) and v}
-    for k, v in cfg.items():
-        if k not in tables:
-            lines.append(f"{_toml_key(k)} = {_toml_value(v)}")
-    for k, v in tables.items():
-        name = f"{prefix}{_toml_key(k)}"
-        body = to_toml(v, f"{name}.")
-        lines += ["", f"[{name}]", body] if body else ["", f"[{name}]"]
-    return "\n".join(lines).strip("\n")
-
-
-def main(argv=None) -> int:
-    """``hydrojax config show [--config F]``: the effective config (built-in defaults merged with
-    the file) printed as TOML, a file to start from; checked as every command checks it before its
-    computation (``experiments.build.check``: the keys, the arm files, the gains, the task, its
-    memory), all but the inverse kinematics of the task, which only a run solves."""
-    import argparse
-
-    ap = argparse.ArgumentParser(prog="hydrojax config", description="the effective config (defaults merged "
-                                 "with a file) as TOML, checked as the commands check it before they compute (all "
-                                 "but the inverse kinematics of the task); exit 2 on a config error")
-    sub = ap.add_subparsers(dest="action", required=True)
-    show = sub.add_parser("show", help="print the effective config as TOML (redirect it to a file to start one)")
-    show.add_argument("--config", help="TOML config to merge over the defaults (default: none)")
-    args = ap.parse_args(argv)
-    from experiments import build, safety
-
-    cfg = load(args.config)
-    with safety.user_errors():
-        build.check(cfg)
-    print(to_toml(cfg))
-    return 0

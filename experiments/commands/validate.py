@@ -45,7 +45,7 @@ def format_table(result: dict, tol: float = TOL) -> str:
 
 
 def main(argv=None) -> int:
-    from experiments import safety
+    from experiments.runtime import errors
 
     parser = argparse.ArgumentParser(prog="hydrojax validate", description=__doc__.split("\n\n")[0],
                                      epilog="exit status: 0 every quantity agrees; 1 one does not (named on stderr); "
@@ -55,10 +55,10 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="out/validate", help="output folder (default out/validate)")
     parser.add_argument("--payload", type=float, default=None, help="payload [kg] (default: the built-in arm's)")
     args = parser.parse_args(argv)
-    safety.positive_int("--samples", args.samples, most=1_000_000)
-    safety.int_flag("--seed", args.seed)
+    errors.positive_int("--samples", args.samples, most=1_000_000)
+    errors.int_flag("--seed", args.seed)
 
-    from experiments.cli import started
+    from experiments.runtime.session import started
 
     # float64 (a command, not a library import); --payload through the check of the key it stands for
     over = {"arm": {"payload": args.payload}} if args.payload is not None else None
@@ -68,7 +68,7 @@ def main(argv=None) -> int:
 
 def _run(args, out) -> int:
     import hydrojax
-    from experiments import safety
+    from experiments.runtime import files
 
     model = hydrojax.default_arm(payload_mass=args.payload)
     urdf = builtin_urdf()
@@ -93,7 +93,7 @@ def _run(args, out) -> int:
         "quantities": {k: dict(e, passed=bool(e["max_rel"] <= TOL), what=DESCRIPTIONS[k]) for k, e in result.items()},
         "passed": not failed,
     }
-    safety.write_json(out / "validate.json", report, with_provenance=True)
+    files.write_json(out / "validate.json", report, with_provenance=True)
     print(f"wrote {out / 'validate.json'} ({elapsed:.1f} s)")
     if failed:
         for k in failed:
@@ -107,6 +107,6 @@ def _run(args, out) -> int:
 
 
 if __name__ == "__main__":  # the same error path as ``hydrojax validate``
-    from experiments.cli import run_command
+    from experiments.commands.cli import run_command
 
     sys.exit(run_command("validate", sys.argv[1:]))

@@ -5,10 +5,10 @@ gains) and minimises, by default, the ROBUST objective (``tuning.robust.robust_o
 tracking loss on the nominal plant over the whole circle (nested-checkpointed reverse mode), plus
 a risk of the loss ([tuning.robust] risk, by default the entropic risk, a soft maximum) over a fixed batch of plants sampled from the [montecarlo] uncertainty
 (windows of the circle, nonlinearities on), plus a hinge that keeps the loop stable with m̄ ×
-[tuning.robust] margin_factor (the stated gain margin, ``hydrojax.stability``), plus a price on
+[tuning.robust] margin_factor (the stated gain margin, ``hydrojax.analysis.stability``), plus a price on
 the integral rate Ki/Kp of the joints the task holds still ([tuning.robust] integral_weight: their
 stick-slip hunting grows beyond every training window). ``--objective nominal`` keeps the nominal
-loss alone. The optimiser is the L-BFGS loop of ``tuning.optimise``
+loss alone. The optimiser is the L-BFGS loop of ``tuning.solvers.optimise``
 (rejects any step into divergence; stops on a convergence test and says which). Afterwards it
 evaluates start and tuned gains on the FULL circle (Table-1 form, whole / ramp / steady, tool
 orientation), their stability margins, and a Monte Carlo check on held-out plants (a seed other
@@ -30,7 +30,7 @@ import sys
 import time
 from pathlib import Path
 
-from experiments.config import OBJECTIVES  # no JAX imported: the command sets it up first
+from experiments.runtime.config import OBJECTIVES  # no JAX imported: the command sets it up first
 
 
 def heldout(run, cfg: dict, gain_sets: dict, say=print) -> dict:
@@ -39,7 +39,7 @@ def heldout(run, cfg: dict, gain_sets: dict, say=print) -> dict:
     core: one device runs a batch on one core); {} with 0 plants."""
     import jax
 
-    from experiments import build
+    from experiments.runtime import build
     from tuning import montecarlo as mc
     from tuning import plants, posterior
 
@@ -99,7 +99,7 @@ def heldout_table(summ: dict) -> str:
 
 def plot(out: Path, history, run, e0, e1):
     """loss.png, path.png (tool path in the circle's plane, error magnified), errors.png."""
-    from experiments import figures
+    from experiments.runtime import figures
 
     p_d = run.ref.p_d[1:]
     paths = {label: p_d + e * 1e-3 for label, e in (("before", e0), ("after", e1))}
@@ -109,10 +109,10 @@ def plot(out: Path, history, run, e0, e1):
 
 
 def main(argv=None) -> int:
-    from experiments import safety
+    from experiments.runtime import errors
 
     ap = argparse.ArgumentParser(prog="hydrojax tune", description=__doc__.splitlines()[0],
-                                 epilog=safety.exit_help("the tuned gains diverge on the full circle"))
+                                 epilog=errors.exit_help("the tuned gains diverge on the full circle"))
     ap.add_argument("--config", default=None, help="TOML config (default: built-in arm and the paper's task)")
     ap.add_argument("--out", default="out/tune", help="output directory")
     ap.add_argument("--iterations", type=int, default=None, help="optimiser iterations at most (default: [tuning] iterations)")
@@ -131,7 +131,7 @@ def main(argv=None) -> int:
                     help="controllers of --front ([controller] feedforward), comma-separated (default %(default)s)")
     args = ap.parse_args(argv)
 
-    from experiments.cli import set_xla_flags, started
+    from experiments.runtime.session import set_xla_flags, started
 
     set_xla_flags()  # before JAX: one host device per core, for the held-out plants
     t_start = time.perf_counter()
@@ -232,7 +232,7 @@ def run_front(args, cfg: dict, out: Path, pm_targets, kinds) -> int:
     diverged on the whole task."""
     import copy
 
-    from experiments import figures, safety
+    from experiments.runtime import figures, files
 
     rows, worst = [], 0
     for kind in kinds:
@@ -249,7 +249,7 @@ def run_front(args, cfg: dict, out: Path, pm_targets, kinds) -> int:
             results = json.loads((sub / "results.json").read_text(encoding="utf-8"))
             results.setdefault("training", {})["gains"] = json.loads((sub / "gains.json").read_text(encoding="utf-8"))
             rows.append(front_row(kind, pm, results))
-            safety.write_json(out / "front.json", {"rows": rows, "pm_targets_deg": list(pm_targets),
+            files.write_json(out / "front.json", {"rows": rows, "pm_targets_deg": list(pm_targets),
                                                    "gm_target_db": c["tuning"]["robust"].get("gm_target_db", 6.0),
                                                    "feedforward": list(kinds)}, with_provenance=True)
     print("\naccuracy-margin front (nominal whole task; held-out plants' max error on any axis; margins: the smallest "
@@ -263,22 +263,23 @@ def run_front(args, cfg: dict, out: Path, pm_targets, kinds) -> int:
 def _run(args, cfg, out: Path, t_start: float) -> int:
     import numpy as np
 
-    from experiments import build, config, gains_io, report, safety
-    from hydrojax import metrics
-    from tuning import grad, interrupt, objective, optimise, params, posterior, robust
+    from experiments.runtime import build, config, gains_io, report, errors, files
+    from hydrojax.analysis import metrics
+    from tuning import grad, interrupt, objective, params, posterior, robust
+    from tuning.solvers import optimise
 
     ckpt = out / "checkpoint.npz"
     if args.resume and not ckpt.exists():
         print(f"--resume: no checkpoint in {out} yet: starting from the start gains", flush=True)
     elif args.resume:
         check_resume(ckpt, run_meta(cfg))
-    safety.set_interrupt_hint(lambda: resume_hint(args, ckpt))
+    errors.set_interrupt_hint(lambda: resume_hint(args, ckpt))
     run = build.build(cfg)
     tcfg = cfg["tuning"]
-    with safety.user_errors():
+    with errors.user_errors():
         post = posterior.load(cfg)  # a config written by hydrojax identify: tune over its posterior
     bounds = build.make_bounds(tcfg, run.gains)
-    opt_cfg = config.make(cfg, "tuning")  # tuning.optimise.OptConfig
+    opt_cfg = config.make(cfg, "tuning")  # tuning.solvers.optimise.OptConfig
     weights = config.make(cfg, "tuning.weights")  # tuning.losses.LossWeights, checked
     print(f"setup (model, IK of {run.ref.q_d.shape[0] - 1} periods): {run.setup_s:.1f} s", flush=True)
 
@@ -317,11 +318,11 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
             res = optimise.optimise(loss_fn, theta0, opt_cfg, checkpoint=ckpt, resume=args.resume, meta=meta,
                                     compiled=compiled)
     except optimise.CheckpointError as err:
-        raise safety.UserError(f"--resume: {err}; delete it or run without --resume") from None
+        raise errors.UserError(f"--resume: {err}; delete it or run without --resume") from None
     except ValueError as err:  # the start gains diverge on the task
-        raise safety.UserError(str(err)) from None
+        raise errors.UserError(str(err)) from None
     if res.stopped == "interrupted":
-        raise safety.Interrupted(f"stopped after iteration {res.iterations}; {resume_hint(args, ckpt)}")
+        raise errors.Interrupted(f"stopped after iteration {res.iterations}; {resume_hint(args, ckpt)}")
     train_s = time.perf_counter() - t0
     gains1 = params.to_gains(res.best_theta, bounds)
     print(f"stopped by: {res.stopped} after {res.iterations} iterations, {res.evaluations} evaluations, {train_s:.0f} s")
@@ -351,8 +352,8 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     except _Stopped as stop:
         results["interrupted"] = {"during": stop.stage}
         results["wall_s"]["total"] = time.perf_counter() - t_start
-        safety.write_json(out / "results.json", results, with_provenance=True)
-        raise safety.Interrupted(f"the training had finished ({res.iterations} iterations): "
+        files.write_json(out / "results.json", results, with_provenance=True)
+        raise errors.Interrupted(f"the training had finished ({res.iterations} iterations): "
                                  f"{'tuned' if post is None else 'start (the guard had not run)'} gains in "
                                  f"{out / 'gains.json'}; stopped during {stop.stage}, the reports so far in "
                                  f"{out / 'results.json'}") from None
@@ -367,10 +368,10 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
         else:
             print(f"guard: the START gains are kept in gains.json: {why}")
     results["wall_s"]["total"] = time.perf_counter() - t_start
-    safety.write_json(out / "results.json", results, with_provenance=True)
+    files.write_json(out / "results.json", results, with_provenance=True)
     print(f"\nwrote {out}/gains.json, results.json, loss.png, path.png, errors.png "
           f"({results['wall_s']['total']:.0f} s in all)")
-    return safety.EXIT_DIVERGED if tab1["behaviour"]["verdict"] == "diverged" else 0
+    return errors.EXIT_DIVERGED if tab1["behaviour"]["verdict"] == "diverged" else 0
 
 
 class _Stopped(Exception):
@@ -399,9 +400,11 @@ def _reports(run, cfg, gains1, tab0, e0, robust_desc, res, out: Path, results: d
     """The reports on the tuned gains, each filled into ``results`` as it is done: the whole
     task's errors, the stability certificates and loop margins of the start and tuned gains, the
     held-out Monte Carlo, the figures. Returns the tuned gains' table."""
-    from experiments import report
-    from experiments.report import loop_margin_report, report_text, valve_hunting
-    from hydrojax import metrics, stability
+    from experiments.runtime import report
+    from experiments.runtime.report import HUNTING_POINTS, report_text
+    from hydrojax.analysis.hunting import task_hunting
+    from hydrojax.analysis.margins import task_margins
+    from hydrojax.analysis import metrics, stability
 
     t0 = time.perf_counter()
     ev1 = _stage("the evaluation of the tuned gains", lambda: metrics.evaluate(run.model, gains1, run.ref, run.rcfg,
@@ -424,9 +427,9 @@ def _reports(run, cfg, gains1, tab0, e0, robust_desc, res, out: Path, results: d
         def analyse(g=g):
             rep = stability.analyse(run.model, g, run.ref.q_d, run.rcfg, n_points=stability.DEFAULT_POINTS,
                                     joint_names=run.model.body.joint_names)
-            rep["hunting"] = valve_hunting(run, g)
+            rep["hunting"] = task_hunting(run.model, g, run.rcfg, run.ref.q_d, HUNTING_POINTS)
             # the margins an engineer signs off: gain [dB] and phase [deg] per joint, the disk margin
-            rep["loop_margins"] = loop_margin_report(run, g, 16)
+            rep["loop_margins"] = task_margins(run.model, g, run.rcfg, run.ref.q_d, 16)
             return rep
 
         rep = _stage(f"the stability certificate of the {label} gains", analyse)
@@ -467,10 +470,10 @@ def run_meta(cfg: dict) -> dict:
 
 def check_resume(ckpt: Path, meta: dict) -> None:
     """Before any computation: ``UserError`` when ``ckpt`` is unreadable, truncated
-    or from another run (``tuning.optimise`` checks the optimiser state again when it loads it)."""
+    or from another run (``tuning.solvers.optimise`` checks the optimiser state again when it loads it)."""
     import numpy as np
 
-    from experiments.safety import UserError
+    from experiments.runtime.errors import UserError
 
     try:
         with np.load(ckpt) as z:
@@ -509,6 +512,6 @@ def resume_hint(args, ckpt: Path) -> str:
 
 
 if __name__ == "__main__":  # the same error path as ``hydrojax tune``
-    from experiments.cli import run_command
+    from experiments.commands.cli import run_command
 
     sys.exit(run_command("tune", sys.argv[1:]))
