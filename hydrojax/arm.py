@@ -146,7 +146,7 @@ def build_model(body: RigidBody, params: dict) -> Model:
     return Model(body=body, hyd=hyd, nl=Nonlinearities(**nl))
 
 
-def joint_inertia_bound(body: RigidBody, hyd: Hydraulics, samples: int = 256, seed: int = 0):
+def joint_inertia_bound(body: RigidBody, hyd: Hydraulics, samples: int = 256, *, seed: int = 0):
     """(n,) [kg m² or kg] a lower bound of each joint's inertia M_ii(q) (armature N² J_m included)
     over the workspace without payload: 0.8 × the minimum over q = 0 and ``samples`` uniform
     draws within the joint limits (limits beyond ±π clipped to ±π). The implicit friction step

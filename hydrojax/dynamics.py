@@ -28,9 +28,9 @@ __all__ = [
 ]
 
 
-def inverse_dynamics(model, q, v, a):
+def inverse_dynamics(model, q, v, *, a):
     """q, v, a: (n,) → tau: (n,) [N m or N] = M(q) a + h(q, v) (RNEA; Pinocchio ``rnea``)."""
-    return rnea(model, q, v, a)
+    return rnea(model, q, v, a=a)
 
 
 def mass_matrix(model, q):
@@ -40,15 +40,15 @@ def mass_matrix(model, q):
 
 def bias_forces(model, q, v):
     """q, v: (n,) → h: (n,) [N m or N] Coriolis, centrifugal and gravity (Pinocchio ``nonLinearEffects``)."""
-    return rnea(model, q, v, jnp.zeros_like(v))
+    return rnea(model, q, v, a=jnp.zeros_like(v))
 
 
 def gravity_forces(model, q):
     """q: (n,) → g: (n,) [N m or N] gravity alone (Pinocchio ``computeGeneralizedGravity``)."""
     z = jnp.zeros_like(q)
-    return rnea(model, q, z, z)
+    return rnea(model, q, z, a=z)
 
 
-def forward_dynamics(model, q, v, tau):
+def forward_dynamics(model, q, v, *, tau):
     """q, v, tau: (n,) → a: (n,) [rad/s² or m/s²] (ABA; Pinocchio ``aba`` with armature)."""
     return aba(model, q, v, tau)

@@ -295,10 +295,10 @@ def holding_state(hyd: Hydraulics, tau: Array, *, flow: str = "nonlinear", direc
     leak = hyd.C_tm * P_L
     root = jnp.sqrt(jnp.maximum(hyd.P_s - jnp.abs(P_L), p_eps))
     x_v = jnp.maximum(hyd.K_c, hyd.C_tm) * P_L * jnp.sqrt(hyd.rho) / (hyd.Cd_w * root)
-    return P_L, spool_for_flow(hyd, leak, P_L, x_v, 6, x_eps=x_eps, p_eps=p_eps)
+    return P_L, spool_for_flow(hyd, leak, P_L, x0=x_v, iterations=6, x_eps=x_eps, p_eps=p_eps)
 
 
-def spool_for_flow(hyd: Hydraulics, Q: Array, P_L: Array, x0: Array, iterations: int, *, x_eps=None,
+def spool_for_flow(hyd: Hydraulics, Q: Array, P_L: Array, *, x0: Array, iterations: int, x_eps=None,
                    p_eps=None) -> Array:
     """(n,) [m] spool opening whose smoothed ``valve_flow`` at P_L (n,) [Pa] is Q (n,) [m³/s]:
     ``iterations`` Newton steps from x0 (elementwise, so a jvp with ones is the diagonal), the

@@ -50,7 +50,7 @@ def _semi_implicit_euler(model: Model, opts: PlantOptions, state: PlantState, x_
     """``semi_implicit_euler``'s step and its position increment dq = dt v⁺ (n,): (state, dq)."""
     if opts.friction and opts.friction_model == "stick":
         # frictionless velocity, then the implicit Coulomb/Stribeck impulse (stiction module doc)
-        a = forward_dynamics(model, state.q, state.v, plant.drive_torque(model, opts, state))
+        a = forward_dynamics(model, state.q, state.v, tau=plant.drive_torque(model, opts, state))
         v = stiction.step(model, state.q, state.v, state.v + dt * a, dt)
     else:
         torque = lambda v: plant.joint_torque(model, opts, state._replace(v=v))  # noqa: E731 (elementwise in v)
@@ -59,7 +59,7 @@ def _semi_implicit_euler(model: Model, opts: PlantOptions, state: PlantState, x_
             c = jnp.maximum(-dtau, 0.0)
         else:
             tau = torque(state.v)
-        a = forward_dynamics(model, state.q, state.v, tau)
+        a = forward_dynamics(model, state.q, state.v, tau=tau)
         if opts.friction:
             a = a / (1.0 + dt * c / model.nl.J_min)
         v = state.v + dt * a
@@ -87,7 +87,7 @@ def rk4(model: Model, opts: PlantOptions, state: PlantState, x_cmd, dt) -> Plant
 
 def _rk4(model: Model, opts: PlantOptions, state: PlantState, x_cmd, dt):
     """``rk4``'s step and its position increment dq = dt (k1 + 2 k2 + 2 k3 + k4)_q / 6: (state, dq)."""
-    f = lambda s: plant.state_derivative(model, opts, s, x_cmd)
+    f = lambda s: plant.state_derivative(model, opts, s, x_cmd=x_cmd)
     axpy = lambda a, x, y: jax.tree.map(lambda xi, yi: yi + a * xi, x, y)
     k1 = f(state)
     k2 = f(axpy(dt / 2, k1, state))
@@ -106,9 +106,9 @@ def step(model: Model, opts: PlantOptions, state: PlantState, x_cmd, dt) -> Plan
     return INTEGRATORS[opts.integrator](model, opts, state, x_cmd, dt)
 
 
-def advance(model: Model, opts: PlantOptions, state: PlantState, x_cmd, L) -> PlantState:
+def advance(model: Model, opts: PlantOptions, state: PlantState, *, x_cmd, L) -> PlantState:
     """One control period L [s]: ``opts.substeps`` steps of L / substeps at the held command."""
-    return advance_compensated(model, opts, state, None, x_cmd, L)[0]
+    return advance_compensated(model, opts, state, q_lo=None, x_cmd=x_cmd, L=L)[0]
 
 
 def two_sum(a, b):
@@ -135,7 +135,7 @@ def step_compensated(model: Model, opts: PlantOptions, state: PlantState, q_lo, 
     return new._replace(q=q), q_lo
 
 
-def advance_compensated(model: Model, opts: PlantOptions, state: PlantState, q_lo, x_cmd, L):
+def advance_compensated(model: Model, opts: PlantOptions, state: PlantState, *, q_lo, x_cmd, L):
     """``advance`` with ``step_compensated``: one control period L [s] of ``opts.substeps`` steps,
     the positions summed in compensated arithmetic (q_lo None: plain sums, ``advance``'s steps).
     Returns (state, q_lo)."""

@@ -114,7 +114,7 @@ def read_joint_csv(path, n: int, joint_names=None) -> JointTask:
     return JointTask(t=data[:, 0], q=data[:, 1:], source=src, rows=rows)
 
 
-def write_joint_csv(path, t, q, joint_names=None) -> str:
+def write_joint_csv(path, t, q, *, joint_names=None) -> str:
     """Write joint references t (K,) [s], q (K, n) [rad or m] as the CSV ``read_joint_csv`` reads
     (columns t, q_1..q_n)."""
     n = np.asarray(q).shape[1]
@@ -131,7 +131,7 @@ def _tool_frames(model, q_d):
     return T[:, :3, 3], T[:, :3, :3]
 
 
-def make_joint_reference(model, task: JointTask, L: float, dtype=jnp.float64) -> Reference:
+def make_joint_reference(model, task: JointTask, L: float, *, dtype=jnp.float64) -> Reference:
     """The ``Reference`` of ``task`` at t_k = k L (k = 0..K, K = ⌊duration / L⌋): q_d resampled
     (module doc), p_d (K+1, 3) and R_d (K+1, 3, 3) its forward kinematics. ``PathError`` naming the
     first sample beyond a joint limit or too fast."""
@@ -143,7 +143,7 @@ def make_joint_reference(model, task: JointTask, L: float, dtype=jnp.float64) ->
     t = np.arange(K + 1) * L
     qd = hermite(task.t, task.q, task.t[0] + t)
     src = np.clip(np.searchsorted(task.t, task.t[0] + t, side="right") - 1, 0, len(task.t) - 1)
-    check_joint_motion(model, qd, L, lambda k: f"{task.where(src[k])} (t = {t[k]:.3f} s)")
+    check_joint_motion(model, qd, L, where=lambda k: f"{task.where(src[k])} (t = {t[k]:.3f} s)")
     q_d = jnp.asarray(qd, dtype)
     p_d, R_d = _tool_frames(model, q_d)
     return Reference(t=jnp.asarray(t, dtype), p_d=p_d, R_d=R_d, q_d=q_d)

@@ -147,7 +147,7 @@ def sliding_friction(nl: Nonlinearities, v: Array) -> Array:
     return stribeck_level(nl, v) * jnp.sign(v)
 
 
-def dead_zone_inverse(y: Array, width: Array, smooth: Array, iterations: int = 40) -> Array:
+def dead_zone_inverse(y: Array, width: Array, smooth: Array, *, iterations: int = 40) -> Array:
     """The current u whose smooth dead-zone output is y: u = dead_zone⁻¹(y) (Newton, elementwise).
 
     The smooth dead zone is odd and strictly increasing (slope in (0, 1]), so the inverse exists

@@ -173,7 +173,7 @@ def read_path_csv(path, ramp: float = 2.0) -> PathTask:
     return PathTask(t=t, p=data[:, 1:4], rpy=rpy, ramp=ramp, source=src, rows=rows, row_kind="line")
 
 
-def segments_path(start, segments, ramp: float = 2.0, dt: float = 1e-2, source: str = "task.segments") -> PathTask:
+def segments_path(start, segments, ramp: float = 2.0, *, dt: float = 1e-2, source: str = "task.segments") -> PathTask:
     """A ``PathTask`` from a start point (3,) [m] and line / arc segments (module doc), sampled
     every ``dt`` seconds of path time (and at every segment end). ``PathError`` names the segment."""
     p0 = _vec3(start, f"{source}: start")
@@ -310,7 +310,7 @@ def sample_times(task: PathTask, L: float):
     return t, task.t[0] + np.asarray(ramp_time(t, task.ramp))
 
 
-def make_path_reference(model, task: PathTask, L: float, q_nominal) -> Reference:
+def make_path_reference(model, task: PathTask, L: float, *, q_nominal) -> Reference:
     """Resample the path at t_k = k L, solve the IK and check it (module doc); the ``Reference``
     of ``hydrojax.task.make_reference``, R_d (K+1, 3, 3) when the path gives an orientation.
 
@@ -339,7 +339,7 @@ def make_path_reference(model, task: PathTask, L: float, q_nominal) -> Reference
                         f"to the next sample by {off[k] * 1e3:.3g} mm (> {allowed[k] * 1e3:.3g} mm): sample the path "
                         "more densely there")
     p_d = jnp.asarray(p_d, dtype)
-    q_d = solve_ik(model, p_d, R_d, q_nominal)
+    q_d = solve_ik(model, p_d, R_d, q0=q_nominal)
     tol = 1e-6 if dtype == jnp.float64 else 1e-4
     dist = np.asarray(path_distances(model, q_d, p_d))
     bad = np.flatnonzero(~(dist <= tol))
@@ -355,11 +355,11 @@ def make_path_reference(model, task: PathTask, L: float, q_nominal) -> Reference
             k = bad[0]
             raise PathError(f"{task.where(src[k])} (path t = {s[k]:.3f} s): tool orientation out of reach "
                             f"(misses by {np.degrees(rot[k]):.3g} deg)")
-    check_joint_motion(model, np.asarray(q_d), L, lambda k: f"{task.where(src[k])} (path t = {s[k]:.3f} s)")
+    check_joint_motion(model, np.asarray(q_d), L, where=lambda k: f"{task.where(src[k])} (path t = {s[k]:.3f} s)")
     return Reference(t=jnp.asarray(t, dtype), p_d=p_d, R_d=R_d, q_d=q_d)
 
 
-def check_joint_motion(model, qd, L: float, where) -> None:
+def check_joint_motion(model, qd, L: float, *, where) -> None:
     """``PathError`` naming ``where(k)`` (the line or segment of reference row k) when a row of the
     joint references qd (K+1, n) is outside a joint's limits, or a period's speed |Δq|/L is above
     ``SPEED_FRACTION`` × the joint's no-load speed."""

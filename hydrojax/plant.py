@@ -31,7 +31,7 @@ def valve_memory(opts: PlantOptions, u0):
     return u0
 
 
-def valve_input(model: Model, opts: PlantOptions, u, hys):
+def valve_input(model: Model, opts: PlantOptions, u, *, hys):
     """Valve current → commanded spool displacement, once per control period (per substep with
     dither).
 
@@ -89,7 +89,7 @@ def joint_torque(model: Model, opts: PlantOptions, state: PlantState):
     return tau
 
 
-def spool_position(model: Model, opts: PlantOptions, state: PlantState, x_cmd):
+def spool_position(model: Model, opts: PlantOptions, state: PlantState, *, x_cmd):
     """(n,) [m] spool displacement acting on the flow: the lagged state or the command itself."""
     return state.x_v if opts.spool_lag else x_cmd
 
@@ -97,7 +97,7 @@ def spool_position(model: Model, opts: PlantOptions, state: PlantState, x_cmd):
 def pressure_rate(model: Model, opts: PlantOptions, state: PlantState, x_cmd, relief: bool = True):
     """(n,) [Pa/s] Ṗ_L of every actuator (eq. 1+3, or eq. 4 with ``opts.flow == 'linear'``), minus
     the relief-valve flow when ``opts.relief`` (and ``relief``: False leaves it to the caller)."""
-    x_v = spool_position(model, opts, state, x_cmd)
+    x_v = spool_position(model, opts, state, x_cmd=x_cmd)
     rate = hydraulics.pressure_rate(model.hyd, x_v, state.P_L, state.v, opts.flow)
     if opts.relief and relief:
         rate = rate - 4.0 * model.hyd.beta_e / model.hyd.V_t * hydraulics.relief_flow(model.hyd, state.P_L)[0]
@@ -111,9 +111,9 @@ def spool_rate(model: Model, opts: PlantOptions, state: PlantState, x_cmd):
     return jnp.zeros_like(state.x_v)
 
 
-def state_derivative(model: Model, opts: PlantOptions, state: PlantState, x_cmd) -> PlantState:
+def state_derivative(model: Model, opts: PlantOptions, state: PlantState, *, x_cmd) -> PlantState:
     """d/dt of the plant state at a held spool command x_cmd (n,) [m]; same pytree as the state."""
-    a = forward_dynamics(model, state.q, state.v, joint_torque(model, opts, state))
+    a = forward_dynamics(model, state.q, state.v, tau=joint_torque(model, opts, state))
     return PlantState(
         q=state.v,
         v=a,

@@ -131,7 +131,7 @@ def guard_bounds(model: Model, cfg: RolloutConfig):
     return cfg.p_guard * p_ref, cfg.v_guard * hydraulics.no_load_speed(hyd)
 
 
-def guard_flags(model: Model, cfg: RolloutConfig, s: PlantState, e) -> jax.Array:
+def guard_flags(model: Model, cfg: RolloutConfig, s: PlantState, *, e) -> jax.Array:
     """(len(GUARDS), n) bool: per guard (rows in ``GUARDS`` order) and joint, whether the state
     ``s`` after a period, with measured tracking error e (n,), is out of the loop's range."""
     finite = jnp.isfinite(s.q) & jnp.isfinite(s.v) & jnp.isfinite(s.P_L) & jnp.isfinite(s.x_v)
@@ -166,7 +166,7 @@ def compensates(cfg: RolloutConfig, dtype) -> bool:
     return cfg.compensated and jnp.finfo(dtype).bits < 64
 
 
-def initial_carry(model: Model, gains: Gains, q0, cfg: RolloutConfig, u_ff0=None) -> Carry:
+def initial_carry(model: Model, gains: Gains, q0, *, cfg: RolloutConfig, u_ff0=None) -> Carry:
     """The arm at rest at q0 with holding pressures; controller memory for a clean start: the
     feedback part holds the holding current less the first feed-forward current u_ff0 (n,) [mA]
     (None: no feed-forward), so the applied current starts at the holding current."""
@@ -179,17 +179,17 @@ def initial_carry(model: Model, gains: Gains, q0, cfg: RolloutConfig, u_ff0=None
                  q_lo=jnp.zeros_like(state.q) if compensates(cfg, state.q.dtype) else None)
 
 
-def control_step(model: Model, gains: Gains, cfg: RolloutConfig, plant_state: PlantState, ctrl, q_d, noise,
+def control_step(model: Model, gains: Gains, cfg: RolloutConfig, *, plant_state: PlantState, ctrl, q_d, noise,
                  u_ff=None):
     """Measure and control: the encoder reading of ``plant_state.q`` (with ``noise`` (n,)), the
     error e_k = q_d − q_meas, and the control law's u(k) (n,) [mA] with the feed-forward current
     u_ff (n,) [mA] added (None: none). Returns (u, new ctrl memory)."""
     _, update = make_controller(cfg.controller, cfg.accel_filter_hz)
-    e = q_d - sensors.measure(model, cfg.plant, plant_state.q, noise)
+    e = q_d - sensors.measure(model, cfg.plant, plant_state.q, w=noise)
     return update(gains, cfg.L, ctrl, e, model.hyd.u_max, u_ff)
 
 
-def plant_step(model: Model, cfg: RolloutConfig, plant_state: PlantState, hys, u, phase=0.0):
+def plant_step(model: Model, cfg: RolloutConfig, plant_state: PlantState, *, hys, u, phase=0.0):
     """Valve and plant over one period with u (n,) [mA] held by the driver: returns (plant state,
     valve memory). With dither (``cfg.plant.dither_mA``) the driver adds it to u at every substep,
     from ``phase`` [cycles] at the period's start, and the valve map runs at every substep."""
@@ -202,13 +202,13 @@ def _plant_step(model: Model, cfg: RolloutConfig, plant_state: PlantState, q_lo,
     sums): returns (plant state, q_lo, valve memory)."""
     opts = cfg.plant
     if opts.dither_mA == 0:
-        x_cmd, hys = plant.valve_input(model, opts, u, hys)
-        return *integrators.advance_compensated(model, opts, plant_state, q_lo, x_cmd, cfg.L), hys
+        x_cmd, hys = plant.valve_input(model, opts, u, hys=hys)
+        return *integrators.advance_compensated(model, opts, plant_state, q_lo=q_lo, x_cmd=x_cmd, L=cfg.L), hys
     dt = cfg.L / opts.substeps
 
     def substep(c, i):
         s, lo, h = c
-        x_cmd, h = plant.valve_input(model, opts, u + plant.dither(opts, phase + i * dt * opts.dither_hz), h)
+        x_cmd, h = plant.valve_input(model, opts, u + plant.dither(opts, phase + i * dt * opts.dither_hz), hys=h)
         return (*integrators.step_compensated(model, opts, s, lo, x_cmd, dt), h), None
 
     return jax.lax.scan(substep, (plant_state, q_lo, hys), jnp.arange(opts.substeps, dtype=u.dtype))[0]
@@ -218,9 +218,9 @@ def control_period(model: Model, gains: Gains, cfg: RolloutConfig, carry: Carry,
     """One period: measure, control (u_ff (n,) [mA]: the period's feed-forward current, or None),
     valve, plant. Returns (carry, per-period outputs)."""
     s = carry.plant
-    u, ctrl = control_step(model, gains, cfg, s, carry.ctrl, q_d, noise, u_ff)
+    u, ctrl = control_step(model, gains, cfg, plant_state=s, ctrl=carry.ctrl, q_d=q_d, noise=noise, u_ff=u_ff)
     new, q_lo, hys = _plant_step(model, cfg, s, carry.q_lo, carry.hys, u, carry.phase)
-    flags = guard_flags(model, cfg, new, ctrl.e1)
+    flags = guard_flags(model, cfg, new, e=ctrl.e1)
     diverged = carry.diverged | jnp.any(flags)
     keep = lambda a, b: jnp.where(diverged, a, b)
     new = jax.tree.map(keep, s, new)
@@ -232,7 +232,7 @@ def control_period(model: Model, gains: Gains, cfg: RolloutConfig, carry: Carry,
     return carry, (new.q, new.v, new.P_L, u, saturated(model, u), diverged)
 
 
-def feedforward_currents(model: Model, gains: Gains, q_d, cfg: RolloutConfig, ff=None):
+def feedforward_currents(model: Model, gains: Gains, q_d, *, cfg: RolloutConfig, ff=None):
     """(K, n) [mA] the feed-forward current c ⊙ b(k) of each period (``cfg.feedforward``; None for
     'none'): c = ``gains.ff`` (n,), b = ``ff`` (K, n), the basis of
     ``hydrojax.controllers.feedforward.basis``; ff None: that basis computed here from q_d and
@@ -245,7 +245,7 @@ def feedforward_currents(model: Model, gains: Gains, q_d, cfg: RolloutConfig, ff
     return gains.ff * b.astype(q_d.dtype)
 
 
-def noise_or_default(model: Model, q_d, cfg: RolloutConfig, noise, first=0):
+def noise_or_default(model: Model, q_d, cfg: RolloutConfig, *, noise, first=0):
     """``noise`` (K, n), else the plant's own encoder noise (seed ``cfg.plant.noise_seed``) of the
     task's periods from ``first`` on when ``cfg.plant.encoder_noise``, else zeros."""
     if noise is not None:
@@ -256,14 +256,14 @@ def noise_or_default(model: Model, q_d, cfg: RolloutConfig, noise, first=0):
     return jnp.zeros_like(q_d[1:])
 
 
-def start_carry(model: Model, gains: Gains, q_d, cfg: RolloutConfig, u_ff, start: Carry | None) -> Carry:
+def start_carry(model: Model, gains: Gains, q_d, *, cfg: RolloutConfig, u_ff, start: Carry | None) -> Carry:
     """The carry a rollout starts from: at rest at q_d[0] (``initial_carry``; start None), or the
     closed-loop state ``start`` of a run in progress (``carries_at``: its ctrl.u_prev the applied
     current, turned here into the feedback part less this run's first feed-forward current; its
     divergence flags cleared)."""
     u_ff0 = None if u_ff is None else u_ff[0]
     if start is None:
-        return initial_carry(model, gains, q_d[0], cfg, u_ff0)
+        return initial_carry(model, gains, q_d[0], cfg=cfg, u_ff0=u_ff0)
     ctrl = start.ctrl if u_ff0 is None else start.ctrl._replace(u_prev=start.ctrl.u_prev - u_ff0)
     return start._replace(ctrl=ctrl, diverged=jnp.zeros((), bool), tripped=jnp.zeros_like(start.tripped))
 
@@ -279,9 +279,9 @@ def carries_at(model: Model, gains: Gains, q_d, cfg: RolloutConfig, starts, nois
 
     starts = np.asarray(starts, dtype=int)
     K = q_d.shape[0] - 1
-    noise = noise_or_default(model, q_d, cfg, noise)
-    u_ff = feedforward_currents(model, gains, q_d, cfg, ff)
-    carry = start_carry(model, gains, q_d, cfg, u_ff, None)
+    noise = noise_or_default(model, q_d, cfg, noise=noise)
+    u_ff = feedforward_currents(model, gains, q_d, cfg=cfg, ff=ff)
+    carry = start_carry(model, gains, q_d, cfg=cfg, u_ff=u_ff, start=None)
     sel = jnp.asarray(starts)
     buf = jax.tree.map(lambda x: jnp.broadcast_to(x, (len(starts), *jnp.shape(x))), carry)
     # the applied current entering period k: the feedback memory plus the feed-forward of k − 1
@@ -320,9 +320,9 @@ def rollout(model: Model, gains: Gains, q_d, cfg: RolloutConfig = RolloutConfig(
     Pure and jit-able (``rollout_jit`` is the compiled entry point).
     """
     K = q_d.shape[0] - 1
-    noise = noise_or_default(model, q_d, cfg, noise, first)
-    u_ff = feedforward_currents(model, gains, q_d, cfg, ff)
-    carry = (_tangent_everywhere(start_carry(model, gains, q_d, cfg, u_ff, start), gains), jnp.zeros((), jnp.int32))
+    noise = noise_or_default(model, q_d, cfg, noise=noise, first=first)
+    u_ff = feedforward_currents(model, gains, q_d, cfg=cfg, ff=ff)
+    carry = (_tangent_everywhere(start_carry(model, gains, q_d, cfg=cfg, u_ff=u_ff, start=start), gains), jnp.zeros((), jnp.int32))
 
     def period(c, x):
         # stored per period: q, v, P_L, u; the saturation flags follow from u, and the first
@@ -340,9 +340,9 @@ def rollout(model: Model, gains: Gains, q_d, cfg: RolloutConfig = RolloutConfig(
     # every period checkpointed: reverse mode stores the carry entering each period (a few
     # hundred bytes) and recomputes the period's residuals from it in the backward loop. Storing
     # the residuals themselves (hundreds of leaves, each its own stacked buffer and update per
-    # period) made value+grad 5.5x slower (1 200 periods, measured by ``hydrojax bench``). No cost
-    # without differentiation. prevent_cse=False inside a scan, as jax.checkpoint's docs advise
-    # (the scan already keeps XLA from merging the recomputation away; ~10 % faster).
+    # period) made value+grad several times slower. No cost without
+    # differentiation. prevent_cse=False inside a scan, as jax.checkpoint's docs advise (the scan
+    # already keeps XLA from merging the recomputation away).
     step = jax.checkpoint(period, prevent_cse=False)
     if S:
         # nested: one carry stored per segment, each segment's periods recomputed from it
@@ -372,17 +372,17 @@ def _tangent_everywhere(carry: Carry, gains: Gains) -> Carry:
     carry entries have a nonzero tangent by a fixed point, re-tracing the body until the set stops
     growing, and does so again in each of the three nested scans (segments, blocks, periods);
     after one period every entry depends on the gains anyway, so starting from "all" gives the
-    same program after one trace per scan (tracing the robust objective's value+grad: measured
-    22.7 s → 10.0 s)."""
+    same program after one trace per scan (it halves the tracing of the robust objective's
+    value+grad)."""
     zero = 0.0 * sum(jnp.sum(g) for g in jax.tree.leaves(gains))
     return jax.tree.map(lambda x: x + zero.astype(x.dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, carry)
 
 
 # The innermost loop runs at most BLOCK periods. XLA:CPU runs a loop body's kernels back to back
 # only when every buffer the body touches is <= 512 bytes (its thunk executor's sequential
-# threshold); otherwise each kernel goes through dependency tracking, ~3x the cost of a small
-# kernel. One loop over all K periods touches the (K, n) output arrays; blocks of 8 periods keep
-# the body's buffers at 8 x 6 float64 = 384 bytes (measured 1.4-1.6x on the rollout).
+# threshold); otherwise each kernel goes through dependency tracking, several times the cost of a
+# small kernel. One loop over all K periods touches the (K, n) output arrays; blocks of 8 periods
+# keep the body's buffers at 8 x 6 float64 = 384 bytes.
 BLOCK = 8
 
 
@@ -404,7 +404,7 @@ def _in_chunks(scan_chunk, carry, xs, size: int):
     return carry, ys
 
 
-def blocked_scan(f, carry, xs, block: int = BLOCK):
+def blocked_scan(f, carry, xs, *, block: int = BLOCK):
     """``lax.scan(f, carry, xs)`` as a scan over blocks of ``block`` steps: the same values,
     a small innermost loop (see ``BLOCK``). A K that is not a multiple of ``block`` adds a
     second loop for the rest (pad with ``pad_periods`` to keep one)."""
@@ -424,6 +424,6 @@ def pad_periods(xs, multiple: int):
 def effective_segment(K: int, segment: int) -> int:
     """Periods per checkpointed segment that ``rollout`` uses for K periods: ``segment`` rounded
     up to whole blocks of ``BLOCK`` when 0 < segment < K, else 0 (a single plain scan). Whole
-    blocks keep the periods inside a segment in the blocked loop: a segment of 100 or 250 periods
-    ran as one unblocked scan, its value+grad twice as long as at 1000 (measured)."""
+    blocks keep the periods inside a segment in the blocked loop (a segment that is no whole number
+    of blocks would run as one unblocked scan, with a much slower value+grad)."""
     return -(-segment // BLOCK) * BLOCK if 0 < segment < K else 0

@@ -45,7 +45,7 @@ def quantise(x, res):
     return x + jax.lax.stop_gradient(stair - x)
 
 
-def measure(model: Model, opts: PlantOptions, q, w=None):
+def measure(model: Model, opts: PlantOptions, q, *, w=None):
     """(n,) [rad or m] the encoder reading of joint positions q (n,) with noise w (n,) or None."""
     y = q if w is None else q + w
     return quantise(y, model.nl.encoder_res) if opts.quantise else y

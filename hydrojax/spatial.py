@@ -1,8 +1,8 @@
 """Spatial algebra (Featherstone, "Rigid Body Dynamics Algorithms", ch. 2), 6-vectors [ω; v].
 
 Small products are written as broadcast-multiply-sum instead of ``@``: on CPU each tiny ``@``
-becomes its own library-matmul kernel, while multiply-sum fuses with its neighbours (measured
-3.4× on the whole step).
+becomes its own library-matmul kernel, while multiply-sum fuses with its neighbours (faster on
+the whole step).
 """
 
 from __future__ import annotations

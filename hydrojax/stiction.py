@@ -51,7 +51,7 @@ SWEEPS = 3  # projected Gauss-Seidel sweeps of the fallback
 def _gauss_jordan(A, B):
     """A⁻¹B for A (n, n) whose leading principal minors are all positive (no pivoting needed: an
     SPD matrix, or the active-set matrix of ``_newton``), B (n,) or (n, m). Unrolled over the
-    static n: a few fused row operations instead of a LAPACK call (2-3x faster at n = 6)."""
+    static n: a few fused row operations instead of a LAPACK call (faster at the arm's n)."""
     for k in range(A.shape[0]):
         r, bk = A[k] / A[k, k], B[k] / A[k, k]
         c = A[:, k].at[k].set(0.0)
@@ -86,7 +86,7 @@ def _newton(W, v_star, limit, dt, F, v):
     return F, v_star - dt * W @ F, stick
 
 
-def solve(W: Array, v_star: Array, limit: Array, dt, newton: int = NEWTON, sweeps: int = SWEEPS):
+def solve(W: Array, v_star: Array, limit: Array, *, dt, newton: int = NEWTON, sweeps: int = SWEEPS):
     """The friction impulse of one step (module doc).
 
     Args:
@@ -133,4 +133,4 @@ def step(model: Model, q: Array, v: Array, v_star: Array, dt) -> Array:
     """(n,) velocity after one step with sticking friction: ``solve`` with W = M(q)⁻¹ and the
     Stribeck level at the step's start speed v (n,) as limits; v_star (n,) as ``solve``."""
     W = inverse_inertia(model, q)
-    return solve(W, v_star, nonlinearities.stribeck_level(model.nl, v), dt)[0]
+    return solve(W, v_star, nonlinearities.stribeck_level(model.nl, v), dt=dt)[0]

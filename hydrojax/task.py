@@ -163,7 +163,7 @@ def _solve_ik(model, q0, p_d, R_d, q_nominal, posture_gain):
     return jax.lax.scan(step_r, q_start, (p_d, R_d))[1]
 
 
-def solve_ik(model, p_d, R_d, q0, q_nominal=None, posture_gain=0.05):
+def solve_ik(model, p_d, R_d, *, q0, q_nominal=None, posture_gain=0.05):
     """Joint references for tool targets p_d (K, 3) [m] at orientation R_d: (3, 3) constant or
     (K, 3, 3) one per target.
 
@@ -174,7 +174,7 @@ def solve_ik(model, p_d, R_d, q0, q_nominal=None, posture_gain=0.05):
     return _solve_ik(model, q0, p_d, R_d, jnp.asarray(q_nominal, dtype=p_d.dtype), posture_gain)
 
 
-def make_reference(model, task: CircleTask, L: float, q_nominal) -> Reference:
+def make_reference(model, task: CircleTask, L: float, *, q_nominal) -> Reference:
     """Sample the circle at t_k = k L for one sweep, solve the IK, and return the ``Reference``.
 
     q_nominal: (n,) joint configuration with the tool near the circle's centre; its tool
@@ -187,7 +187,7 @@ def make_reference(model, task: CircleTask, L: float, q_nominal) -> Reference:
     dtype = q_nominal.dtype
     K = int(round(task.duration / L))
     t, p_d, R_d = _targets(model, task, K, jnp.asarray(L, dtype), q_nominal)
-    q_d = solve_ik(model, p_d, R_d, q_nominal)
+    q_d = solve_ik(model, p_d, R_d, q0=q_nominal)
     ref = Reference(t=t, p_d=p_d, R_d=R_d, q_d=q_d)
     err = ik_residual(model, ref)
     tol = 1e-6 if dtype == jnp.float64 else 1e-4
@@ -211,7 +211,7 @@ def ik_residual(model, ref: Reference) -> float:
     return float(_max_path_distance(model, ref.q_d, ref.p_d))
 
 
-# compiled as one program each: run op by op, these two took ~2 s of the set-up between them
+# compiled as one program each: run op by op, these two would dominate the set-up
 @jax.jit
 def path_distances(model, q_d, p_d):
     """(K,) [m] distance of the tool at q_d (K, n) from the targets p_d (K, 3), per sample."""

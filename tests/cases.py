@@ -13,6 +13,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from hydrojax.arm import default_arm, default_gains, default_task
 from hydrojax.controllers import Gains
@@ -42,7 +43,7 @@ def circle_case(revolutions: float, speed: float = CircleTask.speed, ramp: float
     model = default_arm()
     task = CircleTask(centre=tuple(default_task()["centre"]), speed=speed, ramp=ramp, revolutions=revolutions)
     rcfg = RolloutConfig(plant=plant)
-    return Case(model, default_gains(model.n), task, make_reference(model, task, rcfg.L, q_nominal()), rcfg)
+    return Case(model, default_gains(model.n), task, make_reference(model, task, rcfg.L, q_nominal=q_nominal()), rcfg)
 
 
 # --- a two-joint arm for the closed-loop properties that do not depend on the arm ------------------
@@ -176,3 +177,43 @@ def write_files(d: pathlib.Path, files: dict) -> None:
             p.write_text(json.dumps(content))
         else:
             p.write_text(content.replace("{d}", str(d)))
+
+
+@pytest.fixture(autouse=True)
+def keep_float64():
+    """Import into a test module: JAX back in float64 after each test (a command may switch its
+    precision in-process)."""
+    yield
+    jax.config.update("jax_enable_x64", True)
+
+
+def program_name(argv) -> str:
+    """How the program of a fuzz case's ``argv`` is typed: ``hydrojax <command>``, the study's
+    ``python -m`` line (``studies.<name>``) or that of the results page (``results``)."""
+    from experiments.runtime import session
+
+    if argv[0] == "results":
+        return "python -m experiments.results"
+    return session.study_prog(argv[0].split(".", 1)[1]) if argv[0].startswith("studies.") else f"hydrojax {argv[0]}"
+
+
+def run_program(d: pathlib.Path, capsys, argv, files):
+    """(exit code, captured output) of a fuzz case run in-process in folder d: its ``files``
+    written, ``{d}`` replaced in ``argv``, an ``--out d/o`` added where the program has one."""
+    from experiments.commands import cli
+    from experiments.runtime import session
+
+    write_files(d, files)
+    argv = [a.replace("{d}", str(d)) for a in argv]
+    if argv[0] not in ("config", "results") and "--out" not in argv:
+        argv += ["--out", str(d / "o")]
+    capsys.readouterr()
+    if argv[0] == "results":
+        from experiments import results
+
+        rc = session.run_main(program_name(argv), results.main, argv[1:])
+    elif argv[0].startswith("studies."):
+        rc = session.run_study(argv[0].split(".", 1)[1], argv[1:])
+    else:
+        rc = cli.main(argv)
+    return rc, capsys.readouterr()

@@ -259,28 +259,26 @@ def write_planar_joint(path) -> str:
     return _write_unsupported_joint(path, "planar_joint", "planar")
 
 
-def write_negative_mass(path) -> str:
-    """Link ``heavy_link`` with mass -3 kg. Returns 'heavy_link'."""
+def _write_bad_second_link(path, name: str, mass: str, ixy: str) -> str:
+    """A two-link arm whose second link ``name`` has the given mass and ixy (ixx = iyy = izz = 0.1)."""
     bad = (
-        '  <link name="heavy_link"><inertial><origin xyz="0 0 0" rpy="0 0 0"/><mass value="-3.0"/>'
-        '<inertia ixx="0.1" ixy="0" ixz="0" iyy="0.1" iyz="0" izz="0.1"/></inertial></link>\n'
+        f'  <link name="{name}"><inertial><origin xyz="0 0 0" rpy="0 0 0"/><mass value="{mass}"/>'
+        f'<inertia ixx="0.1" ixy="{ixy}" ixz="0" iyy="0.1" iyz="0" izz="0.1"/></inertial></link>\n'
     )
     body = '  <link name="base"/>\n' + _rev("joint0", "base", "link0") + _good_link("link0")
-    body += _rev("joint1", "link0", "heavy_link", axis="0 1 0") + bad
+    body += _rev("joint1", "link0", name, axis="0 1 0") + bad
     pathlib.Path(path).write_text(_robot(body))
-    return "heavy_link"
+    return name
+
+
+def write_negative_mass(path) -> str:
+    """Link ``heavy_link`` with mass -3 kg. Returns 'heavy_link'."""
+    return _write_bad_second_link(path, "heavy_link", "-3.0", "0")
 
 
 def write_non_pd_inertia(path) -> str:
     """Link ``wobbly_link`` whose inertia has a negative eigenvalue (|ixy| > ixx = iyy). Returns it."""
-    bad = (
-        '  <link name="wobbly_link"><inertial><origin xyz="0 0 0" rpy="0 0 0"/><mass value="3.0"/>'
-        '<inertia ixx="0.1" ixy="0.5" ixz="0" iyy="0.1" iyz="0" izz="0.1"/></inertial></link>\n'
-    )
-    body = '  <link name="base"/>\n' + _rev("joint0", "base", "link0") + _good_link("link0")
-    body += _rev("joint1", "link0", "wobbly_link", axis="0 1 0") + bad
-    pathlib.Path(path).write_text(_robot(body))
-    return "wobbly_link"
+    return _write_bad_second_link(path, "wobbly_link", "3.0", "0.5")
 
 
 def write_missing_inertial(path) -> str:

@@ -28,7 +28,7 @@ def test_pinocchio_loop_matches_rollout(short_run):
     r = short_run
     K = 300
     traj = rollout_jit(r.model, r.gains, r.ref.q_d[: K + 1], r.rcfg)
-    q_pin, _ = numpy_plant.pinocchio_loop(r.model, r.gains, r.ref.q_d, r.rcfg, K)
+    q_pin, _ = numpy_plant.pinocchio_loop(r.model, r.gains, r.ref.q_d, rcfg=r.rcfg, K=K)
     diff = np.max(np.abs(q_pin - np.asarray(traj.q)))
     assert diff < bench_children.PIN_TOL, f"max joint difference Pinocchio loop vs rollout: {diff:.3e} rad"
     assert np.max(np.abs(q_pin[-1] - q_pin[0])) > 1e-6, "the arm should move over the horizon"
@@ -42,7 +42,7 @@ def test_pinocchio_loop_with_substeps(short_run):
     K = 100
     rcfg = dataclasses.replace(r.rcfg, plant=dataclasses.replace(r.rcfg.plant, substeps=3))
     traj = rollout_jit(r.model, r.gains, r.ref.q_d[: K + 1], rcfg)
-    q_pin, _ = numpy_plant.pinocchio_loop(r.model, r.gains, r.ref.q_d, rcfg, K)
+    q_pin, _ = numpy_plant.pinocchio_loop(r.model, r.gains, r.ref.q_d, rcfg=rcfg, K=K)
     assert np.max(np.abs(q_pin - np.asarray(traj.q))) < bench_children.PIN_TOL
 
 

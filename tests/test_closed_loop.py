@@ -50,7 +50,7 @@ def test_reference_reproduces_the_circle(run):
 def test_unreachable_circle_is_a_clear_error(run):
     task = CircleTask(centre=(9.0, 0.0, 1.0), radius=0.3, revolutions=0.001)
     with pytest.raises(ValueError, match="misses the circle|joint limits"):
-        make_reference(run.model, task, 1e-3, q_nominal())
+        make_reference(run.model, task, 1e-3, q_nominal=q_nominal())
 
 
 @pytest.mark.parametrize("kind", ["pid", "pid_position"])
@@ -97,7 +97,7 @@ def test_blocked_rollout_equals_one_plain_scan(small):
 
     @jax.jit
     def plain(model, gains, q_d):
-        carry = R.initial_carry(model, gains, q_d[0], small.rcfg)
+        carry = R.initial_carry(model, gains, q_d[0], cfg=small.rcfg)
         step = lambda c, x: R.control_period(model, gains, small.rcfg, c, x, jnp.zeros_like(x))
         return jax.lax.scan(step, carry, q_d[:-1])[1]
 
@@ -150,12 +150,12 @@ def test_guard_flags_name_the_guard_and_the_joint(run):
         "joint range": (ok._replace(q=q.at[1].set(m.body.q_max[1] + 1.01 * cfg.q_margin)), e0, 1),
         "tracking error": (ok, e0.at[4].set(-1.01 * cfg.e_guard), 4),
     }
-    assert not np.asarray(R.guard_flags(m, cfg, ok, e0)).any()
-    assert R.describe_trip(R.guard_flags(m, cfg, ok, e0)) is None
+    assert not np.asarray(R.guard_flags(m, cfg, ok, e=e0)).any()
+    assert R.describe_trip(R.guard_flags(m, cfg, ok, e=e0)) is None
     for guard, (state, e, j) in cases.items():
         want = np.zeros((len(R.GUARDS), n), bool)
         want[R.GUARDS.index(guard), j] = True
-        np.testing.assert_array_equal(np.asarray(R.guard_flags(m, cfg, state, e)), want, err_msg=guard)
+        np.testing.assert_array_equal(np.asarray(R.guard_flags(m, cfg, state, e=e)), want, err_msg=guard)
         names = m.body.joint_names
         assert R.describe_trip(want, names) == f"{guard} on {names[j]}"
 

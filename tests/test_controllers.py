@@ -219,12 +219,19 @@ def _assert_regime(u, u_max, saturated):
         assert np.all(np.abs(u) < u_max)
 
 
+def _tdc_case(seed, saturated):
+    """A random case (``_random_case``), its current limit (``_u_max_for``) and the TDC law's
+    currents on it: (case, u_max, u (K, n))."""
+    case = _random_case(seed)
+    gains, L, e0, u0, es = case
+    u_max = _u_max_for(saturated, gains, L, e0, u0, es)
+    return case, u_max, _rollout_jit(tdc_update, gains, L, tdc_init(e0, u0), es, u_max)
+
+
 @pytest.mark.parametrize("seed", SEEDS)
 @pytest.mark.parametrize("saturated", [False, True])
 def test_tdc_matches_numpy_loop(seed, saturated):
-    gains, L, e0, u0, es = _random_case(seed)
-    u_max = _u_max_for(saturated, gains, L, e0, u0, es)
-    us = _rollout_jit(tdc_update, gains, L, tdc_init(e0, u0), es, u_max)
+    (gains, L, e0, u0, es), u_max, us = _tdc_case(seed, saturated)
     ref = _numpy_tdc_reference(*gains, L, e0, u0, es, u_max)
     _assert_regime(ref, u_max, saturated)
     assert _rel_err(us, ref) < 1e-12, f"TDC vs numpy eq. 7: rel err {_rel_err(us, ref):.3e}"
@@ -237,9 +244,7 @@ def test_tdc_matches_numpy_loop(seed, saturated):
 @pytest.mark.parametrize("seed", SEEDS)
 @pytest.mark.parametrize("saturated", [False, True])
 def test_tdc_equals_velocity_pid(seed, saturated):
-    gains, L, e0, u0, es = _random_case(seed)
-    u_max = _u_max_for(saturated, gains, L, e0, u0, es)
-    u_tdc = _rollout_jit(tdc_update, gains, L, tdc_init(e0, u0), es, u_max)
+    (gains, L, e0, u0, es), u_max, u_tdc = _tdc_case(seed, saturated)
     u_pid = _rollout_jit(pid_update, tdc_to_pid(gains, L), L, pid_init(e0, u0), es, u_max)
     _assert_regime(u_tdc, u_max, saturated)
     err = _rel_err(u_pid, u_tdc)
@@ -332,8 +337,14 @@ def test_traced_L_and_vmap_over_gains():
 
 @pytest.mark.parametrize("kind", ["tdc", "pid", "pid_position"])
 def test_gradients_wrt_gains(kind):
+    _check_gain_gradients(lambda L: make_controller(kind))
+
+
+def _check_gain_gradients(controller):
+    """``jax.test_util.check_grads`` (forward and reverse mode, against finite differences) of a
+    loss of the unsaturated currents w.r.t. m̄, ζ, ω_n; ``controller(L)`` -> (init, update)."""
     gains, L, e0, u0, es = _random_case(3, steps=200)
-    init, update = make_controller(kind)
+    init, update = controller(L)
     w = jnp.asarray(np.random.default_rng(0).normal(size=es.shape))
 
     def loss(m_bar, zeta, omega_n):

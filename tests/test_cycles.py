@@ -22,7 +22,7 @@ def _verdict(e, diverged=False, by=None, e_guard=0.2):
     e = jnp.asarray(e)
     thr = jnp.full(e.shape[1], THR)
     st = metrics._cycles_of(thr, e, L)
-    return metrics.cycle_verdict(st, e.shape[0], L, thr, diverged, by, e_guard)
+    return metrics.cycle_verdict(st, e.shape[0], L, threshold=thr, diverged=diverged, diverged_by=by, e_guard=e_guard)
 
 
 def _t(seconds):
@@ -107,7 +107,7 @@ def test_dither_carries_a_small_command_through_the_threshold():
         dt = L / S
 
         def sub(m, i):
-            x, m = plant.valve_input(model, opts, u + plant.dither(opts, i * dt * opts.dither_hz), m)
+            x, m = plant.valve_input(model, opts, u + plant.dither(opts, i * dt * opts.dither_hz), hys=m)
             return m, x / model.hyd.K_v
 
         return np.asarray(jax.lax.scan(sub, mem, jnp.arange(400 * S, dtype=jnp.float64))[1])

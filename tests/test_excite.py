@@ -22,7 +22,7 @@ def arm():
 
 def test_multisine_has_disjoint_joint_frequencies_and_starts_and_ends_at_rest():
     L, K, n = 1e-3, 6000, 6
-    t, x, freqs = excite.multisine(K, L, n, 0.2, 2.0, fade=1.0)
+    t, x, freqs = excite.multisine(K, L, n, f_min=0.2, f_max=2.0, fade=1.0)
     assert x.shape == (K + 1, n) and t[-1] == pytest.approx(6.0)
     np.testing.assert_allclose(np.max(np.abs(x), 0), 1.0)
     np.testing.assert_allclose(x[[0, -1]], 0.0, atol=1e-12)
@@ -37,7 +37,7 @@ def test_multisine_has_disjoint_joint_frequencies_and_starts_and_ends_at_rest():
 
 def test_amplitudes_respect_range_and_speed(arm):
     L, K = 1e-3, 6000
-    _, x, _ = excite.multisine(K, L, arm.n, 0.2, 2.0, fade=1.0)
+    _, x, _ = excite.multisine(K, L, arm.n, f_min=0.2, f_max=2.0, fade=1.0)
     q_c = np.asarray(q_nominal())
     lo, hi = np.asarray(arm.body.q_min), np.asarray(arm.body.q_max)
     v = np.asarray(no_load_speed(arm.hyd))
@@ -55,7 +55,7 @@ def test_amplitudes_respect_range_and_speed(arm):
 
 def test_joint_references_run_as_written_with_their_forward_kinematics(tmp_path, arm):
     L, K = 1e-3, 1500
-    t, x, _ = excite.multisine(K, L, arm.n, 1.0, 8.0, fade=0.5)
+    t, x, _ = excite.multisine(K, L, arm.n, f_min=1.0, f_max=8.0, fade=0.5)
     q_c = np.asarray(q_nominal())
     q = q_c + excite.amplitudes(x, L, q_c, np.asarray(arm.body.q_min), np.asarray(arm.body.q_max),
                                 np.asarray(no_load_speed(arm.hyd)), 0.1, 0.1) * x

@@ -113,7 +113,7 @@ def test_loss_gradient_in_the_coefficient_matches_finite_differences(case):
     k0 = feedforward.velocity_coefficient(case.model.hyd)
 
     def loss(k):
-        return losses.tracking_loss(case.model, with_ff(case.gains, k), case.ref, rcfg)[0]
+        return losses.tracking_loss(case.model, with_ff(case.gains, k), case.ref, cfg=rcfg)[0]
 
     f = jax.jit(loss)
     g = np.asarray(jax.jit(jax.grad(loss))(k0 * 0.8))
@@ -145,18 +145,18 @@ def test_gains_file_carries_the_feed_forward(tmp_path, case):
 
     g = with_ff(case.gains, feedforward.velocity_coefficient(case.model.hyd))
     p = tmp_path / "gains.json"
-    gains_io.save_gains(p, g, 1e-3, ["a", "b"], "velocity")
+    gains_io.save_gains(p, g, 1e-3, joint_names=["a", "b"], feedforward="velocity")
     data = json.loads(p.read_text())
     assert data["feedforward"] == "velocity" and len(data["ff"]) == 2 and "ff" in data["units"]
-    back = gains_io.load_gains(p, 2, 1e-3, "velocity")
+    back = gains_io.load_gains(p, 2, 1e-3, feedforward="velocity")
     np.testing.assert_allclose(np.asarray(back.ff), np.asarray(g.ff), rtol=1e-15)
     with pytest.raises(ValueError, match="feed-forward 'velocity'.*'none'"):
-        gains_io.load_gains(p, 2, 1e-3, "none")
-    gains_io.save_gains(p, case.gains, 1e-3, ["a", "b"])
+        gains_io.load_gains(p, 2, 1e-3, feedforward="none")
+    gains_io.save_gains(p, case.gains, 1e-3, joint_names=["a", "b"])
     data = json.loads(p.read_text())
     assert data["feedforward"] == "none" and "ff" not in data
     with pytest.raises(ValueError, match="'none'.*'velocity'"):
-        gains_io.load_gains(p, 2, 1e-3, "velocity")
+        gains_io.load_gains(p, 2, 1e-3, feedforward="velocity")
 
 
 def test_feedforward_needs_coefficients(case):

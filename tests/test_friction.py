@@ -37,7 +37,7 @@ def _counts(n, prismatic=(1,)):
 def _simulate(model, opts, s0, x_cmd, periods, L=L):
     """(q, v) (periods, n) after each period of ``integrators.advance`` at a held spool command."""
     def body(s, _):
-        s = integrators.advance(model, opts, s, x_cmd, L)
+        s = integrators.advance(model, opts, s, x_cmd=x_cmd, L=L)
         return s, (s.q, s.v)
 
     return jax.jit(lambda s: jax.lax.scan(body, s, None, length=periods)[1])(s0)
@@ -184,10 +184,10 @@ def test_friction_step_never_adds_kinetic_energy_and_solves_the_box_qp(dt):
     lo, hi = np.clip(np.asarray(m.body.q_min), -np.pi, np.pi), np.clip(np.asarray(m.body.q_max), -np.pi, np.pi)
 
     def one(q, v):
-        v_star = v + dt * forward_dynamics(m, q, v, jnp.zeros(n))
+        v_star = v + dt * forward_dynamics(m, q, v, tau=jnp.zeros(n))
         W = stiction.inverse_inertia(m, q)
         limit = nonlinearities.stribeck_level(m.nl, v)
-        v1, F, exact = stiction.solve(W, v_star, limit, dt)
+        v1, F, exact = stiction.solve(W, v_star, limit, dt=dt)
         return v_star, v1, F, exact, W, limit, mass_matrix(m, q)
 
     f = jax.jit(jax.vmap(one))

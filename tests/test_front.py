@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from experiments.commands import tune
+from experiments.runtime import report
 
 
 def _results(rms, mx, p95, pms, gms):
@@ -26,20 +26,20 @@ def _results(rms, mx, p95, pms, gms):
 
 
 def test_front_row_reads_the_smallest_margins_and_the_heldout_percentiles():
-    row = tune.front_row("velocity", 45.0, _results(0.05, 0.1, 1.5, [50.0, 46.0, 60.0], [7.0, 6.5, 12.0]))
+    row = report.front_row("velocity", 45.0, _results(0.05, 0.1, 1.5, [50.0, 46.0, 60.0], [7.0, 6.5, 12.0]))
     assert row["pm_met_deg"] == 46.0 and row["gm_met_db"] == 6.5
     assert row["nominal_rms_3d_mm"] == 0.05 and row["nominal_max_mm"] == pytest.approx(0.2)
     assert row["heldout_max_p95_mm"] == 1.5 and row["heldout_max_p99_mm"] == pytest.approx(1.8)
     assert row["defaults"]["pm_met_deg"] == 23.0 and row["defaults"]["heldout_max_p95_mm"] == 3.0
-    text = tune.front_table([row])
+    text = report.front_table([row])
     assert "velocity" in text and "defaults" in text and "46.0" in text
 
 
 def test_front_row_of_a_run_without_reports():
     """A point whose reports were interrupted (no stability, no held-out) reads as missing values."""
-    row = tune.front_row("none", 30.0, {"after": None, "training": {}})
+    row = report.front_row("none", 30.0, {"after": None, "training": {}})
     assert row["pm_met_deg"] is None and row["heldout_max_p95_mm"] is None
-    assert "-" in tune.front_table([row])
+    assert "-" in report.front_table([row])
 
 
 @pytest.mark.parametrize("flags, what", [

@@ -17,10 +17,9 @@ import os
 import re
 from pathlib import Path
 
-import jax
 import numpy as np
 import pytest
-from cases import write_files
+from cases import keep_float64, write_files  # noqa: F401 (keep_float64: a fixture)
 
 from experiments.commands import cli
 from experiments.runtime.files import LOCK_NAME, NON_FINITE_KEY
@@ -207,12 +206,6 @@ CASES = [
     ("config-unknown-key", ["config", "show", "--config", "{d}/c.toml"], {"c.toml": "[plant]\nsubstep = 2\n"}, None, 2, r"plant\.substep: unknown key"),
 ]
 NO_OUT = {"config"}  # commands without --out
-
-
-@pytest.fixture(autouse=True)
-def _keep_float64():
-    yield
-    jax.config.update("jax_enable_x64", True)  # a command may switch precision in-process
 
 
 def _prepare(d, files, setup):

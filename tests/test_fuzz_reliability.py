@@ -22,10 +22,9 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from cases import write_files
+from cases import keep_float64, program_name, run_program, write_files  # noqa: F401 (keep_float64: a fixture)
 
 from experiments.commands import cli
-from experiments.runtime import session
 from experiments.runtime.files import LOCK_NAME
 
 ARM_TOML = (Path(__file__).resolve().parents[1] / "hydrojax" / "arms" / "hydraulic_arm.toml").read_text()
@@ -161,29 +160,6 @@ KINDS = {"numbers at the edges": NUMBERS, "unit slips": UNITS, "logs": LOGS}
 CASES = [c for cases in KINDS.values() for c in cases]
 
 
-@pytest.fixture(autouse=True)
-def _keep_float64():
-    yield
-    jax.config.update("jax_enable_x64", True)
-
-
-def _run(tmp_path, capsys, argv, files):
-    write_files(tmp_path, files)
-    argv = [a.replace("{d}", str(tmp_path)) for a in argv]
-    if argv[0] != "config" and "--out" not in argv:
-        argv += ["--out", str(tmp_path / "o")]
-    capsys.readouterr()
-    if argv[0].startswith("studies."):  # python -m experiments.studies.<name>
-        rc = session.run_study(argv[0].split(".", 1)[1], argv[1:])
-    else:
-        rc = cli.main(argv)
-    return rc, capsys.readouterr().err
-
-
-def _prog(argv) -> str:
-    return session.study_prog(argv[0].split(".", 1)[1]) if argv[0].startswith("studies.") else f"hydrojax {argv[0]}"
-
-
 def test_every_kind_has_new_cases():
     assert all(len(cases) >= 10 for cases in KINDS.values()), {k: len(v) for k, v in KINDS.items()}
     assert len({c[0] for c in CASES}) == len(CASES)
@@ -192,11 +168,12 @@ def test_every_kind_has_new_cases():
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
 def test_refused_with_one_clear_line(case, tmp_path, capsys):
     _, argv, files, _, code, pattern = case
-    rc, err = _run(tmp_path, capsys, argv, files)
+    rc, got = run_program(tmp_path, capsys, argv, files)
+    err = got.err
     assert "Traceback" not in err, err
     assert rc == code, err
     last = [ln for ln in err.splitlines() if ln.strip()][-1]
-    assert last.startswith(f"{_prog(argv)}: "), last
+    assert last.startswith(f"{program_name(argv)}: "), last
     assert re.search(pattern, last), f"{pattern!r} not in {last!r}"
     assert not (tmp_path / "o" / LOCK_NAME).exists()
 

@@ -28,7 +28,7 @@ import jax
 import numpy as np
 import pytest
 
-from cases import write_files
+from cases import keep_float64, program_name, run_program, write_files  # noqa: F401 (keep_float64: a fixture)
 from experiments.commands import cli
 from experiments.runtime import session
 from experiments.runtime.files import LOCK_NAME
@@ -174,35 +174,6 @@ KINDS = {"units and ranges": UNITS, "options together": TOGETHER, "lab tools": L
 CASES = [c for cases in KINDS.values() for c in cases]
 
 
-@pytest.fixture(autouse=True)
-def _keep_float64():
-    yield
-    jax.config.update("jax_enable_x64", True)
-
-
-def _prog(argv) -> str:
-    if argv[0] == "results":
-        return "python -m experiments.results"
-    return session.study_prog(argv[0].split(".", 1)[1]) if argv[0].startswith("studies.") else f"hydrojax {argv[0]}"
-
-
-def _run(tmp_path, capsys, argv, files):
-    write_files(tmp_path, files)
-    argv = [a.replace("{d}", str(tmp_path)) for a in argv]
-    if argv[0] not in ("config", "results") and "--out" not in argv:
-        argv += ["--out", str(tmp_path / "o")]
-    capsys.readouterr()
-    if argv[0] == "results":
-        from experiments import results
-
-        rc = session.run_main(_prog(argv), results.main, argv[1:])
-    elif argv[0].startswith("studies."):
-        rc = session.run_study(argv[0].split(".", 1)[1], argv[1:])
-    else:
-        rc = cli.main(argv)
-    return rc, capsys.readouterr()
-
-
 def test_every_class_has_cases():
     assert all(len(cases) >= 12 for cases in KINDS.values()), {k: len(v) for k, v in KINDS.items()}
     assert len({c[0] for c in CASES}) == len(CASES)
@@ -211,12 +182,12 @@ def test_every_class_has_cases():
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
 def test_refused_with_one_clear_line(case, tmp_path, capsys):
     _, argv, files, code, pattern = case
-    rc, got = _run(tmp_path, capsys, argv, files)
+    rc, got = run_program(tmp_path, capsys, argv, files)
     err = got.err
     assert "Traceback" not in err, err
     assert rc == code, err
     last = [ln for ln in err.splitlines() if ln.strip()][-1]
-    assert last.startswith(f"{_prog(argv)}: "), last
+    assert last.startswith(f"{program_name(argv)}: "), last
     assert re.search(pattern, last), f"{pattern!r} not in {last!r}"
     assert not (tmp_path / "o" / LOCK_NAME).exists()
 
@@ -242,8 +213,8 @@ def test_config_show_refuses_what_the_commands_refuse(tmp_path, capsys):
     for _, argv, files, _, _ in UNITS + TOGETHER:
         if "--config" not in argv or argv[0] in ("config", "identify") or {"--gains", "--compare"} & set(argv):
             continue
-        rc, got = _run(tmp_path, capsys, argv, files)
-        shown, got_show = _run(tmp_path, capsys, SHOW, files)
+        rc, got = run_program(tmp_path, capsys, argv, files)
+        shown, got_show = run_program(tmp_path, capsys, SHOW, files)
         assert shown == rc == 2, (argv, got.err, got_show.err)
         cmd_reason, show_reason = (x.err.strip().splitlines()[-1].split(": ", 1)[1] for x in (got, got_show))
         assert show_reason == cmd_reason, (argv, got.err, got_show.err)
@@ -266,7 +237,7 @@ def test_gains_as_the_commands_write_them_load_for_their_own_run(tmp_path):
     from hydrojax.controllers import Gains
 
     g = Gains(*(jax.numpy.asarray(GAINS[k]) for k in ("m_bar", "zeta", "omega_n")))
-    gains_io.save_gains(tmp_path / "g.json", g, 1e-3, JOINTS)
+    gains_io.save_gains(tmp_path / "g.json", g, 1e-3, joint_names=JOINTS)
     back = gains_io.load_gains(tmp_path / "g.json", 6, 1e-3, joint_names=JOINTS)
     np.testing.assert_array_equal(np.asarray(back.omega_n), GAINS["omega_n"])
     with pytest.raises(ValueError, match=r"joints\[1\] is 'j2_lift', the arm's joint 2 is 'j3_shoulder_pitch'"):
@@ -319,7 +290,7 @@ def _verdict(e, saturated=0):
     e = jax.numpy.asarray(e)
     thr = jax.numpy.full(e.shape[1], THR)
     st = metrics._cycles_of(thr, e, L)
-    return metrics.cycle_verdict(st, e.shape[0], L, thr, False, None, 0.2, saturated=saturated)
+    return metrics.cycle_verdict(st, e.shape[0], L, threshold=thr, diverged=False, diverged_by=None, e_guard=0.2, saturated=saturated)
 
 
 def _sine(amp_of_t, hz=0.8, seconds=30.0):

@@ -63,7 +63,7 @@ def test_predicted_cycle_is_the_simulated_one(at_rest, joint, r):
     crossings = np.flatnonzero(np.diff(np.sign(e - e.mean())) != 0)
     freq = (len(crossings) - 1) / 2 / ((crossings[-1] - crossings[0]) * cfg.L)
     assert amp > 20, f"no cycle in the simulation (amplitude {amp:.1f} counts)"
-    ops = stability.operating_points(model, q_d[:3], cfg, 1)
+    ops = stability.operating_points(model, q_d[:3], cfg, n_points=1)
     pred = hunting.hunting(model, gains, cfg, ops)
     cyc = pred[f"J{joint + 1}"]
     assert cyc is not None, pred
@@ -78,7 +78,7 @@ def test_loop_assembly_is_the_certificates_map(at_rest):
     """The rank-one assembly of the loop from the Jacobian blocks, valve slope 1, is the one-period
     map that the certificate linearises (``stability.jacobian``), to rounding."""
     model, gains, cfg, q_d = at_rest
-    ops = stability.operating_points(model, q_d[:3], cfg, 1)
+    ops = stability.operating_points(model, q_d[:3], cfg, n_points=1)
     Jc, Jp = stability._blocks_jit(model, gains, cfg, ops)
     A, BC = hunting._loop_parts(np.asarray(Jc[0]), np.asarray(Jp[0]), model.n)
     A_ref = np.asarray(stability.jacobian(model, gains, cfg, jax.tree.map(lambda x: x[0], ops)))
@@ -89,7 +89,7 @@ def test_loop_assembly_is_the_certificates_map(at_rest):
 def test_no_valve_nonlinearity_no_cycle(at_rest):
     model, gains, cfg, q_d = at_rest
     cfg = dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, hysteresis=False))
-    ops = stability.operating_points(model, q_d[:3], cfg, 1)
+    ops = stability.operating_points(model, q_d[:3], cfg, n_points=1)
     assert all(v is None for v in hunting.hunting(model, gains, cfg, ops).values())
 
 

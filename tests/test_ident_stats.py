@@ -73,7 +73,7 @@ def test_sloppy_pair_reports_the_determined_combination():
     s_good, s_bad = 0.01, 0.5
     R = np.array([[1, 1], [1, -1]]) / math.sqrt(2)
     cov = R @ np.diag([s_good**2, s_bad**2]) @ R.T
-    out = st.sloppy_pairs(cov, np.array([0.1, -0.05]), ["a", "b"], [2.0, 3.0], np.array([True, True]))
+    out = st.sloppy_pairs(cov, np.array([0.1, -0.05]), ["a", "b"], nominals=[2.0, 3.0], finite=np.array([True, True]))
     assert len(out) == 1
     q = out[0]
     assert q["pair"] == ["a", "b"] and q["corr"] < -0.99  # anti-correlated: their sum is known
@@ -81,7 +81,7 @@ def test_sloppy_pair_reports_the_determined_combination():
     # std of θ1 + θ2 is √2 · s_good
     assert math.log(q["ci95_factor"]) == pytest.approx(1.959964 * math.sqrt(2) * s_good, rel=1e-6)
     assert q["value"] == pytest.approx(2.0 * 3.0 * math.exp(0.05), rel=1e-9)
-    assert st.sloppy_pairs(np.diag([1.0, 1.0]), np.zeros(2), ["a", "b"], [1, 1], np.array([True, True])) == []
+    assert st.sloppy_pairs(np.diag([1.0, 1.0]), np.zeros(2), ["a", "b"], nominals=[1, 1], finite=np.array([True, True])) == []
 
 
 def test_newey_west_is_the_long_run_variance_of_ar1_scores_and_the_cluster_sum_at_full_bandwidth():
@@ -92,5 +92,5 @@ def test_newey_west_is_the_long_run_variance_of_ar1_scores_and_the_cluster_sum_a
     assert lrv == pytest.approx((1 + rho) / (1 - rho), rel=0.15)
     full = st.newey_west(s, W)
     np.testing.assert_allclose(full, np.einsum("bp,bq->pq", s.sum(1), s.sum(1)), rtol=1e-12)
-    cov, var, how = st.robust_covariance(np.eye(1) / (B * W), 1.0, s, 9.0, 1)
+    cov, var, how = st.robust_covariance(np.eye(1) / (B * W), 1.0, s, tau=9.0, rank=1)
     assert var[0] >= cov[0, 0] and "Newey-West" in how and "sandwich" in how

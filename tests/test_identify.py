@@ -39,19 +39,19 @@ def setup():
     true = idf.apply(model, unk, theta)
     q0 = q_nominal()[:TWO_JOINTS]
     K = 3000
-    q_d = jnp.asarray(idf.excitation(q0, K, 1e-3, [0.01, 0.005]))
+    q_d = jnp.asarray(idf.excitation(q0, K, 1e-3, amplitude=[0.01, 0.005]))
     noise = plant_noise(jax.random.PRNGKey(3), K, true.nl.encoder_noise)
     traj = rollout_jit(true, gains, q_d, RolloutConfig(plant=opts, e_guard=1.0), noise)  # excitation, not tracking
     assert not bool(traj.diverged)
     P0 = plant.rest_state(true, q_d[0])[0].P_L
-    t, q, u, P = runlog.log_from_rollout(np.arange(K + 1) * 1e-3, q_d[0], P0, traj, noise=noise)
+    t, q, u, P = runlog.log_from_rollout(np.arange(K + 1) * 1e-3, q_d[0], P0, traj=traj, noise=noise)
     P = P + SIGMA_P * np.random.default_rng(1).standard_normal(P.shape)
 
     def log(rows):
         return runlog.RunLog(t[:rows], q[:rows], u[:rows], P[:rows], f"synthetic ({rows} rows)")
 
-    short = idf.identify(model, opts, [log(1501)], NAMES, CFG)
-    long = idf.identify(model, opts, [log(3001)], NAMES, CFG)
+    short = idf.identify(model, opts, [log(1501)], names=NAMES, cfg=CFG)
+    long = idf.identify(model, opts, [log(3001)], names=NAMES, cfg=CFG)
     truth = {u.label: u.nominal * float(np.exp(th)) for u, th in zip(unk, np.asarray(theta))}
     return model, short, long, truth
 

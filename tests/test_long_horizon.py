@@ -28,7 +28,7 @@ def test_long_window_gradient_with_the_valve_play_matches_central_differences():
     skip = 500
 
     def flat_loss(x):
-        return losses.windowed_loss(case.model, Gains(*jnp.split(x, 3)), wref, rcfg, losses.LossWeights(), skip)[0]
+        return losses.windowed_loss(case.model, Gains(*jnp.split(x, 3)), wref, cfg=rcfg, weights=losses.LossWeights(), skip=skip)[0]
 
     x0 = jnp.concatenate(list(case.gains))
     f = jax.jit(flat_loss)

@@ -193,7 +193,7 @@ def small():
 
 @pytest.fixture(scope="module")
 def small_loops(small):
-    ops = stability.operating_points(small.model, small.ref.q_d, small.rcfg, 2)
+    ops = stability.operating_points(small.model, small.ref.q_d, small.rcfg, n_points=2)
     loops = jax.jit(response.input_loops, static_argnames="cfg")(small.model, small.gains, small.rcfg, ops)
     return ops, loops
 
@@ -261,7 +261,7 @@ def test_mu_bound_lies_between_its_lower_bounds_and_the_largest_singular_value()
 @pytest.fixture(scope="module")
 def arm():
     run = circle_case(revolutions_for(0.6, 20.0), speed=20.0, ramp=0.1)
-    ops = stability.operating_points(run.model, run.ref.q_d, run.rcfg, 3)
+    ops = stability.operating_points(run.model, run.ref.q_d, run.rcfg, n_points=3)
     return run, margins.loop_margins(run.model, run.gains, run.rcfg, ops, joint_names=run.model.body.joint_names)
 
 
@@ -308,15 +308,15 @@ def _fd_check(fun, gains, h=1e-6, rtol=1e-5, f=None):
 
 @pytest.fixture(scope="module")
 def smooth_setup(small):
-    ops = stability.operating_points(small.model, small.ref.q_d, small.rcfg, 2)
+    ops = stability.operating_points(small.model, small.ref.q_d, small.rcfg, n_points=2)
     f = jnp.asarray(response.frequency_grid(L, per_decade=40))
     return small, ops, f
 
 
 def test_smooth_disk_margins_gradient(smooth_setup):
     small, ops, f = smooth_setup
-    fun = lambda g: (smooth_margins.disk_margin_smooth(small.model, g, small.rcfg, ops, f)  # noqa: E731
-                     + jnp.sum(smooth_margins.loop_disk_margins_smooth(small.model, g, small.rcfg, ops, f)))
+    fun = lambda g: (smooth_margins.disk_margin_smooth(small.model, g, small.rcfg, ops=ops, f_hz=f)  # noqa: E731
+                     + jnp.sum(smooth_margins.loop_disk_margins_smooth(small.model, g, small.rcfg, ops=ops, f_hz=f)))
     _fd_check(fun, small.gains)
 
 
@@ -326,7 +326,7 @@ def test_smooth_phase_and_gain_margins_gradient_and_values(smooth_setup):
     margins, and their gradient against central differences. Two programs: the margins, and
     their value and gradient (the central differences run the first)."""
     small, ops, f = smooth_setup
-    both = jax.jit(lambda g: smooth_margins.phase_and_gain_margins_smooth(small.model, g, small.rcfg, ops, f))
+    both = jax.jit(lambda g: smooth_margins.phase_and_gain_margins_smooth(small.model, g, small.rcfg, ops=ops, f_hz=f))
     pm, (up, _) = both(small.gains)
     loops = response.input_loops(small.model, small.gains, small.rcfg, ops)
     rep = margins.report(loops, L, f_hz=np.asarray(f))
@@ -337,7 +337,7 @@ def test_smooth_phase_and_gain_margins_gradient_and_values(smooth_setup):
         assert min(pms) - 1.0 * np.log(16) <= float(pm[j]) <= min(pms) + 1e-9, (name, pm[j], pms)
         assert min(gms) - 0.1 * np.log(18) <= float(up[j]) <= min(gms) + 1e-9, (name, up[j], gms)
     def fun(g):
-        pm, (up, _) = smooth_margins.phase_and_gain_margins_smooth(small.model, g, small.rcfg, ops, f)
+        pm, (up, _) = smooth_margins.phase_and_gain_margins_smooth(small.model, g, small.rcfg, ops=ops, f_hz=f)
         return jnp.sum(pm) + jnp.sum(up)
 
     _fd_check(fun, small.gains, f=lambda g: (lambda pm, gm: np.sum(pm) + np.sum(gm[0]))(*both(g)))

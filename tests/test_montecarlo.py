@@ -57,7 +57,7 @@ def make_case():
     ref = short_reference(model, K_TEST)
     spec = plants.parse_spec({})
     key = jax.random.PRNGKey(SEED)
-    models, axes = plants.sample_models(model, spec, key, N_TEST), plants.batch_axes(model, spec)
+    models, axes = plants.sample_models(model, spec, key, N=N_TEST), plants.batch_axes(model, spec)
     keys = plants.plant_keys(key, N_TEST)
     return model, gains, ref, spec, models, axes, keys
 
@@ -89,11 +89,11 @@ def _plant(models, axes, i):
 def test_sampler_reproducible_and_in_support(setup):
     model, _, _, spec, _ = setup
     key = jax.random.PRNGKey(7)
-    a = plants.sample_factors(spec, key, 200, model.n)
-    b = plants.sample_factors(spec, key, 200, model.n)
-    c = plants.sample_factors(spec, jax.random.PRNGKey(8), 200, model.n)
-    first = plants.sample_factors(spec, key, 20, model.n)
-    last = plants.sample_factors(spec, key, 300, model.n)
+    a = plants.sample_factors(spec, key, 200, n=model.n)
+    b = plants.sample_factors(spec, key, 200, n=model.n)
+    c = plants.sample_factors(spec, jax.random.PRNGKey(8), 200, n=model.n)
+    first = plants.sample_factors(spec, key, 20, n=model.n)
+    last = plants.sample_factors(spec, key, 300, n=model.n)
     assert set(a) == set(plants.PARAMS), "every parameter of the default spec is sampled"
     for name in a:
         np.testing.assert_array_equal(a[name], b[name], err_msg=f"{name}: same seed, different draws")
@@ -110,7 +110,7 @@ def test_sampler_reproducible_and_in_support(setup):
     assert lo <= a["P_s"].min() and a["P_s"].max() <= hi, "truncated normal left [low, high]"
     assert 0.5 < np.exp(np.log(a["beta_e"]).mean()) < 2.0, "lognormal factor not centred near 1"
 
-    models = plants.sample_models(model, spec, key, 200)
+    models = plants.sample_models(model, spec, key, N=200)
     axes = plants.batch_axes(model, spec)
     np.testing.assert_array_equal(models.body.payload_mass, a["payload"])
     np.testing.assert_allclose(models.hyd.beta_e, a["beta_e"] * model.hyd.beta_e, rtol=1e-15)
@@ -149,7 +149,7 @@ def test_diverging_plant_is_flagged_and_isolated(setup):
     model, gains, ref, spec, _ = setup
     key = jax.random.PRNGKey(5)
     N = 4
-    models = plants.sample_models(model, spec, key, N)
+    models = plants.sample_models(model, spec, key, N=N)
     axes = plants.batch_axes(model, spec)
     keys = plants.plant_keys(key, N)
     good = mc.evaluate(models, axes, gains, ref.q_d, ref.p_d, RCFG, keys, chunk=CHUNK)  # same compiled fn
@@ -289,11 +289,11 @@ def test_the_robust_objective_prices_the_integral_rate_of_a_held_joint_alone():
     # the loop-margin hinges left out: this test is about the integral price
     rc = robust.RobustConfig(plants=2, windows=1, window_s=0.01, margin_points=2, integral_weight=0.1,
                              loop_margin_weight=0.0)
-    rspec = robust.make_spec(model, ref, rcfg0, plants.parse_spec({}), rcfg0, rc, skip_s=0.0, gains0=gains)
+    rspec = robust.make_spec(model, ref, rcfg0, uncertainty=plants.parse_spec({}), plant_rcfg=rcfg0, rc=rc, skip_s=0.0, gains0=gains)
     np.testing.assert_array_equal(np.asarray(rspec.w_integral), [0.0, 0.1])
     bounds = params.default_bounds(gains, 10.0)
     nominal = lambda th: (0.0 * th.m_bar[0], {"terms": {}})  # noqa: E731
-    parts = robust.robust_parts(nominal, model, lambda th: params.to_gains(th, bounds), None, rspec)
+    parts = robust.robust_parts(nominal, model, lambda th: params.to_gains(th, bounds), weights=None, spec=rspec)
     assert set(parts) == {"nominal", "risk", "margin", "integral"}
     th0 = params.from_gains(gains, bounds)
     assert float(parts["integral"](th0)[0]) == pytest.approx(0.0, abs=1e-12)  # the θ round trip rounds

@@ -195,7 +195,7 @@ def _check_gradient(model, seed, what):
 
     q, v, _, tau = (jnp.asarray(x[0]) for x in sample_states(model.body if hasattr(model, "body") else model, 1, seed))
     n = q.shape[0]
-    f = lambda q: dyn.forward_dynamics(model, q, v, tau)
+    f = lambda q: dyn.forward_dynamics(model, q, v, tau=tau)
     h = 1e-6
     E = jnp.eye(n)
 

@@ -58,7 +58,7 @@ def test_unreachable_point_names_the_line(tmp_path, arm):
     rows += ["0.5,9.0,0,1.95", "0.6,2.66,0,1.95"]  # line 7: 9 m out, beyond the arm's reach
     task = read_path_csv(_csv(tmp_path, "\n".join(rows) + "\n"), ramp=0.1)
     with pytest.raises(PathError, match=r"line (6|7) \(path t = .* out of reach"):
-        make_path_reference(model, task, 1e-2, q_nom)
+        make_path_reference(model, task, 1e-2, q_nominal=q_nom)
 
 
 @pytest.mark.slow
@@ -66,7 +66,7 @@ def test_path_reference_starts_at_rest_on_the_path(tmp_path, arm):
     model, q_nom = arm
     task = segments_path([2.6, -0.15, 1.95], [{"line": [2.7, -0.15, 1.95], "speed": 0.025},
                                               {"arc": [2.7, -0.10, 1.95], "angle": 90.0, "speed": 0.025}], ramp=1.0)
-    ref = make_path_reference(model, task, 1e-3, q_nom)
+    ref = make_path_reference(model, task, 1e-3, q_nominal=q_nom)
     p = np.asarray(ref.p_d)
     assert ik_residual(model, ref) < 1e-9
     np.testing.assert_allclose(p[0], [2.6, -0.15, 1.95], atol=1e-15)
@@ -134,7 +134,7 @@ def test_a_corner_stays_on_its_segments(tmp_path, arm):
     sample (its tangent is 0 where it turns), so the path runs along the two straight segments."""
     model, q_nom = arm
     rows = ["t,x,y,z", "0,2.6,0,1.95", "1.6,2.64,0,1.95", "3.2,2.64,0.04,1.95"]
-    ref = make_path_reference(model, read_path_csv(_csv(tmp_path, "\n".join(rows) + "\n"), ramp=0.5), 1e-2, q_nom)
+    ref = make_path_reference(model, read_path_csv(_csv(tmp_path, "\n".join(rows) + "\n"), ramp=0.5), 1e-2, q_nominal=q_nom)
     p = np.asarray(ref.p_d)
     assert np.all(np.minimum(np.abs(p[:, 1]), np.abs(p[:, 0] - 2.64)) < 1e-9)
 
@@ -147,7 +147,7 @@ def test_a_path_its_samples_do_not_describe_is_refused_naming_the_line(tmp_path,
     rows = ["t,x,y,z", "0,2.6,0,1.95", "0.4,2.64,0,1.95", "8.0,2.68,0.04,1.95", "8.4,2.68,0.08,1.95"]
     task = read_path_csv(_csv(tmp_path, "\n".join(rows) + "\n"), ramp=0.5)
     with pytest.raises(PathError, match=r"line 3 .*leaves the straight segment.*more densely"):
-        make_path_reference(model, task, 1e-2, q_nom)
+        make_path_reference(model, task, 1e-2, q_nominal=q_nom)
 
 
 def test_angles_in_degrees_are_refused(tmp_path):
@@ -163,4 +163,4 @@ def test_a_path_faster_than_the_arm_names_the_line(tmp_path, arm):
     rows = ["t,x,y,z", "0,2.6,0,1.95", "1,2.6,0,1.95", "1.1,2.6,0,1.45", "2,2.6,0,1.45"]
     task = read_path_csv(_csv(tmp_path, "\n".join(rows) + "\n"), ramp=0.2)
     with pytest.raises(PathError, match=r"line [23] .*no-load speed"):
-        make_path_reference(model, task, 1e-2, q_nom)
+        make_path_reference(model, task, 1e-2, q_nominal=q_nom)

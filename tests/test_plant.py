@@ -29,7 +29,7 @@ def q_nom():
 def test_rest_state_is_an_equilibrium(model, q_nom):
     s, u0 = plant.rest_state(model, q_nom)
     x_cmd = model.hyd.K_v * u0
-    d = plant.state_derivative(model, PlantOptions(), s, x_cmd)
+    d = plant.state_derivative(model, PlantOptions(), s, x_cmd=x_cmd)
     # accelerations vanish (pressures hold gravity) and pressures are stationary
     assert np.max(np.abs(d.v)) < 1e-9, d.v
     assert np.max(np.abs(d.P_L)) < 1e-6 * float(model.hyd.P_s), d.P_L
@@ -85,7 +85,7 @@ def test_hydraulic_mode_from_full_plant(model, q_nom):
 
     def f(z):
         s = PlantState(q=z[:n], v=z[n:2 * n], P_L=z[2 * n:], x_v=s0.x_v)
-        d = plant.state_derivative(model, opts, s, x_cmd)
+        d = plant.state_derivative(model, opts, s, x_cmd=x_cmd)
         return jnp.concatenate([d.q, d.v, d.P_L])
 
     z0 = jnp.concatenate([s0.q, s0.v, s0.P_L])

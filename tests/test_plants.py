@@ -92,13 +92,13 @@ def test_sample_is_sample_models_with_its_axes_and_noise_keys():
     model = build.make_model(config_mod.load(None))
     spec = plants.parse_spec({})
     key, noise = jax.random.PRNGKey(3), jax.random.PRNGKey(4)
-    s = plants.sample(model, spec, key, 5, noise_key=noise)
-    ref = plants.sample_models(model, spec, key, 5)
+    s = plants.sample(model, spec, key, N=5, noise_key=noise)
+    ref = plants.sample_models(model, spec, key, N=5)
     for a, b in zip(jax.tree.leaves(s.models), jax.tree.leaves(ref)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert jax.tree.structure(s.axes) == jax.tree.structure(plants.batch_axes(model, spec))
     np.testing.assert_array_equal(np.asarray(s.keys), np.asarray(plants.plant_keys(noise, 5)))
-    np.testing.assert_array_equal(np.asarray(plants.sample(model, spec, key, 5).keys),
+    np.testing.assert_array_equal(np.asarray(plants.sample(model, spec, key, N=5).keys),
                                   np.asarray(plants.plant_keys(key, 5)))
     beta = np.asarray(plants.get_leaf(s.models, ("hyd", "beta_e")))  # per joint: (N, n) factors
     np.testing.assert_allclose(beta, np.asarray(s.factors["beta_e"]) * np.asarray(model.hyd.beta_e), rtol=1e-15)

@@ -46,6 +46,17 @@ def _no_debris(out: Path):
         assert not left, left
 
 
+def _signalling(sig, what: str):
+    """A stand-in for a step of a command: it sends ``sig`` to this process and waits; an
+    AssertionError if the command is still in it after the signal."""
+    def step(*a, **kw):
+        _send(sig)
+        time.sleep(2.0)
+        raise AssertionError(f"{what} went on after the signal")
+
+    return step
+
+
 def _last_line(err: str) -> str:
     assert "Traceback" not in err and "Exception ignored" not in err, err
     lines = [ln for ln in err.splitlines() if ln.strip()]
@@ -60,7 +71,7 @@ def _in_build(sig, gc_callback=False):
 
     real = build.build
 
-    def hooked(cfg):
+    def hooked(cfg, **kw):
         if gc_callback:
             def cb(phase, info):
                 if phase == "start":
@@ -74,7 +85,7 @@ def _in_build(sig, gc_callback=False):
         else:
             _send(sig)
         time.sleep(2.0)  # abandoned at once (or at the latest when the signal is sent again)
-        return real(cfg)
+        return real(cfg, **kw)
 
     return build, hooked
 
@@ -102,12 +113,7 @@ def test_a_signal_before_compiling_ends_the_command(command, sig, gc_callback, t
 def test_a_signal_while_identify_reads_its_logs_ends_it(sig, tmp_path, capsys, monkeypatch):
     from hydrojax.io import runlog
 
-    def read_log(*a, **kw):
-        _send(sig)
-        time.sleep(2.0)
-        raise AssertionError("identify went on after the signal")
-
-    monkeypatch.setattr(runlog, "read_log", read_log)
+    monkeypatch.setattr(runlog, "read_log", _signalling(sig, "identify"))
     (tmp_path / "l.csv").write_text("t,q_1,u_1\n0,0,0\n")
     out = tmp_path / "o"
     rc = cli.main(["identify", "--log", str(tmp_path / "l.csv"), "--out", str(out)])
@@ -123,12 +129,7 @@ def test_a_signal_in_stability_s_margins_figure_keeps_the_report_whole(sig, tmp_
 
     from experiments.commands import stability
 
-    def margins_figure(*a, **kw):
-        _send(sig)
-        time.sleep(2.0)
-        raise AssertionError("the figure went on after the signal")
-
-    monkeypatch.setattr(stability, "margins_figure", margins_figure)
+    monkeypatch.setattr(stability, "margins_figure", _signalling(sig, "the figure"))
     (tmp_path / "c.toml").write_text(SHORT)
     out = tmp_path / "o"
     rc = cli.main(["stability", "--config", str(tmp_path / "c.toml"), "--points", "4", "--hunting-points", "0",
@@ -148,12 +149,7 @@ def test_a_signal_in_simulate_s_figures_keeps_the_results_whole(sig, tmp_path, c
 
     from experiments.runtime import figures
 
-    def errors(*a, **kw):
-        _send(sig)
-        time.sleep(2.0)
-        raise AssertionError("the figures went on after the signal")
-
-    monkeypatch.setattr(figures, "errors", errors)
+    monkeypatch.setattr(figures, "errors", _signalling(sig, "the figures"))
     (tmp_path / "c.toml").write_text(SHORT)
     out = tmp_path / "o"
     rc = cli.main(["simulate", "--config", str(tmp_path / "c.toml"), "--horizon", "0.1", "--out", str(out)])

@@ -36,9 +36,9 @@ def test_linearisation_equals_central_differences(small):
     """jacfwd of one control period = central differences of it (float64, nominal plant with an
     exact sensor: the quantiser's staircase has no finite difference)."""
     cfg = dataclasses.replace(small.rcfg, plant=dataclasses.replace(small.rcfg.plant, quantise=False))
-    ops = stability.operating_points(small.model, small.ref.q_d, cfg, 4)
+    ops = stability.operating_points(small.model, small.ref.q_d, cfg, n_points=4)
     op = jax.tree.map(lambda x: x[2], ops)
-    f, x0 = stability.period_map(small.model, small.gains, cfg, op)
+    f, x0 = stability.period_map(small.model, small.gains, cfg, op=op)
     f = jax.jit(f)
     A = np.asarray(jax.jit(jax.jacfwd(f))(x0))
     x0 = np.asarray(x0)
@@ -65,7 +65,7 @@ def test_certificate_agrees_with_simulation(run):
     arm on a millimetre task is lost) has ρ > 1 where it diverges; a stable one ρ < 1 everywhere
     (and does not diverge)."""
     cfg = dataclasses.replace(run.rcfg, e_guard=0.02)
-    ops = stability.operating_points(run.model, run.ref.q_d, cfg, 24)
+    ops = stability.operating_points(run.model, run.ref.q_d, cfg, n_points=24)
     idx = stability.point_indices(run.ref.q_d.shape[0] - 1, 24)
     for factor in (16.0, 32.0, 64.0):  # the first factor on m_bar that diverges within the horizon
         bad = run.gains._replace(m_bar=run.gains.m_bar * factor)
@@ -86,7 +86,7 @@ def test_certificate_agrees_with_simulation(run):
 
 def test_margin_gradient_matches_central_differences(small):
     cfg = small.rcfg
-    ops = stability.operating_points(small.model, small.ref.q_d, cfg, 6)
+    ops = stability.operating_points(small.model, small.ref.q_d, cfg, n_points=6)
     m0 = small.gains.m_bar
 
     def marg(m):
@@ -172,7 +172,7 @@ def test_relief_valve_bounds_the_load_pressure(run, q_nom):
 
     def peak(opts):
         def body(s, _):
-            s = integrators.advance(model, opts, s, x_cmd, 1e-3)
+            s = integrators.advance(model, opts, s, x_cmd=x_cmd, L=1e-3)
             return s, jnp.abs(s.P_L)
 
         return np.asarray(jax.jit(lambda s: jax.lax.scan(body, s, None, length=300)[1])(s0)).max(0)
@@ -248,11 +248,11 @@ def test_no_energy_created_with_the_valve_closed(run, q_nom):
 def test_delay_blocks_reproduce_the_period_map(small):
     """The loop assembled from the Jacobian blocks with d extra samples of delay has the spectral
     radius of the directly linearised delayed map (d = 0 and 2), at 24 points."""
-    ops = stability.operating_points(small.model, small.ref.q_d, small.rcfg, 24)
+    ops = stability.operating_points(small.model, small.ref.q_d, small.rcfg, n_points=24)
     Jc, Jp = stability._blocks_jit(small.model, small.gains, small.rcfg, ops)
     for d in (0, 2):
         direct = np.asarray(stability._radii_jit(small.model, small.gains, small.rcfg, ops, d))
-        built = [stability.delay_radius(np.asarray(Jc[i]), np.asarray(Jp[i]), small.model.n, d) for i in range(24)]
+        built = [stability.delay_radius(np.asarray(Jc[i]), np.asarray(Jp[i]), small.model.n, delay=d) for i in range(24)]
         np.testing.assert_allclose(built, direct, rtol=1e-9)
 
 
@@ -269,8 +269,8 @@ def test_certificate_study_rejects_bad_arguments(capsys, tmp_path):
     assert session.run_study("certificate", ["--gains", str(tmp_path / "none.json"), "--out", str(tmp_path / "o")]) == 2
     assert "gains file not found" in capsys.readouterr().err
     # the reasons name the evidence: a bounded limit cycle is told from a damped pulse
-    assert "limit cycle" in certificate.explain(1.001, False, None, 3.0, growth=2.0)
-    assert "pulse decayed" in certificate.explain(1.001, False, None, 3.0, growth=0.5, rough=False)
+    assert "limit cycle" in certificate.explain(1.001, False, None, max_mm=3.0, growth=2.0)
+    assert "pulse decayed" in certificate.explain(1.001, False, None, max_mm=3.0, growth=0.5, rough=False)
 
 
 def test_participation_factors_are_the_eigenvalue_sensitivities():
@@ -340,13 +340,13 @@ def test_plants_rho_and_rate_per_plant_and_near_the_frozen_radii(small):
 
     cfg, q_d, P = small.rcfg, small.ref.q_d, 8
     spec = plants.parse_spec({})
-    models = plants.sample_models(small.model, spec, jax.random.PRNGKey(2), 2)
+    models = plants.sample_models(small.model, spec, jax.random.PRNGKey(2), N=2)
     axes = plants.batch_axes(small.model, spec)
-    worst, rates = mc.plants_rho_and_rate(models, axes, small.gains, q_d, cfg, P, chunk=2)
+    worst, rates = mc.plants_rho_and_rate(models, axes, small.gains, q_d=q_d, cfg=cfg, n_points=P, chunk=2)
     n = stability.periods_per_point(q_d.shape[0] - 1, P)
     for i in range(2):
         m = plants.plant_at(models, axes, i)
-        ops = stability.operating_points(m, q_d, cfg, P)
+        ops = stability.operating_points(m, q_d, cfg, n_points=P)
         As = np.stack([np.asarray(stability.jacobian(m, small.gains, cfg, jax.tree.map(lambda x: x[k], ops)))
                        for k in range(P)])
         rho = np.max(np.abs(np.linalg.eigvals(As)), axis=-1)
@@ -359,8 +359,8 @@ def test_state_labels_name_the_period_maps_states(small):
     """One label per entry of ``period_map``'s state (with a delay FIFO too), each at its place:
     the q entries hold the operating point's q, the error history zeros, u(k-1) its current."""
     cfg = dataclasses.replace(small.rcfg, plant=dataclasses.replace(small.rcfg.plant, spool_lag=True))
-    op = jax.tree.map(lambda x: x[1], stability.operating_points(small.model, small.ref.q_d, cfg, 3))
-    _, x0 = stability.period_map(small.model, small.gains, cfg, op, delay=2)
+    op = jax.tree.map(lambda x: x[1], stability.operating_points(small.model, small.ref.q_d, cfg, n_points=3))
+    _, x0 = stability.period_map(small.model, small.gains, cfg, op=op, delay=2)
     labels = stability.state_labels(cfg, ["J1", "J2"], delay=2)
     assert len(labels) == x0.size and len(set(labels)) == len(labels)
     x0 = np.asarray(x0)
@@ -388,12 +388,12 @@ def test_analyse_reports_the_worst_mode_its_states_and_margins(small):
     assert 0.0 < sum(m["states"].values()) <= 1.0 + 1e-12
     kappa = rep["gain_margin_m_bar"]
     assert kappa > 1.0
-    ops = stability.operating_points(small.model, small.ref.q_d, small.rcfg, 24)
+    ops = stability.operating_points(small.model, small.ref.q_d, small.rcfg, n_points=24)
     radii = lambda k: float(np.max(stability._radii_jit(small.model, small.gains._replace(m_bar=small.gains.m_bar * k),  # noqa: E731
                                                          small.rcfg, ops)))
     assert radii(0.99 * kappa) < 1.0 <= radii(1.02 * kappa)
     # the task as a whole: the product of the same 24 maps, below 1 for this stable loop
-    As = stability.jacobians(small.model, small.gains, small.rcfg, ops)
+    As = stability.jacobians(small.model, small.gains, small.rcfg, ops=ops)
     n = stability.periods_per_point(small.ref.q_d.shape[0] - 1, 24)
     assert rep["rate_task"] == pytest.approx(float(stability.stretch_rate(As, n)), rel=1e-12) and rep["rate_task"] < 1.0
     assert rep["rate_e_folding_s"] == pytest.approx(small.rcfg.L / -np.log(rep["rate_task"]), rel=1e-9)

@@ -12,16 +12,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.test_util import check_grads
 
 from hydrojax.task import revolutions_for
 from test_controllers import (
     SEEDS,
     _assert_regime,
+    _check_gain_gradients,
     _numpy_tdc_reference,
     _random_case,
     _rel_err,
-    _rollout,
     _rollout_jit,
     _u_max_for,
 )
@@ -118,16 +117,7 @@ def test_filter_step_response_is_the_continuous_one(f_c):
 
 
 def test_gradients_wrt_gains():
-    gains, L, e0, u0, es = _random_case(3, steps=200)
-    init, update = make_controller("tdc_accel", 0.1 / L)
-    w = jnp.asarray(np.random.default_rng(0).normal(size=es.shape))
-
-    def loss(m_bar, zeta, omega_n):
-        g = Gains(m_bar, zeta, omega_n)
-        us = _rollout(update, g, L, init(g, L, e0, u0), es, 1e9)
-        return jnp.mean(w * us) + 1e-3 * jnp.mean(us**2)
-
-    check_grads(loss, tuple(gains), order=1, modes=["fwd", "rev"])
+    _check_gain_gradients(lambda L: make_controller("tdc_accel", 0.1 / L))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -210,9 +200,9 @@ def test_study_reductions_on_synthetic_signals(tmp_path):
     e = np.stack([1e-3 * t, np.zeros(K)], axis=1)  # joint a: a slow ramp; joint b: a burst of 22 Hz in [3, 4) s
     burst = (t >= 3.0) & (t < 4.0)
     e[burst, 1] = 1e-4 * np.sin(2 * np.pi * 22.0 * t[burst])
-    o = accel_tdc.oscillation(e, L, 1000, K - 1, ("a", "b"))
+    o = accel_tdc.oscillation(e, L, 1000, end=K - 1, names=("a", "b"))
     assert o["joint"] == "b" and o["t_s"] == 3.0 and o["freq_hz"] == 22.0
-    assert accel_tdc.oscillation(e, L, 0, 1500, ("a", "b")) is None  # shorter than two windows
+    assert accel_tdc.oscillation(e, L, 0, end=1500, names=("a", "b")) is None  # shorter than two windows
     with pytest.raises(SystemExit):
         accel_tdc.main(["--cutoffs", "ten"])
     with pytest.raises(SystemExit):

@@ -51,7 +51,7 @@ def setup(run):
     w = losses.LossWeights()
 
     def make(rcfg):
-        return lambda th: losses.tracking_loss(run.model, params.to_gains(th, bounds), run.ref, rcfg, w)
+        return lambda th: losses.tracking_loss(run.model, params.to_gains(th, bounds), run.ref, cfg=rcfg, weights=w)
 
     f = make(run.rcfg)
     return {
@@ -239,9 +239,9 @@ def test_backtracking_interpolates_the_quadratic_minimum():
     kept within [α/10, α/2]."""
     f0, slope, c = 2.0, -3.0, 50.0  # f(a) = f0 + slope·a + c·a², minimum at a* = 0.03
     f = lambda a: f0 + slope * a + c * a * a  # noqa: E731
-    assert optimise.backtrack(0.1, f0, slope, f(0.1)) == pytest.approx(0.03, rel=1e-12)
-    assert optimise.backtrack(1.0, f0, slope, f(1.0)) == pytest.approx(0.1)  # a* = 0.03 < α/10
-    assert optimise.backtrack(0.04, f0, slope, f0 + slope * 0.04 * 0.5) == pytest.approx(0.02)  # ≥ α/2: halved
+    assert optimise.backtrack(0.1, f0, slope, f_t=f(0.1)) == pytest.approx(0.03, rel=1e-12)
+    assert optimise.backtrack(1.0, f0, slope, f_t=f(1.0)) == pytest.approx(0.1)  # a* = 0.03 < α/10
+    assert optimise.backtrack(0.04, f0, slope, f_t=f0 + slope * 0.04 * 0.5) == pytest.approx(0.02)  # ≥ α/2: halved
 
 
 def test_parts_run_side_by_side_equal_the_single_program():
@@ -347,10 +347,10 @@ def test_robust_objective_gradient_matches_central_differences(run):
     bounds = params.default_bounds(run.gains, 10.0)
     w = losses.LossWeights()
     spec = plants.parse_spec({})
-    models = plants.sample_models(run.model, spec, jax.random.PRNGKey(3), 2)
+    models = plants.sample_models(run.model, spec, jax.random.PRNGKey(3), N=2)
     opts = dataclasses.replace(run.rcfg.plant, dead_zone=True, hysteresis=True, friction=True)
     wref = losses.windows(run.ref, 1, 150)
-    ops = stability.operating_points(run.model, run.ref.q_d, run.rcfg, 3)
+    ops = stability.operating_points(run.model, run.ref.q_d, run.rcfg, n_points=3)
     rspec = robust.RobustSpec(models=models, axes=plants.batch_axes(run.model, spec), wref=wref,
                               rcfg=dataclasses.replace(run.rcfg, plant=opts), skip=10, risk="entropic", alpha=0.5,
                               w_risk=1.0, ops=ops, margin_rcfg=run.rcfg, margin_factor=2.0, rho_target=0.99,
@@ -359,7 +359,7 @@ def test_robust_objective_gradient_matches_central_differences(run):
                               w_integral=jnp.asarray([0.0, 0.1]),
                               integral_ref=robust.integral_rate(run.gains._replace(omega_n=run.gains.omega_n * 1.1)))
     nominal = lambda th: (0.0 * th.m_bar[0], {"terms": {}})  # noqa: E731
-    f = robust.robust_objective(nominal, run.model, lambda th: params.to_gains(th, bounds), w, rspec)
+    f = robust.robust_objective(nominal, run.model, lambda th: params.to_gains(th, bounds), weights=w, spec=rspec)
     th0 = params.from_gains(run.gains, bounds)
     vg = jax.jit(jax.value_and_grad(f, has_aux=True))
     (loss, aux), g = vg(th0)
@@ -419,8 +419,8 @@ def test_windows_of_a_path_with_an_orientation_per_sample(run):
     w = losses.LossWeights()
     wref = losses.windows(run.ref, 2, 60, first=100)
     assert wref.R_d.shape == (2, 61, 3, 3)
-    loss, aux = jax.jit(lambda g: losses.windowed_loss(run.model, g, wref, run.rcfg, w, skip=5))(run.gains)
-    one = jax.jit(lambda g, r: losses.tracking_loss(run.model, g, r, run.rcfg, w, skip=5)[0])
+    loss, aux = jax.jit(lambda g: losses.windowed_loss(run.model, g, wref, cfg=run.rcfg, weights=w, skip=5))(run.gains)
+    one = jax.jit(lambda g, r: losses.tracking_loss(run.model, g, r, cfg=run.rcfg, weights=w, skip=5)[0])
     starts = (100, run.ref.q_d.shape[0] - 1 - 60)
     by_hand = [float(one(run.gains, Reference(*(x[s:s + 61] for x in run.ref[:4])))) for s in starts]  # t, p_d, R_d, q_d
     np.testing.assert_allclose(float(loss), np.mean(by_hand), rtol=1e-12)

@@ -16,7 +16,7 @@ from tuning import losses, robust
 @pytest.fixture(scope="module")
 def setup():
     case = two_joint_case(600)
-    ops = stability.operating_points(case.model, case.ref.q_d, case.rcfg, 2)
+    ops = stability.operating_points(case.model, case.ref.q_d, case.rcfg, n_points=2)
     f = jnp.asarray(response.frequency_grid(case.rcfg.L, per_decade=40))
     return case, ops, f
 
@@ -31,7 +31,7 @@ def _pm(case, ops, f, gains):
 
 
 def _penalty(case, ops, f, pm_target=45.0, gm_target=6.0):
-    return lambda g: robust.loop_margin_penalty(case.model, g, case.rcfg, ops, f, pm_target, gm_target, 1.0)[0]
+    return lambda g: robust.loop_margin_penalty(case.model, g, case.rcfg, ops=ops, f_hz=f, pm_target_deg=pm_target, gm_target_db=gm_target, weight=1.0)[0]
 
 
 def test_loop_margin_hinges_gradient_matches_central_differences(setup):
@@ -63,7 +63,7 @@ def test_gains_short_of_the_phase_margin_target_cost_more_than_inside_it(setup):
     pays the hinge, the one inside pays (almost) none, and tracking loss plus hinge ranks the
     violating set above the one inside."""
     case, ops, f = setup
-    gm = jax.jit(lambda g: smooth_margins.gain_margins_smooth(case.model, g, case.rcfg, ops, f)[0])
+    gm = jax.jit(lambda g: smooth_margins.gain_margins_smooth(case.model, g, case.rcfg, ops=ops, f_hz=f)[0])
     short = case.gains
     assert _pm(case, ops, f, short).min() < 45.0
     scale = 1.0
@@ -73,7 +73,7 @@ def test_gains_short_of_the_phase_margin_target_cost_more_than_inside_it(setup):
         inside = short._replace(zeta=short.zeta * scale)
     assert _pm(case, ops, f, inside).min() >= 45.0 and np.asarray(gm(inside)).min() >= 6.0, scale
     pen = jax.jit(_penalty(case, ops, f))
-    track = jax.jit(lambda g: losses.tracking_loss(case.model, g, case.ref, case.rcfg, losses.LossWeights())[0])
+    track = jax.jit(lambda g: losses.tracking_loss(case.model, g, case.ref, cfg=case.rcfg, weights=losses.LossWeights())[0])
     assert float(pen(inside)) < 0.05 * float(pen(short))
     cost_short, cost_inside = float(track(short) + pen(short)), float(track(inside) + pen(inside))
     assert cost_short > cost_inside, (cost_short, cost_inside)
@@ -89,7 +89,7 @@ def test_a_loop_whose_crossover_is_off_the_grid_misses_the_phase_margin_target(s
     tiny = case.gains._replace(m_bar=case.gains.m_bar * 1e-3, omega_n=case.gains.omega_n * 0.1)
     pm = _pm(case, ops, f_high, tiny)
     assert np.all(np.isinf(pm)), pm
-    pen = float(robust.loop_margin_penalty(case.model, tiny, case.rcfg, ops, f_high, 45.0, 0.0, 1.0)[0])
+    pen = float(robust.loop_margin_penalty(case.model, tiny, case.rcfg, ops=ops, f_hz=f_high, pm_target_deg=45.0, gm_target_db=0.0, weight=1.0)[0])
     np.testing.assert_allclose(pen, case.model.n * float(jax.nn.softplus(45.0)), rtol=1e-9)
 
 
@@ -98,9 +98,9 @@ def test_per_joint_targets_at_the_gains_own_margins_cost_softplus_zero_each(setu
     gains' own smooth margins: every hinge sits at its knee, softplus(0)·width = log 2 each; a
     gain set that loses phase margin on one joint costs more."""
     case, ops, f = setup
-    pm, (gm, _) = jax.jit(lambda g: smooth_margins.phase_and_gain_margins_smooth(case.model, g, case.rcfg, ops, f))(case.gains)
+    pm, (gm, _) = jax.jit(lambda g: smooth_margins.phase_and_gain_margins_smooth(case.model, g, case.rcfg, ops=ops, f_hz=f))(case.gains)
     assert np.all(np.isfinite(pm)) and np.all(np.isfinite(gm))
-    pen = jax.jit(lambda g: robust.loop_margin_penalty(case.model, g, case.rcfg, ops, f, pm, gm, 1.0)[0])
+    pen = jax.jit(lambda g: robust.loop_margin_penalty(case.model, g, case.rcfg, ops=ops, f_hz=f, pm_target_deg=pm, gm_target_db=gm, weight=1.0)[0])
     np.testing.assert_allclose(float(pen(case.gains)), 2 * case.model.n * np.log(2.0), rtol=1e-9)
     worse = case.gains._replace(m_bar=case.gains.m_bar * jnp.array([0.5, 1.0]))  # less loop gain: less PM on J1
     assert _pm(case, ops, f, worse)[0] < float(pm[0]) - 1.0

@@ -36,7 +36,7 @@ def setup():
     rcfg = dataclasses.replace(run.rcfg, plant=losses.training_plant(run.rcfg.plant))
     spec, mrcfg = build.montecarlo_setup(run, cfg)
     mrcfg = dataclasses.replace(mrcfg, plant=losses.training_plant(mrcfg.plant))
-    models = plants.sample_models(run.model, spec, jax.random.PRNGKey(3), 4)
+    models = plants.sample_models(run.model, spec, jax.random.PRNGKey(3), N=4)
     return run, ref, rcfg, models, plants.batch_axes(run.model, spec), mrcfg
 
 
@@ -53,7 +53,7 @@ def _window_rms(model, gains, ref, rcfg, length, skip, moving):
     wref = _wref(ref, length)
     starts = losses.start_states(model, gains, ref, rcfg, WINDOWS, length) if moving else None
     axes = Reference(0, 0, 0 if wref.R_d.ndim == 4 else None, 0, None if wref.ff is None else 0)
-    f = jax.vmap(lambda w, s: losses.tracking_loss(model, gains, w, rcfg, losses.LossWeights(), skip, s)[1]["rms_mm"],
+    f = jax.vmap(lambda w, s: losses.tracking_loss(model, gains, w, cfg=rcfg, weights=losses.LossWeights(), skip=skip, start=s)[1]["rms_mm"],
                  in_axes=(axes, 0 if moving else None))
     return f(wref, starts)
 

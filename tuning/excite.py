@@ -28,7 +28,7 @@ def smoothstep(s):
     return 10 * s**3 - 15 * s**4 + 6 * s**5
 
 
-def multisine(K: int, L: float, n: int, f_min: float, f_max: float, fade: float, lines: int = 8):
+def multisine(K: int, L: float, n: int, *, f_min: float, f_max: float, fade: float, lines: int = 8):
     """Unit multi-sines (module doc): t (K+1,) [s] and x (K+1, n) with peak |x_j| = 1, zero
     at both ends (faded), and the joints' frequencies [Hz] (list of n arrays). K periods of L [s];
     at most ``lines`` harmonics per joint in [f_min, f_max] [Hz]."""
@@ -71,7 +71,7 @@ def amplitudes(x, L: float, q_c, q_min, q_max, v_max, range_fraction: float, spe
     return np.minimum(range_fraction * room, speed_fraction * np.asarray(v_max) / np.maximum(peak_v, 1e-12))
 
 
-def design(model, q_c, L: float, duration: float, f_min: float = 0.2, f_max: float = 2.0,
+def design(model, q_c, L: float, *, duration: float, f_min: float = 0.2, f_max: float = 2.0,
            range_fraction: float = 0.3, speed_fraction: float = 0.2):
     """The multi-sine experiment around the pose q_c (n,) [rad or m] (module doc):
     t (K+1,) [s], q_d (K+1, n) joint references, amplitudes (n,), unit signals x (K+1, n) and the
@@ -79,7 +79,7 @@ def design(model, q_c, L: float, duration: float, f_min: float = 0.2, f_max: flo
     from hydrojax.hydraulics import no_load_speed
 
     K = int(round(duration / L))
-    t, x, freqs = multisine(K, L, model.n, f_min, f_max, fade=1.0)
+    t, x, freqs = multisine(K, L, model.n, f_min=f_min, f_max=f_max, fade=1.0)
     q_c = np.asarray(q_c, float)
     amp = amplitudes(x, L, q_c, np.asarray(model.body.q_min), np.asarray(model.body.q_max),
                             np.asarray(no_load_speed(model.hyd)), range_fraction, speed_fraction)

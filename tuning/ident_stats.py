@@ -41,7 +41,7 @@ def pinv_psd(S, rtol: float = 1e-12):
     return (V * inv) @ V.T, keep, V
 
 
-def window_scores(g, C, Ei, h):
+def window_scores(g, C, Ei, *, h):
     """(B, p) per-window score of θ with the window's start corrections profiled out:
     g (B, p) J_θᵀr, C (B, p, k) J_θᵀJ_δ, Ei (B, k, k) (J_δᵀJ_δ)⁺, h (B, k) J_δᵀr."""
     return np.asarray(g) - np.einsum("bpk,bkl,bl->bp", np.asarray(C), np.asarray(Ei), np.asarray(h))
@@ -113,7 +113,7 @@ def whiteness(x, lags: int = LB_LAGS, max_lag: int = MAX_LAG) -> dict:
             "chi2_95": crit, "white": bool(Q < crit)}
 
 
-def sloppy_pairs(cov, theta, labels, nominals, finite, threshold: float = SLOPPY) -> list:
+def sloppy_pairs(cov, theta, labels, *, nominals, finite, threshold: float = SLOPPY) -> list:
     """Pairs of parameters whose estimates correlate beyond ``threshold`` (|corr|), each with the
     combination the data do determine: the eigen-direction (a, b) of the pair's 2×2 covariance
     with the smaller variance, i.e. the product value_i^a · value_j^b (a, b scaled so that
@@ -166,7 +166,7 @@ def newey_west(scores, bandwidth: int):
 NW_BANDWIDTH = 4.0  # Newey-West bandwidth in residual correlation times (Bartlett's bias ~ τ/ℓ)
 
 
-def robust_covariance(S_pinv, s2: float, scores, tau: float, rank: int):
+def robust_covariance(S_pinv, s2: float, scores, *, tau: float, rank: int):
     """(cov (p, p), var (p,), description): the covariance of θ robust to correlated residuals,
     from S⁺ (p, p) (inverse information of the whitened fit), the whitened residual variance s2,
     the per-period scores (B, W, p) (``tuning.identify.time_scores``), the residuals' correlation

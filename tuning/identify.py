@@ -159,7 +159,7 @@ def unknowns(model: Model, names, opts: PlantOptions):
     return out, skipped
 
 
-def apply(model: Model, unk, theta, bound: float | None = None) -> Model:
+def apply(model: Model, unk, theta, *, bound: float | None = None) -> Model:
     """The model with every unknown scaled by exp(θ); θ: (p,) log-factors (clamped smoothly to
     ±bound first when bound is given)."""
     f = jnp.exp(theta if bound is None else bound * jnp.tanh(theta / bound))
@@ -215,7 +215,7 @@ def local_fit(q, half: int, L: float):
     return v, a
 
 
-def make_windows(logs, window: int, sg_half: int, max_windows: int = 0) -> Windows:
+def make_windows(logs, window: int, sg_half: int, *, max_windows: int = 0) -> Windows:
     """Cut logs (``RunLog``) into windows of ``window`` periods (the last partial one dropped);
     with ``max_windows`` > 0, at most that many of them, evenly spaced over the logs."""
     parts = []
@@ -247,23 +247,23 @@ def start_state(model: Model, opts: PlantOptions, q0, v0, a0, P0, u_prev, has_P:
     if has_P:
         P_L = P0
     else:
-        tau = inverse_dynamics(model, q0, v0, a0) + model.hyd.B_m * v0
+        tau = inverse_dynamics(model, q0, v0, a=a0) + model.hyd.B_m * v0
         if opts.friction:
             tau = tau + plant.friction_torque(model, opts, v0)
         P_L = tau / (model.hyd.eta * model.hyd.N * model.hyd.D)
     hys = plant.valve_memory(opts, saturate_current(model.hyd, u_prev) + dh)
-    x_cmd, _ = plant.valve_input(model, opts, u_prev, hys)
+    x_cmd, _ = plant.valve_input(model, opts, u_prev, hys=hys)
     return PlantState(q=q0 + dq, v=v0 + dv, P_L=P_L + dP, x_v=x_cmd), hys
 
 
-def replay(model: Model, opts: PlantOptions, L: float, state: PlantState, hys, u):
+def replay(model: Model, opts: PlantOptions, L: float, *, state: PlantState, hys, u):
     """Open-loop replay of currents u (W, n) [mA] from ``state``: positions and pressures after
     each period, (W, n) each."""
 
     def period(c, u_k):
         s, h = c
-        x_cmd, h = plant.valve_input(model, opts, u_k, h)
-        s = integrators.advance(model, opts, s, x_cmd, L)
+        x_cmd, h = plant.valve_input(model, opts, u_k, hys=h)
+        s = integrators.advance(model, opts, s, x_cmd=x_cmd, L=L)
         return (s, h), (s.q, s.P_L)
 
     return jax.lax.scan(period, (state, hys), u)[1]
@@ -297,22 +297,22 @@ class Problem(NamedTuple):
     bound: float
 
 
-def window_residual(pb: Problem, phi, d, w1, sig_q, sig_P):
+def window_residual(pb: Problem, phi, d, *, w1, sig_q, sig_P):
     """Whitened residuals of one window: phi (p,) log-factors (no clamp), d (4n,) start
     corrections of q, v, P_L, play memory in units of Q_SCALE, V_SCALE, P_SCALE, H_SCALE; w1: one window of
     ``Windows``. Returns (W·n·c,)."""
-    m = apply(pb.model, pb.unk, phi, None)
+    m = apply(pb.model, pb.unk, phi, bound=None)
     s, h = start_state(m, pb.opts, w1.q0, w1.v0, w1.a0, w1.P0, w1.u_prev, pb.has_P, *corrections(d))
-    q, P = replay(m, pb.opts, pb.L, s, h, w1.u)
+    q, P = replay(m, pb.opts, pb.L, state=s, hys=h, u=w1.u)
     r = ((q - w1.q) / sig_q).reshape(-1)
     if pb.has_P:
         r = jnp.concatenate([r, ((P - w1.P) / sig_P).reshape(-1)])
     return r
 
 
-def all_residuals(pb: Problem, phi, D, w: Windows, sig_q, sig_P):
+def all_residuals(pb: Problem, phi, D, *, w: Windows, sig_q, sig_P):
     """(B·W·n·c,) residuals of all windows; D: (B, 4n) start corrections."""
-    return jax.vmap(lambda d, w1: window_residual(pb, phi, d, w1, sig_q, sig_P))(D, w).reshape(-1)
+    return jax.vmap(lambda d, w1: window_residual(pb, phi, d, w1=w1, sig_q=sig_q, sig_P=sig_P))(D, w).reshape(-1)
 
 
 CHUNK = 4  # windows per compiled call: the programs do not depend on the number of windows
@@ -321,17 +321,17 @@ CHUNK = 4  # windows per compiled call: the programs do not depend on the number
 @functools.partial(jax.jit, static_argnums=(0,))
 def _res_chunk(static, model, phi, D, w, sq, sp):
     pb = Problem(model, *static)
-    return jax.vmap(lambda d, w1: window_residual(pb, phi, d, w1, sq, sp))(D, w)
+    return jax.vmap(lambda d, w1: window_residual(pb, phi, d, w1=w1, sig_q=sq, sig_P=sp))(D, w)
 
 
 @functools.partial(jax.jit, static_argnums=(0,))
 def _blk_chunk(static, model, phi, D, w, sq, sp):
-    return blocks(Problem(model, *static), phi, D, w, sq, sp)
+    return blocks(Problem(model, *static), phi, D, w=w, sig_q=sq, sig_P=sp)
 
 
 @functools.partial(jax.jit, static_argnums=(0,))
 def _scores_chunk(static, model, phi, D, w, sq, sp):
-    return time_scores(Problem(model, *static), phi, D, w, sq, sp)
+    return time_scores(Problem(model, *static), phi, D, w=w, sig_q=sq, sig_P=sp)
 
 
 def _chunked(fn, static, model, phi, D, w, sq, sp):
@@ -357,13 +357,13 @@ def _window_jacobians(pb: Problem, phi, d, w1, sig_q, sig_P):
     """(r, J_θ, J_δ) of one window at (phi, d): its weighted residuals and their Jacobians in the
     parameters θ (p columns) and the window's start corrections δ, by forward mode."""
     p = phi.shape[0]
-    f = lambda x: window_residual(pb, x[:p], x[p:], w1, sig_q, sig_P)  # noqa: E731
+    f = lambda x: window_residual(pb, x[:p], x[p:], w1=w1, sig_q=sig_q, sig_P=sig_P)  # noqa: E731
     x = jnp.concatenate([phi, d])
     J = jax.jacfwd(f)(x)
     return f(x), J[:, :p], J[:, p:]
 
 
-def blocks(pb: Problem, phi, D, w: Windows, sig_q, sig_P) -> Blocks:
+def blocks(pb: Problem, phi, D, *, w: Windows, sig_q, sig_P) -> Blocks:
     """``Blocks`` at (phi, D), by forward mode per window (p + 4n tangents: each window's
     corrections touch only its own residuals, so no dense Jacobian of all windows is formed)."""
 
@@ -374,7 +374,7 @@ def blocks(pb: Problem, phi, D, w: Windows, sig_q, sig_P) -> Blocks:
     return jax.vmap(one)(D, w)
 
 
-def time_scores(pb: Problem, phi, D, w: Windows, sig_q, sig_P):
+def time_scores(pb: Problem, phi, D, *, w: Windows, sig_q, sig_P):
     """(B, W, p) score of θ per window and period, the window's start corrections profiled out:
     s_t = Σ_rows of period t J̃ᵀr, J̃ = J_θ − J_δ (J_δᵀJ_δ)⁺ J_δᵀJ_θ (so Σ_t s_t is the window's
     ``ident_stats.window_scores`` entry). The input of the Newey-West covariance."""
@@ -417,7 +417,7 @@ def reduced(bl: Blocks, mu: float = 0.0):
     return S, b, Ei
 
 
-def lm_step(bl: Blocks, mu: float, phi=None, prior_w: float = 0.0):
+def lm_step(bl: Blocks, mu: float, phi=None, *, prior_w: float = 0.0):
     """Levenberg-Marquardt step (Δθ (p,), ΔD (B, k)) for damping mu, with the prior term
     ½ prior_w |phi|² (a weak pull of the log-factors toward the nominal values) when given."""
     S, b, Ei = reduced(bl, mu)
@@ -479,7 +479,7 @@ def _lbfgs(cost):
     return run
 
 
-def identify(model: Model, opts: PlantOptions, logs, names=DEFAULT_NAMES, cfg: IdentConfig = IdentConfig(),
+def identify(model: Model, opts: PlantOptions, logs, *, names=DEFAULT_NAMES, cfg: IdentConfig = IdentConfig(),
              progress=None) -> Result:
     """Estimate the unknowns of ``names`` from ``logs`` (list of ``RunLog``) with the plant of
     ``model`` (nominal values) and ``opts``. Module doc for the method. All logs must share the
@@ -509,7 +509,7 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
     if not unk:
         raise ValueError("identify: nothing to identify (" + "; ".join(f"{k}: {v}" for k, v in skipped.items()) + ")")
     has_P = all(lg.P_L is not None for lg in logs)
-    w = make_windows(logs, cfg.window, cfg.sg_half, cfg.max_windows)
+    w = make_windows(logs, cfg.window, cfg.sg_half, max_windows=cfg.max_windows)
     dtype = w.q.dtype
     B = w.q.shape[0]
     p = len(unk)
@@ -608,7 +608,7 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
                   for j in range(n)}
     tau = max(v["correlation_time_samples"] for v in white.values())
     scores = np.asarray(_chunked(_scores_chunk, static, model, theta, D, w, sig_q, sig_P))  # (B, W, p)
-    cov, var, method = ident_stats.robust_covariance(S_pinv, s2, scores, tau, int(keep.sum()))
+    cov, var, method = ident_stats.robust_covariance(S_pinv, s2, scores, tau=tau, rank=int(keep.sum()))
     cov = _with_diagonal(cov, var)  # the correlations of the Newey-West estimate, the variances reported
     std = np.where(finite, np.sqrt(np.maximum(var, 0.0)), np.inf)
     after_q, after_P = rms(res_jit(theta, D, jnp.ones(n, dtype), jnp.ones(n, dtype)), np.ones(n), np.ones(n))
@@ -616,7 +616,7 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
     dC = np.sqrt(np.maximum(np.diag(cov), 1e-300))
     corr = cov / np.outer(dC, dC)
     labels = [u.label for u in unk]
-    sloppy = ident_stats.sloppy_pairs(cov, th, labels, [u.nominal for u in unk], finite)
+    sloppy = ident_stats.sloppy_pairs(cov, th, labels, nominals=[u.nominal for u in unk], finite=finite)
     table = []
     for i, u in enumerate(unk):
         if np.isfinite(std[i]):
@@ -659,7 +659,7 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
                   D=np.asarray(D), cov=cov)
 
 
-def expected_intervals(model: Model, opts: PlantOptions, logs, names=DEFAULT_NAMES, cfg: IdentConfig = IdentConfig(),
+def expected_intervals(model: Model, opts: PlantOptions, logs, *, names=DEFAULT_NAMES, cfg: IdentConfig = IdentConfig(),
                        sigma_P: float | None = None) -> dict:
     """What a log would determine, before it is fitted: the Gauss-Newton information of ``logs``
     (list of ``RunLog``, e.g. a noiseless simulation of a designed experiment) at the nominal
@@ -675,7 +675,7 @@ def expected_intervals(model: Model, opts: PlantOptions, logs, names=DEFAULT_NAM
         raise ValueError("identify: nothing to identify (" + "; ".join(f"{k}: {v}" for k, v in skipped.items()) + ")")
     unk = tuple(unk)
     has_P = all(lg.P_L is not None for lg in logs)
-    w = make_windows(logs, cfg.window, cfg.sg_half, cfg.max_windows)
+    w = make_windows(logs, cfg.window, cfg.sg_half, max_windows=cfg.max_windows)
     dtype = w.q.dtype
     B, p = w.q.shape[0], len(unk)
     static = (unk, opts, logs[0].L, has_P, cfg.bound)
@@ -714,7 +714,7 @@ def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: in
         bl = blk_jit(clamp(phi), D, sq, sp)
         accepted = False
         for _ in range(12):
-            dth, dD = lm_step(bl, mu, phi, prior_w)
+            dth, dD = lm_step(bl, mu, phi, prior_w=prior_w)
             ph2, D2 = phi + jnp.asarray(dth, phi.dtype), D + jnp.asarray(dD, D.dtype)
             c2 = cost(ph2, D2)
             if np.isfinite(c2) and c2 < c:
@@ -759,11 +759,11 @@ def _apply_precond(P, z, p, B, k):
 def _precond_cost(pb, w, clamp, p, B, k, x0, P, z, sq, sp):
     x = x0 + _apply_precond(P, z, p, B, k)
     phi, D = x[:p], x[p:].reshape(B, k)
-    r = jax.vmap(lambda d, w1: window_residual(pb, clamp(phi), d, w1, sq, sp))(D, w)
+    r = jax.vmap(lambda d, w1: window_residual(pb, clamp(phi), d, w1=w1, sig_q=sq, sig_P=sp))(D, w)
     return 0.5 * jnp.sum(r**2)
 
 
-def simulated(model: Model, opts: PlantOptions, result_or_none, logs_windows: Windows, L: float, has_P: bool):
+def simulated(model: Model, opts: PlantOptions, result_or_none, *, logs_windows: Windows, L: float, has_P: bool):
     """Replayed positions (B, W, n) of the windows: nominal (result None, no start corrections)
     or at the estimate with its start corrections (for the before/after figure)."""
     n = model.n
@@ -772,9 +772,9 @@ def simulated(model: Model, opts: PlantOptions, result_or_none, logs_windows: Wi
     else:
         unk, theta, D = result_or_none.unknowns, jnp.asarray(result_or_none.theta), jnp.asarray(result_or_none.D)
     def one(d, w1):
-        m = apply(model, unk, theta, None)
+        m = apply(model, unk, theta, bound=None)
         s, h = start_state(m, opts, w1.q0, w1.v0, w1.a0, w1.P0, w1.u_prev, has_P, *corrections(d))
-        return replay(m, opts, L, s, h, w1.u)[0]
+        return replay(m, opts, L, state=s, hys=h, u=w1.u)[0]
 
     return np.asarray(jax.jit(jax.vmap(one))(D, logs_windows))
 
@@ -784,7 +784,7 @@ def identified_model(model: Model, result: Result) -> Model:
     return apply(model, result.unknowns, jnp.asarray(result.theta))
 
 
-def excitation(q0, K: int, L: float, amplitude, freqs=(0.23, 0.51, 0.97), seed: int = 0):
+def excitation(q0, K: int, L: float, *, amplitude, freqs=(0.23, 0.51, 0.97), seed: int = 0):
     """(K+1, n) joint references for an identification run: q0 plus a sum of sines per joint
     (random phases, ``amplitude`` (n,) [rad or m] per sine), starting smoothly from rest (the
     sines are faded in over the first second with a quintic ramp)."""

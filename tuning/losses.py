@@ -90,7 +90,7 @@ def errors_mm(model, traj, ref: Reference):
     return tool_errors(model, traj, ref) * 1e3
 
 
-def loss_from_trajectory(model, traj, ref: Reference, weights: LossWeights, skip: int = 0):
+def loss_from_trajectory(model, traj, ref: Reference, *, weights: LossWeights, skip: int = 0):
     """The loss of an already simulated trajectory; see ``tracking_loss``. ``skip``: periods at
     the start left out of the error terms (start-up transient of a window)."""
     w = LossWeights(*(jnp.asarray(x) for x in weights))
@@ -142,7 +142,7 @@ def loss_from_trajectory(model, traj, ref: Reference, weights: LossWeights, skip
     return loss, aux
 
 
-def tracking_loss(model, gains, ref: Reference, cfg: RolloutConfig, weights: LossWeights = LossWeights(), skip: int = 0,
+def tracking_loss(model, gains, ref: Reference, *, cfg: RolloutConfig, weights: LossWeights = LossWeights(), skip: int = 0,
                   start=None):
     """Closed-loop loss of gains along a reference. Pure JAX (jit/grad/vmap over any argument but
     ``cfg`` and ``skip``, which are static).
@@ -159,10 +159,10 @@ def tracking_loss(model, gains, ref: Reference, cfg: RolloutConfig, weights: Los
     # a window started on the moving arm sees the encoder noise of its periods of the task
     first = 0 if start is None else jnp.round(ref.t[0] / cfg.L).astype(jnp.int32)
     traj = rollout(model, gains, ref.q_d, cfg, ff=ref.ff, start=start, first=first)
-    return loss_from_trajectory(model, traj, ref, weights, skip)
+    return loss_from_trajectory(model, traj, ref, weights=weights, skip=skip)
 
 
-def window_starts(K: int, n_windows: int, length: int, first: int = 0) -> np.ndarray:
+def window_starts(K: int, n_windows: int, length: int, *, first: int = 0) -> np.ndarray:
     """(n_windows,) int: the first periods of ``windows``' windows, evenly spread over [first, K − length]."""
     if not 0 < length <= K - first:
         raise ValueError(f"window length must be in 1..{K - first} periods, got {length}")
@@ -179,7 +179,7 @@ def windows(ref: Reference, n_windows: int, length: int, first: int = 0) -> Refe
     starts at rest at its first sample unless given the task's closed-loop state there
     (``start_states``; ``windowed_loss``'s ``starts``)."""
     K = ref.q_d.shape[0] - 1
-    starts = window_starts(K, n_windows, length, first)
+    starts = window_starts(K, n_windows, length, first=first)
     idx = starts[:, None] + np.arange(length + 1)[None, :]
     return Reference(
         t=jnp.asarray(np.asarray(ref.t)[idx]),
@@ -200,17 +200,17 @@ def start_states(model, gains, ref: Reference, cfg: RolloutConfig, n_windows: in
     from hydrojax.rollout import carries_at
 
     K = ref.q_d.shape[0] - 1
-    return carries_at(model, gains, ref.q_d, cfg, window_starts(K, n_windows, length, first), ff=ref.ff)
+    return carries_at(model, gains, ref.q_d, cfg, window_starts(K, n_windows, length, first=first), ff=ref.ff)
 
 
-def windowed_loss(model, gains, wref: Reference, cfg: RolloutConfig, weights: LossWeights = LossWeights(), skip: int = 0,
+def windowed_loss(model, gains, wref: Reference, *, cfg: RolloutConfig, weights: LossWeights = LossWeights(), skip: int = 0,
                   starts=None):
     """Mean of ``tracking_loss`` over a batch of windows (``windows``), the rollouts vmapped, each
     from its closed-loop state ``starts`` (a ``Carry`` with a leading window axis, ``start_states``;
     None: each window at rest). Cheaper than the full circle; the tuned gains are to be evaluated
     on the full circle. aux: rms_mm (3,) = sqrt(mean over windows of RMS²), max_mm (3,) = max over
     windows, diverged = any window diverged."""
-    f = lambda w, s: tracking_loss(model, gains, w, cfg, weights, skip, s)  # noqa: E731
+    f = lambda w, s: tracking_loss(model, gains, w, cfg=cfg, weights=weights, skip=skip, start=s)  # noqa: E731
     axes = Reference(0, 0, 0 if wref.R_d.ndim == 4 else None, 0, None if wref.ff is None else 0)
     loss, aux = jax.vmap(f, in_axes=(axes, None if starts is None else 0))(wref, starts)
     out = {

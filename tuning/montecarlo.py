@@ -78,7 +78,7 @@ class Metrics(NamedTuple):
     cycles: object = None  # hydrojax.analysis.metrics.CycleStats of the joint error (limit cycle or divergence)
 
 
-def plant_metrics(model: Model, gains, q_d, p_d, rcfg, key, noise: bool = True, ff=None) -> Metrics:
+def plant_metrics(model: Model, gains, q_d, *, p_d, rcfg, key, noise: bool = True, ff=None) -> Metrics:
     """One closed-loop run reduced on the fly to Table-1 metrics (nothing of size K is stored).
 
     The same periods as ``hydrojax.rollout.rollout`` (it scans the same ``control_period``), so the
@@ -89,8 +89,8 @@ def plant_metrics(model: Model, gains, q_d, p_d, rcfg, key, noise: bool = True, 
     ``model``, right for 'velocity' and for the nominal plant). Diverged plants report NaN errors.
     """
     K = q_d.shape[0] - 1
-    u_ff = feedforward_currents(model, gains, q_d, rcfg, ff)
-    carry = initial_carry(model, gains, q_d[0], rcfg, None if u_ff is None else u_ff[0])
+    u_ff = feedforward_currents(model, gains, q_d, cfg=rcfg, ff=ff)
+    carry = initial_carry(model, gains, q_d[0], cfg=rcfg, u_ff0=None if u_ff is None else u_ff[0])
     sigma = model.nl.encoder_noise
     z3 = jnp.zeros(3, q_d.dtype)
 
@@ -104,7 +104,7 @@ def plant_metrics(model: Model, gains, q_d, p_d, rcfg, key, noise: bool = True, 
         e = (tool_position(model, q) - pd_next) * 1e3
         first = jnp.where(carry.diverged & (first == K), k, first)
         new = (carry, sq + e * e, jnp.maximum(mx, jnp.abs(e)), sat + jnp.any(s).astype(jnp.int32), first,
-               jnp.maximum(jmx, jnp.abs(qd_next - q)), cycle_update(cyc, k, qd_next - q, K, rcfg.L, thr))
+               jnp.maximum(jmx, jnp.abs(qd_next - q)), cycle_update(cyc, k, qd_next - q, K=K, L=rcfg.L, threshold=thr))
         return jax.tree.map(lambda a, b: jnp.where(k < K, a, b), new, c), None  # padded periods: no-ops
 
     init = (carry, z3, z3, jnp.zeros((), jnp.int32), jnp.asarray(K, jnp.int32), jnp.zeros_like(q_d[0]),
@@ -131,7 +131,7 @@ def batch_metrics(models, gains, q_d, p_d, ff, keys, *, axes: Model, rcfg, noise
     per (axes, loop config, noise, shapes).
     out_sharding: optional sharding of every output (the inputs' shardings are the arrays'
     own: ``tuning.plants.map_plants`` places them)."""
-    out = jax.vmap(lambda m, k: plant_metrics(m, gains, q_d, p_d, rcfg, k, noise, ff), in_axes=(axes, 0))(models, keys)
+    out = jax.vmap(lambda m, k: plant_metrics(m, gains, q_d, p_d=p_d, rcfg=rcfg, key=k, noise=noise, ff=ff), in_axes=(axes, 0))(models, keys)
     if out_sharding is not None:
         out = jax.tree.map(lambda o: jax.lax.with_sharding_constraint(o, out_sharding), out)
     return out
@@ -167,9 +167,9 @@ def evaluate(models: Model, axes: Model, gains, q_d, p_d, rcfg, keys, *, chunk: 
     names = list(models.body.joint_names)
     cyc = None if got is None else got.cycles
     result["behaviour"] = [
-        cycle_verdict(jax.tree.map(lambda x, i=i: x[i], cyc), K, rcfg.L, thr[i] if thr.ndim == 2 else thr,
-                      bool(result["diverged"][i]), describe_trip(result["tripped"][i], names), rcfg.e_guard, names,
-                      int(result["saturated"][i]))
+        cycle_verdict(jax.tree.map(lambda x, i=i: x[i], cyc), K, rcfg.L, threshold=thr[i] if thr.ndim == 2 else thr,
+                      diverged=bool(result["diverged"][i]), diverged_by=describe_trip(result["tripped"][i], names), e_guard=rcfg.e_guard, joint_names=names,
+                      saturated=int(result["saturated"][i]))
         for i in range(result["diverged"].shape[0])]
     result["interrupted"] = run.interrupted
     result["plants_done"] = int(result["diverged"].shape[0])
@@ -240,7 +240,7 @@ def plants_rho_max(models, axes, gains, q_d, cfg, n_points: int = 32, chunk: int
     return plants.map_plants(fn, models, axes, chunk=chunk, shared=(gains, q_d)).out
 
 
-def plants_rho_and_rate(models, axes, gains, q_d, cfg, n_points: int = 32, chunk: int = 64):
+def plants_rho_and_rate(models, axes, gains, *, q_d, cfg, n_points: int = 32, chunk: int = 64):
     """((N,) worst spectral radius, (N,) ``stretch_rate``) over q_d (K+1, n) of each of N sampled
     plants, both verdicts from one batch of Jacobians per plant
     (``hydrojax.analysis.stability.plant_rho_and_rate``; as ``plants_rho_max`` otherwise). Host-side."""
@@ -251,10 +251,10 @@ def plants_rho_and_rate(models, axes, gains, q_d, cfg, n_points: int = 32, chunk
 @functools.partial(jax.jit, static_argnames=("axes", "cfg", "n_points"))
 def _batched_rho(models, gains, q_d, *, axes, cfg, n_points):
     """(B,) ``stability.plant_rho_max`` of a batch of plants (vmap axes ``axes``, a static argument)."""
-    return jax.vmap(lambda m: stability.plant_rho_max(m, gains, q_d, cfg, n_points), in_axes=(axes,))(models)
+    return jax.vmap(lambda m: stability.plant_rho_max(m, gains, q_d, cfg=cfg, n_points=n_points), in_axes=(axes,))(models)
 
 
 @functools.partial(jax.jit, static_argnames=("axes", "cfg", "n_points"))
 def _batched_rho_and_rate(models, gains, q_d, *, axes, cfg, n_points):
     """((B,), (B,)) ``stability.plant_rho_and_rate`` of a batch of plants."""
-    return jax.vmap(lambda m: stability.plant_rho_and_rate(m, gains, q_d, cfg, n_points), in_axes=(axes,))(models)
+    return jax.vmap(lambda m: stability.plant_rho_and_rate(m, gains, q_d, cfg=cfg, n_points=n_points), in_axes=(axes,))(models)

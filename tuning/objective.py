@@ -32,7 +32,7 @@ def nominal_loss(model, ref, rcfg, bounds, weights, *, horizon: str = "full", se
     rcfg = dataclasses.replace(rcfg, segment=segment, plant=losses.training_plant(rcfg.plant))
     if horizon == "full":
         desc = {"horizon": "full", "periods": K, "segment": rcfg.segment}
-        return (lambda th: losses.tracking_loss(model, params.to_gains(th, bounds), ref, rcfg, weights)), desc
+        return (lambda th: losses.tracking_loss(model, params.to_gains(th, bounds), ref, cfg=rcfg, weights=weights)), desc
     if gains0 is None:
         raise ValueError("horizon 'windows' needs the start gains (gains0): each window starts on the moving arm")
     length = min(int(round(window_s / L)), K)
@@ -41,10 +41,10 @@ def nominal_loss(model, ref, rcfg, bounds, weights, *, horizon: str = "full", se
     starts = jax.jit(losses.start_states, static_argnums=(3, 4, 5))(model, gains0, ref, rcfg, windows, length)
     desc = {"horizon": "windows", "windows": windows, "periods_each": length, "skip": skip,
             "segment": rcfg.segment, "start": "the task's closed-loop state under the start gains"}
-    return (lambda th: losses.windowed_loss(model, params.to_gains(th, bounds), wref, rcfg, weights, skip, starts)), desc
+    return (lambda th: losses.windowed_loss(model, params.to_gains(th, bounds), wref, cfg=rcfg, weights=weights, skip=skip, starts=starts)), desc
 
 
-def robust_terms(model, ref, rcfg, gains0, bounds, weights, nominal, uncertainty, plant_rcfg,
+def robust_terms(model, ref, rcfg, *, gains0, bounds, weights, nominal, uncertainty, plant_rcfg,
                  rc: robust.RobustConfig = robust.RobustConfig(), skip_s: float = 0.5, plants_batch=None):
     """(parts, description): the terms of the robust objective of ``rc`` around ``nominal`` (the
     nominal loss, θ → (loss, aux)), as ``robust.robust_parts`` gives them (name → θ → (value,
@@ -54,9 +54,9 @@ def robust_terms(model, ref, rcfg, gains0, bounds, weights, nominal, uncertainty
     ``tuning.plants.Spec`` the training plants are drawn from; plant_rcfg: the loop choices of
     those plants (the study's nonlinearities on); skip_s [s]: each window's start-up left out;
     plants_batch: (models, axes) trained on instead of draws of ``uncertainty``."""
-    rspec = robust.make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc, skip_s, gains0, plants_batch)
+    rspec = robust.make_spec(model, ref, rcfg, uncertainty=uncertainty, plant_rcfg=plant_rcfg, rc=rc, skip_s=skip_s, gains0=gains0, plants_batch=plants_batch)
     length = rspec.wref.q_d.shape[1] - 1
-    parts = robust.robust_parts(nominal, model, lambda th: params.to_gains(th, bounds), weights, rspec)
+    parts = robust.robust_parts(nominal, model, lambda th: params.to_gains(th, bounds), weights=weights, spec=rspec)
     priced = [j for j, w in zip(model.body.joint_names, np.broadcast_to(rspec.w_integral, (model.n,))) if w > 0]
     targets = {}
     if "loop_margin" in parts:  # the per-joint targets the hinges hold (the floor 'start' lowers some)

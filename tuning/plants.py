@@ -262,7 +262,7 @@ def _draw(kind: str, args, key, shape, dtype):
     return median * jnp.exp(scale * jax.random.normal(key, shape, dtype))
 
 
-def sample_factors(spec: Spec, key, N: int, n: int, dtype=None) -> dict:
+def sample_factors(spec: Spec, key, N: int, *, n: int, dtype=None) -> dict:
     """Draws of every sampled parameter: name -> (N,) or, per joint, (N, n) arrays (traceable:
     ``key`` may be a traced key, e.g. ``fold_in(key, step)`` inside a loss).
 
@@ -280,10 +280,9 @@ def sample_factors(spec: Spec, key, N: int, n: int, dtype=None) -> dict:
 def _draws(kind, key, args, N, shape, dtype):
     """(N, *shape) draws of one parameter, plant i's from ``fold_in(key, i)``. Compiled per kind and
     shape, the distribution's numbers ``args`` an argument, so that the parameters of one kind, and
-    every spec, share a program. The ten default parameters as one program compiled in 13.4 s; as
-    these four programs in 5.1 s, and another spec then in 0.4 s (2026-12-18, 2-core CPU). The
-    draws are the same to the bit in float64; in float32 a truncated normal may differ in its
-    last bit (XLA folded the constant bounds' erf before)."""
+    every spec, share a program (compiling all the parameters as one program took several times
+    longer, and again for every spec). The draws are the same to the bit in float64; in float32 a
+    truncated normal may differ in its last bit (XLA folded the constant bounds' erf before)."""
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(N))
     return jax.vmap(lambda kk: _draw(kind, args, kk, shape, jnp.dtype(dtype)))(keys)
 
@@ -323,10 +322,10 @@ def apply_factors(model: Model, spec: Spec, factors: dict) -> Model:
     return model
 
 
-def sample_models(model: Model, spec: Spec, key, N: int) -> Model:
+def sample_models(model: Model, spec: Spec, key, *, N: int) -> Model:
     """N perturbed copies of ``model`` (leading batch axis on the sampled leaves only), drawn from
     ``spec`` with the PRNG ``key``; reproducible from the key. vmap with ``batch_axes(model, spec)``."""
-    return apply_factors(model, spec, sample_factors(spec, key, N, model.n, get_leaf(model, ("hyd", "beta_e")).dtype))
+    return apply_factors(model, spec, sample_factors(spec, key, N, n=model.n, dtype=get_leaf(model, ("hyd", "beta_e")).dtype))
 
 
 class Sample(NamedTuple):
@@ -339,12 +338,12 @@ class Sample(NamedTuple):
     keys: jax.Array
 
 
-def sample(model: Model, spec: Spec, key, N: int, noise_key=None, dtype=None) -> Sample:
+def sample(model: Model, spec: Spec, key, *, N: int, noise_key=None, dtype=None) -> Sample:
     """Plants 0..N−1 of ``spec`` drawn with ``key`` (the plants of ``sample_models(model, spec,
     key, N)``) and their noise keys from ``noise_key`` (default: ``key``); ``dtype`` of the
     draws, default that of the model."""
     dtype = get_leaf(model, ("hyd", "beta_e")).dtype if dtype is None else dtype
-    factors = sample_factors(spec, key, N, model.n, dtype)
+    factors = sample_factors(spec, key, N, n=model.n, dtype=dtype)
     return Sample(factors, apply_factors(model, spec, factors), batch_axes(model, spec),
                   plant_keys(key if noise_key is None else noise_key, N))
 

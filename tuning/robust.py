@@ -121,7 +121,7 @@ class RobustConfig:
         _check(self.margin_points >= 2, "margin_points", "must be >= 2", self.margin_points)
 
 
-def risk_measure(losses, risk: str = "mean", alpha: float = 0.25, temperature: float = TEMPERATURE):
+def risk_measure(losses, risk: str = "mean", alpha: float = 0.25, *, temperature: float = TEMPERATURE):
     """() risk of a (B,) vector of per-plant losses:
 
     mean      their mean;
@@ -186,7 +186,7 @@ class RobustSpec(NamedTuple):
     loop_margin_width: float = 1.0
 
 
-def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = RobustConfig(),
+def make_spec(model, ref, rcfg, *, uncertainty, plant_rcfg, rc: RobustConfig = RobustConfig(),
               skip_s: float = 0.5, gains0=None, plants_batch=None) -> RobustSpec:
     """The ``RobustSpec`` of the choices ``rc`` on the task ``ref`` (a ``Reference``):
     rc.plants plants drawn from ``uncertainty`` (a ``tuning.plants.Spec``) with
@@ -201,18 +201,18 @@ def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = Robu
 
     K = ref.q_d.shape[0] - 1
     loop_on = rc.loop_margin_weight > 0
-    loop_ops = stability.operating_points(model, ref.q_d, rcfg, rc.loop_margin_points) if loop_on else None
+    loop_ops = stability.operating_points(model, ref.q_d, rcfg, n_points=rc.loop_margin_points) if loop_on else None
     f_hz = jnp.asarray(response.frequency_grid(rcfg.L)) if loop_on else None
     pm_t, gm_t = rc.pm_target_deg, rc.gm_target_db
     if loop_on and rc.loop_margin_floor == "start":
         if gains0 is None:
             raise ValueError("loop_margin_floor = 'start' needs the start gains (make_spec's gains0)")
-        pm0, (gm0, _) = jax.jit(lambda g: smooth_margins.phase_and_gain_margins_smooth(model, g, rcfg, loop_ops, f_hz))(gains0)
+        pm0, (gm0, _) = jax.jit(lambda g: smooth_margins.phase_and_gain_margins_smooth(model, g, rcfg, ops=loop_ops, f_hz=f_hz))(gains0)
         pm_t, gm_t = (jnp.minimum(t, jnp.where(jnp.isfinite(m), m, t)) for t, m in ((pm_t, pm0), (gm_t, gm0)))
     length = min(int(round(rc.window_s / rcfg.L)), K)
     skip = min(int(round(skip_s / rcfg.L)), length - 1)
     if plants_batch is None:
-        plants_batch = (plants.sample_models(model, uncertainty, jax.random.PRNGKey(rc.seed), rc.plants),
+        plants_batch = (plants.sample_models(model, uncertainty, jax.random.PRNGKey(rc.seed), N=rc.plants),
                         plants.batch_axes(model, uncertainty))
     models, axes = plants_batch
     train_rcfg = dataclasses.replace(plant_rcfg, segment=0, plant=training_plant(plant_rcfg.plant))
@@ -225,7 +225,7 @@ def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = Robu
         rcfg=train_rcfg,
         skip=skip,
         risk=rc.risk, alpha=rc.alpha, w_risk=rc.weight,
-        ops=stability.operating_points(model, ref.q_d, rcfg, rc.margin_points), margin_rcfg=rcfg,
+        ops=stability.operating_points(model, ref.q_d, rcfg, n_points=rc.margin_points), margin_rcfg=rcfg,
         margin_factor=rc.margin_factor, rho_target=rc.rho_target, w_margin=rc.margin_weight,
         temperature=rc.temperature, margin_width=rc.margin_width,
         w_integral=rc.integral_weight * held_joints(model, ref.q_d, rcfg.L),
@@ -235,7 +235,7 @@ def make_spec(model, ref, rcfg, uncertainty, plant_rcfg, rc: RobustConfig = Robu
         loop_margin_width=rc.loop_margin_width)
 
 
-def margin_penalty(model, gains, rcfg, ops, factor, rho_target, weight, width=MARGIN_WIDTH):
+def margin_penalty(model, gains, rcfg, *, ops, factor, rho_target, weight, width=MARGIN_WIDTH):
     """(penalty, ρ_smax): ``weight`` · softplus((ρ_smax − ρ_target)/width)·width, ρ_smax the smooth
     max spectral radius (``hydrojax.analysis.stability.margin``) of the loop with m̄ × ``factor``."""
     from hydrojax.analysis import stability
@@ -245,7 +245,7 @@ def margin_penalty(model, gains, rcfg, ops, factor, rho_target, weight, width=MA
     return weight * width * jax.nn.softplus((rho - rho_target) / width), rho
 
 
-def loop_margin_penalty(model, gains, rcfg, ops, f_hz, pm_target_deg, gm_target_db, weight, width=1.0):
+def loop_margin_penalty(model, gains, rcfg, *, ops, f_hz, pm_target_deg, gm_target_db, weight, width=1.0):
     """(penalty, (pm (n,) [deg], gm (n,) [dB])): ``weight`` · width · Σ_j [softplus((PM*_j − pm_j)/width)
     + softplus((GM*_j − gm_j)/width)], the targets PM* [deg] and GM* [dB] one number or one per
     joint (n,) (a target of 0 leaves that hinge out), pm and gm the smooth per-joint phase and gain margins over
@@ -260,7 +260,7 @@ def loop_margin_penalty(model, gains, rcfg, ops, f_hz, pm_target_deg, gm_target_
     gain margin has no gain margin to lose (it counts as met)."""
     from hydrojax.analysis import smooth_margins
 
-    pm, (gm, _) = smooth_margins.phase_and_gain_margins_smooth(model, gains, rcfg, ops, f_hz)
+    pm, (gm, _) = smooth_margins.phase_and_gain_margins_smooth(model, gains, rcfg, ops=ops, f_hz=f_hz)
     pm_ok = jnp.where(jnp.isfinite(pm), pm, 0.0)
     gm_ok = jnp.where(jnp.isfinite(gm), gm, gm_target_db + 10 * width)
     pen = jnp.sum(jax.nn.softplus((pm_target_deg - pm_ok) / width) * (jnp.asarray(pm_target_deg) > 0))
@@ -297,7 +297,7 @@ def integral_price(gains, ref, weight):
     return jnp.sum(weight * jnp.log(integral_rate(gains) / ref))
 
 
-def robust_parts(nominal_loss, model, gains_of, weights, spec: RobustSpec) -> dict:
+def robust_parts(nominal_loss, model, gains_of, *, weights, spec: RobustSpec) -> dict:
     """The terms of the robust objective as separate functions of θ, each θ → (value, aux):
     'nominal' (``nominal_loss`` itself), 'risk' (w_risk · risk over the batch of sampled plants,
     each the mean windowed tracking loss; aux 'plant_losses' (B,), 'plants_diverged') and
@@ -310,23 +310,23 @@ def robust_parts(nominal_loss, model, gains_of, weights, spec: RobustSpec) -> di
 
     def risk(theta):
         gains = gains_of(theta)
-        per, paux = jax.vmap(lambda m, s: windowed_loss(m, gains, spec.wref, spec.rcfg, weights, spec.skip, s),
+        per, paux = jax.vmap(lambda m, s: windowed_loss(m, gains, spec.wref, cfg=spec.rcfg, weights=weights, skip=spec.skip, starts=s),
                              in_axes=(spec.axes, None if spec.starts is None else 0))(spec.models, spec.starts)
-        r = spec.w_risk * risk_measure(per, spec.risk, spec.alpha, spec.temperature)
+        r = spec.w_risk * risk_measure(per, spec.risk, spec.alpha, temperature=spec.temperature)
         return r, {"plant_losses": per, "plants_diverged": jnp.sum(paux["diverged"])}
 
     def margin(theta):
-        pen, rho = margin_penalty(model, gains_of(theta), spec.margin_rcfg, spec.ops,
-                                  spec.margin_factor, spec.rho_target, spec.w_margin, spec.margin_width)
+        pen, rho = margin_penalty(model, gains_of(theta), spec.margin_rcfg, ops=spec.ops,
+                                  factor=spec.margin_factor, rho_target=spec.rho_target, weight=spec.w_margin, width=spec.margin_width)
         return pen, {"rho_margin": rho}
 
     def integral(theta):
         return integral_price(gains_of(theta), spec.integral_ref, spec.w_integral), {}
 
     def loop_margin(theta):
-        pen, (pm, gm) = loop_margin_penalty(model, gains_of(theta), spec.margin_rcfg, spec.loop_ops, spec.f_hz,
-                                            spec.pm_target_deg, spec.gm_target_db, spec.w_loop_margin,
-                                            spec.loop_margin_width)
+        pen, (pm, gm) = loop_margin_penalty(model, gains_of(theta), spec.margin_rcfg, ops=spec.loop_ops, f_hz=spec.f_hz,
+                                            pm_target_deg=spec.pm_target_deg, gm_target_db=spec.gm_target_db, weight=spec.w_loop_margin,
+                                            width=spec.loop_margin_width)
         return pen, {"pm_deg": pm, "gm_db": gm}
 
     parts = {"nominal": nominal_loss}
@@ -363,11 +363,11 @@ def summed(parts: dict):
     return lambda theta: combine({name: f(theta) for name, f in parts.items()})
 
 
-def robust_objective(nominal_loss, model, gains_of, weights, spec: RobustSpec):
+def robust_objective(nominal_loss, model, gains_of, *, weights, spec: RobustSpec):
     """θ → (loss, aux): ``nominal_loss(θ)`` (the tracking loss on the nominal plant) plus
     w_risk · risk over the batch of sampled plants (each the mean windowed tracking loss) plus the
     stability-margin hinge plus the price of the held joints' integral rate, as one function
     (``robust_parts`` gives the terms apart). ``gains_of``: θ → Gains. aux: the nominal aux, plus
     'plant_losses' (B,), 'plants_diverged', 'rho_margin' (smooth max ρ at κ m̄) and 'terms' (with
     'risk', 'margin' and 'integral')."""
-    return summed(robust_parts(nominal_loss, model, gains_of, weights, spec))
+    return summed(robust_parts(nominal_loss, model, gains_of, weights=weights, spec=spec))

@@ -199,13 +199,13 @@ def headline(res: dict) -> dict:
 
 
 def main(argv=None) -> int:
-    from experiments.runtime import errors
+    from experiments.runtime import errors, flags
 
     ap = argparse.ArgumentParser(prog="hydrojax bench", description=__doc__.splitlines()[0],
-                                 epilog=errors.exit_help(None))
+                                 epilog=errors.exit_help(None),
+                                 parents=[flags.out("out/bench")])
     ap.add_argument("--short", action="store_true", help="quick mode (under a minute on 2 cores, most of it compiling): "
                     "short horizons, one small Monte Carlo batch, no value+grad, no flop count")
-    ap.add_argument("--out", default="out/bench", help="output folder (default out/bench)")
     ap.add_argument("--dtype", default="both", choices=("float32", "float64", "both"))
     ap.add_argument("--repeat", type=int, default=None, help="timed repeats per measurement (best reported)")
     args = ap.parse_args(argv)
@@ -224,9 +224,7 @@ def _run(args, out: Path) -> int:
     repeat = args.repeat or (2 if short else 3)
     dtypes = ["float64", "float32"] if args.dtype == "both" else [args.dtype]
 
-    import jax
 
-    jax.config.update("jax_enable_x64", True)
     import numpy as np
 
     from experiments.runtime import build, config

@@ -33,12 +33,11 @@ from pathlib import Path
 
 
 def main(argv=None) -> int:
-    from experiments.runtime import errors
+    from experiments.runtime import errors, flags
 
     ap = argparse.ArgumentParser(prog="hydrojax excite", description=__doc__.splitlines()[0],
-                                 epilog=errors.exit_help(None))
-    ap.add_argument("--config", help="TOML config: the arm, gains and pose (task.q_nominal) to excite")
-    ap.add_argument("--out", default="out/excite", help="output folder (default out/excite)")
+                                 epilog=errors.exit_help(None),
+                                 parents=[flags.config("TOML config: the arm, gains and pose (task.q_nominal) to excite"), flags.out("out/excite")])
     ap.add_argument("--duration", type=float, default=8.0, help="[s] length of the experiment (default 8)")
     ap.add_argument("--f-min", type=float, default=0.2, help="[Hz] lowest excitation frequency (default 0.2)")
     ap.add_argument("--f-max", type=float, default=2.0, help="[Hz] highest excitation frequency (default 2)")
@@ -70,6 +69,7 @@ def _run(args, cfg, out: Path) -> int:
     import numpy as np
 
     from experiments.runtime import build, errors, files
+    from hydrojax.analysis.operating import with_model_basis
     from experiments.runtime.toml_writer import write_toml
     from hydrojax import plant
     from hydrojax.io import runlog
@@ -89,8 +89,8 @@ def _run(args, cfg, out: Path) -> int:
     L = rcfg.L
     K = int(round(args.duration / L))
     with errors.user_errors():
-        t, _, amp, x, freqs = excite.design(model, q_c, L, args.duration, args.f_min, args.f_max, args.range_fraction,
-                                     args.speed_fraction)
+        t, _, amp, x, freqs = excite.design(model, q_c, L, duration=args.duration, f_min=args.f_min, f_max=args.f_max, range_fraction=args.range_fraction,
+                                     speed_fraction=args.speed_fraction)
     q_c = np.asarray(q_c, float)
     jn = model.body.joint_names
     csv_path = out / "excitation.csv"
@@ -98,7 +98,7 @@ def _run(args, cfg, out: Path) -> int:
         q_d = q_c + amp * x
         write_joint_csv(csv_path, t, q_d)
         with errors.user_errors():
-            ref = build.with_feedforward(model, make_joint_reference(model, read_joint_csv(csv_path, model.n), L), rcfg)
+            ref = with_model_basis(model, make_joint_reference(model, read_joint_csv(csv_path, model.n), L), rcfg)
         traj = rollout_jit(model, gains, ref.q_d, rcfg, ff=ref.ff)
         sat = int(np.asarray(traj.saturated).any(axis=1).sum())
         if bool(traj.diverged):
@@ -113,11 +113,11 @@ def _run(args, cfg, out: Path) -> int:
         raise errors.UserError("the valve still saturates after scaling the excitation down 4 times: lower "
                                "--speed-fraction or --range-fraction")
     P0 = plant.rest_state(model, ref.q_d[0], rcfg.plant)[0].P_L
-    lt, lq, lu, lP = runlog.log_from_rollout(ref.t, ref.q_d[0], P0, traj)
+    lt, lq, lu, lP = runlog.log_from_rollout(ref.t, ref.q_d[0], P0, traj=traj)
     log = runlog.RunLog(lt, lq, lu, lP, "simulated excitation")
     icfg = idf.IdentConfig(window=args.window, sigma_P=args.pressure_noise)
     with errors.user_errors():
-        exp = idf.expected_intervals(model, rcfg.plant, [log], names, icfg)
+        exp = idf.expected_intervals(model, rcfg.plant, [log], names=names, cfg=icfg)
 
     ecfg = copy.deepcopy(cfg)
     ecfg["task"].update({"joints": "excitation.csv", "path": "", "segments": [], "start": []})

@@ -65,13 +65,12 @@ def model_error_text(fit: dict, joint_names) -> str:
 
 
 def main(argv=None) -> int:
-    from experiments.runtime import errors
+    from experiments.runtime import errors, flags
 
     ap = argparse.ArgumentParser(prog="hydrojax identify", description=__doc__.splitlines()[0],
-                                 epilog=errors.exit_help(None))
+                                 epilog=errors.exit_help(None),
+                                 parents=[flags.config("TOML config: the arm ([arm]) and plant options ([plant]) to identify"), flags.out("out/identify"), flags.no_figures()])
     ap.add_argument("--log", action="append", required=True, metavar="F.csv", help="a logged run (repeat for more)")
-    ap.add_argument("--config", help="TOML config: the arm ([arm]) and plant options ([plant]) to identify")
-    ap.add_argument("--out", default="out/identify", help="output folder (default out/identify)")
     ap.add_argument("--params", default=None,
                     help="comma-separated parameters (default: beta_e,C_tm,Cd_w,F_c,B_m,dead_zone,payload; "
                          "also any Model leaf such as hyd.tau_v, nl.hysteresis)")
@@ -81,7 +80,6 @@ def main(argv=None) -> int:
                     help="fit at most N windows, evenly spaced over the logs (default: all; a long log in minutes, "
                          "with wider intervals)")
     ap.add_argument("--optimiser", choices=("lm", "lbfgs"), default="lm")
-    ap.add_argument("--no-figures", action="store_true")
     args = ap.parse_args(argv)
 
     from experiments.runtime.session import started
@@ -138,7 +136,7 @@ def _run(args, cfg, out: Path) -> int:
     if icfg.max_windows and windows > icfg.max_windows:
         print(f"fitting {icfg.max_windows} of the {windows} windows (--max-windows), evenly spaced", flush=True)
     with errors.user_errors():  # a log too short for a window, a numerical failure: one line naming what failed
-        res = idf.identify(model, opts, logs, names, icfg, progress=lambda line: print("  " + line, flush=True))
+        res = idf.identify(model, opts, logs, names=names, cfg=icfg, progress=lambda line: print("  " + line, flush=True))
     fit_s = time.perf_counter() - t0
 
     w = max(len(r["name"]) for r in res.table)
@@ -185,10 +183,10 @@ def _run(args, cfg, out: Path) -> int:
         from experiments.runtime import figures
 
         has_P = f["pressures_logged"]
-        before = idf.simulated(model, opts, None, res.windows, L, has_P)
-        after = idf.simulated(model, opts, res, res.windows, L, has_P)
-        written.append(figures.identification(res.windows.t, res.windows.q, before, after, out / "fit.png",
-                                              model.body.joint_names))
+        before = idf.simulated(model, opts, None, logs_windows=res.windows, L=L, has_P=has_P)
+        after = idf.simulated(model, opts, res, logs_windows=res.windows, L=L, has_P=has_P)
+        written.append(figures.identification(res.windows.t, res.windows.q, before, after=after, path=out / "fit.png",
+                                              joint_names=model.body.joint_names))
     print("wrote " + ", ".join(written))
     return 0
 

@@ -45,12 +45,12 @@ def _check_distributed_flags(args) -> None:
     if args.coordinator is not None:
         host, _, port = args.coordinator.rpartition(":")
         ok = bool(host) and port.isdigit() and 1 <= int(port) <= 65535
-        errors.check_flag("--coordinator", args.coordinator, ok, "must be HOST:PORT (port 1-65535)")
+        errors.check_flag("--coordinator", args.coordinator, ok, what="must be HOST:PORT (port 1-65535)")
     errors.positive_int("--num-processes", args.num_processes)
     if args.process_id is not None:
         ok = args.process_id >= 0 and (args.num_processes is None or args.process_id < args.num_processes)
         errors.check_flag("--process-id", args.process_id, ok,
-                          "must be an integer >= 0 and below --num-processes")
+                          what="must be an integer >= 0 and below --num-processes")
 
 
 def _init_distributed(jax, args) -> None:
@@ -84,12 +84,12 @@ def _label(path: str, used: set) -> str:
 
 
 def main(argv=None) -> int:
-    from experiments.runtime import errors
+    from experiments.runtime import errors, flags
 
     ap = argparse.ArgumentParser(prog="hydrojax montecarlo", description=__doc__.splitlines()[0],
                                  epilog=errors.exit_help("a gain set diverged on every plant (some plants "
-                                                         "diverging is a result: diverged_fraction)"))
-    ap.add_argument("--config", help="TOML config; its [montecarlo] section sets the uncertainty (docs/usage.md in the repository)")
+                                                         "diverging is a result: diverged_fraction)"),
+                                 parents=[flags.config("TOML config; its [montecarlo] section sets the uncertainty (docs/usage.md in the repository)"), flags.out("out/montecarlo"), flags.no_figures()])
     ap.add_argument("--gains", action="append", default=[], help="gains.json to evaluate (repeatable)")
     ap.add_argument("--compare", nargs="+", default=[], metavar="GAINS", help="more gains.json files to compare")
     ap.add_argument("--no-default", action="store_true", help="leave out the default (Chang & Jung) gains")
@@ -109,8 +109,6 @@ def main(argv=None) -> int:
     ap.add_argument("--coordinator", help="jax.distributed coordinator address HOST:PORT")
     ap.add_argument("--num-processes", type=int)
     ap.add_argument("--process-id", type=int)
-    ap.add_argument("--out", default="out/montecarlo", help="output folder (default out/montecarlo)")
-    ap.add_argument("--no-figures", action="store_true")
     ap.add_argument("--no-certificate", action="store_true",
                     help="skip each plant's stability certificate (worst spectral radius along the task)")
     args = ap.parse_args(argv)
@@ -203,7 +201,7 @@ def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
     say("uncertain: " + ", ".join(f"{d.name} {d.kind}{d.args}{' per joint' if d.per_joint else ''}" for d in spec.dists))
 
     key = jax.random.PRNGKey(seed)
-    factors, models, axes, keys = plants.sample(run.model, spec, key, n_plants, dtype=q_d.dtype)
+    factors, models, axes, keys = plants.sample(run.model, spec, key, N=n_plants, dtype=q_d.dtype)
     # the closed loop in the study's dtype: the float64 plants, reference and noise rounded to
     # float32 (so plant i is the float64 study's plant i); the certificate stays float64
     loop_dtype = np.float32 if f32 else np.float64
@@ -310,7 +308,7 @@ def _write(args, out, results, gain_sets, factors, spec, stopped, run, rcfg, opt
         res = r["res"]
         doc["gain_sets"][label] = {
             "plants_done": res["plants_done"],
-            "gains": gains_io.gains_to_json(gain_sets[label], rcfg.L, run.model.body.joint_names, rcfg.feedforward),
+            "gains": gains_io.gains_to_json(gain_sets[label], rcfg.L, run.model.body.joint_names, feedforward=rcfg.feedforward),
             "summary": r["summary"],
             "timing": {"wall_s": r["wall_s"], "compile_and_first_chunk_s": r["compile_and_first_chunk_s"],
                        "plant_steps": r["plant_steps"], "plant_steps_per_s": r["plant_steps_per_s"],

@@ -10,47 +10,31 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 
 def main(argv=None) -> int:
-    from experiments.runtime import errors
+    from experiments.runtime import errors, flags
 
     ap = argparse.ArgumentParser(prog="hydrojax simulate", description=__doc__.splitlines()[0],
-                                 epilog=errors.exit_help("the rollout diverged"))
-    ap.add_argument("--config", help="TOML config (default: the built-in arm and the paper's task)")
-    ap.add_argument("--gains", help="gains.json to use instead of the config's / default gains")
-    ap.add_argument("--out", default="out/simulate", help="output folder (default out/simulate)")
-    ap.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
-    ap.add_argument("--no-figures", action="store_true")
-    ap.add_argument("--horizon", type=float, default=0.0, metavar="S",
-                    help="simulate only the first S seconds of the task (default 0: all of it)")
+                                 epilog=errors.exit_help("the rollout diverged"),
+                                 parents=[flags.config(), flags.gains("use"), flags.out("out/simulate"), flags.float32(),
+                                          flags.no_figures(), flags.horizon("simulate")])
     ap.add_argument("--log", metavar="F.csv", help="also write the run as a log (t, q_j, u_j [mA], P_L_j; "
                     "the format hydrojax identify reads)")
     args = ap.parse_args(argv)
-    from experiments.runtime.session import started
+    from experiments.runtime.session import prepare
 
-    with started("simulate", args, float64=not args.float32, out_files={"--log": args.log}) as (cfg, out):
-        return _run(args, cfg, out)
+    with prepare("simulate", args, float64=not args.float32, out_files={"--log": args.log}) as p:
+        return _run(args, p)
 
 
-def _run(args, cfg, out: Path) -> int:
+def _run(args, p) -> int:
     import numpy as np
 
-    from experiments.runtime import build, figures, gains_io, report, errors, files
+    from experiments.runtime import errors, figures, files, gains_io, report
     from hydrojax.analysis import metrics
 
-    # checked before the reference's inverse kinematics (the first computation)
-    errors.horizon_flag("--horizon", args.horizon, cfg["controller"]["L"])
-    if args.gains:
-        with errors.user_errors("--gains"):
-            model = build.make_model(cfg)
-            gains = gains_io.load_gains(args.gains, model.n, cfg["controller"]["L"],
-                                        joint_names=model.body.joint_names)
-    run = build.build(cfg)
-    gains = gains if args.gains else run.gains
-    if args.horizon > 0:
-        run = run._replace(ref=build.truncate(run.ref, args.horizon, run.rcfg.L))
+    cfg, out, run, gains = p
     K = run.ref.q_d.shape[0] - 1
     print(f"task: {run.task.describe()}, "
           f"{K} control periods of {run.rcfg.L * 1e3:g} ms, payload {cfg['arm']['payload']:g} kg, "
@@ -70,7 +54,7 @@ def _run(args, cfg, out: Path) -> int:
         print(report.phases_table({"hydrojax": res}))
     print(report.behaviour_text(res["behaviour"]))
     print(f"saturated periods: {res['saturated_periods']} of {K}")
-    gj = gains_io.gains_to_json(gains, run.rcfg.L, run.model.body.joint_names, run.rcfg.feedforward)
+    gj = gains_io.gains_to_json(gains, run.rcfg.L, run.model.body.joint_names, feedforward=run.rcfg.feedforward)
     print(report.gains_table(gj))
 
     results = {
@@ -86,14 +70,14 @@ def _run(args, cfg, out: Path) -> int:
         "config": cfg,
     }
     files.write_json(out / "results.json", results, with_provenance=True)
-    gains_io.save_gains(out / "gains.json", gains, run.rcfg.L, run.model.body.joint_names, run.rcfg.feedforward)
+    gains_io.save_gains(out / "gains.json", gains, run.rcfg.L, joint_names=run.model.body.joint_names, feedforward=run.rcfg.feedforward)
     written = [str(out / "results.json"), str(out / "gains.json")]
     if args.log:
         from hydrojax import plant
         from hydrojax.io import runlog
 
         P_L0 = plant.rest_state(run.model, run.ref.q_d[0], run.rcfg.plant)[0].P_L
-        written.append(runlog.write_log(args.log, *runlog.log_from_rollout(run.ref.t, run.ref.q_d[0], P_L0, traj)))
+        written.append(runlog.write_log(args.log, *runlog.log_from_rollout(run.ref.t, run.ref.q_d[0], P_L0, traj=traj)))
     if not args.no_figures and not res["diverged"]:
         p = np.asarray(run.ref.p_d[1:]) + ev.errors_mm * 1e-3
         t = np.asarray(run.ref.t[1:])
@@ -101,7 +85,7 @@ def _run(args, cfg, out: Path) -> int:
             figures.circle(run.ref.p_d[1:], {"simulated": p}, out / "circle.png", plane=run.task.plane,
                            centre=run.task.centre, exaggerate=50.0),
             figures.errors(t, {"hydrojax": ev.errors_mm}, out / "errors.png"),
-            figures.actuators(t, traj.u, traj.P_L, out / "actuators.png", u_max=run.model.hyd.u_max),
+            figures.actuators(t, traj.u, traj.P_L, path=out / "actuators.png", u_max=run.model.hyd.u_max),
         ]
     print("wrote " + ", ".join(written))
     return errors.EXIT_DIVERGED if res["behaviour"]["verdict"] == "diverged" else 0

@@ -28,21 +28,18 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 from experiments.runtime.figures import margins_figure
 from experiments.runtime.report import HUNTING_POINTS, report_text
 
 
 def main(argv=None) -> int:
-    from experiments.runtime import errors
+    from experiments.runtime import errors, flags
 
     ap = argparse.ArgumentParser(prog="hydrojax stability", description=__doc__.splitlines()[0],
-                                 epilog="exit codes: 0 stable, 3 not stable (report written), 2 bad input")
-    ap.add_argument("--config", help="TOML config (default: the built-in arm and the paper's task)")
-    ap.add_argument("--gains", help="gains.json to analyse instead of the config's / default gains")
+                                 epilog="exit codes: 0 stable, 3 not stable (report written), 2 bad input",
+                                 parents=[flags.config(), flags.gains("analyse"), flags.out("out/stability")])
     ap.add_argument("--points", type=int, default=64, help="operating points along the task (default 64)")
-    ap.add_argument("--out", default="out/stability", help="output folder (default out/stability)")
     ap.add_argument("--no-margins", action="store_true", help="skip the gain, delay and loop margins")
     ap.add_argument("--hunting-points", type=int, default=HUNTING_POINTS,
                     help=f"operating points of the valve-hunting prediction (default {HUNTING_POINTS}; 0: skip it)")
@@ -50,32 +47,29 @@ def main(argv=None) -> int:
     errors.int_flag("--points", args.points, least=2, most=100_000)
     errors.int_flag("--hunting-points", args.hunting_points, least=0, most=100_000)
 
-    from experiments.runtime.session import started
+    from experiments.runtime.session import prepare
 
-    with started("stability", args) as (cfg, out):
-        return _run(args, cfg, out)
+    with prepare("stability", args) as p:
+        return _run(args, p)
 
 
-def _run(args, cfg, out: Path) -> int:
-    from experiments.runtime import build, figures, gains_io, errors, files
+def _run(args, p) -> int:
+    from experiments.runtime import errors, figures, files, gains_io
     from hydrojax.analysis import stability
     from hydrojax.analysis.hunting import task_hunting
     from hydrojax.analysis.margins import task_margins
 
-    with errors.user_errors():
-        run = build.build(cfg)
-    with errors.user_errors("--gains"):
-        gains = gains_io.gains_for(run, args.gains)
+    _, out, run, gains = p
     t0 = time.perf_counter()
     with errors.user_errors():  # a task too short to linearise, or a non-finite linearisation
         rep = stability.analyse(run.model, gains, run.ref.q_d, run.rcfg, n_points=args.points,
                                 margins=not args.no_margins, joint_names=run.model.body.joint_names)
     if not args.no_margins:  # {"error": why} when no margin can be read
-        rep["loop_margins"] = task_margins(run.model, gains, run.rcfg, run.ref.q_d, args.points)
+        rep["loop_margins"] = task_margins(run.model, gains, run.rcfg, q_d=run.ref.q_d, n_points=args.points)
     if args.hunting_points:
-        rep["hunting"] = task_hunting(run.model, gains, run.rcfg, run.ref.q_d, args.hunting_points)
+        rep["hunting"] = task_hunting(run.model, gains, run.rcfg, q_d=run.ref.q_d, n_points=args.hunting_points)
     rep["wall_s"] = time.perf_counter() - t0
-    rep["gains"] = gains_io.gains_to_json(gains, run.rcfg.L, run.model.body.joint_names, run.rcfg.feedforward)
+    rep["gains"] = gains_io.gains_to_json(gains, run.rcfg.L, run.model.body.joint_names, feedforward=run.rcfg.feedforward)
     print(report_text(rep))
     files.write_json(out / "stability.json", rep, with_provenance=True)
     w = rep["worst"]

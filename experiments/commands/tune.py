@@ -50,7 +50,7 @@ def heldout(run, cfg: dict, gain_sets: dict, say=print) -> dict:
     key = jax.random.PRNGKey(h["seed"])
     post = posterior.load(cfg)
     if post is None:
-        _, models, axes, keys = plants.sample(run.model, spec, key, h["plants"])
+        _, models, axes, keys = plants.sample(run.model, spec, key, N=h["plants"])
     else:  # a config from identify: held-out draws of its posterior (tuning.posterior)
         (models, axes), keys = posterior.draws(run.model, post, h["plants"], h["seed"]), plants.plant_keys(key, h["plants"])
     mesh = plants.device_mesh() if len(jax.devices()) > 1 else None
@@ -109,12 +109,11 @@ def plot(out: Path, history, run, e0, e1):
 
 
 def main(argv=None) -> int:
-    from experiments.runtime import errors
+    from experiments.runtime import errors, flags
 
     ap = argparse.ArgumentParser(prog="hydrojax tune", description=__doc__.splitlines()[0],
-                                 epilog=errors.exit_help("the tuned gains diverge on the full circle"))
-    ap.add_argument("--config", default=None, help="TOML config (default: built-in arm and the paper's task)")
-    ap.add_argument("--out", default="out/tune", help="output directory")
+                                 epilog=errors.exit_help("the tuned gains diverge on the full circle"),
+                                 parents=[flags.config(), flags.out("out/tune")])
     ap.add_argument("--iterations", type=int, default=None, help="optimiser iterations at most (default: [tuning] iterations)")
     ap.add_argument("--objective", choices=OBJECTIVES, default=None,
                     help="robust (default: nominal + sampled plants + stability margin) or nominal only")
@@ -145,7 +144,7 @@ def main(argv=None) -> int:
     front_pm, front_ff = parse_front(args, ap)
     with started("tune", args, overrides={"tuning": over} if over else None, flags=flags) as (cfg, out):
         if args.front:
-            return run_front(args, cfg, out, front_pm, front_ff)
+            return run_front(args, cfg, out, pm_targets=front_pm, kinds=front_ff)
         return _run(args, cfg, out, t_start)
 
 
@@ -174,65 +173,16 @@ def parse_front(args, ap):
     return pm, ff
 
 
-def front_row(kind: str, pm_target: float, results: dict) -> dict:
-    """One point of the front from a tune's results.json: the nominal 3-D RMS and max error of the
-    tuned gains, the held-out p50/p95/p99 of the max error (largest axis) and the fraction under
-    2 mm, the smallest phase and gain margin met over the joints along the task; and the same of
-    the default gains ('defaults')."""
-    def point(tab, held, stab):
-        lm = (stab or {}).get("loop_margins", {}).get("min_along_task", {})
-        pms = [v["pm_deg"]["value"] for v in lm.values() if v.get("pm_deg")]
-        gms = [v["gm_db"]["value"] for v in lm.values() if v.get("gm_db")]
-        e = (tab or {}).get("errors_mm", {})
-        mx = held.get("max", {}).get("any", {}) if held else {}
-        return {"nominal_rms_3d_mm": e.get("rms_3d"), "nominal_max_mm": max(e["max"].values()) if e.get("max") else None,
-                "heldout_max_p50_mm": mx.get("median"), "heldout_max_p95_mm": mx.get("p95"),
-                "heldout_max_p99_mm": mx.get("p99"),
-                "heldout_under_2mm": held.get("frac_max_under_2mm") if held else None,
-                "heldout_diverged": held.get("diverged_fraction") if held else None,
-                "pm_met_deg": min(pms) if pms else None, "gm_met_db": min(gms) if gms else None}
-
-    held = results.get("heldout", {})
-    row = {"feedforward": kind, "pm_target_deg": pm_target,
-           **point(results.get("after"), held.get("after (tuned)"), results.get("stability", {}).get("after")),
-           "defaults": point(results.get("before"), held.get("before (Chang & Jung)"),
-                             results.get("stability", {}).get("before")),
-           "stopped": results.get("training", {}).get("stopped"), "iterations": results.get("training", {}).get("iterations")}
-    tuned = results.get("training", {})
-    row["gains"] = tuned.get("gains")
-    return row
-
-
-def front_table(rows: list) -> str:
-    def f(x, fmt=".3f"):
-        return "-" if x is None else format(x, fmt)
-
-    head = (f"{'feed-forward':<12} {'PM target':>9} | {'RMS 3-D':>8} {'max':>7} | {'held-out max p50':>16} {'p95':>7} "
-            f"{'p99':>7} {'<2mm':>5} | {'PM met':>7} {'GM met':>7}")
-    lines = [head, "-" * len(head)]
-    shown = set()
-    for r in rows:
-        for label, p in ((f"{r['pm_target_deg']:g}", r), ("defaults", r["defaults"])):
-            if label == "defaults" and r["feedforward"] in shown:
-                continue
-            lines.append(f"{r['feedforward']:<12} {label:>9} | {f(p['nominal_rms_3d_mm'], '.4f'):>8} "
-                         f"{f(p['nominal_max_mm']):>7} | {f(p['heldout_max_p50_mm']):>16} {f(p['heldout_max_p95_mm']):>7} "
-                         f"{f(p['heldout_max_p99_mm']):>7} {f(p['heldout_under_2mm'], '.2f'):>5} | "
-                         f"{f(p['pm_met_deg'], '.1f'):>7} {f(p['gm_met_db'], '.2f'):>7}")
-        shown.add(r["feedforward"])
-    return "\n".join(lines)
-
-
-def run_front(args, cfg: dict, out: Path, pm_targets, kinds) -> int:
+def run_front(args, cfg: dict, out: Path, *, pm_targets, kinds) -> int:
     """``--front``: for each feed-forward kind and phase-margin target, the default robust tune
     (``_run``) with every joint held to the target (``loop_margin_floor = 'target'``: the front
     says what a margin costs, so no joint keeps the start gains' smaller margin), written to
-    DIR/<kind>_pm<target>/; the table of ``front_row``s after each point (DIR/front.json, written
+    DIR/<kind>_pm<target>/; the table of ``report.front_row``s after each point (DIR/front.json, written
     as it grows: nothing done is lost), and DIR/front.png. Exit 3 when a point's tuned gains
     diverged on the whole task."""
     import copy
 
-    from experiments.runtime import figures, files
+    from experiments.runtime import figures, files, report
 
     rows, worst = [], 0
     for kind in kinds:
@@ -248,13 +198,13 @@ def run_front(args, cfg: dict, out: Path, pm_targets, kinds) -> int:
             worst = max(worst, _run(args, c, sub, time.perf_counter()))
             results = json.loads((sub / "results.json").read_text(encoding="utf-8"))
             results.setdefault("training", {})["gains"] = json.loads((sub / "gains.json").read_text(encoding="utf-8"))
-            rows.append(front_row(kind, pm, results))
+            rows.append(report.front_row(kind, pm, results))
             files.write_json(out / "front.json", {"rows": rows, "pm_targets_deg": list(pm_targets),
                                                    "gm_target_db": c["tuning"]["robust"].get("gm_target_db", 6.0),
                                                    "feedforward": list(kinds)}, with_provenance=True)
     print("\naccuracy-margin front (nominal whole task; held-out plants' max error on any axis; margins: the smallest "
           "over the joints along the task)")
-    print(front_table(rows))
+    print(report.front_table(rows))
     figures.front(rows, out / "front.png")
     print(f"\nwrote {out}/front.json, front.png and one folder per point")
     return worst
@@ -294,8 +244,8 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
         spec, mrcfg = build.montecarlo_setup(run, cfg)
         rc = config.make(cfg, "tuning.robust")
         batch = None if post is None else posterior.draws(run.model, post, rc.plants, rc.seed)
-        parts, robust_desc = objective.robust_terms(run.model, run.ref, run.rcfg, run.gains, bounds, weights, loss_fn,
-                                                    spec, mrcfg, rc, tcfg["skip_s"], plants_batch=batch)
+        parts, robust_desc = objective.robust_terms(run.model, run.ref, run.rcfg, gains0=run.gains, bounds=bounds, weights=weights, nominal=loss_fn,
+                                                    uncertainty=spec, plant_rcfg=mrcfg, rc=rc, skip_s=tcfg["skip_s"], plants_batch=batch)
         if post is not None:
             robust_desc["posterior"] = post.source
             print(f"plants: {rc.plants} draws of the identified posterior ({post.source}) instead of the "
@@ -330,8 +280,8 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     start = {k: np.asarray(v).tolist() for k, v in run.gains._asdict().items() if v is not None}
     # the work so far, written before the reports: a Ctrl-C from here on keeps the tuned gains
     # (on a posterior the start gains, until the guard after the reports accepts the tuned ones)
-    gains_io.save_gains(out / "gains.json", gains1 if post is None else run.gains, L, run.model.body.joint_names,
-                        run.rcfg.feedforward, start=start)
+    gains_io.save_gains(out / "gains.json", gains1 if post is None else run.gains, L, joint_names=run.model.body.joint_names,
+                        feedforward=run.rcfg.feedforward, start=start)
     per_it = res.history["seconds"]
     results = {
         "before": tab0, "after": None, "stability": {}, "heldout": {}, "held_joints": [],
@@ -362,7 +312,7 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
                                   "after (tuned)")
         results["guard"] = {"accepted": ok, "why": why}
         if ok:
-            gains_io.save_gains(out / "gains.json", gains1, L, run.model.body.joint_names, run.rcfg.feedforward,
+            gains_io.save_gains(out / "gains.json", gains1, L, joint_names=run.model.body.joint_names, feedforward=run.rcfg.feedforward,
                                 start=start)
             print(f"guard: tuned gains written ({why})")
         else:
@@ -427,9 +377,9 @@ def _reports(run, cfg, gains1, tab0, e0, robust_desc, res, out: Path, results: d
         def analyse(g=g):
             rep = stability.analyse(run.model, g, run.ref.q_d, run.rcfg, n_points=stability.DEFAULT_POINTS,
                                     joint_names=run.model.body.joint_names)
-            rep["hunting"] = task_hunting(run.model, g, run.rcfg, run.ref.q_d, HUNTING_POINTS)
+            rep["hunting"] = task_hunting(run.model, g, run.rcfg, q_d=run.ref.q_d, n_points=HUNTING_POINTS)
             # the margins an engineer signs off: gain [dB] and phase [deg] per joint, the disk margin
-            rep["loop_margins"] = task_margins(run.model, g, run.rcfg, run.ref.q_d, 16)
+            rep["loop_margins"] = task_margins(run.model, g, run.rcfg, q_d=run.ref.q_d, n_points=16)
             return rep
 
         rep = _stage(f"the stability certificate of the {label} gains", analyse)

@@ -55,7 +55,7 @@ def _load(cache: str, dtype: str):
     return model, gains, ref, rcfg
 
 
-def child_single(cache: str, dtype: str, repeat: int, segment: int, pin_periods: int, outdir: str,
+def child_single(cache: str, dtype: str, repeat: int, *, segment: int, pin_periods: int, outdir: str,
                  grad: bool = True, flops: bool = True, plain: bool = False) -> dict:
     """Forward rollout, value+grad of the loss, and (float64) the Pinocchio loop, one dtype;
     ``plain`` (float32): also the rollout with plain float32 position sums, its trajectory saved
@@ -78,9 +78,9 @@ def child_single(cache: str, dtype: str, repeat: int, segment: int, pin_periods:
     res["hlo"] = loop_summary(fwd, K)
     from hydrojax.rollout import initial_carry
 
-    res["carry_leaves"] = len(jax.tree.leaves(initial_carry(model, gains, ref.q_d[0], rcfg)))
+    res["carry_leaves"] = len(jax.tree.leaves(initial_carry(model, gains, ref.q_d[0], cfg=rcfg)))
     if flops:
-        res.update(period_flops(model, gains, ref.q_d, rcfg))
+        res.update(period_flops(model, gains, ref.q_d, rcfg=rcfg))
     res["loop_max_buffer_bytes"] = loop_buffers(fwd)
     traj = fwd(model, gains, ref.q_d)
     if traj.q.dtype != np.dtype(dtype):
@@ -114,7 +114,7 @@ def child_single(cache: str, dtype: str, repeat: int, segment: int, pin_periods:
             t0 = time.perf_counter()
             jax.block_until_ready(fwd(model, gains, ref.q_d))
             jax_us.append((time.perf_counter() - t0) / steps * 1e6)
-            runs.append(pinocchio_loop(model, gains, ref.q_d, rcfg, Kp))
+            runs.append(pinocchio_loop(model, gains, ref.q_d, rcfg=rcfg, K=Kp))
         q_pin, t_pin = runs[0][0], min(t for _, t in runs)
         res["pin_runs_s"] = [t for _, t in runs]
         pin_us = [t / (Kp * rcfg.plant.substeps) * 1e6 for _, t in runs]
@@ -142,7 +142,7 @@ def _value_and_grad(model, gains, ref, rcfg, segment: int, repeat: int, forward_
     from tuning.losses import LossWeights, tracking_loss
 
     loss_name = "tuning.losses.tracking_loss"
-    lossf = lambda g, c: tracking_loss(model, g, ref, c, LossWeights())[0]  # noqa: E731
+    lossf = lambda g, c: tracking_loss(model, g, ref, cfg=c, weights=LossWeights())[0]  # noqa: E731
 
     from hydrojax.rollout import effective_segment
 
@@ -164,7 +164,7 @@ def _value_and_grad(model, gains, ref, rcfg, segment: int, repeat: int, forward_
     return res
 
 
-def child_grad(cache: str, dtype: str, repeat: int, segment: int) -> dict:
+def child_grad(cache: str, dtype: str, repeat: int, *, segment: int) -> dict:
     """Value+grad alone in a fresh process (its max RSS is the gradient's): one segment length."""
     import dataclasses
 
@@ -178,14 +178,14 @@ def child_grad(cache: str, dtype: str, repeat: int, segment: int) -> dict:
     K = ref.q_d.shape[0] - 1
     seg = effective_segment(K, segment)
     gcfg = dataclasses.replace(rcfg, segment=seg)
-    vg, t = compile_and_time(jax.value_and_grad(lambda g: tracking_loss(model, g, ref, gcfg, LossWeights())[0]),
+    vg, t = compile_and_time(jax.value_and_grad(lambda g: tracking_loss(model, g, ref, cfg=gcfg, weights=LossWeights())[0]),
                              (gains,), repeat)
     return {"dtype": dtype, "segment": seg, "periods": K, "grad_s": t["best_s"], "grad_median_s": t["median_s"],
             "grad_compile_s": t["compile_s"], "grad_xla_temp_MB": t["temp_MB"], "max_rss_MB": peak_rss_mb(),
             "hlo": loop_summary(vg, K)}
 
 
-def child_mc(cache: str, dtype: str, repeat: int, batches: list, horizons: list) -> dict:
+def child_mc(cache: str, dtype: str, repeat: int, *, batches: list, horizons: list) -> dict:
     """``tuning.montecarlo.evaluate`` throughput per batch on this process's devices."""
     import jax
     import numpy as np
@@ -200,7 +200,7 @@ def child_mc(cache: str, dtype: str, repeat: int, batches: list, horizons: list)
     rows = []
     for B, K in zip(batches, horizons):
         K = min(K, ref.q_d.shape[0] - 1)
-        _, models, axes, keys = plants.sample(model, spec, jax.random.PRNGKey(0), B, noise_key=jax.random.PRNGKey(1))
+        _, models, axes, keys = plants.sample(model, spec, jax.random.PRNGKey(0), N=B, noise_key=jax.random.PRNGKey(1))
         args = (models, axes, gains, ref.q_d[: K + 1], ref.p_d[: K + 1], rcfg, keys)
         t0 = time.perf_counter()
         mc.evaluate(*args, chunk=B, mesh=mesh)
@@ -262,12 +262,12 @@ def run_child(args) -> int:
     jax.config.update("jax_enable_x64", args.dtype != "float32")
     repeat = args.repeat or 2
     if args.child == "single":
-        r = child_single(args.cache, args.dtype, repeat, kw["segment"], kw["pin_periods"], args.out, kw.get("grad", True),
-                         kw.get("flops", True), kw.get("plain", False))
+        r = child_single(args.cache, args.dtype, repeat, segment=kw["segment"], pin_periods=kw["pin_periods"], outdir=args.out, grad=kw.get("grad", True),
+                         flops=kw.get("flops", True), plain=kw.get("plain", False))
     elif args.child == "grad":
-        r = child_grad(args.cache, args.dtype, repeat, kw["segment"])
+        r = child_grad(args.cache, args.dtype, repeat, segment=kw["segment"])
     elif args.child == "mc":
-        r = child_mc(args.cache, args.dtype, repeat, kw["batches"], kw["horizons"])
+        r = child_mc(args.cache, args.dtype, repeat, batches=kw["batches"], horizons=kw["horizons"])
     elif args.child == "steps":
         r = child_steps(args.cache, kw["seconds"])
     else:

@@ -172,7 +172,7 @@ def loop_summary(compiled, periods: int) -> dict:
             "body_tuple_elements": [lp["tuple_elements"] for lp in inner], "loops": c["loops"]}
 
 
-def period_flops(model, gains, q_d, rcfg) -> dict:
+def period_flops(model, gains, q_d, *, rcfg) -> dict:
     """XLA cost analysis of one control period compiled alone (``flops_period_program``) and of
     its loop-invariant part, the joint-aligned chain constants (``flops_invariant``), which XLA
     hoists out of the rollout's loop; ``flops_per_period`` = the difference, the work per period."""
@@ -181,7 +181,7 @@ def period_flops(model, gains, q_d, rcfg) -> dict:
     from hydrojax.rbda import aligned
     from hydrojax.rollout import control_period, initial_carry
 
-    carry = initial_carry(model, gains, q_d[0], rcfg)
+    carry = initial_carry(model, gains, q_d[0], cfg=rcfg)
     noise = jax.numpy.zeros_like(q_d[0])
 
     def flops(f, *a):

@@ -10,15 +10,25 @@ import jax.numpy as jnp
 import numpy as np
 
 import hydrojax
-from hydrojax.arm import DEFAULT_PARAMS, DEFAULT_URDF, build_model, default_task, gains_table, load_params, payload_of  # noqa: F401
-from hydrojax.controllers import FEEDBACK, Gains, GainsFF, check_gains
-from hydrojax.rollout import RolloutConfig
-from hydrojax.path import PathTask, make_path_reference, read_path_csv, segments_path
-from hydrojax.joint_path import JointTask, make_joint_reference, read_joint_csv
-from hydrojax.task import CircleTask, Reference, make_reference
-from hydrojax.types import Model
 from experiments.runtime import config
 from experiments.runtime.config import ConfigError
+from hydrojax.analysis.operating import with_model_basis
+from hydrojax.arm import (  # noqa: F401
+    DEFAULT_PARAMS,
+    DEFAULT_URDF,
+    build_model,
+    default_task,
+    gains_table,
+    load_params,
+    payload_of,
+)
+from hydrojax.controllers import FEEDBACK, Gains, GainsFF, check_gains
+from hydrojax.joint_path import JointTask, make_joint_reference, read_joint_csv
+from hydrojax.path import PathTask, make_path_reference, read_path_csv, segments_path
+from hydrojax.rollout import RolloutConfig
+from hydrojax.task import CircleTask, Reference, make_reference
+from hydrojax.types import Model
+
 
 class Run(NamedTuple):
     model: Model
@@ -108,7 +118,10 @@ def make_task(cfg: dict, n: int):
     if len(q_nom) != n:
         raise ConfigError(f"task.q_nominal: expected {n} values, got {len(q_nom)}")
     _unit_slips(t, centre, q_nom)
-    try:
+    try:  # the config's own circle made first, the files read after (the same checks either way)
+        circle = None
+        if not (t["joints"] or t["path"] or t["segments"]):
+            circle = config.make(cfg, "task", centre=tuple(centre), plane=tuple(tuple(a) for a in t["plane"]))
         if t["joints"]:
             task = read_joint_csv(t["joints"], n)
         elif t["path"]:
@@ -116,7 +129,7 @@ def make_task(cfg: dict, n: int):
         elif t["segments"]:
             task = segments_path(t["start"], t["segments"], ramp=t["ramp"])
         else:
-            task = config.make(cfg, "task", centre=tuple(centre), plane=tuple(tuple(a) for a in t["plane"]))
+            task = circle
     except ValueError as err:
         raise ConfigError(f"task: {err}" if not (t["path"] or t["joints"]) else str(err)) from None
     return task, jnp.asarray(q_nom, dtype=float)
@@ -150,13 +163,26 @@ def check(cfg: dict):
     """Every check of ``build`` short of solving the inverse kinematics of the task: the arm files,
     the gains, the task (a tool path file read), the rollout config against the arm, the task's
     memory and length. Returns (model, task, rcfg)."""
-    model = make_model(cfg)
-    make_gains(cfg, model.n, model.hyd)
-    task, _ = make_task(cfg, model.n)
-    rcfg = make_rollout_config(cfg)
-    check_against_arm(rcfg, model, cfg)
-    check_task_memory(task.duration, rcfg.L, model.n, rcfg.plant.substeps)
+    model, _, task, _, rcfg = _parts(cfg)
     return model, task, rcfg
+
+
+def _parts(cfg: dict, model: Model | None = None):
+    """(model, gains, task, q_nominal, rcfg) of the config, checked (``check_run``). The config's
+    own objects are made before the files are read and the library builds the arm."""
+    rcfg = make_rollout_config(cfg)
+    model = make_model(cfg) if model is None else model
+    gains = make_gains(cfg, model.n, model.hyd)
+    task, q_nom = make_task(cfg, model.n)
+    check_run(rcfg, model, task, cfg)
+    return model, gains, task, q_nom, rcfg
+
+
+def check_run(rcfg: RolloutConfig, model: Model, task, cfg: dict) -> None:
+    """The task's memory and length (``check_task_memory``), then the rollout config against the
+    arm (``check_against_arm``); ``ConfigError`` naming the key."""
+    check_task_memory(task.duration, rcfg.L, model.n, substeps=rcfg.plant.substeps)
+    check_against_arm(rcfg, model, cfg)
 
 
 DITHER_MAX = 0.25  # of the rated current: a valve driver's dither is a few per cent of it (servo and
@@ -198,13 +224,13 @@ def check_against_arm(rcfg: RolloutConfig, model: Model, cfg: dict | None = None
                               f"(a factor of at most {high / worst:.3g} on this arm)")
 
 
-def make_ref(model, task, L: float, q_nom) -> Reference:
+def make_ref(model, task, L: float, *, q_nom) -> Reference:
     """The ``Reference`` of a circle or a tool path (IK solved and checked), or of joint references."""
     if isinstance(task, JointTask):
-        return make_joint_reference(model, task, L, jnp.asarray(q_nom).dtype)
+        return make_joint_reference(model, task, L, dtype=jnp.asarray(q_nom).dtype)
     if isinstance(task, PathTask):
-        return make_path_reference(model, task, L, q_nom)
-    return make_reference(model, task, L, q_nom)
+        return make_path_reference(model, task, L, q_nominal=q_nom)
+    return make_reference(model, task, L, q_nominal=q_nom)
 
 
 def truncate(ref: Reference, horizon: float, L: float) -> Reference:
@@ -229,7 +255,7 @@ def task_bytes(periods: int, n: int) -> int:
     return int(periods) * 8 * (2 * (13 + n + 4 * n + 3) + 12 * n)
 
 
-def check_task_memory(duration: float, L: float, n: int, substeps: int = 1) -> None:
+def check_task_memory(duration: float, L: float, n: int, *, substeps: int = 1) -> None:
     """``ConfigError`` when the task's arrays would not fit in the available memory, or its rollout
     would take more than ``config.MAX_PLANT_STEPS`` plant steps (periods × substeps)."""
     from experiments.runtime import errors
@@ -249,34 +275,18 @@ def check_task_memory(duration: float, L: float, n: int, substeps: int = 1) -> N
                           "task.speed) or lower plant.substeps")
 
 
-def build(cfg: dict) -> Run:
-    """Everything a run needs; the IK of the reference is solved here (once)."""
+def build(cfg: dict, *, model: Model | None = None) -> Run:
+    """Everything a run needs; the IK of the reference is solved here (once). ``model``: the
+    config's model when the caller has built it already (``make_model``)."""
     t0 = time.perf_counter()
-    model = make_model(cfg)
-    gains = make_gains(cfg, model.n, model.hyd)
-    task, q_nom = make_task(cfg, model.n)
-    rcfg = make_rollout_config(cfg)
-    check_against_arm(rcfg, model, cfg)
-    check_task_memory(task.duration, rcfg.L, model.n, rcfg.plant.substeps)
+    model, gains, task, q_nom, rcfg = _parts(cfg, model)
     try:
-        ref = make_ref(model, task, rcfg.L, q_nom)
+        ref = make_ref(model, task, rcfg.L, q_nom=q_nom)
     except ValueError as err:
         raise ConfigError(f"task: {err}") from None
     if isinstance(task, JointTask):
         task = task.with_tool(model)  # its tool path, for the figures
-    return Run(model, gains, task, with_feedforward(model, ref, rcfg), rcfg, cfg, time.perf_counter() - t0)
-
-
-def with_feedforward(model, ref: Reference, rcfg: RolloutConfig) -> Reference:
-    """``ref`` with its feed-forward basis (``ref.ff``) where the controller's feed-forward is the
-    nominal model inversion (computed once along the task: the sampled plants' runs share it)."""
-    if rcfg.feedforward != "model":
-        return ref
-    import jax
-
-    from hydrojax.controllers import feedforward
-
-    return ref._replace(ff=jax.jit(feedforward.basis, static_argnums=(0, 3))("model", model, ref.q_d, rcfg))
+    return Run(model, gains, task, with_model_basis(model, ref, rcfg), rcfg, cfg, time.perf_counter() - t0)
 
 
 # --- the library arguments of [tuning] and [montecarlo] ---------------------------------------

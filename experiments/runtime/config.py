@@ -249,7 +249,7 @@ def _check_type(key, value, default):
         raise ConfigError(f"{key}: {value} is too large (at most {MAX_INT})")
 
 
-def merge(base: dict, user: dict, prefix: str = "", schema: dict | None = None) -> dict:
+def merge(base: dict, user: dict, prefix: str = "", *, schema: dict | None = None) -> dict:
     """``user`` over ``base``, refusing keys the schema does not know (sections [tuning] and
     [montecarlo] are checked by their own modules against their own defaults)."""
     schema = base if schema is None else schema
@@ -262,7 +262,7 @@ def merge(base: dict, user: dict, prefix: str = "", schema: dict | None = None) 
         default = schema[key]
         _check_type(name, value, default)
         if isinstance(default, dict) and default:
-            out[key] = merge(out[key], value, f"{name}.", default)
+            out[key] = merge(out[key], value, f"{name}.", schema=default)
         else:
             out[key] = copy.deepcopy(value)
     return out

@@ -72,7 +72,7 @@ def user_errors(prefix: str | None = None):
 
 # --- numbers given on the command line -----------------------------------------------------
 
-def check_flag(flag: str, value, ok: bool, what: str):
+def check_flag(flag: str, value, ok: bool, *, what: str):
     """``value`` unless ``ok`` is false: then ``UserError('--flag: what, got value')``."""
     if not ok:
         raise UserError(f"{flag}: {what}, got {value!r}")
@@ -82,18 +82,18 @@ def check_flag(flag: str, value, ok: bool, what: str):
 MAX_INT = 2**31 - 1  # the largest count or seed a flag or config key takes (XLA's loops and shapes are int32)
 
 
-def positive_int(flag: str, value, allow_none: bool = True, most: int = MAX_INT):
+def positive_int(flag: str, value, allow_none: bool = True, *, most: int = MAX_INT):
     if value is None and allow_none:
         return None
-    check_flag(flag, value, isinstance(value, int) and value >= 1, "must be an integer >= 1")
-    return check_flag(flag, value, value <= most, f"must be at most {most}")
+    check_flag(flag, value, isinstance(value, int) and value >= 1, what="must be an integer >= 1")
+    return check_flag(flag, value, value <= most, what=f"must be at most {most}")
 
 
-def int_flag(flag: str, value, least: int = 0, most: int = MAX_INT):
+def int_flag(flag: str, value, least: int = 0, *, most: int = MAX_INT):
     """``value`` when it is an integer in [least, most], else ``UserError`` naming ``flag``."""
-    check_flag(flag, value, isinstance(value, int) and not isinstance(value, bool), "must be an integer")
-    check_flag(flag, value, value >= least, f"must be >= {least}")
-    return check_flag(flag, value, value <= most, f"must be at most {most}")
+    check_flag(flag, value, isinstance(value, int) and not isinstance(value, bool), what="must be an integer")
+    check_flag(flag, value, value >= least, what=f"must be >= {least}")
+    return check_flag(flag, value, value <= most, what=f"must be at most {most}")
 
 
 def number_flag(flag: str, value, *, least: float | None = None, above: float | None = None,
@@ -102,17 +102,17 @@ def number_flag(flag: str, value, *, least: float | None = None, above: float | 
     given), else ``UserError`` naming ``flag`` (nan and inf never pass)."""
     if value is None:
         return None
-    check_flag(flag, value, isinstance(value, (int, float)) and math.isfinite(value), "must be a finite number")
+    check_flag(flag, value, isinstance(value, (int, float)) and math.isfinite(value), what="must be a finite number")
     if least is not None:
-        check_flag(flag, value, value >= least, f"must be >= {least:g}")
+        check_flag(flag, value, value >= least, what=f"must be >= {least:g}")
     if above is not None:
-        check_flag(flag, value, value > above, f"must be > {above:g}")
+        check_flag(flag, value, value > above, what=f"must be > {above:g}")
     if most is not None:
-        check_flag(flag, value, value <= most, f"must be <= {most:g}")
+        check_flag(flag, value, value <= most, what=f"must be <= {most:g}")
     return value
 
 
-def horizon_flag(flag: str, value, L: float, zero_means: str = "all of the task"):
+def horizon_flag(flag: str, value, L: float, *, zero_means: str = "all of the task"):
     """[s] a horizon flag: 0 (``zero_means``) or a finite number of seconds of at least one control
     period ``L``; ``UserError`` naming ``flag`` otherwise."""
     number_flag(flag, value, least=0.0)
@@ -155,7 +155,7 @@ def fmt_bytes(b: float) -> str:
         b /= 1000.0
 
 
-def check_memory(nbytes: float, what: str, hint: str, available: int | None = None) -> None:
+def check_memory(nbytes: float, what: str, hint: str, *, available: int | None = None) -> None:
     """``UserError`` when ``nbytes`` of arrays would not fit in the available memory; ``what``
     names the task and its size, ``hint`` the keys that shrink it."""
     avail = available_memory() if available is None else available

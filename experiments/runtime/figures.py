@@ -76,7 +76,7 @@ def errors(t, errs: dict, path):
     return _save(fig, path)
 
 
-def actuators(t, u, P_L, path, u_max=None):
+def actuators(t, u, P_L, *, path, u_max=None):
     """Valve currents [mA] and load pressures [bar] per joint. u, P_L: (K, n)."""
     u, P_L = np.asarray(u), np.asarray(P_L)
     fig, axs = _subplots(2, 1, figsize=(9, 6), sharex=True)
@@ -229,7 +229,7 @@ def loss_vs_time(curves: dict, path, title=None):
     return _save(fig, path)
 
 
-def identification(t, logged, before, after, path, joint_names=None):
+def identification(t, logged, before, *, after, path, joint_names=None):
     """Logged against replayed joint positions, before (nominal) and after the fit, per joint,
     as deviations from the logged start of each window. t: (B, W) [s]; logged, before, after:
     (B, W, n) [rad or m]; windows are drawn one after another (gaps between logs are real)."""
@@ -387,11 +387,11 @@ def margins_figure(run, gains, lm: dict, path):
     from hydrojax.analysis import response, stability
 
     names = list(run.model.body.joint_names)
-    ops = stability.operating_points(run.model, run.ref.q_d, run.rcfg, len(lm["t_s"]))
+    ops = stability.operating_points(run.model, run.ref.q_d, run.rcfg, n_points=len(lm["t_s"]))
     w = lm["worst"]["index"]
     op = jax.tree.map(lambda x: x[w], ops)
     f = response.frequency_grid(run.rcfg.L)
-    Lj = response.loop_response(run.model, gains, run.rcfg, op, f)
+    Lj = response.loop_response(run.model, gains, run.rcfg, op=op, f_hz=f)
     j = worst_loop(lm)
     return loop_margins(f, Lj[:, names.index(j)], lm["worst"]["joints"][j], lm["t_s"], lm["disk_margin"],
                                 {k: np.asarray([np.nan if x is None else x for x in v["pm_deg"]], float)

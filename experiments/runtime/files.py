@@ -177,7 +177,7 @@ def strict(obj, where: str = "", bad: list | None = None):
     raise TypeError(f"{where}: {type(obj).__name__} is not JSON-serialisable")
 
 
-def write_json(path, doc, indent=2, with_provenance: bool = False) -> list:
+def write_json(path, doc, indent=2, *, with_provenance: bool = False) -> list:
     """Atomic strict-JSON write of ``doc``; a dict gets ``NON_FINITE_KEY``: the dotted paths of
     the non-finite numbers written as null ([] when none), and with ``with_provenance`` a
     ``PROVENANCE_KEY`` block (``provenance()``: command line, commit, machine, date). Returns that

@@ -30,7 +30,7 @@ FF_LAWS = {
 }
 
 
-def gains_to_json(gains: Gains, L: float, joint_names=None, feedforward: str = "none", **extra) -> dict:
+def gains_to_json(gains: Gains, L: float, joint_names=None, *, feedforward: str = "none", **extra) -> dict:
     """The JSON object of a gain set: m̄, ζ, ω_n, their PID form at L, L, the joints, the units and
     the law; with a feed-forward ('velocity' or 'model') its kind, coefficients ``ff`` and law."""
     pid = tdc_to_pid(gains, L)
@@ -50,11 +50,11 @@ def gains_to_json(gains: Gains, L: float, joint_names=None, feedforward: str = "
     return out
 
 
-def save_gains(path, gains: Gains, L: float, joint_names=None, feedforward: str = "none", **extra) -> str:
+def save_gains(path, gains: Gains, L: float, *, joint_names=None, feedforward: str = "none", **extra) -> str:
     """Atomic strict-JSON write of ``gains_to_json`` to ``path``."""
     from experiments.runtime import files
 
-    files.write_json(path, gains_to_json(gains, L, joint_names, feedforward, **extra))
+    files.write_json(path, gains_to_json(gains, L, joint_names, feedforward=feedforward, **extra))
     return str(path)
 
 
@@ -63,10 +63,10 @@ def gains_for(run, path) -> Gains:
     names), sampling time and feed-forward, or the run's own (config or default) gains without one."""
     if not path:
         return run.gains
-    return load_gains(path, run.model.n, run.rcfg.L, run.rcfg.feedforward, joint_names=run.model.body.joint_names)
+    return load_gains(path, run.model.n, run.rcfg.L, feedforward=run.rcfg.feedforward, joint_names=run.model.body.joint_names)
 
 
-def load_gains(path, n: int, L: float | None = None, feedforward: str | None = None, joint_names=None) -> Gains:
+def load_gains(path, n: int, L: float | None = None, *, feedforward: str | None = None, joint_names=None) -> Gains:
     """Read m̄, ζ, ω_n (n,) (and ``ff`` with a feed-forward) from a gains.json; ValueError naming
     the file and key on bad content, and when the file's feed-forward ('none' when it names
     none) is not the run's ``feedforward`` (None: take the file's) (FileNotFoundError when it is

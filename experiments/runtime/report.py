@@ -158,3 +158,52 @@ def report_text(rep: dict) -> str:
     if "hunting" in rep:
         lines.append(hunting_text(rep["hunting"]))
     return "\n".join(lines)
+
+
+def front_row(kind: str, pm_target: float, results: dict) -> dict:
+    """One point of the front from a tune's results.json: the nominal 3-D RMS and max error of the
+    tuned gains, the held-out p50/p95/p99 of the max error (largest axis) and the fraction under
+    2 mm, the smallest phase and gain margin met over the joints along the task; and the same of
+    the default gains ('defaults')."""
+    def point(tab, held, stab):
+        lm = (stab or {}).get("loop_margins", {}).get("min_along_task", {})
+        pms = [v["pm_deg"]["value"] for v in lm.values() if v.get("pm_deg")]
+        gms = [v["gm_db"]["value"] for v in lm.values() if v.get("gm_db")]
+        e = (tab or {}).get("errors_mm", {})
+        mx = held.get("max", {}).get("any", {}) if held else {}
+        return {"nominal_rms_3d_mm": e.get("rms_3d"), "nominal_max_mm": max(e["max"].values()) if e.get("max") else None,
+                "heldout_max_p50_mm": mx.get("median"), "heldout_max_p95_mm": mx.get("p95"),
+                "heldout_max_p99_mm": mx.get("p99"),
+                "heldout_under_2mm": held.get("frac_max_under_2mm") if held else None,
+                "heldout_diverged": held.get("diverged_fraction") if held else None,
+                "pm_met_deg": min(pms) if pms else None, "gm_met_db": min(gms) if gms else None}
+
+    held = results.get("heldout", {})
+    row = {"feedforward": kind, "pm_target_deg": pm_target,
+           **point(results.get("after"), held.get("after (tuned)"), results.get("stability", {}).get("after")),
+           "defaults": point(results.get("before"), held.get("before (Chang & Jung)"),
+                             results.get("stability", {}).get("before")),
+           "stopped": results.get("training", {}).get("stopped"), "iterations": results.get("training", {}).get("iterations")}
+    tuned = results.get("training", {})
+    row["gains"] = tuned.get("gains")
+    return row
+
+
+def front_table(rows: list) -> str:
+    def f(x, fmt=".3f"):
+        return "-" if x is None else format(x, fmt)
+
+    head = (f"{'feed-forward':<12} {'PM target':>9} | {'RMS 3-D':>8} {'max':>7} | {'held-out max p50':>16} {'p95':>7} "
+            f"{'p99':>7} {'<2mm':>5} | {'PM met':>7} {'GM met':>7}")
+    lines = [head, "-" * len(head)]
+    shown = set()
+    for r in rows:
+        for label, p in ((f"{r['pm_target_deg']:g}", r), ("defaults", r["defaults"])):
+            if label == "defaults" and r["feedforward"] in shown:
+                continue
+            lines.append(f"{r['feedforward']:<12} {label:>9} | {f(p['nominal_rms_3d_mm'], '.4f'):>8} "
+                         f"{f(p['nominal_max_mm']):>7} | {f(p['heldout_max_p50_mm']):>16} {f(p['heldout_max_p95_mm']):>7} "
+                         f"{f(p['heldout_max_p99_mm']):>7} {f(p['heldout_under_2mm'], '.2f'):>5} | "
+                         f"{f(p['pm_met_deg'], '.1f'):>7} {f(p['gm_met_db'], '.2f'):>7}")
+        shown.add(r["feedforward"])
+    return "\n".join(lines)

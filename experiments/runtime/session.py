@@ -18,6 +18,7 @@ import importlib
 import os
 import sys
 from pathlib import Path
+from typing import NamedTuple
 
 
 YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type="  # XLA:CPU's batched reductions off its YNN library (float32 ran slower there)
@@ -145,6 +146,43 @@ def started(command: str, args, *, float64=True, overrides: dict | None = None, 
         return
     with files.locked_out(args.out, command) as out:
         yield cfg, out
+
+
+class Prepared(NamedTuple):
+    """What ``prepare`` hands a command: the merged config, the locked output folder, the run
+    (``experiments.runtime.build.Run``, cut to ``--horizon``) and the gain set (``--gains``, else
+    the run's own)."""
+
+    cfg: dict
+    out: Path
+    run: object
+    gains: object
+
+
+@contextlib.contextmanager
+def prepare(command: str, args, *, cut: bool = True, **started_kw):
+    """``started`` (``started_kw`` passed on), then what the commands that run the task share: the
+    ``--horizon`` checked against the control period, the ``--gains`` file read and checked against
+    the arm before the inverse kinematics of the task (the first computation), the run built
+    (``build.build``) and cut to the horizon (``cut``; else left whole, for a caller that cuts
+    what it simulates itself). Yields a ``Prepared``; a bad input raises ``UserError``."""
+    from experiments.runtime import build, errors, gains_io
+
+    with started(command, args, **started_kw) as (cfg, out):
+        horizon = getattr(args, "horizon", None) or 0.0
+        if horizon:
+            errors.horizon_flag("--horizon", horizon, cfg["controller"]["L"])
+        model, gains = None, None
+        if getattr(args, "gains", None):
+            with errors.user_errors("--gains"):
+                model = build.make_model(cfg)
+                gains = gains_io.load_gains(args.gains, model.n, cfg["controller"]["L"],
+                                            feedforward=cfg["controller"]["feedforward"], joint_names=model.body.joint_names)
+        with errors.user_errors():
+            run = build.build(cfg, model=model)
+        if horizon and cut:
+            run = run._replace(ref=build.truncate(run.ref, horizon, run.rcfg.L))
+        yield Prepared(cfg, out, run, run.gains if gains is None else gains)
 
 
 def run_main(prog: str, main, argv: list[str]) -> int:

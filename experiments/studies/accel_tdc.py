@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 from experiments.runtime import errors, files
 
@@ -49,7 +48,7 @@ def chatter_ma(u):
     return np.sqrt(np.mean(du**2, axis=0))
 
 
-def oscillation(e, L: float, start: int, end: int, names, window_s: float = 1.0) -> dict | None:
+def oscillation(e, L: float, start: int, *, end: int, names, window_s: float = 1.0) -> dict | None:
     """Where the joint errors oscillate most: e (K, n) [rad or m] per period, over the periods
     start..end (the steady part, before any divergence). The RMS of the error increment
     e(k) − e(k−1) (a high-pass the slow tracking error barely passes) in consecutive windows of
@@ -84,45 +83,39 @@ def errors_mm(e) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments.studies.accel_tdc", description=__doc__.splitlines()[0])
-    ap.add_argument("--config", help="TOML config (default: the built-in arm and the paper's task)")
-    ap.add_argument("--gains", help="gains.json to use instead of the config's / default gains")
+    from experiments.runtime import flags
+
+    ap = argparse.ArgumentParser(prog="python -m experiments.studies.accel_tdc", description=__doc__.splitlines()[0],
+                                 parents=[flags.config(), flags.gains("use"), flags.out("out/accel_tdc"),
+                                          flags.horizon("simulate")])
     ap.add_argument("--m-bar-scale", type=float, default=1.0,
                     help="factor on m_bar of every joint, for both laws (default 1)")
-    ap.add_argument("--out", default="out/accel_tdc", help="output folder (default out/accel_tdc)")
     ap.add_argument("--cutoffs", type=_cutoffs, default=[10.0, 30.0, 100.0],
                     help="acceleration filter cut-offs [Hz], comma-separated (default 10,30,100)")
     ap.add_argument("--seed", type=int, default=0, help="PRNG seed of the encoder noise (default 0)")
-    ap.add_argument("--horizon", type=float, default=0.0,
-                    help="simulated seconds of the task (default 0: the whole task)")
     args = ap.parse_args(argv)
-    from experiments.runtime.session import started, study_prog
+    from experiments.runtime.session import prepare, study_prog
 
     errors.number_flag("--m-bar-scale", args.m_bar_scale, above=0.0)
     errors.int_flag("--seed", args.seed)
-    with started(study_prog("accel_tdc"), args) as (cfg, out):
-        errors.horizon_flag("--horizon", args.horizon, cfg["controller"]["L"])
-        return _run(args, cfg, out)
+    with prepare(study_prog("accel_tdc"), args, cut=False) as p:
+        return _run(args, p)
 
 
-def _run(args, cfg, out: Path) -> int:
+def _run(args, p) -> int:
     import dataclasses
 
     import jax
 
-    jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
     import numpy as np
 
-    from experiments.runtime import build, gains_io, report
+    from experiments.runtime import gains_io, report
     from hydrojax.analysis import metrics
     from hydrojax.rollout import rollout_jit
     from hydrojax.sensors import noise as plant_noise
 
-    with errors.user_errors():
-        run = build.build(cfg)
-    with errors.user_errors("--gains"):
-        gains = gains_io.gains_for(run, args.gains)
+    cfg, out, run, gains = p
     gains = gains._replace(m_bar=gains.m_bar * args.m_bar_scale)
     with errors.user_errors("--cutoffs"):
         variants = {"tdc (eq. 7)": dataclasses.replace(run.rcfg, controller="tdc")}
@@ -163,7 +156,7 @@ def _run(args, cfg, out: Path) -> int:
                 "errors_mm_steady": errors_mm(e[steady]) if steady.any() else None,
                 "chatter_mA": [float(x) for x in chatter_ma(np.asarray(traj.u)[: int(traj.diverged_at)])],
                 "oscillation": oscillation(np.asarray(traj.q - ref.q_d[1:]), run.rcfg.L, int(np.argmax(steady)),
-                                           int(traj.diverged_at) - 1, run.model.body.joint_names),
+                                           end=int(traj.diverged_at) - 1, names=run.model.body.joint_names),
                 "saturated_periods": res["saturated_periods"],
                 "diverged": res["diverged"],
                 "diverged_at_s": res["diverged_at_s"],

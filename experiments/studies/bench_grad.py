@@ -41,7 +41,7 @@ def _one(variant: str, seconds: float, repeat: int) -> dict:
     b = params.default_bounds(run.gains, 10.0)
     th0 = params.from_gains(run.gains, b)
     w = losses.LossWeights()
-    f = lambda th: losses.tracking_loss(run.model, params.to_gains(th, b), run.ref, rcfg, w)[0]
+    f = lambda th: losses.tracking_loss(run.model, params.to_gains(th, b), run.ref, cfg=rcfg, weights=w)[0]
     vg = jax.value_and_grad(f) if mode == "rev" else jax.jacfwd(lambda t: (lambda l: (l, l))(f(t)), has_aux=True)
     _, fw = compile_and_time(f, (th0,), repeat)
     rss_fwd = peak_rss_mb()
@@ -56,11 +56,13 @@ def _one(variant: str, seconds: float, repeat: int) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments.studies.bench_grad", description=__doc__.splitlines()[0])
+    from experiments.runtime import flags
+
+    ap = argparse.ArgumentParser(prog="python -m experiments.studies.bench_grad", description=__doc__.splitlines()[0],
+                                 parents=[flags.out("out/bench_grad.json")])
     ap.add_argument("--seconds", type=float, default=72.0, help="[s] swept time (the full circle: 72)")
     ap.add_argument("--variants", default="rev0,rev1000,fwd1000", help="comma list of rev<S>/fwd<S>, S = segment (0: none)")
     ap.add_argument("--repeat", type=int, default=2)
-    ap.add_argument("--out", default="out/bench_grad.json")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:

@@ -59,12 +59,11 @@ import argparse
 import dataclasses
 import sys
 import time
-from pathlib import Path
 
 from experiments.runtime import errors, files
 
 
-def explain(rho: float, diverged: bool, diverged_at_s, max_mm: float, growth: float | None = None,
+def explain(rho: float, diverged: bool, diverged_at_s, *, max_mm: float, growth: float | None = None,
             rough: bool = True) -> str:
     """The reason of a disagreement with the divergence truth, from the growth test's evidence."""
     g = "" if growth is None else f"; the pulse response grew x{growth:.3g}"
@@ -84,7 +83,7 @@ def explain(rho: float, diverged: bool, diverged_at_s, max_mm: float, growth: fl
     return "agree"
 
 
-def growth_ratios(models, axes, gains, q_d, rcfg, keys, k_pulse: int, counts: float, noise: bool, chunk: int = 32):
+def growth_ratios(models, axes, gains, *, q_d, rcfg, keys, k_pulse: int, counts: float, noise: bool, chunk: int = 32):
     """(N,) growth ratio of a reference pulse per sampled plant, (N,) own-oscillation ratio, (N,)
     the pulse difference's RMS over the last 5 s [counts] and (N,) diverged: two rollouts of each plant over q_d (K+1, n), the second with ``counts``
     encoder counts added to every joint's reference at period ``k_pulse``; the growth ratio is the
@@ -131,7 +130,7 @@ VISIBLE_COUNTS = 1.0  # [counts] the pulse difference over the last 5 s that an 
 OWN_GROWTH = 2.0  # [-] own-oscillation ratio (``growth_ratios``) that reads as a growing loop mode
 
 
-def window_modes(models, axes, gains, q_d, rcfg, plants, n_points: int, joint_names) -> dict:
+def window_modes(models, axes, gains, *, q_d, rcfg, plants, n_points: int, joint_names) -> dict:
     """plant index → the dominant mode (``hydrojax.analysis.stability.dominant_mode``: frequency, the loop
     states that carry it) at the worst of ``n_points`` operating points of q_d, for each of
     ``plants``: which state crosses 1 where the certificate says unstable."""
@@ -144,9 +143,9 @@ def window_modes(models, axes, gains, q_d, rcfg, plants, n_points: int, joint_na
     out = {}
     for i in plants:
         m = plant_at(models, axes, i)
-        ops = stability.operating_points(m, q_d, rcfg, n_points)
+        ops = stability.operating_points(m, q_d, rcfg, n_points=n_points)
         w = int(np.argmax(np.asarray(stability._radii_jit(m, gains, rcfg, ops))))
-        mode = stability.dominant_mode(m, gains, rcfg, jax.tree.map(lambda x: x[w], ops), joint_names)
+        mode = stability.dominant_mode(m, gains, rcfg, op=jax.tree.map(lambda x: x[w], ops), joint_names=joint_names)
         out[int(i)] = {"frequency_hz": mode["frequency_hz"], "modulus": mode["modulus"], "states": mode["states"]}
     return out
 
@@ -154,7 +153,7 @@ def window_modes(models, axes, gains, q_d, rcfg, plants, n_points: int, joint_na
 HUNTING_POINTS = 2  # operating points of the stretch for the hunting verdict (the cycles hardly change along it)
 
 
-def plants_hunting(models, axes, gains, q_d, rcfg, n_points: int = HUNTING_POINTS):
+def plants_hunting(models, axes, gains, *, q_d, rcfg, n_points: int = HUNTING_POINTS):
     """(N, n) the predicted valve cycle of each plant's joints [counts] (the largest over
     ``n_points`` operating points of q_d; 0 where the joint does not hunt):
     ``hydrojax.analysis.hunting.hunting`` with the plant flags of ``rcfg``."""
@@ -166,7 +165,7 @@ def plants_hunting(models, axes, gains, q_d, rcfg, n_points: int = HUNTING_POINT
     out = np.zeros((n_plants(models, axes), q_d.shape[-1]))
     for i in range(out.shape[0]):
         m = plant_at(models, axes, i)
-        ops = stability.operating_points(m, q_d, rcfg, n_points)
+        ops = stability.operating_points(m, q_d, rcfg, n_points=n_points)
         out[i] = [0.0 if c is None else c["amplitude_counts"] for c in hunting.hunting(m, gains, rcfg, ops).values()]
     return out
 
@@ -185,8 +184,11 @@ def _matrix(unstable, truth):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments.studies.certificate", description=__doc__.splitlines()[0])
-    ap.add_argument("--config", help="TOML config (default: built-in arm, paper's task, default uncertainty)")
+    from experiments.runtime import flags
+
+    ap = argparse.ArgumentParser(prog="python -m experiments.studies.certificate", description=__doc__.splitlines()[0],
+                                 parents=[flags.config("TOML config (default: built-in arm, paper's task, default uncertainty)"),
+                                          flags.out("out/certificate")])
     ap.add_argument("--n", type=int, default=256, help="sampled plants (default 256)")
     ap.add_argument("--seed", type=int, default=11)
     ap.add_argument("--gains", help="gains.json whose m_bar the factors scale (default: the config's gains)")
@@ -197,9 +199,8 @@ def main(argv=None) -> int:
     ap.add_argument("--pulse", type=float, default=20.0, help="pulse height in encoder counts (default 20)")
     ap.add_argument("--points", type=int, default=32, help="operating points per plant")
     ap.add_argument("--horizon", type=float, default=0.0, help="[s] simulated part of the task (0: all)")
-    ap.add_argument("--out", default="out/certificate")
     args = ap.parse_args(argv)
-    from experiments.runtime.session import started, study_prog
+    from experiments.runtime.session import prepare, study_prog
 
     errors.positive_int("--n", args.n)
     errors.int_flag("--points", args.points, least=2, most=100_000)
@@ -209,32 +210,27 @@ def main(argv=None) -> int:
     errors.number_flag("--at", args.at, above=0.0)
     errors.number_flag("--window", args.window, least=10.0)
     errors.number_flag("--pulse", args.pulse, above=0.0)
-    with started(study_prog("certificate"), args) as (cfg, outdir):
-        errors.horizon_flag("--horizon", args.horizon, cfg["controller"]["L"])
-        return _run(args, cfg, outdir)
+    with prepare(study_prog("certificate"), args, cut=False) as p:
+        return _run(args, p)
 
 
-def _run(args, cfg, outdir: Path) -> int:
+def _run(args, p) -> int:
     import jax
 
-    jax.config.update("jax_enable_x64", True)
     import numpy as np
 
-    from experiments.runtime import build, gains_io
+    from experiments.runtime import build
     from tuning import montecarlo as mc
     from tuning import plants
 
-    with errors.user_errors():
-        run = build.build(cfg)
-    with errors.user_errors("--gains"):
-        base = gains_io.gains_for(run, args.gains)
+    cfg, outdir, run, base = p
     spec, rcfg = build.montecarlo_setup(run, cfg)
     q_d, p_d = run.ref.q_d, run.ref.p_d
     if args.horizon > 0:
         K = min(q_d.shape[0] - 1, int(round(args.horizon / rcfg.L)))
         q_d, p_d = q_d[: K + 1], p_d[: K + 1]
     key = jax.random.PRNGKey(args.seed)
-    _, models, axes, keys = plants.sample(run.model, spec, key, args.n)
+    _, models, axes, keys = plants.sample(run.model, spec, key, N=args.n)
     k_pulse = int(round(args.at / rcfg.L))
     K_g = k_pulse + int(round(args.window / rcfg.L))
     if K_g > q_d.shape[0] - 1:
@@ -252,7 +248,7 @@ def _run(args, cfg, outdir: Path) -> int:
         g = base._replace(m_bar=base.m_bar * f)
         t0 = time.perf_counter()
         rho = mc.plants_rho_max(models, axes, g, q_d, rcfg, args.points)
-        rho_w, rate_w = mc.plants_rho_and_rate(models, axes, g, q_d[k_pulse:K_g + 1], rcfg, args.points)
+        rho_w, rate_w = mc.plants_rho_and_rate(models, axes, g, q_d=q_d[k_pulse:K_g + 1], cfg=rcfg, n_points=args.points)
         nonfinite = np.flatnonzero(~(np.isfinite(rho) & np.isfinite(rho_w) & np.isfinite(rate_w)))
         if nonfinite.size:  # no verdict there: counted unstable (ρ = inf), never silently stable
             print(f"m_bar x{f:g}: the linearised loop is not finite for plants {nonfinite.tolist()}: counted unstable",
@@ -260,7 +256,7 @@ def _run(args, cfg, outdir: Path) -> int:
             rho, rho_w, rate_w = (np.where(np.isfinite(x), x, np.inf) for x in (rho, rho_w, rate_w))
         t_cert = time.perf_counter() - t0
         t0 = time.perf_counter()
-        cycles = (plants_hunting(models, axes, g, q_d[k_pulse:K_g + 1], rcfg)
+        cycles = (plants_hunting(models, axes, g, q_d=q_d[k_pulse:K_g + 1], rcfg=rcfg)
                   if valve_nl else np.zeros((args.n, run.model.n)))
         hunts = cycles.max(axis=1)
         t_hunt = time.perf_counter() - t0
@@ -268,14 +264,14 @@ def _run(args, cfg, outdir: Path) -> int:
         sim = mc.evaluate(models, axes, g, q_d, p_d, rcfg, keys, chunk=64, noise=noise)
         t_sim = time.perf_counter() - t0
         t0 = time.perf_counter()
-        growth, own, late, g_div = growth_ratios(models, axes, g, q_d[:K_g + 1], rcfg, keys, k_pulse, args.pulse, noise)
+        growth, own, late, g_div = growth_ratios(models, axes, g, q_d=q_d[:K_g + 1], rcfg=rcfg, keys=keys, k_pulse=k_pulse, counts=args.pulse, noise=noise)
         t_growth = time.perf_counter() - t0
         div = np.asarray(sim["diverged"], bool)
         grows = (growth >= 1.0) | g_div | ~np.isfinite(growth)
         visible = grows & ((late >= VISIBLE_COUNTS) | ~np.isfinite(late))
         oscillates = grows | (own >= OWN_GROWTH) | ~np.isfinite(own)
-        modes = window_modes(models, axes, g, q_d[k_pulse:K_g + 1], rcfg, np.flatnonzero(rho_w >= 1.0), args.points,
-                             run.model.body.joint_names)
+        modes = window_modes(models, axes, g, q_d=q_d[k_pulse:K_g + 1], rcfg=rcfg, plants=np.flatnonzero(rho_w >= 1.0), n_points=args.points,
+                             joint_names=run.model.body.joint_names)
         m = {"divergence": _matrix(rho >= 1.0, div), "growth": _matrix(rho_w >= 1.0, grows),
              "visible": _matrix(rho_w >= 1.0, visible), "oscillation": _matrix(rho_w >= 1.0, oscillates)}
         # the plants whose worst mode the 5 s comparisons can resolve: |ln ρ| >= L / 5 s, an
@@ -302,7 +298,7 @@ def _run(args, cfg, outdir: Path) -> int:
             mx = float(np.nanmax(sim["max"][i])) if not div[i] else float("nan")
             dis["divergence"].append({"plant": int(i), "rho": float(rho[i]), "diverged": bool(div[i]), "diverged_at_s": at,
                                       "max_error_mm": None if div[i] else mx, "growth": float(growth[i]),
-                                      "reason": explain(float(rho[i]), bool(div[i]), at, mx, float(growth[i]), rough)})
+                                      "reason": explain(float(rho[i]), bool(div[i]), at, max_mm=mx, growth=float(growth[i]), rough=rough)})
         for i in np.flatnonzero((rho_w >= 1.0) != grows):
             if abs(rho_w[i] - 1.0) < 2e-5:
                 why = "marginal: |ρ − 1| < 2e-5, an e-folding time over 50 s, far longer than the test window"

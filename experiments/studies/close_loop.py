@@ -72,7 +72,7 @@ MAX_PLANTS = 10_000
 STATS = tuple((s, a) for s in ("rms", "max") for a in "xyz") + (("rms_3d", None),)  # the Table-1 entries
 
 
-def hidden_plants(model, mc: dict, seed: int, N: int):
+def hidden_plants(model, mc: dict, seed: int, *, N: int):
     """(N hidden ``Model``s, their sampled factors: per plant name → number or (n,) list): plants
     0..N−1 of the Monte Carlo sample of ``seed`` over ``mc['params']`` (plant i does not depend on
     N beyond i)."""
@@ -82,7 +82,7 @@ def hidden_plants(model, mc: dict, seed: int, N: int):
 
     spec = plants.parse_spec(mc["params"])
     key = jax.random.PRNGKey(seed)
-    draws, models, axes, _ = plants.sample(model, spec, key, N)
+    draws, models, axes, _ = plants.sample(model, spec, key, N=N)
     factors = {k: v.tolist() for k, v in draws.items()}
     return ([canonical(plants.plant_at(models, axes, i)) for i in range(N)],
             [{k: v[i] for k, v in factors.items()} for i in range(N)])
@@ -134,7 +134,7 @@ def make_tuner(model0, ref, rcfg, gains0, cfg: dict, iterations: int, horizon: s
     return tune, objective.nominal_loss(model0, ref, rcfg, bounds, weights, **kw)[1]
 
 
-def logged_run(hidden, gains, ref, rcfg, key, path, pressures: bool, pressure_noise: float, rng_seed):
+def logged_run(hidden, gains, ref, *, rcfg, key, path, pressures: bool, pressure_noise: float, rng_seed):
     """One run of ``gains`` on ``hidden`` along ``ref`` with ``rcfg``, logged as a controller
     logs it (``hydrojax.io.runlog``): positions as the encoder saw them (noise from ``key``), valve
     currents, and with ``pressures`` the load pressures plus ``pressure_noise`` [Pa] of Gaussian
@@ -151,7 +151,7 @@ def logged_run(hidden, gains, ref, rcfg, key, path, pressures: bool, pressure_no
     noise = plant_noise(key, K, hidden.nl.encoder_noise)
     traj = rollout_jit(hidden, gains, ref.q_d, rcfg, noise)
     P0 = plant.rest_state(hidden, ref.q_d[0], rcfg.plant)[0].P_L
-    t, q, u, P = runlog.log_from_rollout(ref.t, ref.q_d[0], P0, traj, noise=noise, pressures=pressures)
+    t, q, u, P = runlog.log_from_rollout(ref.t, ref.q_d[0], P0, traj=traj, noise=noise, pressures=pressures)
     if P is not None:
         P = P + pressure_noise * np.random.default_rng(rng_seed).standard_normal(P.shape)
     return runlog.read_log(runlog.write_log(path, t, q, u, P), n=hidden.n)
@@ -261,15 +261,16 @@ def experiment_reference(run, cfg: dict, args):
     task.q_nominal, --log-horizon seconds, the defaults of ``hydrojax excite``) on the nominal arm."""
     from tuning import excite
     from experiments.runtime import build
+    from hydrojax.analysis.operating import with_model_basis
     from hydrojax.joint_path import JointTask, make_joint_reference
 
     _, q_c = build.make_task(cfg, run.model.n)
-    t, q_d, _, _, _ = excite.design(run.model, q_c, run.rcfg.L, args.log_horizon)
-    return build.with_feedforward(run.model, make_joint_reference(run.model, JointTask(t=t, q=q_d, source="designed "
+    t, q_d, _, _, _ = excite.design(run.model, q_c, run.rcfg.L, duration=args.log_horizon)
+    return with_model_basis(run.model, make_joint_reference(run.model, JointTask(t=t, q=q_d, source="designed "
                                                                                 "excitation"), run.rcfg.L), run.rcfg)
 
 
-def identify_plant(args, run, rcfg_h, hid, key, i, out, ref_log):
+def identify_plant(args, run, rcfg_h, *, hid, key, i, out, ref_log):
     """Plant ``hid``'s logged run of ``ref_log`` and its identification (``tuning.identify`` of
     ``NAMES``), the truth and the z-score of each row added: (result, wall times)."""
     import math
@@ -279,13 +280,13 @@ def identify_plant(args, run, rcfg_h, hid, key, i, out, ref_log):
 
     w = {}
     t0 = time.perf_counter()
-    log = logged_run(hid, run.gains, ref_log, rcfg_h, key, out / f"hidden_run_{i}.csv",
-                     not args.no_pressures, args.pressure_noise, [args.seed, i])
+    log = logged_run(hid, run.gains, ref_log, rcfg=rcfg_h, key=key, path=out / f"hidden_run_{i}.csv",
+                     pressures=not args.no_pressures, pressure_noise=args.pressure_noise, rng_seed=[args.seed, i])
     w["log"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     try:
-        res = idf.identify(run.model, rcfg_h.plant, [log], NAMES,
-                           idf.IdentConfig(window=args.window, max_windows=args.max_windows,
+        res = idf.identify(run.model, rcfg_h.plant, [log], names=NAMES,
+                           cfg=idf.IdentConfig(window=args.window, max_windows=args.max_windows,
                                            iterations=args.ident_iterations),
                            progress=lambda line: print("  " + line, flush=True))
     except ValueError as err:  # a log too short for one window, a bad window: one line, exit 2
@@ -301,7 +302,7 @@ def identify_plant(args, run, rcfg_h, hid, key, i, out, ref_log):
     return res, w
 
 
-def guard_on_posterior(model_id, res, gains0, gains1, ref, rcfg, draws: int, seed: int, cert_rcfg=None):
+def guard_on_posterior(model_id, res, gains0, *, gains1, ref, rcfg, draws: int, seed: int, cert_rcfg=None):
     """(accept, why) of ``tuning.posterior.guard`` for the gains ``gains1`` tuned on the identified
     plant ``model_id`` against the start gains ``gains0``: the certificate of ``gains1`` on
     ``model_id`` (``hydrojax.analysis.stability.analyse``) and both gain sets on ``draws`` plants from the
@@ -373,7 +374,7 @@ def _coverage_study(args, out, run, rcfg_h, hidden, ref_log, doc, write, stop, w
         key = jax.random.fold_in(jax.random.PRNGKey(args.seed), i)
         try:
             with interrupt.abortable():
-                res, w = identify_plant(args, run, rcfg_h, hid, jax.random.fold_in(key, 1), i, out, ref_log)
+                res, w = identify_plant(args, run, rcfg_h, hid=hid, key=jax.random.fold_in(key, 1), i=i, out=out, ref_log=ref_log)
         except KeyboardInterrupt:
             return stop("the logged run or the identification", i)
         summ = identification_summary(res.table)
@@ -392,8 +393,10 @@ def _coverage_study(args, out, run, rcfg_h, hidden, ref_log, doc, write, stop, w
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments.studies.close_loop", description=__doc__.splitlines()[0])
-    ap.add_argument("--config", help="TOML config (default: built-in arm, the paper's circle, default [montecarlo])")
+    from experiments.runtime import flags
+
+    ap = argparse.ArgumentParser(prog="python -m experiments.studies.close_loop", description=__doc__.splitlines()[0],
+                                 parents=[flags.config("TOML config (default: built-in arm, the paper's circle, default [montecarlo])"), flags.out("out/close_loop")])
     ap.add_argument("--plants", type=int, default=8, help="hidden plants")
     ap.add_argument("--seed", type=int, default=SEED, help="Monte Carlo seed of the hidden plants")
     ap.add_argument("--log-horizon", type=float, default=8.0, help="[s] length of each logged run (default 8)")
@@ -416,7 +419,6 @@ def main(argv=None) -> int:
                     help="identify only (no tuning, no evaluation): the coverage of the 95 %% intervals")
     ap.add_argument("--oracle", action="store_true", help="also tune on each hidden plant itself")
     ap.add_argument("--no-figure", action="store_true", help="no close_loop.png")
-    ap.add_argument("--out", default="out/close_loop")
     args = ap.parse_args(argv)
     from experiments.runtime.session import started, study_prog
 
@@ -446,7 +448,7 @@ def _run(args, cfg, out: Path) -> int:
         run = run._replace(ref=build.truncate(run.ref, args.horizon, run.rcfg.L))
     rcfg_h = build.study_rcfg(run.rcfg, cfg)
     with errors.user_errors():
-        hidden, factors = hidden_plants(run.model, cfg["montecarlo"], args.seed, args.plants)
+        hidden, factors = hidden_plants(run.model, cfg["montecarlo"], args.seed, N=args.plants)
     print(f"{args.plants} hidden plants: Monte Carlo draws of seed {args.seed}, plant options {rcfg_h.plant}; "
           f"task {float(run.ref.t[-1]):.1f} s, logged runs {args.log_horizon:g} s", flush=True)
     with interrupt.watching():
@@ -523,7 +525,7 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
         key = jax.random.fold_in(jax.random.PRNGKey(args.seed), i)
         try:
             with interrupt.abortable():  # logging, identification and evaluation: a Ctrl-C drops the plant
-                res, w = identify_plant(args, run, rcfg_h, hid, jax.random.fold_in(key, 1), i, out, ref_log)
+                res, w = identify_plant(args, run, rcfg_h, hid=hid, key=jax.random.fold_in(key, 1), i=i, out=out, ref_log=ref_log)
         except KeyboardInterrupt:
             return stop("the logged run or the identification", i)
         summ = identification_summary(res.table)
@@ -555,8 +557,8 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
             t0 = time.perf_counter()
             try:
                 with interrupt.abortable():
-                    ok, why = guard_on_posterior(model_id, res, run.gains, tuned[IDENTIFIED][0], run.ref, rcfg_h,
-                                                 args.guard_draws, args.seed + i, run.rcfg)
+                    ok, why = guard_on_posterior(model_id, res, run.gains, gains1=tuned[IDENTIFIED][0], ref=run.ref, rcfg=rcfg_h,
+                                                 draws=args.guard_draws, seed=args.seed + i, cert_rcfg=run.rcfg)
             except KeyboardInterrupt:
                 return stop(f"the guard on plant {i}", i)
             w["guard"] = time.perf_counter() - t0

@@ -22,12 +22,14 @@ from experiments.runtime import errors, files
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments.studies.compare_optimisers", description=__doc__.splitlines()[0])
+    from experiments.runtime import flags
+
+    ap = argparse.ArgumentParser(prog="python -m experiments.studies.compare_optimisers", description=__doc__.splitlines()[0],
+                                 parents=[flags.out("out/compare_optimisers")])
     ap.add_argument("--seconds", type=float, default=0.0, help="[s] simulated horizon (0: the whole circle)")
     ap.add_argument("--budget", type=float, default=120.0, help="[s] wall time per method, after compilation")
     ap.add_argument("--lam", type=int, default=8, help="population per generation (vmapped)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default="out/compare_optimisers")
     args = ap.parse_args(argv)
     from experiments.runtime.session import started, study_prog
 
@@ -42,7 +44,6 @@ def main(argv=None) -> int:
 def _run(args, d: Path) -> int:
     import jax
 
-    jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
     import numpy as np
 
@@ -67,7 +68,7 @@ def _run(args, d: Path) -> int:
     # the loss `hydrojax tune` trains on: the exact encoder (through the quantiser it is a staircase)
     rcfg = dataclasses.replace(run.rcfg, segment=tc["segment"] if K > tc["segment"] else 0,
                                plant=losses.training_plant(run.rcfg.plant))
-    loss_th = lambda th: losses.tracking_loss(run.model, params.to_gains(th, bounds), run.ref, rcfg, w)  # noqa: E731
+    loss_th = lambda th: losses.tracking_loss(run.model, params.to_gains(th, bounds), run.ref, cfg=rcfg, weights=w)  # noqa: E731
     loss_x = lambda x: loss_th(params.unflatten(x, n))[0]  # noqa: E731
     th0 = params.from_gains(run.gains, bounds)
     x0 = np.asarray(params.flatten(th0))

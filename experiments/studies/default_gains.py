@@ -28,13 +28,15 @@ from experiments.runtime import errors, files
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments.studies.default_gains", description=__doc__.splitlines()[0])
+    from experiments.runtime import flags
+
+    ap = argparse.ArgumentParser(prog="python -m experiments.studies.default_gains", description=__doc__.splitlines()[0],
+                                 parents=[flags.out("out/default_gains")])
     ap.add_argument("--zeta", type=float, default=1.0)
     ap.add_argument("--omega-n", type=float, default=20.0, help="[rad/s]")
     ap.add_argument("--start", type=float, default=1e-4, help="first m̄ [mA/(rad/s²)]")
     ap.add_argument("--chatter", type=float, default=0.05, help="RMS current increment [mA] that counts as chatter")
     ap.add_argument("--window", type=float, default=73.0, help="[s] simulated window of the circle (default: all of it)")
-    ap.add_argument("--out", default="out/default_gains")
     args = ap.parse_args(argv)
     from experiments.runtime.session import started, study_prog
 
@@ -48,9 +50,7 @@ def main(argv=None) -> int:
 
 
 def _run(args, outdir) -> int:
-    import jax
 
-    jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
     import numpy as np
 
@@ -64,7 +64,7 @@ def _run(args, outdir) -> int:
     cfg = config.load(overrides={"task": {"revolutions": revolutions_for(args.window)}})
     run = build.build(cfg)
     n = run.model.n
-    ops = stability.operating_points(run.model, run.ref.q_d, run.rcfg, 32)
+    ops = stability.operating_points(run.model, run.ref.q_d, run.rcfg, n_points=32)
 
     def chatter(m_bar):
         g = Gains(m_bar=jnp.asarray(m_bar), zeta=jnp.full(n, args.zeta), omega_n=jnp.full(n, args.omega_n))

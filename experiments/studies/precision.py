@@ -90,7 +90,7 @@ def _batch(run, B: int, flags: dict):
     from tuning import plants
 
     spec = plants.parse_spec({})
-    _, models, axes, keys = plants.sample(run.model, spec, jax.random.PRNGKey(0), B, noise_key=jax.random.PRNGKey(1))
+    _, models, axes, keys = plants.sample(run.model, spec, jax.random.PRNGKey(0), N=B, noise_key=jax.random.PRNGKey(1))
     rcfg = dataclasses.replace(run.rcfg, plant=dataclasses.replace(run.rcfg.plant, **flags))
     return models, axes, keys, rcfg
 
@@ -194,15 +194,15 @@ def text(res: dict) -> str:
 
 
 def main(argv=None) -> int:
-    from experiments.runtime import errors, files
+    from experiments.runtime import errors, files, flags
 
-    ap = argparse.ArgumentParser(prog="python -m experiments.studies.precision", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m experiments.studies.precision", description=__doc__.splitlines()[0],
+                                 parents=[flags.out("out/precision")])
     ap.add_argument("--horizon", type=float, default=0.0, help="[s] of the circle (default 0: the whole task)")
     ap.add_argument("--plants", type=int, default=16, help="sampled plants (default 16; 0: none)")
     ap.add_argument("--speed-plants", type=int, default=32, help="plants of the speed batch (default 32; 0: no speed part)")
     ap.add_argument("--speed-periods", type=int, default=2000, help="periods of the speed batch (default 2000)")
     ap.add_argument("--rounds", type=int, default=5, help="timed rounds per dtype (default 5)")
-    ap.add_argument("--out", default="out/precision", help="output folder (default out/precision)")
     args = ap.parse_args(argv)
     from experiments.runtime.session import YNN_FLAG, set_xla_flags, started, study_prog
 

@@ -63,8 +63,8 @@ def child_objective(config: str | None, repeat: int) -> dict:
     weights = config_mod.make(cfg, "tuning.weights")
     loss_fn, horizon = objective.nominal_loss(run.model, run.ref, run.rcfg, bounds, weights, **build.horizon(tcfg))
     spec, mrcfg = build.montecarlo_setup(run, cfg)
-    parts, _ = objective.robust_terms(run.model, run.ref, run.rcfg, run.gains, bounds, weights, loss_fn, spec, mrcfg,
-                                      config_mod.make(cfg, "tuning.robust"), tcfg["skip_s"])
+    parts, _ = objective.robust_terms(run.model, run.ref, run.rcfg, gains0=run.gains, bounds=bounds, weights=weights, nominal=loss_fn, uncertainty=spec, plant_rcfg=mrcfg,
+                                      rc=config_mod.make(cfg, "tuning.robust"), skip_s=tcfg["skip_s"])
     fn, _ = grad.value_and_grad_parts(parts, robust.combine, opt_cfg.mode)
     theta0 = params.from_gains(run.gains, bounds)
     setup_s = time.perf_counter() - t0
@@ -132,7 +132,10 @@ def _figures(kind: str, r: dict) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments.studies.runtimes", description=__doc__.splitlines()[0])
+    from experiments.runtime import flags
+
+    ap = argparse.ArgumentParser(prog="python -m experiments.studies.runtimes", description=__doc__.splitlines()[0],
+                                 parents=[flags.config("the tune config of the objective child (default: the defaults)"), flags.out("out/runtimes")])
     ap.add_argument("--python", action="append", default=None,
                     help="an interpreter (twice: A and B; default: this one alone)")
     ap.add_argument("--flags", action="append", default=[], help="PYTHON=XLA_FLAGS for one interpreter")
@@ -142,8 +145,6 @@ def main(argv=None) -> int:
     ap.add_argument("--segment", type=int, default=0, help="checkpoint segment of the value+grad (the tune's default: 0)")
     ap.add_argument("--batches", default="256,2048", help="Monte Carlo batches (250 periods each)")
     ap.add_argument("--parts", default="single,mc64,mc32,objective", help="which children, in this order")
-    ap.add_argument("--config", default=None, help="the tune config of the objective child (default: the defaults)")
-    ap.add_argument("--out", default="out/runtimes")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child == "objective":

@@ -73,7 +73,7 @@ def valve_describing_function(model: Model, opts, bias, amplitudes):
         u = bias[None, :] + a * s[:, None]  # (3M, n)
 
         def step(hys, uk):
-            x_cmd, hys = plant.valve_input(model, opts, uk, hys)
+            x_cmd, hys = plant.valve_input(model, opts, uk, hys=hys)
             return hys, x_cmd / model.hyd.K_v
 
         _, y = jax.lax.scan(step, plant.valve_memory(opts, bias), u)
@@ -170,7 +170,7 @@ def hunting(model: Model, gains, cfg: RolloutConfig, ops, joint_names=None, ampl
 __all__ = ["play_describing_function", "valve_describing_function", "hunting"]
 
 
-def task_hunting(model, gains, cfg, q_d, n_points: int) -> dict:
+def task_hunting(model, gains, cfg, *, q_d, n_points: int) -> dict:
     """``hunting`` of a gain set along the joint references q_d (K+1, n) with the valve's play and
     dead zone on (the arm's ``nl.hysteresis``, ``nl.threshold``, ``nl.dead_zone``), whatever
     ``cfg.plant`` says: the cycles a real valve would hunt in, at ``n_points`` operating points.
@@ -182,7 +182,7 @@ def task_hunting(model, gains, cfg, q_d, n_points: int) -> dict:
     from hydrojax.analysis.operating import operating_points
 
     cfg = dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, hysteresis=True, dead_zone=True))
-    ops = operating_points(model, q_d, cfg, n_points)
+    ops = operating_points(model, q_d, cfg, n_points=n_points)
     nl = model.nl
     return {"valve": {"hysteresis_mA": np.asarray(nl.hysteresis).tolist(), "threshold_mA": np.asarray(nl.threshold).tolist(),
                       "dead_zone_mA": np.asarray(nl.dead_zone).tolist()},

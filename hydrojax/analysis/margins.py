@@ -130,7 +130,7 @@ def _refine(loop, L, x_lo, x_hi, h_lo, h_hi, joint, fn, steps: int = NEWTON):
     return newton(x)[0]  # value x (converged), derivative −∂h/∂θ / ∂h/∂x: the implicit function's
 
 
-def crossovers(loop: InputLoop, f_hz, L, max_crossovers: int = MAX_CROSSOVERS) -> Crossovers:
+def crossovers(loop: InputLoop, f_hz, L, *, max_crossovers: int = MAX_CROSSOVERS) -> Crossovers:
     """``Crossovers`` of the n loop-at-a-time loops of one ``InputLoop`` on the grid f_hz (F,)
     [Hz] (ending at the Nyquist frequency, ``frequency_grid``): brackets from the grid, refined by
     Newton's method (``NEWTON`` steps); differentiable in the loop's matrices."""
@@ -219,18 +219,18 @@ class PointMargins(NamedTuple):
     x: Crossovers  # the loop-at-a-time crossovers
 
 
-def point_margins(loop: InputLoop, f_hz, L, max_crossovers: int = MAX_CROSSOVERS) -> PointMargins:
+def point_margins(loop: InputLoop, f_hz, L, *, max_crossovers: int = MAX_CROSSOVERS) -> PointMargins:
     """``PointMargins`` of one ``InputLoop`` on the grid f_hz (F,) [Hz]."""
     f = jnp.asarray(f_hz, loop.A.dtype)
     peaks, peaks_f = _golden_peaks(loop, f, L, _peak_values(loop, f, L))
     rho = jnp.max(jnp.abs(jnp.linalg.eigvals(closed_loop(loop))))
-    return PointMargins(rho, peaks, peaks_f, crossovers(loop, f, L, max_crossovers))
+    return PointMargins(rho, peaks, peaks_f, crossovers(loop, f, L, max_crossovers=max_crossovers))
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "max_crossovers"))
 def _points_jit(model, gains, cfg, ops, f_hz, max_crossovers):
     loops = input_loops(model, gains, cfg, ops)
-    return jax.lax.map(lambda lp: point_margins(lp, f_hz, cfg.L, max_crossovers), loops)
+    return jax.lax.map(lambda lp: point_margins(lp, f_hz, cfg.L, max_crossovers=max_crossovers), loops)
 
 
 def _none(x):
@@ -291,7 +291,7 @@ def loop_margins(model: Model, gains: Gains, cfg: RolloutConfig, ops: stability.
 
 @functools.partial(jax.jit, static_argnames=("max_crossovers",))
 def _loops_jit(loops, f_hz, L, max_crossovers):
-    return jax.lax.map(lambda lp: point_margins(lp, f_hz, L, max_crossovers), loops)
+    return jax.lax.map(lambda lp: point_margins(lp, f_hz, L, max_crossovers=max_crossovers), loops)
 
 
 def report(loops: InputLoop, L: float, f_hz=None, joint_names=None, max_crossovers: int = MAX_CROSSOVERS) -> dict:
@@ -372,7 +372,7 @@ __all__ = ["InputLoop", "from_blocks", "balanced", "input_loop", "input_loops", 
            "phase_margins_smooth", "gain_margins_smooth", "phase_and_gain_margins_smooth", "F_MIN", "PER_DECADE", "MAX_CROSSOVERS"]
 
 
-def task_margins(model: Model, gains: Gains, cfg: RolloutConfig, q_d, n_points: int) -> dict:
+def task_margins(model: Model, gains: Gains, cfg: RolloutConfig, *, q_d, n_points: int) -> dict:
     """``loop_margins`` of a gain set at ``n_points`` operating points of the joint references q_d
     (K+1, n) (those of ``hydrojax.analysis.stability.analyse``), with the points' times [s] added
     (``t_s``, and the worst point's) and the wall time [s] (compile included); {"error": why} when
@@ -382,7 +382,7 @@ def task_margins(model: Model, gains: Gains, cfg: RolloutConfig, q_d, n_points: 
     from hydrojax.analysis.operating import operating_points, point_indices
 
     idx = point_indices(q_d.shape[0] - 1, n_points)
-    ops = operating_points(model, q_d, cfg, n_points)
+    ops = operating_points(model, q_d, cfg, n_points=n_points)
     t0 = time.perf_counter()
     try:
         rep = loop_margins(model, gains, cfg, ops, joint_names=model.body.joint_names)

@@ -113,7 +113,7 @@ def cycle_threshold(model):
     return CYCLE_COUNTS * jnp.maximum(res, 1e-5)
 
 
-def cycle_update(c: CycleStats, k, e, K: int, L: float, threshold) -> CycleStats:
+def cycle_update(c: CycleStats, k, e, *, K: int, L: float, threshold) -> CycleStats:
     """The statistics after period k (0..K−1) with true joint error e (n,) [rad or m]."""
     mean = c.mean + (L / CYCLE_TAU_S) * (e - c.mean)
     x = e - mean
@@ -135,11 +135,11 @@ def cycle_update(c: CycleStats, k, e, K: int, L: float, threshold) -> CycleStats
 @functools.partial(jax.jit, static_argnames=("L",))
 def _cycles_of(threshold, e, L: float) -> CycleStats:
     K, n = e.shape
-    step = lambda c, x: (cycle_update(c, x[0], x[1], K, L, threshold), None)  # noqa: E731
+    step = lambda c, x: (cycle_update(c, x[0], x[1], K=K, L=L, threshold=threshold), None)  # noqa: E731
     return jax.lax.scan(step, cycle_init(n, e.dtype), (jnp.arange(K), e))[0]
 
 
-def cycle_verdict(stats: CycleStats, K: int, L: float, threshold, diverged: bool, diverged_by, e_guard: float,
+def cycle_verdict(stats: CycleStats, K: int, L: float, *, threshold, diverged: bool, diverged_by, e_guard: float,
                   joint_names=None, saturated: int = 0) -> dict:
     """Host side: {"verdict": "tracks" | "limit cycle" | "diverged", "reason", "joints": {name:
     {"amplitude" [rad or m], "amplitude_counts", "frequency_hz", "growth"}} for every joint whose
@@ -183,8 +183,8 @@ def cycles(model, traj: Trajectory, q_d, rcfg) -> dict:
     st = _cycles_of(thr, e, float(rcfg.L))
     by = None if traj.tripped is None else describe_trip(traj.tripped, model.body.joint_names)
     saturated = int(np.asarray(traj.saturated).any(axis=1).sum())  # as table1's saturated_periods
-    return cycle_verdict(st, K, float(rcfg.L), thr, bool(traj.diverged), by, rcfg.e_guard, list(model.body.joint_names),
-                         saturated)
+    return cycle_verdict(st, K, float(rcfg.L), threshold=thr, diverged=bool(traj.diverged), diverged_by=by, e_guard=rcfg.e_guard, joint_names=list(model.body.joint_names),
+                         saturated=saturated)
 
 
 def _stats(e, axes):

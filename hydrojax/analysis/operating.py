@@ -70,16 +70,16 @@ def _spool_for_flow(model: Model, cfg, P_L, v, iterations: int = 12):
         return (need + hyd.K_c * P_L) / hydraulics.null_flow_gain(hyd)
     need = need + hyd.C_tm * P_L
     K_q, _ = hydraulics.valve_coefficients(hyd, need, P_L)
-    return hydraulics.spool_for_flow(hyd, need, P_L, need / K_q, iterations)
+    return hydraulics.spool_for_flow(hyd, need, P_L, x0=need / K_q, iterations=iterations)
 
 
-def operating_point(model: Model, q_d, k, cfg) -> OperatingPoint:
+def operating_point(model: Model, q_d, k, *, cfg) -> OperatingPoint:
     """The ``OperatingPoint`` at period k (1 ≤ k ≤ K−1) of joint references q_d (K+1, n)."""
     L = cfg.L
     q = q_d[k]
     v = (q_d[k + 1] - q_d[k - 1]) / (2 * L)
     a = (q_d[k + 1] - 2 * q_d[k] + q_d[k - 1]) / L**2
-    tau = inverse_dynamics(model, q, v, a) + model.hyd.B_m * v
+    tau = inverse_dynamics(model, q, v, a=a) + model.hyd.B_m * v
     if cfg.plant.friction:
         tau = tau + friction_torque(model, cfg.plant, v)
     P_L = _pressure_for_torque(model, cfg, tau, v)
@@ -96,7 +96,7 @@ def point_indices(K: int, n_points: int = DEFAULT_POINTS) -> np.ndarray:
     return np.unique(np.linspace(1, K - 1, n_points).round().astype(int))
 
 
-def operating_points(model: Model, q_d, cfg, n_points: int = DEFAULT_POINTS) -> OperatingPoint:
+def operating_points(model: Model, q_d, cfg, *, n_points: int = DEFAULT_POINTS) -> OperatingPoint:
     """``OperatingPoint`` batch (leading axis P) at ``point_indices(K, n_points)`` of q_d (K+1, n)."""
     idx = jnp.asarray(point_indices(q_d.shape[0] - 1, n_points))
     return _operating_points(model, q_d, idx, analysis_config(cfg))
@@ -105,7 +105,7 @@ def operating_points(model: Model, q_d, cfg, n_points: int = DEFAULT_POINTS) -> 
 @functools.partial(jax.jit, static_argnums=3)
 def _operating_points(model, q_d, idx, acfg):
     # one program (op by op under vmap it is ~130 small ones to compile)
-    return jax.vmap(lambda k: operating_point(model, q_d, k, acfg))(idx)
+    return jax.vmap(lambda k: operating_point(model, q_d, k, cfg=acfg))(idx)
 
 
 def model_basis(model, q_d, cfg) -> jax.Array:
@@ -118,4 +118,13 @@ def model_basis(model, q_d, cfg) -> jax.Array:
     K = q_d.shape[0] - 1
     acfg = analysis_config(cfg)
     ks = jnp.clip(jnp.arange(K), 1, K - 1)
-    return jax.vmap(lambda k: operating_point(model, q_d, k, acfg).u0)(ks)
+    return jax.vmap(lambda k: operating_point(model, q_d, k, cfg=acfg).u0)(ks)
+
+
+def with_model_basis(model: Model, ref, cfg):
+    """The ``hydrojax.task.Reference`` ``ref`` with its feed-forward basis (``ref.ff``, ``model_basis``)
+    where the controller's feed-forward ``cfg.feedforward`` is 'model' (the nominal model's
+    inversion, computed once along the task: the sampled plants' runs share it); else ``ref``."""
+    if cfg.feedforward != "model":
+        return ref
+    return ref._replace(ff=jax.jit(model_basis, static_argnums=2)(model, ref.q_d, cfg))

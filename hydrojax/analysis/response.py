@@ -65,7 +65,7 @@ class InputLoop(NamedTuple):
     C: jax.Array  # (n, m) [mA / state] state → controller output u_k
 
 
-def from_blocks(Jc, Jp, n: int, balance: bool = True) -> InputLoop:
+def from_blocks(Jc, Jp, n: int, *, balance: bool = True) -> InputLoop:
     """``InputLoop`` from ``stability._blocks``' Jc (n + m_c, m) and Jp (m_p, m_p + n), balanced
     (a diagonal similarity, Osborne's, which leaves the transfer function unchanged) unless
     ``balance`` is False (then in the states of ``stability.period_map``)."""
@@ -86,7 +86,7 @@ def balanced(loop: InputLoop) -> InputLoop:
     return InputLoop(loop.A * d[None, :] / d[:, None], loop.B / d[:, None], loop.C * d[None, :])
 
 
-def input_loop(model: Model, gains: Gains, cfg: RolloutConfig, op: stability.OperatingPoint) -> InputLoop:
+def input_loop(model: Model, gains: Gains, cfg: RolloutConfig, *, op: stability.OperatingPoint) -> InputLoop:
     """The ``InputLoop`` at one operating point (the plant of ``stability.analysis_config(cfg)``)."""
     Jc, Jp = stability._blocks(model, gains, cfg, op)
     return from_blocks(Jc, Jp, op.q_d.shape[-1])
@@ -94,7 +94,7 @@ def input_loop(model: Model, gains: Gains, cfg: RolloutConfig, op: stability.Ope
 
 def input_loops(model, gains, cfg, ops) -> InputLoop:
     """``InputLoop`` batch (leading axis P) at every operating point of the batch ``ops``."""
-    return jax.vmap(lambda op: input_loop(model, gains, cfg, op))(ops)
+    return jax.vmap(lambda op: input_loop(model, gains, cfg, op=op))(ops)
 
 
 def closed_loop(loop: InputLoop):
@@ -197,10 +197,10 @@ def disk_phase_deg(alpha):
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
 def _response_jit(model, gains, cfg, op, f_hz):
-    return loop_at_a_time(frequency_response(input_loop(model, gains, cfg, op), f_hz, cfg.L))
+    return loop_at_a_time(frequency_response(input_loop(model, gains, cfg, op=op), f_hz, cfg.L))
 
 
-def loop_response(model, gains, cfg: RolloutConfig, op, f_hz) -> np.ndarray:
+def loop_response(model, gains, cfg: RolloutConfig, *, op, f_hz) -> np.ndarray:
     """(F, n) complex loop-at-a-time L_j(e^{i 2π f L}) at one operating point (a Bode or Nyquist
     plot's data). Host-side."""
     return np.asarray(_response_jit(model, gains, cfg, op, jnp.asarray(f_hz)))

@@ -31,7 +31,7 @@ def _smax(x, temperature, axis=None):
     return temperature * jax.nn.logsumexp(x / temperature, axis=axis)
 
 
-def disk_margin_smooth(model, gains, cfg: RolloutConfig, ops, f_hz, temperature: float = 1e-3):
+def disk_margin_smooth(model, gains, cfg: RolloutConfig, *, ops, f_hz, temperature: float = 1e-3):
     """() smooth MIMO disk margin: 1 / smax over the grid f_hz (F,) [Hz] and the P points of the μ
     bound of S − I/2 (smax: log-sum-exp at ``temperature``, ≥ the max by at most
     temperature·log(P F)), so it lies below the grid's disk margin. Differentiable in the gains
@@ -41,7 +41,7 @@ def disk_margin_smooth(model, gains, cfg: RolloutConfig, ops, f_hz, temperature:
     return 1.0 / _smax(mu.ravel(), temperature)
 
 
-def loop_disk_margins_smooth(model, gains, cfg: RolloutConfig, ops, f_hz, temperature: float = 1e-3):
+def loop_disk_margins_smooth(model, gains, cfg: RolloutConfig, *, ops, f_hz, temperature: float = 1e-3):
     """(n,) smooth loop-at-a-time disk margins α_j = 1 / smax over (P, F) of |S_jj − 1/2|."""
     loops = input_loops(model, gains, cfg, ops)
     mjj = jax.lax.map(lambda lp: disk_peaks(frequency_response(lp, f_hz, cfg.L))[1], loops)  # (P, F, n)
@@ -50,7 +50,7 @@ def loop_disk_margins_smooth(model, gains, cfg: RolloutConfig, ops, f_hz, temper
 
 def _smooth_crossovers(model, gains, cfg, ops, f_hz, max_crossovers):
     loops = input_loops(model, gains, cfg, ops)
-    return jax.lax.map(lambda lp: crossovers(lp, jnp.asarray(f_hz), cfg.L, max_crossovers), loops)
+    return jax.lax.map(lambda lp: crossovers(lp, jnp.asarray(f_hz), cfg.L, max_crossovers=max_crossovers), loops)
 
 
 def _pm_smooth(X: Crossovers, temperature):
@@ -78,7 +78,7 @@ def phase_margins_smooth(model, gains, cfg: RolloutConfig, ops, f_hz, temperatur
     return _pm_smooth(_smooth_crossovers(model, gains, cfg, ops, f_hz, max_crossovers), temperature)
 
 
-def gain_margins_smooth(model, gains, cfg: RolloutConfig, ops, f_hz, temperature: float = 0.1,
+def gain_margins_smooth(model, gains, cfg: RolloutConfig, *, ops, f_hz, temperature: float = 0.1,
                         max_crossovers: int = MAX_CROSSOVERS):
     """((n,), (n,)) [dB] smooth gain margins per joint over the P points' phase crossovers: the
     soft-min (``temperature`` [dB]) of the positive ones (the gain may grow by that much; +inf
@@ -87,7 +87,7 @@ def gain_margins_smooth(model, gains, cfg: RolloutConfig, ops, f_hz, temperature
     return _gm_smooth(_smooth_crossovers(model, gains, cfg, ops, f_hz, max_crossovers), temperature)
 
 
-def phase_and_gain_margins_smooth(model, gains, cfg: RolloutConfig, ops, f_hz, pm_temperature: float = 1.0,
+def phase_and_gain_margins_smooth(model, gains, cfg: RolloutConfig, *, ops, f_hz, pm_temperature: float = 1.0,
                                   gm_temperature: float = 0.1, max_crossovers: int = MAX_CROSSOVERS):
     """(pm (n,) [deg], (gm_up (n,), gm_down (n,)) [dB]): ``phase_margins_smooth`` and
     ``gain_margins_smooth`` from one computation of the loops' crossovers."""

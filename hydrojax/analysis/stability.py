@@ -77,7 +77,7 @@ def _initial_memory(model, gains, cfg, op: OperatingPoint):
     return init(gains, cfg.L, z, op.u0)
 
 
-def period_map(model: Model, gains: Gains, cfg: RolloutConfig, op: OperatingPoint, delay: int = 0):
+def period_map(model: Model, gains: Gains, cfg: RolloutConfig, *, op: OperatingPoint, delay: int = 0):
     """(f, x0): the one-period map x(k) → x(k+1) of the loop as a function of a flat state vector
     (m,), and the operating point's state x0. ``delay``: extra samples between controller and
     valve (a FIFO of ``delay`` currents, part of the state)."""
@@ -92,10 +92,10 @@ def period_map(model: Model, gains: Gains, cfg: RolloutConfig, op: OperatingPoin
         s, o = _unpack(x, op.plant, pf, 0)
         c, o = _unpack(x, ctrl0, cf, o)
         buf = x[o : o + delay * n].reshape(delay, n)
-        u, c = control_step(model, gains, cfg, s, c, op.q_d, None)
+        u, c = control_step(model, gains, cfg, plant_state=s, ctrl=c, q_d=op.q_d, noise=None)
         if delay:
             u, buf = buf[0], jnp.concatenate([buf[1:], u[None]])
-        s, _ = plant_step(model, cfg, s, hys0, u)
+        s, _ = plant_step(model, cfg, s, hys=hys0, u=u)
         return jnp.concatenate([_pack(s, pf), _pack(c, cf), jnp.ravel(buf)])
 
     x0 = jnp.concatenate([_pack(op.plant, pf), _pack(ctrl0, cf), jnp.ravel(buf0)])
@@ -104,18 +104,18 @@ def period_map(model: Model, gains: Gains, cfg: RolloutConfig, op: OperatingPoin
 
 def jacobian(model: Model, gains: Gains, cfg: RolloutConfig, op: OperatingPoint, delay: int = 0):
     """(m, m) A = ∂x(k+1)/∂x(k) of the one-period map at one operating point (forward mode)."""
-    f, x0 = period_map(model, gains, cfg, op, delay)
+    f, x0 = period_map(model, gains, cfg, op=op, delay=delay)
     return jax.jacfwd(f)(x0)
 
 
-def jacobians(model, gains, cfg, ops: OperatingPoint, delay: int = 0):
+def jacobians(model, gains, cfg, *, ops: OperatingPoint, delay: int = 0):
     """(P, m, m) A_k at every operating point of the batch ``ops``."""
     return jax.vmap(lambda op: jacobian(model, gains, cfg, op, delay))(ops)
 
 
 def eigenvalues(model, gains, cfg, ops: OperatingPoint, delay: int = 0):
     """(P, m) complex eigenvalues of A_k at every operating point of the batch ``ops``."""
-    return jnp.linalg.eigvals(jacobians(model, gains, cfg, ops, delay))
+    return jnp.linalg.eigvals(jacobians(model, gains, cfg, ops=ops, delay=delay))
 
 
 def spectral_radii(model, gains, cfg, ops: OperatingPoint, delay: int = 0):
@@ -212,7 +212,7 @@ def margin(model, gains, cfg, ops: OperatingPoint, temperature: float = 1e-5):
 def radii_and_rate(model, gains, cfg, ops: OperatingPoint, periods: int):
     """((P,) ρ(A_k), () ``stretch_rate`` of the same maps held ``periods`` periods each): the
     frozen and the piecewise-frozen verdict from one batch of Jacobians."""
-    As = jacobians(model, gains, cfg, ops)
+    As = jacobians(model, gains, cfg, ops=ops)
     return jnp.max(jnp.abs(jnp.linalg.eigvals(As)), axis=-1), stretch_rate(As, periods)
 
 
@@ -227,7 +227,7 @@ def _scaled(gains: Gains, kappa: float, which: str) -> Gains:
     return gains._replace(m_bar=gains.m_bar * kappa, zeta=gains.zeta * kappa, omega_n=gains.omega_n * kappa)
 
 
-def gain_margin(model, gains, cfg, ops, which: str = "m_bar", kappa_max: float = 100.0, grid: int = 41,
+def gain_margin(model, gains, cfg, *, ops, which: str = "m_bar", kappa_max: float = 100.0, grid: int = 41,
                 bisect: int = 10) -> float:
     """Largest κ ≥ 1 (or < 1 when the gains are unstable already) such that every ρ(A_k) < 1 for
     all factors in [1, κ] on m̄ (``which='m_bar'``) or on all three knobs (``which='all'``).
@@ -266,12 +266,12 @@ def _blocks(model, gains, cfg, op: OperatingPoint):
     def ctrl_part(x):
         s, o = _unpack(x, op.plant, pf, 0)
         c, _ = _unpack(x, ctrl0, cf, o)
-        u, c = control_step(model, gains, cfg, s, c, op.q_d, None)
+        u, c = control_step(model, gains, cfg, plant_state=s, ctrl=c, q_d=op.q_d, noise=None)
         return jnp.concatenate([u, _pack(c, cf)])
 
     def plant_part(xu):
         s, o = _unpack(xu, op.plant, pf, 0)
-        s, _ = plant_step(model, cfg, s, op.u0, xu[o : o + n])
+        s, _ = plant_step(model, cfg, s, hys=op.u0, u=xu[o : o + n])
         return _pack(s, pf)
 
     xp = _pack(op.plant, pf)
@@ -282,7 +282,7 @@ def _blocks(model, gains, cfg, op: OperatingPoint):
 _blocks_jit = jax.jit(jax.vmap(_blocks, in_axes=(None, None, None, 0)), static_argnames=("cfg",))
 
 
-def delay_radius(Jc, Jp, n: int, delay: int) -> float:
+def delay_radius(Jc, Jp, n: int, *, delay: int) -> float:
     """Host-side ρ of the loop with ``delay`` extra samples between controller and valve, built
     from the blocks of ``_blocks`` (numpy): plant′ = Jp_x plant + Jp_u b₁, bᵢ′ = bᵢ₊₁, b_d′ = u_k."""
     Jc, Jp = np.asarray(Jc), np.asarray(Jp)
@@ -305,7 +305,7 @@ def delay_radius(Jc, Jp, n: int, delay: int) -> float:
     return float(np.max(np.abs(np.linalg.eigvals(A))))
 
 
-def delay_margin(model, gains, cfg, ops, max_delay: int = 20) -> int:
+def delay_margin(model, gains, cfg, *, ops, max_delay: int = 20) -> int:
     """Extra samples of controller-to-valve delay the loop tolerates (every ρ < 1 at every point);
     −1 when it is unstable without extra delay; ``max_delay`` when stable up to it. One compiled
     pair of Jacobian blocks per point; the delayed loops are assembled and solved in numpy."""
@@ -313,7 +313,7 @@ def delay_margin(model, gains, cfg, ops, max_delay: int = 20) -> int:
     Jc, Jp = np.asarray(Jc), np.asarray(Jp)
     n = int(np.asarray(ops.q_d).shape[-1])
     for d in range(0, max_delay + 1):
-        if max(delay_radius(Jc[i], Jp[i], n, d) for i in range(Jc.shape[0])) >= 1.0:
+        if max(delay_radius(Jc[i], Jp[i], n, delay=d) for i in range(Jc.shape[0])) >= 1.0:
             return d - 1
     return max_delay
 
@@ -341,7 +341,7 @@ def participation_factors(A):
     return complex(lam[i]), p / p.sum()
 
 
-def dominant_mode(model, gains, cfg, op: OperatingPoint, joint_names=None, states: int = 4) -> dict:
+def dominant_mode(model, gains, cfg, *, op: OperatingPoint, joint_names=None, states: int = 4) -> dict:
     """The eigenvalue of largest modulus at one operating point: modulus, e-folding time [s],
     frequency [Hz], damping ratio of the equivalent continuous pole, the joints that move most in its eigenvector
     (share of |q component| scaled by each joint's no-load speed, largest first), and the
@@ -382,7 +382,7 @@ def analyse(model, gains, q_d, cfg: RolloutConfig, n_points: int = DEFAULT_POINT
     the task (``stretch_rate``), says whether a perturbation grows over the task as a whole.
     Raises ValueError when the one-period map is not finite at some point."""
     idx = point_indices(q_d.shape[0] - 1, n_points)
-    ops = operating_points(model, q_d, cfg, n_points)
+    ops = operating_points(model, q_d, cfg, n_points=n_points)
     rho, rate = _radii_rate_jit(model, gains, cfg, ops, periods_per_point(q_d.shape[0] - 1, n_points))
     rho = np.asarray(rho)
     bad = np.flatnonzero(~np.isfinite(rho))
@@ -404,15 +404,15 @@ def analyse(model, gains, q_d, cfg: RolloutConfig, n_points: int = DEFAULT_POINT
         "rate_task": float(rate),
         "rate_e_folding_s": e_folding_s(float(rate), cfg.L),
         "worst": {"point": int(idx[w]), "t_s": float(idx[w] * cfg.L),
-                  "mode": dominant_mode(model, gains, cfg, op_w, joint_names)},
+                  "mode": dominant_mode(model, gains, cfg, op=op_w, joint_names=joint_names)},
         "eigenvalues_worst": {"re": lam.real.tolist(), "im": lam.imag.tolist()},
         "state_size": int(lam.shape[0]),
         "plant": {k: v for k, v in vars(analysis_config(cfg).plant).items()},
     }
     if margins:
-        out["gain_margin_m_bar"] = gain_margin(model, gains, cfg, ops, "m_bar")
-        out["gain_margin_all"] = gain_margin(model, gains, cfg, ops, "all")
-        out["delay_margin_samples"] = delay_margin(model, gains, cfg, ops)
+        out["gain_margin_m_bar"] = gain_margin(model, gains, cfg, ops=ops, which="m_bar")
+        out["gain_margin_all"] = gain_margin(model, gains, cfg, ops=ops, which="all")
+        out["delay_margin_samples"] = delay_margin(model, gains, cfg, ops=ops)
     return out
 
 
@@ -423,16 +423,16 @@ __all__ = ["OperatingPoint", "operating_point", "operating_points", "point_indic
            "plant_rho_and_rate"]
 
 
-def plant_rho_max(model, gains, q_d, cfg: RolloutConfig, n_points: int = 32):
+def plant_rho_max(model, gains, q_d, *, cfg: RolloutConfig, n_points: int = 32):
     """() worst spectral radius ρ(A_k) of one plant along q_d (K+1, n), at its own ``n_points``
     operating points (a batch of plants: ``tuning.montecarlo.plants_rho_max``)."""
-    ops = operating_points(model, q_d, cfg, n_points)
+    ops = operating_points(model, q_d, cfg, n_points=n_points)
     return jnp.max(spectral_radii(model, gains, cfg, ops))
 
 
-def plant_rho_and_rate(model, gains, q_d, cfg: RolloutConfig, n_points: int = 32):
+def plant_rho_and_rate(model, gains, q_d, *, cfg: RolloutConfig, n_points: int = 32):
     """(() worst spectral radius, () ``stretch_rate``) of one plant along q_d (K+1, n), both from
     one batch of Jacobians at its own ``n_points`` operating points."""
-    ops = operating_points(model, q_d, cfg, n_points)
+    ops = operating_points(model, q_d, cfg, n_points=n_points)
     rho, rate = radii_and_rate(model, gains, cfg, ops, periods_per_point(q_d.shape[0] - 1, n_points))
     return jnp.max(rho), rate

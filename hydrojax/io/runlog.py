@@ -249,7 +249,7 @@ def _last(header, j):
     return ", ".join(h for h in header if h.endswith(f"_{j}"))
 
 
-def log_from_rollout(t, q0, P_L0, traj, noise=None, pressures: bool = True):
+def log_from_rollout(t, q0, P_L0, *, traj, noise=None, pressures: bool = True):
     """The log rows (t, q, u, P_L) of a rollout: row k holds the state at t_k (q0, P_L0 at k = 0,
     then ``traj`` shifted by one) and the current of period k. t: (K+1,) or (K,) [s] clock;
     noise: (K, n) encoder noise the controller saw (added to q), or None."""

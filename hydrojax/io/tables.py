@@ -12,7 +12,7 @@ import csv
 from pathlib import Path
 
 
-def read_rows(path, error: type[Exception], what: str, byte_line: bool = True) -> tuple[str, list]:
+def read_rows(path, error: type[Exception], what: str, *, byte_line: bool = True) -> tuple[str, list]:
     """(path as text, [(line number, [field, ...]), ...] of the non-blank rows) of the CSV file
     ``path``; ``error(message)`` raised for a missing file or text that is not UTF-8, the message
     naming ``what`` (e.g. "log": "save the log as UTF-8"). ``byte_line``: a byte that is not UTF-8

@@ -187,7 +187,7 @@ def check_payload_p(p, key="payload_p") -> np.ndarray:
     return arr
 
 
-def load_urdf(path, tool_link=None, payload_mass=0.0, payload_p=(0.0, 0.0, 0.0)) -> RigidBody:
+def load_urdf(path, tool_link=None, payload_mass=0.0, *, payload_p=(0.0, 0.0, 0.0)) -> RigidBody:
     """Load a serial-chain URDF as a ``RigidBody`` (see ``hydrojax.types``).
 
     Args:

@@ -15,10 +15,10 @@ def aba(model, q, v, tau):
 
     q, v, tau: (n,) [rad, rad/s, N m or m, m/s, N]. Returns a: (n,) [rad/s² or m/s²].
     """
-    return aba_aligned(al.chain(model), q, v, tau)
+    return aba_aligned(al.chain(model), q, v, tau=tau)
 
 
-def aba_aligned(ch: al.Chain, q, v, tau):
+def aba_aligned(ch: al.Chain, q, v, *, tau):
     """``aba`` on the constants of ``aligned.chain`` (the part of the work that runs per call
     inside a loop; the constants are loop-invariant)."""
     n = len(ch.kinds)

@@ -9,7 +9,7 @@ from hydrojax import spatial
 from hydrojax.rbda import aligned as al
 
 
-def rnea(model, q, v, a, gravity=True):
+def rnea(model, q, v, *, a, gravity=True):
     """Joint forces that produce accelerations a at state (q, v), armature included.
 
     q, v, a: (n,) [rad, rad/s, rad/s² or m, m/s, m/s²]. Returns tau: (n,) [N m or N].

@@ -7,7 +7,7 @@ from __future__ import annotations
 import time
 
 
-def pinocchio_loop(model, gains, q_d, rcfg, K: int):
+def pinocchio_loop(model, gains, q_d, *, rcfg, K: int):
     """The closed loop a user would write without hydrojax: Python over K periods, ``pin.aba``.
 
     model, gains: hydrojax pytrees (read as float64 numpy); q_d: (≥K+1, n) joint references.

@@ -47,7 +47,7 @@ def leaf_link(urdf_path) -> str:
     return leaves[0]
 
 
-def pinocchio_model(urdf_path, tool_link="tool", payload_mass=0.0, payload_p=(0.0, 0.0, 0.0), armature=None):
+def pinocchio_model(urdf_path, tool_link="tool", payload_mass=0.0, *, payload_p=(0.0, 0.0, 0.0), armature=None):
     """Pinocchio model of a fixed-base serial-chain URDF, with the payload and armature of hydrojax.
 
     urdf_path: URDF file. tool_link: link whose frame is the tool frame (None: the chain's leaf link).
@@ -91,7 +91,7 @@ def pin_configuration(pin_model, q) -> np.ndarray:
     return q_pin
 
 
-def reference(pin_model, tool_frame_id, q, v, a, tau) -> dict:
+def reference(pin_model, tool_frame_id, q, *, v, a, tau) -> dict:
     """Pinocchio values of every quantity at one state, each computed with a fresh ``pin.Data``.
 
     q, v, a, tau: (n,). Returns numpy arrays: fk (n, 3, 4) [R | p] of data.oMi[1:], tool_pose (4, 4),
@@ -166,8 +166,8 @@ def quantities(model, q, v, a, tau) -> dict:
         "M": dyn.mass_matrix(model, q),
         "h": dyn.bias_forces(model, q, v),
         "g": dyn.gravity_forces(model, q),
-        "rnea": dyn.inverse_dynamics(model, q, v, a),
-        "aba": dyn.forward_dynamics(model, q, v, tau),
+        "rnea": dyn.inverse_dynamics(model, q, v, a=a),
+        "aba": dyn.forward_dynamics(model, q, v, tau=tau),
     }
 
 
@@ -242,7 +242,7 @@ def compare(model, urdf_path, n_samples: int = 20, seed: int = 0, tool_link=None
         )
     q, v, a, tau = sample_states(body, n_samples, seed)
     ours = batched_quantities(model, *(jnp.asarray(x, dtype=jnp.float64) for x in (q, v, a, tau)))
-    refs = [reference(pin_model, fid, q[s], v[s], a[s], tau[s]) for s in range(n_samples)]
+    refs = [reference(pin_model, fid, q[s], v=v[s], a=a[s], tau=tau[s]) for s in range(n_samples)]
     result = {}
     for name in QUANTITIES:
         y = np.stack([r[name] for r in refs])

@@ -185,7 +185,7 @@ def _load(path):
     return arrays, state
 
 
-def save_checkpoint(path, st: LoopState, method: str, meta: dict | None = None) -> None:
+def save_checkpoint(path, st: LoopState, method: str, *, meta: dict | None = None) -> None:
     """Write ``st`` atomically to the .npz ``path`` (θ, gradient, curvature pairs and optimiser
     state as arrays; loss, iteration, history, method and ``meta`` as JSON)."""
     arrays = {"x": np.asarray(st.x), "g": np.asarray(st.g)}
@@ -196,7 +196,7 @@ def save_checkpoint(path, st: LoopState, method: str, meta: dict | None = None) 
                          "meta": meta or {}, "method": method, "lr_scale": st.lr_scale})
 
 
-def load_checkpoint(path, opt_state0, n_theta: int, method: str, meta: dict | None = None) -> LoopState:
+def load_checkpoint(path, opt_state0, n_theta: int, *, method: str, meta: dict | None = None) -> LoopState:
     """The ``LoopState`` saved at ``path``; ``opt_state0`` (a fresh optimiser state) gives the
     tree and dtypes of the optimiser state. ``CheckpointError`` when the file is unreadable or
     truncated, was written with another ``meta`` or method, or holds θ of another size."""
@@ -225,7 +225,7 @@ def load_checkpoint(path, opt_state0, n_theta: int, method: str, meta: dict | No
 
 # --- progress --------------------------------------------------------------------------------
 
-def progress_line(it, total, loss, rms, mx, dt, width=20, extra=""):
+def progress_line(it, total, loss, *, rms, mx, dt, width=20, extra=""):
     done = int(width * it / max(total, 1))
     bar = "#" * done + "." * (width - done)
     r = "/".join(f"{x:.4f}" for x in rms)
@@ -281,7 +281,7 @@ def optimise(loss_fn: Callable, theta0: Gains, cfg: OptConfig = OptConfig(), che
     tx = make_optimiser(cfg)
     x0 = np.asarray(params.flatten(theta0), dtype=float)
     if resume and checkpoint is not None and Path(checkpoint).exists():
-        st = load_checkpoint(checkpoint, tx.init(theta0), x0.size, cfg.method, meta)
+        st = load_checkpoint(checkpoint, tx.init(theta0), x0.size, method=cfg.method, meta=meta)
         log(f"resumed from {checkpoint} at iteration {st.iteration} (loss {st.f:.6g})")
     else:
         try:
@@ -297,11 +297,11 @@ def optimise(loss_fn: Callable, theta0: Gains, cfg: OptConfig = OptConfig(), che
         _record(history, f, aux, g, 0.0, 1, 0, dt, x0, record)
         st = LoopState(x=x0, f=f, g=g, S=[], Y=[], opt_state=tx.init(to_theta(x0)), iteration=0, lr_scale=1.0,
                        history=history)
-        log(progress_line(0, cfg.iterations, f, history["rms_mm"][-1], history["max_mm"][-1], dt, extra=" (start)"))
+        log(progress_line(0, cfg.iterations, f, rms=history["rms_mm"][-1], mx=history["max_mm"][-1], dt=dt, extra=" (start)"))
 
     def save(st):
         if checkpoint is not None:
-            save_checkpoint(checkpoint, st, cfg.method, meta)
+            save_checkpoint(checkpoint, st, cfg.method, meta=meta)
 
     stopped = _converged(st.history, st.g, cfg)
     while stopped is None:
@@ -348,7 +348,7 @@ def optimise(loss_fn: Callable, theta0: Gains, cfg: OptConfig = OptConfig(), che
         st = LoopState(x=x_new, f=f_new, g=g_new, S=S, Y=Y, opt_state=opt_state, iteration=st.iteration + 1,
                        lr_scale=lr_scale, history=st.history)
         h = st.history
-        log(progress_line(st.iteration, cfg.iterations, st.f, h["rms_mm"][-1], h["max_mm"][-1], h["seconds"][-1],
+        log(progress_line(st.iteration, cfg.iterations, st.f, rms=h["rms_mm"][-1], mx=h["max_mm"][-1], dt=h["seconds"][-1],
                           extra=f"/it, {trials} eval" + (f", {rejected} rejected" if rejected else "")))
         stopped = _converged(h, st.g, cfg)
         if st.iteration % cfg.checkpoint_every == 0 or stopped is not None:
@@ -388,7 +388,7 @@ def _converged(history, g, cfg: OptConfig):
     return None
 
 
-def backtrack(alpha, f, slope, f_t):
+def backtrack(alpha, f, slope, *, f_t):
     """Next trial step after a trial at ``alpha`` that was finite but failed the Armijo test:
     the minimiser of the quadratic through f(0) = f, f'(0) = slope and f(alpha) = f_t
     (Nocedal & Wright, eq. 3.57), kept in [alpha/10, alpha/2]. On a loss whose curvature along d
@@ -429,7 +429,7 @@ def _lbfgs_step(evaluate, x, f, g, S, Y, cfg: OptConfig, log):
                 rejected += 1
                 alpha *= 0.25
             else:
-                alpha = backtrack(alpha, f, slope, f_t)
+                alpha = backtrack(alpha, f, slope, f_t=f_t)
         if memory and S:
             log(f"line search found no decrease along the L-BFGS direction ({trials} trials): memory reset")
             S.clear()
