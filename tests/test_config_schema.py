@@ -9,7 +9,7 @@ import pytest
 
 from experiments.runtime import config
 from hydrojax.types import PlantOptions
-from tuning.solvers.optimise import OptConfig
+from tuning.solvers import OptConfig
 
 
 def test_every_dataclass_key_defaults_to_its_field_default():

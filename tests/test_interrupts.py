@@ -152,20 +152,20 @@ def test_tune_resume_line_runs_as_printed_and_a_ctrl_c_in_the_reports_keeps_the_
     splits it and run as printed from another folder, resumes the checkpoint (no 'another config'
     refusal) and trains to the end; a Ctrl-C in the stability certificate then keeps the tuned gains (gains.json) and the reports done so far (results.json, 'interrupted')."""
     from hydrojax.analysis import stability
-    from tuning.solvers import optimise
+    from tuning import solvers
 
     (tmp_path / "my config.toml").write_text(TUNE)  # a space in the path: the line must quote it
-    real = optimise.optimise
+    real = solvers.minimise
 
-    def interrupted_at_iteration_1(*a, log=None, **kw):
+    def interrupted_at_iteration_1(*a, progress=None, **kw):
         def log_and_interrupt(line):
             print(line, flush=True)
             if line.startswith("[") and "   1/3" in line:
                 _sigint()
 
-        return real(*a, log=log_and_interrupt, **kw)
+        return real(*a, progress=log_and_interrupt, **kw)
 
-    monkeypatch.setattr(optimise, "optimise", interrupted_at_iteration_1)
+    monkeypatch.setattr(solvers, "minimise", interrupted_at_iteration_1)
     monkeypatch.chdir(tmp_path)
     rc = cli.main(["tune", "--config", "my config.toml", "--out", "o", "--iterations", "3", "--objective", "nominal",
                    "--heldout", "0"])
@@ -176,7 +176,7 @@ def test_tune_resume_line_runs_as_printed_and_a_ctrl_c_in_the_reports_keeps_the_
     printed = line.split("resume with: ", 1)[1]
     argv = shlex.split(printed)
     assert argv[:3] == ["hydrojax", "tune", "--resume"], argv
-    monkeypatch.setattr(optimise, "optimise", real)
+    monkeypatch.setattr(solvers, "minimise", real)
 
     calls = []
 

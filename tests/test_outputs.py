@@ -166,5 +166,5 @@ def test_strict_json_everywhere_in_the_sources():
     # the allowed ones: child -> parent lines, the lock file (pid, host, dates), the TOML writer's strings,
     # a checkpoint's state (numbers of the optimiser, read back by json.loads)
     allowed_files = {"experiments/commands/bench.py", "experiments/studies/bench_grad.py", "experiments/studies/runtimes.py", "experiments/runtime/files.py",
-                     "experiments/runtime/config.py", "experiments/runtime/toml_writer.py", "experiments/lab/bench_children.py", "tuning/solvers/optimise.py", "experiments/commands/tune.py"}
+                     "experiments/runtime/config.py", "experiments/runtime/toml_writer.py", "experiments/lab/bench_children.py", "tuning/solvers/checkpoint.py", "experiments/commands/tune.py"}
     assert [x for x in loose if x.split(":")[0] not in allowed_files] == []

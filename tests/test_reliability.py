@@ -26,7 +26,7 @@ from experiments.commands import cli
 from experiments.runtime import errors, files
 from hydrojax.controllers import Gains
 from tuning import interrupt
-from tuning.solvers import optimise
+from tuning import solvers
 
 TARGET = Gains(jnp.array([1.0, -2.0, 0.5]), jnp.array([0.3, 0.0, -1.0]), jnp.array([2.0, 1.0, -0.5]))
 
@@ -41,12 +41,12 @@ def quad_loss(theta):
 
 @pytest.fixture(scope="module")
 def compiled():
-    return optimise.value_and_grad(quad_loss)
+    return solvers.value_and_grad(quad_loss)
 
 
 TH0 = Gains(jnp.zeros(3), jnp.zeros(3), jnp.zeros(3))
 # Adam with the convergence tests off: exactly 8 iterations (one evaluation each after the start's)
-CFG = optimise.OptConfig(method="adam", iterations=8, lr=0.1, checkpoint_every=100, patience=100, ftol=0.0, gtol=0.0)
+CFG = solvers.OptConfig(method="adam", iterations=8, lr=0.1, checkpoint_every=100, patience=100, ftol=0.0, gtol=0.0)
 
 
 def _sigint(times=1):
@@ -63,18 +63,18 @@ def _same(a, b):
 
 
 def test_ctrl_c_between_iterations_checkpoints_and_resume_is_exact(compiled, tmp_path):
-    full = optimise.optimise(quad_loss, TH0, CFG, log=False, compiled=compiled)
+    full = solvers.minimise(quad_loss, TH0, cfg=CFG, progress=False, compiled=compiled)
 
     def log(line):  # Ctrl-C while the loop does its bookkeeping after iteration 3
         if line.startswith("[") and " 3/" in line:
             _sigint()
 
     with interrupt.watching():
-        part = optimise.optimise(quad_loss, TH0, CFG, checkpoint=tmp_path / "c.npz", log=log, compiled=compiled)
+        part = solvers.minimise(quad_loss, TH0, cfg=CFG, checkpoint=tmp_path / "c.npz", progress=log, compiled=compiled)
     assert part.stopped == "interrupted" and part.iterations == 3
     z = json.loads(bytes(np.load(tmp_path / "c.npz")["state.json"]).decode())
     assert z["iteration"] == 3
-    res = optimise.optimise(quad_loss, TH0, CFG, checkpoint=tmp_path / "c.npz", resume=True, log=False,
+    res = solvers.minimise(quad_loss, TH0, cfg=CFG, checkpoint=tmp_path / "c.npz", resume=True, progress=False,
                             compiled=compiled)
     assert res.iterations == 8
     _same(res, full)
@@ -93,14 +93,14 @@ def test_ctrl_c_during_a_step_drops_it_at_once(compiled, tmp_path):
             time.sleep(5.0)  # interrupted at once, not after 5 s
         return vg(theta)
 
-    full = optimise.optimise(quad_loss, TH0, CFG, log=False, compiled=compiled)
+    full = solvers.minimise(quad_loss, TH0, cfg=CFG, progress=False, compiled=compiled)
     t0 = time.perf_counter()
     with interrupt.watching():
-        part = optimise.optimise(quad_loss, TH0, CFG, checkpoint=tmp_path / "c.npz", log=False,
+        part = solvers.minimise(quad_loss, TH0, cfg=CFG, checkpoint=tmp_path / "c.npz", progress=False,
                                  compiled=(slow_vg, traces))
     assert time.perf_counter() - t0 < 4.0
     assert part.stopped == "interrupted" and part.iterations == 1
-    res = optimise.optimise(quad_loss, TH0, CFG, checkpoint=tmp_path / "c.npz", resume=True, log=False,
+    res = solvers.minimise(quad_loss, TH0, cfg=CFG, checkpoint=tmp_path / "c.npz", resume=True, progress=False,
                             compiled=compiled)
     _same(res, full)
 
@@ -122,7 +122,7 @@ def test_without_watching_ctrl_c_still_raises_after_saving(compiled, tmp_path):
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         with pytest.raises(KeyboardInterrupt):
-            optimise.optimise(quad_loss, TH0, CFG, checkpoint=tmp_path / "c.npz", log=False,
+            solvers.minimise(quad_loss, TH0, cfg=CFG, checkpoint=tmp_path / "c.npz", progress=False,
                               compiled=(slow_vg, traces))
     finally:
         signal.signal(signal.SIGINT, previous)
@@ -130,14 +130,14 @@ def test_without_watching_ctrl_c_still_raises_after_saving(compiled, tmp_path):
 
 
 def test_second_ctrl_c_forces_and_the_last_checkpoint_stays_whole(compiled, tmp_path):
-    cfg = optimise.OptConfig(method="adam", iterations=8, lr=0.1, checkpoint_every=2, patience=100, ftol=0.0, gtol=0.0)
+    cfg = solvers.OptConfig(method="adam", iterations=8, lr=0.1, checkpoint_every=2, patience=100, ftol=0.0, gtol=0.0)
 
     def log(line):
         if line.startswith("[") and " 5/" in line:
             _sigint(2)
 
     with pytest.raises(KeyboardInterrupt), interrupt.watching():
-        optimise.optimise(quad_loss, TH0, cfg, checkpoint=tmp_path / "c.npz", log=log, compiled=compiled)
+        solvers.minimise(quad_loss, TH0, cfg=cfg, checkpoint=tmp_path / "c.npz", progress=log, compiled=compiled)
     z = json.loads(bytes(np.load(tmp_path / "c.npz")["state.json"]).decode())
     assert z["iteration"] == 4  # the periodic checkpoint before the forced stop
     assert not list(tmp_path.glob("*.tmp"))
@@ -152,12 +152,12 @@ def test_the_handler_is_restored(compiled):
 
 def test_unreadable_or_foreign_checkpoint_is_a_checkpoint_error(compiled, tmp_path):
     p = tmp_path / "c.npz"
-    optimise.optimise(quad_loss, TH0, CFG, checkpoint=p, log=False, compiled=compiled, meta={"run": "a"}, stop_after=2)
-    with pytest.raises(optimise.CheckpointError, match="written by a different run"):
-        optimise.optimise(quad_loss, TH0, CFG, checkpoint=p, resume=True, log=False, compiled=compiled, meta={"run": "b"})
+    solvers.minimise(quad_loss, TH0, cfg=CFG, checkpoint=p, progress=False, compiled=compiled, meta={"run": "a"}, stop_after=2)
+    with pytest.raises(solvers.CheckpointError, match="written by a different run"):
+        solvers.minimise(quad_loss, TH0, cfg=CFG, checkpoint=p, resume=True, progress=False, compiled=compiled, meta={"run": "b"})
     p.write_bytes(p.read_bytes()[:300])
-    with pytest.raises(optimise.CheckpointError, match="not a readable checkpoint"):
-        optimise.optimise(quad_loss, TH0, CFG, checkpoint=p, resume=True, log=False, compiled=compiled, meta={"run": "a"})
+    with pytest.raises(solvers.CheckpointError, match="not a readable checkpoint"):
+        solvers.minimise(quad_loss, TH0, cfg=CFG, checkpoint=p, resume=True, progress=False, compiled=compiled, meta={"run": "a"})
 
 
 # --- the one error path ----------------------------------------------------------------------

@@ -19,7 +19,8 @@ from hydrojax.arm import default_gains
 from hydrojax.controllers import Gains
 from hydrojax.types import PlantOptions
 from tuning import losses, params
-from tuning.solvers import optimise
+from tuning import solvers
+from tuning.solvers import lbfgs
 
 K_SHORT = 500  # control periods (0.5 s at L = 1 ms)
 
@@ -58,11 +59,11 @@ def setup(run):
         "bounds": bounds,
         "f": f,
         "loss": jax.jit(lambda th: f(th)[0]),
-        "rev": optimise.value_and_grad(f, "rev"),
+        "rev": solvers.value_and_grad(f, "rev"),
         # forward mode through nested checkpoints; reverse mode with segments of 96 periods (500 =
         # 5 × 96 + 20: the last segment padded)
-        "fwd": optimise.value_and_grad(make(dataclasses.replace(run.rcfg, segment=96)), "fwd"),
-        "seg": optimise.value_and_grad(make(dataclasses.replace(run.rcfg, segment=96)), "rev"),
+        "fwd": solvers.value_and_grad(make(dataclasses.replace(run.rcfg, segment=96)), "fwd"),
+        "seg": solvers.value_and_grad(make(dataclasses.replace(run.rcfg, segment=96)), "rev"),
     }
 
 
@@ -128,13 +129,13 @@ def test_forward_reverse_and_checkpointed_gradients_agree(run, setup):
 def test_tuning_lowers_loss_and_resume_is_exact(setup, tmp_path):
     f, compiled = setup["f"], setup["rev"]
     th0 = jax.tree.map(jnp.zeros_like, setup["bounds"].lo)  # θ = 0: the defaults
-    cfg = optimise.OptConfig(iterations=6, lr=0.1, checkpoint_every=2, patience=100)
-    full = optimise.optimise(f, th0, cfg, checkpoint=tmp_path / "a.npz", log=False, compiled=compiled)
+    cfg = solvers.OptConfig(iterations=6, lr=0.1, checkpoint_every=2, patience=100)
+    full = solvers.minimise(f, th0, cfg=cfg, checkpoint=tmp_path / "a.npz", progress=False, compiled=compiled)
     assert full.iterations == 6 and full.stopped == "iterations"
     assert full.best_loss < 0.8 * full.history["loss"][0], f"loss history {full.history['loss']}"
-    part = optimise.optimise(f, th0, cfg, checkpoint=tmp_path / "b.npz", log=False, compiled=compiled, stop_after=3)
+    part = solvers.minimise(f, th0, cfg=cfg, checkpoint=tmp_path / "b.npz", progress=False, compiled=compiled, stop_after=3)
     assert part.iterations == 3 and part.stopped == "interrupted"
-    res = optimise.optimise(f, th0, cfg, checkpoint=tmp_path / "b.npz", resume=True, log=False, compiled=compiled)
+    res = solvers.minimise(f, th0, cfg=cfg, checkpoint=tmp_path / "b.npz", resume=True, progress=False, compiled=compiled)
     assert res.iterations == 6
     for key in ("loss", "rms_mm", "max_mm", "grad_norm", "diverged"):
         assert res.history[key] == full.history[key], f"history[{key!r}] differs after resume"
@@ -222,15 +223,15 @@ def test_convergence_test_stops_on_a_quadratic():
     # search needs ~√κ ≈ 300 iterations, like CG, and the test would time the method, not the stop.)
     scales = 10.0 ** rng.uniform(-1, 2, size=18)
     th0 = Gains(*(jnp.zeros(6) for _ in range(3)))
-    res = optimise.optimise(_quadratic(c, scales), th0, optimise.OptConfig(iterations=200, gtol=1e-6, ftol=0.0),
-                            log=False)
+    res = solvers.minimise(_quadratic(c, scales), th0, cfg=solvers.OptConfig(iterations=200, gtol=1e-6, ftol=0.0),
+                            progress=False)
     assert res.stopped == "gtol", res.stopped
     assert res.iterations < 200
     x = np.asarray(params.flatten(res.theta))
     np.testing.assert_allclose(x, c, atol=1e-5 / np.sqrt(scales.min()))
     # ftol is relative to the loss: a loss with a floor, as a tracking loss has
-    res2 = optimise.optimise(_quadratic(c, scales, floor=1.0), th0, optimise.OptConfig(iterations=200, gtol=0.0, ftol=1e-3),
-                             log=False)
+    res2 = solvers.minimise(_quadratic(c, scales, floor=1.0), th0, cfg=solvers.OptConfig(iterations=200, gtol=0.0, ftol=1e-3),
+                             progress=False)
     assert res2.stopped in ("ftol", "no descent") and res2.iterations < 200
 
 
@@ -239,9 +240,9 @@ def test_backtracking_interpolates_the_quadratic_minimum():
     kept within [α/10, α/2]."""
     f0, slope, c = 2.0, -3.0, 50.0  # f(a) = f0 + slope·a + c·a², minimum at a* = 0.03
     f = lambda a: f0 + slope * a + c * a * a  # noqa: E731
-    assert optimise.backtrack(0.1, f0, slope, f(0.1)) == pytest.approx(0.03, rel=1e-12)
-    assert optimise.backtrack(1.0, f0, slope, f(1.0)) == pytest.approx(0.1)  # a* = 0.03 < α/10
-    assert optimise.backtrack(0.04, f0, slope, f0 + slope * 0.04 * 0.5) == pytest.approx(0.02)  # ≥ α/2: halved
+    assert lbfgs.backtrack(0.1, f0, slope, f(0.1)) == pytest.approx(0.03, rel=1e-12)
+    assert lbfgs.backtrack(1.0, f0, slope, f(1.0)) == pytest.approx(0.1)  # a* = 0.03 < α/10
+    assert lbfgs.backtrack(0.04, f0, slope, f0 + slope * 0.04 * 0.5) == pytest.approx(0.02)  # ≥ α/2: halved
 
 
 def test_parts_run_side_by_side_equal_the_single_program():
@@ -311,15 +312,15 @@ def test_a_step_into_divergence_is_rejected():
     c = np.zeros(18)
     c[0] = 1.0
     th0 = Gains(*(jnp.zeros(6) for _ in range(3)))
-    cfg = optimise.OptConfig(iterations=30, max_step=2.0)
-    res = optimise.optimise(_quadratic(c, np.ones(18), diverge_above=0.3), th0, cfg, log=False)
+    cfg = solvers.OptConfig(iterations=30, max_step=2.0)
+    res = solvers.minimise(_quadratic(c, np.ones(18), diverge_above=0.3), th0, cfg=cfg, progress=False)
     assert not any(res.history["diverged"])
     assert sum(res.history["rejected"]) >= 1
     x = np.asarray(params.flatten(res.theta))
     assert 0.25 < x[0] <= 0.3, x[0]
     for method in ("adam",):
-        r = optimise.optimise(_quadratic(c, np.ones(18), diverge_above=0.3), th0,
-                              dataclasses.replace(cfg, method=method, lr=0.2), log=False)
+        r = solvers.minimise(_quadratic(c, np.ones(18), diverge_above=0.3), th0,
+                              cfg=dataclasses.replace(cfg, method=method, lr=0.2), progress=False)
         assert not any(r.history["diverged"]) and np.asarray(params.flatten(r.theta))[0] <= 0.3
 
 
@@ -329,7 +330,7 @@ def test_lbfgs_tunes_the_closed_loop_and_stops_by_a_test(setup):
     convergence test, not the cap."""
     f, compiled = setup["f"], setup["rev"]
     th0 = jax.tree.map(jnp.zeros_like, setup["bounds"].lo)
-    res = optimise.optimise(f, th0, optimise.OptConfig(iterations=40, ftol=1e-2), log=False, compiled=compiled)
+    res = solvers.minimise(f, th0, cfg=solvers.OptConfig(iterations=40, ftol=1e-2), progress=False, compiled=compiled)
     assert res.stopped in ("ftol", "gtol", "no descent"), res.stopped
     assert res.best_loss < 0.7 * res.history["loss"][0]
 

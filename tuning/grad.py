@@ -1,4 +1,4 @@
-"""Value and gradient of a tuning loss in the cheaper AD mode, chosen automatically.
+"""Value and gradient of a tuning loss, in reverse or forward mode (or the cheaper one, chosen by size).
 
 Two ways to differentiate a closed-loop rollout with respect to P parameters:
   reverse  nested checkpointing (``RolloutConfig.segment``): the periods run forward about three
@@ -10,7 +10,9 @@ Two ways to differentiate a closed-loop rollout with respect to P parameters:
 ``auto`` takes forward mode up to ``FWD_MAX_PARAMS`` parameters, where 1 + 0.55 P stays below the
 reverse cost, and reverse mode above it (measured by ``python -m experiments.studies.bench_grad``).
 
-``value_and_grad(loss_fn, mode)`` has the contract of ``tuning.solvers.optimise.value_and_grad``:
+``value_and_grad(loss_fn, mode)`` is the one value+gradient of the tuner (``tuning.solvers``
+re-exports it; ``tuning.solvers.minimise`` compiles it in ``OptConfig.mode``, 'rev' by default,
+which is also this function's default: 'auto' is asked for by name):
 ``loss_fn(θ, *args) -> (loss, aux)`` (args not differentiated, e.g. the iteration of a loss that
 resamples its plants); returns (jit-compiled (θ, *args) → ((loss, aux), grad), traces) with the
 non-finite gradient entries zeroed (a dict aux gets their count as 'grad_nonfinite'),
@@ -43,7 +45,7 @@ def choose_mode(theta, mode: str = "auto") -> str:
     return "fwd" if n_params(theta) <= FWD_MAX_PARAMS else "rev"
 
 
-def value_and_grad(loss_fn: Callable, mode: str = "auto"):
+def value_and_grad(loss_fn: Callable, mode: str = "rev"):
     """jit-compiled (θ, *args) → ((loss, aux), grad) of ``loss_fn(θ, *args) -> (loss, aux)``, the
     gradient in θ alone, in ``mode``
     ('rev' | 'fwd' | 'auto', see the module docstring); non-finite gradient entries are zeroed
@@ -73,7 +75,7 @@ def _signature(theta) -> tuple:
     return tree, tuple((np.shape(x), jnp.result_type(x)) for x in leaves)
 
 
-def value_and_grad_parts(parts: dict, combine: Callable, mode: str = "auto"):
+def value_and_grad_parts(parts: dict, combine: Callable, mode: str = "rev"):
     """``value_and_grad`` of ``combine({name: part(θ)})`` for a loss that is a sum of parts
     (``parts``: name → θ → (value, aux); ``combine``: their outputs → (loss, aux), the loss being
     the sum of the values), with each part compiled as its own program: the parts compile one

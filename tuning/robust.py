@@ -15,7 +15,7 @@ plant-steps per plant, forward and reverse. Over the batch of B plants (``risk_m
     risk = τ·log mean_b exp(loss_b/τ)             (risk = "entropic", the default: a soft maximum)
     risk = max_b loss_b                           (risk = "max")
 
-The gains are the unconstrained θ of ``tuning.params``; ``tuning.solvers.optimise.optimise`` steps them.
+The gains are the unconstrained θ of ``tuning.params``; ``tuning.solvers.minimise`` steps them.
 """
 
 from __future__ import annotations

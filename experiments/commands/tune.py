@@ -8,7 +8,7 @@ a risk of the loss ([tuning.robust] risk, by default the entropic risk, a soft m
 [tuning.robust] margin_factor (the stated gain margin, ``hydrojax.analysis.stability``), plus a price on
 the integral rate Ki/Kp of the joints the task holds still ([tuning.robust] integral_weight: their
 stick-slip hunting grows beyond every training window). ``--objective nominal`` keeps the nominal
-loss alone. The optimiser is the L-BFGS loop of ``tuning.solvers.optimise``
+loss alone. The optimiser is the L-BFGS of ``tuning.solvers`` (``minimise``)
 (rejects any step into divergence; stops on a convergence test and says which). Afterwards it
 evaluates start and tuned gains on the FULL circle (Table-1 form, whole / ramp / steady, tool
 orientation), their stability margins, and a Monte Carlo check on held-out plants (a seed other
@@ -266,7 +266,7 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     from experiments.runtime import build, config, gains_io, report, errors, files
     from hydrojax.analysis import metrics
     from tuning import grad, interrupt, objective, params, posterior, robust
-    from tuning.solvers import optimise
+    from tuning import solvers
 
     ckpt = out / "checkpoint.npz"
     if args.resume and not ckpt.exists():
@@ -279,7 +279,7 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     with errors.user_errors():
         post = posterior.load(cfg)  # a config written by hydrojax identify: tune over its posterior
     bounds = build.make_bounds(tcfg, run.gains)
-    opt_cfg = config.make(cfg, "tuning")  # tuning.solvers.optimise.OptConfig
+    opt_cfg = config.make(cfg, "tuning")  # tuning.solvers.OptConfig
     weights = config.make(cfg, "tuning.weights")  # tuning.losses.LossWeights, checked
     print(f"setup (model, IK of {run.ref.q_d.shape[0] - 1} periods): {run.setup_s:.1f} s", flush=True)
 
@@ -313,11 +313,11 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     print(f"optimiser: {opt_cfg.method}, {opt_cfg.iterations} iterations at most, stops when the loss falls by less "
           f"than {opt_cfg.ftol:g} (relative) over {opt_cfg.patience} iterations or |grad| < {opt_cfg.gtol:g}", flush=True)
     t0 = time.perf_counter()
-    try:  # Ctrl-C: optimise stops and checkpoints the last finished iteration
+    try:  # Ctrl-C: minimise stops and checkpoints the last finished iteration
         with interrupt.watching():
-            res = optimise.optimise(loss_fn, theta0, opt_cfg, checkpoint=ckpt, resume=args.resume, meta=meta,
-                                    compiled=compiled)
-    except optimise.CheckpointError as err:
+            res = solvers.minimise(loss_fn, theta0, cfg=opt_cfg, checkpoint=ckpt, resume=args.resume, meta=meta,
+                                   compiled=compiled)
+    except solvers.CheckpointError as err:
         raise errors.UserError(f"--resume: {err}; delete it or run without --resume") from None
     except ValueError as err:  # the start gains diverge on the task
         raise errors.UserError(str(err)) from None
@@ -470,7 +470,7 @@ def run_meta(cfg: dict) -> dict:
 
 def check_resume(ckpt: Path, meta: dict) -> None:
     """Before any computation: ``UserError`` when ``ckpt`` is unreadable, truncated
-    or from another run (``tuning.solvers.optimise`` checks the optimiser state again when it loads it)."""
+    or from another run (``tuning.solvers.minimise`` checks the optimiser state again when it loads it)."""
     import numpy as np
 
     from experiments.runtime.errors import UserError

@@ -61,7 +61,7 @@ OWN = {
         "centre": [],  # empty: the arm's [task] table
         "q_nominal": [],
     },
-    "tuning": {  # the optimiser: tuning.solvers.optimise.OptConfig; experiments/commands/tune.py
+    "tuning": {  # the optimiser: tuning.solvers.OptConfig; experiments/commands/tune.py
         "objective": "robust",  # one of OBJECTIVES: nominal loss + risk over sampled plants + stability margin, or nominal only
         "bound_factor": 10.0,  # box [g0/f, g0·f] around the start gains, unless lo/hi are given (tuning.params.make_bounds)
         "lo": {"m_bar": [], "zeta": [], "omega_n": [], "ff": []},  # explicit lower bounds (1 or n values)
@@ -99,7 +99,7 @@ def sections() -> dict:
     from hydrojax.types import PlantOptions
     from tuning.losses import LossWeights
     from tuning.montecarlo import StudyConfig
-    from tuning.solvers.optimise import OptConfig
+    from tuning.solvers import OptConfig
     from tuning.robust import RobustConfig
 
     def same(cls, *leave_out):

@@ -110,7 +110,7 @@ def make_tuner(model0, ref, rcfg, gains0, cfg: dict, iterations: int, horizon: s
 
     from experiments.runtime import build, config
     from tuning import grad, objective, params
-    from tuning.solvers import optimise
+    from tuning import solvers
 
     tcfg = cfg["tuning"]
     bounds = build.make_bounds(tcfg, gains0)
@@ -127,8 +127,8 @@ def make_tuner(model0, ref, rcfg, gains0, cfg: dict, iterations: int, horizon: s
     def tune(model, log=None):
         model = canonical(model)
         vg, traces = compiled
-        res = optimise.optimise(functools.partial(loss, model=model), theta0, opt_cfg, log=log,
-                                compiled=(lambda theta: vg(theta, model), traces))
+        res = solvers.minimise(functools.partial(loss, model=model), theta0, cfg=opt_cfg, progress=log,
+                               compiled=(lambda theta: vg(theta, model), traces))
         return params.to_gains(res.best_theta, bounds), res
 
     return tune, objective.nominal_loss(model0, ref, rcfg, bounds, weights, **kw)[1]

@@ -49,7 +49,7 @@ def _run(args, d: Path) -> int:
     from experiments.runtime import build, config, figures
     from hydrojax.task import CircleTask, revolutions_for
     from tuning import losses, params
-    from tuning.solvers import gradient_free, optimise
+    from tuning import solvers
 
     over = {}
     if args.seconds > 0:  # at least 0.1 s of sweep after the default ramp
@@ -73,10 +73,10 @@ def _run(args, d: Path) -> int:
     x0 = np.asarray(params.flatten(th0))
 
     t0 = time.perf_counter()
-    compiled = optimise.value_and_grad(loss_th, "rev")
+    compiled = solvers.value_and_grad(loss_th, "rev")
     jax.block_until_ready(compiled[0](th0))
     compile_grad = time.perf_counter() - t0
-    f_batch = gradient_free.batched(loss_x)
+    f_batch = solvers.batched(loss_x)
     t0 = time.perf_counter()
     jax.block_until_ready(f_batch(jnp.asarray(np.tile(x0, (args.lam, 1)))))
     jax.block_until_ready(f_batch(jnp.asarray(x0[None])))
@@ -91,8 +91,8 @@ def _run(args, d: Path) -> int:
             evals_t.append(time.perf_counter())
 
         t_start = time.perf_counter()
-        opt = optimise.OptConfig(method=method, iterations=10**6, ftol=0.0, gtol=0.0, patience=1, lr=tc["lr"])
-        res = _run_for(optimise.optimise, loss_th, th0, opt, compiled, args.budget, log)
+        opt = solvers.OptConfig(method=method, iterations=10**6, ftol=0.0, gtol=0.0, patience=1, lr=tc["lr"])
+        res = _run_for(solvers.minimise, loss_th, th0, opt, compiled, args.budget, log)
         times = np.asarray(res.history["seconds"]).cumsum()
         best = np.minimum.accumulate(res.history["loss"])
         name = f"gradient ({'L-BFGS' if method == 'lbfgs' else 'Adam'}, reverse mode)"
@@ -100,16 +100,16 @@ def _run(args, d: Path) -> int:
         rows[name] = {"final_loss": float(best[-1]), "iterations": res.iterations, "evaluations": res.evaluations,
                       "stopped": res.stopped, "seconds": float(times[-1]),
                       "wall_s": time.perf_counter() - t_start}
-    for name, method in (("ES (mu/mu_w, lambda) with CSA", gradient_free.es),
-                         ("random search (1+lambda)", gradient_free.random_search)):
+    for name, method in (("ES (mu/mu_w, lambda) with CSA", "es"), ("random search (1+lambda)", "random")):
         # rollouts per second of the vmapped batch, then the budget in rollouts that fits the wall time
         t0 = time.perf_counter()
         jax.block_until_ready(f_batch(jnp.asarray(np.tile(x0, (args.lam, 1)))))
         per_gen = time.perf_counter() - t0
         budget = int(max(args.lam, args.lam * args.budget / per_gen))
-        r = method(f_batch, x0, budget, lam=args.lam, seed=args.seed)
+        r = solvers.minimise(loss_th, th0, cfg=solvers.EsConfig(method=method, budget=budget, lam=args.lam, seed=args.seed),
+                             compiled=f_batch)
         curves[name] = (list(r.history["seconds"]), list(r.history["best"]))
-        rows[name] = {"final_loss": float(r.loss), "rollouts": int(r.history["rollouts"][-1]),
+        rows[name] = {"final_loss": float(r.best_loss), "rollouts": int(r.history["rollouts"][-1]),
                       "seconds": float(r.history["seconds"][-1])}
     out = {"horizon_s": K * run.rcfg.L, "periods": K, "lam": args.lam, "budget_s": args.budget,
            "start_loss": start_loss, "compile_s": {"value_grad": compile_grad, "batch": compile_batch},
@@ -126,9 +126,9 @@ def _run(args, d: Path) -> int:
     return 0
 
 
-def _run_for(optimise_fn, loss_fn, th0, opt, compiled, budget, log):
-    """``optimise`` with no convergence stop, ended after ``budget`` seconds of iterations."""
-    return optimise_fn(loss_fn, th0, opt, log=log, compiled=compiled, time_budget=budget)
+def _run_for(minimise_fn, loss_fn, th0, opt, compiled, budget, log):
+    """``minimise`` with no convergence stop, ended after ``budget`` seconds of iterations."""
+    return minimise_fn(loss_fn, th0, cfg=opt, progress=log, compiled=compiled, time_budget=budget)
 
 
 if __name__ == "__main__":  # the one error path of the commands
