@@ -72,12 +72,14 @@ def state_arrays(state: State) -> tuple[dict, dict]:
             {"pairs": 0, "lr_scale": state.lr_scale})
 
 
-def from_arrays(x, f, g, arrays: dict, info: dict, *, cfg, unflatten: Callable = _identity) -> State:
-    """The state ``state_arrays`` saved, at x, f, g (optax's tree and dtypes from a fresh state)."""
+def from_arrays(arrays: dict, info: dict, *, cfg, unflatten: Callable = _identity) -> State:
+    """The state a checkpoint holds: x, g and optax's leaves in ``arrays``, the loss and 'lr_scale' in
+    ``info`` (optax's tree and dtypes from a fresh state)."""
+    x = arrays["x"]
     leaves, treedef = jax.tree.flatten(make_optimiser(cfg).init(unflatten(np.asarray(x, dtype=float))))
     opt_state = jax.tree.unflatten(treedef, [jnp.asarray(arrays[f"opt{i}"], dtype=jnp.asarray(l).dtype)
                                              for i, l in enumerate(leaves)])
-    return State(x=x, f=f, g=g, opt_state=opt_state, lr_scale=info["lr_scale"])
+    return State(x=x, f=info["loss"], g=arrays["g"], opt_state=opt_state, lr_scale=info["lr_scale"])
 
 
 __all__ = ["State", "init", "update", "make_optimiser", "state_arrays", "from_arrays"]

@@ -63,7 +63,7 @@ def load(path, *, solver, n_theta: int, method: str, meta: dict | None = None, c
     if np.asarray(arrays.get("x")).shape != (n_theta,):
         raise CheckpointError(f"{path}: its gains have {np.asarray(arrays.get('x')).size} numbers, "
                               f"this run's {n_theta}")
-    state = solver.from_arrays(arrays["x"], st["loss"], arrays["g"], arrays, st, cfg=cfg, unflatten=unflatten)
+    state = solver.from_arrays(arrays, st, cfg=cfg, unflatten=unflatten)
     return state, st["iteration"], st["history"]
 
 

@@ -12,8 +12,20 @@ at ``max_step`` (∞-norm; a trust region of ×2.5 per gain at the default bound
 curvature pair is kept only when sᵀy > 0, and when no step along the L-BFGS direction is accepted
 the memory is reset to steepest descent once before the update reports no descent.
 
-Why this hand L-BFGS and not ``optax.lbfgs`` (issue 39, measured 2026-12-22, docs/notes/PERF-NOTES.md
-section "2026-12-22 solvers"): DECISION_PENDING
+Decision (issue 39; measured 2026-12-22, docs/notes/PERF-NOTES.md, section "2026-12-22 solvers"):
+this hand L-BFGS stays, and ``optax.lbfgs`` (zoom line search) is not adopted. On the default
+nominal tune objective (8 windows of 4 s, same start, same evaluation budget) optax's reached a
+loss no lower (0.0776 against 0.0769 after 22 evaluations; 0.0833 against 0.0793 after 14-15),
+so it does not converge better; and it cannot do what the tuner relies on:
+- no rejection: it never sees the rollout's diverged flag, and where the divergence guard's
+  large finite loss lies beyond a stability edge it ended ON a diverged point (a toy with the
+  minimum past the edge: loss 1e6 against the hand one's 0.49 at the edge, no diverged point);
+- its line search calls the loss inside its own jitted update: a second compilation of the
+  loss and gradient next to the tuner's value+grad (~110 s each, and a third one after the first
+  update, whose state changes dtype), which cannot be the threaded per-part programs of the
+  robust objective (``tuning.grad.value_and_grad_parts``) nor share the trace guard;
+- the checkpoint/resume and Ctrl-C contract of ``minimise`` works per evaluation here, inside
+  one compiled while-loop there.
 """
 
 from __future__ import annotations
@@ -123,10 +135,10 @@ def state_arrays(state: State) -> tuple[dict, dict]:
     return arrays, {"pairs": len(state.S), "lr_scale": 1.0}
 
 
-def from_arrays(x, f, g, arrays: dict, info: dict, *, cfg=None, unflatten=None) -> State:
-    """The state ``state_arrays`` saved, at x, f, g."""
+def from_arrays(arrays: dict, info: dict, *, cfg=None, unflatten=None) -> State:
+    """The state a checkpoint holds: x, g and the pairs in ``arrays``, the loss and 'pairs' in ``info``."""
     m = int(info["pairs"])
-    return State(x=x, f=f, g=g, S=tuple(arrays[f"S{i}"] for i in range(m)), Y=tuple(arrays[f"Y{i}"] for i in range(m)))
+    return State(x=arrays["x"], f=info["loss"], g=arrays["g"], S=tuple(arrays[f"S{i}"] for i in range(m)), Y=tuple(arrays[f"Y{i}"] for i in range(m)))
 
 
 __all__ = ["State", "init", "update", "direction", "backtrack", "FIRST_STEP", "state_arrays", "from_arrays"]

@@ -98,10 +98,10 @@ def minimise(fun: Callable, x0, *, cfg: OptConfig | EsConfig | None = None, meth
             raise ValueError(f"the start gains give a non-finite or diverged loss ({t.f:.4g}); "
                              "start from gains that are stable on this task")
         history, it = new_history(record), 0
-        add_record(history, t.f, t.aux, t.g, 0.0, 1, 0, t.seconds, x0, record)
+        add_record(history, t.aux, f=t.f, g=t.g, step=0.0, trials=1, rejected=0, dt=t.seconds, x=x0, record=record)
         st = solver.init(x0, t.f, t.g, **kw)
-        log(progress_line(0, cfg.iterations, t.f, history["rms_mm"][-1], history["max_mm"][-1], t.seconds,
-                          extra=" (start)"))
+        log(progress_line(0, cfg.iterations, loss=t.f, rms=history["rms_mm"][-1], mx=history["max_mm"][-1],
+                          dt=t.seconds, extra=" (start)"))
 
     def save(st, it):
         if checkpoint is not None:
@@ -135,11 +135,11 @@ def minimise(fun: Callable, x0, *, cfg: OptConfig | EsConfig | None = None, meth
             st = new  # L-BFGS: a memory reset inside the line search sticks
             stopped = Stopped.NO_DESCENT
             break
-        add_record(history, new.f, step.aux, new.g, float(np.max(np.abs(new.x - st.x))), step.trials, step.rejected,
-                   time.perf_counter() - t_it, new.x, record)
+        add_record(history, step.aux, f=new.f, g=new.g, step=float(np.max(np.abs(new.x - st.x))), trials=step.trials,
+                   rejected=step.rejected, dt=time.perf_counter() - t_it, x=new.x, record=record)
         st, it = new, it + 1
-        log(progress_line(it, cfg.iterations, st.f, history["rms_mm"][-1], history["max_mm"][-1],
-                          history["seconds"][-1],
+        log(progress_line(it, cfg.iterations, loss=st.f, rms=history["rms_mm"][-1], mx=history["max_mm"][-1],
+                          dt=history["seconds"][-1],
                           extra=f"/it, {step.trials} eval" + (f", {step.rejected} rejected" if step.rejected else "")))
         stopped = converged(history, st.g, **stop)
         if it % cfg.checkpoint_every == 0 or stopped is not None:

@@ -89,7 +89,7 @@ def new_history(record=()) -> dict:
     return {k: [] for k in HISTORY + tuple(record)}
 
 
-def add_record(history, f, aux, g, step, trials, rejected, dt, x, record=()):
+def add_record(history, aux, *, f, g, step, trials, rejected, dt, x, record=()):
     """Append one accepted iteration: loss f, aux (rms_mm, max_mm (3,) [mm], diverged), gradient
     g (3n,), step ‖Δx‖∞, trials and rejected trials, dt [s], x (3n,), the ``record``-ed aux scalars."""
     history["loss"].append(float(f))
@@ -119,7 +119,7 @@ def converged(history, g, *, gtol: float, ftol: float, patience: int) -> Stopped
     return None
 
 
-def progress_line(it, total, loss, rms, mx, dt, width=20, extra=""):
+def progress_line(it, total, *, loss, rms, mx, dt, width=20, extra=""):
     """``[####....] it/total loss …  rms x/y/z … mm  max … mm  dt s`` (rms, mx: (3,) [mm]; dt [s])."""
     done = int(width * it / max(total, 1))
     bar = "#" * done + "." * (width - done)
