@@ -9,10 +9,10 @@ own jax, this checkout on its path), alternating the interpreters round by round
 each child a fresh process, and reports per quantity the median over the rounds of each and of
 the per-round ratios A/B (the rounds alternate so that both see the same load):
 
-  single     ``experiments.commands.bench`` child ``single``, float64, the paper's plant on ``--seconds`` of
+  single     ``experiments.lab.bench_children`` child ``single``, float64, the paper's plant on ``--seconds`` of
              the circle: forward rollout (µs per period, compile), the forward loss, value+grad
              of the loss (reverse mode, ``--segment``) and their compiles;
-  mc         ``experiments.commands.bench`` child ``mc`` in float64 and float32 on 2 host devices:
+  mc         ``experiments.lab.bench_children`` child ``mc`` in float64 and float32 on 2 host devices:
              ``tuning.montecarlo.evaluate`` plant-steps/s per batch (``--batches``);
   objective  the default ``hydrojax tune``'s robust objective (``--config``, default config):
              its parts built as the command builds them, ``tuning.grad.value_and_grad_parts``;
@@ -189,11 +189,11 @@ def _study(args, out: Path) -> int:
     def child_args(kind):
         if kind == "single":
             kw = {"segment": args.segment, "pin_periods": 0, "grad": True, "flops": False, "plain": False}
-            return ["-m", "experiments.commands.bench", "--child", "single", "--cache", c, "--dtype", "float64", "--out", str(out),
+            return ["-m", "experiments.lab.bench_children", "--child", "single", "--cache", c, "--dtype", "float64", "--out", str(out),
                     "--repeat", rep, "--arg", json.dumps(kw)]
         if kind in ("mc64", "mc32"):
             d = "float64" if kind == "mc64" else "float32"
-            return ["-m", "experiments.commands.bench", "--child", "mc", "--cache", c, "--dtype", d, "--repeat", rep, "--arg",
+            return ["-m", "experiments.lab.bench_children", "--child", "mc", "--cache", c, "--dtype", d, "--repeat", rep, "--arg",
                     json.dumps({"batches": batches, "horizons": [250] * len(batches)})]
         a = ["-m", "experiments.studies.runtimes", "--python", "-", "--child", "objective", "--repeat", rep]
         return a + (["--config", args.config] if args.config else [])
