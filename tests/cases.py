@@ -217,3 +217,21 @@ def run_program(d: pathlib.Path, capsys, argv, files):
     else:
         rc = cli.main(argv)
     return rc, capsys.readouterr()
+
+
+def assert_refused_with_one_line(d: pathlib.Path, capsys, argv, files, *, code: int, pattern: str) -> None:
+    """Run a fuzz case (``run_program``) and check it is refused as a user reads it: no
+    traceback, exit ``code``, the last line of stderr the program's name then a message matching
+    ``pattern``, and no lock left in the output folder."""
+    import re
+
+    from experiments.runtime.files import LOCK_NAME
+
+    rc, got = run_program(d, capsys, argv, files)
+    err = got.err
+    assert "Traceback" not in err, err
+    assert rc == code, err
+    last = [ln for ln in err.splitlines() if ln.strip()][-1]
+    assert last.startswith(f"{program_name(argv)}: "), last
+    assert re.search(pattern, last), f"{pattern!r} not in {last!r}"
+    assert not (d / "o" / LOCK_NAME).exists()

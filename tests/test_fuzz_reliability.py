@@ -22,10 +22,9 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from cases import keep_float64, program_name, run_program, write_files  # noqa: F401 (keep_float64: a fixture)
+from cases import assert_refused_with_one_line, keep_float64  # noqa: F401 (keep_float64: a fixture)
 
 from experiments.commands import cli
-from experiments.runtime.files import LOCK_NAME
 
 ARM_TOML = (Path(__file__).resolve().parents[1] / "hydrojax" / "arms" / "hydraulic_arm.toml").read_text()
 GOOD = {"m_bar": [0.0016, 0.0064, 0.0016, 0.0016, 0.0001, 0.0008], "zeta": [1.0] * 6, "omega_n": [20.0] * 6}
@@ -168,14 +167,7 @@ def test_every_kind_has_new_cases():
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
 def test_refused_with_one_clear_line(case, tmp_path, capsys):
     _, argv, files, _, code, pattern = case
-    rc, got = run_program(tmp_path, capsys, argv, files)
-    err = got.err
-    assert "Traceback" not in err, err
-    assert rc == code, err
-    last = [ln for ln in err.splitlines() if ln.strip()][-1]
-    assert last.startswith(f"{program_name(argv)}: "), last
-    assert re.search(pattern, last), f"{pattern!r} not in {last!r}"
-    assert not (tmp_path / "o" / LOCK_NAME).exists()
+    assert_refused_with_one_line(tmp_path, capsys, argv, files, code=code, pattern=pattern)
 
 
 def test_a_gains_file_as_tune_writes_it_is_accepted(tmp_path):

@@ -28,10 +28,9 @@ import jax
 import numpy as np
 import pytest
 
-from cases import keep_float64, program_name, run_program, write_files  # noqa: F401 (keep_float64: a fixture)
+from cases import assert_refused_with_one_line, keep_float64, run_program, write_files  # noqa: F401 (keep_float64: a fixture)
 from experiments.commands import cli
 from experiments.runtime import session
-from experiments.runtime.files import LOCK_NAME
 
 ROOT = Path(__file__).resolve().parents[1]
 ARM_TOML = (ROOT / "hydrojax" / "arms" / "hydraulic_arm.toml").read_text()
@@ -182,14 +181,7 @@ def test_every_class_has_cases():
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
 def test_refused_with_one_clear_line(case, tmp_path, capsys):
     _, argv, files, code, pattern = case
-    rc, got = run_program(tmp_path, capsys, argv, files)
-    err = got.err
-    assert "Traceback" not in err, err
-    assert rc == code, err
-    last = [ln for ln in err.splitlines() if ln.strip()][-1]
-    assert last.startswith(f"{program_name(argv)}: "), last
-    assert re.search(pattern, last), f"{pattern!r} not in {last!r}"
-    assert not (tmp_path / "o" / LOCK_NAME).exists()
+    assert_refused_with_one_line(tmp_path, capsys, argv, files, code=code, pattern=pattern)
 
 
 @pytest.mark.parametrize("toml", [
