@@ -191,6 +191,21 @@ def collect(root: Path) -> tuple[list, dict]:
     return rows, missing
 
 
+def shown_command(line: str) -> str:
+    """A command line as the table shows it: without its ``--out`` folder (where that run wrote
+    is not what it measured, and a temporary folder is no command to rerun)."""
+    words = line.split(" ")
+    keep, skip = [], False
+    for w in words:
+        if skip:
+            skip = False
+        elif w == "--out":
+            skip = True
+        elif not w.startswith("--out="):
+            keep.append(w)
+    return " ".join(keep)
+
+
 def render(doc: dict) -> str:
     """docs/results.md from the document ``main`` writes as docs/results.json (nothing else)."""
     lines = ["# Results", "",
@@ -206,7 +221,7 @@ def render(doc: dict) -> str:
         head = rows[0]
         commit = (head["commit"] or "not a checkout")[:10] + ("+" if head["dirty"] else "")
         lines += [f"## {source}", "",
-                  f"`{head['command']}` at commit `{commit}` on {head['cpu']} ({head['cores']} cores), "
+                  f"`{shown_command(head['command'])}` at commit `{commit}` on {head['cpu']} ({head['cores']} cores), "
                   f"{head['date']}", "",
                   "| claim | value |", "|---|---|"]
         for row in rows:

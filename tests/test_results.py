@@ -100,6 +100,7 @@ def test_a_command_output_becomes_rows_whose_numbers_are_all_that_commands(tmp_p
         assert row["value"] == results.lookup(src, row["key"])
         assert (row["command"], row["commit"], row["cores"], row["date"]) == (p["command"], p["commit"], p["cores"], p["date"])
     md = results.render({"rows": rows, "missing": {}})
+    assert "`hydrojax validate --samples 2` at commit" in md and str(tmp_path) not in md  # no output folder shown
     # the commit is shown by its first 10 hex digits, which can read as a number (e.g. 0780536e37)
     shown = md.replace(f"`{(p['commit'] or '')[:10]}", "`")
     assert not _numbers_from(shown, src), "a number in the table that the command did not write"
@@ -107,6 +108,13 @@ def test_a_command_output_becomes_rows_whose_numbers_are_all_that_commands(tmp_p
     assert results.main(["--from", str(tmp_path), "--docs", str(tmp_path / "docs")]) == 0
     written = json.loads((tmp_path / "docs" / "results.json").read_text())
     assert (tmp_path / "docs" / "results.md").read_text() == results.render(written)
+
+
+def test_the_table_shows_a_command_without_its_output_folder():
+    assert results.shown_command("hydrojax tune --out /tmp/x --iterations 3") == "hydrojax tune --iterations 3"
+    assert results.shown_command("hydrojax tune --out=/tmp/x") == "hydrojax tune"
+    assert results.shown_command("python -m experiments.studies.close_loop --seed 3") == (
+        "python -m experiments.studies.close_loop --seed 3")
 
 
 def test_lookup_and_fmt():
