@@ -1,0 +1,235 @@
+"""The least-squares machinery of identification (``tuning.identify``): the normal-equation
+blocks of each shooting window by forward mode, their Schur complement over the start
+corrections, Levenberg-Marquardt on the block normal equations, optax L-BFGS in Gauss-Newton
+preconditioned coordinates, and the compiled per-chunk programs (``CHUNK`` windows per call: the
+programs do not depend on the number of windows)."""
+
+from __future__ import annotations
+
+import functools
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from tuning.ident_model import Problem, Windows, window_residual
+from tuning.plants import map_plants
+
+CHUNK = 4  # windows per compiled call: the programs do not depend on the number of windows
+
+
+@functools.partial(jax.jit, static_argnums=(0,))
+def _res_chunk(static, model, phi, D, w, sq, sp):
+    pb = Problem(model, *static)
+    return jax.vmap(lambda d, w1: window_residual(pb, phi, d, w1=w1, sig_q=sq, sig_P=sp))(D, w)
+
+
+@functools.partial(jax.jit, static_argnums=(0,))
+def _blk_chunk(static, model, phi, D, w, sq, sp):
+    return blocks(Problem(model, *static), phi, D, w=w, sig_q=sq, sig_P=sp)
+
+
+@functools.partial(jax.jit, static_argnums=(0,))
+def _scores_chunk(static, model, phi, D, w, sq, sp):
+    return time_scores(Problem(model, *static), phi, D, w=w, sig_q=sq, sig_P=sp)
+
+
+def _chunked(fn, static, model, phi, D, w, sq, sp):
+    """fn over the windows in chunks of CHUNK (``tuning.plants.map_plants``, every leaf of (D, w)
+    batched: the last chunk padded and cut), results concatenated along the window axis."""
+    return map_plants(lambda dw: fn(static, model, phi, *dw, sq, sp), (D, w), 0, chunk=CHUNK).out
+
+
+class Blocks(NamedTuple):
+    """Normal-equation blocks of the whitened least squares, per window w (leading axis B):
+    A: (B, p, p) J_θᵀJ_θ; C: (B, p, k) J_θᵀJ_δ; E: (B, k, k) J_δᵀJ_δ; g: (B, p) J_θᵀr;
+    h: (B, k) J_δᵀr; rr: (B,) rᵀr. (θ: the p log-factors; δ: the window's k start corrections.)"""
+
+    A: jax.Array
+    C: jax.Array
+    E: jax.Array
+    g: jax.Array
+    h: jax.Array
+    rr: jax.Array
+
+
+def _window_jacobians(pb: Problem, phi, d, w1, sig_q, sig_P):
+    """(r, J_θ, J_δ) of one window at (phi, d): its weighted residuals and their Jacobians in the
+    parameters θ (p columns) and the window's start corrections δ, by forward mode."""
+    p = phi.shape[0]
+    f = lambda x: window_residual(pb, x[:p], x[p:], w1=w1, sig_q=sig_q, sig_P=sig_P)  # noqa: E731
+    x = jnp.concatenate([phi, d])
+    J = jax.jacfwd(f)(x)
+    return f(x), J[:, :p], J[:, p:]
+
+
+def blocks(pb: Problem, phi, D, *, w: Windows, sig_q, sig_P) -> Blocks:
+    """``Blocks`` at (phi, D), by forward mode per window (p + 4n tangents: each window's
+    corrections touch only its own residuals, so no dense Jacobian of all windows is formed)."""
+
+    def one(d, w1):
+        r, Jt, Jd = _window_jacobians(pb, phi, d, w1, sig_q, sig_P)
+        return Blocks(Jt.T @ Jt, Jt.T @ Jd, Jd.T @ Jd, Jt.T @ r, Jd.T @ r, r @ r)
+
+    return jax.vmap(one)(D, w)
+
+
+def time_scores(pb: Problem, phi, D, *, w: Windows, sig_q, sig_P):
+    """(B, W, p) score of θ per window and period, the window's start corrections profiled out:
+    s_t = Σ_rows of period t J̃ᵀr, J̃ = J_θ − J_δ (J_δᵀJ_δ)⁺ J_δᵀJ_θ (so Σ_t s_t is the window's
+    ``ident_stats.window_scores`` entry). The input of the Newey-West covariance."""
+    p = phi.shape[0]
+    n = w.q.shape[-1]
+
+    def one(d, w1):
+        r, Jt, Jd = _window_jacobians(pb, phi, d, w1, sig_q, sig_P)
+        E = Jd.T @ Jd
+        lam, V = jnp.linalg.eigh(E)
+        keep = lam > 1e-12 * jnp.maximum(lam.max(), 1e-300)
+        Ei = (V * jnp.where(keep, 1.0 / jnp.where(keep, lam, 1.0), 0.0)) @ V.T
+        Jtil = Jt - Jd @ (Ei @ (Jd.T @ Jt))
+        W = w1.q.shape[0]
+        return (Jtil * r[:, None]).reshape(-1, W, n, p).sum((0, 2))  # rows: [channel, period, joint]
+
+    return jax.vmap(one)(D, w)
+
+
+def _pinv_psd(M, rtol=1e-12):
+    """Pseudo-inverse of symmetric PSD matrices (..., k, k) by eigen-decomposition."""
+    lam, V = np.linalg.eigh(M)
+    keep = lam > rtol * np.maximum(lam.max(-1, keepdims=True), 1e-300)
+    inv = np.where(keep, 1.0 / np.where(keep, lam, 1.0), 0.0)
+    return (V * inv[..., None, :]) @ np.swapaxes(V, -1, -2)
+
+
+def reduced(bl: Blocks, mu: float = 0.0):
+    """Schur complement of the start corrections (host, numpy): with damping mu (Levenberg-
+    Marquardt, on the diagonals), returns S (p, p) = Σ A − C E⁻¹ Cᵀ, b (p,) = Σ g − C E⁻¹ h,
+    and E⁻¹ (B, k, k). S⁻¹ is the θ block of the inverse information (corrections marginalised)."""
+    A, C, E, g, h = (np.asarray(x) for x in (bl.A, bl.C, bl.E, bl.g, bl.h))
+    if mu:
+        A = A + mu * np.einsum("bii->bi", A)[..., None] * np.eye(A.shape[-1])
+        E = E + mu * np.einsum("bii->bi", E)[..., None] * np.eye(E.shape[-1])
+    Ei = _pinv_psd(E)
+    CEi = C @ Ei
+    S = A.sum(0) - np.einsum("bpk,bqk->pq", CEi, C)
+    b = g.sum(0) - np.einsum("bpk,bk->p", CEi, h)
+    return S, b, Ei
+
+
+def lm_step(bl: Blocks, mu: float, phi=None, *, prior_w: float = 0.0):
+    """Levenberg-Marquardt step (Δθ (p,), ΔD (B, k)) for damping mu, with the prior term
+    ½ prior_w |phi|² (a weak pull of the log-factors toward the nominal values) when given."""
+    S, b, Ei = reduced(bl, mu)
+    if prior_w:
+        S = S + prior_w * (1 + mu) * np.eye(S.shape[0])
+        b = b + prior_w * np.asarray(phi)
+    dth = -np.linalg.lstsq(S, b, rcond=1e-13)[0]
+    C, h = np.asarray(bl.C), np.asarray(bl.h)
+    dD = -np.einsum("bkl,bl->bk", Ei, h + np.einsum("bpk,p->bk", C, dth))
+    return dth, dD
+
+
+
+def _lbfgs(cost):
+    """A minimiser of cost(x, *args) with optax L-BFGS (compiled once):
+    run(x0, args, iterations) -> (x, cost history)."""
+    opt = optax.lbfgs()
+
+    @jax.jit
+    def step(x, st, args):
+        f = lambda y: cost(y, *args)
+        v, g = optax.value_and_grad_from_state(f)(x, state=st)
+        upd, st = opt.update(g, st, x, value=v, grad=g, value_fn=f)
+        return optax.apply_updates(x, upd), st, v, optax.tree.norm(g)
+
+    def run(x0, args, iterations):
+        x, st = x0, opt.init(x0)
+        hist = []
+        for _ in range(iterations):
+            x_new, st_new, v, gn = step(x, st, args)
+            if not (np.isfinite(float(v)) and np.all(np.isfinite(np.asarray(x_new)))):
+                break
+            hist.append(float(v))
+            x, st = x_new, st_new
+            if float(gn) < 1e-9 or (len(hist) > 3 and hist[-4] - hist[-1] <= 1e-10 * max(abs(hist[-1]), 1e-30)):
+                break
+        return x, hist
+
+    return run
+
+
+
+def _with_diagonal(cov, var):
+    """cov (p, p) rescaled so that its diagonal is var (p,), the correlations kept."""
+    d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+    f = np.sqrt(np.maximum(var, 0.0)) / d
+    return cov * np.outer(f, f)
+
+
+def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: int, prior_w: float = 0.0,
+                         progress=None):
+    """Levenberg-Marquardt on ½ rᵀr + ½ prior_w |phi|² over (θ, D) with the block normal
+    equations; θ = clamp(phi) (the step is taken in phi, where the clamp's slope is ≈ 1).
+    progress(line) after each iteration. Returns (phi, D, costs)."""
+    t_start, t_first = time.perf_counter(), 0.0
+    cost = lambda ph, DD: 0.5 * (float(np.sum(np.asarray(res_jit(clamp(ph), DD, sq, sp)) ** 2))  # noqa: E731
+                                 + prior_w * float(np.sum(np.asarray(ph) ** 2)))
+    c = cost(phi, D)
+    hist = [c]
+    mu = 1e-3
+    for _ in range(iterations):
+        bl = blk_jit(clamp(phi), D, sq, sp)
+        accepted = False
+        for _ in range(12):
+            dth, dD = lm_step(bl, mu, phi, prior_w=prior_w)
+            ph2, D2 = phi + jnp.asarray(dth, phi.dtype), D + jnp.asarray(dD, D.dtype)
+            c2 = cost(ph2, D2)
+            if np.isfinite(c2) and c2 < c:
+                accepted = True
+                break
+            mu *= 10.0
+        if not accepted:
+            break
+        drop, rel = c - c2, (c - c2) / max(c, 1e-300)
+        phi, D, c = ph2, D2, c2
+        hist.append(c)
+        mu = max(mu / 10.0, 1e-9)
+        if progress:
+            it, now = len(hist) - 1, time.perf_counter()
+            if it == 1:  # the first iteration compiles the normal equations' program: timed apart
+                t_first = now - t_start
+                progress(f"iteration 1/{iterations}, cost {c:.6g}, {t_first:.2f} s (compilation included)")
+            else:
+                per = (now - t_start - t_first) / (it - 1)
+                progress(f"iteration {it}/{iterations}, cost {c:.6g}, {per:.2f} s/iteration, at most about "
+                         f"{t_first + per * (iterations - 1):.0f} s for the fit ({per * (iterations - it):.0f} s left)")
+        # converged: the residuals are whitened, so the cost is ½χ² and a drop below 1e-3 moves
+        # the estimates by far less than their standard deviations (Δχ² = 1 is one σ)
+        if rel < 1e-9 or drop < 1e-3:
+            break
+    return phi, D, hist
+
+
+def _inv_sqrt(M):
+    """M^(-1/2) of symmetric PSD (..., k, k); directions without information left unit."""
+    lam, V = np.linalg.eigh(np.asarray(M))
+    keep = lam > 1e-12 * np.maximum(lam.max(-1, keepdims=True), 1e-300)
+    f = np.where(keep, 1.0 / np.sqrt(np.where(keep, lam, 1.0)), 1.0)
+    return (V * f[..., None, :]) @ np.swapaxes(V, -1, -2)
+
+
+def _apply_precond(P, z, p, B, k):
+    Pth, Pd = P
+    return jnp.concatenate([Pth @ z[:p], jnp.einsum("bkl,bl->bk", Pd, z[p:].reshape(B, k)).reshape(-1)])
+
+
+def _precond_cost(pb, w, clamp, p, B, k, x0, P, z, sq, sp):
+    x = x0 + _apply_precond(P, z, p, B, k)
+    phi, D = x[:p], x[p:].reshape(B, k)
+    r = jax.vmap(lambda d, w1: window_residual(pb, clamp(phi), d, w1=w1, sig_q=sq, sig_P=sp))(D, w)
+    return 0.5 * jnp.sum(r**2)
+
