@@ -10,7 +10,8 @@ Modules:
     identify, ident_stats, posterior, excite   identification from logs, its statistics, the
                                 identified posterior, the designed experiment
     ident_model, ident_fit      identification's replay model and its least-squares machinery
+    profile                     profile-likelihood intervals of the non-smooth identified parameters
     interrupt                   Ctrl-C and SIGTERM handling around long work
 """
 
-__all__ = ["losses", "objective", "robust", "params", "grad", "solvers", "plants", "montecarlo", "identify", "ident_model", "ident_fit", "ident_stats", "posterior", "excite", "interrupt"]
+__all__ = ["losses", "objective", "robust", "params", "grad", "solvers", "plants", "montecarlo", "identify", "ident_model", "ident_fit", "ident_stats", "profile", "posterior", "excite", "interrupt"]

@@ -29,12 +29,29 @@ def _res_chunk(static, model, phi, D, w, sq, sp):
 
 @functools.partial(jax.jit, static_argnums=(0,))
 def _blk_chunk(static, model, phi, D, w, sq, sp):
-    return blocks(Problem(model, *static), phi, D, w=w, sig_q=sq, sig_P=sp)
+    """(``Blocks``, per-period scores (B, W, p)) of a chunk from one forward-mode Jacobian per window:
+    the Levenberg-Marquardt iterations and the intervals share this one program (the scores cost a
+    few percent of the Jacobian; a second program would cost its compilation and a second pass)."""
+    return blocks_and_scores(Problem(model, *static), phi, D, w=w, sig_q=sq, sig_P=sp)
 
 
 @functools.partial(jax.jit, static_argnums=(0,))
 def _scores_chunk(static, model, phi, D, w, sq, sp):
     return time_scores(Problem(model, *static), phi, D, w=w, sig_q=sq, sig_P=sp)
+
+
+@functools.partial(jax.jit, static_argnums=(0,))
+def _grad_chunk(static, model, phi, D, w, sq, sp):
+    """Per window of a chunk, by reverse mode (a few replays' cost, not the p + 4n tangents of the
+    Jacobian): (g (B, p) J_θᵀr, h (B, k) J_δᵀr, rr (B,) rᵀr) at (phi, D)."""
+    pb = Problem(model, *static)
+
+    def one(d, w1):
+        f = lambda ph, dd: 0.5 * jnp.sum(window_residual(pb, ph, dd, w1=w1, sig_q=sq, sig_P=sp) ** 2)  # noqa: E731
+        c, (g, h) = jax.value_and_grad(f, argnums=(0, 1))(phi, d)
+        return g, h, 2.0 * c
+
+    return jax.vmap(one)(D, w)
 
 
 def _chunked(fn, static, model, phi, D, w, sq, sp):
@@ -71,8 +88,33 @@ def blocks(pb: Problem, phi, D, *, w: Windows, sig_q, sig_P) -> Blocks:
     corrections touch only its own residuals, so no dense Jacobian of all windows is formed)."""
 
     def one(d, w1):
+        return _blocks_of(*_window_jacobians(pb, phi, d, w1, sig_q, sig_P))
+
+    return jax.vmap(one)(D, w)
+
+
+def _blocks_of(r, Jt, Jd) -> Blocks:
+    return Blocks(Jt.T @ Jt, Jt.T @ Jd, Jd.T @ Jd, Jt.T @ r, Jd.T @ r, r @ r)
+
+
+def _period_scores(r, Jt, Jd, W: int, n: int):
+    """(W, p) ``time_scores`` of one window from its residuals r and Jacobians J_θ, J_δ."""
+    p = Jt.shape[1]
+    E = Jd.T @ Jd
+    lam, V = jnp.linalg.eigh(E)
+    keep = lam > 1e-12 * jnp.maximum(lam.max(), 1e-300)
+    Ei = (V * jnp.where(keep, 1.0 / jnp.where(keep, lam, 1.0), 0.0)) @ V.T
+    Jtil = Jt - Jd @ (Ei @ (Jd.T @ Jt))
+    return (Jtil * r[:, None]).reshape(-1, W, n, p).sum((0, 2))  # rows: [channel, period, joint]
+
+
+def blocks_and_scores(pb: Problem, phi, D, *, w: Windows, sig_q, sig_P):
+    """(``blocks``, ``time_scores``) at (phi, D) from the same Jacobian of each window."""
+    W, n = w.q.shape[-2], w.q.shape[-1]
+
+    def one(d, w1):
         r, Jt, Jd = _window_jacobians(pb, phi, d, w1, sig_q, sig_P)
-        return Blocks(Jt.T @ Jt, Jt.T @ Jd, Jd.T @ Jd, Jt.T @ r, Jd.T @ r, r @ r)
+        return _blocks_of(r, Jt, Jd), _period_scores(r, Jt, Jd, W, n)
 
     return jax.vmap(one)(D, w)
 
@@ -81,18 +123,10 @@ def time_scores(pb: Problem, phi, D, *, w: Windows, sig_q, sig_P):
     """(B, W, p) score of θ per window and period, the window's start corrections profiled out:
     s_t = Σ_rows of period t J̃ᵀr, J̃ = J_θ − J_δ (J_δᵀJ_δ)⁺ J_δᵀJ_θ (so Σ_t s_t is the window's
     ``ident_stats.window_scores`` entry). The input of the Newey-West covariance."""
-    p = phi.shape[0]
-    n = w.q.shape[-1]
+    W, n = w.q.shape[-2], w.q.shape[-1]
 
     def one(d, w1):
-        r, Jt, Jd = _window_jacobians(pb, phi, d, w1, sig_q, sig_P)
-        E = Jd.T @ Jd
-        lam, V = jnp.linalg.eigh(E)
-        keep = lam > 1e-12 * jnp.maximum(lam.max(), 1e-300)
-        Ei = (V * jnp.where(keep, 1.0 / jnp.where(keep, lam, 1.0), 0.0)) @ V.T
-        Jtil = Jt - Jd @ (Ei @ (Jd.T @ Jt))
-        W = w1.q.shape[0]
-        return (Jtil * r[:, None]).reshape(-1, W, n, p).sum((0, 2))  # rows: [channel, period, joint]
+        return _period_scores(*_window_jacobians(pb, phi, d, w1, sig_q, sig_P), W, n)
 
     return jax.vmap(one)(D, w)
 
@@ -171,14 +205,19 @@ def _with_diagonal(cov, var):
 
 
 def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: int, prior_w: float = 0.0,
-                         progress=None):
+                         progress=None, tau_of=None):
     """Levenberg-Marquardt on ½ rᵀr + ½ prior_w |phi|² over (θ, D) with the block normal
     equations; θ = clamp(phi) (the step is taken in phi, where the clamp's slope is ≈ 1).
-    progress(line) after each iteration. Returns (phi, D, costs)."""
+    progress(line) after each iteration. tau_of(r) -> the correlation time [samples] of the
+    whitened residuals r (B, W·n·c) at the accepted point (None: 1, white); it and the residual
+    variance scale the convergence test (below). Returns (phi, D, costs)."""
     t_start, t_first = time.perf_counter(), 0.0
-    cost = lambda ph, DD: 0.5 * (float(np.sum(np.asarray(res_jit(clamp(ph), DD, sq, sp)) ** 2))  # noqa: E731
-                                 + prior_w * float(np.sum(np.asarray(ph) ** 2)))
-    c = cost(phi, D)
+
+    def cost(ph, DD):
+        r = np.asarray(res_jit(clamp(ph), DD, sq, sp))
+        return 0.5 * (float(np.sum(r**2)) + prior_w * float(np.sum(np.asarray(ph) ** 2))), r
+
+    c, r = cost(phi, D)
     hist = [c]
     mu = 1e-3
     for _ in range(iterations):
@@ -187,7 +226,7 @@ def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: in
         for _ in range(12):
             dth, dD = lm_step(bl, mu, phi, prior_w=prior_w)
             ph2, D2 = phi + jnp.asarray(dth, phi.dtype), D + jnp.asarray(dD, D.dtype)
-            c2 = cost(ph2, D2)
+            c2, r2 = cost(ph2, D2)
             if np.isfinite(c2) and c2 < c:
                 accepted = True
                 break
@@ -195,9 +234,14 @@ def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: in
         if not accepted:
             break
         drop, rel = c - c2, (c - c2) / max(c, 1e-300)
-        phi, D, c = ph2, D2, c2
+        phi, D, c, r = ph2, D2, c2, r2
         hist.append(c)
         mu = max(mu / 10.0, 1e-9)
+        # the statistical scale of the cost: the residual variance s² of the whitened residuals
+        # (≈ 1 once σ is the residuals', far above it in a first fit at the sensor noise with model
+        # error) times their correlation time τ
+        tau = 1.0 if tau_of is None else max(float(tau_of(r)), 1.0)
+        scale = tau * float(np.mean(r**2))
         if progress:
             it, now = len(hist) - 1, time.perf_counter()
             if it == 1:  # the first iteration compiles the normal equations' program: timed apart
@@ -207,9 +251,13 @@ def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: in
                 per = (now - t_start - t_first) / (it - 1)
                 progress(f"iteration {it}/{iterations}, cost {c:.6g}, {per:.2f} s/iteration, at most about "
                          f"{t_first + per * (iterations - 1):.0f} s for the fit ({per * (iterations - it):.0f} s left)")
-        # converged: the residuals are whitened, so the cost is ½χ² and a drop below 1e-3 moves
-        # the estimates by far less than their standard deviations (Δχ² = 1 is one σ)
-        if rel < 1e-9 or drop < 1e-3:
+        # converged: with white residuals at their own σ the cost is ½χ², and a drop below 1e-3
+        # moves the estimates by far less than their standard deviations (Δχ² = 1 is one σ). The
+        # same test on the scale of the intervals: σ estimated (the cost is s² times that χ²) and
+        # residuals correlated over τ samples (the data hold about τ times less information than χ²
+        # counts; the robust variances are up to τ times the Gauss-Newton ones): a drop below
+        # 1e-3·s²·τ. White residuals at the sensor noise (s² ≈ 1, τ ≈ 1): the plain test
+        if rel < 1e-9 or drop < 1e-3 * scale:
             break
     return phi, D, hist
 

@@ -64,9 +64,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from hydrojax.types import Model, PlantOptions
-from tuning import ident_stats
+from tuning import ident_stats, profile
 from tuning.ident_stats import Z95
-from tuning.ident_fit import (CHUNK, Blocks, _apply_precond, _chunked, _inv_sqrt, _lbfgs, _levenberg_marquardt,  # noqa: F401
+from tuning.ident_fit import (CHUNK, Blocks, _apply_precond, _chunked, _grad_chunk, _inv_sqrt, _lbfgs,  # noqa: F401
+                              _levenberg_marquardt,
                               _blk_chunk, _pinv_psd, _precond_cost, _res_chunk, _scores_chunk, _window_jacobians,
                               _with_diagonal, blocks, lm_step, reduced, time_scores)
 from tuning.ident_model import (DEFAULT_NAMES, H_SCALE, NC, P_SCALE, PARAMS, Q_SCALE, V_SCALE, Problem,  # noqa: F401
@@ -87,7 +88,9 @@ class IdentConfig:
     evenly spaced over the logs (0: all; a long log fitted in minutes, with wider intervals);
     warm_windows: the first fit (LM, with reweight ≥ 1) on at most this many windows, evenly spaced
     (0: all): most of the iterations then cost a fraction, and the fits on all windows start near
-    the optimum (the estimates and intervals are those of the last fit, on all windows)."""
+    the optimum (the estimates and intervals are those of the last fit, on all windows); profile:
+    profile-likelihood intervals for the determined non-smooth parameters (``tuning.profile``:
+    dead zone, threshold, hysteresis, F_c), ``profile_refits`` chord steps per point."""
 
     window: int = 500
     sg_half: int = 20
@@ -100,6 +103,8 @@ class IdentConfig:
     flag_factor: float = 2.0
     max_windows: int = 0
     warm_windows: int = 4
+    profile: bool = True
+    profile_refits: int = 2
 
 
 
@@ -169,7 +174,8 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
     clamp = lambda phi: cfg.bound * jnp.tanh(phi / cfg.bound)  # noqa: E731 (|θ| < bound, smooth)
 
     res_jit = lambda phi, D, sq, sp: _chunked(_res_chunk, static, model, phi, D, w, sq, sp)  # noqa: E731
-    blk_jit = lambda phi, D, sq, sp: _chunked(_blk_chunk, static, model, phi, D, w, sq, sp)  # noqa: E731
+    bs_jit = lambda phi, D, sq, sp: _chunked(_blk_chunk, static, model, phi, D, w, sq, sp)  # noqa: E731
+    blk_jit = lambda phi, D, sq, sp: bs_jit(phi, D, sq, sp)[0]  # noqa: E731
 
     def rms(r, sq, sp):
         """Per-joint RMS of unwhitened residuals: positions [rad or m], pressures [Pa] or None."""
@@ -179,6 +185,7 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
         out_P = np.sqrt(np.mean(rr[:, Wn:].reshape(-1, n) ** 2, 0)) * np.asarray(sp) if has_P else None
         return out_q, out_P
 
+    tau_of = lambda r: correlation_time(r, w.q.shape[1], n)  # noqa: E731
     phi = jnp.zeros(p, dtype)
     D = jnp.zeros((B, k), dtype)
     t0 = time.perf_counter()
@@ -202,13 +209,13 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
         if cfg.optimiser == "lm" and r == 0 and sub is not None:
             ws = jax.tree.map(lambda x: x[sub], w)
             res_s = lambda ph, DD, sq, sp: _chunked(_res_chunk, static, model, ph, DD, ws, sq, sp)  # noqa: E731
-            blk_s = lambda ph, DD, sq, sp: _chunked(_blk_chunk, static, model, ph, DD, ws, sq, sp)  # noqa: E731
+            blk_s = lambda ph, DD, sq, sp: _chunked(_blk_chunk, static, model, ph, DD, ws, sq, sp)[0]  # noqa: E731
             phi, D_s, hist = _levenberg_marquardt(res_s, blk_s, clamp, phi, D[sub], sig_q, sig_P, cfg.iterations,
-                                                  1.0 / cfg.prior_log_std**2, progress=say)
+                                                  1.0 / cfg.prior_log_std**2, progress=say, tau_of=tau_of)
             D = D.at[sub].set(D_s)
         elif cfg.optimiser == "lm":
             phi, D, hist = _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sig_q, sig_P, cfg.iterations,
-                                                1.0 / cfg.prior_log_std**2, progress=say)
+                                                1.0 / cfg.prior_log_std**2, progress=say, tau_of=tau_of)
         else:  # optax L-BFGS in coordinates that make the Gauss-Newton metric block-wise the identity
             bl = blk_jit(clamp(phi), D, sig_q, sig_P)
             S, _, _ = reduced(bl)
@@ -234,7 +241,7 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
     # Gauss-Newton / Fisher information at the estimate with the residual scales of the fit;
     # the window start corrections marginalised (Schur complement); then the covariance robust
     # to correlated residuals (tuning.ident_stats)
-    bl = blk_jit(theta, D, sig_q, sig_P)
+    bl, scores = bs_jit(theta, D, sig_q, sig_P)  # scores: (B, W, p), from the same Jacobians
     m_res = int(np.prod(w.q.shape)) * (2 if has_P else 1)
     k_eff = (NC if opts.hysteresis else NC - 1) * n  # the play memory is no unknown without hysteresis
     dof = max(m_res - p - B * k_eff, 1)
@@ -253,7 +260,7 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
         white |= {f"P_L[{jn[j]}]": ident_stats.whiteness(r_all[:, Wp * n:].reshape(B, Wp, n)[:, :, j])
                   for j in range(n)}
     tau = max(v["correlation_time_samples"] for v in white.values())
-    scores = np.asarray(_chunked(_scores_chunk, static, model, theta, D, w, sig_q, sig_P))  # (B, W, p)
+    scores = np.asarray(scores)
     cov, var, method = ident_stats.robust_covariance(S_pinv, s2, scores, tau=tau, rank=int(keep.sum()))
     cov = _with_diagonal(cov, var)  # the correlations of the Newey-West estimate, the variances reported
     std = np.where(finite, np.sqrt(np.maximum(var, 0.0)), np.inf)
@@ -281,6 +288,18 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
                       "determined": determined, "at_bound": bool(at_bound),
                       "sloppy_with": [q["pair"][1 - q["pair"].index(u.label)] for q in sloppy if u.label in q["pair"]],
                       "most_correlated": {"with": strongest[1], "abs_corr": strongest[0]}})
+    # the non-smooth parameters: profile-likelihood intervals in place of the Wald ones (tuning.profile)
+    which = [i for i, u in enumerate(unk) if cfg.profile and u.name in profile.PROFILED and table[i]["determined"]]
+    t_prof = time.perf_counter()
+    profile.profile_rows(
+        table, which, lambda t, DD: 0.5 * float(np.sum(np.asarray(res_jit(jnp.asarray(t, dtype), jnp.asarray(DD, dtype),
+                                                                              sig_q, sig_P)) ** 2)),
+        grad=lambda t, DD: tuple(np.asarray(x) for x in _chunked(_grad_chunk, static, model, jnp.asarray(t, dtype),
+                                                                 jnp.asarray(DD, dtype), w, sig_q, sig_P)[:2]),
+        bl=bl, reduced_fn=reduced, theta=th, D=np.asarray(D), var=var, S_pinv=S_pinv,
+        prior=profile.log_prior(1.0 / cfg.prior_log_std**2, cfg.bound), flag_factor=cfg.flag_factor,
+        refits=cfg.profile_refits, progress=progress)
+    t_prof = time.perf_counter() - t_prof
     fit = {"windows": B, "periods_per_window": cfg.window, "L_s": L, "residuals": m_res,
            "unknowns": p, "start_corrections": B * k_eff, "pressures_logged": has_P, "optimiser": cfg.optimiser,
            "iterations": [len(h) - 1 for h in history], "cost": [h[-1] if h else None for h in history],
@@ -299,10 +318,21 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
            "rms_q_before": before_q.tolist(), "rms_q_after": after_q.tolist(),
            "rms_P_before_Pa": None if before_P is None else before_P.tolist(),
            "rms_P_after_Pa": None if after_P is None else after_P.tolist(),
-           "information_rank": int(keep.sum())}
+           "information_rank": int(keep.sum()), "profiled": [unk[i].label for i in which],
+           "profile_seconds": t_prof}
     return Result(theta=th, std=std, unknowns=unk, skipped=skipped, table=table, fit=fit,
                   sigma_q=np.asarray(sig_q), sigma_P=np.asarray(sig_P) if has_P else None, windows=w,
                   D=np.asarray(D), cov=cov)
+
+
+def correlation_time(r, W: int, n: int) -> float:
+    """[samples] the longest residual correlation time over the channels
+    (``ident_stats.correlation_time``) of whitened residuals r (B, W·n·c) in the layout of
+    ``window_residual`` (channel, period, joint)."""
+    r = np.asarray(r)
+    x = r.reshape(r.shape[0], -1, W, n)
+    return max(ident_stats.correlation_time(ident_stats.autocorrelation(x[:, c, :, j], ident_stats.MAX_LAG))
+               for c in range(x.shape[1]) for j in range(n))
 
 
 def expected_intervals(model: Model, opts: PlantOptions, logs, *, names=DEFAULT_NAMES, cfg: IdentConfig = IdentConfig(),
@@ -327,7 +357,7 @@ def expected_intervals(model: Model, opts: PlantOptions, logs, *, names=DEFAULT_
     static = (unk, opts, logs[0].L, has_P, cfg.bound)
     sig_q = jnp.maximum(jnp.asarray(model.nl.encoder_noise, dtype), 1e-7)
     sig_P = jnp.full((n,), cfg.sigma_P if sigma_P is None else sigma_P, dtype)
-    bl = _chunked(_blk_chunk, static, model, jnp.zeros(p, dtype), jnp.zeros((B, NC * n), dtype), w, sig_q, sig_P)
+    bl = _chunked(_blk_chunk, static, model, jnp.zeros(p, dtype), jnp.zeros((B, NC * n), dtype), w, sig_q, sig_P)[0]
     S, _, _ = reduced(bl)
     S_pinv, keep, V = ident_stats.pinv_psd(S)
     null_w = np.sqrt(np.sum(V[:, ~keep] ** 2, axis=1)) if (~keep).any() else np.zeros(p)
