@@ -222,6 +222,19 @@ def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: in
     mu = 1e-3
     for _ in range(iterations):
         bl = blk_jit(clamp(phi), D, sq, sp)
+        # converged: the full Gauss-Newton step would lower the cost by less than 1e-3 of its
+        # statistical scale. With white residuals at their own σ the cost is ½χ², and a decrease of
+        # 1e-3 moves the estimates by far less than their standard deviations (Δχ² = 1 is one σ);
+        # on the scale of the intervals the cost is s² times that χ² (σ estimated; s² ≫ 1 in a first
+        # fit at the sensor noise with model error) and the data hold about τ times less
+        # information than χ² counts (residuals correlated over τ samples; the robust variances are
+        # up to τ times the Gauss-Newton ones): a predicted decrease below 1e-3·s²·τ. The decrease
+        # predicted, not the one achieved: a step shortened by a large damping lowers the cost
+        # little where the fit is still far from its optimum
+        tau = 1.0 if tau_of is None else max(float(tau_of(r)), 1.0)
+        scale = tau * float(np.mean(r**2))
+        if predicted_decrease(bl, phi, prior_w) < 1e-3 * scale:
+            break
         accepted = False
         for _ in range(12):
             dth, dD = lm_step(bl, mu, phi, prior_w=prior_w)
@@ -233,33 +246,30 @@ def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: in
             mu *= 10.0
         if not accepted:
             break
-        drop, rel = c - c2, (c - c2) / max(c, 1e-300)
+        rel = (c - c2) / max(c, 1e-300)
         phi, D, c, r = ph2, D2, c2, r2
         hist.append(c)
         mu = max(mu / 10.0, 1e-9)
-        # the statistical scale of the cost: the residual variance s² of the whitened residuals
-        # (≈ 1 once σ is the residuals', far above it in a first fit at the sensor noise with model
-        # error) times their correlation time τ
-        tau = 1.0 if tau_of is None else max(float(tau_of(r)), 1.0)
-        scale = tau * float(np.mean(r**2))
         if progress:
-            it, now = len(hist) - 1, time.perf_counter()
-            if it == 1:  # the first iteration compiles the normal equations' program: timed apart
+            it1, now = len(hist) - 1, time.perf_counter()
+            if it1 == 1:  # the first iteration compiles the normal equations' program: timed apart
                 t_first = now - t_start
                 progress(f"iteration 1/{iterations}, cost {c:.6g}, {t_first:.2f} s (compilation included)")
             else:
-                per = (now - t_start - t_first) / (it - 1)
-                progress(f"iteration {it}/{iterations}, cost {c:.6g}, {per:.2f} s/iteration, at most about "
-                         f"{t_first + per * (iterations - 1):.0f} s for the fit ({per * (iterations - it):.0f} s left)")
-        # converged: with white residuals at their own σ the cost is ½χ², and a drop below 1e-3
-        # moves the estimates by far less than their standard deviations (Δχ² = 1 is one σ). The
-        # same test on the scale of the intervals: σ estimated (the cost is s² times that χ²) and
-        # residuals correlated over τ samples (the data hold about τ times less information than χ²
-        # counts; the robust variances are up to τ times the Gauss-Newton ones): a drop below
-        # 1e-3·s²·τ. White residuals at the sensor noise (s² ≈ 1, τ ≈ 1): the plain test
-        if rel < 1e-9 or drop < 1e-3 * scale:
+                per = (now - t_start - t_first) / (it1 - 1)
+                progress(f"iteration {it1}/{iterations}, cost {c:.6g}, {per:.2f} s/iteration, at most about "
+                         f"{t_first + per * (iterations - 1):.0f} s for the fit ({per * (iterations - it1):.0f} s left)")
+        if rel < 1e-12:  # below the arithmetic's resolution
             break
     return phi, D, hist
+
+
+def predicted_decrease(bl: Blocks, phi, prior_w: float = 0.0) -> float:
+    """The decrease of ½ rᵀr + ½ prior_w |phi|² that the undamped Gauss-Newton step from the point
+    of ``bl`` predicts: −½ (gradient · step) over θ and every window's start corrections."""
+    dth, dD = lm_step(bl, 0.0, phi, prior_w=prior_w)
+    g = np.asarray(bl.g).sum(0) + prior_w * np.asarray(phi)
+    return float(-0.5 * (g @ dth + np.sum(np.asarray(bl.h) * dD)))
 
 
 def _inv_sqrt(M):
