@@ -205,12 +205,14 @@ def _with_diagonal(cov, var):
 
 
 def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: int, prior_w: float = 0.0,
-                         progress=None, tau_of=None):
+                         progress=None, tau_of=None, grad_jit=None, chord: int = 0):
     """Levenberg-Marquardt on ½ rᵀr + ½ prior_w |phi|² over (θ, D) with the block normal
     equations; θ = clamp(phi) (the step is taken in phi, where the clamp's slope is ≈ 1).
     progress(line) after each iteration. tau_of(r) -> the correlation time [samples] of the
     whitened residuals r (B, W·n·c) at the accepted point (None: 1, white); it and the residual
-    variance scale the convergence test (below). Returns (phi, D, costs)."""
+    variance scale the convergence test (below). grad_jit(θ, D, sq, sp) -> (g (B, p), h (B, k), rr):
+    the gradients per window (``_grad_chunk``), for up to ``chord`` chord steps after each accepted
+    step (0: plain Levenberg-Marquardt). Returns (phi, D, costs after each Jacobian iteration)."""
     t_start, t_first = time.perf_counter(), 0.0
 
     def cost(ph, DD):
@@ -247,7 +249,21 @@ def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: in
         if not accepted:
             break
         rel = (c - c2) / max(c, 1e-300)
-        phi, D, c, r = ph2, D2, c2, r2
+        drop, phi, D, c, r = c - c2, ph2, D2, c2, r2
+        for _ in range(chord if grad_jit is not None else 0):
+            # chord steps: the gradient exact at the new point (reverse mode, a few replays' cost),
+            # the curvature of the blocks just formed; kept while they lower the cost by at least a
+            # quarter of the step before (the Jacobian pass costs some 20 gradients)
+            g, h, _ = grad_jit(clamp(phi), D, sq, sp)
+            dth, dD = lm_step(bl._replace(g=np.asarray(g), h=np.asarray(h)), mu, phi, prior_w=prior_w)
+            ph2, D2 = phi + jnp.asarray(dth, phi.dtype), D + jnp.asarray(dD, D.dtype)
+            c2, r2 = cost(ph2, D2)
+            if not (np.isfinite(c2) and c2 < c):
+                break
+            d2, phi, D, c, r = c - c2, ph2, D2, c2, r2
+            if d2 < 0.25 * drop:
+                break
+            drop = d2
         hist.append(c)
         mu = max(mu / 10.0, 1e-9)
         if progress:

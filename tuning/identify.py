@@ -90,7 +90,10 @@ class IdentConfig:
     (0: all): most of the iterations then cost a fraction, and the fits on all windows start near
     the optimum (the estimates and intervals are those of the last fit, on all windows); profile:
     profile-likelihood intervals for the determined non-smooth parameters (``tuning.profile``:
-    dead zone, threshold, hysteresis, F_c), ``profile_refits`` chord steps per point."""
+    dead zone, threshold, hysteresis, F_c), ``profile_refits`` chord steps per point; chord_steps:
+    LM only, after each accepted step at most this many more with the same normal-equation
+    blocks and the exact gradient at the new point (reverse mode: a few replays against the
+    Jacobian's p + 4n tangents), while each lowers the cost by a quarter of the one before."""
 
     window: int = 500
     sg_half: int = 20
@@ -105,6 +108,7 @@ class IdentConfig:
     warm_windows: int = 4
     profile: bool = True
     profile_refits: int = 2
+    chord_steps: int = 3
 
 
 
@@ -176,6 +180,7 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
     res_jit = lambda phi, D, sq, sp: _chunked(_res_chunk, static, model, phi, D, w, sq, sp)  # noqa: E731
     bs_jit = lambda phi, D, sq, sp: _chunked(_blk_chunk, static, model, phi, D, w, sq, sp)  # noqa: E731
     blk_jit = lambda phi, D, sq, sp: bs_jit(phi, D, sq, sp)[0]  # noqa: E731
+    grd_jit = lambda phi, D, sq, sp: _chunked(_grad_chunk, static, model, phi, D, w, sq, sp)  # noqa: E731
 
     def rms(r, sq, sp):
         """Per-joint RMS of unwhitened residuals: positions [rad or m], pressures [Pa] or None."""
@@ -210,12 +215,15 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
             ws = jax.tree.map(lambda x: x[sub], w)
             res_s = lambda ph, DD, sq, sp: _chunked(_res_chunk, static, model, ph, DD, ws, sq, sp)  # noqa: E731
             blk_s = lambda ph, DD, sq, sp: _chunked(_blk_chunk, static, model, ph, DD, ws, sq, sp)[0]  # noqa: E731
+            grd_s = lambda ph, DD, sq, sp: _chunked(_grad_chunk, static, model, ph, DD, ws, sq, sp)  # noqa: E731
             phi, D_s, hist = _levenberg_marquardt(res_s, blk_s, clamp, phi, D[sub], sig_q, sig_P, cfg.iterations,
-                                                  1.0 / cfg.prior_log_std**2, progress=say, tau_of=tau_of)
+                                                  1.0 / cfg.prior_log_std**2, progress=say, tau_of=tau_of,
+                                                  grad_jit=grd_s, chord=cfg.chord_steps)
             D = D.at[sub].set(D_s)
         elif cfg.optimiser == "lm":
             phi, D, hist = _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sig_q, sig_P, cfg.iterations,
-                                                1.0 / cfg.prior_log_std**2, progress=say, tau_of=tau_of)
+                                                1.0 / cfg.prior_log_std**2, progress=say, tau_of=tau_of,
+                                                grad_jit=grd_jit, chord=cfg.chord_steps)
         else:  # optax L-BFGS in coordinates that make the Gauss-Newton metric block-wise the identity
             bl = blk_jit(clamp(phi), D, sig_q, sig_P)
             S, _, _ = reduced(bl)
@@ -294,8 +302,8 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
     profile.profile_rows(
         table, which, lambda t, DD: 0.5 * float(np.sum(np.asarray(res_jit(jnp.asarray(t, dtype), jnp.asarray(DD, dtype),
                                                                               sig_q, sig_P)) ** 2)),
-        grad=lambda t, DD: tuple(np.asarray(x) for x in _chunked(_grad_chunk, static, model, jnp.asarray(t, dtype),
-                                                                 jnp.asarray(DD, dtype), w, sig_q, sig_P)[:2]),
+        grad=lambda t, DD: tuple(np.asarray(x) for x in grd_jit(jnp.asarray(t, dtype), jnp.asarray(DD, dtype),
+                                                                sig_q, sig_P)[:2]),
         bl=bl, reduced_fn=reduced, theta=th, D=np.asarray(D), var=var, S_pinv=S_pinv,
         prior=profile.log_prior(1.0 / cfg.prior_log_std**2, cfg.bound), flag_factor=cfg.flag_factor,
         refits=cfg.profile_refits, progress=progress)
