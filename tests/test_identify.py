@@ -126,3 +126,41 @@ def test_friction_is_not_identified_without_the_friction_model(setup):
     assert all("friction is off" in why for why in skipped.values()) and len(skipped) == TWO_JOINTS
     with pytest.raises(ValueError, match="unknown parameter 'nl.nope'"):
         idf.unknowns(model, ("nl.nope",), PlantOptions())
+
+
+@pytest.mark.parametrize("lanes", [3, 200])  # several passes with zero padding; one pass
+def test_window_jacobians_in_passes_equal_reverse_mode(monkeypatch, lanes):
+    """The forward-mode Jacobian of a window, formed in passes of ``LANES`` tangents, against the
+    reverse-mode Jacobian of the same residuals (float64), and the normal-equation blocks against
+    the dense products, on the two-joint arm with the nonlinear valve and friction."""
+    from tuning import ident_fit
+
+    jax.config.update("jax_enable_x64", True)
+    monkeypatch.setattr(ident_fit, "LANES", lanes)
+    model = two_joint_arm()
+    opts = PlantOptions(dead_zone=True, hysteresis=True, friction=True)
+    unk, _ = idf.unknowns(model, ("beta_e", "Cd_w", "F_c", "payload"), opts)
+    K, L = 40, 1e-3
+    rng = np.random.default_rng(0)
+    t = np.arange(K + 1) * L
+    q = np.tile(np.asarray(q_nominal()[:TWO_JOINTS]), (K + 1, 1)) + 1e-4 * rng.standard_normal((K + 1, TWO_JOINTS))
+    u = 0.3 * np.sin(40.0 * t)[:, None] * np.ones(TWO_JOINTS)
+    P = 1e5 * rng.standard_normal((K + 1, TWO_JOINTS))
+    w = idf.make_windows([runlog.RunLog(t, q, u, P, "synthetic")], 20, 3)
+    pb = idf.Problem(model, tuple(unk), opts, L, True, idf.IdentConfig().bound)
+    sq, sp = jnp.full(TWO_JOINTS, 1e-5), jnp.full(TWO_JOINTS, 1e4)
+    phi = jnp.asarray(0.1 * rng.standard_normal(len(unk)))
+    d = jnp.asarray(rng.standard_normal(idf.NC * TWO_JOINTS))
+    w1 = jax.tree.map(lambda x: x[1], w)
+    r, Jt, Jd = jax.jit(lambda ph, dd: ident_fit._window_jacobians(pb, ph, dd, w1, sq, sp))(phi, d)
+    f = lambda x: idf.window_residual(pb, x[:len(unk)], x[len(unk):], w1=w1, sig_q=sq, sig_P=sp)  # noqa: E731
+    J = np.asarray(jax.jit(jax.jacrev(f))(jnp.concatenate([phi, d])))
+    scale = np.abs(J).max()
+    np.testing.assert_allclose(np.asarray(Jt), J[:, :len(unk)], rtol=1e-9, atol=1e-12 * scale)
+    np.testing.assert_allclose(np.asarray(Jd), J[:, len(unk):], rtol=1e-9, atol=1e-12 * scale)
+    D = jnp.stack([jnp.zeros_like(d), d])
+    bl = jax.jit(lambda ph, DD: ident_fit.blocks(pb, ph, DD, w=w, sig_q=sq, sig_P=sp))(phi, D)
+    np.testing.assert_allclose(np.asarray(bl.A[1]), J[:, :len(unk)].T @ J[:, :len(unk)], rtol=1e-9,
+                               atol=1e-12 * scale**2)
+    np.testing.assert_allclose(np.asarray(bl.h[1]), J[:, len(unk):].T @ np.asarray(r), rtol=1e-9,
+                               atol=1e-12 * scale * np.abs(np.asarray(r)).max())

@@ -102,3 +102,29 @@ def test_saturating_parameter_is_reported_open():
     t, _, q, out = interval(np.tanh, kappa=7.5, t0=1.5, reach=4.0)
     assert math.tanh(t[0]) + 1.959963984540054 / math.sqrt(q) > 1.0  # the rise the upper side would need is beyond tanh's reach
     assert not out["closed"] and out["hi"] == math.inf and math.isfinite(out["lo"])
+
+
+def test_a_diverged_replay_bounds_the_interval_without_failing():
+    """A cost that is not finite beyond a value (a replay that diverges there, its gradients NaN):
+    the side is closed at or inside that value, no linear algebra runs on NaN, and the other
+    side is the linear model's Wald bound."""
+    resid, jac, cost, grad, Z = problem(lambda x: x)
+    t, D, bl = fit(resid, jac, Z)
+    S, _, Ei = reduced(bl)
+    Sp = np.linalg.inv(S)
+    half = pf.CHI2_1_95**0.5 * math.sqrt(Sp[0, 0])
+    edge = t[0] + 0.5 * half  # the cost rises by a quarter of the threshold there: diverged beyond
+
+    def cost_d(th, DD):
+        return math.inf if th[0] > edge else cost(th, DD)
+
+    def grad_d(th, DD):
+        g, h = grad(th, DD)
+        return (g * np.nan, h * np.nan) if th[0] > edge else (g, h)
+
+    out = pf.profile_interval(cost_d, grad_d, pf.Quadratic(S, Ei, bl.C), prior=no_prior, theta=t, D=D, i=0,
+                              c_hat=cost(t, D), var_i=Sp[0, 0], s_pinv_ii=Sp[0, 0])
+    assert out["closed"]
+    assert edge - 1e-12 <= out["hi"] <= t[0] + half  # at the first diverged point found, inside the Wald bound
+    assert out["lo"] == pytest.approx(t[0] - half, rel=1e-6, abs=1e-9)
+    assert any(dev == math.inf for _, dev in out["points"])

@@ -73,14 +73,33 @@ class Blocks(NamedTuple):
     rr: jax.Array
 
 
+# tangents per forward-mode pass of a window. Measured on a 2-core x86 CPU (6 joints, nonlinear
+# plant, 500 periods, 73 tangents): 24 tangents at once cost 85 ms, 32 cost 139 ms, 40 cost 500 ms
+# and all 73 cost 507 ms (the tangent state no longer fits the cache), and 4 windows at once cost
+# more per window still; window by window in passes of at most LANES tangents the blocks of a
+# window cost 0.29 s, against 1.16 s with the 73 tangents of 4 windows in one pass
+LANES = 25
+
+
 def _window_jacobians(pb: Problem, phi, d, w1, sig_q, sig_P):
     """(r, J_θ, J_δ) of one window at (phi, d): its weighted residuals and their Jacobians in the
-    parameters θ (p columns) and the window's start corrections δ, by forward mode."""
+    parameters θ (p columns) and the window's start corrections δ, by forward mode in passes of
+    at most ``LANES`` tangents (``lax.map``, one after the other)."""
     p = phi.shape[0]
     f = lambda x: window_residual(pb, x[:p], x[p:], w1=w1, sig_q=sig_q, sig_P=sig_P)  # noqa: E731
     x = jnp.concatenate([phi, d])
-    J = jax.jacfwd(f)(x)
-    return f(x), J[:, :p], J[:, p:]
+    m = x.shape[0]
+    ng = -(-m // LANES)
+    G = -(-m // ng)  # passes of equal width
+    V = jnp.eye(ng * G, m, dtype=x.dtype).reshape(ng, G, m)  # unit tangents, the rows past m zero
+    JT = jax.lax.map(lambda Vg: jax.vmap(lambda v: jax.jvp(f, (x,), (v,))[1])(Vg), V).reshape(ng * G, -1)[:m]
+    return f(x), JT[:p].T, JT[p:].T
+
+
+def _each_window(one, D, w):
+    """one(d, w1) over the windows of (D (B, k), w), one after the other (``lax.map``: a forward-mode
+    pass over several windows at once is slower per window than one at a time, ``LANES``)."""
+    return jax.lax.map(lambda a: one(*a), (D, w))
 
 
 def blocks(pb: Problem, phi, D, *, w: Windows, sig_q, sig_P) -> Blocks:
@@ -90,7 +109,7 @@ def blocks(pb: Problem, phi, D, *, w: Windows, sig_q, sig_P) -> Blocks:
     def one(d, w1):
         return _blocks_of(*_window_jacobians(pb, phi, d, w1, sig_q, sig_P))
 
-    return jax.vmap(one)(D, w)
+    return _each_window(one, D, w)
 
 
 def _blocks_of(r, Jt, Jd) -> Blocks:
@@ -116,7 +135,7 @@ def blocks_and_scores(pb: Problem, phi, D, *, w: Windows, sig_q, sig_P):
         r, Jt, Jd = _window_jacobians(pb, phi, d, w1, sig_q, sig_P)
         return _blocks_of(r, Jt, Jd), _period_scores(r, Jt, Jd, W, n)
 
-    return jax.vmap(one)(D, w)
+    return _each_window(one, D, w)
 
 
 def time_scores(pb: Problem, phi, D, *, w: Windows, sig_q, sig_P):
@@ -128,7 +147,7 @@ def time_scores(pb: Problem, phi, D, *, w: Windows, sig_q, sig_P):
     def one(d, w1):
         return _period_scores(*_window_jacobians(pb, phi, d, w1, sig_q, sig_P), W, n)
 
-    return jax.vmap(one)(D, w)
+    return _each_window(one, D, w)
 
 
 def _pinv_psd(M, rtol=1e-12):
@@ -222,6 +241,7 @@ def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: in
     c, r = cost(phi, D)
     hist = [c]
     mu = 1e-3
+    small = 0  # accepted iterations in a row whose decrease fell below the convergence threshold
     for _ in range(iterations):
         bl = blk_jit(clamp(phi), D, sq, sp)
         # converged: the full Gauss-Newton step would lower the cost by less than 1e-3 of its
@@ -236,6 +256,11 @@ def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: in
         tau = 1.0 if tau_of is None else max(float(tau_of(r)), 1.0)
         scale = tau * float(np.mean(r**2))
         if predicted_decrease(bl, phi, prior_w) < 1e-3 * scale:
+            break
+        # stalled: three iterations in a row lowered the cost by less than that threshold. The
+        # replay is not smooth (dead zone, valve play, stiction): its Gauss-Newton model can predict
+        # a decrease that no step achieves, and the iterations would go on to the cap for nothing
+        if small >= 3:
             break
         accepted = False
         for _ in range(12):
@@ -265,6 +290,7 @@ def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: in
                 break
             drop = d2
         hist.append(c)
+        small = small + 1 if hist[-2] - c < 1e-3 * scale else 0
         mu = max(mu / 10.0, 1e-9)
         if progress:
             it1, now = len(hist) - 1, time.perf_counter()

@@ -31,7 +31,8 @@ logged), cost ½ rᵀr, minimised by Levenberg-Marquardt on the exact forward-mo
 no dense Jacobian of all windows is formed), or by optax L-BFGS (``optimiser = "lbfgs"``) in
 Gauss-Newton-preconditioned coordinates (slower: dozens of iterations where LM needs ~10). σ
 starts at the model's encoder noise (positions) and ``sigma_P`` (pressures); after a first fit
-each channel's σ is set to its RMS residual and the fit is repeated (iteratively reweighted).
+each channel's σ is set to its RMS residual, never below that sensor noise, and the fit is
+repeated (iteratively reweighted).
 The windows are evaluated in compiled chunks of ``CHUNK``, so logs of any length reuse one program.
 
 Intervals: Gauss-Newton / Fisher information F = JᵀJ of the whitened residuals at the estimate
@@ -77,7 +78,7 @@ from tuning.ident_model import (DEFAULT_NAMES, H_SCALE, NC, P_SCALE, PARAMS, Q_S
 @dataclasses.dataclass(frozen=True)
 class IdentConfig:
     """window: periods per shooting window; sg_half: rows each side of the local fit for the
-    window-start velocity; sigma_P: [Pa] initial pressure noise scale; iterations: optimiser
+    window-start velocity; sigma_P: [Pa] pressure sensor noise (the first fit's weight, and the floor of the σ estimated); iterations: optimiser
     iterations per fit; optimiser: 'lm' (Levenberg-Marquardt on the block normal equations) or
     'lbfgs' (optax L-BFGS, Gauss-Newton preconditioned); reweight: fits after the first (σ
     re-estimated before each); prior_log_std: σ of a weak Gaussian prior on each log-factor
@@ -242,9 +243,12 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
             new_q, new_P = rms(res_s(clamp(phi), D[sub], sig_q, sig_P), sig_q, sig_P)
         else:
             new_q, new_P = rms(res_jit(clamp(phi), D, sig_q, sig_P), sig_q, sig_P)
-        sig_q = jnp.asarray(np.maximum(new_q, 1e-12), dtype)  # each channel weighted by its own noise level
+        # each channel weighted by its own noise level, never below the sensor's: a channel that did
+        # not move in the windows fitted (a quantised encoder at rest replays exactly) has a zero
+        # residual there, and a σ of zero would weight its motion elsewhere without bound
+        sig_q = jnp.asarray(np.maximum(new_q, np.asarray(sig_q0)), dtype)
         if has_P:
-            sig_P = jnp.asarray(np.maximum(new_P, 1e-6), dtype)
+            sig_P = jnp.asarray(np.maximum(new_P, np.asarray(sig_P0)), dtype)
     theta = clamp(phi)
     # Gauss-Newton / Fisher information at the estimate with the residual scales of the fit;
     # the window start corrections marginalised (Schur complement); then the covariance robust

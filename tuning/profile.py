@@ -23,7 +23,9 @@ Gauss-Newton conditional direction (the quadratic model of the final normal-equa
 ``refits`` chord steps: the gradients exact at the current point (one reverse-mode pass over the
 windows, a few replays' cost), the curvature kept from the estimate (the blocks already formed),
 each step kept only if the cost falls. A re-fit that stops short over-states the cost and so
-narrows the interval: the steps are counted in the result.
+narrows the interval: the steps are counted in the result. A value where the replay diverges
+(the cost not finite) lies outside the interval; the search bisects toward it, and a bound that
+falls between a last point inside and a diverged one is put at the diverged one.
 
 Search (``profile_interval``): per side, the first point at the Wald bound θ̂_i ± 1.96 σ_i, then
 secant steps on the signed root deviance √dev (linear in θ_i for a linear model: exact in one
@@ -82,8 +84,12 @@ def profile_point(cost: Callable, grad: Callable, quad: Quadratic, *, prior, the
     theta, D = theta + dth, D + dD
     c = cost(theta, D) + prior(theta)[0]
     kept = 0
+    if not np.isfinite(c):  # the replay diverges there: that value is excluded, no re-fit from it
+        return math.inf, theta, D, kept
     for _ in range(refits):
         g, h = grad(theta, D)
+        if not (np.all(np.isfinite(g)) and np.all(np.isfinite(h))):
+            break
         pv, pg, ph = prior(theta)
         dth, dD = quad.step(g, h, pg, ph, i, 0.0)
         for frac in (1.0, 0.5, 0.25):
@@ -130,14 +136,19 @@ def profile_interval(cost: Callable, grad: Callable, quad: Quadratic, *, prior, 
                 break  # open on the grid
             d0, d1 = (inside, outside) if outside < math.inf else sorted(pts)[-2:]
             r0, r1 = pts[d0][0], pts[d1][0]
-            nxt = d1 + (root - r1) * (d1 - d0) / (r1 - r0) if r1 > r0 else 2.0 * d1
+            if not math.isfinite(r1):  # a diverged replay outside: bisect toward it
+                nxt = 0.5 * (d0 + d1)
+            else:
+                nxt = d1 + (root - r1) * (d1 - d0) / (r1 - r0) if r1 > r0 else 2.0 * d1
             delta = min(max(nxt, 0.05 * half), reach * half, outside)
         if found is None:
             inside = max((d for d, q in pts.items() if q[0] < root), default=0.0)
             outside = min((d for d, q in pts.items() if q[0] >= root), default=math.inf)
             if outside < math.inf:  # √dev linear between the last point inside and the first outside
                 r0, r1 = pts[inside][0], pts[outside][0]
-                found = inside + (root - r0) * (outside - inside) / (r1 - r0)
+                # where the point outside diverged, the crossing is somewhere before it: the
+                # wider bound is the one that cannot be too narrow
+                found = inside + (root - r0) * (outside - inside) / (r1 - r0) if math.isfinite(r1) else outside
             else:
                 found = math.inf
         bound[side] = found
