@@ -11,7 +11,9 @@ itself on short horizons (one after the other, each in its own process and witho
 compilation cache, so compile times are a cold start's: several minutes in all);
 ``--run-all`` also runs
 ``hydrojax tune`` on the full task and the long studies (tens of minutes each). A source that is missing is listed as not
-measured, its rows left out.
+measured, its rows left out, unless the ``--docs`` folder's results.json has rows of an earlier
+run of it: those are kept, with their own command, commit and date (``keep_earlier``), so a
+source measured again replaces its rows and the others stand as last measured.
 
 Writes, into the ``--docs`` folder (default docs), results.json (the rows, with each value's key
 in its source JSON) and results.md (rendered from results.json alone: ``render``), atomically.
@@ -115,6 +117,10 @@ CLAIMS = (
             f"medians.{label}.max.{a}", ".4f") for label in ("tuned on nominal", "tuned on identified") for a in "xyz"),
     Claim("close_loop", "hidden plants where the gains tuned on the identified plant beat those tuned on the nominal "
           "one (RMS error in space)", "identified_beats_nominal", "d"),
+    Claim("close_loop", "determined parameters over the hidden plants", "coverage.all.determined", "d"),
+    Claim("close_loop", "of those, the ones whose reported interval holds the truth", "coverage.all.covered", "d"),
+    Claim("close_loop", "median |z| of the determined parameters (log error over its reported standard deviation)",
+          "coverage.all.median_abs_z", ".3g"),
     Claim("close_loop", "wall time in all [s]", "wall_s.total", ".3g"),
 )
 
@@ -189,6 +195,21 @@ def collect(root: Path) -> tuple[list, dict]:
                      "text": fmt(value, c.fmt), "command": p["command"], "commit": p["commit"], "dirty": p["dirty"],
                      "cpu": p["cpu"], "cores": p["cores"], "date": p["date"]})
     return rows, missing
+
+
+def keep_earlier(rows: list, missing: dict, earlier: dict) -> tuple[list, dict, list]:
+    """(rows, missing, kept) with the rows of ``earlier`` (the docs/results.json of a previous
+    run) for the sources not measured now: a source found under --from replaces its rows, one not
+    found keeps those of its last run (each row carries its own command, commit and date).
+    ``kept``: the sources whose earlier rows were kept. Rows of claims no longer in ``CLAIMS``
+    are dropped; the rows come in the order of ``CLAIMS``."""
+    order = {(c.source, c.key): i for i, c in enumerate(CLAIMS)}
+    have = {r["source"] for r in rows}
+    old = [r for r in earlier.get("rows", []) if isinstance(r, dict) and r.get("source") in missing
+           and r["source"] not in have and (r["source"], r.get("key")) in order]
+    kept = list(dict.fromkeys(r["source"] for r in old))
+    merged = sorted(rows + old, key=lambda r: order[(r["source"], r["key"])])
+    return merged, {k: v for k, v in missing.items() if k not in kept}, kept
 
 
 def shown_command(line: str) -> str:
@@ -272,6 +293,13 @@ def main(argv=None) -> int:
         status = run_sources(root, [n for n, s in SOURCES.items() if s.cheap or args.run_all])
         failed = {n: c for n, c in status.items() if c not in (errors.EXIT_OK, errors.EXIT_DIVERGED)}
     rows, missing = collect(root)
+    kept = []
+    if (docs / "results.json").is_file():  # the sources not measured now keep the rows of their last run
+        try:
+            earlier = json.loads((docs / "results.json").read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            earlier = {}
+        rows, missing, kept = keep_earlier(rows, missing, earlier if isinstance(earlier, dict) else {})
     if not rows:
         raise errors.UserError(f"--from {root}: no results JSON with a provenance block (run with --run)"
                                + (f"; every command run failed ({_failures(failed)})" if failed else ""))
@@ -279,6 +307,7 @@ def main(argv=None) -> int:
     files.write_json(docs / "results.json", doc)
     files.write_text(docs / "results.md", render(doc))
     print(f"wrote {docs / 'results.md'} and results.json: {len(rows)} rows"
+          + (f"; the rows of earlier runs kept for {', '.join(kept)} (not under {root})" if kept else "")
           + (f"; not measured: {', '.join(missing)}" if missing else ""))
     if failed:
         print(f"python -m experiments.results: {len(failed)} of the commands run failed ({_failures(failed)}); "

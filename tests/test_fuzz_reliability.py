@@ -146,7 +146,7 @@ LOGS = [
     ("id-params-twice", ID + ["--params", "beta_e,Cd_w,beta_e"], {"l.csv": _log()}, None, 2, r"--params: beta_e given twice"),
     ("id-log-twice", ID + ["--log", "{d}/./l.csv"], {"l.csv": _log()}, None, 2, r"--log: .*/\./l\.csv given twice \(as .*/l\.csv before\)"),
     ("id-params-empty", ID + ["--params", " , "], {"l.csv": _log()}, None, 2, r"--params: no parameter named"),
-    ("id-max-windows-zero", ID + ["--max-windows", "0"], {"l.csv": _log()}, None, 2, r"--max-windows: must be >= 1"),
+    ("id-max-windows-negative", ID + ["--max-windows", "-1"], {"l.csv": _log()}, None, 2, r"--max-windows: must be >= 0"),
     ("id-window-too-long", ID + ["--window", "100000000"], {"l.csv": _log()}, None, 2, r"--window: must be at most 10000000"),
     ("id-blank-lines-then-bad-row", ID, {"l.csv": _log(blank_at=(3, 5)).replace(b"\n0.009,", b"\n0.009x,")}, None, 2, r"l\.csv, line 13, column t: not a number \('0.009x'\)"),
     ("id-bom-accepted", ID, {"l.csv": _log(edit=_current, head=b"\xef\xbb\xbf")}, None, 2, r"line 62, column u_3: 1000 mA"),
@@ -235,7 +235,7 @@ def test_identify_on_a_subset_of_windows_shows_progress_and_writes_strict_json(t
                    "--iterations", "3", "--no-figures", "--out", str(out)])
     got = capsys.readouterr()
     assert rc == 0, got.err
-    assert "fitting 2 of the 5 windows (--max-windows), evenly spaced" in got.out
+    assert "fitting 2 of the 5 windows (--max-windows), evenly spaced; --max-windows 0 fits all" in got.out
     assert re.search(r"fit 1/2: iteration 1/3, cost [0-9.e+-]+, [0-9.]+ s \(compilation included\)", got.out), got.out
     later = re.findall(r"fit [12]/2: iteration [23]/3, .*", got.out)  # when the fit went on (it may converge first)
     assert all(re.fullmatch(r"fit [12]/2: iteration [23]/3, cost [0-9.e+-]+, [0-9.]+ s/iteration, at most about \d+ s "

@@ -125,3 +125,22 @@ def test_lookup_and_fmt():
     assert results.fmt(True, "") == "yes" and results.fmt(0.123456, ".3g") == "0.123" and results.fmt(None, ".3g") == "null"
     assert _numbers_from("value 0.123 and 2", {"x": 0.12345, "y": "2 s"}) == []
     assert _numbers_from("value 0.124", {"x": 0.12345}) == ["0.124"]
+
+
+def test_sources_not_measured_now_keep_the_rows_of_their_last_run():
+    claim = {c.source: c for c in reversed(results.CLAIMS)}  # the first claim of each source
+
+    def row(source, commit):
+        c = claim[source]
+        return {"source": source, "file": "f", "key": c.key, "what": c.what, "value": 1, "text": "1",
+                "command": f"hydrojax {source}", "commit": commit, "dirty": False, "cpu": "c", "cores": 2, "date": "d"}
+
+    earlier = {"rows": [row("bench", "old"), row("validate", "old"),
+                        {**row("tune", "old"), "key": "a.claim.no.longer.made"}], "missing": {}}
+    now = [row("validate", "new")]
+    missing = {"bench": "not found", "tune": "not found"}
+    rows, still, kept = results.keep_earlier(now, missing, earlier)
+    assert [(r["source"], r["commit"]) for r in rows] == [("validate", "new"), ("bench", "old")]  # in claims' order
+    assert kept == ["bench"] and still == {"tune": "not found"}  # a dropped claim is not kept
+    md = results.render({"rows": rows, "missing": still})
+    assert "## bench" in md and "`tune`: not found" in md

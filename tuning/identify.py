@@ -86,7 +86,9 @@ class IdentConfig:
     determined ones; the reported intervals are from the data alone); bound: |θ| limit
     (log-factor); flag_factor: an interval wider than this factor on a side, or an estimate
     within 10 % of the bound, counts as undetermined; max_windows: fit at most this many windows,
-    evenly spaced over the logs (0: all; a long log fitted in minutes, with wider intervals);
+    evenly spaced over the logs (0: all). The default, 16 windows of 0.5 s, is an 8 s designed
+    experiment whole, and a longer log in the same minutes with wider intervals: each window costs
+    its forward-mode Jacobian in every iteration and profile point;
     warm_windows: the first fit (LM, with reweight ≥ 1) on at most this many windows, evenly spaced
     (0: all): most of the iterations then cost a fraction, and the fits on all windows start near
     the optimum (the estimates and intervals are those of the last fit, on all windows); profile:
@@ -105,7 +107,7 @@ class IdentConfig:
     reweight: int = 1
     bound: float = math.log(20.0)
     flag_factor: float = 2.0
-    max_windows: int = 0
+    max_windows: int = 16
     warm_windows: int = 4
     profile: bool = True
     profile_refits: int = 2

@@ -13,7 +13,7 @@ runlog.py; ``hydrojax simulate --log`` writes one), sampled at the config's cont
 run of the arm can give (currents beyond twice the valve's rating, positions outside the joints'
 ranges, speeds beyond twice the no-load speed: a unit slip) is refused naming its line and
 column. Progress (iteration, cost, seconds per iteration, estimated time) is printed as the fit
-goes; ``--max-windows N`` fits a long log in minutes on N evenly spaced windows.
+goes; a long log is fitted on ``--max-windows`` N evenly spaced windows (default 16, 0: all).
 
 Writes DIR/identified.toml (the actuator table of the arm with the estimates, same format as
 hydrojax/arms/hydraulic_arm.toml), DIR/config.toml (an [arm] and [plant] section that uses it,
@@ -72,13 +72,14 @@ def main(argv=None) -> int:
                                  parents=[flags.config("TOML config: the arm ([arm]) and plant options ([plant]) to identify"), flags.out("out/identify"), flags.no_figures()])
     ap.add_argument("--log", action="append", required=True, metavar="F.csv", help="a logged run (repeat for more)")
     ap.add_argument("--params", default=None,
-                    help="comma-separated parameters (default: beta_e,C_tm,Cd_w,F_c,B_m,dead_zone,payload; "
+                    help="comma-separated parameters (default: beta_e,C_tm,Cd_w,F_c,B_m,dead_zone,hysteresis,threshold,"
+                         "payload, those the plant options model; "
                          "also any Model leaf such as hyd.tau_v, nl.hysteresis)")
     ap.add_argument("--window", type=int, default=None, help="periods per shooting window (default 500)")
     ap.add_argument("--iterations", type=int, default=None, help="optimiser iterations per fit (default 30)")
     ap.add_argument("--max-windows", type=int, default=None, metavar="N",
-                    help="fit at most N windows, evenly spaced over the logs (default: all; a long log in minutes, "
-                         "with wider intervals)")
+                    help="fit at most N windows, evenly spaced over the logs (default 16: a long log in minutes, "
+                         "with wider intervals; 0: all windows)")
     ap.add_argument("--optimiser", choices=("lm", "lbfgs"), default="lm")
     args = ap.parse_args(argv)
 
@@ -99,7 +100,7 @@ def _run(args, cfg, out: Path) -> int:
     from tuning import identify as idf
 
     icfg = idf.IdentConfig()
-    for flag, key, least in (("--window", "window", 2), ("--iterations", "iterations", 0), ("--max-windows", "max_windows", 1)):
+    for flag, key, least in (("--window", "window", 2), ("--iterations", "iterations", 0), ("--max-windows", "max_windows", 0)):
         value = getattr(args, key)
         if value is not None:
             icfg = dataclasses.replace(icfg, **{key: errors.int_flag(flag, value, least=least, most=10**7)})
@@ -134,7 +135,9 @@ def _run(args, cfg, out: Path) -> int:
     t0 = time.perf_counter()
     windows = sum((lg.q.shape[0] - 1) // icfg.window for lg in logs)
     if icfg.max_windows and windows > icfg.max_windows:
-        print(f"fitting {icfg.max_windows} of the {windows} windows (--max-windows), evenly spaced", flush=True)
+        print(f"fitting {icfg.max_windows} of the {windows} windows (--max-windows), evenly spaced; --max-windows 0 "
+              f"fits all of them (each iteration and profile point then costs {windows / icfg.max_windows:.1f} times "
+              "as long, the intervals narrower)", flush=True)
     with errors.user_errors():  # a log too short for a window, a numerical failure: one line naming what failed
         res = idf.identify(model, opts, logs, names=names, cfg=icfg, progress=lambda line: print("  " + line, flush=True))
     fit_s = time.perf_counter() - t0
