@@ -128,3 +128,26 @@ def test_a_diverged_replay_bounds_the_interval_without_failing():
     assert edge - 1e-12 <= out["hi"] <= t[0] + half  # at the first diverged point found, inside the Wald bound
     assert out["lo"] == pytest.approx(t[0] - half, rel=1e-6, abs=1e-9)
     assert any(dev == math.inf for _, dev in out["points"])
+
+
+def test_rows_report_the_union_of_the_profile_and_the_wald_interval():
+    """``profile_rows`` on the exp parameter (profile asymmetric about the Wald interval): the
+    interval reported holds both, its bounds are theirs, and both are kept beside it."""
+    resid, jac, cost, grad, Z = problem(np.exp)
+    t, D, bl = fit(resid, jac, Z)
+    S, _, _ = reduced(bl)
+    Sp = np.linalg.inv(S)
+    var = 12.0 * np.diag(Sp)
+    nom = 2.0
+    half = 1.959963984540054 * math.sqrt(var[0])
+    row = {"name": "x", "nominal": nom, "estimate": nom * math.exp(t[0]), "determined": True,
+           "ci95": [nom * math.exp(t[0] - half), nom * math.exp(t[0] + half)]}
+    table = [row]
+    assert pf.profile_rows(table, [0], cost, grad=grad, bl=bl, reduced_fn=reduced, theta=t, D=D, var=var, S_pinv=Sp,
+                           prior=no_prior, flag_factor=100.0) == 1
+    lo_p, hi_p = row["ci95_profile"]
+    lo_w, hi_w = row["ci95_wald"]
+    assert row["interval"] == "profile+wald" and row["ci95"] == [min(lo_p, lo_w), max(hi_p, hi_w)]
+    # the exp profile lies lower than the Wald interval (test above): each bound from the other one
+    assert lo_p < lo_w and hi_p < hi_w
+    assert row["ci95"][0] == lo_p and row["ci95"][1] == hi_w and row["determined"]

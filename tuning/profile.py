@@ -1,5 +1,6 @@
 """Profile-likelihood intervals for the non-smooth parameters of identification (``tuning.identify``):
-dead zone, valve threshold and hysteresis, Coulomb friction level.
+dead zone, valve threshold and hysteresis, Coulomb friction level. The interval reported for them
+is the union of the profile and the Wald interval (``profile_rows``).
 
 Their residuals bend sharply in the parameter (a smoothed corner of the valve or friction
 characteristic), so the Gauss-Newton / HAC interval θ̂ ± 1.96 σ, exact for a residual linear in
@@ -171,12 +172,17 @@ def log_prior(prior_w: float, bound: float):
 
 def profile_rows(table: list, which, cost, *, grad, bl, reduced_fn, theta, D, var, S_pinv, prior, flag_factor: float,
                  refits: int = 2, progress=None) -> int:
-    """Profile intervals in place of the Wald ones for the rows of ``table`` (``tuning.identify``'s
-    result rows, aligned with θ) whose indices are in ``which``: "ci95" becomes the profile
-    interval, "ci95_wald" keeps the other, "interval" says which; "profile" holds the points
-    ([θ_i, dev]), whether both sides closed within the grid, and the chord steps kept. A side
-    open on the grid leaves the row undetermined (the data do not bound it there), as does a
-    profile interval wider than ``flag_factor`` on a side. Returns the number of rows profiled."""
+    """Profile intervals for the rows of ``table`` (``tuning.identify``'s result rows, aligned
+    with θ) whose indices are in ``which``: "ci95" becomes the union of the profile and the Wald
+    interval, "ci95_profile" and "ci95_wald" keep the two, "interval" says "profile+wald";
+    "profile" holds the points ([θ_i, dev]), whether both sides closed within the grid, and the
+    chord steps kept. The union, because each can fall short on a non-smooth cost: the Wald
+    interval where the cost bends away from its quadratic model, the profile where a re-fit stops
+    short of the conditional optimum (the cost rise over-stated, the interval narrowed: on hidden
+    nonlinear plants the profile intervals came out several times narrower than the Wald ones
+    and held the truth less often). A side open on the grid leaves the row undetermined (the data
+    do not bound it there), as does an interval wider than ``flag_factor`` on a side. Returns
+    the number of rows profiled."""
     import math as m
 
     if not which:
@@ -191,13 +197,16 @@ def profile_rows(table: list, which, cost, *, grad, bl, reduced_fn, theta, D, va
         nom = row["nominal"]
         lo = nom * m.exp(max(out["lo"], -700.0)) if m.isfinite(out["lo"]) else 0.0
         hi = nom * m.exp(min(out["hi"], 700.0)) if m.isfinite(out["hi"]) else m.inf
-        wide = max(theta[i] - out["lo"], out["hi"] - theta[i]) > m.log(flag_factor)
-        row["ci95_wald"], row["ci95"], row["interval"] = row["ci95"], [lo, hi], "profile"
+        wald = row["ci95"]
+        both = [min(lo, wald[0]), max(hi, wald[1])]
+        wide = max(m.log(row["estimate"] / both[0]) if both[0] > 0 else m.inf,
+                   m.log(both[1] / row["estimate"])) > m.log(flag_factor)
+        row["ci95_wald"], row["ci95_profile"], row["ci95"], row["interval"] = wald, [lo, hi], both, "profile+wald"
         row["profile"] = {"closed": out["closed"], "points_log_factor_deviance": out["points"],
                           "refits_kept": out["refits_kept"]}
         row["determined"] = bool(row["determined"] and out["closed"] and not wide)
         if progress:
-            progress(f"profile {n_done + 1}/{len(which)} {row['name']}: [{lo:.4g}, {hi:.4g}]"
+            progress(f"profile {n_done + 1}/{len(which)} {row['name']}: profile [{lo:.4g}, {hi:.4g}]"
                      + ("" if out["closed"] else " (open on the grid)") + f", Wald [{row['ci95_wald'][0]:.4g}, "
                      f"{row['ci95_wald'][1]:.4g}], {len(out['points'])} points")
     return len(which)

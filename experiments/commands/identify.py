@@ -143,15 +143,16 @@ def _run(args, cfg, out: Path) -> int:
     fit_s = time.perf_counter() - t0
 
     w = max(len(r["name"]) for r in res.table)
-    print(f"\n{'parameter':<{w}} | {'nominal':>11} | {'estimate':>11} | {'95 % interval':>25} | {'kind':<7} | determined")
+    print(f"\n{'parameter':<{w}} | {'nominal':>11} | {'estimate':>11} | {'95 % interval':>25} | {'kind':<12} | determined")
     for r in res.table:
         lo, hi = r["ci95"]
         ci = (f"[{lo:.4g}, {hi:.4g}]" if math.isfinite(hi) else f"[{lo:.4g}, open]" if lo > 0 else "(no information)")
         kind = r.get("interval", "wald") if math.isfinite(r["std_log"]) else "-"
-        print(f"{r['name']:<{w}} | {r['nominal']:11.4g} | {r['estimate']:11.4g} | {ci:>25} | {kind:<7} | "
+        print(f"{r['name']:<{w}} | {r['nominal']:11.4g} | {r['estimate']:11.4g} | {ci:>25} | {kind:<12} | "
               f"{'yes' if r['determined'] else 'NO'}")
     if f_prof := res.fit.get("profiled"):
-        print(f"profile-likelihood intervals (kind 'profile', the Wald ones in results.json as ci95_wald): "
+        print(f"kind 'profile+wald': the union of the profile-likelihood and the Wald interval (each in results.json, "
+              f"ci95_profile and ci95_wald): "
               f"{len(f_prof)} parameters, {res.fit['profile_seconds']:.0f} s")
     for label, why in res.skipped.items():
         print(f"{label:<{w}} | not identified: {why}")
