@@ -164,3 +164,15 @@ def test_window_jacobians_in_passes_equal_reverse_mode(monkeypatch, lanes):
                                atol=1e-12 * scale**2)
     np.testing.assert_allclose(np.asarray(bl.h[1]), J[:, len(unk):].T @ np.asarray(r), rtol=1e-9,
                                atol=1e-12 * scale * np.abs(np.asarray(r)).max())
+
+
+def test_sum_squares_of_a_diverged_replay_is_inf_without_a_warning():
+    import warnings
+
+    from tuning.ident_fit import sum_squares
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # an overflow warning would fail here
+        assert sum_squares(np.array([1e200, 1.0])) == float("inf")
+        assert sum_squares(np.array([np.nan, 1.0])) == float("inf")
+    assert sum_squares(np.array([3.0, 4.0])) == 25.0

@@ -7,6 +7,7 @@ programs do not depend on the number of windows)."""
 from __future__ import annotations
 
 import functools
+import math
 import time
 from typing import NamedTuple
 
@@ -236,7 +237,7 @@ def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: in
 
     def cost(ph, DD):
         r = np.asarray(res_jit(clamp(ph), DD, sq, sp))
-        return 0.5 * (float(np.sum(r**2)) + prior_w * float(np.sum(np.asarray(ph) ** 2))), r
+        return 0.5 * (sum_squares(r) + prior_w * float(np.sum(np.asarray(ph) ** 2))), r
 
     c, r = cost(phi, D)
     hist = [c]
@@ -304,6 +305,14 @@ def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: in
         if rel < 1e-12:  # below the arithmetic's resolution
             break
     return phi, D, hist
+
+
+def sum_squares(r) -> float:
+    """Σ r² of an array, inf where it overflows (a replay that diverges at a trial point: the step
+    is rejected, no warning printed)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        v = float(np.sum(np.square(r)))
+    return v if np.isfinite(v) else math.inf
 
 
 def predicted_decrease(bl: Blocks, phi, prior_w: float = 0.0) -> float:

@@ -70,7 +70,7 @@ from tuning.ident_stats import Z95
 from tuning.ident_fit import (CHUNK, Blocks, _apply_precond, _chunked, _grad_chunk, _inv_sqrt, _lbfgs,  # noqa: F401
                               _levenberg_marquardt,
                               _blk_chunk, _pinv_psd, _precond_cost, _res_chunk, _scores_chunk, _window_jacobians,
-                              _with_diagonal, blocks, lm_step, reduced, time_scores)
+                              _with_diagonal, blocks, lm_step, reduced, sum_squares, time_scores)
 from tuning.ident_model import (DEFAULT_NAMES, H_SCALE, NC, P_SCALE, PARAMS, Q_SCALE, V_SCALE, Problem,  # noqa: F401
                                 Unknown, Windows, _param_entry, all_residuals, apply, corrections, local_fit,
                                 make_windows, replay, start_state, unknowns, window_residual)
@@ -306,8 +306,8 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
     which = [i for i, u in enumerate(unk) if cfg.profile and u.name in profile.PROFILED and table[i]["determined"]]
     t_prof = time.perf_counter()
     profile.profile_rows(
-        table, which, lambda t, DD: 0.5 * float(np.sum(np.asarray(res_jit(jnp.asarray(t, dtype), jnp.asarray(DD, dtype),
-                                                                              sig_q, sig_P)) ** 2)),
+        table, which, lambda t, DD: 0.5 * sum_squares(np.asarray(res_jit(jnp.asarray(t, dtype), jnp.asarray(DD, dtype),
+                                                                           sig_q, sig_P))),
         grad=lambda t, DD: tuple(np.asarray(x) for x in grd_jit(jnp.asarray(t, dtype), jnp.asarray(DD, dtype),
                                                                 sig_q, sig_P)[:2]),
         bl=bl, reduced_fn=reduced, theta=th, D=np.asarray(D), var=var, S_pinv=S_pinv,
