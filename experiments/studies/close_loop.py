@@ -7,7 +7,7 @@
                                      [--guard-draws N] [--coverage-only]
                                      [--out DIR] [--oracle] [--no-figure]
 
-1. Hidden plants: --plants draws (default 8) of the Monte Carlo sampler (tuning.plants.parse_spec
+1. Hidden plants: --plants draws (default 16) of the Monte Carlo sampler (tuning.plants.parse_spec
    / sample_models over the config's [montecarlo] table) from a seed of their own (--seed,
    default 2024: robust training draws from 1, the held-out checks from 7 and 99), with the
    study's nonlinearities on ([montecarlo] plant: dead zone, hysteresis, friction) and each
@@ -48,7 +48,7 @@ gain set). Ctrl-C drops the plant in flight: results.json keeps the plants finis
 Cost: compiling (the identification's programs, the two tuning losses' value+grad, the
 rollouts) happens once, on the first plant; each further plant is mostly its identification
 (the Levenberg-Marquardt iterations over the windows' exact forward-mode derivatives), then its
-tuning. The defaults take most of an hour on a 2-core CPU; --max-windows, --ident-iterations and
+tuning. The defaults take hours on a 2-core CPU (--coverage-only: the identifications alone); --max-windows, --ident-iterations and
 --iterations trade the identification's and the tuning's convergence for time, --plants 2
 --log-horizon 4 --horizon 8 makes a smoke run.
 """
@@ -397,7 +397,7 @@ def main(argv=None) -> int:
 
     ap = argparse.ArgumentParser(prog="python -m experiments.studies.close_loop", description=__doc__.splitlines()[0],
                                  parents=[flags.config("TOML config (default: built-in arm, the paper's circle, default [montecarlo])"), flags.out("out/close_loop")])
-    ap.add_argument("--plants", type=int, default=8, help="hidden plants")
+    ap.add_argument("--plants", type=int, default=16, help="hidden plants (default 16)")
     ap.add_argument("--seed", type=int, default=SEED, help="Monte Carlo seed of the hidden plants")
     ap.add_argument("--log-horizon", type=float, default=8.0, help="[s] length of each logged run (default 8)")
     ap.add_argument("--horizon", type=float, default=0.0, help="[s] tuning and evaluation horizon (0: the whole task)")
