@@ -10,7 +10,7 @@ cores) and the UTC date, every field read from the JSON's ``provenance`` block
 itself on short horizons (one after the other, each in its own process and without the persistent
 compilation cache, so compile times are a cold start's: several minutes in all);
 ``--run-all`` also runs
-``hydrojax tune`` on the full task and the long studies (tens of minutes each). A source that is missing is listed as not
+``hydrojax tune`` on the full task and the long studies (tens of minutes each; the close-loop study, hours). A source that is missing is listed as not
 measured, its rows left out, unless the ``--docs`` folder's results.json has rows of an earlier
 run of it: those are kept, with their own command, commit and date (``keep_earlier``), so a
 source measured again replaces its rows and the others stand as last measured.
@@ -55,7 +55,7 @@ SOURCES = {
     "bench": Source("bench.json", ("bench", "--short", "--dtype", "float64")),
     "tune": Source("results.json", ("tune",), cheap=False),
     "plausibility": Source("plausibility.json", ("-m", "experiments.studies.plausibility", "--n", "256"), cheap=False),
-    "close_loop": Source("results.json", ("-m", "experiments.studies.close_loop"), cheap=False, timeout_s=7200.0),
+    "close_loop": Source("results.json", ("-m", "experiments.studies.close_loop"), cheap=False, timeout_s=8 * 3600.0),
 }
 
 
@@ -280,7 +280,7 @@ def main(argv=None) -> int:
 
     ap = argparse.ArgumentParser(prog="python -m experiments.results", description=__doc__.splitlines()[0])
     ap.add_argument("--run", action="store_true", help="first run the cheap commands (short horizons, a few minutes)")
-    ap.add_argument("--run-all", action="store_true", help="also run hydrojax tune on the full task (tens of minutes)")
+    ap.add_argument("--run-all", action="store_true", help="also run hydrojax tune on the full task and the studies (hours)")
     ap.add_argument("--from", dest="root", default="out/results", help="folder of the commands' outputs (default out/results)")
     ap.add_argument("--docs", default="docs", help="folder to write results.md and results.json to (default docs)")
     args = ap.parse_args(argv)
