@@ -16,6 +16,7 @@ refused before anything is compiled.
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
 
@@ -147,6 +148,8 @@ LOGS = [
     ("id-log-twice", ID + ["--log", "{d}/./l.csv"], {"l.csv": _log()}, None, 2, r"--log: .*/\./l\.csv given twice \(as .*/l\.csv before\)"),
     ("id-params-empty", ID + ["--params", " , "], {"l.csv": _log()}, None, 2, r"--params: no parameter named"),
     ("id-max-windows-negative", ID + ["--max-windows", "-1"], {"l.csv": _log()}, None, 2, r"--max-windows: must be >= 0"),
+    ("id-calibration-below-one", ID + ["--calibration", "0.5"], {"l.csv": _log()}, None, 2, r"--calibration: must be >= 1"),
+    ("id-calibration-nan", ID + ["--calibration", "nan"], {"l.csv": _log()}, None, 2, r"--calibration: must be a finite number"),
     ("id-window-too-long", ID + ["--window", "100000000"], {"l.csv": _log()}, None, 2, r"--window: must be at most 10000000"),
     ("id-blank-lines-then-bad-row", ID, {"l.csv": _log(blank_at=(3, 5)).replace(b"\n0.009,", b"\n0.009x,")}, None, 2, r"l\.csv, line 13, column t: not a number \('0.009x'\)"),
     ("id-bom-accepted", ID, {"l.csv": _log(edit=_current, head=b"\xef\xbb\xbf")}, None, 2, r"line 62, column u_3: 1000 mA"),
@@ -242,6 +245,19 @@ def test_identify_on_a_subset_of_windows_shows_progress_and_writes_strict_json(t
                             r"for the fit \(\d+ s left\)", x) for x in later), later
     doc = json.loads((out / "results.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in results.json"))
     assert doc["fit"]["windows"] == 2
+    # the same fit uncalibrated: the intervals' half-widths in log-factor are the calibration's times smaller
+    rc = cli.main(["identify", "--log", str(log), "--params", "beta_e,payload", "--window", "100", "--max-windows", "2",
+                   "--iterations", "3", "--no-figures", "--calibration", "1", "--out", str(tmp_path / "id1")])
+    assert rc == 0, capsys.readouterr().err
+    raw = json.loads((tmp_path / "id1" / "results.json").read_text())
+    k = doc["fit"]["calibration"]
+    assert raw["fit"]["calibration"] == 1.0 and k >= 1.0
+    for a, b in zip(doc["parameters"], raw["parameters"]):
+        assert a["estimate"] == pytest.approx(b["estimate"], rel=1e-12)  # the fit itself is the same
+        assert a["std_log_gauss_newton"] == pytest.approx(b["std_log_gauss_newton"], rel=1e-9)
+        if a["ci95"][1] is not None and b["ci95"][1] is not None:
+            assert a["std_log"] == pytest.approx(k * b["std_log"], rel=1e-9)
+            assert math.log(a["ci95"][1] / a["estimate"]) == pytest.approx(1.959964 * a["std_log"], rel=1e-5)
     for i, row in enumerate(doc["parameters"]):
         if row["ci95"][1] is None:
             assert f"parameters[{i}].ci95[1]" in doc["non_finite"]

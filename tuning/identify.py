@@ -41,7 +41,9 @@ Schur complement); eigenvalues below 1e-12·max count as no information (infinit
 every parameter with weight on them). Residuals with model error are correlated over tens to
 hundreds of samples, so F⁻¹ overstates the data; the covariance reported is the sandwich
 S⁻¹ Ω S⁻¹ with Ω the Newey-West long-run covariance of the per-period scores (windows
-independent), never below the Gauss-Newton variance (``tuning.ident_stats.robust_covariance``). 95 % interval on θ: θ̂ ± 1.96 σ_θ, mapped to values
+independent), never below the Gauss-Newton variance (``tuning.ident_stats.robust_covariance``),
+times κ² (``CALIBRATION``, measured on synthetic hidden plants: model error biases the estimates
+beyond what the residuals show). 95 % interval on θ: θ̂ ± 1.96 σ_θ, mapped to values
 (asymmetric). A parameter whose interval spans more than a factor ``flag_factor`` on either
 side, or whose nominal is 0 (no factor can move it), or that the plant options switch off, is
 reported ``determined = False``: the estimate stays near the nominal, but it is not claimed.
@@ -75,6 +77,17 @@ from tuning.ident_model import (DEFAULT_NAMES, H_SCALE, NC, P_SCALE, PARAMS, Q_S
                                 Unknown, Windows, _param_entry, all_residuals, apply, corrections, local_fit,
                                 make_windows, replay, start_state, unknowns, window_residual)
 
+# κ, the calibration of the intervals: their half-widths (in log-factor) are κ times the robust
+# ones (Newey-West sandwich, profile likelihood). Model error, what the replay misses of the
+# plant, biases the estimates beyond what the residuals' statistics can show, so the robust
+# intervals alone held the truth for 29 of 75 determined parameters of three hidden nonlinear
+# plants. Measured by ``python -m experiments.studies.close_loop --coverage-only --calibration 1``
+# (seed 2024, the study's plants and 8 s designed experiment): the 95 % quantile of |z| over the
+# determined parameters of the hidden plants, over 1.96 (docs/notes/IDENTIFY-NOTES.md: the value,
+# the plants, and the coverage of each plant with κ from the others)
+CALIBRATION = 4.1
+
+
 @dataclasses.dataclass(frozen=True)
 class IdentConfig:
     """window: periods per shooting window; sg_half: rows each side of the local fit for the
@@ -96,7 +109,9 @@ class IdentConfig:
     dead zone, threshold, hysteresis, F_c), ``profile_refits`` chord steps per point; chord_steps:
     LM only, after each accepted step at most this many more with the same normal-equation
     blocks and the exact gradient at the new point (reverse mode: a few replays against the
-    Jacobian's p + 4n tangents), while each lowers the cost by a quarter of the one before."""
+    Jacobian's p + 4n tangents), while each lowers the cost by a quarter of the one before;
+    calibration: κ ≥ 1, the intervals' half-widths in log-factor are κ times the robust ones
+    (``CALIBRATION``; 1: uncalibrated), the covariance κ² times, the determined rule applied to them."""
 
     window: int = 500
     sg_half: int = 20
@@ -112,6 +127,7 @@ class IdentConfig:
     profile: bool = True
     profile_refits: int = 2
     chord_steps: int = 3
+    calibration: float = CALIBRATION
 
 
 
@@ -276,6 +292,7 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
     tau = max(v["correlation_time_samples"] for v in white.values())
     scores = np.asarray(scores)
     cov, var, method = ident_stats.robust_covariance(S_pinv, s2, scores, tau=tau, rank=int(keep.sum()))
+    var = var * cfg.calibration**2  # the calibrated variances (CALIBRATION): intervals, profile scale, posterior
     cov = _with_diagonal(cov, var)  # the correlations of the Newey-West estimate, the variances reported
     std = np.where(finite, np.sqrt(np.maximum(var, 0.0)), np.inf)
     after_q, after_P = rms(res_jit(theta, D, jnp.ones(n, dtype), jnp.ones(n, dtype)), np.ones(n), np.ones(n))
@@ -328,7 +345,8 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
            "sigma_P_estimated_Pa": np.asarray(sig_P).tolist() if has_P else None,
            "model_error_ratio_P": (np.asarray(sig_P) / np.asarray(sig_P0)).tolist() if has_P else None,
            "whiteness": white, "residuals_white": all(v["white"] for v in white.values()),
-           "correlation_time_samples": tau, "covariance": method, "sloppy_pairs": sloppy,
+           "correlation_time_samples": tau, "covariance": method, "calibration": cfg.calibration,
+           "sloppy_pairs": sloppy,
            "rms_q_before": before_q.tolist(), "rms_q_after": after_q.tolist(),
            "rms_P_before_Pa": None if before_P is None else before_P.tolist(),
            "rms_P_after_Pa": None if after_P is None else after_P.tolist(),

@@ -2,6 +2,7 @@
 
     hydrojax identify --log F.csv [--log G.csv ...] [--config C.toml] [--out DIR]
                       [--params beta_e,Cd_w,...] [--window N] [--iterations N] [--max-windows N]
+                      [--calibration K]
 
 Replays each log's valve currents open loop through the plant of the config (its [arm] and
 [plant] sections: the options must match the arm the logs come from, e.g. friction and dead zone
@@ -81,6 +82,9 @@ def main(argv=None) -> int:
                     help="fit at most N windows, evenly spaced over the logs (default 16: a long log in minutes, "
                          "with wider intervals; 0: all windows)")
     ap.add_argument("--optimiser", choices=("lm", "lbfgs"), default="lm")
+    ap.add_argument("--calibration", type=float, default=None, metavar="K",
+                    help="the intervals' half-widths are K times the robust ones (default: the calibration measured "
+                         "on synthetic hidden plants, tuning/identify.py CALIBRATION; 1: uncalibrated)")
     args = ap.parse_args(argv)
 
     from experiments.runtime.session import started
@@ -105,6 +109,8 @@ def _run(args, cfg, out: Path) -> int:
         if value is not None:
             icfg = dataclasses.replace(icfg, **{key: errors.int_flag(flag, value, least=least, most=10**7)})
     icfg = dataclasses.replace(icfg, optimiser=args.optimiser)
+    if args.calibration is not None:
+        icfg = dataclasses.replace(icfg, calibration=errors.number_flag("--calibration", args.calibration, least=1.0))
     names = tuple(x.strip() for x in args.params.split(",") if x.strip()) if args.params else idf.DEFAULT_NAMES
     twice = sorted({x for x in names if names.count(x) > 1})
     if twice:
@@ -162,6 +168,7 @@ def _run(args, cfg, out: Path) -> int:
     print("RMS replay error per joint before -> after [mrad or mm]: " + ", ".join(
         f"{a * 1e3:.3g} -> {b * 1e3:.3g}" for a, b in zip(f["rms_q_before"], f["rms_q_after"])))
     print(model_error_text(f, model.body.joint_names))
+    print(f"intervals: {f['calibration']:g} times the robust ones (--calibration; 1: uncalibrated)")
 
     params_path = cfg["arm"]["params"] or DEFAULT_PARAMS
     params = load_params(params_path)

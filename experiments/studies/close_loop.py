@@ -4,7 +4,7 @@
                                      [--log-horizon S] [--horizon S] [--iterations N]
                                      [--tune-horizon full|windows] [--max-windows N]
                                      [--ident-iterations N] [--experiment excite|task]
-                                     [--guard-draws N] [--coverage-only]
+                                     [--guard-draws N] [--calibration K] [--coverage-only]
                                      [--out DIR] [--oracle] [--no-figure]
 
 1. Hidden plants: --plants draws (default 16) of the Monte Carlo sampler (tuning.plants.parse_spec
@@ -26,7 +26,8 @@
    (tuning.identify) of the parameters in ``NAMES`` on the nominal arm with the same plant
    options, on all windows of the log (--max-windows N: at most N), --ident-iterations
    Levenberg-Marquardt iterations per fit (default 40); each row gets the truth, whether its
-   95 % interval holds it and its z = log(estimate / truth) / σ. Then tuning on the identified
+   95 % interval holds it and its z = log(estimate / truth) / σ (σ and the intervals calibrated as
+   identify's, ``--calibration 1``: uncalibrated, what the calibration is measured on). Then tuning on the identified
    plant with the same loss (``--oracle``: also on the hidden plant itself), and the guard of
    ``hydrojax tune`` (``tuning.posterior.guard``: the tuned gains kept only if certified stable on
    the identified plant and better than the defaults on --guard-draws draws of the
@@ -287,7 +288,9 @@ def identify_plant(args, run, rcfg_h, *, hid, key, i, out, ref_log):
     try:
         res = idf.identify(run.model, rcfg_h.plant, [log], names=NAMES,
                            cfg=idf.IdentConfig(window=args.window, max_windows=args.max_windows,
-                                           iterations=args.ident_iterations),
+                                               iterations=args.ident_iterations,
+                                               calibration=idf.CALIBRATION if args.calibration is None
+                                               else args.calibration),
                            progress=lambda line: print("  " + line, flush=True))
     except ValueError as err:  # a log too short for one window, a bad window: one line, exit 2
         raise errors.UserError(f"{' '.join(str(err).split())} (lengthen --log-horizon or shorten --window)") from None
@@ -415,6 +418,9 @@ def main(argv=None) -> int:
                          "--log-horizon seconds of the task")
     ap.add_argument("--guard-draws", type=int, default=8,
                     help="posterior draws the guard compares the identified tuning with the defaults on (0: no guard)")
+    ap.add_argument("--calibration", type=float, default=None, metavar="K",
+                    help="identification intervals K times the robust ones (default: identify's calibration; 1: "
+                         "uncalibrated, to measure it)")
     ap.add_argument("--coverage-only", action="store_true",
                     help="identify only (no tuning, no evaluation): the coverage of the 95 %% intervals")
     ap.add_argument("--oracle", action="store_true", help="also tune on each hidden plant itself")
@@ -431,6 +437,7 @@ def main(argv=None) -> int:
     errors.int_flag("--ident-iterations", args.ident_iterations, least=1, most=100_000)
     errors.int_flag("--guard-draws", args.guard_draws, least=0, most=4096)
     errors.number_flag("--pressure-noise", args.pressure_noise, least=0.0)
+    errors.number_flag("--calibration", args.calibration, least=1.0)
     with started(study_prog("close_loop"), args) as (cfg, out):
         errors.horizon_flag("--horizon", args.horizon, cfg["controller"]["L"])
         errors.horizon_flag("--log-horizon", args.log_horizon, cfg["controller"]["L"])
@@ -478,7 +485,8 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
            "log": {"seconds": float(ref_log.t[-1]), "pressures": not args.no_pressures,
                    "pressure_noise_Pa": None if args.no_pressures else args.pressure_noise},
            "identification": {"names": list(NAMES), "window": args.window, "max_windows": args.max_windows,
-                              "iterations_per_fit": args.ident_iterations},
+                              "iterations_per_fit": args.ident_iterations,
+                              "calibration": idf.CALIBRATION if args.calibration is None else args.calibration},
            "evaluation_horizon_s": float(run.ref.t[-1]), "per_plant": [], "medians": None, "wins": None,
            "identified_beats_nominal": None, "interrupted": None, "config": cfg}
     walls = {"setup": time.perf_counter() - t_all}
