@@ -85,8 +85,7 @@ from tuning.ident_model import (DEFAULT_NAMES, H_SCALE, NC, P_SCALE, PARAMS, Q_S
 # (leave one out) 119 of 126. Measured by ``python -m experiments.studies.close_loop --coverage-only --calibration 1``
 # (seed 2024, the study's plants and 8 s designed experiment): the 95 % quantile, over the
 # determined parameters of the hidden plants, of the factor each interval needed to hold its
-# truth (for a Wald interval |z| / 1.96) (docs/notes/IDENTIFY-NOTES.md: the value,
-# the plants, and the coverage of each plant with κ from the others)
+# truth (for a Wald interval |z| / 1.96); the study's results.json holds what it is computed from
 CALIBRATION = 3.64
 
 
