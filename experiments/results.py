@@ -119,7 +119,7 @@ CLAIMS = (
           "one (RMS error in space)", "identified_beats_nominal", "d"),
     Claim("close_loop", "determined parameters over the hidden plants", "coverage.all.determined", "d"),
     Claim("close_loop", "of those, the ones whose reported interval holds the truth", "coverage.all.covered", "d"),
-    Claim("close_loop", "median |z| of the determined parameters (log error over its reported standard deviation)",
+    Claim("close_loop", "median absolute z of the determined parameters (log error over its reported standard deviation)",
           "coverage.all.median_abs_z", ".3g"),
     Claim("close_loop", "wall time in all [s]", "wall_s.total", ".3g"),
 )
