@@ -244,6 +244,12 @@ def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: in
     mu = 1e-3
     small = 0  # accepted iterations in a row whose decrease fell below the convergence threshold
     for _ in range(iterations):
+        # stalled: three iterations in a row lowered the cost by less than the convergence
+        # threshold (below). The replay is not smooth (dead zone, valve play, stiction): its
+        # Gauss-Newton model can predict a decrease that no step achieves, and the iterations
+        # would go on to the cap for nothing; tested before the next Jacobian pass is paid for
+        if small >= 3:
+            break
         bl = blk_jit(clamp(phi), D, sq, sp)
         # converged: the full Gauss-Newton step would lower the cost by less than 1e-3 of its
         # statistical scale. With white residuals at their own σ the cost is ½χ², and a decrease of
@@ -257,11 +263,6 @@ def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: in
         tau = 1.0 if tau_of is None else max(float(tau_of(r)), 1.0)
         scale = tau * float(np.mean(r**2))
         if predicted_decrease(bl, phi, prior_w) < 1e-3 * scale:
-            break
-        # stalled: three iterations in a row lowered the cost by less than that threshold. The
-        # replay is not smooth (dead zone, valve play, stiction): its Gauss-Newton model can predict
-        # a decrease that no step achieves, and the iterations would go on to the cap for nothing
-        if small >= 3:
             break
         accepted = False
         for _ in range(12):
@@ -279,7 +280,7 @@ def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: in
         for _ in range(chord if grad_jit is not None else 0):
             # chord steps: the gradient exact at the new point (reverse mode, a few replays' cost),
             # the curvature of the blocks just formed; kept while they lower the cost by at least a
-            # quarter of the step before (the Jacobian pass costs some 20 gradients)
+            # quarter of the step before (a window's Jacobian pass costs 0.29 s, its gradient 0.08 s)
             g, h, _ = grad_jit(clamp(phi), D, sq, sp)
             dth, dD = lm_step(bl._replace(g=np.asarray(g), h=np.asarray(h)), mu, phi, prior_w=prior_w)
             ph2, D2 = phi + jnp.asarray(dth, phi.dtype), D + jnp.asarray(dD, D.dtype)

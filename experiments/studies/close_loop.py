@@ -271,6 +271,13 @@ def experiment_reference(run, cfg: dict, args):
                                                                                 "excitation"), run.rcfg.L), run.rcfg)
 
 
+def calibration(args) -> float:
+    """The identification intervals' κ: --calibration, else identify's ``CALIBRATION``."""
+    from tuning import identify as idf
+
+    return idf.CALIBRATION if args.calibration is None else args.calibration
+
+
 def identify_plant(args, run, rcfg_h, *, hid, key, i, out, ref_log):
     """Plant ``hid``'s logged run of ``ref_log`` and its identification (``tuning.identify`` of
     ``NAMES``), the truth and the z-score of each row added: (result, wall times)."""
@@ -288,9 +295,7 @@ def identify_plant(args, run, rcfg_h, *, hid, key, i, out, ref_log):
     try:
         res = idf.identify(run.model, rcfg_h.plant, [log], names=NAMES,
                            cfg=idf.IdentConfig(window=args.window, max_windows=args.max_windows,
-                                               iterations=args.ident_iterations,
-                                               calibration=idf.CALIBRATION if args.calibration is None
-                                               else args.calibration),
+                                               iterations=args.ident_iterations, calibration=calibration(args)),
                            progress=lambda line: print("  " + line, flush=True))
     except ValueError as err:  # a log too short for one window, a bad window: one line, exit 2
         raise errors.UserError(f"{' '.join(str(err).split())} (lengthen --log-horizon or shorten --window)") from None
@@ -486,7 +491,7 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
                    "pressure_noise_Pa": None if args.no_pressures else args.pressure_noise},
            "identification": {"names": list(NAMES), "window": args.window, "max_windows": args.max_windows,
                               "iterations_per_fit": args.ident_iterations,
-                              "calibration": idf.CALIBRATION if args.calibration is None else args.calibration},
+                              "calibration": calibration(args)},
            "evaluation_horizon_s": float(run.ref.t[-1]), "per_plant": [], "medians": None, "wins": None,
            "identified_beats_nominal": None, "interrupted": None, "config": cfg}
     walls = {"setup": time.perf_counter() - t_all}
