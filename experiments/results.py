@@ -10,7 +10,8 @@ cores) and the UTC date, every field read from the JSON's ``provenance`` block
 itself on short horizons (one after the other, each in its own process and without the persistent
 compilation cache, so compile times are a cold start's: several minutes in all);
 ``--run-all`` also runs
-``hydrojax tune`` on the full task and the long studies (tens of minutes each; the close-loop study, hours). A source that is missing is listed as not
+``hydrojax tune`` on the full task and the long studies (tens of minutes each; the close-loop study, hours);
+``--skip`` leaves named sources out of either. A source that is missing is listed as not
 measured, its rows left out, unless the ``--docs`` folder's results.json has rows of an earlier
 run of it: those are kept, with their own command, commit and date (``keep_earlier``), so a
 source measured again replaces its rows and the others stand as last measured.
@@ -20,7 +21,7 @@ in its source JSON) and results.md (rendered from results.json alone: ``render``
 Exit status: 0 written; 1 written, but a command that ``--run`` ran failed (named on stderr); 2 bad
 input (no usable results JSON, a ``--docs`` folder that cannot be written to).
 
-    python -m experiments.results [--run | --run-all] [--from DIR] [--docs DIR]
+    python -m experiments.results [--run | --run-all] [--skip NAMES] [--from DIR] [--docs DIR]
 """
 
 from __future__ import annotations
@@ -281,16 +282,23 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.results", description=__doc__.splitlines()[0])
     ap.add_argument("--run", action="store_true", help="first run the cheap commands (short horizons, a few minutes)")
     ap.add_argument("--run-all", action="store_true", help="also run hydrojax tune on the full task and the studies (hours)")
+    ap.add_argument("--skip", default="", metavar="NAMES",
+                    help=f"comma-separated sources --run / --run-all leave out (of {', '.join(SOURCES)}): their rows stay "
+                         "those of their last run")
     ap.add_argument("--from", dest="root", default="out/results", help="folder of the commands' outputs (default out/results)")
     ap.add_argument("--docs", default="docs", help="folder to write results.md and results.json to (default docs)")
     args = ap.parse_args(argv)
     root, docs = Path(args.root), Path(args.docs)
+    skip = [x.strip() for x in args.skip.split(",") if x.strip()]
+    unknown = [x for x in skip if x not in SOURCES]
+    if unknown:
+        raise errors.UserError(f"--skip {args.skip}: no source {', '.join(unknown)} (the sources: {', '.join(SOURCES)})")
     if root.exists() and not root.is_dir():
         raise errors.UserError(f"--from {root}: exists and is not a folder")
     files.prepare_out(docs, "--docs")  # before any run: a folder we can write to
     failed = {}
     if args.run or args.run_all:
-        status = run_sources(root, [n for n, s in SOURCES.items() if s.cheap or args.run_all])
+        status = run_sources(root, [n for n, s in SOURCES.items() if (s.cheap or args.run_all) and n not in skip])
         failed = {n: c for n, c in status.items() if c not in (errors.EXIT_OK, errors.EXIT_DIVERGED)}
     rows, missing = collect(root)
     kept = []

@@ -25,8 +25,8 @@ import numpy as np
 
 from hydrojax.dynamics import tool_pose
 from hydrojax.io.tables import read_rows
-from hydrojax.path import PathError, check_joint_motion, hermite
-from hydrojax.task import Reference
+from hydrojax.path import PathError, PathTask, check_joint_motion, hermite, make_path_reference, read_path_csv, segments_path
+from hydrojax.task import CircleTask, Reference, make_reference
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -147,3 +147,30 @@ def make_joint_reference(model, task: JointTask, L: float, *, dtype=jnp.float64)
     q_d = jnp.asarray(qd, dtype)
     p_d, R_d = _tool_frames(model, q_d)
     return Reference(t=jnp.asarray(t, dtype), p_d=p_d, R_d=R_d, q_d=q_d)
+
+
+# --- any task: read from its files, sampled as a reference ------------------------------------
+
+def read_task(n: int, *, joints=None, path=None, segments=None, start=None, ramp: float = 2.0):
+    """The task its files give an arm of n joints: a ``JointTask`` of the CSV ``joints``
+    (``read_joint_csv``), else a ``PathTask`` of the CSV ``path`` or of the ``segments`` from
+    ``start`` (``hydrojax.path``), each with a start-up ``ramp`` [s]; None when none is given
+    (the caller's circle). ``PathError`` (a ValueError) naming the file's line or the segment."""
+    if joints:
+        return read_joint_csv(joints, n)
+    if path:
+        return read_path_csv(path, ramp=ramp)
+    if segments:
+        return segments_path(start, segments, ramp=ramp)
+    return None
+
+
+def task_reference(model, task: CircleTask | PathTask | JointTask, L: float, *, q_nominal) -> Reference:
+    """The ``Reference`` of any task at the control period L [s]: a circle's or a tool path's
+    (inverse kinematics from ``q_nominal`` (n,), solved and checked) or joint references' (in the
+    dtype of ``q_nominal``)."""
+    if isinstance(task, JointTask):
+        return make_joint_reference(model, task, L, dtype=jnp.asarray(q_nominal).dtype)
+    if isinstance(task, PathTask):
+        return make_path_reference(model, task, L, q_nominal=q_nominal)
+    return make_reference(model, task, L, q_nominal=q_nominal)

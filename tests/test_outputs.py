@@ -93,7 +93,7 @@ def test_output_folder_faults_refused_before_any_work(program, fault, tmp_path, 
     def work(*a, **kw):  # the first computation of every program: the reference's IK, or validate's comparison
         raise AssertionError("the work began before --out was checked")
 
-    for target, attr in ((build, "build"), (build, "make_ref")):
+    for target, attr in ((build, "build"), (build, "task_reference")):
         monkeypatch.setattr(target, attr, work)
     monkeypatch.setattr("experiments.commands.validate.compare", work)
     _, out, setup, reason = fault

@@ -88,7 +88,7 @@ def test_segments_errors_name_the_segment():
 
 def test_rect_cut_example_is_the_rounded_rectangle():
     cfg = config.load(f"{CONFIGS}/rect_cut.toml")
-    task, _ = build.make_task(cfg, 6)
+    task = build.parts(cfg).task
     p = task.p
     assert task.t[-1] == pytest.approx(1.314159 / 0.025, rel=1e-4)
     np.testing.assert_allclose(p.min(0), [2.4, -0.15, 1.95], atol=1e-9)

@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from experiments import results
+from experiments.runtime import errors
 
 ROOT = Path(__file__).resolve().parents[1]
 # a number as a token of its own: not a digit inside a word, a commit hash or a path
@@ -144,3 +145,15 @@ def test_sources_not_measured_now_keep_the_rows_of_their_last_run():
     assert kept == ["bench"] and still == {"tune": "not found"}  # a dropped claim is not kept
     md = results.render({"rows": rows, "missing": still})
     assert "## bench" in md and "`tune`: not found" in md
+
+
+def test_skip_leaves_sources_out_of_the_run_and_refuses_an_unknown_name(tmp_path, monkeypatch):
+    ran = []
+    monkeypatch.setattr(results, "run_sources", lambda root, names, say=print: ran.extend(names) or {})
+    with pytest.raises(errors.UserError, match="--skip tune,nope: no source nope"):
+        results.main(["--run-all", "--skip", "tune,nope", "--from", str(tmp_path), "--docs", str(tmp_path / "d")])
+    assert ran == []  # refused before anything ran
+    with pytest.raises(errors.UserError, match="no results JSON"):  # nothing under --from: no rows
+        results.main(["--run-all", "--skip", "close_loop, tune", "--from", str(tmp_path), "--docs", str(tmp_path / "d")])
+    assert ran == [n for n in results.SOURCES if n not in ("close_loop", "tune")]
+

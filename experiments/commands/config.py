@@ -1,6 +1,6 @@
 """``hydrojax config show [--config F]``: the effective config (built-in defaults merged with the
 file) printed as TOML, a file to start from; checked as every command checks it before its
-computation (``experiments.runtime.build.check``: the keys, the arm files, the gains, the task,
+computation (``experiments.runtime.build.parts``: the keys, the arm files, the gains, the task,
 its memory), all but the inverse kinematics of the task, which only a run solves."""
 
 from __future__ import annotations
@@ -21,6 +21,6 @@ def main(argv=None) -> int:
 
     cfg = config.load(args.config)
     with errors.user_errors():
-        build.check(cfg)
+        build.parts(cfg)
     print(to_toml(cfg))
     return 0

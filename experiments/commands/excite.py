@@ -79,10 +79,8 @@ def _run(args, cfg, out: Path) -> int:
     from tuning import identify as idf
 
     with errors.user_errors():
-        model = build.make_model(cfg)
-        gains = build.make_gains(cfg, model.n, model.hyd)
-        _, q_c = build.make_task(cfg, model.n)
-        rcfg = build.study_rcfg(build.make_rollout_config(cfg), cfg)
+        model, gains, _, q_c, rcfg = build.parts(cfg)
+        rcfg = build.study_rcfg(rcfg, cfg)
         names = tuple(x.strip() for x in args.params.split(",") if x.strip()) if args.params else idf.DEFAULT_NAMES
         for name in names:
             idf.unknowns(model, (name,), rcfg.plant)

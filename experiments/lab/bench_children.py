@@ -47,9 +47,7 @@ def _load(cache: str, dtype: str):
 
     z = np.load(cache, allow_pickle=False)
     cfg = config.load(overrides=json.loads(str(z["overrides"])))
-    model = build.make_model(cfg)
-    gains = build.make_gains(cfg, model.n, model.hyd)
-    rcfg = build.make_rollout_config(cfg)
+    model, gains, _, _, rcfg = build.parts(cfg)
     ref = Reference(t=z["t"], p_d=z["p_d"], R_d=z["R_d"], q_d=z["q_d"])
     model, gains, ref = cast((model, gains, ref), np.float64 if dtype == "float64" else np.float32)
     return model, gains, ref, rcfg

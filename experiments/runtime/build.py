@@ -22,11 +22,11 @@ from hydrojax.arm import (  # noqa: F401
     load_params,
     payload_of,
 )
-from hydrojax.controllers import FEEDBACK, Gains, GainsFF, check_gains
-from hydrojax.joint_path import JointTask, make_joint_reference, read_joint_csv
-from hydrojax.path import PathTask, make_path_reference, read_path_csv, segments_path
+from hydrojax.controllers import FEEDBACK, Gains, GainsFF, check_gains, feedforward
+from hydrojax.joint_path import JointTask, read_task, task_reference
+from hydrojax.path import PathTask
 from hydrojax.rollout import RolloutConfig
-from hydrojax.task import CircleTask, Reference, make_reference
+from hydrojax.task import CircleTask, Reference
 from hydrojax.types import Model
 
 
@@ -69,17 +69,23 @@ def _reason(err: BaseException) -> str:
     return str(err)
 
 
-def make_gains(cfg: dict, n: int, hyd=None) -> Gains:
-    """The start ``Gains`` of [controller] (the arm's [gains] table where a key is empty), with the
-    feed-forward coefficients of [controller] feedforward (``ff``; empty: the default of
-    ``hydrojax.controllers.feedforward.default_coefficient`` from the actuators ``hyd``)."""
-    from hydrojax.controllers import feedforward
-
+def _feedforward_kind(cfg: dict) -> str:
+    """[controller] feedforward, checked against its coefficients ``ff``."""
     c = cfg["controller"]
-    arm_params = load_params(cfg["arm"]["params"] or DEFAULT_PARAMS)
-    dflt = gains_table(arm_params) or gains_table()
+    kind = c.get("feedforward", "none")
+    if np.size(c["ff"]) and kind == "none":
+        raise ConfigError("controller.ff: feed-forward coefficients given, but controller.feedforward is 'none' "
+                          "(set it to 'velocity' or 'model', or remove ff)")
+    return kind
+
+
+def _gain_values(cfg: dict, dflt: dict, n: int) -> dict:
+    """The (n,) arrays of the gains of [controller] (``dflt`` where a key is empty; a single value
+    for every joint); ``ConfigError`` naming the key."""
+    c = cfg["controller"]
+    keys = FEEDBACK + (("ff",) if c.get("feedforward", "none") != "none" else ())
     vals = {}
-    for key in FEEDBACK:
+    for key in keys:
         if not np.size(c[key]) and key not in dflt:
             raise ConfigError(f"controller.{key}: required (the arm's parameter table has no [gains] {key})")
         v = np.atleast_1d(np.asarray(c[key] if np.size(c[key]) else dflt[key], dtype=float))
@@ -88,51 +94,30 @@ def make_gains(cfg: dict, n: int, hyd=None) -> Gains:
         if v.shape != (n,):
             raise ConfigError(f"controller.{key}: expected 1 or {n} values, got {v.size}")
         vals[key] = jnp.asarray(v)
-    kind = c.get("feedforward", "none")
-    if np.size(c["ff"]) and kind == "none":
-        raise ConfigError("controller.ff: feed-forward coefficients given, but controller.feedforward is 'none' "
-                          "(set it to 'velocity' or 'model', or remove ff)")
-    if kind != "none":
-        v = np.atleast_1d(np.asarray(c["ff"], dtype=float)) if np.size(c["ff"]) else None
-        if v is None:
-            if hyd is None:
-                raise ValueError("make_gains: the default feed-forward coefficients need the actuators (hyd)")
-            v = np.asarray(feedforward.default_coefficient(kind, hyd), dtype=float)
-        elif v.size == 1:
-            v = np.full(n, v[0])
-        if v.shape != (n,):
-            raise ConfigError(f"controller.ff: expected 1 or {n} values, got {v.size}")
-        vals["ff"] = jnp.asarray(v)
-    gains = (GainsFF if "ff" in vals else Gains)(**vals)
-    check_gains(gains, c["L"])
-    return gains
+    return vals
 
 
-def make_task(cfg: dict, n: int):
+def _task_values(cfg: dict):
+    """(circle, q_nominal) of [task], its keys checked: the circle (None when a file or segments
+    give the task) and the nominal joints (the built-in arm's where not given)."""
     t = cfg["task"]
     arm_task = default_task() if not cfg["arm"]["urdf"] else {}
     centre = t["centre"] or arm_task.get("centre")
     q_nom = t["q_nominal"] or arm_task.get("q_nominal")
     if centre is None or q_nom is None:
         raise ConfigError("task.centre and task.q_nominal: required for an arm other than the built-in one")
+    _unit_slips(t, centre, q_nom)
+    if t["joints"] or t["path"] or t["segments"]:
+        return None, q_nom
+    try:
+        return config.make(cfg, "task", centre=tuple(centre), plane=tuple(tuple(a) for a in t["plane"])), q_nom
+    except ValueError as err:
+        raise ConfigError(f"task: {err}") from None
+
+
+def _check_q_nominal(q_nom, n: int) -> None:
     if len(q_nom) != n:
         raise ConfigError(f"task.q_nominal: expected {n} values, got {len(q_nom)}")
-    _unit_slips(t, centre, q_nom)
-    try:  # the config's own circle made first, the files read after (the same checks either way)
-        circle = None
-        if not (t["joints"] or t["path"] or t["segments"]):
-            circle = config.make(cfg, "task", centre=tuple(centre), plane=tuple(tuple(a) for a in t["plane"]))
-        if t["joints"]:
-            task = read_joint_csv(t["joints"], n)
-        elif t["path"]:
-            task = read_path_csv(t["path"], ramp=t["ramp"])
-        elif t["segments"]:
-            task = segments_path(t["start"], t["segments"], ramp=t["ramp"])
-        else:
-            task = circle
-    except ValueError as err:
-        raise ConfigError(f"task: {err}" if not (t["path"] or t["joints"]) else str(err)) from None
-    return task, jnp.asarray(q_nom, dtype=float)
 
 
 MAX_RADIUS = 5.0  # [m] a circle radius beyond this is no arm's task: a length in mm
@@ -159,23 +144,51 @@ def _unit_slips(t: dict, centre, q_nom) -> None:
                               f"{math.radians(float(q)):.6g} rad)")
 
 
-def check(cfg: dict):
-    """Every check of ``build`` short of solving the inverse kinematics of the task: the arm files,
-    the gains, the task (a tool path file read), the rollout config against the arm, the task's
-    memory and length. Returns (model, task, rcfg)."""
-    model, _, task, _, rcfg = _parts(cfg)
-    return model, task, rcfg
+class Parts(NamedTuple):
+    """What a config makes, checked, short of the task's reference (``parts``)."""
+
+    model: Model
+    gains: Gains
+    task: CircleTask | PathTask | JointTask
+    q_nominal: jnp.ndarray  # (n,) the joints the inverse kinematics starts from
+    rcfg: RolloutConfig
 
 
-def _parts(cfg: dict, model: Model | None = None):
-    """(model, gains, task, q_nominal, rcfg) of the config, checked (``check_run``). The config's
-    own objects are made before the files are read and the library builds the arm."""
+def parts(cfg: dict, model: Model | None = None) -> Parts:
+    """Every check of ``build`` short of solving the inverse kinematics of the task, in two
+    steps: the files first (``_from_files``: the arm built unless ``model`` is given, the task's
+    file read), then the config's own values against them: the circle and q_nominal of [task],
+    the gains of [controller], the task's memory and length and the rollout config against the
+    arm (``check_run``), the gains against the control period. ``ConfigError`` naming the key or
+    the file."""
     rcfg = make_rollout_config(cfg)
-    model = make_model(cfg) if model is None else model
-    gains = make_gains(cfg, model.n, model.hyd)
-    task, q_nom = make_task(cfg, model.n)
+    model, dflt, task = _from_files(cfg, model, _feedforward_kind(cfg))
+    circle, q_nom = _task_values(cfg)
+    _check_q_nominal(q_nom, model.n)
+    vals = _gain_values(cfg, dflt, model.n)
+    task = task or circle
     check_run(rcfg, model, task, cfg)
-    return model, gains, task, q_nom, rcfg
+    gains = (GainsFF if "ff" in vals else Gains)(**vals)
+    check_gains(gains, rcfg.L)
+    return Parts(model, gains, task, jnp.asarray(q_nom, dtype=float), rcfg)
+
+
+def _from_files(cfg: dict, model: Model | None, kind: str):
+    """(model, gain defaults, the task of the files or None): the arm (``make_model``, unless
+    given); what fills the empty keys of [controller]: the arm's [gains] table and, for ``ff``,
+    the default feed-forward coefficients of ``kind`` for the arm's actuators; the task of
+    task.joints / task.path / task.segments (``hydrojax.joint_path.read_task``; None: a circle)."""
+    t, ff = cfg["task"], cfg["controller"]["ff"]
+    model = make_model(cfg) if model is None else model
+    dflt = gains_table(load_params(cfg["arm"]["params"] or DEFAULT_PARAMS)) or gains_table()
+    if kind != "none" and not np.size(ff):
+        dflt = {**dflt, "ff": feedforward.default_coefficient(kind, model.hyd)}
+    try:
+        task = read_task(model.n, joints=t["joints"], path=t["path"], segments=t["segments"], start=t["start"],
+                         ramp=t["ramp"])
+    except ValueError as err:
+        raise ConfigError(str(err) if (t["path"] or t["joints"]) else f"task: {err}") from None
+    return model, dflt, task
 
 
 def check_run(rcfg: RolloutConfig, model: Model, task, cfg: dict) -> None:
@@ -224,15 +237,6 @@ def check_against_arm(rcfg: RolloutConfig, model: Model, cfg: dict | None = None
                               f"(a factor of at most {high / worst:.3g} on this arm)")
 
 
-def make_ref(model, task, L: float, *, q_nom) -> Reference:
-    """The ``Reference`` of a circle or a tool path (IK solved and checked), or of joint references."""
-    if isinstance(task, JointTask):
-        return make_joint_reference(model, task, L, dtype=jnp.asarray(q_nom).dtype)
-    if isinstance(task, PathTask):
-        return make_path_reference(model, task, L, q_nominal=q_nom)
-    return make_reference(model, task, L, q_nominal=q_nom)
-
-
 def truncate(ref: Reference, horizon: float, L: float) -> Reference:
     """The first ``horizon`` seconds of a reference (all of it if shorter), at least 1 period."""
     K = ref.q_d.shape[0] - 1
@@ -279,9 +283,9 @@ def build(cfg: dict, *, model: Model | None = None) -> Run:
     """Everything a run needs; the IK of the reference is solved here (once). ``model``: the
     config's model when the caller has built it already (``make_model``)."""
     t0 = time.perf_counter()
-    model, gains, task, q_nom, rcfg = _parts(cfg, model)
+    model, gains, task, q_nom, rcfg = parts(cfg, model)
     try:
-        ref = make_ref(model, task, rcfg.L, q_nom=q_nom)
+        ref = task_reference(model, task, rcfg.L, q_nominal=q_nom)
     except ValueError as err:
         raise ConfigError(f"task: {err}") from None
     if isinstance(task, JointTask):

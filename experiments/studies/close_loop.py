@@ -265,7 +265,7 @@ def experiment_reference(run, cfg: dict, args):
     from hydrojax.analysis.operating import with_model_basis
     from hydrojax.joint_path import JointTask, make_joint_reference
 
-    _, q_c = build.make_task(cfg, run.model.n)
+    q_c = build.parts(cfg, model=run.model).q_nominal
     t, q_d, _, _, _ = excite.design(run.model, q_c, run.rcfg.L, duration=args.log_horizon)
     return with_model_basis(run.model, make_joint_reference(run.model, JointTask(t=t, q=q_d, source="designed "
                                                                                 "excitation"), run.rcfg.L), run.rcfg)
