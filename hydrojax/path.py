@@ -38,7 +38,7 @@ import numpy as np
 
 from hydrojax.dynamics import tool_pose
 from hydrojax.hydraulics import no_load_speed
-from hydrojax.io.tables import read_rows
+from hydrojax.io.tables import read_rows, row_numbers
 from hydrojax.task import Reference, path_distances, ramp_time, solve_ik
 
 REQUIRED = ("t", "x", "y", "z")
@@ -135,18 +135,9 @@ def read_path_csv(path, ramp: float = 2.0) -> PathTask:
     idx = [header.index(c) for c in cols]
     data, rows = [], []
     for line, row in numbered[1:]:
-        if len(row) != len(header):
-            raise PathError(f"{src}, line {line}: {len(row)} fields, the header has {len(header)}")
-        vals = []
-        for c, j in zip(cols, idx):
-            try:
-                x = float(row[j])
-            except ValueError:
-                raise PathError(f"{src}, line {line}: column {c} is not a number ({row[j]!r})") from None
-            if not math.isfinite(x):
-                raise PathError(f"{src}, line {line}: column {c} is {row[j].strip()} (every value must be finite)")
-            vals.append(x)
-        data.append(vals)
+        data.append(row_numbers(src, line, row, len(header), zip(cols, idx), PathError,
+                                not_number="{where}: column {name} is not a number ({value})",
+                                not_finite="{where}: column {name} is {value} (every value must be finite)"))
         rows.append(line)
     if len(data) < 2:
         raise PathError(f"{src}: a path needs at least 2 samples, got {len(data)}")

@@ -13,7 +13,6 @@ may start anywhere (a controller's time since boot): ``read_log`` times the rows
 
 from __future__ import annotations
 
-import math
 import os
 import tempfile
 from decimal import Decimal
@@ -22,7 +21,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from hydrojax.io.tables import read_rows
+from hydrojax.io.tables import read_rows, row_numbers
 
 
 class LogError(ValueError):
@@ -130,18 +129,10 @@ def read_log(path, n: int | None = None, rtol_dt: float = 1e-6) -> RunLog:
     if not rows:
         raise LogError(f"{src}: no data rows")
     data = np.empty((len(rows), len(names)))
-    for i, row in enumerate(rows):
-        line = row_lines[i]
-        if len(row) != len(header):
-            raise LogError(f"{src}, line {line}: {len(row)} fields, the header has {len(header)}")
-        for c, (name, j) in enumerate(zip(names, idx)):
-            try:
-                x = float(row[j])
-            except ValueError:
-                raise LogError(f"{src}, line {line}, column {name}: not a number ({row[j]!r})") from None
-            if not math.isfinite(x):
-                raise LogError(f"{src}, line {line}, column {name}: {row[j].strip()} (values must be finite)")
-            data[i, c] = x
+    for i, (line, row) in enumerate(zip(row_lines, rows)):
+        data[i] = row_numbers(src, line, row, len(header), zip(names, idx), LogError,
+                              not_number="{where}, column {name}: not a number ({value})",
+                              not_finite="{where}, column {name}: {value} (values must be finite)")
     if len(rows) < 3:
         raise LogError(f"{src}: a log needs at least 3 rows, got {len(rows)}")
     # the clock from the first row, in exact decimal arithmetic: a controller's clock need not start

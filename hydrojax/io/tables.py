@@ -3,12 +3,14 @@
 ``read_rows`` checks the file is there, decodes it as UTF-8 (the byte-order mark a spreadsheet
 writes dropped; UTF-16 and bytes that are not UTF-8 refused naming where), splits it into CSV
 rows and drops the blank lines, keeping each row's line number in the file for the messages of
-the format's own checks (its columns, numbers, time axis).
+the format's own checks (its columns, numbers, time axis). ``row_numbers`` reads one data row's
+numbers, each format keeping its own wording of the messages.
 """
 
 from __future__ import annotations
 
 import csv
+import math
 from pathlib import Path
 
 
@@ -35,3 +37,26 @@ def read_rows(path, error: type[Exception], what: str, *, byte_line: bool = True
     numbered = [(i + 1, ln) for i, ln in enumerate(lines) if ln.strip()]
     rows = list(csv.reader([ln for _, ln in numbered]))
     return src, [(i, row) for (i, _), row in zip(numbered, rows) if any(c.strip() for c in row)]
+
+
+def row_numbers(src: str, line: int, row: list, width: int, columns, error: type[Exception], *,
+                not_number: str, not_finite: str) -> list:
+    """[float, ...] of the fields of ``row`` (the CSV row at ``line`` of the file ``src``) at
+    ``columns``, (column name, field index) pairs in order; ``error(message)`` raised for a row
+    of other than ``width`` fields (the header's), or the first of those fields that is not a
+    number or not finite, worded by the templates ``not_number`` and ``not_finite``
+    (``str.format``: {where} "src, line N", {name} the column, {value} the field: repr'd for
+    not_number, stripped for not_finite)."""
+    where = f"{src}, line {line}"
+    if len(row) != width:
+        raise error(f"{where}: {len(row)} fields, the header has {width}")
+    vals = []
+    for name, j in columns:
+        try:
+            x = float(row[j])
+        except ValueError:
+            raise error(not_number.format(where=where, name=name, value=repr(row[j]))) from None
+        if not math.isfinite(x):
+            raise error(not_finite.format(where=where, name=name, value=row[j].strip()))
+        vals.append(x)
+    return vals
