@@ -123,40 +123,28 @@ def test_a_signal_while_identify_reads_its_logs_ends_it(sig, tmp_path, capsys, m
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("module,step,argv,results,figures", [
+    ("experiments.commands.stability", "margins_figure", ["stability", "--points", "4", "--hunting-points", "0"],
+     "stability.json", ["margins.png"]),
+    ("experiments.runtime.figures", "errors", ["simulate", "--horizon", "0.1"], "results.json",
+     ["errors.png", "actuators.png"]),
+], ids=["stability-margins-figure", "simulate-figures"])
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
-def test_a_signal_in_stability_s_margins_figure_keeps_the_report_whole(sig, tmp_path, capsys, monkeypatch):
-    import json
-
-    from experiments.commands import stability
-
-    monkeypatch.setattr(stability, "margins_figure", _signalling(sig, "the figure"))
-    (tmp_path / "c.toml").write_text(SHORT)
-    out = tmp_path / "o"
-    rc = cli.main(["stability", "--config", str(tmp_path / "c.toml"), "--points", "4", "--hunting-points", "0",
-                   "--out", str(out)])
-    last = _last_line(capsys.readouterr().err)
-    assert rc == CODE[sig], last
-    json.loads((out / "stability.json").read_text())
-    assert not (out / "margins.png").exists()
-    _no_debris(out)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
-def test_a_signal_in_simulate_s_figures_keeps_the_results_whole(sig, tmp_path, capsys, monkeypatch):
+def test_a_signal_in_the_figures_keeps_the_results_whole(module, step, argv, results, figures, sig, tmp_path, capsys,
+                                                         monkeypatch):
     """Late: the results are written, the figures are not (none half-written)."""
+    import importlib
     import json
 
-    from experiments.runtime import figures
-
-    monkeypatch.setattr(figures, "errors", _signalling(sig, "the figures"))
+    monkeypatch.setattr(importlib.import_module(module), step, _signalling(sig, f"the figure step {step}"))
     (tmp_path / "c.toml").write_text(SHORT)
     out = tmp_path / "o"
-    rc = cli.main(["simulate", "--config", str(tmp_path / "c.toml"), "--horizon", "0.1", "--out", str(out)])
+    rc = cli.main([argv[0], "--config", str(tmp_path / "c.toml"), *argv[1:], "--out", str(out)])
     last = _last_line(capsys.readouterr().err)
     assert rc == CODE[sig], last
-    json.loads((out / "results.json").read_text())  # whole
-    assert not (out / "errors.png").exists() and not (out / "actuators.png").exists()
+    json.loads((out / results).read_text())  # whole
+    for name in figures:
+        assert not (out / name).exists(), name
     _no_debris(out)
 
 
