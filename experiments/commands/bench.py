@@ -107,6 +107,16 @@ def _hlo_line(h: dict) -> str:
             f"innermost loop bodies {h['body_instructions']} instructions, loop-state leaves {h['body_tuple_elements']}")
 
 
+def _ran(res: dict, key: str, out: list):
+    """The children of ``res[key]`` (a list, none if absent) that ran; for each that failed, its
+    error as a line ``[key] error`` appended to ``out`` in its place."""
+    for child in res.get(key, []):
+        if "error" in child:
+            out.append(f"[{key}] {child['error']}")
+        else:
+            yield child
+
+
 def _table(res: dict) -> str:
     out = []
     for s in res["single"]:
@@ -143,26 +153,17 @@ def _table(res: dict) -> str:
     for d, v in (res.get("montecarlo_best_steps_per_s") or {}).items():
         if v is not None:
             out.append(f"headline: best Monte Carlo {d}: {v:,.0f} plant-steps/s")
-    if "float32_vs_float64_tool_mm" in res:
-        out.append(f"float32 (compensated position sums) vs float64: max tool-position difference "
-                   f"{res['float32_vs_float64_tool_mm']:.4f} mm, max joint difference {res['float32_vs_float64_joint']:.2e} rad")
-    if "float32_plain_vs_float64_tool_mm" in res:
-        out.append(f"float32 (plain sums) vs float64: max tool-position difference "
-                   f"{res['float32_plain_vs_float64_tool_mm']:.4f} mm, max joint difference "
-                   f"{res['float32_plain_vs_float64_joint']:.2e} rad")
-    for g in res.get("segments", []):
-        if "error" in g:
-            out.append(f"[segments] {g['error']}")
-            continue
+    for key, sums in (("float32", "compensated position sums"), ("float32_plain", "plain sums")):
+        if f"{key}_vs_float64_tool_mm" in res:
+            out.append(f"float32 ({sums}) vs float64: max tool-position difference "
+                       f"{res[f'{key}_vs_float64_tool_mm']:.4f} mm, max joint difference {res[f'{key}_vs_float64_joint']:.2e} rad")
+    for g in _ran(res, "segments", out):
         ratio = f" = {g['grad_ratio_loss']:.2f}x forward loss" if "grad_ratio_loss" in g else ""
         out.append(f"[{g['dtype']}] grad, segment {g['segment']:5d}: {g['grad_s']:.3f} s{ratio}, XLA temp {g['grad_xla_temp_MB']:.1f} MB, "
                    f"{'max RSS of ' + g['rss_of'] if 'rss_of' in g else 'fresh-process max RSS'} {g['max_rss_MB']:.0f} MB, "
                    f"compile {g['grad_compile_s']:.0f} s, "
                    f"{g['hlo']['thunks_per_period']:.0f} thunks per period")
-    for m in res.get("montecarlo", []):
-        if "error" in m:
-            out.append(f"[montecarlo] {m['error']}")
-            continue
+    for m in _ran(res, "montecarlo", out):
         flags = m["xla_flags"] or "default flags"
         for r in m["rows"]:
             out.append(f"[{m['dtype']}] Monte Carlo {m['devices']} dev, {flags:45s} batch {r['batch']:5d} x {r['periods']:5d} periods: "
