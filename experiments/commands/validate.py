@@ -50,9 +50,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="hydrojax validate", description=__doc__.split("\n\n")[0],
                                      epilog="exit status: 0 every quantity agrees; 1 one does not (named on stderr); "
                                             "2 bad input (one line on stderr naming the flag); 130 interrupted (Ctrl-C).",
-                                     parents=[flags.out("out/validate")])
+                                     parents=[flags.out("out/validate"), flags.seed(0, "the random states")])
     parser.add_argument("--samples", type=int, default=20, help="number of random states (default 20)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the random states (default 0)")
     parser.add_argument("--payload", type=float, default=None, help="payload [kg] (default: the built-in arm's)")
     args = parser.parse_args(argv)
     errors.positive_int("--samples", args.samples, most=1_000_000)

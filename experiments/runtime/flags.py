@@ -4,8 +4,8 @@
                                  parents=[flags.config(), flags.gains("use"), flags.out("out/simulate"),
                                           flags.float32(), flags.no_figures(), flags.horizon("simulate")])
 
-A command adds its own flags after them. ``session.prepare`` reads the shared ones (``config``,
-``gains``, ``horizon``, ``out``) back.
+A command adds its own flags after them; one that draws at random takes ``flags.seed``.
+``session.prepare`` reads the shared ones (``config``, ``gains``, ``horizon``, ``out``) back.
 """
 
 from __future__ import annotations
@@ -50,6 +50,14 @@ def float32() -> argparse.ArgumentParser:
 def no_figures() -> argparse.ArgumentParser:
     p = _parent()
     p.add_argument("--no-figures", action="store_true", help="write no figures")
+    return p
+
+
+def seed(default: int, of: str) -> argparse.ArgumentParser:
+    """``--seed N``: the PRNG seed of ``of`` (e.g. "the encoder noise"); the caller checks it
+    (``errors.int_flag``)."""
+    p = _parent()
+    p.add_argument("--seed", type=int, default=default, help=f"PRNG seed of {of} (default {default})")
     return p
 
 

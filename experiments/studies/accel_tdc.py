@@ -87,12 +87,11 @@ def main(argv=None) -> int:
 
     ap = argparse.ArgumentParser(prog="python -m experiments.studies.accel_tdc", description=__doc__.splitlines()[0],
                                  parents=[flags.config(), flags.gains("use"), flags.out("out/accel_tdc"),
-                                          flags.horizon("simulate")])
+                                          flags.horizon("simulate"), flags.seed(0, "the encoder noise")])
     ap.add_argument("--m-bar-scale", type=float, default=1.0,
                     help="factor on m_bar of every joint, for both laws (default 1)")
     ap.add_argument("--cutoffs", type=_cutoffs, default=[10.0, 30.0, 100.0],
                     help="acceleration filter cut-offs [Hz], comma-separated (default 10,30,100)")
-    ap.add_argument("--seed", type=int, default=0, help="PRNG seed of the encoder noise (default 0)")
     args = ap.parse_args(argv)
     from experiments.runtime.session import prepare, study_prog
 

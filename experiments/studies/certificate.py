@@ -188,9 +188,9 @@ def main(argv=None) -> int:
 
     ap = argparse.ArgumentParser(prog="python -m experiments.studies.certificate", description=__doc__.splitlines()[0],
                                  parents=[flags.config("TOML config (default: built-in arm, paper's task, default uncertainty)"),
-                                          flags.out("out/certificate")])
+                                          flags.out("out/certificate"), flags.seed(11, "the sampled plants"),
+                                          flags.horizon("simulate")])
     ap.add_argument("--n", type=int, default=256, help="sampled plants (default 256)")
-    ap.add_argument("--seed", type=int, default=11)
     ap.add_argument("--gains", help="gains.json whose m_bar the factors scale (default: the config's gains)")
     ap.add_argument("--factors", type=float, nargs="+", default=[1.0, 2.0],
                     help="factors on m_bar (each a gain set)")
@@ -198,7 +198,6 @@ def main(argv=None) -> int:
     ap.add_argument("--window", type=float, default=12.0, help="[s] simulated after the pulse (>= 10; default 12)")
     ap.add_argument("--pulse", type=float, default=20.0, help="pulse height in encoder counts (default 20)")
     ap.add_argument("--points", type=int, default=32, help="operating points per plant")
-    ap.add_argument("--horizon", type=float, default=0.0, help="[s] simulated part of the task (0: all)")
     args = ap.parse_args(argv)
     from experiments.runtime.session import prepare, study_prog
 

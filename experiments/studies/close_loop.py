@@ -404,11 +404,11 @@ def main(argv=None) -> int:
     from experiments.runtime import flags
 
     ap = argparse.ArgumentParser(prog="python -m experiments.studies.close_loop", description=__doc__.splitlines()[0],
-                                 parents=[flags.config("TOML config (default: built-in arm, the paper's circle, default [montecarlo])"), flags.out("out/close_loop")])
+                                 parents=[flags.config("TOML config (default: built-in arm, the paper's circle, default [montecarlo])"), flags.out("out/close_loop"),
+                                          flags.seed(SEED, "the hidden plants' Monte Carlo draws"),
+                                          flags.horizon("tune and evaluate on")])
     ap.add_argument("--plants", type=int, default=16, help="hidden plants (default 16)")
-    ap.add_argument("--seed", type=int, default=SEED, help="Monte Carlo seed of the hidden plants")
     ap.add_argument("--log-horizon", type=float, default=8.0, help="[s] length of each logged run (default 8)")
-    ap.add_argument("--horizon", type=float, default=0.0, help="[s] tuning and evaluation horizon (0: the whole task)")
     ap.add_argument("--iterations", type=int, default=15, help="tuning iterations per gain set")
     ap.add_argument("--tune-horizon", choices=("full", "windows"), default="windows",
                     help="the tuning loss over all of the horizon, or over the [tuning] windows spread over it")

@@ -25,11 +25,10 @@ def main(argv=None) -> int:
     from experiments.runtime import flags
 
     ap = argparse.ArgumentParser(prog="python -m experiments.studies.compare_optimisers", description=__doc__.splitlines()[0],
-                                 parents=[flags.out("out/compare_optimisers")])
+                                 parents=[flags.out("out/compare_optimisers"), flags.seed(0, "the gradient-free searches")])
     ap.add_argument("--seconds", type=float, default=0.0, help="[s] simulated horizon (0: the whole circle)")
     ap.add_argument("--budget", type=float, default=120.0, help="[s] wall time per method, after compilation")
     ap.add_argument("--lam", type=int, default=8, help="population per generation (vmapped)")
-    ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     from experiments.runtime.session import started, study_prog
 

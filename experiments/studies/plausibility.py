@@ -143,9 +143,9 @@ def main(argv=None) -> int:
     from experiments.runtime import flags
 
     ap = argparse.ArgumentParser(prog="python -m experiments.studies.plausibility", description=__doc__.splitlines()[0],
-                                 parents=[flags.config("TOML config whose [montecarlo] sets the uncertainty (default: built-in)"), flags.out("out/plausibility")])
+                                 parents=[flags.config("TOML config whose [montecarlo] sets the uncertainty (default: built-in)"), flags.out("out/plausibility"),
+                                          flags.seed(21, "the sample")])
     ap.add_argument("--n", type=int, default=256, help="plants (default 256)")
-    ap.add_argument("--seed", type=int, default=21, help="seed of the sample (default 21)")
     ap.add_argument("--from", dest="source", metavar="RESULTS", help="a hydrojax montecarlo results.json to read instead of running")
     args = ap.parse_args(argv)
     from experiments.runtime.session import started, study_prog

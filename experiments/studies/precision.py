@@ -197,8 +197,7 @@ def main(argv=None) -> int:
     from experiments.runtime import errors, files, flags
 
     ap = argparse.ArgumentParser(prog="python -m experiments.studies.precision", description=__doc__.splitlines()[0],
-                                 parents=[flags.out("out/precision")])
-    ap.add_argument("--horizon", type=float, default=0.0, help="[s] of the circle (default 0: the whole task)")
+                                 parents=[flags.out("out/precision"), flags.horizon("simulate")])
     ap.add_argument("--plants", type=int, default=16, help="sampled plants (default 16; 0: none)")
     ap.add_argument("--speed-plants", type=int, default=32, help="plants of the speed batch (default 32; 0: no speed part)")
     ap.add_argument("--speed-periods", type=int, default=2000, help="periods of the speed batch (default 2000)")
