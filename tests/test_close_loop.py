@@ -42,7 +42,7 @@ def test_medians_winner_and_summary_count_a_diverged_run_as_the_worst(tmp_path):
             for i, p in enumerate(per)]
     text = cl.summary_text(rows, med)
     assert "on 2 of 3 plants" in text and "RMS 3-D" in text and " inf " in text
-    path = figures.close_loop({k: [cl._value(p[k], "rms_3d", None) for p in per] for k in med}, tmp_path / "f.png")
+    path = figures.close_loop({k: [cl.table1_entry(p[k], "rms_3d", None) for p in per] for k in med}, tmp_path / "f.png")
     assert (tmp_path / "f.png").stat().st_size > 1000 and path.endswith("f.png")
 
 

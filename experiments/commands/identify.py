@@ -82,6 +82,9 @@ def main(argv=None) -> int:
                     help="fit at most N windows, evenly spaced over the logs (default 16: a long log in minutes, "
                          "with wider intervals; 0: all windows)")
     ap.add_argument("--optimiser", choices=("lm", "lbfgs"), default="lm")
+    ap.add_argument("--profile", action="store_true",
+                    help="also profile-likelihood intervals for the non-smooth parameters (dead zone, threshold, "
+                         "hysteresis, F_c; the interval reported: the union with the Wald one); minutes more")
     ap.add_argument("--calibration", type=float, default=None, metavar="K",
                     help="the intervals' half-widths are K times the robust ones (default: the calibration measured "
                          "on synthetic hidden plants, tuning/identify.py CALIBRATION; 1: uncalibrated)")
@@ -108,7 +111,7 @@ def _run(args, cfg, out: Path) -> int:
         value = getattr(args, key)
         if value is not None:
             icfg = dataclasses.replace(icfg, **{key: errors.int_flag(flag, value, least=least, most=10**7)})
-    icfg = dataclasses.replace(icfg, optimiser=args.optimiser)
+    icfg = dataclasses.replace(icfg, optimiser=args.optimiser, profile=args.profile)
     if args.calibration is not None:
         icfg = dataclasses.replace(icfg, calibration=errors.number_flag("--calibration", args.calibration, least=1.0))
     names = tuple(x.strip() for x in args.params.split(",") if x.strip()) if args.params else idf.DEFAULT_NAMES

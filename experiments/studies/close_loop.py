@@ -4,7 +4,7 @@
                                      [--log-horizon S] [--horizon S] [--iterations N]
                                      [--tune-horizon full|windows] [--max-windows N]
                                      [--ident-iterations N] [--experiment excite|task]
-                                     [--guard-draws N] [--calibration K] [--coverage-only]
+                                     [--guard-draws N] [--calibration K] [--profile] [--coverage-only]
                                      [--out DIR] [--oracle] [--no-figure]
 
 1. Hidden plants: --plants draws (default 16) of the Monte Carlo sampler (tuning.plants.parse_spec
@@ -62,6 +62,19 @@ import time
 from pathlib import Path
 
 from experiments.runtime import errors, files
+from experiments.studies.close_loop_tables import (  # noqa: F401 (STATS: the Table-1 entries, for the tests)
+    STATS,
+    coverage_table,
+    coverage_text,
+    identification_summary,
+    identification_text,
+    medians,
+    summary_text,
+    table1_entry,
+    tally,
+    true_values,
+    winner,
+)
 
 # identified: the hidden plant's sampled parameters (V_t only through beta_e / V_t, which the
 # replay cannot split: beta_e absorbs it) plus viscous friction; encoder noise is not a dynamic
@@ -70,7 +83,6 @@ NAMES = ("beta_e", "C_tm", "Cd_w", "F_c", "B_m", "dead_zone", "hysteresis", "thr
 DEFAULTS, NOMINAL, IDENTIFIED, ORACLE = "defaults", "tuned on nominal", "tuned on identified", "tuned on hidden"
 SEED = 2024  # robust training draws its plants from seed 1, the held-out checks from 7 and 99
 MAX_PLANTS = 10_000
-STATS = tuple((s, a) for s in ("rms", "max") for a in "xyz") + (("rms_3d", None),)  # the Table-1 entries
 
 
 def hidden_plants(model, mc: dict, seed: int, *, N: int):
@@ -158,103 +170,12 @@ def logged_run(hidden, gains, ref, *, rcfg, key, path, pressures: bool, pressure
     return runlog.read_log(runlog.write_log(path, t, q, u, P), n=hidden.n)
 
 
-def true_values(res, hidden, nominal) -> dict:
-    """Row name → the hidden plant's value of each identified parameter (the replay sees beta_e
-    only through beta_e / V_t: the hidden beta_e at the nominal volume)."""
-    import numpy as np
-
-    from tuning import identify as idf
-    from tuning.plants import get_leaf
-
-    eff = hidden.replace(hyd=hidden.hyd.replace(beta_e=hidden.hyd.beta_e * nominal.hyd.V_t / hidden.hyd.V_t))
-    out = {}
-    for row in res.table:
-        paths = idf.PARAMS[row["parameter"]][0] if row["parameter"] in idf.PARAMS else (tuple(row["parameter"].split(".")),)
-        val = np.asarray(get_leaf(eff, paths[0]), float)
-        out[row["name"]] = float(val[row["joint"]] if row["joint"] is not None else val)
-    return out
-
-
-def identification_text(table: list) -> str:
-    """The identification table (rows of ``tuning.identify``'s result with 'true' and
-    'true_inside_ci95' added) as text."""
-    import numpy as np
-
-    w = max(len(r["name"]) for r in table)
-    lines = [f"{'parameter':<{w}} | {'nominal':>10} | {'true':>10} | {'estimate':>10} | {'95 % interval':>24} | in? | determined"]
-    for r in table:
-        lo, hi = r["ci95"]
-        ci = f"[{lo:.4g}, {hi:.4g}]" if np.isfinite(hi) else "(no information)"
-        lines.append(f"{r['name']:<{w}} | {r['nominal']:10.4g} | {r['true']:10.4g} | {r['estimate']:10.4g} | {ci:>24} | "
-                     f"{'yes' if r['true_inside_ci95'] else 'NO':>3} | {'yes' if r['determined'] else 'no'}")
-    return "\n".join(lines)
-
-
-def identification_summary(table: list) -> dict:
-    """Counts of the identification table: unknowns, determined, and how many true values lie
-    inside their 95 % interval (of all, of the determined)."""
-    det = [r for r in table if r["determined"]]
-    return {"unknowns": len(table), "determined": len(det),
-            "true_inside_ci95": sum(r["true_inside_ci95"] for r in table),
-            "determined_true_inside_ci95": sum(r["true_inside_ci95"] for r in det)}
-
-
 def evaluate_on(hidden, gain_sets: dict, ref, rcfg, noise) -> dict:
     """Label → ``hydrojax.analysis.metrics.evaluate`` table of each gain set rolled out on ``hidden`` along
     ``ref`` with ``rcfg`` and the (K, n) encoder noise ``noise``."""
     from hydrojax.analysis import metrics
 
     return {label: metrics.evaluate(hidden, g, ref, rcfg, noise=noise).table for label, g in gain_sets.items()}
-
-
-def _value(errors_mm: dict, stat: str, axis) -> float:
-    """One Table-1 entry, a diverged run's (NaN) as +inf: the worst."""
-    import math
-
-    v = errors_mm[stat] if axis is None else errors_mm[stat][axis]
-    return math.inf if v is None or math.isnan(v) else float(v)
-
-
-def medians(per_plant: list) -> dict:
-    """Label → Table-1 form {"rms": {x, y, z}, "max": {x, y, z}, "rms_3d"} of the medians across
-    plants of each entry (``per_plant``: per plant label → errors_mm; a diverged run counts as +inf)."""
-    import numpy as np
-
-    out = {}
-    for label in per_plant[0]:
-        col = {"rms": {}, "max": {}}
-        for stat, axis in STATS:
-            m = float(np.median([_value(p[label], stat, axis) for p in per_plant]))
-            if axis is None:
-                col[stat] = m
-            else:
-                col[stat][axis] = m
-        out[label] = col
-    return out
-
-
-def winner(errors: dict) -> str:
-    """The label of the lowest RMS 3-D error (label → errors_mm; the first on a tie)."""
-    return min(errors, key=lambda k: _value(errors[k], "rms_3d", None))
-
-
-def summary_text(per_plant: list, meds: dict) -> str:
-    """One line per plant (its index, the RMS 3-D error of each gain set, the winner, whether
-    tuning on the identified plant beat tuning on the nominal one), then the medians' Table 1."""
-    from experiments.runtime import report
-
-    labels = list(meds)
-    w = max(12, *(len(k) for k in labels))
-    head = f"{'plant':>5} | " + " | ".join(f"{k:>{w}}" for k in labels) + f" | {'lowest RMS 3-D':<{w}} | identified < nominal"
-    lines = ["RMS 3-D tool error on each hidden plant [mm]:", head, "-" * len(head)]
-    for p in per_plant:
-        e = p["errors_mm"]
-        lines.append(f"{p['index']:>5} | " + " | ".join(f"{_value(e[k], 'rms_3d', None):>{w}.4f}" for k in labels)
-                     + f" | {p['winner']:<{w}} | {'yes' if p['identified_beats_nominal'] else 'no'}")
-    beats = sum(p["identified_beats_nominal"] for p in per_plant)
-    lines += ["", f"medians across {len(per_plant)} plants:", report.table1(meds, rms_3d=True), "",
-              f"tuned on identified beats tuned on nominal (RMS 3-D) on {beats} of {len(per_plant)} plants"]
-    return "\n".join(lines)
 
 
 def experiment_reference(run, cfg: dict, args):
@@ -295,7 +216,8 @@ def identify_plant(args, run, rcfg_h, *, hid, key, i, out, ref_log):
     try:
         res = idf.identify(run.model, rcfg_h.plant, [log], names=NAMES,
                            cfg=idf.IdentConfig(window=args.window, max_windows=args.max_windows,
-                                               iterations=args.ident_iterations, calibration=calibration(args)),
+                                               iterations=args.ident_iterations, calibration=calibration(args),
+                                               profile=args.profile),
                            progress=lambda line: print("  " + line, flush=True))
     except ValueError as err:  # a log too short for one window, a bad window: one line, exit 2
         raise errors.UserError(f"{' '.join(str(err).split())} (lengthen --log-horizon or shorten --window)") from None
@@ -343,30 +265,6 @@ def _posterior_fields(res) -> dict:
     d = posterior.to_json(res)
     return {"labels": d["labels"], "parameters": d["parameters"], "joints": d["joints"],
             "cov": np.asarray(d["cov_log"]), "finite": np.asarray(d["finite"]), "source": "identification"}
-
-
-def coverage_table(per_plant: list) -> dict:
-    """Per parameter name (beta_e, F_c, ...): over the plants' determined rows, how many have the
-    truth inside their 95 % interval, of how many, and the median |z| (z = log(estimate / truth)
-    / σ_log); and the totals ("all")."""
-    import numpy as np
-
-    rows = [r for p in per_plant for r in p["identification"]["parameters"] if r["determined"]]
-    out = {}
-    for name in list(dict.fromkeys(r["parameter"] for r in rows)) + ["all"]:
-        sel = [r for r in rows if name == "all" or r["parameter"] == name]
-        z = [abs(r["z"]) for r in sel if r.get("z") is not None]
-        out[name] = {"determined": len(sel), "covered": sum(r["true_inside_ci95"] for r in sel),
-                     "median_abs_z": float(np.median(z)) if z else None}
-    return out
-
-
-def coverage_text(table: dict) -> str:
-    lines = [f"{'parameter':<14} | {'covered':>7} | {'of':>4} | median |z|"]
-    for k, v in table.items():
-        mz = f"{v['median_abs_z']:.3g}" if v["median_abs_z"] is not None else "-"
-        lines.append(f"{k:<14} | {v['covered']:>7} | {v['determined']:>4} | {mz}")
-    return "\n".join(lines)
 
 
 def _coverage_study(args, out, run, rcfg_h, hidden, ref_log, doc, write, stop, walls) -> int:
@@ -426,6 +324,8 @@ def main(argv=None) -> int:
     ap.add_argument("--calibration", type=float, default=None, metavar="K",
                     help="identification intervals K times the robust ones (default: identify's calibration; 1: "
                          "uncalibrated, to measure it)")
+    ap.add_argument("--profile", action="store_true",
+                    help="profile-likelihood intervals for the non-smooth parameters too (identify --profile)")
     ap.add_argument("--coverage-only", action="store_true",
                     help="identify only (no tuning, no evaluation): the coverage of the 95 %% intervals")
     ap.add_argument("--oracle", action="store_true", help="also tune on each hidden plant itself")
@@ -601,15 +501,15 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
                           "wall_s": w[k]}
                       for k, (g, r_) in tuned.items()},
             "table1_on_hidden": tables, "errors_mm": errs_mm, "winner": winner(errs_mm),
-            "identified_beats_nominal": _value(errs_mm[IDENTIFIED], "rms_3d", None) < _value(errs_mm[NOMINAL], "rms_3d", None),
+            "identified_beats_nominal": table1_entry(errs_mm[IDENTIFIED], "rms_3d", None) < table1_entry(errs_mm[NOMINAL], "rms_3d", None),
             "wall_s": w,
         }
         doc["per_plant"].append(entry)
         walls["per_plant"].append(w)
         doc["plants_done"] = i + 1
-        _tally(doc)
+        tally(doc)
         write()
-        print(f"plant {i}: RMS 3-D " + ", ".join(f"{k} {_value(e, 'rms_3d', None):.4f}" for k, e in errs_mm.items())
+        print(f"plant {i}: RMS 3-D " + ", ".join(f"{k} {table1_entry(e, 'rms_3d', None):.4f}" for k, e in errs_mm.items())
               + f" mm; lowest: {entry['winner']}; {w['total']:.0f} s (log {w['log']:.0f}, identification "
               f"{w['identification']:.0f}, tuning {w[IDENTIFIED]:.0f}, evaluation {w['evaluation']:.0f}); "
               f"results.json: {i + 1} of {args.plants} plants", flush=True)
@@ -621,7 +521,7 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
 
         try:
             with interrupt.abortable():
-                written.append(figures.close_loop({k: [_value(p["errors_mm"][k], "rms_3d", None) for p in doc["per_plant"]]
+                written.append(figures.close_loop({k: [table1_entry(p["errors_mm"][k], "rms_3d", None) for p in doc["per_plant"]]
                                                    for k in doc["medians"]}, out / "close_loop.png"))
         except KeyboardInterrupt:
             print("figure left out (Ctrl-C)")
@@ -630,15 +530,6 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
     if interrupt.requested():
         raise errors.Interrupted(f"every plant done, results in {out / 'results.json'}")
     return 0
-
-
-def _tally(doc: dict) -> None:
-    """The medians and the wins of the plants done so far, into ``doc``."""
-    per = doc["per_plant"]
-    doc["medians"] = medians([p["errors_mm"] for p in per])
-    doc["wins"] = {k: sum(p["winner"] == k for p in per) for k in doc["medians"]}
-    doc["identified_beats_nominal"] = sum(p["identified_beats_nominal"] for p in per)
-    doc["coverage"] = coverage_table(per)
 
 
 if __name__ == "__main__":  # the one error path of the commands
