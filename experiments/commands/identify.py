@@ -145,7 +145,8 @@ def _run(args, cfg, out: Path) -> int:
     windows = sum((lg.q.shape[0] - 1) // icfg.window for lg in logs)
     if icfg.max_windows and windows > icfg.max_windows:
         print(f"fitting {icfg.max_windows} of the {windows} windows (--max-windows), evenly spaced; --max-windows 0 "
-              f"fits all of them (each iteration and profile point then costs {windows / icfg.max_windows:.1f} times "
+              f"fits all of them (each iteration{' and profile point' if icfg.profile else ''} then costs "
+              f"{windows / icfg.max_windows:.1f} times "
               "as long, the intervals narrower)", flush=True)
     with errors.user_errors():  # a log too short for a window, a numerical failure: one line naming what failed
         res = idf.identify(model, opts, logs, names=names, cfg=icfg, progress=lambda line: print("  " + line, flush=True))
