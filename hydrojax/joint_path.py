@@ -25,7 +25,15 @@ import numpy as np
 
 from hydrojax.dynamics import tool_pose
 from hydrojax.io.tables import read_rows
-from hydrojax.path import PathError, PathTask, check_joint_motion, hermite, make_path_reference, read_path_csv, segments_path
+from hydrojax.path import (
+    PathError,
+    PathTask,
+    check_joint_motion,
+    hermite,
+    make_path_reference,
+    read_path_csv,
+    segments_path,
+)
 from hydrojax.task import CircleTask, Reference, make_reference
 
 

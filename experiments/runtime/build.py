@@ -13,7 +13,7 @@ import hydrojax
 from experiments.runtime import config
 from experiments.runtime.config import ConfigError
 from hydrojax.analysis.operating import with_model_basis
-from hydrojax.arm import (  # noqa: F401
+from hydrojax.arm import (
     DEFAULT_PARAMS,
     DEFAULT_URDF,
     build_model,
