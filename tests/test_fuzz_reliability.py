@@ -261,3 +261,23 @@ def test_identify_on_a_subset_of_windows_shows_progress_and_writes_strict_json(t
     for i, row in enumerate(doc["parameters"]):
         if row["ci95"][1] is None:
             assert f"parameters[{i}].ci95[1]" in doc["non_finite"]
+
+
+def test_identify_fits_without_profiles_unless_asked(tmp_path, capsys, monkeypatch):
+    """The profile-likelihood intervals are off by default and ``--profile`` turns them on: the
+    fit receives the choice (the fit itself stopped at once here)."""
+    import tuning.identify as idf
+
+    seen = []
+
+    def stop(model, opts, logs, *, names, cfg, progress=None):
+        seen.append(cfg.profile)
+        raise ValueError("stopped by the test")
+
+    monkeypatch.setattr(idf, "identify", stop)
+    (tmp_path / "l.csv").write_bytes(_log())
+    for extra in ([], ["--profile"]):
+        rc = cli.main(["identify", "--log", str(tmp_path / "l.csv"), "--no-figures", "--out", str(tmp_path / "o"), *extra])
+        err = capsys.readouterr().err
+        assert rc == 2 and "stopped by the test" in err, err
+    assert seen == [False, True]
