@@ -73,56 +73,67 @@ class Claim(NamedTuple):
 _AXES = (("x", "X"), ("y", "Y"), ("z", "Z"), ("3d", "in space"))
 _DECILES = ((10, "lower decile"), (50, "median"), (90, "upper decile"))
 
+def _of(source: str, *rows) -> tuple:
+    """The claims of one source: each row (what, key[, fmt])."""
+    return tuple(Claim(source, *row) for row in rows)
+
+
 CLAIMS = (
-    *(Claim("simulate", f"{stat} tool error {a.upper()} [mm], default gains", f"errors_mm.{stat.lower()}.{a}", ".4f")
-      for stat in ("RMS", "max") for a in "xyz"),
-    Claim("simulate", "periods simulated (control period L_s [s] in the same JSON)", "periods", "d"),
-    Claim("simulate", "diverged", "diverged", ""),
-    Claim("simulate", "rollout run time [s] (after compiling)", "timing_s.run", ".3g"),
-    Claim("simulate", "rollout compile time [s]", "timing_s.compile", ".3g"),
-    Claim("simulate", "plant-steps per second", "plant_steps_per_s", ".3g"),
-    *(Claim("validate", f"max relative error against Pinocchio: {q}", f"quantities.{q}.max_rel", ".2e")
-      for q in ("fk", "tool_pose", "tool_jacobian", "M", "h", "g", "rnea", "aba")),
-    Claim("validate", "all quantities within the tolerance", "passed", ""),
-    Claim("stability", "default gains certified stable", "stable", ""),
-    Claim("stability", "max spectral radius along the task", "rho_max", ".6f"),
-    Claim("stability", "gain margin on m_bar [x]", "gain_margin_m_bar", ".3g"),
-    Claim("stability", "delay margin [extra samples]", "delay_margin_samples", ""),
-    Claim("montecarlo", "sampled plants", "plants", "d"),
-    Claim("montecarlo", "default gains: fraction of plants diverged", "gain_sets.default.summary.diverged_fraction", ".3g"),
-    Claim("montecarlo", "default gains: median max error Y [mm]", "gain_sets.default.summary.max.y.median", ".4f"),
-    Claim("montecarlo", "default gains: plant-steps per second, compiling included", "gain_sets.default.timing.plant_steps_per_s", ".3g"),
-    Claim("bench", "forward rollout [µs per control period]", "single[0].forward_us_per_step", ".3g"),
-    Claim("bench", "speed-up against a Python loop of Pinocchio aba + numpy hydraulics [x]",
-          "speedup_vs_pinocchio.float64", ".3g"),
-    Claim("bench", "Monte Carlo, the CPU split into two host devices [plant-steps/s]", "montecarlo_best_2dev_steps_per_s", ".3g"),
-    Claim("bench", "the bench's own wall time [s], compiling included", "bench_s", ".3g"),
-    *(Claim("tune", f"after tuning: RMS tool error {a.upper()} [mm], whole task", f"after.errors_mm.rms.{a}", ".4f")
-      for a in "xyz"),
-    Claim("tune", "stopped by", "training.stopped", ""),
-    Claim("tune", "iterations", "training.iterations", "d"),
-    Claim("tune", "tuned gains certified stable", "stability.after.stable", ""),
-    Claim("tune", "tuned gains: gain margin on m_bar [x]", "stability.after.gain_margin_m_bar", ".3g"),
-    Claim("tune", "wall time in all [s]", "wall_s.total", ".3g"),
-    Claim("plausibility", "sampled plants (default gains, whole task)", "plants", "d"),
-    *(Claim("plausibility", f"plants' RMS tool error {name} [mm], {q}", f"rms.{a}.p{p}", ".3f")
-      for a, name in _AXES for p, q in _DECILES),
-    *(Claim("plausibility", f"the real arm's RMS tool error {name} (the paper's experiment): its percentile among "
-            "the plants [%]", f"rms.{a}.table2_percentile", ".1f") for a, name in _AXES),
-    Claim("plausibility", "the real arm's RMS error in space lies between the plants' lower and upper decile",
-          "plausible", ""),
-    Claim("close_loop", "hidden plants, each identified from one logged run", "plants_done", "d"),
-    *(Claim("close_loop", f"median over the hidden plants: RMS tool error in space [mm], {label}",
-            f"medians.{label}.rms_3d", ".4f") for label in ("defaults", "tuned on nominal", "tuned on identified")),
-    *(Claim("close_loop", f"median over the hidden plants: max tool error {a.upper()} [mm], {label}",
-            f"medians.{label}.max.{a}", ".4f") for label in ("tuned on nominal", "tuned on identified") for a in "xyz"),
-    Claim("close_loop", "hidden plants where the gains tuned on the identified plant beat those tuned on the nominal "
-          "one (RMS error in space)", "identified_beats_nominal", "d"),
-    Claim("close_loop", "determined parameters over the hidden plants", "coverage.all.determined", "d"),
-    Claim("close_loop", "of those, the ones whose reported interval holds the truth", "coverage.all.covered", "d"),
-    Claim("close_loop", "median absolute z of the determined parameters (log error over its reported standard deviation)",
+    *_of("simulate",
+         *((f"{stat} tool error {a.upper()} [mm], default gains", f"errors_mm.{stat.lower()}.{a}", ".4f")
+           for stat in ("RMS", "max") for a in "xyz"),
+         ("periods simulated (control period L_s [s] in the same JSON)", "periods", "d"),
+         ("diverged", "diverged", ""),
+         ("rollout run time [s] (after compiling)", "timing_s.run", ".3g"),
+         ("rollout compile time [s]", "timing_s.compile", ".3g"),
+         ("plant-steps per second", "plant_steps_per_s", ".3g")),
+    *_of("validate",
+         *((f"max relative error against Pinocchio: {q}", f"quantities.{q}.max_rel", ".2e")
+           for q in ("fk", "tool_pose", "tool_jacobian", "M", "h", "g", "rnea", "aba")),
+         ("all quantities within the tolerance", "passed", "")),
+    *_of("stability",
+         ("default gains certified stable", "stable", ""),
+         ("max spectral radius along the task", "rho_max", ".6f"),
+         ("gain margin on m_bar [x]", "gain_margin_m_bar", ".3g"),
+         ("delay margin [extra samples]", "delay_margin_samples", "")),
+    *_of("montecarlo",
+         ("sampled plants", "plants", "d"),
+         ("default gains: fraction of plants diverged", "gain_sets.default.summary.diverged_fraction", ".3g"),
+         ("default gains: median max error Y [mm]", "gain_sets.default.summary.max.y.median", ".4f"),
+         ("default gains: plant-steps per second, compiling included", "gain_sets.default.timing.plant_steps_per_s",
+          ".3g")),
+    *_of("bench",
+         ("forward rollout [µs per control period]", "single[0].forward_us_per_step", ".3g"),
+         ("speed-up against a Python loop of Pinocchio aba + numpy hydraulics [x]", "speedup_vs_pinocchio.float64",
+          ".3g"),
+         ("Monte Carlo, the CPU split into two host devices [plant-steps/s]", "montecarlo_best_2dev_steps_per_s", ".3g"),
+         ("the bench's own wall time [s], compiling included", "bench_s", ".3g")),
+    *_of("tune",
+         *((f"after tuning: RMS tool error {a.upper()} [mm], whole task", f"after.errors_mm.rms.{a}", ".4f") for a in "xyz"),
+         ("stopped by", "training.stopped", ""),
+         ("iterations", "training.iterations", "d"),
+         ("tuned gains certified stable", "stability.after.stable", ""),
+         ("tuned gains: gain margin on m_bar [x]", "stability.after.gain_margin_m_bar", ".3g"),
+         ("wall time in all [s]", "wall_s.total", ".3g")),
+    *_of("plausibility",
+         ("sampled plants (default gains, whole task)", "plants", "d"),
+         *((f"plants' RMS tool error {name} [mm], {q}", f"rms.{a}.p{p}", ".3f") for a, name in _AXES for p, q in _DECILES),
+         *((f"the real arm's RMS tool error {name} (the paper's experiment): its percentile among the plants [%]",
+            f"rms.{a}.table2_percentile", ".1f") for a, name in _AXES),
+         ("the real arm's RMS error in space lies between the plants' lower and upper decile", "plausible", "")),
+    *_of("close_loop",
+         ("hidden plants, each identified from one logged run", "plants_done", "d"),
+         *((f"median over the hidden plants: RMS tool error in space [mm], {label}", f"medians.{label}.rms_3d", ".4f")
+           for label in ("defaults", "tuned on nominal", "tuned on identified")),
+         *((f"median over the hidden plants: max tool error {a.upper()} [mm], {label}", f"medians.{label}.max.{a}", ".4f")
+           for label in ("tuned on nominal", "tuned on identified") for a in "xyz"),
+         ("hidden plants where the gains tuned on the identified plant beat those tuned on the nominal one (RMS error "
+          "in space)", "identified_beats_nominal", "d"),
+         ("determined parameters over the hidden plants", "coverage.all.determined", "d"),
+         ("of those, the ones whose reported interval holds the truth", "coverage.all.covered", "d"),
+         ("median absolute z of the determined parameters (log error over its reported standard deviation)",
           "coverage.all.median_abs_z", ".3g"),
-    Claim("close_loop", "wall time in all [s]", "wall_s.total", ".3g"),
+         ("wall time in all [s]", "wall_s.total", ".3g")),
 )
 
 _KEY = re.compile(r"([^.\[\]]+)|\[(\d+)\]")

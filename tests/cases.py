@@ -235,3 +235,23 @@ def assert_refused_with_one_line(d: pathlib.Path, capsys, argv, files, *, code: 
     assert last.startswith(f"{program_name(argv)}: "), last
     assert re.search(pattern, last), f"{pattern!r} not in {last!r}"
     assert not (d / "o" / LOCK_NAME).exists()
+
+
+def refusal_tests(kinds: dict, *, least: int):
+    """The two tests of a table of refusal cases, ``kinds``: kind → cases, each a tuple
+    (id, command line, files, ..., exit code, regex on the last stderr line). Returns (the test
+    that every kind has at least ``least`` cases and the ids are unique, the test parametrised
+    over every case that it is refused with one clear line: ``assert_refused_with_one_line``),
+    to be bound to test names in the module that holds the table."""
+    cases = [c for group in kinds.values() for c in group]
+
+    def every_kind_has_cases():
+        assert all(len(group) >= least for group in kinds.values()), {k: len(v) for k, v in kinds.items()}
+        assert len({c[0] for c in cases}) == len(cases)
+
+    @pytest.mark.parametrize("case", cases, ids=[c[0] for c in cases])
+    def refused_with_one_clear_line(case, tmp_path, capsys):
+        argv, files, code, pattern = case[1], case[2], case[-2], case[-1]
+        assert_refused_with_one_line(tmp_path, capsys, argv, files, code=code, pattern=pattern)
+
+    return every_kind_has_cases, refused_with_one_clear_line

@@ -23,7 +23,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from cases import assert_refused_with_one_line, keep_float64  # noqa: F401 (keep_float64: a fixture)
+from cases import keep_float64, refusal_tests  # noqa: F401 (keep_float64: a fixture)
 
 from experiments.commands import cli
 
@@ -159,18 +159,7 @@ LOGS = [
     ("id-log-is-a-folder", ["identify", "--log", "{d}/sub"], {"sub/x": ""}, None, 2, r"log file not found: .*sub \(a folder\)"),
 ]
 KINDS = {"numbers at the edges": NUMBERS, "unit slips": UNITS, "logs": LOGS}
-CASES = [c for cases in KINDS.values() for c in cases]
-
-
-def test_every_kind_has_new_cases():
-    assert all(len(cases) >= 10 for cases in KINDS.values()), {k: len(v) for k, v in KINDS.items()}
-    assert len({c[0] for c in CASES}) == len(CASES)
-
-
-@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
-def test_refused_with_one_clear_line(case, tmp_path, capsys):
-    _, argv, files, _, code, pattern = case
-    assert_refused_with_one_line(tmp_path, capsys, argv, files, code=code, pattern=pattern)
+test_every_kind_has_new_cases, test_refused_with_one_clear_line = refusal_tests(KINDS, least=10)
 
 
 def test_a_gains_file_as_tune_writes_it_is_accepted(tmp_path):

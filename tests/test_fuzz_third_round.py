@@ -28,7 +28,7 @@ import jax
 import numpy as np
 import pytest
 
-from cases import assert_refused_with_one_line, keep_float64, run_program, write_files  # noqa: F401 (keep_float64: a fixture)
+from cases import keep_float64, refusal_tests, run_program, write_files  # noqa: F401 (keep_float64: a fixture)
 from experiments.commands import cli
 from experiments.runtime import session
 
@@ -170,18 +170,7 @@ LAB = [
     ("plaus-missing", PLAUS, {}, 2, r"--from .*m\.json: file not found"),
 ]
 KINDS = {"units and ranges": UNITS, "options together": TOGETHER, "lab tools": LAB}
-CASES = [c for cases in KINDS.values() for c in cases]
-
-
-def test_every_class_has_cases():
-    assert all(len(cases) >= 12 for cases in KINDS.values()), {k: len(v) for k, v in KINDS.items()}
-    assert len({c[0] for c in CASES}) == len(CASES)
-
-
-@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
-def test_refused_with_one_clear_line(case, tmp_path, capsys):
-    _, argv, files, code, pattern = case
-    assert_refused_with_one_line(tmp_path, capsys, argv, files, code=code, pattern=pattern)
+test_every_class_has_cases, test_refused_with_one_clear_line = refusal_tests(KINDS, least=12)
 
 
 @pytest.mark.parametrize("toml", [

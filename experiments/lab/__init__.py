@@ -1,4 +1,5 @@
-"""The lab's machinery beside the studies: the bench's child processes (``bench_children``) and
-what a compiled program costs (``hlo``). It imports ``experiments.runtime``, never the commands."""
+"""The lab's machinery beside the studies: the bench's child processes (``bench_children``), what
+a compiled program costs (``hlo``) and the close-loop study's tables (``close_loop_tables``). It
+imports ``experiments.runtime``, never the commands."""
 
-__all__ = ["bench_children", "hlo"]
+__all__ = ["bench_children", "close_loop_tables", "hlo"]

@@ -62,7 +62,7 @@ import time
 from pathlib import Path
 
 from experiments.runtime import errors, files
-from experiments.studies.close_loop_tables import (  # noqa: F401 (STATS: the Table-1 entries, for the tests)
+from experiments.lab.close_loop_tables import (  # noqa: F401 (STATS: the Table-1 entries, for the tests)
     STATS,
     coverage_table,
     coverage_text,
