@@ -42,6 +42,11 @@ class Run(NamedTuple):
 
 def make_model(cfg: dict) -> Model:
     """The ``Model`` of [arm]; ``ConfigError`` naming arm.urdf / arm.params, the file and the key."""
+    return _arm(cfg)[1]
+
+
+def _arm(cfg: dict):
+    """(the actuator table of arm.params, the ``Model`` of [arm]): ``make_model``."""
     arm = cfg["arm"]
     urdf = arm["urdf"] or DEFAULT_URDF
     where = f"arm.params ({arm['params']})" if arm["params"] else "built-in actuator table"
@@ -56,7 +61,7 @@ def make_model(cfg: dict) -> Model:
     except (ValueError, OSError) as err:
         raise ConfigError(f"arm.urdf: {_reason(err)}") from None
     try:
-        return build_model(body, params)
+        return params, build_model(body, params)
     except ValueError as err:
         raise ConfigError(f"{where}: {_reason(err)}") from None
 
@@ -79,11 +84,12 @@ def _feedforward_kind(cfg: dict) -> str:
     return kind
 
 
-def _gain_values(cfg: dict, dflt: dict, n: int) -> dict:
+def _gain_values(cfg: dict, dflt: dict, n: int, kind: str) -> dict:
     """The (n,) arrays of the gains of [controller] (``dflt`` where a key is empty; a single value
-    for every joint); ``ConfigError`` naming the key."""
+    for every joint), ``ff`` among them unless the feed-forward ``kind`` is 'none'; ``ConfigError``
+    naming the key."""
     c = cfg["controller"]
-    keys = FEEDBACK + (("ff",) if c.get("feedforward", "none") != "none" else ())
+    keys = FEEDBACK + (("ff",) if kind != "none" else ())
     vals = {}
     for key in keys:
         if not np.size(c[key]) and key not in dflt:
@@ -162,10 +168,11 @@ def parts(cfg: dict, model: Model | None = None) -> Parts:
     arm (``check_run``), the gains against the control period. ``ConfigError`` naming the key or
     the file."""
     rcfg = make_rollout_config(cfg)
-    model, dflt, task = _from_files(cfg, model, _feedforward_kind(cfg))
+    kind = _feedforward_kind(cfg)
+    model, dflt, task = _from_files(cfg, model, kind)
     circle, q_nom = _task_values(cfg)
     _check_q_nominal(q_nom, model.n)
-    vals = _gain_values(cfg, dflt, model.n)
+    vals = _gain_values(cfg, dflt, model.n, kind)
     task = task or circle
     check_run(rcfg, model, task, cfg)
     gains = (GainsFF if "ff" in vals else Gains)(**vals)
@@ -174,13 +181,16 @@ def parts(cfg: dict, model: Model | None = None) -> Parts:
 
 
 def _from_files(cfg: dict, model: Model | None, kind: str):
-    """(model, gain defaults, the task of the files or None): the arm (``make_model``, unless
+    """(model, gain defaults, the task of the files or None): the arm (``_arm``, unless
     given); what fills the empty keys of [controller]: the arm's [gains] table and, for ``ff``,
     the default feed-forward coefficients of ``kind`` for the arm's actuators; the task of
     task.joints / task.path / task.segments (``hydrojax.joint_path.read_task``; None: a circle)."""
     t, ff = cfg["task"], cfg["controller"]["ff"]
-    model = make_model(cfg) if model is None else model
-    dflt = gains_table(load_params(cfg["arm"]["params"] or DEFAULT_PARAMS)) or gains_table()
+    if model is None:  # the actuator table read once, for the arm and its [gains]
+        params, model = _arm(cfg)
+    else:
+        params = load_params(cfg["arm"]["params"] or DEFAULT_PARAMS)
+    dflt = gains_table(params) or gains_table()
     if kind != "none" and not np.size(ff):
         dflt = {**dflt, "ff": feedforward.default_coefficient(kind, model.hyd)}
     try:
