@@ -170,3 +170,59 @@ def test_coverage_table_counts_the_determined_rows_and_their_median_z():
     assert "C_tm" not in tab  # never determined: not counted
     assert tab["all"]["determined"] == 5 and tab["all"]["covered"] == 3 and tab["all"]["median_abs_z"] == 1.5
     assert "beta_e" in cl.coverage_text(tab)
+
+
+def test_first_and_nominal_gains_share_a_study(tmp_path, capsys, monkeypatch):
+    """--first 1 --plants 3: plants 1 and 2 of the seed's sample (the factors of a whole run's
+    plants 1 and 2); --nominal-gains: that file's gains are the 'tuned on nominal' set on every
+    plant, and the study tunes nothing on the nominal plant. Costly stages faked as above."""
+    import tuning.identify as idf
+    from experiments.runtime import build, config, gains_io
+
+    (tmp_path / "c.toml").write_text(SHORT)
+    cfg = config.load(str(tmp_path / "c.toml"))
+    run = build.build(cfg)
+    g_file = type(run.gains)(*(x * 1.25 for x in run.gains))
+    gains_io.save_gains(tmp_path / "g.json", g_file, run.rcfg.L, joint_names=run.model.body.joint_names)
+    out, tuned, seen = tmp_path / "o", [], []
+
+    def make_tuner(model0, ref, rcfg, gains0, *a):
+        def tune(model, log=None):
+            tuned.append(model)
+            return gains0, types.SimpleNamespace(stopped="iterations", iterations=1, evaluations=2, compile_s=0.0, traces=1)
+        return tune, {"horizon": "windows"}
+
+    row = {"name": "payload", "parameter": "payload", "joint": None, "nominal": 250.0, "estimate": 200.0,
+           "factor": 0.8, "ci95": [190.0, 210.0], "determined": True}
+    ident = types.SimpleNamespace(table=[row], skipped={}, fit={"windows": 1, "iterations": [1]}, sigma_q=[0.0] * 6)
+
+    def evaluate_on(hidden, gain_sets, *a):
+        seen.append(gain_sets)
+        e = lambda v: {"errors_mm": {"rms": dict.fromkeys("xyz", v), "max": dict.fromkeys("xyz", 2 * v), "rms_3d": v}}  # noqa: E731
+        return {k: e(1.0 + i) for i, k in enumerate(gain_sets)}
+
+    monkeypatch.setattr(cl, "make_tuner", make_tuner)
+    monkeypatch.setattr(cl, "logged_run", lambda *a, **k: None)
+    monkeypatch.setattr(cl, "evaluate_on", evaluate_on)
+    monkeypatch.setattr(idf, "identify", lambda *a, **k: ident)
+    monkeypatch.setattr(idf, "identified_model", lambda model, res: model)
+    rc = session.run_study("close_loop", ["--config", str(tmp_path / "c.toml"), "--plants", "3", "--first", "1",
+                                          "--nominal-gains", str(tmp_path / "g.json"), "--experiment", "task",
+                                          "--guard-draws", "0", "--out", str(out), "--no-figure"])
+    jax.config.update("jax_enable_x64", True)
+    assert rc == 0, capsys.readouterr().err
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["first"] == 1 and doc["plants"] == doc["plants_done"] == 2
+    assert [p["index"] for p in doc["per_plant"]] == [1, 2]
+    _, factors = cl.hidden_plants(run.model, cfg["montecarlo"], cl.SEED, N=3)
+    assert [p["factors"] for p in doc["per_plant"]] == json.loads(json.dumps(factors[1:]))
+    assert len(tuned) == 2  # one tuning per plant on its identified model, none on the nominal plant
+    for g in seen:
+        np.testing.assert_allclose(np.asarray(g[cl.NOMINAL].m_bar), np.asarray(g_file.m_bar), rtol=1e-12)
+    assert doc["tuned_on_nominal"]["file"] == str(tmp_path / "g.json")
+    # a --first past the last plant, a missing gains file: one line each, exit 2
+    for extra, said in ((["--first", "3"], "--first"), (["--nominal-gains", str(tmp_path / "none.json")], "none.json")):
+        rc = session.run_study("close_loop", ["--config", str(tmp_path / "c.toml"), "--plants", "3", "--out",
+                                              str(tmp_path / "o2"), *extra])
+        err = capsys.readouterr().err
+        assert rc == errors.EXIT_USAGE and said in err and "Traceback" not in err, err

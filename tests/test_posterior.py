@@ -1,7 +1,7 @@
 """Tuning over the identified posterior: the draws have the identification's covariance (F_c
-carries F_s), parameters without information stay within identify's factor 2, the file
-round-trips from a config's [arm] params folder, and the guard accepts only stable and better
-gains."""
+carries F_s), parameters without information stay within identify's factor 2 or, given the
+[montecarlo] prior, follow it around the arm identify started from, the file round-trips from a
+config's [arm] params folder, and the guard accepts only stable and better gains."""
 
 import json
 import math
@@ -13,7 +13,7 @@ import pytest
 from hydrojax.arm import default_arm
 from tuning import identify as idf
 from tuning import posterior
-from tuning.plants import get_leaf
+from tuning.plants import get_leaf, set_leaf
 
 
 @pytest.fixture(scope="module")
@@ -33,6 +33,44 @@ def _result(arm):
     std[3] = np.inf  # Cd_w[J4]: no information
     table = [{"determined": bool(np.isfinite(x))} for x in std]
     return SimpleNamespace(unknowns=unk, theta=np.zeros(p), std=std, cov=cov, table=table), cov
+
+
+def test_undetermined_draws_follow_the_prior_around_the_start_arm(tmp_path, arm):
+    from tuning import plants
+
+    res, _ = _result(arm)
+    theta = np.linspace(-0.3, 0.4, len(res.unknowns))  # the identified arm: the start arm times exp(theta)
+    res.theta = theta
+    ident = arm
+    for u, th in zip(res.unknowns, theta):
+        for path in idf.PARAMS[u.name][0]:
+            leaf = np.array(get_leaf(ident, path), float)
+            if u.joint is None:
+                leaf = leaf * math.exp(th)
+            else:
+                leaf[u.joint] *= math.exp(th)
+            ident = set_leaf(ident, path, np.asarray(leaf))
+    (tmp_path / posterior.FILE).write_text(json.dumps(posterior.to_json(res)))
+    post = posterior.load({"arm": {"params": str(tmp_path / "identified.toml")}})
+    np.testing.assert_allclose(post.theta, theta)
+    spec = plants.parse_spec({"Cd_w": {"dist": "uniform", "low": 3.0, "high": 4.0, "per_joint": True}}, defaults=None)
+    N = 2000
+    models, _ = posterior.draws(ident, post, N, seed=5, prior=spec)
+    free, _ = posterior.draws(ident, post, N, seed=5)
+    j = res.unknowns[3].joint  # Cd_w[J4], undetermined: the prior's 3..4 times the START arm's value
+    start = float(np.asarray(arm.hyd.Cd_w)[j])
+    f = np.asarray(models.hyd.Cd_w)[:, j] / start
+    assert f.min() >= 3.0 and f.max() <= 4.0 and f.max() - f.min() > 0.9
+    # the same draws as the Monte Carlo sampler's plants of that seed
+    import jax
+    ref = np.asarray(plants.sample_factors(spec, jax.random.PRNGKey(5), N, n=arm.n)["Cd_w"])[:, j]
+    np.testing.assert_allclose(f, ref, rtol=1e-12)
+    # determined parameters keep their posterior draws; F_c has no prior entry here: its own band
+    for k, u in enumerate(res.unknowns):
+        if k != 3:
+            path = idf.PARAMS[u.name][0][0]
+            a, b = np.asarray(get_leaf(models, path)), np.asarray(get_leaf(free, path))
+            np.testing.assert_array_equal(a if u.joint is None else a[:, u.joint], b if u.joint is None else b[:, u.joint])
 
 
 def test_draws_have_the_posterior_covariance(tmp_path, arm):
@@ -64,8 +102,9 @@ def test_draws_have_the_posterior_covariance(tmp_path, arm):
 
 
 def test_guard_keeps_the_start_gains_unless_stable_and_better():
-    def summ(med, div=0.0):
-        return {"plants": 8, "diverged_fraction": div, "rms": {"3d": {"median": med}}}
+    def summ(med, div=0.0, worst=None, cycles=0):
+        return {"plants": 8, "diverged_fraction": div, "rms": {"3d": {"median": med, "worst": worst}},
+                "verdicts": {"tracks": 8 - cycles, "limit cycle": cycles, "diverged": 0}}
 
     ok, why = posterior.guard({"stable": True}, {"b": summ(1.0), "a": summ(0.8)}, "b", "a")
     assert ok, why
@@ -77,3 +116,10 @@ def test_guard_keeps_the_start_gains_unless_stable_and_better():
     assert not ok and "diverge" in why
     ok, why = posterior.guard({"stable": True}, {}, "b", "a")
     assert not ok and "no held-out" in why
+    # better in the median, but one draw loses its loop: refused
+    ok, why = posterior.guard({"stable": True}, {"b": summ(1.0, worst=2.0), "a": summ(0.5, worst=9.0)}, "b", "a")
+    assert not ok and "worst" in why
+    ok, why = posterior.guard({"stable": True}, {"b": summ(1.0, worst=2.0), "a": summ(0.5, worst=1.9)}, "b", "a")
+    assert ok and "worst" in why
+    ok, why = posterior.guard({"stable": True}, {"b": summ(1.0, cycles=1), "a": summ(0.5, cycles=2)}, "b", "a")
+    assert not ok and "limit cycle" in why

@@ -52,7 +52,8 @@ def heldout(run, cfg: dict, gain_sets: dict, say=print) -> dict:
     if post is None:
         _, models, axes, keys = plants.sample(run.model, spec, key, N=h["plants"])
     else:  # a config from identify: held-out draws of its posterior (tuning.posterior)
-        (models, axes), keys = posterior.draws(run.model, post, h["plants"], h["seed"]), plants.plant_keys(key, h["plants"])
+        (models, axes), keys = (posterior.draws(run.model, post, h["plants"], h["seed"], prior=spec),
+                                plants.plant_keys(key, h["plants"]))
     mesh = plants.device_mesh() if len(jax.devices()) > 1 else None
     out = {}
     for label, g in gain_sets.items():
@@ -243,7 +244,7 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     if tcfg["objective"] == "robust":  # its terms compiled one after another, then run side by side (tuning.grad.value_and_grad_parts)
         spec, mrcfg = build.montecarlo_setup(run, cfg)
         rc = config.make(cfg, "tuning.robust")
-        batch = None if post is None else posterior.draws(run.model, post, rc.plants, rc.seed)
+        batch = None if post is None else posterior.draws(run.model, post, rc.plants, rc.seed, prior=spec)
         parts, robust_desc = objective.robust_terms(run.model, run.ref, run.rcfg, gains0=run.gains, bounds=bounds, weights=weights, nominal=loss_fn,
                                                     uncertainty=spec, plant_rcfg=mrcfg, rc=rc, skip_s=tcfg["skip_s"], plants_batch=batch)
         if post is not None:

@@ -1,6 +1,6 @@
 """Closing the loop over hidden plants: identify each from one logged run, re-tune on it, compare.
 
-    python -m experiments.studies.close_loop [--config C.toml] [--plants N] [--seed S]
+    python -m experiments.studies.close_loop [--config C.toml] [--plants N] [--first I] [--seed S]
                                      [--log-horizon S] [--horizon S] [--iterations N]
                                      [--tune-horizon full|windows] [--max-windows N]
                                      [--ident-iterations N] [--experiment excite|task]
@@ -12,7 +12,9 @@
    default 2024: robust training draws from 1, the held-out checks from 7 and 99), with the
    study's nonlinearities on ([montecarlo] plant: dead zone, hysteresis, friction) and each
    plant's own encoder noise.
-2. Tuning on the nominal plant, once: the same gain set for every hidden plant. ``make_tuner``:
+2. Tuning on the nominal plant, once: the same gain set for every hidden plant (--nominal-gains
+   G: the gains.json G of ``hydrojax tune`` on the same config instead, today's default tune:
+   robust over the [montecarlo] prior). ``make_tuner``:
    the nominal tracking loss (tuning.objective.nominal_loss) with the [tuning] bounds, weights and
    optimiser of ``hydrojax tune``, at most --iterations iterations, on the evaluation horizon of
    the task: all of it (--tune-horizon full) or the [tuning] windows spread over it
@@ -232,13 +234,14 @@ def identify_plant(args, run, rcfg_h, *, hid, key, i, out, ref_log):
     return res, w
 
 
-def guard_on_posterior(model_id, res, gains0, *, gains1, ref, rcfg, draws: int, seed: int, cert_rcfg=None):
+def guard_on_posterior(model_id, res, gains0, *, gains1, ref, rcfg, draws: int, seed: int, cert_rcfg=None, prior=None):
     """(accept, why) of ``tuning.posterior.guard`` for the gains ``gains1`` tuned on the identified
     plant ``model_id`` against the start gains ``gains0``: the certificate of ``gains1`` on
     ``model_id`` (``hydrojax.analysis.stability.analyse``) and both gain sets on ``draws`` plants from the
-    identification's posterior (``res``) over ``ref`` with the loop choices ``rcfg``, encoder noise
-    on; the certificate with ``cert_rcfg`` (default ``rcfg``; hydrojax tune certifies the config's
-    loop)."""
+    identification's posterior (``res``; its undetermined parameters from ``prior``, the
+    [montecarlo] ``tuning.plants.Spec``, as ``hydrojax tune`` draws them) over ``ref`` with the
+    loop choices ``rcfg``, encoder noise on; the certificate with ``cert_rcfg`` (default ``rcfg``;
+    hydrojax tune certifies the config's loop)."""
     import jax
 
     from hydrojax.analysis import stability
@@ -246,7 +249,7 @@ def guard_on_posterior(model_id, res, gains0, *, gains1, ref, rcfg, draws: int, 
     from tuning import plants, posterior
 
     post = posterior.Posterior(**{k: v for k, v in _posterior_fields(res).items()})
-    models, axes = posterior.draws(model_id, post, draws, seed)
+    models, axes = posterior.draws(model_id, post, draws, seed, prior=prior)
     keys = plants.plant_keys(jax.random.PRNGKey(seed), draws)
     held = {}
     for label, g in (("start", gains0), ("tuned", gains1)):
@@ -264,7 +267,8 @@ def _posterior_fields(res) -> dict:
 
     d = posterior.to_json(res)
     return {"labels": d["labels"], "parameters": d["parameters"], "joints": d["joints"],
-            "cov": np.asarray(d["cov_log"]), "finite": np.asarray(d["finite"]), "source": "identification"}
+            "cov": np.asarray(d["cov_log"]), "finite": np.asarray(d["finite"]), "source": "identification",
+            "theta": np.asarray(d["theta"])}
 
 
 def _coverage_study(args, out, run, rcfg_h, hidden, ref_log, doc, write, stop, walls) -> int:
@@ -275,7 +279,7 @@ def _coverage_study(args, out, run, rcfg_h, hidden, ref_log, doc, write, stop, w
     from tuning import interrupt
 
     walls["per_plant"] = []
-    for i, hid in enumerate(hidden):
+    for i, hid in enumerate(hidden, start=args.first):
         print(f"\n=== hidden plant {i + 1}/{args.plants} (index {i}) ===", flush=True)
         key = jax.random.fold_in(jax.random.PRNGKey(args.seed), i)
         try:
@@ -291,7 +295,7 @@ def _coverage_study(args, out, run, rcfg_h, hidden, ref_log, doc, write, stop, w
                                                                 "fit": res.fit, "seconds": w["identification"]},
                                  "wall_s": w})
         walls["per_plant"].append(w)
-        doc["plants_done"] = i + 1
+        doc["plants_done"] = i + 1 - args.first
         doc["coverage"] = coverage_table(doc["per_plant"])
         write()
         print(coverage_text(doc["coverage"]), flush=True)
@@ -306,6 +310,9 @@ def main(argv=None) -> int:
                                           flags.seed(SEED, "the hidden plants' Monte Carlo draws"),
                                           flags.horizon("tune and evaluate on")])
     ap.add_argument("--plants", type=int, default=16, help="hidden plants (default 16)")
+    ap.add_argument("--first", type=int, default=0,
+                    help="start at hidden plant FIRST (0-based): plants FIRST..PLANTS-1, to share a study between "
+                         "processes or machines (each plant's draws, log and noise do not depend on the others)")
     ap.add_argument("--log-horizon", type=float, default=8.0, help="[s] length of each logged run (default 8)")
     ap.add_argument("--iterations", type=int, default=15, help="tuning iterations per gain set")
     ap.add_argument("--tune-horizon", choices=("full", "windows"), default="windows",
@@ -319,7 +326,7 @@ def main(argv=None) -> int:
     ap.add_argument("--experiment", choices=("excite", "task"), default="excite",
                     help="the logged run: the designed multi-sine of hydrojax excite (default) or the first "
                          "--log-horizon seconds of the task")
-    ap.add_argument("--guard-draws", type=int, default=8,
+    ap.add_argument("--guard-draws", type=int, default=16,
                     help="posterior draws the guard compares the identified tuning with the defaults on (0: no guard)")
     ap.add_argument("--calibration", type=float, default=None, metavar="K",
                     help="identification intervals K times the robust ones (default: identify's calibration; 1: "
@@ -328,12 +335,16 @@ def main(argv=None) -> int:
                     help="profile-likelihood intervals for the non-smooth parameters too (identify --profile)")
     ap.add_argument("--coverage-only", action="store_true",
                     help="identify only (no tuning, no evaluation): the coverage of the 95 %% intervals")
+    ap.add_argument("--nominal-gains", default="", metavar="GAINS_JSON",
+                    help="the 'tuned on nominal' gain set from this gains.json (hydrojax tune's default robust tune "
+                         "on the config) instead of the study's own tuning of the nominal loss")
     ap.add_argument("--oracle", action="store_true", help="also tune on each hidden plant itself")
     ap.add_argument("--no-figure", action="store_true", help="no close_loop.png")
     args = ap.parse_args(argv)
     from experiments.runtime.session import started, study_prog
 
     errors.int_flag("--plants", args.plants, least=1, most=MAX_PLANTS)
+    errors.int_flag("--first", args.first, least=0, most=args.plants - 1)
     errors.int_flag("--seed", args.seed)
     errors.number_flag("--log-horizon", args.log_horizon, above=0.0)
     errors.int_flag("--iterations", args.iterations, least=0, most=100_000)
@@ -361,6 +372,7 @@ def _run(args, cfg, out: Path) -> int:
     rcfg_h = build.study_rcfg(run.rcfg, cfg)
     with errors.user_errors():
         hidden, factors = hidden_plants(run.model, cfg["montecarlo"], args.seed, N=args.plants)
+    hidden, factors = hidden[args.first:], factors[args.first:]  # --first: plants first..N-1 (a share of a study)
     print(f"{args.plants} hidden plants: Monte Carlo draws of seed {args.seed}, plant options {rcfg_h.plant}; "
           f"task {float(run.ref.t[-1]):.1f} s, logged runs {args.log_horizon:g} s", flush=True)
     with interrupt.watching():
@@ -378,14 +390,14 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
     from hydrojax.arm import DEFAULT_PARAMS, load_params
     from hydrojax.sensors import noise as plant_noise
     from tuning import identify as idf
-    from tuning import interrupt
+    from tuning import interrupt, plants
 
     L, names = run.rcfg.L, run.model.body.joint_names
     gj = lambda g: gains_io.gains_to_json(g, L, names)  # noqa: E731
     arm_params = load_params(cfg["arm"]["params"] or DEFAULT_PARAMS)
     ref_log = experiment_reference(run, cfg, args) if args.experiment == "excite" else build.truncate(run.ref, args.log_horizon, L)
     Ke = run.ref.q_d.shape[0] - 1
-    doc = {"plants": args.plants, "plants_done": 0, "seed": args.seed, "plant": vars(rcfg_h.plant),
+    doc = {"plants": args.plants - args.first, "first": args.first, "plants_done": 0, "seed": args.seed, "plant": vars(rcfg_h.plant),
            "uncertainty": cfg["montecarlo"]["params"],
            "log": {"seconds": float(ref_log.t[-1]), "pressures": not args.no_pressures,
                    "pressure_noise_Pa": None if args.no_pressures else args.pressure_noise},
@@ -403,32 +415,39 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
     def stop(during: str, plant: int | None = None) -> int:
         doc["interrupted"] = {"during": during, "plant": plant}
         write()
-        raise errors.Interrupted(f"{doc['plants_done']} of {args.plants} plants done (stopped during {during}); "
+        raise errors.Interrupted(f"{doc['plants_done']} of {doc['plants']} plants done (stopped during {during}); "
                                  f"partial results in {out / 'results.json'}")
 
     if args.coverage_only:
         return _coverage_study(args, out, run, rcfg_h, hidden, ref_log, doc, write, stop, walls)
-    # 1. the nominal plant's gains: one tuning for every hidden plant
-    tune_nom, desc = make_tuner(run.model, run.ref, run.rcfg, run.gains, cfg, args.iterations, args.tune_horizon)
-    tune_id, _ = make_tuner(run.model, run.ref, rcfg_h, run.gains, cfg, args.iterations, args.tune_horizon)
+    # 1. the nominal plant's gains: one tuning for every hidden plant (or --nominal-gains: hydrojax tune's)
+    if not args.nominal_gains:
+        tune_nom, _ = make_tuner(run.model, run.ref, run.rcfg, run.gains, cfg, args.iterations, args.tune_horizon)
+    tune_id, desc = make_tuner(run.model, run.ref, rcfg_h, run.gains, cfg, args.iterations, args.tune_horizon)
     doc["tuning"] = {"loss": "tuning.objective.nominal_loss", **desc, "iterations_max": args.iterations}
-    print(f"\ntuning on the nominal plant ({args.iterations} iterations at most, loss over {desc})", flush=True)
-    t0 = time.perf_counter()
-    try:  # a Ctrl-C in the first value+grad raises; in an iteration it stops the optimiser
-        g_nom, res_nom = tune_nom(run.model)
-    except KeyboardInterrupt:
-        res_nom = None
-    walls["tuning_on_nominal"] = time.perf_counter() - t0
-    if res_nom is None or res_nom.stopped == "interrupted":
-        return stop("the tuning on the nominal plant")
-    doc["tuned_on_nominal"] = {"gains": gj(g_nom), "stopped": res_nom.stopped, "iterations": res_nom.iterations,
-                               "evaluations": res_nom.evaluations, "first_evaluation_s": res_nom.compile_s,
-                               "traces": res_nom.traces, "wall_s": walls["tuning_on_nominal"]}
-    print(f"  {res_nom.iterations} iterations ({res_nom.stopped}), {walls['tuning_on_nominal']:.0f} s "
-          f"(first value+grad, compiling included: {res_nom.compile_s:.1f} s)", flush=True)
+    if args.nominal_gains:
+        with errors.user_errors():
+            g_nom = gains_io.gains_for(run, args.nominal_gains)
+        doc["tuned_on_nominal"] = {"gains": gj(g_nom), "file": str(args.nominal_gains)}
+        print(f"\ntuned on the nominal prior: the gains of {args.nominal_gains}", flush=True)
+    else:
+        print(f"\ntuning on the nominal plant ({args.iterations} iterations at most, loss over {desc})", flush=True)
+        t0 = time.perf_counter()
+        try:  # a Ctrl-C in the first value+grad raises; in an iteration it stops the optimiser
+            g_nom, res_nom = tune_nom(run.model)
+        except KeyboardInterrupt:
+            res_nom = None
+        walls["tuning_on_nominal"] = time.perf_counter() - t0
+        if res_nom is None or res_nom.stopped == "interrupted":
+            return stop("the tuning on the nominal plant")
+        doc["tuned_on_nominal"] = {"gains": gj(g_nom), "stopped": res_nom.stopped, "iterations": res_nom.iterations,
+                                   "evaluations": res_nom.evaluations, "first_evaluation_s": res_nom.compile_s,
+                                   "traces": res_nom.traces, "wall_s": walls["tuning_on_nominal"]}
+        print(f"  {res_nom.iterations} iterations ({res_nom.stopped}), {walls['tuning_on_nominal']:.0f} s "
+              f"(first value+grad, compiling included: {res_nom.compile_s:.1f} s)", flush=True)
 
     walls["per_plant"] = []
-    for i, (hid, fac) in enumerate(zip(hidden, factors)):
+    for i, (hid, fac) in enumerate(zip(hidden, factors), start=args.first):
         if interrupt.requested():
             return stop("the bookkeeping between plants", i)
         t_p = time.perf_counter()
@@ -471,7 +490,8 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
             try:
                 with interrupt.abortable():
                     ok, why = guard_on_posterior(model_id, res, run.gains, gains1=tuned[IDENTIFIED][0], ref=run.ref, rcfg=rcfg_h,
-                                                 draws=args.guard_draws, seed=args.seed + i, cert_rcfg=run.rcfg)
+                                                 draws=args.guard_draws, seed=args.seed + i, cert_rcfg=run.rcfg,
+                                                 prior=plants.parse_spec(cfg["montecarlo"]["params"]))
             except KeyboardInterrupt:
                 return stop(f"the guard on plant {i}", i)
             w["guard"] = time.perf_counter() - t0
@@ -506,13 +526,13 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
         }
         doc["per_plant"].append(entry)
         walls["per_plant"].append(w)
-        doc["plants_done"] = i + 1
+        doc["plants_done"] = i + 1 - args.first
         tally(doc)
         write()
         print(f"plant {i}: RMS 3-D " + ", ".join(f"{k} {table1_entry(e, 'rms_3d', None):.4f}" for k, e in errs_mm.items())
               + f" mm; lowest: {entry['winner']}; {w['total']:.0f} s (log {w['log']:.0f}, identification "
               f"{w['identification']:.0f}, tuning {w[IDENTIFIED]:.0f}, evaluation {w['evaluation']:.0f}); "
-              f"results.json: {i + 1} of {args.plants} plants", flush=True)
+              f"results.json: {doc['plants_done']} of {args.plants - args.first} plants", flush=True)
 
     print("\n" + summary_text(doc["per_plant"], doc["medians"]))
     written = [str(out / "results.json")]
