@@ -175,7 +175,8 @@ def test_coverage_table_counts_the_determined_rows_and_their_median_z():
 def test_first_and_nominal_gains_share_a_study(tmp_path, capsys, monkeypatch):
     """--first 1 --plants 3: plants 1 and 2 of the seed's sample (the factors of a whole run's
     plants 1 and 2); --nominal-gains: that file's gains are the 'tuned on nominal' set on every
-    plant, and the study tunes nothing on the nominal plant. Costly stages faked as above."""
+    plant, and the study tunes nothing on the nominal plant; --retune-from nominal: each retune
+    starts from them. Costly stages faked as above."""
     import tuning.identify as idf
     from experiments.runtime import build, config, gains_io
 
@@ -207,7 +208,8 @@ def test_first_and_nominal_gains_share_a_study(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(idf, "identify", lambda *a, **k: ident)
     monkeypatch.setattr(idf, "identified_model", lambda model, res: model)
     rc = session.run_study("close_loop", ["--config", str(tmp_path / "c.toml"), "--plants", "3", "--first", "1",
-                                          "--nominal-gains", str(tmp_path / "g.json"), "--experiment", "task",
+                                          "--nominal-gains", str(tmp_path / "g.json"), "--retune-from", "nominal",
+                                          "--experiment", "task",
                                           "--guard-draws", "0", "--out", str(out), "--no-figure"])
     jax.config.update("jax_enable_x64", True)
     assert rc == 0, capsys.readouterr().err
@@ -217,8 +219,10 @@ def test_first_and_nominal_gains_share_a_study(tmp_path, capsys, monkeypatch):
     _, factors = cl.hidden_plants(run.model, cfg["montecarlo"], cl.SEED, N=3)
     assert [p["factors"] for p in doc["per_plant"]] == json.loads(json.dumps(factors[1:]))
     assert len(tuned) == 2  # one tuning per plant on its identified model, none on the nominal plant
-    for g in seen:
+    for g in seen:  # the file's gains, and (--retune-from nominal) the start of each retune
         np.testing.assert_allclose(np.asarray(g[cl.NOMINAL].m_bar), np.asarray(g_file.m_bar), rtol=1e-12)
+        np.testing.assert_allclose(np.asarray(g[cl.IDENTIFIED].m_bar), np.asarray(g_file.m_bar), rtol=1e-12)
+        assert not np.allclose(np.asarray(g[cl.DEFAULTS].m_bar), np.asarray(g_file.m_bar))
     assert doc["tuned_on_nominal"]["file"] == str(tmp_path / "g.json")
     # a --first past the last plant, a missing gains file: one line each, exit 2
     for extra, said in ((["--first", "3"], "--first"), (["--nominal-gains", str(tmp_path / "none.json")], "none.json")):

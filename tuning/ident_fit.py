@@ -1,7 +1,7 @@
 """The least-squares machinery of identification (``tuning.identify``): the normal-equation
 blocks of each shooting window by forward mode, their Schur complement over the start
-corrections, Levenberg-Marquardt on the block normal equations, optax L-BFGS in Gauss-Newton
-preconditioned coordinates, and the compiled per-chunk programs (``CHUNK`` windows per call: the
+corrections, Levenberg-Marquardt on the block normal equations and L-BFGS in Gauss-Newton
+preconditioned coordinates (both the solvers of ``tuning.solvers``), and the compiled per-chunk programs (``CHUNK`` windows per call: the
 programs do not depend on the number of windows)."""
 
 from __future__ import annotations
@@ -14,7 +14,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from tuning.ident_model import Problem, Windows, window_residual
 from tuning.plants import map_plants
@@ -188,33 +187,40 @@ def lm_step(bl: Blocks, mu: float, phi=None, *, prior_w: float = 0.0):
 
 
 
-def _lbfgs(cost):
-    """A minimiser of cost(x, *args) with optax L-BFGS (compiled once):
-    run(x0, args, iterations) -> (x, cost history)."""
-    opt = optax.lbfgs()
+def lbfgs_fit(vg, z0, iterations: int, *, max_step: float = 1.0):
+    """Minimise a cost by the project's one L-BFGS (``tuning.solvers.lbfgs``: two-loop direction,
+    Armijo backtracking, non-finite trials rejected) from the flat point z0 (d,), with
+    ``vg(z) -> (cost, gradient (d,))`` compiled once. In the Gauss-Newton preconditioned
+    coordinates of identify a unit of z is about one standard deviation, hence the step cap
+    ``max_step`` of 1. Stops (``tuning.solvers.Stopped``) when the gradient's ∞-norm is below
+    1e-9 (GTOL), the cost fell by at most 1e-10 of itself over 3 iterations (FTOL), no trial
+    decreased it (NO_DESCENT), or at ``iterations`` (ITERATIONS). Returns (z, costs after each
+    iteration, the start's first, stopped)."""
+    from tuning.solvers import OptConfig, Stopped, lbfgs
+    from tuning.solvers.solution import Trial, converged
 
-    @jax.jit
-    def step(x, st, args):
-        f = lambda y: cost(y, *args)
-        v, g = optax.value_and_grad_from_state(f)(x, state=st)
-        upd, st = opt.update(g, st, x, value=v, grad=g, value_fn=f)
-        return optax.apply_updates(x, upd), st, v, optax.tree.norm(g)
+    cfg = OptConfig(iterations=max(iterations, 1), max_step=max_step, ftol=1e-10, gtol=1e-9, patience=3)
 
-    def run(x0, args, iterations):
-        x, st = x0, opt.init(x0)
-        hist = []
-        for _ in range(iterations):
-            x_new, st_new, v, gn = step(x, st, args)
-            if not (np.isfinite(float(v)) and np.all(np.isfinite(np.asarray(x_new)))):
-                break
-            hist.append(float(v))
-            x, st = x_new, st_new
-            if float(gn) < 1e-9 or (len(hist) > 3 and hist[-4] - hist[-1] <= 1e-10 * max(abs(hist[-1]), 1e-30)):
-                break
-        return x, hist
+    def evaluate(z) -> Trial:
+        t0 = time.perf_counter()
+        f, g = vg(jnp.asarray(z, z0.dtype))
+        f, g = float(f), np.nan_to_num(np.asarray(g, float), nan=0.0, posinf=0.0, neginf=0.0)
+        return Trial(f, g, {}, bool(np.isfinite(f)), time.perf_counter() - t0)
 
-    return run
-
+    t = evaluate(np.asarray(z0, float))
+    st = lbfgs.init(np.asarray(z0, float), t.f, t.g)
+    hist, stopped = {"loss": [t.f]}, None
+    while stopped is None:
+        if len(hist["loss"]) > iterations:
+            stopped = Stopped.ITERATIONS
+            break
+        st, step = lbfgs.update(st, evaluate, cfg=cfg)
+        if not step.accepted:
+            stopped = Stopped.NO_DESCENT
+            break
+        hist["loss"].append(st.f)
+        stopped = converged(hist, st.g, gtol=cfg.gtol, ftol=cfg.ftol, patience=cfg.patience)
+    return jnp.asarray(st.x, z0.dtype), hist["loss"], stopped
 
 
 def _with_diagonal(cov, var):
@@ -227,29 +233,46 @@ def _with_diagonal(cov, var):
 def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: int, prior_w: float = 0.0,
                          progress=None, tau_of=None, grad_jit=None, chord: int = 0):
     """Levenberg-Marquardt on ½ rᵀr + ½ prior_w |phi|² over (θ, D) with the block normal
-    equations; θ = clamp(phi) (the step is taken in phi, where the clamp's slope is ≈ 1).
-    progress(line) after each iteration. tau_of(r) -> the correlation time [samples] of the
-    whitened residuals r (B, W·n·c) at the accepted point (None: 1, white); it and the residual
-    variance scale the convergence test (below). grad_jit(θ, D, sq, sp) -> (g (B, p), h (B, k), rr):
-    the gradients per window (``_grad_chunk``), for up to ``chord`` chord steps after each accepted
-    step (0: plain Levenberg-Marquardt). Returns (phi, D, costs after each Jacobian iteration)."""
+    equations: the project's Levenberg-Marquardt pair (``tuning.solvers.lm``: damping ×10 per
+    rejected step, ÷10 after an accepted one) over the point (phi, D), its linearisation the
+    window blocks, its step ``lm_step``; θ = clamp(phi) (the step is taken in phi, where the
+    clamp's slope is ≈ 1). progress(line) after each iteration. tau_of(r) -> the correlation time
+    [samples] of the whitened residuals r (B, W·n·c) at the accepted point (None: 1, white); it and
+    the residual variance scale the convergence test (below). grad_jit(θ, D, sq, sp) -> (g (B, p),
+    h (B, k), rr): the gradients per window (``_grad_chunk``), for up to ``chord`` chord steps
+    after each accepted step (0: plain Levenberg-Marquardt). Returns (phi, D, costs after each
+    Jacobian iteration, ``tuning.solvers.Stopped``): GTOL the Gauss-Newton step predicts a
+    decrease below the threshold (converged), FTOL three iterations in a row lowered the cost by
+    less than it (stalled), NO_DESCENT no damped step lowered the cost (or by less than the
+    arithmetic resolves), ITERATIONS the cap."""
+    from tuning.solvers import Stopped, lm
+
     t_start, t_first = time.perf_counter(), 0.0
+    last = {}  # the residuals of the last cost evaluated: lm.update returns on the first accepted one
 
-    def cost(ph, DD):
+    def cost(x):
+        ph, DD = x
         r = np.asarray(res_jit(clamp(ph), DD, sq, sp))
-        return 0.5 * (sum_squares(r) + prior_w * float(np.sum(np.asarray(ph) ** 2))), r
+        last["r"] = r
+        return 0.5 * (sum_squares(r) + prior_w * float(np.sum(np.asarray(ph) ** 2)))
 
-    c, r = cost(phi, D)
-    hist = [c]
-    mu = 1e-3
+    def solve(bl, mu, x):
+        return lm_step(bl, mu, x[0], prior_w=prior_w)
+
+    st = lm.init((phi, D), cost)
+    r = last["r"]
+    hist = [st.cost]
     small = 0  # accepted iterations in a row whose decrease fell below the convergence threshold
+    stopped = Stopped.ITERATIONS
     for _ in range(iterations):
         # stalled: three iterations in a row lowered the cost by less than the convergence
         # threshold (below). The replay is not smooth (dead zone, valve play, stiction): its
         # Gauss-Newton model can predict a decrease that no step achieves, and the iterations
         # would go on to the cap for nothing; tested before the next Jacobian pass is paid for
         if small >= 3:
+            stopped = Stopped.FTOL
             break
+        phi, D = st.x
         bl = blk_jit(clamp(phi), D, sq, sp)
         # converged: the full Gauss-Newton step would lower the cost by less than 1e-3 of its
         # statistical scale. With white residuals at their own σ the cost is ½χ², and a decrease of
@@ -263,49 +286,46 @@ def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: in
         tau = 1.0 if tau_of is None else max(float(tau_of(r)), 1.0)
         scale = tau * float(np.mean(r**2))
         if predicted_decrease(bl, phi, prior_w) < 1e-3 * scale:
+            stopped = Stopped.GTOL
             break
-        accepted = False
-        for _ in range(12):
-            dth, dD = lm_step(bl, mu, phi, prior_w=prior_w)
-            ph2, D2 = phi + jnp.asarray(dth, phi.dtype), D + jnp.asarray(dD, D.dtype)
-            c2, r2 = cost(ph2, D2)
-            if np.isfinite(c2) and c2 < c:
-                accepted = True
-                break
-            mu *= 10.0
-        if not accepted:
+        c = st.cost
+        st, step = lm.update(st, cost=cost, linearise=lambda x, bl=bl: bl, solve=solve)
+        if not step.accepted:
+            stopped = Stopped.NO_DESCENT
             break
-        rel = (c - c2) / max(c, 1e-300)
-        drop, phi, D, c, r = c - c2, ph2, D2, c2, r2
+        r, drop = last["r"], step.drop
         for _ in range(chord if grad_jit is not None else 0):
             # chord steps: the gradient exact at the new point (reverse mode, a few replays' cost),
-            # the curvature of the blocks just formed; kept while they lower the cost by at least a
-            # quarter of the step before (a window's Jacobian pass costs 0.29 s, its gradient 0.08 s)
-            g, h, _ = grad_jit(clamp(phi), D, sq, sp)
-            dth, dD = lm_step(bl._replace(g=np.asarray(g), h=np.asarray(h)), mu, phi, prior_w=prior_w)
-            ph2, D2 = phi + jnp.asarray(dth, phi.dtype), D + jnp.asarray(dD, D.dtype)
-            c2, r2 = cost(ph2, D2)
-            if not (np.isfinite(c2) and c2 < c):
+            # the curvature of the blocks just formed, at the damping the next update starts from;
+            # kept while they lower the cost by at least a quarter of the step before (a window's
+            # Jacobian pass costs 0.29 s, its gradient 0.08 s)
+            ph, DD = st.x
+            g, h, _ = grad_jit(clamp(ph), DD, sq, sp)
+            dth, dD = lm_step(bl._replace(g=np.asarray(g), h=np.asarray(h)), st.mu * 10.0, ph, prior_w=prior_w)
+            x2 = (ph + jnp.asarray(dth, ph.dtype), DD + jnp.asarray(dD, DD.dtype))
+            c2 = cost(x2)
+            if not (np.isfinite(c2) and c2 < st.cost):
                 break
-            d2, phi, D, c, r = c - c2, ph2, D2, c2, r2
+            d2, st, r = st.cost - c2, st._replace(x=x2, cost=c2), last["r"]
             if d2 < 0.25 * drop:
                 break
             drop = d2
-        hist.append(c)
-        small = small + 1 if hist[-2] - c < 1e-3 * scale else 0
-        mu = max(mu / 10.0, 1e-9)
+        hist.append(st.cost)
+        small = small + 1 if hist[-2] - st.cost < 1e-3 * scale else 0
         if progress:
             it1, now = len(hist) - 1, time.perf_counter()
             if it1 == 1:  # the first iteration compiles the normal equations' program: timed apart
                 t_first = now - t_start
-                progress(f"iteration 1/{iterations}, cost {c:.6g}, {t_first:.2f} s (compilation included)")
+                progress(f"iteration 1/{iterations}, cost {st.cost:.6g}, {t_first:.2f} s (compilation included)")
             else:
                 per = (now - t_start - t_first) / (it1 - 1)
-                progress(f"iteration {it1}/{iterations}, cost {c:.6g}, {per:.2f} s/iteration, at most about "
+                progress(f"iteration {it1}/{iterations}, cost {st.cost:.6g}, {per:.2f} s/iteration, at most about "
                          f"{t_first + per * (iterations - 1):.0f} s for the fit ({per * (iterations - it1):.0f} s left)")
-        if rel < 1e-12:  # below the arithmetic's resolution
+        if step.drop / max(c, 1e-300) < 1e-12:  # the damped step's decrease is below the arithmetic's resolution
+            stopped = Stopped.NO_DESCENT
             break
-    return phi, D, hist
+    phi, D = st.x
+    return phi, D, hist, stopped
 
 
 def sum_squares(r) -> float:

@@ -26,10 +26,12 @@ with the parameters: the logged start is noisy, and a start error that is not mo
 the parameters (a 2e-5 rad offset of q0 alone moved estimates by several of their σ).
 
 Fit: whitened residuals r = (simulated − logged) / σ per channel (positions, and pressures when
-logged), cost ½ rᵀr, minimised by Levenberg-Marquardt on the exact forward-mode Jacobian
-(normal equations in blocks: each window's corrections are eliminated by a Schur complement, so
-no dense Jacobian of all windows is formed), or by optax L-BFGS (``optimiser = "lbfgs"``) in
-Gauss-Newton-preconditioned coordinates (slower: dozens of iterations where LM needs ~10). σ
+logged), cost ½ rᵀr, minimised by Levenberg-Marquardt (``tuning.solvers.lm``) on the exact
+forward-mode Jacobian (normal equations in blocks: each window's corrections are eliminated by a
+Schur complement, so no dense Jacobian of all windows is formed), or by L-BFGS (``optimiser =
+"lbfgs"``: ``tuning.solvers.lbfgs``, the one tune uses) in Gauss-Newton-preconditioned
+coordinates (slower: dozens of iterations where LM needs ~10); each fit says why it stopped
+(``fit['stopped']``, a ``tuning.solvers.Stopped`` per fit). σ
 starts at the model's encoder noise (positions) and ``sigma_P`` (pressures); after a first fit
 each channel's σ is set to its RMS residual, never below that sensor noise, and the fit is
 repeated (iteratively reweighted).
@@ -57,7 +59,6 @@ combination the data determine.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import time
 from typing import NamedTuple
@@ -69,8 +70,8 @@ import numpy as np
 from hydrojax.types import Model, PlantOptions
 from tuning import ident_stats, profile
 from tuning.ident_stats import Z95
-from tuning.ident_fit import (CHUNK, Blocks, _apply_precond, _chunked, _grad_chunk, _inv_sqrt, _lbfgs,  # noqa: F401
-                              _levenberg_marquardt,
+from tuning.ident_fit import (CHUNK, Blocks, _apply_precond, _chunked, _grad_chunk, _inv_sqrt,  # noqa: F401
+                              _levenberg_marquardt, lbfgs_fit,
                               _blk_chunk, _pinv_psd, _precond_cost, _res_chunk, _scores_chunk, _window_jacobians,
                               _with_diagonal, blocks, lm_step, reduced, sum_squares, time_scores)
 from tuning.ident_model import (DEFAULT_NAMES, H_SCALE, NC, P_SCALE, PARAMS, Q_SCALE, V_SCALE, Problem,  # noqa: F401
@@ -94,7 +95,7 @@ class IdentConfig:
     """window: periods per shooting window; sg_half: rows each side of the local fit for the
     window-start velocity; sigma_P: [Pa] pressure sensor noise (the first fit's weight, and the floor of the σ estimated); iterations: optimiser
     iterations per fit; optimiser: 'lm' (Levenberg-Marquardt on the block normal equations) or
-    'lbfgs' (optax L-BFGS, Gauss-Newton preconditioned); reweight: fits after the first (σ
+    'lbfgs' (``tuning.solvers.lbfgs``, Gauss-Newton preconditioned); reweight: fits after the first (σ
     re-estimated before each); prior_log_std: σ of a weak Gaussian prior on each log-factor
     (LM only; keeps parameters the logs barely inform near their nominal values, negligible for
     determined ones; the reported intervals are from the data alone); bound: |θ| limit
@@ -224,9 +225,10 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
                          "[arm] and [plant]")
     if progress:
         progress(f"replay of {B} windows compiled and run: {time.perf_counter() - t0:.1f} s")
-    history = []
+    history, stops = [], []  # per fit: its costs, why it stopped (tuning.solvers.Stopped)
     if cfg.optimiser == "lbfgs":
-        minimise = _lbfgs(lambda z, x0, P, sq, sp: _precond_cost(pb, w, clamp, p, B, k, x0, P, z, sq, sp))
+        # one compiled value+gradient for every fit (its start point, preconditioner and σ arguments)
+        pre_vg = jax.jit(jax.value_and_grad(lambda z, x0, P, sq, sp: _precond_cost(pb, w, clamp, p, B, k, x0, P, z, sq, sp)))
     sub = None  # the warm start: the first fit on a few evenly spaced windows (the same compiled chunks)
     if cfg.optimiser == "lm" and cfg.reweight > 0 and 0 < cfg.warm_windows < B:
         sub = np.unique(np.round(np.linspace(0, B - 1, cfg.warm_windows)).astype(int))
@@ -239,21 +241,22 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
             res_s = lambda ph, DD, sq, sp: _chunked(_res_chunk, static, model, ph, DD, ws, sq, sp)  # noqa: E731
             blk_s = lambda ph, DD, sq, sp: _chunked(_blk_chunk, static, model, ph, DD, ws, sq, sp)[0]  # noqa: E731
             grd_s = lambda ph, DD, sq, sp: _chunked(_grad_chunk, static, model, ph, DD, ws, sq, sp)  # noqa: E731
-            phi, D_s, hist = _levenberg_marquardt(res_s, blk_s, clamp, phi, D[sub], sig_q, sig_P, cfg.iterations,
+            phi, D_s, hist, why = _levenberg_marquardt(res_s, blk_s, clamp, phi, D[sub], sig_q, sig_P, cfg.iterations,
                                                   1.0 / cfg.prior_log_std**2, progress=say, tau_of=tau_of,
                                                   grad_jit=grd_s, chord=cfg.chord_steps)
             D = D.at[sub].set(D_s)
         elif cfg.optimiser == "lm":
-            phi, D, hist = _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sig_q, sig_P, cfg.iterations,
+            phi, D, hist, why = _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sig_q, sig_P, cfg.iterations,
                                                 1.0 / cfg.prior_log_std**2, progress=say, tau_of=tau_of,
                                                 grad_jit=grd_jit, chord=cfg.chord_steps)
-        else:  # optax L-BFGS in coordinates that make the Gauss-Newton metric block-wise the identity
+        else:  # L-BFGS (tuning.solvers.lbfgs) in coordinates that make the Gauss-Newton metric block-wise the identity
             bl = blk_jit(clamp(phi), D, sig_q, sig_P)
             S, _, _ = reduced(bl)
             P = (jnp.asarray(_inv_sqrt(S), dtype), jnp.asarray(_inv_sqrt(np.asarray(bl.E)), dtype))
             x0 = jnp.concatenate([phi, D.reshape(-1)])
             t1 = time.perf_counter()
-            z, hist = minimise(jnp.zeros_like(x0), (x0, P, sig_q, sig_P), cfg.iterations)
+            z, hist, why = lbfgs_fit(lambda z, x0=x0, P=P, sq=sig_q, sp=sig_P: pre_vg(z, x0, P, sq, sp),
+                                     jnp.zeros_like(x0), cfg.iterations)
             if say:
                 dt = time.perf_counter() - t1
                 say(f"{len(hist) - 1} L-BFGS iterations, cost {hist[-1]:.6g}, {dt:.1f} s "
@@ -261,6 +264,7 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
             x = x0 + _apply_precond(P, z, p, B, k)
             phi, D = x[:p], x[p:].reshape(B, k)
         history.append(hist)
+        stops.append(str(why))
         if r == 0 and sub is not None:  # σ from the windows fitted (the others' start corrections are not yet)
             new_q, new_P = rms(res_s(clamp(phi), D[sub], sig_q, sig_P), sig_q, sig_P)
         else:
@@ -339,7 +343,7 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
            "unknowns": p, "start_corrections": B * k_eff, "pressures_logged": has_P, "optimiser": cfg.optimiser,
            "iterations": [len(h) - 1 for h in history], "cost": [h[-1] if h else None for h in history],
            # the last fit stopped by its convergence test (or found no descent), not by the iteration cap
-           "converged": bool(len(history[-1]) - 1 < cfg.iterations),
+           "converged": bool(len(history[-1]) - 1 < cfg.iterations), "stopped": stops,
            "residual_variance_whitened": s2,
            # σ is re-estimated from the residuals (the fit's weights); the sensor noise is what they
            # would be without model error: a ratio far above 1 is model error, not noise

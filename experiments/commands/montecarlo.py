@@ -124,7 +124,7 @@ def main(argv=None) -> int:
     if args.distributed:
         _init_distributed(jax, args)
 
-    from experiments.runtime.session import started
+    from experiments.runtime.session import prepare
 
     # flags go through the checks of the config keys they override
     if args.float32 and args.dtype == "float64":
@@ -136,17 +136,43 @@ def main(argv=None) -> int:
     main_proc = jax.process_index() == 0
     # float64 on either way: a float32 study samples, solves the reference and certifies in
     # float64 and runs only the plants' closed loop in float32 (``_run``)
-    with started("montecarlo", args, float64=True,
-                 overrides=overrides if overrides["montecarlo"] else None,
-                 flags={f"montecarlo.{k}": f"--{k}" for k in given}, lock=main_proc) as (cfg, out):
+    with prepare("montecarlo", args, cut=False, inputs=lambda cfg, out, model: _inputs(args, cfg, model),
+                 float64=True, overrides=overrides if overrides["montecarlo"] else None,
+                 flags={f"montecarlo.{k}": f"--{k}" for k in given}, lock=main_proc) as p:
         say = (lambda *a, **k: print(*a, **k, flush=True)) if main_proc else (lambda *a, **k: None)
-        if args.devices is not None and args.devices > len(jax.devices()):
-            raise errors.UserError(f"--devices: {args.devices} asked for, {len(jax.devices())} available "
-                                   f"(--host-devices K splits the CPU into K)")
         from tuning import plants
 
-        spec = plants.parse_spec(cfg["montecarlo"]["params"])
-        return _run(args, cfg, out, note, spec, f32(cfg), say, main_proc)
+        spec = plants.parse_spec(p.cfg["montecarlo"]["params"])
+        return _run(args, p, note, spec, f32(p.cfg), say, main_proc)
+
+
+def _inputs(args, cfg: dict, model):
+    """``prepare``'s inputs of montecarlo, every one checked before the reference's inverse
+    kinematics (the first computation): --devices against those there are, the uncertainty,
+    the memory of the sample, the gain files (``--gains``, ``--compare``: label -> ``Gains``,
+    the default gains added after the build unless --no-default); the config with the task cut
+    to [montecarlo] horizon (``_shorten``). Returns (cfg, gain files)."""
+    import jax
+
+    from experiments.runtime import config, errors, gains_io
+    from tuning import plants
+
+    if args.devices is not None and args.devices > len(jax.devices()):
+        raise errors.UserError(f"--devices: {args.devices} asked for, {len(jax.devices())} available "
+                               f"(--host-devices K splits the CPU into K)")
+    spec = plants.parse_spec(cfg["montecarlo"]["params"])
+    study = config.make(cfg, "montecarlo")  # tuning.montecarlo.StudyConfig
+    names = model.body.joint_names
+    errors.check_memory(montecarlo_bytes(study.n, len(names), spec), f"montecarlo.n ({study.n:,} plants)",
+                        "sample fewer plants (--n) and run several seeds")
+    files, used = {}, set() if args.no_default else {"default"}
+    for flag, paths in (("--gains", args.gains), ("--compare", args.compare)):
+        for path in paths:
+            with errors.user_errors(flag):
+                files[_label(path, used)] = gains_io.load_gains(path, len(names), cfg["controller"]["L"], joint_names=names)
+    if args.no_default and not files:
+        raise errors.UserError("--no-default: no gain set left to evaluate (give --gains or --compare)")
+    return _shorten(cfg, study.horizon), files
 
 
 def montecarlo_bytes(N: int, n: int, spec) -> int:
@@ -158,31 +184,17 @@ def montecarlo_bytes(N: int, n: int, spec) -> int:
     return int(N) * 8 * (4 * per * 2 + 2 + 16)
 
 
-def _run(args, cfg, out, note, spec, f32, say, main_proc) -> int:
+def _run(args, p, note, spec, f32, say, main_proc) -> int:
     import jax
     import numpy as np
 
-    from experiments.runtime import build, config, errors, gains_io
+    from experiments.runtime import build, config, errors
     from tuning import interrupt, plants
     from tuning import montecarlo as mc
 
+    cfg, out, run, files = p.cfg, p.out, p.run, p.gains
     study = config.make(cfg, "montecarlo")  # tuning.montecarlo.StudyConfig
     n_plants, seed, chunk_per_device, horizon = study.n, study.seed, study.chunk, study.horizon
-    cfg = _shorten(cfg, horizon)
-    # every input checked before the reference's inverse kinematics (the first computation)
-    names = build.make_model(cfg).body.joint_names
-    n = len(names)
-    errors.check_memory(montecarlo_bytes(n_plants, n, spec), f"montecarlo.n ({n_plants:,} plants)",
-                        "sample fewer plants (--n) and run several seeds")
-    files = {}
-    used = set() if args.no_default else {"default"}
-    for flag, paths in (("--gains", args.gains), ("--compare", args.compare)):
-        for path in paths:
-            with errors.user_errors(flag):
-                files[_label(path, used)] = gains_io.load_gains(path, n, cfg["controller"]["L"], joint_names=names)
-    if args.no_default and not files:
-        raise errors.UserError("--no-default: no gain set left to evaluate (give --gains or --compare)")
-    run = build.build(cfg)
     gain_sets = ({} if args.no_default else {"default": run.gains}) | files
     K = run.ref.q_d.shape[0] - 1
     if horizon > 0:

@@ -131,7 +131,7 @@ def main(argv=None) -> int:
                     help="controllers of --front ([controller] feedforward), comma-separated (default %(default)s)")
     args = ap.parse_args(argv)
 
-    from experiments.runtime.session import set_xla_flags, started
+    from experiments.runtime.session import prepare, set_xla_flags
 
     set_xla_flags()  # before JAX: one host device per core, for the held-out plants
     t_start = time.perf_counter()
@@ -143,10 +143,27 @@ def main(argv=None) -> int:
     if args.heldout is not None:
         over["heldout"], flags["tuning.heldout.plants"] = {"plants": args.heldout}, "--heldout"
     front_pm, front_ff = parse_front(args, ap)
-    with started("tune", args, overrides={"tuning": over} if over else None, flags=flags) as (cfg, out):
-        if args.front:
-            return run_front(args, cfg, out, pm_targets=front_pm, kinds=front_ff)
-        return _run(args, cfg, out, t_start)
+    with prepare("tune", args, inputs=resume_check(args), build_run=not args.front,
+                 overrides={"tuning": over} if over else None, flags=flags) as p:
+        if args.front:  # a run per point of the front
+            return run_front(args, p.cfg, p.out, pm_targets=front_pm, kinds=front_ff)
+        return _run(args, p.cfg, p.out, t_start, run=p.run)
+
+
+def resume_check(args):
+    """``prepare``'s inputs of tune: with --resume, DIR/checkpoint.npz checked against this run
+    (``check_resume``) before the build, or said to be absent; the Ctrl-C hint set (from the build on)."""
+    from experiments.runtime import errors
+
+    def inputs(cfg, out, model):
+        ckpt = out / "checkpoint.npz"
+        errors.set_interrupt_hint(lambda: resume_hint(args, ckpt))
+        if args.resume and not ckpt.exists():
+            print(f"--resume: no checkpoint in {out} yet: starting from the start gains", flush=True)
+        elif args.resume:
+            check_resume(ckpt, run_meta(cfg))
+        return cfg, None
+    return inputs
 
 
 FRONT_PM_DEG = (30.0, 40.0, 45.0, 50.0, 60.0)  # [deg] the phase-margin targets of --front
@@ -211,7 +228,8 @@ def run_front(args, cfg: dict, out: Path, *, pm_targets, kinds) -> int:
     return worst
 
 
-def _run(args, cfg, out: Path, t_start: float) -> int:
+def _run(args, cfg, out: Path, t_start: float, run=None) -> int:
+    """One tune of ``cfg`` into ``out``: the prepared ``run``, or (a point of the front) built here."""
     import numpy as np
 
     from experiments.runtime import build, config, gains_io, report, errors, files
@@ -220,12 +238,10 @@ def _run(args, cfg, out: Path, t_start: float) -> int:
     from tuning import solvers
 
     ckpt = out / "checkpoint.npz"
-    if args.resume and not ckpt.exists():
-        print(f"--resume: no checkpoint in {out} yet: starting from the start gains", flush=True)
-    elif args.resume:
-        check_resume(ckpt, run_meta(cfg))
     errors.set_interrupt_hint(lambda: resume_hint(args, ckpt))
-    run = build.build(cfg)
+    if run is None:
+        with errors.user_errors():
+            run = build.build(cfg)
     tcfg = cfg["tuning"]
     with errors.user_errors():
         post = posterior.load(cfg)  # a config written by hydrojax identify: tune over its posterior

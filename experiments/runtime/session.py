@@ -150,8 +150,8 @@ def started(command: str, args, *, float64=True, overrides: dict | None = None, 
 
 class Prepared(NamedTuple):
     """What ``prepare`` hands a command: the merged config, the locked output folder, the run
-    (``experiments.runtime.build.Run``, cut to ``--horizon``) and the gain set (``--gains``, else
-    the run's own)."""
+    (``experiments.runtime.build.Run``, cut to ``--horizon``; None without a build) and the gain
+    set (``--gains``, or what the command's ``inputs`` read, else the run's own)."""
 
     cfg: dict
     out: Path
@@ -160,12 +160,18 @@ class Prepared(NamedTuple):
 
 
 @contextlib.contextmanager
-def prepare(command: str, args, *, cut: bool = True, **started_kw):
+def prepare(command: str, args, *, cut: bool = True, inputs=None, build_run: bool = True, **started_kw):
     """``started`` (``started_kw`` passed on), then what the commands that run the task share: the
     ``--horizon`` checked against the control period, the ``--gains`` file read and checked against
     the arm before the inverse kinematics of the task (the first computation), the run built
     (``build.build``) and cut to the horizon (``cut``; else left whole, for a caller that cuts
-    what it simulates itself). Yields a ``Prepared``; a bad input raises ``UserError``."""
+    what it simulates itself). Yields a ``Prepared``; a bad input raises ``UserError``.
+
+    inputs: a command's own inputs in place of the ``--gains`` file, ``inputs(cfg, out, model) ->
+    (cfg, gains)`` with the arm ``model`` made, before the build: its checks, a config it changes
+    (the task cut to a horizon) and the gain set(s) it read (None: the run's own), e.g. tune's
+    checkpoint check, montecarlo's several gain files. build_run: False yields no run
+    (``Prepared.run`` None: tune --front builds one per point)."""
     from experiments.runtime import build, errors, gains_io
 
     with started(command, args, **started_kw) as (cfg, out):
@@ -173,11 +179,18 @@ def prepare(command: str, args, *, cut: bool = True, **started_kw):
         if horizon:
             errors.horizon_flag("--horizon", horizon, cfg["controller"]["L"])
         model, gains = None, None
-        if getattr(args, "gains", None):
+        if inputs is not None:
+            with errors.user_errors():
+                model = build.make_model(cfg)
+            cfg, gains = inputs(cfg, out, model)
+        elif getattr(args, "gains", None):
             with errors.user_errors("--gains"):
                 model = build.make_model(cfg)
                 gains = gains_io.load_gains(args.gains, model.n, cfg["controller"]["L"],
                                             feedforward=cfg["controller"]["feedforward"], joint_names=model.body.joint_names)
+        if not build_run:
+            yield Prepared(cfg, out, None, gains)
+            return
         with errors.user_errors():
             run = build.build(cfg, model=model)
         if horizon and cut:

@@ -30,10 +30,12 @@
    Levenberg-Marquardt iterations per fit (default 40); each row gets the truth, whether its
    95 % interval holds it and its z = log(estimate / truth) / σ (σ and the intervals calibrated as
    identify's, ``--calibration 1``: uncalibrated, what the calibration is measured on). Then tuning on the identified
-   plant with the same loss (``--oracle``: also on the hidden plant itself), and the guard of
-   ``hydrojax tune`` (``tuning.posterior.guard``: the tuned gains kept only if certified stable on
-   the identified plant and better than the defaults on --guard-draws draws of the
-   identification's posterior, else the defaults). One compiled value+grad serves every plant:
+   plant with the same loss (``--oracle``: also on the hidden plant itself) from the start gains
+   (the defaults, or with ``--retune-from nominal`` the gains tuned on nominal: a user's gains
+   before the identification), and the guard of ``hydrojax tune`` (``tuning.posterior.guard``:
+   the tuned gains kept only if certified stable on the identified plant and better than the
+   start gains on --guard-draws draws of the identification's posterior, its undetermined
+   parameters from the [montecarlo] prior, else the start gains). One compiled value+grad serves every plant:
    the model is its argument. ``--coverage-only``: identification alone, and the coverage table
    (per parameter: covered, of how many determined, median |z|).
 4. Every gain set (defaults, tuned on nominal, tuned on identified) on each hidden plant, encoder
@@ -338,6 +340,9 @@ def main(argv=None) -> int:
     ap.add_argument("--nominal-gains", default="", metavar="GAINS_JSON",
                     help="the 'tuned on nominal' gain set from this gains.json (hydrojax tune's default robust tune "
                          "on the config) instead of the study's own tuning of the nominal loss")
+    ap.add_argument("--retune-from", choices=("defaults", "nominal"), default="defaults",
+                    help="the gains each identified plant's retune starts from and its guard falls back to: the "
+                         "defaults, or the gains tuned on nominal (a user's gains before the identification)")
     ap.add_argument("--oracle", action="store_true", help="also tune on each hidden plant itself")
     ap.add_argument("--no-figure", action="store_true", help="no close_loop.png")
     args = ap.parse_args(argv)
@@ -422,9 +427,7 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
         return _coverage_study(args, out, run, rcfg_h, hidden, ref_log, doc, write, stop, walls)
     # 1. the nominal plant's gains: one tuning for every hidden plant (or --nominal-gains: hydrojax tune's)
     if not args.nominal_gains:
-        tune_nom, _ = make_tuner(run.model, run.ref, run.rcfg, run.gains, cfg, args.iterations, args.tune_horizon)
-    tune_id, desc = make_tuner(run.model, run.ref, rcfg_h, run.gains, cfg, args.iterations, args.tune_horizon)
-    doc["tuning"] = {"loss": "tuning.objective.nominal_loss", **desc, "iterations_max": args.iterations}
+        tune_nom, desc = make_tuner(run.model, run.ref, run.rcfg, run.gains, cfg, args.iterations, args.tune_horizon)
     if args.nominal_gains:
         with errors.user_errors():
             g_nom = gains_io.gains_for(run, args.nominal_gains)
@@ -445,6 +448,12 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
                                    "traces": res_nom.traces, "wall_s": walls["tuning_on_nominal"]}
         print(f"  {res_nom.iterations} iterations ({res_nom.stopped}), {walls['tuning_on_nominal']:.0f} s "
               f"(first value+grad, compiling included: {res_nom.compile_s:.1f} s)", flush=True)
+    # the retune on each identified plant starts from, and its guard compares with, the defaults or
+    # (--retune-from nominal) the gains tuned on nominal: a user's gains before the identification
+    start = g_nom if args.retune_from == "nominal" else run.gains
+    tune_id, desc = make_tuner(run.model, run.ref, rcfg_h, start, cfg, args.iterations, args.tune_horizon)
+    doc["tuning"] = {"loss": "tuning.objective.nominal_loss", **desc, "iterations_max": args.iterations,
+                     "retune_from": args.retune_from}
 
     walls["per_plant"] = []
     for i, (hid, fac) in enumerate(zip(hidden, factors), start=args.first):
@@ -489,7 +498,7 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
             t0 = time.perf_counter()
             try:
                 with interrupt.abortable():
-                    ok, why = guard_on_posterior(model_id, res, run.gains, gains1=tuned[IDENTIFIED][0], ref=run.ref, rcfg=rcfg_h,
+                    ok, why = guard_on_posterior(model_id, res, start, gains1=tuned[IDENTIFIED][0], ref=run.ref, rcfg=rcfg_h,
                                                  draws=args.guard_draws, seed=args.seed + i, cert_rcfg=run.rcfg,
                                                  prior=plants.parse_spec(cfg["montecarlo"]["params"]))
             except KeyboardInterrupt:
@@ -497,7 +506,7 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
             w["guard"] = time.perf_counter() - t0
             print(f"guard ({w['guard']:.0f} s): {'tuned gains kept' if ok else 'START gains kept'}: {why}", flush=True)
             if not ok:
-                tuned[IDENTIFIED] = (run.gains, tuned[IDENTIFIED][1])
+                tuned[IDENTIFIED] = (start, tuned[IDENTIFIED][1])
             w["guard_accepted"], w["guard_why"] = ok, why
         gain_sets = {DEFAULTS: run.gains, NOMINAL: g_nom} | {k: v[0] for k, v in tuned.items()}
         t0 = time.perf_counter()

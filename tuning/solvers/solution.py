@@ -14,8 +14,8 @@ import numpy as np
 class Stopped(enum.StrEnum):
     """Why a run stopped. A ``str``: it compares, formats and is written to JSON as the value."""
 
-    FTOL = "ftol"  # the loss fell by less than ftol (relative) over the last ``patience`` iterations
-    GTOL = "gtol"  # the gradient's ∞-norm in θ is at most gtol
+    FTOL = "ftol"  # the loss fell by less than ftol (relative) over the last ``patience`` iterations (LM: three small drops in a row)
+    GTOL = "gtol"  # the gradient's ∞-norm in θ is at most gtol (Levenberg-Marquardt: the decrease its Gauss-Newton step predicts is below the fit's threshold)
     NO_DESCENT = "no descent"  # no trial step decreased the loss (converged to the loss's resolution)
     ITERATIONS = "iterations"  # the cap on iterations (not converged)
     INTERRUPTED = "interrupted"  # Ctrl-C (or ``stop_after``): the state of the last finished iteration
