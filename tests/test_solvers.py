@@ -145,3 +145,36 @@ def test_lm_reaches_the_rosenbrock_minimum():
         if not step.accepted or st.cost < 1e-24:
             break
     np.testing.assert_allclose(np.asarray(st.x), [1.0, 1.0], atol=1e-10)
+
+
+def test_identify_lbfgs_fit_crosses_a_far_quadratic_and_says_why_it_stopped():
+    """identify's L-BFGS option (``tuning.ident_fit.lbfgs_fit``: the hand L-BFGS, no trust region)
+    on ½ (z − z*)ᵀ H (z − z*) with z* thousands of units away, H well conditioned (a preconditioned
+    fit): it reaches z* (the closed form) in a few dozen iterations and stops on GTOL, FTOL or
+    NO_DESCENT; capped at 2 iterations it stops on ITERATIONS short of z*. A non-finite trial is
+    rejected, never accepted."""
+    from tuning.ident_fit import lbfgs_fit
+
+    rng = np.random.default_rng(4)
+    Q, _ = np.linalg.qr(rng.normal(size=(12, 12)))
+    H = Q @ np.diag(np.linspace(0.5, 2.0, 12)) @ Q.T
+    z_star = 3000.0 * rng.normal(size=12)
+    Hj, zj = jnp.asarray(H), jnp.asarray(z_star)
+
+    def vg(z):
+        d = z - zj
+        return 0.5 * d @ Hj @ d, Hj @ d
+
+    z, costs, why = lbfgs_fit(vg, jnp.zeros(12), 60)
+    np.testing.assert_allclose(np.asarray(z), z_star, rtol=0, atol=1e-4 * np.abs(z_star).max())
+    assert why in (Stopped.GTOL, Stopped.FTOL, Stopped.NO_DESCENT) and len(costs) - 1 < 60
+    assert all(b <= a for a, b in zip(costs, costs[1:]))  # only decreases are accepted
+    z2, costs2, why2 = lbfgs_fit(vg, jnp.zeros(12), 2)
+    assert why2 == Stopped.ITERATIONS and len(costs2) == 3 and costs2[-1] > 1e-6 * costs2[0]
+
+    def vg_wall(z):  # non-finite beyond |z|∞ = 10: the minimum at z* is out of reach
+        f, g = vg(z)
+        return jnp.where(jnp.max(jnp.abs(z)) > 10.0, jnp.nan, f), g
+
+    z3, costs3, _ = lbfgs_fit(vg_wall, jnp.zeros(12), 20)
+    assert np.max(np.abs(np.asarray(z3))) <= 10.0 and np.all(np.isfinite(costs3))

@@ -187,13 +187,14 @@ def lm_step(bl: Blocks, mu: float, phi=None, *, prior_w: float = 0.0):
 
 
 
-def lbfgs_fit(vg, z0, iterations: int, *, max_step: float = 1.0):
+def lbfgs_fit(vg, z0, iterations: int, *, max_step: float = math.inf):
     """Minimise a cost by the project's one L-BFGS (``tuning.solvers.lbfgs``: two-loop direction,
     Armijo backtracking, non-finite trials rejected) from the flat point z0 (d,), with
-    ``vg(z) -> (cost, gradient (d,))`` compiled once. In the Gauss-Newton preconditioned
-    coordinates of identify a unit of z is about one standard deviation, hence the step cap
-    ``max_step`` of 1. Stops (``tuning.solvers.Stopped``) when the gradient's ∞-norm is below
-    1e-9 (GTOL), the cost fell by at most 1e-10 of itself over 3 iterations (FTOL), no trial
+    ``vg(z) -> (cost, gradient (d,))`` compiled once. No trust region by default (``max_step``
+    ∞): in the Gauss-Newton preconditioned coordinates of identify the cost is nearly ½|z − z*|²
+    and the optimum lies √(2·cost) units away, thousands at the start, where a cap of one unit
+    per step leaves the fit far from it (docs/notes/IDENTIFY-NOTES.md). Stops
+    (``tuning.solvers.Stopped``) when the gradient's ∞-norm is below 1e-9 (GTOL), the cost fell by at most 1e-10 of itself over 3 iterations (FTOL), no trial
     decreased it (NO_DESCENT), or at ``iterations`` (ITERATIONS). Returns (z, costs after each
     iteration, the start's first, stopped)."""
     from tuning.solvers import OptConfig, Stopped, lbfgs

@@ -25,6 +25,8 @@ relies on:
   robust objective (``tuning.grad.value_and_grad_parts``) nor share the trace guard;
 - the checkpoint/resume and Ctrl-C contract of ``minimise`` works per evaluation here, inside
   one compiled while-loop there.
+It is also identify's L-BFGS (``tuning.ident_fit.lbfgs_fit``, without a step cap), where it
+reached costs as low as optax's (the notes: docs/notes/IDENTIFY-NOTES.md).
 """
 
 from __future__ import annotations
