@@ -148,8 +148,8 @@ def test_lm_reaches_the_rosenbrock_minimum():
 
 
 def test_identify_lbfgs_fit_crosses_a_far_quadratic_and_says_why_it_stopped():
-    """identify's L-BFGS option (``tuning.ident_fit.lbfgs_fit``: the hand L-BFGS, no trust region)
-    on ½ (z − z*)ᵀ H (z − z*) with z* thousands of units away, H well conditioned (a preconditioned
+    """identify's L-BFGS option (``tuning.ident_fit.lbfgs_fit``: the hand L-BFGS under the one
+    driver ``minimise``, over a flat point, no trust region) on ½ (z − z*)ᵀ H (z − z*) with z* thousands of units away, H well conditioned (a preconditioned
     fit): it reaches z* (the closed form) in a few dozen iterations and stops on GTOL, FTOL or
     NO_DESCENT; capped at 2 iterations it stops on ITERATIONS short of z*. A non-finite trial is
     rejected, never accepted."""
@@ -163,18 +163,20 @@ def test_identify_lbfgs_fit_crosses_a_far_quadratic_and_says_why_it_stopped():
 
     def vg(z):
         d = z - zj
-        return 0.5 * d @ Hj @ d, Hj @ d
+        f = 0.5 * d @ Hj @ d
+        return (f, {"diverged": ~jnp.isfinite(f)}), Hj @ d
 
-    z, costs, why = lbfgs_fit(vg, jnp.zeros(12), 60)
+    z, costs, why = lbfgs_fit((vg, lambda: 1), jnp.zeros(12), 60)
     np.testing.assert_allclose(np.asarray(z), z_star, rtol=0, atol=1e-4 * np.abs(z_star).max())
     assert why in (Stopped.GTOL, Stopped.FTOL, Stopped.NO_DESCENT) and len(costs) - 1 < 60
     assert all(b <= a for a, b in zip(costs, costs[1:]))  # only decreases are accepted
-    z2, costs2, why2 = lbfgs_fit(vg, jnp.zeros(12), 2)
+    z2, costs2, why2 = lbfgs_fit((vg, lambda: 1), jnp.zeros(12), 2)
     assert why2 == Stopped.ITERATIONS and len(costs2) == 3 and costs2[-1] > 1e-6 * costs2[0]
 
     def vg_wall(z):  # non-finite beyond |z|∞ = 10: the minimum at z* is out of reach
-        f, g = vg(z)
-        return jnp.where(jnp.max(jnp.abs(z)) > 10.0, jnp.nan, f), g
+        (f, _), g = vg(z)
+        f = jnp.where(jnp.max(jnp.abs(z)) > 10.0, jnp.nan, f)
+        return (f, {"diverged": ~jnp.isfinite(f)}), g
 
-    z3, costs3, _ = lbfgs_fit(vg_wall, jnp.zeros(12), 20)
+    z3, costs3, _ = lbfgs_fit((vg_wall, lambda: 1), jnp.zeros(12), 20)
     assert np.max(np.abs(np.asarray(z3))) <= 10.0 and np.all(np.isfinite(costs3))

@@ -187,41 +187,24 @@ def lm_step(bl: Blocks, mu: float, phi=None, *, prior_w: float = 0.0):
 
 
 
-def lbfgs_fit(vg, z0, iterations: int, *, max_step: float = math.inf):
+def lbfgs_fit(compiled, z0, iterations: int, *, max_step: float = math.inf, progress=False):
     """Minimise a cost by the project's one L-BFGS (``tuning.solvers.lbfgs``: two-loop direction,
-    Armijo backtracking, non-finite trials rejected) from the flat point z0 (d,), with
-    ``vg(z) -> (cost, gradient (d,))`` compiled once. No trust region by default (``max_step``
-    ∞): in the Gauss-Newton preconditioned coordinates of identify the cost is nearly ½|z − z*|²
-    and the optimum lies √(2·cost) units away, thousands at the start, where a cap of one unit
-    per step leaves the fit far from it (docs/notes/IDENTIFY-NOTES.md). Stops
-    (``tuning.solvers.Stopped``) when the gradient's ∞-norm is below 1e-9 (GTOL), the cost fell by at most 1e-10 of itself over 3 iterations (FTOL), no trial
-    decreased it (NO_DESCENT), or at ``iterations`` (ITERATIONS). Returns (z, costs after each
-    iteration, the start's first, stopped)."""
-    from tuning.solvers import OptConfig, Stopped, lbfgs
-    from tuning.solvers.solution import Trial, converged
+    Armijo backtracking, non-finite trials rejected) under its one driver
+    (``tuning.solvers.minimise``) from the flat point z0 (d,); ``compiled``: (vg, traces) with
+    ``vg(z) -> ((cost, {"diverged": bool}), gradient (d,))`` compiled once
+    (``tuning.grad.value_and_grad``). No trust region by default (``max_step`` ∞): in the
+    Gauss-Newton preconditioned coordinates of identify the cost is nearly ½|z − z*|² and the
+    optimum lies √(2·cost) units away, thousands at the start, where a cap of one unit per step
+    leaves the fit far from it (docs/notes/IDENTIFY-NOTES.md). Stops (``tuning.solvers.Stopped``)
+    when the gradient's ∞-norm is below 1e-9 (GTOL), the cost fell by at most 1e-10 of itself over
+    3 iterations (FTOL), no trial decreased it (NO_DESCENT), or at ``iterations`` (ITERATIONS).
+    progress: the driver's (False: silent). Returns (z, costs after each iteration, the start's
+    first, stopped)."""
+    from tuning.solvers import OptConfig, minimise
 
-    cfg = OptConfig(iterations=max(iterations, 1), max_step=max_step, ftol=1e-10, gtol=1e-9, patience=3)
-
-    def evaluate(z) -> Trial:
-        t0 = time.perf_counter()
-        f, g = vg(jnp.asarray(z, z0.dtype))
-        f, g = float(f), np.nan_to_num(np.asarray(g, float), nan=0.0, posinf=0.0, neginf=0.0)
-        return Trial(f, g, {}, bool(np.isfinite(f)), time.perf_counter() - t0)
-
-    t = evaluate(np.asarray(z0, float))
-    st = lbfgs.init(np.asarray(z0, float), t.f, t.g)
-    hist, stopped = {"loss": [t.f]}, None
-    while stopped is None:
-        if len(hist["loss"]) > iterations:
-            stopped = Stopped.ITERATIONS
-            break
-        st, step = lbfgs.update(st, evaluate, cfg=cfg)
-        if not step.accepted:
-            stopped = Stopped.NO_DESCENT
-            break
-        hist["loss"].append(st.f)
-        stopped = converged(hist, st.g, gtol=cfg.gtol, ftol=cfg.ftol, patience=cfg.patience)
-    return jnp.asarray(st.x, z0.dtype), hist["loss"], stopped
+    cfg = OptConfig(iterations=iterations, max_step=max_step, ftol=1e-10, gtol=1e-9, patience=3)
+    sol = minimise(None, z0, cfg=cfg, compiled=compiled, progress=progress)
+    return sol.theta, sol.history["loss"], sol.stopped
 
 
 def _with_diagonal(cov, var):

@@ -68,7 +68,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hydrojax.types import Model, PlantOptions
-from tuning import ident_stats, profile
+from tuning import grad, ident_stats, profile
 from tuning.ident_stats import Z95
 from tuning.ident_fit import (CHUNK, Blocks, _apply_precond, _chunked, _grad_chunk, _inv_sqrt,  # noqa: F401
                               _levenberg_marquardt, lbfgs_fit,
@@ -228,7 +228,9 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
     history, stops = [], []  # per fit: its costs, why it stopped (tuning.solvers.Stopped)
     if cfg.optimiser == "lbfgs":
         # one compiled value+gradient for every fit (its start point, preconditioner and σ arguments)
-        pre_vg = jax.jit(jax.value_and_grad(lambda z, x0, P, sq, sp: _precond_cost(pb, w, clamp, p, B, k, x0, P, z, sq, sp)))
+        pre_vg, pre_traces = grad.value_and_grad(
+            lambda z, x0, P, sq, sp: (lambda c: (c, {"diverged": ~jnp.isfinite(c)}))(
+                _precond_cost(pb, w, clamp, p, B, k, x0, P, z, sq, sp)))
     sub = None  # the warm start: the first fit on a few evenly spaced windows (the same compiled chunks)
     if cfg.optimiser == "lm" and cfg.reweight > 0 and 0 < cfg.warm_windows < B:
         sub = np.unique(np.round(np.linspace(0, B - 1, cfg.warm_windows)).astype(int))
@@ -255,7 +257,7 @@ def _identify(model, opts, logs, names, cfg, progress) -> Result:
             P = (jnp.asarray(_inv_sqrt(S), dtype), jnp.asarray(_inv_sqrt(np.asarray(bl.E)), dtype))
             x0 = jnp.concatenate([phi, D.reshape(-1)])
             t1 = time.perf_counter()
-            z, hist, why = lbfgs_fit(lambda z, x0=x0, P=P, sq=sig_q, sp=sig_P: pre_vg(z, x0, P, sq, sp),
+            z, hist, why = lbfgs_fit((lambda z, x0=x0, P=P, sq=sig_q, sp=sig_P: pre_vg(z, x0, P, sq, sp), pre_traces),
                                      jnp.zeros_like(x0), cfg.iterations)
             if say:
                 dt = time.perf_counter() - t1

@@ -51,7 +51,9 @@ def minimise(fun: Callable, x0, *, cfg: OptConfig | EsConfig | None = None, meth
              stop_after: int | None = None, compiled=None, time_budget: float | None = None,
              stepped: bool = False, record=()) -> Solution:
     """Minimise ``fun(θ) -> (loss, aux)`` (aux with rms_mm, max_mm (3,) [mm], diverged) from θ0 = x0
-    (``Gains`` or ``GainsFF`` of (n,) each: θ is flattened to (3n,) or (4n,) for the solvers).
+    (``Gains`` or ``GainsFF`` of (n,) each: θ is flattened to (3n,) or (4n,) for the solvers; or a
+    flat point (d,) itself, whose aux may hold ``diverged`` alone, as identify's preconditioned
+    fit: its history and progress then show the loss without tracking errors).
 
     cfg: ``OptConfig`` (gradient methods; default ``OptConfig()``) or ``EsConfig`` (searches);
     method: replaces ``cfg.method``. checkpoint: path of the .npz checkpoint (None: none
@@ -71,17 +73,25 @@ def minimise(fun: Callable, x0, *, cfg: OptConfig | EsConfig | None = None, meth
     if method is not None:
         cfg = dataclasses.replace(cfg, method=method)
     log = (lambda s: print(s, file=sys.stderr, flush=True)) if progress is None else (progress or (lambda s: None))
-    n = np.asarray(x0.m_bar).shape[0]
-    dtype = np.asarray(x0.m_bar).dtype
-    to_theta = lambda x: params.unflatten(jnp.asarray(x, dtype=dtype), n)  # noqa: E731
-    x0 = np.asarray(params.flatten(x0), dtype=float)
+    if hasattr(x0, "m_bar"):  # gains θ (tuning.params)
+        n = np.asarray(x0.m_bar).shape[0]
+        dtype = np.asarray(x0.m_bar).dtype
+        to_theta = lambda x: params.unflatten(jnp.asarray(x, dtype=dtype), n)  # noqa: E731
+        flat = params.flatten
+    else:  # a flat point (d,)
+        n, dtype = None, np.asarray(x0).dtype
+        to_theta = lambda x: jnp.asarray(x, dtype=dtype)  # noqa: E731
+        flat = lambda g: g  # noqa: E731
+    x0 = np.asarray(flat(x0), dtype=float)
     if isinstance(cfg, EsConfig):
+        if n is None:
+            raise ValueError("a search runs over gains θ, not a flat point")
         return _search(fun, x0, cfg=cfg, compiled=compiled, to_theta=to_theta, n=n)
     if stepped and cfg.method != "adam":
         raise ValueError(f"a loss that changes every iteration (stepped) needs method 'adam', not {cfg.method!r}")
     solver = SOLVERS[cfg.method]
     vg, traces = compiled if compiled is not None else grad.value_and_grad(fun, cfg.mode)
-    evaluate, timing = make_evaluate(vg, traces, to_theta, stepped=stepped)
+    evaluate, timing = make_evaluate(vg, traces, to_theta, stepped=stepped, flatten=flat)
     kw = {"cfg": cfg, "unflatten": to_theta}
 
     if resume and checkpoint is not None and Path(checkpoint).exists():
@@ -100,7 +110,7 @@ def minimise(fun: Callable, x0, *, cfg: OptConfig | EsConfig | None = None, meth
         history, it = new_history(record), 0
         add_record(history, t.aux, f=t.f, g=t.g, step=0.0, trials=1, rejected=0, dt=t.seconds, x=x0, record=record)
         st = solver.init(x0, t.f, t.g, **kw)
-        log(progress_line(0, cfg.iterations, loss=t.f, rms=history["rms_mm"][-1], mx=history["max_mm"][-1],
+        log(progress_line(0, cfg.iterations, loss=t.f, rms=_shown(history, "rms_mm", t.aux), mx=_shown(history, "max_mm", t.aux),
                           dt=t.seconds, extra=" (start)"))
 
     def save(st, it):
@@ -138,7 +148,8 @@ def minimise(fun: Callable, x0, *, cfg: OptConfig | EsConfig | None = None, meth
         add_record(history, step.aux, f=new.f, g=new.g, step=float(np.max(np.abs(new.x - st.x))), trials=step.trials,
                    rejected=step.rejected, dt=time.perf_counter() - t_it, x=new.x, record=record)
         st, it = new, it + 1
-        log(progress_line(it, cfg.iterations, loss=st.f, rms=history["rms_mm"][-1], mx=history["max_mm"][-1],
+        log(progress_line(it, cfg.iterations, loss=st.f, rms=_shown(history, "rms_mm", step.aux),
+                          mx=_shown(history, "max_mm", step.aux),
                           dt=history["seconds"][-1],
                           extra=f"/it, {step.trials} eval" + (f", {step.rejected} rejected" if step.rejected else "")))
         stopped = converged(history, st.g, **stop)
@@ -150,6 +161,11 @@ def minimise(fun: Callable, x0, *, cfg: OptConfig | EsConfig | None = None, meth
     return Solution(theta=to_theta(st.x), best_theta=to_theta(best_x), best_loss=float(min(history["loss"])),
                     history=history, iterations=it, evaluations=timing["evals"], stopped=stopped,
                     compile_s=timing["compile_s"], traces=traces())
+
+
+def _shown(history, key, aux):
+    """The last iteration's tracking errors for the progress line, None for a loss without them."""
+    return history[key][-1] if key in aux else None
 
 
 def _search(fun, x0, *, cfg: EsConfig, compiled, to_theta, n: int) -> Solution:

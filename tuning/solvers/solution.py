@@ -56,13 +56,15 @@ class Step(NamedTuple):
     rejected: int  # trials rejected as non-finite or diverged
 
 
-def make_evaluate(vg: Callable, traces: Callable, unflatten: Callable, *, stepped: bool = False):
+def make_evaluate(vg: Callable, traces: Callable, unflatten: Callable, *, stepped: bool = False, flatten=None):
     """(evaluate, timing): ``evaluate(x, step) -> Trial`` of the flat point x (3n,) with the compiled
-    ``vg(θ[, step]) -> ((loss, aux), grad)`` (``tuning.grad.value_and_grad``), θ = unflatten(x);
+    ``vg(θ[, step]) -> ((loss, aux), grad)`` (``tuning.grad.value_and_grad``), θ = unflatten(x), the
+    gradient flattened by ``flatten`` (default ``tuning.params.flatten``, of gains);
     ``step`` (int) is passed as an int32 when ``stepped``. timing: {'compile_s': [s] of the first
     call, 'evals': calls so far}. Raises ``RuntimeError`` once ``traces()`` exceeds 1."""
     from tuning import params
 
+    flatten = params.flatten if flatten is None else flatten
     timing = {"compile_s": float("nan"), "evals": 0}
 
     def evaluate(x, step) -> Trial:
@@ -76,7 +78,7 @@ def make_evaluate(vg: Callable, traces: Callable, unflatten: Callable, *, steppe
         if traces() > 1:
             raise RuntimeError(f"value+grad was traced {traces()} times: something retraces per evaluation")
         ok = np.isfinite(loss) and not bool(aux["diverged"])
-        return Trial(loss, np.asarray(params.flatten(g), dtype=float), aux, ok, dt)
+        return Trial(loss, np.asarray(flatten(g), dtype=float), aux, ok, dt)
 
     return evaluate, timing
 
@@ -90,11 +92,12 @@ def new_history(record=()) -> dict:
 
 
 def add_record(history, aux, *, f, g, step, trials, rejected, dt, x, record=()):
-    """Append one accepted iteration: loss f, aux (rms_mm, max_mm (3,) [mm], diverged), gradient
-    g (3n,), step ‖Δx‖∞, trials and rejected trials, dt [s], x (3n,), the ``record``-ed aux scalars."""
+    """Append one accepted iteration: loss f, aux (rms_mm, max_mm (3,) [mm], diverged; a loss
+    without tracking errors: NaN there), gradient g (3n,), step ‖Δx‖∞, trials and rejected trials,
+    dt [s], x (3n,), the ``record``-ed aux scalars."""
     history["loss"].append(float(f))
-    history["rms_mm"].append(np.asarray(aux["rms_mm"]).tolist())
-    history["max_mm"].append(np.asarray(aux["max_mm"]).tolist())
+    history["rms_mm"].append(np.asarray(aux.get("rms_mm", [np.nan] * 3)).tolist())
+    history["max_mm"].append(np.asarray(aux.get("max_mm", [np.nan] * 3)).tolist())
     history["diverged"].append(bool(aux["diverged"]))
     history["grad_norm"].append(float(np.max(np.abs(g))))
     history["step"].append(float(step))
@@ -120,9 +123,12 @@ def converged(history, g, *, gtol: float, ftol: float, patience: int) -> Stopped
 
 
 def progress_line(it, total, *, loss, rms, mx, dt, width=20, extra=""):
-    """``[####....] it/total loss …  rms x/y/z … mm  max … mm  dt s`` (rms, mx: (3,) [mm]; dt [s])."""
+    """``[####....] it/total loss …  rms x/y/z … mm  max … mm  dt s`` (rms, mx: (3,) [mm], or None
+    for a loss without tracking errors: left out; dt [s])."""
     done = int(width * it / max(total, 1))
     bar = "#" * done + "." * (width - done)
+    if rms is None or mx is None:
+        return f"[{bar}] {it:4d}/{total} loss {loss:.6g}  {dt:.2f} s{extra}"
     r = "/".join(f"{x:.4f}" for x in rms)
     m = "/".join(f"{x:.4f}" for x in mx)
     return f"[{bar}] {it:4d}/{total} loss {loss:.6g}  rms x/y/z {r} mm  max {m} mm  {dt:.2f} s{extra}"
