@@ -110,11 +110,36 @@ def test_two_hidden_plants_end_to_end(tmp_path, capsys, monkeypatch):
     assert f"beats tuned on nominal (RMS 3-D) on {beats} of 2 plants" in captured.out
 
 
+def _fake_stages(monkeypatch, make_tuner, on_evaluate=lambda seen: None) -> list:
+    """The study's costly stages faked: ``make_tuner``, no logged run, an identification of the
+    payload alone (200 of 250 kg), the identified model the nominal one, and an evaluation giving
+    gain set i an RMS 3-D error of 1 + i mm (``on_evaluate(seen)`` first, e.g. a Ctrl-C). Returns
+    the list of the gain sets evaluated, plant after plant."""
+    import tuning.identify as idf
+
+    row = {"name": "payload", "parameter": "payload", "joint": None, "nominal": 250.0, "estimate": 200.0,
+           "factor": 0.8, "ci95": [190.0, 210.0], "determined": True}
+    ident = types.SimpleNamespace(table=[row], skipped={}, fit={"windows": 1, "iterations": [1]}, sigma_q=[0.0] * 6)
+    seen = []
+
+    def evaluate_on(hidden, gain_sets, *a):
+        seen.append(gain_sets)
+        on_evaluate(seen)
+        e = lambda v: {"errors_mm": {"rms": dict.fromkeys("xyz", v), "max": dict.fromkeys("xyz", 2 * v), "rms_3d": v}}  # noqa: E731
+        return {k: e(1.0 + i) for i, k in enumerate(gain_sets)}
+
+    monkeypatch.setattr(cl, "make_tuner", make_tuner)
+    monkeypatch.setattr(cl, "logged_run", lambda *a, **k: None)
+    monkeypatch.setattr(cl, "evaluate_on", evaluate_on)
+    monkeypatch.setattr(idf, "identify", lambda *a, **k: ident)
+    monkeypatch.setattr(idf, "identified_model", lambda model, res: model)
+    return seen
+
+
 def test_ctrl_c_keeps_the_plants_done(tmp_path, capsys, monkeypatch):
     """The study's loop with its costly stages faked (tuning, logged run, identification,
     evaluation): a Ctrl-C in plant 1's evaluation leaves results.json with plant 0 (and its
     medians), says what was kept, exit 130; the nominal gains were tuned once."""
-    import tuning.identify as idf
 
     (tmp_path / "c.toml").write_text(SHORT)
     out, tuned = tmp_path / "o", []
@@ -126,23 +151,11 @@ def test_ctrl_c_keeps_the_plants_done(tmp_path, capsys, monkeypatch):
             return g, types.SimpleNamespace(stopped="iterations", iterations=1, evaluations=2, compile_s=0.0, traces=1)
         return tune, {"horizon": "windows"}
 
-    row = {"name": "payload", "parameter": "payload", "joint": None, "nominal": 250.0, "estimate": 200.0,
-           "factor": 0.8, "ci95": [190.0, 210.0], "determined": True}
-    ident = types.SimpleNamespace(table=[row], skipped={}, fit={"windows": 1, "iterations": [1]}, sigma_q=[0.0] * 6)
-    seen = []
-
-    def evaluate_on(hidden, gain_sets, *a):
-        seen.append(gain_sets)
+    def ctrl_c(seen):
         if len(seen) == 2:
             os.kill(os.getpid(), signal.SIGINT)  # inside the study's abortable evaluation: dropped at once
-        e = lambda v: {"errors_mm": {"rms": dict.fromkeys("xyz", v), "max": dict.fromkeys("xyz", 2 * v), "rms_3d": v}}  # noqa: E731
-        return {k: e(1.0 + i) for i, k in enumerate(gain_sets)}
 
-    monkeypatch.setattr(cl, "make_tuner", make_tuner)
-    monkeypatch.setattr(cl, "logged_run", lambda *a, **k: None)
-    monkeypatch.setattr(cl, "evaluate_on", evaluate_on)
-    monkeypatch.setattr(idf, "identify", lambda *a, **k: ident)
-    monkeypatch.setattr(idf, "identified_model", lambda model, res: model)
+    seen = _fake_stages(monkeypatch, make_tuner, ctrl_c)
     rc = session.run_study("close_loop", ["--config", str(tmp_path / "c.toml"), "--plants", "3", "--experiment", "task",
                                       "--guard-draws", "0", "--out", str(out)])
     jax.config.update("jax_enable_x64", True)
@@ -177,7 +190,6 @@ def test_first_and_nominal_gains_share_a_study(tmp_path, capsys, monkeypatch):
     plants 1 and 2); --nominal-gains: that file's gains are the 'tuned on nominal' set on every
     plant, and the study tunes nothing on the nominal plant; --retune-from nominal: each retune
     starts from them. Costly stages faked as above."""
-    import tuning.identify as idf
     from experiments.runtime import build, config, gains_io
 
     (tmp_path / "c.toml").write_text(SHORT)
@@ -185,7 +197,7 @@ def test_first_and_nominal_gains_share_a_study(tmp_path, capsys, monkeypatch):
     run = build.build(cfg)
     g_file = type(run.gains)(*(x * 1.25 for x in run.gains))
     gains_io.save_gains(tmp_path / "g.json", g_file, run.rcfg.L, joint_names=run.model.body.joint_names)
-    out, tuned, seen = tmp_path / "o", [], []
+    out, tuned = tmp_path / "o", []
 
     def make_tuner(model0, ref, rcfg, gains0, *a):
         def tune(model, log=None):
@@ -193,20 +205,7 @@ def test_first_and_nominal_gains_share_a_study(tmp_path, capsys, monkeypatch):
             return gains0, types.SimpleNamespace(stopped="iterations", iterations=1, evaluations=2, compile_s=0.0, traces=1)
         return tune, {"horizon": "windows"}
 
-    row = {"name": "payload", "parameter": "payload", "joint": None, "nominal": 250.0, "estimate": 200.0,
-           "factor": 0.8, "ci95": [190.0, 210.0], "determined": True}
-    ident = types.SimpleNamespace(table=[row], skipped={}, fit={"windows": 1, "iterations": [1]}, sigma_q=[0.0] * 6)
-
-    def evaluate_on(hidden, gain_sets, *a):
-        seen.append(gain_sets)
-        e = lambda v: {"errors_mm": {"rms": dict.fromkeys("xyz", v), "max": dict.fromkeys("xyz", 2 * v), "rms_3d": v}}  # noqa: E731
-        return {k: e(1.0 + i) for i, k in enumerate(gain_sets)}
-
-    monkeypatch.setattr(cl, "make_tuner", make_tuner)
-    monkeypatch.setattr(cl, "logged_run", lambda *a, **k: None)
-    monkeypatch.setattr(cl, "evaluate_on", evaluate_on)
-    monkeypatch.setattr(idf, "identify", lambda *a, **k: ident)
-    monkeypatch.setattr(idf, "identified_model", lambda model, res: model)
+    seen = _fake_stages(monkeypatch, make_tuner)
     rc = session.run_study("close_loop", ["--config", str(tmp_path / "c.toml"), "--plants", "3", "--first", "1",
                                           "--nominal-gains", str(tmp_path / "g.json"), "--retune-from", "nominal",
                                           "--experiment", "task",
