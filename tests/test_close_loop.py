@@ -229,3 +229,46 @@ def test_first_and_nominal_gains_share_a_study(tmp_path, capsys, monkeypatch):
                                               str(tmp_path / "o2"), *extra])
         err = capsys.readouterr().err
         assert rc == errors.EXIT_USAGE and said in err and "Traceback" not in err, err
+
+
+def test_merge_of_shares_is_the_whole_study(tmp_path, capsys, monkeypatch):
+    """--merge of two shares (plants 0, and 1..2 with --first 1) gives the whole study's plants,
+    medians, wins and coverage (a run of all three: the same, the stages faked as above and
+    deterministic); shares of two commits, overlapping shares, a missing share: one line, exit 2."""
+    prov = {"commit": "a" * 40, "dirty": False, "command": "x", "date": "d", "cpu": "c", "cores": 2}
+    monkeypatch.setattr(files, "provenance", lambda: dict(prov))
+
+    def make_tuner(model0, ref, rcfg, gains0, *a):
+        def tune(model, log=None):
+            return gains0, types.SimpleNamespace(stopped="iterations", iterations=1, evaluations=2, compile_s=0.0, traces=1)
+        return tune, {"horizon": "windows"}
+
+    _fake_stages(monkeypatch, make_tuner)
+    (tmp_path / "c.toml").write_text(SHORT)
+    base = ["--config", str(tmp_path / "c.toml"), "--experiment", "task", "--guard-draws", "0", "--no-figure"]
+
+    def study(out, *extra):
+        rc = session.run_study("close_loop", [*base, "--out", str(tmp_path / out), *extra])
+        jax.config.update("jax_enable_x64", True)
+        return rc, capsys.readouterr()
+
+    assert study("s1", "--plants", "1")[0] == 0
+    assert study("s2", "--plants", "3", "--first", "1")[0] == 0
+    assert study("all", "--plants", "3")[0] == 0
+    rc, cap = study("m", "--merge", str(tmp_path / "s1"), str(tmp_path / "s2"))
+    assert rc == 0, cap.err
+    m = json.loads((tmp_path / "m" / "results.json").read_text())
+    whole = json.loads((tmp_path / "all" / "results.json").read_text())
+    assert [p["index"] for p in m["per_plant"]] == [0, 1, 2] and m["plants"] == m["plants_done"] == 3
+    for key in ("medians", "wins", "identified_beats_nominal", "coverage"):
+        assert m[key] == whole[key], key
+    assert [p["factors"] for p in m["per_plant"]] == [p["factors"] for p in whole["per_plant"]]
+    assert m["provenance"]["commit"] == prov["commit"] and len(m["shares"]) == 2
+    # not one study: another commit; overlapping shares; a share that is not there
+    prov["commit"] = "b" * 40
+    assert study("s3", "--plants", "3", "--first", "2")[0] == 0
+    for dirs, said in (([tmp_path / "s1", tmp_path / "s3"], "one clean commit"),
+                       ([tmp_path / "s2", tmp_path / "all"], "overlap"),
+                       ([tmp_path / "s1", tmp_path / "nothing"], "not a readable results.json")):
+        rc, cap = study("m2", "--merge", *map(str, dirs))
+        assert rc == errors.EXIT_USAGE and said in cap.err and "Traceback" not in cap.err, cap.err

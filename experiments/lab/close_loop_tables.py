@@ -129,3 +129,50 @@ def tally(doc: dict) -> None:
     doc["wins"] = {k: sum(p["winner"] == k for p in per) for k in doc["medians"]}
     doc["identified_beats_nominal"] = sum(p["identified_beats_nominal"] for p in per)
     doc["coverage"] = coverage_table(per)
+
+
+# what the shares of one study must agree on to be one study (the code, its seed and settings)
+SAME = ("seed", "plant", "uncertainty", "log", "identification", "evaluation_horizon_s", "tuning", "config")
+
+
+def merge(docs: list) -> dict:
+    """One study's results.json from the results.json of its shares (``--first``: plants of one
+    seed split between processes or machines): the plants of all, by index, their medians, wins
+    and coverage (``tally``), the shares' wall times (``wall_s.total``: their sum, the compute
+    spent), and the provenance of the shares, which must be one clean commit. ValueError when the
+    shares are not of one study (a setting in ``SAME``, the gains tuned on nominal, the commit),
+    overlap, or one was interrupted."""
+    from experiments.runtime.provenance import PROVENANCE_KEY
+
+    if not docs:
+        raise ValueError("no shares to merge")
+    first = docs[0]
+    for i, d in enumerate(docs):
+        for key in SAME + ("tuned_on_nominal",):
+            if key == "tuned_on_nominal":
+                a, b = (x.get(key, {}).get("gains") for x in (first, d))
+            else:
+                a, b = first.get(key), d.get(key)
+            if a != b:
+                raise ValueError(f"share {i + 1}: its {key!r} differs from share 1's: not one study")
+        if d.get("interrupted"):
+            raise ValueError(f"share {i + 1} was interrupted ({d['interrupted']}): run it again to complete it")
+        prov = d.get(PROVENANCE_KEY) or {}
+        if not prov.get("commit") or prov.get("dirty") or prov.get("commit") != (first.get(PROVENANCE_KEY) or {}).get("commit"):
+            raise ValueError(f"share {i + 1}: commit {prov.get('commit')} (uncommitted changes: {prov.get('dirty')}), "
+                             "share 1's " f"{(first.get(PROVENANCE_KEY) or {}).get('commit')}: the shares must run one clean commit")
+    per = sorted((p for d in docs for p in d["per_plant"]), key=lambda p: p["index"])
+    idx = [p["index"] for p in per]
+    if len(set(idx)) != len(idx):
+        raise ValueError(f"the shares overlap: plant(s) {sorted({i for i in idx if idx.count(i) > 1})} in more than one")
+    out = {k: first[k] for k in SAME + ("tuned_on_nominal",) if k in first}
+    out |= {"plants": len(per), "plants_done": len(per), "first": min(idx), "per_plant": per, "interrupted": None,
+            "shares": [{"first": d.get("first", 0), "plants": d["plants"], "provenance": d.get(PROVENANCE_KEY)}
+                       for d in docs],
+            "wall_s": {"shares": [d.get("wall_s", {}).get("total") for d in docs],
+                       "total": sum(d.get("wall_s", {}).get("total") or 0.0 for d in docs)}}
+    tally(out)
+    prov = dict(first[PROVENANCE_KEY])
+    prov["command"] = " + ".join(str((d.get(PROVENANCE_KEY) or {}).get("command")) for d in docs)
+    out[PROVENANCE_KEY] = prov
+    return out

@@ -6,6 +6,7 @@
                                      [--ident-iterations N] [--experiment excite|task]
                                      [--guard-draws N] [--calibration K] [--profile] [--coverage-only]
                                      [--out DIR] [--oracle] [--no-figure]
+    python -m experiments.studies.close_loop --merge DIR [DIR ...] [--out DIR]
 
 1. Hidden plants: --plants draws (default 16) of the Monte Carlo sampler (tuning.plants.parse_spec
    / sample_models over the config's [montecarlo] table) from a seed of their own (--seed,
@@ -345,9 +346,15 @@ def main(argv=None) -> int:
                          "defaults, or the gains tuned on nominal (a user's gains before the identification)")
     ap.add_argument("--oracle", action="store_true", help="also tune on each hidden plant itself")
     ap.add_argument("--no-figure", action="store_true", help="no close_loop.png")
+    ap.add_argument("--merge", nargs="+", default=None, metavar="DIR",
+                    help="run nothing: merge the results.json of a study's shares (--first, one clean commit) into "
+                         "--out's results.json, and print its tables")
     args = ap.parse_args(argv)
     from experiments.runtime.session import started, study_prog
 
+    if args.merge:
+        with started(study_prog("close_loop"), args, config=False) as (_, out):
+            return _merge(args.merge, out)
     errors.int_flag("--plants", args.plants, least=1, most=MAX_PLANTS)
     errors.int_flag("--first", args.first, least=0, most=args.plants - 1)
     errors.int_flag("--seed", args.seed)
@@ -363,6 +370,32 @@ def main(argv=None) -> int:
         errors.horizon_flag("--horizon", args.horizon, cfg["controller"]["L"])
         errors.horizon_flag("--log-horizon", args.log_horizon, cfg["controller"]["L"])
         return _run(args, cfg, out)
+
+
+def _merge(dirs: list, out: Path) -> int:
+    """--merge: the shares' DIR/results.json into one (``close_loop_tables.merge``), written to
+    out/results.json; its tables printed. A missing or unreadable share, or shares that are not one
+    study: one line, exit 2."""
+    import json
+
+    from experiments.lab.close_loop_tables import merge
+
+    docs = []
+    for d in dirs:
+        path = Path(d) / "results.json"
+        try:
+            docs.append(json.loads(path.read_text(encoding="utf-8")))
+        except (OSError, ValueError) as err:
+            raise errors.UserError(f"--merge: {path}: not a readable results.json ({err})") from None
+    try:
+        doc = merge(docs)
+    except (ValueError, KeyError, TypeError) as err:
+        raise errors.UserError(f"--merge: {err}") from None
+    files.write_json(out / "results.json", doc, indent=1)
+    print(summary_text(doc["per_plant"], doc["medians"]))
+    print(coverage_text(doc["coverage"]))
+    print(f"wrote {out / 'results.json'}: {doc['plants']} plants of seed {doc['seed']} from {len(docs)} shares")
+    return 0
 
 
 def _run(args, cfg, out: Path) -> int:
