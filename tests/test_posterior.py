@@ -123,3 +123,23 @@ def test_guard_keeps_the_start_gains_unless_stable_and_better():
     assert ok and "worst" in why
     ok, why = posterior.guard({"stable": True}, {"b": summ(1.0, cycles=1), "a": summ(0.5, cycles=2)}, "b", "a")
     assert not ok and "limit cycle" in why
+
+
+def test_identify_config_carries_the_montecarlo_prior(tmp_path):
+    """identify's DIR/config.toml reads back as a config whose [montecarlo] params are those of
+    the config identify ran with (the prior tune draws the undetermined parameters from), and
+    its [arm] params is DIR/identified.toml; a config without its own prior adds none."""
+    from experiments.commands.identify import identified_config
+    from experiments.runtime import config
+    from experiments.runtime.toml_writer import write_toml
+
+    prior = {"hysteresis": {"dist": "uniform", "low": 0.5, "high": 3.0, "per_joint": True}}
+    (tmp_path / "run.toml").write_text('[montecarlo.params]\nhysteresis = {dist = "uniform", low = 0.5, high = 3.0, '
+                                       'per_joint = true}\n')
+    cfg = config.load(str(tmp_path / "run.toml"))
+    write_toml(tmp_path / "config.toml", identified_config(cfg, tmp_path, 123.0))
+    back = config.load(str(tmp_path / "config.toml"))
+    assert back["montecarlo"]["params"] == cfg["montecarlo"]["params"]
+    assert back["montecarlo"]["params"]["hysteresis"]["high"] == prior["hysteresis"]["high"]
+    assert back["arm"]["params"] == str((tmp_path / "identified.toml").resolve()) and back["arm"]["payload"] == 123.0
+    assert "montecarlo" not in identified_config(config.load(), tmp_path, 1.0)

@@ -18,7 +18,8 @@ goes; a long log is fitted on ``--max-windows`` N evenly spaced windows (default
 
 Writes DIR/identified.toml (the actuator table of the arm with the estimates, same format as
 hydrojax/arms/hydraulic_arm.toml), DIR/config.toml (an [arm] and [plant] section that uses it,
-payload included; ``hydrojax tune --config DIR/config.toml`` tunes over the posterior),
+payload included, and the config's [montecarlo] params when it set them: the prior of what the
+log did not determine; ``hydrojax tune --config DIR/config.toml`` tunes over the posterior),
 DIR/results.json (per parameter: nominal, estimate, 95 % interval robust to correlated
 residuals, determined or not; the fit residuals before and after, σ estimated against the
 sensor noise, the whiteness test, the sloppy pairs), DIR/posterior.json (the log-factors'
@@ -63,6 +64,17 @@ def model_error_text(fit: dict, joint_names) -> str:
                      + (f"within a factor {q['undetermined_direction_ci95_factor']:.3g}"
                         if q["undetermined_direction_ci95_factor"] < 1e3 else "undetermined"))
     return "\n".join(lines)
+
+
+def identified_config(cfg: dict, out, payload: float) -> dict:
+    """DIR/config.toml's tables: the identified arm (DIR/identified.toml, the payload estimated),
+    the [plant] replayed and, when the config set one, its [montecarlo] params: the prior that
+    ``hydrojax tune`` draws the parameters the log did not determine from (``tuning.posterior``)."""
+    tables = {"arm": {"urdf": cfg["arm"]["urdf"], "params": str((out / "identified.toml").resolve()), "payload": payload},
+              "plant": cfg["plant"]}
+    if cfg["montecarlo"]["params"]:
+        tables["montecarlo"] = {"params": cfg["montecarlo"]["params"]}
+    return tables
 
 
 def main(argv=None) -> int:
@@ -181,9 +193,8 @@ def _run(args, cfg, out: Path) -> int:
     written = [write_toml(out / "identified.toml", tables,
                           f"# hydrojax identify: {params_path} with the estimates from {', '.join(args.log)}\n"
                           "# (results.json: intervals; parameters marked undetermined there keep near-nominal values)")]
-    written.append(write_toml(out / "config.toml", {
-        "arm": {"urdf": cfg["arm"]["urdf"], "params": str((out / "identified.toml").resolve()), "payload": payload},
-        "plant": cfg["plant"]}, "# hydrojax identify: the identified arm; merge into a run's config or use as --config"))
+    written.append(write_toml(out / "config.toml", identified_config(cfg, out, payload),
+                              "# hydrojax identify: the identified arm; merge into a run's config or use as --config"))
     results = {
         "parameters": res.table,
         "not_identified": res.skipped,
