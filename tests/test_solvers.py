@@ -180,3 +180,31 @@ def test_identify_lbfgs_fit_crosses_a_far_quadratic_and_says_why_it_stopped():
 
     z3, costs3, _ = lbfgs_fit((vg_wall, lambda: 1), jnp.zeros(12), 20)
     assert np.max(np.abs(np.asarray(z3))) <= 10.0 and np.all(np.isfinite(costs3))
+
+
+def test_minimise_runs_levenberg_marquardt_on_a_least_squares_problem():
+    """``minimise`` with an ``LMConfig`` (identify's path): on the Rosenbrock residuals it reaches
+    the minimum (1, 1), the cost falling at every iteration; the problem's ``predicted`` below
+    its ``threshold`` stops it as converged (GTOL) before any step; a threshold no drop reaches
+    stalls it after ``patience`` iterations (FTOL); the cap gives ITERATIONS; ``refine`` sees
+    each accepted step's drop."""
+    from tuning.solvers import LMConfig, minimise
+
+    cost, linearise, solve = lm.dense(lambda x: jnp.stack([10.0 * (x[1] - x[0] ** 2), 1.0 - x[0]]))
+    x0 = jnp.asarray([-1.2, 1.0])
+    sol = minimise(None, x0, cfg=LMConfig(iterations=200), problem=lm.Problem(cost, linearise, solve), progress=False)
+    np.testing.assert_allclose(np.asarray(sol.theta), [1.0, 1.0], atol=1e-8)
+    assert all(b < a for a, b in zip(sol.history["loss"], sol.history["loss"][1:]))
+    assert sol.stopped in (Stopped.NO_DESCENT, Stopped.ITERATIONS) or sol.best_loss < 1e-20
+    pb = lm.Problem(cost, linearise, solve, threshold=lambda x: 1.0, predicted=lambda lin, x: 0.5)
+    sol = minimise(None, x0, cfg=LMConfig(iterations=50), problem=pb, progress=False)
+    assert sol.stopped == Stopped.GTOL and sol.iterations == 0
+    drops = []
+    pb = lm.Problem(cost, linearise, solve, threshold=lambda x: 1e30,
+                    refine=lambda st, lin, drop: drops.append(drop) or st)
+    sol = minimise(None, x0, cfg=LMConfig(iterations=50, patience=2), problem=pb, progress=False)
+    assert sol.stopped == Stopped.FTOL and sol.iterations == 2 and len(drops) == 2 and all(d > 0 for d in drops)
+    sol = minimise(None, x0, cfg=LMConfig(iterations=1), problem=lm.Problem(cost, linearise, solve), progress=False)
+    assert sol.stopped == Stopped.ITERATIONS and sol.iterations == 1
+    with pytest.raises(ValueError, match="least-squares problem"):
+        minimise(None, x0, cfg=LMConfig())

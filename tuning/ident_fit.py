@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import functools
 import math
-import time
 from typing import NamedTuple
 
 import jax
@@ -217,47 +216,35 @@ def _with_diagonal(cov, var):
 def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: int, prior_w: float = 0.0,
                          progress=None, tau_of=None, grad_jit=None, chord: int = 0):
     """Levenberg-Marquardt on ½ rᵀr + ½ prior_w |phi|² over (θ, D) with the block normal
-    equations: the project's Levenberg-Marquardt pair (``tuning.solvers.lm``: damping ×10 per
-    rejected step, ÷10 after an accepted one) over the point (phi, D), its linearisation the
-    window blocks, its step ``lm_step``; θ = clamp(phi) (the step is taken in phi, where the
-    clamp's slope is ≈ 1). progress(line) after each iteration. tau_of(r) -> the correlation time
-    [samples] of the whitened residuals r (B, W·n·c) at the accepted point (None: 1, white); it and
-    the residual variance scale the convergence test (below). grad_jit(θ, D, sq, sp) -> (g (B, p),
-    h (B, k), rr): the gradients per window (``_grad_chunk``), for up to ``chord`` chord steps
-    after each accepted step (0: plain Levenberg-Marquardt). Returns (phi, D, costs after each
-    Jacobian iteration, ``tuning.solvers.Stopped``): GTOL the Gauss-Newton step predicts a
-    decrease below the threshold (converged), FTOL three iterations in a row lowered the cost by
-    less than it (stalled), NO_DESCENT no damped step lowered the cost (or by less than the
-    arithmetic resolves), ITERATIONS the cap."""
-    from tuning.solvers import Stopped, lm
+    equations, run by the one driver (``tuning.solvers.minimise`` with an ``LMConfig``: the
+    damping of ``tuning.solvers.lm``) on this least-squares problem: the point (phi, D), its
+    linearisation the window blocks, its step ``lm_step``; θ = clamp(phi) (the step is taken in
+    phi, where the clamp's slope is ≈ 1). progress(line) after each iteration. tau_of(r) -> the
+    correlation time [samples] of the whitened residuals r (B, W·n·c) at the point (None: 1,
+    white); it and the residual variance scale the convergence tests (``threshold`` below).
+    grad_jit(θ, D, sq, sp) -> (g (B, p), h (B, k), rr): the gradients per window
+    (``_grad_chunk``), for up to ``chord`` chord steps after each accepted step (0: plain
+    Levenberg-Marquardt). Returns (phi, D, costs after each Jacobian iteration,
+    ``tuning.solvers.Stopped``): GTOL the Gauss-Newton step predicts a decrease below the
+    threshold (converged), FTOL three iterations in a row lowered the cost by less than it
+    (stalled), NO_DESCENT no damped step lowered the cost (or by less than the arithmetic
+    resolves), ITERATIONS the cap."""
+    from tuning.solvers import LMConfig, minimise
+    from tuning.solvers.lm import Problem
 
-    t_start, t_first = time.perf_counter(), 0.0
-    last = {}  # the residuals of the last cost evaluated: lm.update returns on the first accepted one
+    seen = []  # (point, its residuals) of the last costs evaluated: the residuals of a state's point
 
-    def cost(x):
+    def residuals(x):
         ph, DD = x
         r = np.asarray(res_jit(clamp(ph), DD, sq, sp))
-        last["r"] = r
-        return 0.5 * (sum_squares(r) + prior_w * float(np.sum(np.asarray(ph) ** 2)))
+        seen[:] = (seen + [(x, r)])[-2:]
+        return r
 
-    def solve(bl, mu, x):
-        return lm_step(bl, mu, x[0], prior_w=prior_w)
+    def cost(x):
+        r = residuals(x)
+        return 0.5 * (sum_squares(r) + prior_w * float(np.sum(np.asarray(x[0]) ** 2)))
 
-    st = lm.init((phi, D), cost)
-    r = last["r"]
-    hist = [st.cost]
-    small = 0  # accepted iterations in a row whose decrease fell below the convergence threshold
-    stopped = Stopped.ITERATIONS
-    for _ in range(iterations):
-        # stalled: three iterations in a row lowered the cost by less than the convergence
-        # threshold (below). The replay is not smooth (dead zone, valve play, stiction): its
-        # Gauss-Newton model can predict a decrease that no step achieves, and the iterations
-        # would go on to the cap for nothing; tested before the next Jacobian pass is paid for
-        if small >= 3:
-            stopped = Stopped.FTOL
-            break
-        phi, D = st.x
-        bl = blk_jit(clamp(phi), D, sq, sp)
+    def threshold(x):
         # converged: the full Gauss-Newton step would lower the cost by less than 1e-3 of its
         # statistical scale. With white residuals at their own σ the cost is ½χ², and a decrease of
         # 1e-3 moves the estimates by far less than their standard deviations (Δχ² = 1 is one σ);
@@ -266,23 +253,20 @@ def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: in
         # information than χ² counts (residuals correlated over τ samples; the robust variances are
         # up to τ times the Gauss-Newton ones): a predicted decrease below 1e-3·s²·τ. The decrease
         # predicted, not the one achieved: a step shortened by a large damping lowers the cost
-        # little where the fit is still far from its optimum
+        # little where the fit is still far from its optimum. Stalled: three iterations in a row
+        # lowered the cost by less than it (the replay is not smooth: dead zone, valve play,
+        # stiction; its Gauss-Newton model can predict a decrease that no step achieves)
+        r = next((r for y, r in seen if y is x), None)
+        r = residuals(x) if r is None else r
         tau = 1.0 if tau_of is None else max(float(tau_of(r)), 1.0)
-        scale = tau * float(np.mean(r**2))
-        if predicted_decrease(bl, phi, prior_w) < 1e-3 * scale:
-            stopped = Stopped.GTOL
-            break
-        c = st.cost
-        st, step = lm.update(st, cost=cost, linearise=lambda x, bl=bl: bl, solve=solve)
-        if not step.accepted:
-            stopped = Stopped.NO_DESCENT
-            break
-        r, drop = last["r"], step.drop
+        return 1e-3 * tau * float(np.mean(r**2))
+
+    def refine(st, bl, drop):
+        # chord steps: the gradient exact at the new point (reverse mode, a few replays' cost), the
+        # curvature of the blocks just formed, at the damping of the step accepted; kept while they
+        # lower the cost by at least a quarter of the step before (a window's Jacobian pass costs
+        # 0.29 s, its gradient 0.08 s)
         for _ in range(chord if grad_jit is not None else 0):
-            # chord steps: the gradient exact at the new point (reverse mode, a few replays' cost),
-            # the curvature of the blocks just formed, at the damping the next update starts from;
-            # kept while they lower the cost by at least a quarter of the step before (a window's
-            # Jacobian pass costs 0.29 s, its gradient 0.08 s)
             ph, DD = st.x
             g, h, _ = grad_jit(clamp(ph), DD, sq, sp)
             dth, dD = lm_step(bl._replace(g=np.asarray(g), h=np.asarray(h)), st.mu * 10.0, ph, prior_w=prior_w)
@@ -290,26 +274,18 @@ def _levenberg_marquardt(res_jit, blk_jit, clamp, phi, D, sq, sp, iterations: in
             c2 = cost(x2)
             if not (np.isfinite(c2) and c2 < st.cost):
                 break
-            d2, st, r = st.cost - c2, st._replace(x=x2, cost=c2), last["r"]
+            d2, st = st.cost - c2, st._replace(x=x2, cost=c2)
             if d2 < 0.25 * drop:
                 break
             drop = d2
-        hist.append(st.cost)
-        small = small + 1 if hist[-2] - st.cost < 1e-3 * scale else 0
-        if progress:
-            it1, now = len(hist) - 1, time.perf_counter()
-            if it1 == 1:  # the first iteration compiles the normal equations' program: timed apart
-                t_first = now - t_start
-                progress(f"iteration 1/{iterations}, cost {st.cost:.6g}, {t_first:.2f} s (compilation included)")
-            else:
-                per = (now - t_start - t_first) / (it1 - 1)
-                progress(f"iteration {it1}/{iterations}, cost {st.cost:.6g}, {per:.2f} s/iteration, at most about "
-                         f"{t_first + per * (iterations - 1):.0f} s for the fit ({per * (iterations - it1):.0f} s left)")
-        if step.drop / max(c, 1e-300) < 1e-12:  # the damped step's decrease is below the arithmetic's resolution
-            stopped = Stopped.NO_DESCENT
-            break
-    phi, D = st.x
-    return phi, D, hist, stopped
+        return st
+
+    pb = Problem(cost=cost, linearise=lambda x: blk_jit(clamp(x[0]), x[1], sq, sp),
+                 solve=lambda bl, mu, x: lm_step(bl, mu, x[0], prior_w=prior_w), threshold=threshold, predicted=lambda bl, x: predicted_decrease(bl, x[0], prior_w),
+                 refine=refine)
+    sol = minimise(None, (phi, D), cfg=LMConfig(iterations=iterations), problem=pb, progress=progress or False)
+    phi, D = sol.theta
+    return phi, D, sol.history["loss"], sol.stopped
 
 
 def sum_squares(r) -> float:

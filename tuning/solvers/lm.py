@@ -33,6 +33,22 @@ class State(NamedTuple):
     mu: float  # the damping the next update starts from
 
 
+class Problem(NamedTuple):
+    """A least-squares problem for ``tuning.solvers.minimise`` with an ``LMConfig``: ``cost``,
+    ``linearise`` and ``solve`` as the module doc says; ``threshold(x) -> float``: a cost decrease
+    below it is negligible at x (default 0: none is); ``predicted(lin, x) -> float``: the decrease
+    the undamped step predicts (the fit has converged, GTOL, when it is below the threshold;
+    default: never tested); ``refine(state, lin, drop) -> state``: more steps after an accepted one
+    that lowered the cost by ``drop`` (e.g. chord steps), default none."""
+
+    cost: Callable
+    linearise: Callable
+    solve: Callable
+    threshold: Callable | None = None
+    predicted: Callable | None = None
+    refine: Callable | None = None
+
+
 class LMStep(NamedTuple):
     accepted: bool  # a damped step decreased the cost
     tries: int  # steps solved (and costs evaluated)
@@ -82,4 +98,4 @@ def dense(residual: Callable):
     return cost, linearise, solve
 
 
-__all__ = ["State", "LMStep", "init", "update", "dense"]
+__all__ = ["State", "Problem", "LMStep", "init", "update", "dense"]

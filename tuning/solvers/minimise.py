@@ -1,8 +1,10 @@
 """The one optimisation driver: ``minimise(fun, x0, *, cfg, ...) -> Solution``.
 
 It runs a solver's optax-style pair (``init``/``update``: ``tuning.solvers.lbfgs``,
-``tuning.solvers.adam``; the searches of ``tuning.solvers.es`` with an ``EsConfig``) over the
-unconstrained gain parameters θ (``tuning.params``), and owns what they share: the one
+``tuning.solvers.adam``; the searches of ``tuning.solvers.es`` with an ``EsConfig``;
+Levenberg-Marquardt, ``tuning.solvers.lm``, with an ``LMConfig`` on a least-squares
+``lm.Problem``: identify's fits) over the unconstrained gain parameters θ (``tuning.params``) or
+any flat point, and owns what they share: the one
 ``evaluate`` of a trial (``solution.make_evaluate``), the history, the stopping tests, the
 checkpoints, Ctrl-C and the progress lines. The methods are compared side by side by
 ``python -m experiments.studies.compare_optimisers``.
@@ -38,18 +40,19 @@ import jax.numpy as jnp
 import numpy as np
 
 from tuning import grad, interrupt, params
-from tuning.solvers import adam, checkpoint as ckpt, es, lbfgs
-from tuning.solvers.options import EsConfig, OptConfig
+from tuning.solvers import adam, checkpoint as ckpt, es, lbfgs, lm
+from tuning.solvers.options import EsConfig, LMConfig, OptConfig
 from tuning.solvers.solution import (Solution, Stopped, add_record, converged, make_evaluate, new_history,
                                      progress_line)
 
 SOLVERS = {"lbfgs": lbfgs, "adam": adam}
 
 
-def minimise(fun: Callable, x0, *, cfg: OptConfig | EsConfig | None = None, method: str | None = None,
-             checkpoint=None, resume: bool = False, progress=None, meta: dict | None = None,
-             stop_after: int | None = None, compiled=None, time_budget: float | None = None,
-             stepped: bool = False, record=()) -> Solution:
+def minimise(fun: Callable | None, x0, *, cfg: OptConfig | EsConfig | LMConfig | None = None,
+             method: str | None = None, checkpoint=None, resume: bool = False, progress=None,
+             meta: dict | None = None, stop_after: int | None = None, compiled=None,
+             time_budget: float | None = None, stepped: bool = False, record=(),
+             problem: lm.Problem | None = None) -> Solution:
     """Minimise ``fun(θ) -> (loss, aux)`` (aux with rms_mm, max_mm (3,) [mm], diverged) from θ0 = x0
     (``Gains`` or ``GainsFF`` of (n,) each: θ is flattened to (3n,) or (4n,) for the solvers; or a
     flat point (d,) itself, whose aux may hold ``diverged`` alone, as identify's preconditioned
@@ -68,8 +71,15 @@ def minimise(fun: Callable, x0, *, cfg: OptConfig | EsConfig | None = None, meth
     trace for all), for a loss that changes each iteration, e.g. plants resampled from
     ``fold_in(key, step)``; needs method 'adam' (L-BFGS's curvature pairs and line search assume
     one function). record: names of scalar aux entries kept per iteration in the history too.
+    problem: with an ``LMConfig``, the least-squares ``tuning.solvers.lm.Problem`` that
+    Levenberg-Marquardt minimises from the point x0 (a pytree), ``fun`` unused (``_least_squares``).
     """
     cfg = OptConfig() if cfg is None else cfg
+    if isinstance(cfg, LMConfig):
+        if problem is None:
+            raise ValueError("Levenberg-Marquardt (an LMConfig) needs the least-squares problem")
+        log = (lambda s: print(s, file=sys.stderr, flush=True)) if progress is None else (progress or (lambda s: None))
+        return _least_squares(problem, x0, cfg=cfg, log=log)
     if method is not None:
         cfg = dataclasses.replace(cfg, method=method)
     log = (lambda s: print(s, file=sys.stderr, flush=True)) if progress is None else (progress or (lambda s: None))
@@ -161,6 +171,56 @@ def minimise(fun: Callable, x0, *, cfg: OptConfig | EsConfig | None = None, meth
     return Solution(theta=to_theta(st.x), best_theta=to_theta(best_x), best_loss=float(min(history["loss"])),
                     history=history, iterations=it, evaluations=timing["evals"], stopped=stopped,
                     compile_s=timing["compile_s"], traces=traces())
+
+
+def _least_squares(pb: lm.Problem, x0, *, cfg: LMConfig, log) -> Solution:
+    """Levenberg-Marquardt (``tuning.solvers.lm``) on ``pb`` from x0, one linearisation per
+    iteration. Per iteration: stalled (FTOL) once ``cfg.patience`` accepted iterations in a row
+    each lowered the cost by less than ``pb.threshold`` (tested before the next linearisation is
+    paid for); the linearisation; converged (GTOL) when the undamped step predicts a decrease
+    below the threshold; the damped step (NO_DESCENT when none lowers the cost, or by less than
+    the arithmetic resolves: 1e-12 of it); ``pb.refine``; a progress line (the first iteration
+    timed apart: it compiles). ITERATIONS at the cap. Ctrl-C raises KeyboardInterrupt as it
+    comes (a fit is one step of its caller, which keeps or drops it whole). The history: the cost after each
+    iteration, the start's first, and the seconds of each."""
+    t_start, t_first = time.perf_counter(), 0.0
+    st = lm.init(x0, pb.cost, mu=cfg.mu)
+    hist = {"loss": [st.cost], "seconds": [0.0]}
+    evals, small, stopped = 1, 0, Stopped.ITERATIONS
+    for _ in range(cfg.iterations):
+        if small >= cfg.patience:
+            stopped = Stopped.FTOL
+            break
+        t_it = time.perf_counter()
+        lin = pb.linearise(st.x)
+        thr = 0.0 if pb.threshold is None else float(pb.threshold(st.x))
+        if pb.predicted is not None and pb.predicted(lin, st.x) < thr:
+            stopped = Stopped.GTOL
+            break
+        c = st.cost
+        st, step = lm.update(st, cost=pb.cost, linearise=lambda x, lin=lin: lin, solve=pb.solve, tries=cfg.tries)
+        evals += step.tries
+        if not step.accepted:
+            stopped = Stopped.NO_DESCENT
+            break
+        if pb.refine is not None:
+            st = pb.refine(st, lin, step.drop)
+        hist["loss"].append(st.cost)
+        hist["seconds"].append(time.perf_counter() - t_it)
+        small = small + 1 if hist["loss"][-2] - st.cost < thr else 0
+        it1, now = len(hist["loss"]) - 1, time.perf_counter()
+        if it1 == 1:
+            t_first = now - t_start
+            log(f"iteration 1/{cfg.iterations}, cost {st.cost:.6g}, {t_first:.2f} s (compilation included)")
+        else:
+            per = (now - t_start - t_first) / (it1 - 1)
+            log(f"iteration {it1}/{cfg.iterations}, cost {st.cost:.6g}, {per:.2f} s/iteration, at most about "
+                f"{t_first + per * (cfg.iterations - 1):.0f} s for the fit ({per * (cfg.iterations - it1):.0f} s left)")
+        if step.drop / max(c, 1e-300) < 1e-12:
+            stopped = Stopped.NO_DESCENT
+            break
+    return Solution(theta=st.x, best_theta=st.x, best_loss=st.cost, history=hist, iterations=len(hist["loss"]) - 1,
+                    evaluations=evals, stopped=stopped, compile_s=t_first, traces=0)
 
 
 def _shown(history, key, aux):

@@ -86,4 +86,24 @@ class EsConfig:
             raise ValueError(f"shrink must be in (0, 1], got {self.shrink!r}")
 
 
-__all__ = ["OptConfig", "EsConfig", "METHODS", "MODES", "SEARCHES"]
+@dataclasses.dataclass(frozen=True)
+class LMConfig:
+    """Levenberg-Marquardt under ``minimise`` (``tuning.solvers.lm``): iterations: cap on
+    linearisations (accepted steps); patience: accepted iterations in a row that each lowered the
+    cost by less than the problem's threshold, after which the fit has stalled (FTOL); mu: the
+    first damping; tries: damped steps solved per iteration before it reports no descent."""
+
+    iterations: int = 40
+    patience: int = 3
+    mu: float = 1e-3
+    tries: int = 12
+
+    def __post_init__(self):
+        for name, least in (("iterations", 0), ("patience", 1), ("tries", 1)):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= least):
+                raise ValueError(f"{name} must be an integer >= {least}, got {getattr(self, name)!r}")
+        if not self.mu >= 0:
+            raise ValueError(f"mu must be >= 0, got {self.mu!r}")
+
+
+__all__ = ["OptConfig", "EsConfig", "LMConfig", "METHODS", "MODES", "SEARCHES"]
