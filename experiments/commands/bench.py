@@ -211,9 +211,10 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=None, help="timed repeats per measurement (best reported)")
     args = ap.parse_args(argv)
     errors.positive_int("--repeat", args.repeat, most=1000)
-    from experiments.runtime.session import started
+    from experiments.runtime.session import prepare
 
-    with started("bench", args, config=False) as (_, out):
+    with prepare("bench", args, build_run=False, config=False) as p:
+        out = p.out  # the children build their own runs
         return _run(args, out)
 
 

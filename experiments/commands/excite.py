@@ -56,9 +56,10 @@ def main(argv=None) -> int:
     errors.number_flag("--speed-fraction", args.speed_fraction, above=0.0, most=0.8)
     errors.number_flag("--pressure-noise", args.pressure_noise, above=0.0)
     errors.int_flag("--window", args.window, least=2)
-    from experiments.runtime.session import started
+    from experiments.runtime.session import prepare
 
-    with started("excite", args) as (cfg, out):
+    with prepare("excite", args, build_run=False) as p:  # the experiment is its own task: no run of the config's
+        cfg, out = p.cfg, p.out
         return _run(args, cfg, out)
 
 

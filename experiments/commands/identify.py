@@ -102,9 +102,10 @@ def main(argv=None) -> int:
                          "on synthetic hidden plants, tuning/identify.py CALIBRATION; 1: uncalibrated)")
     args = ap.parse_args(argv)
 
-    from experiments.runtime.session import started
+    from experiments.runtime.session import prepare
 
-    with started("identify", args) as (cfg, out):
+    with prepare("identify", args, build_run=False) as p:  # the logs are the runs: no task to build
+        cfg, out = p.cfg, p.out
         return _run(args, cfg, out)
 
 

@@ -57,11 +57,12 @@ def main(argv=None) -> int:
     errors.positive_int("--samples", args.samples, most=1_000_000)
     errors.int_flag("--seed", args.seed)
 
-    from experiments.runtime.session import started
+    from experiments.runtime.session import prepare
 
     # float64 (a command, not a library import); --payload through the check of the key it stands for
     over = {"arm": {"payload": args.payload}} if args.payload is not None else None
-    with started("validate", args, overrides=over, flags={"arm.payload": "--payload"}) as (_, out):
+    with prepare("validate", args, build_run=False, overrides=over, flags={"arm.payload": "--payload"}) as p:
+        out = p.out  # the arm against Pinocchio: no task to build
         return _run(args, out)
 
 

@@ -175,7 +175,7 @@ def prepare(command: str, args, *, cut: bool = True, inputs=None, build_run: boo
     from experiments.runtime import build, errors, gains_io
 
     with started(command, args, **started_kw) as (cfg, out):
-        horizon = getattr(args, "horizon", None) or 0.0
+        horizon = (getattr(args, "horizon", None) or 0.0) if cfg is not None else 0.0
         if horizon:
             errors.horizon_flag("--horizon", horizon, cfg["controller"]["L"])
         model, gains = None, None
@@ -183,7 +183,7 @@ def prepare(command: str, args, *, cut: bool = True, inputs=None, build_run: boo
             with errors.user_errors():
                 model = build.make_model(cfg)
             cfg, gains = inputs(cfg, out, model)
-        elif getattr(args, "gains", None):
+        elif cfg is not None and getattr(args, "gains", None):
             with errors.user_errors("--gains"):
                 model = build.make_model(cfg)
                 gains = gains_io.load_gains(args.gains, model.n, cfg["controller"]["L"],
