@@ -96,6 +96,7 @@ def test_two_hidden_plants_end_to_end(tmp_path, capsys, monkeypatch):
         assert p["winner"] == min(labels, key=lambda k: p["errors_mm"][k]["rms_3d"])
         assert p["identification"]["summary"]["unknowns"] == len(p["identification"]["parameters"]) > 0
         assert (out / f"hidden_run_{p['index']}.csv").exists() and (out / f"identified_{p['index']}.toml").exists()
+        assert json.loads((out / f"posterior_{p['index']}.json").read_text())["labels"]
     for k in labels:
         for stat, axis in cl.STATS:
             vals = [p["errors_mm"][k][stat] if axis is None else p["errors_mm"][k][stat][axis] for p in doc["per_plant"]]
@@ -119,7 +120,8 @@ def _fake_stages(monkeypatch, make_tuner, on_evaluate=lambda seen: None) -> list
 
     row = {"name": "payload", "parameter": "payload", "joint": None, "nominal": 250.0, "estimate": 200.0,
            "factor": 0.8, "ci95": [190.0, 210.0], "determined": True}
-    ident = types.SimpleNamespace(table=[row], skipped={}, fit={"windows": 1, "iterations": [1]}, sigma_q=[0.0] * 6)
+    ident = types.SimpleNamespace(table=[row], skipped={}, fit={"windows": 1, "iterations": [1]}, sigma_q=[0.0] * 6,
+                                  cov=None)
     seen = []
 
     def evaluate_on(hidden, gain_sets, *a):

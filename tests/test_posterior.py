@@ -65,6 +65,11 @@ def test_undetermined_draws_follow_the_prior_around_the_start_arm(tmp_path, arm)
     import jax
     ref = np.asarray(plants.sample_factors(spec, jax.random.PRNGKey(5), N, n=arm.n)["Cd_w"])[:, j]
     np.testing.assert_allclose(f, ref, rtol=1e-12)
+    # without a prior entry (no prior given): log-uniform from the start arm's value to the
+    # estimate, a factor 2 beyond each
+    g = np.log(np.asarray(free.hyd.Cd_w)[:, j] / float(np.asarray(ident.hyd.Cd_w)[j]))
+    lo, hi = min(-theta[3], 0.0) - math.log(2.0), max(-theta[3], 0.0) + math.log(2.0)
+    assert g.min() >= lo - 1e-12 and g.max() <= hi + 1e-12 and g.min() < lo + 0.05 and g.max() > hi - 0.05
     # determined parameters keep their posterior draws; F_c has no prior entry here: its own band
     for k, u in enumerate(res.unknowns):
         if k != 3:

@@ -12,7 +12,8 @@ posterior is its prior: given the config's [montecarlo] table (``prior``), its d
 table's draw for the parameter (``PRIOR``: the Monte Carlo name of each identified one) around
 the arm identify started from (the identified value over exp(θ)), not a band around an estimate
 the data did not pin (a dead band or hysteresis fitted to its bound, say); without a prior entry
-for it, δ is uniform in ±log(``UNDETERMINED``). These draws replace the [montecarlo] prior in the
+for it (viscous friction, say), log-uniform from the start arm's value to the estimate and a
+factor ``UNDETERMINED`` beyond each (±log ``UNDETERMINED`` around the estimate when θ is not known). These draws replace the [montecarlo] prior in the
 robust objective and in the held-out check; the parameters identify does not fit (volumes,
 encoder noise) stay at the identified arm's values.
 """
@@ -140,7 +141,11 @@ def draws(model, post: Posterior, N: int, seed: int, *, prior=None):
     lam, V = np.linalg.eigh(0.5 * (post.cov + post.cov.T))
     A = V * np.sqrt(np.clip(lam, 0.0, None))  # Cov = A Aᵀ (negative round-off clipped)
     delta = rng.standard_normal((N, p)) @ A.T
-    wide = rng.uniform(-math.log(UNDETERMINED), math.log(UNDETERMINED), (N, p))
+    # without a prior entry: log-uniform over the values the log could not decide between, from the
+    # start arm's to the estimate, a factor UNDETERMINED beyond each (an estimate the data did not
+    # pin may have run to its bound, a viscous friction at 20 times its nominal value, say)
+    th = np.zeros(p) if post.theta is None else np.asarray(post.theta, float)
+    wide = rng.uniform(np.minimum(-th, 0.0) - math.log(UNDETERMINED), np.maximum(-th, 0.0) + math.log(UNDETERMINED), (N, p))
     fac = np.exp(np.where(post.finite, delta, wide))
     from_prior = prior_factors(model, post, prior, N, seed)
     fac = np.where(~post.finite & np.all(np.isfinite(from_prior), axis=0), from_prior, fac)

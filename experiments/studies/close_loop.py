@@ -47,8 +47,9 @@
 
 Writes DIR/results.json after every plant ("plants_done" of "plants"; per plant the hidden
 factors, the identification table and its summary, the Table-1 errors of each gain set; the
-medians, the wins; wall times), per plant i DIR/hidden_run_<i>.csv (the logged run) and
-DIR/identified_<i>.toml, and at the end DIR/close_loop.png (each plant's RMS 3-D error of each
+medians, the wins; wall times), per plant i DIR/hidden_run_<i>.csv (the logged run),
+DIR/identified_<i>.toml and DIR/posterior_<i>.json (``tuning.posterior``: the guard's draws can be
+drawn again from it), and at the end DIR/close_loop.png (each plant's RMS 3-D error of each
 gain set). Ctrl-C drops the plant in flight: results.json keeps the plants finished, exit 130.
 
 Cost: compiling (the identification's programs, the two tuning losses' value+grad, the
@@ -428,7 +429,7 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
     from hydrojax.arm import DEFAULT_PARAMS, load_params
     from hydrojax.sensors import noise as plant_noise
     from tuning import identify as idf
-    from tuning import interrupt, plants
+    from tuning import interrupt, plants, posterior
 
     L, names = run.rcfg.L, run.model.body.joint_names
     gj = lambda g: gains_io.gains_to_json(g, L, names)  # noqa: E731
@@ -511,6 +512,8 @@ def _study(args, cfg, out, run, rcfg_h, hidden, factors, t_all) -> int:
         payload = next(r["estimate"] for r in res.table if r["parameter"] == "payload")
         write_toml(out / f"identified_{i}.toml", identified_tables(arm_params, res, payload),
                    f"# experiments.studies.close_loop: hidden plant {i}, identified")
+        if res.cov is not None:  # the identification's posterior, which the guard drew from
+            files.write_json(out / f"posterior_{i}.json", posterior.to_json(res), with_provenance=True)
 
         tuned = {}
         for label, model in [(IDENTIFIED, model_id)] + ([(ORACLE, hid)] if args.oracle else []):
