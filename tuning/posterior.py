@@ -97,7 +97,7 @@ def _paths(model, name):
     return _param_entry(name, model)[0]
 
 
-def prior_factors(model, post: Posterior, prior, N: int, seed: int) -> np.ndarray:
+def prior_factors(model, post: Posterior, prior, *, N: int, seed: int) -> np.ndarray:
     """(N, p) factors on the identified arm ``model`` that put each parameter at a draw of its
     ``prior`` entry (a ``tuning.plants.Spec``; ``PRIOR`` names the entry) around the arm identify
     started from (the identified value over exp(θ)); NaN columns for a parameter with no entry,
@@ -147,7 +147,7 @@ def draws(model, post: Posterior, N: int, seed: int, *, prior=None):
     th = np.zeros(p) if post.theta is None else np.asarray(post.theta, float)
     wide = rng.uniform(np.minimum(-th, 0.0) - math.log(UNDETERMINED), np.maximum(-th, 0.0) + math.log(UNDETERMINED), (N, p))
     fac = np.exp(np.where(post.finite, delta, wide))
-    from_prior = prior_factors(model, post, prior, N, seed)
+    from_prior = prior_factors(model, post, prior, N=N, seed=seed)
     fac = np.where(~post.finite & np.all(np.isfinite(from_prior), axis=0), from_prior, fac)
     axes = jax.tree.map(lambda _: None, model)
     factors = {}  # path -> (N,) + leaf shape factors
