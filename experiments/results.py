@@ -226,7 +226,9 @@ def keep_earlier(rows: list, missing: dict, earlier: dict) -> tuple[list, dict, 
 
 def shown_command(line: str) -> str:
     """A command line as the table shows it: without its ``--out`` folder (where that run wrote
-    is not what it measured, and a temporary folder is no command to rerun)."""
+    is not what it measured, and a temporary folder is no command to rerun), and an input given
+    by an absolute path as its file name (the folder was that machine's; the name says which
+    file, e.g. ``gains.json``)."""
     words = line.split(" ")
     keep, skip = [], False
     for w in words:
@@ -235,7 +237,10 @@ def shown_command(line: str) -> str:
         elif w == "--out":
             skip = True
         elif not w.startswith("--out="):
-            keep.append(w)
+            flag, eq, value = w.partition("=") if w.startswith("--") and "=" in w else ("", "", w)
+            if value.startswith("/") and len(value) > 1:
+                value = Path(value).name
+            keep.append(flag + eq + value)
     return " ".join(keep)
 
 

@@ -111,11 +111,16 @@ def test_a_command_output_becomes_rows_whose_numbers_are_all_that_commands(tmp_p
     assert (tmp_path / "docs" / "results.md").read_text() == results.render(written)
 
 
-def test_the_table_shows_a_command_without_its_output_folder():
+def test_the_table_shows_a_command_without_its_output_folder_nor_its_input_folders():
     assert results.shown_command("hydrojax tune --out /tmp/x --iterations 3") == "hydrojax tune --iterations 3"
     assert results.shown_command("hydrojax tune --out=/tmp/x") == "hydrojax tune"
     assert results.shown_command("python -m experiments.studies.close_loop --seed 3") == (
         "python -m experiments.studies.close_loop --seed 3")
+    # an input by an absolute path: its file name (the folder was that machine's)
+    assert results.shown_command("python -m experiments.studies.close_loop --nominal-gains /tmp/a/gains.json --seed 3") == (
+        "python -m experiments.studies.close_loop --nominal-gains gains.json --seed 3")
+    assert results.shown_command("hydrojax simulate --gains=/x/y/g.json --config cfg/c.toml") == (
+        "hydrojax simulate --gains=g.json --config cfg/c.toml")
 
 
 def test_lookup_and_fmt():
