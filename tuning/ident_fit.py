@@ -194,7 +194,7 @@ def lbfgs_fit(compiled, z0, iterations: int, *, max_step: float = math.inf, prog
     (``tuning.grad.value_and_grad``). No trust region by default (``max_step`` ∞): in the
     Gauss-Newton preconditioned coordinates of identify the cost is nearly ½|z − z*|² and the
     optimum lies √(2·cost) units away, thousands at the start, where a cap of one unit per step
-    leaves the fit far from it (docs/notes/IDENTIFY-NOTES.md). Stops (``tuning.solvers.Stopped``)
+    leaves the fit far from it (measured in the identification notes). Stops (``tuning.solvers.Stopped``)
     when the gradient's ∞-norm is below 1e-9 (GTOL), the cost fell by at most 1e-10 of itself over
     3 iterations (FTOL), no trial decreased it (NO_DESCENT), or at ``iterations`` (ITERATIONS).
     progress: the driver's (False: silent). Returns (z, costs after each iteration, the start's

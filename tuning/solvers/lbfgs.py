@@ -26,7 +26,7 @@ relies on:
 - the checkpoint/resume and Ctrl-C contract of ``minimise`` works per evaluation here, inside
   one compiled while-loop there.
 It is also identify's L-BFGS (``tuning.ident_fit.lbfgs_fit``, without a step cap), where it
-reached costs as low as optax's (the notes: docs/notes/IDENTIFY-NOTES.md).
+reached costs as low as optax's (measured in the identification notes).
 """
 
 from __future__ import annotations
