@@ -147,14 +147,13 @@ def merge(docs: list) -> dict:
     if not docs:
         raise ValueError("no shares to merge")
     first = docs[0]
+    nominal_gains = lambda doc: doc.get("tuned_on_nominal", {}).get("gains")  # noqa: E731
     for i, d in enumerate(docs):
-        for key in SAME + ("tuned_on_nominal",):
-            if key == "tuned_on_nominal":
-                a, b = (x.get(key, {}).get("gains") for x in (first, d))
-            else:
-                a, b = first.get(key), d.get(key)
-            if a != b:
+        for key in SAME:
+            if first.get(key) != d.get(key):
                 raise ValueError(f"share {i + 1}: its {key!r} differs from share 1's: not one study")
+        if nominal_gains(first) != nominal_gains(d):
+            raise ValueError(f"share {i + 1}: its 'tuned_on_nominal' differs from share 1's: not one study")
         if d.get("interrupted"):
             raise ValueError(f"share {i + 1} was interrupted ({d['interrupted']}): run it again to complete it")
         prov = d.get(PROVENANCE_KEY) or {}

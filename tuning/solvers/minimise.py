@@ -58,7 +58,8 @@ def minimise(fun: Callable | None, x0, *, cfg: OptConfig | EsConfig | LMConfig |
     flat point (d,) itself, whose aux may hold ``diverged`` alone, as identify's preconditioned
     fit: its history and progress then show the loss without tracking errors).
 
-    cfg: ``OptConfig`` (gradient methods; default ``OptConfig()``) or ``EsConfig`` (searches);
+    cfg: ``OptConfig`` (gradient methods; default ``OptConfig()``), ``EsConfig`` (searches) or
+    ``LMConfig`` (Levenberg-Marquardt on ``problem``);
     method: replaces ``cfg.method``. checkpoint: path of the .npz checkpoint (None: none
     written); resume: continue from it if it exists; progress: callable taking a progress line
     (default: print to stderr; False: silent); meta: JSON-able dict stored in the checkpoint (and
@@ -75,14 +76,13 @@ def minimise(fun: Callable | None, x0, *, cfg: OptConfig | EsConfig | LMConfig |
     Levenberg-Marquardt minimises from the point x0 (a pytree), ``fun`` unused (``_least_squares``).
     """
     cfg = OptConfig() if cfg is None else cfg
+    log = (lambda s: print(s, file=sys.stderr, flush=True)) if progress is None else (progress or (lambda s: None))
     if isinstance(cfg, LMConfig):
         if problem is None:
             raise ValueError("Levenberg-Marquardt (an LMConfig) needs the least-squares problem")
-        log = (lambda s: print(s, file=sys.stderr, flush=True)) if progress is None else (progress or (lambda s: None))
         return _least_squares(problem, x0, cfg=cfg, log=log)
     if method is not None:
         cfg = dataclasses.replace(cfg, method=method)
-    log = (lambda s: print(s, file=sys.stderr, flush=True)) if progress is None else (progress or (lambda s: None))
     if hasattr(x0, "m_bar"):  # gains θ (tuning.params)
         n = np.asarray(x0.m_bar).shape[0]
         dtype = np.asarray(x0.m_bar).dtype
